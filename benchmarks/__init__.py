@@ -1,0 +1,1 @@
+"""Benchmarks: commands that measure and print, never part of the test suite."""

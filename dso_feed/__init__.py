@@ -1,0 +1,1 @@
+"""The DSO feed service: topology, bus loads, PV and prices over Eclipse Zenoh."""

@@ -1,0 +1,1 @@
+"""What the services share: zenoh configuration, key expressions, message schemas, codecs, health."""

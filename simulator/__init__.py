@@ -1,0 +1,1 @@
+"""The physical world: feeders, power flow, EV fleet, scenarios and the vectorized environment."""

@@ -1,0 +1,319 @@
+"""Radial distribution feeders: a small typed model, the two feeders of the paper, and a CSV loader.
+
+The CSV format is RL-ADN's two-table format: a node table (``NODES, Tb, PD, QD[, Pct, Ict, Zct]``; ``Tb = 1``
+marks the slack, PD/QD in kW/kvar) and a line table (``FROM, TO, R, X[, B, STATUS, TAP]``; R and X in total
+ohms). The two published feeders ship inside the ``rl-adn`` package and are read from there.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from functools import cached_property
+from importlib import resources
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import pandas as pd
+
+if TYPE_CHECKING:
+    from simulator.power_flow import PowerFlow
+
+__all__ = ["FEEDER_NAMES", "Feeder", "FeederError", "from_csv", "from_tables", "load"]
+
+_RL_ADN_NETWORKS = "power_network_rl.data_sources.network_data"
+_PACKAGED = {
+    "34bus": ("node_34", "Nodes_34.csv", "Lines_34.csv"),
+    "123bus": ("node_123", "Nodes_123.csv", "Lines_123.csv"),
+}
+FEEDER_NAMES: tuple[str, ...] = tuple(_PACKAGED)
+
+PathOrBuffer = str | os.PathLike[str] | io.TextIOBase
+
+
+class FeederError(ValueError):
+    """A feeder table that cannot describe a valid radial network; the message names the bad row."""
+
+
+@dataclass(frozen=True, eq=False)
+class Feeder:
+    """A balanced, radial distribution feeder with constant-power loads.
+
+    Buses are indexed 0..n_buses-1 in node-table order; index 0 is the slack bus. Arrays are read-only.
+    """
+
+    name: str
+    bus_ids: np.ndarray
+    """Bus identifiers as written in the node table, shape [n_buses]."""
+    line_from: np.ndarray
+    """Sending-end bus index of each line, shape [n_lines]."""
+    line_to: np.ndarray
+    """Receiving-end bus index of each line, shape [n_lines]."""
+    r_ohm: np.ndarray
+    """Series resistance of each line in total ohms."""
+    x_ohm: np.ndarray
+    """Series reactance of each line in total ohms."""
+    pd_kw: np.ndarray
+    """Nominal active load per bus in kW (0 at the slack)."""
+    qd_kvar: np.ndarray
+    """Nominal reactive load per bus in kvar (0 at the slack)."""
+    s_base_kva: float = 1000.0
+    v_base_kv: float = 11.0
+    notes: str = ""
+    """How the data was obtained, e.g. where nominal loads come from."""
+    _cache: dict[str, Any] = field(default_factory=dict, repr=False, compare=False)
+
+    @property
+    def n_buses(self) -> int:
+        return int(self.bus_ids.shape[0])
+
+    @property
+    def n_lines(self) -> int:
+        return int(self.line_from.shape[0])
+
+    @property
+    def slack_index(self) -> int:
+        return 0
+
+    @property
+    def z_base_ohm(self) -> float:
+        return self.v_base_kv**2 * 1000.0 / self.s_base_kva
+
+    @cached_property
+    def admittance_matrix(self) -> np.ndarray:
+        """Bus admittance matrix Y in per unit, complex [n_buses, n_buses]."""
+        y_series = 1.0 / ((self.r_ohm + 1j * self.x_ohm) / self.z_base_ohm)
+        n = self.n_buses
+        ybus = np.zeros((n, n), dtype=np.complex128)
+        np.add.at(ybus, (self.line_from, self.line_from), y_series)
+        np.add.at(ybus, (self.line_to, self.line_to), y_series)
+        np.add.at(ybus, (self.line_from, self.line_to), -y_series)
+        np.add.at(ybus, (self.line_to, self.line_from), -y_series)
+        return ybus
+
+    @property
+    def power_flow(self) -> PowerFlow:
+        """The feeder's power-flow solver, built once (reduced matrices precomputed)."""
+        if "power_flow" not in self._cache:
+            from simulator.power_flow import PowerFlow
+
+            self._cache["power_flow"] = PowerFlow(self)
+        solver: PowerFlow = self._cache["power_flow"]
+        return solver
+
+    def to_tables(self) -> tuple[pd.DataFrame, pd.DataFrame]:
+        """The feeder as (nodes, lines) tables in the RL-ADN CSV format."""
+        nodes = pd.DataFrame(
+            {
+                "NODES": self.bus_ids,
+                "Tb": (np.arange(self.n_buses) == 0).astype(int),
+                "PD": self.pd_kw,
+                "QD": self.qd_kvar,
+            }
+        )
+        lines = pd.DataFrame(
+            {
+                "FROM": self.bus_ids[self.line_from],
+                "TO": self.bus_ids[self.line_to],
+                "R": self.r_ohm,
+                "X": self.x_ohm,
+            }
+        )
+        return nodes, lines
+
+
+def load(name: str) -> Feeder:
+    """One of the paper's feeders: ``"34bus"`` (34-bus 11 kV radial) or ``"123bus"``, as published with RL-ADN.
+
+    The 123-bus node table carries no loads; bus k (k = 2..123) gets the nominal PD/QD of 34-bus bus
+    ``2 + (k - 2) mod 33``, i.e. the 33 loaded-or-not non-slack buses of the 34-bus feeder repeated in order.
+    """
+    if name not in _PACKAGED:
+        raise FeederError(f"unknown feeder {name!r}; choose one of {', '.join(FEEDER_NAMES)}")
+    nodes, lines = _read_packaged(name)
+    notes = f"RL-ADN {_PACKAGED[name][0]} tables from the rl-adn package"
+    if name == "123bus":
+        donor, _ = _read_packaged("34bus")
+        donor_pd = donor["PD"].to_numpy()[1:]
+        donor_qd = donor["QD"].to_numpy()[1:]
+        k = np.arange(len(nodes) - 1)
+        nodes["PD"] = np.concatenate([[0.0], donor_pd[k % donor_pd.size]])
+        nodes["QD"] = np.concatenate([[0.0], donor_qd[k % donor_qd.size]])
+        notes += "; nominal loads are the 34-bus PD/QD of buses 2..34 repeated bus by bus"
+    return from_tables(nodes, lines, name=name, notes=notes)
+
+
+def _read_packaged(name: str) -> tuple[pd.DataFrame, pd.DataFrame]:
+    folder, nodes_file, lines_file = _PACKAGED[name]
+    root = resources.files(_RL_ADN_NETWORKS).joinpath(folder)
+    return (
+        pd.read_csv(io.StringIO(root.joinpath(nodes_file).read_text())),
+        pd.read_csv(io.StringIO(root.joinpath(lines_file).read_text())),
+    )
+
+
+def from_csv(
+    nodes_csv: PathOrBuffer,
+    lines_csv: PathOrBuffer,
+    *,
+    name: str | None = None,
+    s_base_kva: float = 1000.0,
+    v_base_kv: float = 11.0,
+) -> Feeder:
+    """Load a user's feeder from a node CSV and a line CSV in the RL-ADN format (see the module doc)."""
+    try:
+        nodes = pd.read_csv(nodes_csv)
+        lines = pd.read_csv(lines_csv)
+    except (OSError, pd.errors.ParserError, pd.errors.EmptyDataError) as exc:
+        raise FeederError(f"cannot read feeder tables: {exc}") from exc
+    if name is None:
+        name = os.path.splitext(os.path.basename(str(nodes_csv)))[0] if not hasattr(nodes_csv, "read") else "custom"
+    return from_tables(nodes, lines, name=name, s_base_kva=s_base_kva, v_base_kv=v_base_kv)
+
+
+def from_tables(
+    nodes: pd.DataFrame,
+    lines: pd.DataFrame,
+    *,
+    name: str,
+    s_base_kva: float = 1000.0,
+    v_base_kv: float = 11.0,
+    notes: str = "",
+) -> Feeder:
+    """Validate RL-ADN-style node and line tables and build a `Feeder`."""
+    if not (np.isfinite(s_base_kva) and s_base_kva > 0 and np.isfinite(v_base_kv) and v_base_kv > 0):
+        raise FeederError(f"bases must be positive and finite, got S_base={s_base_kva} kVA, V_base={v_base_kv} kV")
+    nodes = _require_columns(nodes, "node", required=("NODES", "Tb"), optional={"PD": 0.0, "QD": 0.0})
+    lines = _require_columns(
+        lines, "line", required=("FROM", "TO", "R", "X"), optional={"B": 0.0, "STATUS": 1.0, "TAP": 1.0}
+    )
+    _check_finite(nodes, "node")
+    _check_finite(lines, "line")
+    for column, allowed in (("Ict", 0.0), ("Zct", 0.0)):
+        if column in nodes:
+            bad = np.flatnonzero(nodes[column].to_numpy(dtype=float) != allowed)
+            if bad.size:
+                raise FeederError(
+                    f"node row {bad[0] + 1}: {column}={nodes[column].iloc[bad[0]]}; "
+                    "only constant-power loads are supported"
+                )
+
+    bus_ids = nodes["NODES"].to_numpy()
+    if not np.all(bus_ids == np.round(bus_ids)):
+        raise FeederError("node ids must be integers")
+    bus_ids = bus_ids.astype(np.int64)
+    seen: dict[int, int] = {}
+    for row, bus in enumerate(bus_ids):
+        if int(bus) in seen:
+            raise FeederError(f"node row {row + 1}: bus {bus} already defined in row {seen[int(bus)] + 1}")
+        seen[int(bus)] = row
+
+    slack_rows = np.flatnonzero(nodes["Tb"].to_numpy(dtype=float) == 1)
+    if slack_rows.size == 0:
+        raise FeederError("no slack bus: exactly one node row must have Tb = 1")
+    if slack_rows.size > 1:
+        raise FeederError(f"more than one slack bus: node rows {', '.join(str(r + 1) for r in slack_rows)} have Tb = 1")
+    if slack_rows[0] != 0:
+        raise FeederError(f"node row {slack_rows[0] + 1}: the slack bus must be the first row of the node table")
+
+    pd_kw = nodes["PD"].to_numpy(dtype=float).copy()
+    qd_kvar = nodes["QD"].to_numpy(dtype=float).copy()
+    if pd_kw[0] != 0 or qd_kvar[0] != 0:
+        raise FeederError("node row 1: the slack bus cannot carry a load (PD and QD must be 0)")
+
+    in_service = lines["STATUS"].to_numpy(dtype=float) != 0
+    line_from: list[int] = []
+    line_to: list[int] = []
+    for row in range(len(lines)):
+        if not in_service[row]:
+            continue
+        record = lines.iloc[row]
+        where = f"line row {row + 1} ({record['FROM']:g}->{record['TO']:g})"
+        ends = []
+        for column in ("FROM", "TO"):
+            bus = record[column]
+            if bus != round(bus) or int(bus) not in seen:
+                raise FeederError(f"{where}: {column} bus {bus:g} is not in the node table")
+            ends.append(seen[int(bus)])
+        if ends[0] == ends[1]:
+            raise FeederError(f"{where}: a line cannot connect a bus to itself")
+        r, x = float(record["R"]), float(record["X"])
+        if r < 0 or x < 0 or (r == 0 and x == 0):
+            raise FeederError(f"{where}: impedance R={r:g}, X={x:g} ohm; R and X must be >= 0 and not both zero")
+        if record["B"] != 0:
+            raise FeederError(f"{where}: line charging B={record['B']:g} is not supported (shunt-free model)")
+        if record["TAP"] != 1:
+            raise FeederError(f"{where}: off-nominal tap {record['TAP']:g} is not supported")
+        line_from.append(ends[0])
+        line_to.append(ends[1])
+
+    n_buses = bus_ids.size
+    _check_radial(n_buses, line_from, line_to, bus_ids)
+    mask = in_service
+    arrays = {
+        "bus_ids": bus_ids,
+        "line_from": np.asarray(line_from, dtype=np.int64),
+        "line_to": np.asarray(line_to, dtype=np.int64),
+        "r_ohm": lines["R"].to_numpy(dtype=float)[mask].copy(),
+        "x_ohm": lines["X"].to_numpy(dtype=float)[mask].copy(),
+        "pd_kw": pd_kw,
+        "qd_kvar": qd_kvar,
+    }
+    for array in arrays.values():
+        array.setflags(write=False)
+    return Feeder(name=name, s_base_kva=float(s_base_kva), v_base_kv=float(v_base_kv), notes=notes, **arrays)
+
+
+def _require_columns(
+    table: pd.DataFrame, kind: str, *, required: tuple[str, ...], optional: Mapping[str, float]
+) -> pd.DataFrame:
+    table = table.rename(columns=lambda c: str(c).strip())
+    missing = [c for c in required if c not in table.columns]
+    if missing:
+        raise FeederError(f"{kind} table is missing column(s) {', '.join(missing)}; it has {', '.join(table.columns)}")
+    if len(table) == 0:
+        raise FeederError(f"{kind} table has no rows")
+    table = table.copy()
+    for column, default in optional.items():
+        if column not in table.columns:
+            table[column] = default
+    for column in table.columns:
+        converted = pd.to_numeric(table[column], errors="coerce")
+        bad = np.flatnonzero(converted.isna().to_numpy() & table[column].notna().to_numpy())
+        if bad.size:
+            raise FeederError(f"{kind} row {bad[0] + 1}: {column}={table[column].iloc[bad[0]]!r} is not a number")
+        table[column] = converted
+    return table
+
+
+def _check_finite(table: pd.DataFrame, kind: str) -> None:
+    values = table.to_numpy(dtype=float)
+    bad = np.argwhere(~np.isfinite(values))
+    if bad.size:
+        row, col = bad[0]
+        raise FeederError(f"{kind} row {row + 1}: {table.columns[col]} is {values[row, col]} (must be a finite number)")
+
+
+def _check_radial(n_buses: int, line_from: list[int], line_to: list[int], bus_ids: np.ndarray) -> None:
+    parent = list(range(n_buses))
+
+    def root(i: int) -> int:
+        while parent[i] != i:
+            parent[i] = parent[parent[i]]
+            i = parent[i]
+        return i
+
+    for k, (a, b) in enumerate(zip(line_from, line_to, strict=True)):
+        ra, rb = root(a), root(b)
+        if ra == rb:
+            raise FeederError(
+                f"in-service line {k + 1} ({bus_ids[a]}->{bus_ids[b]}) closes a loop: the feeder must be radial"
+            )
+        parent[ra] = rb
+    slack_root = root(0)
+    islanded = [int(bus_ids[i]) for i in range(n_buses) if root(i) != slack_root]
+    if islanded:
+        shown = ", ".join(str(b) for b in islanded[:10]) + (" ..." if len(islanded) > 10 else "")
+        raise FeederError(f"bus(es) {shown} are not connected to the slack bus")

@@ -1,0 +1,69 @@
+import io
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from simulator import feeders
+from simulator.feeders import FeederError
+
+CASES = Path(__file__).parent / "cases" / "bad_feeders"
+
+
+def test_34bus_matches_published_tables():
+    feeder = feeders.load("34bus")
+    assert (feeder.n_buses, feeder.n_lines) == (34, 33)
+    assert feeder.z_base_ohm == pytest.approx(121.0)
+    assert feeder.pd_kw.sum() == pytest.approx(7803.2295)
+    assert feeder.qd_kvar.sum() == pytest.approx(5150.6175)
+    assert np.count_nonzero(feeder.pd_kw) == 29
+    assert feeder.bus_ids[0] == 1
+
+
+def test_123bus_reuses_34bus_loads_bus_by_bus():
+    small, large = feeders.load("34bus"), feeders.load("123bus")
+    assert (large.n_buses, large.n_lines) == (123, 122)
+    for k in range(1, large.n_buses):
+        assert large.pd_kw[k] == small.pd_kw[1 + (k - 1) % 33]
+        assert large.qd_kvar[k] == small.qd_kvar[1 + (k - 1) % 33]
+    assert large.pd_kw[0] == 0
+    assert "repeated" in large.notes
+
+
+def test_unknown_feeder_name():
+    with pytest.raises(FeederError, match="unknown feeder 'ieee13'"):
+        feeders.load("ieee13")
+
+
+def test_csv_round_trip(tmp_path):
+    feeder = feeders.load("34bus")
+    nodes, lines = feeder.to_tables()
+    nodes.to_csv(tmp_path / "nodes.csv", index=False)
+    lines.to_csv(tmp_path / "lines.csv", index=False)
+    again = feeders.from_csv(tmp_path / "nodes.csv", tmp_path / "lines.csv")
+    assert again.name == "nodes"
+    np.testing.assert_array_equal(again.admittance_matrix, feeder.admittance_matrix)
+    np.testing.assert_array_equal(again.pd_kw, feeder.pd_kw)
+
+
+def test_admittance_rows_sum_to_zero_without_shunts():
+    ybus = feeders.load("123bus").admittance_matrix
+    np.testing.assert_allclose(ybus.sum(axis=1), 0, atol=1e-9)
+
+
+@pytest.mark.parametrize("case", sorted(p.name for p in CASES.iterdir()))
+def test_bad_feeder_gets_clear_error(case):
+    folder = CASES / case
+    expected = json.loads((folder / "expected.json").read_text())
+    with pytest.raises(FeederError) as excinfo:
+        feeders.from_csv(folder / "nodes.csv", folder / "lines.csv")
+    for fragment in expected["error_contains"]:
+        assert fragment in str(excinfo.value), f"{case}: {fragment!r} not in {excinfo.value!s}"
+
+
+def test_valid_tiny_feeder_loads_with_out_of_service_line():
+    nodes = io.StringIO("NODES,Tb,PD,QD\n1,1,0,0\n2,0,100,50\n3,0,80,40\n")
+    lines = io.StringIO("FROM,TO,R,X,B,STATUS,TAP\n1,2,0.1,0.05,0,1,1\n2,3,0.1,0.05,0,1,1\n1,3,0.1,0.05,0,0,1\n")
+    feeder = feeders.from_csv(nodes, lines, name="tiny")
+    assert (feeder.name, feeder.n_buses, feeder.n_lines) == ("tiny", 3, 2)
