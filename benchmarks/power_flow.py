@@ -8,7 +8,7 @@ tolerance 1e-10 MVA, one core); its time per solve does not depend on the batch,
 feeder and each batch's ratio is taken against it. Both sides report the best of several rounds. The voltage
 difference is the largest |V_ours - V_NR| over those scenarios and all buses. This solver is timed
 single-threaded and with the batch split over 2 worker threads
-(`simulator.runtime.set_threads(power_flow_workers=2)`; batches under 512 scenarios stay on one thread).
+(`simulator.runtime.set_threads(power_flow_workers=2)`; batches under 256 scenarios stay on one thread).
 """
 
 from __future__ import annotations

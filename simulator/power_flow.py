@@ -37,7 +37,7 @@ ArrayLike = torch.Tensor | np.ndarray
 # Scenarios per NumPy kernel call: keeps the work arrays in cache (larger batches ran ~2x slower per solve).
 _NUMPY_CHUNK_ROWS = 1024
 # Below this many scenarios per worker thread, handing work to another thread costs more than it saves.
-_MIN_ROWS_PER_WORKER = 256
+_MIN_ROWS_PER_WORKER = 128
 
 
 class PowerFlowError(RuntimeError):
@@ -109,6 +109,7 @@ class PowerFlow:
         tol: float = 1e-10,
         max_iter: int = 100,
         iterations: int | None = None,
+        initial_v_pu: ArrayLike | None = None,
     ) -> PowerFlowResult:
         """Solve a batch of scenarios; see `simulator.power_flow.solve`."""
         p, q = _as_tensor(p_kw, "p_kw"), _as_tensor(q_kvar, "q_kvar")
@@ -125,19 +126,32 @@ class PowerFlow:
             raise ValueError(f"max_iter must be >= 1, got {max_iter}")
         # A tolerance below the dtype's resolution could never be met; float32 training uses >= 8 eps.
         tol = max(tol, 8 * torch.finfo(p.dtype).eps)
+        start = None
+        if initial_v_pu is not None:
+            start = torch.as_tensor(initial_v_pu).detach()
+            if start.shape != p.shape or not start.is_complex():
+                raise ValueError(f"initial_v_pu must be complex with shape {tuple(p.shape)}")
         needs_grad = torch.is_grad_enabled() and (p.requires_grad or q.requires_grad)
         if needs_grad or p.device.type != "cpu":
-            return self._solve_torch(p, q, tol=tol, max_iter=max_iter, iterations=iterations)
-        return self._solve_numpy(p, q, tol=tol, max_iter=max_iter, iterations=iterations)
+            return self._solve_torch(p, q, tol=tol, max_iter=max_iter, iterations=iterations, start=start)
+        return self._solve_numpy(p, q, tol=tol, max_iter=max_iter, iterations=iterations, start=start)
 
     def _solve_numpy(
-        self, p: torch.Tensor, q: torch.Tensor, *, tol: float, max_iter: int, iterations: int | None
+        self,
+        p: torch.Tensor,
+        q: torch.Tensor,
+        *,
+        tol: float,
+        max_iter: int,
+        iterations: int | None,
+        start: torch.Tensor | None,
     ) -> PowerFlowResult:
         complex_dtype = np.complex64 if p.dtype == torch.float32 else np.complex128
         s = np.empty((p.shape[0], self.n_buses - 1), dtype=complex_dtype)
         s.real = p[:, 1:].numpy()
         s.imag = q[:, 1:].numpy()
         s /= self._s_base_kva
+        v_start = None if start is None else start[:, 1:].numpy().astype(complex_dtype)
         batch = s.shape[0]
         v_full = np.empty((batch, self.n_buses), dtype=complex_dtype)
         v_full[:, 0] = 1.0
@@ -150,6 +164,7 @@ class PowerFlow:
         def run(rows: slice) -> None:
             v_full[rows, 1:], used[rows], converged[rows] = _fixed_point_numpy(
                 s[rows],
+                None if v_start is None else v_start[rows],
                 self._numpy_constants[complex_dtype],
                 tol=tol,
                 limit=iterations or max_iter,
@@ -180,12 +195,19 @@ class PowerFlow:
         return self._torch_constants[key]
 
     def _solve_torch(
-        self, p: torch.Tensor, q: torch.Tensor, *, tol: float, max_iter: int, iterations: int | None
+        self,
+        p: torch.Tensor,
+        q: torch.Tensor,
+        *,
+        tol: float,
+        max_iter: int,
+        iterations: int | None,
+        start: torch.Tensor | None,
     ) -> PowerFlowResult:
         l_t, z = self._constants(p.dtype, p.device)
         s = torch.complex(p[:, 1:], q[:, 1:]) / self._s_base_kva
         batch = s.shape[0]
-        v = torch.ones_like(s)
+        v = torch.ones_like(s) if start is None else start[:, 1:].to(device=s.device, dtype=s.dtype)
         limit = iterations if iterations is not None else max_iter
         first_converged = torch.full((batch,), limit, dtype=torch.int64, device=p.device)
         step = torch.full((batch,), float("inf"), dtype=p.dtype, device=p.device)
@@ -214,6 +236,7 @@ def solve(
     tol: float = 1e-10,
     max_iter: int = 100,
     iterations: int | None = None,
+    initial_v_pu: ArrayLike | None = None,
 ) -> PowerFlowResult:
     """Solve the power flow of a batch of load scenarios on ``feeder``.
 
@@ -225,16 +248,27 @@ def solve(
         tol: convergence threshold on the largest change of a real or imaginary voltage part in one update [p.u.].
         max_iter: update limit per scenario; scenarios that reach it unconverged have ``converged = False``.
         iterations: run exactly this many updates, with no convergence test per step (training rollouts).
+        initial_v_pu: complex start [batch, n_buses] instead of the flat start, e.g. the previous time step's
+            solution (never differentiated through).
 
     Gradients of any function of ``v_pu``/``vm_pu`` flow to ``p_kw``/``q_kvar`` by autograd when they require grad.
     """
-    return feeder.power_flow.solve(p_kw, q_kvar, tol=tol, max_iter=max_iter, iterations=iterations)
+    return feeder.power_flow.solve(
+        p_kw, q_kvar, tol=tol, max_iter=max_iter, iterations=iterations, initial_v_pu=initial_v_pu
+    )
 
 
 def _fixed_point_numpy(
-    s: np.ndarray, matrices: tuple[np.ndarray, np.ndarray], *, tol: float, limit: int, fixed: bool
+    s: np.ndarray,
+    v_start: np.ndarray | None,
+    matrices: tuple[np.ndarray, np.ndarray],
+    *,
+    tol: float,
+    limit: int,
+    fixed: bool,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Iterate v <- [conj(s / v), 1] @ [L^T; Z^T] from a flat start; scenarios leave the batch once converged.
+    """Iterate v <- [conj(s / v), 1] @ [L^T; Z^T] from ``v_start`` (flat when None); scenarios leave the batch
+    once converged.
 
     The iterate alternates between v and conj(v): from conj(v), conj(s / v) = conj(s) / conj(v) and the product
     with [L^T; Z^T] gives v; from v, s / v times conj([L^T; Z^T]) gives conj(v). No update needs a conjugation.
@@ -249,7 +283,7 @@ def _fixed_point_numpy(
     converged = np.zeros(batch, dtype=bool)
     active = np.arange(batch)
     # Preallocated work arrays: fresh temporaries of this size cost page faults on every iteration.
-    x = np.ones_like(s)
+    x = np.ones_like(s) if v_start is None else v_start.copy()
     x_new = np.empty_like(s)
     currents = np.ones((batch, n + 1), dtype=s.dtype)
     delta = np.empty_like(s)

@@ -2,7 +2,7 @@
 
 On 2 cores, multithreaded BLAS and torch intra-op threads on this project's tiny matrices cost far more than
 they save, so both default to one thread. Parallelism that pays is coarse: the NumPy power-flow kernel can split
-large batches (>= 512 scenarios) over worker threads, each working on its own chunk.
+large batches (>= 256 scenarios) over worker threads, each working on its own chunk.
 """
 
 from __future__ import annotations

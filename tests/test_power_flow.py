@@ -164,3 +164,17 @@ def test_voltage_sensitivity_matches_pandapower_finite_differences(nets):
             2 * h
         )
         assert grad[0, k].item() == pytest.approx(fd, rel=1e-5)
+
+
+@pytest.mark.parametrize("kernel", ["numpy", "autograd"])
+def test_warm_start_reaches_the_same_solution_in_fewer_updates(nets, kernel):
+    feeder, net = nets["34bus"]
+    p, q = feeder.pd_kw[None] * 1.1, feeder.qd_kvar[None] * 1.1
+    previous = power_flow.solve(feeder, feeder.pd_kw[None], feeder.qd_kvar[None])
+    p_t = torch.tensor(p, requires_grad=kernel == "autograd")
+    cold = power_flow.solve(feeder, p_t, q)
+    warm = power_flow.solve(feeder, p_t, q, initial_v_pu=previous.v_pu)
+    assert warm.all_converged and int(warm.iterations[0]) < int(cold.iterations[0])
+    np.testing.assert_allclose(warm.v_pu.detach().numpy(), solve_newton_raphson(net, p, q), rtol=0, atol=TOLERANCE)
+    with pytest.raises(ValueError, match="initial_v_pu"):
+        power_flow.solve(feeder, p, q, initial_v_pu=previous.vm_pu)

@@ -1,0 +1,79 @@
+"""Run policies over scenarios and collect the metrics of Table II."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from cpo_agent.policies import Policy
+from simulator.env import ChargingEnv
+from simulator.feeders import Feeder
+from simulator.scenario import Scenario
+
+METRICS: tuple[tuple[str, str, str], ...] = (
+    ("costs_eur", "Costs [€]", "{:.0f}"),
+    ("user_satisfaction_pct", "User satisfaction [%]", "{:.1f}"),
+    ("voltage_violations_per_bus", "Total V.V. per bus [-]", "{:.1f}"),
+    ("voltage_violation_steps", "Total V.V. per step [-]", "{:.1f}"),
+    ("voltage_violation_pu", "Voltage violation [p.u.]", "{:.3f}"),
+    ("energy_charged_mwh", "Tot. energy ch. [MWh]", "{:.2f}"),
+    ("energy_discharged_mwh", "Tot. energy dis. [MWh]", "{:.2f}"),
+    ("total_reward", "Total reward [-]", "{:.4g}"),
+)
+
+
+@dataclass
+class Evaluation:
+    policy: str
+    scenarios: list[dict[str, float]]
+    voltages: np.ndarray | None
+    """[T, n_scenarios, n_buses] when recorded."""
+
+
+def evaluate_policy(
+    policy: Policy,
+    feeder: Feeder,
+    scenarios: Sequence[Scenario],
+    *,
+    batch_size: int = 50,
+    record_voltages: bool = False,
+) -> Evaluation:
+    """One episode per scenario, ``batch_size`` scenarios stepped together; step_time_s is the policy's
+    decision time per step and scenario (batched calls amortised over the batch)."""
+    rows: list[dict[str, float]] = []
+    voltages = []
+    for start in range(0, len(scenarios), batch_size):
+        chunk = list(scenarios[start : start + batch_size])
+        env = ChargingEnv(feeder, n_chargers=chunk[0].n_chargers, record_voltages=record_voltages)
+        observation = env.reset(chunk)
+        decision_s, done = 0.0, False
+        while not done:
+            started = time.perf_counter()
+            action = policy.act(observation)
+            decision_s += time.perf_counter() - started
+            result = env.step(action)
+            observation, done = result.observation, result.done
+        for row in env.metrics.per_scenario():
+            row["step_time_s"] = decision_s / env.n_steps / len(chunk)
+            rows.append(row)
+        if record_voltages:
+            voltages.append(np.stack(env.voltage_history))
+    return Evaluation(policy.name, rows, np.concatenate(voltages, axis=1) if voltages else None)
+
+
+def markdown_table(evaluations: Sequence[Evaluation]) -> str:
+    """Mean ± std over scenarios per policy, in the layout of the paper's Table II."""
+    header = ["Algorithm", *[label for _, label, _ in METRICS], "Step time [s/step]"]
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    for evaluation in evaluations:
+        cells = [evaluation.policy]
+        for key, _, fmt in METRICS:
+            values = np.array([row[key] for row in evaluation.scenarios], dtype=float)
+            cells.append(f"{fmt.format(values.mean())} ± {fmt.format(values.std())}")
+        step = np.mean([row["step_time_s"] for row in evaluation.scenarios])
+        cells.append(f"{step:.2g}")
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)

@@ -1,0 +1,54 @@
+"""The policy interface shared by heuristics and trained agents, and the heuristics of the paper."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Protocol
+
+import torch
+
+__all__ = ["ChargeAsFastAsPossible", "NoCharging", "Policy", "heuristic"]
+
+
+class Policy(Protocol):
+    """Maps observations [batch, obs_size] to normalised actions [batch, n_chargers] in [-1, 1]."""
+
+    name: str
+
+    def act(self, observation: torch.Tensor) -> torch.Tensor: ...
+
+
+class ChargeAsFastAsPossible:
+    """CAFAP: every connected EV charges at the charger's limit until full (the env clips at the bounds)."""
+
+    name = "cafap"
+
+    def __init__(self, n_chargers: int) -> None:
+        self.n_chargers = n_chargers
+
+    def act(self, observation: torch.Tensor) -> torch.Tensor:
+        return torch.ones(observation.shape[0], self.n_chargers, dtype=observation.dtype)
+
+
+class NoCharging:
+    """The reference with no EV power at all."""
+
+    name = "no_charging"
+
+    def __init__(self, n_chargers: int) -> None:
+        self.n_chargers = n_chargers
+
+    def act(self, observation: torch.Tensor) -> torch.Tensor:
+        return torch.zeros(observation.shape[0], self.n_chargers, dtype=observation.dtype)
+
+
+HEURISTICS: dict[str, Callable[[int], Policy]] = {
+    "cafap": ChargeAsFastAsPossible,
+    "no_charging": NoCharging,
+}
+
+
+def heuristic(name: str, n_chargers: int) -> Policy:
+    if name not in HEURISTICS:
+        raise KeyError(name)
+    return HEURISTICS[name](n_chargers)

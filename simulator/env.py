@@ -1,0 +1,275 @@
+"""The batched charging environment: one step advances every scenario of the batch by one interval, running one
+batched power flow. Transition and reward are `simulator.dynamics.ChargingPhysics`'s pure functions."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+
+from simulator import feeders
+from simulator.dynamics import ChargingPhysics, Exogenous, RewardWeights
+from simulator.feeders import Feeder
+from simulator.scenario import Scenario
+
+__all__ = ["ChargingEnv", "EpisodeMetrics", "ExogenousSeries", "StepResult"]
+
+SATISFIED_WITHIN_KWH = 1e-3
+
+
+@dataclass(frozen=True)
+class ExogenousSeries:
+    """The exogenous inputs of a batch of scenarios for every step, tensors [batch, T, ...]."""
+
+    hour_sin: torch.Tensor
+    hour_cos: torch.Tensor
+    price_charge: torch.Tensor
+    price_discharge: torch.Tensor
+    net_load_kw: torch.Tensor
+    load_kvar: torch.Tensor
+    present: torch.Tensor
+    steps_left: torch.Tensor
+    arriving: torch.Tensor
+    arrival_energy: torch.Tensor
+
+    @classmethod
+    def from_scenarios(cls, scenarios: Sequence[Scenario], dtype: torch.dtype = torch.float64) -> ExogenousSeries:
+        columns: dict[str, list[np.ndarray]] = {name: [] for name in cls.__dataclass_fields__}
+        for scenario in scenarios:
+            stamps = scenario.timestamps
+            hours = (stamps.hour + stamps.minute / 60.0).to_numpy()
+            dense = scenario.dense_sessions()
+            steps = np.arange(scenario.n_steps)[:, None]
+            columns["hour_sin"].append(np.sin(2 * np.pi * hours / 24))
+            columns["hour_cos"].append(np.cos(2 * np.pi * hours / 24))
+            columns["price_charge"].append(scenario.price_charge_eur_mwh / 1000.0)
+            columns["price_discharge"].append(scenario.price_discharge_eur_mwh / 1000.0)
+            columns["net_load_kw"].append(scenario.load_kw - scenario.pv_kw)
+            columns["load_kvar"].append(scenario.load_kvar)
+            columns["present"].append(dense["present"])
+            columns["steps_left"].append(np.where(dense["present"], dense["departure"] - steps, 0))
+            columns["arriving"].append(dense["arriving"])
+            columns["arrival_energy"].append(dense["arrival_energy"])
+        return cls(**{name: torch.as_tensor(np.stack(values), dtype=dtype) for name, values in columns.items()})
+
+    def at(self, t: int) -> Exogenous:
+        return Exogenous(**{name: getattr(self, name)[:, t] for name in self.__dataclass_fields__})
+
+
+@dataclass
+class StepResult:
+    observation: torch.Tensor
+    reward: torch.Tensor
+    done: bool
+    info: dict[str, Any]
+
+
+@dataclass
+class EpisodeMetrics:
+    """Running per-scenario totals of the metrics of Table II."""
+
+    batch: int
+    costs_eur: np.ndarray = field(init=False)
+    total_reward: np.ndarray = field(init=False)
+    energy_charged_kwh: np.ndarray = field(init=False)
+    energy_discharged_kwh: np.ndarray = field(init=False)
+    violating_bus_steps: np.ndarray = field(init=False)
+    violating_steps: np.ndarray = field(init=False)
+    violation_pu: np.ndarray = field(init=False)
+    power_flow_failures: np.ndarray = field(init=False)
+    departures: np.ndarray = field(init=False)
+    """EVs that left, per scenario."""
+    satisfaction_sum: np.ndarray = field(init=False)
+    """Sum over departed EVs of min(1, E_dep / E*) (1 within 0.001 kWh of E*)."""
+
+    def __post_init__(self) -> None:
+        for name in (
+            "costs_eur",
+            "total_reward",
+            "energy_charged_kwh",
+            "energy_discharged_kwh",
+            "violating_bus_steps",
+            "violating_steps",
+            "violation_pu",
+            "power_flow_failures",
+            "departures",
+            "satisfaction_sum",
+        ):
+            setattr(self, name, np.zeros(self.batch))
+
+    def user_satisfaction_pct(self) -> np.ndarray:
+        """Mean satisfaction of the EVs that left, in %; 100 for a scenario where none did."""
+        with np.errstate(invalid="ignore", divide="ignore"):
+            return np.where(self.departures > 0, 100.0 * self.satisfaction_sum / self.departures, 100.0)
+
+    def per_scenario(self) -> list[dict[str, float]]:
+        satisfaction = self.user_satisfaction_pct()
+        return [
+            {
+                "costs_eur": float(self.costs_eur[k]),
+                "user_satisfaction_pct": float(satisfaction[k]),
+                "voltage_violations_per_bus": int(self.violating_bus_steps[k]),
+                "voltage_violation_steps": int(self.violating_steps[k]),
+                "voltage_violation_pu": float(-self.violation_pu[k]),
+                "energy_charged_mwh": float(self.energy_charged_kwh[k] / 1000),
+                "energy_discharged_mwh": float(self.energy_discharged_kwh[k] / 1000),
+                "total_reward": float(self.total_reward[k]),
+                "ev_departures": int(self.departures[k]),
+                "power_flow_failures": int(self.power_flow_failures[k]),
+            }
+            for k in range(self.batch)
+        ]
+
+
+class ChargingEnv:
+    """Batched environment over scenarios of one feeder and fleet shape.
+
+    ``reset(scenarios)`` returns observations [batch, obs_size]; ``step(actions)`` takes actions
+    [batch, n_chargers] in [-1, 1] and returns a `StepResult` (``info`` carries voltages, port powers, every
+    reward term and the power flow's convergence flags).
+    """
+
+    def __init__(
+        self,
+        feeder: Feeder | str,
+        *,
+        n_chargers: int,
+        weights: RewardWeights | None = None,
+        dtype: torch.dtype = torch.float64,
+        record_voltages: bool = False,
+    ) -> None:
+        self.feeder = feeders.load(feeder) if isinstance(feeder, str) else feeder
+        if n_chargers < 1:
+            raise ValueError(f"n_chargers must be >= 1, got {n_chargers}")
+        self.n_chargers = n_chargers
+        self.weights = weights or RewardWeights()
+        self.dtype = dtype
+        self.record_voltages = record_voltages
+        self.physics: ChargingPhysics | None = None
+        self.exogenous: ExogenousSeries | None = None
+        self.t = 0
+        self.voltage_history: list[np.ndarray] = []
+
+    @property
+    def observation_size(self) -> int:
+        return 3 + 2 * (self.feeder.n_buses - 1) + 3 * self.n_chargers
+
+    def reset(self, scenarios: Sequence[Scenario]) -> torch.Tensor:
+        if not scenarios:
+            raise ValueError("reset needs at least one scenario")
+        first = scenarios[0]
+        for k, scenario in enumerate(scenarios):
+            if scenario.feeder != self.feeder.name or scenario.load_kw.shape[1] != self.feeder.n_buses:
+                raise ValueError(f"scenario {k} is for feeder {scenario.feeder!r}, this env is {self.feeder.name!r}")
+            if scenario.n_chargers != self.n_chargers:
+                raise ValueError(f"scenario {k} has {scenario.n_chargers} chargers, this env has {self.n_chargers}")
+            if (scenario.n_steps, scenario.step_minutes, scenario.ev) != (first.n_steps, first.step_minutes, first.ev):
+                raise ValueError(f"scenario {k} differs from scenario 0 in length, step or EV parameters")
+            if not np.array_equal(scenario.charger_bus, first.charger_bus):
+                raise ValueError(f"scenario {k} places chargers on other buses than scenario 0")
+        self.scenarios = list(scenarios)
+        self.physics = ChargingPhysics(
+            self.feeder,
+            first.charger_bus,
+            ev=first.ev,
+            step_minutes=first.step_minutes,
+            weights=self.weights,
+            dtype=self.dtype,
+        )
+        self.exogenous = ExogenousSeries.from_scenarios(scenarios, self.dtype)
+        self.n_steps = first.n_steps
+        self.t = 0
+        exo = self.exogenous.at(0)
+        self.energy = exo.arrival_energy * exo.arriving
+        self.metrics = EpisodeMetrics(len(scenarios))
+        self.voltage_history = []
+        self.last_voltage: torch.Tensor | None = None
+        return self.physics.observe(self.energy, exo)
+
+    @property
+    def exo_now(self) -> Exogenous:
+        assert self.exogenous is not None
+        return self.exogenous.at(self.t)
+
+    def step(self, actions: torch.Tensor | np.ndarray) -> StepResult:
+        if self.physics is None or self.exogenous is None:
+            raise RuntimeError("call reset(scenarios) before step()")
+        if self.t >= self.n_steps:
+            raise RuntimeError("episode is over; call reset(scenarios)")
+        action = torch.as_tensor(actions, dtype=self.dtype)
+        batch = len(self.scenarios)
+        if action.shape != (batch, self.n_chargers):
+            raise ValueError(f"actions must have shape [{batch}, {self.n_chargers}], got {list(action.shape)}")
+        if not bool(action.abs().amax() <= 1 + 1e-9):  # one reduction: NaN fails the comparison too
+            if not bool(torch.isfinite(action).all()):
+                raise ValueError("actions contain NaN or inf")
+            raise ValueError(f"actions must lie in [-1, 1]; got values in [{action.min():.3g}, {action.max():.3g}]")
+        physics, exo = self.physics, self.exo_now
+        power, energy_after = physics.apply_action(self.energy, action, exo)
+        # Warm start from the previous step's voltages: same fixed point, about half the updates.
+        flow = physics.voltages(power, exo, initial_v_pu=self.last_voltage)
+        self.last_voltage = flow.v_pu
+        terms = physics.reward(power, energy_after, flow.vm_pu, exo)
+        self._record(power, energy_after, flow.vm_pu, terms.total, terms.profit_eur, flow.converged, exo)
+        self.t += 1
+        done = self.t >= self.n_steps
+        if done:
+            self.energy = energy_after
+            observation = physics.observe(energy_after, exo)
+        else:
+            exo_next = self.exo_now
+            self.energy = physics.next_energy(energy_after, exo_next)
+            observation = physics.observe(self.energy, exo_next)
+        info = {
+            "t": self.t - 1,
+            "vm_pu": flow.vm_pu,
+            "power_kw": power,
+            "energy_after_kwh": energy_after,
+            "converged": flow.converged,
+            "reward_voltage": terms.voltage,
+            "reward_profit": terms.profit,
+            "reward_user": terms.user,
+            "profit_eur": terms.profit_eur,
+            "violation_pu": terms.violation_pu,
+        }
+        return StepResult(observation=observation, reward=terms.total, done=done, info=info)
+
+    def _record(
+        self,
+        power: torch.Tensor,
+        energy_after: torch.Tensor,
+        vm: torch.Tensor,
+        reward: torch.Tensor,
+        profit: torch.Tensor,
+        converged: torch.Tensor,
+        exo: Exogenous,
+    ) -> None:
+        m, dt = self.metrics, self.physics.dt_h if self.physics else 0.25
+        w = self.weights
+        vm_np = vm.numpy()
+        outside = (vm_np < w.v_min - 1e-12) | (vm_np > w.v_max + 1e-12)
+        center, band = (w.v_max + w.v_min) / 2, (w.v_max - w.v_min) / 2
+        m.violating_bus_steps += outside.sum(axis=1)
+        m.violating_steps += outside.any(axis=1)
+        m.violation_pu += np.maximum(np.abs(vm_np - center) - band, 0).sum(axis=1)
+        power_np = power.numpy()
+        m.energy_charged_kwh += np.clip(power_np, 0, None).sum(axis=1) * dt
+        m.energy_discharged_kwh += np.clip(-power_np, 0, None).sum(axis=1) * dt
+        m.costs_eur += profit.numpy()
+        m.total_reward += reward.numpy()
+        m.power_flow_failures += ~converged.numpy()
+        leaving = exo.steps_left == 1
+        if self.t == self.n_steps - 1:
+            leaving = exo.present.bool()  # sessions cut off by the episode's end are scored where they stand
+        rows, ports = np.nonzero(leaving.numpy())
+        if rows.size:
+            desired = self.scenarios[0].ev.desired_energy_kwh
+            final = energy_after.numpy()[rows, ports]
+            ratio = np.where(final >= desired - SATISFIED_WITHIN_KWH, 1.0, np.minimum(1.0, final / desired))
+            np.add.at(m.departures, rows, 1)
+            np.add.at(m.satisfaction_sum, rows, ratio)
+        if self.record_voltages:
+            self.voltage_history.append(vm_np.copy())
