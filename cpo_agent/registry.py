@@ -4,10 +4,18 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from cpo_agent import checkpoints
 from cpo_agent.policies import HEURISTICS, Policy, heuristic
 from simulator.feeders import Feeder
 
-POLICY_NAMES: tuple[str, ...] = tuple(HEURISTICS)
+SHIPPED = Path(__file__).parent / "shipped"
+AGENTS = ("pi_td3", "td3")
+POLICY_NAMES: tuple[str, ...] = (*HEURISTICS, *AGENTS)
+
+
+def shipped_checkpoint(algo: str, feeder: str, n_chargers: int) -> Path:
+    """Where the project-trained policy for this case lives in the repository."""
+    return SHIPPED / f"{algo}_{feeder}_{n_chargers}.pt"
 
 
 class PolicyError(ValueError):
@@ -19,4 +27,18 @@ def load_policy(name: str, *, feeder: Feeder, n_chargers: int, checkpoint: Path 
         if checkpoint is not None:
             raise PolicyError(f"policy {name!r} is a heuristic and takes no checkpoint")
         return heuristic(name, n_chargers)
+    if name in AGENTS:
+        path = checkpoint or shipped_checkpoint(name, feeder.name, n_chargers)
+        if not path.exists():
+            raise PolicyError(
+                f"no checkpoint for {name!r} on {feeder.name} with {n_chargers} chargers at {path}; "
+                "train one with python -m cpo_agent.train or pass --checkpoint"
+            )
+        obs_size = 3 + 2 * (feeder.n_buses - 1) + 3 * n_chargers
+        try:
+            return checkpoints.load_actor_policy(
+                path, name=name, feeder=feeder.name, n_chargers=n_chargers, obs_size=obs_size
+            )
+        except checkpoints.CheckpointError as exc:
+            raise PolicyError(str(exc)) from exc
     raise PolicyError(f"unknown policy {name!r}; choose one of {', '.join(POLICY_NAMES)}")

@@ -335,6 +335,8 @@ def _checks_ahead(step: float, last_step: float, gap: int, tol: float) -> int:
 
 
 def _as_tensor(values: ArrayLike, name: str) -> torch.Tensor:
+    if isinstance(values, np.ndarray) and not values.flags.writeable:
+        values = values.copy()  # torch cannot share read-only memory (the feeder's arrays are read-only)
     tensor = torch.as_tensor(values)
     if tensor.is_complex() or tensor.dtype == torch.bool:
         raise TypeError(f"{name} must be real (float32 or float64), got {tensor.dtype}")

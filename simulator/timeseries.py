@@ -3,9 +3,14 @@
 The package carries one CSV (34 nodes, 2020-07-17 to 2021-01-01, 15-minute steps): active load and PV per node
 in kW and a day-ahead price in EUR/MWh. Mapping onto a feeder, per bus n with source node c(n):
 
-- load:  p_n(t) = PD_n * A_c(t) / max_t A_c  and  q_n(t) = QD_n * A_c(t) / max_t A_c, so each bus's peak over
-  the data set equals its nominal load (power factor as in the node table);
-- PV:    pv_n(t) = PV_c(t) * PD_n / max_t A_c, the same per-bus scale as the load (PV/load ratio kept);
+- load:  p_n(t) = k PD_n A_c(t) / max_t A_c  and  q_n(t) = k QD_n A_c(t) / max_t A_c, so each bus peaks at
+  k x its nominal load over the data set (power factor as in the node table);
+- PV:    pv_n(t) = k PV_c(t) PD_n / max_t A_c, the same per-bus scale as the load (PV/load ratio kept);
+- k = `PEAK_TO_NOMINAL` = 0.8 is a calibration: with it, load multiplier 1.0 reproduces the violation
+  statistics of the paper's overloaded 34-bus case (No Charging: 129 violating bus-steps, 27 violating steps
+  and -0.63 p.u. per 300-step scenario here, against 106.6, 24.5 and -0.43 in its Table II; CAFAP: 176, 35 and
+  -0.96 against 169.5, 36.5 and -0.79; with k = 1 No Charging gave 573, 83 and -4.9). Measured by
+  ``python -m cpo_agent.evaluate --policy no_charging --policy cafap --scenarios 50 --seed 1``;
 - 34-bus: c(n) = n; 123-bus: c(k) = 2 + (k - 2) mod 33, matching `simulator.feeders.load`'s nominal loads.
 
 The source has one timestamp with missing PV and price values; they are filled from the previous step.
@@ -23,9 +28,11 @@ import pandas as pd
 
 from simulator.feeders import Feeder
 
-__all__ = ["STEP_MINUTES", "FeederSeries", "for_feeder", "raw_series"]
+__all__ = ["PEAK_TO_NOMINAL", "STEP_MINUTES", "FeederSeries", "for_feeder", "raw_series"]
 
 STEP_MINUTES = 15
+PEAK_TO_NOMINAL = 0.8
+"""Each bus's peak load over the data set, as a fraction of its nominal PD/QD (calibrated, see the module doc)."""
 _SOURCE_NODES = 34
 
 
@@ -81,11 +88,10 @@ def for_feeder(feeder: Feeder) -> FeederSeries:
     active = frame[[f"active_power_node_{i}" for i in range(1, _SOURCE_NODES + 1)]].to_numpy(dtype=float)
     pv = frame[[f"renewable_active_power_node_{i}" for i in range(1, _SOURCE_NODES + 1)]].to_numpy(dtype=float)
     columns = source_nodes(feeder) - 1
-    shape = active[:, columns] / active.max(axis=0)[columns]
-    scale = feeder.pd_kw / active.max(axis=0)[columns]
-    load_kw = shape * feeder.pd_kw
-    load_kvar = shape * feeder.qd_kvar
-    pv_kw = pv[:, columns] * scale
+    scale = PEAK_TO_NOMINAL / active.max(axis=0)[columns]
+    load_kw = active[:, columns] * scale * feeder.pd_kw
+    load_kvar = active[:, columns] * scale * feeder.qd_kvar
+    pv_kw = pv[:, columns] * scale * feeder.pd_kw
     return FeederSeries(
         timestamps=pd.DatetimeIndex(frame.index),
         load_kw=load_kw,

@@ -1,0 +1,200 @@
+"""TD3 and PI-TD3: updates, the physics-informed actor objective, checkpoints, determinism, and one test per
+defect of the paper's public code (../shared/reference-notes.md)."""
+
+import numpy as np
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from cpo_agent import checkpoints, train
+from cpo_agent.pi_td3 import PITD3, PITD3Config
+from cpo_agent.registry import PolicyError, load_policy
+from cpo_agent.replay import EpisodeReplay
+from cpo_agent.td3 import TD3, TD3Config
+from simulator import feeders, scenario
+from simulator.dynamics import ChargingPhysics
+from simulator.env import ChargingEnv
+
+CHARGERS, STEPS = 30, 48
+
+
+@pytest.fixture(scope="module")
+def world():
+    feeder = feeders.load("34bus")
+    scenarios = scenario.generate_many(
+        feeder, count=4, seed=11, n_chargers=CHARGERS, n_steps=STEPS, load_multiplier=1.2
+    )
+    first = scenarios[0]
+    physics = ChargingPhysics(feeder, first.charger_bus, ev=first.ev, step_minutes=15, dtype=torch.float32)
+    env = ChargingEnv(feeder, n_chargers=CHARGERS)
+    generator = torch.Generator().manual_seed(0)
+    observation = env.reset(scenarios)
+    energies, actions, rewards, logged = [], [], [], []
+    for _ in range(STEPS):
+        energies.append(env.energy.to(torch.float32))
+        action = torch.rand(4, CHARGERS, generator=generator, dtype=torch.float64) * 2 - 1
+        result = env.step(action)
+        actions.append(action.to(torch.float32))
+        rewards.append(result.reward.to(torch.float32))
+        logged.append(result)
+        observation = result.observation
+    replay = EpisodeReplay(8, STEPS, CHARGERS, feeder.n_buses)
+    replay.add_episodes(env.exogenous, torch.stack(energies, 1), torch.stack(actions, 1), torch.stack(rewards, 1))
+    del observation
+    return {"feeder": feeder, "physics": physics, "replay": replay, "logged": logged, "env": env}
+
+
+def parameters(module):
+    return [p.detach().clone() for p in module.parameters()]
+
+
+def changed(before, module):
+    return any(not torch.equal(b, p) for b, p in zip(before, module.parameters(), strict=True))
+
+
+@pytest.mark.parametrize("algo", ["td3", "pi_td3"])
+def test_critic_and_actor_parameters_change_after_their_updates(world, algo):
+    generator = torch.Generator().manual_seed(1)
+    if algo == "td3":
+        agent = TD3(world["physics"], TD3Config(policy_delay=1), generator)
+    else:
+        agent = PITD3(world["physics"], PITD3Config(policy_delay=1, horizon=5), generator)
+    actor, critic = parameters(agent.actor), parameters(agent.critic)
+    agent.update(world["replay"])
+    assert changed(critic, agent.critic) and changed(actor, agent.actor)
+
+
+def test_optimizers_own_the_right_parameters(world):
+    """Defect 1: the paper code's critic optimizer was built over the actor's parameters."""
+    for agent in (
+        TD3(world["physics"], TD3Config(), torch.Generator()),
+        PITD3(world["physics"], PITD3Config(), torch.Generator()),
+    ):
+        for optimizer, module in ((agent.critic_optimizer, agent.critic), (agent.actor_optimizer, agent.actor)):
+            owned = {id(p) for group in optimizer.param_groups for p in group["params"]}
+            assert owned == {id(p) for p in module.parameters()}
+
+
+def test_observation_layout_reads_each_block_at_its_offset(world):
+    """Defect 2: the paper code read bus powers from the state at the wrong offset."""
+    env, physics = world["env"], world["physics"]
+    exo = env.exogenous.at(10)
+    energy = torch.rand(4, CHARGERS, dtype=torch.float64) * 70
+    obs = env.physics.observe(energy, exo)
+    n = world["feeder"].n_buses - 1
+    torch.testing.assert_close(obs[:, 2], exo.price_charge * 10)
+    torch.testing.assert_close(obs[:, 3 : 3 + n], -exo.net_load_kw[:, 1:] / 1000)
+    torch.testing.assert_close(obs[:, 3 + n : 3 + 2 * n], -exo.load_kvar[:, 1:] / 1000)
+    torch.testing.assert_close(obs[:, 3 + 2 * n : 3 + 2 * n + CHARGERS], energy / 70)
+    torch.testing.assert_close(obs[:, 3 + 2 * n + CHARGERS : 3 + 2 * n + 2 * CHARGERS], exo.steps_left / 96)
+    assert obs.shape[1] == physics.observation_size
+
+
+def test_k_step_model_rollout_under_logged_actions_reproduces_the_logged_trajectory(world):
+    """Defect 3: the paper code lagged the exogenous inputs one step behind the predicted energy."""
+    physics, replay, logged = world["physics"], world["replay"], world["logged"]
+    horizon = 12
+    generator = torch.Generator().manual_seed(4)
+    window = replay.sample(16, horizon, generator)
+    energy = window.energy[:, 0]
+    for j in range(horizon):
+        exo = window.exogenous[j]
+        power, after = physics.apply_action(energy, window.action[:, j], exo)
+        vm = physics.voltages(power, exo, pf_iterations=40).vm_pu
+        reward = physics.reward(power, after, vm, exo).total
+        torch.testing.assert_close(reward, window.reward[:, j], rtol=1e-4, atol=0.5)
+        energy = physics.next_energy(after, window.exogenous[j + 1])
+        torch.testing.assert_close(energy, window.energy[:, j + 1], rtol=1e-5, atol=1e-4)
+    assert len(logged) == STEPS
+
+
+def test_horizon_one_runs_and_zero_is_refused(world):
+    """Defect 4: K = 1 could not run in the paper code."""
+    agent = PITD3(world["physics"], PITD3Config(horizon=1, policy_delay=1), torch.Generator().manual_seed(2))
+    before = parameters(agent.actor)
+    agent.update(world["replay"])
+    assert changed(before, agent.actor)
+    with pytest.raises(ValueError, match="horizon"):
+        PITD3(world["physics"], PITD3Config(horizon=0), torch.Generator())
+
+
+def test_arrival_energy_is_drawn_in_kwh_not_uniform():
+    """Defect 5: arrival energy compared kWh with a fraction and came out uniform 1-70 kWh, floored at 15."""
+    sc = scenario.generate("34bus", n_chargers=150, seed=3)
+    energy = sc.session_energy_kwh
+    assert 28 < energy.mean() < 42
+    assert np.mean(energy < 15) > 0.01, "arrivals below the V2G floor must exist"
+    assert np.mean((energy > 10) & (energy < 60)) > 0.9, "a uniform 1-70 kWh draw would put ~30% outside"
+
+
+def test_voltage_term_gives_a_nonzero_actor_gradient_when_voltages_are_violated(world):
+    physics, replay = world["physics"], world["replay"]
+    window = replay.sample(8, 1, torch.Generator().manual_seed(5))
+    exo = window.exogenous[0]
+    action = torch.zeros(8, CHARGERS, requires_grad=True)
+    energy = window.energy[:, 0].clamp(min=20.0) * exo.present
+    power, after = physics.apply_action(energy, action, exo)
+    flow = physics.voltages(power, exo, pf_iterations=10)
+    terms = physics.reward(power, after, flow.vm_pu, exo)
+    assert float(terms.violation_pu.detach().sum()) > 0, "the test needs violated voltages"
+    (grad,) = torch.autograd.grad(terms.voltage.sum(), action)
+    connected = exo.present.bool()
+    assert grad[connected].abs().max() > 0
+    assert float(grad[connected].mean()) < 0, "charging deepens under-voltage, so the reward falls with charging"
+
+
+def test_power_flow_inside_training_is_accurate(world):
+    """Defect 6: the paper code ran 7 unchecked iterations (9e-3 p.u. error at 3x load)."""
+    physics, replay = world["physics"], world["replay"]
+    window = replay.sample(8, 1, torch.Generator().manual_seed(6))
+    exo = window.exogenous[0]
+    power = torch.full((8, CHARGERS), 22.0)
+    rollout = physics.voltages(power.requires_grad_(), exo, pf_iterations=PITD3Config().power_flow_iterations)
+    p, q = physics.bus_injections(power.detach(), exo)
+    exact = world["feeder"].power_flow.solve(p.double(), q.double())
+    assert (rollout.vm_pu.detach().double() - exact.vm_pu).abs().max() < 1e-5
+
+
+def smoke_run(tmp_path, algo, name, extra=()):
+    args = [
+        "--algo", algo, "--out", str(tmp_path / name), "--chargers", str(CHARGERS), "--n-steps", str(STEPS),
+        "--envs", "2", "--learning-starts", "96", "--eval-every", "192", "--validation-scenarios", "2",
+        "--max-env-steps", "384", "--horizon", "4", "--no-progress", "--seed", "3", *extra,
+    ]  # fmt: skip
+    result = CliRunner().invoke(train.app, args)
+    assert result.exit_code == 0, result.output
+    return tmp_path / name
+
+
+@pytest.mark.parametrize("algo", ["td3", "pi_td3"])
+def test_training_smoke_produces_a_loadable_checkpoint(tmp_path, algo):
+    run = smoke_run(tmp_path, algo, algo)
+    assert (run / "best.pt").exists() and (run / "last.pt").exists()
+    lines = (run / "evaluations.csv").read_text().splitlines()
+    assert lines[0].startswith("env_steps,") and len(lines) >= 3
+    feeder = feeders.load("34bus")
+    policy = load_policy(algo, feeder=feeder, n_chargers=CHARGERS, checkpoint=run / "best.pt")
+    action = policy.act(torch.zeros(2, 3 + 66 + 3 * CHARGERS, dtype=torch.float64))
+    assert action.shape == (2, CHARGERS) and bool((action.abs() <= 1).all())
+    payload = checkpoints.load(run / "best.pt")
+    assert {"config", "feeder", "n_chargers", "training_time_s", "validation", "command"} <= set(payload)
+    with pytest.raises(PolicyError, match="30 chargers"):
+        load_policy(algo, feeder=feeder, n_chargers=40, checkpoint=run / "best.pt")
+    with pytest.raises(PolicyError, match="123bus"):
+        load_policy(algo, feeder=feeders.load("123bus"), n_chargers=CHARGERS, checkpoint=run / "best.pt")
+
+
+def test_seeded_training_is_deterministic_on_cpu(tmp_path):
+    first = checkpoints.load(smoke_run(tmp_path, "pi_td3", "a") / "last.pt")
+    second = checkpoints.load(smoke_run(tmp_path, "pi_td3", "b") / "last.pt")
+    for key, value in first["actor"].items():
+        assert torch.equal(value, second["actor"][key]), key
+
+
+def test_training_resumes_from_last_checkpoint(tmp_path):
+    run = smoke_run(tmp_path, "td3", "resume")
+    before = checkpoints.load(run / "last.pt")["env_steps"]
+    smoke_run(tmp_path, "td3", "resume", extra=("--resume", str(run / "last.pt"), "--max-env-steps", "480"))
+    after = checkpoints.load(run / "last.pt")
+    assert after["env_steps"] > before
+    assert after["agent_state"]["updates"] > 0
