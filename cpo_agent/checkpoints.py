@@ -8,7 +8,7 @@ from typing import Any
 
 import torch
 
-from cpo_agent.networks import Actor
+from cpo_agent.networks import ObservationLayout, build_networks
 from cpo_agent.pi_td3 import PITD3Config
 from cpo_agent.td3 import TD3Config
 
@@ -24,6 +24,7 @@ def config_from_dict(algo: str, values: dict[str, Any]) -> TD3Config:
     cls = CONFIGS[algo]
     known = {f.name for f in fields(cls)}
     cleaned: dict[str, Any] = {k: tuple(v) if isinstance(v, list) else v for k, v in values.items() if k in known}
+    cleaned.setdefault("architecture", "mlp")
     return cls(**cleaned)
 
 
@@ -58,7 +59,7 @@ def check_shape(payload: dict[str, Any], *, feeder: str, n_chargers: int, obs_si
 class ActorPolicy:
     """A trained actor behind the `Policy` interface (deterministic, no exploration noise)."""
 
-    def __init__(self, name: str, actor: Actor, metadata: dict[str, Any]) -> None:
+    def __init__(self, name: str, actor: torch.nn.Module, metadata: dict[str, Any]) -> None:
         self.name = name
         self.actor = actor.eval()
         self.metadata = metadata
@@ -72,7 +73,9 @@ def load_actor_policy(path: Path, *, name: str, feeder: str, n_chargers: int, ob
     payload = load(path)
     check_shape(payload, feeder=feeder, n_chargers=n_chargers, obs_size=obs_size, path=path)
     config = config_from_dict(payload["algo"], payload["config"])
-    actor = Actor(obs_size, n_chargers, tuple(config.hidden))
+    n_buses = (obs_size - 3 - 3 * n_chargers) // 2 + 1
+    layout = ObservationLayout(n_buses, n_chargers)
+    actor, _ = build_networks(config.architecture, layout, tuple(config.hidden), config.port_width)
     actor.load_state_dict(payload["actor"])
     metadata = {k: v for k, v in payload.items() if k not in ("actor", "agent_state")}
     metadata["config"] = asdict(config)

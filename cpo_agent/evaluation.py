@@ -50,6 +50,11 @@ def evaluate_policy(
         env = ChargingEnv(feeder, n_chargers=chunk[0].n_chargers, record_voltages=record_voltages)
         observation = env.reset(chunk)
         decision_s, done = 0.0, False
+        plan = getattr(policy, "plan", None)
+        if plan is not None:  # planners (the oracle) see the whole batch of scenarios up front
+            started = time.perf_counter()
+            plan(chunk)
+            decision_s += time.perf_counter() - started
         while not done:
             started = time.perf_counter()
             action = policy.act(observation)

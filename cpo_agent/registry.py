@@ -10,7 +10,7 @@ from simulator.feeders import Feeder
 
 SHIPPED = Path(__file__).parent / "shipped"
 AGENTS = ("pi_td3", "td3")
-POLICY_NAMES: tuple[str, ...] = (*HEURISTICS, *AGENTS)
+POLICY_NAMES: tuple[str, ...] = (*HEURISTICS, *AGENTS, "oracle")
 
 
 def shipped_checkpoint(algo: str, feeder: str, n_chargers: int) -> Path:
@@ -41,4 +41,8 @@ def load_policy(name: str, *, feeder: Feeder, n_chargers: int, checkpoint: Path 
             )
         except checkpoints.CheckpointError as exc:
             raise PolicyError(str(exc)) from exc
+    if name == "oracle":
+        from cpo_agent.oracle import OraclePolicy
+
+        return OraclePolicy(feeder)
     raise PolicyError(f"unknown policy {name!r}; choose one of {', '.join(POLICY_NAMES)}")

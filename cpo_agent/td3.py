@@ -9,7 +9,7 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
-from cpo_agent.networks import Actor, TwinCritic, soft_update
+from cpo_agent.networks import ObservationLayout, build_networks, soft_update
 from cpo_agent.replay import EpisodeReplay
 from simulator.dynamics import ChargingPhysics
 
@@ -18,6 +18,10 @@ from simulator.dynamics import ChargingPhysics
 class TD3Config:
     hidden: tuple[int, ...] = (128, 128)
     """Hidden layer widths of actor and critics."""
+    architecture: str = "per_charger"
+    """"per_charger" (one network shared by all ports) or "mlp" (the paper's flat network)."""
+    port_width: int = 32
+    """Width of the per-port layers of the per_charger architecture."""
     gamma: float = 0.99
     """Discount factor."""
     tau: float = 0.005
@@ -45,9 +49,8 @@ class TD3:
 
     def __init__(self, physics: ChargingPhysics, config: TD3Config, generator: torch.Generator) -> None:
         self.physics, self.config, self.generator = physics, config, generator
-        obs_size, n_actions = physics.observation_size, physics.n_chargers
-        self.actor = Actor(obs_size, n_actions, config.hidden)
-        self.critic = TwinCritic(obs_size, n_actions, config.hidden)
+        layout = ObservationLayout(physics.feeder.n_buses, physics.n_chargers)
+        self.actor, self.critic = build_networks(config.architecture, layout, tuple(config.hidden), config.port_width)
         self.actor_target = copy.deepcopy(self.actor).requires_grad_(False)
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
         self.actor_optimizer = torch.optim.Adam(self.actor.parameters(), lr=config.actor_lr)

@@ -198,3 +198,23 @@ def test_training_resumes_from_last_checkpoint(tmp_path):
     after = checkpoints.load(run / "last.pt")
     assert after["env_steps"] > before
     assert after["agent_state"]["updates"] > 0
+
+
+@pytest.mark.parametrize("architecture", ["mlp", "per_charger"])
+def test_both_architectures_train_and_the_per_charger_layout_reads_each_ports_bus(world, architecture):
+    from cpo_agent.networks import ObservationLayout
+
+    physics, replay = world["physics"], world["replay"]
+    config = PITD3Config(architecture=architecture, horizon=3, policy_delay=1)
+    agent = PITD3(physics, config, torch.Generator().manual_seed(8))
+    before = parameters(agent.actor)
+    agent.update(replay)
+    assert changed(before, agent.actor)
+    layout = ObservationLayout(world["feeder"].n_buses, CHARGERS)
+    env = world["env"]
+    exo = env.exogenous.at(5)
+    obs = env.physics.observe(torch.zeros(4, CHARGERS, dtype=torch.float64), exo).float()
+    _, ports = layout.split(obs)
+    bus = physics.charger_bus
+    torch.testing.assert_close(ports[:, :, 3], (-exo.net_load_kw[:, bus] / 1000).float())
+    torch.testing.assert_close(ports[:, :, 4], (-exo.load_kvar[:, bus] / 1000).float())

@@ -1,0 +1,68 @@
+"""Convergence curves from training runs' ``evaluations.csv`` (like the paper's Fig. 3).
+
+    python -m cpo_agent.curves --run pi_td3=runs/pi_td3-s0 --run td3=runs/td3-s0 --out docs/figures/convergence.png
+
+Several ``--run`` entries with the same label are averaged (mean over seeds, on the common evaluation points).
+"""
+
+from __future__ import annotations
+
+import csv
+from collections import defaultdict
+from pathlib import Path
+from typing import Annotated
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+import numpy as np
+import typer
+
+app = typer.Typer(add_completion=False, pretty_exceptions_enable=False)
+
+
+def read_run(folder: Path) -> dict[str, np.ndarray]:
+    with (folder / "evaluations.csv").open() as handle:
+        rows = list(csv.DictReader(handle))
+    if not rows:
+        raise typer.BadParameter(f"{folder} has no evaluations yet")
+    return {key: np.array([float(r[key]) for r in rows]) for key in rows[0]}
+
+
+@app.command()
+def main(
+    run: Annotated[list[str], typer.Option(help="LABEL=FOLDER; repeat labels to average seeds")],
+    out: Annotated[Path, typer.Option(help="PNG to write")],
+    title: Annotated[str, typer.Option(help="figure title")] = "34-bus, 150 chargers: validation reward",
+) -> None:
+    groups: dict[str, list[dict[str, np.ndarray]]] = defaultdict(list)
+    for entry in run:
+        label, _, folder = entry.partition("=")
+        if not folder:
+            raise typer.BadParameter(f"expected LABEL=FOLDER, got {entry!r}", param_hint="--run")
+        groups[label].append(read_run(Path(folder)))
+    figure, (by_steps, by_time) = plt.subplots(1, 2, figsize=(11, 4), sharey=True)
+    for label, runs in groups.items():
+        points = min(len(r["env_steps"]) for r in runs)
+        reward = np.mean([r["mean_reward"][:points] for r in runs], axis=0)
+        steps = runs[0]["env_steps"][:points]
+        wall = np.mean([r["wall_s"][:points] for r in runs], axis=0) / 60
+        suffix = f" ({len(runs)} seeds)" if len(runs) > 1 else ""
+        by_steps.plot(steps, reward, marker=".", label=label + suffix)
+        by_time.plot(wall, reward, marker=".", label=label + suffix)
+    by_steps.set_xlabel("environment steps (transitions)")
+    by_time.set_xlabel("training wall-clock [min]")
+    by_steps.set_ylabel("mean validation reward")
+    for axis in (by_steps, by_time):
+        axis.grid(alpha=0.3)
+        axis.legend()
+    figure.suptitle(title)
+    figure.tight_layout()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    figure.savefig(out, dpi=120)
+    print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    app()

@@ -1,0 +1,245 @@
+"""The perfect-foresight oracle (the paper's "MPC (Oracle)"): one linear programme per scenario over the whole
+horizon, solved with HiGHS, then replayed through the real simulator.
+
+Model (eq. 1-13 with the power flow linearised): per connected (port, step) a charging and a discharging power
+within the charger limits; battery energy by recursion with the efficiency, within [min(e_min, e_arrival),
+capacity]; per (bus, step) the EV net power x; voltages V = V0 + J (x - x0), with V0 and the sensitivities
+J = d|V|/dp taken from this project's differentiable power flow at the operating point (x0 = EV powers of the
+previous pass); slack u >= 0.95 - V and u >= V - 1.05 per bus and step; a shortfall s >= E* - e_departure per
+session. Minimise lambda_1 * sum u - profit + shortfall_weight * sum s. Each pass re-linearises around the
+schedule the simulator actually produced; the schedule with the best simulated reward is kept.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import highspy
+import numpy as np
+import scipy.sparse as sp
+import torch
+
+from simulator.env import ChargingEnv
+from simulator.feeders import Feeder
+from simulator.fleet import EVParameters
+from simulator.scenario import Scenario
+
+
+@dataclass(frozen=True)
+class OracleConfig:
+    voltage_weight: float = 5e4
+    """EUR-equivalent per p.u. of voltage outside [0.95, 1.05] per bus and step (lambda_1)."""
+    shortfall_weight: float = 1000.0
+    """EUR-equivalent per kWh missing at departure (large: departure targets are met whenever possible)."""
+    passes: int = 3
+    """Linearise-solve-replay passes."""
+    time_limit_s: float = 120.0
+    """HiGHS time limit per solve."""
+
+
+@dataclass
+class OracleSchedule:
+    power_kw: np.ndarray
+    """Port powers [T, n_chargers] (positive charging) of the best pass."""
+    solve_time_s: float
+    """Total HiGHS time over all passes."""
+    passes: int
+    simulated_reward: float
+
+
+def sensitivities(feeder: Feeder, p_kw: np.ndarray, q_kvar: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """|V| [T, N] and d|V_n|/dp_b [T, N, N] (per kW) at the operating points, by autograd through the power flow."""
+    p = torch.tensor(p_kw, requires_grad=True)
+    vm = feeder.power_flow.solve(p, torch.tensor(q_kvar)).raise_if_not_converged().vm_pu
+    jacobian = np.zeros((*p_kw.shape, feeder.n_buses))
+    for n in range(1, feeder.n_buses):
+        (grad,) = torch.autograd.grad(vm[:, n].sum(), p, retain_graph=n < feeder.n_buses - 1)
+        jacobian[:, n, :] = grad.numpy()
+    return vm.detach().numpy(), jacobian
+
+
+def _replay(feeder: Feeder, scenario: Scenario, power_kw: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+    """Simulated total reward, the port powers the simulator applied and the voltages it saw."""
+    env = ChargingEnv(feeder, n_chargers=scenario.n_chargers)
+    env.reset([scenario])
+    limits = np.where(power_kw >= 0, scenario.ev.max_charge_kw, scenario.ev.max_discharge_kw)
+    actions = np.clip(np.divide(power_kw, limits, out=np.zeros_like(power_kw), where=limits > 0), -1, 1)
+    applied, voltages, total = [], [], 0.0
+    for t in range(scenario.n_steps):
+        result = env.step(torch.as_tensor(actions[t][None]))
+        applied.append(result.info["power_kw"][0].numpy())
+        voltages.append(result.info["vm_pu"][0].numpy())
+        total += float(result.reward[0])
+    return total, np.stack(applied), np.stack(voltages)
+
+
+def solve_scenario(feeder: Feeder, scenario: Scenario, config: OracleConfig | None = None) -> OracleSchedule:
+    config = config or OracleConfig()
+    ev, dt = scenario.ev, scenario.step_minutes / 60
+    dense = scenario.dense_sessions()
+    present = dense["present"]
+    pairs = np.argwhere(present)  # (t, port), row-major in t
+    k_of = -np.ones(present.shape, dtype=np.int64)
+    k_of[pairs[:, 0], pairs[:, 1]] = np.arange(len(pairs))
+    base_p = scenario.load_kw - scenario.pv_kw
+    incidence = np.zeros((scenario.n_chargers, feeder.n_buses))
+    incidence[np.arange(scenario.n_chargers), scenario.charger_bus] = 1
+    best: OracleSchedule | None = None
+    power = np.zeros(present.shape)
+    solve_time = 0.0
+    for pass_index in range(config.passes):
+        x0 = power @ incidence
+        v0, jac = sensitivities(feeder, base_p + x0, scenario.load_kvar)
+        started = time.perf_counter()
+        power = _solve_lp(feeder, scenario, config, pairs, k_of, v0, jac, x0, ev, dt)
+        solve_time += time.perf_counter() - started
+        reward, applied, _ = _replay(feeder, scenario, power)
+        if best is None or reward > best.simulated_reward:
+            best = OracleSchedule(applied, solve_time, pass_index + 1, reward)
+        power = applied
+    assert best is not None
+    best.solve_time_s = solve_time
+    return best
+
+
+def _solve_lp(
+    feeder: Feeder,
+    scenario: Scenario,
+    config: OracleConfig,
+    pairs: np.ndarray,
+    k_of: np.ndarray,
+    v0: np.ndarray,
+    jac: np.ndarray,
+    x0: np.ndarray,
+    ev: EVParameters,
+    dt: float,
+) -> np.ndarray:
+    steps, n_buses = v0.shape
+    n_pairs = len(pairs)
+    buses = np.arange(1, n_buses)
+    # Column blocks: charge c, discharge d, energy e (per pair); bus power x, slack u (per bus, step); shortfall s.
+    c0, d0, e0 = 0, n_pairs, 2 * n_pairs
+    x_block = 3 * n_pairs
+    u_block = x_block + steps * len(buses)
+    s_block = u_block + steps * len(buses)
+    sessions = scenario.sessions()
+    n_cols = s_block + len(sessions)
+
+    def x_col(t: np.ndarray | int, b: np.ndarray | int) -> np.ndarray | int:
+        return x_block + np.asarray(t) * len(buses) + (np.asarray(b) - 1)
+
+    def u_col(t: np.ndarray | int, b: np.ndarray | int) -> np.ndarray | int:
+        return u_block + np.asarray(t) * len(buses) + (np.asarray(b) - 1)
+
+    t_of, port_of = pairs[:, 0], pairs[:, 1]
+    arrival_energy = np.zeros(n_pairs)
+    lower_energy = np.zeros(n_pairs)
+    previous = -np.ones(n_pairs, dtype=np.int64)
+    for s in sessions:
+        ks = k_of[s.arrival_step : s.departure_step, s.charger]
+        previous[ks[1:]] = ks[:-1]
+        arrival_energy[ks[0]] = s.arrival_energy_kwh
+        lower_energy[ks] = min(ev.min_energy_kwh, s.arrival_energy_kwh)
+
+    price_ch = scenario.price_charge_eur_mwh / 1000
+    price_dis = scenario.price_discharge_eur_mwh / 1000
+    cost = np.zeros(n_cols)
+    cost[c0 : c0 + n_pairs] = dt * price_ch[t_of]
+    cost[d0 : d0 + n_pairs] = -dt * price_dis[t_of]
+    cost[u_block:s_block] = config.voltage_weight
+    cost[s_block:] = config.shortfall_weight
+    lower = np.zeros(n_cols)
+    upper = np.full(n_cols, highspy.kHighsInf)
+    upper[c0 : c0 + n_pairs] = ev.max_charge_kw
+    upper[d0 : d0 + n_pairs] = ev.max_discharge_kw
+    lower[e0 : e0 + n_pairs] = lower_energy
+    upper[e0 : e0 + n_pairs] = ev.capacity_kwh
+    lower[x_block:u_block] = -highspy.kHighsInf
+
+    rows, cols, vals, row_lo, row_hi = [], [], [], [], []
+    row = 0
+    # Energy recursion: e_k - e_prev - dt (eta c_k - d_k / eta) = e_arrival (first step) or 0.
+    k = np.arange(n_pairs)
+    has_prev = previous >= 0
+    rows += [k, k[has_prev], k, k]
+    cols += [e0 + k, e0 + previous[has_prev], c0 + k, d0 + k]
+    vals += [np.ones(n_pairs), -np.ones(has_prev.sum()), np.full(n_pairs, -dt * ev.efficiency),
+             np.full(n_pairs, dt / ev.efficiency)]  # fmt: skip
+    row_lo.append(arrival_energy)
+    row_hi.append(arrival_energy)
+    row += n_pairs
+    # Bus power: x_{t,b} - sum_{ports at b} (c - d) = 0.
+    grid_rows = row + (t_of * len(buses) + scenario.charger_bus[port_of] - 1)
+    all_t, all_b = np.meshgrid(np.arange(steps), buses, indexing="ij")
+    bus_rows = row + np.arange(steps * len(buses))
+    rows += [bus_rows, grid_rows, grid_rows]
+    cols += [np.asarray(x_col(all_t.ravel(), all_b.ravel())), c0 + k, d0 + k]
+    vals += [np.ones(bus_rows.size), -np.ones(n_pairs), np.ones(n_pairs)]
+    row_lo.append(np.zeros(bus_rows.size))
+    row_hi.append(np.zeros(bus_rows.size))
+    row += bus_rows.size
+    # Voltages: u + J x >= 0.95 - (V0 - J x0) and u - J x >= (V0 - J x0) - 1.05, per non-slack bus and step.
+    sens = jac[:, 1:, 1:]  # [T, n, b]
+    affine = v0[:, 1:] - np.einsum("tnb,tb->tn", sens, x0[:, 1:])
+    tt, nn, bb = np.meshgrid(np.arange(steps), buses, buses, indexing="ij")
+    for sign, bound in ((1.0, lambda a: 0.95 - a), (-1.0, lambda a: a - 1.05)):
+        v_rows = row + (tt * len(buses) + nn - 1)
+        rows += [row + np.arange(steps * len(buses)), v_rows.ravel()]
+        cols += [np.asarray(u_col(all_t.ravel(), all_b.ravel())), np.asarray(x_col(tt.ravel(), bb.ravel()))]
+        vals += [np.ones(steps * len(buses)), sign * sens.ravel()]
+        row_lo.append(bound(affine).ravel())
+        row_hi.append(np.full(steps * len(buses), highspy.kHighsInf))
+        row += steps * len(buses)
+    # Departure shortfall: s_j + e_last >= E*.
+    last = np.array([k_of[s.departure_step - 1, s.charger] for s in sessions], dtype=np.int64)
+    j = np.arange(len(sessions))
+    rows += [row + j, row + j]
+    cols += [s_block + j, e0 + last]
+    vals += [np.ones(len(sessions)), np.ones(len(sessions))]
+    row_lo.append(np.full(len(sessions), ev.desired_energy_kwh))
+    row_hi.append(np.full(len(sessions), highspy.kHighsInf))
+    row += len(sessions)
+
+    matrix = sp.csc_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(row, n_cols))
+    lp = highspy.HighsLp()
+    lp.num_col_, lp.num_row_ = n_cols, row
+    lp.col_cost_, lp.col_lower_, lp.col_upper_ = cost, lower, upper
+    lp.row_lower_, lp.row_upper_ = np.concatenate(row_lo), np.concatenate(row_hi)
+    lp.a_matrix_.format_ = highspy.MatrixFormat.kColwise
+    lp.a_matrix_.start_, lp.a_matrix_.index_, lp.a_matrix_.value_ = matrix.indptr, matrix.indices, matrix.data
+    solver = highspy.Highs()
+    solver.setOptionValue("output_flag", False)
+    solver.setOptionValue("time_limit", config.time_limit_s)
+    solver.passModel(lp)
+    solver.run()
+    status = solver.getModelStatus()
+    if status not in (highspy.HighsModelStatus.kOptimal, highspy.HighsModelStatus.kTimeLimit):
+        raise RuntimeError(f"HiGHS could not solve the oracle LP: {solver.modelStatusToString(status)}")
+    values = np.asarray(solver.getSolution().col_value)
+    power = np.zeros((steps, scenario.n_chargers))
+    power[t_of, port_of] = values[c0 : c0 + n_pairs] - values[d0 : d0 + n_pairs]
+    return power
+
+
+class OraclePolicy:
+    """Replays per-scenario oracle schedules; `plan` solves them when the evaluation starts a batch."""
+
+    name = "oracle"
+
+    def __init__(self, feeder: Feeder, config: OracleConfig | None = None) -> None:
+        self.feeder, self.config = feeder, config or OracleConfig()
+        self.schedules: list[OracleSchedule] = []
+        self.t = 0
+
+    def plan(self, scenarios: Sequence[Scenario]) -> None:
+        self.schedules = [solve_scenario(self.feeder, s, self.config) for s in scenarios]
+        self.max_charge_kw, self.max_discharge_kw = scenarios[0].ev.max_charge_kw, scenarios[0].ev.max_discharge_kw
+        self.t = 0
+
+    def act(self, observation: torch.Tensor) -> torch.Tensor:
+        powers = np.stack([s.power_kw[self.t] for s in self.schedules])
+        self.t += 1
+        limits = np.where(powers >= 0, self.max_charge_kw, self.max_discharge_kw)
+        return torch.as_tensor(np.clip(powers / limits, -1, 1), dtype=observation.dtype)

@@ -1,0 +1,72 @@
+"""The perfect-foresight oracle against an analytically known optimum, and its replay within every bound."""
+
+import io
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from cpo_agent.oracle import OracleConfig, solve_scenario
+from simulator import feeders, scenario
+from simulator.fleet import EVParameters, Session
+
+STEPS = 12
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    nodes = io.StringIO("NODES,Tb,PD,QD\n1,1,0,0\n2,0,50,20\n3,0,50,20\n")
+    lines = io.StringIO("FROM,TO,R,X\n1,2,2.0,1.0\n2,3,2.0,1.0\n")
+    return feeders.from_csv(nodes, lines, name="tiny")
+
+
+def tiny_scenario(feeder, prices, sessions, load_kw=10.0, discharge_factor=0.5):
+    load = np.full((STEPS, 3), load_kw)
+    load[:, 0] = 0
+    columns = {
+        "session_charger": np.array([s.charger for s in sessions]),
+        "session_arrival": np.array([s.arrival_step for s in sessions]),
+        "session_departure": np.array([s.departure_step for s in sessions]),
+        "session_energy_kwh": np.array([s.arrival_energy_kwh for s in sessions], dtype=float),
+    }
+    return scenario.Scenario(
+        feeder="tiny", start=pd.Timestamp("2020-09-01 05:00", tz="UTC"), step_minutes=15,
+        load_kw=load, load_kvar=load * 0.4, pv_kw=np.zeros_like(load), price_charge_eur_mwh=np.asarray(prices, float),
+        price_discharge_eur_mwh=np.asarray(prices, float) * discharge_factor, charger_bus=np.array([1, 2]),
+        ev=EVParameters(), **columns,
+    )  # fmt: skip
+
+
+def test_cheapest_steps_are_charged_first(tiny):
+    prices = [50, 40, 10, 60, 30, 70, 20, 80, 90, 45, 35, 55]
+    need_kwh = 22.0 * 0.25 * 2.5
+    # Discharging earns nothing here, so the optimum never discharges (no arbitrage to exploit).
+    sc = tiny_scenario(tiny, prices, [Session(0, 1, 11, 70.0 - need_kwh)], discharge_factor=0.0)
+    result = solve_scenario(tiny, sc, OracleConfig(passes=1))
+    power = result.power_kw[:, 0]
+    # Fractional knapsack: full power at the two cheapest steps of the stay (10, 20 EUR/MWh), half at the third (30).
+    expected = np.zeros(STEPS)
+    expected[[2, 6]] = 22.0
+    expected[4] = 11.0
+    np.testing.assert_allclose(power, expected, atol=1e-6)
+    assert result.power_kw[:, 1].max() == 0  # an empty port never draws power
+    assert result.simulated_reward == pytest.approx(-sum(expected * 0.25 * np.array(prices) / 1000), abs=1e-6)
+
+
+def test_discharge_supports_voltage_and_replay_respects_every_bound(tiny):
+    prices = [40.0] * STEPS
+    sessions = [Session(0, 0, 12, 60.0), Session(1, 2, 9, 30.0)]
+    sc = tiny_scenario(tiny, prices, sessions, load_kw=830.0)
+    heavy = tiny.power_flow.solve(sc.load_kw - sc.pv_kw, sc.load_kvar).vm_pu
+    assert heavy.min() < 0.95, "the case needs an under-voltage that V2G can relieve"
+    result = solve_scenario(tiny, sc, OracleConfig(shortfall_weight=1.0))
+    power = result.power_kw
+    assert power.min() < 0, "the oracle should discharge to lift the voltage"
+    assert np.all(np.abs(power) <= 22.0 + 1e-9)
+    for s in sessions:
+        energy = s.arrival_energy_kwh + np.cumsum(power[s.arrival_step : s.departure_step, s.charger]) * 0.25
+        assert energy.max() <= 70 + 1e-9 and energy.min() >= min(15.0, s.arrival_energy_kwh) - 1e-9
+        idle = np.ones(STEPS, bool)
+        idle[s.arrival_step : s.departure_step] = False
+        assert np.all(power[idle, s.charger] == 0)
+    assert result.solve_time_s < 10
