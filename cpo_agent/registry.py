@@ -10,7 +10,8 @@ from simulator.feeders import Feeder
 
 SHIPPED = Path(__file__).parent / "shipped"
 AGENTS = ("pi_td3", "td3")
-POLICY_NAMES: tuple[str, ...] = (*HEURISTICS, *AGENTS, "oracle")
+SB3_AGENTS = ("sac", "ppo")
+POLICY_NAMES: tuple[str, ...] = (*HEURISTICS, *AGENTS, *SB3_AGENTS, "oracle")
 
 
 def shipped_checkpoint(algo: str, feeder: str, n_chargers: int) -> Path:
@@ -40,6 +41,19 @@ def load_policy(name: str, *, feeder: Feeder, n_chargers: int, checkpoint: Path 
                 path, name=name, feeder=feeder.name, n_chargers=n_chargers, obs_size=obs_size
             )
         except checkpoints.CheckpointError as exc:
+            raise PolicyError(str(exc)) from exc
+    if name in SB3_AGENTS:
+        folder = checkpoint or SHIPPED / f"{name}_{feeder.name}_{n_chargers}"
+        if not (folder / "model.zip").exists():
+            raise PolicyError(
+                f"no {name} model for {feeder.name} with {n_chargers} chargers in {folder}; "
+                "train one with python -m cpo_agent.sb3_baselines or pass --checkpoint FOLDER"
+            )
+        from cpo_agent.sb3_baselines import load_sb3_policy
+
+        try:
+            return load_sb3_policy(folder, name=name, feeder=feeder.name, n_chargers=n_chargers)
+        except ValueError as exc:
             raise PolicyError(str(exc)) from exc
     if name == "oracle":
         from cpo_agent.oracle import OraclePolicy

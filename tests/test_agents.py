@@ -218,3 +218,22 @@ def test_both_architectures_train_and_the_per_charger_layout_reads_each_ports_bu
     bus = physics.charger_bus
     torch.testing.assert_close(ports[:, :, 3], (-exo.net_load_kw[:, bus] / 1000).float())
     torch.testing.assert_close(ports[:, :, 4], (-exo.load_kvar[:, bus] / 1000).float())
+
+
+@pytest.mark.parametrize("algo", ["sac", "ppo"])
+def test_stable_baselines3_smoke_training_and_loading(tmp_path, algo):
+    from cpo_agent import sb3_baselines
+
+    out = tmp_path / algo
+    result = CliRunner().invoke(
+        sb3_baselines.app,
+        ["--algo", algo, "--out", str(out), "--chargers", str(CHARGERS), "--n-steps", "40", "--max-env-steps", "300",
+         "--budget-minutes", "2"],
+    )  # fmt: skip
+    assert result.exit_code == 0, result.output
+    feeder = feeders.load("34bus")
+    policy = load_policy(algo, feeder=feeder, n_chargers=CHARGERS, checkpoint=out)
+    action = policy.act(torch.zeros(3, 3 + 66 + 3 * CHARGERS, dtype=torch.float64))
+    assert action.shape == (3, CHARGERS)
+    with pytest.raises(PolicyError, match="30 chargers"):
+        load_policy(algo, feeder=feeder, n_chargers=31, checkpoint=out)
