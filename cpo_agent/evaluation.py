@@ -61,8 +61,11 @@ def evaluate_policy(
             decision_s += time.perf_counter() - started
             result = env.step(action)
             observation, done = result.observation, result.done
-        for row in env.metrics.per_scenario():
+        solve_times = getattr(policy, "solve_times_s", None)
+        for k, row in enumerate(env.metrics.per_scenario()):
             row["step_time_s"] = decision_s / env.n_steps / len(chunk)
+            if solve_times is not None:
+                row["solve_time_s"] = float(solve_times[k])
             rows.append(row)
         if record_voltages:
             voltages.append(np.stack(env.voltage_history))

@@ -44,7 +44,7 @@ class OracleSchedule:
     power_kw: np.ndarray
     """Port powers [T, n_chargers] (positive charging) of the best pass."""
     solve_time_s: float
-    """Total HiGHS time over all passes."""
+    """Wall time of the whole oracle for this scenario: sensitivities, LP solves and replays of every pass."""
     passes: int
     simulated_reward: float
 
@@ -88,19 +88,17 @@ def solve_scenario(feeder: Feeder, scenario: Scenario, config: OracleConfig | No
     incidence[np.arange(scenario.n_chargers), scenario.charger_bus] = 1
     best: OracleSchedule | None = None
     power = np.zeros(present.shape)
-    solve_time = 0.0
+    started = time.perf_counter()
     for pass_index in range(config.passes):
         x0 = power @ incidence
         v0, jac = sensitivities(feeder, base_p + x0, scenario.load_kvar)
-        started = time.perf_counter()
         power = _solve_lp(feeder, scenario, config, pairs, k_of, v0, jac, x0, ev, dt)
-        solve_time += time.perf_counter() - started
         reward, applied, _ = _replay(feeder, scenario, power)
         if best is None or reward > best.simulated_reward:
-            best = OracleSchedule(applied, solve_time, pass_index + 1, reward)
+            best = OracleSchedule(applied, 0.0, pass_index + 1, reward)
         power = applied
     assert best is not None
-    best.solve_time_s = solve_time
+    best.solve_time_s = time.perf_counter() - started
     return best
 
 
@@ -231,10 +229,12 @@ class OraclePolicy:
     def __init__(self, feeder: Feeder, config: OracleConfig | None = None) -> None:
         self.feeder, self.config = feeder, config or OracleConfig()
         self.schedules: list[OracleSchedule] = []
+        self.solve_times_s: list[float] = []
         self.t = 0
 
     def plan(self, scenarios: Sequence[Scenario]) -> None:
         self.schedules = [solve_scenario(self.feeder, s, self.config) for s in scenarios]
+        self.solve_times_s = [s.solve_time_s for s in self.schedules]
         self.max_charge_kw, self.max_discharge_kw = scenarios[0].ev.max_charge_kw, scenarios[0].ev.max_discharge_kw
         self.t = 0
 

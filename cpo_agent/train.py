@@ -5,7 +5,8 @@
 Collects episodes with ``--envs`` scenarios stepped together, updates after every batched env step once the
 replay holds ``--learning-starts`` transitions, evaluates the deterministic actor on a fixed validation set
 every ``--eval-every`` transitions, keeps ``best.pt`` (highest mean validation reward) and ``last.pt``
-(resumable), and logs every evaluation to ``evaluations.csv``. Deterministic for a seed on CPU when stopped by
+(resumable; the replay is not saved, so a resumed run refills it with its current policy before updating
+again), and logs every evaluation to ``evaluations.csv``. Deterministic for a seed on CPU when stopped by
 ``--max-env-steps`` (a wall-clock budget stops wherever the clock says).
 """
 
@@ -169,7 +170,7 @@ def main(
             energies, actions, rewards = [], [], []
             for _ in range(n_steps):
                 energies.append(env.energy.to(torch.float32))
-                if replay.transitions < learning_starts:
+                if replay.transitions < learning_starts and agent.updates == 0:  # warm-up, not after a resume
                     action = torch.rand(envs, chargers, generator=generator) * 2 - 1
                 else:
                     action = agent.explore(observation.to(torch.float32))
