@@ -35,13 +35,18 @@ def main(
     run: Annotated[list[str], typer.Option(help="LABEL=FOLDER; repeat labels to average seeds")],
     out: Annotated[Path, typer.Option(help="PNG to write")],
     title: Annotated[str, typer.Option(help="figure title")] = "34-bus, 150 chargers: validation reward",
+    until_minutes: Annotated[float | None, typer.Option(help="drop evaluations after this training time")] = None,
 ) -> None:
     groups: dict[str, list[dict[str, np.ndarray]]] = defaultdict(list)
     for entry in run:
         label, _, folder = entry.partition("=")
         if not folder:
             raise typer.BadParameter(f"expected LABEL=FOLDER, got {entry!r}", param_hint="--run")
-        groups[label].append(read_run(Path(folder)))
+        data = read_run(Path(folder))
+        if until_minutes is not None:
+            keep = data["wall_s"] <= until_minutes * 60
+            data = {key: values[keep] for key, values in data.items()}
+        groups[label].append(data)
     figure, (by_steps, by_time) = plt.subplots(1, 2, figsize=(11, 4), sharey=True)
     for label, runs in groups.items():
         points = min(len(r["env_steps"]) for r in runs)
