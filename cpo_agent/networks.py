@@ -58,7 +58,8 @@ class ObservationLayout:
         soc = observation[:, g : g + i]
         steps_left = observation[:, g + i : g + 2 * i]
         bus_position = observation[:, g + 2 * i : g + 3 * i]
-        bus = (bus_position * self.n_buses).round().long() - 1
+        # Clamped so that a malformed observation gives a wrong answer for that port, not an index error.
+        bus = ((bus_position * self.n_buses).round().long() - 1).clamp(0, n - 1)
         p_bus = observation[:, 3 : 3 + n].gather(1, bus)
         q_bus = observation[:, 3 + n : 3 + 2 * n].gather(1, bus)
         return observation[:, :g], torch.stack([soc, steps_left, bus_position, p_bus, q_bus], dim=2)
