@@ -34,7 +34,7 @@ class PITD3Config(TD3Config):
     policy_delay: int = 2
     """Critic updates per actor update."""
     power_flow_iterations: int = 8
-    """Fixed power-flow updates inside rollouts (error about 1e-9 p.u. at nominal load, docs/benchmarks.md)."""
+    """Fixed power-flow updates in rollouts (7 give 6e-9 p.u., 10 give 5e-12 at nominal load; docs/benchmarks.md)."""
 
 
 class PITD3(TD3):
