@@ -247,7 +247,8 @@ class ChargingEnv:
         converged: torch.Tensor,
         exo: Exogenous,
     ) -> None:
-        m, dt = self.metrics, self.physics.dt_h if self.physics else 0.25
+        assert self.physics is not None
+        m, dt = self.metrics, self.physics.dt_h
         w = self.weights
         vm_np = vm.numpy()
         outside = (vm_np < w.v_min - 1e-12) | (vm_np > w.v_max + 1e-12)

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import io
 import os
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 
 import numpy as np
 import pandas as pd
@@ -189,7 +189,3 @@ def sessions_from_csv(
             raise ValueError(f"session row {row + 1}: arrival, departure and energy must be finite")
         sessions.append(Session(int(charger), int(arrival), int(departure), energy))
     return sessions
-
-
-def parameters_dict(ev: EVParameters, model: SessionModel) -> dict[str, object]:
-    return {"ev": asdict(ev), "session_model": asdict(model)}
