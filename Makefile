@@ -12,7 +12,7 @@ $(STAMP): pyproject.toml
 	@touch $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/python -m simulator.demo
+	$(BIN)/python -m services.launch
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

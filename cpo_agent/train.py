@@ -30,7 +30,7 @@ from cpo_agent.pi_td3 import PITD3, PITD3Config
 from cpo_agent.replay import EpisodeReplay
 from cpo_agent.td3 import TD3, TD3Config
 from simulator import feeders, scenario
-from simulator.dynamics import ChargingPhysics
+from simulator.dynamics import ChargingPhysics, RewardWeights
 from simulator.env import ChargingEnv
 from simulator.runtime import set_threads
 
@@ -79,6 +79,11 @@ def main(
     max_env_steps: Annotated[int | None, typer.Option(help="stop after this many transitions")] = None,
     n_steps: Annotated[int, typer.Option(help="episode length")] = scenario.DEFAULT_STEPS,
     resume: Annotated[Path | None, typer.Option(help="continue from a last.pt")] = None,
+    user_weight: Annotated[float, typer.Option(help="lambda_3 of the training reward (validation keeps -10)")] = -10.0,
+    departure_window: Annotated[int, typer.Option(help="epsilon of the training reward, in steps")] = 4,
+    min_satisfaction: Annotated[
+        float, typer.Option(help="best.pt only from validations at or above this satisfaction %, when any is")
+    ] = 0.0,
     progress: Annotated[bool, typer.Option(help="show a progress bar")] = True,
 ) -> None:
     if algo not in checkpoints.CONFIGS:
@@ -93,13 +98,16 @@ def main(
         load_multiplier=load_multiplier,
     )  # fmt: skip
     first = validation_set[0]
+    training_weights = RewardWeights(user=user_weight, departure_window_steps=departure_window)
     physics = ChargingPhysics(
-        grid, first.charger_bus, ev=first.ev, step_minutes=first.step_minutes, dtype=torch.float32
-    )
+        grid, first.charger_bus, ev=first.ev, step_minutes=first.step_minutes, weights=training_weights,
+        dtype=torch.float32,
+    )  # fmt: skip
     agent = build_agent(algo, physics, config, generator)
     replay = EpisodeReplay(replay_episodes, n_steps, chargers, grid.n_buses)
-    env = ChargingEnv(grid, n_chargers=chargers)
+    env = ChargingEnv(grid, n_chargers=chargers, weights=training_weights)
     env_steps, episodes, trained_s, best_reward = 0, 0, 0.0, -np.inf
+    best_meets_satisfaction = False
     if resume is not None:
         state = checkpoints.load(resume)
         checkpoints.check_shape(
@@ -113,6 +121,7 @@ def main(
         generator.set_state(state["generator"])
         env_steps, episodes, trained_s = state["env_steps"], state["episodes"], state["training_time_s"]
         best_reward = state.get("best_reward", -np.inf)
+        best_meets_satisfaction = state.get("best_meets_satisfaction", False)
     out.mkdir(parents=True, exist_ok=True)
     log_path = out / "evaluations.csv"
     if resume is None or not log_path.exists():
@@ -133,19 +142,26 @@ def main(
             "training_time_s": trained_s,
             "validation": validation,
             "best_reward": best_reward,
+            "best_meets_satisfaction": best_meets_satisfaction,
+            "training_reward": asdict(training_weights),
             "command": f"python -m cpo_agent.train --algo {algo} --feeder {feeder} --chargers {chargers} "
-            f"--budget-minutes {budget_minutes:g} --seed {seed} --horizon {horizon} --envs {envs}",
+            f"--budget-minutes {budget_minutes:g} --seed {seed} --horizon {horizon} --envs {envs} "
+            f"--user-weight {user_weight:g} --departure-window {departure_window} "
+            f"--min-satisfaction {min_satisfaction:g} --validation-scenarios {validation_scenarios}",
             "actor": agent.actor.state_dict(),
         }
 
     def evaluate_and_log() -> None:
-        nonlocal best_reward
+        nonlocal best_reward, best_meets_satisfaction
         validation = validate(agent, grid, validation_set)
         with log_path.open("a", newline="") as handle:
             row = {"env_steps": env_steps, "updates": agent.updates, "wall_s": round(trained_s, 1), **validation}
             csv.writer(handle).writerow([row[name] for name in EVAL_FIELDS])
-        if validation["mean_reward"] > best_reward:
-            best_reward = validation["mean_reward"]
+        # A checkpoint that meets the satisfaction floor always beats one that does not, whatever its reward.
+        meets = validation["user_satisfaction_pct"] >= min_satisfaction
+        better = validation["mean_reward"] > best_reward
+        if (meets and not best_meets_satisfaction) or (meets == best_meets_satisfaction and better):
+            best_reward, best_meets_satisfaction = validation["mean_reward"], meets
             checkpoints.save(out / "best.pt", checkpoint_payload(validation))
         payload = checkpoint_payload(validation)
         payload.update(agent_state=agent.state(), generator=generator.get_state())

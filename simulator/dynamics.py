@@ -133,22 +133,33 @@ class ChargingPhysics:
             dim=1,
         )
 
-    def apply_action(
-        self, energy: torch.Tensor, action: torch.Tensor, exo: Exogenous
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Clip normalised actions to charger and battery limits: (power at the port in kW, energy at the end of
-        the interval in kWh), both [batch, n_chargers]."""
-        ev, dt = self.ev, self.dt_h
+    def command_kw(self, action: torch.Tensor) -> torch.Tensor:
+        """Normalised actions in [-1, 1] as power commands in kW: -1 full discharge, +1 full charge."""
+        ev = self.ev
         command = action * ev.max_discharge_kw
         if ev.max_charge_kw != ev.max_discharge_kw:  # torch.where on large batches costs ~10 multiplies
             command = command + action.clamp(min=0.0) * (ev.max_charge_kw - ev.max_discharge_kw)
-        headroom = ((ev.capacity_kwh - energy) / (dt * ev.efficiency)).clamp(min=0.0)
-        reserve = ((energy - ev.min_energy_kwh) * ev.efficiency / dt).clamp(min=0.0)
-        power = torch.clamp(command, min=-reserve, max=headroom) * exo.present
+        return command
+
+    def apply_setpoints(
+        self, energy: torch.Tensor, power_kw: torch.Tensor, exo: Exogenous
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Clip power commands in kW to charger and battery limits: (power at the port in kW, energy at the end of
+        the interval in kWh), both [batch, n_chargers]. Empty ports draw nothing."""
+        ev, dt = self.ev, self.dt_h
+        headroom = ((ev.capacity_kwh - energy) / (dt * ev.efficiency)).clamp(min=0.0, max=ev.max_charge_kw)
+        reserve = ((energy - ev.min_energy_kwh) * ev.efficiency / dt).clamp(min=0.0, max=ev.max_discharge_kw)
+        power = torch.clamp(power_kw, min=-reserve, max=headroom) * exo.present
         charged = power.clamp(min=0.0)
         discharged = (-power).clamp(min=0.0)
         energy_after = energy + (charged * ev.efficiency - discharged / ev.efficiency) * dt
         return power, energy_after
+
+    def apply_action(
+        self, energy: torch.Tensor, action: torch.Tensor, exo: Exogenous
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """`apply_setpoints` of the normalised actions' power commands."""
+        return self.apply_setpoints(energy, self.command_kw(action), exo)
 
     def bus_injections(self, power_kw: torch.Tensor, exo: Exogenous) -> tuple[torch.Tensor, torch.Tensor]:
         """Net active and reactive load per bus [batch, n_buses], EV power included (EVs draw no reactive power)."""

@@ -195,10 +195,7 @@ class ChargingEnv:
         return self.exogenous.at(self.t)
 
     def step(self, actions: torch.Tensor | np.ndarray) -> StepResult:
-        if self.physics is None or self.exogenous is None:
-            raise RuntimeError("call reset(scenarios) before step()")
-        if self.t >= self.n_steps:
-            raise RuntimeError("episode is over; call reset(scenarios)")
+        self._check_running("step()")
         action = torch.as_tensor(actions, dtype=self.dtype)
         batch = len(self.scenarios)
         if action.shape != (batch, self.n_chargers):
@@ -207,8 +204,31 @@ class ChargingEnv:
             if not bool(torch.isfinite(action).all()):
                 raise ValueError("actions contain NaN or inf")
             raise ValueError(f"actions must lie in [-1, 1]; got values in [{action.min():.3g}, {action.max():.3g}]")
+        assert self.physics is not None
+        return self._advance(*self.physics.apply_action(self.energy, action, self.exo_now))
+
+    def step_setpoints(self, power_kw: torch.Tensor | np.ndarray) -> StepResult:
+        """`step` with power commands in kW per port instead of normalised actions; commands beyond a charger's
+        or battery's limits are clipped to them, exactly as actions are."""
+        self._check_running("step_setpoints()")
+        power = torch.as_tensor(power_kw, dtype=self.dtype)
+        batch = len(self.scenarios)
+        if power.shape != (batch, self.n_chargers):
+            raise ValueError(f"setpoints must have shape [{batch}, {self.n_chargers}], got {list(power.shape)}")
+        if not bool(torch.isfinite(power).all()):
+            raise ValueError("setpoints contain NaN or inf")
+        assert self.physics is not None
+        return self._advance(*self.physics.apply_setpoints(self.energy, power, self.exo_now))
+
+    def _check_running(self, call: str) -> None:
+        if self.physics is None or self.exogenous is None:
+            raise RuntimeError(f"call reset(scenarios) before {call}")
+        if self.t >= self.n_steps:
+            raise RuntimeError("episode is over; call reset(scenarios)")
+
+    def _advance(self, power: torch.Tensor, energy_after: torch.Tensor) -> StepResult:
+        assert self.physics is not None
         physics, exo = self.physics, self.exo_now
-        power, energy_after = physics.apply_action(self.energy, action, exo)
         # Warm start from the previous step's voltages: same fixed point, about half the updates.
         flow = physics.voltages(power, exo, initial_v_pu=self.last_voltage)
         self.last_voltage = flow.v_pu

@@ -1,0 +1,27 @@
+"""Agent service settings, from ``CPO_AGENT_*`` environment variables."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from pydantic import Field
+from pydantic_settings import SettingsConfigDict
+
+from services.settings import StackSettings
+
+
+class AgentSettings(StackSettings):
+    model_config = SettingsConfigDict(env_prefix="CPO_AGENT_", extra="ignore", frozen=True)
+
+    policy: str = "pi_td3"
+    """Any policy of the evaluation CLI that decides step by step (not the oracle)."""
+    checkpoint: Path | None = None
+    """A checkpoint (or SB3 folder) instead of the shipped one."""
+    http_host: str = "127.0.0.1"
+    http_port: int = 8000
+    feed_timeout_s: float = Field(default=0.5, gt=0)
+    """How long a step waits for its DSO feed data once the fleet telemetry is in."""
+    max_feed_age_steps: int = Field(default=4, ge=0)
+    """Up to this many steps old, the last feed stands in for a missing one; beyond, the safe fallback."""
+    topology_timeout_s: float = Field(default=10.0, ge=0)
+    """How long to wait at start for the DSO's topology before running unverified."""

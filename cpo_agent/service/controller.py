@@ -1,0 +1,250 @@
+"""The agent's logic, free of zenoh and HTTP: check every message, assemble the state of eq. (14) from the
+DSO feed and the fleet telemetry, run the policy, and keep what `/status` reports.
+
+Fallback when the feed is late or missing (the step never waits longer than ``feed_timeout_s`` for it):
+  - ``stale_feed``: the last feed is at most ``max_feed_age_steps`` old; the policy acts on it with the fleet's
+    current state and time (loads and prices change slowly over an hour);
+  - ``safe_fallback``: no usable feed; every EV charges at the flat rate that reaches its departure target
+    exactly (no V2G), the least grid impact that still keeps every user's target.
+Setpoints are always clipped to charger and battery limits by the same code as the environment.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import Counter, deque
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+
+from cpo_agent.policies import Policy
+from services import codec
+from services.bus import Received
+from services.keys import Keys
+from services.schemas import FeedStep, FleetTelemetry, Mode, Setpoints, Topology, Voltages
+from simulator.dynamics import ChargingPhysics, Exogenous
+from simulator.feeders import Feeder
+from simulator.fleet import EVParameters, charger_buses
+
+log = logging.getLogger("cpo_agent")
+
+
+@dataclass(frozen=True)
+class Limits:
+    feed_timeout_s: float
+    max_feed_age_steps: int
+
+
+class Controller:
+    def __init__(self, *, keys: Keys, feeder: Feeder, n_chargers: int, policy: Policy, limits: Limits) -> None:
+        self.keys, self.feeder, self.n_chargers, self.policy, self.limits = keys, feeder, n_chargers, policy, limits
+        self.charger_ids = np.arange(n_chargers)
+        self.charger_bus = charger_buses(feeder, n_chargers)
+        self._physics: dict[tuple[EVParameters, int], ChargingPhysics] = {}
+        self.lock = threading.Lock()
+        self.feeds: dict[int, FeedStep] = {}
+        self.last_feed: FeedStep | None = None
+        self.pending: FleetTelemetry | None = None
+        self.pending_deadline = 0.0
+        self.last_decided_step = -1
+        self.latest: Setpoints | None = None
+        self.rejected: dict[str, Counter[str]] = {}
+        self.modes: Counter[str] = Counter()
+        self.decision_ms: deque[float] = deque(maxlen=1000)
+        self.last_seen: dict[str, float] = {}
+        self.violating_steps = 0
+        self.violation_pu = 0.0
+        self.voltage_steps = 0
+        self.topology_verified = False
+        self.started = time.monotonic()
+
+    # ---- inputs ----------------------------------------------------------------------------------------------
+    def receive(self, received: Received) -> None:
+        handlers = {
+            self.keys.feed_step: self._on_feed,
+            self.keys.fleet: self._on_fleet,
+            self.keys.voltages: self._on_voltages,
+            self.keys.topology: self._on_topology,
+        }
+        handler = handlers.get(received.key)
+        if handler is None:
+            return
+        with self.lock:
+            try:
+                handler(received)
+            except codec.MessageError as exc:
+                self._reject(received.key, exc.reason, str(exc))
+
+    def _reject(self, key: str, reason: str, detail: str) -> None:
+        self.rejected.setdefault(key, Counter())[reason] += 1
+        log.warning("rejected message on %s: %s", key, detail)
+
+    def _on_feed(self, received: Received) -> None:
+        feed = codec.decode(received.payload, FeedStep)
+        if feed.feeder != self.feeder.name or feed.load_kw.size != self.feeder.n_buses:
+            raise codec.MessageError("wrong_shape", f"feed for {feed.feeder} with {feed.load_kw.size} buses")
+        latest = self.last_feed.step if self.last_feed is not None else -1
+        if feed.step in self.feeds or feed.step == latest:
+            raise codec.MessageError("duplicate", f"feed step {feed.step} already received")
+        if feed.step < latest:
+            raise codec.MessageError("out_of_order", f"feed step {feed.step} after step {latest}")
+        self.feeds[feed.step] = feed
+        self.last_feed = feed
+        self.last_seen["feed"] = received.at
+        for old in [step for step in self.feeds if step < feed.step - 4]:
+            del self.feeds[old]
+
+    def _on_fleet(self, received: Received) -> None:
+        fleet = codec.decode(received.payload, FleetTelemetry)
+        if fleet.charger_ids.size != self.n_chargers or not np.array_equal(fleet.charger_ids, self.charger_ids):
+            unknown = sorted(set(fleet.charger_ids.tolist()) - set(self.charger_ids.tolist()))
+            raise codec.MessageError("unknown_charger", f"charger ids {unknown[:5]} are not this site's")
+        if not np.array_equal(fleet.charger_bus, self.charger_bus):
+            raise codec.MessageError("wrong_shape", "chargers sit on other buses than the policy was trained for")
+        newest = max(self.last_decided_step, self.pending.step if self.pending is not None else -1)
+        if fleet.step == newest:
+            raise codec.MessageError("duplicate", f"fleet step {fleet.step} already received")
+        if fleet.step < newest:
+            raise codec.MessageError("out_of_order", f"fleet step {fleet.step} after step {newest}")
+        if self.pending is not None:
+            log.warning("fleet step %d arrived before step %d was decided; dropping the older", fleet.step,
+                        self.pending.step)  # fmt: skip
+        self.pending = fleet
+        self.pending_deadline = received.at + self.limits.feed_timeout_s
+        self.last_seen["fleet"] = received.at
+
+    def _on_voltages(self, received: Received) -> None:
+        voltages = codec.decode(received.payload, Voltages)
+        self.voltage_steps += 1
+        self.violation_pu += voltages.violation_pu
+        self.violating_steps += voltages.violation_pu > 0
+        self.last_seen["voltages"] = received.at
+
+    def _on_topology(self, received: Received) -> None:
+        self.verify_topology(codec.decode(received.payload, Topology))
+        self.last_seen["topology"] = received.at
+
+    def verify_topology(self, topology: Topology) -> None:
+        f = self.feeder
+        same = (
+            topology.feeder == f.name
+            and topology.n_buses == f.n_buses
+            and np.array_equal(topology.line_from, f.line_from)
+            and np.array_equal(topology.line_to, f.line_to)
+            and np.allclose(topology.r_ohm, f.r_ohm)
+            and np.allclose(topology.x_ohm, f.x_ohm)
+        )
+        if not same:
+            raise codec.MessageError("wrong_topology", f"the DSO's {topology.feeder} is not the policy's {f.name}")
+        self.topology_verified = True
+
+    # ---- decisions -------------------------------------------------------------------------------------------
+    def ready(self, now: float) -> bool:
+        with self.lock:
+            return self.pending is not None and (self.pending.step in self.feeds or now >= self.pending_deadline)
+
+    def wait_s(self, now: float) -> float:
+        with self.lock:
+            return 0.2 if self.pending is None else max(0.0, min(0.2, self.pending_deadline - now))
+
+    def decide(self) -> Setpoints:
+        with self.lock:
+            fleet = self.pending
+            assert fleet is not None
+            self.pending = None
+            feed = self.feeds.get(fleet.step)
+            mode: Mode = "normal"
+            if feed is None:
+                last = self.last_feed
+                usable = last is not None and 0 <= fleet.step - last.step <= self.limits.max_feed_age_steps
+                feed, mode = (last, "stale_feed") if usable else (None, "safe_fallback")
+        started = time.perf_counter()
+        power = self.setpoints_kw(fleet, feed)
+        elapsed_ms = (time.perf_counter() - started) * 1000
+        message = Setpoints(
+            step=fleet.step, time=fleet.time, site=self.keys.site, charger_ids=self.charger_ids.tolist(),
+            power_kw=power.tolist(), mode=mode, policy=self.policy.name, decision_ms=elapsed_ms,
+        )  # fmt: skip
+        with self.lock:
+            self.latest = message
+            self.last_decided_step = fleet.step
+            self.modes[mode] += 1
+            self.decision_ms.append(elapsed_ms)
+        if mode != "normal":
+            log.warning("step %d: no feed data for this step, %s", fleet.step, mode)
+        return message
+
+    def physics(self, fleet: FleetTelemetry) -> ChargingPhysics:
+        ev = EVParameters(
+            capacity_kwh=fleet.capacity_kwh, min_energy_kwh=fleet.min_energy_kwh,
+            desired_energy_kwh=fleet.desired_energy_kwh, max_charge_kw=fleet.max_charge_kw,
+            max_discharge_kw=fleet.max_discharge_kw, efficiency=fleet.efficiency,
+        )  # fmt: skip
+        key = (ev, fleet.step_minutes)
+        if key not in self._physics:
+            self._physics[key] = ChargingPhysics(self.feeder, self.charger_bus, ev=ev, step_minutes=fleet.step_minutes)
+        return self._physics[key]
+
+    def setpoints_kw(self, fleet: FleetTelemetry, feed: FeedStep | None) -> np.ndarray:
+        physics = self.physics(fleet)
+        energy = torch.as_tensor(fleet.energy_kwh, dtype=torch.float64)[None, :]
+        exo = exogenous(fleet, feed, self.feeder.n_buses)
+        if feed is None:
+            ev = physics.ev
+            steps = exo.steps_left.clamp(min=1.0)
+            flat = (ev.desired_energy_kwh - energy).clamp(min=0.0) / (ev.efficiency * physics.dt_h * steps)
+            power, _ = physics.apply_setpoints(energy, flat, exo)
+        else:
+            action = self.policy.act(physics.observe(energy, exo))
+            power, _ = physics.apply_action(energy, action.clamp(-1.0, 1.0), exo)
+        return power[0].numpy()
+
+    # ---- reporting -------------------------------------------------------------------------------------------
+    def status(self, now: float) -> dict[str, Any]:
+        with self.lock:
+            decisions = np.array(self.decision_ms) if self.decision_ms else np.zeros(1)
+            return {
+                "step": self.last_decided_step,
+                "mode": self.latest.mode if self.latest is not None else "waiting",
+                "decisions": dict(self.modes),
+                "latency_ms": {
+                    "last_decision": float(decisions[-1]),
+                    "p50_decision": float(np.percentile(decisions, 50)),
+                    "p99_decision": float(np.percentile(decisions, 99)),
+                },
+                "violations": {
+                    "steps_measured": self.voltage_steps,
+                    "violating_steps": int(self.violating_steps),
+                    "violation_pu": self.violation_pu,
+                },
+                "rejected": {key: dict(counts) for key, counts in self.rejected.items()},
+                "rejected_total": sum(sum(counts.values()) for counts in self.rejected.values()),
+                "input_age_s": {name: round(now - at, 3) for name, at in self.last_seen.items()},
+                "topology_verified": self.topology_verified,
+                "uptime_s": round(now - self.started, 1),
+            }
+
+
+def exogenous(fleet: FleetTelemetry, feed: FeedStep | None, n_buses: int) -> Exogenous:
+    """The inputs of eq. (14) for a batch of one, computed exactly as `simulator.env.ExogenousSeries` does."""
+    hours = np.array([fleet.time.hour + fleet.time.minute / 60.0])
+    zeros = np.zeros((1, n_buses))
+    price = np.array([feed.price_charge_eur_mwh if feed else 0.0]) / 1000.0
+    price_discharge = np.array([feed.price_discharge_eur_mwh if feed else 0.0]) / 1000.0
+    values = {
+        "hour_sin": np.sin(2 * np.pi * hours / 24),
+        "hour_cos": np.cos(2 * np.pi * hours / 24),
+        "price_charge": price,
+        "price_discharge": price_discharge,
+        "net_load_kw": (feed.load_kw - feed.pv_kw)[None, :] if feed else zeros,
+        "load_kvar": feed.load_kvar[None, :] if feed else zeros,
+        "present": fleet.present[None, :],
+        "steps_left": fleet.steps_left[None, :],
+        "arriving": np.zeros((1, fleet.present.size)),
+        "arrival_energy": np.zeros((1, fleet.present.size)),
+    }
+    return Exogenous(**{name: torch.as_tensor(value, dtype=torch.float64) for name, value in values.items()})

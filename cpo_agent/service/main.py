@@ -1,0 +1,87 @@
+"""The agent service loop: decide as soon as a step's fleet telemetry and feed data are in (or the feed's wait
+is over), publish the setpoints, and serve the status API from a uvicorn thread."""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from typing import Any
+
+import uvicorn
+
+from cpo_agent import registry
+from services import codec
+from services.bus import Bus
+from services.keys import Keys
+from services.schemas import Topology
+from simulator import feeders
+from simulator.runtime import set_threads
+
+from .config import AgentSettings
+from .controller import Controller, Limits
+from .routes import build_app
+
+log = logging.getLogger("cpo_agent")
+
+
+def policy_info(policy: Any, settings: AgentSettings) -> dict[str, Any]:
+    metadata = getattr(policy, "metadata", {})
+    keep = ("algo", "command", "seed", "training_time_s", "env_steps", "validation", "config")
+    return {"name": policy.name, "checkpoint": str(settings.checkpoint) if settings.checkpoint else "shipped",
+            **{key: metadata[key] for key in keep if key in metadata}}  # fmt: skip
+
+
+def build_controller(settings: AgentSettings) -> tuple[Controller, dict[str, Any]]:
+    feeder = feeders.load(settings.feeder)
+    policy = registry.load_policy(
+        settings.policy, feeder=feeder, n_chargers=settings.chargers, checkpoint=settings.checkpoint
+    )
+    if hasattr(policy, "plan"):
+        raise registry.PolicyError(f"policy {settings.policy!r} plans whole scenarios and cannot run online")
+    limits = Limits(feed_timeout_s=settings.feed_timeout_s, max_feed_age_steps=settings.max_feed_age_steps)
+    keys = Keys(settings.feeder, settings.site)
+    controller = Controller(keys=keys, feeder=feeder, n_chargers=settings.chargers, policy=policy, limits=limits)
+    return controller, policy_info(policy, settings)
+
+
+def verify_topology(bus: Bus, controller: Controller, settings: AgentSettings, stop: threading.Event) -> None:
+    deadline = time.monotonic() + settings.topology_timeout_s
+    while not stop.is_set() and time.monotonic() < deadline:
+        payload = bus.query(controller.keys.topology, timeout_s=1.0)
+        if payload is not None:
+            controller.verify_topology(codec.decode(payload, Topology))  # a wrong feeder ends the service
+            log.info("topology of %s verified against the DSO feed", settings.feeder)
+            return
+        time.sleep(0.2)
+    log.warning("no topology from the DSO feed after %.0f s; running unverified", settings.topology_timeout_s)
+
+
+def run(settings: AgentSettings, stop: threading.Event) -> None:
+    set_threads(1)
+    controller, info = build_controller(settings)
+    keys = controller.keys
+    server = uvicorn.Server(
+        uvicorn.Config(build_app(controller, info), host=settings.http_host, port=settings.http_port,
+                       log_level="warning")
+    )  # fmt: skip
+    with Bus(settings.router) as bus:
+        for key in (keys.feed_step, keys.fleet, keys.voltages, keys.topology):
+            bus.subscribe(key)
+        verify_topology(bus, controller, settings, stop)
+        http = threading.Thread(target=server.run, name="http", daemon=True)
+        http.start()
+        bus.announce(keys.alive("cpo_agent"))
+        log.info("running %s for %s/%d chargers; status on http://%s:%d/status", info["name"], settings.feeder,
+                 settings.chargers, settings.http_host, settings.http_port)  # fmt: skip
+        try:
+            while not stop.is_set():
+                received = bus.next(timeout_s=controller.wait_s(time.monotonic()))
+                if received is not None:
+                    controller.receive(received)
+                if controller.ready(time.monotonic()):
+                    bus.publish(keys.setpoints, codec.encode(controller.decide()))
+        finally:
+            server.should_exit = True
+            http.join(timeout=5)
+    log.info("stopped at step %d", controller.last_decided_step)

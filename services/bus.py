@@ -1,0 +1,117 @@
+"""The zenoh side of every service: a client session behind the router, subscribers that never block zenoh's
+threads, and liveliness tokens.
+
+Measured with eclipse-zenoh 1.10: services must run in client mode behind a router; an unclosed session with
+callback subscribers keeps the process alive (so `Bus` is a context manager that always closes); a callback
+must not block (it only puts the sample on a queue); multicast scouting is off and everything binds loopback.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import time
+from dataclasses import dataclass
+from types import TracebackType
+from typing import Any
+
+import zenoh
+
+log = logging.getLogger(__name__)
+
+
+def config(*, mode: str, endpoint: str) -> zenoh.Config:
+    """A zenoh config: ``mode`` "client" connects to ``endpoint``; "router" listens on it."""
+    conf = zenoh.Config()
+    conf.insert_json5("mode", f'"{mode}"')
+    conf.insert_json5("listen/endpoints" if mode == "router" else "connect/endpoints", f'["{endpoint}"]')
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    if mode == "client":
+        # Keep retrying the router forever: a service started before the router, or a router restart, must
+        # not end the service.
+        conf.insert_json5("connect/timeout_ms", "-1")
+        conf.insert_json5("connect/exit_on_failure", "false")
+    return conf
+
+
+@dataclass(frozen=True)
+class Received:
+    key: str
+    payload: bytes
+    at: float
+    """time.monotonic() on arrival."""
+
+
+class Bus:
+    """One client session; every subscription feeds the same inbox queue."""
+
+    def __init__(self, endpoint: str, *, mode: str = "client") -> None:
+        self.endpoint = endpoint
+        self.mode = mode
+        self.inbox: queue.Queue[Received] = queue.Queue()
+        self._session: Any = None
+        self._publishers: dict[str, Any] = {}
+        self._keep: list[Any] = []
+
+    def __enter__(self) -> Bus:
+        self._session = zenoh.open(config(mode=self.mode, endpoint=self.endpoint))
+        return self
+
+    def __exit__(
+        self, kind: type[BaseException] | None, error: BaseException | None, trace: TracebackType | None
+    ) -> None:
+        self.close()
+
+    def close(self) -> None:
+        if self._session is None:
+            return
+        for handle in self._keep:
+            try:
+                handle.undeclare()
+            except Exception:  # a handle may already be gone when the router is down
+                log.debug("undeclare failed", exc_info=True)
+        self._keep.clear()
+        self._publishers.clear()
+        self._session.close()
+        self._session = None
+
+    def subscribe(self, key: str) -> None:
+        inbox = self.inbox
+
+        def on_sample(sample: Any) -> None:
+            inbox.put(Received(str(sample.key_expr), sample.payload.to_bytes(), time.monotonic()))
+
+        self._keep.append(self._session.declare_subscriber(key, on_sample))
+
+    def publish(self, key: str, payload: bytes) -> None:
+        publisher = self._publishers.get(key)
+        if publisher is None:
+            publisher = self._publishers[key] = self._session.declare_publisher(key)
+        publisher.put(payload)
+
+    def serve(self, key: str, payload: bytes) -> None:
+        """Answer queries on ``key`` with ``payload`` (for late joiners)."""
+
+        def on_query(query: Any) -> None:
+            query.reply(key, payload)
+
+        self._keep.append(self._session.declare_queryable(key, on_query))
+
+    def query(self, key: str, *, timeout_s: float) -> bytes | None:
+        for reply in self._session.get(key, timeout=timeout_s):
+            if reply.ok is not None:
+                return bytes(reply.ok.payload.to_bytes())
+        return None
+
+    def announce(self, key: str) -> None:
+        """Declare a liveliness token: others see this service alive until it closes or is killed."""
+        self._keep.append(self._session.liveliness().declare_token(key))
+
+    def alive(self, key: str, *, timeout_s: float = 1.0) -> bool:
+        return any(reply.ok is not None for reply in self._session.liveliness().get(key, timeout=timeout_s))
+
+    def next(self, *, timeout_s: float) -> Received | None:
+        try:
+            return self.inbox.get(timeout=max(timeout_s, 0.0))
+        except queue.Empty:
+            return None

@@ -1,0 +1,47 @@
+"""Every zenoh key expression of the stack, in one place."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class Keys:
+    """Key expressions of one feeder (the DSO's) and one charging site (the CPO's)."""
+
+    feeder: str
+    site: str
+
+    @property
+    def topology(self) -> str:
+        """Published once by the DSO feed at start and answered by query for late joiners."""
+        return f"dso/{self.feeder}/topology"
+
+    @property
+    def feed_step(self) -> str:
+        """Bus loads, PV and prices of one step."""
+        return f"dso/{self.feeder}/step"
+
+    @property
+    def clock(self) -> str:
+        """The simulated clock: the physical world announces each step before it happens."""
+        return f"sim/{self.site}/clock"
+
+    @property
+    def fleet(self) -> str:
+        """EV arrivals, departures and charger/battery telemetry of one step."""
+        return f"sim/{self.site}/evs"
+
+    @property
+    def voltages(self) -> str:
+        """Measured bus voltages after a step's setpoints were applied."""
+        return f"sim/{self.site}/voltages"
+
+    @property
+    def setpoints(self) -> str:
+        """Per-charger power setpoints in kW for one step."""
+        return f"cpo/{self.site}/setpoints"
+
+    def alive(self, service: str) -> str:
+        """Liveliness token of a running service."""
+        return f"alive/{self.site}/{service}"

@@ -1,0 +1,106 @@
+"""The main job: start a zenoh router and the three services locally, replay one simulated day accelerated with
+the shipped PI-TD3 policy, then print the day's metrics next to CAFAP's and No Charging's on the same day
+(evaluated offline) and write plots.
+
+    python -m services.launch                       # one day, as fast as the stack runs
+    python -m services.launch --realtime            # 15 minutes per step, day after day, until Ctrl-C
+
+The status API is up while it runs: http://127.0.0.1:8000/status (OpenAPI docs at /docs).
+"""
+
+from __future__ import annotations
+
+import signal
+import threading
+import time
+from pathlib import Path
+from typing import Annotated, Any
+
+import numpy as np
+import typer
+
+from services.stack import LocalStack, StackConfig, StackError
+
+app = typer.Typer(add_completion=False, pretty_exceptions_enable=False)
+
+
+def online_evaluation(stack: LocalStack, summary: dict[str, Any], policy: str, wall_s: float) -> Any:
+    from cpo_agent.evaluation import Evaluation
+
+    vm = np.load(stack.config.out / "vm_pu.npy")
+    steps = max(len(vm), 1)
+    rows = [{**day, "step_time_s": wall_s / steps} for day in summary["days"]]
+    return Evaluation(f"{policy} (online, zenoh)", rows, vm[:, None, :])
+
+
+def compare_offline(stack: LocalStack, online: Any) -> str:
+    from cpo_agent.evaluation import evaluate_policy, markdown_table
+    from cpo_agent.plots import voltage_plots
+    from cpo_agent.registry import load_policy
+    from services.world import ScenarioSource
+    from simulator.runtime import set_threads
+
+    set_threads(1)
+    source = ScenarioSource(stack.config)  # type: ignore[arg-type]
+    day = source.day(0)
+    peers = [
+        evaluate_policy(load_policy(name, feeder=source.feeder, n_chargers=day.n_chargers), source.feeder, [day],
+                        batch_size=1, record_voltages=True)
+        for name in ("cafap", "no_charging")
+    ]  # fmt: skip
+    plots = voltage_plots([online, *peers], stack.config.out, feeder=source.feeder.name)
+    return markdown_table([online, *peers]) + "\n\nplots: " + ", ".join(str(p) for p in plots)
+
+
+@app.command()
+def main(
+    out: Annotated[Path, typer.Option(help="logs, summary and plots")] = Path("runs/demo"),
+    feeder: Annotated[str, typer.Option(help="34bus or 123bus")] = "34bus",
+    chargers: Annotated[int, typer.Option(help="charging ports")] = 150,
+    seed: Annotated[int, typer.Option(help="scenario seed (evaluation CLI convention)")] = 1,
+    scenario_index: Annotated[int, typer.Option(help="scenario k of the seed")] = 0,
+    steps: Annotated[int, typer.Option(help="steps per day")] = 96,
+    scenario_file: Annotated[Path | None, typer.Option(help="a frozen .npz replay instead of the seed")] = None,
+    policy: Annotated[str, typer.Option(help="any step-by-step policy of the evaluation CLI")] = "pi_td3",
+    checkpoint: Annotated[Path | None, typer.Option(help="instead of the shipped policy")] = None,
+    step_seconds: Annotated[float, typer.Option(help="wall seconds per step; 0 = as fast as possible")] = 0.0,
+    realtime: Annotated[bool, typer.Option(help="15 minutes per step, until stopped")] = False,
+    router_port: Annotated[int, typer.Option(help="zenoh router port on 127.0.0.1")] = 7447,
+    http_port: Annotated[int, typer.Option(help="status API port on 127.0.0.1")] = 8000,
+) -> None:
+    config = StackConfig(
+        out=out, feeder=feeder, chargers=chargers, seed=seed, scenario_index=scenario_index, steps=steps,
+        scenario_file=scenario_file, policy=policy, checkpoint=checkpoint,
+        step_seconds=900.0 if realtime else step_seconds, days=0 if realtime else 1,
+        router_port=router_port, http_port=http_port,
+        extra={"simulator": {"SETPOINT_TIMEOUT_S": "60"}, "cpo_agent": {"FEED_TIMEOUT_S": "30"}} if realtime else {},
+    )  # fmt: skip
+    stop = threading.Event()
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    try:
+        with LocalStack(config) as stack:
+            stack.start_all()
+            print(f"stack up; status API on {stack.url('/status')}, logs in {out}")
+            started = time.monotonic()
+            if realtime:
+                while not stop.wait(1.0):
+                    for service in list(stack.processes):
+                        stack.check_running(service)
+                print("stopping")
+                return
+            summary = stack.wait_simulator(timeout_s=3600)
+            wall_s = time.monotonic() - started
+            status = stack.get_json("/status")
+        latency = status["latency_ms"]["p99_decision"]
+        print(f"replayed {summary['steps']} steps in {wall_s:.1f} s; steps without setpoints: "
+              f"{summary['missed_setpoints']}; agent decisions {status['decisions']}, p99 decision "
+              f"{latency:.2f} ms; rejected messages {status['rejected_total']}")  # fmt: skip
+        print(compare_offline(stack, online_evaluation(stack, summary, policy, wall_s)))
+    except StackError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(1) from None
+
+
+if __name__ == "__main__":
+    app()

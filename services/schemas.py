@@ -1,0 +1,163 @@
+"""Versioned message schemas. Every message carries ``schema_version``; a receiver rejects any other version.
+
+Arrays are numpy arrays validated on arrival (one-dimensional, finite); they travel as raw bytes in a frame
+(see `services.codec`). Control messages (setpoints, clock, topology) are plain JSON.
+"""
+
+from __future__ import annotations
+
+from datetime import datetime
+from typing import Annotated, Any, ClassVar, Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, PlainValidator, model_validator
+
+SCHEMA_VERSION = 1
+
+
+def _float_array(value: Any) -> np.ndarray:
+    array = np.asarray(value, dtype=np.float64)
+    if array.ndim != 1:
+        raise ValueError(f"must be one-dimensional, got shape {array.shape}")
+    if not np.isfinite(array).all():
+        raise ValueError("contains NaN or inf")
+    return array
+
+
+def _int_array(value: Any) -> np.ndarray:
+    array = np.asarray(value)
+    if array.ndim != 1:
+        raise ValueError(f"must be one-dimensional, got shape {array.shape}")
+    if array.size and not np.issubdtype(array.dtype, np.integer):
+        raise ValueError(f"must hold integers, got {array.dtype}")
+    return array.astype(np.int64)
+
+
+FloatArray = Annotated[np.ndarray, PlainValidator(_float_array)]
+IntArray = Annotated[np.ndarray, PlainValidator(_int_array)]
+FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
+Mode = Literal["normal", "stale_feed", "safe_fallback"]
+"""How the agent decided a step: with that step's feed, with an older feed, or with the safe fallback."""
+
+
+class Message(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True, arbitrary_types_allowed=True)
+    schema_version: Literal[1] = 1
+    """`SCHEMA_VERSION`; bump both together."""
+    kind: ClassVar[str]
+
+
+class Topology(Message):
+    kind = "topology"
+    feeder: str
+    n_buses: int = Field(gt=1)
+    s_base_kva: FiniteFloat = Field(gt=0)
+    v_base_kv: FiniteFloat = Field(gt=0)
+    line_from: list[int]
+    line_to: list[int]
+    r_ohm: list[FiniteFloat]
+    x_ohm: list[FiniteFloat]
+
+
+class StepMessage(Message):
+    step: int = Field(ge=0)
+    """Step index since the start of the replay (0-based)."""
+    time: datetime
+    """Start of the interval (UTC)."""
+
+
+class Clock(StepMessage):
+    kind = "clock"
+    site: str
+    n_steps: int = Field(gt=0)
+    step_minutes: int = Field(gt=0)
+
+
+class FeedStep(StepMessage):
+    kind = "feed_step"
+    feeder: str
+    price_charge_eur_mwh: FiniteFloat
+    price_discharge_eur_mwh: FiniteFloat
+    load_kw: FloatArray
+    load_kvar: FloatArray
+    pv_kw: FloatArray
+    published_ns: int = Field(ge=0)
+    """time.time_ns() when the feed published the step (for end-to-end latency)."""
+
+    @model_validator(mode="after")
+    def _consistent(self) -> FeedStep:
+        sizes = {self.load_kw.size, self.load_kvar.size, self.pv_kw.size}
+        if len(sizes) != 1:
+            raise ValueError(f"load_kw, load_kvar and pv_kw differ in length: {sorted(sizes)}")
+        if (self.pv_kw < 0).any():
+            raise ValueError("pv_kw must be >= 0")
+        return self
+
+
+class FleetTelemetry(StepMessage):
+    kind = "fleet"
+    site: str
+    charger_ids: IntArray
+    charger_bus: IntArray
+    """Feeder bus index of each charger."""
+    present: IntArray
+    """1 where an EV is connected during this step."""
+    energy_kwh: FloatArray
+    """Battery energy at the start of the step (0 at empty ports)."""
+    steps_left: IntArray
+    """Steps until departure for connected EVs, 0 elsewhere."""
+    arrivals: list[int]
+    """Charger ids where an EV plugged in at this step."""
+    departures: list[int]
+    """Charger ids whose EV left at the end of the previous step."""
+    capacity_kwh: FiniteFloat = Field(gt=0)
+    min_energy_kwh: FiniteFloat = Field(ge=0)
+    desired_energy_kwh: FiniteFloat = Field(gt=0)
+    max_charge_kw: FiniteFloat = Field(ge=0)
+    max_discharge_kw: FiniteFloat = Field(ge=0)
+    efficiency: FiniteFloat = Field(gt=0, le=1)
+    step_minutes: int = Field(gt=0)
+
+    @model_validator(mode="after")
+    def _consistent(self) -> FleetTelemetry:
+        n = self.charger_ids.size
+        for name in ("charger_bus", "present", "energy_kwh", "steps_left"):
+            if getattr(self, name).size != n:
+                raise ValueError(f"{name} has {getattr(self, name).size} entries for {n} chargers")
+        if np.unique(self.charger_ids).size != n:
+            raise ValueError("charger_ids are not unique")
+        if ((self.present != 0) & (self.present != 1)).any():
+            raise ValueError("present must be 0 or 1")
+        if (self.energy_kwh < 0).any() or (self.energy_kwh > self.capacity_kwh + 1e-9).any():
+            raise ValueError("energy_kwh must lie in [0, capacity_kwh]")
+        if (self.steps_left < 0).any():
+            raise ValueError("steps_left must be >= 0")
+        return self
+
+
+class Setpoints(StepMessage):
+    kind = "setpoints"
+    site: str
+    charger_ids: list[int]
+    power_kw: list[FiniteFloat]
+    """Positive charges, negative discharges (V2G)."""
+    mode: Mode
+    policy: str
+    decision_ms: FiniteFloat = Field(ge=0)
+
+    @model_validator(mode="after")
+    def _consistent(self) -> Setpoints:
+        if len(self.charger_ids) != len(self.power_kw):
+            raise ValueError(f"{len(self.charger_ids)} charger_ids for {len(self.power_kw)} power_kw values")
+        if len(set(self.charger_ids)) != len(self.charger_ids):
+            raise ValueError("charger_ids are not unique")
+        return self
+
+
+class Voltages(StepMessage):
+    kind = "voltages"
+    site: str
+    vm_pu: FloatArray
+    violation_pu: FiniteFloat = Field(ge=0)
+    """Sum over buses of the voltage outside 0.95-1.05 p.u."""
+    setpoints_source: Literal["agent", "idle_fallback"]

@@ -1,0 +1,183 @@
+"""The local stack as real processes: a zenoh router and the three services, each started with the same
+command as its container in ``deploy/docker-compose.yml`` (`SERVICE_COMMANDS`), configured by environment."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+import urllib.error
+import urllib.request
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO, Any
+
+SERVICE_COMMANDS: dict[str, list[str]] = {
+    "router": ["python", "-m", "services.router"],
+    "dso_feed": ["python", "-m", "dso_feed"],
+    "cpo_agent": ["python", "-m", "cpo_agent.service"],
+    "simulator": ["python", "-m", "simulator.service"],
+}
+PREFIXES = {"dso_feed": "DSO_FEED_", "cpo_agent": "CPO_AGENT_", "simulator": "SIM_"}
+START_ORDER = ("router", "dso_feed", "cpo_agent", "simulator")
+
+
+class StackError(RuntimeError):
+    """A service that did not start, or ended with an error."""
+
+
+@dataclass
+class StackConfig:
+    out: Path
+    """Logs, and the simulator's summary.json / power_kw.npy / vm_pu.npy."""
+    feeder: str = "34bus"
+    chargers: int = 150
+    seed: int = 1
+    scenario_index: int = 0
+    steps: int = 96
+    scenario_file: Path | None = None
+    policy: str = "pi_td3"
+    checkpoint: Path | None = None
+    step_seconds: float = 0.0
+    days: int = 1
+    router_port: int = 7447
+    http_port: int = 8000
+    extra: dict[str, dict[str, str]] = field(default_factory=dict)
+    """Additional settings per service, without the prefix: {"simulator": {"SETPOINT_TIMEOUT_S": "1"}}."""
+
+    def environment(self, service: str) -> dict[str, str]:
+        env = {k: v for k, v in os.environ.items() if not k.startswith(("DSO_FEED_", "CPO_AGENT_", "SIM_"))}
+        env["PYTHONUNBUFFERED"] = "1"
+        if service == "router":
+            env["ROUTER_LISTEN"] = f"tcp/127.0.0.1:{self.router_port}"
+            return env
+        common: dict[str, Any] = {
+            "ROUTER": f"tcp/127.0.0.1:{self.router_port}", "FEEDER": self.feeder, "CHARGERS": self.chargers,
+            "SEED": self.seed, "SCENARIO_INDEX": self.scenario_index, "STEPS": self.steps,
+        }  # fmt: skip
+        if self.scenario_file is not None:
+            common["SCENARIO_FILE"] = self.scenario_file
+        if service == "cpo_agent":
+            common |= {"POLICY": self.policy, "HTTP_PORT": self.http_port}
+            if self.checkpoint is not None:
+                common["CHECKPOINT"] = self.checkpoint
+        if service == "simulator":
+            common |= {"STEP_SECONDS": self.step_seconds, "DAYS": self.days, "SUMMARY_DIR": self.out}
+        common |= self.extra.get(service, {})
+        env.update({PREFIXES[service] + key: str(value) for key, value in common.items()})
+        return env
+
+
+class LocalStack:
+    """Start, stop, kill and restart the services; always stops everything on exit."""
+
+    def __init__(self, config: StackConfig) -> None:
+        self.config = config
+        self.processes: dict[str, subprocess.Popen[bytes]] = {}
+        self._logs: dict[str, IO[bytes]] = {}
+        config.out.mkdir(parents=True, exist_ok=True)
+
+    def __enter__(self) -> LocalStack:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop_all()
+
+    def start(self, service: str) -> None:
+        command = [sys.executable, *SERVICE_COMMANDS[service][1:]]
+        log = self._logs.get(service) or (self.config.out / f"{service}.log").open("ab")
+        self._logs[service] = log
+        self.processes[service] = subprocess.Popen(
+            command, env=self.config.environment(service), stdout=log, stderr=subprocess.STDOUT,
+            cwd=Path(__file__).resolve().parent.parent,
+        )  # fmt: skip
+
+    def start_all(self, *, health_timeout_s: float = 120.0) -> None:
+        for service in START_ORDER:
+            self.start(service)
+            if service == "router":
+                time.sleep(0.5)
+            if service == "cpo_agent":
+                self.wait_healthy(timeout_s=health_timeout_s)
+
+    def stop(self, service: str, *, sig: int = signal.SIGTERM, timeout_s: float = 10.0) -> float:
+        """Signal a service and wait for it; returns how long it took to exit (kills it past the timeout)."""
+        process = self.processes.pop(service, None)
+        if process is None or process.poll() is not None:
+            return 0.0
+        started = time.monotonic()
+        process.send_signal(sig)
+        try:
+            process.wait(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            process.kill()
+            process.wait()
+            name = signal.Signals(sig).name
+            raise StackError(f"{service} did not exit within {timeout_s:.0f} s of {name}") from None
+        return time.monotonic() - started
+
+    def kill(self, service: str) -> None:
+        process = self.processes.pop(service)
+        process.kill()
+        process.wait()
+
+    def stop_all(self) -> dict[str, float]:
+        times: dict[str, float] = {}
+        errors = []
+        for service in reversed(START_ORDER):
+            try:
+                times[service] = self.stop(service)
+            except StackError as exc:
+                errors.append(str(exc))
+        for log in self._logs.values():
+            log.close()
+        self._logs.clear()
+        if errors:
+            raise StackError("; ".join(errors))
+        return times
+
+    def url(self, path: str) -> str:
+        return f"http://127.0.0.1:{self.config.http_port}{path}"
+
+    def get_json(self, path: str, *, timeout_s: float = 2.0) -> Any:
+        with urllib.request.urlopen(self.url(path), timeout=timeout_s) as response:
+            return json.loads(response.read())
+
+    def wait_healthy(self, *, timeout_s: float) -> None:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            self.check_running("cpo_agent")
+            try:
+                if self.get_json("/health").get("status") == "ok":
+                    return
+            except (urllib.error.URLError, ConnectionError, TimeoutError):
+                pass
+            time.sleep(0.2)
+        raise StackError(f"the agent's /health did not answer within {timeout_s:.0f} s; see {self.config.out}")
+
+    def check_running(self, service: str) -> None:
+        process = self.processes.get(service)
+        if process is not None and process.poll() not in (None, 0):
+            log = (self.config.out / f"{service}.log").read_text(errors="replace").strip().splitlines()
+            raise StackError(f"{service} exited with code {process.returncode}: {log[-1] if log else 'no output'}")
+
+    def wait_simulator(self, *, timeout_s: float) -> dict[str, Any]:
+        """Wait for the simulator to finish its days; returns its summary."""
+        process = self.processes["simulator"]
+        deadline = time.monotonic() + timeout_s
+        while process.poll() is None:
+            for service in self.processes:
+                self.check_running(service)
+            if time.monotonic() > deadline:
+                raise StackError(f"the simulator did not finish within {timeout_s:.0f} s")
+            time.sleep(0.2)
+        self.check_running("simulator")
+        self.processes.pop("simulator")
+        return self.summary()
+
+    def summary(self) -> dict[str, Any]:
+        summary: dict[str, Any] = json.loads((self.config.out / "summary.json").read_text())
+        return summary

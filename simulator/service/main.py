@@ -1,0 +1,99 @@
+"""The simulator service loop. Each step: announce the clock (the DSO feed answers with that step's data),
+publish the fleet's telemetry, wait for the agent's setpoints (at most ``setpoint_timeout_s``), apply them
+through the environment's own step, run the power flow and publish the measured voltages."""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+import time
+from collections import Counter
+from typing import Any
+
+import numpy as np
+
+from services import codec
+from services.bus import Bus
+from services.keys import Keys
+from services.schemas import Setpoints
+from services.world import ScenarioSource
+from simulator.env import ChargingEnv
+from simulator.runtime import set_threads
+
+from .config import SimSettings
+from .world import World
+
+log = logging.getLogger("simulator")
+
+
+def wait_for_peers(bus: Bus, keys: Keys, settings: SimSettings, stop: threading.Event) -> None:
+    deadline = time.monotonic() + settings.wait_for_peers_s
+    for service in ("dso_feed", "cpo_agent"):
+        while not bus.alive(keys.alive(service), timeout_s=0.5):
+            if stop.is_set() or time.monotonic() > deadline:
+                log.warning("%s is not up after %.0f s; starting anyway", service, settings.wait_for_peers_s)
+                return
+            time.sleep(0.2)
+
+
+def run(settings: SimSettings, stop: threading.Event) -> dict[str, Any]:
+    """Replay ``settings.days`` days (or until ``stop``); returns the summary it also writes."""
+    set_threads(1)
+    source = ScenarioSource(settings)
+    keys = Keys(settings.feeder, settings.site)
+    env = ChargingEnv(source.feeder, n_chargers=settings.chargers)
+    rejected: Counter[str] = Counter()
+    days: list[dict[str, Any]] = []
+    applied: list[np.ndarray] = []
+    vm_pu: list[np.ndarray] = []
+    missed = 0
+    with Bus(settings.router) as bus:
+        bus.subscribe(keys.setpoints)
+        bus.announce(keys.alive("simulator"))
+        wait_for_peers(bus, keys, settings, stop)
+        day = 0
+        next_tick = time.monotonic()
+        while not stop.is_set() and (settings.days == 0 or day < settings.days):
+            world = World(env, source.day(day), site=settings.site, first_step=day * source.n_steps)
+            log.info("day %d: %s, %d EV sessions", day, world.time, world.scenario.n_sessions)
+            while not world.done and not stop.is_set():
+                time.sleep(max(0.0, next_tick - time.monotonic()))
+                next_tick = max(next_tick + settings.step_seconds, time.monotonic())
+                bus.publish(keys.clock, codec.encode(world.clock()))
+                bus.publish(keys.fleet, codec.encode(world.telemetry()))
+                setpoints = await_setpoints(bus, world, settings.setpoint_timeout_s, rejected, stop)
+                if setpoints is None:
+                    missed += 1
+                    log.warning("no valid setpoints for step %d: chargers idle at 0 kW", world.step)
+                bus.publish(keys.voltages, codec.encode(world.apply(setpoints)))
+            if world.done:
+                days.append({"day": day, "start": str(world.scenario.start), **env.metrics.per_scenario()[0],
+                             "ev_sessions": world.scenario.n_sessions})  # fmt: skip
+                log.info("day %d done: %s", day, json.dumps(days[-1]))
+            applied.extend(world.applied)
+            vm_pu.extend(world.vm_pu)
+            day += 1
+    summary = {"days": days, "rejected": dict(rejected), "missed_setpoints": missed, "steps": len(applied)}
+    if settings.summary_dir is not None:
+        settings.summary_dir.mkdir(parents=True, exist_ok=True)
+        (settings.summary_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+        np.save(settings.summary_dir / "power_kw.npy", np.array(applied).reshape(len(applied), settings.chargers))
+        np.save(settings.summary_dir / "vm_pu.npy", np.array(vm_pu).reshape(len(vm_pu), source.feeder.n_buses))
+    log.info("stopped after %d steps; %d without setpoints; rejected %s", len(applied), missed, dict(rejected))
+    return summary
+
+
+def await_setpoints(
+    bus: Bus, world: World, timeout_s: float, rejected: Counter[str], stop: threading.Event
+) -> Setpoints | None:
+    deadline = time.monotonic() + timeout_s
+    while not stop.is_set():
+        received = bus.next(timeout_s=min(0.2, deadline - time.monotonic()))
+        if received is not None:
+            setpoints = world.check_setpoints(received.payload, rejected)
+            if setpoints is not None:
+                return setpoints
+        if time.monotonic() >= deadline:
+            return None
+    return None

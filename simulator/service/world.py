@@ -1,0 +1,115 @@
+"""One day of the physical world behind the messages: the environment's own step, fed by setpoints in kW."""
+
+from __future__ import annotations
+
+import logging
+from collections import Counter
+
+import numpy as np
+import pandas as pd
+import torch
+
+from services import codec
+from services.schemas import Clock, FleetTelemetry, Setpoints, Voltages
+from simulator.env import ChargingEnv
+from simulator.scenario import Scenario
+
+log = logging.getLogger("simulator")
+
+
+class World:
+    """A batch-of-one `ChargingEnv` on one scenario, its clock offset, and the setpoints' bookkeeping."""
+
+    def __init__(self, env: ChargingEnv, scenario: Scenario, *, site: str, first_step: int) -> None:
+        self.env, self.scenario, self.site, self.first_step = env, scenario, site, first_step
+        env.reset([scenario])
+        self.charger_ids = np.arange(scenario.n_chargers)
+        self.applied: list[np.ndarray] = []
+        self.vm_pu: list[np.ndarray] = []
+        self.previous_present = np.zeros(scenario.n_chargers, dtype=bool)
+
+    @property
+    def step(self) -> int:
+        return self.first_step + self.env.t
+
+    @property
+    def done(self) -> bool:
+        return self.env.t >= self.env.n_steps
+
+    @property
+    def time(self) -> pd.Timestamp:
+        return pd.Timestamp(self.scenario.timestamps[self.env.t])
+
+    def clock(self) -> Clock:
+        return Clock(
+            step=self.step, time=self.time.to_pydatetime(), site=self.site, n_steps=self.env.n_steps,
+            step_minutes=self.scenario.step_minutes,
+        )  # fmt: skip
+
+    def telemetry(self) -> FleetTelemetry:
+        exo, ev = self.env.exo_now, self.scenario.ev
+        present = exo.present[0].numpy().astype(bool)
+        arriving = exo.arriving[0].numpy().astype(bool)
+        departed = self.previous_present & ~(present & ~arriving)
+        self.previous_present = present
+        return FleetTelemetry(
+            step=self.step,
+            time=self.time.to_pydatetime(),
+            site=self.site,
+            charger_ids=self.charger_ids,
+            charger_bus=self.scenario.charger_bus,
+            present=present.astype(np.int64),
+            energy_kwh=self.env.energy[0].numpy(),
+            steps_left=exo.steps_left[0].numpy().astype(np.int64),
+            arrivals=self.charger_ids[arriving].tolist(),
+            departures=self.charger_ids[departed].tolist(),
+            capacity_kwh=ev.capacity_kwh,
+            min_energy_kwh=ev.min_energy_kwh,
+            desired_energy_kwh=ev.desired_energy_kwh,
+            max_charge_kw=ev.max_charge_kw,
+            max_discharge_kw=ev.max_discharge_kw,
+            efficiency=ev.efficiency,
+            step_minutes=self.scenario.step_minutes,
+        )
+
+    def check_setpoints(self, payload: bytes, rejected: Counter[str]) -> Setpoints | None:
+        """The setpoints for the current step, or None (counted and logged) for anything else."""
+        try:
+            message = codec.decode(payload, Setpoints)
+        except codec.MessageError as exc:
+            rejected[exc.reason] += 1
+            log.warning("rejected setpoints: %s", exc)
+            return None
+        problem = None
+        if message.site != self.site:
+            problem = "wrong_site", f"site {message.site!r}"
+        elif message.step != self.step:
+            reason = "out_of_order" if message.step > self.step else "stale_step"
+            problem = reason, f"step {message.step} while the world is at step {self.step}"
+        elif sorted(message.charger_ids) != self.charger_ids.tolist():
+            unknown = sorted(set(message.charger_ids) - set(self.charger_ids.tolist()))
+            missing = len(set(self.charger_ids.tolist()) - set(message.charger_ids))
+            problem = "unknown_charger", f"unknown charger ids {unknown[:5]}, {missing} chargers missing"
+        if problem is not None:
+            rejected[problem[0]] += 1
+            log.warning("rejected setpoints: %s", problem[1])
+            return None
+        return message
+
+    def apply(self, setpoints: Setpoints | None) -> Voltages:
+        """Step the world with the setpoints (chargers idle at 0 kW without any), clipped to every limit."""
+        power = np.zeros(self.scenario.n_chargers)
+        if setpoints is not None:
+            power[np.asarray(setpoints.charger_ids)] = setpoints.power_kw
+        step = self.step
+        result = self.env.step_setpoints(torch.as_tensor(power[None, :]))
+        self.applied.append(result.info["power_kw"][0].numpy().copy())
+        self.vm_pu.append(result.info["vm_pu"][0].numpy().copy())
+        return Voltages(
+            step=step,
+            time=pd.Timestamp(self.scenario.timestamps[self.env.t - 1]).to_pydatetime(),
+            site=self.site,
+            vm_pu=result.info["vm_pu"][0].numpy(),
+            violation_pu=float(result.info["violation_pu"][0]),
+            setpoints_source="agent" if setpoints is not None else "idle_fallback",
+        )
