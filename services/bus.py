@@ -20,17 +20,20 @@ import zenoh
 log = logging.getLogger(__name__)
 
 
-def config(*, mode: str, endpoint: str) -> zenoh.Config:
-    """A zenoh config: ``mode`` "client" connects to ``endpoint``; "router" listens on it."""
+def config(*, mode: str, endpoint: str, retry_forever: bool = True) -> zenoh.Config:
+    """A zenoh config: ``mode`` "client" connects to ``endpoint``; "router" listens on it. A client that does not
+    ``retry_forever`` fails to open after 2 s without a router."""
     conf = zenoh.Config()
     conf.insert_json5("mode", f'"{mode}"')
     conf.insert_json5("listen/endpoints" if mode == "router" else "connect/endpoints", f'["{endpoint}"]')
     conf.insert_json5("scouting/multicast/enabled", "false")
-    if mode == "client":
-        # Keep retrying the router forever: a service started before the router, or a router restart, must
-        # not end the service.
+    if mode == "client" and retry_forever:
+        # A service started before the router, or a router restart, must not end the service.
         conf.insert_json5("connect/timeout_ms", "-1")
         conf.insert_json5("connect/exit_on_failure", "false")
+    elif mode == "client":
+        conf.insert_json5("connect/timeout_ms", "2000")
+        conf.insert_json5("connect/exit_on_failure", "true")
     return conf
 
 
@@ -45,16 +48,17 @@ class Received:
 class Bus:
     """One client session; every subscription feeds the same inbox queue."""
 
-    def __init__(self, endpoint: str, *, mode: str = "client") -> None:
+    def __init__(self, endpoint: str, *, mode: str = "client", retry_forever: bool = True) -> None:
         self.endpoint = endpoint
         self.mode = mode
+        self.retry_forever = retry_forever
         self.inbox: queue.Queue[Received] = queue.Queue()
         self._session: Any = None
         self._publishers: dict[str, Any] = {}
         self._keep: list[Any] = []
 
     def __enter__(self) -> Bus:
-        self._session = zenoh.open(config(mode=self.mode, endpoint=self.endpoint))
+        self._session = zenoh.open(config(mode=self.mode, endpoint=self.endpoint, retry_forever=self.retry_forever))
         return self
 
     def __exit__(

@@ -16,7 +16,7 @@ SCHEMA_VERSION = 1
 
 
 def _float_array(value: Any) -> np.ndarray:
-    array = np.asarray(value, dtype=np.float64)
+    array = np.array(value, dtype=np.float64)  # a copy: frames decode into read-only buffers
     if array.ndim != 1:
         raise ValueError(f"must be one-dimensional, got shape {array.shape}")
     if not np.isfinite(array).all():
@@ -25,7 +25,7 @@ def _float_array(value: Any) -> np.ndarray:
 
 
 def _int_array(value: Any) -> np.ndarray:
-    array = np.asarray(value)
+    array = np.array(value)
     if array.ndim != 1:
         raise ValueError(f"must be one-dimensional, got shape {array.shape}")
     if array.size and not np.issubdtype(array.dtype, np.integer):

@@ -15,6 +15,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
 
+from services.bus import Bus
+
 SERVICE_COMMANDS: dict[str, list[str]] = {
     "router": ["python", "-m", "services.router"],
     "dso_feed": ["python", "-m", "dso_feed"],
@@ -78,6 +80,7 @@ class LocalStack:
         self.config = config
         self.processes: dict[str, subprocess.Popen[bytes]] = {}
         self._logs: dict[str, IO[bytes]] = {}
+        self._buses: list[Bus] = []
         config.out.mkdir(parents=True, exist_ok=True)
 
     def __enter__(self) -> LocalStack:
@@ -124,7 +127,17 @@ class LocalStack:
         process.kill()
         process.wait()
 
+    def enter_bus(self) -> Bus:
+        """A client session of the caller's own on this stack's router (start the router first: opening waits
+        for it), closed with the stack."""
+        bus = Bus(f"tcp/127.0.0.1:{self.config.router_port}").__enter__()
+        self._buses.append(bus)
+        return bus
+
     def stop_all(self) -> dict[str, float]:
+        for bus in self._buses:
+            bus.close()
+        self._buses.clear()
         times: dict[str, float] = {}
         errors = []
         for service in reversed(START_ORDER):

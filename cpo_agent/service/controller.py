@@ -51,6 +51,8 @@ class Controller:
         self.pending: FleetTelemetry | None = None
         self.pending_deadline = 0.0
         self.last_decided_step = -1
+        self.fleet_steps: deque[int] = deque(maxlen=16)
+        """Recent fleet steps, to tell a repeated message (duplicate) from an old one (out of order)."""
         self.latest: Setpoints | None = None
         self.rejected: dict[str, Counter[str]] = {}
         self.modes: Counter[str] = Counter()
@@ -105,8 +107,8 @@ class Controller:
             raise codec.MessageError("unknown_charger", f"charger ids {unknown[:5]} are not this site's")
         if not np.array_equal(fleet.charger_bus, self.charger_bus):
             raise codec.MessageError("wrong_shape", "chargers sit on other buses than the policy was trained for")
-        newest = max(self.last_decided_step, self.pending.step if self.pending is not None else -1)
-        if fleet.step == newest:
+        newest = self.fleet_steps[-1] if self.fleet_steps else -1
+        if fleet.step in self.fleet_steps:
             raise codec.MessageError("duplicate", f"fleet step {fleet.step} already received")
         if fleet.step < newest:
             raise codec.MessageError("out_of_order", f"fleet step {fleet.step} after step {newest}")
@@ -114,6 +116,7 @@ class Controller:
             log.warning("fleet step %d arrived before step %d was decided; dropping the older", fleet.step,
                         self.pending.step)  # fmt: skip
         self.pending = fleet
+        self.fleet_steps.append(fleet.step)
         self.pending_deadline = received.at + self.limits.feed_timeout_s
         self.last_seen["fleet"] = received.at
 

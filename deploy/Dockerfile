@@ -1,0 +1,15 @@
+# One image for the three services; each container runs its own `python -m ...` (see docker-compose.yml).
+FROM python:3.11.7-slim
+WORKDIR /app
+ENV PYTHONUNBUFFERED=1 PIP_DISABLE_PIP_VERSION_CHECK=1
+COPY pyproject.toml README.md ./
+COPY simulator simulator
+COPY dso_feed dso_feed
+COPY cpo_agent cpo_agent
+COPY services services
+COPY benchmarks benchmarks
+# The CPU wheel of torch, never the multi-GB CUDA build.
+RUN pip install --no-cache-dir --extra-index-url https://download.pytorch.org/whl/cpu torch==2.13.0 \
+    && pip install --no-cache-dir .
+RUN useradd --create-home stack
+USER stack

@@ -1,0 +1,46 @@
+"""Container healthchecks: exit 0 when a service is alive, 1 otherwise.
+
+python -m services.health --token alive/site1/dso_feed --router tcp/router:7447
+python -m services.health --http http://127.0.0.1:8000/health
+"""
+
+from __future__ import annotations
+
+import sys
+import urllib.error
+import urllib.request
+from typing import Annotated
+
+import typer
+import zenoh
+
+from services.bus import Bus
+
+app = typer.Typer(add_completion=False, pretty_exceptions_enable=False)
+
+
+@app.command()
+def main(
+    token: Annotated[str | None, typer.Option(help="liveliness key expression to look for")] = None,
+    router: Annotated[str, typer.Option(help="zenoh router endpoint")] = "tcp/127.0.0.1:7447",
+    http: Annotated[str | None, typer.Option(help="URL that must answer 200")] = None,
+    timeout_s: Annotated[float, typer.Option(help="give up after")] = 3.0,
+) -> None:
+    if http is not None:
+        try:
+            with urllib.request.urlopen(http, timeout=timeout_s) as response:
+                sys.exit(0 if response.status == 200 else 1)
+        except (urllib.error.URLError, ConnectionError, TimeoutError):
+            sys.exit(1)
+    if token is None:
+        raise typer.BadParameter("give --token or --http")
+    try:
+        with Bus(router, retry_forever=False) as bus:
+            alive = bus.alive(token, timeout_s=timeout_s)
+    except zenoh.ZError:
+        alive = False
+    sys.exit(0 if alive else 1)
+
+
+if __name__ == "__main__":
+    app()

@@ -1,0 +1,59 @@
+"""The compose stack's structure (there is no Docker engine here to run it): services, images, environment,
+ports, healthchecks, start order, and that each container runs the local launcher's command."""
+
+from importlib.metadata import version
+from pathlib import Path
+
+import pytest
+import yaml
+import zenoh  # noqa: F401 - the version below is the installed package's
+
+from cpo_agent.service.config import AgentSettings
+from dso_feed.config import FeedSettings
+from services.stack import PREFIXES, SERVICE_COMMANDS
+from simulator.service.config import SimSettings
+
+DEPLOY = Path(__file__).resolve().parent.parent / "deploy"
+SETTINGS = {"dso_feed": FeedSettings, "cpo_agent": AgentSettings, "simulator": SimSettings}
+
+
+@pytest.fixture(scope="module")
+def compose():
+    return yaml.safe_load((DEPLOY / "docker-compose.yml").read_text())["services"]
+
+
+def test_router_is_the_zenoh_image_of_the_python_package_version(compose):
+    router = compose["router"]
+    assert router["image"] == f"eclipse/zenoh:{version('eclipse-zenoh')}"
+    assert "7447" in " ".join(router["command"]) and router["healthcheck"]["test"]
+
+
+@pytest.mark.parametrize("service", ["dso_feed", "cpo_agent", "simulator"])
+def test_services_run_the_launcher_command_with_known_settings(compose, service):
+    spec = compose[service]
+    assert spec["command"] == SERVICE_COMMANDS[service]
+    assert spec["build"]["dockerfile"] == "deploy/Dockerfile"
+    environment = spec["environment"]
+    assert environment[f"{PREFIXES[service]}ROUTER"] == "tcp/router:7447"
+    fields = set(SETTINGS[service].model_fields)
+    for name in environment:
+        assert name.startswith(PREFIXES[service]), name
+        assert name.removeprefix(PREFIXES[service]).lower() in fields, f"{name} is not a setting of {service}"
+    SETTINGS[service](**{k.removeprefix(PREFIXES[service]).lower(): v for k, v in environment.items()})
+    check = spec["healthcheck"]["test"]
+    assert check[:4] == ["CMD", "python", "-m", "services.health"]
+
+
+def test_start_order_is_gated_by_health(compose):
+    order = {"dso_feed": "router", "cpo_agent": "dso_feed", "simulator": "cpo_agent"}
+    for service, dependency in order.items():
+        assert compose[service]["depends_on"] == {dependency: {"condition": "service_healthy"}}
+    assert compose["cpo_agent"]["environment"]["CPO_AGENT_HTTP_HOST"] == "0.0.0.0"
+    assert "127.0.0.1:8000:8000" in compose["cpo_agent"]["ports"]
+
+
+def test_dockerfile_installs_the_cpu_torch_wheel_and_copies_every_package():
+    dockerfile = (DEPLOY / "Dockerfile").read_text()
+    assert "download.pytorch.org/whl/cpu torch==2.13.0" in dockerfile
+    for package in ("simulator", "dso_feed", "cpo_agent", "services"):
+        assert f"COPY {package} {package}" in dockerfile

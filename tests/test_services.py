@@ -1,0 +1,226 @@
+"""The shared service layer and the agent's logic, without processes: schemas, codec, setpoint application,
+the controller's checks, fallbacks and state assembly."""
+
+import time
+from datetime import UTC, datetime
+
+import numpy as np
+import orjson
+import pytest
+import torch
+
+from cpo_agent.policies import ChargeAsFastAsPossible
+from cpo_agent.service.controller import Controller, Limits
+from dso_feed.service import feed_message, topology_message
+from services import codec
+from services.bus import Received
+from services.keys import Keys
+from services.schemas import FeedStep, FleetTelemetry, Setpoints, Topology
+from services.settings import StackSettings
+from services.world import ScenarioSource
+from simulator import feeders, scenario
+from simulator.env import ChargingEnv
+from simulator.service.world import World
+
+KEYS = Keys("34bus", "site1")
+CHARGERS = 12
+
+
+@pytest.fixture(scope="module")
+def source():
+    return ScenarioSource(StackSettings(feeder="34bus", chargers=CHARGERS, seed=3, steps=40))
+
+
+@pytest.fixture
+def world(source):
+    return World(ChargingEnv(source.feeder, n_chargers=CHARGERS), source.day(0), site="site1", first_step=0)
+
+
+def received(key, payload, at=None):
+    return Received(key, payload, time.monotonic() if at is None else at)
+
+
+def make_controller(source, policy=None, *, feed_timeout_s=0.5, max_age=2):
+    return Controller(
+        keys=KEYS, feeder=source.feeder, n_chargers=CHARGERS, policy=policy or ChargeAsFastAsPossible(CHARGERS),
+        limits=Limits(feed_timeout_s=feed_timeout_s, max_feed_age_steps=max_age),
+    )  # fmt: skip
+
+
+def test_frames_round_trip_bit_exact(source, world):
+    feed = feed_message(source, 5)
+    back = codec.decode(codec.encode(feed), FeedStep)
+    assert np.array_equal(back.load_kw, feed.load_kw) and back.time == feed.time and back.step == 5
+    telemetry = world.telemetry()
+    again = codec.decode(codec.encode(telemetry), FleetTelemetry)
+    assert np.array_equal(again.energy_kwh, telemetry.energy_kwh)
+    assert np.array_equal(again.charger_ids, telemetry.charger_ids)
+    topology = codec.decode(codec.encode(topology_message(source.feeder)), Topology)
+    assert topology.n_buses == source.feeder.n_buses
+
+
+def setpoints_json(**changes):
+    fields = {"schema_version": 1, "step": 0, "time": "2020-01-01T05:00:00+00:00", "site": "site1",
+              "charger_ids": list(range(CHARGERS)), "power_kw": [1.0] * CHARGERS, "mode": "normal",
+              "policy": "cafap", "decision_ms": 0.1} | changes  # fmt: skip
+    return orjson.dumps(fields)
+
+
+@pytest.mark.parametrize(
+    ("payload", "reason"),
+    [
+        (b"{not json", "malformed"),
+        (b"[1, 2]", "malformed"),
+        (setpoints_json(schema_version=2), "schema_version"),
+        (setpoints_json(schema_version=None), "schema_version"),
+        (setpoints_json(power_kw=[1.0] * (CHARGERS - 1)), "invalid"),
+        (setpoints_json(charger_ids=[0] * CHARGERS), "invalid"),
+        (setpoints_json(mode="panic"), "invalid"),
+        (setpoints_json(step=-1), "invalid"),
+        (setpoints_json(extra_field=1), "invalid"),
+        (setpoints_json(power_kw=[1e400] * CHARGERS), "invalid"),  # inf is written as null
+        (setpoints_json().replace(b"[1.0,", b"[NaN,"), "malformed"),
+        (codec.MAGIC + b"\x05\x00", "malformed"),
+    ],
+)
+def test_decode_rejects_with_a_reason(payload, reason):
+    with pytest.raises(codec.MessageError) as error:
+        codec.decode(payload, Setpoints)
+    assert error.value.reason == reason
+
+
+def test_frames_reject_nan_negative_capacity_and_truncation(world):
+    telemetry = world.telemetry()
+    energy = telemetry.energy_kwh.copy()
+    energy[0] = np.nan
+    bad = [
+        telemetry.model_copy(update={"energy_kwh": energy}),
+        telemetry.model_copy(update={"capacity_kwh": -70.0}),
+        telemetry.model_copy(update={"present": telemetry.present + 2}),
+    ]
+    for message in bad:
+        with pytest.raises(codec.MessageError, match="invalid"):
+            codec.decode(codec.encode(message), FleetTelemetry)
+    with pytest.raises(codec.MessageError, match="malformed"):
+        codec.decode(codec.encode(telemetry)[:-3], FleetTelemetry)
+
+
+def test_step_setpoints_equals_step_with_the_same_commands(source):
+    day = source.day(0)
+    by_action, by_power = (
+        ChargingEnv(source.feeder, n_chargers=CHARGERS),
+        ChargingEnv(source.feeder, n_chargers=CHARGERS),
+    )
+    by_action.reset([day]), by_power.reset([day])
+    generator = torch.Generator().manual_seed(0)
+    for _ in range(day.n_steps):
+        action = torch.rand(1, CHARGERS, generator=generator, dtype=torch.float64) * 2 - 1
+        assert by_action.physics is not None and day.ev.max_charge_kw == day.ev.max_discharge_kw
+        a = by_action.step((3 * action).clamp(-1, 1))
+        b = by_power.step_setpoints(by_action.physics.command_kw(action) * 3)  # beyond limits: clipped alike
+        assert torch.allclose(a.info["energy_after_kwh"], b.info["energy_after_kwh"], atol=1e-12, rtol=0)
+        assert torch.allclose(a.info["vm_pu"], b.info["vm_pu"], atol=1e-12)
+    with pytest.raises(ValueError, match="NaN"):
+        fresh = ChargingEnv(source.feeder, n_chargers=CHARGERS)
+        fresh.reset([day])
+        fresh.step_setpoints(torch.full((1, CHARGERS), float("nan")))
+
+
+def test_world_rejects_unknown_chargers_wrong_steps_and_sites(world):
+    from collections import Counter
+
+    rejected = Counter()
+    ok = world.check_setpoints(setpoints_json(), rejected)
+    assert ok is not None and not rejected
+    assert world.check_setpoints(setpoints_json(charger_ids=[*range(CHARGERS - 1), 999]), rejected) is None
+    assert world.check_setpoints(setpoints_json(step=3), rejected) is None
+    assert world.check_setpoints(setpoints_json(site="elsewhere"), rejected) is None
+    assert world.check_setpoints(b"\x00\x01", rejected) is None
+    assert rejected == Counter({"unknown_charger": 1, "out_of_order": 1, "wrong_site": 1, "malformed": 1})
+    voltages = world.apply(None)
+    assert voltages.setpoints_source == "idle_fallback" and world.applied[0].sum() == 0
+
+
+def test_controller_decides_normally_then_stale_then_safe(source, world):
+    controller = make_controller(source, max_age=1)
+    feed0 = feed_message(source, 0)
+    controller.receive(received(KEYS.feed_step, codec.encode(feed0)))
+    controller.receive(received(KEYS.fleet, codec.encode(world.telemetry())))
+    assert controller.ready(time.monotonic())
+    first = controller.decide()
+    assert first.mode == "normal" and first.step == 0
+    for step, expected in ((1, "stale_feed"), (2, "safe_fallback")):
+        world.apply(first)
+        at = time.monotonic()
+        controller.receive(received(KEYS.fleet, codec.encode(world.telemetry()), at=at))
+        assert not controller.ready(at)  # waits for the feed first
+        assert controller.ready(at + 0.6)
+        decided = controller.decide()
+        assert decided.mode == expected and decided.step == step
+    assert controller.status(time.monotonic())["decisions"] == {"normal": 1, "stale_feed": 1, "safe_fallback": 1}
+
+
+def test_safe_fallback_charges_flat_to_each_departure_target(source, world):
+    controller = make_controller(source)
+    while not world.telemetry().present.any():
+        world.apply(None)
+    telemetry = world.telemetry()
+    power = controller.setpoints_kw(telemetry, None)
+    present = telemetry.present.astype(bool)
+    assert (power[~present] == 0).all() and (power >= 0).all()
+    need = (telemetry.desired_energy_kwh - telemetry.energy_kwh) / (0.25 * np.maximum(telemetry.steps_left, 1))
+    expected = np.clip(need, 0, telemetry.max_charge_kw)
+    assert np.allclose(power[present], expected[present])
+
+
+def test_controller_counts_duplicates_out_of_order_and_foreign_messages(source, world):
+    controller = make_controller(source)
+    feed = codec.encode(feed_message(source, 3))
+    controller.receive(received(KEYS.feed_step, feed))
+    controller.receive(received(KEYS.feed_step, feed))
+    controller.receive(received(KEYS.feed_step, codec.encode(feed_message(source, 2))))
+    telemetry = world.telemetry()
+    controller.receive(
+        received(KEYS.fleet, codec.encode(telemetry.model_copy(update={"charger_ids": telemetry.charger_ids + 1})))
+    )
+    controller.receive(received(KEYS.fleet, codec.encode(telemetry)))
+    controller.receive(received(KEYS.fleet, codec.encode(telemetry)))
+    controller.receive(received(KEYS.voltages, b"garbage"))
+    other = topology_message(feeders.load("123bus"))
+    controller.receive(received(KEYS.topology, codec.encode(other)))
+    rejected = controller.status(time.monotonic())["rejected"]
+    assert rejected[KEYS.feed_step] == {"duplicate": 1, "out_of_order": 1}
+    assert rejected[KEYS.fleet] == {"unknown_charger": 1, "duplicate": 1}
+    assert rejected[KEYS.voltages] == {"malformed": 1}
+    assert rejected[KEYS.topology] == {"wrong_topology": 1}
+    assert controller.pending is not None and controller.pending.step == 0
+
+
+def test_agent_state_matches_the_environment_observation(source, world):
+    """The observation assembled from messages equals the environment's, bit for bit, step after step."""
+    from cpo_agent.service.controller import exogenous
+
+    env = ChargingEnv(source.feeder, n_chargers=CHARGERS)
+    observation = env.reset([source.day(0)])
+    controller = make_controller(source)
+    for step in range(source.n_steps):
+        telemetry = codec.decode(codec.encode(world.telemetry()), FleetTelemetry)
+        feed = codec.decode(codec.encode(feed_message(source, step)), FeedStep)
+        physics = controller.physics(telemetry)
+        energy = torch.as_tensor(telemetry.energy_kwh)[None, :]
+        assembled = physics.observe(energy, exogenous(telemetry, feed, source.feeder.n_buses))
+        assert torch.equal(assembled, observation), step
+        action = torch.full((1, CHARGERS), 0.3, dtype=torch.float64)
+        power, _ = physics.apply_action(energy, action, exogenous(telemetry, feed, source.feeder.n_buses))
+        observation = env.step(action).observation
+        world.apply(Setpoints(step=step, time=datetime.now(UTC), site="site1", charger_ids=list(range(CHARGERS)),
+                              power_kw=power[0].tolist(), mode="normal", policy="x", decision_ms=0.0))  # fmt: skip
+        assert np.allclose(world.applied[-1], power[0].numpy(), rtol=0, atol=1e-12)
+
+
+def test_scenario_file_must_match_the_stack(tmp_path, source):
+    path = tmp_path / "day.npz"
+    scenario.save_scenarios(path, [source.day(0)])
+    assert ScenarioSource(StackSettings(feeder="34bus", chargers=CHARGERS, scenario_file=path)).n_steps == 40
+    with pytest.raises(scenario.ScenarioError, match="chargers"):
+        ScenarioSource(StackSettings(feeder="34bus", chargers=CHARGERS + 1, scenario_file=path))

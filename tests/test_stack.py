@@ -1,0 +1,221 @@
+"""The stack as real processes on loopback (router, DSO feed, simulator, CPO agent), driven by frozen replays:
+online equals offline, bad input is rejected and counted, faults are survived, shutdown is clean."""
+
+import signal
+import socket
+import time
+
+import numpy as np
+import orjson
+import pytest
+
+from cpo_agent.registry import load_policy
+from dso_feed.service import feed_message, topology_message
+from services import codec
+from services.keys import Keys
+from services.schemas import Clock, FeedStep, FleetTelemetry
+from services.stack import LocalStack, StackConfig
+from services.world import ScenarioSource
+from simulator import feeders, scenario
+from simulator.env import ChargingEnv
+
+CHARGERS = 150
+KEYS = Keys("34bus", "site1")
+
+
+def free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return int(sock.getsockname()[1])
+
+
+@pytest.fixture(scope="module")
+def replay(tmp_path_factory):
+    """A frozen 40-step morning with arrivals, saved the way an operator would replay one."""
+    feeder = feeders.load("34bus")
+    day = scenario.generate(feeder, seed=17, n_chargers=CHARGERS, n_steps=40, start="2020-08-03 05:00")
+    path = tmp_path_factory.mktemp("replay") / "day.npz"
+    scenario.save_scenarios(path, [day])
+    return path, day
+
+
+def stack_config(tmp_path, replay_path, **options):
+    return StackConfig(out=tmp_path / "stack", scenario_file=replay_path, router_port=free_port(),
+                       http_port=free_port(), **options)  # fmt: skip
+
+
+def offline(day, policy_name="pi_td3"):
+    feeder = feeders.load("34bus")
+    policy = load_policy(policy_name, feeder=feeder, n_chargers=CHARGERS)
+    env = ChargingEnv(feeder, n_chargers=CHARGERS)
+    observation, done, power = env.reset([day]), False, []
+    while not done:
+        result = env.step(policy.act(observation))
+        observation, done = result.observation, result.done
+        power.append(result.info["power_kw"][0].numpy())
+    return np.array(power), env.metrics.per_scenario()[0]
+
+
+def assert_same_metrics(online, expected):
+    for key, value in expected.items():
+        assert online[key] == pytest.approx(value, rel=1e-9, abs=1e-9), key
+
+
+def test_online_equals_offline(tmp_path, replay):
+    path, day = replay
+    with LocalStack(stack_config(tmp_path, path)) as stack:
+        stack.start_all()
+        summary = stack.wait_simulator(timeout_s=120)
+        status = stack.get_json("/status")
+        latest = stack.get_json("/setpoints/latest")
+    power, metrics = offline(day)
+    assert summary["missed_setpoints"] == 0 and summary["rejected"] == {}
+    np.testing.assert_allclose(np.load(tmp_path / "stack" / "power_kw.npy"), power, rtol=0, atol=1e-9)
+    assert_same_metrics(summary["days"][0], metrics)
+    assert status["decisions"] == {"normal": day.n_steps} and status["topology_verified"]
+    assert status["violations"]["steps_measured"] == day.n_steps
+    assert latest["step"] == day.n_steps - 1
+    assert np.allclose(latest["power_kw"], power[-1], atol=1e-9)
+
+
+def collect(bus, until, timeout_s=60.0):
+    """Read the test's inbox until ``until(messages)`` holds; returns the last message of each key."""
+    last = {}
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        received = bus.next(timeout_s=0.2)
+        if received is not None:
+            last[received.key] = received.payload
+            if until(last):
+                return last
+    raise AssertionError(f"timed out; last messages seen: {sorted(last)}")
+
+
+def clock_at_least(step):
+    def check(last):
+        return KEYS.clock in last and codec.decode(last[KEYS.clock], Clock).step >= step
+
+    return check
+
+
+def test_bad_input_is_rejected_counted_and_survived(tmp_path, replay):
+    path, day = replay
+    config = stack_config(tmp_path, path, step_seconds=0.15)
+    source = ScenarioSource(config)  # type: ignore[arg-type]
+    with LocalStack(config) as stack:
+        stack.start_all()
+        bus = stack.enter_bus()
+        for key in (KEYS.clock, KEYS.fleet, KEYS.feed_step):
+            bus.subscribe(key)
+        last = collect(bus, clock_at_least(24))
+        feed = codec.decode(last[KEYS.feed_step], FeedStep)
+        fleet = codec.decode(last[KEYS.fleet], FleetTelemetry)
+        step = codec.decode(last[KEYS.clock], Clock).step
+        nan_loads = feed.load_kw.copy()
+        nan_loads[3] = np.inf
+        bad = {
+            KEYS.feed_step: [
+                b"{oops", codec.encode(feed.model_copy(update={"schema_version": 2})),
+                codec.encode(feed.model_copy(update={"load_kw": nan_loads})), last[KEYS.feed_step],
+                codec.encode(feed_message(source, step - 10)),
+            ],
+            KEYS.fleet: [
+                b"\x00garbage", codec.encode(fleet.model_copy(update={"schema_version": 3})),
+                codec.encode(fleet.model_copy(update={"capacity_kwh": -70.0})),
+                codec.encode(fleet.model_copy(update={"charger_ids": fleet.charger_ids + 1000})),
+                last[KEYS.fleet], codec.encode(fleet.model_copy(update={"step": fleet.step - 20})),
+            ],
+            KEYS.voltages: [b"[]", b'{"schema_version": 1, "vm_pu": NaN}'],
+            KEYS.topology: [codec.encode(topology_message(feeders.load("123bus")))],
+            KEYS.setpoints: [
+                b"not json", orjson.dumps({"schema_version": 0}),
+                orjson.dumps({"schema_version": 1, "step": step + 1, "time": "2020-08-03T08:00:00+00:00",
+                              "site": "site1", "charger_ids": [*range(CHARGERS - 1), 9999],
+                              "power_kw": [22.0] * CHARGERS, "mode": "normal", "policy": "x", "decision_ms": 0}),
+            ],
+            KEYS.clock: [b"{}", orjson.dumps({"schema_version": 7})],
+        }  # fmt: skip
+        for key, payloads in bad.items():
+            for payload in payloads:
+                bus.publish(key, payload)
+        summary = stack.wait_simulator(timeout_s=120)
+        status = stack.get_json("/status")
+        times = {name: stack.stop(name, sig=signal.SIGINT) for name in ("cpo_agent", "dso_feed", "router")}
+    rejected = status["rejected"]
+    assert rejected[KEYS.feed_step] == {"malformed": 1, "schema_version": 1, "invalid": 1, "duplicate": 1,
+                                        "out_of_order": 1}  # fmt: skip
+    assert rejected[KEYS.fleet] == {"malformed": 1, "schema_version": 1, "invalid": 1, "unknown_charger": 1,
+                                    "duplicate": 1, "out_of_order": 1}  # fmt: skip
+    assert rejected[KEYS.voltages] == {"malformed": 2}
+    assert rejected[KEYS.topology] == {"wrong_topology": 1}
+    assert status["rejected_total"] == 14
+    assert {"malformed": 1, "schema_version": 1, "unknown_charger": 1}.items() <= summary["rejected"].items()
+    # Nothing lost: every step decided normally, the run equals the offline one.
+    assert summary["missed_setpoints"] == 0 and status["decisions"] == {"normal": day.n_steps}
+    power, metrics = offline(day)
+    np.testing.assert_allclose(np.load(tmp_path / "stack" / "power_kw.npy"), power, rtol=0, atol=1e-9)
+    assert_same_metrics(summary["days"][0], metrics)
+    assert max(times.values()) < 5.0, times
+
+
+def wait_status(stack, predicate, timeout_s=60.0):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        try:
+            status = stack.get_json("/status")
+            if predicate(status):
+                return status
+        except OSError:
+            pass
+        time.sleep(0.2)
+    raise AssertionError("status condition not reached")
+
+
+def test_faults_feed_agent_and_router_restarts(tmp_path):
+    feeder = feeders.load("34bus")
+    day = scenario.generate(feeder, seed=23, n_chargers=CHARGERS, n_steps=200, start="2020-08-03 05:00")
+    path = tmp_path / "day.npz"
+    scenario.save_scenarios(path, [day])
+    extra = {"simulator": {"SETPOINT_TIMEOUT_S": "1.0"}, "cpo_agent": {"MAX_FEED_AGE_STEPS": "3"}}
+    config = stack_config(tmp_path, path, step_seconds=0.2, extra=extra)
+    with LocalStack(config) as stack:
+        stack.start_all()
+        bus = stack.enter_bus()
+        bus.subscribe(KEYS.clock)
+        collect(bus, clock_at_least(5))
+        stack.kill("dso_feed")  # the DSO feed dies mid-day
+        degraded = wait_status(stack, lambda s: s["decisions"].get("safe_fallback", 0) >= 2)
+        assert degraded["decisions"].get("stale_feed", 0) == 3 and degraded["mode"] == "safe_fallback"
+        assert stack.get_json("/setpoints/latest")["mode"] == "safe_fallback"
+        stack.start("dso_feed")
+        wait_status(stack, lambda s: s["mode"] == "normal", timeout_s=60)
+
+        before = stack.get_json("/status")["step"]
+        stack.kill("cpo_agent")  # the agent dies; the world goes on with idle chargers
+        time.sleep(1.5)
+        stack.start("cpo_agent")
+        stack.wait_healthy(timeout_s=60)
+        resumed = wait_status(stack, lambda s: s["mode"] == "normal" and s["step"] > before + 2)
+        assert resumed["decisions"].get("normal", 0) >= 1
+
+        stack.stop("router")  # the router restarts; every client reconnects
+        time.sleep(1.0)
+        stack.start("router")
+        step = resumed["step"]
+        wait_status(stack, lambda s: s["mode"] == "normal" and s["step"] > step + 5, timeout_s=60)
+        summary = stack.wait_simulator(timeout_s=300)
+    assert summary["steps"] == day.n_steps
+    assert summary["missed_setpoints"] >= 1
+    assert summary["days"][0]["ev_departures"] == day.n_sessions  # no EV session lost
+    assert summary["days"][0]["power_flow_failures"] == 0
+
+
+def test_agent_refuses_a_policy_of_another_shape_with_a_clear_error(tmp_path, replay):
+    path, _ = replay
+    config = stack_config(tmp_path, path, extra={"cpo_agent": {"CHARGERS": "151"}})
+    with LocalStack(config) as stack:
+        stack.start("cpo_agent")
+        process = stack.processes["cpo_agent"]
+        assert process.wait(timeout=60) == 2
+    log = (tmp_path / "stack" / "cpo_agent.log").read_text()
+    assert "no checkpoint for 'pi_td3' on 34bus with 151 chargers" in log and "Traceback" not in log
