@@ -43,6 +43,8 @@ class Received:
     payload: bytes
     at: float
     """time.monotonic() on arrival."""
+    wall_ns: int = 0
+    """time.time_ns() on arrival, to compare with a sender's wall clock on the same machine."""
 
 
 class Bus:
@@ -83,7 +85,7 @@ class Bus:
         inbox = self.inbox
 
         def on_sample(sample: Any) -> None:
-            inbox.put(Received(str(sample.key_expr), sample.payload.to_bytes(), time.monotonic()))
+            inbox.put(Received(str(sample.key_expr), sample.payload.to_bytes(), time.monotonic(), time.time_ns()))
 
         self._keep.append(self._session.declare_subscriber(key, on_sample))
 

@@ -8,6 +8,7 @@ import threading
 import time
 from typing import Any
 
+import torch
 import uvicorn
 
 from cpo_agent import registry
@@ -42,6 +43,8 @@ def build_controller(settings: AgentSettings) -> tuple[Controller, dict[str, Any
     limits = Limits(feed_timeout_s=settings.feed_timeout_s, max_feed_age_steps=settings.max_feed_age_steps)
     keys = Keys(settings.feeder, settings.site)
     controller = Controller(keys=keys, feeder=feeder, n_chargers=settings.chargers, policy=policy, limits=limits)
+    observation_size = 3 + 2 * (feeder.n_buses - 1) + 3 * settings.chargers
+    policy.act(torch.zeros(1, observation_size, dtype=torch.float64))  # warm up torch before the first step
     return controller, policy_info(policy, settings)
 
 

@@ -1,0 +1,107 @@
+"""End-to-end latency of the stack over Zenoh: DSO feed published -> setpoints received, per step, over an
+accelerated replayed day (each step starts as soon as the previous one is done), measured by a probe client
+on the same router and the same machine clock.
+
+    python -m benchmarks.stack_latency --json docs/benchmarks/stack_latency.json
+
+Cases: 34-bus with 150 chargers (the shipped PI-TD3) and 123-bus with 500 chargers (the shipped PI-TD3 of that
+shape if there is one, otherwise an untrained PI-TD3 actor of that shape: latency does not depend on training).
+"""
+
+from __future__ import annotations
+
+import tempfile
+import time
+from dataclasses import asdict
+from pathlib import Path
+from typing import Annotated, Any
+
+import numpy as np
+import typer
+
+from benchmarks.common import machine, write_json
+from cpo_agent import checkpoints
+from cpo_agent.networks import ObservationLayout, build_networks
+from cpo_agent.pi_td3 import PITD3Config
+from cpo_agent.registry import shipped_checkpoint
+from services import codec
+from services.keys import Keys
+from services.schemas import FeedStep, Setpoints
+from services.stack import LocalStack, StackConfig
+from simulator import feeders
+
+app = typer.Typer(add_completion=False, pretty_exceptions_enable=False)
+
+
+def untrained_checkpoint(path: Path, feeder: feeders.Feeder, chargers: int) -> Path:
+    config = PITD3Config()
+    layout = ObservationLayout(feeder.n_buses, chargers)
+    actor, _ = build_networks(config.architecture, layout, tuple(config.hidden), config.port_width)
+    checkpoints.save(path, {
+        "algo": "pi_td3", "config": asdict(config), "feeder": feeder.name, "n_chargers": chargers,
+        "obs_size": layout.size, "actor": actor.state_dict(), "seed": 0, "training_time_s": 0.0,
+        "command": "untrained (benchmarks.stack_latency)",
+    })  # fmt: skip
+    return path
+
+
+def measure(feeder_name: str, chargers: int, steps: int, work: Path, port: int) -> dict[str, Any]:
+    feeder = feeders.load(feeder_name)
+    shipped = shipped_checkpoint("pi_td3", feeder_name, chargers)
+    checkpoint = shipped if shipped.exists() else untrained_checkpoint(work / f"{feeder_name}.pt", feeder, chargers)
+    config = StackConfig(out=work / feeder_name, feeder=feeder_name, chargers=chargers, steps=steps,
+                         checkpoint=checkpoint, router_port=port, http_port=port + 1)  # fmt: skip
+    keys = Keys(feeder_name, "site1")
+    published: dict[int, int] = {}
+    received: dict[int, int] = {}
+    with LocalStack(config) as stack:
+        stack.start("router")
+        time.sleep(0.5)
+        probe = stack.enter_bus()
+        probe.subscribe(keys.feed_step)
+        probe.subscribe(keys.setpoints)
+        for service in ("dso_feed", "cpo_agent"):
+            stack.start(service)
+        stack.wait_healthy(timeout_s=120)
+        stack.start("simulator")
+        while len(received) < steps:
+            message = probe.next(timeout_s=60)
+            if message is None:
+                raise RuntimeError(f"no message for 60 s after {len(received)} steps; logs in {config.out}")
+            if message.key == keys.feed_step:
+                feed = codec.decode(message.payload, FeedStep)
+                published[feed.step] = feed.published_ns
+            else:
+                received[codec.decode(message.payload, Setpoints).step] = message.wall_ns
+        summary = stack.wait_simulator(timeout_s=600)
+    latency_ms = np.array([(received[t] - published[t]) / 1e6 for t in range(steps)])
+    day_wall_s = (received[steps - 1] - published[0]) / 1e9
+    return {
+        "feeder": feeder_name, "chargers": chargers, "steps": steps,
+        "p50_ms": round(float(np.percentile(latency_ms, 50)), 3),
+        "p99_ms": round(float(np.percentile(latency_ms, 99)), 3),
+        "max_ms": round(float(latency_ms.max()), 3),
+        "day_wall_s": round(day_wall_s, 2),
+        "policy_checkpoint": "shipped" if checkpoint == shipped else "untrained, same shape",
+        "missed_setpoints": summary["missed_setpoints"],
+    }  # fmt: skip
+
+
+@app.command()
+def main(
+    json_path: Annotated[Path | None, typer.Option("--json", help="write the results here")] = None,
+    steps: Annotated[int, typer.Option(help="steps of the replayed day")] = 96,
+    port: Annotated[int, typer.Option(help="first of the loopback ports used")] = 7570,
+) -> None:
+    results = []
+    with tempfile.TemporaryDirectory() as work:
+        for k, (feeder, chargers) in enumerate((("34bus", 150), ("123bus", 500))):
+            result = measure(feeder, chargers, steps, Path(work), port + 2 * k)
+            print(f"{feeder}/{chargers}: p50 {result['p50_ms']} ms, p99 {result['p99_ms']} ms, "
+                  f"max {result['max_ms']} ms; accelerated day {result['day_wall_s']} s ({result['policy_checkpoint']})")  # fmt: skip
+            results.append(result)
+    write_json(str(json_path) if json_path else None, {"machine": machine(), "results": results})
+
+
+if __name__ == "__main__":
+    app()
