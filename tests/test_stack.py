@@ -219,3 +219,13 @@ def test_agent_refuses_a_policy_of_another_shape_with_a_clear_error(tmp_path, re
         assert process.wait(timeout=60) == 2
     log = (tmp_path / "stack" / "cpo_agent.log").read_text()
     assert "no checkpoint for 'pi_td3' on 34bus with 151 chargers" in log and "Traceback" not in log
+
+
+def test_real_time_stack_stops_within_seconds_on_sigterm(tmp_path, replay):
+    path, _ = replay
+    with LocalStack(stack_config(tmp_path, path, step_seconds=900.0, days=0)) as stack:
+        stack.start_all()
+        wait_status(stack, lambda s: s["step"] == 0)  # step 0 decided; the next one is 15 minutes away
+        times = stack.stop_all()
+    assert set(times) == {"router", "dso_feed", "cpo_agent", "simulator"}
+    assert max(times.values()) < 5.0, times

@@ -58,7 +58,8 @@ def run(settings: SimSettings, stop: threading.Event) -> dict[str, Any]:
             world = World(env, source.day(day), site=settings.site, first_step=day * source.n_steps)
             log.info("day %d: %s, %d EV sessions", day, world.time, world.scenario.n_sessions)
             while not world.done and not stop.is_set():
-                time.sleep(max(0.0, next_tick - time.monotonic()))
+                if stop.wait(max(0.0, next_tick - time.monotonic())):
+                    break
                 next_tick = max(next_tick + settings.step_seconds, time.monotonic())
                 bus.publish(keys.clock, codec.encode(world.clock()))
                 bus.publish(keys.fleet, codec.encode(world.telemetry()))
