@@ -97,8 +97,9 @@ def main(
     with tempfile.TemporaryDirectory() as work:
         for k, (feeder, chargers) in enumerate((("34bus", 150), ("123bus", 500))):
             result = measure(feeder, chargers, steps, Path(work), port + 2 * k)
-            print(f"{feeder}/{chargers}: p50 {result['p50_ms']} ms, p99 {result['p99_ms']} ms, "
-                  f"max {result['max_ms']} ms; accelerated day {result['day_wall_s']} s ({result['policy_checkpoint']})")  # fmt: skip
+            r = result
+            print(f"{feeder}/{chargers}: p50 {r['p50_ms']} ms, p99 {r['p99_ms']} ms, max {r['max_ms']} ms; "
+                  f"accelerated day {r['day_wall_s']} s ({r['policy_checkpoint']})")  # fmt: skip
             results.append(result)
     write_json(str(json_path) if json_path else None, {"machine": machine(), "results": results})
 
