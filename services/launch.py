@@ -58,7 +58,7 @@ def main(
     feeder: Annotated[str, typer.Option(help="34bus or 123bus")] = "34bus",
     chargers: Annotated[int, typer.Option(help="charging ports")] = 150,
     seed: Annotated[int, typer.Option(help="scenario seed (evaluation CLI convention)")] = 1,
-    scenario_index: Annotated[int, typer.Option(help="scenario k of the seed")] = 0,
+    scenario_index: Annotated[int, typer.Option(help="scenario k of the seed (1: a day with voltage stress)")] = 1,
     steps: Annotated[int, typer.Option(help="steps per day")] = 96,
     scenario_file: Annotated[Path | None, typer.Option(help="a frozen .npz replay instead of the seed")] = None,
     policy: Annotated[str, typer.Option(help="any step-by-step policy of the evaluation CLI")] = "pi_td3",
