@@ -19,6 +19,7 @@ from typing import Annotated, Any
 import numpy as np
 import typer
 
+from services.clock import REAL_TIME_STEP_SECONDS
 from services.stack import LocalStack, StackConfig, StackError
 
 app = typer.Typer(add_completion=False, pretty_exceptions_enable=False)
@@ -71,7 +72,7 @@ def main(
     config = StackConfig(
         out=out, feeder=feeder, chargers=chargers, seed=seed, scenario_index=scenario_index, steps=steps,
         scenario_file=scenario_file, policy=policy, checkpoint=checkpoint,
-        step_seconds=900.0 if realtime else step_seconds, days=0 if realtime else 1,
+        step_seconds=REAL_TIME_STEP_SECONDS if realtime else step_seconds, days=0 if realtime else 1,
         router_port=router_port, http_port=http_port,
         extra={"simulator": {"SETPOINT_TIMEOUT_S": "60"}, "cpo_agent": {"FEED_TIMEOUT_S": "30"}} if realtime else {},
     )  # fmt: skip

@@ -224,3 +224,20 @@ def test_scenario_file_must_match_the_stack(tmp_path, source):
     assert ScenarioSource(StackSettings(feeder="34bus", chargers=CHARGERS, scenario_file=path)).n_steps == 40
     with pytest.raises(scenario.ScenarioError, match="chargers"):
         ScenarioSource(StackSettings(feeder="34bus", chargers=CHARGERS + 1, scenario_file=path))
+
+
+def test_step_clock_paces_and_wakes_for_stop():
+    import threading
+
+    from services.clock import StepClock
+
+    stop = threading.Event()
+    clock = StepClock(0.05)
+    started = time.monotonic()
+    assert all(clock.wait_next(stop) for _ in range(4))
+    assert 0.14 <= time.monotonic() - started < 1.0
+    slow = StepClock(900.0)
+    assert slow.wait_next(stop)
+    threading.Timer(0.1, stop.set).start()
+    assert not slow.wait_next(stop)
+    assert time.monotonic() - started < 2.0

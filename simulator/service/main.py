@@ -15,6 +15,7 @@ import numpy as np
 
 from services import codec
 from services.bus import Bus
+from services.clock import StepClock
 from services.keys import Keys
 from services.schemas import Setpoints
 from services.world import ScenarioSource
@@ -53,14 +54,13 @@ def run(settings: SimSettings, stop: threading.Event) -> dict[str, Any]:
         bus.announce(keys.alive("simulator"))
         wait_for_peers(bus, keys, settings, stop)
         day = 0
-        next_tick = time.monotonic()
+        clock = StepClock(settings.step_seconds)
         while not stop.is_set() and (settings.days == 0 or day < settings.days):
             world = World(env, source.day(day), site=settings.site, first_step=day * source.n_steps)
             log.info("day %d: %s, %d EV sessions", day, world.time, world.scenario.n_sessions)
             while not world.done and not stop.is_set():
-                if stop.wait(max(0.0, next_tick - time.monotonic())):
+                if not clock.wait_next(stop):
                     break
-                next_tick = max(next_tick + settings.step_seconds, time.monotonic())
                 bus.publish(keys.clock, codec.encode(world.clock()))
                 bus.publish(keys.fleet, codec.encode(world.telemetry()))
                 setpoints = await_setpoints(bus, world, settings.setpoint_timeout_s, rejected, stop)
