@@ -23,7 +23,8 @@ app = typer.Typer(add_completion=False, pretty_exceptions_enable=False)
 
 
 def read_run(folder: Path) -> dict[str, np.ndarray]:
-    with (folder / "evaluations.csv").open() as handle:
+    """A run folder's ``evaluations.csv``, or such a CSV file itself."""
+    with (folder if folder.is_file() else folder / "evaluations.csv").open() as handle:
         rows = list(csv.DictReader(handle))
     if not rows:
         raise typer.BadParameter(f"{folder} has no evaluations yet")
@@ -32,7 +33,7 @@ def read_run(folder: Path) -> dict[str, np.ndarray]:
 
 @app.command()
 def main(
-    run: Annotated[list[str], typer.Option(help="LABEL=FOLDER; repeat labels to average seeds")],
+    run: Annotated[list[str], typer.Option(help="LABEL=FOLDER or LABEL=CSV; repeat labels to average seeds")],
     out: Annotated[Path, typer.Option(help="PNG to write")],
     title: Annotated[str, typer.Option(help="figure title")] = "34-bus, 150 chargers: validation reward",
     until_minutes: Annotated[float | None, typer.Option(help="drop evaluations after this training time")] = None,

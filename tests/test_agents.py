@@ -237,3 +237,17 @@ def test_stable_baselines3_smoke_training_and_loading(tmp_path, algo):
     assert action.shape == (3, CHARGERS)
     with pytest.raises(PolicyError, match="30 chargers"):
         load_policy(algo, feeder=feeder, n_chargers=31, checkpoint=out)
+
+
+def test_training_reward_and_satisfaction_floor_are_recorded_and_applied(tmp_path):
+    import csv
+
+    run = smoke_run(tmp_path, "pi_td3", "shaped", extra=("--user-weight", "-150", "--departure-window", "8",
+                                                          "--min-satisfaction", "101"))  # fmt: skip
+    best = checkpoints.load(run / "best.pt")
+    assert best["training_reward"]["user"] == -150 and best["training_reward"]["departure_window_steps"] == 8
+    assert "--user-weight -150 --departure-window 8" in best["command"]
+    # No evaluation reaches 101 %: best.pt falls back to the highest validation reward (the paper's reward).
+    with (run / "evaluations.csv").open() as handle:
+        rewards = [float(row["mean_reward"]) for row in csv.DictReader(handle)]
+    assert best["validation"]["mean_reward"] == max(rewards) and not best["best_meets_satisfaction"]
