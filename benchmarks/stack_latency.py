@@ -4,8 +4,11 @@ on the same router and the same machine clock.
 
     python -m benchmarks.stack_latency --json docs/benchmarks/stack_latency.json
 
-Cases: 34-bus with 150 chargers (the shipped PI-TD3) and 123-bus with 500 chargers (the shipped PI-TD3 of that
-shape if there is one, otherwise an untrained PI-TD3 actor of that shape: latency does not depend on training).
+The first two messages of every new zenoh route take 10-30 ms (measured with a bare publisher/subscriber pair
+through the router too), so the first two steps of a replay are slow; ``p99_ms_after_first_2_steps`` is the
+steady state. Cases: 34-bus with 150 chargers (the shipped PI-TD3) and 123-bus with 500 chargers (the shipped
+PI-TD3 of that shape if there is one, otherwise an untrained PI-TD3 actor of that shape: latency does not depend
+on training).
 """
 
 from __future__ import annotations
@@ -23,12 +26,19 @@ from benchmarks.common import machine, write_json
 from cpo_agent import checkpoints
 from cpo_agent.networks import ObservationLayout, build_networks
 from cpo_agent.pi_td3 import PITD3Config
-from cpo_agent.registry import shipped_checkpoint
+from cpo_agent.registry import load_policy, shipped_checkpoint
+from cpo_agent.service.controller import Controller, Limits
+from dso_feed.service import feed_message
 from services import codec
+from services.bus import Received
 from services.keys import Keys
 from services.schemas import FeedStep, Setpoints
 from services.stack import LocalStack, StackConfig
+from services.world import ScenarioSource
 from simulator import feeders
+from simulator.env import ChargingEnv
+from simulator.runtime import set_threads
+from simulator.service.world import World
 
 app = typer.Typer(add_completion=False, pretty_exceptions_enable=False)
 
@@ -43,6 +53,29 @@ def untrained_checkpoint(path: Path, feeder: feeders.Feeder, chargers: int) -> P
         "command": "untrained (benchmarks.stack_latency)",
     })  # fmt: skip
     return path
+
+
+def in_process_ms(config: StackConfig, checkpoint: Path) -> np.ndarray:
+    """The peer: the same step without processes or zenoh, per step in ms: the fleet telemetry and feed
+    encoded, decoded and checked by the agent's controller, the decision, the setpoints encoded."""
+    source = ScenarioSource(config)  # type: ignore[arg-type]
+    world = World(ChargingEnv(source.feeder, n_chargers=config.chargers), source.day(0), site="site1", first_step=0)
+    policy = load_policy("pi_td3", feeder=source.feeder, n_chargers=config.chargers, checkpoint=checkpoint)
+    keys = Keys(config.feeder, "site1")
+    controller = Controller(keys=keys, feeder=source.feeder, n_chargers=config.chargers, policy=policy,
+                            limits=Limits(feed_timeout_s=0.5, max_feed_age_steps=4))  # fmt: skip
+    times = []
+    for step in range(source.n_steps):
+        started = time.perf_counter()
+        feed = codec.encode(feed_message(source, step))
+        fleet = codec.encode(world.telemetry())
+        controller.receive(Received(keys.feed_step, feed, time.monotonic()))
+        controller.receive(Received(keys.fleet, fleet, time.monotonic()))
+        setpoints = controller.decide()
+        codec.encode(setpoints)
+        times.append((time.perf_counter() - started) * 1000)
+        world.apply(setpoints)
+    return np.array(times)
 
 
 def measure(feeder_name: str, chargers: int, steps: int, work: Path, port: int) -> dict[str, Any]:
@@ -75,13 +108,19 @@ def measure(feeder_name: str, chargers: int, steps: int, work: Path, port: int) 
                 received[codec.decode(message.payload, Setpoints).step] = message.wall_ns
         summary = stack.wait_simulator(timeout_s=600)
     latency_ms = np.array([(received[t] - published[t]) / 1e6 for t in range(steps)])
+    peer_ms = in_process_ms(config, checkpoint)
     day_wall_s = (received[steps - 1] - published[0]) / 1e9
     return {
         "feeder": feeder_name, "chargers": chargers, "steps": steps,
         "p50_ms": round(float(np.percentile(latency_ms, 50)), 3),
         "p99_ms": round(float(np.percentile(latency_ms, 99)), 3),
         "max_ms": round(float(latency_ms.max()), 3),
+        "p99_ms_after_first_2_steps": round(float(np.percentile(latency_ms[2:], 99)), 3),
+        "first_2_steps_ms": [round(float(v), 3) for v in latency_ms[:2]],
         "day_wall_s": round(day_wall_s, 2),
+        "in_process_p50_ms": round(float(np.percentile(peer_ms, 50)), 3),
+        "in_process_p99_ms": round(float(np.percentile(peer_ms, 99)), 3),
+        "p50_over_in_process": round(float(np.percentile(latency_ms, 50) / np.percentile(peer_ms, 50)), 2),
         "policy_checkpoint": "shipped" if checkpoint == shipped else "untrained, same shape",
         "missed_setpoints": summary["missed_setpoints"],
     }  # fmt: skip
@@ -93,13 +132,16 @@ def main(
     steps: Annotated[int, typer.Option(help="steps of the replayed day")] = 96,
     port: Annotated[int, typer.Option(help="first of the loopback ports used")] = 7570,
 ) -> None:
+    set_threads(1)
     results = []
     with tempfile.TemporaryDirectory() as work:
         for k, (feeder, chargers) in enumerate((("34bus", 150), ("123bus", 500))):
             result = measure(feeder, chargers, steps, Path(work), port + 2 * k)
             r = result
-            print(f"{feeder}/{chargers}: p50 {r['p50_ms']} ms, p99 {r['p99_ms']} ms, max {r['max_ms']} ms; "
-                  f"accelerated day {r['day_wall_s']} s ({r['policy_checkpoint']})")  # fmt: skip
+            print(f"{feeder}/{chargers}: p50 {r['p50_ms']} ms, p99 {r['p99_ms']} ms (steps 2+: "
+                  f"{r['p99_ms_after_first_2_steps']} ms; first two {r['first_2_steps_ms']} ms), max {r['max_ms']} ms; "
+                  f"accelerated day {r['day_wall_s']} s ({r['policy_checkpoint']}); the same step in one process: "
+                  f"p50 {r['in_process_p50_ms']} ms, p99 {r['in_process_p99_ms']} ms")  # fmt: skip
             results.append(result)
     write_json(str(json_path) if json_path else None, {"machine": machine(), "results": results})
 

@@ -60,6 +60,7 @@ def run(settings: FeedSettings, stop: threading.Event) -> Counter[str]:
         topology = codec.encode(topology_message(source.feeder))
         bus.serve(keys.topology, topology)
         bus.subscribe(keys.clock)
+        bus.declare(keys.feed_step)
         bus.publish(keys.topology, topology)
         bus.announce(keys.alive("dso_feed"))
         log.info("serving %s (%d buses) to site %s", source.feeder.name, source.feeder.n_buses, settings.site)

@@ -89,11 +89,15 @@ class Bus:
 
         self._keep.append(self._session.declare_subscriber(key, on_sample))
 
+    def declare(self, *keys: str) -> None:
+        """Declare publishers ahead of the first step, so that no step pays for the declaration."""
+        for key in keys:
+            if key not in self._publishers:
+                self._publishers[key] = self._session.declare_publisher(key)
+
     def publish(self, key: str, payload: bytes) -> None:
-        publisher = self._publishers.get(key)
-        if publisher is None:
-            publisher = self._publishers[key] = self._session.declare_publisher(key)
-        publisher.put(payload)
+        self.declare(key)
+        self._publishers[key].put(payload)
 
     def serve(self, key: str, payload: bytes) -> None:
         """Answer queries on ``key`` with ``payload`` (for late joiners)."""

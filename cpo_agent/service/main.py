@@ -71,6 +71,7 @@ def run(settings: AgentSettings, stop: threading.Event) -> None:
     with Bus(settings.router) as bus:
         for key in (keys.feed_step, keys.fleet, keys.voltages, keys.topology):
             bus.subscribe(key)
+        bus.declare(keys.setpoints)
         verify_topology(bus, controller, settings, stop)
         http = threading.Thread(target=server.run, name="http", daemon=True)
         http.start()

@@ -51,6 +51,7 @@ def run(settings: SimSettings, stop: threading.Event) -> dict[str, Any]:
     missed = 0
     with Bus(settings.router) as bus:
         bus.subscribe(keys.setpoints)
+        bus.declare(keys.clock, keys.fleet, keys.voltages)
         bus.announce(keys.alive("simulator"))
         wait_for_peers(bus, keys, settings, stop)
         day = 0
