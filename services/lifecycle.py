@@ -4,7 +4,14 @@ from __future__ import annotations
 
 import logging
 import signal
+import sys
 import threading
+from typing import TypeVar
+
+from pydantic import ValidationError
+from pydantic_settings import BaseSettings
+
+S = TypeVar("S", bound=BaseSettings)
 
 
 def stop_on_signals() -> threading.Event:
@@ -25,3 +32,16 @@ def configure_logging(level: str, service: str) -> logging.Logger:
         level=level.upper(), format=f"%(asctime)s {service} %(levelname)s %(message)s", datefmt="%H:%M:%S"
     )
     return logging.getLogger(service)
+
+
+def load_settings(settings_class: type[S]) -> S:
+    """The service's settings from its environment; a bad value ends the process with one clear line."""
+    try:
+        return settings_class()
+    except ValidationError as exc:
+        prefix = settings_class.model_config.get("env_prefix", "")
+        problems = "; ".join(
+            f"{prefix}{'_'.join(str(p) for p in error['loc']).upper()}: {error['msg']}" for error in exc.errors()
+        )
+        print(f"invalid configuration: {problems}", file=sys.stderr)
+        sys.exit(2)

@@ -9,7 +9,7 @@ import zenoh
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from services import bus
-from services.lifecycle import configure_logging, stop_on_signals
+from services.lifecycle import configure_logging, load_settings, stop_on_signals
 
 
 class RouterSettings(BaseSettings):
@@ -19,7 +19,7 @@ class RouterSettings(BaseSettings):
 
 
 def main() -> None:
-    settings = RouterSettings()
+    settings = load_settings(RouterSettings)
     log = configure_logging(settings.log_level, "router")
     stop = stop_on_signals()
     session = zenoh.open(bus.config(mode="router", endpoint=settings.listen))

@@ -229,3 +229,17 @@ def test_real_time_stack_stops_within_seconds_on_sigterm(tmp_path, replay):
         times = stack.stop_all()
     assert set(times) == {"router", "dso_feed", "cpo_agent", "simulator"}
     assert max(times.values()) < 5.0, times
+
+
+@pytest.mark.parametrize(
+    ("module", "variable"), [("dso_feed", "DSO_FEED_CHARGERS"), ("simulator.service", "SIM_STEP_SECONDS")]
+)
+def test_bad_configuration_ends_a_service_with_one_clear_line(module, variable):
+    import os
+    import subprocess
+    import sys
+
+    env = {**os.environ, variable: "-abc"}
+    result = subprocess.run([sys.executable, "-m", module], env=env, capture_output=True, text=True, timeout=60)
+    assert result.returncode == 2
+    assert variable in result.stderr and "Traceback" not in result.stderr

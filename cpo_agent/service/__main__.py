@@ -8,11 +8,11 @@ from cpo_agent.registry import PolicyError
 from cpo_agent.service.config import AgentSettings
 from cpo_agent.service.main import run
 from services.codec import MessageError
-from services.lifecycle import configure_logging, stop_on_signals
+from services.lifecycle import configure_logging, load_settings, stop_on_signals
 
 
 def main() -> None:
-    settings = AgentSettings()
+    settings = load_settings(AgentSettings)
     log = configure_logging(settings.log_level, "cpo_agent")
     try:
         run(settings, stop_on_signals())
