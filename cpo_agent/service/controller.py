@@ -31,6 +31,8 @@ from simulator.feeders import Feeder
 from simulator.fleet import EVParameters, charger_buses
 
 log = logging.getLogger("cpo_agent")
+RECENT_STEPS = 16
+"""Steps of feed data and fleet step numbers kept to tell a repeated message (duplicate) from an old one."""
 
 
 @dataclass(frozen=True)
@@ -51,7 +53,7 @@ class Controller:
         self.pending: FleetTelemetry | None = None
         self.pending_deadline = 0.0
         self.last_decided_step = -1
-        self.fleet_steps: deque[int] = deque(maxlen=16)
+        self.fleet_steps: deque[int] = deque(maxlen=RECENT_STEPS)
         """Recent fleet steps, to tell a repeated message (duplicate) from an old one (out of order)."""
         self.latest: Setpoints | None = None
         self.rejected: dict[str, Counter[str]] = {}
@@ -97,7 +99,7 @@ class Controller:
         self.feeds[feed.step] = feed
         self.last_feed = feed
         self.last_seen["feed"] = received.at
-        for old in [step for step in self.feeds if step < feed.step - 4]:
+        for old in [step for step in self.feeds if step < feed.step - RECENT_STEPS]:
             del self.feeds[old]
 
     def _on_fleet(self, received: Received) -> None:
