@@ -117,7 +117,7 @@ def test_bad_input_is_rejected_counted_and_survived(tmp_path, replay):
             KEYS.feed_step: [
                 b"{oops", codec.encode(feed.model_copy(update={"schema_version": 2})),
                 codec.encode(feed.model_copy(update={"load_kw": nan_loads})), last[KEYS.feed_step],
-                codec.encode(feed_message(source, step - 10)),
+                codec.encode(feed_message(source, step - 20)),
             ],
             KEYS.fleet: [
                 b"\x00garbage", codec.encode(fleet.model_copy(update={"schema_version": 3})),
