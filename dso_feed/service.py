@@ -63,6 +63,8 @@ def run(settings: FeedSettings, stop: threading.Event) -> Counter[str]:
         bus.declare(keys.feed_step)
         bus.publish(keys.topology, topology)
         bus.announce(keys.alive("dso_feed"))
+        step_size = len(codec.encode(feed_message(source, 0)))
+        bus.warm_when_alive(keys.feed_step, token=keys.alive("cpo_agent"), size=step_size, stop=stop)
         log.info("serving %s (%d buses) to site %s", source.feeder.name, source.feeder.n_buses, settings.site)
         while not stop.is_set():
             received = bus.next(timeout_s=0.2)

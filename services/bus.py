@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import logging
 import queue
+import threading
 import time
 from dataclasses import dataclass
 from types import TracebackType
@@ -18,6 +19,9 @@ from typing import Any
 import zenoh
 
 log = logging.getLogger(__name__)
+WARMUP = b"V2GWARM"
+"""Prefix of warm-up payloads: sent before the first step, dropped by every receiving `Bus` unseen. The first
+messages of a step's size on a new route take 10-30 ms through the router; warmed, the first step takes < 1 ms."""
 
 
 def config(*, mode: str, endpoint: str, retry_forever: bool = True) -> zenoh.Config:
@@ -85,7 +89,9 @@ class Bus:
         inbox = self.inbox
 
         def on_sample(sample: Any) -> None:
-            inbox.put(Received(str(sample.key_expr), sample.payload.to_bytes(), time.monotonic(), time.time_ns()))
+            payload = sample.payload.to_bytes()
+            if not payload.startswith(WARMUP):
+                inbox.put(Received(str(sample.key_expr), payload, time.monotonic(), time.time_ns()))
 
         self._keep.append(self._session.declare_subscriber(key, on_sample))
 
@@ -98,6 +104,25 @@ class Bus:
     def publish(self, key: str, payload: bytes) -> None:
         self.declare(key)
         self._publishers[key].put(payload)
+
+    def warm(self, key: str, *, size: int, count: int = 3) -> None:
+        """Send ``count`` warm-up payloads of ``size`` bytes on ``key`` (its subscribers should be up)."""
+        for _ in range(count):
+            self.publish(key, WARMUP + bytes(max(0, size - len(WARMUP))))
+            time.sleep(0.01)
+
+    def warm_when_alive(self, key: str, *, token: str, size: int, stop: Any, timeout_s: float = 120.0) -> None:
+        """`warm` ``key`` from a background thread as soon as the service behind ``token`` is alive."""
+
+        def run() -> None:
+            deadline = time.monotonic() + timeout_s
+            while not stop.is_set() and time.monotonic() < deadline:
+                if self.alive(token, timeout_s=0.5):
+                    self.warm(key, size=size)
+                    return
+                time.sleep(0.1)
+
+        threading.Thread(target=run, name=f"warm {key}", daemon=True).start()
 
     def serve(self, key: str, payload: bytes) -> None:
         """Answer queries on ``key`` with ``payload`` (for late joiners)."""

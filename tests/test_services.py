@@ -241,3 +241,27 @@ def test_step_clock_paces_and_wakes_for_stop():
     threading.Timer(0.1, stop.set).start()
     assert not slow.wait_next(stop)
     assert time.monotonic() - started < 2.0
+
+
+def test_warm_up_payloads_never_reach_the_inbox():
+    from services.bus import WARMUP, Bus
+
+    bus = Bus("tcp/127.0.0.1:1")
+    samples = []
+
+    class Session:
+        def declare_subscriber(self, key, callback):
+            samples.append(callback)
+            return type("Handle", (), {"undeclare": lambda self: None})()
+
+    bus._session = Session()
+    bus.subscribe("k")
+
+    class Sample:
+        def __init__(self, payload):
+            self.key_expr = "k"
+            self.payload = type("Payload", (), {"to_bytes": lambda _self: payload})()
+
+    samples[0](Sample(WARMUP + bytes(100)))
+    samples[0](Sample(b"{}"))
+    assert bus.inbox.qsize() == 1 and bus.inbox.get().payload == b"{}"

@@ -76,6 +76,7 @@ def run(settings: AgentSettings, stop: threading.Event) -> None:
         http = threading.Thread(target=server.run, name="http", daemon=True)
         http.start()
         bus.announce(keys.alive("cpo_agent"))
+        bus.warm_when_alive(keys.setpoints, token=keys.alive("simulator"), size=24 * settings.chargers + 256, stop=stop)
         log.info("running %s for %s/%d chargers; status on http://%s:%d/status", info["name"], settings.feeder,
                  settings.chargers, settings.http_host, settings.http_port)  # fmt: skip
         try:

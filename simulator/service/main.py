@@ -26,6 +26,8 @@ from .config import SimSettings
 from .world import World
 
 log = logging.getLogger("simulator")
+WARMUP_GRACE_S = 0.5
+"""Pause after the peers are up, for the agent to warm its setpoints route (see `services.bus.WARMUP`)."""
 
 
 def wait_for_peers(bus: Bus, keys: Keys, settings: SimSettings, stop: threading.Event) -> None:
@@ -54,6 +56,11 @@ def run(settings: SimSettings, stop: threading.Event) -> dict[str, Any]:
         bus.declare(keys.clock, keys.fleet, keys.voltages)
         bus.announce(keys.alive("simulator"))
         wait_for_peers(bus, keys, settings, stop)
+        first = World(env, source.day(0), site=settings.site, first_step=0)
+        bus.warm(keys.clock, size=len(codec.encode(first.clock())))
+        bus.warm(keys.fleet, size=len(codec.encode(first.telemetry())))
+        bus.warm(keys.voltages, size=16 * source.feeder.n_buses + 256)
+        stop.wait(WARMUP_GRACE_S)
         day = 0
         clock = StepClock(settings.step_seconds)
         while not stop.is_set() and (settings.days == 0 or day < settings.days):
