@@ -15,7 +15,7 @@ import logging
 import threading
 import time
 from collections import Counter, deque
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from typing import Any
 
 import numpy as np
@@ -184,11 +184,7 @@ class Controller:
         return message
 
     def physics(self, fleet: FleetTelemetry) -> ChargingPhysics:
-        ev = EVParameters(
-            capacity_kwh=fleet.capacity_kwh, min_energy_kwh=fleet.min_energy_kwh,
-            desired_energy_kwh=fleet.desired_energy_kwh, max_charge_kw=fleet.max_charge_kw,
-            max_discharge_kw=fleet.max_discharge_kw, efficiency=fleet.efficiency,
-        )  # fmt: skip
+        ev = EVParameters(**{field.name: getattr(fleet, field.name) for field in fields(EVParameters)})
         key = (ev, fleet.step_minutes)
         if key not in self._physics:
             self._physics[key] = ChargingPhysics(self.feeder, self.charger_bus, ev=ev, step_minutes=fleet.step_minutes)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 from collections import Counter
+from dataclasses import asdict
 
 import numpy as np
 import pandas as pd
@@ -47,7 +48,7 @@ class World:
         )  # fmt: skip
 
     def telemetry(self) -> FleetTelemetry:
-        exo, ev = self.env.exo_now, self.scenario.ev
+        exo = self.env.exo_now
         present = exo.present[0].numpy().astype(bool)
         arriving = exo.arriving[0].numpy().astype(bool)
         departed = self.previous_present & ~(present & ~arriving)
@@ -63,13 +64,8 @@ class World:
             steps_left=exo.steps_left[0].numpy().astype(np.int64),
             arrivals=self.charger_ids[arriving].tolist(),
             departures=self.charger_ids[departed].tolist(),
-            capacity_kwh=ev.capacity_kwh,
-            min_energy_kwh=ev.min_energy_kwh,
-            desired_energy_kwh=ev.desired_energy_kwh,
-            max_charge_kw=ev.max_charge_kw,
-            max_discharge_kw=ev.max_discharge_kw,
-            efficiency=ev.efficiency,
             step_minutes=self.scenario.step_minutes,
+            **asdict(self.scenario.ev),
         )
 
     def check_setpoints(self, payload: bytes, rejected: Counter[str]) -> Setpoints | None:
