@@ -265,3 +265,16 @@ def test_warm_up_payloads_never_reach_the_inbox():
     samples[0](Sample(WARMUP + bytes(100)))
     samples[0](Sample(b"{}"))
     assert bus.inbox.qsize() == 1 and bus.inbox.get().payload == b"{}"
+
+
+def test_telemetry_reports_each_departure_once_and_is_repeatable(world):
+    reported = []
+    while not world.done:
+        first, again = world.telemetry(), world.telemetry()
+        assert first.departures == again.departures  # no hidden state between calls
+        reported += [(world.env.t, charger) for charger in first.departures]
+        world.apply(None)
+    day = world.scenario
+    expected = sorted((int(d), int(c)) for c, d in zip(day.session_charger, day.session_departure, strict=True)
+                      if d < day.n_steps)  # fmt: skip
+    assert sorted(reported) == expected and expected

@@ -56,15 +56,16 @@ def run(settings: SimSettings, stop: threading.Event) -> dict[str, Any]:
         bus.declare(keys.clock, keys.fleet, keys.voltages)
         bus.announce(keys.alive("simulator"))
         wait_for_peers(bus, keys, settings, stop)
-        first = World(env, source.day(0), site=settings.site, first_step=0)
-        bus.warm(keys.clock, size=len(codec.encode(first.clock())))
-        bus.warm(keys.fleet, size=len(codec.encode(first.telemetry())))
+        world = World(env, source.day(0), site=settings.site, first_step=0)
+        bus.warm(keys.clock, size=len(codec.encode(world.clock())))
+        bus.warm(keys.fleet, size=len(codec.encode(world.telemetry())))
         bus.warm(keys.voltages, size=16 * source.feeder.n_buses + 256)
         stop.wait(WARMUP_GRACE_S)
         day = 0
         clock = StepClock(settings.step_seconds)
         while not stop.is_set() and (settings.days == 0 or day < settings.days):
-            world = World(env, source.day(day), site=settings.site, first_step=day * source.n_steps)
+            if day > 0:
+                world = World(env, source.day(day), site=settings.site, first_step=day * source.n_steps)
             log.info("day %d: %s, %d EV sessions", day, world.time, world.scenario.n_sessions)
             while not world.done and not stop.is_set():
                 if not clock.wait_next(stop):

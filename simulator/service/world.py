@@ -27,7 +27,6 @@ class World:
         self.charger_ids = np.arange(scenario.n_chargers)
         self.applied: list[np.ndarray] = []
         self.vm_pu: list[np.ndarray] = []
-        self.previous_present = np.zeros(scenario.n_chargers, dtype=bool)
 
     @property
     def step(self) -> int:
@@ -48,11 +47,12 @@ class World:
         )  # fmt: skip
 
     def telemetry(self) -> FleetTelemetry:
-        exo = self.env.exo_now
+        exo, series, t = self.env.exo_now, self.env.exogenous, self.env.t
+        assert series is not None
         present = exo.present[0].numpy().astype(bool)
         arriving = exo.arriving[0].numpy().astype(bool)
-        departed = self.previous_present & ~(present & ~arriving)
-        self.previous_present = present
+        before = series.present[0, t - 1].numpy().astype(bool) if t > 0 else np.zeros_like(present)
+        departed = before & ~(present & ~arriving)  # gone, or replaced by a new arrival at the same port
         return FleetTelemetry(
             step=self.step,
             time=self.time.to_pydatetime(),
