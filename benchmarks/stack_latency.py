@@ -58,7 +58,7 @@ def untrained_checkpoint(path: Path, feeder: feeders.Feeder, chargers: int) -> P
 def in_process_ms(config: StackConfig, checkpoint: Path) -> np.ndarray:
     """The peer: the same step without processes or zenoh, per step in ms: the fleet telemetry and feed
     encoded, decoded and checked by the agent's controller, the decision, the setpoints encoded."""
-    source = ScenarioSource(config)  # type: ignore[arg-type]
+    source = ScenarioSource(config.stack_settings())
     world = World(ChargingEnv(source.feeder, n_chargers=config.chargers), source.day(0), site="site1", first_step=0)
     policy = load_policy("pi_td3", feeder=source.feeder, n_chargers=config.chargers, checkpoint=checkpoint)
     keys = Keys(config.feeder, "site1")

@@ -42,7 +42,7 @@ def compare_offline(stack: LocalStack, online: Any) -> str:
     from simulator.runtime import set_threads
 
     set_threads(1)
-    source = ScenarioSource(stack.config)  # type: ignore[arg-type]
+    source = ScenarioSource(stack.config.stack_settings())
     day = source.day(0)
     peers = [
         evaluate_policy(load_policy(name, feeder=source.feeder, n_chargers=day.n_chargers), source.feeder, [day],

@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import IO, Any
 
 from services.bus import Bus
+from services.settings import StackSettings
 
 SERVICE_COMMANDS: dict[str, list[str]] = {
     "router": ["python", "-m", "services.router"],
@@ -49,6 +50,13 @@ class StackConfig:
     http_port: int = 8000
     extra: dict[str, dict[str, str]] = field(default_factory=dict)
     """Additional settings per service, without the prefix: {"simulator": {"SETPOINT_TIMEOUT_S": "1"}}."""
+
+    def stack_settings(self) -> StackSettings:
+        """The case the services replay, as they read it from their environment."""
+        return StackSettings(
+            feeder=self.feeder, chargers=self.chargers, seed=self.seed, scenario_index=self.scenario_index,
+            scenario_file=self.scenario_file, steps=self.steps,
+        )  # fmt: skip
 
     def environment(self, service: str) -> dict[str, str]:
         env = {k: v for k, v in os.environ.items() if not k.startswith(("DSO_FEED_", "CPO_AGENT_", "SIM_"))}

@@ -101,7 +101,7 @@ def clock_at_least(step):
 def test_bad_input_is_rejected_counted_and_survived(tmp_path, replay):
     path, day = replay
     config = stack_config(tmp_path, path, step_seconds=0.15)
-    source = ScenarioSource(config)  # type: ignore[arg-type]
+    source = ScenarioSource(config.stack_settings())
     with LocalStack(config) as stack:
         stack.start_all()
         bus = stack.enter_bus()

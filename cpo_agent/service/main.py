@@ -12,6 +12,7 @@ import torch
 import uvicorn
 
 from cpo_agent import registry
+from cpo_agent.networks import ObservationLayout
 from services import codec
 from services.bus import Bus
 from services.keys import Keys
@@ -43,7 +44,7 @@ def build_controller(settings: AgentSettings) -> tuple[Controller, dict[str, Any
     limits = Limits(feed_timeout_s=settings.feed_timeout_s, max_feed_age_steps=settings.max_feed_age_steps)
     keys = Keys(settings.feeder, settings.site)
     controller = Controller(keys=keys, feeder=feeder, n_chargers=settings.chargers, policy=policy, limits=limits)
-    observation_size = 3 + 2 * (feeder.n_buses - 1) + 3 * settings.chargers
+    observation_size = ObservationLayout(feeder.n_buses, settings.chargers).size
     policy.act(torch.zeros(1, observation_size, dtype=torch.float64))  # warm up torch before the first step
     return controller, policy_info(policy, settings)
 
