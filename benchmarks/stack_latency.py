@@ -24,7 +24,7 @@ import typer
 
 from benchmarks.common import machine, write_json
 from cpo_agent import checkpoints
-from cpo_agent.networks import ObservationLayout, build_networks
+from cpo_agent.networks import build_networks
 from cpo_agent.pi_td3 import PITD3Config
 from cpo_agent.registry import load_policy, shipped_checkpoint
 from cpo_agent.service.controller import Controller, Limits
@@ -37,6 +37,7 @@ from services.stack import LocalStack, StackConfig
 from services.world import ScenarioSource
 from simulator import feeders
 from simulator.env import ChargingEnv
+from simulator.layout import ObservationLayout
 from simulator.runtime import set_threads
 from simulator.service.world import World
 
@@ -49,7 +50,7 @@ def untrained_checkpoint(path: Path, feeder: feeders.Feeder, chargers: int) -> P
     actor, _ = build_networks(config.architecture, layout, tuple(config.hidden), config.port_width)
     checkpoints.save(path, {
         "algo": "pi_td3", "config": asdict(config), "feeder": feeder.name, "n_chargers": chargers,
-        "obs_size": layout.size, "actor": actor.state_dict(), "seed": 0, "training_time_s": 0.0,
+        "n_buses": feeder.n_buses, "actor": actor.state_dict(), "seed": 0, "training_time_s": 0.0,
         "command": "untrained (benchmarks.stack_latency)",
     })  # fmt: skip
     return path

@@ -5,6 +5,8 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from simulator.layout import PORT_FEATURES, ObservationLayout
+
 
 def mlp(inputs: int, outputs: int, hidden: tuple[int, ...]) -> nn.Sequential:
     layers: list[nn.Module] = []
@@ -42,29 +44,6 @@ def soft_update(target: nn.Module, source: nn.Module, tau: float) -> None:
             t.lerp_(s, tau)
 
 
-class ObservationLayout:
-    """Where each block of the state of eq. (14) sits: 3 global values, p and q per non-slack bus, then SoC,
-    steps left and bus per charger (see `simulator.dynamics.ChargingPhysics.observe`)."""
-
-    def __init__(self, n_buses: int, n_chargers: int) -> None:
-        self.n_buses, self.n_chargers = n_buses, n_chargers
-        self.global_size = 3 + 2 * (n_buses - 1)
-        self.size = self.global_size + 3 * n_chargers
-
-    def split(self, observation: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """(global block [B, global_size], per-charger features [B, n_chargers, 5]): SoC, steps left, bus
-        position, and the net p and q at the charger's own bus."""
-        g, i, n = self.global_size, self.n_chargers, self.n_buses - 1
-        soc = observation[:, g : g + i]
-        steps_left = observation[:, g + i : g + 2 * i]
-        bus_position = observation[:, g + 2 * i : g + 3 * i]
-        # Clamped so that a malformed observation gives a wrong answer for that port, not an index error.
-        bus = ((bus_position * self.n_buses).round().long() - 1).clamp(0, n - 1)
-        p_bus = observation[:, 3 : 3 + n].gather(1, bus)
-        q_bus = observation[:, 3 + n : 3 + 2 * n].gather(1, bus)
-        return observation[:, :g], torch.stack([soc, steps_left, bus_position, p_bus, q_bus], dim=2)
-
-
 class PerChargerActor(nn.Module):
     """One small network shared by all chargers: each port's action from its own features and an embedding of
     the grid state. Learns from every port's experience at once, and fits any number of chargers."""
@@ -73,7 +52,7 @@ class PerChargerActor(nn.Module):
         super().__init__()
         self.layout = layout
         self.context = mlp(layout.global_size, port_width, hidden)
-        self.port = nn.Linear(5, port_width)
+        self.port = nn.Linear(PORT_FEATURES, port_width)
         self.head = nn.Sequential(nn.LayerNorm(port_width), nn.SiLU(), mlp(port_width, 1, (port_width,)))
 
     def forward(self, observation: torch.Tensor) -> torch.Tensor:
@@ -89,7 +68,7 @@ class PerChargerTwinCritic(nn.Module):
         super().__init__()
         self.layout = layout
         self.contexts = nn.ModuleList([mlp(layout.global_size, hidden[0], hidden[:1]) for _ in range(2)])
-        self.ports = nn.ModuleList([mlp(6, port_width, (port_width,)) for _ in range(2)])
+        self.ports = nn.ModuleList([mlp(PORT_FEATURES + 1, port_width, (port_width,)) for _ in range(2)])
         self.heads = nn.ModuleList([mlp(hidden[0] + 2 * port_width, 1, hidden) for _ in range(2)])
 
     def forward(self, observation: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

@@ -21,6 +21,7 @@ import numpy as np
 import scipy.sparse as sp
 import torch
 
+from simulator import power_flow
 from simulator.env import ChargingEnv
 from simulator.feeders import Feeder
 from simulator.fleet import EVParameters
@@ -52,7 +53,7 @@ class OracleSchedule:
 def sensitivities(feeder: Feeder, p_kw: np.ndarray, q_kvar: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """|V| [T, N] and d|V_n|/dp_b [T, N, N] (per kW) at the operating points, by autograd through the power flow."""
     p = torch.tensor(p_kw, requires_grad=True)
-    vm = feeder.power_flow.solve(p, torch.tensor(q_kvar)).raise_if_not_converged().vm_pu
+    vm = power_flow.solve(feeder, p, torch.tensor(q_kvar)).raise_if_not_converged().vm_pu
     jacobian = np.zeros((*p_kw.shape, feeder.n_buses))
     for n in range(1, feeder.n_buses):
         (grad,) = torch.autograd.grad(vm[:, n].sum(), p, retain_graph=n < feeder.n_buses - 1)

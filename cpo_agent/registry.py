@@ -35,11 +35,8 @@ def load_policy(name: str, *, feeder: Feeder, n_chargers: int, checkpoint: Path 
                 f"no checkpoint for {name!r} on {feeder.name} with {n_chargers} chargers at {path}; "
                 "train one with python -m cpo_agent.train or pass --checkpoint"
             )
-        obs_size = 3 + 2 * (feeder.n_buses - 1) + 3 * n_chargers
         try:
-            return checkpoints.load_actor_policy(
-                path, name=name, feeder=feeder.name, n_chargers=n_chargers, obs_size=obs_size
-            )
+            return checkpoints.load_actor_policy(path, name=name, feeder=feeder, n_chargers=n_chargers)
         except checkpoints.CheckpointError as exc:
             raise PolicyError(str(exc)) from exc
     if name in SB3_AGENTS:

@@ -5,20 +5,22 @@ from __future__ import annotations
 
 import copy
 from dataclasses import dataclass
+from typing import Literal
 
 import torch
 import torch.nn.functional as F
 
-from cpo_agent.networks import ObservationLayout, build_networks, soft_update
+from cpo_agent.networks import build_networks, soft_update
 from cpo_agent.replay import EpisodeReplay
 from simulator.dynamics import ChargingPhysics
+from simulator.layout import ObservationLayout
 
 
 @dataclass(frozen=True)
 class TD3Config:
     hidden: tuple[int, ...] = (128, 128)
     """Hidden layer widths of actor and critics."""
-    architecture: str = "per_charger"
+    architecture: Literal["per_charger", "mlp"] = "per_charger"
     """"per_charger" (one network shared by all ports) or "mlp" (the paper's flat network)."""
     port_width: int = 32
     """Width of the per-port layers of the per_charger architecture."""

@@ -8,19 +8,25 @@ every ``--eval-every`` transitions, keeps ``best.pt`` (highest mean validation r
 (resumable; the replay is not saved, so a resumed run refills it with its current policy before updating
 again), and logs every evaluation to ``evaluations.csv``. Deterministic for a seed on CPU when stopped by
 ``--max-env-steps`` (a wall-clock budget stops wherever the clock says).
+
+The command line is `TrainArgs` (the run) plus the chosen algorithm's config (`TD3Config` or `PITD3Config`),
+field by field (tyro): ``--help`` lists both with their doc lines. Every checkpoint stores both whole and the
+full command that reproduces the run; ``--resume`` continues with the stored algorithm config.
 """
 
 from __future__ import annotations
 
 import csv
+import sys
 import time
-from dataclasses import asdict
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated, Any, Generic, Literal, TypeVar
 
 import numpy as np
 import torch
-import typer
+import tyro
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
 from cpo_agent import checkpoints
@@ -34,11 +40,101 @@ from simulator.dynamics import ChargingPhysics, RewardWeights
 from simulator.env import ChargingEnv
 from simulator.runtime import set_threads
 
-app = typer.Typer(add_completion=False, pretty_exceptions_enable=False)
-
 VALIDATION_SEED = 900_001
 EVAL_FIELDS = ("env_steps", "updates", "wall_s", "mean_reward", "user_satisfaction_pct", "voltage_violation_pu",
                "costs_eur")  # fmt: skip
+
+
+@dataclass(frozen=True)
+class TrainArgs:
+    """The run: what to train on, for how long, and where to write it (the algorithm's config is apart)."""
+
+    algo: Literal["pi_td3", "td3"]
+    """Algorithm to train."""
+    out: Path
+    """Run folder (checkpoints, evaluations.csv)."""
+    feeder: str = "34bus"
+    """34bus or 123bus."""
+    chargers: int = 150
+    """Charging ports."""
+    budget_minutes: float = 60.0
+    """Wall-clock training budget [min] (validation time excluded)."""
+    seed: int = 0
+    """Seeds networks, noise and training scenarios."""
+    envs: int = 8
+    """Scenarios collected together."""
+    learning_starts: int = 2400
+    """Transitions before the first update."""
+    updates_per_step: int = 1
+    """Critic updates per batched env step."""
+    eval_every: int = 4800
+    """Transitions between validations."""
+    validation_scenarios: int = 8
+    """Size of the fixed validation set (seed 900001, never an evaluation seed)."""
+    replay_episodes: int = 200
+    """Episodes kept in the replay."""
+    load_multiplier: float = 1.0
+    """Scales every bus load of training and validation scenarios."""
+    max_env_steps: int | None = None
+    """Stop after this many transitions (deterministic runs)."""
+    n_steps: int = scenario.DEFAULT_STEPS
+    """Episode length in 15-minute steps."""
+    resume: Path | None = None
+    """Continue from a last.pt, with its stored algorithm config."""
+    user_weight: float = -10.0
+    """lambda_3 of the training reward (validation and evaluation keep the paper's -10)."""
+    departure_window: int = 4
+    """epsilon of the training reward, in steps (validation and evaluation keep the paper's 4)."""
+    min_satisfaction: float = 0.0
+    """best.pt only from validations at or above this user satisfaction [%], when any is."""
+    progress: bool = True
+    """Show a progress bar."""
+
+
+C = TypeVar("C", bound=TD3Config)
+
+
+@dataclass(frozen=True)
+class TrainCommand(Generic[C]):
+    """The whole command line: the run options and the algorithm config, both without a flag prefix."""
+
+    run: Annotated[TrainArgs, tyro.conf.OmitArgPrefixes]
+    config: Annotated[C, tyro.conf.OmitArgPrefixes]
+
+
+def parse(argv: Sequence[str]) -> tuple[TrainArgs, TD3Config]:
+    """Run options and algorithm config from a command line; ``--algo`` picks which config's flags exist."""
+    algo = "pi_td3"
+    for k, arg in enumerate(argv):
+        if arg == "--algo" and k + 1 < len(argv):
+            algo = argv[k + 1]
+        elif arg.startswith("--algo="):
+            algo = arg.split("=", 1)[1]
+    config_class = checkpoints.CONFIGS.get(algo, PITD3Config)
+    command = tyro.cli(TrainCommand[config_class], args=list(argv), prog="python -m cpo_agent.train")  # type: ignore[valid-type]
+    return command.run, command.config
+
+
+def command_line(args: TrainArgs, config: TD3Config) -> str:
+    """The command that reproduces a run: every run option and every config field, defaults included."""
+    parts = ["python -m cpo_agent.train"]
+    for item in (args, config):
+        for field in fields(item):
+            value = getattr(item, field.name)
+            flag = "--" + field.name.replace("_", "-")
+            if isinstance(value, bool):
+                parts.append(flag if value else f"--no-{flag[2:]}")
+            elif value is None:
+                continue
+            elif isinstance(value, tuple):
+                parts.append(f"{flag} {' '.join(_format(v) for v in value)}")
+            else:
+                parts.append(f"{flag} {_format(value)}")
+    return " ".join(parts)
+
+
+def _format(value: Any) -> str:
+    return f"{value:g}" if isinstance(value, float) else str(value)
 
 
 def build_agent(algo: str, physics: ChargingPhysics, config: TD3Config, generator: torch.Generator) -> TD3:
@@ -60,61 +156,34 @@ def validate(agent: TD3, feeder: feeders.Feeder, scenarios: list[scenario.Scenar
     }
 
 
-@app.command()
-def main(
-    algo: Annotated[str, typer.Option(help="pi_td3 or td3")],
-    out: Annotated[Path, typer.Option(help="run folder (checkpoints, evaluations.csv)")],
-    feeder: Annotated[str, typer.Option(help="34bus or 123bus")] = "34bus",
-    chargers: Annotated[int, typer.Option(help="ports")] = 150,
-    budget_minutes: Annotated[float, typer.Option(help="wall-clock training budget")] = 60.0,
-    seed: Annotated[int, typer.Option(help="seeds networks, noise and training scenarios")] = 0,
-    envs: Annotated[int, typer.Option(help="scenarios collected together")] = 8,
-    horizon: Annotated[int, typer.Option(help="PI-TD3 rollout length K")] = 10,
-    learning_starts: Annotated[int, typer.Option(help="transitions before the first update")] = 2400,
-    updates_per_step: Annotated[int, typer.Option(help="critic updates per batched env step")] = 1,
-    eval_every: Annotated[int, typer.Option(help="transitions between validations")] = 4800,
-    validation_scenarios: Annotated[int, typer.Option(help="size of the fixed validation set")] = 8,
-    replay_episodes: Annotated[int, typer.Option(help="episodes kept in the replay")] = 200,
-    load_multiplier: Annotated[float, typer.Option(help="scales every bus load")] = 1.0,
-    max_env_steps: Annotated[int | None, typer.Option(help="stop after this many transitions")] = None,
-    n_steps: Annotated[int, typer.Option(help="episode length")] = scenario.DEFAULT_STEPS,
-    resume: Annotated[Path | None, typer.Option(help="continue from a last.pt")] = None,
-    user_weight: Annotated[float, typer.Option(help="lambda_3 of the training reward (validation keeps -10)")] = -10.0,
-    departure_window: Annotated[int, typer.Option(help="epsilon of the training reward, in steps")] = 4,
-    min_satisfaction: Annotated[
-        float, typer.Option(help="best.pt only from validations at or above this satisfaction %, when any is")
-    ] = 0.0,
-    progress: Annotated[bool, typer.Option(help="show a progress bar")] = True,
-) -> None:
-    if algo not in checkpoints.CONFIGS:
-        raise typer.BadParameter(f"unknown algorithm {algo!r}; choose pi_td3 or td3", param_hint="--algo")
+def train(args: TrainArgs, config: TD3Config) -> Path:
+    """Train until the budget or ``max_env_steps``; returns the run folder."""
+    algo, feeder, chargers, seed = args.algo, args.feeder, args.chargers, args.seed
+    n_steps, envs = args.n_steps, args.envs
     set_threads(1)
     torch.manual_seed(seed)
     generator = torch.Generator().manual_seed(seed)
     grid = feeders.load(feeder)
-    config: TD3Config = PITD3Config(horizon=horizon) if algo == "pi_td3" else TD3Config()
     validation_set = scenario.generate_many(
-        grid, count=validation_scenarios, seed=VALIDATION_SEED, n_chargers=chargers, n_steps=n_steps,
-        load_multiplier=load_multiplier,
+        grid, count=args.validation_scenarios, seed=VALIDATION_SEED, n_chargers=chargers, n_steps=n_steps,
+        load_multiplier=args.load_multiplier,
     )  # fmt: skip
     first = validation_set[0]
-    training_weights = RewardWeights(user=user_weight, departure_window_steps=departure_window)
+    training_weights = RewardWeights(user=args.user_weight, departure_window_steps=args.departure_window)
     physics = ChargingPhysics(
         grid, first.charger_bus, ev=first.ev, step_minutes=first.step_minutes, weights=training_weights,
         dtype=torch.float32,
     )  # fmt: skip
     agent = build_agent(algo, physics, config, generator)
-    replay = EpisodeReplay(replay_episodes, n_steps, chargers, grid.n_buses)
+    replay = EpisodeReplay(args.replay_episodes, n_steps, chargers, grid.n_buses)
     env = ChargingEnv(grid, n_chargers=chargers, weights=training_weights)
     env_steps, episodes, trained_s, best_reward = 0, 0, 0.0, -np.inf
     best_meets_satisfaction = False
-    if resume is not None:
-        state = checkpoints.load(resume)
-        checkpoints.check_shape(
-            state, feeder=feeder, n_chargers=chargers, obs_size=physics.observation_size, path=resume
-        )
+    if args.resume is not None:
+        state = checkpoints.load(args.resume)
+        checkpoints.check_shape(state, feeder=grid, n_chargers=chargers, path=args.resume)
         if state["algo"] != algo:
-            raise typer.BadParameter(f"{resume} is a {state['algo']} run, not {algo}", param_hint="--resume")
+            raise ValueError(f"--resume: {args.resume} is a {state['algo']} run, not {algo}")
         config = checkpoints.config_from_dict(algo, state["config"])
         agent = build_agent(algo, physics, config, generator)
         agent.load_state(state["agent_state"])
@@ -122,9 +191,10 @@ def main(
         env_steps, episodes, trained_s = state["env_steps"], state["episodes"], state["training_time_s"]
         best_reward = state.get("best_reward", -np.inf)
         best_meets_satisfaction = state.get("best_meets_satisfaction", False)
+    out = args.out
     out.mkdir(parents=True, exist_ok=True)
     log_path = out / "evaluations.csv"
-    if resume is None or not log_path.exists():
+    if args.resume is None or not log_path.exists():
         with log_path.open("w", newline="") as handle:
             csv.writer(handle).writerow(EVAL_FIELDS)
 
@@ -132,11 +202,12 @@ def main(
         return {
             "algo": algo,
             "config": asdict(config),
+            "args": {key: str(value) if isinstance(value, Path) else value for key, value in asdict(args).items()},
             "feeder": feeder,
+            "n_buses": grid.n_buses,
             "n_chargers": chargers,
-            "obs_size": physics.observation_size,
             "seed": seed,
-            "load_multiplier": load_multiplier,
+            "load_multiplier": args.load_multiplier,
             "env_steps": env_steps,
             "episodes": episodes,
             "training_time_s": trained_s,
@@ -144,10 +215,7 @@ def main(
             "best_reward": best_reward,
             "best_meets_satisfaction": best_meets_satisfaction,
             "training_reward": asdict(training_weights),
-            "command": f"python -m cpo_agent.train --algo {algo} --feeder {feeder} --chargers {chargers} "
-            f"--budget-minutes {budget_minutes:g} --seed {seed} --horizon {horizon} --envs {envs} "
-            f"--user-weight {user_weight:g} --departure-window {departure_window} "
-            f"--min-satisfaction {min_satisfaction:g} --validation-scenarios {validation_scenarios}",
+            "command": command_line(args, config),
             "actor": agent.actor.state_dict(),
         }
 
@@ -158,7 +226,7 @@ def main(
             row = {"env_steps": env_steps, "updates": agent.updates, "wall_s": round(trained_s, 1), **validation}
             csv.writer(handle).writerow([row[name] for name in EVAL_FIELDS])
         # A checkpoint that meets the satisfaction floor always beats one that does not, whatever its reward.
-        meets = validation["user_satisfaction_pct"] >= min_satisfaction
+        meets = validation["user_satisfaction_pct"] >= args.min_satisfaction
         better = validation["mean_reward"] > best_reward
         if (meets and not best_meets_satisfaction) or (meets == best_meets_satisfaction and better):
             best_reward, best_meets_satisfaction = validation["mean_reward"], meets
@@ -167,26 +235,27 @@ def main(
         payload.update(agent_state=agent.state(), generator=generator.get_state())
         checkpoints.save(out / "last.pt", payload)
 
-    budget_s = budget_minutes * 60
-    limit = max_env_steps if max_env_steps is not None else None
+    budget_s = args.budget_minutes * 60
+    limit = args.max_env_steps
+    eval_every = args.eval_every
     next_eval = (env_steps // eval_every + 1) * eval_every
     columns = [TextColumn("{task.description}"), BarColumn(), TextColumn("{task.fields[status]}"), TimeElapsedColumn()]
-    with Progress(*columns, disable=not progress) as bar:
+    with Progress(*columns, disable=not args.progress) as bar:
         task = bar.add_task(f"{algo} {feeder}/{chargers}", total=budget_s, status="", completed=int(trained_s))
-        if resume is None:
+        if args.resume is None:
             evaluate_and_log()
         while trained_s < budget_s and (limit is None or env_steps < limit):
             started = time.perf_counter()
             batch = scenario.generate_many(
                 grid, count=envs, seed=seed * 1_000 + episodes // envs, n_chargers=chargers, n_steps=n_steps,
-                load_multiplier=load_multiplier,
+                load_multiplier=args.load_multiplier,
             )  # fmt: skip
             episodes += envs
             observation = env.reset(batch)
             energies, actions, rewards = [], [], []
             for _ in range(n_steps):
                 energies.append(env.energy.to(torch.float32))
-                if replay.transitions < learning_starts and agent.updates == 0:  # warm-up, not after a resume
+                if replay.transitions < args.learning_starts and agent.updates == 0:  # warm-up, not after a resume
                     action = torch.rand(envs, chargers, generator=generator) * 2 - 1
                 else:
                     action = agent.explore(observation.to(torch.float32))
@@ -195,8 +264,8 @@ def main(
                 rewards.append(result.reward.to(torch.float32))
                 observation = result.observation
                 env_steps += envs
-                if replay.transitions >= learning_starts:
-                    for _ in range(updates_per_step):
+                if replay.transitions >= args.learning_starts:
+                    for _ in range(args.updates_per_step):
                         agent.update(replay)
             assert env.exogenous is not None
             replay.add_episodes(
@@ -210,7 +279,17 @@ def main(
         evaluate_and_log()
     print(f"{algo}: {env_steps} env steps, {agent.updates} updates, {trained_s / 60:.1f} min; best validation "
           f"reward {best_reward:.6g}; checkpoints in {out}")  # fmt: skip
+    return out
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    """``python -m cpo_agent.train``: parse, train, and end with one line for a bad option."""
+    args, config = parse(sys.argv[1:] if argv is None else argv)
+    try:
+        train(args, config)
+    except ValueError as exc:
+        raise SystemExit(f"error: {exc}") from None
 
 
 if __name__ == "__main__":
-    app()
+    main()

@@ -20,8 +20,10 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from simulator import power_flow
 from simulator.feeders import Feeder
 from simulator.fleet import EVParameters
+from simulator.layout import ObservationLayout
 from simulator.power_flow import PowerFlowResult
 
 __all__ = ["ChargingPhysics", "Exogenous", "RewardTerms", "RewardWeights"]
@@ -98,6 +100,7 @@ class ChargingPhysics:
         dtype: torch.dtype = torch.float64,
     ) -> None:
         self.feeder = feeder
+        self.solver = power_flow.solver(feeder)
         self.ev = ev
         self.weights = weights or RewardWeights()
         self.dtype = dtype
@@ -110,8 +113,12 @@ class ChargingPhysics:
         self.bus_feature = self.charger_bus.to(dtype) / feeder.n_buses
 
     @property
+    def layout(self) -> ObservationLayout:
+        return ObservationLayout(self.feeder.n_buses, self.n_chargers)
+
+    @property
     def observation_size(self) -> int:
-        return 3 + 2 * (self.feeder.n_buses - 1) + 3 * self.n_chargers
+        return self.layout.size
 
     def observe(self, energy: torch.Tensor, exo: Exogenous) -> torch.Tensor:
         """State of eq. (14): [sin h, cos h, price, net injection p and q per non-slack bus (p.u.), SoC,
@@ -174,7 +181,7 @@ class ChargingPhysics:
         initial_v_pu: torch.Tensor | None = None,
     ) -> PowerFlowResult:
         p, q = self.bus_injections(power_kw, exo)
-        return self.feeder.power_flow.solve(p, q, iterations=pf_iterations, initial_v_pu=initial_v_pu)
+        return self.solver.solve(p, q, iterations=pf_iterations, initial_v_pu=initial_v_pu)
 
     def reward(
         self, power_kw: torch.Tensor, energy_after: torch.Tensor, vm_pu: torch.Tensor, exo: Exogenous

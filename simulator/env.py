@@ -13,6 +13,7 @@ import torch
 from simulator import feeders
 from simulator.dynamics import ChargingPhysics, Exogenous, RewardWeights
 from simulator.feeders import Feeder
+from simulator.layout import ObservationLayout
 from simulator.scenario import Scenario
 
 __all__ = ["ChargingEnv", "EpisodeMetrics", "ExogenousSeries", "StepResult"]
@@ -154,8 +155,12 @@ class ChargingEnv:
         self.voltage_history: list[np.ndarray] = []
 
     @property
+    def layout(self) -> ObservationLayout:
+        return ObservationLayout(self.feeder.n_buses, self.n_chargers)
+
+    @property
     def observation_size(self) -> int:
-        return 3 + 2 * (self.feeder.n_buses - 1) + 3 * self.n_chargers
+        return self.layout.size
 
     def reset(self, scenarios: Sequence[Scenario]) -> torch.Tensor:
         if not scenarios:

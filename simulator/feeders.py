@@ -10,18 +10,14 @@ from __future__ import annotations
 import io
 import os
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from functools import cached_property
 from importlib import resources
-from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import pandas as pd
 
-if TYPE_CHECKING:
-    from simulator.power_flow import PowerFlow
-
-__all__ = ["FEEDER_NAMES", "Feeder", "FeederError", "from_csv", "from_tables", "load"]
+__all__ = ["FEEDER_NAMES", "Feeder", "FeederError", "from_csv", "from_tables", "load", "validate_tables"]
 
 _RL_ADN_NETWORKS = "power_network_rl.data_sources.network_data"
 _PACKAGED = {
@@ -34,14 +30,20 @@ PathOrBuffer = str | os.PathLike[str] | io.TextIOBase
 
 
 class FeederError(ValueError):
-    """A feeder table that cannot describe a valid radial network; the message names the bad row."""
+    """Feeder tables that cannot describe a valid radial network: ``problems`` lists every one found, each
+    naming its row; the message joins them."""
+
+    def __init__(self, problems: str | list[str]) -> None:
+        self.problems = [problems] if isinstance(problems, str) else list(problems)
+        super().__init__("; ".join(self.problems))
 
 
 @dataclass(frozen=True, eq=False)
 class Feeder:
     """A balanced, radial distribution feeder with constant-power loads.
 
-    Buses are indexed 0..n_buses-1 in node-table order; index 0 is the slack bus. Arrays are read-only.
+    Buses are indexed 0..n_buses-1 in node-table order; index 0 is the slack bus. Arrays are read-only. Plain
+    data: solvers keep their own per-feeder state (`simulator.power_flow.solver`).
     """
 
     name: str
@@ -63,7 +65,6 @@ class Feeder:
     v_base_kv: float = 11.0
     notes: str = ""
     """How the data was obtained, e.g. where nominal loads come from."""
-    _cache: dict[str, Any] = field(default_factory=dict, repr=False, compare=False)
 
     @property
     def n_buses(self) -> int:
@@ -92,16 +93,6 @@ class Feeder:
         np.add.at(ybus, (self.line_from, self.line_to), -y_series)
         np.add.at(ybus, (self.line_to, self.line_from), -y_series)
         return ybus
-
-    @property
-    def power_flow(self) -> PowerFlow:
-        """The feeder's power-flow solver, built once (reduced matrices precomputed)."""
-        if "power_flow" not in self._cache:
-            from simulator.power_flow import PowerFlow
-
-            self._cache["power_flow"] = PowerFlow(self)
-        solver: PowerFlow = self._cache["power_flow"]
-        return solver
 
     def to_tables(self) -> tuple[pd.DataFrame, pd.DataFrame]:
         """The feeder as (nodes, lines) tables in the RL-ADN CSV format."""
@@ -182,121 +173,181 @@ def from_tables(
     v_base_kv: float = 11.0,
     notes: str = "",
 ) -> Feeder:
-    """Validate RL-ADN-style node and line tables and build a `Feeder`."""
+    """Validate RL-ADN-style node and line tables and build a `Feeder`.
+
+    Raises:
+        FeederError: with every problem `validate_tables` finds (``FeederError.problems``).
+    """
+    problems, checked = _validate(nodes, lines, s_base_kva=s_base_kva, v_base_kv=v_base_kv)
+    if problems or checked is None:
+        raise FeederError(problems)
+    for array in checked.values():
+        array.setflags(write=False)
+    return Feeder(name=name, s_base_kva=float(s_base_kva), v_base_kv=float(v_base_kv), notes=notes, **checked)
+
+
+def validate_tables(
+    nodes: pd.DataFrame, lines: pd.DataFrame, *, s_base_kva: float = 1000.0, v_base_kv: float = 11.0
+) -> list[str]:
+    """Every problem that keeps the node and line tables from describing a valid radial feeder; empty when valid.
+
+    Each problem names its table row (1-based, header excluded) and column. Checks that depend on an earlier
+    one (radiality needs valid line ends) run only once that earlier check passed.
+    """
+    return _validate(nodes, lines, s_base_kva=s_base_kva, v_base_kv=v_base_kv)[0]
+
+
+def _validate(
+    nodes: pd.DataFrame, lines: pd.DataFrame, *, s_base_kva: float, v_base_kv: float
+) -> tuple[list[str], dict[str, np.ndarray] | None]:
+    """(problems, the feeder's arrays when there are none)."""
+    problems: list[str] = []
     if not (np.isfinite(s_base_kva) and s_base_kva > 0 and np.isfinite(v_base_kv) and v_base_kv > 0):
-        raise FeederError(f"bases must be positive and finite, got S_base={s_base_kva} kVA, V_base={v_base_kv} kV")
-    nodes = _require_columns(nodes, "node", required=("NODES", "Tb"), optional={"PD": 0.0, "QD": 0.0})
-    lines = _require_columns(
-        lines, "line", required=("FROM", "TO", "R", "X"), optional={"B": 0.0, "STATUS": 1.0, "TAP": 1.0}
+        problems.append(f"bases must be positive and finite, got S_base={s_base_kva} kVA, V_base={v_base_kv} kV")
+    node_table = _require_columns(nodes, "node", ("NODES", "Tb"), {"PD": 0.0, "QD": 0.0}, problems)
+    line_table = _require_columns(
+        lines, "line", ("FROM", "TO", "R", "X"), {"B": 0.0, "STATUS": 1.0, "TAP": 1.0}, problems
     )
-    _check_finite(nodes, "node")
-    _check_finite(lines, "line")
-    for column, allowed in (("Ict", 0.0), ("Zct", 0.0)):
+    if node_table is None or line_table is None:
+        return problems, None
+    bad_nodes = _check_finite(node_table, "node", problems)
+    bad_lines = _check_finite(line_table, "line", problems)
+    bus_index = _check_nodes(node_table, bad_nodes, problems)
+    line_from, line_to, kept = _check_lines(line_table, bus_index, bad_lines, problems)
+    if problems:
+        return problems, None  # radiality is only meaningful for a node table and lines without faults
+    bus_ids = node_table["NODES"].to_numpy().astype(np.int64)
+    _check_radial(bus_ids.size, line_from, line_to, bus_ids, problems)
+    if problems:
+        return problems, None
+    return problems, {
+        "bus_ids": bus_ids,
+        "line_from": np.asarray(line_from, dtype=np.int64),
+        "line_to": np.asarray(line_to, dtype=np.int64),
+        "r_ohm": line_table["R"].to_numpy(dtype=float)[kept].copy(),
+        "x_ohm": line_table["X"].to_numpy(dtype=float)[kept].copy(),
+        "pd_kw": node_table["PD"].to_numpy(dtype=float).copy(),
+        "qd_kvar": node_table["QD"].to_numpy(dtype=float).copy(),
+    }
+
+
+def _check_nodes(nodes: pd.DataFrame, bad: set[tuple[int, str]], problems: list[str]) -> dict[int, int]:
+    """Load model, bus ids and the slack, skipping the ``bad`` (row, column) cells already reported; returns
+    bus id -> row index for the ids that are integers."""
+    for column in ("Ict", "Zct"):
         if column in nodes:
-            bad = np.flatnonzero(nodes[column].to_numpy(dtype=float) != allowed)
-            if bad.size:
-                raise FeederError(
-                    f"node row {bad[0] + 1}: {column}={nodes[column].iloc[bad[0]]}; "
-                    "only constant-power loads are supported"
-                )
-
-    bus_ids = nodes["NODES"].to_numpy()
-    if not np.all(bus_ids == np.round(bus_ids)):
-        raise FeederError("node ids must be integers")
-    bus_ids = bus_ids.astype(np.int64)
+            for index in np.flatnonzero(nodes[column].to_numpy(dtype=float) != 0.0):
+                row = int(index)
+                if (row, column) not in bad:
+                    value = nodes[column].iloc[row]
+                    problems.append(f"node row {row + 1}: {column}={value:g}; only constant-power loads are supported")
     seen: dict[int, int] = {}
-    for row, bus in enumerate(bus_ids):
-        if int(bus) in seen:
-            raise FeederError(f"node row {row + 1}: bus {bus} already defined in row {seen[int(bus)] + 1}")
-        seen[int(bus)] = row
+    for row, bus in enumerate(nodes["NODES"].to_numpy()):
+        if (row, "NODES") in bad:
+            continue
+        if bus != round(bus):
+            problems.append(f"node row {row + 1}: bus id {bus:g} is not an integer")
+        elif int(bus) in seen:
+            problems.append(f"node row {row + 1}: bus {int(bus)} already defined in row {seen[int(bus)] + 1}")
+        else:
+            seen[int(bus)] = row
+    slack_rows = [int(r) for r in np.flatnonzero(nodes["Tb"].to_numpy(dtype=float) == 1) if (int(r), "Tb") not in bad]
+    if not slack_rows:
+        problems.append("no slack bus: exactly one node row must have Tb = 1")
+    elif len(slack_rows) > 1:
+        rows = ", ".join(str(r + 1) for r in slack_rows)
+        problems.append(f"more than one slack bus: node rows {rows} have Tb = 1")
+    elif slack_rows[0] != 0:
+        problems.append(f"node row {slack_rows[0] + 1}: the slack bus must be the first row of the node table")
+    slack_load = [nodes[column].iloc[0] for column in ("PD", "QD") if (0, column) not in bad]
+    if any(value != 0 for value in slack_load):
+        problems.append("node row 1: the slack bus cannot carry a load (PD and QD must be 0)")
+    return seen
 
-    slack_rows = np.flatnonzero(nodes["Tb"].to_numpy(dtype=float) == 1)
-    if slack_rows.size == 0:
-        raise FeederError("no slack bus: exactly one node row must have Tb = 1")
-    if slack_rows.size > 1:
-        raise FeederError(f"more than one slack bus: node rows {', '.join(str(r + 1) for r in slack_rows)} have Tb = 1")
-    if slack_rows[0] != 0:
-        raise FeederError(f"node row {slack_rows[0] + 1}: the slack bus must be the first row of the node table")
 
-    pd_kw = nodes["PD"].to_numpy(dtype=float).copy()
-    qd_kvar = nodes["QD"].to_numpy(dtype=float).copy()
-    if pd_kw[0] != 0 or qd_kvar[0] != 0:
-        raise FeederError("node row 1: the slack bus cannot carry a load (PD and QD must be 0)")
-
+def _check_lines(
+    lines: pd.DataFrame, bus_index: dict[int, int], bad: set[tuple[int, str]], problems: list[str]
+) -> tuple[list[int], list[int], np.ndarray]:
+    """Ends, impedance and the unsupported features of every in-service line, skipping the ``bad`` cells;
+    returns (from, to, in service) of the lines whose ends are known buses."""
     in_service = lines["STATUS"].to_numpy(dtype=float) != 0
     line_from: list[int] = []
     line_to: list[int] = []
-    for row in range(len(lines)):
-        if not in_service[row]:
+    for index in np.flatnonzero(in_service):
+        row = int(index)
+        if (row, "STATUS") in bad:
             continue
         record = lines.iloc[row]
         where = f"line row {row + 1} ({record['FROM']:g}->{record['TO']:g})"
         ends = []
         for column in ("FROM", "TO"):
             bus = record[column]
-            if bus != round(bus) or int(bus) not in seen:
-                raise FeederError(f"{where}: {column} bus {bus:g} is not in the node table")
-            ends.append(seen[int(bus)])
-        if ends[0] == ends[1]:
-            raise FeederError(f"{where}: a line cannot connect a bus to itself")
+            if (row, column) in bad:
+                continue
+            if bus != round(bus) or int(bus) not in bus_index:
+                problems.append(f"{where}: {column} bus {bus:g} is not in the node table")
+            else:
+                ends.append(bus_index[int(bus)])
+        if len(ends) == 2 and ends[0] == ends[1]:
+            problems.append(f"{where}: a line cannot connect a bus to itself")
         r, x = float(record["R"]), float(record["X"])
-        if r < 0 or x < 0 or (r == 0 and x == 0):
-            raise FeederError(f"{where}: impedance R={r:g}, X={x:g} ohm; R and X must be >= 0 and not both zero")
-        if record["B"] != 0:
-            raise FeederError(f"{where}: line charging B={record['B']:g} is not supported (shunt-free model)")
-        if record["TAP"] != 1:
-            raise FeederError(f"{where}: off-nominal tap {record['TAP']:g} is not supported")
-        line_from.append(ends[0])
-        line_to.append(ends[1])
-
-    n_buses = bus_ids.size
-    _check_radial(n_buses, line_from, line_to, bus_ids)
-    mask = in_service
-    arrays = {
-        "bus_ids": bus_ids,
-        "line_from": np.asarray(line_from, dtype=np.int64),
-        "line_to": np.asarray(line_to, dtype=np.int64),
-        "r_ohm": lines["R"].to_numpy(dtype=float)[mask].copy(),
-        "x_ohm": lines["X"].to_numpy(dtype=float)[mask].copy(),
-        "pd_kw": pd_kw,
-        "qd_kvar": qd_kvar,
-    }
-    for array in arrays.values():
-        array.setflags(write=False)
-    return Feeder(name=name, s_base_kva=float(s_base_kva), v_base_kv=float(v_base_kv), notes=notes, **arrays)
+        if (row, "R") not in bad and (row, "X") not in bad and (r < 0 or x < 0 or (r == 0 and x == 0)):
+            problems.append(f"{where}: impedance R={r:g}, X={x:g} ohm; R and X must be >= 0 and not both zero")
+        if (row, "B") not in bad and record["B"] != 0:
+            problems.append(f"{where}: line charging B={record['B']:g} is not supported (shunt-free model)")
+        if (row, "TAP") not in bad and record["TAP"] != 1:
+            problems.append(f"{where}: off-nominal tap {record['TAP']:g} is not supported")
+        if len(ends) == 2:
+            line_from.append(ends[0])
+            line_to.append(ends[1])
+    return line_from, line_to, in_service
 
 
 def _require_columns(
-    table: pd.DataFrame, kind: str, *, required: tuple[str, ...], optional: Mapping[str, float]
-) -> pd.DataFrame:
+    table: pd.DataFrame,
+    kind: str,
+    required: tuple[str, ...],
+    optional: Mapping[str, float],
+    problems: list[str],
+) -> pd.DataFrame | None:
+    """The table with stripped column names, defaults for optional columns and every value numeric; None (and
+    the problems) when a required column is missing or the table is empty."""
     table = table.rename(columns=lambda c: str(c).strip())
     missing = [c for c in required if c not in table.columns]
     if missing:
-        raise FeederError(f"{kind} table is missing column(s) {', '.join(missing)}; it has {', '.join(table.columns)}")
+        problems.append(f"{kind} table is missing column(s) {', '.join(missing)}; it has {', '.join(table.columns)}")
+        return None
     if len(table) == 0:
-        raise FeederError(f"{kind} table has no rows")
+        problems.append(f"{kind} table has no rows")
+        return None
     table = table.copy()
     for column, default in optional.items():
         if column not in table.columns:
             table[column] = default
     for column in table.columns:
         converted = pd.to_numeric(table[column], errors="coerce")
-        bad = np.flatnonzero(converted.isna().to_numpy() & table[column].notna().to_numpy())
-        if bad.size:
-            raise FeederError(f"{kind} row {bad[0] + 1}: {column}={table[column].iloc[bad[0]]!r} is not a number")
+        text = converted.isna().to_numpy() & table[column].notna().to_numpy()
+        for row in np.flatnonzero(text):
+            problems.append(f"{kind} row {row + 1}: {column}={table[column].iloc[row]!r} is not a number")
         table[column] = converted
+        table.attrs.setdefault("text_cells", set()).update((int(row), column) for row in np.flatnonzero(text))
     return table
 
 
-def _check_finite(table: pd.DataFrame, kind: str) -> None:
+def _check_finite(table: pd.DataFrame, kind: str, problems: list[str]) -> set[tuple[int, str]]:
+    """Report every NaN or infinite value (text cells were reported as such); returns those (row, column)."""
     values = table.to_numpy(dtype=float)
-    bad = np.argwhere(~np.isfinite(values))
-    if bad.size:
-        row, col = bad[0]
-        raise FeederError(f"{kind} row {row + 1}: {table.columns[col]} is {values[row, col]} (must be a finite number)")
+    text_cells = table.attrs.get("text_cells", set())
+    for row, col in np.argwhere(~np.isfinite(values)):
+        if (int(row), table.columns[col]) in text_cells:
+            continue
+        problems.append(f"{kind} row {row + 1}: {table.columns[col]} is {values[row, col]} (must be a finite number)")
+    return {(int(row), str(table.columns[col])) for row, col in np.argwhere(~np.isfinite(values))}
 
 
-def _check_radial(n_buses: int, line_from: list[int], line_to: list[int], bus_ids: np.ndarray) -> None:
+def _check_radial(
+    n_buses: int, line_from: list[int], line_to: list[int], bus_ids: np.ndarray, problems: list[str]
+) -> None:
     parent = list(range(n_buses))
 
     def root(i: int) -> int:
@@ -308,12 +359,13 @@ def _check_radial(n_buses: int, line_from: list[int], line_to: list[int], bus_id
     for k, (a, b) in enumerate(zip(line_from, line_to, strict=True)):
         ra, rb = root(a), root(b)
         if ra == rb:
-            raise FeederError(
+            problems.append(
                 f"in-service line {k + 1} ({bus_ids[a]}->{bus_ids[b]}) closes a loop: the feeder must be radial"
             )
+            continue
         parent[ra] = rb
     slack_root = root(0)
     islanded = [int(bus_ids[i]) for i in range(n_buses) if root(i) != slack_root]
     if islanded:
         shown = ", ".join(str(b) for b in islanded[:10]) + (" ..." if len(islanded) > 10 else "")
-        raise FeederError(f"bus(es) {shown} are not connected to the slack bus")
+        problems.append(f"bus(es) {shown} are not connected to the slack bus")

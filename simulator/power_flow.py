@@ -20,18 +20,16 @@ docs/benchmarks.md.
 
 from __future__ import annotations
 
+import weakref
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
 
 from simulator import runtime
+from simulator.feeders import Feeder
 
-if TYPE_CHECKING:
-    from simulator.feeders import Feeder
-
-__all__ = ["PowerFlow", "PowerFlowError", "PowerFlowResult", "solve"]
+__all__ = ["PowerFlow", "PowerFlowError", "PowerFlowResult", "solve", "solver"]
 
 ArrayLike = torch.Tensor | np.ndarray
 # Scenarios per NumPy kernel call: keeps the work arrays in cache (larger batches ran ~2x slower per solve).
@@ -228,6 +226,18 @@ class PowerFlow:
         return PowerFlowResult(v_pu=v_full, vm_pu=v_full.abs(), iterations=used, converged=converged)
 
 
+_SOLVERS: weakref.WeakKeyDictionary[Feeder, PowerFlow] = weakref.WeakKeyDictionary()
+
+
+def solver(feeder: Feeder) -> PowerFlow:
+    """The feeder's solver, built once per feeder object (its reduced matrices cost an inversion) and dropped
+    with the feeder."""
+    found = _SOLVERS.get(feeder)
+    if found is None:
+        found = _SOLVERS[feeder] = PowerFlow(feeder)
+    return found
+
+
 def solve(
     feeder: Feeder,
     p_kw: ArrayLike,
@@ -253,7 +263,7 @@ def solve(
 
     Gradients of any function of ``v_pu``/``vm_pu`` flow to ``p_kw``/``q_kvar`` by autograd when they require grad.
     """
-    return feeder.power_flow.solve(
+    return solver(feeder).solve(
         p_kw, q_kvar, tol=tol, max_iter=max_iter, iterations=iterations, initial_v_pu=initial_v_pu
     )
 

@@ -1,6 +1,10 @@
 """TD3 and PI-TD3: updates, the physics-informed actor objective, checkpoints, determinism, and one test per
 defect of the paper's public code (../shared/reference-notes.md)."""
 
+import json
+from dataclasses import asdict
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -11,9 +15,10 @@ from cpo_agent.pi_td3 import PITD3, PITD3Config
 from cpo_agent.registry import PolicyError, load_policy
 from cpo_agent.replay import EpisodeReplay
 from cpo_agent.td3 import TD3, TD3Config
-from simulator import feeders, scenario
+from simulator import feeders, power_flow, scenario
 from simulator.dynamics import ChargingPhysics
 from simulator.env import ChargingEnv
+from simulator.layout import ObservationLayout
 
 CHARGERS, STEPS = 30, 48
 
@@ -81,13 +86,18 @@ def test_observation_layout_reads_each_block_at_its_offset(world):
     exo = env.exogenous.at(10)
     energy = torch.rand(4, CHARGERS, dtype=torch.float64) * 70
     obs = env.physics.observe(energy, exo)
+    layout = physics.layout
     n = world["feeder"].n_buses - 1
     torch.testing.assert_close(obs[:, 2], exo.price_charge * 10)
     torch.testing.assert_close(obs[:, 3 : 3 + n], -exo.net_load_kw[:, 1:] / 1000)
     torch.testing.assert_close(obs[:, 3 + n : 3 + 2 * n], -exo.load_kvar[:, 1:] / 1000)
     torch.testing.assert_close(obs[:, 3 + 2 * n : 3 + 2 * n + CHARGERS], energy / 70)
     torch.testing.assert_close(obs[:, 3 + 2 * n + CHARGERS : 3 + 2 * n + 2 * CHARGERS], exo.steps_left / 96)
-    assert obs.shape[1] == physics.observation_size
+    # The layout's named blocks are the same offsets, counted here by hand from eq. (14).
+    assert (layout.block("p"), layout.block("q")) == (slice(3, 3 + n), slice(3 + n, 3 + 2 * n))
+    assert layout.block("soc") == slice(3 + 2 * n, 3 + 2 * n + CHARGERS)
+    assert layout.block("bus") == slice(3 + 2 * n + 2 * CHARGERS, 3 + 2 * n + 3 * CHARGERS)
+    assert obs.shape[1] == physics.observation_size == layout.size == 3 + 2 * n + 3 * CHARGERS
 
 
 def test_k_step_model_rollout_under_logged_actions_reproduces_the_logged_trajectory(world):
@@ -151,7 +161,7 @@ def test_power_flow_inside_training_is_accurate(world):
     power = torch.full((8, CHARGERS), 22.0)
     rollout = physics.voltages(power.requires_grad_(), exo, pf_iterations=PITD3Config().power_flow_iterations)
     p, q = physics.bus_injections(power.detach(), exo)
-    exact = world["feeder"].power_flow.solve(p.double(), q.double())
+    exact = power_flow.solve(world["feeder"], p.double(), q.double())
     assert (rollout.vm_pu.detach().double() - exact.vm_pu).abs().max() < 1e-5
 
 
@@ -159,10 +169,10 @@ def smoke_run(tmp_path, algo, name, extra=()):
     args = [
         "--algo", algo, "--out", str(tmp_path / name), "--chargers", str(CHARGERS), "--n-steps", str(STEPS),
         "--envs", "2", "--learning-starts", "96", "--eval-every", "192", "--validation-scenarios", "2",
-        "--max-env-steps", "384", "--horizon", "4", "--no-progress", "--seed", "3", *extra,
+        "--max-env-steps", "384", "--no-progress", "--seed", "3",
+        *(("--horizon", "4") if algo == "pi_td3" else ()), *extra,
     ]  # fmt: skip
-    result = CliRunner().invoke(train.app, args)
-    assert result.exit_code == 0, result.output
+    train.main(args)
     return tmp_path / name
 
 
@@ -177,7 +187,12 @@ def test_training_smoke_produces_a_loadable_checkpoint(tmp_path, algo):
     action = policy.act(torch.zeros(2, 3 + 66 + 3 * CHARGERS, dtype=torch.float64))
     assert action.shape == (2, CHARGERS) and bool((action.abs() <= 1).all())
     payload = checkpoints.load(run / "best.pt")
-    assert {"config", "feeder", "n_chargers", "training_time_s", "validation", "command"} <= set(payload)
+    assert {"config", "args", "feeder", "n_buses", "n_chargers", "training_time_s", "validation", "command"} <= set(
+        payload
+    )
+    # The stored command reproduces the run: parsed again, it gives the stored options and config.
+    args, config = train.parse(payload["command"].split()[3:])
+    assert asdict(config) == payload["config"] and args.algo == algo and args.chargers == CHARGERS
     with pytest.raises(PolicyError, match="30 chargers"):
         load_policy(algo, feeder=feeder, n_chargers=40, checkpoint=run / "best.pt")
     with pytest.raises(PolicyError, match="123bus"):
@@ -202,8 +217,6 @@ def test_training_resumes_from_last_checkpoint(tmp_path):
 
 @pytest.mark.parametrize("architecture", ["mlp", "per_charger"])
 def test_both_architectures_train_and_the_per_charger_layout_reads_each_ports_bus(world, architecture):
-    from cpo_agent.networks import ObservationLayout
-
     physics, replay = world["physics"], world["replay"]
     config = PITD3Config(architecture=architecture, horizon=3, policy_delay=1)
     agent = PITD3(physics, config, torch.Generator().manual_seed(8))
@@ -251,3 +264,39 @@ def test_training_reward_and_satisfaction_floor_are_recorded_and_applied(tmp_pat
     with (run / "evaluations.csv").open() as handle:
         rewards = [float(row["mean_reward"]) for row in csv.DictReader(handle)]
     assert best["validation"]["mean_reward"] == max(rewards) and not best["best_meets_satisfaction"]
+
+
+SHIPPED_ACTIONS = Path(__file__).parent / "cases" / "shipped_actions.json"
+
+
+@pytest.mark.parametrize("name", sorted(json.loads(SHIPPED_ACTIONS.read_text())))
+def test_shipped_checkpoints_load_and_act_as_before_the_format_change(name):
+    """Actions recorded from the shipped files before checkpoints stored bus counts instead of sizes."""
+    algo, feeder_name, chargers = name.rsplit("_", 2)
+    feeder, n = feeders.load(feeder_name), int(chargers)
+    policy = load_policy(algo, feeder=feeder, n_chargers=n)
+    generator = torch.Generator().manual_seed(0)
+    observation = torch.rand(2, ObservationLayout(feeder.n_buses, n).size, generator=generator, dtype=torch.float64)
+    observation[:, -n:] = torch.randint(1, feeder.n_buses, (2, n), generator=generator).double() / feeder.n_buses
+    expected = torch.tensor(json.loads(SHIPPED_ACTIONS.read_text())[name], dtype=torch.float64)
+    torch.testing.assert_close(policy.act(observation).flatten(), expected, atol=2e-7, rtol=0)
+    assert checkpoints.load(checkpoints_path(algo, feeder_name, n))["format_version"] == checkpoints.FORMAT_VERSION
+
+
+def checkpoints_path(algo, feeder_name, n):
+    from cpo_agent.registry import shipped_checkpoint
+
+    return shipped_checkpoint(algo, feeder_name, n)
+
+
+def test_format_1_checkpoints_are_migrated_and_checked(tmp_path):
+    payload = checkpoints.load(checkpoints_path("td3", "34bus", 150))
+    old = {key: value for key, value in payload.items() if key != "n_buses"}
+    old.update(format_version=1, obs_size=3 + 2 * 33 + 3 * 150)
+    torch.save(old, tmp_path / "v1.pt")
+    migrated = checkpoints.load(tmp_path / "v1.pt")
+    assert migrated["n_buses"] == 34 and "obs_size" not in migrated
+    old["obs_size"] += 1
+    torch.save(old, tmp_path / "bad.pt")
+    with pytest.raises(checkpoints.CheckpointError, match="observation size 520"):
+        checkpoints.load(tmp_path / "bad.pt")

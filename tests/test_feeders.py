@@ -3,6 +3,7 @@ import json
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 import pytest
 
 from simulator import feeders
@@ -53,13 +54,20 @@ def test_admittance_rows_sum_to_zero_without_shunts():
 
 
 @pytest.mark.parametrize("case", sorted(p.name for p in CASES.iterdir()))
-def test_bad_feeder_gets_clear_error(case):
+def test_bad_feeder_reports_every_problem(case):
     folder = CASES / case
-    expected = json.loads((folder / "expected.json").read_text())
+    expected = json.loads((folder / "expected.json").read_text())["problems"]
     with pytest.raises(FeederError) as excinfo:
         feeders.from_csv(folder / "nodes.csv", folder / "lines.csv")
-    for fragment in expected["error_contains"]:
-        assert fragment in str(excinfo.value), f"{case}: {fragment!r} not in {excinfo.value!s}"
+    assert excinfo.value.problems == expected
+    assert str(excinfo.value) == "; ".join(expected)
+    nodes, lines = pd.read_csv(folder / "nodes.csv"), pd.read_csv(folder / "lines.csv")
+    assert feeders.validate_tables(nodes, lines) == expected
+
+
+def test_valid_feeder_has_no_problems():
+    nodes, lines = feeders.load("34bus").to_tables()
+    assert feeders.validate_tables(nodes, lines) == []
 
 
 def test_valid_tiny_feeder_loads_with_out_of_service_line():

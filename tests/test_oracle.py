@@ -7,7 +7,7 @@ import pandas as pd
 import pytest
 
 from cpo_agent.oracle import OracleConfig, solve_scenario
-from simulator import feeders, scenario
+from simulator import feeders, power_flow, scenario
 from simulator.fleet import EVParameters, Session
 
 STEPS = 12
@@ -57,7 +57,7 @@ def test_discharge_supports_voltage_and_replay_respects_every_bound(tiny):
     prices = [40.0] * STEPS
     sessions = [Session(0, 0, 12, 60.0), Session(1, 2, 9, 30.0)]
     sc = tiny_scenario(tiny, prices, sessions, load_kw=830.0)
-    heavy = tiny.power_flow.solve(sc.load_kw - sc.pv_kw, sc.load_kvar).vm_pu
+    heavy = power_flow.solve(tiny, sc.load_kw - sc.pv_kw, sc.load_kvar).vm_pu
     assert heavy.min() < 0.95, "the case needs an under-voltage that V2G can relieve"
     result = solve_scenario(tiny, sc, OracleConfig(shortfall_weight=1.0))
     power = result.power_kw

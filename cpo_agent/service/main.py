@@ -12,12 +12,12 @@ import torch
 import uvicorn
 
 from cpo_agent import registry
-from cpo_agent.networks import ObservationLayout
 from services import codec
 from services.bus import Bus
 from services.keys import Keys
 from services.schemas import Topology
 from simulator import feeders
+from simulator.layout import ObservationLayout
 from simulator.runtime import set_threads
 
 from .config import AgentSettings
