@@ -28,18 +28,18 @@ from cpo_agent.networks import build_networks
 from cpo_agent.pi_td3 import PITD3Config
 from cpo_agent.registry import load_policy, shipped_checkpoint
 from cpo_agent.service.controller import Controller, Limits
-from dso_feed.service import feed_message
+from dso_feed.feed import feed_message
 from services import codec
-from services.bus import Received
 from services.keys import Keys
 from services.schemas import FeedStep, Setpoints
 from services.stack import LocalStack, StackConfig
-from services.world import ScenarioSource
+from services.zenoh_session import Received
 from simulator import feeders
 from simulator.env import ChargingEnv
 from simulator.layout import ObservationLayout
 from simulator.runtime import set_threads
-from simulator.service.world import World
+from simulator.scenario_source import ScenarioSource
+from simulator.service.site_day import SiteDay
 
 app = typer.Typer(add_completion=False, pretty_exceptions_enable=False)
 
@@ -59,8 +59,8 @@ def untrained_checkpoint(path: Path, feeder: feeders.Feeder, chargers: int) -> P
 def in_process_ms(config: StackConfig, checkpoint: Path) -> np.ndarray:
     """The peer: the same step without processes or zenoh, per step in ms: the fleet telemetry and feed
     encoded, decoded and checked by the agent's controller, the decision, the setpoints encoded."""
-    source = ScenarioSource(config.stack_settings())
-    world = World(ChargingEnv(source.feeder, n_chargers=config.chargers), source.day(0), site="site1", first_step=0)
+    source = ScenarioSource(**config.stack_settings().replay_case())
+    world = SiteDay(ChargingEnv(source.feeder, n_chargers=config.chargers), source.day(0), site="site1", first_step=0)
     policy = load_policy("pi_td3", feeder=source.feeder, n_chargers=config.chargers, checkpoint=checkpoint)
     keys = Keys(config.feeder, "site1")
     controller = Controller(keys=keys, feeder=source.feeder, n_chargers=config.chargers, policy=policy,
@@ -91,7 +91,7 @@ def measure(feeder_name: str, chargers: int, steps: int, work: Path, port: int) 
     with LocalStack(config) as stack:
         stack.start("router")
         time.sleep(0.5)
-        probe = stack.enter_bus()
+        probe = stack.enter_session()
         probe.subscribe(keys.feed_step)
         probe.subscribe(keys.setpoints)
         for service in ("dso_feed", "cpo_agent"):

@@ -14,7 +14,7 @@ from typing import Annotated
 import typer
 import zenoh
 
-from services.bus import Bus
+from services.zenoh_session import ZenohSession
 
 app = typer.Typer(add_completion=False, pretty_exceptions_enable=False)
 
@@ -35,8 +35,8 @@ def main(
     if token is None:
         raise typer.BadParameter("give --token or --http")
     try:
-        with Bus(router, retry_forever=False) as bus:
-            alive = bus.alive(token, timeout_s=timeout_s)
+        with ZenohSession(router, retry_forever=False) as session:
+            alive = session.alive(token, timeout_s=timeout_s)
     except zenoh.ZError:
         alive = False
     sys.exit(0 if alive else 1)

@@ -38,11 +38,11 @@ def compare_offline(stack: LocalStack, online: Any) -> str:
     from cpo_agent.evaluation import evaluate_policy, markdown_table
     from cpo_agent.plots import voltage_plots
     from cpo_agent.registry import load_policy
-    from services.world import ScenarioSource
     from simulator.runtime import set_threads
+    from simulator.scenario_source import ScenarioSource
 
     set_threads(1)
-    source = ScenarioSource(stack.config.stack_settings())
+    source = ScenarioSource(**stack.config.stack_settings().replay_case())
     day = source.day(0)
     peers = [
         evaluate_policy(load_policy(name, feeder=source.feeder, n_chargers=day.n_chargers), source.feeder, [day],
@@ -74,7 +74,7 @@ def main(
         scenario_file=scenario_file, policy=policy, checkpoint=checkpoint,
         step_seconds=REAL_TIME_STEP_SECONDS if realtime else step_seconds, days=0 if realtime else 1,
         router_port=router_port, http_port=http_port,
-        extra={"simulator": {"SETPOINT_TIMEOUT_S": "60"}, "cpo_agent": {"FEED_TIMEOUT_S": "30"}} if realtime else {},
+        extra={"simulator": {"setpoint_timeout_s": 60}, "cpo_agent": {"feed_timeout_s": 30}} if realtime else {},
     )  # fmt: skip
     stop = threading.Event()
     signal.signal(signal.SIGINT, lambda *_: stop.set())

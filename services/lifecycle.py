@@ -6,6 +6,7 @@ import logging
 import signal
 import sys
 import threading
+from collections.abc import Callable
 from typing import TypeVar
 
 from pydantic import ValidationError
@@ -44,4 +45,22 @@ def load_settings(settings_class: type[S]) -> S:
             f"{prefix}{'_'.join(str(p) for p in error['loc']).upper()}: {error['msg']}" for error in exc.errors()
         )
         print(f"invalid configuration: {problems}", file=sys.stderr)
+        sys.exit(2)
+
+
+def run_service(
+    settings_class: type[S],
+    name: str,
+    run: Callable[[S, threading.Event], object],
+    *,
+    fatal: tuple[type[Exception], ...] = (),
+) -> None:
+    """The entry point every service shares: settings from the environment, logging, then ``run`` until SIGINT
+    or SIGTERM; an error of a ``fatal`` type ends the process with one logged line and exit code 2."""
+    settings = load_settings(settings_class)
+    log = configure_logging(getattr(settings, "log_level", "INFO"), name)
+    try:
+        run(settings, stop_on_signals())
+    except fatal as exc:
+        log.error("%s", exc)
         sys.exit(2)

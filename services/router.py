@@ -5,30 +5,41 @@ python -m services.router            (ROUTER_LISTEN=tcp/127.0.0.1:7447)
 
 from __future__ import annotations
 
+import logging
+import threading
+
 import zenoh
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-from services import bus
-from services.lifecycle import configure_logging, load_settings, stop_on_signals
+from services import zenoh_session
+from services.lifecycle import run_service
+
+log = logging.getLogger("router")
 
 
 class RouterSettings(BaseSettings):
-    model_config = SettingsConfigDict(env_prefix="ROUTER_", extra="ignore")
+    """Router settings, from ``ROUTER_*`` environment variables."""
+
+    model_config = SettingsConfigDict(env_prefix="ROUTER_", extra="ignore", frozen=True)
     listen: str = "tcp/127.0.0.1:7447"
+    """Endpoint the router listens on (loopback unless configured)."""
     log_level: str = "INFO"
 
 
-def main() -> None:
-    settings = load_settings(RouterSettings)
-    log = configure_logging(settings.log_level, "router")
-    stop = stop_on_signals()
-    session = zenoh.open(bus.config(mode="router", endpoint=settings.listen))
+def run(settings: RouterSettings, stop: threading.Event) -> None:
+    """Route until ``stop`` is set."""
+    session = zenoh.open(zenoh_session.config(mode="router", endpoint=settings.listen))
     log.info("zenoh router listening on %s", settings.listen)
     try:
         stop.wait()
     finally:
         session.close()
         log.info("router stopped")
+
+
+def main() -> None:
+    """``python -m services.router``."""
+    run_service(RouterSettings, "router", run)
 
 
 if __name__ == "__main__":

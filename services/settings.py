@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
@@ -29,3 +30,8 @@ class StackSettings(BaseSettings):
     steps: int = Field(default=96, gt=0)
     """Steps of a generated scenario (96 = one day of 15-minute steps)."""
     log_level: str = "INFO"
+
+    def replay_case(self) -> dict[str, Any]:
+        """The replayed case as keyword arguments of `simulator.scenario_source.ScenarioSource`."""
+        names = ("feeder", "chargers", "seed", "scenario_index", "scenario_file", "steps")
+        return {name: getattr(self, name) for name in names}

@@ -1,5 +1,10 @@
 """The local stack as real processes: a zenoh router and the three services, each started with the same
-command as its container in ``deploy/docker-compose.yml`` (`SERVICE_COMMANDS`), configured by environment."""
+command as its container in ``deploy/docker-compose.yml`` (`SERVICE_COMMANDS`), configured by environment.
+
+The environment of every service is derived from that service's own settings class (`SERVICE_SETTINGS`): a
+`StackConfig` field goes to each service whose settings have a field of the same name, `extra` adds
+service-specific fields by name, and the class validates the values and names the variables by its prefix.
+"""
 
 from __future__ import annotations
 
@@ -11,12 +16,19 @@ import sys
 import time
 import urllib.error
 import urllib.request
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import IO, Any
 
-from services.bus import Bus
+from pydantic import ValidationError
+from pydantic_settings import BaseSettings
+
+from cpo_agent.service.config import AgentSettings
+from dso_feed.config import FeedSettings
+from services.router import RouterSettings
 from services.settings import StackSettings
+from services.zenoh_session import ZenohSession
+from simulator.service.config import SimSettings
 
 SERVICE_COMMANDS: dict[str, list[str]] = {
     "router": ["python", "-m", "services.router"],
@@ -24,7 +36,12 @@ SERVICE_COMMANDS: dict[str, list[str]] = {
     "cpo_agent": ["python", "-m", "cpo_agent.service"],
     "simulator": ["python", "-m", "simulator.service"],
 }
-PREFIXES = {"dso_feed": "DSO_FEED_", "cpo_agent": "CPO_AGENT_", "simulator": "SIM_"}
+SERVICE_SETTINGS: dict[str, type[BaseSettings]] = {
+    "router": RouterSettings,
+    "dso_feed": FeedSettings,
+    "cpo_agent": AgentSettings,
+    "simulator": SimSettings,
+}
 START_ORDER = ("router", "dso_feed", "cpo_agent", "simulator")
 
 
@@ -34,6 +51,8 @@ class StackError(RuntimeError):
 
 @dataclass
 class StackConfig:
+    """One local stack. Fields named like a service setting are that setting (see the module doc)."""
+
     out: Path
     """Logs, and the simulator's summary.json / power_kw.npy / vm_pu.npy."""
     feeder: str = "34bus"
@@ -48,37 +67,54 @@ class StackConfig:
     days: int = 1
     router_port: int = 7447
     http_port: int = 8000
-    extra: dict[str, dict[str, str]] = field(default_factory=dict)
-    """Additional settings per service, without the prefix: {"simulator": {"SETPOINT_TIMEOUT_S": "1"}}."""
+    extra: dict[str, dict[str, Any]] = field(default_factory=dict)
+    """More settings per service by field name: {"simulator": {"setpoint_timeout_s": 1}}."""
+
+    @property
+    def router_endpoint(self) -> str:
+        return f"tcp/127.0.0.1:{self.router_port}"
 
     def stack_settings(self) -> StackSettings:
         """The case the services replay, as they read it from their environment."""
-        return StackSettings(
-            feeder=self.feeder, chargers=self.chargers, seed=self.seed, scenario_index=self.scenario_index,
-            scenario_file=self.scenario_file, steps=self.steps,
-        )  # fmt: skip
+        return StackSettings.model_validate(self._values(StackSettings))
+
+    def settings(self, service: str) -> BaseSettings:
+        """The settings ``service`` will read from its environment, validated here first."""
+        settings_class = SERVICE_SETTINGS[service]
+        extra = {key.lower(): value for key, value in self.extra.get(service, {}).items()}
+        unknown = sorted(set(extra) - set(settings_class.model_fields))
+        if unknown:
+            raise StackError(f"{service} has no setting {', '.join(unknown)}")
+        values = self._values(settings_class) | extra
+        try:
+            return settings_class(**values)
+        except ValidationError as exc:
+            raise StackError(f"invalid settings for {service}: {exc}") from None
 
     def environment(self, service: str) -> dict[str, str]:
-        env = {k: v for k, v in os.environ.items() if not k.startswith(("DSO_FEED_", "CPO_AGENT_", "SIM_"))}
+        """The process environment of ``service``: ours without any service's variables, plus its settings."""
+        prefixes = tuple(cls.model_config.get("env_prefix", "") for cls in SERVICE_SETTINGS.values())
+        env = {k: v for k, v in os.environ.items() if not k.startswith(prefixes)}
         env["PYTHONUNBUFFERED"] = "1"
-        if service == "router":
-            env["ROUTER_LISTEN"] = f"tcp/127.0.0.1:{self.router_port}"
-            return env
-        common: dict[str, Any] = {
-            "ROUTER": f"tcp/127.0.0.1:{self.router_port}", "FEEDER": self.feeder, "CHARGERS": self.chargers,
-            "SEED": self.seed, "SCENARIO_INDEX": self.scenario_index, "STEPS": self.steps,
-        }  # fmt: skip
-        if self.scenario_file is not None:
-            common["SCENARIO_FILE"] = self.scenario_file
-        if service == "cpo_agent":
-            common |= {"POLICY": self.policy, "HTTP_PORT": self.http_port}
-            if self.checkpoint is not None:
-                common["CHECKPOINT"] = self.checkpoint
-        if service == "simulator":
-            common |= {"STEP_SECONDS": self.step_seconds, "DAYS": self.days, "SUMMARY_DIR": self.out}
-        common |= self.extra.get(service, {})
-        env.update({PREFIXES[service] + key: str(value) for key, value in common.items()})
+        env.update(settings_environment(self.settings(service)))
         return env
+
+    def _values(self, settings_class: type[BaseSettings]) -> dict[str, Any]:
+        names = settings_class.model_fields
+        derived = {"router": self.router_endpoint, "listen": self.router_endpoint, "summary_dir": self.out}
+        values = {f.name: getattr(self, f.name) for f in fields(self) if f.name in names}
+        return values | {name: value for name, value in derived.items() if name in names}
+
+
+def settings_environment(settings: BaseSettings) -> dict[str, str]:
+    """Settings as the environment variables its class reads (None values left out: they are the default)."""
+    prefix = type(settings).model_config.get("env_prefix", "")
+    env = {}
+    for name, value in settings.model_dump(mode="json").items():
+        if value is not None:
+            text = value if isinstance(value, str) else json.dumps(value)
+            env[f"{prefix}{name.upper()}"] = text
+    return env
 
 
 class LocalStack:
@@ -88,7 +124,7 @@ class LocalStack:
         self.config = config
         self.processes: dict[str, subprocess.Popen[bytes]] = {}
         self._logs: dict[str, IO[bytes]] = {}
-        self._buses: list[Bus] = []
+        self._sessions: list[ZenohSession] = []
         config.out.mkdir(parents=True, exist_ok=True)
 
     def __enter__(self) -> LocalStack:
@@ -99,10 +135,11 @@ class LocalStack:
 
     def start(self, service: str) -> None:
         command = [sys.executable, *SERVICE_COMMANDS[service][1:]]
+        environment = self.config.environment(service)
         log = self._logs.get(service) or (self.config.out / f"{service}.log").open("ab")
         self._logs[service] = log
         self.processes[service] = subprocess.Popen(
-            command, env=self.config.environment(service), stdout=log, stderr=subprocess.STDOUT,
+            command, env=environment, stdout=log, stderr=subprocess.STDOUT,
             cwd=Path(__file__).resolve().parent.parent,
         )  # fmt: skip
 
@@ -135,17 +172,17 @@ class LocalStack:
         process.kill()
         process.wait()
 
-    def enter_bus(self) -> Bus:
+    def enter_session(self) -> ZenohSession:
         """A client session of the caller's own on this stack's router (start the router first: opening waits
         for it), closed with the stack."""
-        bus = Bus(f"tcp/127.0.0.1:{self.config.router_port}").__enter__()
-        self._buses.append(bus)
-        return bus
+        session = ZenohSession(self.config.router_endpoint).__enter__()
+        self._sessions.append(session)
+        return session
 
     def stop_all(self) -> dict[str, float]:
-        for bus in self._buses:
-            bus.close()
-        self._buses.clear()
+        for session in self._sessions:
+            session.close()
+        self._sessions.clear()
         times: dict[str, float] = {}
         errors = []
         for service in reversed(START_ORDER):

@@ -8,13 +8,10 @@ import pytest
 import yaml
 import zenoh  # noqa: F401 - the version below is the installed package's
 
-from cpo_agent.service.config import AgentSettings
-from dso_feed.config import FeedSettings
-from services.stack import PREFIXES, SERVICE_COMMANDS
-from simulator.service.config import SimSettings
+from services.stack import SERVICE_COMMANDS, SERVICE_SETTINGS
 
 DEPLOY = Path(__file__).resolve().parent.parent / "deploy"
-SETTINGS = {"dso_feed": FeedSettings, "cpo_agent": AgentSettings, "simulator": SimSettings}
+PREFIXES = {name: cls.model_config["env_prefix"] for name, cls in SERVICE_SETTINGS.items()}
 
 
 @pytest.fixture(scope="module")
@@ -35,11 +32,11 @@ def test_services_run_the_launcher_command_with_known_settings(compose, service)
     assert spec["build"]["dockerfile"] == "deploy/Dockerfile"
     environment = spec["environment"]
     assert environment[f"{PREFIXES[service]}ROUTER"] == "tcp/router:7447"
-    fields = set(SETTINGS[service].model_fields)
+    fields = set(SERVICE_SETTINGS[service].model_fields)
     for name in environment:
         assert name.startswith(PREFIXES[service]), name
         assert name.removeprefix(PREFIXES[service]).lower() in fields, f"{name} is not a setting of {service}"
-    SETTINGS[service](**{k.removeprefix(PREFIXES[service]).lower(): v for k, v in environment.items()})
+    SERVICE_SETTINGS[service](**{k.removeprefix(PREFIXES[service]).lower(): v for k, v in environment.items()})
     check = spec["healthcheck"]["test"]
     assert check[:4] == ["CMD", "python", "-m", "services.health"]
 

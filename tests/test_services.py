@@ -11,16 +11,15 @@ import torch
 
 from cpo_agent.policies import ChargeAsFastAsPossible
 from cpo_agent.service.controller import Controller, Limits
-from dso_feed.service import feed_message, topology_message
+from dso_feed.feed import feed_message, topology_message
 from services import codec
-from services.bus import Received
 from services.keys import Keys
 from services.schemas import FeedStep, FleetTelemetry, Setpoints, Topology
-from services.settings import StackSettings
-from services.world import ScenarioSource
+from services.zenoh_session import Received
 from simulator import feeders, scenario
 from simulator.env import ChargingEnv
-from simulator.service.world import World
+from simulator.scenario_source import ScenarioSource
+from simulator.service.site_day import SiteDay
 
 KEYS = Keys("34bus", "site1")
 CHARGERS = 12
@@ -28,12 +27,12 @@ CHARGERS = 12
 
 @pytest.fixture(scope="module")
 def source():
-    return ScenarioSource(StackSettings(feeder="34bus", chargers=CHARGERS, seed=3, steps=40))
+    return ScenarioSource("34bus", chargers=CHARGERS, seed=3, steps=40)
 
 
 @pytest.fixture
 def world(source):
-    return World(ChargingEnv(source.feeder, n_chargers=CHARGERS), source.day(0), site="site1", first_step=0)
+    return SiteDay(ChargingEnv(source.feeder, n_chargers=CHARGERS), source.day(0), site="site1", first_step=0)
 
 
 def received(key, payload, at=None):
@@ -221,9 +220,9 @@ def test_agent_state_matches_the_environment_observation(source, world):
 def test_scenario_file_must_match_the_stack(tmp_path, source):
     path = tmp_path / "day.npz"
     scenario.save_scenarios(path, [source.day(0)])
-    assert ScenarioSource(StackSettings(feeder="34bus", chargers=CHARGERS, scenario_file=path)).n_steps == 40
+    assert ScenarioSource("34bus", chargers=CHARGERS, seed=1, scenario_file=path).n_steps == 40
     with pytest.raises(scenario.ScenarioError, match="chargers"):
-        ScenarioSource(StackSettings(feeder="34bus", chargers=CHARGERS + 1, scenario_file=path))
+        ScenarioSource("34bus", chargers=CHARGERS + 1, seed=1, scenario_file=path)
 
 
 def test_step_clock_paces_and_wakes_for_stop():
@@ -244,9 +243,9 @@ def test_step_clock_paces_and_wakes_for_stop():
 
 
 def test_warm_up_payloads_never_reach_the_inbox():
-    from services.bus import WARMUP, Bus
+    from services.zenoh_session import WARMUP, ZenohSession
 
-    bus = Bus("tcp/127.0.0.1:1")
+    session = ZenohSession("tcp/127.0.0.1:1")
     samples = []
 
     class Session:
@@ -254,8 +253,8 @@ def test_warm_up_payloads_never_reach_the_inbox():
             samples.append(callback)
             return type("Handle", (), {"undeclare": lambda self: None})()
 
-    bus._session = Session()
-    bus.subscribe("k")
+    session._session = Session()
+    session.subscribe("k")
 
     class Sample:
         def __init__(self, payload):
@@ -264,7 +263,7 @@ def test_warm_up_payloads_never_reach_the_inbox():
 
     samples[0](Sample(WARMUP + bytes(100)))
     samples[0](Sample(b"{}"))
-    assert bus.inbox.qsize() == 1 and bus.inbox.get().payload == b"{}"
+    assert session.inbox.qsize() == 1 and session.inbox.get().payload == b"{}"
 
 
 def test_telemetry_reports_each_departure_once_and_is_repeatable(world):

@@ -10,14 +10,14 @@ import orjson
 import pytest
 
 from cpo_agent.registry import load_policy
-from dso_feed.service import feed_message, topology_message
+from dso_feed.feed import feed_message, topology_message
 from services import codec
 from services.keys import Keys
 from services.schemas import Clock, FeedStep, FleetTelemetry
 from services.stack import LocalStack, StackConfig
-from services.world import ScenarioSource
 from simulator import feeders, scenario
 from simulator.env import ChargingEnv
+from simulator.scenario_source import ScenarioSource
 
 CHARGERS = 150
 KEYS = Keys("34bus", "site1")
@@ -78,12 +78,12 @@ def test_online_equals_offline(tmp_path, replay):
     assert np.allclose(latest["power_kw"], power[-1], atol=1e-9)
 
 
-def collect(bus, until, timeout_s=60.0):
+def collect(session, until, timeout_s=60.0):
     """Read the test's inbox until ``until(messages)`` holds; returns the last message of each key."""
     last = {}
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
-        received = bus.next(timeout_s=0.2)
+        received = session.next(timeout_s=0.2)
         if received is not None:
             last[received.key] = received.payload
             if until(last):
@@ -101,13 +101,13 @@ def clock_at_least(step):
 def test_bad_input_is_rejected_counted_and_survived(tmp_path, replay):
     path, day = replay
     config = stack_config(tmp_path, path, step_seconds=0.15)
-    source = ScenarioSource(config.stack_settings())
+    source = ScenarioSource(**config.stack_settings().replay_case())
     with LocalStack(config) as stack:
         stack.start_all()
-        bus = stack.enter_bus()
+        session = stack.enter_session()
         for key in (KEYS.clock, KEYS.fleet, KEYS.feed_step):
-            bus.subscribe(key)
-        last = collect(bus, clock_at_least(24))
+            session.subscribe(key)
+        last = collect(session, clock_at_least(24))
         feed = codec.decode(last[KEYS.feed_step], FeedStep)
         fleet = codec.decode(last[KEYS.fleet], FleetTelemetry)
         step = codec.decode(last[KEYS.clock], Clock).step
@@ -137,7 +137,7 @@ def test_bad_input_is_rejected_counted_and_survived(tmp_path, replay):
         }  # fmt: skip
         for key, payloads in bad.items():
             for payload in payloads:
-                bus.publish(key, payload)
+                session.publish(key, payload)
         summary = stack.wait_simulator(timeout_s=120)
         status = stack.get_json("/status")
         times = {name: stack.stop(name, sig=signal.SIGINT) for name in ("cpo_agent", "dso_feed", "router")}
@@ -176,13 +176,13 @@ def test_faults_feed_agent_and_router_restarts(tmp_path):
     day = scenario.generate(feeder, seed=23, n_chargers=CHARGERS, n_steps=200, start="2020-08-03 05:00")
     path = tmp_path / "day.npz"
     scenario.save_scenarios(path, [day])
-    extra = {"simulator": {"SETPOINT_TIMEOUT_S": "1.0"}, "cpo_agent": {"MAX_FEED_AGE_STEPS": "3"}}
+    extra = {"simulator": {"setpoint_timeout_s": 1.0}, "cpo_agent": {"max_feed_age_steps": 3}}
     config = stack_config(tmp_path, path, step_seconds=0.2, extra=extra)
     with LocalStack(config) as stack:
         stack.start_all()
-        bus = stack.enter_bus()
-        bus.subscribe(KEYS.clock)
-        collect(bus, clock_at_least(5))
+        session = stack.enter_session()
+        session.subscribe(KEYS.clock)
+        collect(session, clock_at_least(5))
         stack.kill("dso_feed")  # the DSO feed dies mid-day
         degraded = wait_status(stack, lambda s: s["decisions"].get("safe_fallback", 0) >= 2)
         assert degraded["decisions"].get("stale_feed", 0) == 3 and degraded["mode"] == "safe_fallback"
@@ -212,7 +212,7 @@ def test_faults_feed_agent_and_router_restarts(tmp_path):
 
 def test_agent_refuses_a_policy_of_another_shape_with_a_clear_error(tmp_path, replay):
     path, _ = replay
-    config = stack_config(tmp_path, path, extra={"cpo_agent": {"CHARGERS": "151"}})
+    config = stack_config(tmp_path, path, extra={"cpo_agent": {"chargers": 151}})
     with LocalStack(config) as stack:
         stack.start("cpo_agent")
         process = stack.processes["cpo_agent"]

@@ -23,9 +23,9 @@ import torch
 
 from cpo_agent.policies import Policy
 from services import codec
-from services.bus import Received
 from services.keys import Keys
 from services.schemas import FeedStep, FleetTelemetry, Mode, Setpoints, Topology, Voltages
+from services.zenoh_session import Received
 from simulator.dynamics import ChargingPhysics, Exogenous
 from simulator.feeders import Feeder
 from simulator.fleet import EVParameters, charger_buses

@@ -13,9 +13,11 @@ import uvicorn
 
 from cpo_agent import registry
 from services import codec
-from services.bus import Bus
+from services.codec import MessageError
 from services.keys import Keys
+from services.lifecycle import run_service
 from services.schemas import Topology
+from services.zenoh_session import ZenohSession
 from simulator import feeders
 from simulator.layout import ObservationLayout
 from simulator.runtime import set_threads
@@ -49,10 +51,12 @@ def build_controller(settings: AgentSettings) -> tuple[Controller, dict[str, Any
     return controller, policy_info(policy, settings)
 
 
-def verify_topology(bus: Bus, controller: Controller, settings: AgentSettings, stop: threading.Event) -> None:
+def verify_topology(
+    session: ZenohSession, controller: Controller, settings: AgentSettings, stop: threading.Event
+) -> None:
     deadline = time.monotonic() + settings.topology_timeout_s
     while not stop.is_set() and time.monotonic() < deadline:
-        payload = bus.query(controller.keys.topology, timeout_s=1.0)
+        payload = session.query(controller.keys.topology, timeout_s=1.0)
         if payload is not None:
             controller.verify_topology(codec.decode(payload, Topology))  # a wrong feeder ends the service
             log.info("topology of %s verified against the DSO feed", settings.feeder)
@@ -69,25 +73,31 @@ def run(settings: AgentSettings, stop: threading.Event) -> None:
         uvicorn.Config(build_app(controller, info), host=settings.http_host, port=settings.http_port,
                        log_level="warning")
     )  # fmt: skip
-    with Bus(settings.router) as bus:
+    with ZenohSession(settings.router) as session:
         for key in (keys.feed_step, keys.fleet, keys.voltages, keys.topology):
-            bus.subscribe(key)
-        bus.declare(keys.setpoints)
-        verify_topology(bus, controller, settings, stop)
+            session.subscribe(key)
+        session.declare(keys.setpoints)
+        verify_topology(session, controller, settings, stop)
         http = threading.Thread(target=server.run, name="http", daemon=True)
         http.start()
-        bus.announce(keys.alive("cpo_agent"))
-        bus.warm_when_alive(keys.setpoints, token=keys.alive("simulator"), size=24 * settings.chargers + 256, stop=stop)
+        session.announce(keys.alive("cpo_agent"))
+        setpoints_size = 24 * settings.chargers + 256
+        session.warm_when_alive(keys.setpoints, token=keys.alive("simulator"), size=setpoints_size, stop=stop)
         log.info("running %s for %s/%d chargers; status on http://%s:%d/status", info["name"], settings.feeder,
                  settings.chargers, settings.http_host, settings.http_port)  # fmt: skip
         try:
             while not stop.is_set():
-                received = bus.next(timeout_s=controller.wait_s(time.monotonic()))
+                received = session.next(timeout_s=controller.wait_s(time.monotonic()))
                 if received is not None:
                     controller.receive(received)
                 if controller.ready(time.monotonic()):
-                    bus.publish(keys.setpoints, codec.encode(controller.decide()))
+                    session.publish(keys.setpoints, codec.encode(controller.decide()))
         finally:
             server.should_exit = True
             http.join(timeout=5)
     log.info("stopped at step %d", controller.last_decided_step)
+
+
+def main() -> None:
+    """``python -m cpo_agent.service``: a policy that does not fit, or a wrong DSO topology, ends it (exit 2)."""
+    run_service(AgentSettings, "cpo_agent", run, fatal=(registry.PolicyError, MessageError))

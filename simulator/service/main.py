@@ -14,26 +14,27 @@ from typing import Any
 import numpy as np
 
 from services import codec
-from services.bus import Bus
 from services.clock import StepClock
 from services.keys import Keys
+from services.lifecycle import run_service
 from services.schemas import Setpoints
-from services.world import ScenarioSource
+from services.zenoh_session import ZenohSession
 from simulator.env import ChargingEnv
 from simulator.runtime import set_threads
+from simulator.scenario_source import ScenarioSource
 
 from .config import SimSettings
-from .world import World
+from .site_day import SiteDay
 
 log = logging.getLogger("simulator")
 WARMUP_GRACE_S = 0.5
-"""Pause after the peers are up, for the agent to warm its setpoints route (see `services.bus.WARMUP`)."""
+"""Pause after the peers are up, for the agent to warm its setpoints route (see `services.zenoh_session.WARMUP`)."""
 
 
-def wait_for_peers(bus: Bus, keys: Keys, settings: SimSettings, stop: threading.Event) -> None:
+def wait_for_peers(session: ZenohSession, keys: Keys, settings: SimSettings, stop: threading.Event) -> None:
     deadline = time.monotonic() + settings.wait_for_peers_s
     for service in ("dso_feed", "cpo_agent"):
-        while not bus.alive(keys.alive(service), timeout_s=0.5):
+        while not session.alive(keys.alive(service), timeout_s=0.5):
             if stop.is_set() or time.monotonic() > deadline:
                 log.warning("%s is not up after %.0f s; starting anyway", service, settings.wait_for_peers_s)
                 return
@@ -43,7 +44,7 @@ def wait_for_peers(bus: Bus, keys: Keys, settings: SimSettings, stop: threading.
 def run(settings: SimSettings, stop: threading.Event) -> dict[str, Any]:
     """Replay ``settings.days`` days (or until ``stop``); returns the summary it also writes."""
     set_threads(1)
-    source = ScenarioSource(settings)
+    source = ScenarioSource(**settings.replay_case())
     keys = Keys(settings.feeder, settings.site)
     env = ChargingEnv(source.feeder, n_chargers=settings.chargers)
     rejected: Counter[str] = Counter()
@@ -51,32 +52,32 @@ def run(settings: SimSettings, stop: threading.Event) -> dict[str, Any]:
     applied: list[np.ndarray] = []
     vm_pu: list[np.ndarray] = []
     missed = 0
-    with Bus(settings.router) as bus:
-        bus.subscribe(keys.setpoints)
-        bus.declare(keys.clock, keys.fleet, keys.voltages)
-        bus.announce(keys.alive("simulator"))
-        wait_for_peers(bus, keys, settings, stop)
-        world = World(env, source.day(0), site=settings.site, first_step=0)
-        bus.warm(keys.clock, size=len(codec.encode(world.clock())))
-        bus.warm(keys.fleet, size=len(codec.encode(world.telemetry())))
-        bus.warm(keys.voltages, size=16 * source.feeder.n_buses + 256)
+    with ZenohSession(settings.router) as session:
+        session.subscribe(keys.setpoints)
+        session.declare(keys.clock, keys.fleet, keys.voltages)
+        session.announce(keys.alive("simulator"))
+        wait_for_peers(session, keys, settings, stop)
+        world = SiteDay(env, source.day(0), site=settings.site, first_step=0)
+        session.warm(keys.clock, size=len(codec.encode(world.clock())))
+        session.warm(keys.fleet, size=len(codec.encode(world.telemetry())))
+        session.warm(keys.voltages, size=16 * source.feeder.n_buses + 256)
         stop.wait(WARMUP_GRACE_S)
         day = 0
         clock = StepClock(settings.step_seconds)
         while not stop.is_set() and (settings.days == 0 or day < settings.days):
             if day > 0:
-                world = World(env, source.day(day), site=settings.site, first_step=day * source.n_steps)
+                world = SiteDay(env, source.day(day), site=settings.site, first_step=day * source.n_steps)
             log.info("day %d: %s, %d EV sessions", day, world.time, world.scenario.n_sessions)
             while not world.done and not stop.is_set():
                 if not clock.wait_next(stop):
                     break
-                bus.publish(keys.clock, codec.encode(world.clock()))
-                bus.publish(keys.fleet, codec.encode(world.telemetry()))
-                setpoints = await_setpoints(bus, world, settings.setpoint_timeout_s, rejected, stop)
+                session.publish(keys.clock, codec.encode(world.clock()))
+                session.publish(keys.fleet, codec.encode(world.telemetry()))
+                setpoints = await_setpoints(session, world, settings.setpoint_timeout_s, rejected, stop)
                 if setpoints is None:
                     missed += 1
                     log.warning("no valid setpoints for step %d: chargers idle at 0 kW", world.step)
-                bus.publish(keys.voltages, codec.encode(world.apply(setpoints)))
+                session.publish(keys.voltages, codec.encode(world.apply(setpoints)))
             if world.done:
                 days.append({"day": day, "start": str(world.scenario.start), **env.metrics.per_scenario()[0],
                              "ev_sessions": world.scenario.n_sessions})  # fmt: skip
@@ -95,11 +96,11 @@ def run(settings: SimSettings, stop: threading.Event) -> dict[str, Any]:
 
 
 def await_setpoints(
-    bus: Bus, world: World, timeout_s: float, rejected: Counter[str], stop: threading.Event
+    session: ZenohSession, world: SiteDay, timeout_s: float, rejected: Counter[str], stop: threading.Event
 ) -> Setpoints | None:
     deadline = time.monotonic() + timeout_s
     while not stop.is_set():
-        received = bus.next(timeout_s=min(0.2, deadline - time.monotonic()))
+        received = session.next(timeout_s=min(0.2, deadline - time.monotonic()))
         if received is not None:
             setpoints = world.check_setpoints(received.payload, rejected)
             if setpoints is not None:
@@ -107,3 +108,8 @@ def await_setpoints(
         if time.monotonic() >= deadline:
             return None
     return None
+
+
+def main() -> None:
+    """``python -m simulator.service``."""
+    run_service(SimSettings, "simulator", run)

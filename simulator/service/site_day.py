@@ -18,7 +18,7 @@ from simulator.scenario import Scenario
 log = logging.getLogger("simulator")
 
 
-class World:
+class SiteDay:
     """A batch-of-one `ChargingEnv` on one scenario, its clock offset, and the setpoints' bookkeeping."""
 
     def __init__(self, env: ChargingEnv, scenario: Scenario, *, site: str, first_step: int) -> None:

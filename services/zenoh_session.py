@@ -2,7 +2,7 @@
 threads, and liveliness tokens.
 
 Measured with eclipse-zenoh 1.10: services must run in client mode behind a router; an unclosed session with
-callback subscribers keeps the process alive (so `Bus` is a context manager that always closes); a callback
+callback subscribers keeps the process alive (so `ZenohSession` is a context manager that always closes); a callback
 must not block (it only puts the sample on a queue); multicast scouting is off and everything binds loopback.
 """
 
@@ -20,7 +20,7 @@ import zenoh
 
 log = logging.getLogger(__name__)
 WARMUP = b"V2GWARM"
-"""Prefix of warm-up payloads: sent before the first step, dropped by every receiving `Bus` unseen. The first
+"""Prefix of warm-up payloads: sent before the first step, dropped by every receiving `ZenohSession` unseen. The first
 messages of a step's size on a new route take 10-30 ms through the router; warmed, the first step takes < 1 ms."""
 
 
@@ -51,7 +51,7 @@ class Received:
     """time.time_ns() on arrival, to compare with a sender's wall clock on the same machine."""
 
 
-class Bus:
+class ZenohSession:
     """One client session; every subscription feeds the same inbox queue."""
 
     def __init__(self, endpoint: str, *, mode: str = "client", retry_forever: bool = True) -> None:
@@ -63,7 +63,7 @@ class Bus:
         self._publishers: dict[str, Any] = {}
         self._keep: list[Any] = []
 
-    def __enter__(self) -> Bus:
+    def __enter__(self) -> ZenohSession:
         self._session = zenoh.open(config(mode=self.mode, endpoint=self.endpoint, retry_forever=self.retry_forever))
         return self
 

@@ -1,0 +1,64 @@
+"""The DSO feed service loop: publish the feeder topology (and answer queries for it), then for every step the
+simulated clock announces publish that step's bus loads, PV and prices from the replayed scenario."""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import Counter
+
+from services import codec
+from services.keys import Keys
+from services.lifecycle import run_service
+from services.schemas import Clock
+from services.zenoh_session import ZenohSession
+from simulator.scenario_source import ScenarioSource
+
+from .config import FeedSettings
+from .feed import feed_message, topology_message
+
+log = logging.getLogger("dso_feed")
+
+
+def run(settings: FeedSettings, stop: threading.Event) -> Counter[str]:
+    """Serve until ``stop`` is set; returns the counts of rejected clock messages by reason."""
+    source = ScenarioSource(**settings.replay_case())
+    keys = Keys(settings.feeder, settings.site)
+    rejected: Counter[str] = Counter()
+    last_step = -1
+    with ZenohSession(settings.router) as session:
+        topology = codec.encode(topology_message(source.feeder))
+        session.serve(keys.topology, topology)
+        session.subscribe(keys.clock)
+        session.declare(keys.feed_step)
+        session.publish(keys.topology, topology)
+        session.announce(keys.alive("dso_feed"))
+        step_size = len(codec.encode(feed_message(source, 0)))
+        session.warm_when_alive(keys.feed_step, token=keys.alive("cpo_agent"), size=step_size, stop=stop)
+        log.info("serving %s (%d buses) to site %s", source.feeder.name, source.feeder.n_buses, settings.site)
+        while not stop.is_set():
+            received = session.next(timeout_s=0.2)
+            if received is None:
+                continue
+            try:
+                clock = codec.decode(received.payload, Clock)
+            except codec.MessageError as exc:
+                rejected[exc.reason] += 1
+                log.warning("rejected clock message on %s: %s", received.key, exc)
+                continue
+            if clock.step <= last_step and clock.step != 0:
+                reason = "duplicate" if clock.step == last_step else "out_of_order"
+                rejected[reason] += 1
+                log.warning("rejected clock step %d after step %d (%s)", clock.step, last_step, reason)
+                continue
+            last_step = clock.step
+            message = feed_message(source, clock.step).model_copy(update={"published_ns": time.time_ns()})
+            session.publish(keys.feed_step, codec.encode(message))
+    log.info("stopped; rejected %s", dict(rejected) or "nothing")
+    return rejected
+
+
+def main() -> None:
+    """``python -m dso_feed``."""
+    run_service(FeedSettings, "dso_feed", run)
