@@ -3,8 +3,11 @@ PYTHON ?= $(shell command -v python3.11 || command -v python3)
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
+# Line coverage of simulator, cpo_agent, services and dso_feed (service processes included) measured by
+# `make test` when the floor was set; raise it when coverage rises.
+COVERAGE_FLOOR := 89
 
-.PHONY: demo test lint bench
+.PHONY: demo test test-fast lint bench
 
 $(STAMP): pyproject.toml
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -18,9 +21,20 @@ lint: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
 	$(BIN)/mypy
+	$(BIN)/lint-imports
 
+# Every test (unit and process-level stack tests) under coverage, then the floor.
 test: lint
-	$(BIN)/python -m pytest
+	$(BIN)/coverage erase
+	$(BIN)/coverage run -m pytest
+	$(BIN)/coverage combine --quiet
+	@$(BIN)/coverage report > .coverage-report.txt
+	@echo "coverage $$($(BIN)/coverage report --format=total)% (floor $(COVERAGE_FLOOR)%); per file: .coverage-report.txt"
+	@$(BIN)/coverage report --format=total --fail-under=$(COVERAGE_FLOOR) > /dev/null
+
+# The inner loop: unit tests only, no coverage, no processes.
+test-fast: $(STAMP)
+	$(BIN)/python -m pytest -m "not stack"
 
 bench: $(STAMP)
 	$(BIN)/python -m benchmarks.power_flow --json docs/benchmarks/power_flow.json

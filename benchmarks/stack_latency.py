@@ -48,11 +48,20 @@ def untrained_checkpoint(path: Path, feeder: feeders.Feeder, chargers: int) -> P
     config = PITD3Config()
     layout = ObservationLayout(feeder.n_buses, chargers)
     actor, _ = build_networks(config.architecture, layout, tuple(config.hidden), config.port_width)
-    checkpoints.save(path, {
-        "algo": "pi_td3", "config": asdict(config), "feeder": feeder.name, "n_chargers": chargers,
-        "n_buses": feeder.n_buses, "actor": actor.state_dict(), "seed": 0, "training_time_s": 0.0,
-        "command": "untrained (benchmarks.stack_latency)",
-    })  # fmt: skip
+    checkpoints.save(
+        path,
+        {
+            "algo": "pi_td3",
+            "config": asdict(config),
+            "feeder": feeder.name,
+            "n_chargers": chargers,
+            "n_buses": feeder.n_buses,
+            "actor": actor.state_dict(),
+            "seed": 0,
+            "training_time_s": 0.0,
+            "command": "untrained (benchmarks.stack_latency)",
+        },
+    )
     return path
 
 
@@ -63,8 +72,13 @@ def in_process_ms(config: StackConfig, checkpoint: Path) -> np.ndarray:
     world = SiteDay(ChargingEnv(source.feeder, n_chargers=config.chargers), source.day(0), site="site1", first_step=0)
     policy = load_policy("pi_td3", feeder=source.feeder, n_chargers=config.chargers, checkpoint=checkpoint)
     keys = Keys(config.feeder, "site1")
-    controller = Controller(keys=keys, feeder=source.feeder, n_chargers=config.chargers, policy=policy,
-                            limits=Limits(feed_timeout_s=0.5, max_feed_age_steps=4))  # fmt: skip
+    controller = Controller(
+        keys=keys,
+        feeder=source.feeder,
+        n_chargers=config.chargers,
+        policy=policy,
+        limits=Limits(feed_timeout_s=0.5, max_feed_age_steps=4),
+    )
     times = []
     for step in range(source.n_steps):
         started = time.perf_counter()
@@ -83,8 +97,15 @@ def measure(feeder_name: str, chargers: int, steps: int, work: Path, port: int) 
     feeder = feeders.load(feeder_name)
     shipped = shipped_checkpoint("pi_td3", feeder_name, chargers)
     checkpoint = shipped if shipped.exists() else untrained_checkpoint(work / f"{feeder_name}.pt", feeder, chargers)
-    config = StackConfig(out=work / feeder_name, feeder=feeder_name, chargers=chargers, steps=steps,
-                         checkpoint=checkpoint, router_port=port, http_port=port + 1)  # fmt: skip
+    config = StackConfig(
+        out=work / feeder_name,
+        feeder=feeder_name,
+        chargers=chargers,
+        steps=steps,
+        checkpoint=checkpoint,
+        router_port=port,
+        http_port=port + 1,
+    )
     keys = Keys(feeder_name, "site1")
     published: dict[int, int] = {}
     received: dict[int, int] = {}
@@ -112,7 +133,9 @@ def measure(feeder_name: str, chargers: int, steps: int, work: Path, port: int) 
     peer_ms = in_process_ms(config, checkpoint)
     day_wall_s = (received[steps - 1] - published[0]) / 1e9
     return {
-        "feeder": feeder_name, "chargers": chargers, "steps": steps,
+        "feeder": feeder_name,
+        "chargers": chargers,
+        "steps": steps,
         "p50_ms": round(float(np.percentile(latency_ms, 50)), 3),
         "p99_ms": round(float(np.percentile(latency_ms, 99)), 3),
         "max_ms": round(float(latency_ms.max()), 3),
@@ -124,7 +147,7 @@ def measure(feeder_name: str, chargers: int, steps: int, work: Path, port: int) 
         "p50_over_in_process": round(float(np.percentile(latency_ms, 50) / np.percentile(peer_ms, 50)), 2),
         "policy_checkpoint": "shipped" if checkpoint == shipped else "untrained, same shape",
         "missed_setpoints": summary["missed_setpoints"],
-    }  # fmt: skip
+    }
 
 
 @app.command()
@@ -139,10 +162,12 @@ def main(
         for k, (feeder, chargers) in enumerate((("34bus", 150), ("123bus", 500))):
             result = measure(feeder, chargers, steps, Path(work), port + 2 * k)
             r = result
-            print(f"{feeder}/{chargers}: p50 {r['p50_ms']} ms, p99 {r['p99_ms']} ms (steps 2+: "
-                  f"{r['p99_ms_after_first_2_steps']} ms; first two {r['first_2_steps_ms']} ms), max {r['max_ms']} ms; "
-                  f"accelerated day {r['day_wall_s']} s ({r['policy_checkpoint']}); the same step in one process: "
-                  f"p50 {r['in_process_p50_ms']} ms, p99 {r['in_process_p99_ms']} ms")  # fmt: skip
+            print(
+                f"{feeder}/{chargers}: p50 {r['p50_ms']} ms, p99 {r['p99_ms']} ms (steps 2+: "
+                f"{r['p99_ms_after_first_2_steps']} ms; first two {r['first_2_steps_ms']} ms), max {r['max_ms']} ms; "
+                f"accelerated day {r['day_wall_s']} s ({r['policy_checkpoint']}); the same step in one process: "
+                f"p50 {r['in_process_p50_ms']} ms, p99 {r['in_process_p99_ms']} ms"
+            )
             results.append(result)
     write_json(str(json_path) if json_path else None, {"machine": machine(), "results": results})
 

@@ -69,8 +69,13 @@ def main(
                 grid, count=scenarios, seed=seed, n_chargers=chargers, load_multiplier=multiplier
             )
             results = {a.name: {"scenarios": evaluate_policy(a, grid, evaluation_set).scenarios} for a in agents}
-            payload = {"feeder": feeder, "seed": seed, "chargers": chargers, "load_multiplier": multiplier,
-                       "policies": results}  # fmt: skip
+            payload = {
+                "feeder": feeder,
+                "seed": seed,
+                "chargers": chargers,
+                "load_multiplier": multiplier,
+                "policies": results,
+            }
             (out / f"load_{multiplier:g}.json").write_text(json.dumps(payload, indent=1) + "\n")
             print(f"load x{multiplier:g}: evaluated {len(agents)} policies on {scenarios} scenarios")
     multipliers, table = summarise(out)

@@ -164,8 +164,12 @@ def _solve_lp(
     has_prev = previous >= 0
     rows += [k, k[has_prev], k, k]
     cols += [e0 + k, e0 + previous[has_prev], c0 + k, d0 + k]
-    vals += [np.ones(n_pairs), -np.ones(has_prev.sum()), np.full(n_pairs, -dt * ev.efficiency),
-             np.full(n_pairs, dt / ev.efficiency)]  # fmt: skip
+    vals += [
+        np.ones(n_pairs),
+        -np.ones(has_prev.sum()),
+        np.full(n_pairs, -dt * ev.efficiency),
+        np.full(n_pairs, dt / ev.efficiency),
+    ]
     row_lo.append(arrival_energy)
     row_hi.append(arrival_energy)
     row += n_pairs

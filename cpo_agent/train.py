@@ -41,8 +41,15 @@ from simulator.env import ChargingEnv
 from simulator.runtime import set_threads
 
 VALIDATION_SEED = 900_001
-EVAL_FIELDS = ("env_steps", "updates", "wall_s", "mean_reward", "user_satisfaction_pct", "voltage_violation_pu",
-               "costs_eur")  # fmt: skip
+EVAL_FIELDS = (
+    "env_steps",
+    "updates",
+    "wall_s",
+    "mean_reward",
+    "user_satisfaction_pct",
+    "voltage_violation_pu",
+    "costs_eur",
+)
 
 
 @dataclass(frozen=True)
@@ -165,15 +172,23 @@ def train(args: TrainArgs, config: TD3Config) -> Path:
     generator = torch.Generator().manual_seed(seed)
     grid = feeders.load(feeder)
     validation_set = scenario.generate_many(
-        grid, count=args.validation_scenarios, seed=VALIDATION_SEED, n_chargers=chargers, n_steps=n_steps,
+        grid,
+        count=args.validation_scenarios,
+        seed=VALIDATION_SEED,
+        n_chargers=chargers,
+        n_steps=n_steps,
         load_multiplier=args.load_multiplier,
-    )  # fmt: skip
+    )
     first = validation_set[0]
     training_weights = RewardWeights(user=args.user_weight, departure_window_steps=args.departure_window)
     physics = ChargingPhysics(
-        grid, first.charger_bus, ev=first.ev, step_minutes=first.step_minutes, weights=training_weights,
+        grid,
+        first.charger_bus,
+        ev=first.ev,
+        step_minutes=first.step_minutes,
+        weights=training_weights,
         dtype=torch.float32,
-    )  # fmt: skip
+    )
     agent = build_agent(algo, physics, config, generator)
     replay = EpisodeReplay(args.replay_episodes, n_steps, chargers, grid.n_buses)
     env = ChargingEnv(grid, n_chargers=chargers, weights=training_weights)
@@ -247,9 +262,13 @@ def train(args: TrainArgs, config: TD3Config) -> Path:
         while trained_s < budget_s and (limit is None or env_steps < limit):
             started = time.perf_counter()
             batch = scenario.generate_many(
-                grid, count=envs, seed=seed * 1_000 + episodes // envs, n_chargers=chargers, n_steps=n_steps,
+                grid,
+                count=envs,
+                seed=seed * 1_000 + episodes // envs,
+                n_chargers=chargers,
+                n_steps=n_steps,
                 load_multiplier=args.load_multiplier,
-            )  # fmt: skip
+            )
             episodes += envs
             observation = env.reset(batch)
             energies, actions, rewards = [], [], []
@@ -277,8 +296,10 @@ def train(args: TrainArgs, config: TD3Config) -> Path:
                 next_eval += eval_every
             bar.update(task, completed=min(trained_s, budget_s), status=f"{env_steps} steps, best {best_reward:.4g}")
         evaluate_and_log()
-    print(f"{algo}: {env_steps} env steps, {agent.updates} updates, {trained_s / 60:.1f} min; best validation "
-          f"reward {best_reward:.6g}; checkpoints in {out}")  # fmt: skip
+    print(
+        f"{algo}: {env_steps} env steps, {agent.updates} updates, {trained_s / 60:.1f} min; best validation "
+        f"reward {best_reward:.6g}; checkpoints in {out}"
+    )
     return out
 
 

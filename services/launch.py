@@ -45,10 +45,15 @@ def compare_offline(stack: LocalStack, online: Any) -> str:
     source = ScenarioSource(**stack.config.stack_settings().replay_case())
     day = source.day(0)
     peers = [
-        evaluate_policy(load_policy(name, feeder=source.feeder, n_chargers=day.n_chargers), source.feeder, [day],
-                        batch_size=1, record_voltages=True)
+        evaluate_policy(
+            load_policy(name, feeder=source.feeder, n_chargers=day.n_chargers),
+            source.feeder,
+            [day],
+            batch_size=1,
+            record_voltages=True,
+        )
         for name in ("cafap", "no_charging")
-    ]  # fmt: skip
+    ]
     plots = voltage_plots([online, *peers], stack.config.out, feeder=source.feeder.name)
     return markdown_table([online, *peers]) + "\n\nplots: " + ", ".join(str(p) for p in plots)
 
@@ -70,12 +75,21 @@ def main(
     http_port: Annotated[int, typer.Option(help="status API port on 127.0.0.1")] = 8000,
 ) -> None:
     config = StackConfig(
-        out=out, feeder=feeder, chargers=chargers, seed=seed, scenario_index=scenario_index, steps=steps,
-        scenario_file=scenario_file, policy=policy, checkpoint=checkpoint,
-        step_seconds=REAL_TIME_STEP_SECONDS if realtime else step_seconds, days=0 if realtime else 1,
-        router_port=router_port, http_port=http_port,
+        out=out,
+        feeder=feeder,
+        chargers=chargers,
+        seed=seed,
+        scenario_index=scenario_index,
+        steps=steps,
+        scenario_file=scenario_file,
+        policy=policy,
+        checkpoint=checkpoint,
+        step_seconds=REAL_TIME_STEP_SECONDS if realtime else step_seconds,
+        days=0 if realtime else 1,
+        router_port=router_port,
+        http_port=http_port,
         extra={"simulator": {"setpoint_timeout_s": 60}, "cpo_agent": {"feed_timeout_s": 30}} if realtime else {},
-    )  # fmt: skip
+    )
     stop = threading.Event()
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
@@ -94,9 +108,11 @@ def main(
             wall_s = time.monotonic() - started
             status = stack.get_json("/status")
         latency = status["latency_ms"]["p99_decision"]
-        print(f"replayed {summary['steps']} steps in {wall_s:.1f} s; steps without setpoints: "
-              f"{summary['missed_setpoints']}; agent decisions {status['decisions']}, p99 decision "
-              f"{latency:.2f} ms; rejected messages {status['rejected_total']}")  # fmt: skip
+        print(
+            f"replayed {summary['steps']} steps in {wall_s:.1f} s; steps without setpoints: "
+            f"{summary['missed_setpoints']}; agent decisions {status['decisions']}, p99 decision "
+            f"{latency:.2f} ms; rejected messages {status['rejected_total']}"
+        )
         print(compare_offline(stack, online_evaluation(stack, summary, policy, wall_s)))
     except StackError as exc:
         typer.echo(f"error: {exc}", err=True)

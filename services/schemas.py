@@ -41,7 +41,7 @@ Mode = Literal["normal", "stale_feed", "safe_fallback"]
 
 
 class Message(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True, arbitrary_types_allowed=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, arbitrary_types_allowed=True, use_attribute_docstrings=True)
     schema_version: Literal[1] = 1
     """`SCHEMA_VERSION`; bump both together."""
     kind: ClassVar[str]
@@ -138,12 +138,17 @@ class FleetTelemetry(StepMessage):
 class Setpoints(StepMessage):
     kind = "setpoints"
     site: str
+    """Charging site the setpoints are for."""
     charger_ids: list[int]
+    """Charger ids, one per entry of power_kw."""
     power_kw: list[FiniteFloat]
-    """Positive charges, negative discharges (V2G)."""
+    """Power per charger [kW]: positive charges, negative discharges (V2G)."""
     mode: Mode
+    """How the agent decided: normal (this step's feed), stale_feed (an older feed), safe_fallback."""
     policy: str
+    """Policy that decided."""
     decision_ms: FiniteFloat = Field(ge=0)
+    """Time the decision took [ms]."""
 
     @model_validator(mode="after")
     def _consistent(self) -> Setpoints:

@@ -139,9 +139,12 @@ class LocalStack:
         log = self._logs.get(service) or (self.config.out / f"{service}.log").open("ab")
         self._logs[service] = log
         self.processes[service] = subprocess.Popen(
-            command, env=environment, stdout=log, stderr=subprocess.STDOUT,
+            command,
+            env=environment,
+            stdout=log,
+            stderr=subprocess.STDOUT,
             cwd=Path(__file__).resolve().parent.parent,
-        )  # fmt: skip
+        )
 
     def start_all(self, *, health_timeout_s: float = 120.0) -> None:
         for service in START_ORDER:

@@ -167,11 +167,30 @@ def test_power_flow_inside_training_is_accurate(world):
 
 def smoke_run(tmp_path, algo, name, extra=()):
     args = [
-        "--algo", algo, "--out", str(tmp_path / name), "--chargers", str(CHARGERS), "--n-steps", str(STEPS),
-        "--envs", "2", "--learning-starts", "96", "--eval-every", "192", "--validation-scenarios", "2",
-        "--max-env-steps", "384", "--no-progress", "--seed", "3",
-        *(("--horizon", "4") if algo == "pi_td3" else ()), *extra,
-    ]  # fmt: skip
+        "--algo",
+        algo,
+        "--out",
+        str(tmp_path / name),
+        "--chargers",
+        str(CHARGERS),
+        "--n-steps",
+        str(STEPS),
+        "--envs",
+        "2",
+        "--learning-starts",
+        "96",
+        "--eval-every",
+        "192",
+        "--validation-scenarios",
+        "2",
+        "--max-env-steps",
+        "384",
+        "--no-progress",
+        "--seed",
+        "3",
+        *(("--horizon", "4") if algo == "pi_td3" else ()),
+        *extra,
+    ]
     train.main(args)
     return tmp_path / name
 
@@ -240,9 +259,21 @@ def test_stable_baselines3_smoke_training_and_loading(tmp_path, algo):
     out = tmp_path / algo
     result = CliRunner().invoke(
         sb3_baselines.app,
-        ["--algo", algo, "--out", str(out), "--chargers", str(CHARGERS), "--n-steps", "40", "--max-env-steps", "300",
-         "--budget-minutes", "2"],
-    )  # fmt: skip
+        [
+            "--algo",
+            algo,
+            "--out",
+            str(out),
+            "--chargers",
+            str(CHARGERS),
+            "--n-steps",
+            "40",
+            "--max-env-steps",
+            "300",
+            "--budget-minutes",
+            "2",
+        ],
+    )
     assert result.exit_code == 0, result.output
     feeder = feeders.load("34bus")
     policy = load_policy(algo, feeder=feeder, n_chargers=CHARGERS, checkpoint=out)
@@ -255,8 +286,12 @@ def test_stable_baselines3_smoke_training_and_loading(tmp_path, algo):
 def test_training_reward_and_satisfaction_floor_are_recorded_and_applied(tmp_path):
     import csv
 
-    run = smoke_run(tmp_path, "pi_td3", "shaped", extra=("--user-weight", "-150", "--departure-window", "8",
-                                                          "--min-satisfaction", "101"))  # fmt: skip
+    run = smoke_run(
+        tmp_path,
+        "pi_td3",
+        "shaped",
+        extra=("--user-weight", "-150", "--departure-window", "8", "--min-satisfaction", "101"),
+    )
     best = checkpoints.load(run / "best.pt")
     assert best["training_reward"]["user"] == -150 and best["training_reward"]["departure_window_steps"] == 8
     assert "--user-weight -150 --departure-window 8" in best["command"]

@@ -243,18 +243,37 @@ def test_evaluate_cli_writes_table_and_json(tmp_path):
     result = CliRunner().invoke(
         evaluate.app,
         [
-            "--policy", "cafap", "--policy", "no_charging", "--scenarios", "2", "--seed", "4",
-            "--chargers", "30", "--json", str(out), "--plots", str(tmp_path / "plots"),
+            "--policy",
+            "cafap",
+            "--policy",
+            "no_charging",
+            "--scenarios",
+            "2",
+            "--seed",
+            "4",
+            "--chargers",
+            "30",
+            "--json",
+            str(out),
+            "--plots",
+            str(tmp_path / "plots"),
         ],
-    )  # fmt: skip
+    )
     assert result.exit_code == 0, result.output
     assert "| cafap |" in result.output and "| no_charging |" in result.output
     payload = json.loads(out.read_text())
     assert payload["feeder"] == "34bus" and payload["seed"] == 4
     keys = {
-        "costs_eur", "user_satisfaction_pct", "voltage_violations_per_bus", "voltage_violation_steps",
-        "voltage_violation_pu", "energy_charged_mwh", "energy_discharged_mwh", "step_time_s", "total_reward",
-    }  # fmt: skip
+        "costs_eur",
+        "user_satisfaction_pct",
+        "voltage_violations_per_bus",
+        "voltage_violation_steps",
+        "voltage_violation_pu",
+        "energy_charged_mwh",
+        "energy_discharged_mwh",
+        "step_time_s",
+        "total_reward",
+    }
     for policy in ("cafap", "no_charging"):
         rows = payload["policies"][policy]["scenarios"]
         assert len(rows) == 2 and keys <= set(rows[0])

@@ -30,11 +30,18 @@ def tiny_scenario(feeder, prices, sessions, load_kw=10.0, discharge_factor=0.5):
         "session_energy_kwh": np.array([s.arrival_energy_kwh for s in sessions], dtype=float),
     }
     return scenario.Scenario(
-        feeder="tiny", start=pd.Timestamp("2020-09-01 05:00", tz="UTC"), step_minutes=15,
-        load_kw=load, load_kvar=load * 0.4, pv_kw=np.zeros_like(load), price_charge_eur_mwh=np.asarray(prices, float),
-        price_discharge_eur_mwh=np.asarray(prices, float) * discharge_factor, charger_bus=np.array([1, 2]),
-        ev=EVParameters(), **columns,
-    )  # fmt: skip
+        feeder="tiny",
+        start=pd.Timestamp("2020-09-01 05:00", tz="UTC"),
+        step_minutes=15,
+        load_kw=load,
+        load_kvar=load * 0.4,
+        pv_kw=np.zeros_like(load),
+        price_charge_eur_mwh=np.asarray(prices, float),
+        price_discharge_eur_mwh=np.asarray(prices, float) * discharge_factor,
+        charger_bus=np.array([1, 2]),
+        ev=EVParameters(),
+        **columns,
+    )
 
 
 def test_cheapest_steps_are_charged_first(tiny):

@@ -41,9 +41,12 @@ def received(key, payload, at=None):
 
 def make_controller(source, policy=None, *, feed_timeout_s=0.5, max_age=2):
     return Controller(
-        keys=KEYS, feeder=source.feeder, n_chargers=CHARGERS, policy=policy or ChargeAsFastAsPossible(CHARGERS),
+        keys=KEYS,
+        feeder=source.feeder,
+        n_chargers=CHARGERS,
+        policy=policy or ChargeAsFastAsPossible(CHARGERS),
         limits=Limits(feed_timeout_s=feed_timeout_s, max_feed_age_steps=max_age),
-    )  # fmt: skip
+    )
 
 
 def test_frames_round_trip_bit_exact(source, world):
@@ -59,9 +62,17 @@ def test_frames_round_trip_bit_exact(source, world):
 
 
 def setpoints_json(**changes):
-    fields = {"schema_version": 1, "step": 0, "time": "2020-01-01T05:00:00+00:00", "site": "site1",
-              "charger_ids": list(range(CHARGERS)), "power_kw": [1.0] * CHARGERS, "mode": "normal",
-              "policy": "cafap", "decision_ms": 0.1} | changes  # fmt: skip
+    fields = {
+        "schema_version": 1,
+        "step": 0,
+        "time": "2020-01-01T05:00:00+00:00",
+        "site": "site1",
+        "charger_ids": list(range(CHARGERS)),
+        "power_kw": [1.0] * CHARGERS,
+        "mode": "normal",
+        "policy": "cafap",
+        "decision_ms": 0.1,
+    } | changes
     return orjson.dumps(fields)
 
 
@@ -212,8 +223,18 @@ def test_agent_state_matches_the_environment_observation(source, world):
         action = torch.full((1, CHARGERS), 0.3, dtype=torch.float64)
         power, _ = physics.apply_action(energy, action, exogenous(telemetry, feed, source.feeder.n_buses))
         observation = env.step(action).observation
-        world.apply(Setpoints(step=step, time=datetime.now(UTC), site="site1", charger_ids=list(range(CHARGERS)),
-                              power_kw=power[0].tolist(), mode="normal", policy="x", decision_ms=0.0))  # fmt: skip
+        world.apply(
+            Setpoints(
+                step=step,
+                time=datetime.now(UTC),
+                site="site1",
+                charger_ids=list(range(CHARGERS)),
+                power_kw=power[0].tolist(),
+                mode="normal",
+                policy="x",
+                decision_ms=0.0,
+            )
+        )
         assert np.allclose(world.applied[-1], power[0].numpy(), rtol=0, atol=1e-12)
 
 
@@ -274,6 +295,7 @@ def test_telemetry_reports_each_departure_once_and_is_repeatable(world):
         reported += [(world.env.t, charger) for charger in first.departures]
         world.apply(None)
     day = world.scenario
-    expected = sorted((int(d), int(c)) for c, d in zip(day.session_charger, day.session_departure, strict=True)
-                      if d < day.n_steps)  # fmt: skip
+    expected = sorted(
+        (int(d), int(c)) for c, d in zip(day.session_charger, day.session_departure, strict=True) if d < day.n_steps
+    )
     assert sorted(reported) == expected and expected

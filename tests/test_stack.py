@@ -20,6 +20,8 @@ from simulator.env import ChargingEnv
 from simulator.scenario_source import ScenarioSource
 
 CHARGERS = 150
+pytestmark = pytest.mark.stack
+
 KEYS = Keys("34bus", "site1")
 
 
@@ -40,8 +42,9 @@ def replay(tmp_path_factory):
 
 
 def stack_config(tmp_path, replay_path, **options):
-    return StackConfig(out=tmp_path / "stack", scenario_file=replay_path, router_port=free_port(),
-                       http_port=free_port(), **options)  # fmt: skip
+    return StackConfig(
+        out=tmp_path / "stack", scenario_file=replay_path, router_port=free_port(), http_port=free_port(), **options
+    )
 
 
 def offline(day, policy_name="pi_td3"):
@@ -115,26 +118,41 @@ def test_bad_input_is_rejected_counted_and_survived(tmp_path, replay):
         nan_loads[3] = np.inf
         bad = {
             KEYS.feed_step: [
-                b"{oops", codec.encode(feed.model_copy(update={"schema_version": 2})),
-                codec.encode(feed.model_copy(update={"load_kw": nan_loads})), last[KEYS.feed_step],
+                b"{oops",
+                codec.encode(feed.model_copy(update={"schema_version": 2})),
+                codec.encode(feed.model_copy(update={"load_kw": nan_loads})),
+                last[KEYS.feed_step],
                 codec.encode(feed_message(source, step - 20)),
             ],
             KEYS.fleet: [
-                b"\x00garbage", codec.encode(fleet.model_copy(update={"schema_version": 3})),
+                b"\x00garbage",
+                codec.encode(fleet.model_copy(update={"schema_version": 3})),
                 codec.encode(fleet.model_copy(update={"capacity_kwh": -70.0})),
                 codec.encode(fleet.model_copy(update={"charger_ids": fleet.charger_ids + 1000})),
-                last[KEYS.fleet], codec.encode(fleet.model_copy(update={"step": fleet.step - 20})),
+                last[KEYS.fleet],
+                codec.encode(fleet.model_copy(update={"step": fleet.step - 20})),
             ],
             KEYS.voltages: [b"[]", b'{"schema_version": 1, "vm_pu": NaN}'],
             KEYS.topology: [codec.encode(topology_message(feeders.load("123bus")))],
             KEYS.setpoints: [
-                b"not json", orjson.dumps({"schema_version": 0}),
-                orjson.dumps({"schema_version": 1, "step": step + 1, "time": "2020-08-03T08:00:00+00:00",
-                              "site": "site1", "charger_ids": [*range(CHARGERS - 1), 9999],
-                              "power_kw": [22.0] * CHARGERS, "mode": "normal", "policy": "x", "decision_ms": 0}),
+                b"not json",
+                orjson.dumps({"schema_version": 0}),
+                orjson.dumps(
+                    {
+                        "schema_version": 1,
+                        "step": step + 1,
+                        "time": "2020-08-03T08:00:00+00:00",
+                        "site": "site1",
+                        "charger_ids": [*range(CHARGERS - 1), 9999],
+                        "power_kw": [22.0] * CHARGERS,
+                        "mode": "normal",
+                        "policy": "x",
+                        "decision_ms": 0,
+                    }
+                ),
             ],
             KEYS.clock: [b"{}", orjson.dumps({"schema_version": 7})],
-        }  # fmt: skip
+        }
         for key, payloads in bad.items():
             for payload in payloads:
                 session.publish(key, payload)
@@ -142,10 +160,21 @@ def test_bad_input_is_rejected_counted_and_survived(tmp_path, replay):
         status = stack.get_json("/status")
         times = {name: stack.stop(name, sig=signal.SIGINT) for name in ("cpo_agent", "dso_feed", "router")}
     rejected = status["rejected"]
-    assert rejected[KEYS.feed_step] == {"malformed": 1, "schema_version": 1, "invalid": 1, "duplicate": 1,
-                                        "out_of_order": 1}  # fmt: skip
-    assert rejected[KEYS.fleet] == {"malformed": 1, "schema_version": 1, "invalid": 1, "unknown_charger": 1,
-                                    "duplicate": 1, "out_of_order": 1}  # fmt: skip
+    assert rejected[KEYS.feed_step] == {
+        "malformed": 1,
+        "schema_version": 1,
+        "invalid": 1,
+        "duplicate": 1,
+        "out_of_order": 1,
+    }
+    assert rejected[KEYS.fleet] == {
+        "malformed": 1,
+        "schema_version": 1,
+        "invalid": 1,
+        "unknown_charger": 1,
+        "duplicate": 1,
+        "out_of_order": 1,
+    }
     assert rejected[KEYS.voltages] == {"malformed": 2}
     assert rejected[KEYS.topology] == {"wrong_topology": 1}
     assert status["rejected_total"] == 14

@@ -115,8 +115,9 @@ class Controller:
         if fleet.step < newest:
             raise codec.MessageError("out_of_order", f"fleet step {fleet.step} after step {newest}")
         if self.pending is not None:
-            log.warning("fleet step %d arrived before step %d was decided; dropping the older", fleet.step,
-                        self.pending.step)  # fmt: skip
+            log.warning(
+                "fleet step %d arrived before step %d was decided; dropping the older", fleet.step, self.pending.step
+            )
         self.pending = fleet
         self.fleet_steps.append(fleet.step)
         self.pending_deadline = received.at + self.limits.feed_timeout_s
@@ -171,9 +172,15 @@ class Controller:
         power = self.setpoints_kw(fleet, feed)
         elapsed_ms = (time.perf_counter() - started) * 1000
         message = Setpoints(
-            step=fleet.step, time=fleet.time, site=self.keys.site, charger_ids=self.charger_ids.tolist(),
-            power_kw=power.tolist(), mode=mode, policy=self.policy.name, decision_ms=elapsed_ms,
-        )  # fmt: skip
+            step=fleet.step,
+            time=fleet.time,
+            site=self.keys.site,
+            charger_ids=self.charger_ids.tolist(),
+            power_kw=power.tolist(),
+            mode=mode,
+            policy=self.policy.name,
+            decision_ms=elapsed_ms,
+        )
         with self.lock:
             self.latest = message
             self.last_decided_step = fleet.step

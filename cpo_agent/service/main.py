@@ -32,8 +32,11 @@ log = logging.getLogger("cpo_agent")
 def policy_info(policy: Any, settings: AgentSettings) -> dict[str, Any]:
     metadata = getattr(policy, "metadata", {})
     keep = ("algo", "command", "seed", "training_time_s", "env_steps", "validation", "config")
-    return {"name": policy.name, "checkpoint": str(settings.checkpoint) if settings.checkpoint else "shipped",
-            **{key: metadata[key] for key in keep if key in metadata}}  # fmt: skip
+    return {
+        "name": policy.name,
+        "checkpoint": str(settings.checkpoint) if settings.checkpoint else "shipped",
+        **{key: metadata[key] for key in keep if key in metadata},
+    }
 
 
 def build_controller(settings: AgentSettings) -> tuple[Controller, dict[str, Any]]:
@@ -70,9 +73,10 @@ def run(settings: AgentSettings, stop: threading.Event) -> None:
     controller, info = build_controller(settings)
     keys = controller.keys
     server = uvicorn.Server(
-        uvicorn.Config(build_app(controller, info), host=settings.http_host, port=settings.http_port,
-                       log_level="warning")
-    )  # fmt: skip
+        uvicorn.Config(
+            build_app(controller, info), host=settings.http_host, port=settings.http_port, log_level="warning"
+        )
+    )
     with ZenohSession(settings.router) as session:
         for key in (keys.feed_step, keys.fleet, keys.voltages, keys.topology):
             session.subscribe(key)
@@ -83,8 +87,14 @@ def run(settings: AgentSettings, stop: threading.Event) -> None:
         session.announce(keys.alive("cpo_agent"))
         setpoints_size = 24 * settings.chargers + 256
         session.warm_when_alive(keys.setpoints, token=keys.alive("simulator"), size=setpoints_size, stop=stop)
-        log.info("running %s for %s/%d chargers; status on http://%s:%d/status", info["name"], settings.feeder,
-                 settings.chargers, settings.http_host, settings.http_port)  # fmt: skip
+        log.info(
+            "running %s for %s/%d chargers; status on http://%s:%d/status",
+            info["name"],
+            settings.feeder,
+            settings.chargers,
+            settings.http_host,
+            settings.http_port,
+        )
         try:
             while not stop.is_set():
                 received = session.next(timeout_s=controller.wait_s(time.monotonic()))

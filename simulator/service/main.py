@@ -79,8 +79,14 @@ def run(settings: SimSettings, stop: threading.Event) -> dict[str, Any]:
                     log.warning("no valid setpoints for step %d: chargers idle at 0 kW", world.step)
                 session.publish(keys.voltages, codec.encode(world.apply(setpoints)))
             if world.done:
-                days.append({"day": day, "start": str(world.scenario.start), **env.metrics.per_scenario()[0],
-                             "ev_sessions": world.scenario.n_sessions})  # fmt: skip
+                days.append(
+                    {
+                        "day": day,
+                        "start": str(world.scenario.start),
+                        **env.metrics.per_scenario()[0],
+                        "ev_sessions": world.scenario.n_sessions,
+                    }
+                )
                 log.info("day %d done: %s", day, json.dumps(days[-1]))
             applied.extend(world.applied)
             vm_pu.extend(world.vm_pu)

@@ -42,9 +42,12 @@ class SiteDay:
 
     def clock(self) -> Clock:
         return Clock(
-            step=self.step, time=self.time.to_pydatetime(), site=self.site, n_steps=self.env.n_steps,
+            step=self.step,
+            time=self.time.to_pydatetime(),
+            site=self.site,
+            n_steps=self.env.n_steps,
             step_minutes=self.scenario.step_minutes,
-        )  # fmt: skip
+        )
 
     def telemetry(self) -> FleetTelemetry:
         exo, series, t = self.env.exo_now, self.env.exogenous, self.env.t
