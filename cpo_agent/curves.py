@@ -38,6 +38,7 @@ def main(
     title: Annotated[str, typer.Option(help="figure title")] = "34-bus, 150 chargers: validation reward",
     until_minutes: Annotated[float | None, typer.Option(help="drop evaluations after this training time")] = None,
 ) -> None:
+    """Draw validation curves from runs' evaluations.csv files."""
     groups: dict[str, list[dict[str, np.ndarray]]] = defaultdict(list)
     for entry in run:
         label, _, folder = entry.partition("=")

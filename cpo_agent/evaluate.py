@@ -1,7 +1,7 @@
 """Evaluate policies on held-out scenarios and print a Table-II-style table.
 
-    python -m cpo_agent.evaluate --policy cafap --policy no_charging --feeder 34bus --scenarios 50 --seed 1 \
-        --json out/eval.json [--chargers 150] [--load-multiplier 1.0] [--scenario-file PATH] [--plots DIR]
+Run as ``python -m cpo_agent.evaluate --policy cafap --policy no_charging --feeder 34bus --scenarios 50 --seed 1
+--json out/eval.json`` (options: ``--chargers 150 --load-multiplier 1.0 --scenario-file PATH --plots DIR``).
 """
 
 from __future__ import annotations
@@ -37,6 +37,7 @@ def main(
     plots: Annotated[Path | None, typer.Option(help="write voltage figures into this folder")] = None,
     batch_size: Annotated[int, typer.Option(help="scenarios stepped together")] = 50,
 ) -> None:
+    """Evaluate policies on held-out scenarios and print a Table-II-style table."""
     set_threads(1)
     try:
         grid = feeders.load(feeder)

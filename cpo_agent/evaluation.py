@@ -27,6 +27,8 @@ METRICS: tuple[tuple[str, str, str], ...] = (
 
 @dataclass
 class Evaluation:
+    """One policy's per-scenario Table II metrics (and voltages, when recorded)."""
+
     policy: str
     scenarios: list[dict[str, float]]
     voltages: np.ndarray | None

@@ -36,6 +36,7 @@ PANELS = (
 
 
 def summarise(folder: Path) -> tuple[list[float], dict[str, dict[str, list[tuple[float, float]]]]]:
+    """Mean and std of each policy's metrics per load multiplier from a study folder's JSON files."""
     files = sorted(folder.glob("load_*.json"), key=lambda p: float(p.stem.split("_")[1]))
     multipliers: list[float] = []
     table: dict[str, dict[str, list[tuple[float, float]]]] = {}
@@ -59,6 +60,7 @@ def main(
     seed: Annotated[int, typer.Option(help="seed of the scenarios")] = 2,
     from_json: Annotated[bool, typer.Option(help="only redraw from the JSON files in --out")] = False,
 ) -> None:
+    """Evaluate policies at several load multipliers and plot how they generalise."""
     set_threads(1)
     out.mkdir(parents=True, exist_ok=True)
     if not from_json:

@@ -9,6 +9,7 @@ from simulator.layout import PORT_FEATURES, ObservationLayout
 
 
 def mlp(inputs: int, outputs: int, hidden: tuple[int, ...]) -> nn.Sequential:
+    """Linear -> LayerNorm -> SiLU blocks of the given widths, then a linear output layer."""
     layers: list[nn.Module] = []
     width = inputs
     for size in hidden:
@@ -19,26 +20,33 @@ def mlp(inputs: int, outputs: int, hidden: tuple[int, ...]) -> nn.Sequential:
 
 
 class Actor(nn.Module):
+    """The paper's flat actor: observation -> tanh actions, one per charger."""
+
     def __init__(self, obs_size: int, n_actions: int, hidden: tuple[int, ...]) -> None:
         super().__init__()
         self.body = mlp(obs_size, n_actions, hidden)
 
     def forward(self, observation: torch.Tensor) -> torch.Tensor:
+        """Actions in [-1, 1], [batch, n_chargers]."""
         return torch.tanh(self.body(observation))
 
 
 class TwinCritic(nn.Module):
+    """The paper's flat twin critics Q1, Q2 over (observation, action)."""
+
     def __init__(self, obs_size: int, n_actions: int, hidden: tuple[int, ...]) -> None:
         super().__init__()
         self.q1 = mlp(obs_size + n_actions, 1, hidden)
         self.q2 = mlp(obs_size + n_actions, 1, hidden)
 
     def forward(self, observation: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(Q1, Q2), each [batch]."""
         x = torch.cat([observation, action], dim=1)
         return self.q1(x).squeeze(1), self.q2(x).squeeze(1)
 
 
 def soft_update(target: nn.Module, source: nn.Module, tau: float) -> None:
+    """Polyak averaging: target <- (1 - tau) target + tau source."""
     with torch.no_grad():
         for t, s in zip(target.parameters(), source.parameters(), strict=True):
             t.lerp_(s, tau)
@@ -56,6 +64,7 @@ class PerChargerActor(nn.Module):
         self.head = nn.Sequential(nn.LayerNorm(port_width), nn.SiLU(), mlp(port_width, 1, (port_width,)))
 
     def forward(self, observation: torch.Tensor) -> torch.Tensor:
+        """Actions in [-1, 1], [batch, n_chargers]."""
         context, ports = self.layout.split(observation)
         features = self.context(context)[:, None, :] + self.port(ports)
         return torch.tanh(self.head(features).squeeze(2))
@@ -72,6 +81,7 @@ class PerChargerTwinCritic(nn.Module):
         self.heads = nn.ModuleList([mlp(hidden[0] + 2 * port_width, 1, hidden) for _ in range(2)])
 
     def forward(self, observation: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(Q1, Q2), each [batch]."""
         context, ports = self.layout.split(observation)
         per_port = torch.cat([ports, action[:, :, None]], dim=2)
         values = []

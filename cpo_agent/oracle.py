@@ -30,6 +30,8 @@ from simulator.scenario import Scenario
 
 @dataclass(frozen=True)
 class OracleConfig:
+    """Weights and limits of the perfect-foresight LP."""
+
     voltage_weight: float = 5e4
     """EUR-equivalent per p.u. of voltage outside [0.95, 1.05] per bus and step (lambda_1)."""
     shortfall_weight: float = 1000.0
@@ -42,6 +44,8 @@ class OracleConfig:
 
 @dataclass
 class OracleSchedule:
+    """The best schedule the oracle found for one scenario."""
+
     power_kw: np.ndarray
     """Port powers [T, n_chargers] (positive charging) of the best pass."""
     solve_time_s: float
@@ -77,6 +81,8 @@ def _replay(feeder: Feeder, scenario: Scenario, power_kw: np.ndarray) -> tuple[f
 
 
 def solve_scenario(feeder: Feeder, scenario: Scenario, config: OracleConfig | None = None) -> OracleSchedule:
+    """Perfect-foresight schedule of one scenario: linearise the power flow, solve the LP, replay it in the simulator;
+    repeat ``config.passes`` times and keep the best replayed reward."""
     config = config or OracleConfig()
     ev, dt = scenario.ev, scenario.step_minutes / 60
     dense = scenario.dense_sessions()
@@ -238,12 +244,14 @@ class OraclePolicy:
         self.t = 0
 
     def plan(self, scenarios: Sequence[Scenario]) -> None:
+        """Solve every scenario of the coming batch (the evaluation calls this before its first step)."""
         self.schedules = [solve_scenario(self.feeder, s, self.config) for s in scenarios]
         self.solve_times_s = [s.solve_time_s for s in self.schedules]
         self.max_charge_kw, self.max_discharge_kw = scenarios[0].ev.max_charge_kw, scenarios[0].ev.max_discharge_kw
         self.t = 0
 
     def act(self, observation: torch.Tensor) -> torch.Tensor:
+        """The planned powers of the current step as normalised actions."""
         powers = np.stack([s.power_kw[self.t] for s in self.schedules])
         self.t += 1
         limits = np.where(powers >= 0, self.max_charge_kw, self.max_discharge_kw)

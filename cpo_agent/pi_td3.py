@@ -21,6 +21,8 @@ from simulator.dynamics import ChargingPhysics
 
 @dataclass(frozen=True)
 class PITD3Config(TD3Config):
+    """TD3's config plus the rollout horizon and the optimiser settings of PI-TD3."""
+
     horizon: int = 10
     """K, rollout length of the actor objective (>= 1)."""
     actor_lr: float = 2e-3
@@ -38,6 +40,8 @@ class PITD3Config(TD3Config):
 
 
 class PITD3(TD3):
+    """TD3 with the physics-informed actor objective of eq. (19)."""
+
     algo = "pi_td3"
     config: PITD3Config
 
@@ -49,6 +53,7 @@ class PITD3(TD3):
         self.critic_optimizer = torch.optim.AdamW(self.critic.parameters(), lr=config.critic_lr, betas=config.betas)
 
     def actor_loss(self, replay: EpisodeReplay) -> torch.Tensor:
+        """Minus the K-step model return of eq. (19) plus the discounted critic value at step K."""
         cfg, physics = self.config, self.physics
         window = replay.sample(cfg.actor_batch_size, cfg.horizon, self.generator)
         energy = window.energy[:, 0]

@@ -11,11 +11,12 @@ __all__ = ["ChargeAsFastAsPossible", "NoCharging", "Policy", "heuristic"]
 
 
 class Policy(Protocol):
-    """Maps observations [batch, obs_size] to normalised actions [batch, n_chargers] in [-1, 1]."""
+    """Maps observations [batch, layout size] to normalised actions [batch, n_chargers] in [-1, 1]."""
 
     name: str
 
-    def act(self, observation: torch.Tensor) -> torch.Tensor: ...
+    def act(self, observation: torch.Tensor) -> torch.Tensor:
+        """Actions [batch, n_chargers] in [-1, 1] for observations [batch, layout size]."""
 
 
 class ChargeAsFastAsPossible:
@@ -27,6 +28,7 @@ class ChargeAsFastAsPossible:
         self.n_chargers = n_chargers
 
     def act(self, observation: torch.Tensor) -> torch.Tensor:
+        """Full charging power at every port (+1)."""
         return torch.ones(observation.shape[0], self.n_chargers, dtype=observation.dtype)
 
 
@@ -39,6 +41,7 @@ class NoCharging:
         self.n_chargers = n_chargers
 
     def act(self, observation: torch.Tensor) -> torch.Tensor:
+        """Zero power at every port."""
         return torch.zeros(observation.shape[0], self.n_chargers, dtype=observation.dtype)
 
 
@@ -49,6 +52,7 @@ HEURISTICS: dict[str, Callable[[int], Policy]] = {
 
 
 def heuristic(name: str, n_chargers: int) -> Policy:
+    """A heuristic policy by name (see `HEURISTICS`)."""
     if name not in HEURISTICS:
         raise KeyError(name)
     return HEURISTICS[name](n_chargers)

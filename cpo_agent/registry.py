@@ -24,6 +24,8 @@ class PolicyError(ValueError):
 
 
 def load_policy(name: str, *, feeder: Feeder, n_chargers: int, checkpoint: Path | None = None) -> Policy:
+    """The policy ``name`` for a feeder and fleet size: a heuristic, a shipped or given checkpoint, an SB3 model folder,
+    or the oracle."""
     if name in HEURISTICS:
         if checkpoint is not None:
             raise PolicyError(f"policy {name!r} is a heuristic and takes no checkpoint")

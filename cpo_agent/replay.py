@@ -31,6 +31,9 @@ class Window:
 
 
 class EpisodeReplay:
+    """A ring buffer of whole episodes (energies, actions, rewards and exogenous inputs); observations are rebuilt from
+    them."""
+
     def __init__(self, capacity_episodes: int, n_steps: int, n_chargers: int, n_buses: int) -> None:
         self.capacity = capacity_episodes
         self.n_steps = n_steps
@@ -63,6 +66,7 @@ class EpisodeReplay:
 
     @property
     def transitions(self) -> int:
+        """Transitions stored (episodes times steps)."""
         return self.stored * self.n_steps
 
     def sample(self, batch: int, horizon: int, generator: torch.Generator) -> Window:

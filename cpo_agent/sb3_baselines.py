@@ -32,15 +32,20 @@ ALGORITHMS: dict[str, type[BaseAlgorithm]] = {"sac": SAC, "ppo": PPO}
 
 
 class ScaledReward(gym.RewardWrapper):
+    """Multiplies rewards by the same scale TD3 and PI-TD3 learn with."""
+
     def __init__(self, env: gym.Env, scale: float) -> None:
         super().__init__(env)
         self.scale = scale
 
     def reward(self, reward: SupportsFloat) -> float:
+        """The scaled reward."""
         return float(reward) * self.scale
 
 
 class WallClockBudget(BaseCallback):
+    """Stops SB3 training once the wall-clock budget is spent."""
+
     def __init__(self, budget_s: float) -> None:
         super().__init__()
         self.budget_s = budget_s
@@ -57,11 +62,13 @@ class SB3Policy:
         self.name, self.model, self.metadata = name, model, metadata
 
     def act(self, observation: torch.Tensor) -> torch.Tensor:
+        """Deterministic actions of the SB3 model, clipped to [-1, 1]."""
         action, _ = self.model.predict(observation.numpy().astype(np.float32), deterministic=True)
         return torch.as_tensor(np.clip(action, -1, 1), dtype=observation.dtype)
 
 
 def load_sb3_policy(folder: Path, *, name: str, feeder: str, n_chargers: int) -> SB3Policy:
+    """A trained SB3 model folder (model.zip, meta.json) for a feeder and fleet size."""
     meta = json.loads((folder / "meta.json").read_text())
     if (meta["feeder"], meta["n_chargers"]) != (feeder, n_chargers):
         raise ValueError(
@@ -83,6 +90,7 @@ def main(
     max_env_steps: Annotated[int, typer.Option(help="upper bound on environment steps")] = 10_000_000,
     n_steps: Annotated[int, typer.Option(help="episode length")] = 300,
 ) -> None:
+    """Train SAC or PPO (stable-baselines3) on the gymnasium wrapper within a wall-clock budget."""
     if algo not in ALGORITHMS:
         raise typer.BadParameter(f"unknown algorithm {algo!r}; choose sac or ppo", param_hint="--algo")
     set_threads(1)

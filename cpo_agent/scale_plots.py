@@ -30,6 +30,7 @@ PANELS = (
 
 
 def violin_figure(payload: dict, path: Path) -> Path:
+    """Violin and box plots of each Table II metric per policy, from an evaluation JSON."""
     policies = list(payload["policies"])
     figure, axes = plt.subplots(2, 3, figsize=(14, 7))
     for axis, (key, label) in zip(axes.flat, PANELS, strict=True):
@@ -53,6 +54,7 @@ def main(
     json_path: Annotated[Path, typer.Option("--json", help="an evaluation JSON of cpo_agent.evaluate")],
     out: Annotated[Path, typer.Option(help="folder for metrics_violin.png")],
 ) -> None:
+    """Draw the scale study's violin plots from an evaluation JSON."""
     print(violin_figure(json.loads(json_path.read_text()), out / "metrics_violin.png"))
 
 

@@ -18,6 +18,8 @@ from simulator.layout import ObservationLayout
 
 @dataclass(frozen=True)
 class TD3Config:
+    """Hyperparameters shared by TD3 and PI-TD3."""
+
     hidden: tuple[int, ...] = (128, 128)
     """Hidden layer widths of actor and critics."""
     architecture: Literal["per_charger", "mlp"] = "per_charger"
@@ -47,6 +49,8 @@ class TD3Config:
 
 
 class TD3:
+    """TD3 on the charging environment's state, reward and networks."""
+
     algo = "td3"
 
     def __init__(self, physics: ChargingPhysics, config: TD3Config, generator: torch.Generator) -> None:
@@ -60,12 +64,14 @@ class TD3:
         self.updates = 0
 
     def explore(self, observation: torch.Tensor) -> torch.Tensor:
+        """Deterministic actions plus Gaussian exploration noise, clipped to [-1, 1]."""
         with torch.no_grad():
             action = self.actor(observation)
         noise = torch.randn(action.shape, generator=self.generator) * self.config.exploration_noise
         return (action + noise).clamp(-1.0, 1.0)
 
     def critic_update(self, replay: EpisodeReplay) -> dict[str, float]:
+        """One TD3 critic step (and, every ``policy_delay`` steps, an actor and target step); returns the losses."""
         cfg = self.config
         window = replay.sample(cfg.batch_size, 1, self.generator)
         observation = self.physics.observe(window.energy[:, 0], window.exogenous[0])
@@ -85,6 +91,7 @@ class TD3:
         return {"critic_loss": loss.item()}
 
     def actor_loss(self, replay: EpisodeReplay) -> torch.Tensor:
+        """Minus Q1 of the actor's actions on replayed observations."""
         window = replay.sample(self.config.batch_size, 1, self.generator)
         observation = self.physics.observe(window.energy[:, 0], window.exogenous[0])
         q1, _ = self.critic(observation, self.actor(observation))
@@ -105,6 +112,7 @@ class TD3:
         return stats
 
     def state(self) -> dict[str, object]:
+        """Networks, targets, optimisers and the update count, for last.pt."""
         return {
             "actor": self.actor.state_dict(),
             "critic": self.critic.state_dict(),
@@ -116,6 +124,7 @@ class TD3:
         }
 
     def load_state(self, state: dict) -> None:
+        """Restore what `state` returned."""
         for name in ("actor", "critic", "actor_target", "critic_target", "actor_optimizer", "critic_optimizer"):
             getattr(self, name).load_state_dict(state[name])
         self.updates = int(state["updates"])

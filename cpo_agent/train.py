@@ -145,6 +145,7 @@ def _format(value: Any) -> str:
 
 
 def build_agent(algo: str, physics: ChargingPhysics, config: TD3Config, generator: torch.Generator) -> TD3:
+    """The agent of ``algo`` on the training physics."""
     if algo == "pi_td3":
         assert isinstance(config, PITD3Config)
         return PITD3(physics, config, generator)
@@ -152,6 +153,7 @@ def build_agent(algo: str, physics: ChargingPhysics, config: TD3Config, generato
 
 
 def validate(agent: TD3, feeder: feeders.Feeder, scenarios: list[scenario.Scenario]) -> dict[str, float]:
+    """Mean validation reward (the paper's), satisfaction, violation and costs of the deterministic actor."""
     policy = ActorPolicy(agent.algo, agent.actor, {})
     rows = evaluate_policy(policy, feeder, scenarios, batch_size=len(scenarios)).scenarios
     agent.actor.train()

@@ -10,6 +10,8 @@ REAL_TIME_STEP_SECONDS = 900.0
 
 
 class StepClock:
+    """Paces the simulated clock (see the module doc)."""
+
     def __init__(self, step_seconds: float) -> None:
         if step_seconds < 0:
             raise ValueError(f"step_seconds must be >= 0, got {step_seconds}")

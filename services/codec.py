@@ -1,4 +1,6 @@
-"""Bytes on the wire. Messages without arrays are orjson; messages with arrays are a frame:
+"""Bytes on the wire: messages without arrays are orjson, messages with arrays are a frame.
+
+A frame is
 
     b"V2GF" | uint32 little-endian header length | orjson header | array bytes, back to back
 
@@ -32,6 +34,7 @@ class MessageError(ValueError):
 
 
 def encode(message: Message) -> bytes:
+    """A message as bytes: orjson for control messages, a frame with raw arrays for array messages."""
     fields = message.model_dump(mode="python")
     arrays = {name: value for name, value in fields.items() if isinstance(value, np.ndarray)}
     scalars = {name: value for name, value in fields.items() if name not in arrays}
@@ -48,6 +51,7 @@ def encode(message: Message) -> bytes:
 
 
 def decode(payload: bytes, model: type[M]) -> M:
+    """Bytes as a message of ``model``; `MessageError` (with a reason) for anything else."""
     fields = _decode_frame(payload) if payload[:4] == MAGIC else _decode_json(payload)
     if fields.get("schema_version") != SCHEMA_VERSION:
         raise MessageError("schema_version", f"unsupported schema_version {fields.get('schema_version')!r}")

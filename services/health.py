@@ -26,6 +26,7 @@ def main(
     http: Annotated[str | None, typer.Option(help="URL that must answer 200")] = None,
     timeout_s: Annotated[float, typer.Option(help="give up after")] = 3.0,
 ) -> None:
+    """Exit 0 when the service is alive (liveliness token or HTTP 200), 1 otherwise."""
     if http is not None:
         try:
             with urllib.request.urlopen(http, timeout=timeout_s) as response:

@@ -29,6 +29,7 @@ def stop_on_signals() -> threading.Event:
 
 
 def configure_logging(level: str, service: str) -> logging.Logger:
+    """Log lines with time, service name and level."""
     logging.basicConfig(
         level=level.upper(), format=f"%(asctime)s {service} %(levelname)s %(message)s", datefmt="%H:%M:%S"
     )

@@ -41,6 +41,8 @@ Mode = Literal["normal", "stale_feed", "safe_fallback"]
 
 
 class Message(BaseModel):
+    """Base of every message: a schema version, no unknown fields, immutable."""
+
     model_config = ConfigDict(extra="forbid", frozen=True, arbitrary_types_allowed=True, use_attribute_docstrings=True)
     schema_version: Literal[1] = 1
     """`SCHEMA_VERSION`; bump both together."""
@@ -48,6 +50,8 @@ class Message(BaseModel):
 
 
 class Topology(Message):
+    """The DSO's feeder topology (lines in total ohms)."""
+
     kind = "topology"
     feeder: str
     n_buses: int = Field(gt=1)
@@ -60,6 +64,8 @@ class Topology(Message):
 
 
 class StepMessage(Message):
+    """A message about one step of the simulated clock."""
+
     step: int = Field(ge=0)
     """Step index since the start of the replay (0-based)."""
     time: datetime
@@ -67,6 +73,8 @@ class StepMessage(Message):
 
 
 class Clock(StepMessage):
+    """The simulated clock: announces a step before it happens."""
+
     kind = "clock"
     site: str
     n_steps: int = Field(gt=0)
@@ -74,6 +82,8 @@ class Clock(StepMessage):
 
 
 class FeedStep(StepMessage):
+    """One step of the DSO feed: bus loads [kW, kvar], PV [kW] and prices [EUR/MWh]."""
+
     kind = "feed_step"
     feeder: str
     price_charge_eur_mwh: FiniteFloat
@@ -95,6 +105,8 @@ class FeedStep(StepMessage):
 
 
 class FleetTelemetry(StepMessage):
+    """One step of charger and EV state at a site."""
+
     kind = "fleet"
     site: str
     charger_ids: IntArray
@@ -136,6 +148,8 @@ class FleetTelemetry(StepMessage):
 
 
 class Setpoints(StepMessage):
+    """Per-charger power setpoints for one step."""
+
     kind = "setpoints"
     site: str
     """Charging site the setpoints are for."""
@@ -160,6 +174,8 @@ class Setpoints(StepMessage):
 
 
 class Voltages(StepMessage):
+    """Bus voltages measured after a step's setpoints were applied."""
+
     kind = "voltages"
     site: str
     vm_pu: FloatArray

@@ -43,6 +43,8 @@ def config(*, mode: str, endpoint: str, retry_forever: bool = True) -> zenoh.Con
 
 @dataclass(frozen=True)
 class Received:
+    """A sample taken from a subscription."""
+
     key: str
     payload: bytes
     at: float
@@ -73,6 +75,7 @@ class ZenohSession:
         self.close()
 
     def close(self) -> None:
+        """Undeclare every handle and close the session (idempotent)."""
         if self._session is None:
             return
         for handle in self._keep:
@@ -86,6 +89,7 @@ class ZenohSession:
         self._session = None
 
     def subscribe(self, key: str) -> None:
+        """Put every sample of ``key`` (warm-up payloads excepted) on the inbox."""
         inbox = self.inbox
 
         def on_sample(sample: Any) -> None:
@@ -102,6 +106,7 @@ class ZenohSession:
                 self._publishers[key] = self._session.declare_publisher(key)
 
     def publish(self, key: str, payload: bytes) -> None:
+        """Put ``payload`` on ``key``."""
         self.declare(key)
         self._publishers[key].put(payload)
 
@@ -133,6 +138,7 @@ class ZenohSession:
         self._keep.append(self._session.declare_queryable(key, on_query))
 
     def query(self, key: str, *, timeout_s: float) -> bytes | None:
+        """The first reply to a query on ``key``, or None within ``timeout_s``."""
         for reply in self._session.get(key, timeout=timeout_s):
             if reply.ok is not None:
                 return bytes(reply.ok.payload.to_bytes())
@@ -143,9 +149,11 @@ class ZenohSession:
         self._keep.append(self._session.liveliness().declare_token(key))
 
     def alive(self, key: str, *, timeout_s: float = 1.0) -> bool:
+        """Whether a liveliness token matching ``key`` exists."""
         return any(reply.ok is not None for reply in self._session.liveliness().get(key, timeout=timeout_s))
 
     def next(self, *, timeout_s: float) -> Received | None:
+        """The next received sample, or None after ``timeout_s``."""
         try:
             return self.inbox.get(timeout=max(timeout_s, 0.0))
         except queue.Empty:

@@ -15,6 +15,7 @@ from simulator.runtime import set_threads
 
 
 def main(argv: list[str] | None = None) -> None:
+    """Step CAFAP through a few scenarios and print their Table II metrics."""
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--day", default="2020-11-16", help="calendar day (UTC) of the rl-adn series")
     parser.add_argument("--load-multiplier", type=float, default=1.0, help="scales every bus load")

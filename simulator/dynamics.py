@@ -73,6 +73,8 @@ class Exogenous:
 
 @dataclass(frozen=True)
 class RewardTerms:
+    """The reward of eq. (15)-(16) and its three weighted terms."""
+
     total: torch.Tensor
     voltage: torch.Tensor
     """lambda_1 * voltage violation [batch]."""
@@ -114,10 +116,12 @@ class ChargingPhysics:
 
     @property
     def layout(self) -> ObservationLayout:
+        """Where each block of the observation sits."""
         return ObservationLayout(self.feeder.n_buses, self.n_chargers)
 
     @property
     def observation_size(self) -> int:
+        """Length of one observation."""
         return self.layout.size
 
     def observe(self, energy: torch.Tensor, exo: Exogenous) -> torch.Tensor:
@@ -180,6 +184,7 @@ class ChargingPhysics:
         pf_iterations: int | None = None,
         initial_v_pu: torch.Tensor | None = None,
     ) -> PowerFlowResult:
+        """Power flow of a step with the EVs' powers added to the bus loads."""
         p, q = self.bus_injections(power_kw, exo)
         return self.solver.solve(p, q, iterations=pf_iterations, initial_v_pu=initial_v_pu)
 

@@ -38,6 +38,7 @@ class ExogenousSeries:
 
     @classmethod
     def from_scenarios(cls, scenarios: Sequence[Scenario], dtype: torch.dtype = torch.float64) -> ExogenousSeries:
+        """The exogenous inputs of a batch of scenarios, for every step."""
         columns: dict[str, list[np.ndarray]] = {name: [] for name in cls.__dataclass_fields__}
         for scenario in scenarios:
             stamps = scenario.timestamps
@@ -57,11 +58,14 @@ class ExogenousSeries:
         return cls(**{name: torch.as_tensor(np.stack(values), dtype=dtype) for name, values in columns.items()})
 
     def at(self, t: int) -> Exogenous:
+        """The inputs of step ``t``."""
         return Exogenous(**{name: getattr(self, name)[:, t] for name in self.__dataclass_fields__})
 
 
 @dataclass
 class StepResult:
+    """What `ChargingEnv.step` returns."""
+
     observation: torch.Tensor
     reward: torch.Tensor
     done: bool
@@ -107,6 +111,7 @@ class EpisodeMetrics:
             return np.where(self.departures > 0, 100.0 * self.satisfaction_sum / self.departures, 100.0)
 
     def per_scenario(self) -> list[dict[str, float]]:
+        """Table II metrics of each scenario of the batch."""
         satisfaction = self.user_satisfaction_pct()
         return [
             {
@@ -156,13 +161,16 @@ class ChargingEnv:
 
     @property
     def layout(self) -> ObservationLayout:
+        """Where each block of the observation sits."""
         return ObservationLayout(self.feeder.n_buses, self.n_chargers)
 
     @property
     def observation_size(self) -> int:
+        """Length of one observation."""
         return self.layout.size
 
     def reset(self, scenarios: Sequence[Scenario]) -> torch.Tensor:
+        """Start an episode on ``scenarios`` (one per batch row); returns the first observations."""
         if not scenarios:
             raise ValueError("reset needs at least one scenario")
         first = scenarios[0]
@@ -196,10 +204,12 @@ class ChargingEnv:
 
     @property
     def exo_now(self) -> Exogenous:
+        """The exogenous inputs of the current step."""
         assert self.exogenous is not None
         return self.exogenous.at(self.t)
 
     def step(self, actions: torch.Tensor | np.ndarray) -> StepResult:
+        """Apply normalised actions for one step: clip, charge, solve the power flow, score."""
         self._check_running("step()")
         action = torch.as_tensor(actions, dtype=self.dtype)
         batch = len(self.scenarios)

@@ -68,18 +68,22 @@ class Feeder:
 
     @property
     def n_buses(self) -> int:
+        """Buses, slack included."""
         return int(self.bus_ids.shape[0])
 
     @property
     def n_lines(self) -> int:
+        """In-service lines."""
         return int(self.line_from.shape[0])
 
     @property
     def slack_index(self) -> int:
+        """Index of the slack bus (always 0)."""
         return 0
 
     @property
     def z_base_ohm(self) -> float:
+        """Impedance base [ohm]."""
         return self.v_base_kv**2 * 1000.0 / self.s_base_kva
 
     @cached_property

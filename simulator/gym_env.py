@@ -40,6 +40,7 @@ class ChargingGymEnv(gym.Env[np.ndarray, np.ndarray]):
         self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(n_chargers,), dtype=np.float32)
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict]:
+        """The next scenario (a fixed one in turn, or a new one of the seed stream) as a float32 observation."""
         super().reset(seed=seed)
         if self.fixed_scenarios:
             current = self.fixed_scenarios[self.episode % len(self.fixed_scenarios)]
@@ -57,6 +58,7 @@ class ChargingGymEnv(gym.Env[np.ndarray, np.ndarray]):
         return observation[0].numpy().astype(np.float32), {"scenario_seed": current.seed}
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict]:
+        """One step of the single-scenario environment."""
         clipped = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
         result = self.env.step(torch.as_tensor(clipped)[None])
         info = {key: float(result.info[key][0]) for key in ("reward_voltage", "reward_profit", "reward_user")}

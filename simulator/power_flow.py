@@ -57,6 +57,7 @@ class PowerFlowResult:
 
     @property
     def all_converged(self) -> bool:
+        """Whether every scenario converged."""
         return bool(self.converged.all())
 
     def raise_if_not_converged(self) -> PowerFlowResult:
@@ -252,9 +253,10 @@ def solve(
 
     Args:
         feeder: the network (`simulator.feeders.load` or `from_csv`).
-        p_kw, q_kvar: net active/reactive load per bus in kW/kvar, shape [batch, n_buses], node-table order,
-            slack first (its entry is ignored); load convention, so PV export is negative. float64 by default,
-            float32 allowed (the tolerance is then floored at 8 machine epsilons).
+        p_kw: net active load per bus in kW, shape [batch, n_buses], node-table order, slack first (its entry is
+            ignored); load convention, so PV export is negative. float64 by default, float32 allowed (the
+            tolerance is then floored at 8 machine epsilons).
+        q_kvar: net reactive load per bus in kvar, same shape, order and dtype as ``p_kw``.
         tol: convergence threshold on the largest change of a real or imaginary voltage part in one update [p.u.].
         max_iter: update limit per scenario; scenarios that reach it unconverged have ``converged = False``.
         iterations: run exactly this many updates, with no convergence test per step (training rollouts).

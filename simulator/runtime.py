@@ -31,12 +31,14 @@ def set_threads(n: int = 1, *, power_flow_workers: int = 1) -> None:
 
 
 def power_flow_workers() -> int:
+    """Threads that split large power-flow batches."""
     workers = _state["power_flow_workers"]
     assert isinstance(workers, int)
     return workers
 
 
 def worker_pool() -> ThreadPoolExecutor:
+    """The shared thread pool of the power flow, created on first use."""
     pool = _state["pool"]
     if pool is None:
         pool = ThreadPoolExecutor(max_workers=power_flow_workers(), thread_name_prefix="power-flow")

@@ -64,21 +64,26 @@ class Scenario:
 
     @property
     def n_steps(self) -> int:
+        """Steps of the scenario."""
         return int(self.load_kw.shape[0])
 
     @property
     def n_chargers(self) -> int:
+        """Charging ports."""
         return int(self.charger_bus.shape[0])
 
     @property
     def n_sessions(self) -> int:
+        """EV sessions."""
         return int(self.session_charger.shape[0])
 
     @property
     def timestamps(self) -> pd.DatetimeIndex:
+        """Start of every step (UTC)."""
         return pd.date_range(self.start, periods=self.n_steps, freq=f"{self.step_minutes}min")
 
     def sessions(self) -> list[Session]:
+        """The EV sessions as records."""
         return [
             Session(int(c), int(a), int(d), float(e))
             for c, a, d, e in zip(
@@ -91,6 +96,7 @@ class Scenario:
         ]
 
     def validate(self) -> None:
+        """Raise `ScenarioError` for inconsistent arrays."""
         t, n = self.load_kw.shape
         for name in ("load_kvar", "pv_kw"):
             if getattr(self, name).shape != (t, n):
@@ -140,6 +146,7 @@ class Scenario:
         return {"present": present, "arriving": arriving, "arrival_energy": arrival_energy, "departure": departure}
 
     def to_arrays(self) -> dict[str, np.ndarray]:
+        """The scenario as named arrays (for .npz files)."""
         arrays = {
             name: getattr(self, name)
             for name in (
@@ -169,6 +176,7 @@ class Scenario:
 
     @classmethod
     def from_arrays(cls, arrays: dict[str, np.ndarray]) -> Scenario:
+        """The inverse of `to_arrays`."""
         meta = json.loads(bytes(arrays["meta"]).decode())
         if meta.get("version") != _FORMAT_VERSION:
             raise ScenarioError(f"unsupported scenario format version {meta.get('version')}")
