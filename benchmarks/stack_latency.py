@@ -69,7 +69,8 @@ def in_process_ms(config: StackConfig, checkpoint: Path) -> np.ndarray:
     """The peer: the same step without processes or zenoh, per step in ms: the fleet telemetry and feed
     encoded, decoded and checked by the agent's controller, the decision, the setpoints encoded."""
     source = ScenarioSource(**config.stack_settings().replay_case())
-    world = SiteDay(ChargingEnv(source.feeder, n_chargers=config.chargers), source.day(0), site="site1", first_step=0)
+    env = ChargingEnv(source.feeder, n_chargers=config.chargers)
+    world = SiteDay(env, source.day(0), site="site1", first_step=0, epoch="in-process")
     policy = load_policy("pi_td3", feeder=source.feeder, n_chargers=config.chargers, checkpoint=checkpoint)
     keys = Keys(config.feeder, "site1")
     controller = Controller(
@@ -82,7 +83,7 @@ def in_process_ms(config: StackConfig, checkpoint: Path) -> np.ndarray:
     times = []
     for step in range(source.n_steps):
         started = time.perf_counter()
-        feed = codec.encode(feed_message(source, step))
+        feed = codec.encode(feed_message(source, step, world.epoch))
         fleet = codec.encode(world.telemetry())
         controller.receive(Received(keys.feed_step, feed, time.monotonic()))
         controller.receive(Received(keys.fleet, fleet, time.monotonic()))

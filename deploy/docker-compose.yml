@@ -1,6 +1,9 @@
-# The stack in real time (15 minutes per step, until stopped):  docker compose -f deploy/docker-compose.yml up
+# The stack in real time (15 minutes per step, until stopped), mutual TLS and access control on every link:
+#   python -m services.certs --out deploy/certs      # once per deployment (the CA key stays on this machine)
+#   docker compose -f deploy/docker-compose.yml up
 # Each service's command is the one the local launcher runs (services/stack.py SERVICE_COMMANDS; checked by
 # tests/test_deploy.py). Start order is gated by healthchecks: router -> dso_feed -> cpo_agent -> simulator.
+# Each container mounts the CA and its own certificate and key, read-only, and nothing else.
 x-service: &service
   image: v2g-pi-td3:0.1.0
   build:
@@ -12,7 +15,13 @@ x-service: &service
 services:
   router:
     image: eclipse/zenoh:1.10.2
-    command: ["--listen", "tcp/0.0.0.0:7447", "--no-multicast-scouting", "--rest-http-port", "8000"]
+    # zenoh-router.json5 is written by `python -m services.router --write-compose-config` (mTLS, services.acl).
+    command: ["-c", "/etc/zenoh/router.json5"]
+    volumes:
+      - ./zenoh-router.json5:/etc/zenoh/router.json5:ro
+      - ./certs/ca.pem:/certs/ca.pem:ro
+      - ./certs/router.pem:/certs/router.pem:ro
+      - ./certs/router.key:/certs/router.key:ro
     ports:
       - "127.0.0.1:7447:7447"
     healthcheck:
@@ -26,13 +35,19 @@ services:
     <<: *service
     command: ["python", "-m", "dso_feed"]
     environment:
-      DSO_FEED_ROUTER: tcp/router:7447
+      DSO_FEED_ROUTER: tls/router:7447
+      DSO_FEED_CERTS: /certs
       DSO_FEED_FEEDER: 34bus
       DSO_FEED_SITE: site1
       DSO_FEED_CHARGERS: "150"
       DSO_FEED_SEED: "1"
+    volumes:
+      - ./certs/ca.pem:/certs/ca.pem:ro
+      - ./certs/dso_feed.pem:/certs/dso_feed.pem:ro
+      - ./certs/dso_feed.key:/certs/dso_feed.key:ro
     healthcheck:
-      test: ["CMD", "python", "-m", "services.health", "--token", "alive/site1/dso_feed", "--router", "tcp/router:7447"]
+      test: ["CMD", "python", "-m", "services.health", "--token", "alive/site1/dso_feed", "--router", "tls/router:7447",
+             "--certs", "/certs", "--identity", "dso_feed"]
       interval: 10s
       timeout: 8s
       retries: 10
@@ -45,7 +60,8 @@ services:
     <<: *service
     command: ["python", "-m", "cpo_agent.service"]
     environment:
-      CPO_AGENT_ROUTER: tcp/router:7447
+      CPO_AGENT_ROUTER: tls/router:7447
+      CPO_AGENT_CERTS: /certs
       CPO_AGENT_FEEDER: 34bus
       CPO_AGENT_SITE: site1
       CPO_AGENT_CHARGERS: "150"
@@ -53,6 +69,10 @@ services:
       CPO_AGENT_HTTP_HOST: 0.0.0.0
       CPO_AGENT_HTTP_PORT: "8000"
       CPO_AGENT_FEED_TIMEOUT_S: "30"
+    volumes:
+      - ./certs/ca.pem:/certs/ca.pem:ro
+      - ./certs/cpo_agent.pem:/certs/cpo_agent.pem:ro
+      - ./certs/cpo_agent.key:/certs/cpo_agent.key:ro
     ports:
       - "127.0.0.1:8000:8000"
     healthcheck:
@@ -69,7 +89,8 @@ services:
     <<: *service
     command: ["python", "-m", "simulator.service"]
     environment:
-      SIM_ROUTER: tcp/router:7447
+      SIM_ROUTER: tls/router:7447
+      SIM_CERTS: /certs
       SIM_FEEDER: 34bus
       SIM_SITE: site1
       SIM_CHARGERS: "150"
@@ -77,8 +98,13 @@ services:
       SIM_STEP_SECONDS: "900"
       SIM_DAYS: "0"
       SIM_SETPOINT_TIMEOUT_S: "60"
+    volumes:
+      - ./certs/ca.pem:/certs/ca.pem:ro
+      - ./certs/simulator.pem:/certs/simulator.pem:ro
+      - ./certs/simulator.key:/certs/simulator.key:ro
     healthcheck:
-      test: ["CMD", "python", "-m", "services.health", "--token", "alive/site1/simulator", "--router", "tcp/router:7447"]
+      test: ["CMD", "python", "-m", "services.health", "--token", "alive/site1/simulator", "--router", "tls/router:7447",
+             "--certs", "/certs", "--identity", "simulator"]
       interval: 10s
       timeout: 8s
       retries: 10

@@ -24,10 +24,11 @@ def topology_message(feeder: Feeder) -> Topology:
     )
 
 
-def feed_message(source: ScenarioSource, step: int) -> FeedStep:
-    """Loads, PV and prices of a global step of the replay (``published_ns`` is set when sent)."""
+def feed_message(source: ScenarioSource, step: int, epoch: str) -> FeedStep:
+    """Loads, PV and prices of a global step of replay ``epoch`` (``published_ns`` is set when sent)."""
     day, t = source.locate(step)
     return FeedStep(
+        epoch=epoch,
         step=step,
         time=pd.Timestamp(day.timestamps[t]).to_pydatetime(),
         feeder=day.feeder,

@@ -9,10 +9,10 @@ import time
 from collections import Counter
 
 from services import codec
-from services.keys import Keys
+from services.keys import CONTROL_MESSAGE_BYTES, Keys
 from services.lifecycle import run_service
 from services.schemas import Clock
-from services.zenoh_session import ZenohSession
+from services.streams import StepWindow
 from simulator.scenario_source import ScenarioSource
 
 from .config import FeedSettings
@@ -26,15 +26,15 @@ def run(settings: FeedSettings, stop: threading.Event) -> Counter[str]:
     source = ScenarioSource(**settings.replay_case())
     keys = Keys(settings.feeder, settings.site)
     rejected: Counter[str] = Counter()
-    last_step = -1
-    with ZenohSession(settings.router) as session:
+    window = StepWindow()
+    with settings.open_session() as session:
         topology = codec.encode(topology_message(source.feeder))
         session.serve(keys.topology, topology)
-        session.subscribe(keys.clock)
+        session.subscribe(keys.clock, max_bytes=CONTROL_MESSAGE_BYTES)
         session.declare(keys.feed_step)
         session.publish(keys.topology, topology)
         session.announce(keys.alive("dso_feed"))
-        step_size = len(codec.encode(feed_message(source, 0)))
+        step_size = len(codec.encode(feed_message(source, 0, "warm-up-epoch")))
         session.warm_when_alive(keys.feed_step, token=keys.alive("cpo_agent"), size=step_size, stop=stop)
         log.info("serving %s (%d buses) to site %s", source.feeder.name, source.feeder.n_buses, settings.site)
         while not stop.is_set():
@@ -47,14 +47,15 @@ def run(settings: FeedSettings, stop: threading.Event) -> Counter[str]:
                 rejected[exc.reason] += 1
                 log.warning("rejected clock message on %s: %s", received.key, exc)
                 continue
-            if clock.step <= last_step and clock.step != 0:
-                reason = "duplicate" if clock.step == last_step else "out_of_order"
+            reason = window.check(clock.epoch, clock.step)
+            if reason is not None:
                 rejected[reason] += 1
-                log.warning("rejected clock step %d after step %d (%s)", clock.step, last_step, reason)
+                log.warning("rejected clock step %d (epoch %s): %s", clock.step, clock.epoch, reason)
                 continue
-            last_step = clock.step
-            message = feed_message(source, clock.step).model_copy(update={"published_ns": time.time_ns()})
+            message = feed_message(source, clock.step, clock.epoch)
+            message = message.model_copy(update={"published_ns": time.time_ns()})
             session.publish(keys.feed_step, codec.encode(message))
+        rejected.update(session.dropped.get(keys.clock, Counter()))
     log.info("stopped; rejected %s", dict(rejected) or "nothing")
     return rejected
 

@@ -1,6 +1,6 @@
 """Container healthchecks: exit 0 when a service is alive, 1 otherwise.
 
-python -m services.health --token alive/site1/dso_feed --router tcp/router:7447
+python -m services.health --token alive/site1/dso_feed --router tls/router:7447 --certs /certs --identity dso_feed
 python -m services.health --http http://127.0.0.1:8000/health
 """
 
@@ -9,12 +9,13 @@ from __future__ import annotations
 import sys
 import urllib.error
 import urllib.request
+from pathlib import Path
 from typing import Annotated
 
 import typer
 import zenoh
 
-from services.zenoh_session import ZenohSession
+from services.zenoh_session import TlsFiles, ZenohSession
 
 app = typer.Typer(add_completion=False, pretty_exceptions_enable=False)
 
@@ -22,7 +23,9 @@ app = typer.Typer(add_completion=False, pretty_exceptions_enable=False)
 @app.command()
 def main(
     token: Annotated[str | None, typer.Option(help="liveliness key expression to look for")] = None,
-    router: Annotated[str, typer.Option(help="zenoh router endpoint")] = "tcp/127.0.0.1:7447",
+    router: Annotated[str, typer.Option(help="zenoh router endpoint")] = "tls/127.0.0.1:7447",
+    certs: Annotated[Path | None, typer.Option(help="folder of services.certs")] = None,
+    identity: Annotated[str, typer.Option(help="whose certificate to present")] = "dso_feed",
     http: Annotated[str | None, typer.Option(help="URL that must answer 200")] = None,
     timeout_s: Annotated[float, typer.Option(help="give up after")] = 3.0,
 ) -> None:
@@ -36,7 +39,8 @@ def main(
     if token is None:
         raise typer.BadParameter("give --token or --http")
     try:
-        with ZenohSession(router, retry_forever=False) as session:
+        tls = TlsFiles.of(certs, identity) if certs is not None else None
+        with ZenohSession(router, retry_forever=False, tls=tls) as session:
             alive = session.alive(token, timeout_s=timeout_s)
     except zenoh.ZError:
         alive = False

@@ -4,6 +4,15 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+CONTROL_MESSAGE_BYTES = 4096
+"""Largest clock or other control message a receiver accepts [bytes] (they are about 200)."""
+
+
+def payload_limit_bytes(n_buses: int, n_chargers: int) -> int:
+    """Largest step message a receiver accepts for a feeder and fleet size [bytes]: about four times the largest
+    legitimate one (fleet telemetry, 40 bytes of arrays and two id lists per charger; a feed step 24 per bus)."""
+    return 16384 + 256 * (n_buses + n_chargers)
+
 
 @dataclass(frozen=True)
 class Keys:

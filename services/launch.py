@@ -20,6 +20,7 @@ import numpy as np
 import typer
 
 from services.clock import REAL_TIME_STEP_SECONDS
+from services.settings import INSECURE_WARNING
 from services.stack import LocalStack, StackConfig, StackError
 
 app = typer.Typer(add_completion=False, pretty_exceptions_enable=False)
@@ -73,6 +74,10 @@ def main(
     realtime: Annotated[bool, typer.Option(help="15 minutes per step, until stopped")] = False,
     router_port: Annotated[int, typer.Option(help="zenoh router port on 127.0.0.1")] = 7447,
     http_port: Annotated[int, typer.Option(help="status API port on 127.0.0.1")] = 8000,
+    certs: Annotated[
+        Path | None, typer.Option(help="folder of python -m services.certs; default: a fresh set in <out>/certs")
+    ] = None,
+    insecure: Annotated[bool, typer.Option(help="plain TCP, no certificates, no access control (development)")] = False,
 ) -> None:
     config = StackConfig(
         out=out,
@@ -88,6 +93,8 @@ def main(
         days=0 if realtime else 1,
         router_port=router_port,
         http_port=http_port,
+        certs=certs,
+        insecure=insecure,
         extra={"simulator": {"setpoint_timeout_s": 60}, "cpo_agent": {"feed_timeout_s": 30}} if realtime else {},
     )
     stop = threading.Event()
@@ -96,7 +103,10 @@ def main(
     try:
         with LocalStack(config) as stack:
             stack.start_all()
-            print(f"stack up; status API on {stack.url('/status')}, logs in {out}")
+            if insecure:
+                typer.echo(f"WARNING: {INSECURE_WARNING}", err=True)
+            link = "plain TCP (insecure)" if insecure else f"mutual TLS, certificates in {stack.config.certs}"
+            print(f"stack up ({link}); status API on {stack.url('/status')}, logs in {out}")
             started = time.monotonic()
             if realtime:
                 while not stop.wait(1.0):

@@ -60,8 +60,12 @@ def run_service(
     or SIGTERM; an error of a ``fatal`` type ends the process with one logged line and exit code 2."""
     settings = load_settings(settings_class)
     log = configure_logging(getattr(settings, "log_level", "INFO"), name)
+    warn = getattr(settings, "warn_if_insecure", None)
+    if warn is not None:
+        warn(log)
+    errors: tuple[type[Exception], ...] = (FileNotFoundError, *fatal)
     try:
         run(settings, stop_on_signals())
-    except fatal as exc:
+    except errors as exc:
         log.error("%s", exc)
         sys.exit(2)

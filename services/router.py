@@ -1,35 +1,119 @@
 """The local zenoh router: the eclipse-zenoh wheel itself in router mode, so no separate binary is needed.
 
-python -m services.router            (ROUTER_LISTEN=tcp/127.0.0.1:7447)
+python -m services.router      (ROUTER_LISTEN=tls/127.0.0.1:7447, ROUTER_CERTS=DIR; ROUTER_INSECURE=true for TCP)
+
+Secure by default: it listens for mutual TLS only, with the router's certificate, trusts only the deployment's
+CA, and applies the access control of `services.acl` (deny by default, subjects by certificate common name).
+`router_config` is also what `deploy/zenoh-router.json5` is written from, for the official router image.
 """
 
 from __future__ import annotations
 
+import json
 import logging
+import sys
 import threading
+from pathlib import Path
+from typing import Any, ClassVar
 
 import zenoh
+from pydantic import model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-from services import zenoh_session
+from services import acl
+from services.keys import Keys
 from services.lifecycle import run_service
+from services.settings import INSECURE_WARNING
+from services.zenoh_session import TlsFiles
 
 log = logging.getLogger("router")
+MAX_MESSAGE_BYTES = 4 << 20
+"""Messages larger than this are dropped at reassembly [bytes]; the largest of the stack (500 chargers) is
+about 30 kB, so this only bounds what a flood can make the router hold."""
 
 
 class RouterSettings(BaseSettings):
     """Router settings, from ``ROUTER_*`` environment variables."""
 
     model_config = SettingsConfigDict(env_prefix="ROUTER_", extra="ignore", frozen=True)
-    listen: str = "tcp/127.0.0.1:7447"
-    """Endpoint the router listens on (loopback unless configured)."""
+    identity: ClassVar[str] = "router"
+    listen: str = "tls/127.0.0.1:7447"
+    """Endpoint the router listens on (loopback unless configured): tls/HOST:PORT, or tcp/ when insecure."""
+    certs: Path | None = None
+    """Folder of `python -m services.certs` with ca.pem and router.pem/.key."""
+    insecure: bool = False
+    """Plain TCP, no certificates, no access control (development only; says so at start)."""
+    feeder: str = "34bus"
+    """Feeder whose dso/<feeder> keys the access control names."""
+    site: str = "site1"
+    """Charging site whose sim/<site>, cpo/<site> and alive/<site> keys the access control names."""
     log_level: str = "INFO"
+
+    @model_validator(mode="after")
+    def _link_is_consistent(self) -> RouterSettings:
+        scheme = self.listen.split("/", 1)[0]
+        if self.insecure != (scheme == "tcp") or scheme not in ("tcp", "tls"):
+            raise ValueError(f"listen {self.listen}: use tls/ (default) or tcp/ together with INSECURE=true")
+        if not self.insecure and self.certs is None:
+            raise ValueError("no certificates: set CERTS to a python -m services.certs folder, or INSECURE=true")
+        return self
+
+
+def router_config(settings: RouterSettings, *, rest_port: int | None = None) -> dict[str, Any]:
+    """The router's zenoh configuration as a plain mapping (the same for the wheel and the official image);
+    ``rest_port`` adds the REST plugin on 127.0.0.1 inside the container, for its healthcheck only."""
+    conf: dict[str, Any] = {
+        "mode": "router",
+        "listen": {"endpoints": [settings.listen]},
+        "scouting": {"multicast": {"enabled": False}},
+        "transport": {"link": {"rx": {"max_message_size": MAX_MESSAGE_BYTES}}},
+    }
+    if not settings.insecure:
+        assert settings.certs is not None
+        tls = TlsFiles(settings.certs / "ca.pem", settings.certs / "router.pem", settings.certs / "router.key")
+        conf["transport"]["link"]["protocols"] = ["tls"]
+        conf["transport"]["link"]["tls"] = {
+            "root_ca_certificate": str(tls.ca),
+            "listen_certificate": str(tls.certificate),
+            "listen_private_key": str(tls.key),
+            "enable_mtls": True,
+        }
+        conf["access_control"] = acl.access_control(Keys(settings.feeder, settings.site))
+    if rest_port is not None:
+        conf["plugins"] = {"rest": {"http_port": f"127.0.0.1:{rest_port}"}}
+    return conf
+
+
+COMPOSE_CONFIG = Path(__file__).resolve().parent.parent / "deploy" / "zenoh-router.json5"
+COMPOSE_SETTINGS = {"listen": "tls/0.0.0.0:7447", "certs": "/certs", "feeder": "34bus", "site": "site1"}
+
+
+def compose_config_text() -> str:
+    """`deploy/zenoh-router.json5`: the configuration the official router image runs in the compose stack."""
+    settings = RouterSettings.model_validate(COMPOSE_SETTINGS)
+    body = json.dumps(router_config(settings, rest_port=8000), indent=2)
+    header = "// Written by python -m services.router --write-compose-config (services/router.py); do not edit.\n"
+    return header + body + "\n"
+
+
+def open_router(settings: RouterSettings) -> Any:
+    """A running router session (close it to stop routing)."""
+    if not settings.insecure:
+        assert settings.certs is not None
+        TlsFiles.of(settings.certs, "router")  # a missing file ends the router with one line naming it
+    conf = zenoh.Config()
+    for key, value in router_config(settings).items():
+        conf.insert_json5(key, json.dumps(value))
+    return zenoh.open(conf)
 
 
 def run(settings: RouterSettings, stop: threading.Event) -> None:
     """Route until ``stop`` is set."""
-    session = zenoh.open(zenoh_session.config(mode="router", endpoint=settings.listen))
-    log.info("zenoh router listening on %s", settings.listen)
+    if settings.insecure:
+        log.warning(INSECURE_WARNING)
+    session = open_router(settings)
+    mode = "plain TCP, no access control" if settings.insecure else "mutual TLS, access control on"
+    log.info("zenoh router listening on %s (%s)", settings.listen, mode)
     try:
         stop.wait()
     finally:
@@ -38,8 +122,12 @@ def run(settings: RouterSettings, stop: threading.Event) -> None:
 
 
 def main() -> None:
-    """``python -m services.router``."""
-    run_service(RouterSettings, "router", run)
+    """``python -m services.router``; ``--write-compose-config`` rewrites `deploy/zenoh-router.json5` instead."""
+    if sys.argv[1:] == ["--write-compose-config"]:
+        COMPOSE_CONFIG.write_text(compose_config_text())
+        print(f"wrote {COMPOSE_CONFIG}")
+        return
+    run_service(RouterSettings, "router", run, fatal=(FileNotFoundError, zenoh.ZError))
 
 
 if __name__ == "__main__":

@@ -12,7 +12,7 @@ from typing import Annotated, Any, ClassVar, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, PlainValidator, model_validator
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 
 
 def _float_array(value: Any) -> np.ndarray:
@@ -36,16 +36,17 @@ def _int_array(value: Any) -> np.ndarray:
 FloatArray = Annotated[np.ndarray, PlainValidator(_float_array)]
 IntArray = Annotated[np.ndarray, PlainValidator(_int_array)]
 FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
-Mode = Literal["normal", "stale_feed", "safe_fallback"]
-"""How the agent decided a step: with that step's feed, with an older feed, or with the safe fallback."""
+Mode = Literal["normal", "stale_feed", "safe_fallback", "grid_safe"]
+"""How the agent decided a step: with that step's feed, with an older feed, with the safe fallback (no usable
+feed), or grid_safe: the safe fallback because the DSO's topology changed and the policy does not fit it."""
 
 
 class Message(BaseModel):
     """Base of every message: a schema version, no unknown fields, immutable."""
 
     model_config = ConfigDict(extra="forbid", frozen=True, arbitrary_types_allowed=True, use_attribute_docstrings=True)
-    schema_version: Literal[1] = 1
-    """`SCHEMA_VERSION`; bump both together."""
+    schema_version: Literal[2] = 2
+    """`SCHEMA_VERSION`; bump both together (2: step messages carry the replay's epoch)."""
     kind: ClassVar[str]
 
 
@@ -66,6 +67,8 @@ class Topology(Message):
 class StepMessage(Message):
     """A message about one step of the simulated clock."""
 
+    epoch: str = Field(min_length=1, max_length=64)
+    """The replay this step belongs to, chosen by the simulator when it starts one (`services.streams`)."""
     step: int = Field(ge=0)
     """Step index since the start of the replay (0-based)."""
     time: datetime

@@ -2,20 +2,71 @@
 
 from __future__ import annotations
 
+import logging
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
-from pydantic import Field
+from pydantic import Field, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from services.zenoh_session import TlsFiles, ZenohSession
 
-class StackSettings(BaseSettings):
-    """The case being run and where the router is. Subclasses set ``env_prefix``."""
+INSECURE_WARNING = (
+    "INSECURE MODE: plain TCP to the router, no certificate, no access control; any client on the router can "
+    "publish as this service. For development only."
+)
+
+
+class LinkSettings(BaseSettings):
+    """How a process reaches the router: mutual TLS with its identity's certificate, or, when asked for
+    explicitly, plain TCP (``insecure``)."""
 
     model_config = SettingsConfigDict(extra="ignore", frozen=True)
+    identity: ClassVar[str] = ""
+    """Common name of this process's certificate (set by each service's settings class)."""
 
-    router: str = "tcp/127.0.0.1:7447"
-    """Zenoh endpoint of the router the service connects to as a client."""
+    router: str = "tls/127.0.0.1:7447"
+    """Zenoh endpoint of the router: tls/HOST:PORT, or tcp/HOST:PORT with insecure."""
+    certs: Path | None = None
+    """Folder of `python -m services.certs`: ca.pem and <identity>.pem/.key."""
+    insecure: bool = False
+    """Plain TCP without certificates or access control (development only; every service warns at start)."""
+
+    @model_validator(mode="after")
+    def _link_is_consistent(self) -> LinkSettings:
+        scheme = self.router.split("/", 1)[0]
+        if self.insecure and scheme != "tcp":
+            raise ValueError(f"insecure mode needs a tcp/ router endpoint, got {self.router}")
+        if not self.insecure and scheme != "tls":
+            raise ValueError(f"router endpoint {self.router} is not tls/...; set INSECURE=true for plain TCP")
+        return self
+
+    def tls(self) -> TlsFiles | None:
+        """This identity's certificate files (None in insecure mode); `FileNotFoundError` says what is missing."""
+        if self.insecure:
+            return None
+        if self.certs is None:
+            prefix = self.model_config.get("env_prefix", "")
+            raise FileNotFoundError(
+                f"no certificates: set {prefix}CERTS to a folder of python -m services.certs, or {prefix}INSECURE=true"
+            )
+        return TlsFiles.of(self.certs, self.identity)
+
+    def open_session(self) -> ZenohSession:
+        """A client session to the router as this identity (enter it with ``with``; it waits for the router)."""
+        how = "plain TCP" if self.insecure else f"mutual TLS as {self.identity!r}"
+        logging.getLogger("services").info("connecting to the router at %s (%s)", self.router, how)
+        return ZenohSession(self.router, tls=self.tls())
+
+    def warn_if_insecure(self, log: logging.Logger) -> None:
+        """Say loudly, at start, that the link is not secured."""
+        if self.insecure:
+            log.warning(INSECURE_WARNING)
+
+
+class StackSettings(LinkSettings):
+    """The case being run and where the router is. Subclasses set ``env_prefix`` and ``identity``."""
+
     feeder: str = "34bus"
     """34bus or 123bus."""
     site: str = "site1"

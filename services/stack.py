@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -25,9 +26,10 @@ from pydantic_settings import BaseSettings
 
 from cpo_agent.service.config import AgentSettings
 from dso_feed.config import FeedSettings
+from services import certs
 from services.router import RouterSettings
 from services.settings import StackSettings
-from services.zenoh_session import ZenohSession
+from services.zenoh_session import TlsFiles, ZenohSession
 from simulator.service.config import SimSettings
 
 SERVICE_COMMANDS: dict[str, list[str]] = {
@@ -67,12 +69,16 @@ class StackConfig:
     days: int = 1
     router_port: int = 7447
     http_port: int = 8000
+    certs: Path | None = None
+    """Folder of `services.certs`; None: `LocalStack` issues a fresh set under ``out/certs``."""
+    insecure: bool = False
+    """Plain TCP, no certificates, no access control (development only)."""
     extra: dict[str, dict[str, Any]] = field(default_factory=dict)
     """More settings per service by field name: {"simulator": {"setpoint_timeout_s": 1}}."""
 
     @property
     def router_endpoint(self) -> str:
-        return f"tcp/127.0.0.1:{self.router_port}"
+        return f"{'tcp' if self.insecure else 'tls'}/127.0.0.1:{self.router_port}"
 
     def stack_settings(self) -> StackSettings:
         """The case the services replay, as they read it from their environment."""
@@ -102,6 +108,8 @@ class StackConfig:
     def _values(self, settings_class: type[BaseSettings]) -> dict[str, Any]:
         names = settings_class.model_fields
         derived = {"router": self.router_endpoint, "listen": self.router_endpoint, "summary_dir": self.out}
+        if self.insecure:
+            derived["certs"] = None
         values = {f.name: getattr(self, f.name) for f in fields(self) if f.name in names}
         return values | {name: value for name, value in derived.items() if name in names}
 
@@ -126,6 +134,10 @@ class LocalStack:
         self._logs: dict[str, IO[bytes]] = {}
         self._sessions: list[ZenohSession] = []
         config.out.mkdir(parents=True, exist_ok=True)
+        if config.certs is None and not config.insecure:
+            fresh = config.out / "certs"
+            shutil.rmtree(fresh, ignore_errors=True)  # a fresh CA and set per run: nothing of an older run is trusted
+            config.certs = certs.issue(fresh).folder
 
     def __enter__(self) -> LocalStack:
         return self
@@ -175,10 +187,14 @@ class LocalStack:
         process.kill()
         process.wait()
 
-    def enter_session(self) -> ZenohSession:
-        """A client session of the caller's own on this stack's router (start the router first: opening waits
-        for it), closed with the stack."""
-        session = ZenohSession(self.config.router_endpoint).__enter__()
+    def enter_session(self, identity: str | None = "simulator") -> ZenohSession:
+        """A client session of the caller's own on this stack's router as ``identity`` (its certificate; None:
+        none), closed with the stack. Start the router first: opening waits for it."""
+        tls = None
+        if not self.config.insecure and identity is not None:
+            assert self.config.certs is not None
+            tls = TlsFiles.of(self.config.certs, identity)
+        session = ZenohSession(self.config.router_endpoint, tls=tls).__enter__()
         self._sessions.append(session)
         return session
 

@@ -8,11 +8,13 @@ must not block (it only puts the sample on a queue); multicast scouting is off a
 
 from __future__ import annotations
 
+import json
 import logging
-import queue
 import threading
 import time
+from collections import Counter, deque
 from dataclasses import dataclass
+from pathlib import Path
 from types import TracebackType
 from typing import Any
 
@@ -24,13 +26,61 @@ WARMUP = b"V2GWARM"
 messages of a step's size on a new route take 10-30 ms through the router; warmed, the first step takes < 1 ms."""
 
 
-def config(*, mode: str, endpoint: str, retry_forever: bool = True) -> zenoh.Config:
+@dataclass(frozen=True)
+class TlsFiles:
+    """What one end of a mutual-TLS link presents and trusts (files of `services.certs`)."""
+
+    ca: Path
+    """The deployment's CA: the only issuer either end accepts."""
+    certificate: Path
+    """This end's certificate; its common name is its identity for the router's access control."""
+    key: Path
+    """This end's private key."""
+
+    @classmethod
+    def of(cls, folder: Path, identity: str) -> TlsFiles:
+        """The files of ``identity`` in a `services.certs` folder; `FileNotFoundError` names a missing one."""
+        files = cls(folder / "ca.pem", folder / f"{identity}.pem", folder / f"{identity}.key")
+        for path in (files.ca, files.certificate, files.key):
+            if not path.is_file():
+                raise FileNotFoundError(f"{path} is missing: issue certificates with python -m services.certs")
+        return files
+
+
+def config(
+    *,
+    mode: str,
+    endpoint: str,
+    retry_forever: bool = True,
+    tls: TlsFiles | None = None,
+    access_control: dict[str, Any] | None = None,
+    max_message_bytes: int | None = None,
+) -> zenoh.Config:
     """A zenoh config: ``mode`` "client" connects to ``endpoint``; "router" listens on it. A client that does not
-    ``retry_forever`` fails to open after 2 s without a router."""
+    ``retry_forever`` fails to open after 2 s without a router.
+
+    With ``tls`` the link is mutual TLS (endpoints ``tls/...``): each end presents its certificate and accepts
+    only the CA's; a client must enable mTLS itself or it sends no certificate. ``access_control`` (routers)
+    is zenoh's ACL (`services.acl`); ``max_message_bytes`` drops larger messages at reassembly.
+    """
     conf = zenoh.Config()
     conf.insert_json5("mode", f'"{mode}"')
     conf.insert_json5("listen/endpoints" if mode == "router" else "connect/endpoints", f'["{endpoint}"]')
     conf.insert_json5("scouting/multicast/enabled", "false")
+    if tls is not None:
+        side = "listen" if mode == "router" else "connect"
+        link = {
+            "root_ca_certificate": str(tls.ca),
+            f"{side}_certificate": str(tls.certificate),
+            f"{side}_private_key": str(tls.key),
+            "enable_mtls": True,
+        }
+        conf.insert_json5("transport/link/tls", json.dumps(link))
+        conf.insert_json5("transport/link/protocols", '["tls"]')
+    if access_control is not None:
+        conf.insert_json5("access_control", json.dumps(access_control))
+    if max_message_bytes is not None:
+        conf.insert_json5("transport/link/rx/max_message_size", str(max_message_bytes))
     if mode == "client" and retry_forever:
         # A service started before the router, or a router restart, must not end the service.
         conf.insert_json5("connect/timeout_ms", "-1")
@@ -53,20 +103,81 @@ class Received:
     """time.time_ns() on arrival, to compare with a sender's wall clock on the same machine."""
 
 
-class ZenohSession:
-    """One client session; every subscription feeds the same inbox queue."""
+DEFAULT_INBOX = 64
+"""Samples kept per subscribed key before the oldest is dropped (a flood on one key cannot fill another's)."""
+DEFAULT_MAX_PAYLOAD = 1 << 20
+"""Largest payload a subscription accepts unless it states its own limit [bytes]."""
 
-    def __init__(self, endpoint: str, *, mode: str = "client", retry_forever: bool = True) -> None:
+
+class Inboxes:
+    """One bounded queue per subscribed key, read in turn: a flood on one key delays no other key, and what a
+    full or oversize key drops is counted per key and reason (``inbox_full``, ``oversize``)."""
+
+    def __init__(self) -> None:
+        self._queues: dict[str, deque[Received]] = {}
+        self._limits: dict[str, int] = {}
+        self._order: deque[str] = deque()
+        self._ready = threading.Condition()
+        self.dropped: dict[str, Counter[str]] = {}
+
+    def add(self, key: str, *, capacity: int, max_bytes: int) -> None:
+        """Give ``key`` its own queue."""
+        with self._ready:
+            self._queues[key] = deque(maxlen=capacity)
+            self._limits[key] = max_bytes
+            self._order.append(key)
+
+    def put(self, key: str, received: Received) -> None:
+        """Queue a sample that arrived on subscription ``key``."""
+        with self._ready:
+            box = self._queues[key]
+            if len(received.payload) > self._limits[key]:
+                self.dropped.setdefault(key, Counter())["oversize"] += 1
+                return
+            if len(box) == box.maxlen:
+                self.dropped.setdefault(key, Counter())["inbox_full"] += 1
+            box.append(received)
+            self._ready.notify()
+
+    def get(self, timeout_s: float) -> Received | None:
+        """The oldest sample of the next key in turn that has one, or None after ``timeout_s``."""
+        deadline = time.monotonic() + max(timeout_s, 0.0)
+        with self._ready:
+            while True:
+                for _ in range(len(self._order)):
+                    key = self._order[0]
+                    self._order.rotate(-1)
+                    if self._queues[key]:
+                        return self._queues[key].popleft()
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    return None
+                self._ready.wait(remaining)
+
+    def qsize(self) -> int:
+        """Samples waiting over every key."""
+        with self._ready:
+            return sum(len(box) for box in self._queues.values())
+
+
+class ZenohSession:
+    """One client session; every subscription feeds its own bounded inbox (`Inboxes`), read by `next`."""
+
+    def __init__(
+        self, endpoint: str, *, mode: str = "client", retry_forever: bool = True, tls: TlsFiles | None = None
+    ) -> None:
         self.endpoint = endpoint
         self.mode = mode
         self.retry_forever = retry_forever
-        self.inbox: queue.Queue[Received] = queue.Queue()
+        self.tls = tls
+        self.inbox = Inboxes()
         self._session: Any = None
         self._publishers: dict[str, Any] = {}
         self._keep: list[Any] = []
 
     def __enter__(self) -> ZenohSession:
-        self._session = zenoh.open(config(mode=self.mode, endpoint=self.endpoint, retry_forever=self.retry_forever))
+        conf = config(mode=self.mode, endpoint=self.endpoint, retry_forever=self.retry_forever, tls=self.tls)
+        self._session = zenoh.open(conf)
         return self
 
     def __exit__(
@@ -88,14 +199,16 @@ class ZenohSession:
         self._session.close()
         self._session = None
 
-    def subscribe(self, key: str) -> None:
-        """Put every sample of ``key`` (warm-up payloads excepted) on the inbox."""
+    def subscribe(self, key: str, *, capacity: int = DEFAULT_INBOX, max_bytes: int = DEFAULT_MAX_PAYLOAD) -> None:
+        """Queue every sample of ``key`` (warm-up payloads excepted) in its own inbox of ``capacity`` samples;
+        payloads over ``max_bytes`` are dropped and counted."""
         inbox = self.inbox
+        inbox.add(key, capacity=capacity, max_bytes=max_bytes)
 
         def on_sample(sample: Any) -> None:
             payload = sample.payload.to_bytes()
             if not payload.startswith(WARMUP):
-                inbox.put(Received(str(sample.key_expr), payload, time.monotonic(), time.time_ns()))
+                inbox.put(key, Received(str(sample.key_expr), payload, time.monotonic(), time.time_ns()))
 
         self._keep.append(self._session.declare_subscriber(key, on_sample))
 
@@ -153,8 +266,10 @@ class ZenohSession:
         return any(reply.ok is not None for reply in self._session.liveliness().get(key, timeout=timeout_s))
 
     def next(self, *, timeout_s: float) -> Received | None:
-        """The next received sample, or None after ``timeout_s``."""
-        try:
-            return self.inbox.get(timeout=max(timeout_s, 0.0))
-        except queue.Empty:
-            return None
+        """The next received sample (keys in turn), or None after ``timeout_s``."""
+        return self.inbox.get(timeout_s)
+
+    @property
+    def dropped(self) -> dict[str, Counter[str]]:
+        """Samples dropped before decoding, per subscribed key and reason."""
+        return self.inbox.dropped

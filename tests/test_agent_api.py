@@ -18,6 +18,7 @@ from simulator.scenario_source import ScenarioSource
 from simulator.service.site_day import SiteDay
 
 CHARGERS = 12
+EPOCH = "test-epoch"
 KEYS = Keys("34bus", "site1")
 POLICY_INFO = {"name": "cafap", "checkpoint": "shipped"}
 
@@ -32,7 +33,9 @@ def agent():
         policy=ChargeAsFastAsPossible(CHARGERS),
         limits=Limits(feed_timeout_s=0.5, max_feed_age_steps=2),
     )
-    day = SiteDay(ChargingEnv(source.feeder, n_chargers=CHARGERS), source.day(0), site="site1", first_step=0)
+    day = SiteDay(
+        ChargingEnv(source.feeder, n_chargers=CHARGERS), source.day(0), site="site1", first_step=0, epoch=EPOCH
+    )
     return controller, source, day, TestClient(build_app(controller, POLICY_INFO))
 
 
@@ -45,7 +48,7 @@ def test_latest_setpoints_is_404_with_a_reason_then_the_decision(agent):
     controller, source, day, client = agent
     missing = client.get("/setpoints/latest")
     assert missing.status_code == 404 and "no setpoints decided yet" in missing.json()["detail"]
-    controller.receive(Received(KEYS.feed_step, codec.encode(feed_message(source, 0)), time.monotonic()))
+    controller.receive(Received(KEYS.feed_step, codec.encode(feed_message(source, 0, EPOCH)), time.monotonic()))
     controller.receive(Received(KEYS.fleet, codec.encode(day.telemetry()), time.monotonic()))
     decided = controller.decide()
     latest = client.get("/setpoints/latest").json()
@@ -63,7 +66,7 @@ def test_status_counts_decisions_and_rejections(agent):
         | {key: None for key in ("algo", "command", "seed", "training_time_s", "env_steps", "validation", "config")}
     )
     controller.receive(Received(KEYS.fleet, b"\x00garbage", time.monotonic()))
-    controller.receive(Received(KEYS.feed_step, codec.encode(feed_message(source, 0)), time.monotonic()))
+    controller.receive(Received(KEYS.feed_step, codec.encode(feed_message(source, 0, EPOCH)), time.monotonic()))
     controller.receive(Received(KEYS.fleet, codec.encode(day.telemetry()), time.monotonic()))
     controller.decide()
     status = client.get("/status").json()

@@ -1,6 +1,7 @@
 """The compose stack's structure (there is no Docker engine here to run it): services, images, environment,
 ports, healthchecks, start order, and that each container runs the local launcher's command."""
 
+import json
 from importlib.metadata import version
 from pathlib import Path
 
@@ -22,7 +23,27 @@ def compose():
 def test_router_is_the_zenoh_image_of_the_python_package_version(compose):
     router = compose["router"]
     assert router["image"] == f"eclipse/zenoh:{version('eclipse-zenoh')}"
-    assert "7447" in " ".join(router["command"]) and router["healthcheck"]["test"]
+    assert router["command"] == ["-c", "/etc/zenoh/router.json5"] and router["healthcheck"]["test"]
+
+
+def test_the_router_image_runs_the_generated_mtls_and_access_control_configuration(compose):
+    from services.router import COMPOSE_CONFIG, compose_config_text
+
+    assert COMPOSE_CONFIG.read_text() == compose_config_text(), "run python -m services.router --write-compose-config"
+    conf = json.loads(COMPOSE_CONFIG.read_text().split("\n", 1)[1])
+    assert conf["listen"]["endpoints"] == ["tls/0.0.0.0:7447"]
+    assert conf["transport"]["link"]["tls"]["enable_mtls"] is True
+    assert conf["access_control"]["default_permission"] == "deny"
+    assert conf["plugins"]["rest"]["http_port"].startswith("127.0.0.1:")  # healthcheck only, inside the container
+    assert "./zenoh-router.json5:/etc/zenoh/router.json5:ro" in compose["router"]["volumes"]
+
+
+@pytest.mark.parametrize("service", ["router", "dso_feed", "cpo_agent", "simulator"])
+def test_each_container_mounts_only_the_ca_and_its_own_certificate_read_only(compose, service):
+    mounts = [volume for volume in compose[service]["volumes"] if "certs/" in volume]
+    assert sorted(mounts) == sorted(
+        f"./certs/{name}:/certs/{name}:ro" for name in ("ca.pem", f"{service}.pem", f"{service}.key")
+    )
 
 
 @pytest.mark.parametrize("service", ["dso_feed", "cpo_agent", "simulator"])
@@ -31,7 +52,8 @@ def test_services_run_the_launcher_command_with_known_settings(compose, service)
     assert spec["command"] == SERVICE_COMMANDS[service]
     assert spec["build"]["dockerfile"] == "deploy/Dockerfile"
     environment = spec["environment"]
-    assert environment[f"{PREFIXES[service]}ROUTER"] == "tcp/router:7447"
+    assert environment[f"{PREFIXES[service]}ROUTER"] == "tls/router:7447"
+    assert environment[f"{PREFIXES[service]}CERTS"] == "/certs"
     fields = set(SERVICE_SETTINGS[service].model_fields)
     for name in environment:
         assert name.startswith(PREFIXES[service]), name

@@ -23,6 +23,7 @@ from simulator.service.site_day import SiteDay
 
 KEYS = Keys("34bus", "site1")
 CHARGERS = 12
+EPOCH = "test-epoch"
 
 
 @pytest.fixture(scope="module")
@@ -32,7 +33,9 @@ def source():
 
 @pytest.fixture
 def world(source):
-    return SiteDay(ChargingEnv(source.feeder, n_chargers=CHARGERS), source.day(0), site="site1", first_step=0)
+    return SiteDay(
+        ChargingEnv(source.feeder, n_chargers=CHARGERS), source.day(0), site="site1", first_step=0, epoch=EPOCH
+    )
 
 
 def received(key, payload, at=None):
@@ -50,7 +53,7 @@ def make_controller(source, policy=None, *, feed_timeout_s=0.5, max_age=2):
 
 
 def test_frames_round_trip_bit_exact(source, world):
-    feed = feed_message(source, 5)
+    feed = feed_message(source, 5, EPOCH)
     back = codec.decode(codec.encode(feed), FeedStep)
     assert np.array_equal(back.load_kw, feed.load_kw) and back.time == feed.time and back.step == 5
     telemetry = world.telemetry()
@@ -63,7 +66,8 @@ def test_frames_round_trip_bit_exact(source, world):
 
 def setpoints_json(**changes):
     fields = {
-        "schema_version": 1,
+        "schema_version": 2,
+        "epoch": EPOCH,
         "step": 0,
         "time": "2020-01-01T05:00:00+00:00",
         "site": "site1",
@@ -81,7 +85,8 @@ def setpoints_json(**changes):
     [
         (b"{not json", "malformed"),
         (b"[1, 2]", "malformed"),
-        (setpoints_json(schema_version=2), "schema_version"),
+        (setpoints_json(schema_version=1), "schema_version"),
+        (setpoints_json(epoch=""), "invalid"),
         (setpoints_json(schema_version=None), "schema_version"),
         (setpoints_json(power_kw=[1.0] * (CHARGERS - 1)), "invalid"),
         (setpoints_json(charger_ids=[0] * CHARGERS), "invalid"),
@@ -153,7 +158,7 @@ def test_world_rejects_unknown_chargers_wrong_steps_and_sites(world):
 
 def test_controller_decides_normally_then_stale_then_safe(source, world):
     controller = make_controller(source, max_age=1)
-    feed0 = feed_message(source, 0)
+    feed0 = feed_message(source, 0, EPOCH)
     controller.receive(received(KEYS.feed_step, codec.encode(feed0)))
     controller.receive(received(KEYS.fleet, codec.encode(world.telemetry())))
     assert controller.ready(time.monotonic())
@@ -185,10 +190,10 @@ def test_safe_fallback_charges_flat_to_each_departure_target(source, world):
 
 def test_controller_counts_duplicates_out_of_order_and_foreign_messages(source, world):
     controller = make_controller(source)
-    feed = codec.encode(feed_message(source, 3))
+    feed = codec.encode(feed_message(source, 3, EPOCH))
     controller.receive(received(KEYS.feed_step, feed))
     controller.receive(received(KEYS.feed_step, feed))
-    controller.receive(received(KEYS.feed_step, codec.encode(feed_message(source, 2))))
+    controller.receive(received(KEYS.feed_step, codec.encode(feed_message(source, 2, EPOCH))))
     telemetry = world.telemetry()
     controller.receive(
         received(KEYS.fleet, codec.encode(telemetry.model_copy(update={"charger_ids": telemetry.charger_ids + 1})))
@@ -202,7 +207,7 @@ def test_controller_counts_duplicates_out_of_order_and_foreign_messages(source, 
     assert rejected[KEYS.feed_step] == {"duplicate": 1, "out_of_order": 1}
     assert rejected[KEYS.fleet] == {"unknown_charger": 1, "duplicate": 1}
     assert rejected[KEYS.voltages] == {"malformed": 1}
-    assert rejected[KEYS.topology] == {"wrong_topology": 1}
+    assert rejected[KEYS.topology] == {"wrong_feeder": 1}
     assert controller.pending is not None and controller.pending.step == 0
 
 
@@ -215,7 +220,7 @@ def test_agent_state_matches_the_environment_observation(source, world):
     controller = make_controller(source)
     for step in range(source.n_steps):
         telemetry = codec.decode(codec.encode(world.telemetry()), FleetTelemetry)
-        feed = codec.decode(codec.encode(feed_message(source, step)), FeedStep)
+        feed = codec.decode(codec.encode(feed_message(source, step, EPOCH)), FeedStep)
         physics = controller.physics(telemetry)
         energy = torch.as_tensor(telemetry.energy_kwh)[None, :]
         assembled = physics.observe(energy, exogenous(telemetry, feed, source.feeder.n_buses))
@@ -225,6 +230,7 @@ def test_agent_state_matches_the_environment_observation(source, world):
         observation = env.step(action).observation
         world.apply(
             Setpoints(
+                epoch=EPOCH,
                 step=step,
                 time=datetime.now(UTC),
                 site="site1",
@@ -284,7 +290,7 @@ def test_warm_up_payloads_never_reach_the_inbox():
 
     samples[0](Sample(WARMUP + bytes(100)))
     samples[0](Sample(b"{}"))
-    assert session.inbox.qsize() == 1 and session.inbox.get().payload == b"{}"
+    assert session.inbox.qsize() == 1 and session.next(timeout_s=0).payload == b"{}"
 
 
 def test_telemetry_reports_each_departure_once_and_is_repeatable(world):
@@ -299,3 +305,85 @@ def test_telemetry_reports_each_departure_once_and_is_repeatable(world):
         (int(d), int(c)) for c, d in zip(day.session_charger, day.session_departure, strict=True) if d < day.n_steps
     )
     assert sorted(reported) == expected and expected
+
+
+@pytest.mark.parametrize(
+    ("messages", "expected"),
+    [
+        # (epoch, step) in order -> the verdict on each (None: accepted)
+        ([("a", 0), ("a", 1), ("a", 2)], [None, None, None]),
+        ([("a", 10), ("a", 10), ("a", 9), ("a", 11)], [None, "duplicate", "out_of_order", None]),
+        ([("a", 10), ("a", 1_000_000_000), ("a", 11)], [None, "implausible_step", None]),
+        ([("a", 30), ("a", 5), ("a", 31)], [None, "implausible_step", None]),
+        ([("a", 10), ("a", 14), ("a", 13), ("a", 19)], [None, None, "out_of_order", "implausible_step"]),
+        ([("a", 50), ("b", 0), ("b", 1), ("a", 51)], [None, None, None, "stale_epoch"]),
+        ([("a", 50), ("b", 60), ("a", 51)], [None, "implausible_step", None]),
+    ],
+)
+def test_step_window_accepts_only_plausible_steps(messages, expected):
+    from services.streams import StepWindow
+
+    window = StepWindow()
+    assert [window.check(epoch, step) for epoch, step in messages] == expected
+
+
+def test_a_window_around_another_stream_follows_its_clock():
+    from services.streams import StepWindow
+
+    fleet, feed = StepWindow(), StepWindow()
+    assert fleet.check("a", 10) is None and feed.check("a", 10, around=fleet) is None
+    for step in range(11, 40):  # the feed was down; the clock went on
+        assert fleet.check("a", step) is None
+    assert feed.check("a", 40, around=fleet) is None  # back: judged around the clock, not its own last step
+    assert feed.check("a", 900, around=fleet) == "implausible_step"
+
+
+def test_controller_rejects_forged_steps_and_follows_a_new_replay(source, world):
+    controller = make_controller(source)
+    telemetry = world.telemetry()
+    controller.receive(received(KEYS.fleet, codec.encode(telemetry)))
+    forged = [telemetry.model_copy(update={"step": step}) for step in (10**9, 0 + 10**6)]
+    for message in forged:
+        controller.receive(received(KEYS.fleet, codec.encode(message)))
+    controller.receive(received(KEYS.feed_step, codec.encode(feed_message(source, 10**9, EPOCH))))
+    assert controller.rejected[KEYS.fleet] == {"implausible_step": 2}
+    assert controller.rejected[KEYS.feed_step] == {"implausible_step": 1}
+    assert controller.fleet_window.last == 0  # the forged steps moved nothing
+    controller.decide()
+    restarted = telemetry.model_copy(update={"epoch": "replay-2"})
+    controller.receive(received(KEYS.feed_step, codec.encode(feed_message(source, 0, "replay-2"))))
+    controller.receive(received(KEYS.fleet, codec.encode(restarted)))
+    assert controller.ready(time.monotonic()) and controller.decide().mode == "normal"
+    controller.receive(received(KEYS.fleet, codec.encode(telemetry.model_copy(update={"step": 1}))))
+    assert controller.rejected[KEYS.fleet]["stale_epoch"] == 1
+
+
+def test_a_topology_change_puts_the_agent_in_grid_safe_mode_until_it_is_undone(source, world):
+    controller = make_controller(source)
+    feeder = source.feeder
+    switched = topology_message(feeder).model_copy(update={"r_ohm": [float(r) * 2 for r in feeder.r_ohm]})
+    controller.receive(received(KEYS.topology, codec.encode(switched)))
+    assert "differ" in controller.status(time.monotonic())["topology_change"]
+    controller.receive(received(KEYS.feed_step, codec.encode(feed_message(source, 0, EPOCH))))
+    controller.receive(received(KEYS.fleet, codec.encode(world.telemetry())))
+    decided = controller.decide()
+    assert decided.mode == "grid_safe" and min(decided.power_kw) >= 0  # the flat fallback, no V2G
+    controller.receive(received(KEYS.topology, codec.encode(topology_message(feeder))))
+    status = controller.status(time.monotonic())
+    assert status["topology_change"] is None and status["topology_verified"]
+
+
+def test_a_flooded_key_drops_its_own_oldest_samples_and_delays_no_other():
+    from services.zenoh_session import Inboxes, Received
+
+    inboxes = Inboxes()
+    inboxes.add("flooded", capacity=4, max_bytes=100)
+    inboxes.add("quiet", capacity=4, max_bytes=100)
+    for k in range(1000):
+        inboxes.put("flooded", Received("flooded", bytes([k % 256]), 0.0))
+    inboxes.put("flooded", Received("flooded", bytes(101), 0.0))
+    inboxes.put("quiet", Received("quiet", b"q", 0.0))
+    first_two = [inboxes.get(0).key, inboxes.get(0).key]
+    assert "quiet" in first_two  # read in turn: the quiet key waits for at most one flooded sample
+    assert inboxes.dropped["flooded"] == {"inbox_full": 996, "oversize": 1}
+    assert "quiet" not in inboxes.dropped

@@ -81,17 +81,30 @@ def test_online_equals_offline(tmp_path, replay):
     assert np.allclose(latest["power_kw"], power[-1], atol=1e-9)
 
 
-def collect(session, until, timeout_s=60.0):
-    """Read the test's inbox until ``until(messages)`` holds; returns the last message of each key."""
+def collect(sessions, until, timeout_s=60.0):
+    """Read the test's inboxes until ``until(messages)`` holds; returns the last message of each key."""
+    sessions = sessions if isinstance(sessions, list) else [sessions]
     last = {}
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
-        received = session.next(timeout_s=0.2)
-        if received is not None:
-            last[received.key] = received.payload
-            if until(last):
-                return last
+        for session in sessions:
+            received = session.next(timeout_s=0.05)
+            if received is not None:
+                last[received.key] = received.payload
+                if until(last):
+                    return last
     raise AssertionError(f"timed out; last messages seen: {sorted(last)}")
+
+
+OWNERS = {
+    KEYS.feed_step: "dso_feed",
+    KEYS.topology: "dso_feed",
+    KEYS.fleet: "simulator",
+    KEYS.voltages: "simulator",
+    KEYS.clock: "simulator",
+    KEYS.setpoints: "cpo_agent",
+}
+"""The identity allowed to publish on each key (services.acl): bad input comes from an authorised but faulty peer."""
 
 
 def clock_at_least(step):
@@ -107,22 +120,25 @@ def test_bad_input_is_rejected_counted_and_survived(tmp_path, replay):
     source = ScenarioSource(**config.stack_settings().replay_case())
     with LocalStack(config) as stack:
         stack.start_all()
-        session = stack.enter_session()
-        for key in (KEYS.clock, KEYS.fleet, KEYS.feed_step):
-            session.subscribe(key)
-        last = collect(session, clock_at_least(24))
+        clock_listener, agent_listener = stack.enter_session("dso_feed"), stack.enter_session("cpo_agent")
+        clock_listener.subscribe(KEYS.clock)
+        for key in (KEYS.fleet, KEYS.feed_step):
+            agent_listener.subscribe(key)
+        last = collect([clock_listener, agent_listener], clock_at_least(24))
         feed = codec.decode(last[KEYS.feed_step], FeedStep)
         fleet = codec.decode(last[KEYS.fleet], FleetTelemetry)
-        step = codec.decode(last[KEYS.clock], Clock).step
+        clock = codec.decode(last[KEYS.clock], Clock)
+        step = clock.step
         nan_loads = feed.load_kw.copy()
         nan_loads[3] = np.inf
         bad = {
             KEYS.feed_step: [
                 b"{oops",
-                codec.encode(feed.model_copy(update={"schema_version": 2})),
+                codec.encode(feed.model_copy(update={"schema_version": 9})),
                 codec.encode(feed.model_copy(update={"load_kw": nan_loads})),
                 last[KEYS.feed_step],
-                codec.encode(feed_message(source, step - 20)),
+                codec.encode(feed_message(source, step - 20, feed.epoch)),
+                codec.encode(feed_message(source, step + 10**9, feed.epoch)),
             ],
             KEYS.fleet: [
                 b"\x00garbage",
@@ -131,15 +147,17 @@ def test_bad_input_is_rejected_counted_and_survived(tmp_path, replay):
                 codec.encode(fleet.model_copy(update={"charger_ids": fleet.charger_ids + 1000})),
                 last[KEYS.fleet],
                 codec.encode(fleet.model_copy(update={"step": fleet.step - 20})),
+                codec.encode(fleet.model_copy(update={"step": 10**9})),
             ],
-            KEYS.voltages: [b"[]", b'{"schema_version": 1, "vm_pu": NaN}'],
+            KEYS.voltages: [b"[]", b'{"schema_version": 2, "vm_pu": NaN}'],
             KEYS.topology: [codec.encode(topology_message(feeders.load("123bus")))],
             KEYS.setpoints: [
                 b"not json",
                 orjson.dumps({"schema_version": 0}),
                 orjson.dumps(
                     {
-                        "schema_version": 1,
+                        "schema_version": 2,
+                        "epoch": fleet.epoch,
                         "step": step + 1,
                         "time": "2020-08-03T08:00:00+00:00",
                         "site": "site1",
@@ -151,11 +169,17 @@ def test_bad_input_is_rejected_counted_and_survived(tmp_path, replay):
                     }
                 ),
             ],
-            KEYS.clock: [b"{}", orjson.dumps({"schema_version": 7})],
+            KEYS.clock: [
+                b"{}",
+                orjson.dumps({"schema_version": 7}),
+                codec.encode(clock.model_copy(update={"step": 10**9})),  # far future: must not silence the feed
+                codec.encode(clock.model_copy(update={"step": step - 40})),  # far past
+            ],
         }
+        publishers = {identity: stack.enter_session(identity) for identity in set(OWNERS.values())}
         for key, payloads in bad.items():
             for payload in payloads:
-                session.publish(key, payload)
+                publishers[OWNERS[key]].publish(key, payload)
         summary = stack.wait_simulator(timeout_s=120)
         status = stack.get_json("/status")
         times = {name: stack.stop(name, sig=signal.SIGINT) for name in ("cpo_agent", "dso_feed", "router")}
@@ -165,7 +189,7 @@ def test_bad_input_is_rejected_counted_and_survived(tmp_path, replay):
         "schema_version": 1,
         "invalid": 1,
         "duplicate": 1,
-        "out_of_order": 1,
+        "implausible_step": 2,
     }
     assert rejected[KEYS.fleet] == {
         "malformed": 1,
@@ -173,12 +197,14 @@ def test_bad_input_is_rejected_counted_and_survived(tmp_path, replay):
         "invalid": 1,
         "unknown_charger": 1,
         "duplicate": 1,
-        "out_of_order": 1,
+        "implausible_step": 2,
     }
     assert rejected[KEYS.voltages] == {"malformed": 2}
-    assert rejected[KEYS.topology] == {"wrong_topology": 1}
-    assert status["rejected_total"] == 14
+    assert rejected[KEYS.topology] == {"wrong_feeder": 1}
+    assert status["rejected_total"] == 16
     assert {"malformed": 1, "schema_version": 1, "unknown_charger": 1}.items() <= summary["rejected"].items()
+    feed_log = (tmp_path / "stack" / "dso_feed.log").read_text()
+    assert feed_log.count("implausible_step") == 2 and "stopped; rejected" in feed_log
     # Nothing lost: every step decided normally, the run equals the offline one.
     assert summary["missed_setpoints"] == 0 and status["decisions"] == {"normal": day.n_steps}
     power, metrics = offline(day)
@@ -209,7 +235,7 @@ def test_faults_feed_agent_and_router_restarts(tmp_path):
     config = stack_config(tmp_path, path, step_seconds=0.2, extra=extra)
     with LocalStack(config) as stack:
         stack.start_all()
-        session = stack.enter_session()
+        session = stack.enter_session("dso_feed")
         session.subscribe(KEYS.clock)
         collect(session, clock_at_least(5))
         stack.kill("dso_feed")  # the DSO feed dies mid-day

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import ClassVar
 
 from pydantic import Field
 from pydantic_settings import SettingsConfigDict
@@ -12,6 +13,7 @@ from services.settings import StackSettings
 
 class AgentSettings(StackSettings):
     model_config = SettingsConfigDict(env_prefix="CPO_AGENT_", extra="ignore", frozen=True)
+    identity: ClassVar[str] = "cpo_agent"
 
     policy: str = "pi_td3"
     """Any policy of the evaluation CLI that decides step by step (not the oracle)."""

@@ -6,6 +6,11 @@ Fallback when the feed is late or missing (the step never waits longer than ``fe
     current state and time (loads and prices change slowly over an hour);
   - ``safe_fallback``: no usable feed; every EV charges at the flat rate that reaches its departure target
     exactly (no V2G), the least grid impact that still keeps every user's target.
+  - ``grid_safe``: the DSO's topology changed at runtime (a switching operation), so the policy's feeder is not
+    the grid any more; the safe fallback's flat charging until the topology is the policy's again or a policy
+    for the new one is loaded (restart with it). `/status` says why (``topology_change``).
+Each stream's steps are judged by `services.streams.StepWindow` (fleet telemetry on its own, feed and voltages
+around the fleet's step), so a forged far-future or far-past step is rejected without moving anything.
 Setpoints are always clipped to charger and battery limits by the same code as the environment.
 """
 
@@ -25,6 +30,7 @@ from cpo_agent.policies import Policy
 from services import codec
 from services.keys import Keys
 from services.schemas import FeedStep, FleetTelemetry, Mode, Setpoints, Topology, Voltages
+from services.streams import StepWindow
 from services.zenoh_session import Received
 from simulator.dynamics import ChargingPhysics, Exogenous
 from simulator.feeders import Feeder
@@ -48,15 +54,17 @@ class Controller:
         self.charger_bus = charger_buses(feeder, n_chargers)
         self._physics: dict[tuple[EVParameters, int], ChargingPhysics] = {}
         self.lock = threading.Lock()
-        self.feeds: dict[int, FeedStep] = {}
+        self.feeds: dict[tuple[str, int], FeedStep] = {}
         self.last_feed: FeedStep | None = None
         self.pending: FleetTelemetry | None = None
         self.pending_deadline = 0.0
         self.last_decided_step = -1
-        self.fleet_steps: deque[int] = deque(maxlen=RECENT_STEPS)
-        """Recent fleet steps, to tell a repeated message (duplicate) from an old one (out of order)."""
+        # The fleet telemetry follows the simulated clock; the feed and the voltages are judged around it.
+        self.fleet_window, self.feed_window, self.voltage_window = StepWindow(), StepWindow(), StepWindow()
         self.latest: Setpoints | None = None
         self.rejected: dict[str, Counter[str]] = {}
+        self.transport_drops: dict[str, Counter[str]] = {}
+        """Samples the zenoh session dropped per key (full inbox, oversize), merged into `status`."""
         self.modes: Counter[str] = Counter()
         self.decision_ms: deque[float] = deque(maxlen=1000)
         self.last_seen: dict[str, float] = {}
@@ -64,6 +72,8 @@ class Controller:
         self.violation_pu = 0.0
         self.voltage_steps = 0
         self.topology_verified = False
+        self.topology_change: str | None = None
+        """Why the DSO's current topology is not the policy's (a switching operation), or None."""
         self.started = time.monotonic()
 
     # ---- inputs ----------------------------------------------------------------------------------------------
@@ -91,15 +101,15 @@ class Controller:
         feed = codec.decode(received.payload, FeedStep)
         if feed.feeder != self.feeder.name or feed.load_kw.size != self.feeder.n_buses:
             raise codec.MessageError("wrong_shape", f"feed for {feed.feeder} with {feed.load_kw.size} buses")
-        latest = self.last_feed.step if self.last_feed is not None else -1
-        if feed.step in self.feeds or feed.step == latest:
-            raise codec.MessageError("duplicate", f"feed step {feed.step} already received")
-        if feed.step < latest:
-            raise codec.MessageError("out_of_order", f"feed step {feed.step} after step {latest}")
-        self.feeds[feed.step] = feed
+        reason = self.feed_window.check(feed.epoch, feed.step, around=self.fleet_window)
+        if reason is not None:
+            raise codec.MessageError(
+                reason, f"feed step {feed.step} of {feed.epoch} (fleet at {self.fleet_window.last})"
+            )
+        self.feeds[(feed.epoch, feed.step)] = feed
         self.last_feed = feed
         self.last_seen["feed"] = received.at
-        for old in [step for step in self.feeds if step < feed.step - RECENT_STEPS]:
+        for old in [key for key in self.feeds if key[0] != feed.epoch or key[1] < feed.step - RECENT_STEPS]:
             del self.feeds[old]
 
     def _on_fleet(self, received: Received) -> None:
@@ -109,30 +119,56 @@ class Controller:
             raise codec.MessageError("unknown_charger", f"charger ids {unknown[:5]} are not this site's")
         if not np.array_equal(fleet.charger_bus, self.charger_bus):
             raise codec.MessageError("wrong_shape", "chargers sit on other buses than the policy was trained for")
-        newest = self.fleet_steps[-1] if self.fleet_steps else -1
-        if fleet.step in self.fleet_steps:
-            raise codec.MessageError("duplicate", f"fleet step {fleet.step} already received")
-        if fleet.step < newest:
-            raise codec.MessageError("out_of_order", f"fleet step {fleet.step} after step {newest}")
+        reason = self.fleet_window.check(fleet.epoch, fleet.step)
+        if reason is not None:
+            raise codec.MessageError(reason, f"fleet step {fleet.step} of {fleet.epoch} after {self.fleet_window.last}")
         if self.pending is not None:
             log.warning(
                 "fleet step %d arrived before step %d was decided; dropping the older", fleet.step, self.pending.step
             )
         self.pending = fleet
-        self.fleet_steps.append(fleet.step)
         self.pending_deadline = received.at + self.limits.feed_timeout_s
         self.last_seen["fleet"] = received.at
 
     def _on_voltages(self, received: Received) -> None:
         voltages = codec.decode(received.payload, Voltages)
+        reason = self.voltage_window.check(voltages.epoch, voltages.step, around=self.fleet_window)
+        if reason is not None:
+            raise codec.MessageError(reason, f"voltages of step {voltages.step} (fleet at {self.fleet_window.last})")
         self.voltage_steps += 1
         self.violation_pu += voltages.violation_pu
         self.violating_steps += voltages.violation_pu > 0
         self.last_seen["voltages"] = received.at
 
     def _on_topology(self, received: Received) -> None:
-        self.verify_topology(codec.decode(received.payload, Topology))
+        topology = codec.decode(received.payload, Topology)
+        if topology.feeder != self.feeder.name:
+            raise codec.MessageError("wrong_feeder", f"topology of {topology.feeder} on {self.feeder.name}'s key")
         self.last_seen["topology"] = received.at
+        change = self.topology_difference(topology)
+        if change != self.topology_change:
+            if change is None:
+                log.warning("the DSO's topology is the policy's again: back to normal decisions")
+            else:
+                log.warning("the DSO's topology changed (%s): grid_safe decisions until a fitting policy", change)
+        self.topology_change = change
+        self.topology_verified = change is None
+
+    def topology_difference(self, topology: Topology) -> str | None:
+        """What differs between the DSO's topology and the policy's feeder, or None."""
+        f = self.feeder
+        if topology.n_buses != f.n_buses or len(topology.line_from) != f.n_lines:
+            return (
+                f"{topology.n_buses} buses and {len(topology.line_from)} lines, the policy's {f.name} has "
+                f"{f.n_buses} and {f.n_lines}"
+            )
+        switched = np.flatnonzero(
+            (np.asarray(topology.line_from) != f.line_from) | (np.asarray(topology.line_to) != f.line_to)
+        )
+        changed = np.flatnonzero(~np.isclose(topology.r_ohm, f.r_ohm) | ~np.isclose(topology.x_ohm, f.x_ohm))
+        if switched.size or changed.size:
+            return f"lines {sorted({*switched.tolist(), *changed.tolist()})[:5]} differ from the policy's {f.name}"
+        return None
 
     def verify_topology(self, topology: Topology) -> None:
         f = self.feeder
@@ -151,7 +187,9 @@ class Controller:
     # ---- decisions -------------------------------------------------------------------------------------------
     def ready(self, now: float) -> bool:
         with self.lock:
-            return self.pending is not None and (self.pending.step in self.feeds or now >= self.pending_deadline)
+            return self.pending is not None and (
+                (self.pending.epoch, self.pending.step) in self.feeds or now >= self.pending_deadline
+            )
 
     def wait_s(self, now: float) -> float:
         with self.lock:
@@ -162,16 +200,23 @@ class Controller:
             fleet = self.pending
             assert fleet is not None
             self.pending = None
-            feed = self.feeds.get(fleet.step)
+            feed = self.feeds.get((fleet.epoch, fleet.step))
             mode: Mode = "normal"
             if feed is None:
                 last = self.last_feed
-                usable = last is not None and 0 <= fleet.step - last.step <= self.limits.max_feed_age_steps
+                usable = (
+                    last is not None
+                    and last.epoch == fleet.epoch
+                    and 0 <= fleet.step - last.step <= self.limits.max_feed_age_steps
+                )
                 feed, mode = (last, "stale_feed") if usable else (None, "safe_fallback")
+            if self.topology_change is not None:
+                feed, mode = None, "grid_safe"
         started = time.perf_counter()
         power = self.setpoints_kw(fleet, feed)
         elapsed_ms = (time.perf_counter() - started) * 1000
         message = Setpoints(
+            epoch=fleet.epoch,
             step=fleet.step,
             time=fleet.time,
             site=self.keys.site,
@@ -186,7 +231,7 @@ class Controller:
             self.last_decided_step = fleet.step
             self.modes[mode] += 1
             self.decision_ms.append(elapsed_ms)
-        if mode != "normal":
+        if mode in ("stale_feed", "safe_fallback"):
             log.warning("step %d: no feed data for this step, %s", fleet.step, mode)
         return message
 
@@ -214,6 +259,9 @@ class Controller:
     # ---- reporting -------------------------------------------------------------------------------------------
     def status(self, now: float) -> dict[str, Any]:
         with self.lock:
+            rejected = {key: Counter(counts) for key, counts in self.rejected.items()}
+            for key, counts in list(self.transport_drops.items()):
+                rejected.setdefault(key, Counter()).update(counts)
             decisions = np.array(self.decision_ms) if self.decision_ms else np.zeros(1)
             return {
                 "step": self.last_decided_step,
@@ -229,10 +277,11 @@ class Controller:
                     "violating_steps": int(self.violating_steps),
                     "violation_pu": self.violation_pu,
                 },
-                "rejected": {key: dict(counts) for key, counts in self.rejected.items()},
-                "rejected_total": sum(sum(counts.values()) for counts in self.rejected.values()),
+                "rejected": {key: dict(counts) for key, counts in rejected.items()},
+                "rejected_total": sum(sum(counts.values()) for counts in rejected.values()),
                 "input_age_s": {name: round(now - at, 3) for name, at in self.last_seen.items()},
                 "topology_verified": self.topology_verified,
+                "topology_change": self.topology_change,
                 "uptime_s": round(now - self.started, 1),
             }
 

@@ -14,7 +14,7 @@ import uvicorn
 from cpo_agent import registry
 from services import codec
 from services.codec import MessageError
-from services.keys import Keys
+from services.keys import Keys, payload_limit_bytes
 from services.lifecycle import run_service
 from services.schemas import Topology
 from services.zenoh_session import ZenohSession
@@ -77,9 +77,11 @@ def run(settings: AgentSettings, stop: threading.Event) -> None:
             build_app(controller, info), host=settings.http_host, port=settings.http_port, log_level="warning"
         )
     )
-    with ZenohSession(settings.router) as session:
+    with settings.open_session() as session:
+        controller.transport_drops = session.dropped
+        limit = payload_limit_bytes(controller.feeder.n_buses, settings.chargers)
         for key in (keys.feed_step, keys.fleet, keys.voltages, keys.topology):
-            session.subscribe(key)
+            session.subscribe(key, max_bytes=limit)
         session.declare(keys.setpoints)
         verify_topology(session, controller, settings, stop)
         http = threading.Thread(target=server.run, name="http", daemon=True)

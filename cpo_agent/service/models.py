@@ -56,5 +56,8 @@ class Status(BaseModel):
     rejected: dict[str, dict[str, int]] = Field(description="Rejected messages per key expression and reason.")
     rejected_total: int = Field(description="All rejected messages.")
     input_age_s: dict[str, float] = Field(description="Seconds since the newest feed, fleet, voltages, topology.")
-    topology_verified: bool = Field(description="Whether the DSO's topology matched the policy's feeder.")
+    topology_verified: bool = Field(description="Whether the DSO's topology matches the policy's feeder.")
+    topology_change: str | None = Field(
+        description="How the DSO's topology differs from the policy's since a switching operation (grid_safe mode)."
+    )
     uptime_s: float = Field(description="Seconds since the agent started [s].")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import ClassVar
 
 from pydantic import Field
 from pydantic_settings import SettingsConfigDict
@@ -12,6 +13,7 @@ from services.settings import StackSettings
 
 class SimSettings(StackSettings):
     model_config = SettingsConfigDict(env_prefix="SIM_", extra="ignore", frozen=True)
+    identity: ClassVar[str] = "simulator"
 
     step_seconds: float = Field(default=0.0, ge=0)
     """Wall time per 15-minute step: 900 is real time, 0 runs each step as soon as the last one is done."""

@@ -8,6 +8,7 @@ import json
 import logging
 import threading
 import time
+import uuid
 from collections import Counter
 from typing import Any
 
@@ -15,7 +16,7 @@ import numpy as np
 
 from services import codec
 from services.clock import StepClock
-from services.keys import Keys
+from services.keys import Keys, payload_limit_bytes
 from services.lifecycle import run_service
 from services.schemas import Setpoints
 from services.zenoh_session import ZenohSession
@@ -52,12 +53,14 @@ def run(settings: SimSettings, stop: threading.Event) -> dict[str, Any]:
     applied: list[np.ndarray] = []
     vm_pu: list[np.ndarray] = []
     missed = 0
-    with ZenohSession(settings.router) as session:
-        session.subscribe(keys.setpoints)
+    with settings.open_session() as session:
+        session.subscribe(keys.setpoints, max_bytes=payload_limit_bytes(source.feeder.n_buses, settings.chargers))
         session.declare(keys.clock, keys.fleet, keys.voltages)
         session.announce(keys.alive("simulator"))
         wait_for_peers(session, keys, settings, stop)
-        world = SiteDay(env, source.day(0), site=settings.site, first_step=0)
+        epoch = uuid.uuid4().hex[:16]  # a new replay: receivers recognise the restart by it
+        log.info("replay epoch %s", epoch)
+        world = SiteDay(env, source.day(0), site=settings.site, first_step=0, epoch=epoch)
         session.warm(keys.clock, size=len(codec.encode(world.clock())))
         session.warm(keys.fleet, size=len(codec.encode(world.telemetry())))
         session.warm(keys.voltages, size=16 * source.feeder.n_buses + 256)
@@ -66,7 +69,8 @@ def run(settings: SimSettings, stop: threading.Event) -> dict[str, Any]:
         clock = StepClock(settings.step_seconds)
         while not stop.is_set() and (settings.days == 0 or day < settings.days):
             if day > 0:
-                world = SiteDay(env, source.day(day), site=settings.site, first_step=day * source.n_steps)
+                first_step = day * source.n_steps
+                world = SiteDay(env, source.day(day), site=settings.site, first_step=first_step, epoch=epoch)
             log.info("day %d: %s, %d EV sessions", day, world.time, world.scenario.n_sessions)
             while not world.done and not stop.is_set():
                 if not clock.wait_next(stop):
@@ -91,6 +95,7 @@ def run(settings: SimSettings, stop: threading.Event) -> dict[str, Any]:
             applied.extend(world.applied)
             vm_pu.extend(world.vm_pu)
             day += 1
+        rejected.update(session.dropped.get(keys.setpoints, Counter()))
     summary = {"days": days, "rejected": dict(rejected), "missed_setpoints": missed, "steps": len(applied)}
     if settings.summary_dir is not None:
         settings.summary_dir.mkdir(parents=True, exist_ok=True)

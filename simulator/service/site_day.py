@@ -21,8 +21,8 @@ log = logging.getLogger("simulator")
 class SiteDay:
     """A batch-of-one `ChargingEnv` on one scenario, its clock offset, and the setpoints' bookkeeping."""
 
-    def __init__(self, env: ChargingEnv, scenario: Scenario, *, site: str, first_step: int) -> None:
-        self.env, self.scenario, self.site, self.first_step = env, scenario, site, first_step
+    def __init__(self, env: ChargingEnv, scenario: Scenario, *, site: str, first_step: int, epoch: str) -> None:
+        self.env, self.scenario, self.site, self.first_step, self.epoch = env, scenario, site, first_step, epoch
         env.reset([scenario])
         self.charger_ids = np.arange(scenario.n_chargers)
         self.applied: list[np.ndarray] = []
@@ -42,6 +42,7 @@ class SiteDay:
 
     def clock(self) -> Clock:
         return Clock(
+            epoch=self.epoch,
             step=self.step,
             time=self.time.to_pydatetime(),
             site=self.site,
@@ -57,6 +58,7 @@ class SiteDay:
         before = series.present[0, t - 1].numpy().astype(bool) if t > 0 else np.zeros_like(present)
         departed = before & ~(present & ~arriving)  # gone, or replaced by a new arrival at the same port
         return FleetTelemetry(
+            epoch=self.epoch,
             step=self.step,
             time=self.time.to_pydatetime(),
             site=self.site,
@@ -82,6 +84,8 @@ class SiteDay:
         problem = None
         if message.site != self.site:
             problem = "wrong_site", f"site {message.site!r}"
+        elif message.epoch != self.epoch:
+            problem = "wrong_epoch", f"setpoints of replay {message.epoch!r}, this replay is {self.epoch!r}"
         elif message.step != self.step:
             reason = "out_of_order" if message.step > self.step else "stale_step"
             problem = reason, f"step {message.step} while the world is at step {self.step}"
@@ -105,6 +109,7 @@ class SiteDay:
         self.applied.append(result.info["power_kw"][0].numpy().copy())
         self.vm_pu.append(result.info["vm_pu"][0].numpy().copy())
         return Voltages(
+            epoch=self.epoch,
             step=step,
             time=pd.Timestamp(self.scenario.timestamps[self.env.t - 1]).to_pydatetime(),
             site=self.site,

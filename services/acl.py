@@ -1,0 +1,133 @@
+"""Who may do what on the router: the access-control rules of zenoh, generated from the key expressions.
+
+Each service connects with its own certificate; its common name is its identity (`services.certs`). With
+``default_permission: deny`` an identity may only put under its own prefix (the DSO feed under ``dso/<feeder>``,
+the simulator under ``sim/<site>``, the agent under ``cpo/<site>``), subscribe to and query exactly what it
+consumes, answer queries on what it serves, and hold its own liveliness token ``alive/<site>/<identity>``.
+`python -m services.acl --feeder 34bus --site site1` prints the matrix the README shows.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Annotated, Any, Literal
+
+import typer
+
+from services.keys import Keys
+
+__all__ = ["Grant", "access_control", "grants", "matrix_markdown"]
+
+Action = Literal["publish", "subscribe", "query", "serve", "liveliness_token", "liveliness_query"]
+
+# The zenoh messages (and their direction at the router) that each action needs: ingress is what the router
+# accepts from the identity, egress what it forwards to it. A declared publisher only sends once the router
+# has told it of a matching subscriber (measured with eclipse-zenoh 1.10: without the egress declaration, no
+# put leaves the publishing client).
+_MESSAGES: dict[Action, list[tuple[str, str]]] = {
+    "publish": [("put", "ingress"), ("declare_subscriber", "egress")],
+    "subscribe": [("declare_subscriber", "ingress"), ("put", "egress")],
+    "query": [("query", "ingress"), ("reply", "egress")],
+    "serve": [("declare_queryable", "ingress"), ("query", "egress"), ("reply", "ingress")],
+    "liveliness_token": [("liveliness_token", "ingress")],
+    "liveliness_query": [("liveliness_query", "ingress"), ("liveliness_token", "egress"), ("reply", "egress")],
+}
+
+
+@dataclass(frozen=True)
+class Grant:
+    """One identity may do one action on one key expression."""
+
+    identity: str
+    action: Action
+    key_expr: str
+
+
+def grants(keys: Keys) -> list[Grant]:
+    """Every permission of the stack for one feeder and site; nothing else is allowed."""
+    table: dict[str, list[tuple[Action, str]]] = {
+        "dso_feed": [
+            ("publish", keys.topology),
+            ("publish", keys.feed_step),
+            ("serve", keys.topology),
+            ("subscribe", keys.clock),
+            ("liveliness_token", keys.alive("dso_feed")),
+            ("liveliness_query", keys.alive("dso_feed")),
+            ("liveliness_query", keys.alive("cpo_agent")),
+        ],
+        "simulator": [
+            ("publish", keys.clock),
+            ("publish", keys.fleet),
+            ("publish", keys.voltages),
+            ("subscribe", keys.setpoints),
+            ("liveliness_token", keys.alive("simulator")),
+            ("liveliness_query", keys.alive("simulator")),
+            ("liveliness_query", keys.alive("dso_feed")),
+            ("liveliness_query", keys.alive("cpo_agent")),
+        ],
+        "cpo_agent": [
+            ("publish", keys.setpoints),
+            ("subscribe", keys.topology),
+            ("subscribe", keys.feed_step),
+            ("subscribe", keys.fleet),
+            ("subscribe", keys.voltages),
+            ("query", keys.topology),
+            ("liveliness_token", keys.alive("cpo_agent")),
+            ("liveliness_query", keys.alive("cpo_agent")),
+            ("liveliness_query", keys.alive("simulator")),
+        ],
+    }
+    return [Grant(identity, action, key) for identity, rows in table.items() for action, key in rows]
+
+
+def access_control(keys: Keys) -> dict[str, Any]:
+    """The router's ``access_control`` configuration: deny by default, one rule per grant, subjects by
+    certificate common name."""
+    rules, policies = [], []
+    identities = sorted({grant.identity for grant in grants(keys)})
+    for identity in identities:
+        ids = []
+        for k, grant in enumerate(g for g in grants(keys) if g.identity == identity):
+            by_flow: dict[str, list[str]] = {}
+            for message, flow in _MESSAGES[grant.action]:
+                by_flow.setdefault(flow, []).append(message)
+            for flow, messages in by_flow.items():
+                rule_id = f"{identity}-{k}-{grant.action}-{flow}"
+                rules.append(
+                    {"id": rule_id, "permission": "allow", "flows": [flow], "messages": messages,
+                     "key_exprs": [grant.key_expr]}
+                )  # fmt: skip
+                ids.append(rule_id)
+        policies.append({"rules": ids, "subjects": [identity]})
+    subjects = [{"id": identity, "cert_common_names": [identity]} for identity in identities]
+    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
+
+
+def matrix_markdown(keys: Keys) -> str:
+    """The grants as a Markdown table: identity x key expression -> actions."""
+    cells: dict[tuple[str, str], list[str]] = {}
+    for grant in grants(keys):
+        cells.setdefault((grant.key_expr, grant.identity), []).append(grant.action.replace("_", " "))
+    identities = sorted({grant.identity for grant in grants(keys)})
+    key_exprs = list(dict.fromkeys(grant.key_expr for grant in grants(keys)))
+    lines = ["| key expression | " + " | ".join(identities) + " |", "|---" * (len(identities) + 1) + "|"]
+    for key in key_exprs:
+        row = [", ".join(cells.get((key, identity), [])) or "—" for identity in identities]
+        lines.append(f"| `{key}` | " + " | ".join(row) + " |")
+    return "\n".join(lines)
+
+
+app = typer.Typer(add_completion=False, pretty_exceptions_enable=False)
+
+
+@app.command()
+def main(
+    feeder: Annotated[str, typer.Option(help="feeder of the DSO keys")] = "34bus",
+    site: Annotated[str, typer.Option(help="charging site of the simulator and agent keys")] = "site1",
+) -> None:
+    """Print the permission matrix (Markdown)."""
+    typer.echo(matrix_markdown(Keys(feeder, site)))
+
+
+if __name__ == "__main__":
+    app()
