@@ -8,7 +8,8 @@ The first two messages of every new zenoh route take 10-30 ms (measured with a b
 through the router too), so the first two steps of a replay are slow; ``p99_ms_after_first_2_steps`` is the
 steady state. Cases: 34-bus with 150 chargers (the shipped PI-TD3) and 123-bus with 500 chargers (the shipped
 PI-TD3 of that shape if there is one, otherwise an untrained PI-TD3 actor of that shape: latency does not depend
-on training).
+on training). Each case runs twice in the same run, over mutual TLS with access control (the default) and over
+plain TCP (``--insecure``), and ``tls_over_insecure_p99`` is the ratio of their steady-state p99s.
 """
 
 from __future__ import annotations
@@ -94,12 +95,13 @@ def in_process_ms(config: StackConfig, checkpoint: Path) -> np.ndarray:
     return np.array(times)
 
 
-def measure(feeder_name: str, chargers: int, steps: int, work: Path, port: int) -> dict[str, Any]:
+def measure(feeder_name: str, chargers: int, steps: int, work: Path, port: int, *, insecure: bool) -> dict[str, Any]:
     feeder = feeders.load(feeder_name)
     shipped = shipped_checkpoint("pi_td3", feeder_name, chargers)
     checkpoint = shipped if shipped.exists() else untrained_checkpoint(work / f"{feeder_name}.pt", feeder, chargers)
     config = StackConfig(
-        out=work / feeder_name,
+        out=work / f"{feeder_name}-{'tcp' if insecure else 'tls'}",
+        insecure=insecure,
         feeder=feeder_name,
         chargers=chargers,
         steps=steps,
@@ -113,17 +115,22 @@ def measure(feeder_name: str, chargers: int, steps: int, work: Path, port: int) 
     with LocalStack(config) as stack:
         stack.start("router")
         time.sleep(0.5)
-        probe = stack.enter_session()
-        probe.subscribe(keys.feed_step)
-        probe.subscribe(keys.setpoints)
+        # Over TLS each probe holds the certificate of an identity allowed to read its key (services.acl).
+        feed_probe, setpoints_probe = stack.enter_session("cpo_agent"), stack.enter_session("simulator")
+        feed_probe.subscribe(keys.feed_step, capacity=steps + 16)  # a collector: keep every step of the day
+        setpoints_probe.subscribe(keys.setpoints, capacity=steps + 16)
         for service in ("dso_feed", "cpo_agent"):
             stack.start(service)
         stack.wait_healthy(timeout_s=120)
         stack.start("simulator")
+        quiet_since = time.monotonic()
         while len(received) < steps:
-            message = probe.next(timeout_s=60)
+            message = feed_probe.next(timeout_s=0.01) or setpoints_probe.next(timeout_s=0.01)
             if message is None:
-                raise RuntimeError(f"no message for 60 s after {len(received)} steps; logs in {config.out}")
+                if time.monotonic() - quiet_since > 60:
+                    raise RuntimeError(f"no message for 60 s after {len(received)} steps; logs in {config.out}")
+                continue
+            quiet_since = time.monotonic()
             if message.key == keys.feed_step:
                 feed = codec.decode(message.payload, FeedStep)
                 published[feed.step] = feed.published_ns
@@ -136,6 +143,7 @@ def measure(feeder_name: str, chargers: int, steps: int, work: Path, port: int) 
     return {
         "feeder": feeder_name,
         "chargers": chargers,
+        "link": "tcp (insecure)" if insecure else "mutual TLS + access control",
         "steps": steps,
         "p50_ms": round(float(np.percentile(latency_ms, 50)), 3),
         "p99_ms": round(float(np.percentile(latency_ms, 99)), 3),
@@ -161,15 +169,20 @@ def main(
     results = []
     with tempfile.TemporaryDirectory() as work:
         for k, (feeder, chargers) in enumerate((("34bus", 150), ("123bus", 500))):
-            result = measure(feeder, chargers, steps, Path(work), port + 2 * k)
-            r = result
-            print(
-                f"{feeder}/{chargers}: p50 {r['p50_ms']} ms, p99 {r['p99_ms']} ms (steps 2+: "
-                f"{r['p99_ms_after_first_2_steps']} ms; first two {r['first_2_steps_ms']} ms), max {r['max_ms']} ms; "
-                f"accelerated day {r['day_wall_s']} s ({r['policy_checkpoint']}); the same step in one process: "
-                f"p50 {r['in_process_p50_ms']} ms, p99 {r['in_process_p99_ms']} ms"
-            )
-            results.append(result)
+            pair = {}
+            for j, insecure in enumerate((False, True)):
+                result = measure(feeder, chargers, steps, Path(work), port + 4 * k + 2 * j, insecure=insecure)
+                r = pair[insecure] = result
+                print(
+                    f"{feeder}/{chargers} over {r['link']}: p50 {r['p50_ms']} ms, p99 {r['p99_ms']} ms (steps 2+: "
+                    f"{r['p99_ms_after_first_2_steps']} ms; first two {r['first_2_steps_ms']} ms), max "
+                    f"{r['max_ms']} ms; accelerated day {r['day_wall_s']} s ({r['policy_checkpoint']}); the same "
+                    f"step in one process: p50 {r['in_process_p50_ms']} ms, p99 {r['in_process_p99_ms']} ms"
+                )
+                results.append(result)
+            ratio = pair[False]["p99_ms_after_first_2_steps"] / max(pair[True]["p99_ms_after_first_2_steps"], 1e-9)
+            pair[False]["tls_over_insecure_p99"] = round(ratio, 2)
+            print(f"{feeder}/{chargers}: TLS / TCP steady-state p99 = {ratio:.2f}")
     write_json(str(json_path) if json_path else None, {"machine": machine(), "results": results})
 
 

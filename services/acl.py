@@ -93,10 +93,8 @@ def access_control(keys: Keys) -> dict[str, Any]:
                 by_flow.setdefault(flow, []).append(message)
             for flow, messages in by_flow.items():
                 rule_id = f"{identity}-{k}-{grant.action}-{flow}"
-                rules.append(
-                    {"id": rule_id, "permission": "allow", "flows": [flow], "messages": messages,
-                     "key_exprs": [grant.key_expr]}
-                )  # fmt: skip
+                rule = {"permission": "allow", "flows": [flow], "messages": messages, "key_exprs": [grant.key_expr]}
+                rules.append({"id": rule_id, **rule})
                 ids.append(rule_id)
         policies.append({"rules": ids, "subjects": [identity]})
     subjects = [{"id": identity, "cert_common_names": [identity]} for identity in identities]

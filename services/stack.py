@@ -159,10 +159,14 @@ class LocalStack:
         )
 
     def start_all(self, *, health_timeout_s: float = 120.0) -> None:
-        for service in START_ORDER:
+        self.start("router")
+        time.sleep(0.5)
+        self.start_all_after_router(health_timeout_s=health_timeout_s)
+
+    def start_all_after_router(self, *, health_timeout_s: float = 120.0) -> None:
+        """Start the services (the router is up), the simulator once the agent answers /health."""
+        for service in START_ORDER[1:]:
             self.start(service)
-            if service == "router":
-                time.sleep(0.5)
             if service == "cpo_agent":
                 self.wait_healthy(timeout_s=health_timeout_s)
 

@@ -298,3 +298,199 @@ def test_bad_configuration_ends_a_service_with_one_clear_line(module, variable):
     result = subprocess.run([sys.executable, "-m", module], env=env, capture_output=True, text=True, timeout=60)
     assert result.returncode == 2
     assert variable in result.stderr and "Traceback" not in result.stderr
+
+
+# ---- the trust boundary (mutual TLS, access control, streams) --------------------------------------------------
+def tls_client_config(port, *, ca, certificate=None, key=None):
+    """A client that trusts ``ca`` and presents ``certificate`` (or none): what an outsider on the router has."""
+    import json
+
+    import zenoh
+
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"client"')
+    conf.insert_json5("connect/endpoints", json.dumps([f"tls/127.0.0.1:{port}"]))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("connect/timeout_ms", "2000")
+    conf.insert_json5("connect/exit_on_failure", "true")
+    tls = {"root_ca_certificate": str(ca)}
+    if certificate is not None:
+        tls |= {"enable_mtls": True, "connect_certificate": str(certificate), "connect_private_key": str(key)}
+    conf.insert_json5("transport/link/tls", json.dumps(tls))
+    return conf
+
+
+def test_a_client_without_a_certificate_of_the_deployment_cannot_open_a_session(tmp_path, replay):
+    import zenoh
+
+    from services import certs
+
+    path, _ = replay
+    config = stack_config(tmp_path, path)
+    outsider = certs.issue(tmp_path / "other-ca", ["cpo_agent"])  # a valid certificate of another CA
+    with LocalStack(config) as stack:
+        stack.start("router")
+        time.sleep(0.5)
+        ca = config.certs / "ca.pem"
+        attempts = {
+            "no certificate": tls_client_config(config.router_port, ca=ca),
+            "another CA's certificate": tls_client_config(
+                config.router_port, ca=ca, certificate=outsider.certificate("cpo_agent"), key=outsider.key("cpo_agent")
+            ),
+        }
+        for name, conf in attempts.items():
+            with pytest.raises(zenoh.ZError):
+                zenoh.open(conf).close()
+                pytest.fail(f"{name}: a session opened")
+        own = config.certs
+        zenoh.open(
+            tls_client_config(config.router_port, ca=ca, certificate=own / "dso_feed.pem", key=own / "dso_feed.key")
+        ).close()  # the deployment's own certificate is let in
+
+
+def test_the_dso_feed_identity_cannot_steer_chargers_fake_the_clock_or_the_fleet(tmp_path, replay):
+    import threading
+
+    path, day = replay
+    config = stack_config(tmp_path, path, step_seconds=0.05)
+    with LocalStack(config) as stack:
+        stack.start_all()
+        attacker = stack.enter_session("dso_feed")
+        attacker.subscribe(KEYS.clock)  # allowed: the feed consumes the clock
+        done = threading.Event()
+        attacks = {"answered": 0}
+
+        def attack():
+            while not done.is_set():
+                received = attacker.next(timeout_s=0.1)
+                if received is None:
+                    continue
+                clock = codec.decode(received.payload, Clock)
+                everything_discharging = {
+                    "schema_version": 2,
+                    "epoch": clock.epoch,
+                    "step": clock.step,
+                    "time": clock.time.isoformat(),
+                    "site": "site1",
+                    "charger_ids": list(range(CHARGERS)),
+                    "power_kw": [-22.0] * CHARGERS,
+                    "mode": "normal",
+                    "policy": "attacker",
+                    "decision_ms": 0.0,
+                }
+                attacker.publish(KEYS.setpoints, orjson.dumps(everything_discharging))
+                attacker.publish(KEYS.clock, codec.encode(clock.model_copy(update={"step": clock.step + 1})))
+                attacker.publish(KEYS.fleet, b"\x00forged")
+                attacks["answered"] += 1
+
+        thread = threading.Thread(target=attack, daemon=True)
+        thread.start()
+        summary = stack.wait_simulator(timeout_s=120)
+        done.set()
+        thread.join(timeout=5)
+        status = stack.get_json("/status")
+    assert attacks["answered"] >= day.n_steps // 2  # the attacker saw the clock and answered it
+    power, metrics = offline(day)
+    assert summary["rejected"] == {} and status["rejected_total"] == 0  # nothing of it arrived anywhere
+    np.testing.assert_allclose(np.load(tmp_path / "stack" / "power_kw.npy"), power, rtol=0, atol=1e-9)
+    assert_same_metrics(summary["days"][0], metrics)
+
+
+def test_a_new_replay_from_step_0_is_followed_by_the_feed_and_the_agent(tmp_path, replay):
+    path, day = replay
+    with LocalStack(stack_config(tmp_path, path)) as stack:
+        stack.start_all()
+        first = stack.wait_simulator(timeout_s=120)
+        stack.start("simulator")  # a new epoch, starting again at step 0
+        second = stack.wait_simulator(timeout_s=120)
+        status = stack.get_json("/status")
+    assert first["missed_setpoints"] == second["missed_setpoints"] == 0
+    assert status["decisions"] == {"normal": 2 * day.n_steps} and status["rejected_total"] == 0
+    power, metrics = offline(day)
+    np.testing.assert_allclose(np.load(tmp_path / "stack" / "power_kw.npy"), power, rtol=0, atol=1e-9)
+    assert_same_metrics(second["days"][0], metrics)
+
+
+FLOOD_BOUND_MS = 250.0
+"""Feed-to-setpoints latency p99 allowed while another key is flooded (unflooded: about 5 ms)."""
+
+
+def test_a_flood_on_one_key_leaves_the_others_on_time_and_is_counted(tmp_path, replay):
+    import threading
+
+    path, day = replay
+    config = stack_config(tmp_path, path, step_seconds=0.1)
+    published, answered = {}, {}
+    with LocalStack(config) as stack:
+        stack.start("router")
+        time.sleep(0.5)
+        feed_probe, setpoints_probe = stack.enter_session("cpo_agent"), stack.enter_session("simulator")
+        feed_probe.subscribe(KEYS.feed_step)
+        setpoints_probe.subscribe(KEYS.setpoints)
+        flooder = stack.enter_session("simulator")  # authorised on sim/site1/voltages, faulty
+        stack.start_all_after_router()
+        stop = threading.Event()
+        sent = {"oversize": 0, "garbage": 0}
+
+        def flood():
+            big, small = bytes(200_000), b"\x00" * 1000
+            deadline = time.monotonic() + 30
+            while not stop.is_set() and time.monotonic() < deadline and sent["oversize"] < 20_000:
+                flooder.publish(KEYS.voltages, big)
+                flooder.publish(KEYS.voltages, small)
+                sent["oversize"] += 1
+                sent["garbage"] += 1
+
+        thread = threading.Thread(target=flood, daemon=True)
+        thread.start()
+        while len(answered) < day.n_steps:
+            for probe in (feed_probe, setpoints_probe):
+                received = probe.next(timeout_s=0.05)
+                if received is None:
+                    continue
+                if received.key == KEYS.feed_step:
+                    message = codec.decode(received.payload, FeedStep)
+                    published[message.step] = message.published_ns
+                else:
+                    answered[orjson.loads(received.payload)["step"]] = received.wall_ns
+        stop.set()
+        thread.join(timeout=5)
+        summary = stack.wait_simulator(timeout_s=120)
+        status = stack.get_json("/status")
+    latency_ms = np.array([(answered[t] - published[t]) / 1e6 for t in range(day.n_steps) if t in published])
+    assert status["decisions"] == {"normal": day.n_steps} and summary["missed_setpoints"] == 0
+    assert np.percentile(latency_ms, 99) <= FLOOD_BOUND_MS, np.percentile(latency_ms, 99)
+    dropped = status["rejected"][KEYS.voltages]
+    assert dropped["oversize"] >= 1 and sum(dropped.values()) >= sent["garbage"] // 2
+    print(f"flood: {sent} sent, {dropped} counted, feed-to-setpoints p99 {np.percentile(latency_ms, 99):.1f} ms")
+
+
+def test_a_topology_change_puts_the_agent_in_grid_safe_mode_visible_in_status(tmp_path, replay):
+    path, _ = replay
+    config = stack_config(tmp_path, path, step_seconds=0.1)
+    with LocalStack(config) as stack:
+        stack.start_all()
+        dso = stack.enter_session("dso_feed")
+        time.sleep(0.5)
+        feeder = feeders.load("34bus")
+        opened = [float(r) for r in feeder.r_ohm]
+        opened[5] *= 1000.0  # a line switched out of service (almost no current through it)
+        dso.publish(KEYS.topology, codec.encode(topology_message(feeder).model_copy(update={"r_ohm": opened})))
+        switched = wait_status(stack, lambda s: s["mode"] == "grid_safe")
+        assert "differ" in switched["topology_change"] and not switched["topology_verified"]
+        dso.publish(KEYS.topology, codec.encode(topology_message(feeder)))
+        restored = wait_status(stack, lambda s: s["mode"] == "normal" and s["topology_change"] is None)
+        summary = stack.wait_simulator(timeout_s=120)
+    assert restored["topology_verified"] and summary["missed_setpoints"] == 0
+    assert restored["decisions"]["grid_safe"] >= 1
+
+
+def test_insecure_mode_says_so_at_start(tmp_path, replay):
+    path, _ = replay
+    config = stack_config(tmp_path, path, insecure=True)
+    with LocalStack(config) as stack:
+        stack.start_all()
+        summary = stack.wait_simulator(timeout_s=120)
+    assert summary["missed_setpoints"] == 0 and not (tmp_path / "stack" / "certs").exists()
+    for service in ("router", "dso_feed", "cpo_agent", "simulator"):
+        assert "INSECURE MODE" in (tmp_path / "stack" / f"{service}.log").read_text(), service
