@@ -15,6 +15,7 @@ import time
 
 from benchmarks.common import machine, write_json
 from cpo_agent.policies import ChargeAsFastAsPossible
+from cpo_agent.progress import progress
 from simulator import feeders, scenario
 from simulator.env import ChargingEnv
 from simulator.runtime import set_threads
@@ -31,7 +32,7 @@ def main(argv: list[str] | None = None) -> None:
     feeder = feeders.load("34bus")
     policy = ChargeAsFastAsPossible(args.chargers)
     results = []
-    for batch in args.batches:
+    for batch in progress(args.batches, desc="env_step", unit="batch sizes"):
         scenarios = scenario.generate_many(feeder, count=batch, seed=0, n_chargers=args.chargers)
         env = ChargingEnv(feeder, n_chargers=args.chargers)
         observation = env.reset(scenarios)

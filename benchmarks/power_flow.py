@@ -20,6 +20,7 @@ import warnings
 import numpy as np
 
 from benchmarks.common import best_time, machine, write_json
+from cpo_agent.progress import progress
 from simulator import feeders, power_flow
 from simulator.runtime import set_threads
 
@@ -56,7 +57,7 @@ def main(argv: list[str] | None = None) -> None:
         from tests.reference import build_net, solve_newton_raphson
 
     results = []
-    for name in args.feeders:
+    for name in progress(args.feeders, desc="power_flow", unit="feeders"):
         feeder = feeders.load(name)
         net = build_net(feeder)
         p_ref, q_ref = random_loads(feeder, args.pandapower_scenarios)

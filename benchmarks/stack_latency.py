@@ -27,6 +27,7 @@ from benchmarks.common import machine, write_json
 from cpo_agent import checkpoints
 from cpo_agent.networks import build_networks
 from cpo_agent.pi_td3 import PITD3Config
+from cpo_agent.progress import progress
 from cpo_agent.registry import load_policy, shipped_checkpoint
 from cpo_agent.service.controller import Controller, Limits
 from dso_feed.feed import feed_message
@@ -170,7 +171,7 @@ def main(
     with tempfile.TemporaryDirectory() as work:
         for k, (feeder, chargers) in enumerate((("34bus", 150), ("123bus", 500))):
             pair = {}
-            for j, insecure in enumerate((False, True)):
+            for j, insecure in enumerate(progress((False, True), desc=f"stack {feeder}/{chargers}", unit="runs")):
                 result = measure(feeder, chargers, steps, Path(work), port + 4 * k + 2 * j, insecure=insecure)
                 r = pair[insecure] = result
                 print(

@@ -73,7 +73,14 @@ def main(
         except PolicyError as exc:
             raise typer.BadParameter(str(exc), param_hint="--policy") from exc
         evaluations.append(
-            evaluate_policy(agent, grid, evaluation_set, batch_size=batch_size, record_voltages=plots is not None)
+            evaluate_policy(
+                agent,
+                grid,
+                evaluation_set,
+                batch_size=batch_size,
+                record_voltages=plots is not None,
+                show_progress=True,
+            )
         )
     print(
         f"{feeder}, {n_chargers} chargers, {len(evaluation_set)} scenarios "

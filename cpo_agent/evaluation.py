@@ -9,6 +9,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from cpo_agent.policies import Policy
+from cpo_agent.progress import Progress
 from simulator.env import ChargingEnv
 from simulator.feeders import Feeder
 from simulator.scenario import Scenario
@@ -42,11 +43,15 @@ def evaluate_policy(
     *,
     batch_size: int = 50,
     record_voltages: bool = False,
+    show_progress: bool = False,
 ) -> Evaluation:
     """One episode per scenario, ``batch_size`` scenarios stepped together; step_time_s is the policy's
-    decision time per step and scenario (batched calls amortised over the batch)."""
+    decision time per step and scenario (batched calls amortised over the batch). ``show_progress`` counts
+    scenario-steps (`cpo_agent.progress`)."""
     rows: list[dict[str, float]] = []
     voltages = []
+    total = sum(s.n_steps for s in scenarios)
+    bar = Progress(total, desc=f"evaluate {policy.name}", unit="scenario-steps", enabled=show_progress)
     for start in range(0, len(scenarios), batch_size):
         chunk = list(scenarios[start : start + batch_size])
         env = ChargingEnv(feeder, n_chargers=chunk[0].n_chargers, record_voltages=record_voltages)
@@ -63,6 +68,7 @@ def evaluate_policy(
             decision_s += time.perf_counter() - started
             result = env.step(action)
             observation, done = result.observation, result.done
+            bar.update(len(chunk))
         solve_times = getattr(policy, "solve_times_s", None)
         for k, row in enumerate(env.metrics.per_scenario()):
             row["step_time_s"] = decision_s / env.n_steps / len(chunk)
@@ -71,6 +77,7 @@ def evaluate_policy(
             rows.append(row)
         if record_voltages:
             voltages.append(np.stack(env.voltage_history))
+    bar.close()
     return Evaluation(policy.name, rows, np.concatenate(voltages, axis=1) if voltages else None)
 
 

@@ -70,7 +70,10 @@ def main(
             evaluation_set = scenario.generate_many(
                 grid, count=scenarios, seed=seed, n_chargers=chargers, load_multiplier=multiplier
             )
-            results = {a.name: {"scenarios": evaluate_policy(a, grid, evaluation_set).scenarios} for a in agents}
+            results = {
+                a.name: {"scenarios": evaluate_policy(a, grid, evaluation_set, show_progress=True).scenarios}
+                for a in agents
+            }
             payload = {
                 "feeder": feeder,
                 "seed": seed,

@@ -21,6 +21,7 @@ import numpy as np
 import scipy.sparse as sp
 import torch
 
+from cpo_agent.progress import progress
 from simulator import power_flow
 from simulator.env import ChargingEnv
 from simulator.feeders import Feeder
@@ -245,7 +246,8 @@ class OraclePolicy:
 
     def plan(self, scenarios: Sequence[Scenario]) -> None:
         """Solve every scenario of the coming batch (the evaluation calls this before its first step)."""
-        self.schedules = [solve_scenario(self.feeder, s, self.config) for s in scenarios]
+        items = progress(scenarios, desc="oracle LP", unit="scenarios")
+        self.schedules = [solve_scenario(self.feeder, s, self.config) for s in items]
         self.solve_times_s = [s.solve_time_s for s in self.schedules]
         self.max_charge_kw, self.max_discharge_kw = scenarios[0].ev.max_charge_kw, scenarios[0].ev.max_discharge_kw
         self.t = 0

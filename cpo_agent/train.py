@@ -27,12 +27,12 @@ from typing import Annotated, Any, Generic, Literal, TypeVar
 import numpy as np
 import torch
 import tyro
-from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
 from cpo_agent import checkpoints
 from cpo_agent.checkpoints import ActorPolicy
 from cpo_agent.evaluation import evaluate_policy
 from cpo_agent.pi_td3 import PITD3, PITD3Config
+from cpo_agent.progress import Progress
 from cpo_agent.replay import EpisodeReplay
 from cpo_agent.td3 import TD3, TD3Config
 from simulator import feeders, scenario
@@ -95,7 +95,7 @@ class TrainArgs:
     min_satisfaction: float = 0.0
     """best.pt only from validations at or above this user satisfaction [%], when any is."""
     progress: bool = True
-    """Show a progress bar."""
+    """Show progress: a bar on a terminal, a line every 30 s otherwise."""
 
 
 C = TypeVar("C", bound=TD3Config)
@@ -256,9 +256,8 @@ def train(args: TrainArgs, config: TD3Config) -> Path:
     limit = args.max_env_steps
     eval_every = args.eval_every
     next_eval = (env_steps // eval_every + 1) * eval_every
-    columns = [TextColumn("{task.description}"), BarColumn(), TextColumn("{task.fields[status]}"), TimeElapsedColumn()]
-    with Progress(*columns, disable=not args.progress) as bar:
-        task = bar.add_task(f"{algo} {feeder}/{chargers}", total=budget_s, status="", completed=int(trained_s))
+    with Progress(budget_s, desc=f"{algo} {feeder}/{chargers}", unit="s", enabled=args.progress) as bar:
+        bar.set(min(trained_s, budget_s))
         if args.resume is None:
             evaluate_and_log()
         while trained_s < budget_s and (limit is None or env_steps < limit):
@@ -296,7 +295,7 @@ def train(args: TrainArgs, config: TD3Config) -> Path:
             if env_steps >= next_eval:
                 evaluate_and_log()
                 next_eval += eval_every
-            bar.update(task, completed=min(trained_s, budget_s), status=f"{env_steps} steps, best {best_reward:.4g}")
+            bar.set(round(min(trained_s, budget_s)), steps=env_steps, best=f"{best_reward:.4g}")
         evaluate_and_log()
     print(
         f"{algo}: {env_steps} env steps, {agent.updates} updates, {trained_s / 60:.1f} min; best validation "

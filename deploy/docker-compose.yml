@@ -41,6 +41,8 @@ services:
       DSO_FEED_SITE: site1
       DSO_FEED_CHARGERS: "150"
       DSO_FEED_SEED: "1"
+      DSO_FEED_METRICS_HOST: 0.0.0.0  # reachable by prometheus on the stack's network, not published
+      DSO_FEED_METRICS_PORT: "9101"
     volumes:
       - ./certs/ca.pem:/certs/ca.pem:ro
       - ./certs/dso_feed.pem:/certs/dso_feed.pem:ro
@@ -98,6 +100,8 @@ services:
       SIM_STEP_SECONDS: "900"
       SIM_DAYS: "0"
       SIM_SETPOINT_TIMEOUT_S: "60"
+      SIM_METRICS_HOST: 0.0.0.0
+      SIM_METRICS_PORT: "9102"
     volumes:
       - ./certs/ca.pem:/certs/ca.pem:ro
       - ./certs/simulator.pem:/certs/simulator.pem:ro
@@ -112,3 +116,15 @@ services:
     depends_on:
       cpo_agent:
         condition: service_healthy
+
+  prometheus:
+    image: prom/prometheus:v3.5.0
+    command: ["--config.file=/etc/prometheus/prometheus.yml", "--web.listen-address=0.0.0.0:9090"]
+    volumes:
+      - ./prometheus.yml:/etc/prometheus/prometheus.yml:ro
+    ports:
+      - "127.0.0.1:9090:9090"
+    depends_on:
+      cpo_agent:
+        condition: service_healthy
+    restart: unless-stopped

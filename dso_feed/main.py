@@ -8,9 +8,12 @@ import threading
 import time
 from collections import Counter
 
+from prometheus_client import CollectorRegistry
+from prometheus_client import Counter as Counter_
+
 from services import codec
 from services.keys import CONTROL_MESSAGE_BYTES, Keys
-from services.lifecycle import run_service
+from services.lifecycle import run_service, serve_metrics
 from services.schemas import Clock
 from services.streams import StepWindow
 from simulator.scenario_source import ScenarioSource
@@ -27,6 +30,13 @@ def run(settings: FeedSettings, stop: threading.Event) -> Counter[str]:
     keys = Keys(settings.feeder, settings.site)
     rejected: Counter[str] = Counter()
     window = StepWindow()
+    registry = CollectorRegistry()
+    rejected_total = Counter_(
+        "v2g_rejected_messages", "Clock messages rejected per reason.", ["key", "reason"], registry=registry
+    )
+    published_total = Counter_("v2g_feed_steps", "Feed steps published.", registry=registry)
+    setting = "DSO_FEED_METRICS_PORT (launcher: --feed-metrics-port)"
+    metrics = serve_metrics(registry, host=settings.metrics_host, port=settings.metrics_port, setting=setting)
     with settings.open_session() as session:
         topology = codec.encode(topology_message(source.feeder))
         session.serve(keys.topology, topology)
@@ -45,17 +55,22 @@ def run(settings: FeedSettings, stop: threading.Event) -> Counter[str]:
                 clock = codec.decode(received.payload, Clock)
             except codec.MessageError as exc:
                 rejected[exc.reason] += 1
+                rejected_total.labels(keys.clock, exc.reason).inc()
                 log.warning("rejected clock message on %s: %s", received.key, exc)
                 continue
             reason = window.check(clock.epoch, clock.step)
             if reason is not None:
                 rejected[reason] += 1
+                rejected_total.labels(keys.clock, reason).inc()
                 log.warning("rejected clock step %d (epoch %s): %s", clock.step, clock.epoch, reason)
                 continue
             message = feed_message(source, clock.step, clock.epoch)
             message = message.model_copy(update={"published_ns": time.time_ns()})
             session.publish(keys.feed_step, codec.encode(message))
+            published_total.inc()
         rejected.update(session.dropped.get(keys.clock, Counter()))
+    if metrics is not None:
+        metrics.shutdown()
     log.info("stopped; rejected %s", dict(rejected) or "nothing")
     return rejected
 

@@ -5,7 +5,8 @@ the shipped PI-TD3 policy, then print the day's metrics next to CAFAP's and No C
     python -m services.launch                       # one day, as fast as the stack runs
     python -m services.launch --realtime            # 15 minutes per step, day after day, until Ctrl-C
 
-The status API is up while it runs: http://127.0.0.1:8000/status (OpenAPI docs at /docs).
+While it runs: the live dashboard at http://127.0.0.1:8000/, the status API at /status (OpenAPI docs at /docs),
+Prometheus metrics at /metrics (the agent), :9101/metrics (DSO feed) and :9102/metrics (simulator).
 """
 
 from __future__ import annotations
@@ -78,6 +79,8 @@ def main(
         Path | None, typer.Option(help="folder of python -m services.certs; default: a fresh set in <out>/certs")
     ] = None,
     insecure: Annotated[bool, typer.Option(help="plain TCP, no certificates, no access control (development)")] = False,
+    feed_metrics_port: Annotated[int, typer.Option(help="DSO feed /metrics on 127.0.0.1 (0: none)")] = 9101,
+    simulator_metrics_port: Annotated[int, typer.Option(help="simulator /metrics on 127.0.0.1 (0: none)")] = 9102,
 ) -> None:
     config = StackConfig(
         out=out,
@@ -95,7 +98,11 @@ def main(
         http_port=http_port,
         certs=certs,
         insecure=insecure,
-        extra={"simulator": {"setpoint_timeout_s": 60}, "cpo_agent": {"feed_timeout_s": 30}} if realtime else {},
+        extra={
+            "dso_feed": {"metrics_port": feed_metrics_port},
+            "simulator": {"metrics_port": simulator_metrics_port} | ({"setpoint_timeout_s": 60} if realtime else {}),
+            "cpo_agent": {"feed_timeout_s": 30} if realtime else {},
+        },
     )
     stop = threading.Event()
     signal.signal(signal.SIGINT, lambda *_: stop.set())
@@ -106,7 +113,7 @@ def main(
             if insecure:
                 typer.echo(f"WARNING: {INSECURE_WARNING}", err=True)
             link = "plain TCP (insecure)" if insecure else f"mutual TLS, certificates in {stack.config.certs}"
-            print(f"stack up ({link}); status API on {stack.url('/status')}, logs in {out}")
+            print(f"stack up ({link}); dashboard {stack.url('/')}, status API {stack.url('/status')}, logs in {out}")
             started = time.monotonic()
             if realtime:
                 while not stop.wait(1.0):

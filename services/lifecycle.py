@@ -4,15 +4,34 @@ from __future__ import annotations
 
 import logging
 import signal
+import socket
 import sys
 import threading
 from collections.abc import Callable
-from typing import TypeVar
+from typing import Any, TypeVar
 
+import prometheus_client
 from pydantic import ValidationError
 from pydantic_settings import BaseSettings
 
 S = TypeVar("S", bound=BaseSettings)
+
+
+class PortInUseError(RuntimeError):
+    """A port this service must listen on is taken; the message names it and the setting that changes it."""
+
+
+def require_free_port(host: str, port: int, *, setting: str) -> None:
+    """Raise `PortInUseError` at once when ``host:port`` cannot be bound (another process holds it), instead
+    of starting without the server that needs it."""
+    with socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET) as probe:
+        probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as uvicorn and zenoh bind
+        try:
+            probe.bind((host, port))
+        except OSError as exc:
+            raise PortInUseError(
+                f"port {port} on {host} is in use ({exc.strerror}); set {setting} to another port"
+            ) from None
 
 
 def stop_on_signals() -> threading.Event:
@@ -49,6 +68,17 @@ def load_settings(settings_class: type[S]) -> S:
         sys.exit(2)
 
 
+def serve_metrics(registry: Any, *, host: str, port: int, setting: str) -> Any:
+    """Serve ``registry`` in Prometheus text format at http://host:port/metrics from a daemon thread (port 0:
+    none); returns the server to ``shutdown()``, or None."""
+    if port == 0:
+        return None
+    require_free_port(host, port, setting=setting)
+    server, _thread = prometheus_client.start_http_server(port, addr=host, registry=registry)
+    logging.getLogger("services").info("metrics on http://%s:%d/metrics", host, port)
+    return server
+
+
 def run_service(
     settings_class: type[S],
     name: str,
@@ -63,7 +93,7 @@ def run_service(
     warn = getattr(settings, "warn_if_insecure", None)
     if warn is not None:
         warn(log)
-    errors: tuple[type[Exception], ...] = (FileNotFoundError, *fatal)
+    errors: tuple[type[Exception], ...] = (FileNotFoundError, PortInUseError, *fatal)
     try:
         run(settings, stop_on_signals())
     except errors as exc:

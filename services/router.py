@@ -22,7 +22,7 @@ from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from services import acl
 from services.keys import Keys
-from services.lifecycle import run_service
+from services.lifecycle import require_free_port, run_service
 from services.settings import INSECURE_WARNING
 from services.zenoh_session import TlsFiles
 
@@ -111,6 +111,8 @@ def run(settings: RouterSettings, stop: threading.Event) -> None:
     """Route until ``stop`` is set."""
     if settings.insecure:
         log.warning(INSECURE_WARNING)
+    host, _, port = settings.listen.split("/", 1)[1].rpartition(":")
+    require_free_port(host.strip("[]"), int(port), setting="ROUTER_LISTEN (launcher: --router-port)")
     session = open_router(settings)
     mode = "plain TCP, no access control" if settings.insecure else "mutual TLS, access control on"
     log.info("zenoh router listening on %s (%s)", settings.listen, mode)

@@ -45,6 +45,8 @@ SERVICE_SETTINGS: dict[str, type[BaseSettings]] = {
     "simulator": SimSettings,
 }
 START_ORDER = ("router", "dso_feed", "cpo_agent", "simulator")
+RESULT_FILES = ("*.log", "summary.json", "power_kw.npy", "vm_pu.npy", "voltage_*.png")
+"""What a stack run writes into its folder (removed when the next one starts there)."""
 
 
 class StackError(RuntimeError):
@@ -134,6 +136,9 @@ class LocalStack:
         self._logs: dict[str, IO[bytes]] = {}
         self._sessions: list[ZenohSession] = []
         config.out.mkdir(parents=True, exist_ok=True)
+        for stale in RESULT_FILES:  # a rerun into the same folder starts from clean result files
+            for path in config.out.glob(stale):
+                path.unlink()
         if config.certs is None and not config.insecure:
             fresh = config.out / "certs"
             shutil.rmtree(fresh, ignore_errors=True)  # a fresh CA and set per run: nothing of an older run is trusted
@@ -161,6 +166,7 @@ class LocalStack:
     def start_all(self, *, health_timeout_s: float = 120.0) -> None:
         self.start("router")
         time.sleep(0.5)
+        self.check_running("router")  # e.g. its port is taken: say so now, not after the health timeout
         self.start_all_after_router(health_timeout_s=health_timeout_s)
 
     def start_all_after_router(self, *, health_timeout_s: float = 120.0) -> None:
@@ -230,7 +236,8 @@ class LocalStack:
     def wait_healthy(self, *, timeout_s: float) -> None:
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
-            self.check_running("cpo_agent")
+            for service in list(self.processes):
+                self.check_running(service)
             try:
                 if self.get_json("/health").get("status") == "ok":
                     return

@@ -84,3 +84,107 @@ def test_openapi_documents_every_status_and_setpoints_field(agent):
                 assert field.get("description"), f"{model}.{name} has no description"
     assert "[ms]" in schemas["Latency"]["properties"]["p99_decision"]["description"]
     assert "[kW]" in schemas["Setpoints"]["properties"]["power_kw"]["description"]
+
+
+def decide_steps(controller, source, day, steps):
+    for step in range(steps):
+        controller.receive(Received(KEYS.feed_step, codec.encode(feed_message(source, step, EPOCH)), time.monotonic()))
+        controller.receive(Received(KEYS.fleet, codec.encode(day.telemetry()), time.monotonic()))
+        setpoints = controller.decide()
+        voltages = day.apply(setpoints)
+        controller.receive(Received(KEYS.voltages, codec.encode(voltages), time.monotonic()))
+
+
+def parse_metrics(text):
+    from prometheus_client.parser import text_string_to_metric_families
+
+    return {family.name: family for family in text_string_to_metric_families(text)}
+
+
+def test_metrics_have_their_types_and_labels_and_agree_with_status(agent):
+    controller, source, day, client = agent
+    decide_steps(controller, source, day, 6)
+    controller.receive(Received(KEYS.fleet, b"\x00garbage", time.monotonic()))
+    families = parse_metrics(client.get("/metrics").text)
+    status = client.get("/status").json()
+    expected_types = {
+        "v2g_decisions": "counter",
+        "v2g_decision_seconds": "histogram",
+        "v2g_rejected_messages": "counter",
+        "v2g_input_age_seconds": "gauge",
+        "v2g_bus_voltage_min_pu": "gauge",
+        "v2g_bus_voltage_max_pu": "gauge",
+        "v2g_voltage_violation_pu": "counter",
+        "v2g_violating_steps": "counter",
+        "v2g_evs_connected": "gauge",
+        "v2g_energy_charged_kwh": "counter",
+        "v2g_energy_discharged_kwh": "counter",
+    }
+    assert {name: families[name].type for name in expected_types} == expected_types
+
+    def samples(name, suffix="_total"):
+        return {tuple(sorted(s.labels.items())): s.value for s in families[name].samples if s.name == name + suffix}
+
+    decisions = samples("v2g_decisions")
+    assert decisions[(("mode", "normal"),)] == status["decisions"]["normal"] == 6
+    assert set(dict(k)["mode"] for k in decisions) >= {"normal", "stale_feed", "safe_fallback", "grid_safe"}
+    assert samples("v2g_rejected_messages") == {(("key", KEYS.fleet), ("reason", "malformed")): 1}
+    assert samples("v2g_decision_seconds", "_count")[()] == 6
+    assert samples("v2g_voltage_violation_pu")[()] == pytest.approx(status["violations"]["violation_pu"])
+    assert samples("v2g_violating_steps")[()] == status["violations"]["violating_steps"]
+    assert set(dict(k)["input"] for k in samples("v2g_input_age_seconds", "")) == {"feed", "fleet", "voltages"}
+    latest = client.get("/voltages/latest").json()
+    assert samples("v2g_bus_voltage_min_pu", "")[()] == pytest.approx(latest["min_pu"])
+    applied = sum(power[power > 0].sum() for power in day.applied) * 0.25
+    assert samples("v2g_energy_charged_kwh")[()] == pytest.approx(applied)  # the agent's tally is the world's
+    assert samples("v2g_evs_connected", "")[()] == int(controller.last_fleet.present.sum())
+
+
+def test_rest_resources_and_their_404s(agent):
+    controller, source, day, client = agent
+    for path in ("/chargers", "/chargers/0", "/voltages/latest", "/feed/latest"):
+        missing = client.get(path)
+        assert missing.status_code == 404 and missing.json()["detail"], path
+    decide_steps(controller, source, day, 3)
+    chargers = client.get("/chargers").json()
+    assert [c["id"] for c in chargers] == list(range(CHARGERS))
+    one = client.get("/chargers/4").json()
+    assert one == chargers[4] and set(one) == {
+        "id",
+        "bus",
+        "present",
+        "energy_kwh",
+        "steps_left",
+        "last_setpoint_kw",
+        "mode",
+        "step",
+    }
+    assert one["last_setpoint_kw"] == controller.latest.power_kw[4] and one["mode"] == "normal"
+    unknown = client.get("/chargers/999")
+    assert unknown.status_code == 404 and "not at this site" in unknown.json()["detail"]
+    assert client.get("/voltages/latest").json()["step"] == 2
+    feed = client.get("/feed/latest").json()
+    assert feed["step"] == 2 and len(feed["load_kw"]) == source.feeder.n_buses
+
+
+def test_the_dashboard_and_the_docs_use_only_this_server():
+    import re
+
+    from cpo_agent.service.routes import PLOTLY_JS
+
+    source = ScenarioSource("34bus", chargers=CHARGERS, seed=3, steps=40)
+    controller = Controller(
+        keys=KEYS,
+        feeder=source.feeder,
+        n_chargers=CHARGERS,
+        policy=ChargeAsFastAsPossible(CHARGERS),
+        limits=Limits(feed_timeout_s=0.5, max_feed_age_steps=2),
+    )
+    client = TestClient(build_app(controller, POLICY_INFO))
+    for path in ("/", "/docs"):
+        page = client.get(path)
+        assert page.status_code == 200 and "text/html" in page.headers["content-type"]
+        assert not re.findall(r"""(?:src|href)=["']?(?:https?:)?//""", page.text), path  # nothing absolute
+    assert "/static/plotly.min.js" in client.get("/").text
+    script = client.get("/static/plotly.min.js")
+    assert script.status_code == 200 and len(script.content) == PLOTLY_JS.stat().st_size

@@ -335,3 +335,25 @@ def test_format_1_checkpoints_are_migrated_and_checked(tmp_path):
     torch.save(old, tmp_path / "bad.pt")
     with pytest.raises(checkpoints.CheckpointError, match="observation size 520"):
         checkpoints.load(tmp_path / "bad.pt")
+
+
+def test_progress_prints_one_quiet_line_per_interval_off_a_terminal():
+    import io
+
+    from cpo_agent.progress import Progress
+
+    stream = io.StringIO()
+    with Progress(10, desc="job", unit="steps", interval_s=0.0, stream=stream) as bar:
+        for _ in range(3):
+            bar.update(1, best=-5)
+    lines = stream.getvalue().splitlines()
+    assert lines[0].startswith("job: 1/10 steps (10%) in") and lines[0].endswith(", best -5")
+    assert len(lines) == 4 and lines[-1].endswith("done")
+    quiet = io.StringIO()
+    with Progress(10, desc="job", interval_s=3600, stream=quiet) as bar:
+        bar.update(5)
+    assert quiet.getvalue().count("\n") == 1  # only the closing line within the interval
+    off = io.StringIO()
+    with Progress(10, desc="job", stream=off, enabled=False) as bar:
+        bar.update(5)
+    assert off.getvalue() == ""

@@ -76,3 +76,14 @@ def test_dockerfile_installs_the_cpu_torch_wheel_and_copies_every_package():
     assert "download.pytorch.org/whl/cpu torch==2.13.0" in dockerfile
     for package in ("simulator", "dso_feed", "cpo_agent", "services"):
         assert f"COPY {package} {package}" in dockerfile
+
+
+def test_prometheus_scrapes_every_service_on_its_metrics_port(compose):
+    config = yaml.safe_load((DEPLOY / "prometheus.yml").read_text())
+    targets = {job["job_name"]: job["static_configs"][0]["targets"] for job in config["scrape_configs"]}
+    assert targets == {"cpo_agent": ["cpo_agent:8000"], "dso_feed": ["dso_feed:9101"], "simulator": ["simulator:9102"]}
+    assert compose["dso_feed"]["environment"]["DSO_FEED_METRICS_PORT"] == "9101"
+    assert compose["simulator"]["environment"]["SIM_METRICS_PORT"] == "9102"
+    prometheus = compose["prometheus"]
+    assert "./prometheus.yml:/etc/prometheus/prometheus.yml:ro" in prometheus["volumes"]
+    assert prometheus["ports"] == ["127.0.0.1:9090:9090"]

@@ -14,6 +14,7 @@ ROOT = Path(__file__).resolve().parent.parent
 CONFIG = ROOT / ".importlinter"
 PACKAGES = ("simulator", "cpo_agent", "services", "dso_feed", "benchmarks")
 LINT_IMPORTS = Path(sys.executable).parent / "lint-imports"
+STACK_MODULES = ("services.launch", "services.stack", "services.browser", "services.screenshot")
 
 
 def contracts() -> configparser.ConfigParser:
@@ -45,7 +46,7 @@ def layer_of(module: str) -> list[str]:
     found = [name for name, members in layers.items() if module in members]
     if any(module == s or module.startswith(s + ".") for s in services):
         found.append("services")
-    if module in ("services.launch", "services.stack") or module.split(".")[0] == "benchmarks":
+    if module in STACK_MODULES or module.split(".")[0] == "benchmarks":
         found.append("stack")
     return found
 

@@ -14,7 +14,7 @@ from dso_feed.feed import feed_message, topology_message
 from services import codec
 from services.keys import Keys
 from services.schemas import Clock, FeedStep, FleetTelemetry
-from services.stack import LocalStack, StackConfig
+from services.stack import LocalStack, StackConfig, StackError
 from simulator import feeders, scenario
 from simulator.env import ChargingEnv
 from simulator.scenario_source import ScenarioSource
@@ -494,3 +494,91 @@ def test_insecure_mode_says_so_at_start(tmp_path, replay):
     assert summary["missed_setpoints"] == 0 and not (tmp_path / "stack" / "certs").exists()
     for service in ("router", "dso_feed", "cpo_agent", "simulator"):
         assert "INSECURE MODE" in (tmp_path / "stack" / f"{service}.log").read_text(), service
+
+
+# ---- the operator's view ----------------------------------------------------------------------------------------
+def test_the_dashboard_shows_live_data_in_a_real_browser_and_asks_no_other_host(tmp_path, replay):
+    import matplotlib.image
+
+    from services.browser import HeadlessChromium, chromium_path
+
+    assert chromium_path(), "install Debian's chromium (apt-get install -y chromium); .ci/run does"
+    path, _ = replay
+    config = stack_config(tmp_path, path, step_seconds=0.25)
+    with LocalStack(config) as stack, HeadlessChromium() as browser:
+        stack.start_all()
+        browser.navigate(stack.url("/"), settle_s=2.0)
+        first = int(browser.evaluate("document.getElementById('step').textContent"))
+        browser.wait(2.0)
+        later = int(browser.evaluate("document.getElementById('step').textContent"))
+        plots = browser.evaluate("document.querySelectorAll('.main-svg').length")
+        shot = browser.screenshot(tmp_path / "dashboard.png")
+        dashboard_requests = list(browser.requested)
+        browser.navigate(stack.url("/docs"), settle_s=2.0)
+        title = browser.evaluate("document.querySelector('.swagger-ui .info .title')?.textContent")
+        operations = browser.evaluate("document.querySelectorAll('.opblock').length")
+        docs_requests = list(browser.requested)
+    assert later > first >= 0, (first, later)  # live: the page's current step advanced by itself
+    assert plots >= 4  # the four charts were drawn by the served chart library
+    pixels = matplotlib.image.imread(shot)[..., :3]
+    assert pixels.std() > 0.05 and (pixels < 0.5).mean() > 0.005  # not blank: ink on the page
+    assert title and title.startswith("CPO agent") and operations == 7  # Swagger UI rendered from local assets
+    own = stack.url("")
+    for url in dashboard_requests + docs_requests:
+        assert url.startswith((own, "data:", "blob:")), f"requested another host: {url}"
+    assert any(url.endswith("/static/plotly.min.js") for url in dashboard_requests)
+
+
+def test_every_service_serves_its_metrics_and_the_energy_agrees(tmp_path, replay):
+    import urllib.request
+
+    from prometheus_client.parser import text_string_to_metric_families
+
+    path, day = replay
+    feed_port, sim_port = free_port(), free_port()
+    extra = {"dso_feed": {"metrics_port": feed_port}, "simulator": {"metrics_port": sim_port}}
+    config = stack_config(tmp_path, path, step_seconds=0.05, extra=extra)
+
+    def scrape(url):
+        with urllib.request.urlopen(url, timeout=5) as response:
+            text = response.read().decode()
+        return {s.name: s.value for f in text_string_to_metric_families(text) for s in f.samples if not s.labels}
+
+    with LocalStack(config) as stack:
+        stack.start_all()
+        wait_status(stack, lambda s: s["step"] >= 20)
+        feed = scrape(f"http://127.0.0.1:{feed_port}/metrics")
+        assert feed["v2g_feed_steps_total"] >= 20
+        summary = stack.wait_simulator(timeout_s=120)
+        agent = scrape(stack.url("/metrics"))
+    assert summary["steps"] == day.n_steps
+    applied = np.load(tmp_path / "stack" / "power_kw.npy")
+    charged = float(applied[applied > 0].sum()) * 0.25
+    assert agent["v2g_energy_charged_kwh_total"] == pytest.approx(charged, rel=1e-9)
+    assert (tmp_path / "stack" / "simulator.log").read_text().count(f"metrics on http://127.0.0.1:{sim_port}") == 1
+
+
+@pytest.mark.parametrize("taken", ["http", "router"])
+def test_a_port_in_use_ends_the_service_at_once_with_the_port_and_the_setting(tmp_path, replay, taken):
+    path, _ = replay
+    config = stack_config(tmp_path, path)
+    port = config.http_port if taken == "http" else config.router_port
+    setting = "CPO_AGENT_HTTP_PORT" if taken == "http" else "ROUTER_LISTEN"
+    with socket.socket() as holder:
+        holder.bind(("127.0.0.1", port))
+        holder.listen()
+        started = time.monotonic()
+        with LocalStack(config) as stack, pytest.raises(StackError) as error:
+            stack.start_all(health_timeout_s=60)
+    assert time.monotonic() - started < 30
+    assert f"port {port} on 127.0.0.1 is in use" in str(error.value) and setting in str(error.value)
+
+
+def test_a_rerun_into_the_same_folder_starts_from_clean_result_files(tmp_path, replay):
+    path, _ = replay
+    out = tmp_path / "stack"
+    out.mkdir()
+    for stale in ("simulator.log", "summary.json", "vm_pu.npy", "voltage_day.png"):
+        (out / stale).write_text("from the previous run")
+    LocalStack(stack_config(tmp_path, path))
+    assert sorted(p.name for p in out.iterdir()) == ["certs"]

@@ -37,6 +37,10 @@ from simulator.feeders import Feeder
 from simulator.fleet import EVParameters, charger_buses
 
 log = logging.getLogger("cpo_agent")
+DECISION_BUCKETS_S = (0.0005, 0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.25, 0.5, 1.0, float("inf"))
+"""Upper bounds of the decision-latency histogram (`v2g_decision_seconds`) [s]."""
+HISTORY_STEPS = 2 * 96
+"""Steps of per-step history kept for the dashboard (two days of 15-minute steps)."""
 RECENT_STEPS = 16
 """Steps of feed data and fleet step numbers kept to tell a repeated message (duplicate) from an old one."""
 
@@ -71,6 +75,16 @@ class Controller:
         self.violating_steps = 0
         self.violation_pu = 0.0
         self.voltage_steps = 0
+        self.decision_counts = np.zeros(len(DECISION_BUCKETS_S), dtype=np.int64)
+        """Decisions per latency bucket (not cumulative)."""
+        self.decision_seconds_sum = 0.0
+        self.energy_charged_kwh = 0.0
+        self.energy_discharged_kwh = 0.0
+        self.last_fleet: FleetTelemetry | None = None
+        self.last_voltages: Voltages | None = None
+        self.history: deque[dict[str, Any]] = deque(maxlen=HISTORY_STEPS)
+        """Per decided step: step, time, mode, site charge and discharge [kW], and once measured the lowest and
+        highest bus voltage [p.u.]."""
         self.topology_verified = False
         self.topology_change: str | None = None
         """Why the DSO's current topology is not the policy's (a switching operation), or None."""
@@ -127,6 +141,7 @@ class Controller:
                 "fleet step %d arrived before step %d was decided; dropping the older", fleet.step, self.pending.step
             )
         self.pending = fleet
+        self.last_fleet = fleet
         self.pending_deadline = received.at + self.limits.feed_timeout_s
         self.last_seen["fleet"] = received.at
 
@@ -138,6 +153,12 @@ class Controller:
         self.voltage_steps += 1
         self.violation_pu += voltages.violation_pu
         self.violating_steps += voltages.violation_pu > 0
+        self.last_voltages = voltages
+        for record in reversed(self.history):
+            if record["epoch"] == voltages.epoch and record["step"] == voltages.step:
+                record["vm_min_pu"] = float(voltages.vm_pu.min())
+                record["vm_max_pu"] = float(voltages.vm_pu.max())
+                break
         self.last_seen["voltages"] = received.at
 
     def _on_topology(self, received: Received) -> None:
@@ -226,11 +247,30 @@ class Controller:
             policy=self.policy.name,
             decision_ms=elapsed_ms,
         )
+        dt_h = fleet.step_minutes / 60.0
+        charge_kw, discharge_kw = float(power[power > 0].sum()), float(-power[power < 0].sum())
         with self.lock:
             self.latest = message
             self.last_decided_step = fleet.step
             self.modes[mode] += 1
             self.decision_ms.append(elapsed_ms)
+            self.decision_counts[np.searchsorted(DECISION_BUCKETS_S, elapsed_ms / 1000.0)] += 1
+            self.decision_seconds_sum += elapsed_ms / 1000.0
+            # The simulator applies the setpoints as decided (the same clipping; online equals offline).
+            self.energy_charged_kwh += charge_kw * dt_h
+            self.energy_discharged_kwh += discharge_kw * dt_h
+            self.history.append(
+                {
+                    "epoch": fleet.epoch,
+                    "step": fleet.step,
+                    "time": fleet.time.isoformat(),
+                    "mode": mode,
+                    "charge_kw": charge_kw,
+                    "discharge_kw": discharge_kw,
+                    "vm_min_pu": None,
+                    "vm_max_pu": None,
+                }
+            )
         if mode in ("stale_feed", "safe_fallback"):
             log.warning("step %d: no feed data for this step, %s", fleet.step, mode)
         return message

@@ -15,7 +15,7 @@ from cpo_agent import registry
 from services import codec
 from services.codec import MessageError
 from services.keys import Keys, payload_limit_bytes
-from services.lifecycle import run_service
+from services.lifecycle import require_free_port, run_service
 from services.schemas import Topology
 from services.zenoh_session import ZenohSession
 from simulator import feeders
@@ -69,12 +69,17 @@ def verify_topology(
 
 
 def run(settings: AgentSettings, stop: threading.Event) -> None:
+    require_free_port(settings.http_host, settings.http_port, setting="CPO_AGENT_HTTP_PORT (launcher: --http-port)")
     set_threads(1)
     controller, info = build_controller(settings)
     keys = controller.keys
     server = uvicorn.Server(
         uvicorn.Config(
-            build_app(controller, info), host=settings.http_host, port=settings.http_port, log_level="warning"
+            build_app(controller, info),
+            host=settings.http_host,
+            port=settings.http_port,
+            log_level="warning",
+            timeout_graceful_shutdown=1,  # open dashboards (server-sent events) must not hold up SIGTERM
         )
     )
     with settings.open_session() as session:

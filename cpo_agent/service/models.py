@@ -61,3 +61,42 @@ class Status(BaseModel):
         description="How the DSO's topology differs from the policy's since a switching operation (grid_safe mode)."
     )
     uptime_s: float = Field(description="Seconds since the agent started [s].")
+
+
+class ChargerState(BaseModel):
+    """One charging port as the agent last saw it."""
+
+    id: int = Field(description="Charger id, as in the setpoints.")
+    bus: int = Field(description="Feeder bus index the charger is connected to (0 is the slack).")
+    present: bool = Field(description="Whether an EV is connected (last fleet telemetry).")
+    energy_kwh: float = Field(description="Battery energy of the connected EV at the start of the step [kWh].")
+    steps_left: int = Field(description="15-minute steps until the EV's departure (0 without an EV).")
+    last_setpoint_kw: float | None = Field(
+        description="Power of the last decided setpoint [kW]: positive charges, negative discharges (V2G)."
+    )
+    mode: str | None = Field(description="Mode of the decision that set it.")
+    step: int = Field(description="Global step of the telemetry these values are from.")
+
+
+class VoltagesLatest(BaseModel):
+    """The bus voltages measured after the last applied step."""
+
+    step: int = Field(description="Global step the voltages belong to.")
+    time: str = Field(description="Start of that step (ISO 8601, UTC).")
+    vm_pu: list[float] = Field(description="Voltage magnitude per bus, slack first [p.u.].")
+    min_pu: float = Field(description="Lowest bus voltage [p.u.].")
+    max_pu: float = Field(description="Highest bus voltage [p.u.].")
+    violation_pu: float = Field(description="Sum over buses of the voltage outside 0.95-1.05 p.u. [p.u.].")
+    setpoints_source: str = Field(description="agent, or idle_fallback when the step had no setpoints.")
+
+
+class FeedLatest(BaseModel):
+    """The DSO feed's newest step."""
+
+    step: int = Field(description="Global step.")
+    time: str = Field(description="Start of the step (ISO 8601, UTC).")
+    price_charge_eur_mwh: float = Field(description="Price of charging [EUR/MWh].")
+    price_discharge_eur_mwh: float = Field(description="Price paid for discharging [EUR/MWh].")
+    load_kw: list[float] = Field(description="Active load per bus, slack first [kW].")
+    load_kvar: list[float] = Field(description="Reactive load per bus [kvar].")
+    pv_kw: list[float] = Field(description="PV generation per bus [kW].")

@@ -15,6 +15,11 @@ class SimSettings(StackSettings):
     model_config = SettingsConfigDict(env_prefix="SIM_", extra="ignore", frozen=True)
     identity: ClassVar[str] = "simulator"
 
+    metrics_host: str = "127.0.0.1"
+    """Where /metrics listens (loopback unless configured)."""
+    metrics_port: int = Field(default=0, ge=0, le=65535)
+    """Prometheus /metrics port; 0: none (the launcher uses 9102)."""
+
     step_seconds: float = Field(default=0.0, ge=0)
     """Wall time per 15-minute step: 900 is real time, 0 runs each step as soon as the last one is done."""
     days: int = Field(default=1, ge=0)

@@ -17,7 +17,7 @@ import numpy as np
 from services import codec
 from services.clock import StepClock
 from services.keys import Keys, payload_limit_bytes
-from services.lifecycle import run_service
+from services.lifecycle import run_service, serve_metrics
 from services.schemas import Setpoints
 from services.zenoh_session import ZenohSession
 from simulator.env import ChargingEnv
@@ -25,6 +25,7 @@ from simulator.runtime import set_threads
 from simulator.scenario_source import ScenarioSource
 
 from .config import SimSettings
+from .metrics import Tally, registry_for
 from .site_day import SiteDay
 
 log = logging.getLogger("simulator")
@@ -48,12 +49,18 @@ def run(settings: SimSettings, stop: threading.Event) -> dict[str, Any]:
     source = ScenarioSource(**settings.replay_case())
     keys = Keys(settings.feeder, settings.site)
     env = ChargingEnv(source.feeder, n_chargers=settings.chargers)
-    rejected: Counter[str] = Counter()
+    tally = Tally(keys)
+    rejected = tally.rejected
+    setting = "SIM_METRICS_PORT (launcher: --simulator-metrics-port)"
+    metrics = serve_metrics(
+        registry_for(tally), host=settings.metrics_host, port=settings.metrics_port, setting=setting
+    )
     days: list[dict[str, Any]] = []
     applied: list[np.ndarray] = []
     vm_pu: list[np.ndarray] = []
     missed = 0
     with settings.open_session() as session:
+        tally.dropped = session.dropped
         session.subscribe(keys.setpoints, max_bytes=payload_limit_bytes(source.feeder.n_buses, settings.chargers))
         session.declare(keys.clock, keys.fleet, keys.voltages)
         session.announce(keys.alive("simulator"))
@@ -80,8 +87,12 @@ def run(settings: SimSettings, stop: threading.Event) -> dict[str, Any]:
                 setpoints = await_setpoints(session, world, settings.setpoint_timeout_s, rejected, stop)
                 if setpoints is None:
                     missed += 1
+                    tally.missed_setpoints += 1
                     log.warning("no valid setpoints for step %d: chargers idle at 0 kW", world.step)
-                session.publish(keys.voltages, codec.encode(world.apply(setpoints)))
+                voltages = world.apply(setpoints)
+                session.publish(keys.voltages, codec.encode(voltages))
+                dt_h = world.scenario.step_minutes / 60.0
+                tally.step(world.applied[-1], voltages.vm_pu, voltages.violation_pu, dt_h=dt_h)
             if world.done:
                 days.append(
                     {
@@ -96,6 +107,9 @@ def run(settings: SimSettings, stop: threading.Event) -> dict[str, Any]:
             vm_pu.extend(world.vm_pu)
             day += 1
         rejected.update(session.dropped.get(keys.setpoints, Counter()))
+        tally.dropped = {}
+    if metrics is not None:
+        metrics.shutdown()
     summary = {"days": days, "rejected": dict(rejected), "missed_setpoints": missed, "steps": len(applied)}
     if settings.summary_dir is not None:
         settings.summary_dir.mkdir(parents=True, exist_ok=True)

@@ -1,0 +1,16 @@
+# Prometheus for the compose stack (deploy/docker-compose.yml): scrapes every service's /metrics over the
+# stack's own network; nothing here is published beyond the host's loopback.
+global:
+  scrape_interval: 15s
+  evaluation_interval: 15s
+
+scrape_configs:
+  - job_name: cpo_agent
+    static_configs:
+      - targets: ["cpo_agent:8000"]
+  - job_name: dso_feed
+    static_configs:
+      - targets: ["dso_feed:9101"]
+  - job_name: simulator
+    static_configs:
+      - targets: ["simulator:9102"]
