@@ -70,10 +70,13 @@ def evaluate_policy(
             observation, done = result.observation, result.done
             bar.update(len(chunk))
         solve_times = getattr(policy, "solve_times_s", None)
+        lp_rewards = getattr(policy, "lp_rewards", None)
         for k, row in enumerate(env.metrics.per_scenario()):
             row["step_time_s"] = decision_s / env.n_steps / len(chunk)
             if solve_times is not None:
                 row["solve_time_s"] = float(solve_times[k])
+            if lp_rewards is not None:
+                row["lp_reward"] = float(lp_rewards[k])
             rows.append(row)
         if record_voltages:
             voltages.append(np.stack(env.voltage_history))

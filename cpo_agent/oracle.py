@@ -1,6 +1,18 @@
 """The perfect-foresight oracle (the paper's "MPC (Oracle)"): one linear programme per scenario over the whole
 horizon, solved with HiGHS, then replayed through the real simulator.
 
+Two objectives (`OracleConfig.objective`):
+
+- ``"reward"`` (``--policy oracle``): the scored reward itself, eq. (15)-(16) with the evaluation's weights. All
+  three terms are convex piecewise-linear in the powers, energies and (linearised) voltages: lambda_1 times a
+  slack per (bus, step) outside the band, the profit, and -lambda_3 times a slack per (EV, step within epsilon of
+  departure) for the SoC shortfall of that step. Successive linearisation with a line search: each pass
+  re-linearises around the best replayed schedule, solves, and keeps a step towards the new solution only if the
+  simulator's replayed reward improves (so no pass lowers it). A small margin inside the band absorbs the
+  linearisation error.
+- ``"targets"`` (``--policy oracle_targets``, the earlier oracle): a missed departure target priced at
+  ``shortfall_weight`` per kWh, once per session; the voltage and profit terms as above.
+
 Model (eq. 1-13 with the power flow linearised): per connected (port, step) a charging and a discharging power
 within the charger limits; battery energy by recursion with the efficiency, within [min(e_min, e_arrival),
 capacity]; per (bus, step) the EV net power x; voltages V = V0 + J (x - x0), with V0 and the sensitivities
@@ -14,7 +26,8 @@ from __future__ import annotations
 
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import Literal
 
 import highspy
 import numpy as np
@@ -23,6 +36,7 @@ import torch
 
 from cpo_agent.progress import progress
 from simulator import power_flow
+from simulator.dynamics import RewardWeights
 from simulator.env import ChargingEnv
 from simulator.feeders import Feeder
 from simulator.fleet import EVParameters
@@ -33,12 +47,21 @@ from simulator.scenario import Scenario
 class OracleConfig:
     """Weights and limits of the perfect-foresight LP."""
 
+    objective: Literal["reward", "targets"] = "reward"
+    """"reward": the scored reward; "targets": departure targets priced at ``shortfall_weight`` (module doc)."""
+    weights: RewardWeights = field(default_factory=RewardWeights)
+    """The reward the "reward" objective maximises (the evaluation's by default)."""
     voltage_weight: float = 5e4
-    """EUR-equivalent per p.u. of voltage outside [0.95, 1.05] per bus and step (lambda_1)."""
+    """"targets" only: EUR-equivalent per p.u. of voltage outside [0.95, 1.05] per bus and step (lambda_1)."""
     shortfall_weight: float = 1000.0
-    """EUR-equivalent per kWh missing at departure (large: departure targets are met whenever possible)."""
-    passes: int = 3
-    """Linearise-solve-replay passes."""
+    """"targets" only: EUR-equivalent per kWh missing at departure."""
+    voltage_margin_pu: float = 0.0
+    """The LP's band is [0.95 + margin, 1.05 - margin], against the linearisation error."""
+    passes: int = 6
+    """Linearise-solve-replay passes (at most: the "reward" line search stops when nothing improves)."""
+    step_sizes: tuple[float, ...] = (1.0, 0.5, 0.25)
+    """"reward" only: line search from the best schedule towards each pass's solution; the first that improves
+    the replayed reward is kept."""
     time_limit_s: float = 120.0
     """HiGHS time limit per solve."""
 
@@ -53,6 +76,8 @@ class OracleSchedule:
     """Wall time of the whole oracle for this scenario: sensitivities, LP solves and replays of every pass."""
     passes: int
     simulated_reward: float
+    lp_reward: float = float("nan")
+    """The LP's own value of the kept schedule's pass (the reward on the linearised power flow)."""
 
 
 def sensitivities(feeder: Feeder, p_kw: np.ndarray, q_kvar: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -82,8 +107,8 @@ def _replay(feeder: Feeder, scenario: Scenario, power_kw: np.ndarray) -> tuple[f
 
 
 def solve_scenario(feeder: Feeder, scenario: Scenario, config: OracleConfig | None = None) -> OracleSchedule:
-    """Perfect-foresight schedule of one scenario: linearise the power flow, solve the LP, replay it in the simulator;
-    repeat ``config.passes`` times and keep the best replayed reward."""
+    """Perfect-foresight schedule of one scenario: linearise the power flow, solve the LP, replay it in the
+    simulator; repeat ``config.passes`` times and keep the best replayed reward."""
     config = config or OracleConfig()
     ev, dt = scenario.ev, scenario.step_minutes / 60
     dense = scenario.dense_sessions()
@@ -91,6 +116,7 @@ def solve_scenario(feeder: Feeder, scenario: Scenario, config: OracleConfig | No
     pairs = np.argwhere(present)  # (t, port), row-major in t
     k_of = -np.ones(present.shape, dtype=np.int64)
     k_of[pairs[:, 0], pairs[:, 1]] = np.arange(len(pairs))
+    steps_left = np.where(present, dense["departure"] - np.arange(scenario.n_steps)[:, None], 0)
     base_p = scenario.load_kw - scenario.pv_kw
     incidence = np.zeros((scenario.n_chargers, feeder.n_buses))
     incidence[np.arange(scenario.n_chargers), scenario.charger_bus] = 1
@@ -100,11 +126,22 @@ def solve_scenario(feeder: Feeder, scenario: Scenario, config: OracleConfig | No
     for pass_index in range(config.passes):
         x0 = power @ incidence
         v0, jac = sensitivities(feeder, base_p + x0, scenario.load_kvar)
-        power = _solve_lp(feeder, scenario, config, pairs, k_of, v0, jac, x0, ev, dt)
-        reward, applied, _ = _replay(feeder, scenario, power)
-        if best is None or reward > best.simulated_reward:
-            best = OracleSchedule(applied, 0.0, pass_index + 1, reward)
-        power = applied
+        solution, lp_reward = _solve_lp(feeder, scenario, config, pairs, k_of, steps_left, v0, jac, x0, ev, dt)
+        if config.objective == "targets" or best is None:
+            candidates = [(1.0, solution)]
+        else:
+            candidates = [(a, best.power_kw + a * (solution - best.power_kw)) for a in config.step_sizes]
+        improved = False
+        for _, candidate in candidates:
+            reward, applied, _ = _replay(feeder, scenario, candidate)
+            if best is None or reward > best.simulated_reward:
+                best = OracleSchedule(applied, 0.0, pass_index + 1, reward, lp_reward)
+                improved = True
+                break
+        if config.objective == "reward" and not improved:
+            break  # the line search found no better schedule: a (linearised) local optimum
+        assert best is not None
+        power = best.power_kw if config.objective == "reward" else applied
     assert best is not None
     best.solve_time_s = time.perf_counter() - started
     return best
@@ -116,12 +153,14 @@ def _solve_lp(
     config: OracleConfig,
     pairs: np.ndarray,
     k_of: np.ndarray,
+    steps_left: np.ndarray,
     v0: np.ndarray,
     jac: np.ndarray,
     x0: np.ndarray,
     ev: EVParameters,
     dt: float,
-) -> np.ndarray:
+) -> tuple[np.ndarray, float]:
+    """Port powers [T, n_chargers] of the LP's optimum and the LP's reward (minus its objective)."""
     steps, n_buses = v0.shape
     n_pairs = len(pairs)
     buses = np.arange(1, n_buses)
@@ -131,7 +170,14 @@ def _solve_lp(
     u_block = x_block + steps * len(buses)
     s_block = u_block + steps * len(buses)
     sessions = scenario.sessions()
-    n_cols = s_block + len(sessions)
+    t_of, port_of = pairs[:, 0], pairs[:, 1]
+    w = config.weights
+    if config.objective == "reward":  # one shortfall slack per pair within epsilon of departure (the reward's psi)
+        near = np.flatnonzero(steps_left[t_of, port_of] < w.departure_window_steps)
+        n_short = near.size
+    else:  # one per session, at its last connected step
+        n_short = len(sessions)
+    n_cols = s_block + n_short
 
     def x_col(t: np.ndarray | int, b: np.ndarray | int) -> np.ndarray | int:
         return x_block + np.asarray(t) * len(buses) + (np.asarray(b) - 1)
@@ -139,7 +185,6 @@ def _solve_lp(
     def u_col(t: np.ndarray | int, b: np.ndarray | int) -> np.ndarray | int:
         return u_block + np.asarray(t) * len(buses) + (np.asarray(b) - 1)
 
-    t_of, port_of = pairs[:, 0], pairs[:, 1]
     arrival_energy = np.zeros(n_pairs)
     lower_energy = np.zeros(n_pairs)
     previous = -np.ones(n_pairs, dtype=np.int64)
@@ -154,8 +199,13 @@ def _solve_lp(
     cost = np.zeros(n_cols)
     cost[c0 : c0 + n_pairs] = dt * price_ch[t_of]
     cost[d0 : d0 + n_pairs] = -dt * price_dis[t_of]
-    cost[u_block:s_block] = config.voltage_weight
-    cost[s_block:] = config.shortfall_weight
+    if config.objective == "reward":
+        cost[u_block:s_block] = -w.voltage
+        cost[s_block:] = -w.user
+        cost[:u_block] *= w.profit
+    else:
+        cost[u_block:s_block] = config.voltage_weight
+        cost[s_block:] = config.shortfall_weight
     lower = np.zeros(n_cols)
     upper = np.full(n_cols, highspy.kHighsInf)
     upper[c0 : c0 + n_pairs] = ev.max_charge_kw
@@ -194,7 +244,8 @@ def _solve_lp(
     sens = jac[:, 1:, 1:]  # [T, n, b]
     affine = v0[:, 1:] - np.einsum("tnb,tb->tn", sens, x0[:, 1:])
     tt, nn, bb = np.meshgrid(np.arange(steps), buses, buses, indexing="ij")
-    for sign, bound in ((1.0, lambda a: 0.95 - a), (-1.0, lambda a: a - 1.05)):
+    v_low, v_high = w.v_min + config.voltage_margin_pu, w.v_max - config.voltage_margin_pu
+    for sign, bound in ((1.0, lambda a: v_low - a), (-1.0, lambda a: a - v_high)):
         v_rows = row + (tt * len(buses) + nn - 1)
         rows += [row + np.arange(steps * len(buses)), v_rows.ravel()]
         cols += [np.asarray(u_col(all_t.ravel(), all_b.ravel())), np.asarray(x_col(tt.ravel(), bb.ravel()))]
@@ -202,15 +253,24 @@ def _solve_lp(
         row_lo.append(bound(affine).ravel())
         row_hi.append(np.full(steps * len(buses), highspy.kHighsInf))
         row += steps * len(buses)
-    # Departure shortfall: s_j + e_last >= E*.
-    last = np.array([k_of[s.departure_step - 1, s.charger] for s in sessions], dtype=np.int64)
-    j = np.arange(len(sessions))
-    rows += [row + j, row + j]
-    cols += [s_block + j, e0 + last]
-    vals += [np.ones(len(sessions)), np.ones(len(sessions))]
-    row_lo.append(np.full(len(sessions), ev.desired_energy_kwh))
-    row_hi.append(np.full(len(sessions), highspy.kHighsInf))
-    row += len(sessions)
+    if config.objective == "reward":
+        # SoC shortfall of each pair near departure: s_k + e_k / capacity >= SoC*.
+        target = ev.desired_energy_kwh / ev.capacity_kwh if w.soc_target is None else w.soc_target
+        j = np.arange(n_short)
+        rows += [row + j, row + j]
+        cols += [s_block + j, e0 + near]
+        vals += [np.ones(n_short), np.full(n_short, 1.0 / ev.capacity_kwh)]
+        row_lo.append(np.full(n_short, target))
+    else:
+        # Departure shortfall: s_j + e_last >= E*.
+        last = np.array([k_of[s.departure_step - 1, s.charger] for s in sessions], dtype=np.int64)
+        j = np.arange(n_short)
+        rows += [row + j, row + j]
+        cols += [s_block + j, e0 + last]
+        vals += [np.ones(n_short), np.ones(n_short)]
+        row_lo.append(np.full(n_short, ev.desired_energy_kwh))
+    row_hi.append(np.full(n_short, highspy.kHighsInf))
+    row += n_short
 
     matrix = sp.csc_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(row, n_cols))
     lp = highspy.HighsLp()
@@ -230,18 +290,18 @@ def _solve_lp(
     values = np.asarray(solver.getSolution().col_value)
     power = np.zeros((steps, scenario.n_chargers))
     power[t_of, port_of] = values[c0 : c0 + n_pairs] - values[d0 : d0 + n_pairs]
-    return power
+    return power, -float(solver.getInfo().objective_function_value)
 
 
 class OraclePolicy:
     """Replays per-scenario oracle schedules; `plan` solves them when the evaluation starts a batch."""
 
-    name = "oracle"
-
     def __init__(self, feeder: Feeder, config: OracleConfig | None = None) -> None:
         self.feeder, self.config = feeder, config or OracleConfig()
+        self.name = "oracle" if self.config.objective == "reward" else "oracle_targets"
         self.schedules: list[OracleSchedule] = []
         self.solve_times_s: list[float] = []
+        self.lp_rewards: list[float] = []
         self.t = 0
 
     def plan(self, scenarios: Sequence[Scenario]) -> None:
@@ -249,6 +309,7 @@ class OraclePolicy:
         items = progress(scenarios, desc="oracle LP", unit="scenarios")
         self.schedules = [solve_scenario(self.feeder, s, self.config) for s in items]
         self.solve_times_s = [s.solve_time_s for s in self.schedules]
+        self.lp_rewards = [s.lp_reward for s in self.schedules]
         self.max_charge_kw, self.max_discharge_kw = scenarios[0].ev.max_charge_kw, scenarios[0].ev.max_discharge_kw
         self.t = 0
 

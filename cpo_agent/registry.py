@@ -11,7 +11,7 @@ from simulator.feeders import Feeder
 SHIPPED = Path(__file__).parent / "shipped"
 AGENTS = ("pi_td3", "td3")
 SB3_AGENTS = ("sac", "ppo")
-POLICY_NAMES: tuple[str, ...] = (*HEURISTICS, *AGENTS, *SB3_AGENTS, "oracle")
+POLICY_NAMES: tuple[str, ...] = (*HEURISTICS, *AGENTS, *SB3_AGENTS, "oracle", "oracle_targets")
 
 
 def shipped_checkpoint(algo: str, feeder: str, n_chargers: int) -> Path:
@@ -54,8 +54,8 @@ def load_policy(name: str, *, feeder: Feeder, n_chargers: int, checkpoint: Path 
             return load_sb3_policy(folder, name=name, feeder=feeder.name, n_chargers=n_chargers)
         except ValueError as exc:
             raise PolicyError(str(exc)) from exc
-    if name == "oracle":
-        from cpo_agent.oracle import OraclePolicy
+    if name in ("oracle", "oracle_targets"):
+        from cpo_agent.oracle import OracleConfig, OraclePolicy
 
-        return OraclePolicy(feeder)
+        return OraclePolicy(feeder, OracleConfig(objective="reward" if name == "oracle" else "targets"))
     raise PolicyError(f"unknown policy {name!r}; choose one of {', '.join(POLICY_NAMES)}")

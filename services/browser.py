@@ -77,7 +77,8 @@ class HeadlessChromium:
                 with urllib.request.urlopen(f"http://127.0.0.1:{self.port}/json/list", timeout=2) as response:
                     pages = [t for t in json.loads(response.read()) if t.get("type") == "page"]
                 if pages:
-                    ws = connect(pages[0]["webSocketDebuggerUrl"], max_size=64 << 20)
+                    self._connection = connect(pages[0]["webSocketDebuggerUrl"], max_size=64 << 20)
+                    ws = self._connection.__enter__()
                     self._socket = ws
                     self.call("Page.enable")
                     self.call("Network.enable")
@@ -137,9 +138,9 @@ class HeadlessChromium:
 
     def close(self) -> None:
         """Stop Chromium and remove its profile."""
-        socket_ = getattr(self, "_socket", None)
-        if socket_ is not None:
-            socket_.close()
+        connection = getattr(self, "_connection", None)
+        if connection is not None:
+            connection.__exit__(None, None, None)
         self._process.terminate()
         try:
             self._process.wait(timeout=10)

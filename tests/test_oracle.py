@@ -49,7 +49,7 @@ def test_cheapest_steps_are_charged_first(tiny):
     need_kwh = 22.0 * 0.25 * 2.5
     # Discharging earns nothing here, so the optimum never discharges (no arbitrage to exploit).
     sc = tiny_scenario(tiny, prices, [Session(0, 1, 11, 70.0 - need_kwh)], discharge_factor=0.0)
-    result = solve_scenario(tiny, sc, OracleConfig(passes=1))
+    result = solve_scenario(tiny, sc, OracleConfig(objective="targets", passes=1))
     power = result.power_kw[:, 0]
     # Fractional knapsack: full power at the two cheapest steps of the stay (10, 20 EUR/MWh), half at the third (30).
     expected = np.zeros(STEPS)
@@ -66,7 +66,7 @@ def test_discharge_supports_voltage_and_replay_respects_every_bound(tiny):
     sc = tiny_scenario(tiny, prices, sessions, load_kw=830.0)
     heavy = power_flow.solve(tiny, sc.load_kw - sc.pv_kw, sc.load_kvar).vm_pu
     assert heavy.min() < 0.95, "the case needs an under-voltage that V2G can relieve"
-    result = solve_scenario(tiny, sc, OracleConfig(shortfall_weight=1.0))
+    result = solve_scenario(tiny, sc, OracleConfig(objective="targets", shortfall_weight=1.0))
     power = result.power_kw
     assert power.min() < 0, "the oracle should discharge to lift the voltage"
     assert np.all(np.abs(power) <= 22.0 + 1e-9)
@@ -77,3 +77,22 @@ def test_discharge_supports_voltage_and_replay_respects_every_bound(tiny):
         idle[s.arrival_step : s.departure_step] = False
         assert np.all(power[idle, s.charger] == 0)
     assert result.solve_time_s < 10
+
+
+def test_the_reward_exact_oracle_is_above_every_policy_and_its_lp_predicts_the_replay():
+    """On held-out 34-bus days the oracle maximises the scored reward itself, so no policy may beat it."""
+    from cpo_agent.evaluation import evaluate_policy
+    from cpo_agent.registry import load_policy
+
+    feeder = feeders.load("34bus")
+    days = scenario.generate_many(feeder, count=2, seed=1, n_chargers=150)
+    results = {
+        name: evaluate_policy(load_policy(name, feeder=feeder, n_chargers=150), feeder, days).scenarios
+        for name in ("oracle", "pi_td3", "td3", "cafap", "no_charging")
+    }
+    for k in range(len(days)):
+        oracle = results["oracle"][k]
+        for name, rows in results.items():
+            assert oracle["total_reward"] >= rows[k]["total_reward"], (k, name)
+        assert abs(oracle["lp_reward"] - oracle["total_reward"]) <= 0.03 * abs(oracle["total_reward"])
+        assert oracle["solve_time_s"] <= 60
