@@ -36,6 +36,10 @@ def main(
     json_path: Annotated[Path | None, typer.Option("--json", help="write per-scenario metrics here")] = None,
     plots: Annotated[Path | None, typer.Option(help="write voltage figures into this folder")] = None,
     batch_size: Annotated[int, typer.Option(help="scenarios stepped together")] = 50,
+    forecast: Annotated[
+        str, typer.Option(help="mpc: persistence (what an operator can run) or perfect (the oracle MPC)")
+    ] = "persistence",
+    mpc_horizon: Annotated[int, typer.Option(help="mpc: steps of the rolling window")] = 16,
 ) -> None:
     """Evaluate policies on held-out scenarios and print a Table-II-style table."""
     set_threads(1)
@@ -68,7 +72,12 @@ def main(
     for k, name in enumerate(policy):
         try:
             agent = load_policy(
-                name, feeder=grid, n_chargers=n_chargers, checkpoint=checkpoints[k] if checkpoints else None
+                name,
+                feeder=grid,
+                n_chargers=n_chargers,
+                checkpoint=checkpoints[k] if checkpoints else None,
+                forecast=forecast,
+                horizon=mpc_horizon,
             )
         except PolicyError as exc:
             raise typer.BadParameter(str(exc), param_hint="--policy") from exc

@@ -11,7 +11,7 @@ from simulator.feeders import Feeder
 SHIPPED = Path(__file__).parent / "shipped"
 AGENTS = ("pi_td3", "td3")
 SB3_AGENTS = ("sac", "ppo")
-POLICY_NAMES: tuple[str, ...] = (*HEURISTICS, *AGENTS, *SB3_AGENTS, "oracle", "oracle_targets")
+POLICY_NAMES: tuple[str, ...] = (*HEURISTICS, *AGENTS, *SB3_AGENTS, "oracle", "oracle_targets", "mpc")
 
 
 def shipped_checkpoint(algo: str, feeder: str, n_chargers: int) -> Path:
@@ -23,7 +23,15 @@ class PolicyError(ValueError):
     """An unknown policy or a checkpoint that does not fit."""
 
 
-def load_policy(name: str, *, feeder: Feeder, n_chargers: int, checkpoint: Path | None = None) -> Policy:
+def load_policy(
+    name: str,
+    *,
+    feeder: Feeder,
+    n_chargers: int,
+    checkpoint: Path | None = None,
+    forecast: str = "persistence",
+    horizon: int = 16,
+) -> Policy:
     """The policy ``name`` for a feeder and fleet size: a heuristic, a shipped or given checkpoint, an SB3 model folder,
     or the oracle."""
     if name in HEURISTICS:
@@ -54,6 +62,19 @@ def load_policy(name: str, *, feeder: Feeder, n_chargers: int, checkpoint: Path 
             return load_sb3_policy(folder, name=name, feeder=feeder.name, n_chargers=n_chargers)
         except ValueError as exc:
             raise PolicyError(str(exc)) from exc
+    if name == "mpc":
+        from cpo_agent.mpc import MPCConfig, MPCPolicy, PerfectMPCPolicy
+
+        if forecast not in ("persistence", "perfect") or horizon < 1:
+            raise PolicyError(
+                f"mpc needs --forecast persistence|perfect and a horizon >= 1, got {forecast!r}, {horizon}"
+            )
+        config = MPCConfig(horizon=horizon)
+        return (
+            MPCPolicy(feeder, n_chargers, config)
+            if forecast == "persistence"
+            else PerfectMPCPolicy(feeder, n_chargers, config)
+        )
     if name in ("oracle", "oracle_targets"):
         from cpo_agent.oracle import OracleConfig, OraclePolicy
 

@@ -96,3 +96,29 @@ def test_the_reward_exact_oracle_is_above_every_policy_and_its_lp_predicts_the_r
             assert oracle["total_reward"] >= rows[k]["total_reward"], (k, name)
         assert abs(oracle["lp_reward"] - oracle["total_reward"]) <= 0.03 * abs(oracle["total_reward"])
         assert oracle["solve_time_s"] <= 60
+
+
+def test_mpc_decides_from_the_observation_alone_and_the_perfect_one_plans_offline():
+    from cpo_agent.evaluation import evaluate_policy
+    from cpo_agent.mpc import MPCPolicy, PerfectMPCPolicy
+    from cpo_agent.registry import load_policy
+    from simulator.env import ChargingEnv
+
+    feeder = feeders.load("34bus")
+    day = scenario.generate_many(feeder, count=1, seed=1, n_chargers=150)[0]
+    online = load_policy("mpc", feeder=feeder, n_chargers=150)
+    assert isinstance(online, MPCPolicy) and not hasattr(online, "plan")  # runnable by the agent service
+    env = ChargingEnv(feeder, n_chargers=150)
+    observation = env.reset([day])
+    for _ in range(30):
+        action = online.act(observation)
+        assert action.shape == (1, 150) and bool((action.abs() <= 1).all())
+        observation = env.step(action).observation
+    assert max(online.decision_times_s) < 5.0
+    perfect = load_policy("mpc", feeder=feeder, n_chargers=150, forecast="perfect", horizon=16)
+    assert isinstance(perfect, PerfectMPCPolicy) and perfect.name == "mpc_perfect"
+    mpc = evaluate_policy(perfect, feeder, [day], batch_size=1).scenarios[0]
+    cafap = evaluate_policy(load_policy("cafap", feeder=feeder, n_chargers=150), feeder, [day]).scenarios[0]
+    assert mpc["total_reward"] > cafap["total_reward"] and mpc["step_time_s"] < 1.0
+    with pytest.raises(ValueError, match="forecast"):
+        load_policy("mpc", feeder=feeder, n_chargers=150, forecast="crystal ball")

@@ -16,7 +16,8 @@ class AgentSettings(StackSettings):
     identity: ClassVar[str] = "cpo_agent"
 
     policy: str = "pi_td3"
-    """Any policy of the evaluation CLI that decides step by step (not the oracle)."""
+    """Any policy of the evaluation CLI that decides step by step: pi_td3, td3, sac, ppo, cafap, no_charging, mpc
+    (persistence forecast); not the oracle or the perfect-forecast MPC, which need the whole scenario."""
     checkpoint: Path | None = None
     """A checkpoint (or SB3 folder) instead of the shipped one."""
     http_host: str = "127.0.0.1"
