@@ -26,12 +26,13 @@ import torch
 
 from cpo_agent.oracle import OracleConfig, _solve_lp, sensitivities
 from simulator.dynamics import RewardWeights
+from simulator.env import ChargingEnv
 from simulator.feeders import Feeder
 from simulator.fleet import EVParameters, charger_buses
 from simulator.layout import ObservationLayout
 from simulator.scenario import Scenario
 
-__all__ = ["MPCConfig", "MPCPolicy"]
+__all__ = ["MPCConfig", "MPCPolicy", "PerfectMPCPolicy", "perfect_schedule"]
 
 
 @dataclass(frozen=True)
@@ -185,3 +186,17 @@ class PerfectMPCPolicy(MPCPolicy):
         """Keep the batch's scenarios; the clock starts again."""
         self.scenarios, self.t, self._previous = list(scenarios), 0, {}
         self.config = replace(self.config, ev=scenarios[0].ev, step_minutes=scenarios[0].step_minutes)
+
+
+def perfect_schedule(feeder: Feeder, day: Scenario, *, horizon: int = 16) -> np.ndarray:
+    """The port powers [T, n_chargers] the perfect-forecast MPC applies over a whole scenario (the oracle's warm
+    start)."""
+    policy = PerfectMPCPolicy(feeder, day.n_chargers, MPCConfig(horizon=horizon))
+    policy.plan([day])
+    env = ChargingEnv(feeder, n_chargers=day.n_chargers)
+    observation, done, applied = env.reset([day]), False, []
+    while not done:
+        result = env.step(policy.act(observation))
+        observation, done = result.observation, result.done
+        applied.append(result.info["power_kw"][0].numpy())
+    return np.stack(applied)

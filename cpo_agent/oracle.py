@@ -8,8 +8,9 @@ Two objectives (`OracleConfig.objective`):
   slack per (bus, step) outside the band, the profit, and -lambda_3 times a slack per (EV, step within epsilon of
   departure) for the SoC shortfall of that step. Successive linearisation with a line search: each pass
   re-linearises around the best replayed schedule, solves, and keeps a step towards the new solution only if the
-  simulator's replayed reward improves (so no pass lowers it). A small margin inside the band absorbs the
-  linearisation error.
+  simulator's replayed reward improves (so no pass lowers it). ``--policy oracle`` starts from the
+  perfect-forecast MPC's schedule (`cpo_agent.mpc.perfect_schedule`), which re-linearises at every step: the
+  oracle is then never below that MPC, and the whole-day passes improve on it where they can.
 - ``"targets"`` (``--policy oracle_targets``, the earlier oracle): a missed departure target priced at
   ``shortfall_weight`` per kWh, once per session; the voltage and profit terms as above.
 
@@ -25,7 +26,7 @@ schedule the simulator actually produced; the schedule with the best simulated r
 from __future__ import annotations
 
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -106,9 +107,13 @@ def _replay(feeder: Feeder, scenario: Scenario, power_kw: np.ndarray) -> tuple[f
     return total, np.stack(applied), np.stack(voltages)
 
 
-def solve_scenario(feeder: Feeder, scenario: Scenario, config: OracleConfig | None = None) -> OracleSchedule:
+def solve_scenario(
+    feeder: Feeder, scenario: Scenario, config: OracleConfig | None = None, *, initial_kw: np.ndarray | None = None
+) -> OracleSchedule:
     """Perfect-foresight schedule of one scenario: linearise the power flow, solve the LP, replay it in the
-    simulator; repeat ``config.passes`` times and keep the best replayed reward."""
+    simulator; repeat ``config.passes`` times and keep the best replayed reward. ``initial_kw`` (port powers
+    [T, n_chargers], e.g. the perfect-forecast MPC's) is replayed first and is where the passes start, so the
+    result is never worse than it."""
     config = config or OracleConfig()
     ev, dt = scenario.ev, scenario.step_minutes / 60
     dense = scenario.dense_sessions()
@@ -123,6 +128,9 @@ def solve_scenario(feeder: Feeder, scenario: Scenario, config: OracleConfig | No
     best: OracleSchedule | None = None
     power = np.zeros(present.shape)
     started = time.perf_counter()
+    if initial_kw is not None and config.objective == "reward":
+        reward, applied, _ = _replay(feeder, scenario, initial_kw)
+        best, power = OracleSchedule(applied, 0.0, 0, reward), applied
     for pass_index in range(config.passes):
         x0 = power @ incidence
         v0, jac = sensitivities(feeder, base_p + x0, scenario.load_kvar)
@@ -139,6 +147,8 @@ def solve_scenario(feeder: Feeder, scenario: Scenario, config: OracleConfig | No
                 improved = True
                 break
         if config.objective == "reward" and not improved:
+            assert best is not None
+            best.lp_reward = lp_reward  # the LP's value linearised around the kept schedule
             break  # the line search found no better schedule: a (linearised) local optimum
         assert best is not None
         power = best.power_kw if config.objective == "reward" else applied
@@ -296,8 +306,14 @@ def _solve_lp(
 class OraclePolicy:
     """Replays per-scenario oracle schedules; `plan` solves them when the evaluation starts a batch."""
 
-    def __init__(self, feeder: Feeder, config: OracleConfig | None = None) -> None:
-        self.feeder, self.config = feeder, config or OracleConfig()
+    def __init__(
+        self,
+        feeder: Feeder,
+        config: OracleConfig | None = None,
+        *,
+        warm_start: Callable[[Feeder, Scenario], np.ndarray] | None = None,
+    ) -> None:
+        self.feeder, self.config, self.warm_start = feeder, config or OracleConfig(), warm_start
         self.name = "oracle" if self.config.objective == "reward" else "oracle_targets"
         self.schedules: list[OracleSchedule] = []
         self.solve_times_s: list[float] = []
@@ -307,8 +323,12 @@ class OraclePolicy:
     def plan(self, scenarios: Sequence[Scenario]) -> None:
         """Solve every scenario of the coming batch (the evaluation calls this before its first step)."""
         items = progress(scenarios, desc="oracle LP", unit="scenarios")
-        self.schedules = [solve_scenario(self.feeder, s, self.config) for s in items]
-        self.solve_times_s = [s.solve_time_s for s in self.schedules]
+        self.schedules, self.solve_times_s = [], []
+        for day in items:
+            started = time.perf_counter()  # the warm start's MPC run counts as solve time
+            initial = self.warm_start(self.feeder, day) if self.warm_start else None
+            self.schedules.append(solve_scenario(self.feeder, day, self.config, initial_kw=initial))
+            self.solve_times_s.append(time.perf_counter() - started)
         self.lp_rewards = [s.lp_reward for s in self.schedules]
         self.max_charge_kw, self.max_discharge_kw = scenarios[0].ev.max_charge_kw, scenarios[0].ev.max_discharge_kw
         self.t = 0

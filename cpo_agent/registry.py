@@ -75,8 +75,13 @@ def load_policy(
             if forecast == "persistence"
             else PerfectMPCPolicy(feeder, n_chargers, config)
         )
-    if name in ("oracle", "oracle_targets"):
+    if name == "oracle":
+        from cpo_agent.mpc import perfect_schedule
         from cpo_agent.oracle import OracleConfig, OraclePolicy
 
-        return OraclePolicy(feeder, OracleConfig(objective="reward" if name == "oracle" else "targets"))
+        return OraclePolicy(feeder, OracleConfig(objective="reward"), warm_start=perfect_schedule)
+    if name == "oracle_targets":
+        from cpo_agent.oracle import OracleConfig, OraclePolicy
+
+        return OraclePolicy(feeder, OracleConfig(objective="targets"))
     raise PolicyError(f"unknown policy {name!r}; choose one of {', '.join(POLICY_NAMES)}")
