@@ -167,20 +167,12 @@ def test_rest_resources_and_their_404s(agent):
     assert feed["step"] == 2 and len(feed["load_kw"]) == source.feeder.n_buses
 
 
-def test_the_dashboard_and_the_docs_use_only_this_server():
+def test_the_dashboard_and_the_docs_use_only_this_server(agent):
     import re
 
     from cpo_agent.service.routes import PLOTLY_JS
 
-    source = ScenarioSource("34bus", chargers=CHARGERS, seed=3, steps=40)
-    controller = Controller(
-        keys=KEYS,
-        feeder=source.feeder,
-        n_chargers=CHARGERS,
-        policy=ChargeAsFastAsPossible(CHARGERS),
-        limits=Limits(feed_timeout_s=0.5, max_feed_age_steps=2),
-    )
-    client = TestClient(build_app(controller, POLICY_INFO))
+    *_, client = agent
     for path in ("/", "/docs"):
         page = client.get(path)
         assert page.status_code == 200 and "text/html" in page.headers["content-type"]
