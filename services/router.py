@@ -23,7 +23,7 @@ from pydantic_settings import BaseSettings, SettingsConfigDict
 from services import acl
 from services.keys import Keys
 from services.lifecycle import require_free_port, run_service
-from services.settings import INSECURE_WARNING
+from services.settings import INSECURE_WARNING, check_link
 from services.zenoh_session import TlsFiles
 
 log = logging.getLogger("router")
@@ -51,9 +51,7 @@ class RouterSettings(BaseSettings):
 
     @model_validator(mode="after")
     def _link_is_consistent(self) -> RouterSettings:
-        scheme = self.listen.split("/", 1)[0]
-        if self.insecure != (scheme == "tcp") or scheme not in ("tcp", "tls"):
-            raise ValueError(f"listen {self.listen}: use tls/ (default) or tcp/ together with INSECURE=true")
+        check_link(self.listen, insecure=self.insecure)
         if not self.insecure and self.certs is None:
             raise ValueError("no certificates: set CERTS to a python -m services.certs folder, or INSECURE=true")
         return self
@@ -70,14 +68,8 @@ def router_config(settings: RouterSettings, *, rest_port: int | None = None) -> 
     }
     if not settings.insecure:
         assert settings.certs is not None
-        tls = TlsFiles(settings.certs / "ca.pem", settings.certs / "router.pem", settings.certs / "router.key")
         conf["transport"]["link"]["protocols"] = ["tls"]
-        conf["transport"]["link"]["tls"] = {
-            "root_ca_certificate": str(tls.ca),
-            "listen_certificate": str(tls.certificate),
-            "listen_private_key": str(tls.key),
-            "enable_mtls": True,
-        }
+        conf["transport"]["link"]["tls"] = TlsFiles.named(settings.certs, "router").link("listen")
         conf["access_control"] = acl.access_control(Keys(settings.feeder, settings.site))
     if rest_port is not None:
         conf["plugins"] = {"rest": {"http_port": f"127.0.0.1:{rest_port}"}}

@@ -17,6 +17,15 @@ INSECURE_WARNING = (
 )
 
 
+def check_link(endpoint: str, *, insecure: bool) -> None:
+    """Refuse an endpoint that is not what the mode says: tls/ when secure, tcp/ only with insecure."""
+    scheme = endpoint.split("/", 1)[0]
+    if insecure and scheme != "tcp":
+        raise ValueError(f"insecure mode needs a tcp/ endpoint, got {endpoint}")
+    if not insecure and scheme != "tls":
+        raise ValueError(f"endpoint {endpoint} is not tls/...; set INSECURE=true for plain TCP")
+
+
 class LinkSettings(BaseSettings):
     """How a process reaches the router: mutual TLS with its identity's certificate, or, when asked for
     explicitly, plain TCP (``insecure``)."""
@@ -34,11 +43,7 @@ class LinkSettings(BaseSettings):
 
     @model_validator(mode="after")
     def _link_is_consistent(self) -> LinkSettings:
-        scheme = self.router.split("/", 1)[0]
-        if self.insecure and scheme != "tcp":
-            raise ValueError(f"insecure mode needs a tcp/ router endpoint, got {self.router}")
-        if not self.insecure and scheme != "tls":
-            raise ValueError(f"router endpoint {self.router} is not tls/...; set INSECURE=true for plain TCP")
+        check_link(self.router, insecure=self.insecure)
         return self
 
     def tls(self) -> TlsFiles | None:

@@ -38,13 +38,27 @@ class TlsFiles:
     """This end's private key."""
 
     @classmethod
+    def named(cls, folder: Path, identity: str) -> TlsFiles:
+        """Where the files of ``identity`` lie in a `services.certs` folder (not checked: it may be a container's)."""
+        return cls(folder / "ca.pem", folder / f"{identity}.pem", folder / f"{identity}.key")
+
+    @classmethod
     def of(cls, folder: Path, identity: str) -> TlsFiles:
         """The files of ``identity`` in a `services.certs` folder; `FileNotFoundError` names a missing one."""
-        files = cls(folder / "ca.pem", folder / f"{identity}.pem", folder / f"{identity}.key")
+        files = cls.named(folder, identity)
         for path in (files.ca, files.certificate, files.key):
             if not path.is_file():
                 raise FileNotFoundError(f"{path} is missing: issue certificates with python -m services.certs")
         return files
+
+    def link(self, side: str) -> dict[str, Any]:
+        """The ``transport/link/tls`` section of a zenoh config for mutual TLS; ``side``: "listen" or "connect"."""
+        return {
+            "root_ca_certificate": str(self.ca),
+            f"{side}_certificate": str(self.certificate),
+            f"{side}_private_key": str(self.key),
+            "enable_mtls": True,
+        }
 
 
 def config(
@@ -53,34 +67,21 @@ def config(
     endpoint: str,
     retry_forever: bool = True,
     tls: TlsFiles | None = None,
-    access_control: dict[str, Any] | None = None,
-    max_message_bytes: int | None = None,
 ) -> zenoh.Config:
     """A zenoh config: ``mode`` "client" connects to ``endpoint``; "router" listens on it. A client that does not
     ``retry_forever`` fails to open after 2 s without a router.
 
     With ``tls`` the link is mutual TLS (endpoints ``tls/...``): each end presents its certificate and accepts
-    only the CA's; a client must enable mTLS itself or it sends no certificate. ``access_control`` (routers)
-    is zenoh's ACL (`services.acl`); ``max_message_bytes`` drops larger messages at reassembly.
+    only the CA's; a client must enable mTLS itself or it sends no certificate. (The router's own configuration,
+    access control included, is `services.router.router_config`.)
     """
     conf = zenoh.Config()
     conf.insert_json5("mode", f'"{mode}"')
     conf.insert_json5("listen/endpoints" if mode == "router" else "connect/endpoints", f'["{endpoint}"]')
     conf.insert_json5("scouting/multicast/enabled", "false")
     if tls is not None:
-        side = "listen" if mode == "router" else "connect"
-        link = {
-            "root_ca_certificate": str(tls.ca),
-            f"{side}_certificate": str(tls.certificate),
-            f"{side}_private_key": str(tls.key),
-            "enable_mtls": True,
-        }
-        conf.insert_json5("transport/link/tls", json.dumps(link))
+        conf.insert_json5("transport/link/tls", json.dumps(tls.link("listen" if mode == "router" else "connect")))
         conf.insert_json5("transport/link/protocols", '["tls"]')
-    if access_control is not None:
-        conf.insert_json5("access_control", json.dumps(access_control))
-    if max_message_bytes is not None:
-        conf.insert_json5("transport/link/rx/max_message_size", str(max_message_bytes))
     if mode == "client" and retry_forever:
         # A service started before the router, or a router restart, must not end the service.
         conf.insert_json5("connect/timeout_ms", "-1")

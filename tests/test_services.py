@@ -387,3 +387,15 @@ def test_a_flooded_key_drops_its_own_oldest_samples_and_delays_no_other():
     assert "quiet" in first_two  # read in turn: the quiet key waits for at most one flooded sample
     assert inboxes.dropped["flooded"] == {"inbox_full": 996, "oversize": 1}
     assert "quiet" not in inboxes.dropped
+
+
+def test_at_start_the_dsos_topology_must_be_the_policys_feeder(source):
+    controller = make_controller(source)
+    controller.verify_topology(topology_message(source.feeder))
+    assert controller.topology_verified
+    feeder = source.feeder
+    switched = topology_message(feeder).model_copy(update={"x_ohm": [float(x) * 3 for x in feeder.x_ohm]})
+    for wrong, detail in ((topology_message(feeders.load("123bus")), "another feeder"), (switched, "differ")):
+        with pytest.raises(codec.MessageError, match=detail) as error:
+            make_controller(source).verify_topology(wrong)
+        assert error.value.reason == "wrong_topology"

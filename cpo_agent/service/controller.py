@@ -30,7 +30,7 @@ from cpo_agent.policies import Policy
 from services import codec
 from services.keys import Keys
 from services.schemas import FeedStep, FleetTelemetry, Mode, Setpoints, Topology, Voltages
-from services.streams import StepWindow
+from services.streams import PAST_STEPS, StepWindow
 from services.zenoh_session import Received
 from simulator.dynamics import ChargingPhysics, Exogenous
 from simulator.feeders import Feeder
@@ -41,8 +41,6 @@ DECISION_BUCKETS_S = (0.0005, 0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.25, 
 """Upper bounds of the decision-latency histogram (`v2g_decision_seconds`) [s]."""
 HISTORY_STEPS = 2 * 96
 """Steps of per-step history kept for the dashboard (two days of 15-minute steps)."""
-RECENT_STEPS = 16
-"""Steps of feed data and fleet step numbers kept to tell a repeated message (duplicate) from an old one."""
 
 
 @dataclass(frozen=True)
@@ -123,7 +121,8 @@ class Controller:
         self.feeds[(feed.epoch, feed.step)] = feed
         self.last_feed = feed
         self.last_seen["feed"] = received.at
-        for old in [key for key in self.feeds if key[0] != feed.epoch or key[1] < feed.step - RECENT_STEPS]:
+        # A feed older than the window can never be accepted again, nor used: keep only the window's.
+        for old in [key for key in self.feeds if key[0] != feed.epoch or key[1] < feed.step - PAST_STEPS]:
             del self.feeds[old]
 
     def _on_fleet(self, received: Received) -> None:
@@ -192,17 +191,13 @@ class Controller:
         return None
 
     def verify_topology(self, topology: Topology) -> None:
+        """At start: the DSO's topology must be the policy's feeder (`MessageError` ends the service)."""
         f = self.feeder
-        same = (
-            topology.feeder == f.name
-            and topology.n_buses == f.n_buses
-            and np.array_equal(topology.line_from, f.line_from)
-            and np.array_equal(topology.line_to, f.line_to)
-            and np.allclose(topology.r_ohm, f.r_ohm)
-            and np.allclose(topology.x_ohm, f.x_ohm)
-        )
-        if not same:
-            raise codec.MessageError("wrong_topology", f"the DSO's {topology.feeder} is not the policy's {f.name}")
+        difference = "another feeder" if topology.feeder != f.name else self.topology_difference(topology)
+        if difference is not None:
+            raise codec.MessageError(
+                "wrong_topology", f"the DSO's {topology.feeder} is not the policy's {f.name}: {difference}"
+            )
         self.topology_verified = True
 
     # ---- decisions -------------------------------------------------------------------------------------------

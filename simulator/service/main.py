@@ -50,7 +50,6 @@ def run(settings: SimSettings, stop: threading.Event) -> dict[str, Any]:
     keys = Keys(settings.feeder, settings.site)
     env = ChargingEnv(source.feeder, n_chargers=settings.chargers)
     tally = Tally(keys)
-    rejected = tally.rejected
     setting = "SIM_METRICS_PORT (launcher: --simulator-metrics-port)"
     metrics = serve_metrics(
         registry_for(tally), host=settings.metrics_host, port=settings.metrics_port, setting=setting
@@ -58,7 +57,6 @@ def run(settings: SimSettings, stop: threading.Event) -> dict[str, Any]:
     days: list[dict[str, Any]] = []
     applied: list[np.ndarray] = []
     vm_pu: list[np.ndarray] = []
-    missed = 0
     with settings.open_session() as session:
         tally.dropped = session.dropped
         session.subscribe(keys.setpoints, max_bytes=payload_limit_bytes(source.feeder.n_buses, settings.chargers))
@@ -84,9 +82,8 @@ def run(settings: SimSettings, stop: threading.Event) -> dict[str, Any]:
                     break
                 session.publish(keys.clock, codec.encode(world.clock()))
                 session.publish(keys.fleet, codec.encode(world.telemetry()))
-                setpoints = await_setpoints(session, world, settings.setpoint_timeout_s, rejected, stop)
+                setpoints = await_setpoints(session, world, settings.setpoint_timeout_s, tally.rejected, stop)
                 if setpoints is None:
-                    missed += 1
                     tally.missed_setpoints += 1
                     log.warning("no valid setpoints for step %d: chargers idle at 0 kW", world.step)
                 voltages = world.apply(setpoints)
@@ -106,17 +103,16 @@ def run(settings: SimSettings, stop: threading.Event) -> dict[str, Any]:
             applied.extend(world.applied)
             vm_pu.extend(world.vm_pu)
             day += 1
-        rejected.update(session.dropped.get(keys.setpoints, Counter()))
-        tally.dropped = {}
     if metrics is not None:
         metrics.shutdown()
-    summary = {"days": days, "rejected": dict(rejected), "missed_setpoints": missed, "steps": len(applied)}
+    rejected, missed = dict(tally.rejections()), tally.missed_setpoints
+    summary = {"days": days, "rejected": rejected, "missed_setpoints": missed, "steps": len(applied)}
     if settings.summary_dir is not None:
         settings.summary_dir.mkdir(parents=True, exist_ok=True)
         (settings.summary_dir / "summary.json").write_text(json.dumps(summary, indent=2))
         np.save(settings.summary_dir / "power_kw.npy", np.array(applied).reshape(len(applied), settings.chargers))
         np.save(settings.summary_dir / "vm_pu.npy", np.array(vm_pu).reshape(len(vm_pu), source.feeder.n_buses))
-    log.info("stopped after %d steps; %d without setpoints; rejected %s", len(applied), missed, dict(rejected))
+    log.info("stopped after %d steps; %d without setpoints; rejected %s", len(applied), missed, rejected)
     return summary
 
 

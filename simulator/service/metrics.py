@@ -15,8 +15,6 @@ from prometheus_client.registry import Collector
 
 from services.keys import Keys
 
-BAND_PU = (0.95, 1.05)
-
 
 @dataclass
 class Tally:
@@ -33,6 +31,11 @@ class Tally:
     charged_kwh: float = 0.0
     discharged_kwh: float = 0.0
     lock: threading.Lock = field(default_factory=threading.Lock)
+
+    def rejections(self) -> Counter[str]:
+        """Setpoints rejected by reason: those decoded and refused, and those the session dropped unread."""
+        with self.lock:
+            return Counter(self.rejected) + Counter(self.dropped.get(self.keys.setpoints, Counter()))
 
     def step(self, power_kw: np.ndarray, vm_pu: np.ndarray, violation_pu: float, *, dt_h: float) -> None:
         """Count one applied step."""
@@ -51,8 +54,8 @@ class SimulatorCollector(Collector):
 
     def collect(self) -> Iterator[Metric]:
         t = self.tally
+        rejected = t.rejections()
         with t.lock:
-            rejected = Counter(t.rejected) + Counter(t.dropped.get(t.keys.setpoints, Counter()))
             vm = t.vm_pu
             values = (t.steps, t.missed_setpoints, t.violation_pu, t.violating_steps, t.charged_kwh, t.discharged_kwh)
         steps, missed, violation, violating, charged, discharged = values
