@@ -180,3 +180,21 @@ def test_the_dashboard_and_the_docs_use_only_this_server(agent):
     assert "/static/plotly.min.js" in client.get("/").text
     script = client.get("/static/plotly.min.js")
     assert script.status_code == 200 and len(script.content) == PLOTLY_JS.stat().st_size
+
+
+def test_the_api_is_read_only(agent):
+    *_, client = agent
+    for path in (
+        "/",
+        "/events",
+        "/metrics",
+        "/health",
+        "/status",
+        "/setpoints/latest",
+        "/chargers",
+        "/chargers/0",
+        "/voltages/latest",
+        "/feed/latest",
+    ):
+        for method in ("post", "put", "delete", "patch"):
+            assert getattr(client, method)(path).status_code == 405, (method, path)
