@@ -82,6 +82,8 @@ class TrainArgs:
     """Episodes kept in the replay."""
     load_multiplier: float = 1.0
     """Scales every bus load of training and validation scenarios."""
+    load_multiplier_range: tuple[float, float] | None = None
+    """Draw each training scenario's load multiplier uniformly in [LOW, HIGH] (validation keeps --load-multiplier)."""
     max_env_steps: int | None = None
     """Stop after this many transitions (deterministic runs)."""
     n_steps: int = scenario.DEFAULT_STEPS
@@ -165,10 +167,39 @@ def validate(agent: TD3, feeder: feeders.Feeder, scenarios: list[scenario.Scenar
     }
 
 
+def training_batch(args: TrainArgs, grid: feeders.Feeder, *, batch_index: int) -> list[scenario.Scenario]:
+    """The ``envs`` training scenarios of one batch: seeds as `scenario.generate_many` derives them.
+
+    With ``load_multiplier_range`` each scenario draws its own multiplier from a generator seeded by the run's seed
+    and the batch, so a run stays reproducible and the torch generator (noise, minibatches) is not disturbed.
+    """
+    batch_seed = args.seed * 1_000 + batch_index
+    if args.load_multiplier_range is None:
+        multipliers = [args.load_multiplier] * args.envs
+    else:
+        low, high = args.load_multiplier_range
+        draws = np.random.default_rng([args.seed, batch_index]).uniform(low, high, size=args.envs)
+        multipliers = [float(m) for m in draws]
+    return [
+        scenario.generate(
+            grid,
+            seed=batch_seed * 100_003 + k,
+            n_chargers=args.chargers,
+            n_steps=args.n_steps,
+            load_multiplier=multipliers[k],
+        )
+        for k in range(args.envs)
+    ]
+
+
 def train(args: TrainArgs, config: TD3Config) -> Path:
     """Train until the budget or ``max_env_steps``; returns the run folder."""
     algo, feeder, chargers, seed = args.algo, args.feeder, args.chargers, args.seed
     n_steps, envs = args.n_steps, args.envs
+    if args.load_multiplier_range is not None:
+        low, high = args.load_multiplier_range
+        if not 0 <= low <= high:
+            raise ValueError(f"--load-multiplier-range needs 0 <= LOW <= HIGH, got {low} {high}")
     set_threads(1)
     torch.manual_seed(seed)
     generator = torch.Generator().manual_seed(seed)
@@ -262,14 +293,7 @@ def train(args: TrainArgs, config: TD3Config) -> Path:
             evaluate_and_log()
         while trained_s < budget_s and (limit is None or env_steps < limit):
             started = time.perf_counter()
-            batch = scenario.generate_many(
-                grid,
-                count=envs,
-                seed=seed * 1_000 + episodes // envs,
-                n_chargers=chargers,
-                n_steps=n_steps,
-                load_multiplier=args.load_multiplier,
-            )
+            batch = training_batch(args, grid, batch_index=episodes // envs)
             episodes += envs
             observation = env.reset(batch)
             energies, actions, rewards = [], [], []

@@ -2,7 +2,7 @@
 defect of the paper's public code (../shared/reference-notes.md)."""
 
 import json
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import numpy as np
@@ -357,3 +357,20 @@ def test_progress_prints_one_quiet_line_per_interval_off_a_terminal():
     with Progress(10, desc="job", stream=off, enabled=False) as bar:
         bar.update(5)
     assert off.getvalue() == ""
+
+
+def test_training_batches_match_generate_many_and_the_load_range_draws_per_scenario():
+    grid = feeders.load("34bus")
+    fixed = train.TrainArgs(algo="td3", out=Path("unused"), chargers=CHARGERS, envs=3, n_steps=8, seed=4)
+    batch = train.training_batch(fixed, grid, batch_index=2)
+    reference = scenario.generate_many(grid, count=3, seed=4 * 1_000 + 2, n_chargers=CHARGERS, n_steps=8)
+    for got, want in zip(batch, reference, strict=True):
+        assert np.array_equal(got.load_kw, want.load_kw)
+    ranged = replace(fixed, load_multiplier_range=(0.8, 1.3))
+    drawn = train.training_batch(ranged, grid, batch_index=2)
+    ratios = [float(d.load_kw.sum() / w.load_kw.sum()) for d, w in zip(drawn, reference, strict=True)]
+    assert all(0.8 <= r <= 1.3 for r in ratios) and len(set(np.round(ratios, 6))) == 3
+    again = train.training_batch(ranged, grid, batch_index=2)
+    assert [a.load_multiplier for a in again] == [d.load_multiplier for d in drawn]
+    with pytest.raises(SystemExit, match="load-multiplier-range"):
+        train.main(["--algo", "td3", "--out", "unused", "--load-multiplier-range", "1.3", "0.8"])
