@@ -1,9 +1,13 @@
 # The stack in real time (15 minutes per step, until stopped), mutual TLS and access control on every link:
 #   python -m services.certs --out deploy/certs      # once per deployment (the CA key stays on this machine)
+#   python -m services.charge_points --out deploy/charge_points --chargers 150   # OCPP credentials, once
 #   docker compose -f deploy/docker-compose.yml up
 # Each service's command is the one the local launcher runs (services/stack.py SERVICE_COMMANDS; checked by
-# tests/test_deploy.py). Start order is gated by healthchecks: router -> dso_feed -> cpo_agent -> simulator.
-# Each container mounts the CA and its own certificate and key, read-only, and nothing else.
+# tests/test_deploy.py). Start order is gated by healthchecks: router -> dso_feed -> cpo_agent -> csms -> simulator.
+# The chargers are reached through OCPP: the CSMS gateway (wss://, basic auth per charge point, published on the
+# host's loopback port 9000) steers the simulator's emulated charge points; real ones connect the same way.
+# Each container mounts the CA and its own certificate and key, read-only, and nothing else (the CSMS also its
+# charge point registry, the simulator its emulated charge points' credentials).
 x-service: &service
   image: v2g-pi-td3:0.1.0
   build:
@@ -71,6 +75,7 @@ services:
       CPO_AGENT_HTTP_HOST: 0.0.0.0
       CPO_AGENT_HTTP_PORT: "8000"
       CPO_AGENT_FEED_TIMEOUT_S: "30"
+      CPO_AGENT_CHARGERS_VIA: ocpp
     volumes:
       - ./certs/ca.pem:/certs/ca.pem:ro
       - ./certs/cpo_agent.pem:/certs/cpo_agent.pem:ro
@@ -85,6 +90,39 @@ services:
       start_period: 30s
     depends_on:
       dso_feed:
+        condition: service_healthy
+
+  csms:
+    <<: *service
+    command: ["python", "-m", "cpo_agent.csms"]
+    environment:
+      CSMS_ROUTER: tls/router:7447
+      CSMS_CERTS: /certs
+      CSMS_FEEDER: 34bus
+      CSMS_SITE: site1
+      CSMS_CHARGERS: "150"
+      CSMS_REGISTRY: /charge_points/registry.json
+      CSMS_CSMS_HOST: 0.0.0.0
+      CSMS_CSMS_PORT: "9000"
+      CSMS_STEP_SECONDS: "900"
+      CSMS_METRICS_HOST: 0.0.0.0
+      CSMS_METRICS_PORT: "9103"
+    volumes:
+      - ./certs/ca.pem:/certs/ca.pem:ro
+      - ./certs/csms.pem:/certs/csms.pem:ro
+      - ./certs/csms.key:/certs/csms.key:ro
+      - ./charge_points/registry.json:/charge_points/registry.json:ro
+    ports:
+      - "127.0.0.1:9000:9000"
+    healthcheck:
+      test: ["CMD", "python", "-m", "services.health", "--token", "alive/site1/csms", "--router", "tls/router:7447",
+             "--certs", "/certs", "--identity", "csms"]
+      interval: 10s
+      timeout: 8s
+      retries: 10
+      start_period: 20s
+    depends_on:
+      cpo_agent:
         condition: service_healthy
 
   simulator:
@@ -102,10 +140,14 @@ services:
       SIM_SETPOINT_TIMEOUT_S: "60"
       SIM_METRICS_HOST: 0.0.0.0
       SIM_METRICS_PORT: "9102"
+      SIM_CHARGERS_VIA: ocpp
+      SIM_CSMS_URL: wss://csms:9000/ocpp
+      SIM_CHARGE_POINTS: /charge_points/site.json
     volumes:
       - ./certs/ca.pem:/certs/ca.pem:ro
       - ./certs/simulator.pem:/certs/simulator.pem:ro
       - ./certs/simulator.key:/certs/simulator.key:ro
+      - ./charge_points/site.json:/charge_points/site.json:ro
     healthcheck:
       test: ["CMD", "python", "-m", "services.health", "--token", "alive/site1/simulator", "--router", "tls/router:7447",
              "--certs", "/certs", "--identity", "simulator"]
@@ -114,7 +156,7 @@ services:
       retries: 10
       start_period: 20s
     depends_on:
-      cpo_agent:
+      csms:
         condition: service_healthy
 
   prometheus:

@@ -14,3 +14,6 @@ scrape_configs:
   - job_name: simulator
     static_configs:
       - targets: ["simulator:9102"]
+  - job_name: csms
+    static_configs:
+      - targets: ["csms:9103"]

@@ -2,7 +2,8 @@
 
 Each service connects with its own certificate; its common name is its identity (`services.certs`). With
 ``default_permission: deny`` an identity may only put under its own prefix (the DSO feed under ``dso/<feeder>``,
-the simulator under ``sim/<site>``, the agent under ``cpo/<site>``), subscribe to and query exactly what it
+the simulator under ``sim/<site>``, the agent on ``cpo/<site>/setpoints``, the CSMS gateway under
+``cpo/<site>/csms``), subscribe to and query exactly what it
 consumes, answer queries on what it serves, and hold its own liveliness token ``alive/<site>/<identity>``.
 `python -m services.acl --feeder 34bus --site site1` prints the matrix the README shows.
 """
@@ -60,21 +61,33 @@ def grants(keys: Keys) -> list[Grant]:
             ("publish", keys.fleet),
             ("publish", keys.voltages),
             ("subscribe", keys.setpoints),
+            ("subscribe", keys.csms_metered),
             ("liveliness_token", keys.alive("simulator")),
             ("liveliness_query", keys.alive("simulator")),
             ("liveliness_query", keys.alive("dso_feed")),
             ("liveliness_query", keys.alive("cpo_agent")),
+            ("liveliness_query", keys.alive("csms")),
         ],
         "cpo_agent": [
             ("publish", keys.setpoints),
             ("subscribe", keys.topology),
             ("subscribe", keys.feed_step),
             ("subscribe", keys.fleet),
+            ("subscribe", keys.csms_fleet),
             ("subscribe", keys.voltages),
             ("query", keys.topology),
             ("liveliness_token", keys.alive("cpo_agent")),
             ("liveliness_query", keys.alive("cpo_agent")),
             ("liveliness_query", keys.alive("simulator")),
+            ("liveliness_query", keys.alive("csms")),
+        ],
+        "csms": [
+            ("publish", keys.csms_fleet),
+            ("publish", keys.csms_metered),
+            ("subscribe", keys.clock),
+            ("subscribe", keys.setpoints),
+            ("liveliness_token", keys.alive("csms")),
+            ("liveliness_query", keys.alive("csms")),
         ],
     }
     return [Grant(identity, action, key) for identity, rows in table.items() for action, key in rows]

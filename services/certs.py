@@ -5,8 +5,9 @@ certificate per identity, whose common name is the identity the router's access 
 
 writes ``DIR/ca.pem`` (and ``DIR/ca.key``, kept by whoever issues certificates) and, per identity,
 ``DIR/<identity>.pem`` and ``DIR/<identity>.key``. Without ``--identity`` it issues every identity of the stack
-(`IDENTITIES`). The router's certificate is valid for ``localhost`` and ``127.0.0.1``; every certificate is valid
-from one hour before it was issued (clock skew) for ``--days`` days. Keys are written readable by their owner only.
+(`IDENTITIES`). The router's and the CSMS's certificates are valid for ``localhost`` and ``127.0.0.1``; every one
+is valid from one hour before it was issued (clock skew) for ``--days`` days. Keys are written readable by their
+owner only.
 """
 
 from __future__ import annotations
@@ -28,6 +29,8 @@ __all__ = ["IDENTITIES", "ROUTER", "CertificateSet", "issue"]
 
 ROUTER = "router"
 IDENTITIES = (ROUTER, "dso_feed", "simulator", "cpo_agent", "csms")
+SERVERS = (ROUTER, "csms")
+"""Identities that serve on a host name: the zenoh router, and the CSMS for its wss:// charge points."""
 """Every identity of the stack: the router, the three services and the OCPP gateway (CSMS)."""
 VALID_DAYS = 365
 
@@ -108,7 +111,7 @@ def issue(folder: Path, identities: Sequence[str] = IDENTITIES, *, days: int = V
         key = ec.generate_private_key(ec.SECP256R1())
         # Every certificate names its identity as a DNS name too: rustls (zenoh's TLS) requires a SAN.
         names: list[x509.GeneralName] = [x509.DNSName(identity.replace("_", "-"))]
-        if identity == ROUTER:
+        if identity in SERVERS:
             names += [x509.DNSName("localhost"), x509.IPAddress(ipaddress.ip_address("127.0.0.1"))]
         cert = (
             x509.CertificateBuilder()

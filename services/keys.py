@@ -51,6 +51,20 @@ class Keys:
         """Per-charger power setpoints in kW for one step."""
         return f"cpo/{self.site}/setpoints"
 
+    @property
+    def csms_fleet(self) -> str:
+        """The fleet telemetry as the CSMS gateway builds it from what the charge points report over OCPP."""
+        return f"cpo/{self.site}/csms/evs"
+
+    @property
+    def csms_metered(self) -> str:
+        """The power each charge point last reported over OCPP (the grid simulator takes the external ones)."""
+        return f"cpo/{self.site}/csms/metered"
+
+    def fleet_of(self, chargers_via: str) -> str:
+        """Where the fleet telemetry comes from: the simulator's chargers (zenoh) or the CSMS gateway (ocpp)."""
+        return self.csms_fleet if chargers_via == "ocpp" else self.fleet
+
     def alive(self, service: str) -> str:
         """Liveliness token of a running service."""
         return f"alive/{self.site}/{service}"

@@ -2,18 +2,25 @@
 the shipped PI-TD3 policy, then print the day's metrics next to CAFAP's and No Charging's on the same day
 (evaluated offline) and write plots.
 
-    python -m services.launch                       # one day, as fast as the stack runs
+    python -m services.launch                       # one day, as fast as the stack runs, chargers on OCPP
+    python -m services.launch --chargers-via zenoh  # the direct path: setpoints straight to the simulator
     python -m services.launch --realtime            # 15 minutes per step, day after day, until Ctrl-C
+    python -m services.launch --external-charge-points 3,7 --step-seconds 2   # ports 3 and 7 left to real
+                                                    # charge points: credentials in <out>/charge_points/<id>.json
 
 While it runs: the live dashboard at http://127.0.0.1:8000/, the status API at /status (OpenAPI docs at /docs),
-Prometheus metrics at /metrics (the agent), :9101/metrics (DSO feed) and :9102/metrics (simulator).
+Prometheus metrics at /metrics (the agent), :9101/metrics (DSO feed), :9102/metrics (simulator) and
+:9103/metrics (CSMS gateway); charge points connect to wss://127.0.0.1:9000/ocpp/<charge point id>.
 """
 
 from __future__ import annotations
 
+import re
 import signal
 import threading
 import time
+import urllib.error
+import urllib.request
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -27,13 +34,40 @@ from services.stack import LocalStack, StackConfig, StackError
 app = typer.Typer(add_completion=False, pretty_exceptions_enable=False)
 
 
+def parse_chargers(text: str) -> tuple[int, ...]:
+    """``3,7`` -> (3, 7); a clear error for anything else."""
+    if not text.strip():
+        return ()
+    try:
+        return tuple(sorted({int(part) for part in text.split(",") if part.strip()}))
+    except ValueError:
+        raise typer.BadParameter(f"expected charger ids like 3,7, got {text!r}") from None
+
+
+def wait_for_charge_points(metrics_url: str, charge_point_ids: list[str], *, timeout_s: float) -> list[str]:
+    """Wait until the CSMS reports these charge points connected (its /metrics); returns those still missing."""
+    deadline = time.monotonic() + timeout_s
+    missing = list(charge_point_ids)
+    while missing and time.monotonic() < deadline:
+        try:
+            with urllib.request.urlopen(metrics_url, timeout=2) as response:
+                text = response.read().decode()
+            connected = set(re.findall(r'v2g_ocpp_charge_point_connected\{charge_point="([^"]+)"\} 1\.0', text))
+            missing = [cp for cp in charge_point_ids if cp not in connected]
+        except (urllib.error.URLError, ConnectionError, TimeoutError):
+            pass
+        time.sleep(0.5)
+    return missing
+
+
 def online_evaluation(stack: LocalStack, summary: dict[str, Any], policy: str, wall_s: float) -> Any:
     from cpo_agent.evaluation import Evaluation
 
     vm = np.load(stack.config.out / "vm_pu.npy")
     steps = max(len(vm), 1)
     rows = [{**day, "step_time_s": wall_s / steps} for day in summary["days"]]
-    return Evaluation(f"{policy} (online, zenoh)", rows, vm[:, None, :])
+    via = "OCPP" if stack.config.chargers_via == "ocpp" else "zenoh"
+    return Evaluation(f"{policy} (online, {via})", rows, vm[:, None, :])
 
 
 def compare_offline(stack: LocalStack, online: Any) -> str:
@@ -60,6 +94,19 @@ def compare_offline(stack: LocalStack, online: Any) -> str:
     return markdown_table([online, *peers]) + "\n\nplots: " + ", ".join(str(p) for p in plots)
 
 
+def await_external(stack: LocalStack, timeout_s: float) -> None:
+    """Say where each external port's credentials are, then wait for those charge points to connect."""
+    from services.charge_points import charge_point_id
+
+    ids = [charge_point_id(c) for c in stack.config.external_charge_points]
+    for charger, cp_id in zip(stack.config.external_charge_points, ids, strict=True):
+        print(f"port {charger} waits for charge point {cp_id}: {stack.config.charge_points / f'{charger}.json'}")
+    port = stack.config.settings("csms").metrics_port  # type: ignore[attr-defined]
+    missing = wait_for_charge_points(f"http://127.0.0.1:{port}/metrics", ids, timeout_s=timeout_s)
+    if missing:
+        print(f"not connected after {timeout_s:.0f} s: {', '.join(missing)}; the day starts without them")
+
+
 @app.command()
 def main(
     out: Annotated[Path, typer.Option(help="logs, summary and plots")] = Path("runs/demo"),
@@ -81,7 +128,25 @@ def main(
     insecure: Annotated[bool, typer.Option(help="plain TCP, no certificates, no access control (development)")] = False,
     feed_metrics_port: Annotated[int, typer.Option(help="DSO feed /metrics on 127.0.0.1 (0: none)")] = 9101,
     simulator_metrics_port: Annotated[int, typer.Option(help="simulator /metrics on 127.0.0.1 (0: none)")] = 9102,
+    chargers_via: Annotated[
+        str, typer.Option(help="ocpp: through the CSMS gateway to OCPP charge points; zenoh: setpoints direct")
+    ] = "ocpp",
+    csms_port: Annotated[int, typer.Option(help="CSMS gateway (OCPP websocket) port on 127.0.0.1")] = 9000,
+    csms_metrics_port: Annotated[int, typer.Option(help="CSMS gateway /metrics on 127.0.0.1 (0: none)")] = 9103,
+    external_charge_points: Annotated[
+        str, typer.Option(help="charger ids (as in the setpoints) left to real charge points, e.g. 3,7 (ocpp)")
+    ] = "",
+    external_wait_s: Annotated[
+        float, typer.Option(help="how long the day waits for the external charge points to connect")
+    ] = 120.0,
 ) -> None:
+    if chargers_via not in ("ocpp", "zenoh"):
+        raise typer.BadParameter(f"--chargers-via must be ocpp or zenoh, got {chargers_via!r}")
+    external = parse_chargers(external_charge_points)
+    if external and chargers_via != "ocpp":
+        raise typer.BadParameter("--external-charge-points needs --chargers-via ocpp")
+    if external and csms_metrics_port == 0:
+        raise typer.BadParameter("--external-charge-points needs the CSMS's /metrics (--csms-metrics-port)")
     config = StackConfig(
         out=out,
         feeder=feeder,
@@ -98,8 +163,12 @@ def main(
         http_port=http_port,
         certs=certs,
         insecure=insecure,
+        chargers_via=chargers_via,
+        csms_port=csms_port,
+        external_charge_points=external,
         extra={
             "dso_feed": {"metrics_port": feed_metrics_port},
+            "csms": {"metrics_port": csms_metrics_port} if chargers_via == "ocpp" else {},
             "simulator": {"metrics_port": simulator_metrics_port} | ({"setpoint_timeout_s": 60} if realtime else {}),
             "cpo_agent": {"feed_timeout_s": 30} if realtime else {},
         },
@@ -109,11 +178,17 @@ def main(
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     try:
         with LocalStack(config) as stack:
-            stack.start_all()
+            if external:
+                stack.start_all(before_simulator=lambda: await_external(stack, external_wait_s))
+            else:
+                stack.start_all()
             if insecure:
                 typer.echo(f"WARNING: {INSECURE_WARNING}", err=True)
             link = "plain TCP (insecure)" if insecure else f"mutual TLS, certificates in {stack.config.certs}"
             print(f"stack up ({link}); dashboard {stack.url('/')}, status API {stack.url('/status')}, logs in {out}")
+            if chargers_via == "ocpp":
+                csms = f"{stack.config.csms_url}/<charge point id>"
+                print(f"CSMS (OCPP 2.0.1/2.1) at {csms}, /metrics on :{csms_metrics_port}")
             started = time.monotonic()
             if realtime:
                 while not stop.wait(1.0):

@@ -52,6 +52,10 @@ def configure_logging(level: str, service: str) -> logging.Logger:
     logging.basicConfig(
         level=level.upper(), format=f"%(asctime)s {service} %(levelname)s %(message)s", datefmt="%H:%M:%S"
     )
+    if logging.getLogger().level > logging.DEBUG:
+        # The ocpp library logs every frame and websockets every connection at INFO: only at DEBUG here.
+        for chatty in ("ocpp", "websockets"):
+            logging.getLogger(chatty).setLevel(logging.WARNING)
     return logging.getLogger(service)
 
 

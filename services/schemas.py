@@ -176,6 +176,22 @@ class Setpoints(StepMessage):
         return self
 
 
+class MeteredPower(StepMessage):
+    """The active power each charge point last reported over OCPP (MeterValues Power.Active.Import), at a step."""
+
+    kind = "metered"
+    site: str
+    charger_ids: list[int]
+    power_kw: list[FiniteFloat]
+    """Reported power [kW]: positive charges, negative discharges."""
+
+    @model_validator(mode="after")
+    def _consistent(self) -> MeteredPower:
+        if len(self.charger_ids) != len(self.power_kw):
+            raise ValueError(f"{len(self.charger_ids)} charger_ids for {len(self.power_kw)} power_kw values")
+        return self
+
+
 class Voltages(StepMessage):
     """Bus voltages measured after a step's setpoints were applied."""
 

@@ -17,6 +17,7 @@ import sys
 import time
 import urllib.error
 import urllib.request
+from collections.abc import Callable
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import IO, Any
@@ -24,9 +25,10 @@ from typing import IO, Any
 from pydantic import ValidationError
 from pydantic_settings import BaseSettings
 
+from cpo_agent.csms.config import CsmsSettings
 from cpo_agent.service.config import AgentSettings
 from dso_feed.config import FeedSettings
-from services import certs
+from services import certs, charge_points
 from services.router import RouterSettings
 from services.settings import StackSettings
 from services.zenoh_session import TlsFiles, ZenohSession
@@ -37,14 +39,17 @@ SERVICE_COMMANDS: dict[str, list[str]] = {
     "dso_feed": ["python", "-m", "dso_feed"],
     "cpo_agent": ["python", "-m", "cpo_agent.service"],
     "simulator": ["python", "-m", "simulator.service"],
+    "csms": ["python", "-m", "cpo_agent.csms"],
 }
 SERVICE_SETTINGS: dict[str, type[BaseSettings]] = {
     "router": RouterSettings,
     "dso_feed": FeedSettings,
     "cpo_agent": AgentSettings,
     "simulator": SimSettings,
+    "csms": CsmsSettings,
 }
-START_ORDER = ("router", "dso_feed", "cpo_agent", "simulator")
+START_ORDER = ("router", "dso_feed", "cpo_agent", "csms", "simulator")
+"""The CSMS gateway runs only when the chargers are reached through OCPP (`StackConfig.chargers_via`)."""
 RESULT_FILES = ("*.log", "summary.json", "power_kw.npy", "vm_pu.npy", "voltage_*.png")
 """What a stack run writes into its folder (removed when the next one starts there)."""
 
@@ -75,12 +80,32 @@ class StackConfig:
     """Folder of `services.certs`; None: `LocalStack` issues a fresh set under ``out/certs``."""
     insecure: bool = False
     """Plain TCP, no certificates, no access control (development only)."""
+    chargers_via: str = "zenoh"
+    """zenoh: setpoints straight to the simulator; ocpp: through the CSMS gateway to emulated OCPP charge points."""
+    csms_port: int = 9000
+    external_charge_points: tuple[int, ...] = ()
+    """Chargers left to real charge points (ocpp): their credentials go to ``out/charge_points/<id>.json``."""
     extra: dict[str, dict[str, Any]] = field(default_factory=dict)
     """More settings per service by field name: {"simulator": {"setpoint_timeout_s": 1}}."""
 
     @property
     def router_endpoint(self) -> str:
         return f"{'tcp' if self.insecure else 'tls'}/127.0.0.1:{self.router_port}"
+
+    @property
+    def csms_url(self) -> str:
+        """Where charge points connect (append their id)."""
+        return f"{'ws' if self.insecure else 'wss'}://127.0.0.1:{self.csms_port}/ocpp"
+
+    @property
+    def charge_points(self) -> Path:
+        """The folder of the OCPP credentials (`services.charge_points`)."""
+        return self.out / "charge_points"
+
+    @property
+    def services(self) -> tuple[str, ...]:
+        """The services this stack runs, in start order."""
+        return tuple(s for s in START_ORDER if s != "csms" or self.chargers_via == "ocpp")
 
     def stack_settings(self) -> StackSettings:
         """The case the services replay, as they read it from their environment."""
@@ -109,11 +134,26 @@ class StackConfig:
 
     def _values(self, settings_class: type[BaseSettings]) -> dict[str, Any]:
         names = settings_class.model_fields
-        derived = {"router": self.router_endpoint, "listen": self.router_endpoint, "summary_dir": self.out}
+        derived: dict[str, Any] = {
+            "router": self.router_endpoint,
+            "listen": self.router_endpoint,
+            "summary_dir": self.out,
+            "csms_url": self.csms_url,
+            "registry": self.charge_points / "registry.json",
+            "charge_points": self.charge_points / "site.json",
+        }
+        if self.chargers_via == "ocpp" and settings_class is CsmsSettings:
+            derived["clock_start"] = self.replay_start()
         if self.insecure:
             derived["certs"] = None
         values = {f.name: getattr(self, f.name) for f in fields(self) if f.name in names}
         return values | {name: value for name, value in derived.items() if name in names}
+
+    def replay_start(self) -> Any:
+        """When the replayed day begins (the simulated clock the CSMS speaks before the first step)."""
+        from simulator.scenario_source import ScenarioSource
+
+        return ScenarioSource(**self.stack_settings().replay_case()).day(0).start.to_pydatetime()
 
 
 def settings_environment(settings: BaseSettings) -> dict[str, str]:
@@ -143,6 +183,15 @@ class LocalStack:
             fresh = config.out / "certs"
             shutil.rmtree(fresh, ignore_errors=True)  # a fresh CA and set per run: nothing of an older run is trusted
             config.certs = certs.issue(fresh).folder
+        if config.chargers_via == "ocpp":
+            ca_file = None if config.insecure or config.certs is None else config.certs / "ca.pem"
+            charge_points.issue(
+                config.charge_points,
+                range(config.chargers),
+                external=config.external_charge_points,
+                url=config.csms_url,
+                ca_file=ca_file,
+            )
 
     def __enter__(self) -> LocalStack:
         return self
@@ -163,15 +212,20 @@ class LocalStack:
             cwd=Path(__file__).resolve().parent.parent,
         )
 
-    def start_all(self, *, health_timeout_s: float = 120.0) -> None:
+    def start_all(self, *, health_timeout_s: float = 120.0, before_simulator: Callable[[], None] | None = None) -> None:
         self.start("router")
         time.sleep(0.5)
         self.check_running("router")  # e.g. its port is taken: say so now, not after the health timeout
-        self.start_all_after_router(health_timeout_s=health_timeout_s)
+        self.start_all_after_router(health_timeout_s=health_timeout_s, before_simulator=before_simulator)
 
-    def start_all_after_router(self, *, health_timeout_s: float = 120.0) -> None:
-        """Start the services (the router is up), the simulator once the agent answers /health."""
-        for service in START_ORDER[1:]:
+    def start_all_after_router(
+        self, *, health_timeout_s: float = 120.0, before_simulator: Callable[[], None] | None = None
+    ) -> None:
+        """Start the services (the router is up), the simulator once the agent answers /health (and after
+        ``before_simulator``, e.g. waiting for external charge points)."""
+        for service in self.config.services[1:]:
+            if service == "simulator" and before_simulator is not None:
+                before_simulator()
             self.start(service)
             if service == "cpo_agent":
                 self.wait_healthy(timeout_s=health_timeout_s)
@@ -214,7 +268,7 @@ class LocalStack:
         self._sessions.clear()
         times: dict[str, float] = {}
         errors = []
-        for service in reversed(START_ORDER):
+        for service in reversed(START_ORDER):  # every service that may run, whichever were started
             try:
                 times[service] = self.stop(service)
             except StackError as exc:

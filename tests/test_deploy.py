@@ -38,7 +38,7 @@ def test_the_router_image_runs_the_generated_mtls_and_access_control_configurati
     assert "./zenoh-router.json5:/etc/zenoh/router.json5:ro" in compose["router"]["volumes"]
 
 
-@pytest.mark.parametrize("service", ["router", "dso_feed", "cpo_agent", "simulator"])
+@pytest.mark.parametrize("service", ["router", "dso_feed", "cpo_agent", "csms", "simulator"])
 def test_each_container_mounts_only_the_ca_and_its_own_certificate_read_only(compose, service):
     mounts = [volume for volume in compose[service]["volumes"] if "certs/" in volume]
     assert sorted(mounts) == sorted(
@@ -46,7 +46,7 @@ def test_each_container_mounts_only_the_ca_and_its_own_certificate_read_only(com
     )
 
 
-@pytest.mark.parametrize("service", ["dso_feed", "cpo_agent", "simulator"])
+@pytest.mark.parametrize("service", ["dso_feed", "cpo_agent", "csms", "simulator"])
 def test_services_run_the_launcher_command_with_known_settings(compose, service):
     spec = compose[service]
     assert spec["command"] == SERVICE_COMMANDS[service]
@@ -64,11 +64,20 @@ def test_services_run_the_launcher_command_with_known_settings(compose, service)
 
 
 def test_start_order_is_gated_by_health(compose):
-    order = {"dso_feed": "router", "cpo_agent": "dso_feed", "simulator": "cpo_agent"}
+    order = {"dso_feed": "router", "cpo_agent": "dso_feed", "csms": "cpo_agent", "simulator": "csms"}
     for service, dependency in order.items():
         assert compose[service]["depends_on"] == {dependency: {"condition": "service_healthy"}}
     assert compose["cpo_agent"]["environment"]["CPO_AGENT_HTTP_HOST"] == "0.0.0.0"
     assert "127.0.0.1:8000:8000" in compose["cpo_agent"]["ports"]
+
+
+def test_the_chargers_are_reached_through_the_csms_gateway(compose):
+    simulator, agent, csms = compose["simulator"]["environment"], compose["cpo_agent"]["environment"], compose["csms"]
+    assert simulator["SIM_CHARGERS_VIA"] == "ocpp" and agent["CPO_AGENT_CHARGERS_VIA"] == "ocpp"
+    assert simulator["SIM_CSMS_URL"] == f"wss://csms:{csms['environment']['CSMS_CSMS_PORT']}/ocpp"
+    assert csms["ports"] == ["127.0.0.1:9000:9000"]  # loopback of the host unless an operator opens it
+    assert "./charge_points/registry.json:/charge_points/registry.json:ro" in csms["volumes"]
+    assert "./charge_points/site.json:/charge_points/site.json:ro" in compose["simulator"]["volumes"]
 
 
 def test_dockerfile_installs_the_cpu_torch_wheel_and_copies_every_package():
@@ -81,7 +90,13 @@ def test_dockerfile_installs_the_cpu_torch_wheel_and_copies_every_package():
 def test_prometheus_scrapes_every_service_on_its_metrics_port(compose):
     config = yaml.safe_load((DEPLOY / "prometheus.yml").read_text())
     targets = {job["job_name"]: job["static_configs"][0]["targets"] for job in config["scrape_configs"]}
-    assert targets == {"cpo_agent": ["cpo_agent:8000"], "dso_feed": ["dso_feed:9101"], "simulator": ["simulator:9102"]}
+    assert targets == {
+        "cpo_agent": ["cpo_agent:8000"],
+        "dso_feed": ["dso_feed:9101"],
+        "simulator": ["simulator:9102"],
+        "csms": ["csms:9103"],
+    }
+    assert compose["csms"]["environment"]["CSMS_METRICS_PORT"] == "9103"
     assert compose["dso_feed"]["environment"]["DSO_FEED_METRICS_PORT"] == "9101"
     assert compose["simulator"]["environment"]["SIM_METRICS_PORT"] == "9102"
     prometheus = compose["prometheus"]

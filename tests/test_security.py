@@ -44,7 +44,12 @@ def test_a_later_identity_is_issued_by_the_same_ca(tmp_path):
 
 
 @pytest.mark.parametrize(
-    ("identity", "prefix"), [("dso_feed", "dso/34bus/"), ("simulator", "sim/site1/"), ("cpo_agent", "cpo/site1/")]
+    ("identity", "prefix"), [
+        ("dso_feed", "dso/34bus/"),
+        ("simulator", "sim/site1/"),
+        ("cpo_agent", "cpo/site1/setpoints"),
+        ("csms", "cpo/site1/csms/"),
+    ],
 )
 def test_each_identity_publishes_only_under_its_own_prefix_and_holds_only_its_own_token(identity, prefix):
     grants = [g for g in acl.grants(KEYS) if g.identity == identity]
@@ -72,7 +77,7 @@ def test_the_router_configuration_denies_by_default_with_subjects_by_common_name
     control = conf["access_control"]
     assert control["enabled"] and control["default_permission"] == "deny"
     assert {s["id"]: s["cert_common_names"] for s in control["subjects"]} == {
-        name: [name] for name in ("cpo_agent", "dso_feed", "simulator")
+        name: [name] for name in ("cpo_agent", "csms", "dso_feed", "simulator")
     }
     rule_ids = {rule["id"] for rule in control["rules"]}
     assert all(set(policy["rules"]) <= rule_ids for policy in control["policies"])
@@ -82,8 +87,9 @@ def test_the_router_configuration_denies_by_default_with_subjects_by_common_name
 
 def test_the_matrix_lists_every_grant():
     table = acl.matrix_markdown(KEYS)
-    assert table.startswith("| key expression | cpo_agent | dso_feed | simulator |")
-    assert "| `cpo/site1/setpoints` | publish | — | subscribe |" in table
+    assert table.startswith("| key expression | cpo_agent | csms | dso_feed | simulator |")
+    assert "| `cpo/site1/setpoints` | publish | subscribe | — | subscribe |" in table
+    assert "| `cpo/site1/csms/evs` | subscribe | publish | — | — |" in table
 
 
 @pytest.mark.parametrize(

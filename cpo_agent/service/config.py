@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import ClassVar
+from typing import ClassVar, Literal
 
 from pydantic import Field
 from pydantic_settings import SettingsConfigDict
@@ -28,3 +28,5 @@ class AgentSettings(StackSettings):
     """Up to this many steps old, the last feed stands in for a missing one; beyond, the safe fallback."""
     topology_timeout_s: float = Field(default=10.0, ge=0)
     """How long to wait at start for the DSO's topology before running unverified."""
+    chargers_via: Literal["zenoh", "ocpp"] = "zenoh"
+    """Where the fleet telemetry comes from: the simulator's chargers (zenoh) or the CSMS gateway (ocpp)."""

@@ -50,8 +50,19 @@ class Limits:
 
 
 class Controller:
-    def __init__(self, *, keys: Keys, feeder: Feeder, n_chargers: int, policy: Policy, limits: Limits) -> None:
+    def __init__(
+        self,
+        *,
+        keys: Keys,
+        feeder: Feeder,
+        n_chargers: int,
+        policy: Policy,
+        limits: Limits,
+        fleet_key: str | None = None,
+    ) -> None:
         self.keys, self.feeder, self.n_chargers, self.policy, self.limits = keys, feeder, n_chargers, policy, limits
+        self.fleet_key = fleet_key or keys.fleet
+        """Where the fleet telemetry comes from: the simulator (zenoh path) or the CSMS gateway (OCPP path)."""
         self.charger_ids = np.arange(n_chargers)
         self.charger_bus = charger_buses(feeder, n_chargers)
         self._physics: dict[tuple[EVParameters, int], ChargingPhysics] = {}
@@ -92,7 +103,7 @@ class Controller:
     def receive(self, received: Received) -> None:
         handlers = {
             self.keys.feed_step: self._on_feed,
-            self.keys.fleet: self._on_fleet,
+            self.fleet_key: self._on_fleet,
             self.keys.voltages: self._on_voltages,
             self.keys.topology: self._on_topology,
         }

@@ -48,7 +48,14 @@ def build_controller(settings: AgentSettings) -> tuple[Controller, dict[str, Any
         raise registry.PolicyError(f"policy {settings.policy!r} plans whole scenarios and cannot run online")
     limits = Limits(feed_timeout_s=settings.feed_timeout_s, max_feed_age_steps=settings.max_feed_age_steps)
     keys = Keys(settings.feeder, settings.site)
-    controller = Controller(keys=keys, feeder=feeder, n_chargers=settings.chargers, policy=policy, limits=limits)
+    controller = Controller(
+        keys=keys,
+        feeder=feeder,
+        n_chargers=settings.chargers,
+        policy=policy,
+        limits=limits,
+        fleet_key=keys.fleet_of(settings.chargers_via),
+    )
     observation_size = ObservationLayout(feeder.n_buses, settings.chargers).size
     policy.act(torch.zeros(1, observation_size, dtype=torch.float64))  # warm up torch before the first step
     return controller, policy_info(policy, settings)
@@ -85,7 +92,7 @@ def run(settings: AgentSettings, stop: threading.Event) -> None:
     with settings.open_session() as session:
         controller.transport_drops = session.dropped
         limit = payload_limit_bytes(controller.feeder.n_buses, settings.chargers)
-        for key in (keys.feed_step, keys.fleet, keys.voltages, keys.topology):
+        for key in (keys.feed_step, controller.fleet_key, keys.voltages, keys.topology):
             session.subscribe(key, max_bytes=limit)
         session.declare(keys.setpoints)
         verify_topology(session, controller, settings, stop)
@@ -93,7 +100,8 @@ def run(settings: AgentSettings, stop: threading.Event) -> None:
         http.start()
         session.announce(keys.alive("cpo_agent"))
         setpoints_size = 24 * settings.chargers + 256
-        session.warm_when_alive(keys.setpoints, token=keys.alive("simulator"), size=setpoints_size, stop=stop)
+        steered = "csms" if settings.chargers_via == "ocpp" else "simulator"  # who subscribes to the setpoints
+        session.warm_when_alive(keys.setpoints, token=keys.alive(steered), size=setpoints_size, stop=stop)
         log.info(
             "running %s for %s/%d chargers; status on http://%s:%d/status",
             info["name"],

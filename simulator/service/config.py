@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import ClassVar
+from typing import ClassVar, Literal
 
 from pydantic import Field
 from pydantic_settings import SettingsConfigDict
@@ -30,3 +30,18 @@ class SimSettings(StackSettings):
     """How long to wait at start for the feed's and the agent's liveliness before starting anyway."""
     summary_dir: Path | None = None
     """Where to write summary.json (metrics, counters) and power_kw.npy (applied setpoints) at the end."""
+
+    chargers_via: Literal["zenoh", "ocpp"] = "zenoh"
+    """zenoh: the agent's setpoints reach the chargers directly; ocpp: through the CSMS gateway, to one emulated
+    OCPP charge point per charger."""
+    csms_url: str = "wss://127.0.0.1:9000/ocpp"
+    """Where the emulated charge points connect (ocpp); ws:// only in insecure mode."""
+    charge_points: Path | None = None
+    """The emulated site's credentials (site.json of `services.charge_points`; ocpp)."""
+    external_charge_points: tuple[int, ...] = ()
+    """Chargers left to real charge points (hardware in the loop): no emulated charge point and no scenario EV
+    there; their reported power is load on their bus."""
+    ocpp201_chargers: tuple[int, ...] = ()
+    """Emulated charge points that speak OCPP 2.0.1 only (charging only); the others speak 2.1 with V2G."""
+    ocpp_reject_profiles: tuple[int, ...] = ()
+    """Emulated charge points that reject every charging profile (to exercise the gateway's handling)."""

@@ -1,6 +1,10 @@
 """The simulator service loop. Each step: announce the clock (the DSO feed answers with that step's data),
 publish the fleet's telemetry, wait for the agent's setpoints (at most ``setpoint_timeout_s``), apply them
-through the environment's own step, run the power flow and publish the measured voltages."""
+through the environment's own step, run the power flow and publish the measured voltages.
+
+With ``chargers_via = "ocpp"`` the chargers are emulated OCPP charge points behind the CSMS gateway instead: each
+step they report to the CSMS first (which publishes the fleet telemetry on the clock), and the powers applied are
+the charging profiles they received, plus the power external charge points reported, as load on their bus."""
 
 from __future__ import annotations
 
@@ -15,18 +19,20 @@ from typing import Any
 import numpy as np
 
 from services import codec
+from services.charge_points import load_site
 from services.clock import StepClock
 from services.keys import Keys, payload_limit_bytes
 from services.lifecycle import run_service, serve_metrics
-from services.schemas import Setpoints
+from services.schemas import MeteredPower, Setpoints
 from services.zenoh_session import ZenohSession
 from simulator.env import ChargingEnv
 from simulator.runtime import set_threads
 from simulator.scenario_source import ScenarioSource
 
+from .chargepoints import EmulatedSite, LoopThread
 from .config import SimSettings
 from .metrics import Tally, registry_for
-from .site_day import SiteDay
+from .site_day import SiteDay, without_ports
 
 log = logging.getLogger("simulator")
 WARMUP_GRACE_S = 0.5
@@ -35,7 +41,8 @@ WARMUP_GRACE_S = 0.5
 
 def wait_for_peers(session: ZenohSession, keys: Keys, settings: SimSettings, stop: threading.Event) -> None:
     deadline = time.monotonic() + settings.wait_for_peers_s
-    for service in ("dso_feed", "cpo_agent"):
+    peers = ("dso_feed", "cpo_agent") + (("csms",) if settings.chargers_via == "ocpp" else ())
+    for service in peers:
         while not session.alive(keys.alive(service), timeout_s=0.5):
             if stop.is_set() or time.monotonic() > deadline:
                 log.warning("%s is not up after %.0f s; starting anyway", service, settings.wait_for_peers_s)
@@ -57,52 +64,67 @@ def run(settings: SimSettings, stop: threading.Event) -> dict[str, Any]:
     days: list[dict[str, Any]] = []
     applied: list[np.ndarray] = []
     vm_pu: list[np.ndarray] = []
+    ocpp = settings.chargers_via == "ocpp"
+    external = sorted(set(settings.external_charge_points))
+    limit = payload_limit_bytes(source.feeder.n_buses, settings.chargers)
+    site: OcppSite | None = None
     with settings.open_session() as session:
         tally.dropped = session.dropped
-        session.subscribe(keys.setpoints, max_bytes=payload_limit_bytes(source.feeder.n_buses, settings.chargers))
-        session.declare(keys.clock, keys.fleet, keys.voltages)
+        session.subscribe(keys.csms_metered if ocpp else keys.setpoints, max_bytes=limit)
+        session.declare(keys.clock, keys.voltages, *(() if ocpp else (keys.fleet,)))
         session.announce(keys.alive("simulator"))
         wait_for_peers(session, keys, settings, stop)
         epoch = uuid.uuid4().hex[:16]  # a new replay: receivers recognise the restart by it
         log.info("replay epoch %s", epoch)
-        world = SiteDay(env, source.day(0), site=settings.site, first_step=0, epoch=epoch)
+        world = SiteDay(env, without_ports(source.day(0), external), site=settings.site, first_step=0, epoch=epoch)
         session.warm(keys.clock, size=len(codec.encode(world.clock())))
-        session.warm(keys.fleet, size=len(codec.encode(world.telemetry())))
+        if not ocpp:
+            session.warm(keys.fleet, size=len(codec.encode(world.telemetry())))
         session.warm(keys.voltages, size=16 * source.feeder.n_buses + 256)
+        if ocpp:
+            site = OcppSite(settings, world)
         stop.wait(WARMUP_GRACE_S)
         day = 0
         clock = StepClock(settings.step_seconds)
-        while not stop.is_set() and (settings.days == 0 or day < settings.days):
-            if day > 0:
-                first_step = day * source.n_steps
-                world = SiteDay(env, source.day(day), site=settings.site, first_step=first_step, epoch=epoch)
-            log.info("day %d: %s, %d EV sessions", day, world.time, world.scenario.n_sessions)
-            while not world.done and not stop.is_set():
-                if not clock.wait_next(stop):
-                    break
-                session.publish(keys.clock, codec.encode(world.clock()))
-                session.publish(keys.fleet, codec.encode(world.telemetry()))
-                setpoints = await_setpoints(session, world, settings.setpoint_timeout_s, tally.rejected, stop)
-                if setpoints is None:
-                    tally.missed_setpoints += 1
-                    log.warning("no valid setpoints for step %d: chargers idle at 0 kW", world.step)
-                voltages = world.apply(setpoints)
-                session.publish(keys.voltages, codec.encode(voltages))
-                dt_h = world.scenario.step_minutes / 60.0
-                tally.step(world.applied[-1], voltages.vm_pu, voltages.violation_pu, dt_h=dt_h)
-            if world.done:
-                days.append(
-                    {
-                        "day": day,
-                        "start": str(world.scenario.start),
-                        **env.metrics.per_scenario()[0],
-                        "ev_sessions": world.scenario.n_sessions,
-                    }
-                )
-                log.info("day %d done: %s", day, json.dumps(days[-1]))
-            applied.extend(world.applied)
-            vm_pu.extend(world.vm_pu)
-            day += 1
+        try:
+            while not stop.is_set() and (settings.days == 0 or day < settings.days):
+                if day > 0:
+                    first_step = day * source.n_steps
+                    scenario = without_ports(source.day(day), external)
+                    world = SiteDay(env, scenario, site=settings.site, first_step=first_step, epoch=epoch)
+                log.info("day %d: %s, %d EV sessions", day, world.time, world.scenario.n_sessions)
+                while not world.done and not stop.is_set():
+                    if not clock.wait_next(stop):
+                        break
+                    if site is not None:
+                        voltages = site.step(session, world, keys, tally)
+                    else:
+                        session.publish(keys.clock, codec.encode(world.clock()))
+                        session.publish(keys.fleet, codec.encode(world.telemetry()))
+                        setpoints = await_setpoints(session, world, settings.setpoint_timeout_s, tally.rejected, stop)
+                        if setpoints is None:
+                            tally.missed_setpoints += 1
+                            log.warning("no valid setpoints for step %d: chargers idle at 0 kW", world.step)
+                        voltages = world.apply(setpoints)
+                    session.publish(keys.voltages, codec.encode(voltages))
+                    dt_h = world.scenario.step_minutes / 60.0
+                    tally.step(world.applied[-1], voltages.vm_pu, voltages.violation_pu, dt_h=dt_h)
+                if world.done:
+                    days.append(
+                        {
+                            "day": day,
+                            "start": str(world.scenario.start),
+                            **env.metrics.per_scenario()[0],
+                            "ev_sessions": world.scenario.n_sessions,
+                        }
+                    )
+                    log.info("day %d done: %s", day, json.dumps(days[-1]))
+                applied.extend(world.applied)
+                vm_pu.extend(world.vm_pu)
+                day += 1
+        finally:
+            if site is not None:
+                site.close()
     if metrics is not None:
         metrics.shutdown()
     rejected, missed = dict(tally.rejections()), tally.missed_setpoints
@@ -114,6 +136,72 @@ def run(settings: SimSettings, stop: threading.Event) -> dict[str, Any]:
         np.save(settings.summary_dir / "vm_pu.npy", np.array(vm_pu).reshape(len(vm_pu), source.feeder.n_buses))
     log.info("stopped after %d steps; %d without setpoints; rejected %s", len(applied), missed, rejected)
     return summary
+
+
+class OcppSite:
+    """The emulated OCPP charge points of the site, on their own event loop, stepped with the world."""
+
+    def __init__(self, settings: SimSettings, world: SiteDay) -> None:
+        if settings.charge_points is None or not settings.charge_points.is_file():
+            raise FileNotFoundError(
+                f"no charge point credentials at {settings.charge_points}: set SIM_CHARGE_POINTS to the site.json "
+                "of python -m services.charge_points (the launcher writes <out>/charge_points/)"
+            )
+        self.settings = settings
+        self.external = sorted(set(settings.external_charge_points))
+        ca_file = None if settings.insecure or settings.certs is None else settings.certs / "ca.pem"
+        self.site = EmulatedSite(
+            load_site(settings.charge_points),
+            url=settings.csms_url,
+            ca_file=ca_file,
+            ev=world.scenario.ev,
+            step_minutes=world.scenario.step_minutes,
+            charging_only=settings.ocpp201_chargers,
+            rejects_profiles=settings.ocpp_reject_profiles,
+        )
+        self.loop = LoopThread()
+        self.loop.run(self.site.connect_all(now=world.time.to_pydatetime()), timeout_s=120)
+        self.metered: dict[int, float] = {}
+
+    def step(self, session: ZenohSession, world: SiteDay, keys: Keys, tally: Tally) -> Any:
+        """One step through OCPP: reports, clock, profiles, then the power flow."""
+        telemetry = world.telemetry()
+        last = world.applied[-1] if world.env.t > 0 else np.zeros(world.scenario.n_chargers)
+        self.loop.run(self.site.report(telemetry, last), timeout_s=60)
+        session.publish(keys.clock, codec.encode(world.clock()))
+        start = world.time.to_pydatetime()
+        timeout_s = self.settings.setpoint_timeout_s
+        profiles = self.loop.run(self.site.profiles(start, timeout_s=timeout_s), timeout_s=timeout_s + 30)
+        power = np.zeros(world.scenario.n_chargers)
+        for charger, kw in profiles.items():
+            power[charger] = kw
+        expected = int(telemetry.present.sum())
+        if expected and not profiles:
+            tally.missed_setpoints += 1
+            log.warning("no charging profile for step %d: chargers idle at 0 kW", world.step)
+        self._read_metered(session, world, tally.rejected)
+        external = {c: self.metered.get(c, 0.0) for c in self.external}
+        return world.apply_power(power, source="agent" if profiles else "idle_fallback", external_kw=external)
+
+    def _read_metered(self, session: ZenohSession, world: SiteDay, rejected: Counter[str]) -> None:
+        """The newest metered power of the CSMS for this replay (the external ports' load)."""
+        while (received := session.next(timeout_s=0.0)) is not None:
+            try:
+                message = codec.decode(received.payload, MeteredPower)
+            except codec.MessageError as exc:
+                rejected[exc.reason] += 1
+                log.warning("rejected metered power: %s", exc)
+                continue
+            if message.site != world.site or message.epoch != world.epoch:
+                rejected["wrong_epoch" if message.site == world.site else "wrong_site"] += 1
+                continue
+            self.metered.update(zip(message.charger_ids, message.power_kw, strict=True))
+
+    def close(self) -> None:
+        try:
+            self.loop.run(self.site.close(), timeout_s=30)
+        finally:
+            self.loop.close()
 
 
 def await_setpoints(

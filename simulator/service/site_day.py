@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import logging
 from collections import Counter
-from dataclasses import asdict
+from collections.abc import Iterable, Mapping
+from dataclasses import asdict, replace
 
 import numpy as np
 import pandas as pd
@@ -104,9 +105,24 @@ class SiteDay:
         power = np.zeros(self.scenario.n_chargers)
         if setpoints is not None:
             power[np.asarray(setpoints.charger_ids)] = setpoints.power_kw
+        return self.apply_power(power, source="agent" if setpoints is not None else "idle_fallback")
+
+    def apply_power(
+        self, power_kw: np.ndarray, *, source: str, external_kw: Mapping[int, float] | None = None
+    ) -> Voltages:
+        """Step the world with a power command per charger [kW], clipped to every limit. ``external_kw``: the power
+        real charge points reported at their ports (no scenario EV there), taken as load on their bus."""
         step = self.step
-        result = self.env.step_setpoints(torch.as_tensor(power[None, :]))
-        self.applied.append(result.info["power_kw"][0].numpy().copy())
+        external = dict(external_kw or {})
+        if external:
+            assert self.env.exogenous is not None
+            for charger, kw in external.items():
+                self.env.exogenous.net_load_kw[0, self.env.t, int(self.scenario.charger_bus[charger])] += kw
+        result = self.env.step_setpoints(torch.as_tensor(power_kw[None, :]))
+        applied = result.info["power_kw"][0].numpy().copy()
+        for charger, kw in external.items():
+            applied[charger] = kw
+        self.applied.append(applied)
         self.vm_pu.append(result.info["vm_pu"][0].numpy().copy())
         return Voltages(
             epoch=self.epoch,
@@ -115,5 +131,18 @@ class SiteDay:
             site=self.site,
             vm_pu=result.info["vm_pu"][0].numpy(),
             violation_pu=float(result.info["violation_pu"][0]),
-            setpoints_source="agent" if setpoints is not None else "idle_fallback",
+            setpoints_source=source,  # type: ignore[arg-type]
         )
+
+
+def without_ports(scenario: Scenario, chargers: Iterable[int]) -> Scenario:
+    """The scenario with no EV sessions at ``chargers`` (ports left to external charge points)."""
+    drop = np.isin(scenario.session_charger, list(chargers))
+    keep = ~drop
+    return replace(
+        scenario,
+        session_charger=scenario.session_charger[keep],
+        session_arrival=scenario.session_arrival[keep],
+        session_departure=scenario.session_departure[keep],
+        session_energy_kwh=scenario.session_energy_kwh[keep],
+    )

@@ -1,0 +1,3 @@
+from cpo_agent.csms.main import main
+
+main()

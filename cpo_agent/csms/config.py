@@ -1,0 +1,38 @@
+"""CSMS gateway settings, from ``CSMS_*`` environment variables."""
+
+from __future__ import annotations
+
+from datetime import datetime
+from pathlib import Path
+from typing import ClassVar
+
+from pydantic import Field
+from pydantic_settings import SettingsConfigDict
+
+from services.settings import StackSettings
+
+
+class CsmsSettings(StackSettings):
+    model_config = SettingsConfigDict(env_prefix="CSMS_", extra="ignore", frozen=True)
+    identity: ClassVar[str] = "csms"
+
+    csms_host: str = "127.0.0.1"
+    """Where the OCPP websocket server listens (loopback unless configured)."""
+    csms_port: int = Field(default=9000, ge=1, le=65535)
+    """OCPP websocket port: charge points connect to ws(s)://HOST:PORT/ocpp/<charge point id>."""
+    registry: Path | None = None
+    """The charge point registry of `services.charge_points` (ids, charger ids, password hashes)."""
+    clock_start: datetime | None = None
+    """Simulated time to speak before the first clock message (the replay's start; None: the wall clock)."""
+    step_seconds: float = Field(default=0.0, ge=0)
+    """Wall seconds per step of the simulated clock (0: as fast as the stack runs), to advance time between steps."""
+    profile_timeout_s: float = Field(default=2.0, gt=0)
+    """How long a SetChargingProfile waits for the charge point's answer before it counts as unanswered."""
+    heartbeat_interval_s: int = Field(default=300, gt=0)
+    """Heartbeat interval told to charge points in BootNotification [s]."""
+    metrics_host: str = "127.0.0.1"
+    """Where /metrics listens."""
+    metrics_port: int = Field(default=0, ge=0, le=65535)
+    """Prometheus /metrics port; 0: none (the launcher uses 9103)."""
+    max_frame_bytes: int = Field(default=65536, gt=0)
+    """Largest OCPP frame accepted; a larger one closes that charge point's connection (counted)."""

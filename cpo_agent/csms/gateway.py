@@ -1,0 +1,518 @@
+"""The central system: OCPP 2.0.1 and 2.1 charge points in, the site's fleet telemetry and charging profiles out.
+
+One `Port` per charger holds what the CSMS knows of it, apart from any connection: the EV session (transaction,
+battery energy from the reported SoC, departure time from NotifyEVChargingNeeds, last reported power) stays when
+the charge point disconnects, and is steered again when it reconnects. `Gateway.telemetry` turns the ports into the
+`FleetTelemetry` the agent reads; `Gateway.steer` turns one step's `Setpoints` into a SetChargingProfile per running
+transaction (a TxProfile in W for that step): discharge as the 2.1 ``setpoint`` where the charge point announced
+bidirectional transfer, clipped at 0 (counted, with the reason) everywhere else.
+
+Everything the gateway refuses is counted in `Counts` and logged: connections (unknown id, wrong password, no
+OCPP subprotocol), malformed frames and schema violations (answered with a CALLERROR), profiles rejected or
+unanswered, per charge point and reason. A charge point can end its own connection, never the gateway.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import base64
+import json
+import logging
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+from datetime import UTC, datetime, timedelta
+from typing import Any
+
+import numpy as np
+import ocpp.messages
+from ocpp import v21, v201
+from ocpp.exceptions import NotImplementedError as NotImplementedError_
+from ocpp.exceptions import OCPPError
+from ocpp.messages import MessageType, unpack, validate_payload
+from ocpp.routing import on
+from websockets.asyncio.server import ServerConnection
+from websockets.exceptions import ConnectionClosed
+
+from services.charge_points import RegistryEntry, verify_password
+from services.schemas import Clock, FleetTelemetry, MeteredPower, Setpoints
+from simulator.fleet import EVParameters
+
+log = logging.getLogger("csms")
+# Validate each frame's schema in-line: the library's default hands every validation to a thread pool, which at
+# hundreds of small frames per step costs more than the validation itself (measured: about 2x per step).
+ocpp.messages.ASYNC_VALIDATION = False
+
+SUBPROTOCOLS = ("ocpp2.1", "ocpp2.0.1")
+"""Offered in order of preference; the charge point picks (OCPP-J: Sec-WebSocket-Protocol)."""
+PATH_PREFIX = "/ocpp/"
+BIDIRECTIONAL_TRANSFERS = {"AC_BPT", "AC_BPT_DER", "DC_BPT", "DC_ACDP_BPT"}
+"""OCPP 2.1 energy transfer modes with bidirectional power transfer."""
+
+
+def iso(moment: datetime) -> str:
+    """An OCPP timestamp: UTC, milliseconds, ``Z``."""
+    return moment.astimezone(UTC).strftime("%Y-%m-%dT%H:%M:%S.%f")[:-3] + "Z"
+
+
+def parse_time(text: str) -> datetime:
+    """An OCPP timestamp as an aware datetime (``Z`` or an offset)."""
+    moment = datetime.fromisoformat(text.replace("Z", "+00:00"))
+    return moment if moment.tzinfo is not None else moment.replace(tzinfo=UTC)
+
+
+class SimulatedClock:
+    """The time the CSMS speaks: the simulated clock of the latest clock message, advanced between steps at the
+    stack's pace (in accelerated runs every timestamp the CSMS sends is simulated time, so a charge point states
+    its departure in that clock); before the first clock message, ``start`` (or the wall clock without one)."""
+
+    def __init__(self, start: datetime | None, *, step_seconds: float) -> None:
+        self.step_seconds = step_seconds
+        self._base = start.astimezone(UTC) if start is not None else None
+        self._base_at = time.monotonic()
+        self._step = timedelta(minutes=15)
+
+    def on_clock(self, clock: Clock) -> None:
+        self._base, self._base_at = clock.time.astimezone(UTC), time.monotonic()
+        self._step = timedelta(minutes=clock.step_minutes)
+
+    def now(self) -> datetime:
+        if self._base is None:
+            return datetime.now(UTC)
+        if self.step_seconds <= 0:
+            return self._base
+        elapsed = (time.monotonic() - self._base_at) / self.step_seconds
+        return self._base + self._step * min(elapsed, 1.0)
+
+
+@dataclass
+class EVSession:
+    """One EV's session at one port, as the charge point reported it."""
+
+    transaction_id: str
+    energy_kwh: float
+    """Battery energy from the last reported SoC."""
+    departure: datetime | None = None
+    """From NotifyEVChargingNeeds; None: the end of the simulated day."""
+    power_kw: float = 0.0
+    """Last reported active power (import positive)."""
+    started: datetime | None = None
+
+
+@dataclass
+class Port:
+    """What the CSMS knows of one charger, connected or not."""
+
+    entry: RegistryEntry
+    bus: int
+    connection: CsmsChargePoint | None = None
+    version: str | None = None
+    bidirectional: bool = False
+    session: EVSession | None = None
+    arrived: bool = False
+    """An EV plugged in since the last telemetry."""
+    departed: bool = False
+    """An EV left since the last telemetry."""
+    connector_status: str = "Unknown"
+    booted: bool = False
+
+
+@dataclass
+class Counts:
+    """Every request and refusal, by charge point and reason (what /metrics exports)."""
+
+    requests: Counter[tuple[str, str, str]] = field(default_factory=Counter)
+    """(charge point, action, result) of every OCPP request either way."""
+    refused: Counter[str] = field(default_factory=Counter)
+    """Connections refused, by reason."""
+    profile_failures: Counter[tuple[str, str]] = field(default_factory=Counter)
+    """(charge point, reason): SetChargingProfile Rejected, CALLERROR, unanswered, offline."""
+    clipped: Counter[tuple[str, str]] = field(default_factory=Counter)
+    """(charge point, reason): discharge setpoints sent as 0 W."""
+    malformed: Counter[tuple[str, str]] = field(default_factory=Counter)
+    """(charge point, OCPP error code) of frames answered with a CALLERROR."""
+
+
+@dataclass(frozen=True)
+class SteerReport:
+    """What one step's steering did."""
+
+    step: int
+    sent: int
+    accepted: int
+    seconds: float
+
+
+class CsmsHandlers:
+    """The OCPP requests a charge point sends, for both versions (mixed into each version's ``ChargePoint``)."""
+
+    gateway: Gateway
+    port: Port
+    id: str
+    _call_result: Any
+    _ocpp_version: str
+
+    async def route_message(self, raw_msg: str) -> None:
+        """The library's routing, plus a CALLERROR for frames it cannot even unpack, and a count of each."""
+        try:
+            msg = unpack(raw_msg)
+        except OCPPError as error:
+            self.gateway.counts.malformed[(self.id, error.code)] += 1
+            log.warning("%s: malformed frame (%s): %.200s", self.id, error.code, raw_msg)
+            unique_id = _unique_id(raw_msg)
+            frame = [MessageType.CallError, unique_id, error.code, str(error.description), {}]
+            await self._send(json.dumps(frame))  # type: ignore[attr-defined]
+            return
+        if msg.message_type_id == MessageType.Call:
+            if msg.action not in self.route_map:  # type: ignore[attr-defined]
+                # ocpp 2.1.0 answers nothing to an action without a handler under OCPP 2.1: answer it here
+                missing = NotImplementedError_(details={"cause": f"{msg.action} is not handled by this CSMS"})
+                self.gateway.counts.requests[(self.id, msg.action, missing.code)] += 1
+                await self._send(msg.create_call_error(missing).to_json())  # type: ignore[attr-defined]
+                return
+            try:
+                # Every request is validated against its schema here, once; the handlers skip the library's
+                # second pass, which would also validate the CSMS's own answers (built from typed results).
+                await validate_payload(msg, self._ocpp_version)
+                await self._handle_call(msg)  # type: ignore[attr-defined]
+            except OCPPError as error:
+                self.gateway.counts.malformed[(self.id, error.code)] += 1
+                self.gateway.counts.requests[(self.id, msg.action, error.code)] += 1
+                log.warning("%s: %s refused (%s): %s", self.id, msg.action, error.code, error.description)
+                await self._send(msg.create_call_error(error).to_json())  # type: ignore[attr-defined]
+            else:
+                self.gateway.counts.requests[(self.id, msg.action, "ok")] += 1
+        elif msg.message_type_id in (MessageType.CallResult, MessageType.CallError):
+            self._response_queue.put_nowait(msg)  # type: ignore[attr-defined]
+
+    @on("BootNotification", skip_schema_validation=True)
+    def on_boot_notification(self, charging_station: dict[str, Any], reason: str, **_: Any) -> Any:
+        self.port.booted = True
+        log.info("%s boots (%s, %s %s)", self.id, reason, charging_station.get("vendor_name"), self._ocpp_version)
+        return self._call_result.BootNotification(
+            current_time=iso(self.gateway.clock.now()),
+            interval=self.gateway.heartbeat_interval_s,
+            status="Accepted",
+        )
+
+    @on("Heartbeat", skip_schema_validation=True)
+    def on_heartbeat(self, **_: Any) -> Any:
+        return self._call_result.Heartbeat(current_time=iso(self.gateway.clock.now()))
+
+    @on("StatusNotification", skip_schema_validation=True)
+    def on_status_notification(self, connector_status: str, **_: Any) -> Any:
+        self.port.connector_status = connector_status
+        return self._call_result.StatusNotification()
+
+    @on("Authorize", skip_schema_validation=True)
+    def on_authorize(self, id_token: dict[str, Any], **_: Any) -> Any:
+        return self._call_result.Authorize(id_token_info={"status": "Accepted"})
+
+    @on("TransactionEvent", skip_schema_validation=True)
+    def on_transaction_event(
+        self,
+        event_type: str,
+        timestamp: str,
+        transaction_info: dict[str, Any],
+        meter_value: list[dict[str, Any]] | None = None,
+        **_: Any,
+    ) -> Any:
+        self.gateway.transaction_event(self.port, event_type, parse_time(timestamp), transaction_info, meter_value)
+        return self._call_result.TransactionEvent()
+
+    @on("MeterValues", skip_schema_validation=True)
+    def on_meter_values(self, meter_value: list[dict[str, Any]], **_: Any) -> Any:
+        if self.port.session is not None:
+            self.gateway.read_meter(self.port.session, meter_value)
+        return self._call_result.MeterValues()
+
+    @on("NotifyEVChargingNeeds", skip_schema_validation=True)
+    def on_notify_ev_charging_needs(self, charging_needs: dict[str, Any], **_: Any) -> Any:
+        self.gateway.charging_needs(self.port, charging_needs, self.port.version or "")
+        return self._call_result.NotifyEVChargingNeeds(status="Accepted")
+
+
+class Csms201(CsmsHandlers, v201.ChargePoint):
+    """An OCPP 2.0.1 connection."""
+
+
+class Csms21(CsmsHandlers, v21.ChargePoint):
+    """An OCPP 2.1 connection."""
+
+
+CsmsChargePoint = Csms201 | Csms21
+HANDLERS: dict[str, type[Csms201] | type[Csms21]] = {"ocpp2.0.1": Csms201, "ocpp2.1": Csms21}
+
+
+def _unique_id(raw: str) -> str:
+    """The message id of a broken frame when one can be read, else "-1" (OCPP-J's id for an unreadable frame)."""
+    try:
+        frame = json.loads(raw)
+        if isinstance(frame, list) and len(frame) > 1 and isinstance(frame[1], str):
+            return frame[1]
+    except ValueError:
+        pass
+    return "-1"
+
+
+class Gateway:
+    """The site as the CSMS sees it: one `Port` per registered charger, whatever is connected."""
+
+    def __init__(
+        self,
+        registry: dict[str, RegistryEntry],
+        *,
+        site: str,
+        charger_bus: np.ndarray,
+        ev: EVParameters,
+        clock: SimulatedClock,
+        profile_timeout_s: float = 2.0,
+        heartbeat_interval_s: int = 300,
+    ) -> None:
+        self.site, self.ev, self.clock = site, ev, clock
+        self.profile_timeout_s, self.heartbeat_interval_s = profile_timeout_s, heartbeat_interval_s
+        self.charger_ids = np.arange(charger_bus.size)
+        self.charger_bus = charger_bus
+        self.ports: dict[int, Port] = {}
+        for entry in registry.values():
+            if not 0 <= entry.charger_id < charger_bus.size:
+                raise ValueError(f"{entry.charge_point_id}: charger {entry.charger_id} is not one of the site's")
+            self.ports[entry.charger_id] = Port(entry, int(charger_bus[entry.charger_id]))
+        self.by_id = {port.entry.charge_point_id: port for port in self.ports.values()}
+        self.counts = Counts()
+        self.last_clock: Clock | None = None
+
+    # -- connections -------------------------------------------------------------------------------------------
+
+    def authenticate(self, path: str, authorization: str | None) -> tuple[Port | None, str]:
+        """The port a connection request may open, or None and the reason (``unknown_charge_point``,
+        ``no_credentials``, ``wrong_username``, ``wrong_password``)."""
+        if not path.startswith(PATH_PREFIX):
+            return None, "wrong_path"
+        port = self.by_id.get(path[len(PATH_PREFIX) :].strip("/"))
+        if port is None:
+            return None, "unknown_charge_point"
+        if authorization is None or not authorization.startswith("Basic "):
+            return None, "no_credentials"
+        try:
+            username, _, password = base64.b64decode(authorization[6:], validate=True).decode().partition(":")
+        except ValueError:
+            return None, "no_credentials"
+        if username != port.entry.charge_point_id:
+            return None, "wrong_username"
+        if not verify_password(port.entry, password):
+            return None, "wrong_password"
+        return port, "ok"
+
+    async def serve(self, port: Port, connection: ServerConnection) -> None:
+        """Run one charge point's connection until it closes; the port keeps its session afterwards."""
+        version = connection.subprotocol
+        if version not in HANDLERS:
+            self.counts.refused["no_ocpp_subprotocol"] += 1
+            await connection.close(1002, "no OCPP subprotocol: offer ocpp2.1 or ocpp2.0.1")
+            return
+        handler = HANDLERS[version](port.entry.charge_point_id, connection, response_timeout=self.profile_timeout_s)
+        handler.gateway, handler.port = self, port
+        previous = port.connection
+        port.connection, port.version = handler, version
+        if previous is not None:  # the same charge point again: the new connection wins
+            await previous._connection.close(1000, "replaced by a new connection")
+        log.info("%s connected (%s)%s", port.entry.charge_point_id, version, " with an EV session" * bool(port.session))
+        try:
+            await handler.start()
+        except ConnectionClosed:
+            pass
+        except Exception:  # a charge point can end its own connection, never the gateway
+            log.exception("%s: connection ended by an error", port.entry.charge_point_id)
+        finally:
+            if port.connection is handler:
+                port.connection = None
+                log.info("%s disconnected; its session is kept", port.entry.charge_point_id)
+
+    # -- what charge points report ------------------------------------------------------------------------------
+
+    def transaction_event(
+        self,
+        port: Port,
+        event_type: str,
+        timestamp: datetime,
+        info: dict[str, Any],
+        meter_value: list[dict[str, Any]] | None,
+    ) -> None:
+        transaction_id = str(info["transaction_id"])
+        session = port.session
+        if event_type == "Ended":
+            if session is not None and session.transaction_id == transaction_id:
+                port.session, port.departed = None, True
+                port.bidirectional = False
+            return
+        if session is None or session.transaction_id != transaction_id:
+            if session is not None:  # a new transaction replaces one that never ended
+                port.departed = True
+            session = EVSession(transaction_id, energy_kwh=self.ev.min_energy_kwh, started=timestamp)
+            port.session, port.arrived = session, True
+        if meter_value:
+            self.read_meter(session, meter_value)
+
+    def read_meter(self, session: EVSession, meter_value: list[dict[str, Any]]) -> None:
+        """SoC [%] into battery energy, Power.Active.Import/Export [W or kW] into the reported power."""
+        imported = exported = None
+        for reading in meter_value:
+            for sample in reading.get("sampled_value", []):
+                measurand = sample.get("measurand", "Energy.Active.Import.Register")
+                value = float(sample["value"])
+                unit = (sample.get("unit_of_measure") or {}).get("unit", "")
+                scale = 10.0 ** (sample.get("unit_of_measure") or {}).get("multiplier", 0)
+                if measurand == "SoC":
+                    session.energy_kwh = min(max(value, 0.0), 100.0) / 100.0 * self.ev.capacity_kwh
+                elif measurand in ("Power.Active.Import", "Power.Active.Export"):
+                    kw = value * scale / (1.0 if unit == "kW" else 1000.0)
+                    if measurand.endswith("Import"):
+                        imported = kw
+                    else:
+                        exported = kw
+        if imported is not None or exported is not None:
+            session.power_kw = (imported or 0.0) - (exported or 0.0)
+
+    def charging_needs(self, port: Port, needs: dict[str, Any], version: str) -> None:
+        if port.session is None:
+            return
+        if needs.get("departure_time"):
+            port.session.departure = parse_time(needs["departure_time"])
+        transfers = {needs.get("requested_energy_transfer", "")} | set(needs.get("available_energy_transfer") or [])
+        v2x = needs.get("v2x_charging_parameters") or {}
+        bidirectional = bool(transfers & BIDIRECTIONAL_TRANSFERS) or float(v2x.get("max_discharge_power", 0)) > 0
+        port.bidirectional = version == "ocpp2.1" and bidirectional
+
+    # -- what the CSMS publishes ---------------------------------------------------------------------------------
+
+    def on_clock(self, clock: Clock) -> None:
+        self.clock.on_clock(clock)
+        self.last_clock = clock
+
+    def telemetry(self, clock: Clock) -> FleetTelemetry:
+        """The site's fleet at ``clock``'s step, from what the charge points reported."""
+        n = self.charger_ids.size
+        present, energy, steps_left = np.zeros(n, np.int64), np.zeros(n), np.zeros(n, np.int64)
+        step = timedelta(minutes=clock.step_minutes)
+        day_end = clock.n_steps - clock.step % clock.n_steps
+        arrivals, departures = [], []
+        for charger, port in self.ports.items():
+            if port.arrived:
+                arrivals.append(charger)
+            if port.departed:
+                departures.append(charger)
+            port.arrived = port.departed = False
+            session = port.session
+            if session is None:
+                continue
+            present[charger], energy[charger] = 1, min(session.energy_kwh, self.ev.capacity_kwh)
+            left = day_end if session.departure is None else round((session.departure - clock.time) / step)
+            steps_left[charger] = max(int(left), 1)
+        return FleetTelemetry(
+            epoch=clock.epoch,
+            step=clock.step,
+            time=clock.time,
+            site=self.site,
+            charger_ids=self.charger_ids,
+            charger_bus=self.charger_bus,
+            present=present,
+            energy_kwh=energy,
+            steps_left=steps_left,
+            arrivals=sorted(arrivals),
+            departures=sorted(departures),
+            capacity_kwh=self.ev.capacity_kwh,
+            min_energy_kwh=self.ev.min_energy_kwh,
+            desired_energy_kwh=self.ev.desired_energy_kwh,
+            max_charge_kw=self.ev.max_charge_kw,
+            max_discharge_kw=self.ev.max_discharge_kw,
+            efficiency=self.ev.efficiency,
+            step_minutes=clock.step_minutes,
+        )
+
+    def metered(self, clock: Clock) -> MeteredPower:
+        """The power each port's charge point last reported (0 without a session)."""
+        ids = sorted(self.ports)
+        power = [self.ports[c].session.power_kw if self.ports[c].session is not None else 0.0 for c in ids]  # type: ignore[union-attr]
+        return MeteredPower(
+            epoch=clock.epoch, step=clock.step, time=clock.time, site=self.site, charger_ids=ids, power_kw=power
+        )
+
+    # -- steering ------------------------------------------------------------------------------------------------
+
+    def profile(self, port: Port, power_kw: float, *, step: int, start: datetime, seconds: int) -> dict[str, Any]:
+        """The TxProfile of one step for one port: W to 0.1 W (OCPP's resolution); discharge only as a 2.1
+        setpoint to a charge point that announced bidirectional transfer, else 0 W and counted."""
+        assert port.session is not None
+        watts = round(power_kw * 1000.0, 1)
+        if watts < 0 and not port.bidirectional:
+            reason = "ocpp2.0.1_no_discharge" if port.version == "ocpp2.0.1" else "not_bidirectional"
+            self.counts.clipped[(port.entry.charge_point_id, reason)] += 1
+            watts = 0.0
+        period: dict[str, Any] = {"start_period": 0}
+        if port.version == "ocpp2.1" and port.bidirectional:
+            period |= {"setpoint": watts, "operation_mode": "CentralSetpoint"}
+        elif port.version == "ocpp2.1":
+            period |= {"limit": watts, "operation_mode": "ChargingOnly"}
+        else:
+            period |= {"limit": watts}
+        schedule = {
+            "id": step + 1,
+            "start_schedule": iso(start),
+            "duration": seconds,
+            "charging_rate_unit": "W",
+            "charging_schedule_period": [period],
+        }
+        return {
+            "id": step + 1,
+            "stack_level": 0,
+            "charging_profile_purpose": "TxProfile",
+            "charging_profile_kind": "Absolute",
+            "transaction_id": port.session.transaction_id,
+            "charging_schedule": [schedule],
+        }
+
+    async def steer(self, setpoints: Setpoints) -> SteerReport:
+        """Send every running transaction its profile for the setpoints' step; wait for every answer (at most
+        ``profile_timeout_s``); count what was not accepted."""
+        started = time.perf_counter()
+        seconds = round((self.last_clock.step_minutes if self.last_clock else 15) * 60)
+        calls = []
+        for charger, power_kw in zip(setpoints.charger_ids, setpoints.power_kw, strict=True):
+            port = self.ports.get(charger)
+            if port is None or port.session is None:
+                continue
+            if port.connection is None:
+                self.counts.profile_failures[(port.entry.charge_point_id, "offline")] += 1
+                continue
+            profile = self.profile(port, power_kw, step=setpoints.step, start=setpoints.time, seconds=seconds)
+            calls.append(self._send_profile(port, port.connection, profile))
+        results = await asyncio.gather(*calls)
+        return SteerReport(setpoints.step, len(calls), sum(results), time.perf_counter() - started)
+
+    async def _send_profile(self, port: Port, handler: CsmsChargePoint, profile: dict[str, Any]) -> bool:
+        cp_id = port.entry.charge_point_id
+        request = handler._call.SetChargingProfile(evse_id=1, charging_profile=profile)
+        try:
+            # The request is built here (its schema is checked in the tests); the answer's status is checked below.
+            answer = await handler.call(request, suppress=False, skip_schema_validation=True)
+        except TimeoutError:
+            reason = "unanswered"
+        except OCPPError as error:
+            reason = f"call_error_{error.code}"
+        except ConnectionClosed:
+            reason = "disconnected"
+        except TypeError:  # an answer that is not a SetChargingProfileResponse
+            reason = "malformed_answer"
+        else:
+            if answer.status == "Accepted":
+                self.counts.requests[(cp_id, "SetChargingProfile", "Accepted")] += 1
+                return True
+            reason = str(answer.status)
+        self.counts.requests[(cp_id, "SetChargingProfile", reason)] += 1
+        self.counts.profile_failures[(cp_id, reason)] += 1
+        log.warning("%s: SetChargingProfile %s", cp_id, reason)
+        return False
+
+
+__all__ = ["Counts", "EVSession", "Gateway", "Port", "SimulatedClock", "SteerReport", "iso"]

@@ -1,0 +1,168 @@
+"""The CSMS gateway loop: charge points on OCPP, the rest of the stack on zenoh.
+
+Each step: on the simulated clock, publish the fleet telemetry built from what the charge points reported
+(`keys.csms_fleet`) and the power each last reported (`keys.csms_metered`); on the agent's setpoints for that
+step, send every running transaction its SetChargingProfile and wait for the answers.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import threading
+from collections import Counter, deque
+from typing import Any
+
+from services import codec
+from services.charge_points import load_registry
+from services.keys import CONTROL_MESSAGE_BYTES, Keys, payload_limit_bytes
+from services.lifecycle import require_free_port, run_service, serve_metrics
+from services.schemas import Clock, Setpoints
+from services.streams import StepWindow
+from services.zenoh_session import Received, ZenohSession
+from simulator import feeders
+from simulator.fleet import EVParameters, charger_buses
+
+from .config import CsmsSettings
+from .gateway import Gateway, SimulatedClock
+from .metrics import registry_for
+from .server import server_tls, start_server
+
+log = logging.getLogger("csms")
+
+
+def build_gateway(settings: CsmsSettings) -> Gateway:
+    """The gateway of the configured site; `FileNotFoundError` when the registry is missing."""
+    if settings.registry is None or not settings.registry.is_file():
+        raise FileNotFoundError(
+            f"no charge point registry at {settings.registry}: set CSMS_REGISTRY to the registry.json of "
+            "python -m services.charge_points (the launcher writes <out>/charge_points/)"
+        )
+    grid = feeders.load(settings.feeder)
+    return Gateway(
+        load_registry(settings.registry),
+        site=settings.site,
+        charger_bus=charger_buses(grid, settings.chargers),
+        ev=EVParameters(),
+        clock=SimulatedClock(settings.clock_start, step_seconds=settings.step_seconds),
+        profile_timeout_s=settings.profile_timeout_s,
+        heartbeat_interval_s=settings.heartbeat_interval_s,
+    )
+
+
+def url(settings: CsmsSettings) -> str:
+    """Where charge points connect (append their id)."""
+    return f"{'ws' if settings.insecure else 'wss'}://{settings.csms_host}:{settings.csms_port}/ocpp"
+
+
+class Bridge:
+    """The zenoh side: clock and setpoints in, fleet telemetry and metered power out."""
+
+    def __init__(self, gateway: Gateway, session: ZenohSession, keys: Keys) -> None:
+        self.gateway, self.session, self.keys = gateway, session, keys
+        self.window = StepWindow()
+        self.rejected: Counter[str] = Counter()
+        self.steer_seconds: deque[float] = deque(maxlen=100_000)
+        self.late_setpoints = 0
+        """Setpoints of a step the site had already left (it does not wait when no EV is connected)."""
+
+    async def handle(self, received: Received) -> None:
+        try:
+            if received.key == self.keys.clock:
+                self.on_clock(codec.decode(received.payload, Clock))
+            elif received.key == self.keys.setpoints:
+                await self.on_setpoints(codec.decode(received.payload, Setpoints))
+        except codec.MessageError as exc:
+            self.rejected[exc.reason] += 1
+            log.warning("rejected message on %s: %s", received.key, exc)
+
+    def on_clock(self, clock: Clock) -> None:
+        reason = self.window.check(clock.epoch, clock.step)
+        if reason is None and clock.site != self.gateway.site:
+            reason = "wrong_site"
+        if reason is not None:
+            raise codec.MessageError(reason, f"clock step {clock.step} of {clock.epoch}")
+        self.gateway.on_clock(clock)
+        self.session.publish(self.keys.csms_fleet, codec.encode(self.gateway.telemetry(clock)))
+        self.session.publish(self.keys.csms_metered, codec.encode(self.gateway.metered(clock)))
+
+    async def on_setpoints(self, setpoints: Setpoints) -> None:
+        clock = self.gateway.last_clock
+        if setpoints.site != self.gateway.site:
+            raise codec.MessageError("wrong_site", f"setpoints for site {setpoints.site!r}")
+        if clock is not None and setpoints.epoch == clock.epoch and setpoints.step < clock.step:
+            # The site moved on without waiting (no EV was connected at that step): nothing left to steer.
+            self.late_setpoints += 1
+            log.debug("setpoints of step %d arrived after the clock moved to %d", setpoints.step, clock.step)
+            return
+        if clock is None or (setpoints.epoch, setpoints.step) != (clock.epoch, clock.step):
+            at = "no clock yet" if clock is None else f"the clock is at step {clock.step}"
+            raise codec.MessageError("stale_step", f"setpoints of step {setpoints.step}; {at}")
+        report = await self.gateway.steer(setpoints)
+        self.steer_seconds.append(report.seconds)
+        log.debug(
+            "step %d: %d/%d profiles accepted in %.1f ms",
+            report.step,
+            report.accepted,
+            report.sent,
+            report.seconds * 1000,
+        )
+
+
+async def serve(settings: CsmsSettings, stop: threading.Event) -> dict[str, Any]:
+    gateway = build_gateway(settings)
+    keys = Keys(settings.feeder, settings.site)
+    tls = None
+    if not settings.insecure:
+        files = settings.tls()
+        assert files is not None
+        tls = server_tls(files.certificate, files.key)
+    require_free_port(settings.csms_host, settings.csms_port, setting="CSMS_CSMS_PORT (launcher: --csms-port)")
+    with settings.open_session() as session:
+        bridge = Bridge(gateway, session, keys)
+        setting = "CSMS_METRICS_PORT (launcher: --csms-metrics-port)"
+        metrics = serve_metrics(
+            registry_for(gateway, bridge.steer_seconds, bridge.rejected),  # type: ignore[arg-type]
+            host=settings.metrics_host,
+            port=settings.metrics_port,
+            setting=setting,
+        )
+        limit = payload_limit_bytes(feeders.load(settings.feeder).n_buses, settings.chargers)
+        session.subscribe(keys.clock, max_bytes=CONTROL_MESSAGE_BYTES)
+        session.subscribe(keys.setpoints, max_bytes=limit)
+        session.declare(keys.csms_fleet, keys.csms_metered)
+        server = await start_server(
+            gateway, host=settings.csms_host, port=settings.csms_port, tls=tls, max_frame_bytes=settings.max_frame_bytes
+        )
+        session.announce(keys.alive("csms"))
+        log.info("CSMS listening at %s/<charge point id> for %d charge points", url(settings), len(gateway.ports))
+        try:
+            while not stop.is_set():
+                received = await asyncio.to_thread(session.next, timeout_s=0.2)
+                if received is not None:
+                    await bridge.handle(received)
+        finally:
+            server.close()
+            await server.wait_closed()
+            if metrics is not None:
+                metrics.shutdown()
+        bridge.rejected.update(session.dropped.get(keys.setpoints, Counter()))
+    summary = {
+        "rejected": dict(bridge.rejected),
+        "late_setpoints": bridge.late_setpoints,
+        "refused": dict(gateway.counts.refused),
+        "profile_failures": {f"{cp}:{r}": n for (cp, r), n in gateway.counts.profile_failures.items()},
+        "clipped": {f"{cp}:{r}": n for (cp, r), n in gateway.counts.clipped.items()},
+    }
+    log.info("stopped; %s", summary)
+    return summary
+
+
+def run(settings: CsmsSettings, stop: threading.Event) -> dict[str, Any]:
+    """Serve until ``stop``; returns what was refused and counted."""
+    return asyncio.run(serve(settings, stop))
+
+
+def main() -> None:
+    """``python -m cpo_agent.csms``."""
+    run_service(CsmsSettings, "csms", run, fatal=(ValueError,))

@@ -1,0 +1,378 @@
+"""The emulated charging site: one OCPP charge point per charger (the ``ocpp`` library's charge-point side), driven
+by the replayed scenario exactly as the direct path is.
+
+Each step, before the simulated clock announces it, every connected charge point tells the CSMS what changed at its
+port (`EmulatedChargePoint.report`): an EV that left ends its transaction; one that arrived starts one and sends
+NotifyEVChargingNeeds (departure time in the simulated clock, energy amount, battery capacity; bidirectional
+transfer for 2.1 charge points); one that stays sends its meter values (the power it applied last step, the energy
+register, the SoC). Every request is answered before the clock goes out, so the CSMS's fleet telemetry for the step
+is complete. Then each charge point keeps the TxProfile the CSMS sends it for the step (`EmulatedSite.profiles`),
+and the grid simulator applies those powers through the battery model of `simulator.dynamics`.
+
+What a charge point does not get (it rejected the profile, it is disconnected, none came in time) it does not
+draw: 0 kW for that step, as the direct path idles without setpoints.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import base64
+import logging
+import ssl
+import uuid
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from datetime import UTC, datetime, timedelta
+from pathlib import Path
+from typing import Any
+
+import ocpp.messages
+from ocpp import v21, v201
+from ocpp.routing import on
+from websockets.asyncio.client import ClientConnection, connect
+
+from services.charge_points import ChargePointCredentials
+from services.schemas import FleetTelemetry
+from simulator.fleet import EVParameters
+
+log = logging.getLogger("simulator")
+# Validate each frame's schema in-line: the library's default hands every validation to a thread pool, which at
+# hundreds of small frames per step costs more than the validation itself (measured: about 2x per step).
+ocpp.messages.ASYNC_VALIDATION = False
+
+VENDOR = "v2g-pi-td3"
+DC_MAX_VOLTAGE_V = 500
+"""The emulated EVs' DC link (OCPP needs a maximum current and voltage; the power limit is what matters here)."""
+
+
+def iso(moment: datetime) -> str:
+    return moment.astimezone(UTC).strftime("%Y-%m-%dT%H:%M:%S.%f")[:-3] + "Z"
+
+
+@dataclass
+class Received:
+    """The profile a charge point holds for one step: watts, or None when it rejected it."""
+
+    watts: float | None
+
+
+class ProfileInbox:
+    """The profiles of the site's charge points by step start, with a condition to wait on."""
+
+    def __init__(self) -> None:
+        self.by_start: dict[datetime, dict[int, Received]] = {}
+        self.changed = asyncio.Condition()
+
+    async def put(self, start: datetime, charger: int, received: Received) -> None:
+        async with self.changed:
+            self.by_start.setdefault(start, {})[charger] = received
+            self.changed.notify_all()
+
+
+class SiteChargePoint:
+    """The requests the CSMS sends a charge point (mixed into each version's ``ChargePoint``)."""
+
+    emulated: EmulatedChargePoint
+    _call_result: Any
+
+    @on("SetChargingProfile", skip_schema_validation=True)  # test equipment: the CSMS's profiles are schema-checked
+    # in its tests; what matters here is what the gateway does
+    async def on_set_charging_profile(self, evse_id: int, charging_profile: dict[str, Any], **_: Any) -> Any:
+        emulated = self.emulated
+        schedule = charging_profile["charging_schedule"]
+        schedule = schedule[0] if isinstance(schedule, list) else schedule
+        start = datetime.fromisoformat(schedule["start_schedule"].replace("Z", "+00:00"))
+        period = schedule["charging_schedule_period"][0]
+        accepted = (
+            not emulated.rejects_profiles
+            and charging_profile.get("charging_profile_purpose") == "TxProfile"
+            and schedule.get("charging_rate_unit") == "W"
+            and charging_profile.get("transaction_id") == emulated.transaction_id
+        )
+        watts = period.get("setpoint", period.get("limit")) if accepted else None
+        if watts is not None and watts < 0 and not emulated.bidirectional:
+            watts = None  # a unidirectional charge point cannot discharge: it refuses the profile
+        await emulated.inbox.put(start, emulated.credentials.charger_id, Received(watts))
+        return self._call_result.SetChargingProfile(status="Accepted" if watts is not None else "Rejected")
+
+
+class Site201(SiteChargePoint, v201.ChargePoint):
+    """An OCPP 2.0.1 charge point (charging only)."""
+
+
+class Site21(SiteChargePoint, v21.ChargePoint):
+    """An OCPP 2.1 charge point with bidirectional power transfer."""
+
+
+@dataclass
+class EmulatedChargePoint:
+    """One port's charge point: its connection, its transaction, its meter."""
+
+    credentials: ChargePointCredentials
+    version: str
+    """ocpp2.1 (bidirectional) or ocpp2.0.1 (charging only)."""
+    ev: EVParameters
+    inbox: ProfileInbox
+    rejects_profiles: bool = False
+    transaction_id: str | None = None
+    energy_register_wh: float = 0.0
+    seq_no: int = 0
+    connection: ClientConnection | None = None
+    handler: Site201 | Site21 | None = None
+    task: asyncio.Task[None] | None = None
+    booted: bool = False
+    pending: list[Any] = field(default_factory=list)
+
+    @property
+    def bidirectional(self) -> bool:
+        return self.version == "ocpp2.1"
+
+    @property
+    def connected(self) -> bool:
+        return self.handler is not None
+
+    async def connect(self, url: str, tls: ssl.SSLContext | None, *, now: datetime) -> None:
+        cred = self.credentials
+        token = base64.b64encode(f"{cred.charge_point_id}:{cred.password}".encode()).decode()
+        self.connection = await connect(
+            f"{url.rstrip('/')}/{cred.charge_point_id}",
+            subprotocols=[self.version],  # type: ignore[list-item]
+            additional_headers={"Authorization": f"Basic {token}"},
+            ssl=tls,
+            ping_interval=None,
+            open_timeout=30,
+            compression=None,  # OCPP frames are a few hundred bytes: deflate costs more than it saves
+        )
+        handler_class = Site21 if self.version == "ocpp2.1" else Site201
+        self.handler = handler_class(cred.charge_point_id, self.connection, response_timeout=30)
+        self.handler.emulated = self
+        self.task = asyncio.create_task(self._listen(self.handler))
+        if not self.booted:  # a reconnection after a network loss is not a reboot: no BootNotification
+            station = {"model": "emulated V2G DC", "vendor_name": VENDOR}
+            await self.call(self.handler._call.BootNotification(charging_station=station, reason="PowerUp"))
+            self.booted = True
+        status = "Occupied" if self.transaction_id else "Available"
+        await self.call(
+            self.handler._call.StatusNotification(
+                timestamp=iso(now), connector_status=status, evse_id=1, connector_id=1
+            )
+        )
+
+    async def _listen(self, handler: Site201 | Site21) -> None:
+        try:
+            await handler.start()
+        except Exception:  # the connection closed (or broke): the charge point is offline until reconnected
+            pass
+        finally:
+            if self.handler is handler:
+                self.handler = None
+
+    async def disconnect(self) -> None:
+        if self.connection is not None:
+            await self.connection.close()
+        if self.task is not None:
+            await asyncio.gather(self.task, return_exceptions=True)
+        self.handler, self.connection, self.task = None, None, None
+
+    async def call(self, request: Any) -> Any:
+        assert self.handler is not None
+        # Requests built here; the CSMS validates what it receives (and a test validates these builders' output).
+        return await self.handler.call(request, suppress=False, skip_schema_validation=True)
+
+    def _meter(self, now: datetime, energy_kwh: float, power_kw: float) -> list[dict[str, Any]]:
+        samples = [
+            {
+                "value": max(power_kw, 0.0) * 1000.0,
+                "measurand": "Power.Active.Import",
+                "unit_of_measure": {"unit": "W"},
+            },
+            {
+                "value": max(-power_kw, 0.0) * 1000.0,
+                "measurand": "Power.Active.Export",
+                "unit_of_measure": {"unit": "W"},
+            },
+            {"value": self.energy_register_wh, "measurand": "Energy.Active.Import.Register"},
+            {
+                "value": 100.0 * energy_kwh / self.ev.capacity_kwh,
+                "measurand": "SoC",
+                "unit_of_measure": {"unit": "Percent"},
+            },
+        ]
+        return [{"timestamp": iso(now), "sampled_value": samples}]
+
+    async def report(
+        self,
+        *,
+        now: datetime,
+        present: bool,
+        arriving: bool,
+        energy_kwh: float,
+        departure: datetime,
+        last_power_kw: float,
+        step_h: float,
+    ) -> None:
+        """Tell the CSMS what changed at this port since the last report (nothing when disconnected)."""
+        if self.handler is None:
+            return
+        call = self.handler._call
+        if self.transaction_id is not None and (not present or arriving):
+            self.energy_register_wh += max(last_power_kw, 0.0) * step_h * 1000.0
+            await self.call(self._event(call, "Ended", "EVDeparted", now, self._meter(now, energy_kwh, 0.0)))
+            self.transaction_id = None
+            await self.call(
+                call.StatusNotification(timestamp=iso(now), connector_status="Available", evse_id=1, connector_id=1)
+            )
+            last_power_kw = 0.0
+        if not present:
+            return
+        if self.transaction_id is None:
+            self.transaction_id = uuid.uuid4().hex
+            await self.call(
+                call.StatusNotification(timestamp=iso(now), connector_status="Occupied", evse_id=1, connector_id=1)
+            )
+            meter = self._meter(now, energy_kwh, 0.0)
+            await self.call(self._event(call, "Started", "CablePluggedIn", now, meter))
+            await self.call(call.NotifyEVChargingNeeds(evse_id=1, charging_needs=self._needs(energy_kwh, departure)))
+            return
+        self.energy_register_wh += max(last_power_kw, 0.0) * step_h * 1000.0
+        meter = self._meter(now, energy_kwh, last_power_kw)
+        await self.call(self._event(call, "Updated", "MeterValuePeriodic", now, meter))
+
+    def _event(self, call: Any, kind: str, trigger: str, now: datetime, meter: list[dict[str, Any]]) -> Any:
+        self.seq_no += 1
+        info: dict[str, Any] = {"transaction_id": self.transaction_id}
+        if kind == "Ended":
+            info["stopped_reason"] = "EVDisconnected"
+        return call.TransactionEvent(
+            event_type=kind,
+            timestamp=iso(now),
+            trigger_reason=trigger,
+            seq_no=self.seq_no,
+            transaction_info=info,
+            meter_value=meter,
+            evse={"id": 1, "connector_id": 1},
+        )
+
+    def _needs(self, energy_kwh: float, departure: datetime) -> dict[str, Any]:
+        ev = self.ev
+        wanted_wh = max(ev.desired_energy_kwh - energy_kwh, 0.0) * 1000.0
+        max_current = round(ev.max_charge_kw * 1000.0 / DC_MAX_VOLTAGE_V)
+        dc = {
+            "ev_max_current": max_current,
+            "ev_max_voltage": DC_MAX_VOLTAGE_V,
+            "ev_max_power": round(ev.max_charge_kw * 1000.0),
+            "ev_energy_capacity": round(ev.capacity_kwh * 1000.0),
+            "energy_amount": round(wanted_wh),
+            "state_of_charge": round(100.0 * energy_kwh / ev.capacity_kwh),
+        }
+        needs: dict[str, Any] = {"requested_energy_transfer": "DC", "departure_time": iso(departure)}
+        if self.version == "ocpp2.1":
+            needs |= {
+                "requested_energy_transfer": "DC_BPT",
+                "available_energy_transfer": ["DC", "DC_BPT"],
+                "control_mode": "ScheduledControl",
+                "v2x_charging_parameters": {
+                    "max_charge_power": ev.max_charge_kw * 1000.0,
+                    "max_discharge_power": ev.max_discharge_kw * 1000.0,
+                },
+            }
+        return needs | {"dc_charging_parameters": dc}
+
+
+def client_tls(ca_file: Path | None) -> ssl.SSLContext | None:
+    """Trust the deployment's CA for ``wss://`` (None: plain ``ws://``)."""
+    if ca_file is None:
+        return None
+    context = ssl.create_default_context(cafile=str(ca_file))
+    context.minimum_version = ssl.TLSVersion.TLSv1_2
+    return context
+
+
+class EmulatedSite:
+    """Every emulated charge point of the site, on one event loop."""
+
+    def __init__(
+        self,
+        credentials: Iterable[ChargePointCredentials],
+        *,
+        url: str,
+        ca_file: Path | None,
+        ev: EVParameters,
+        step_minutes: int,
+        charging_only: Iterable[int] = (),
+        rejects_profiles: Iterable[int] = (),
+    ) -> None:
+        self.url, self.tls, self.step = url, client_tls(ca_file), timedelta(minutes=step_minutes)
+        self.inbox = ProfileInbox()
+        only, rejecting = set(charging_only), set(rejects_profiles)
+        self.points = {
+            c.charger_id: EmulatedChargePoint(
+                c, "ocpp2.0.1" if c.charger_id in only else "ocpp2.1", ev, self.inbox, c.charger_id in rejecting
+            )
+            for c in credentials
+        }
+
+    async def connect_all(self, *, now: datetime) -> None:
+        await asyncio.gather(*(point.connect(self.url, self.tls, now=now) for point in self.points.values()))
+        log.info("%d emulated charge points connected to %s", len(self.points), self.url)
+
+    async def report(self, telemetry: FleetTelemetry, last_power_kw: Any) -> None:
+        """Every charge point's report for the telemetry's step, all answered before this returns."""
+        now = telemetry.time.astimezone(UTC)
+        arrivals = set(telemetry.arrivals)
+        step_h = self.step.total_seconds() / 3600.0
+        calls = []
+        for charger, point in self.points.items():
+            calls.append(
+                point.report(
+                    now=now,
+                    present=bool(telemetry.present[charger]),
+                    arriving=charger in arrivals,
+                    energy_kwh=float(telemetry.energy_kwh[charger]),
+                    departure=now + self.step * int(telemetry.steps_left[charger]),
+                    last_power_kw=float(last_power_kw[charger]),
+                    step_h=step_h,
+                )
+            )
+        await asyncio.gather(*calls)
+
+    async def profiles(self, start: datetime, *, timeout_s: float) -> dict[int, float]:
+        """The kW each connected charge point with a transaction holds for the step at ``start`` (waits at most
+        ``timeout_s`` for all of them); 0 where rejected, missing chargers are left out."""
+        start = start.astimezone(UTC)
+        expected = {c for c, p in self.points.items() if p.connected and p.transaction_id is not None}
+
+        def complete() -> bool:
+            return expected <= set(self.inbox.by_start.get(start, {}))
+
+        async with self.inbox.changed:
+            try:
+                await asyncio.wait_for(self.inbox.changed.wait_for(complete), timeout_s)
+            except TimeoutError:
+                missing = sorted(expected - set(self.inbox.by_start.get(start, {})))
+                log.warning("no profile for step %s from %d charge points: %s", start, len(missing), missing[:10])
+            got = self.inbox.by_start.pop(start, {})
+        for old in [s for s in self.inbox.by_start if s < start]:
+            del self.inbox.by_start[old]
+        return {c: (r.watts or 0.0) / 1000.0 for c, r in got.items()}
+
+    async def close(self) -> None:
+        await asyncio.gather(*(point.disconnect() for point in self.points.values()), return_exceptions=True)
+
+
+class LoopThread:
+    """An event loop of its own thread, so that the simulator's synchronous step loop can drive the site."""
+
+    def __init__(self) -> None:
+        import threading
+
+        self.loop = asyncio.new_event_loop()
+        self.thread = threading.Thread(target=self.loop.run_forever, name="ocpp-site", daemon=True)
+        self.thread.start()
+
+    def run(self, coroutine: Any, *, timeout_s: float | None = None) -> Any:
+        return asyncio.run_coroutine_threadsafe(coroutine, self.loop).result(timeout_s)
+
+    def close(self) -> None:
+        self.loop.call_soon_threadsafe(self.loop.stop)
+        self.thread.join(timeout=5)

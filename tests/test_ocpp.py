@@ -1,0 +1,282 @@
+"""The CSMS gateway and the emulated site, in one event loop on loopback with real TLS and the ``ocpp`` library on
+both sides: profiles follow the setpoints, sessions survive disconnection, bad charge points and frames are
+refused and counted. (Through the whole stack: tests/test_stack.py.)"""
+
+import asyncio
+import base64
+import json
+import socket
+import ssl
+from datetime import UTC, datetime, timedelta
+
+import numpy as np
+import pytest
+from ocpp import v21, v201
+from ocpp.charge_point import remove_nones, serialize_as_dict, snake_to_camel_case
+from ocpp.messages import Call, validate_payload
+from websockets.asyncio.client import connect
+from websockets.exceptions import ConnectionClosed, InvalidStatus
+
+from cpo_agent.csms.gateway import Gateway, SimulatedClock
+from cpo_agent.csms.server import server_tls, start_server
+from services import certs, charge_points
+from services.schemas import Clock, FleetTelemetry, Setpoints
+from simulator.fleet import EVParameters
+from simulator.service.chargepoints import EmulatedSite
+
+N = 6
+START = datetime(2020, 8, 3, 5, 0, tzinfo=UTC)
+STEP = timedelta(minutes=15)
+EV = EVParameters()
+
+
+@pytest.fixture(scope="module")
+def issued(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("ocpp")
+    return certs.issue(folder / "certs", ["csms"]).folder
+
+
+def free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return int(sock.getsockname()[1])
+
+
+class Harness:
+    """A gateway on a free port with TLS, and an emulated site of N charge points (charger 5 left external)."""
+
+    def __init__(self, folder, tmp_path, *, charging_only=(), rejects=()):
+        self.port = free_port()
+        self.url = f"wss://127.0.0.1:{self.port}/ocpp"
+        self.ca = folder / "ca.pem"
+        self.credentials = charge_points.issue(tmp_path / "cp", range(N), external=[5], url=self.url, ca_file=self.ca)
+        registry = charge_points.load_registry(tmp_path / "cp" / "registry.json")
+        clock = SimulatedClock(START, step_seconds=0)
+        self.gateway = Gateway(registry, site="s", charger_bus=np.arange(N) + 1, ev=EV, clock=clock)
+        self.tls = server_tls(folder / "csms.pem", folder / "csms.key")
+        self.site = EmulatedSite(
+            charge_points.load_site(tmp_path / "cp" / "site.json"),
+            url=self.url,
+            ca_file=self.ca,
+            ev=EV,
+            step_minutes=15,
+            charging_only=charging_only,
+            rejects_profiles=rejects,
+        )
+        self.server = None
+
+    async def __aenter__(self):
+        self.server = await start_server(self.gateway, host="127.0.0.1", port=self.port, tls=self.tls)
+        await self.site.connect_all(now=START)
+        return self
+
+    async def __aexit__(self, *exc):
+        await self.site.close()
+        self.server.close()
+        await self.server.wait_closed()
+
+    async def step(self, t, present, energy, steps_left, power_kw, *, arrivals=(), last_power=None):
+        """One step as the simulator runs it: reports, clock, telemetry, setpoints, profiles."""
+        now = START + STEP * t
+        telemetry = fleet(t, present, energy, steps_left, arrivals)
+        await self.site.report(telemetry, np.zeros(N) if last_power is None else last_power)
+        clock = Clock(epoch="e", step=t, time=now, site="s", n_steps=96, step_minutes=15)
+        self.gateway.on_clock(clock)
+        seen = self.gateway.telemetry(clock)
+        setpoints = Setpoints(
+            epoch="e", step=t, time=now, site="s", charger_ids=list(range(N)), power_kw=list(power_kw),
+            mode="normal", policy="test", decision_ms=0.1,
+        )  # fmt: skip
+        report = await self.gateway.steer(setpoints)
+        profiles = await self.site.profiles(now, timeout_s=2)
+        return seen, report, profiles
+
+
+def fleet(t, present, energy, steps_left, arrivals=()):
+    return FleetTelemetry(
+        epoch="e",
+        step=t,
+        time=START + STEP * t,
+        site="s",
+        charger_ids=np.arange(N),
+        charger_bus=np.arange(N) + 1,
+        present=np.array(present),
+        energy_kwh=np.array(energy, dtype=float),
+        steps_left=np.array(steps_left),
+        arrivals=list(arrivals),
+        departures=[],
+        step_minutes=15,
+        **EV.__dict__,
+    )
+
+
+PRESENT = [1, 1, 1, 0, 1, 0]
+ENERGY = [20.123456789, 35.0, 60.5, 0.0, 15.25, 0.0]
+LEFT = [8, 3, 40, 0, 10, 0]
+
+
+def test_the_gateway_sees_what_the_site_reports_and_profiles_follow_the_setpoints(issued, tmp_path):
+    async def scenario():
+        async with Harness(issued, tmp_path, charging_only=[1]) as h:
+            seen, report, profiles = await h.step(0, PRESENT, ENERGY, LEFT, [7.25, -5.0, -12.34567, 3.0, 0.0, 9.0],
+                                                  arrivals=[0, 1, 2, 4])  # fmt: skip
+            return h, seen, report, profiles
+
+    h, seen, report, profiles = asyncio.run(scenario())
+    assert seen.present.tolist() == PRESENT and seen.steps_left.tolist() == LEFT
+    np.testing.assert_allclose(seen.energy_kwh, ENERGY, rtol=1e-12)  # from SoC [%], full precision
+    assert seen.arrivals == [0, 1, 2, 4]
+    # Charger 1 speaks 2.0.1 only: its discharge is sent as 0 W and counted; 2.1 discharges as a setpoint.
+    assert report.sent == 4 and report.accepted == 4
+    assert profiles == pytest.approx({0: 7.25, 1: 0.0, 2: -12.3457, 4: 0.0}, abs=1e-12)
+    assert h.gateway.counts.clipped == {("CP0001", "ocpp2.0.1_no_discharge"): 1}
+    assert h.gateway.counts.refused == {} and h.gateway.counts.malformed == {}
+
+
+@pytest.mark.parametrize("version", ["2.0.1", "2.1"])
+def test_the_profiles_the_gateway_builds_validate_against_the_ocpp_schema(issued, tmp_path, version):
+    h = Harness(issued, tmp_path)
+    port = h.gateway.ports[0]
+    port.version, port.bidirectional = f"ocpp{version}", version == "2.1"
+    port.session = type("S", (), {"transaction_id": "abc"})()
+    for power_kw in (-3.3, 0.0, 11.05):
+        profile = h.gateway.profile(port, power_kw, step=4, start=START, seconds=900)
+        calls = {"2.0.1": v201.call, "2.1": v21.call}[version]
+        request = calls.SetChargingProfile(evse_id=1, charging_profile=profile)
+        payload = snake_to_camel_case(remove_nones(serialize_as_dict(request)))
+        asyncio.run(validate_payload(Call("1", "SetChargingProfile", payload), version))
+
+
+def test_a_charge_point_that_disconnects_keeps_its_session_and_is_steered_again(issued, tmp_path):
+    async def scenario():
+        async with Harness(issued, tmp_path) as h:
+            await h.step(0, PRESENT, ENERGY, LEFT, [5.0] * N, arrivals=[0, 1, 2, 4])
+            transaction = h.gateway.ports[2].session.transaction_id
+            await h.site.points[2].disconnect()
+            await asyncio.sleep(0.05)
+            energy = [e + 1.25 * p for e, p in zip(ENERGY, PRESENT, strict=True)]
+            seen, report, profiles = await h.step(1, PRESENT, energy, [max(x - 1, 0) for x in LEFT], [5.0] * N)
+            offline = (seen.present[2], h.gateway.counts.profile_failures.copy(), sorted(profiles), report.sent)
+            await h.site.points[2].connect(h.url, h.site.tls, now=START + 2 * STEP)
+            energy2 = [e + 2.5 * p for e, p in zip(ENERGY, PRESENT, strict=True)]
+            seen2, report2, profiles2 = await h.step(2, PRESENT, energy2, [max(x - 2, 0) for x in LEFT], [4.0] * N,
+                                                     last_power=np.full(N, 5.0))  # fmt: skip
+            return h, transaction, offline, seen2, report2, profiles2
+
+    h, transaction, offline, seen2, report2, profiles2 = asyncio.run(scenario())
+    present_while_offline, failures, steered_while_offline, sent = offline
+    assert present_while_offline == 1  # the session stays while the charge point is away
+    assert failures == {("CP0002", "offline"): 1} and 2 not in steered_while_offline and sent == 3
+    assert h.gateway.ports[2].session.transaction_id == transaction  # same transaction after reconnecting
+    assert seen2.present[2] == 1 and seen2.energy_kwh[2] == pytest.approx(ENERGY[2] + 2.5, rel=1e-12)
+    assert report2.accepted == 4 and profiles2[2] == pytest.approx(4.0)
+    boots = sum(
+        n for (cp, action, _), n in h.gateway.counts.requests.items() if cp == "CP0002" and action == "BootNotification"
+    )
+    assert boots == 1  # a reconnection is not a reboot
+
+
+def test_a_rejected_profile_is_counted_and_the_site_carries_on(issued, tmp_path):
+    async def scenario():
+        async with Harness(issued, tmp_path, rejects=[4]) as h:
+            _, report, profiles = await h.step(0, PRESENT, ENERGY, LEFT, [6.0] * N, arrivals=[0, 1, 2, 4])
+            _, report2, _ = await h.step(1, PRESENT, ENERGY, LEFT, [6.0] * N)
+            return h, report, profiles, report2
+
+    h, report, profiles, report2 = asyncio.run(scenario())
+    assert report.sent == 4 and report.accepted == 3 and report2.accepted == 3
+    assert profiles == {0: 6.0, 1: 6.0, 2: 6.0, 4: 0.0}  # the rejecting charge point draws nothing
+    assert h.gateway.counts.profile_failures == {("CP0004", "Rejected"): 2}
+
+
+def basic(user, password):
+    return {"Authorization": "Basic " + base64.b64encode(f"{user}:{password}".encode()).decode()}
+
+
+def client_tls(ca):
+    return ssl.create_default_context(cafile=str(ca))
+
+
+def open_as(h, path_id, headers, version="ocpp2.0.1"):
+    """A raw OCPP-J websocket to the harness's gateway (no ocpp library: frames as the test writes them)."""
+    return connect(f"{h.url}/{path_id}", subprotocols=[version], additional_headers=headers, ssl=client_tls(h.ca))
+
+
+def test_wrong_passwords_unknown_ids_and_missing_credentials_are_refused(issued, tmp_path):
+    async def scenario():
+        async with Harness(issued, tmp_path) as h:
+            cred = h.credentials[5]
+            statuses = []
+            attempts = [
+                (cred.charge_point_id, basic(cred.charge_point_id, "not-the-password")),
+                ("CP9999", basic("CP9999", cred.password)),
+                (cred.charge_point_id, {}),
+                (cred.charge_point_id, basic("CP0004", cred.password)),
+            ]
+            for path_id, headers in attempts:
+                with pytest.raises(InvalidStatus) as refused:
+                    await open_as(h, path_id, headers)
+                statuses.append(refused.value.response.status_code)
+            async with open_as(h, cred.charge_point_id, basic(cred.charge_point_id, cred.password)) as ws:
+                await ws.send(json.dumps([2, "1", "Heartbeat", {}]))
+                answer = json.loads(await ws.recv())
+            return h, statuses, answer
+
+    h, statuses, answer = asyncio.run(scenario())
+    assert statuses == [401, 404, 401, 401]
+    assert h.gateway.counts.refused == {
+        "wrong_password": 1, "unknown_charge_point": 1, "no_credentials": 1, "wrong_username": 1,
+    }  # fmt: skip
+    assert answer[0] == 3 and answer[2]["currentTime"] == "2020-08-03T05:00:00.000Z"  # the simulated clock
+
+
+def test_malformed_frames_get_a_callerror_are_counted_and_the_gateway_keeps_serving(issued, tmp_path):
+    frames = [
+        "this is not json",
+        json.dumps({"not": "a frame"}),
+        json.dumps([2, "a1", "BootNotification", {"reason": 12}]),
+        json.dumps([2, "a2", "TransactionEvent", {"eventType": "Started"}]),
+        json.dumps([2, "a3", "NoSuchAction", {}]),
+        json.dumps([7, "a4"]),
+    ]
+
+    async def scenario():
+        async with Harness(issued, tmp_path) as h:
+            cred = h.credentials[5]
+            answers = []
+            headers = basic(cred.charge_point_id, cred.password)
+            async with open_as(h, cred.charge_point_id, headers, "ocpp2.1") as ws:
+                for frame in frames:
+                    await ws.send(frame)
+                    answers.append(json.loads(await asyncio.wait_for(ws.recv(), 5)))
+                await ws.send(json.dumps([2, "ok", "Heartbeat", {}]))
+                answers.append(json.loads(await ws.recv()))
+                closed = False
+                try:
+                    await ws.send("x" * 100_000)  # beyond the frame limit: the connection is closed
+                    await asyncio.wait_for(ws.recv(), 5)
+                except ConnectionClosed:
+                    closed = True
+            _, report, _ = await h.step(0, PRESENT, ENERGY, LEFT, [2.0] * N, arrivals=[0, 1, 2, 4])
+            return h, answers, closed, report
+
+    h, answers, closed, report = asyncio.run(scenario())
+    assert [a[0] for a in answers[:-1]] == [4] * len(frames)  # every bad frame: a CALLERROR
+    assert [a[1] for a in answers[2:5]] == ["a1", "a2", "a3"]
+    assert answers[-1][:2] == [3, "ok"] and closed
+    assert sum(n for (cp, _), n in h.gateway.counts.malformed.items() if cp == "CP0005") >= 4
+    assert report.accepted == 4  # the other charge points are steered as before
+
+
+def test_credentials_files_carry_what_an_external_charge_point_needs(issued, tmp_path):
+    h = Harness(issued, tmp_path)
+    card = json.loads((tmp_path / "cp" / "5.json").read_text())
+    assert set(card) == {"charge_point_id", "url", "username", "password", "ca_file"}
+    assert card["url"] == f"{h.url}/CP0005" and card["username"] == "CP0005" and len(card["password"]) == 32
+    assert (tmp_path / "cp" / "5.json").stat().st_mode & 0o077 == 0
+    site = json.loads((tmp_path / "cp" / "site.json").read_text())
+    assert [c["charger_id"] for c in site] == [0, 1, 2, 3, 4]  # the external port is not the emulated site's
+    registry = (tmp_path / "cp" / "registry.json").read_text()
+    assert card["password"] not in registry and all(c["password"] not in registry for c in site)
+    with pytest.raises(ValueError, match="not chargers"):
+        charge_points.issue(tmp_path / "x", range(3), external=[7], url=h.url, ca_file=None)
