@@ -44,7 +44,8 @@ def test_a_later_identity_is_issued_by_the_same_ca(tmp_path):
 
 
 @pytest.mark.parametrize(
-    ("identity", "prefix"), [
+    ("identity", "prefix"),
+    [
         ("dso_feed", "dso/34bus/"),
         ("simulator", "sim/site1/"),
         ("cpo_agent", "cpo/site1/setpoints"),
