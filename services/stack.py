@@ -12,6 +12,7 @@ import json
 import os
 import shutil
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -229,6 +230,8 @@ class LocalStack:
             self.start(service)
             if service == "cpo_agent":
                 self.wait_healthy(timeout_s=health_timeout_s)
+            if service == "csms":
+                self.wait_listening("csms", self.config.csms_port, timeout_s=health_timeout_s)
 
     def stop(self, service: str, *, sig: int = signal.SIGTERM, timeout_s: float = 10.0) -> float:
         """Signal a service and wait for it; returns how long it took to exit (kills it past the timeout)."""
@@ -299,6 +302,18 @@ class LocalStack:
                 pass
             time.sleep(0.2)
         raise StackError(f"the agent's /health did not answer within {timeout_s:.0f} s; see {self.config.out}")
+
+    def wait_listening(self, service: str, port: int, *, timeout_s: float) -> None:
+        """Wait until ``service`` accepts connections on ``port`` (e.g. the CSMS's OCPP websocket server)."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            self.check_running(service)
+            with socket.socket() as probe:
+                probe.settimeout(0.5)
+                if probe.connect_ex(("127.0.0.1", port)) == 0:
+                    return
+            time.sleep(0.2)
+        raise StackError(f"{service} is not listening on port {port} after {timeout_s:.0f} s; see {self.config.out}")
 
     def check_running(self, service: str) -> None:
         process = self.processes.get(service)

@@ -4,10 +4,12 @@ online equals offline, bad input is rejected and counted, faults are survived, s
 import signal
 import socket
 import time
+from datetime import UTC, datetime, timedelta
 
 import numpy as np
 import orjson
 import pytest
+import torch
 
 from cpo_agent.registry import load_policy
 from dso_feed.feed import feed_message, topology_message
@@ -47,13 +49,21 @@ def stack_config(tmp_path, replay_path, **options):
     )
 
 
-def offline(day, policy_name="pi_td3"):
+def offline(day, policy_name="pi_td3", *, watts_to_one_decimal=False):
+    """The day offline; ``watts_to_one_decimal``: each command rounded to 0.1 W first, as OCPP carries it."""
     feeder = feeders.load("34bus")
     policy = load_policy(policy_name, feeder=feeder, n_chargers=CHARGERS)
     env = ChargingEnv(feeder, n_chargers=CHARGERS)
     observation, done, power = env.reset([day]), False, []
     while not done:
-        result = env.step(policy.act(observation))
+        action = policy.act(observation)
+        if watts_to_one_decimal:
+            assert env.physics is not None
+            command, _ = env.physics.apply_action(env.energy, action.clamp(-1.0, 1.0), env.exo_now)
+            rounded = [round(kw * 1000.0, 1) / 1000.0 for kw in command[0].tolist()]
+            result = env.step_setpoints(torch.tensor([rounded], dtype=torch.float64))
+        else:
+            result = env.step(action)
         observation, done = result.observation, result.done
         power.append(result.info["power_kw"][0].numpy())
     return np.array(power), env.metrics.per_scenario()[0]
@@ -582,3 +592,152 @@ def test_a_rerun_into_the_same_folder_starts_from_clean_result_files(tmp_path, r
         (out / stale).write_text("from the previous run")
     LocalStack(stack_config(tmp_path, path))
     assert sorted(p.name for p in out.iterdir()) == ["certs"]
+
+
+STEP = timedelta(minutes=15)
+OCPP_RESOLUTION_KW = 1e-4
+"""OCPP charging limits carry one decimal in W: 0.1 W."""
+
+
+def test_online_through_ocpp_equals_offline_within_its_resolution(tmp_path, replay):
+    path, day = replay
+    with LocalStack(stack_config(tmp_path, path, chargers_via="ocpp", csms_port=free_port())) as stack:
+        stack.start_all()
+        summary = stack.wait_simulator(timeout_s=240)
+        status = stack.get_json("/status")
+    online = np.load(tmp_path / "stack" / "power_kw.npy")
+    # Against the offline day with every command rounded to 0.1 W as OCPP carries it: the same powers and metrics
+    # (the SoC in % round trip leaves 1e-15 in the energies).
+    power, metrics = offline(day, watts_to_one_decimal=True)
+    np.testing.assert_allclose(online, power, rtol=0, atol=1e-9)
+    assert_same_metrics(summary["days"][0], metrics)
+    # Against the unrounded offline day: the rounding (at most 0.05 W, 12.5 mWh a step) and the policy's answer to
+    # the energies it moved stay below 1 W on every charger and step, and 1e-5 on the day's metrics.
+    exact, exact_metrics = offline(day)
+    assert np.abs(online - exact).max() < 10 * OCPP_RESOLUTION_KW
+    for key, value in exact_metrics.items():
+        assert summary["days"][0][key] == pytest.approx(value, rel=1e-5, abs=1e-5), key
+    assert summary["missed_setpoints"] == 0 and summary["rejected"] == {}
+    assert status["decisions"] == {"normal": day.n_steps}
+    csms_log = (tmp_path / "stack" / "csms.log").read_text()
+    assert "CSMS listening at wss://127.0.0.1:" in csms_log and "WARNING" not in csms_log
+
+
+class ExternalChargePoint:
+    """A charge point of its own (the ``ocpp`` library, OCPP 2.0.1) that connects to a reserved port with the
+    credentials file the launcher wrote, plugs an EV in, follows its TxProfiles and reports the power it draws."""
+
+    def __init__(self, card):
+        import asyncio
+        import threading
+
+        self.card, self.loop = card, asyncio.new_event_loop()
+        self.thread = threading.Thread(target=self.loop.run_forever, daemon=True)
+        self.profiles, self.reported, self.reports, self.boot_time = [], [], [], None
+
+    def start(self, timeout_s=30.0):
+        import asyncio
+
+        self.thread.start()
+        asyncio.run_coroutine_threadsafe(self._start(), self.loop).result(timeout_s)
+
+    async def _start(self):
+        import asyncio
+        import base64
+        import ssl
+
+        from ocpp.routing import on
+        from ocpp.v201 import ChargePoint, call, call_result
+        from websockets.asyncio.client import connect
+
+        outer = self
+
+        class Hardware(ChargePoint):
+            @on("SetChargingProfile")
+            def on_profile(self, evse_id, charging_profile, **_):
+                schedule = charging_profile["charging_schedule"][0]
+                watts = schedule["charging_schedule_period"][0]["limit"]
+                outer.profiles.append((schedule["start_schedule"], watts))
+                outer.reports.append(asyncio.ensure_future(outer._report(watts)))  # after this answer is sent
+                return call_result.SetChargingProfile(status="Accepted")
+
+        token = base64.b64encode(f"{self.card['username']}:{self.card['password']}".encode()).decode()
+        tls = ssl.create_default_context(cafile=self.card["ca_file"])
+        self.ws = await connect(
+            self.card["url"],
+            subprotocols=["ocpp2.0.1"],
+            additional_headers={"Authorization": f"Basic {token}"},
+            ssl=tls,
+        )
+        self.cp = Hardware(self.card["charge_point_id"], self.ws)
+        self.task = asyncio.ensure_future(self.cp.start())
+        station = {"model": "bench unit", "vendor_name": "test"}
+        boot = await self.cp.call(call.BootNotification(charging_station=station, reason="PowerUp"))
+        self.boot_time = boot.current_time
+        now = boot.current_time
+        soc = [{"timestamp": now, "sampled_value": [{"value": 40.0, "measurand": "SoC"}]}]
+        await self.cp.call(call.TransactionEvent(event_type="Started", timestamp=now, trigger_reason="CablePluggedIn",
+                                                 seq_no=1, transaction_info={"transaction_id": "hil-1"},
+                                                 meter_value=soc, evse={"id": 1, "connector_id": 1}))  # fmt: skip
+        departure = (datetime.fromisoformat(now.replace("Z", "+00:00")) + timedelta(hours=6)).isoformat()
+        needs = {"requested_energy_transfer": "DC", "departure_time": departure}
+        await self.cp.call(call.NotifyEVChargingNeeds(evse_id=1, charging_needs=needs))
+
+    async def _report(self, watts):
+        from ocpp.v201 import call
+
+        self.reported.append(watts)
+        samples = [{"value": watts, "measurand": "Power.Active.Import"}, {"value": 41.0, "measurand": "SoC"}]
+        meter = [{"timestamp": self.boot_time, "sampled_value": samples}]
+        event = call.TransactionEvent(
+            event_type="Updated",
+            timestamp=self.boot_time,
+            trigger_reason="MeterValuePeriodic",
+            seq_no=len(self.reported) + 1,
+            transaction_info={"transaction_id": "hil-1"},
+            meter_value=meter,
+        )
+        await self.cp.call(event)
+
+    def stop(self):
+        import asyncio
+
+        async def close():
+            await self.ws.close()
+            await asyncio.gather(self.task, *self.reports, return_exceptions=True)
+
+        asyncio.run_coroutine_threadsafe(close(), self.loop).result(10)
+        self.loop.call_soon_threadsafe(self.loop.stop)
+
+
+def test_an_external_charge_point_on_a_reserved_port_is_steered_and_its_power_reaches_the_grid(tmp_path, replay):
+    path, day = replay
+    config = stack_config(
+        tmp_path, path, chargers_via="ocpp", csms_port=free_port(), external_charge_points=(7,), step_seconds=0.2
+    )
+    with LocalStack(config) as stack:
+        card = orjson.loads((config.charge_points / "7.json").read_bytes())
+        hardware = ExternalChargePoint(card)
+        stack.start_all(before_simulator=hardware.start)
+        summary = stack.wait_simulator(timeout_s=240)
+        hardware.stop()
+    assert card["url"] == f"wss://127.0.0.1:{config.csms_port}/ocpp/CP0007" and card["username"] == "CP0007"
+    # The CSMS speaks the simulated clock: the replay's first step, not the wall clock.
+    start = day.start.to_pydatetime().replace(tzinfo=UTC)
+    booted_at = datetime.fromisoformat(hardware.boot_time.replace("Z", "+00:00"))
+    assert booted_at == start
+    first_profile = datetime.fromisoformat(hardware.profiles[0][0].replace("Z", "+00:00"))
+    assert first_profile - booted_at <= 2 * STEP
+    assert len(hardware.profiles) >= day.n_steps - 2 and any(watts > 0 for _, watts in hardware.profiles)
+    # The grid simulator puts the power it last reported on its bus: what it reported during one step at the next
+    # (or, when that report was still on its way at the step boundary, the one before).
+    applied = np.load(tmp_path / "stack" / "power_kw.npy")[:, 7] * 1000.0
+    reported = [w for _, w in hardware.profiles]
+    assert applied.max() > 0 and applied[0] == 0
+    previous = 0
+    for k in range(1, len(reported)):
+        latest = [w for w in reported[:k]]
+        assert any(applied[k] == pytest.approx(w, abs=1e-6) for w in latest[-3:]), k
+        previous += applied[k] == pytest.approx(latest[-1], abs=1e-6)
+    assert previous >= len(reported) - 5
+    assert summary["missed_setpoints"] == 0

@@ -69,7 +69,8 @@ class SimulatedClock:
     def __init__(self, start: datetime | None, *, step_seconds: float) -> None:
         self.step_seconds = step_seconds
         self._base = start.astimezone(UTC) if start is not None else None
-        self._base_at = time.monotonic()
+        self._base_at: float | None = None
+        """When the last clock message came (None before the first: the day has not begun, time stands)."""
         self._step = timedelta(minutes=15)
 
     def on_clock(self, clock: Clock) -> None:
@@ -79,7 +80,7 @@ class SimulatedClock:
     def now(self) -> datetime:
         if self._base is None:
             return datetime.now(UTC)
-        if self.step_seconds <= 0:
+        if self.step_seconds <= 0 or self._base_at is None:
             return self._base
         elapsed = (time.monotonic() - self._base_at) / self.step_seconds
         return self._base + self._step * min(elapsed, 1.0)
