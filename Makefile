@@ -40,3 +40,5 @@ bench: $(STAMP)
 	$(BIN)/python -m benchmarks.power_flow --json docs/benchmarks/power_flow.json
 	$(BIN)/python -m benchmarks.power_flow_fixed_iterations --json docs/benchmarks/power_flow_fixed_iterations.json
 	$(BIN)/python -m benchmarks.env_step --batches 1 64 256 1024 --json docs/benchmarks/env_step.json
+	$(BIN)/python -m benchmarks.stack_latency --json docs/benchmarks/stack_latency.json
+	$(BIN)/python -m benchmarks.ocpp --json docs/benchmarks/ocpp.json

@@ -166,6 +166,8 @@ class Setpoints(StepMessage):
     """Policy that decided."""
     decision_ms: FiniteFloat = Field(ge=0)
     """Time the decision took [ms]."""
+    published_ns: int = Field(default=0, ge=0)
+    """time.time_ns() when the agent published them (for end-to-end latency; 0: not stated)."""
 
     @model_validator(mode="after")
     def _consistent(self) -> Setpoints:

@@ -51,7 +51,7 @@ SERVICE_SETTINGS: dict[str, type[BaseSettings]] = {
 }
 START_ORDER = ("router", "dso_feed", "cpo_agent", "csms", "simulator")
 """The CSMS gateway runs only when the chargers are reached through OCPP (`StackConfig.chargers_via`)."""
-RESULT_FILES = ("*.log", "summary.json", "power_kw.npy", "vm_pu.npy", "voltage_*.png")
+RESULT_FILES = ("*.log", "summary.json", "csms_summary.json", "power_kw.npy", "vm_pu.npy", "voltage_*.png")
 """What a stack run writes into its folder (removed when the next one starts there)."""
 
 

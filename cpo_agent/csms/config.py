@@ -36,3 +36,6 @@ class CsmsSettings(StackSettings):
     """Prometheus /metrics port; 0: none (the launcher uses 9103)."""
     max_frame_bytes: int = Field(default=65536, gt=0)
     """Largest OCPP frame accepted; a larger one closes that charge point's connection (counted)."""
+    summary_dir: Path | None = None
+    """Where to write csms_summary.json at the end: per step, profiles sent and accepted and the time from the
+    agent publishing the setpoints to every SetChargingProfile answered; what was refused and counted."""

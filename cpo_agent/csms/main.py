@@ -8,8 +8,10 @@ step, send every running transaction its SetChargingProfile and wait for the ans
 from __future__ import annotations
 
 import asyncio
+import json
 import logging
 import threading
+import time
 from collections import Counter, deque
 from typing import Any
 
@@ -64,6 +66,8 @@ class Bridge:
         self.rejected: Counter[str] = Counter()
         self.steer_seconds: deque[float] = deque(maxlen=100_000)
         self.late_setpoints = 0
+        self.steps: deque[dict[str, Any]] = deque(maxlen=10_000)
+        """Per steered step: profiles sent and accepted, steering time, setpoints published -> all answered."""
         """Setpoints of a step the site had already left (it does not wait when no EV is connected)."""
 
     async def handle(self, received: Received) -> None:
@@ -100,6 +104,18 @@ class Bridge:
             raise codec.MessageError("stale_step", f"setpoints of step {setpoints.step}; {at}")
         report = await self.gateway.steer(setpoints)
         self.steer_seconds.append(report.seconds)
+        answered_ns = time.time_ns()
+        self.steps.append(
+            {
+                "step": report.step,
+                "profiles": report.sent,
+                "accepted": report.accepted,
+                "steer_ms": report.seconds * 1000.0,
+                "published_to_answered_ms": (answered_ns - setpoints.published_ns) / 1e6
+                if setpoints.published_ns
+                else None,
+            }
+        )
         log.debug(
             "step %d: %d/%d profiles accepted in %.1f ms",
             report.step,
@@ -155,6 +171,10 @@ async def serve(settings: CsmsSettings, stop: threading.Event) -> dict[str, Any]
         "clipped": {f"{cp}:{r}": n for (cp, r), n in gateway.counts.clipped.items()},
     }
     log.info("stopped; %s", summary)
+    if settings.summary_dir is not None:
+        settings.summary_dir.mkdir(parents=True, exist_ok=True)
+        payload = summary | {"steps": list(bridge.steps)}
+        (settings.summary_dir / "csms_summary.json").write_text(json.dumps(payload, indent=1))
     return summary
 
 

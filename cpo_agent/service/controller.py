@@ -252,6 +252,7 @@ class Controller:
             mode=mode,
             policy=self.policy.name,
             decision_ms=elapsed_ms,
+            published_ns=time.time_ns(),
         )
         dt_h = fleet.step_minutes / 60.0
         charge_kw, discharge_kw = float(power[power > 0].sum()), float(-power[power < 0].sum())

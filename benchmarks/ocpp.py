@@ -1,0 +1,117 @@
+"""The OCPP path under load: the whole stack with the chargers behind the CSMS gateway, one emulated OCPP charge
+point per charger on loopback, an accelerated replayed day.
+
+    python -m benchmarks.ocpp --json docs/benchmarks/ocpp.json
+
+Per step with at least one running transaction: the time from the agent publishing its setpoints (their
+``published_ns``) to every SetChargingProfile of that step answered (the CSMS's own clock on the same machine;
+``csms_summary.json``), p50 and p99; the gateway's peak resident memory (VmHWM) and the day's wall time. Cases:
+34-bus with 150 charge points and 123-bus with 500, each twice in the same run, over ``wss://`` (TLS, basic auth,
+the default) and over plain ``ws://`` (``--insecure``): ``tls_over_plain_p99`` is their ratio. The bar of the
+issue is p99 <= 100 ms at 500 charge points; the numbers say whether this machine meets it.
+"""
+
+from __future__ import annotations
+
+import json
+import tempfile
+import time
+from pathlib import Path
+from typing import Annotated, Any
+
+import numpy as np
+import typer
+
+from benchmarks.common import machine, write_json
+from cpo_agent.progress import progress
+from services.stack import LocalStack, StackConfig
+from simulator.runtime import set_threads
+
+app = typer.Typer(add_completion=False, pretty_exceptions_enable=False)
+
+
+def peak_memory_mb(pid: int) -> float:
+    """VmHWM of a process [MiB] (Linux)."""
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmHWM:"):
+            return int(line.split()[1]) / 1024.0
+    return float("nan")
+
+
+def measure(feeder: str, chargers: int, steps: int, work: Path, port: int, *, insecure: bool) -> dict[str, Any]:
+    config = StackConfig(
+        out=work / f"{feeder}-{'ws' if insecure else 'wss'}",
+        insecure=insecure,
+        feeder=feeder,
+        chargers=chargers,
+        steps=steps,
+        chargers_via="ocpp",
+        router_port=port,
+        http_port=port + 1,
+        csms_port=port + 2,
+        extra={"simulator": {"setpoint_timeout_s": 10.0}, "csms": {"profile_timeout_s": 10.0}},
+    )
+    with LocalStack(config) as stack:
+        stack.start_all()
+        started = time.monotonic()
+        summary = stack.wait_simulator(timeout_s=1800)
+        day_wall_s = time.monotonic() - started
+        memory_mb = peak_memory_mb(stack.processes["csms"].pid)
+    csms = json.loads((config.out / "csms_summary.json").read_text())
+    steered = [s for s in csms["steps"] if s["profiles"] > 0 and s["published_to_answered_ms"] is not None]
+    latency = np.array([s["published_to_answered_ms"] for s in steered])
+    steer = np.array([s["steer_ms"] for s in steered])
+    profiles = np.array([s["profiles"] for s in steered])
+    return {
+        "feeder": feeder,
+        "charge_points": chargers,
+        "link": "ws:// (insecure)" if insecure else "wss:// (TLS, basic auth)",
+        "steps": steps,
+        "steered_steps": len(steered),
+        "profiles_per_step_median": int(np.median(profiles)),
+        "profiles_per_step_max": int(profiles.max()),
+        "p50_ms": round(float(np.percentile(latency, 50)), 2),
+        "p99_ms": round(float(np.percentile(latency, 99)), 2),
+        "max_ms": round(float(latency.max()), 2),
+        "steer_only_p50_ms": round(float(np.percentile(steer, 50)), 2),
+        "steer_only_p99_ms": round(float(np.percentile(steer, 99)), 2),
+        "profiles_not_accepted": sum(csms["profile_failures"].values()),
+        "gateway_peak_rss_mib": round(memory_mb, 1),
+        "day_wall_s": round(day_wall_s, 1),
+        "missed_setpoints": summary["missed_setpoints"],
+    }
+
+
+@app.command()
+def main(
+    json_path: Annotated[Path | None, typer.Option("--json", help="write the results here")] = None,
+    steps: Annotated[int, typer.Option(help="steps of the replayed day")] = 96,
+    port: Annotated[int, typer.Option(help="first of the loopback ports used")] = 7610,
+) -> None:
+    set_threads(1)
+    results = []
+    with tempfile.TemporaryDirectory() as work:
+        for k, (feeder, chargers) in enumerate((("34bus", 150), ("123bus", 500))):
+            pair = {}
+            for j, insecure in enumerate(progress((False, True), desc=f"ocpp {feeder}/{chargers}", unit="runs")):
+                r = pair[insecure] = measure(
+                    feeder, chargers, steps, Path(work), port + 8 * k + 4 * j, insecure=insecure
+                )
+                print(
+                    f"{chargers} charge points over {r['link']}: setpoints published -> every profile answered "
+                    f"p50 {r['p50_ms']} ms, p99 {r['p99_ms']} ms (max {r['max_ms']}; steering alone p99 "
+                    f"{r['steer_only_p99_ms']} ms) over {r['steered_steps']} steps of up to "
+                    f"{r['profiles_per_step_max']} profiles; gateway peak RSS {r['gateway_peak_rss_mib']} MiB; "
+                    f"day {r['day_wall_s']} s"
+                )
+                results.append(r)
+            ratio = pair[False]["p99_ms"] / max(pair[True]["p99_ms"], 1e-9)
+            pair[False]["tls_over_plain_p99"] = round(ratio, 2)
+            print(f"{chargers} charge points: wss / ws p99 = {ratio:.2f}")
+    write_json(
+        str(json_path) if json_path else None, {"machine": machine(), "bar_p99_ms_at_500": 100, "results": results}
+    )
+
+
+if __name__ == "__main__":
+    app()
