@@ -2,7 +2,8 @@
 
     python -m cpo_agent.curves --run pi_td3=runs/pi_td3-s0 --run td3=runs/td3-s0 --out docs/figures/convergence.png
 
-Several ``--run`` entries with the same label are averaged (mean over seeds, on the common evaluation points).
+Several ``--run`` entries with the same label are averaged (mean over seeds, on the common evaluation points), with
+a band of ± one sd over the seeds.
 """
 
 from __future__ import annotations
@@ -52,12 +53,16 @@ def main(
     figure, (by_steps, by_time) = plt.subplots(1, 2, figsize=(11, 4), sharey=True)
     for label, runs in groups.items():
         points = min(len(r["env_steps"]) for r in runs)
-        reward = np.mean([r["mean_reward"][:points] for r in runs], axis=0)
+        rewards = np.array([r["mean_reward"][:points] for r in runs])
+        reward = rewards.mean(axis=0)
         steps = runs[0]["env_steps"][:points]
         wall = np.mean([r["wall_s"][:points] for r in runs], axis=0) / 60
-        suffix = f" ({len(runs)} seeds)" if len(runs) > 1 else ""
-        by_steps.plot(steps, reward, marker=".", label=label + suffix)
-        by_time.plot(wall, reward, marker=".", label=label + suffix)
+        suffix = f" ({len(runs)} seeds, ± sd)" if len(runs) > 1 else ""
+        for axis, x in ((by_steps, steps), (by_time, wall)):
+            (line,) = axis.plot(x, reward, marker=".", label=label + suffix)
+            if len(runs) > 1:
+                sd = rewards.std(axis=0, ddof=1)
+                axis.fill_between(x, reward - sd, reward + sd, color=line.get_color(), alpha=0.2)
     by_steps.set_xlabel("environment steps (transitions)")
     by_time.set_xlabel("training wall-clock [min]")
     by_steps.set_ylabel("mean validation reward")

@@ -1,5 +1,11 @@
 """Figures are drawn from evaluation JSON alone."""
 
+import json
+
+import pytest
+import typer
+
+from cpo_agent import seeds
 from cpo_agent.scale_plots import PANELS, violin_figure
 
 
@@ -14,3 +20,24 @@ def test_violin_figure_from_an_evaluation_json(tmp_path):
     }
     path = violin_figure(payload, tmp_path / "out" / "metrics_violin.png")
     assert path.exists() and path.stat().st_size > 10_000
+
+
+def test_seed_tables_average_per_seed_means_and_refuse_mixed_scenarios(tmp_path):
+
+    def evaluation(name, rewards, *, seed=7, load=1.0):
+        rows = [{metric: float(r) for metric, _, _ in seeds.METRICS} for r in rewards]
+        payload = {"feeder": "34bus", "seed": seed, "chargers": 150, "load_multiplier": load, "scenario_file": None}
+        path = tmp_path / f"{name}.json"
+        path.write_text(json.dumps(payload | {"policies": {"pi_td3": {"scenarios": rows}}}))
+        return path
+
+    runs = [("A", evaluation("a1", [1, 3])), ("A", evaluation("a2", [5, 7])), ("A", evaluation("a3", [9, 11]))]
+    rows = seeds.aggregate([*runs, ("B", evaluation("b1", [0, 0], load=1.1))])
+    a, b = rows
+    assert a["per_seed"]["total_reward"] == [2.0, 6.0, 10.0] and a["mean"]["total_reward"] == 6.0
+    assert a["sd"]["total_reward"] == pytest.approx(4.0) and a["seeds"] == 3  # sd over seeds, ddof 1
+    assert a["per_scenario_reward_mean_over_seeds"] == [5.0, 7.0]
+    assert b["load_multiplier"] == 1.1 and b["sd"]["total_reward"] == 0.0
+    assert "| A | 1 | 3 |" in seeds.markdown(rows)
+    with pytest.raises(typer.BadParameter, match="different scenarios"):
+        seeds.aggregate([runs[0], ("A", evaluation("a4", [1, 2], seed=8))])
