@@ -271,7 +271,7 @@ class LocalStack:
         self._sessions.clear()
         times: dict[str, float] = {}
         errors = []
-        for service in reversed(START_ORDER):  # every service that may run, whichever were started
+        for service in reversed(self.config.services):
             try:
                 times[service] = self.stop(service)
             except StackError as exc:

@@ -286,13 +286,17 @@ def test_agent_refuses_a_policy_of_another_shape_with_a_clear_error(tmp_path, re
     assert "no checkpoint for 'pi_td3' on 34bus with 151 chargers" in log and "Traceback" not in log
 
 
-def test_real_time_stack_stops_within_seconds_on_sigterm(tmp_path, replay):
+@pytest.mark.parametrize("chargers_via", ["zenoh", "ocpp"])
+def test_real_time_stack_stops_within_seconds_on_sigterm(tmp_path, replay, chargers_via):
     path, _ = replay
-    with LocalStack(stack_config(tmp_path, path, step_seconds=900.0, days=0)) as stack:
+    config = stack_config(tmp_path, path, step_seconds=900.0, days=0, chargers_via=chargers_via, csms_port=free_port())
+    with LocalStack(config) as stack:
         stack.start_all()
         wait_status(stack, lambda s: s["step"] == 0)  # step 0 decided; the next one is 15 minutes away
         times = stack.stop_all()
-    assert set(times) == {"router", "dso_feed", "cpo_agent", "simulator"}
+    assert set(times) == {"router", "dso_feed", "cpo_agent", "simulator"} | (
+        {"csms"} if chargers_via == "ocpp" else set()
+    )
     assert max(times.values()) < 5.0, times
 
 
