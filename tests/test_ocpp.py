@@ -280,3 +280,27 @@ def test_credentials_files_carry_what_an_external_charge_point_needs(issued, tmp
     assert card["password"] not in registry and all(c["password"] not in registry for c in site)
     with pytest.raises(ValueError, match="not chargers"):
         charge_points.issue(tmp_path / "x", range(3), external=[7], url=h.url, ca_file=None)
+
+
+def test_the_gateway_metrics_name_every_counter_by_charge_point_and_reason(issued, tmp_path):
+    from prometheus_client import generate_latest
+
+    from cpo_agent.csms.metrics import registry_for
+
+    async def scenario():
+        async with Harness(issued, tmp_path, charging_only=[1], rejects=[4]) as h:
+            await h.step(0, PRESENT, ENERGY, LEFT, [-2.0] * N, arrivals=[0, 1, 2, 4])
+            return h
+
+    h = asyncio.run(scenario())
+    text = generate_latest(registry_for(h.gateway, [0.02, 0.04], {"stale_step": 1})).decode()
+    for line in (
+        'v2g_ocpp_requests_total{action="SetChargingProfile",charge_point="CP0000",result="Accepted"} 1.0',
+        'v2g_ocpp_profile_failures_total{charge_point="CP0004",reason="Rejected"} 1.0',
+        'v2g_ocpp_discharge_clipped_total{charge_point="CP0001",reason="ocpp2.0.1_no_discharge"} 1.0',
+        'v2g_ocpp_charge_point_connected{charge_point="CP0005"} 0.0',
+        "v2g_ocpp_ev_sessions 4.0",
+        'v2g_ocpp_steer_seconds_bucket{le="0.025"} 1.0',
+        'v2g_rejected_messages_total{reason="stale_step"} 1.0',
+    ):
+        assert line in text, line
