@@ -76,10 +76,12 @@ def compare_offline(stack: LocalStack, online: Any) -> str:
     from cpo_agent.registry import load_policy
     from simulator.runtime import set_threads
     from simulator.scenario_source import ScenarioSource
+    from simulator.service.site_day import without_ports
 
     set_threads(1)
     source = ScenarioSource(**stack.config.stack_settings().replay_case())
-    day = source.day(0)
+    # The peers see the day the stack replayed: no scenario EV at the ports left to external charge points.
+    day = without_ports(source.day(0), stack.config.external_charge_points)
     peers = [
         evaluate_policy(
             load_policy(name, feeder=source.feeder, n_chargers=day.n_chargers),

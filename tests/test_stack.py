@@ -745,3 +745,23 @@ def test_an_external_charge_point_on_a_reserved_port_is_steered_and_its_power_re
         previous += applied[k] == pytest.approx(latest[-1], abs=1e-6)
     assert previous >= len(reported) - 5
     assert summary["missed_setpoints"] == 0
+
+
+def test_the_launcher_runs_the_day_through_ocpp_and_prints_the_csms_url(tmp_path, replay):
+    import subprocess
+    import sys
+
+    path, day = replay
+    ports = [free_port() for _ in range(6)]
+    command = [
+        sys.executable, "-m", "services.launch", "--out", str(tmp_path / "demo"), "--scenario-file", str(path),
+        "--scenario-index", "0", "--router-port", str(ports[0]), "--http-port", str(ports[1]),
+        "--csms-port", str(ports[2]), "--csms-metrics-port", str(ports[3]), "--feed-metrics-port", str(ports[4]),
+        "--simulator-metrics-port", str(ports[5]),
+    ]  # fmt: skip
+    done = subprocess.run(command, capture_output=True, text=True, timeout=300, check=False)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert f"CSMS (OCPP 2.0.1/2.1) at wss://127.0.0.1:{ports[2]}/ocpp/<charge point id>" in done.stdout
+    assert f"replayed {day.n_steps} steps" in done.stdout and "steps without setpoints: 0" in done.stdout
+    assert "| pi_td3 (online, OCPP) |" in done.stdout
+    assert sorted(p.name for p in (tmp_path / "demo" / "charge_points").iterdir()) == ["registry.json", "site.json"]
