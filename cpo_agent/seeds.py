@@ -78,6 +78,23 @@ def aggregate(runs: list[tuple[str, Path]]) -> list[dict[str, Any]]:
     return rows
 
 
+def check_bound(rows: list[dict[str, Any]], path: Path, policy: str = "oracle") -> None:
+    """Add to each row scored on the same scenarios as ``policy`` in ``path`` (a multi-policy evaluation JSON) on
+    how many scenarios any of its seeds beats that policy (for the oracle: must be 0)."""
+    data = json.loads(path.read_text())
+    scenarios = data["policies"][policy]["scenarios"]
+    case = (data["feeder"], data["seed"], data["chargers"], data["load_multiplier"], len(scenarios))
+    bound = np.array([s["total_reward"] for s in scenarios])
+    for row in rows:
+        if (row["feeder"], row["evaluation_seed"], row["chargers"], row["load_multiplier"], row["scenarios"]) != case:
+            continue
+        above = np.zeros(bound.size, dtype=bool)
+        for file in row["files"]:
+            _, metrics = read(Path(file))
+            above |= metrics["total_reward"] > bound + 1e-6
+        row[f"{policy}_beaten_on_scenarios"] = int(above.sum())
+
+
 def markdown(rows: list[dict[str, Any]]) -> str:
     """The rows as a Table-II-style Markdown table, mean ± sd over seeds."""
     header = "| Algorithm | load | seeds | " + " | ".join(title for _, title, _ in METRICS) + " |"
@@ -95,6 +112,9 @@ def markdown(rows: list[dict[str, Any]]) -> str:
 def main(
     run: Annotated[list[str], typer.Option(help="LABEL=EVALUATION_JSON, one per seed; repeat the label")],
     json_path: Annotated[Path | None, typer.Option("--json", help="write rows (per-seed values included) here")] = None,
+    bound: Annotated[
+        Path | None, typer.Option(help="an evaluation JSON with an oracle row on the same scenarios, to check against")
+    ] = None,
 ) -> None:
     """Print mean ± sd over seeds for each label (and load multiplier)."""
     runs = []
@@ -105,6 +125,12 @@ def main(
         runs.append((label, Path(file)))
     rows = aggregate(runs)
     print(markdown(rows))
+    if bound is not None:
+        check_bound(rows, bound)
+        for row in rows:
+            if "oracle_beaten_on_scenarios" in row:
+                n = row["oracle_beaten_on_scenarios"]
+                print(f"{row['label']}: a seed beats the oracle on {n} of {row['scenarios']} scenarios")
     if json_path is not None:
         json_path.parent.mkdir(parents=True, exist_ok=True)
         json_path.write_text(

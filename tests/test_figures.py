@@ -39,5 +39,10 @@ def test_seed_tables_average_per_seed_means_and_refuse_mixed_scenarios(tmp_path)
     assert a["per_scenario_reward_mean_over_seeds"] == [5.0, 7.0]
     assert b["load_multiplier"] == 1.1 and b["sd"]["total_reward"] == 0.0
     assert "| A | 1 | 3 |" in seeds.markdown(rows)
+    oracle_rows = [{"total_reward": r} for r in (4.0, 100.0)]  # below seed a2's first scenario (5)
+    payload = {"feeder": "34bus", "seed": 7, "chargers": 150, "load_multiplier": 1.0, "scenario_file": None}
+    (tmp_path / "table.json").write_text(json.dumps(payload | {"policies": {"oracle": {"scenarios": oracle_rows}}}))
+    seeds.check_bound(rows, tmp_path / "table.json")
+    assert a["oracle_beaten_on_scenarios"] == 1 and "oracle_beaten_on_scenarios" not in b  # b: another load
     with pytest.raises(typer.BadParameter, match="different scenarios"):
         seeds.aggregate([runs[0], ("A", evaluation("a4", [1, 2], seed=8))])
