@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 # Line coverage of simulator, cpo_agent, services and dso_feed (service processes included) measured by
 # `make test` when the floor was set; raise it when coverage rises.
-COVERAGE_FLOOR := 89
+COVERAGE_FLOOR := 90
 
 .PHONY: demo test test-fast lint bench
 

@@ -522,7 +522,10 @@ def test_the_dashboard_shows_live_data_in_a_real_browser_and_asks_no_other_host(
     with LocalStack(config) as stack, HeadlessChromium() as browser:
         stack.start_all()
         browser.navigate(stack.url("/"), settle_s=2.0)
-        first = int(browser.evaluate("document.getElementById('step').textContent"))
+        deadline = time.monotonic() + 60  # a loaded machine may take a while to decide the first step
+        while (first := int(browser.evaluate("document.getElementById('step').textContent"))) < 0:
+            assert time.monotonic() < deadline, "the dashboard never showed a decided step"
+            browser.wait(0.5)
         browser.wait(2.0)
         later = int(browser.evaluate("document.getElementById('step').textContent"))
         plots = browser.evaluate("document.querySelectorAll('.main-svg').length")
