@@ -304,3 +304,32 @@ def test_the_gateway_metrics_name_every_counter_by_charge_point_and_reason(issue
         'v2g_rejected_messages_total{reason="stale_step"} 1.0',
     ):
         assert line in text, line
+
+
+def test_a_charge_point_that_never_answers_is_counted_unanswered_and_holds_up_no_one(issued, tmp_path):
+    started = {
+        "eventType": "Started", "timestamp": "2020-08-03T05:00:00.000Z", "triggerReason": "CablePluggedIn",
+        "seqNo": 1, "transactionInfo": {"transactionId": "mute-1"},
+        "meterValue": [
+            {"timestamp": "2020-08-03T05:00:00.000Z", "sampledValue": [{"value": 50.0, "measurand": "SoC"}]}
+        ],
+    }  # fmt: skip
+
+    async def scenario():
+        async with Harness(issued, tmp_path) as h:
+            h.gateway.profile_timeout_s = 0.5
+            cred = h.credentials[5]
+            async with open_as(h, cred.charge_point_id, basic(cred.charge_point_id, cred.password)) as mute:
+                await mute.send(json.dumps([2, "s1", "TransactionEvent", started]))
+                assert json.loads(await mute.recv())[0] == 3
+                for port in h.gateway.ports.values():
+                    if port.connection is not None:
+                        port.connection._response_timeout = 0.5
+                _, report, profiles = await h.step(0, PRESENT, ENERGY, LEFT, [3.0] * N, arrivals=[0, 1, 2, 4])
+                request = json.loads(await mute.recv())  # the profile it will never answer
+            return h, report, profiles, request
+
+    h, report, profiles, request = asyncio.run(scenario())
+    assert request[2] == "SetChargingProfile" and request[3]["chargingProfile"]["transactionId"] == "mute-1"
+    assert report.sent == 5 and report.accepted == 4 and sorted(profiles) == [0, 1, 2, 4]
+    assert h.gateway.counts.profile_failures == {("CP0005", "unanswered"): 1}
