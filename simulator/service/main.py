@@ -8,6 +8,7 @@ the charging profiles they received, plus the power external charge points repor
 
 from __future__ import annotations
 
+import gc
 import json
 import logging
 import threading
@@ -161,6 +162,7 @@ class OcppSite:
         )
         self.loop = LoopThread()
         self.loop.run(self.site.connect_all(now=world.time.to_pydatetime()), timeout_s=120)
+        gc.freeze()  # connected charge points live all day: keep full collections off them (as the CSMS does)
         self.metered: dict[int, float] = {}
 
     def step(self, session: ZenohSession, world: SiteDay, keys: Keys, tally: Tally) -> Any:
