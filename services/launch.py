@@ -32,6 +32,8 @@ from services.settings import INSECURE_WARNING
 from services.stack import LocalStack, StackConfig, StackError
 
 app = typer.Typer(add_completion=False, pretty_exceptions_enable=False)
+EXTERNAL_STEP_SECONDS = 1.0
+"""Default wall seconds per step when real charge points take part (``--external-charge-points``)."""
 
 
 def parse_chargers(text: str) -> tuple[int, ...]:
@@ -120,7 +122,10 @@ def main(
     scenario_file: Annotated[Path | None, typer.Option(help="a frozen .npz replay instead of the seed")] = None,
     policy: Annotated[str, typer.Option(help="any step-by-step policy of the evaluation CLI")] = "pi_td3",
     checkpoint: Annotated[Path | None, typer.Option(help="instead of the shipped policy")] = None,
-    step_seconds: Annotated[float, typer.Option(help="wall seconds per step; 0 = as fast as possible")] = 0.0,
+    step_seconds: Annotated[
+        float | None,
+        typer.Option(help="wall seconds per step; 0 = as fast as possible (default; 1 with external charge points)"),
+    ] = None,
     realtime: Annotated[bool, typer.Option(help="15 minutes per step, until stopped")] = False,
     router_port: Annotated[int, typer.Option(help="zenoh router port on 127.0.0.1")] = 7447,
     http_port: Annotated[int, typer.Option(help="status API port on 127.0.0.1")] = 8000,
@@ -149,6 +154,8 @@ def main(
         raise typer.BadParameter("--external-charge-points needs --chargers-via ocpp")
     if external and csms_metrics_port == 0:
         raise typer.BadParameter("--external-charge-points needs the CSMS's /metrics (--csms-metrics-port)")
+    # Hardware in the loop needs time to answer: a second per step unless told otherwise (the day takes 96 s).
+    pace = step_seconds if step_seconds is not None else (EXTERNAL_STEP_SECONDS if external else 0.0)
     config = StackConfig(
         out=out,
         feeder=feeder,
@@ -159,7 +166,7 @@ def main(
         scenario_file=scenario_file,
         policy=policy,
         checkpoint=checkpoint,
-        step_seconds=REAL_TIME_STEP_SECONDS if realtime else step_seconds,
+        step_seconds=REAL_TIME_STEP_SECONDS if realtime else pace,
         days=0 if realtime else 1,
         router_port=router_port,
         http_port=http_port,
