@@ -1,4 +1,4 @@
-# One image for the three services; each container runs its own `python -m ...` (see docker-compose.yml).
+# One image for every service (DSO feed, agent, CSMS gateway, simulator); each container runs its own `python -m ...` (see docker-compose.yml).
 FROM python:3.11.7-slim
 WORKDIR /app
 ENV PYTHONUNBUFFERED=1 PIP_DISABLE_PIP_VERSION_CHECK=1

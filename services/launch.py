@@ -1,4 +1,4 @@
-"""The main job: start a zenoh router and the three services locally, replay one simulated day accelerated with
+"""The main job: start a zenoh router and the services (DSO feed, agent, CSMS gateway, simulator) locally, replay one simulated day accelerated with
 the shipped PI-TD3 policy, then print the day's metrics next to CAFAP's and No Charging's on the same day
 (evaluated offline) and write plots.
 

@@ -1,4 +1,4 @@
-"""The local stack as real processes: a zenoh router and the three services, each started with the same
+"""The local stack as real processes: a zenoh router and the services (the CSMS gateway on the OCPP path), each started with the same
 command as its container in ``deploy/docker-compose.yml`` (`SERVICE_COMMANDS`), configured by environment.
 
 The environment of every service is derived from that service's own settings class (`SERVICE_SETTINGS`): a
