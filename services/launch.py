@@ -1,5 +1,5 @@
-"""The main job: start a zenoh router and the services (DSO feed, agent, CSMS gateway, simulator) locally, replay one simulated day accelerated with
-the shipped PI-TD3 policy, then print the day's metrics next to CAFAP's and No Charging's on the same day
+"""The main job: start a zenoh router and the services (DSO feed, agent, CSMS gateway, simulator) locally, replay
+one simulated day accelerated with the shipped PI-TD3 policy, then print the day's metrics next to CAFAP's and No Charging's on the same day
 (evaluated offline) and write plots.
 
     python -m services.launch                       # one day, as fast as the stack runs, chargers on OCPP
