@@ -1,6 +1,6 @@
 """The main job: start a zenoh router and the services (DSO feed, agent, CSMS gateway, simulator) locally, replay
-one simulated day accelerated with the shipped PI-TD3 policy, then print the day's metrics next to CAFAP's and No Charging's on the same day
-(evaluated offline) and write plots.
+one simulated day accelerated with the shipped PI-TD3 policy, then print the day's metrics next to CAFAP's and
+No Charging's on the same day (evaluated offline) and write plots.
 
     python -m services.launch                       # one day, as fast as the stack runs, chargers on OCPP
     python -m services.launch --chargers-via zenoh  # the direct path: setpoints straight to the simulator

@@ -1,5 +1,6 @@
 """The local stack as real processes: a zenoh router and the services (the CSMS gateway on the OCPP path), each
-started with the same command as its container in ``deploy/docker-compose.yml`` (`SERVICE_COMMANDS`), configured by environment.
+started with the same command as its container in ``deploy/docker-compose.yml`` (`SERVICE_COMMANDS`), configured
+by environment.
 
 The environment of every service is derived from that service's own settings class (`SERVICE_SETTINGS`): a
 `StackConfig` field goes to each service whose settings have a field of the same name, `extra` adds
