@@ -2,13 +2,21 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from typing import Any
 
 from prometheus_client import CollectorRegistry
 from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, HistogramMetricFamily
 
 from .gateway import Gateway
+
+
+def counter(name: str, documentation: str, labels: list[str], counts: Mapping[Any, int]) -> CounterMetricFamily:
+    """One counter family from a Counter keyed by a label value or a tuple of them (in ``labels`` order)."""
+    family = CounterMetricFamily(name, documentation, labels=labels)
+    for key, n in sorted(counts.items()):
+        family.add_metric(list(key) if isinstance(key, tuple) else [key], n)
+    return family
 
 
 class GatewayCollector:
@@ -19,48 +27,32 @@ class GatewayCollector:
 
     def collect(self) -> Iterator[Any]:
         counts = self.gateway.counts
-        requests = CounterMetricFamily(
+        yield counter(
             "v2g_ocpp_requests",
             "OCPP requests either way by charge point, action and result.",
-            labels=["charge_point", "action", "result"],
+            ["charge_point", "action", "result"],
+            counts.requests,
         )
-        for (cp, action, result), n in sorted(counts.requests.items()):
-            requests.add_metric([cp, action, result], n)
-        yield requests
-        refused = CounterMetricFamily(
-            "v2g_ocpp_refused_connections", "Connections refused by reason.", labels=["reason"]
-        )
-        for reason, n in sorted(counts.refused.items()):
-            refused.add_metric([reason], n)
-        yield refused
-        failures = CounterMetricFamily(
+        yield counter("v2g_ocpp_refused_connections", "Connections refused by reason.", ["reason"], counts.refused)
+        yield counter(
             "v2g_ocpp_profile_failures",
             "SetChargingProfile not accepted, by charge point and reason.",
-            labels=["charge_point", "reason"],
+            ["charge_point", "reason"],
+            counts.profile_failures,
         )
-        for (cp, reason), n in sorted(counts.profile_failures.items()):
-            failures.add_metric([cp, reason], n)
-        yield failures
-        clipped = CounterMetricFamily(
+        yield counter(
             "v2g_ocpp_discharge_clipped",
             "Discharge setpoints sent as 0 W, by charge point and reason.",
-            labels=["charge_point", "reason"],
+            ["charge_point", "reason"],
+            counts.clipped,
         )
-        for (cp, reason), n in sorted(counts.clipped.items()):
-            clipped.add_metric([cp, reason], n)
-        yield clipped
-        malformed = CounterMetricFamily(
+        yield counter(
             "v2g_ocpp_malformed_frames",
             "Frames answered with a CALLERROR, by charge point and error code.",
-            labels=["charge_point", "code"],
+            ["charge_point", "code"],
+            counts.malformed,
         )
-        for (cp, code), n in sorted(counts.malformed.items()):
-            malformed.add_metric([cp, code], n)
-        yield malformed
-        zenoh = CounterMetricFamily("v2g_rejected_messages", "Zenoh messages rejected per reason.", labels=["reason"])
-        for reason, n in sorted(self.rejected.items()):
-            zenoh.add_metric([reason], n)
-        yield zenoh
+        yield counter("v2g_rejected_messages", "Zenoh messages rejected per reason.", ["reason"], self.rejected)
         ports = self.gateway.ports.values()
         connected = GaugeMetricFamily("v2g_ocpp_connected_charge_points", "Charge points connected now.")
         connected.add_metric([], sum(p.connection is not None for p in ports))
