@@ -20,18 +20,9 @@ from typing import Annotated, Any
 import numpy as np
 import typer
 
-app = typer.Typer(add_completion=False, pretty_exceptions_enable=False)
+from cpo_agent.evaluation import METRICS
 
-METRICS = (
-    ("costs_eur", "Costs [€]", "{:.0f}"),
-    ("user_satisfaction_pct", "User satisfaction [%]", "{:.1f}"),
-    ("voltage_violations_per_bus", "Total V.V. per bus [-]", "{:.1f}"),
-    ("voltage_violation_steps", "Total V.V. per step [-]", "{:.1f}"),
-    ("voltage_violation_pu", "Voltage violation [p.u.]", "{:.3f}"),
-    ("energy_charged_mwh", "Tot. energy ch. [MWh]", "{:.2f}"),
-    ("energy_discharged_mwh", "Tot. energy dis. [MWh]", "{:.2f}"),
-    ("total_reward", "Total reward [-]", "{:.4g}"),
-)
+app = typer.Typer(add_completion=False, pretty_exceptions_enable=False)
 
 
 def read(path: Path) -> tuple[tuple[Any, ...], dict[str, np.ndarray]]:

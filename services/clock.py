@@ -1,10 +1,11 @@
 """The simulated clock's pace: one 15-minute step per ``step_seconds`` of wall time (900 is real time), or, with
-0, each step as soon as the previous one is done (accelerated replay)."""
+0, each step as soon as the previous one is done (accelerated replay); and how OCPP writes its timestamps."""
 
 from __future__ import annotations
 
 import threading
 import time
+from datetime import UTC, datetime
 
 REAL_TIME_STEP_SECONDS = 900.0
 
@@ -25,3 +26,14 @@ class StepClock:
             return False
         self._next = max(self._next + self.step_seconds, time.monotonic())
         return True
+
+
+def ocpp_timestamp(moment: datetime) -> str:
+    """An OCPP timestamp: UTC, milliseconds, ``Z`` (what the CSMS and the emulated charge points send)."""
+    return moment.astimezone(UTC).strftime("%Y-%m-%dT%H:%M:%S.%f")[:-3] + "Z"
+
+
+def parse_ocpp_timestamp(text: str) -> datetime:
+    """An OCPP timestamp as an aware datetime (``Z`` or an offset; one without either is taken as UTC)."""
+    moment = datetime.fromisoformat(text.replace("Z", "+00:00"))
+    return moment if moment.tzinfo is not None else moment.replace(tzinfo=UTC)

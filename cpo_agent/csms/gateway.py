@@ -20,7 +20,7 @@ import json
 import logging
 import time
 from collections import Counter
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from datetime import UTC, datetime, timedelta
 from typing import Any
 
@@ -35,6 +35,7 @@ from websockets.asyncio.server import ServerConnection
 from websockets.exceptions import ConnectionClosed
 
 from services.charge_points import RegistryEntry, verify_password
+from services.clock import ocpp_timestamp, parse_ocpp_timestamp
 from services.schemas import Clock, FleetTelemetry, MeteredPower, Setpoints
 from simulator.fleet import EVParameters
 
@@ -48,17 +49,6 @@ SUBPROTOCOLS = ("ocpp2.1", "ocpp2.0.1")
 PATH_PREFIX = "/ocpp/"
 BIDIRECTIONAL_TRANSFERS = {"AC_BPT", "AC_BPT_DER", "DC_BPT", "DC_ACDP_BPT"}
 """OCPP 2.1 energy transfer modes with bidirectional power transfer."""
-
-
-def iso(moment: datetime) -> str:
-    """An OCPP timestamp: UTC, milliseconds, ``Z``."""
-    return moment.astimezone(UTC).strftime("%Y-%m-%dT%H:%M:%S.%f")[:-3] + "Z"
-
-
-def parse_time(text: str) -> datetime:
-    """An OCPP timestamp as an aware datetime (``Z`` or an offset)."""
-    moment = datetime.fromisoformat(text.replace("Z", "+00:00"))
-    return moment if moment.tzinfo is not None else moment.replace(tzinfo=UTC)
 
 
 class SimulatedClock:
@@ -191,14 +181,14 @@ class CsmsHandlers:
         self.port.booted = True
         log.info("%s boots (%s, %s %s)", self.id, reason, charging_station.get("vendor_name"), self._ocpp_version)
         return self._call_result.BootNotification(
-            current_time=iso(self.gateway.clock.now()),
+            current_time=ocpp_timestamp(self.gateway.clock.now()),
             interval=self.gateway.heartbeat_interval_s,
             status="Accepted",
         )
 
     @on("Heartbeat", skip_schema_validation=True)
     def on_heartbeat(self, **_: Any) -> Any:
-        return self._call_result.Heartbeat(current_time=iso(self.gateway.clock.now()))
+        return self._call_result.Heartbeat(current_time=ocpp_timestamp(self.gateway.clock.now()))
 
     @on("StatusNotification", skip_schema_validation=True)
     def on_status_notification(self, connector_status: str, **_: Any) -> Any:
@@ -218,7 +208,9 @@ class CsmsHandlers:
         meter_value: list[dict[str, Any]] | None = None,
         **_: Any,
     ) -> Any:
-        self.gateway.transaction_event(self.port, event_type, parse_time(timestamp), transaction_info, meter_value)
+        self.gateway.transaction_event(
+            self.port, event_type, parse_ocpp_timestamp(timestamp), transaction_info, meter_value
+        )
         return self._call_result.TransactionEvent()
 
     @on("MeterValues", skip_schema_validation=True)
@@ -379,7 +371,7 @@ class Gateway:
         if port.session is None:
             return
         if needs.get("departure_time"):
-            port.session.departure = parse_time(needs["departure_time"])
+            port.session.departure = parse_ocpp_timestamp(needs["departure_time"])
         transfers = {needs.get("requested_energy_transfer", "")} | set(needs.get("available_energy_transfer") or [])
         v2x = needs.get("v2x_charging_parameters") or {}
         bidirectional = bool(transfers & BIDIRECTIONAL_TRANSFERS) or float(v2x.get("max_discharge_power", 0)) > 0
@@ -422,13 +414,8 @@ class Gateway:
             steps_left=steps_left,
             arrivals=sorted(arrivals),
             departures=sorted(departures),
-            capacity_kwh=self.ev.capacity_kwh,
-            min_energy_kwh=self.ev.min_energy_kwh,
-            desired_energy_kwh=self.ev.desired_energy_kwh,
-            max_charge_kw=self.ev.max_charge_kw,
-            max_discharge_kw=self.ev.max_discharge_kw,
-            efficiency=self.ev.efficiency,
             step_minutes=clock.step_minutes,
+            **asdict(self.ev),
         )
 
     def metered(self, clock: Clock) -> MeteredPower:
@@ -459,7 +446,7 @@ class Gateway:
             period |= {"limit": watts}
         schedule = {
             "id": step + 1,
-            "start_schedule": iso(start),
+            "start_schedule": ocpp_timestamp(start),
             "duration": seconds,
             "charging_rate_unit": "W",
             "charging_schedule_period": [period],
@@ -516,4 +503,4 @@ class Gateway:
         return False
 
 
-__all__ = ["Counts", "EVSession", "Gateway", "Port", "SimulatedClock", "SteerReport", "iso"]
+__all__ = ["Counts", "EVSession", "Gateway", "Port", "SimulatedClock", "SteerReport"]

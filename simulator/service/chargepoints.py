@@ -32,6 +32,7 @@ from ocpp.routing import on
 from websockets.asyncio.client import ClientConnection, connect
 
 from services.charge_points import ChargePointCredentials
+from services.clock import ocpp_timestamp, parse_ocpp_timestamp
 from services.schemas import FleetTelemetry
 from simulator.fleet import EVParameters
 
@@ -43,10 +44,6 @@ ocpp.messages.ASYNC_VALIDATION = False
 VENDOR = "v2g-pi-td3"
 DC_MAX_VOLTAGE_V = 500
 """The emulated EVs' DC link (OCPP needs a maximum current and voltage; the power limit is what matters here)."""
-
-
-def iso(moment: datetime) -> str:
-    return moment.astimezone(UTC).strftime("%Y-%m-%dT%H:%M:%S.%f")[:-3] + "Z"
 
 
 @dataclass
@@ -81,7 +78,7 @@ class SiteChargePoint:
         emulated = self.emulated
         schedule = charging_profile["charging_schedule"]
         schedule = schedule[0] if isinstance(schedule, list) else schedule
-        start = datetime.fromisoformat(schedule["start_schedule"].replace("Z", "+00:00"))
+        start = parse_ocpp_timestamp(schedule["start_schedule"])
         period = schedule["charging_schedule_period"][0]
         accepted = (
             not emulated.rejects_profiles
@@ -154,7 +151,7 @@ class EmulatedChargePoint:
         status = "Occupied" if self.transaction_id else "Available"
         await self.call(
             self.handler._call.StatusNotification(
-                timestamp=iso(now), connector_status=status, evse_id=1, connector_id=1
+                timestamp=ocpp_timestamp(now), connector_status=status, evse_id=1, connector_id=1
             )
         )
 
@@ -198,7 +195,7 @@ class EmulatedChargePoint:
                 "unit_of_measure": {"unit": "Percent"},
             },
         ]
-        return [{"timestamp": iso(now), "sampled_value": samples}]
+        return [{"timestamp": ocpp_timestamp(now), "sampled_value": samples}]
 
     async def report(
         self,
@@ -220,7 +217,9 @@ class EmulatedChargePoint:
             await self.call(self._event(call, "Ended", "EVDeparted", now, self._meter(now, energy_kwh, 0.0)))
             self.transaction_id = None
             await self.call(
-                call.StatusNotification(timestamp=iso(now), connector_status="Available", evse_id=1, connector_id=1)
+                call.StatusNotification(
+                    timestamp=ocpp_timestamp(now), connector_status="Available", evse_id=1, connector_id=1
+                )
             )
             last_power_kw = 0.0
         if not present:
@@ -228,7 +227,9 @@ class EmulatedChargePoint:
         if self.transaction_id is None:
             self.transaction_id = uuid.uuid4().hex
             await self.call(
-                call.StatusNotification(timestamp=iso(now), connector_status="Occupied", evse_id=1, connector_id=1)
+                call.StatusNotification(
+                    timestamp=ocpp_timestamp(now), connector_status="Occupied", evse_id=1, connector_id=1
+                )
             )
             meter = self._meter(now, energy_kwh, 0.0)
             await self.call(self._event(call, "Started", "CablePluggedIn", now, meter))
@@ -245,7 +246,7 @@ class EmulatedChargePoint:
             info["stopped_reason"] = "EVDisconnected"
         return call.TransactionEvent(
             event_type=kind,
-            timestamp=iso(now),
+            timestamp=ocpp_timestamp(now),
             trigger_reason=trigger,
             seq_no=self.seq_no,
             transaction_info=info,
@@ -265,7 +266,7 @@ class EmulatedChargePoint:
             "energy_amount": round(wanted_wh),
             "state_of_charge": round(100.0 * energy_kwh / ev.capacity_kwh),
         }
-        needs: dict[str, Any] = {"requested_energy_transfer": "DC", "departure_time": iso(departure)}
+        needs: dict[str, Any] = {"requested_energy_transfer": "DC", "departure_time": ocpp_timestamp(departure)}
         if self.version == "ocpp2.1":
             needs |= {
                 "requested_energy_transfer": "DC_BPT",
