@@ -277,12 +277,16 @@ class Gateway:
 
     # -- connections -------------------------------------------------------------------------------------------
 
+    def port_at(self, path: str) -> Port | None:
+        """The port of the charge point id in a connection path ``/ocpp/<id>`` (None for an unknown id)."""
+        return self.by_id.get(path.removeprefix(PATH_PREFIX).strip("/"))
+
     def authenticate(self, path: str, authorization: str | None) -> tuple[Port | None, str]:
         """The port a connection request may open, or None and the reason (``unknown_charge_point``,
         ``no_credentials``, ``wrong_username``, ``wrong_password``)."""
         if not path.startswith(PATH_PREFIX):
             return None, "wrong_path"
-        port = self.by_id.get(path[len(PATH_PREFIX) :].strip("/"))
+        port = self.port_at(path)
         if port is None:
             return None, "unknown_charge_point"
         if authorization is None or not authorization.startswith("Basic "):

@@ -46,7 +46,7 @@ async def start_server(
 
     async def handler(connection: ServerConnection) -> None:
         assert connection.request is not None
-        found, _ = gateway.authenticate(connection.request.path, connection.request.headers.get("Authorization"))
+        found = gateway.port_at(connection.request.path)  # process_request has authenticated it
         assert found is not None
         await gateway.serve(found, connection)
 
