@@ -20,8 +20,6 @@ from simulator.runtime import set_threads
 
 app = typer.Typer(add_completion=False, pretty_exceptions_enable=False)
 
-DEFAULT_CHARGERS = {"34bus": 150, "123bus": 500}
-
 
 @app.command()
 def main(
@@ -30,7 +28,9 @@ def main(
     scenarios: Annotated[int, typer.Option(help="number of scenarios drawn from --seed")] = 50,
     seed: Annotated[int, typer.Option(help="seed of the evaluation scenarios")] = 1,
     chargers: Annotated[int | None, typer.Option(help="ports (default 150 on 34bus, 500 on 123bus)")] = None,
-    load_multiplier: Annotated[float, typer.Option(help="scales every bus load")] = 1.0,
+    load_multiplier: Annotated[
+        float | None, typer.Option(help="scales every bus load (default: the feeder's case, 1.0 on 34bus)")
+    ] = None,
     scenario_file: Annotated[Path | None, typer.Option(help="frozen scenarios (.npz) instead of --seed")] = None,
     checkpoint: Annotated[list[Path] | None, typer.Option(help="agent checkpoint(s), one per --policy")] = None,
     json_path: Annotated[Path | None, typer.Option("--json", help="write per-scenario metrics here")] = None,
@@ -55,10 +55,13 @@ def main(
         if not evaluation_set:
             raise typer.BadParameter("the scenario file holds no scenarios", param_hint="--scenario-file")
         n_chargers = evaluation_set[0].n_chargers
+        load_multiplier = evaluation_set[0].load_multiplier
     else:
         if scenarios < 1:
             raise typer.BadParameter("must be >= 1", param_hint="--scenarios")
-        n_chargers = chargers or DEFAULT_CHARGERS.get(feeder, 150)
+        n_chargers = chargers or scenario.DEFAULT_CHARGERS.get(feeder, 150)
+        if load_multiplier is None:
+            load_multiplier = scenario.default_load_multiplier(feeder)
         try:
             evaluation_set = scenario.generate_many(
                 grid, count=scenarios, seed=seed, n_chargers=n_chargers, load_multiplier=load_multiplier

@@ -7,7 +7,7 @@ from typing import Protocol
 
 import torch
 
-__all__ = ["ChargeAsFastAsPossible", "NoCharging", "Policy", "heuristic"]
+__all__ = ["ChargeAsFastAsPossible", "DischargeAsFastAsPossible", "NoCharging", "Policy", "heuristic"]
 
 
 class Policy(Protocol):
@@ -45,9 +45,24 @@ class NoCharging:
         return torch.zeros(observation.shape[0], self.n_chargers, dtype=observation.dtype)
 
 
+class DischargeAsFastAsPossible:
+    """Every connected EV discharges at the charger's limit down to its V2G floor: the opposite end from CAFAP
+    of what the fleet can do to the voltages (with CAFAP it brackets the range the EVs control)."""
+
+    name = "discharge_all"
+
+    def __init__(self, n_chargers: int) -> None:
+        self.n_chargers = n_chargers
+
+    def act(self, observation: torch.Tensor) -> torch.Tensor:
+        """Full discharging power at every port (-1)."""
+        return -torch.ones(observation.shape[0], self.n_chargers, dtype=observation.dtype)
+
+
 HEURISTICS: dict[str, Callable[[int], Policy]] = {
     "cafap": ChargeAsFastAsPossible,
     "no_charging": NoCharging,
+    "discharge_all": DischargeAsFastAsPossible,
 }
 
 

@@ -20,7 +20,7 @@ import csv
 import sys
 import time
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 from typing import Annotated, Any, Generic, Literal, TypeVar
 
@@ -80,8 +80,8 @@ class TrainArgs:
     """Size of the fixed validation set (seed 900001, never an evaluation seed)."""
     replay_episodes: int = 200
     """Episodes kept in the replay."""
-    load_multiplier: float = 1.0
-    """Scales every bus load of training and validation scenarios."""
+    load_multiplier: float | None = None
+    """Scales every bus load of training and validation scenarios (default: the feeder's study case, 1.0 on 34bus)."""
     load_multiplier_range: tuple[float, float] | None = None
     """Draw each training scenario's load multiplier uniformly in [LOW, HIGH] (validation keeps --load-multiplier)."""
     max_env_steps: int | None = None
@@ -194,6 +194,8 @@ def training_batch(args: TrainArgs, grid: feeders.Feeder, *, batch_index: int) -
 
 def train(args: TrainArgs, config: TD3Config) -> Path:
     """Train until the budget or ``max_env_steps``; returns the run folder."""
+    if args.load_multiplier is None:  # stored and replayed as the number it stood for
+        args = replace(args, load_multiplier=scenario.default_load_multiplier(args.feeder))
     algo, feeder, chargers, seed = args.algo, args.feeder, args.chargers, args.seed
     n_steps, envs = args.n_steps, args.envs
     if args.load_multiplier_range is not None:

@@ -17,7 +17,17 @@ from importlib import resources
 import numpy as np
 import pandas as pd
 
-__all__ = ["FEEDER_NAMES", "Feeder", "FeederError", "from_csv", "from_tables", "load", "validate_tables"]
+__all__ = [
+    "FEEDER_NAMES",
+    "PAPER_123BUS_PD_KW",
+    "Feeder",
+    "FeederError",
+    "donor_nodes",
+    "from_csv",
+    "from_tables",
+    "load",
+    "validate_tables",
+]
 
 _RL_ADN_NETWORKS = "power_network_rl.data_sources.network_data"
 _PACKAGED = {
@@ -119,11 +129,33 @@ class Feeder:
         return nodes, lines
 
 
+PAPER_123BUS_PD_KW = 32_000.0
+"""Total nominal active load of the paper's 123-bus node table (its public code loads every non-slack bus with
+34-bus values; its reactive total is 21.1 Mvar)."""
+
+
+def donor_nodes(n_buses: int) -> np.ndarray:
+    """The 1-based 34-bus node that each bus of a feeder with ``n_buses`` buses borrows its load from.
+
+    Up to 34 buses, bus k is node k + 1. A larger feeder (the 123-bus one, whose node table has no loads) maps the
+    slack to node 1 and cycles its other buses through the 29 *loaded* 34-bus buses in order, so that every
+    non-slack bus carries a load, as in the paper. `load` takes the nominal PD/QD from these nodes and
+    `simulator.timeseries` the load and PV series, so each bus keeps the shape of the node it borrows from.
+    """
+    if n_buses <= 34:
+        return np.arange(n_buses) + 1
+    donor, _ = _read_packaged("34bus")
+    loaded = donor["NODES"].to_numpy()[(donor["PD"].to_numpy() > 0) & (donor["Tb"].to_numpy() != 1)]
+    k = np.arange(n_buses)
+    return np.where(k == 0, 1, loaded[(k - 1) % loaded.size]).astype(int)
+
+
 def load(name: str) -> Feeder:
     """One of the paper's feeders: ``"34bus"`` (34-bus 11 kV radial) or ``"123bus"``, as published with RL-ADN.
 
-    The 123-bus node table carries no loads; bus k (k = 2..123) gets the nominal PD/QD of 34-bus bus
-    ``2 + (k - 2) mod 33``, i.e. the 33 loaded-or-not non-slack buses of the 34-bus feeder repeated in order.
+    The 123-bus node table carries no loads. Every non-slack bus gets the nominal PD/QD of its `donor_nodes`
+    (the loaded 34-bus buses repeated in order, 33.5 MW / 22.1 Mvar in all), scaled by one factor so that
+    ΣPD is the paper's 32.0 MW (ΣQD is then 21.1 Mvar, its figure too; each bus keeps its power factor).
     """
     if name not in _PACKAGED:
         raise FeederError(f"unknown feeder {name!r}; choose one of {', '.join(FEEDER_NAMES)}")
@@ -131,12 +163,16 @@ def load(name: str) -> Feeder:
     notes = f"RL-ADN {_PACKAGED[name][0]} tables from the rl-adn package"
     if name == "123bus":
         donor, _ = _read_packaged("34bus")
-        donor_pd = donor["PD"].to_numpy()[1:]
-        donor_qd = donor["QD"].to_numpy()[1:]
-        k = np.arange(len(nodes) - 1)
-        nodes["PD"] = np.concatenate([[0.0], donor_pd[k % donor_pd.size]])
-        nodes["QD"] = np.concatenate([[0.0], donor_qd[k % donor_qd.size]])
-        notes += "; nominal loads are the 34-bus PD/QD of buses 2..34 repeated bus by bus"
+        rows = donor_nodes(len(nodes)) - 1
+        pd_kw = np.where(np.arange(len(nodes)) == 0, 0.0, donor["PD"].to_numpy()[rows])
+        qd_kvar = np.where(np.arange(len(nodes)) == 0, 0.0, donor["QD"].to_numpy()[rows])
+        scale = PAPER_123BUS_PD_KW / pd_kw.sum()
+        nodes["PD"] = pd_kw * scale
+        nodes["QD"] = qd_kvar * scale
+        notes += (
+            "; nominal loads: every non-slack bus takes a loaded 34-bus bus's PD/QD (in order, repeated),"
+            f" scaled by {scale:.4f} to the paper's 32.0 MW"
+        )
     return from_tables(nodes, lines, name=name, notes=notes)
 
 

@@ -24,7 +24,7 @@ class ChargingGymEnv(gym.Env[np.ndarray, np.ndarray]):
         feeder: str = "34bus",
         *,
         n_chargers: int = 150,
-        load_multiplier: float = 1.0,
+        load_multiplier: float | None = None,
         n_steps: int = scenario.DEFAULT_STEPS,
         scenarios: list[Scenario] | None = None,
     ) -> None:
@@ -32,7 +32,7 @@ class ChargingGymEnv(gym.Env[np.ndarray, np.ndarray]):
         self.grid = feeders.load(feeder)
         self.env = ChargingEnv(self.grid, n_chargers=n_chargers)
         self.n_chargers = n_chargers
-        self.load_multiplier = load_multiplier
+        self.load_multiplier = scenario.default_load_multiplier(feeder) if load_multiplier is None else load_multiplier
         self.n_steps = n_steps
         self.fixed_scenarios = scenarios
         self.episode = 0

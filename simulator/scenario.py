@@ -18,10 +18,26 @@ import pandas as pd
 from simulator import feeders, timeseries
 from simulator.fleet import EVParameters, Session, SessionModel, charger_buses, generate_sessions
 
-__all__ = ["Scenario", "ScenarioError", "generate", "generate_many", "load_scenarios", "save_scenarios"]
+__all__ = [
+    "DEFAULT_CHARGERS",
+    "DEFAULT_LOAD_MULTIPLIER",
+    "Scenario",
+    "ScenarioError",
+    "default_load_multiplier",
+    "generate",
+    "generate_many",
+    "load_scenarios",
+    "save_scenarios",
+]
 
 DEFAULT_STEPS = 300
 DEFAULT_START_HOUR = 5
+DEFAULT_CHARGERS: dict[str, int] = {"34bus": 150, "123bus": 500}
+"""The paper's fleet size per feeder."""
+DEFAULT_LOAD_MULTIPLIER: dict[str, float] = {"34bus": 1.0, "123bus": 2.8}
+"""The load level of each study case. 34-bus: the paper's overloaded case as calibrated in
+`simulator.timeseries`. 123-bus: the lowest level at which No Charging leaves the band in >= 80 % of 50 scenarios
+and CAFAP is >= 10 % worse in p.u. (``python -m cpo_agent.stress``, see docs/results.md)."""
 _FORMAT_VERSION = 1
 
 
@@ -220,21 +236,29 @@ def _session_columns(sessions: Sequence[Session]) -> dict[str, np.ndarray]:
     }
 
 
+def default_load_multiplier(feeder: str) -> float:
+    """The study case's load level for a feeder by name (1.0 for feeders without one)."""
+    return DEFAULT_LOAD_MULTIPLIER.get(feeder, 1.0)
+
+
 def generate(
     feeder: str | feeders.Feeder,
     *,
     n_chargers: int,
     seed: int,
     n_steps: int = DEFAULT_STEPS,
-    load_multiplier: float = 1.0,
+    load_multiplier: float | None = None,
     ev: EVParameters | None = None,
     model: SessionModel | None = None,
     discharge_price_factor: float = 1.0,
     start: pd.Timestamp | str | None = None,
 ) -> Scenario:
     """A scenario from a seed: a random start day (05:00 UTC) in the rl-adn series, and EV sessions drawn from
-    the fleet's statistical model. The same arguments always give the same scenario."""
+    the fleet's statistical model. The same arguments always give the same scenario. ``load_multiplier``
+    defaults to the feeder's study case (`default_load_multiplier`)."""
     feeder = feeders.load(feeder) if isinstance(feeder, str) else feeder
+    if load_multiplier is None:
+        load_multiplier = default_load_multiplier(feeder.name)
     ev = ev or EVParameters()
     model = model or SessionModel()
     if n_steps < 1:

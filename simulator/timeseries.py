@@ -11,7 +11,8 @@ in kW and a day-ahead price in EUR/MWh. Mapping onto a feeder, per bus n with so
   and -0.63 p.u. per 300-step scenario here, against 106.6, 24.5 and -0.43 in its Table II; CAFAP: 176, 35 and
   -0.96 against 169.5, 36.5 and -0.79; with k = 1 No Charging gave 573, 83 and -4.9). Measured by
   ``python -m cpo_agent.evaluate --policy no_charging --policy cafap --scenarios 50 --seed 1``;
-- 34-bus: c(n) = n; 123-bus: c(k) = 2 + (k - 2) mod 33, matching `simulator.feeders.load`'s nominal loads.
+- 34-bus: c(n) = n; 123-bus: c(n) = the loaded 34-bus bus whose nominal load bus n borrows
+  (`simulator.feeders.donor_nodes`), so each bus keeps its donor's load shape and PV/load ratio.
 
 The source has one timestamp with missing PV and price values; they are filled from the previous step.
 """
@@ -26,7 +27,7 @@ from importlib import resources
 import numpy as np
 import pandas as pd
 
-from simulator.feeders import Feeder
+from simulator.feeders import Feeder, donor_nodes
 
 __all__ = ["PEAK_TO_NOMINAL", "STEP_MINUTES", "FeederSeries", "for_feeder", "raw_series"]
 
@@ -75,11 +76,8 @@ def raw_series() -> pd.DataFrame:
 
 
 def source_nodes(feeder: Feeder) -> np.ndarray:
-    """The 1-based source node c(n) of each bus of the feeder (the slack maps to node 1)."""
-    k = np.arange(feeder.n_buses)
-    if feeder.n_buses <= _SOURCE_NODES:
-        return k + 1
-    return np.where(k == 0, 1, 2 + (k - 1) % (_SOURCE_NODES - 1))
+    """The 1-based source node c(n) of each bus of the feeder (the slack maps to node 1): `feeders.donor_nodes`."""
+    return donor_nodes(feeder.n_buses)
 
 
 def for_feeder(feeder: Feeder) -> FeederSeries:

@@ -46,3 +46,52 @@ def test_seed_tables_average_per_seed_means_and_refuse_mixed_scenarios(tmp_path)
     assert a["oracle_beaten_on_scenarios"] == 1 and "oracle_beaten_on_scenarios" not in b  # b: another load
     with pytest.raises(typer.BadParameter, match="different scenarios"):
         seeds.aggregate([runs[0], ("A", evaluation("a4", [1, 2], seed=8))])
+
+
+def _evaluation_json(tmp_path, name, policies, *, seed=1, load=2.8):
+    """An evaluation JSON of the 123-bus case whose policies have these per-scenario total rewards."""
+    payload = {"feeder": "123bus", "seed": seed, "chargers": 500, "load_multiplier": load, "scenario_file": None}
+    blocks = {
+        policy: {"scenarios": [{metric: float(r) for metric, _, _ in seeds.METRICS} | {"step_time_s": 0.1} for r in rs]}
+        for policy, rs in policies.items()
+    }
+    path = tmp_path / f"{name}.json"
+    path.write_text(json.dumps(payload | {"policies": blocks}))
+    return path
+
+
+def test_combined_table_keeps_the_shared_first_scenarios_and_lists_where_the_bound_is_beaten(tmp_path):
+    from cpo_agent import combine
+
+    cheap = _evaluation_json(tmp_path, "cheap", {"cafap": [-9, -8, -7, -6], "pi_td3": [-3, -1, -5, -1]})
+    slow = _evaluation_json(tmp_path, "slow", {"oracle": [-2, -2, -1]})
+    combined = combine.combine([cheap, slow])
+    assert [len(b["scenarios"]) for b in combined["policies"].values()] == [3, 3, 3]
+    assert combined["parts"] == [str(cheap), str(slow)] and combined["load_multiplier"] == 2.8
+    assert combine.scenarios_beating(combined, "oracle") == {"cafap": [], "pi_td3": [1]}
+    assert len(combine.combine([cheap], scenarios=2)["policies"]["cafap"]["scenarios"]) == 2
+    cases = [
+        ([cheap, _evaluation_json(tmp_path, "other", {"oracle": [0]}, seed=2)], None, "different cases"),
+        ([cheap, _evaluation_json(tmp_path, "twice", {"cafap": [0, 0, 0]})], None, "more than one part"),
+        ([cheap, slow], 4, "between 1 and 3"),
+    ]
+    for parts, count, message in cases:
+        with pytest.raises(ValueError, match=message):
+            combine.combine(parts, scenarios=count)
+
+
+def test_combine_cli_prints_the_table_and_writes_the_json(tmp_path, capsys):
+    from typer.testing import CliRunner
+
+    from cpo_agent import combine
+
+    cheap = _evaluation_json(tmp_path, "cheap", {"cafap": [-9, -8]})
+    slow = _evaluation_json(tmp_path, "slow", {"oracle": [-1, -1]})
+    result = CliRunner().invoke(
+        combine.app, [str(cheap), str(slow), "--bound", "oracle", "--json", str(tmp_path / "t.json")]
+    )
+    assert result.exit_code == 0, result.output
+    assert "| oracle |" in result.output and "oracle >= every policy on all 2 scenarios" in result.output
+    assert json.loads((tmp_path / "t.json").read_text())["bound"]["beaten_on_scenarios"] == {"cafap": []}
+    result = CliRunner().invoke(combine.app, [str(cheap), str(slow), "--bound", "mpc"])
+    assert result.exit_code == 2 and "no 'mpc'" in result.output
