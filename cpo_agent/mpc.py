@@ -24,7 +24,8 @@ import numpy as np
 import pandas as pd
 import torch
 
-from cpo_agent.oracle import OracleConfig, _solve_lp, sensitivities
+from cpo_agent.oracle import OracleConfig, _solve_lp
+from simulator import power_flow
 from simulator.dynamics import RewardWeights
 from simulator.env import ChargingEnv
 from simulator.feeders import Feeder
@@ -97,7 +98,7 @@ class MPCPolicy:
             shifted = previous[1 : h + 1]
             plan[: len(shifted)] = shifted
         x0 = (plan * present) @ incidence
-        v0, jac = sensitivities(self.feeder, window.load_kw - window.pv_kw + x0, window.load_kvar)
+        v0, jac = power_flow.voltage_sensitivities(self.feeder, window.load_kw - window.pv_kw + x0, window.load_kvar)
         power, _ = _solve_lp(self.feeder, window, self.lp, pairs, k_of, steps_left, v0, jac, x0, window.ev, self.dt_h)
         self._previous[row] = power
         return power[0]

@@ -17,10 +17,11 @@ Two objectives (`OracleConfig.objective`):
 Model (eq. 1-13 with the power flow linearised): per connected (port, step) a charging and a discharging power
 within the charger limits; battery energy by recursion with the efficiency, within [min(e_min, e_arrival),
 capacity]; per (bus, step) the EV net power x; voltages V = V0 + J (x - x0), with V0 and the sensitivities
-J = d|V|/dp taken from this project's differentiable power flow at the operating point (x0 = EV powers of the
-previous pass); slack u >= 0.95 - V and u >= V - 1.05 per bus and step; a shortfall s >= E* - e_departure per
-session. Minimise lambda_1 * sum u - profit + shortfall_weight * sum s. Each pass re-linearises around the
-schedule the simulator actually produced; the schedule with the best simulated reward is kept.
+J = d|V|/dp of this project's power flow at the operating point (`power_flow.voltage_sensitivities`; x0 = EV
+powers of the previous pass); slack u >= 0.95 - V and u >= V - 1.05 per bus and step; a shortfall
+s >= E* - e_departure per session. Minimise lambda_1 * sum u - profit + shortfall_weight * sum s. Each pass
+re-linearises around the schedule the simulator actually produced; the schedule with the best simulated reward
+is kept.
 """
 
 from __future__ import annotations
@@ -81,17 +82,6 @@ class OracleSchedule:
     """The LP's own value of the kept schedule's pass (the reward on the linearised power flow)."""
 
 
-def sensitivities(feeder: Feeder, p_kw: np.ndarray, q_kvar: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """|V| [T, N] and d|V_n|/dp_b [T, N, N] (per kW) at the operating points, by autograd through the power flow."""
-    p = torch.tensor(p_kw, requires_grad=True)
-    vm = power_flow.solve(feeder, p, torch.tensor(q_kvar)).raise_if_not_converged().vm_pu
-    jacobian = np.zeros((*p_kw.shape, feeder.n_buses))
-    for n in range(1, feeder.n_buses):
-        (grad,) = torch.autograd.grad(vm[:, n].sum(), p, retain_graph=n < feeder.n_buses - 1)
-        jacobian[:, n, :] = grad.numpy()
-    return vm.detach().numpy(), jacobian
-
-
 def _replay(feeder: Feeder, scenario: Scenario, power_kw: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
     """Simulated total reward, the port powers the simulator applied and the voltages it saw."""
     env = ChargingEnv(feeder, n_chargers=scenario.n_chargers)
@@ -133,7 +123,7 @@ def solve_scenario(
         best, power = OracleSchedule(applied, 0.0, 0, reward), applied
     for pass_index in range(config.passes):
         x0 = power @ incidence
-        v0, jac = sensitivities(feeder, base_p + x0, scenario.load_kvar)
+        v0, jac = power_flow.voltage_sensitivities(feeder, base_p + x0, scenario.load_kvar)
         solution, lp_reward = _solve_lp(feeder, scenario, config, pairs, k_of, steps_left, v0, jac, x0, ev, dt)
         if config.objective == "targets" or best is None:
             candidates = [(1.0, solution)]

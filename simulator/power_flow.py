@@ -25,11 +25,13 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
+from scipy import sparse
+from scipy.sparse.linalg import splu
 
 from simulator import runtime
 from simulator.feeders import Feeder
 
-__all__ = ["PowerFlow", "PowerFlowError", "PowerFlowResult", "solve", "solver"]
+__all__ = ["PowerFlow", "PowerFlowError", "PowerFlowResult", "solve", "solver", "voltage_sensitivities"]
 
 ArrayLike = torch.Tensor | np.ndarray
 # Scenarios per NumPy kernel call: keeps the work arrays in cache (larger batches ran ~2x slower per solve).
@@ -357,3 +359,42 @@ def _as_tensor(values: ArrayLike, name: str) -> torch.Tensor:
     if tensor.dtype not in (torch.float32, torch.float64):
         raise TypeError(f"{name} must be float32 or float64, got {tensor.dtype}")
     return tensor
+
+
+def voltage_sensitivities(
+    feeder: Feeder, p_kw: np.ndarray, q_kvar: np.ndarray, *, tol: float = 1e-10
+) -> tuple[np.ndarray, np.ndarray]:
+    """|V| [batch, n_buses] and d|V_n|/dp_b [batch, n_buses, n_buses] (p.u. per kW of load at bus b) at the
+    solved operating points of a batch (shapes as `solve`); rows and columns of the slack are zero.
+
+    Implicit differentiation of the fixed point v = Z + L conj(s / v) at its solution. Multiplied by
+    L^-1 = -Y_dd, a change dp_b gives -Y_dd dv + diag(c) conj(dv) = e_b / (S_base conj(v_b)), with
+    c = conj(s) / conj(v)^2: one sparse real system (Y_dd has the feeder's tree pattern) per operating point, all
+    buses' columns at once; d|V| = Re(conj(v) dv) / |v|. Autograd through the iterations gives the same numbers
+    with one backward pass per bus, an order of magnitude slower on the 123-bus feeder.
+    """
+    p_kw, q_kvar = np.asarray(p_kw, dtype=float), np.asarray(q_kvar, dtype=float)
+    result = solver(feeder).solve(p_kw, q_kvar, tol=tol).raise_if_not_converged()
+    v = result.v_pu.numpy()[:, 1:]
+    s = (p_kw + 1j * q_kvar)[:, 1:] / feeder.s_base_kva
+    c = np.conj(s) / np.conj(v) ** 2
+    d = 1.0 / (feeder.s_base_kva * np.conj(v))
+    m = v.shape[1]
+    # The real system [[diag(c_r) - G, B + diag(c_i)], [diag(c_i) - B, -G - diag(c_r)]] with Y_dd = G + jB: its
+    # pattern is fixed, only the diagonal blocks change with the operating point.
+    y_dd = sparse.coo_matrix(feeder.admittance_matrix[1:, 1:])
+    g, b, row, col = y_dd.data.real, y_dd.data.imag, y_dd.row, y_dd.col
+    k = np.arange(m)
+    rows = np.concatenate([row, row, row + m, row + m, k, k, k + m, k + m])
+    cols = np.concatenate([col, col + m, col, col + m, k, k + m, k, k + m])
+    jacobian = np.zeros((v.shape[0], feeder.n_buses, feeder.n_buses))
+    rhs = np.zeros((2 * m, m))
+    for t in range(v.shape[0]):
+        cr, ci = c[t].real, c[t].imag
+        data = np.concatenate([-g, b, -b, -g, cr, ci, ci, -cr])
+        system = sparse.csc_matrix((data, (rows, cols)), shape=(2 * m, 2 * m))
+        rhs[k, k], rhs[m + k, k] = d[t].real, d[t].imag
+        solution = splu(system, permc_spec="MMD_AT_PLUS_A").solve(rhs)
+        dvm = v[t].real[:, None] * solution[:m] + v[t].imag[:, None] * solution[m:]
+        jacobian[t, 1:, 1:] = dvm / np.abs(v[t])[:, None]
+    return result.vm_pu.numpy(), jacobian

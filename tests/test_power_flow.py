@@ -166,6 +166,26 @@ def test_voltage_sensitivity_matches_pandapower_finite_differences(nets):
         assert grad[0, k].item() == pytest.approx(fd, rel=1e-5)
 
 
+@pytest.mark.parametrize("name", feeders.FEEDER_NAMES)
+def test_implicit_voltage_sensitivities_match_pandapower_finite_differences(nets, name):
+    """d|V|/dp of every bus at once (the oracle's and the MPC's linearisation), two operating points in a batch."""
+    feeder, net = nets[name]
+    p = np.stack([feeder.pd_kw * 0.9, feeder.pd_kw * 1.3 - 5.0])
+    q = np.stack([feeder.qd_kvar * 0.9, feeder.qd_kvar * 1.3])
+    vm, jacobian = power_flow.voltage_sensitivities(feeder, p, q)
+    assert jacobian.shape == (2, feeder.n_buses, feeder.n_buses)
+    assert np.all(jacobian[:, 0, :] == 0) and np.all(jacobian[:, :, 0] == 0)
+    np.testing.assert_allclose(vm, np.abs(solve_newton_raphson(net, p, q)), atol=TOLERANCE)
+    last = feeder.n_buses - 1
+    for k in (1, last // 2, last):
+        h = 1.0
+        up, down = p.copy(), p.copy()
+        up[:, k] += h
+        down[:, k] -= h
+        fd = (np.abs(solve_newton_raphson(net, up, q)) - np.abs(solve_newton_raphson(net, down, q))) / (2 * h)
+        np.testing.assert_allclose(jacobian[:, :, k], fd, rtol=1e-4, atol=1e-11)
+
+
 @pytest.mark.parametrize("kernel", ["numpy", "autograd"])
 def test_warm_start_reaches_the_same_solution_in_fewer_updates(nets, kernel):
     feeder, net = nets["34bus"]
