@@ -630,6 +630,28 @@ def test_online_through_ocpp_equals_offline_within_its_resolution(tmp_path, repl
     assert "CSMS listening at wss://127.0.0.1:" in csms_log and "WARNING" not in csms_log
 
 
+def test_the_ocpp_day_stays_in_lockstep_while_no_ev_is_connected(tmp_path, replay):
+    """With no EV plugged in no charging profile paces the simulator, so it must wait for the agent's decision of
+    each step: otherwise its clock runs ahead of the fleet telemetry and the agent rejects feed steps."""
+    _, day = replay
+    arrays = day.to_arrays()
+    late = arrays["session_arrival"] >= 16  # the first 16 steps without any EV
+    for name in ("session_charger", "session_arrival", "session_departure", "session_energy_kwh"):
+        arrays[name] = arrays[name][late]
+    quiet = scenario.Scenario.from_arrays(arrays)
+    path = tmp_path / "quiet.npz"
+    scenario.save_scenarios(path, [quiet])
+    with LocalStack(stack_config(tmp_path, path, chargers_via="ocpp", csms_port=free_port())) as stack:
+        stack.start_all()
+        summary = stack.wait_simulator(timeout_s=240)
+        status = stack.get_json("/status")
+    assert summary["missed_setpoints"] == 0 and summary["rejected"] == {}
+    assert status["decisions"] == {"normal": quiet.n_steps} and status["rejected_total"] == 0
+    power, metrics = offline(quiet, watts_to_one_decimal=True)
+    np.testing.assert_allclose(np.load(tmp_path / "stack" / "power_kw.npy"), power, rtol=0, atol=1e-9)
+    assert_same_metrics(summary["days"][0], metrics)
+
+
 class ExternalChargePoint:
     """A charge point of its own (the ``ocpp`` library, OCPP 2.0.1) that connects to a reserved port with the
     credentials file the launcher wrote, plugs an EV in, follows its TxProfiles and reports the power it draws."""

@@ -71,7 +71,9 @@ def run(settings: SimSettings, stop: threading.Event) -> dict[str, Any]:
     site: OcppSite | None = None
     with settings.open_session() as session:
         tally.dropped = session.dropped
-        session.subscribe(keys.csms_metered if ocpp else keys.setpoints, max_bytes=limit)
+        session.subscribe(keys.setpoints, max_bytes=limit)
+        if ocpp:
+            session.subscribe(keys.csms_metered, max_bytes=limit)
         session.declare(keys.clock, keys.voltages, *(() if ocpp else (keys.fleet,)))
         session.announce(keys.alive("simulator"))
         wait_for_peers(session, keys, settings, stop)
@@ -98,7 +100,7 @@ def run(settings: SimSettings, stop: threading.Event) -> dict[str, Any]:
                     if not clock.wait_next(stop):
                         break
                     if site is not None:
-                        voltages = site.step(session, world, keys, tally)
+                        voltages = site.step(session, world, keys, tally, stop)
                     else:
                         session.publish(keys.clock, codec.encode(world.clock()))
                         session.publish(keys.fleet, codec.encode(world.telemetry()))
@@ -165,29 +167,55 @@ class OcppSite:
         gc.freeze()  # connected charge points live all day: keep full collections off them (as the CSMS does)
         self.metered: dict[int, float] = {}
 
-    def step(self, session: ZenohSession, world: SiteDay, keys: Keys, tally: Tally) -> Any:
-        """One step through OCPP: reports, clock, profiles, then the power flow."""
+    def step(self, session: ZenohSession, world: SiteDay, keys: Keys, tally: Tally, stop: threading.Event) -> Any:
+        """One step through OCPP: reports, clock, the agent's decision, profiles, then the power flow.
+
+        The powers come from the charging profiles alone. The agent's setpoints only pace the day: waiting for
+        them keeps the clock in step with the agent when no EV is plugged in and no profile would come (without
+        it the clock ran ahead of the fleet telemetry and the agent rejected feed steps as implausible)."""
         telemetry = world.telemetry()
         last = world.applied[-1] if world.env.t > 0 else np.zeros(world.scenario.n_chargers)
         self.loop.run(self.site.report(telemetry, last), timeout_s=60)
         session.publish(keys.clock, codec.encode(world.clock()))
         start = world.time.to_pydatetime()
         timeout_s = self.settings.setpoint_timeout_s
+        decided = self._receive(session, world, keys, tally.rejected, timeout_s=timeout_s, stop=stop)
         profiles = self.loop.run(self.site.profiles(start, timeout_s=timeout_s), timeout_s=timeout_s + 30)
         power = np.zeros(world.scenario.n_chargers)
         for charger, kw in profiles.items():
             power[charger] = kw
         expected = int(telemetry.present.sum())
-        if expected and not profiles:
+        if decided is None or (expected and not profiles):
             tally.missed_setpoints += 1
-            log.warning("no charging profile for step %d: chargers idle at 0 kW", world.step)
-        self._read_metered(session, world, tally.rejected)
+            what = "no decision of the agent" if decided is None else "no charging profile"
+            log.warning("%s for step %d: chargers without a profile idle at 0 kW", what, world.step)
+        self._receive(session, world, keys, tally.rejected, timeout_s=0.0, stop=stop)
         external = {c: self.metered.get(c, 0.0) for c in self.external}
         return world.apply_power(power, source="agent" if profiles else "idle_fallback", external_kw=external)
 
-    def _read_metered(self, session: ZenohSession, world: SiteDay, rejected: Counter[str]) -> None:
-        """The newest metered power of the CSMS for this replay (the external ports' load)."""
-        while (received := session.next(timeout_s=0.0)) is not None:
+    def _receive(
+        self,
+        session: ZenohSession,
+        world: SiteDay,
+        keys: Keys,
+        rejected: Counter[str],
+        *,
+        timeout_s: float,
+        stop: threading.Event,
+    ) -> Setpoints | None:
+        """Take in the CSMS's metered power (the external ports' load) until the agent's setpoints of this step
+        arrive, or ``timeout_s`` passes (0: only what is queued)."""
+        deadline = time.monotonic() + timeout_s
+        while not stop.is_set():
+            received = session.next(timeout_s=max(0.0, min(0.2, deadline - time.monotonic())))
+            if received is None:
+                if time.monotonic() >= deadline:
+                    return None
+                continue
+            if received.key == keys.setpoints:
+                if (setpoints := world.check_setpoints(received.payload, rejected)) is not None and timeout_s > 0:
+                    return setpoints
+                continue
             try:
                 message = codec.decode(received.payload, MeteredPower)
             except codec.MessageError as exc:
@@ -198,6 +226,7 @@ class OcppSite:
                 rejected["wrong_epoch" if message.site == world.site else "wrong_site"] += 1
                 continue
             self.metered.update(zip(message.charger_ids, message.power_kw, strict=True))
+        return None
 
     def close(self) -> None:
         try:
