@@ -4,7 +4,8 @@
 
 For each feeder and uniform load multiplier, the largest |V_K - V_converged| over all buses after exactly K
 updates from a flat start, where V_converged is solved to tol 1e-14. Multiplier 1.0 is every bus at its
-nominal PD/QD at once (the 34-bus feeder's worst case, min |V| = 0.897 p.u.).
+nominal PD/QD at once (the 34-bus feeder's worst case, min |V| = 0.897 p.u.); 2.24 is every 123-bus bus at the
+peak of its default case at once.
 """
 
 from __future__ import annotations
@@ -18,7 +19,8 @@ from simulator import feeders, power_flow
 from simulator.runtime import set_threads
 
 ITERATIONS = (3, 5, 7, 10, 15, 20, 30)
-MULTIPLIERS = (0.5, 1.0, 1.25, 2.0)
+MULTIPLIERS = (0.5, 1.0, 1.25, 2.0, 2.24)
+"""2.24: the 123-bus case's peak, load x2.8 on series that peak at 0.8 x nominal (`simulator.timeseries`)."""
 
 
 def main(argv: list[str] | None = None) -> None:
