@@ -15,6 +15,7 @@ import threading
 import time
 import uuid
 from collections import Counter
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -25,7 +26,7 @@ from services.clock import StepClock
 from services.keys import Keys, payload_limit_bytes
 from services.lifecycle import run_service, serve_metrics
 from services.schemas import MeteredPower, Setpoints
-from services.zenoh_session import ZenohSession
+from services.zenoh_session import Received, ZenohSession
 from simulator.env import ChargingEnv
 from simulator.runtime import set_threads
 from simulator.scenario_source import ScenarioSource
@@ -179,7 +180,11 @@ class OcppSite:
         session.publish(keys.clock, codec.encode(world.clock()))
         start = world.time.to_pydatetime()
         timeout_s = self.settings.setpoint_timeout_s
-        decided = self._receive(session, world, keys, tally.rejected, timeout_s=timeout_s, stop=stop)
+
+        def take_metered(received: Received) -> bool:
+            return self._take_metered(received, world, keys, tally.rejected)
+
+        decided = await_setpoints(session, world, timeout_s, tally.rejected, stop, other=take_metered)
         profiles = self.loop.run(self.site.profiles(start, timeout_s=timeout_s), timeout_s=timeout_s + 30)
         power = np.zeros(world.scenario.n_chargers)
         for charger, kw in profiles.items():
@@ -189,44 +194,27 @@ class OcppSite:
             tally.missed_setpoints += 1
             what = "no decision of the agent" if decided is None else "no charging profile"
             log.warning("%s for step %d: chargers without a profile idle at 0 kW", what, world.step)
-        self._receive(session, world, keys, tally.rejected, timeout_s=0.0, stop=stop)
+        while (received := session.next(timeout_s=0.0)) is not None:  # what came in while the profiles did
+            if not take_metered(received):
+                world.check_setpoints(received.payload, tally.rejected)  # late or repeated: counted, not used
         external = {c: self.metered.get(c, 0.0) for c in self.external}
         return world.apply_power(power, source="agent" if profiles else "idle_fallback", external_kw=external)
 
-    def _receive(
-        self,
-        session: ZenohSession,
-        world: SiteDay,
-        keys: Keys,
-        rejected: Counter[str],
-        *,
-        timeout_s: float,
-        stop: threading.Event,
-    ) -> Setpoints | None:
-        """Take in the CSMS's metered power (the external ports' load) until the agent's setpoints of this step
-        arrive, or ``timeout_s`` passes (0: only what is queued)."""
-        deadline = time.monotonic() + timeout_s
-        while not stop.is_set():
-            received = session.next(timeout_s=max(0.0, min(0.2, deadline - time.monotonic())))
-            if received is None:
-                if time.monotonic() >= deadline:
-                    return None
-                continue
-            if received.key == keys.setpoints:
-                if (setpoints := world.check_setpoints(received.payload, rejected)) is not None and timeout_s > 0:
-                    return setpoints
-                continue
-            try:
-                message = codec.decode(received.payload, MeteredPower)
-            except codec.MessageError as exc:
-                rejected[exc.reason] += 1
-                log.warning("rejected metered power: %s", exc)
-                continue
-            if message.site != world.site or message.epoch != world.epoch:
-                rejected["wrong_epoch" if message.site == world.site else "wrong_site"] += 1
-                continue
-            self.metered.update(zip(message.charger_ids, message.power_kw, strict=True))
-        return None
+    def _take_metered(self, received: Received, world: SiteDay, keys: Keys, rejected: Counter[str]) -> bool:
+        """Take in a sample of the CSMS's metered power (the external ports' load); False for the setpoints."""
+        if received.key == keys.setpoints:
+            return False
+        try:
+            message = codec.decode(received.payload, MeteredPower)
+        except codec.MessageError as exc:
+            rejected[exc.reason] += 1
+            log.warning("rejected metered power: %s", exc)
+            return True
+        if message.site != world.site or message.epoch != world.epoch:
+            rejected["wrong_epoch" if message.site == world.site else "wrong_site"] += 1
+            return True
+        self.metered.update(zip(message.charger_ids, message.power_kw, strict=True))
+        return True
 
     def close(self) -> None:
         try:
@@ -236,12 +224,20 @@ class OcppSite:
 
 
 def await_setpoints(
-    session: ZenohSession, world: SiteDay, timeout_s: float, rejected: Counter[str], stop: threading.Event
+    session: ZenohSession,
+    world: SiteDay,
+    timeout_s: float,
+    rejected: Counter[str],
+    stop: threading.Event,
+    *,
+    other: Callable[[Received], bool] | None = None,
 ) -> Setpoints | None:
+    """The valid setpoints of the world's step, or None after ``timeout_s``; ``other`` takes the samples of any
+    other subscribed key (it returns False for a setpoints sample)."""
     deadline = time.monotonic() + timeout_s
     while not stop.is_set():
         received = session.next(timeout_s=min(0.2, deadline - time.monotonic()))
-        if received is not None:
+        if received is not None and (other is None or not other(received)):
             setpoints = world.check_setpoints(received.payload, rejected)
             if setpoints is not None:
                 return setpoints
