@@ -59,7 +59,7 @@ def main(
     else:
         if scenarios < 1:
             raise typer.BadParameter("must be >= 1", param_hint="--scenarios")
-        n_chargers = chargers or scenario.DEFAULT_CHARGERS.get(feeder, 150)
+        n_chargers = chargers or scenario.default_chargers(feeder)
         if load_multiplier is None:
             load_multiplier = scenario.default_load_multiplier(feeder)
         try:

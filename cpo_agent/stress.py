@@ -97,7 +97,7 @@ def main(
         raise typer.BadParameter(str(exc), param_hint="--feeder") from exc
     if scenarios < 1:
         raise typer.BadParameter("must be >= 1", param_hint="--scenarios")
-    n_chargers = chargers or scenario.DEFAULT_CHARGERS.get(feeder, 150)
+    n_chargers = chargers or scenario.default_chargers(feeder)
     levels = []
     print(
         f"{feeder}, {n_chargers} chargers, {scenarios} scenarios of seed {seed}; stressed = No Charging out of band"

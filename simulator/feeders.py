@@ -11,7 +11,7 @@ import io
 import os
 from collections.abc import Mapping
 from dataclasses import dataclass
-from functools import cached_property
+from functools import cache, cached_property
 from importlib import resources
 
 import numpy as np
@@ -144,10 +144,19 @@ def donor_nodes(n_buses: int) -> np.ndarray:
     """
     if n_buses <= 34:
         return np.arange(n_buses) + 1
-    donor, _ = _read_packaged("34bus")
-    loaded = donor["NODES"].to_numpy()[(donor["PD"].to_numpy() > 0) & (donor["Tb"].to_numpy() != 1)]
+    loaded = np.array(_loaded_34bus_nodes())
     k = np.arange(n_buses)
     return np.where(k == 0, 1, loaded[(k - 1) % loaded.size]).astype(int)
+
+
+@cache
+def _loaded_34bus_nodes() -> tuple[int, ...]:
+    """The loaded non-slack nodes of the 34-bus table, in order (read once: every scenario of a larger feeder maps
+    its series through them)."""
+    donor, _ = _read_packaged("34bus")
+    return tuple(
+        int(n) for n in donor["NODES"].to_numpy()[(donor["PD"].to_numpy() > 0) & (donor["Tb"].to_numpy() != 1)]
+    )
 
 
 def load(name: str) -> Feeder:

@@ -23,6 +23,7 @@ __all__ = [
     "DEFAULT_LOAD_MULTIPLIER",
     "Scenario",
     "ScenarioError",
+    "default_chargers",
     "default_load_multiplier",
     "generate",
     "generate_many",
@@ -234,6 +235,11 @@ def _session_columns(sessions: Sequence[Session]) -> dict[str, np.ndarray]:
         "session_departure": np.array([s.departure_step for s in sessions], dtype=np.int64),
         "session_energy_kwh": np.array([s.arrival_energy_kwh for s in sessions], dtype=np.float64),
     }
+
+
+def default_chargers(feeder: str) -> int:
+    """The study case's fleet size for a feeder by name (150 for feeders without one)."""
+    return DEFAULT_CHARGERS.get(feeder, 150)
 
 
 def default_load_multiplier(feeder: str) -> float:
