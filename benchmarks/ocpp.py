@@ -27,7 +27,7 @@ from cpo_agent.progress import progress
 from services.stack import LocalStack, StackConfig
 from simulator.runtime import set_threads
 
-app = typer.Typer(add_completion=False, pretty_exceptions_enable=False)
+app = typer.Typer(add_completion=False, pretty_exceptions_enable=False, rich_markup_mode=None)
 
 
 def peak_memory_mb(pid: int) -> float:
@@ -59,15 +59,40 @@ def measure(feeder: str, chargers: int, steps: int, work: Path, port: int, *, in
         memory_mb = peak_memory_mb(stack.processes["csms"].pid)
     csms = json.loads((config.out / "csms_summary.json").read_text())
     steered = [s for s in csms["steps"] if s["profiles"] > 0 and s["published_to_answered_ms"] is not None]
-    latency = np.array([s["published_to_answered_ms"] for s in steered])
-    steer = np.array([s["steer_ms"] for s in steered])
-    profiles = np.array([s["profiles"] for s in steered])
-    return {
+    result: dict[str, Any] = {
         "feeder": feeder,
         "charge_points": chargers,
         "link": "ws:// (insecure)" if insecure else "wss:// (TLS, basic auth)",
         "steps": steps,
         "steered_steps": len(steered),
+        "profiles_not_accepted": sum(csms["profile_failures"].values()),
+        "gateway_peak_rss_mib": round(memory_mb, 1),
+        "day_wall_s": round(day_wall_s, 1),
+        "missed_setpoints": summary["missed_setpoints"],
+    }
+    return result | latency_stats(steered)
+
+
+LATENCY_FIELDS = (
+    "profiles_per_step_median",
+    "profiles_per_step_max",
+    "p50_ms",
+    "p99_ms",
+    "max_ms",
+    "steer_only_p50_ms",
+    "steer_only_p99_ms",
+)
+
+
+def latency_stats(steered: list[dict[str, Any]]) -> dict[str, Any]:
+    """Percentiles over the steered steps; every field None when no step had a running transaction (a short day
+    that ends before the first EV arrives)."""
+    if not steered:
+        return dict.fromkeys(LATENCY_FIELDS)
+    latency = np.array([s["published_to_answered_ms"] for s in steered])
+    steer = np.array([s["steer_ms"] for s in steered])
+    profiles = np.array([s["profiles"] for s in steered])
+    return {
         "profiles_per_step_median": int(np.median(profiles)),
         "profiles_per_step_max": int(profiles.max()),
         "p50_ms": round(float(np.percentile(latency, 50)), 2),
@@ -75,36 +100,62 @@ def measure(feeder: str, chargers: int, steps: int, work: Path, port: int, *, in
         "max_ms": round(float(latency.max()), 2),
         "steer_only_p50_ms": round(float(np.percentile(steer, 50)), 2),
         "steer_only_p99_ms": round(float(np.percentile(steer, 99)), 2),
-        "profiles_not_accepted": sum(csms["profile_failures"].values()),
-        "gateway_peak_rss_mib": round(memory_mb, 1),
-        "day_wall_s": round(day_wall_s, 1),
-        "missed_setpoints": summary["missed_setpoints"],
     }
+
+
+CASES = ("34bus:150", "123bus:500")
+
+
+def parse_case(text: str) -> tuple[str, int]:
+    """``34bus:150`` -> ("34bus", 150); a clear error for anything else."""
+    feeder, _, chargers = text.partition(":")
+    if feeder not in ("34bus", "123bus") or not chargers.isdigit() or int(chargers) < 1:
+        raise typer.BadParameter(f"expected FEEDER:CHARGE_POINTS like 34bus:150, got {text!r}", param_hint="--case")
+    return feeder, int(chargers)
+
+
+def describe(r: dict[str, Any]) -> str:
+    """One line per measured run."""
+    head = f"{r['charge_points']} charge points over {r['link']}: "
+    tail = f"gateway peak RSS {r['gateway_peak_rss_mib']} MiB; day {r['day_wall_s']} s"
+    if r["p99_ms"] is None:
+        return (
+            head
+            + f"no step of the {r['steps']} had a running transaction, nothing to time (the day starts at "
+            + ("05:00 with no EV plugged in: use --steps 40 or more); " + tail)
+        )
+    return head + (
+        f"setpoints published -> every profile answered p50 {r['p50_ms']} ms, p99 {r['p99_ms']} ms "
+        f"(max {r['max_ms']}; steering alone p99 {r['steer_only_p99_ms']} ms) over {r['steered_steps']} steps of up "
+        f"to {r['profiles_per_step_max']} profiles; " + tail
+    )
 
 
 @app.command()
 def main(
     json_path: Annotated[Path | None, typer.Option("--json", help="write the results here")] = None,
-    steps: Annotated[int, typer.Option(help="steps of the replayed day")] = 96,
+    steps: Annotated[int, typer.Option(help="steps of the replayed day (the first EVs arrive after ~20)")] = 96,
     port: Annotated[int, typer.Option(help="first of the loopback ports used")] = 7610,
+    case: Annotated[
+        list[str] | None, typer.Option(help="FEEDER:CHARGE_POINTS, repeatable (default: 34bus:150 and 123bus:500)")
+    ] = None,
 ) -> None:
+    """Time the OCPP path of the whole stack: setpoints published -> every SetChargingProfile answered."""
+    cases = [parse_case(text) for text in (case or CASES)]
     set_threads(1)
     results = []
     with tempfile.TemporaryDirectory() as work:
-        for k, (feeder, chargers) in enumerate((("34bus", 150), ("123bus", 500))):
+        for k, (feeder, chargers) in enumerate(cases):
             pair = {}
             for j, insecure in enumerate(progress((False, True), desc=f"ocpp {feeder}/{chargers}", unit="runs")):
                 r = pair[insecure] = measure(
                     feeder, chargers, steps, Path(work), port + 8 * k + 4 * j, insecure=insecure
                 )
-                print(
-                    f"{chargers} charge points over {r['link']}: setpoints published -> every profile answered "
-                    f"p50 {r['p50_ms']} ms, p99 {r['p99_ms']} ms (max {r['max_ms']}; steering alone p99 "
-                    f"{r['steer_only_p99_ms']} ms) over {r['steered_steps']} steps of up to "
-                    f"{r['profiles_per_step_max']} profiles; gateway peak RSS {r['gateway_peak_rss_mib']} MiB; "
-                    f"day {r['day_wall_s']} s"
-                )
+                print(describe(r))
                 results.append(r)
+            if pair[False]["p99_ms"] is None or pair[True]["p99_ms"] is None:
+                pair[False]["tls_over_plain_p99"] = None
+                continue
             ratio = pair[False]["p99_ms"] / max(pair[True]["p99_ms"], 1e-9)
             pair[False]["tls_over_plain_p99"] = round(ratio, 2)
             print(f"{chargers} charge points: wss / ws p99 = {ratio:.2f}")

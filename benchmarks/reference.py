@@ -1,0 +1,50 @@
+"""pandapower Newton-Raphson as the reference solver for the project's own power flow, shared by the tests
+(`tests/test_power_flow.py`) and `benchmarks.power_flow`; it lives in the installed `benchmarks` package so that
+the benchmark runs from any folder (pandapower comes with the ``dev`` extra)."""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+
+from simulator.feeders import Feeder
+
+with warnings.catch_warnings():
+    warnings.simplefilter("ignore")
+    import pandapower as pp
+
+
+def build_net(feeder: Feeder) -> pp.pandapowerNet:
+    """The feeder as a pandapower network: lines of 1 km with the table's total R/X, loads at their buses."""
+    net = pp.create_empty_network(sn_mva=feeder.s_base_kva / 1000.0)
+    for bus in feeder.bus_ids:
+        pp.create_bus(net, vn_kv=feeder.v_base_kv, name=str(bus))
+    pp.create_ext_grid(net, bus=0, vm_pu=1.0, va_degree=0.0)
+    for a, b, r, x in zip(feeder.line_from, feeder.line_to, feeder.r_ohm, feeder.x_ohm, strict=True):
+        pp.create_line_from_parameters(
+            net,
+            int(a),
+            int(b),
+            length_km=1.0,
+            r_ohm_per_km=float(r),
+            x_ohm_per_km=float(x),
+            c_nf_per_km=0.0,
+            max_i_ka=1e3,
+        )
+    for bus in range(1, feeder.n_buses):
+        pp.create_load(net, bus, p_mw=0.0, q_mvar=0.0)
+    return net
+
+
+def solve_newton_raphson(net: pp.pandapowerNet, p_kw: np.ndarray, q_kvar: np.ndarray) -> np.ndarray:
+    """Complex voltages [batch, n_buses] from pandapower NR, one scenario at a time."""
+    out = np.empty(p_kw.shape, dtype=np.complex128)
+    for row in range(p_kw.shape[0]):
+        net.load["p_mw"] = p_kw[row, 1:] / 1000.0
+        net.load["q_mvar"] = q_kvar[row, 1:] / 1000.0
+        pp.runpp(net, algorithm="nr", tolerance_mva=1e-10, max_iteration=50, init="flat", numba=True)
+        vm = net.res_bus["vm_pu"].to_numpy()
+        va = np.deg2rad(net.res_bus["va_degree"].to_numpy())
+        out[row] = vm * np.exp(1j * va)
+    return out
