@@ -34,7 +34,7 @@ def random_loads(feeder: feeders.Feeder, batch: int, seed: int = 0) -> tuple[np.
 
 def _pandapower_us_per_solve(net: object, p: np.ndarray, q: np.ndarray, rounds: int = 3) -> float:
     """Best of ``rounds`` mean per-solve times, the same best-of rule as for this project's solver."""
-    from tests.reference import solve_newton_raphson
+    from benchmarks.reference import solve_newton_raphson
 
     best = float("inf")
     for _ in range(rounds):
@@ -54,7 +54,7 @@ def main(argv: list[str] | None = None) -> None:
     set_threads(1)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        from tests.reference import build_net, solve_newton_raphson
+        from benchmarks.reference import build_net, solve_newton_raphson
 
     results = []
     for name in progress(args.feeders, desc="power_flow", unit="feeders"):

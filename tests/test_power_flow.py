@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 import torch
 
+from benchmarks.reference import build_net, solve_newton_raphson
 from simulator import feeders, power_flow
-from tests.reference import build_net, solve_newton_raphson
 
 CASES = json.loads((Path(__file__).parent / "cases" / "power_flow.json").read_text())
 TOLERANCE = CASES["tolerance_pu"]
