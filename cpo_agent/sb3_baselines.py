@@ -23,11 +23,12 @@ from stable_baselines3 import PPO, SAC
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback
 
+from cpo_agent.progress import Progress
 from cpo_agent.td3 import TD3Config
 from simulator.gym_env import ChargingGymEnv
 from simulator.runtime import set_threads
 
-app = typer.Typer(add_completion=False, pretty_exceptions_enable=False)
+app = typer.Typer(add_completion=False, pretty_exceptions_enable=False, rich_markup_mode=None)
 ALGORITHMS: dict[str, type[BaseAlgorithm]] = {"sac": SAC, "ppo": PPO}
 
 
@@ -44,15 +45,24 @@ class ScaledReward(gym.RewardWrapper):
 
 
 class WallClockBudget(BaseCallback):
-    """Stops SB3 training once the wall-clock budget is spent."""
+    """Stops SB3 training once the wall-clock budget is spent, and shows how far it got (`cpo_agent.progress`:
+    a bar on a terminal, a line every 30 s in a pipe or log), as `cpo_agent.train` does."""
 
-    def __init__(self, budget_s: float) -> None:
+    def __init__(self, budget_s: float, *, desc: str, show_progress: bool = True) -> None:
         super().__init__()
         self.budget_s = budget_s
         self.started = time.perf_counter()
+        self.bar = Progress(budget_s, desc=desc, unit="s", enabled=show_progress)
 
     def _on_step(self) -> bool:
-        return time.perf_counter() - self.started < self.budget_s
+        elapsed = time.perf_counter() - self.started
+        if elapsed - self.bar.done >= 1.0:  # the bar moves by whole seconds, not once per env step
+            self.bar.set(round(min(elapsed, self.budget_s)), steps=self.num_timesteps)
+        return elapsed < self.budget_s
+
+    def _on_training_end(self) -> None:
+        self.bar.set(round(min(time.perf_counter() - self.started, self.budget_s)), steps=self.num_timesteps)
+        self.bar.close()
 
 
 class SB3Policy:
@@ -89,6 +99,7 @@ def main(
     seed: Annotated[int, typer.Option(help="seed")] = 0,
     max_env_steps: Annotated[int, typer.Option(help="upper bound on environment steps")] = 10_000_000,
     n_steps: Annotated[int, typer.Option(help="episode length")] = 300,
+    show_progress: Annotated[bool, typer.Option("--progress/--no-progress", help="show training progress")] = True,
 ) -> None:
     """Train SAC or PPO (stable-baselines3) on the gymnasium wrapper within a wall-clock budget."""
     if algo not in ALGORITHMS:
@@ -100,7 +111,8 @@ def main(
     options: dict[str, Any] = {"learning_starts": 1000, "batch_size": 64} if algo == "sac" else {"n_steps": 600}
     model = ALGORITHMS[algo]("MlpPolicy", env, seed=seed, policy_kwargs=policy_kwargs, device="cpu", **options)
     started = time.perf_counter()
-    model.learn(total_timesteps=max_env_steps, callback=WallClockBudget(budget_minutes * 60))
+    budget = WallClockBudget(budget_minutes * 60, desc=f"{algo} {feeder}/{chargers}", show_progress=show_progress)
+    model.learn(total_timesteps=max_env_steps, callback=budget)
     trained_s = time.perf_counter() - started
     out.mkdir(parents=True, exist_ok=True)
     model.save(out / "model.zip")
@@ -113,7 +125,8 @@ def main(
         "env_steps": int(model.num_timesteps),
         "training_time_s": trained_s,
         "command": f"python -m cpo_agent.sb3_baselines --algo {algo} --feeder {feeder} --chargers {chargers} "
-        f"--budget-minutes {budget_minutes:g} --seed {seed}",
+        f"--budget-minutes {budget_minutes:g} --seed {seed} --max-env-steps {max_env_steps} --n-steps {n_steps} "
+        f"--out {out}",
     }
     (out / "meta.json").write_text(json.dumps(meta, indent=1) + "\n")
     print(f"{algo}: {model.num_timesteps} env steps in {trained_s / 60:.1f} min; saved {out}")
