@@ -269,8 +269,14 @@ def train(args: TrainArgs, config: TD3Config) -> Path:
             "actor": agent.actor.state_dict(),
         }
 
+    # A resumed run's last.pt was written by the evaluation at its env_steps: that row is in the CSV already.
+    evaluated_at = env_steps if args.resume is not None else None
+
     def evaluate_and_log() -> None:
-        nonlocal best_reward, best_meets_satisfaction
+        nonlocal best_reward, best_meets_satisfaction, evaluated_at
+        if evaluated_at == env_steps:  # one row per evaluation point, also when the budget ends on one
+            return
+        evaluated_at = env_steps
         validation = validate(agent, grid, validation_set)
         with log_path.open("a", newline="") as handle:
             row = {"env_steps": env_steps, "updates": agent.updates, "wall_s": round(trained_s, 1), **validation}
@@ -321,8 +327,9 @@ def train(args: TrainArgs, config: TD3Config) -> Path:
             if env_steps >= next_eval:
                 evaluate_and_log()
                 next_eval += eval_every
-            bar.set(round(min(trained_s, budget_s)), steps=env_steps, best=f"{best_reward:.4g}")
+            bar.set(round(min(trained_s, budget_s)), steps=env_steps, best=f"{best_reward:.6g}")
         evaluate_and_log()
+        bar.set(round(min(trained_s, budget_s)), steps=env_steps, best=f"{best_reward:.6g}")  # as the summary says
     print(
         f"{algo}: {env_steps} env steps, {agent.updates} updates, {trained_s / 60:.1f} min; best validation "
         f"reward {best_reward:.6g}; checkpoints in {out}"

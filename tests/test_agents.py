@@ -1,6 +1,7 @@
 """TD3 and PI-TD3: updates, the physics-informed actor objective, checkpoints, determinism, and one test per
 defect of the paper's public code (../shared/reference-notes.md)."""
 
+import csv
 import json
 from dataclasses import asdict, replace
 from pathlib import Path
@@ -232,6 +233,10 @@ def test_training_resumes_from_last_checkpoint(tmp_path):
     after = checkpoints.load(run / "last.pt")
     assert after["env_steps"] > before
     assert after["agent_state"]["updates"] > 0
+    # One row per evaluation point: not twice when the budget ends on a validation step, nor again on --resume.
+    with (run / "evaluations.csv").open() as handle:
+        steps = [int(row["env_steps"]) for row in csv.DictReader(handle)]
+    assert steps == sorted(set(steps)) and steps[-1] == after["env_steps"], steps
 
 
 @pytest.mark.parametrize("architecture", ["mlp", "per_charger"])
