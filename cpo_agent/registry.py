@@ -42,8 +42,10 @@ def load_policy(
         path = checkpoint or shipped_checkpoint(name, feeder.name, n_chargers)
         if not path.exists():
             raise PolicyError(
-                f"no checkpoint for {name!r} on {feeder.name} with {n_chargers} chargers at {path}; "
-                "train one with python -m cpo_agent.train or pass --checkpoint"
+                f"no checkpoint for {name!r} on {feeder.name} with {n_chargers} chargers at {path}; train one with "
+                f"python -m cpo_agent.train --algo {name} --feeder {feeder.name} --chargers {n_chargers} "
+                f"--budget-minutes 25 --out runs/{name}_{feeder.name}_{n_chargers} and pass --checkpoint "
+                f"runs/{name}_{feeder.name}_{n_chargers}/best.pt"
             )
         try:
             return checkpoints.load_actor_policy(path, name=name, feeder=feeder, n_chargers=n_chargers)
@@ -52,9 +54,13 @@ def load_policy(
     if name in SB3_AGENTS:
         folder = checkpoint or SHIPPED / f"{name}_{feeder.name}_{n_chargers}"
         if not (folder / "model.zip").exists():
+            shipped = ", ".join(sorted(p.name for p in SHIPPED.glob(f"{name}_*") if (p / "model.zip").exists()))
+            run = f"runs/{name}_{feeder.name}_{n_chargers}"
             raise PolicyError(
-                f"no {name} model for {feeder.name} with {n_chargers} chargers in {folder}; "
-                "train one with python -m cpo_agent.sb3_baselines or pass --checkpoint FOLDER"
+                f"no {name} model for {feeder.name} with {n_chargers} chargers in {folder} (shipped: "
+                f"{shipped or 'none'}); train one with python -m cpo_agent.sb3_baselines --algo {name} "
+                f"--feeder {feeder.name} --chargers {n_chargers} --budget-minutes 6 --out {run} "
+                f"and pass --checkpoint {run}"
             )
         from cpo_agent.sb3_baselines import load_sb3_policy
 
