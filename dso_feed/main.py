@@ -77,4 +77,4 @@ def run(settings: FeedSettings, stop: threading.Event) -> Counter[str]:
 
 def main() -> None:
     """``python -m dso_feed``."""
-    run_service(FeedSettings, "dso_feed", run)
+    run_service(FeedSettings, "dso_feed", run, command="python -m dso_feed")

@@ -65,8 +65,12 @@ def load_settings(settings_class: type[S]) -> S:
         return settings_class()
     except ValidationError as exc:
         prefix = settings_class.model_config.get("env_prefix", "")
+        # A field's error names its variable; a check across fields (empty loc) names its variables itself.
         problems = "; ".join(
-            f"{prefix}{'_'.join(str(p) for p in error['loc']).upper()}: {error['msg']}" for error in exc.errors()
+            f"{prefix}{'_'.join(str(p) for p in error['loc']).upper()}: {error['msg']}"
+            if error["loc"]
+            else error["msg"].removeprefix("Value error, ")
+            for error in exc.errors()
         )
         print(f"invalid configuration: {problems}", file=sys.stderr)
         sys.exit(2)
@@ -83,15 +87,54 @@ def serve_metrics(registry: Any, *, host: str, port: int, setting: str) -> Any:
     return server
 
 
+def settings_help(settings_class: type[BaseSettings], *, command: str, summary: str = "") -> str:
+    """What ``command --help`` prints: the service is configured by environment variables, one line each with its
+    default and its doc line (from the settings class, so the help cannot drift from what the service reads)."""
+    prefix = settings_class.model_config.get("env_prefix", "")
+    lines = [f"usage: {command}", ""]
+    if summary:
+        lines += [summary, ""]
+    lines += [f"Configured by environment variables ({prefix}*), no command-line options:", ""]
+    for field_name, info in settings_class.model_fields.items():
+        default = "required" if info.is_required() else f"default {info.get_default(call_default_factory=True)!r}"
+        lines.append(f"  {prefix}{field_name.upper()}  ({default})")
+        if info.description:
+            lines.append(f"      {' '.join(info.description.split())}")
+    return "\n".join(lines) + "\n"
+
+
+def handle_arguments(settings_class: type[BaseSettings], *, command: str, summary: str = "") -> None:
+    """``--help``/``-h`` prints `settings_help` and exits 0; any other argument ends the process with exit code 2
+    and says where the settings come from (a service takes none, so a typo is not silently ignored)."""
+    arguments = sys.argv[1:]
+    if not arguments:
+        return
+    if arguments[0] in ("-h", "--help"):
+        print(settings_help(settings_class, command=command, summary=summary), end="")
+        sys.exit(0)
+    prefix = settings_class.model_config.get("env_prefix", "")
+    print(
+        f"{command}: unexpected argument {arguments[0]!r}; set {prefix}* environment variables instead "
+        f"(see {command} --help)",
+        file=sys.stderr,
+    )
+    sys.exit(2)
+
+
 def run_service(
     settings_class: type[S],
     name: str,
     run: Callable[[S, threading.Event], object],
     *,
     fatal: tuple[type[Exception], ...] = (),
+    command: str | None = None,
 ) -> None:
-    """The entry point every service shares: settings from the environment, logging, then ``run`` until SIGINT
-    or SIGTERM; an error of a ``fatal`` type ends the process with one logged line and exit code 2."""
+    """The entry point every service shares: ``--help`` (`handle_arguments`), settings from the environment,
+    logging, then ``run`` until SIGINT or SIGTERM; an error of a ``fatal`` type ends the process with one logged
+    line and exit code 2."""
+    module_doc = sys.modules[run.__module__].__doc__ or ""
+    summary = module_doc.strip().split("\n\n", 1)[0]  # the service module's first paragraph says what it does
+    handle_arguments(settings_class, command=command or f"python -m {name}", summary=summary)
     settings = load_settings(settings_class)
     log = configure_logging(getattr(settings, "log_level", "INFO"), name)
     warn = getattr(settings, "warn_if_insecure", None)

@@ -1,4 +1,5 @@
-"""The local zenoh router: the eclipse-zenoh wheel itself in router mode, so no separate binary is needed.
+"""The local zenoh router: the eclipse-zenoh wheel itself in router mode, so no separate binary is needed
+(``--write-compose-config`` rewrites `deploy/zenoh-router.json5` instead of routing).
 
 python -m services.router      (ROUTER_LISTEN=tls/127.0.0.1:7447, ROUTER_CERTS=DIR; ROUTER_INSECURE=true for TCP)
 
@@ -35,7 +36,7 @@ about 30 kB, so this only bounds what a flood can make the router hold."""
 class RouterSettings(BaseSettings):
     """Router settings, from ``ROUTER_*`` environment variables."""
 
-    model_config = SettingsConfigDict(env_prefix="ROUTER_", extra="ignore", frozen=True)
+    model_config = SettingsConfigDict(env_prefix="ROUTER_", extra="ignore", frozen=True, use_attribute_docstrings=True)
     identity: ClassVar[str] = "router"
     listen: str = "tls/127.0.0.1:7447"
     """Endpoint the router listens on (loopback unless configured): tls/HOST:PORT, or tcp/ when insecure."""
@@ -51,9 +52,11 @@ class RouterSettings(BaseSettings):
 
     @model_validator(mode="after")
     def _link_is_consistent(self) -> RouterSettings:
-        check_link(self.listen, insecure=self.insecure)
+        check_link(self.listen, insecure=self.insecure, prefix="ROUTER_", name="LISTEN")
         if not self.insecure and self.certs is None:
-            raise ValueError("no certificates: set CERTS to a python -m services.certs folder, or INSECURE=true")
+            raise ValueError(
+                "no certificates: set ROUTER_CERTS to a python -m services.certs folder, or ROUTER_INSECURE=true"
+            )
         return self
 
 
@@ -121,7 +124,9 @@ def main() -> None:
         COMPOSE_CONFIG.write_text(compose_config_text())
         print(f"wrote {COMPOSE_CONFIG}")
         return
-    run_service(RouterSettings, "router", run, fatal=(FileNotFoundError, zenoh.ZError))
+    run_service(
+        RouterSettings, "router", run, fatal=(FileNotFoundError, zenoh.ZError), command="python -m services.router"
+    )
 
 
 if __name__ == "__main__":

@@ -17,20 +17,21 @@ INSECURE_WARNING = (
 )
 
 
-def check_link(endpoint: str, *, insecure: bool) -> None:
-    """Refuse an endpoint that is not what the mode says: tls/ when secure, tcp/ only with insecure."""
+def check_link(endpoint: str, *, insecure: bool, prefix: str = "", name: str = "ROUTER") -> None:
+    """Refuse an endpoint that is not what the mode says: tls/ when secure, tcp/ only with insecure (the message
+    names the variables ``{prefix}{name}`` and ``{prefix}INSECURE``)."""
     scheme = endpoint.split("/", 1)[0]
     if insecure and scheme != "tcp":
-        raise ValueError(f"insecure mode needs a tcp/ endpoint, got {endpoint}")
+        raise ValueError(f"{prefix}INSECURE=true needs a tcp/ endpoint in {prefix}{name}, got {endpoint}")
     if not insecure and scheme != "tls":
-        raise ValueError(f"endpoint {endpoint} is not tls/...; set INSECURE=true for plain TCP")
+        raise ValueError(f"{prefix}{name}={endpoint} is not tls/...; set {prefix}INSECURE=true for plain TCP")
 
 
 class LinkSettings(BaseSettings):
     """How a process reaches the router: mutual TLS with its identity's certificate, or, when asked for
     explicitly, plain TCP (``insecure``)."""
 
-    model_config = SettingsConfigDict(extra="ignore", frozen=True)
+    model_config = SettingsConfigDict(extra="ignore", frozen=True, use_attribute_docstrings=True)
     identity: ClassVar[str] = ""
     """Common name of this process's certificate (set by each service's settings class)."""
 
@@ -43,7 +44,7 @@ class LinkSettings(BaseSettings):
 
     @model_validator(mode="after")
     def _link_is_consistent(self) -> LinkSettings:
-        check_link(self.router, insecure=self.insecure)
+        check_link(self.router, insecure=self.insecure, prefix=self.model_config.get("env_prefix", ""))
         return self
 
     def tls(self) -> TlsFiles | None:

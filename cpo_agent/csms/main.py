@@ -192,4 +192,4 @@ def run(settings: CsmsSettings, stop: threading.Event) -> dict[str, Any]:
 
 def main() -> None:
     """``python -m cpo_agent.csms``."""
-    run_service(CsmsSettings, "csms", run, fatal=(ValueError,))
+    run_service(CsmsSettings, "csms", run, fatal=(ValueError,), command="python -m cpo_agent.csms")

@@ -125,4 +125,10 @@ def run(settings: AgentSettings, stop: threading.Event) -> None:
 
 def main() -> None:
     """``python -m cpo_agent.service``: a policy that does not fit, or a wrong DSO topology, ends it (exit 2)."""
-    run_service(AgentSettings, "cpo_agent", run, fatal=(registry.PolicyError, MessageError))
+    run_service(
+        AgentSettings,
+        "cpo_agent",
+        run,
+        fatal=(registry.PolicyError, MessageError),
+        command="python -m cpo_agent.service",
+    )

@@ -248,4 +248,4 @@ def await_setpoints(
 
 def main() -> None:
     """``python -m simulator.service``."""
-    run_service(SimSettings, "simulator", run)
+    run_service(SimSettings, "simulator", run, command="python -m simulator.service")
