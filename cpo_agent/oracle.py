@@ -26,6 +26,8 @@ is kept.
 
 from __future__ import annotations
 
+import os
+import sys
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -279,8 +281,7 @@ def _solve_lp(
     lp.row_lower_, lp.row_upper_ = np.concatenate(row_lo), np.concatenate(row_hi)
     lp.a_matrix_.format_ = highspy.MatrixFormat.kColwise
     lp.a_matrix_.start_, lp.a_matrix_.index_, lp.a_matrix_.value_ = matrix.indptr, matrix.indices, matrix.data
-    solver = highspy.Highs()
-    solver.setOptionValue("output_flag", False)
+    solver = quiet_highs()
     solver.setOptionValue("time_limit", config.time_limit_s)
     solver.passModel(lp)
     solver.run()
@@ -291,6 +292,31 @@ def _solve_lp(
     power = np.zeros((steps, scenario.n_chargers))
     power[t_of, port_of] = values[c0 : c0 + n_pairs] - values[d0 : d0 + n_pairs]
     return power, -float(solver.getInfo().objective_function_value)
+
+
+_banner_shown = False
+
+
+def quiet_highs() -> highspy.Highs:
+    """A HiGHS solver with its log off. HiGHS prints its banner from C++ to the process's stdout when the first
+    solver of a process is built, before any option can be set: that one construction runs with file
+    descriptor 1 pointed at /dev/null, so an oracle or MPC run prints only its own output."""
+    global _banner_shown
+    if _banner_shown:
+        solver = highspy.Highs()
+    else:
+        sys.stdout.flush()
+        saved = os.dup(1)
+        try:
+            with open(os.devnull, "w") as null:
+                os.dup2(null.fileno(), 1)
+                solver = highspy.Highs()
+        finally:
+            os.dup2(saved, 1)
+            os.close(saved)
+        _banner_shown = True
+    solver.setOptionValue("output_flag", False)
+    return solver
 
 
 class OraclePolicy:
