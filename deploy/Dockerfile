@@ -11,5 +11,6 @@ COPY benchmarks benchmarks
 # The CPU wheel of torch, never the multi-GB CUDA build.
 RUN pip install --no-cache-dir --extra-index-url https://download.pytorch.org/whl/cpu torch==2.13.0 \
     && pip install --no-cache-dir .
-RUN useradd --create-home stack
+# A fixed uid (services.ownership.CONTAINER_UID): the host issues keys and credentials for it with --owner.
+RUN groupadd --gid 10001 stack && useradd --uid 10001 --gid 10001 --create-home stack
 USER stack

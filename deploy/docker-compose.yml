@@ -1,6 +1,7 @@
 # The stack in real time (15 minutes per step, until stopped), mutual TLS and access control on every link:
-#   python -m services.certs --out deploy/certs      # once per deployment (the CA key stays on this machine)
-#   python -m services.charge_points --out deploy/charge_points --chargers 150   # OCPP credentials, once
+# The containers run as uid 10001 (deploy/Dockerfile) and the keys are mode 0600, so issue them for that user:
+#   sudo python -m services.certs --out deploy/certs --owner 10001:10001        # once per deployment
+#   sudo python -m services.charge_points --out deploy/charge_points --chargers 150 --owner 10001:10001
 #   docker compose -f deploy/docker-compose.yml up
 # Each service's command is the one the local launcher runs (services/stack.py SERVICE_COMMANDS; checked by
 # tests/test_deploy.py). Start order is gated by healthchecks: router -> dso_feed -> cpo_agent -> csms -> simulator.
@@ -19,6 +20,7 @@ x-service: &service
 services:
   router:
     image: eclipse/zenoh:1.10.2
+    user: "10001:10001"  # the owner of the keys (--owner), whatever user the image defaults to
     # zenoh-router.json5 is written by `python -m services.router --write-compose-config` (mTLS, services.acl).
     command: ["-c", "/etc/zenoh/router.json5"]
     volumes:
@@ -45,6 +47,7 @@ services:
       DSO_FEED_SITE: site1
       DSO_FEED_CHARGERS: "150"
       DSO_FEED_SEED: "1"
+      DSO_FEED_SCENARIO_INDEX: "1"  # the day the demo replays (services.launch --scenario-index)
       DSO_FEED_METRICS_HOST: 0.0.0.0  # reachable by prometheus on the stack's network, not published
       DSO_FEED_METRICS_PORT: "9101"
     volumes:
@@ -135,6 +138,7 @@ services:
       SIM_SITE: site1
       SIM_CHARGERS: "150"
       SIM_SEED: "1"
+      SIM_SCENARIO_INDEX: "1"
       SIM_STEP_SECONDS: "900"
       SIM_DAYS: "0"
       SIM_SETPOINT_TIMEOUT_S: "60"

@@ -25,6 +25,8 @@ from cryptography.hazmat.primitives import hashes, serialization
 from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
+from services.ownership import CONTAINER_USER, give_to, parse_owner
+
 __all__ = ["IDENTITIES", "ROUTER", "CertificateSet", "issue"]
 
 ROUTER = "router"
@@ -34,7 +36,7 @@ SERVERS = (ROUTER, "csms")
 """Every identity of the stack: the router, the three services and the OCPP gateway (CSMS)."""
 VALID_DAYS = 365
 
-app = typer.Typer(add_completion=False, pretty_exceptions_enable=False)
+app = typer.Typer(add_completion=False, pretty_exceptions_enable=False, rich_markup_mode=None)
 
 
 class CertificateSet:
@@ -140,10 +142,23 @@ def main(
     out: Annotated[Path, typer.Option(help="folder for ca.pem and <identity>.pem/.key")],
     identity: Annotated[list[str] | None, typer.Option(help="identity to issue (repeatable); default: all")] = None,
     days: Annotated[int, typer.Option(help="validity in days")] = VALID_DAYS,
+    owner: Annotated[
+        str | None,
+        typer.Option(
+            help=f"UID[:GID] to own the certificates and keys (not ca.key), e.g. {CONTAINER_USER} for the compose "
+            "stack's containers; needs root or that user"
+        ),
+    ] = None,
 ) -> None:
     """Issue a deployment's CA (once) and certificates for its identities."""
     names = tuple(identity) if identity else IDENTITIES
-    issue(out, names, days=days)
+    try:
+        to = parse_owner(owner) if owner is not None else None
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc), param_hint="--owner") from None
+    certs = issue(out, names, days=days)
+    if to is not None:  # ca.key stays with whoever issues certificates
+        give_to([certs.ca, *(p for name in names for p in (certs.certificate(name), certs.key(name)))], to)
     typer.echo(f"certificates for {', '.join(names)} in {out} (CA {out / 'ca.pem'}, valid {days} days)")
 
 

@@ -24,6 +24,8 @@ from collections.abc import Iterable, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+from services.ownership import CONTAINER_USER, give_to, parse_owner
+
 __all__ = [
     "ChargePointCredentials",
     "RegistryEntry",
@@ -153,9 +155,21 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--external", default="", help="charger ids left to real charge points, e.g. 3,7")
     parser.add_argument("--url", default="wss://127.0.0.1:9000/ocpp", help="the CSMS's base URL")
     parser.add_argument("--ca", type=Path, default=None, help="the CA charge points trust for wss://")
+    parser.add_argument(
+        "--owner",
+        default=None,
+        help=f"UID[:GID] to own the folder and its files, e.g. {CONTAINER_USER} for the compose stack's containers "
+        "(needs root or that user)",
+    )
     args = parser.parse_args(argv)
+    try:
+        owner = parse_owner(args.owner) if args.owner is not None else None
+    except ValueError as exc:
+        parser.error(f"--owner: {exc}")
     external = [int(part) for part in args.external.split(",") if part.strip()]
     issued = issue(args.out, range(args.chargers), external=external, url=args.url, ca_file=args.ca)
+    if owner is not None:
+        give_to([args.out, *sorted(args.out.glob("*.json"))], owner)
     print(f"{len(issued)} charge points in {args.out} ({len(external)} external)")
 
 

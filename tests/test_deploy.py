@@ -102,3 +102,57 @@ def test_prometheus_scrapes_every_service_on_its_metrics_port(compose):
     prometheus = compose["prometheus"]
     assert "./prometheus.yml:/etc/prometheus/prometheus.yml:ro" in prometheus["volumes"]
     assert prometheus["ports"] == ["127.0.0.1:9090:9090"]
+
+
+def test_the_containers_user_is_the_one_the_docs_issue_the_secrets_for(compose):
+    """Keys and credentials are 0600: the image's user, the router's user and the documented --owner agree."""
+    import re
+
+    from services.ownership import CONTAINER_GID, CONTAINER_UID, CONTAINER_USER
+
+    dockerfile = (DEPLOY / "Dockerfile").read_text()
+    assert f"useradd --uid {CONTAINER_UID} --gid {CONTAINER_GID}" in dockerfile
+    assert dockerfile.rstrip().splitlines()[-1] == "USER stack"
+    assert compose["router"]["user"] == CONTAINER_USER
+    readme = (DEPLOY / "README.md").read_text()
+    for command in ("services.certs --out deploy/certs", "services.charge_points --out deploy/charge_points"):
+        line = next(line for line in readme.splitlines() if command in line)
+        assert re.search(rf"--owner {CONTAINER_USER}\b", line), line
+
+
+def test_compose_replays_the_demos_day(compose):
+    """The feed and the simulator replay the same scenario as `make demo` (the launcher's defaults)."""
+    import inspect
+
+    from services import launch
+
+    defaults = {name: p.default for name, p in inspect.signature(launch.main).parameters.items()}
+    for service, prefix in (("dso_feed", "DSO_FEED_"), ("simulator", "SIM_")):
+        environment = compose[service]["environment"]
+        assert int(environment[f"{prefix}SEED"]) == defaults["seed"]
+        assert int(environment[f"{prefix}SCENARIO_INDEX"]) == defaults["scenario_index"]
+
+
+def test_owner_hands_the_issued_files_to_a_uid_and_keeps_their_modes(tmp_path):
+    import os
+    import stat
+
+    from typer.testing import CliRunner
+
+    from services import certs, charge_points
+
+    me = f"{os.getuid()}:{os.getgid()}"  # a uid this process may hand files to, root or not
+    result = CliRunner().invoke(certs.app, ["--out", str(tmp_path / "certs"), "--owner", me])
+    assert result.exit_code == 0, result.output
+    charge_points.main(["--out", str(tmp_path / "cp"), "--chargers", "3", "--owner", me])
+    for path in [*(tmp_path / "certs").iterdir(), *(tmp_path / "cp").iterdir()]:
+        assert (path.stat().st_uid, path.stat().st_gid) == (os.getuid(), os.getgid())
+        if path.suffix in (".key", ".json"):
+            assert stat.S_IMODE(path.stat().st_mode) == 0o600, path
+    bad = CliRunner().invoke(certs.app, ["--out", str(tmp_path / "x"), "--owner", "stack"])
+    assert bad.exit_code == 2 and "UID[:GID]" in bad.output
+    if os.getuid() == 0:  # as root, as CI runs: a real hand-over to the containers' uid
+        from services.ownership import CONTAINER_UID
+
+        charge_points.main(["--out", str(tmp_path / "c2"), "--chargers", "1", "--owner", str(CONTAINER_UID)])
+        assert {p.stat().st_uid for p in (tmp_path / "c2").iterdir()} == {CONTAINER_UID}
