@@ -7,15 +7,16 @@ STAMP := $(VENV)/.installed
 # `make test` when the floor was set; raise it when coverage rises.
 COVERAGE_FLOOR := 90
 
-.PHONY: demo test test-fast lint bench
+.PHONY: demo test test-fast lint bench system-packages
 
 $(STAMP): pyproject.toml
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --disable-pip-version-check -e '.[dev]'
 	@touch $(STAMP)
 
+# Options for the launcher: make demo ARGS="--http-port 8001 --insecure" (python -m services.launch --help).
 demo: $(STAMP)
-	$(BIN)/python -m services.launch
+	$(BIN)/python -m services.launch $(ARGS)
 
 lint: $(STAMP)
 	$(BIN)/ruff check .
@@ -23,8 +24,14 @@ lint: $(STAMP)
 	$(BIN)/mypy
 	$(BIN)/lint-imports
 
+# Programs the suite runs beyond Python, as PROGRAM=DEBIAN_PACKAGE (the dashboard's browser test: chromium).
+DEBIAN_PACKAGES := chromium=chromium
+
+system-packages:
+	@bash scripts/debian-packages.sh $(DEBIAN_PACKAGES)
+
 # Every test (unit and process-level stack tests) under coverage, then the floor.
-test: lint
+test: system-packages lint
 	$(BIN)/coverage erase
 	$(BIN)/coverage run -m pytest
 	$(BIN)/coverage combine --quiet
