@@ -4,8 +4,9 @@
 
 One step = all chargers of one scenario advanced 15 minutes, so a batched step of B scenarios counts B steps.
 Scenarios are generated before timing (seed 0); the timed loop is policy + env.step. The peer, EV2Gym 2.0.0
-with its 150-charger 34-bus grid configuration, is measured outside this project (about 1.7 ms per step,
-590 steps/s, on this machine per ../shared/reference-notes.md); it is not a dependency.
+with its 150-charger 34-bus grid configuration (the paper's simulator), was measured outside this project, by
+hand, at about 1.7 ms per step (590 steps/s) on the development machine; it is not a dependency, so this command
+does not run it (docs/benchmarks.md).
 """
 
 from __future__ import annotations

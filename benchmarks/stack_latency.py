@@ -43,7 +43,7 @@ from simulator.runtime import set_threads
 from simulator.scenario_source import ScenarioSource
 from simulator.service.site_day import SiteDay
 
-app = typer.Typer(add_completion=False, pretty_exceptions_enable=False)
+app = typer.Typer(add_completion=False, pretty_exceptions_enable=False, rich_markup_mode=None)
 
 
 def untrained_checkpoint(path: Path, feeder: feeders.Feeder, chargers: int) -> Path:

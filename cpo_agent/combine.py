@@ -23,7 +23,7 @@ from cpo_agent.evaluation import Evaluation, markdown_table
 
 __all__ = ["combine", "scenarios_beating"]
 
-app = typer.Typer(add_completion=False, pretty_exceptions_enable=False)
+app = typer.Typer(add_completion=False, pretty_exceptions_enable=False, rich_markup_mode=None)
 CASE_KEYS = ("feeder", "seed", "chargers", "load_multiplier", "scenario_file")
 
 

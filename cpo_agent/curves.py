@@ -20,7 +20,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 import typer
 
-app = typer.Typer(add_completion=False, pretty_exceptions_enable=False)
+app = typer.Typer(add_completion=False, pretty_exceptions_enable=False, rich_markup_mode=None)
 
 
 def read_run(folder: Path) -> dict[str, np.ndarray]:

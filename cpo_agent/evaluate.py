@@ -18,7 +18,7 @@ from cpo_agent.registry import POLICY_NAMES, PolicyError, load_policy
 from simulator import feeders, scenario
 from simulator.runtime import set_threads
 
-app = typer.Typer(add_completion=False, pretty_exceptions_enable=False)
+app = typer.Typer(add_completion=False, pretty_exceptions_enable=False, rich_markup_mode=None)
 
 
 @app.command()

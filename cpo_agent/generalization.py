@@ -25,7 +25,7 @@ from cpo_agent.registry import load_policy
 from simulator import feeders, scenario
 from simulator.runtime import set_threads
 
-app = typer.Typer(add_completion=False, pretty_exceptions_enable=False)
+app = typer.Typer(add_completion=False, pretty_exceptions_enable=False, rich_markup_mode=None)
 MULTIPLIERS = (0.5, 0.75, 1.0, 1.1, 1.25)
 PANELS = (
     ("total_reward", "total reward"),

@@ -18,7 +18,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 import typer
 
-app = typer.Typer(add_completion=False, pretty_exceptions_enable=False)
+app = typer.Typer(add_completion=False, pretty_exceptions_enable=False, rich_markup_mode=None)
 PANELS = (
     ("total_reward", "total reward"),
     ("user_satisfaction_pct", "user satisfaction [%]"),

@@ -22,7 +22,7 @@ import typer
 
 from cpo_agent.evaluation import METRICS
 
-app = typer.Typer(add_completion=False, pretty_exceptions_enable=False)
+app = typer.Typer(add_completion=False, pretty_exceptions_enable=False, rich_markup_mode=None)
 
 
 def read(path: Path) -> tuple[tuple[Any, ...], dict[str, np.ndarray]]:

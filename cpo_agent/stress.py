@@ -27,7 +27,7 @@ from simulator.runtime import set_threads
 
 __all__ = ["POLICIES", "stress_level"]
 
-app = typer.Typer(add_completion=False, pretty_exceptions_enable=False)
+app = typer.Typer(add_completion=False, pretty_exceptions_enable=False, rich_markup_mode=None)
 
 POLICIES = ("no_charging", "cafap", "discharge_all")
 

@@ -17,7 +17,7 @@ import zenoh
 
 from services.zenoh_session import TlsFiles, ZenohSession
 
-app = typer.Typer(add_completion=False, pretty_exceptions_enable=False)
+app = typer.Typer(add_completion=False, pretty_exceptions_enable=False, rich_markup_mode=None)
 
 
 @app.command()

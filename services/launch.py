@@ -31,7 +31,7 @@ from services.clock import REAL_TIME_STEP_SECONDS
 from services.settings import INSECURE_WARNING
 from services.stack import LocalStack, StackConfig, StackError
 
-app = typer.Typer(add_completion=False, pretty_exceptions_enable=False)
+app = typer.Typer(add_completion=False, pretty_exceptions_enable=False, rich_markup_mode=None)
 EXTERNAL_STEP_SECONDS = 1.0
 """Default wall seconds per step when real charge points take part (``--external-charge-points``)."""
 
@@ -62,12 +62,13 @@ def wait_for_charge_points(metrics_url: str, charge_point_ids: list[str], *, tim
     return missing
 
 
-def online_evaluation(stack: LocalStack, summary: dict[str, Any], policy: str, wall_s: float) -> Any:
+def online_evaluation(stack: LocalStack, summary: dict[str, Any], policy: str, decision_ms: float) -> Any:
+    """The replayed day as a table row; its step time is the agent's mean decision time, as the offline rows'
+    is the policy's (the day's wall time per step is printed above the table)."""
     from cpo_agent.evaluation import Evaluation
 
     vm = np.load(stack.config.out / "vm_pu.npy")
-    steps = max(len(vm), 1)
-    rows = [{**day, "step_time_s": wall_s / steps} for day in summary["days"]]
+    rows = [{**day, "step_time_s": decision_ms / 1000.0} for day in summary["days"]]
     via = "OCPP" if stack.config.chargers_via == "ocpp" else "zenoh"
     return Evaluation(f"{policy} (online, {via})", rows, vm[:, None, :])
 
@@ -208,15 +209,20 @@ def main(
             summary = stack.wait_simulator(timeout_s=3600)
             wall_s = time.monotonic() - started
             status = stack.get_json("/status")
-        latency = status["latency_ms"]["p99_decision"]
+        latency = status["latency_ms"]
         print(
-            f"replayed {summary['steps']} steps in {wall_s:.1f} s; steps without setpoints: "
-            f"{summary['missed_setpoints']}; agent decisions {status['decisions']}, p99 decision "
-            f"{latency:.2f} ms; rejected messages {status['rejected_total']}"
+            f"replayed {summary['steps']} steps in {wall_s:.1f} s ({wall_s / max(summary['steps'], 1):.3f} s per "
+            f"step); steps without setpoints: {summary['missed_setpoints']}; agent decisions {status['decisions']}, "
+            f"decision time mean {latency['mean_decision']:.2f} ms, p99 {latency['p99_decision']:.2f} ms; "
+            f"rejected messages {status['rejected_total']}"
         )
-        print(compare_offline(stack, online_evaluation(stack, summary, policy, wall_s)))
+        online = online_evaluation(stack, summary, policy, latency["mean_decision"])
+        print(compare_offline(stack, online))
     except StackError as exc:
         typer.echo(f"error: {exc}", err=True)
+        option = re.search(r"\(launcher: (--[a-z-]+)\)", str(exc))
+        if option:  # the same option through make
+            typer.echo(f'with make: make demo ARGS="{option[1]} <another port>"', err=True)
         raise typer.Exit(1) from None
 
 

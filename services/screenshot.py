@@ -16,7 +16,7 @@ import typer
 from services.browser import HeadlessChromium
 from services.stack import LocalStack, StackConfig
 
-app = typer.Typer(add_completion=False, pretty_exceptions_enable=False)
+app = typer.Typer(add_completion=False, pretty_exceptions_enable=False, rich_markup_mode=None)
 
 
 @app.command()

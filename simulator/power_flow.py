@@ -266,6 +266,11 @@ def solve(
             solution (never differentiated through).
 
     Gradients of any function of ``v_pu``/``vm_pu`` flow to ``p_kw``/``q_kvar`` by autograd when they require grad.
+
+    Returns:
+        A `PowerFlowResult` of torch tensors, whatever the input type (NumPy arrays and lists included), so that
+        one result type serves training and evaluation: ``result.vm_pu.numpy()`` gives a NumPy array (add
+        ``.detach()`` when the inputs required grad).
     """
     return solver(feeder).solve(
         p_kw, q_kvar, tol=tol, max_iter=max_iter, iterations=iterations, initial_v_pu=initial_v_pu

@@ -318,6 +318,7 @@ class Controller:
                     "last_decision": float(decisions[-1]),
                     "p50_decision": float(np.percentile(decisions, 50)),
                     "p99_decision": float(np.percentile(decisions, 99)),
+                    "mean_decision": float(decisions.mean()),
                 },
                 "violations": {
                     "steps_measured": self.voltage_steps,

@@ -34,6 +34,9 @@ class Latency(BaseModel):
     last_decision: float = Field(description="Time of the last decision [ms].")
     p50_decision: float = Field(description="Median decision time over the last 1000 decisions [ms].")
     p99_decision: float = Field(description="99th percentile decision time over the last 1000 decisions [ms].")
+    mean_decision: float = Field(
+        default=0.0, description="Mean decision time over the last 1000 decisions [ms] (the tables' step time)."
+    )
 
 
 class Violations(BaseModel):
