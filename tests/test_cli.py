@@ -2,6 +2,7 @@
 usage line, and nothing on stderr but warnings. The list is read from the documents themselves, so a command
 added to the docs is checked without editing this file."""
 
+import json
 import os
 import re
 import subprocess
@@ -107,3 +108,21 @@ def _metric_keys():
     from cpo_agent.evaluation import METRICS
 
     return [key for key, _, _ in METRICS]
+
+
+@pytest.mark.stack
+def test_the_ocpp_benchmark_survives_a_day_too_short_for_any_ev(tmp_path):
+    """The first ~20 steps of its day have no EV, so nothing is steered: None, not a crash on an empty array."""
+    out = tmp_path / "ocpp.json"
+    result = subprocess.run(
+        [sys.executable, "-m", "benchmarks.ocpp", "--steps", "4", "--case", "34bus:150", "--json", str(out)],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert result.returncode == 0, result.stderr[-2000:]
+    rows = json.loads(out.read_text())["results"]
+    assert [r["link"].split(" ")[0] for r in rows] == ["wss://", "ws://"]
+    assert all(r["steered_steps"] == 0 and r["p99_ms"] is None for r in rows)
+    assert "use --steps 40 or more" in result.stdout
