@@ -223,10 +223,10 @@ def test_wrong_passwords_unknown_ids_and_missing_credentials_are_refused(issued,
             return h, statuses, answer
 
     h, statuses, answer = asyncio.run(scenario())
-    assert statuses == [401, 404, 401, 401]
-    assert h.gateway.counts.refused == {
-        "wrong_password": 1, "unknown_charge_point": 1, "no_credentials": 1, "wrong_username": 1,
-    }  # fmt: skip
+    assert statuses == [401, 401, 401, 401]  # an unknown id is not told apart from a wrong password
+    refused = dict(h.gateway.counts.refused)
+    assert refused.pop("login_delayed") == 4  # every login after the first failure from this address waited
+    assert refused == {"wrong_password": 1, "unknown_charge_point": 1, "no_credentials": 1, "wrong_username": 1}
     assert answer[0] == 3 and answer[2]["currentTime"] == "2020-08-03T05:00:00.000Z"  # the simulated clock
 
 
@@ -333,3 +333,92 @@ def test_a_charge_point_that_never_answers_is_counted_unanswered_and_holds_up_no
     assert request[2] == "SetChargingProfile" and request[3]["chargingProfile"]["transactionId"] == "mute-1"
     assert report.sent == 5 and report.accepted == 4 and sorted(profiles) == [0, 1, 2, 4]
     assert h.gateway.counts.profile_failures == {("CP0005", "unanswered"): 1}
+
+
+def test_a_hostile_charge_point_is_refused_and_counted_and_the_others_are_steered_as_before(issued, tmp_path, caplog):
+    """NaN, Infinity, 1e12 W, a garbage timestamp, a numeric MessageId, an unknown message type, then a flood of
+    20 000 frames from the external charge point: each answered as OCPP-J says and counted; the flood closes
+    only its own connection; the log stays short; the other charge points get their profiles every step."""
+    good = {
+        "eventType": "Started", "timestamp": "2020-08-03T05:00:00.000Z", "triggerReason": "CablePluggedIn",
+        "seqNo": 1, "transactionInfo": {"transactionId": "hostile-1"},
+        "meterValue": [{"timestamp": "2020-08-03T05:00:00.000Z", "sampledValue": [
+            {"value": 50.0, "measurand": "SoC"},
+            {"value": 4000.0, "measurand": "Power.Active.Import", "unitOfMeasure": {"unit": "W"}}]}],
+    }  # fmt: skip
+    text = json.dumps(good)
+    hostile = [
+        '[2, "h1", "TransactionEvent", ' + text.replace('"seqNo": 1', '"seqNo": 2').replace("50.0", "NaN") + "]",
+        '[2, "h2", "TransactionEvent", ' + text.replace("4000.0", "Infinity") + "]",
+        '[2, "h3", "TransactionEvent", ' + text.replace("4000.0", "1e12") + "]",
+        '[2, "h4", "TransactionEvent", ' + text.replace('"2020-08-03T05:00:00.000Z"', '"yesterday"', 1) + "]",
+        '[2, "h5", "StatusNotification", {"timestamp": "yesterday", "connectorStatus": "Occupied", "evseId": 1, '
+        '"connectorId": 1}]',
+        '[2, 42, "Heartbeat", {}]',
+        '[7, "h7", "Heartbeat", {}]',
+    ]
+
+    async def scenario():
+        async with Harness(issued, tmp_path) as h:
+            cred = h.credentials[5]
+            headers = basic(cred.charge_point_id, cred.password)
+            async with open_as(h, cred.charge_point_id, headers, "ocpp2.1") as ws:
+                await ws.send(json.dumps([2, "ok", "TransactionEvent", good]))
+                assert json.loads(await ws.recv())[0] == 3
+                answers = []
+                for frame in hostile:
+                    await ws.send(frame)
+                    answers.append(json.loads(await asyncio.wait_for(ws.recv(), 5)))
+                first = await h.step(0, PRESENT, ENERGY, LEFT, [2.0] * N, arrivals=[0, 1, 2, 4])
+                closed_by = None
+                try:
+                    for _ in range(20_000):
+                        await ws.send('[2, "f", "Heartbeat", {}]')
+                    while True:
+                        await asyncio.wait_for(ws.recv(), 5)
+                except ConnectionClosed as end:
+                    closed_by = end.rcvd.code if end.rcvd else None
+            second = await h.step(1, PRESENT, ENERGY, LEFT, [3.0] * N)
+            return h, answers, first, second, closed_by
+
+    with caplog.at_level("WARNING", logger="csms"):
+        h, answers, first, second, closed_by = asyncio.run(scenario())
+    codes = [a[2] for a in answers]
+    assert codes == ["FormatViolation", "FormatViolation", "PropertyConstraintViolation",
+                     "PropertyConstraintViolation", "PropertyConstraintViolation", "RpcFrameworkError",
+                     "MessageTypeNotSupported"]  # fmt: skip
+    assert [a[1] for a in answers] == ["h1", "h2", "h3", "h4", "h5", "-1", "h7"]
+    session = h.gateway.ports[5].session  # the last good state stays
+    assert session.transaction_id == "hostile-1" and session.power_kw == pytest.approx(4.0)
+    assert session.energy_kwh == pytest.approx(0.5 * EV.capacity_kwh)
+    # Step 0: its profile goes out and is never answered; step 1: it is offline (the flood closed it).
+    for (_, report, profiles), power, sent in ((first, 2.0, 5), (second, 3.0, 4)):
+        assert report.sent == sent and report.accepted == 4
+        assert all(profiles[c] == pytest.approx(power) for c in (0, 1, 2, 4))
+    assert closed_by == 1008 and h.gateway.counts.closed[("CP0005", "rate_limited")] == 1
+    rejected = h.gateway.counts.rejected
+    assert rejected[("CP0005", "non_finite_number")] == 2 and rejected[("CP0005", "rate_limited")] >= 200
+    assert max(np.abs(h.gateway.metered(clock_of(1)).power_kw)) <= h.gateway.rating_kw * 1.1
+    assert len(caplog.records) < 40  # 20 000 frames, a few dozen lines
+
+
+def clock_of(step):
+    return Clock(epoch="e", step=step, time=START + STEP * step, site="s", n_steps=96, step_minutes=15)
+
+
+def test_a_client_without_an_ocpp_subprotocol_is_refused_and_counted(issued, tmp_path):
+    async def scenario():
+        async with Harness(issued, tmp_path) as h:
+            cred = h.credentials[5]
+            with pytest.raises(InvalidStatus) as refused:
+                await open_as(h, cred.charge_point_id, basic(cred.charge_point_id, cred.password), "chat")
+            return h, refused.value.response.status_code
+
+    h, status = asyncio.run(scenario())
+    assert status == 400 and h.gateway.counts.refused == {"no_ocpp_subprotocol": 1}
+
+
+def test_the_csms_offers_tls_1_2_with_aead_suites_only(issued):
+    context = server_tls(issued / "csms.pem", issued / "csms.key")
+    suites = {c["name"] for c in context.get_ciphers() if c["protocol"] == "TLSv1.2"}
+    assert suites and all("GCM" in s or "CHACHA20" in s for s in suites), suites

@@ -772,6 +772,62 @@ def test_an_external_charge_point_on_a_reserved_port_is_steered_and_its_power_re
     assert summary["missed_setpoints"] == 0
 
 
+class HostileChargePoint(ExternalChargePoint):
+    """The external charge point above, which after each honest report also sends NaN and Infinity, 1e12 W, a
+    garbage timestamp, a numeric MessageId and an unknown message type, and at its 12th profile a flood of
+    5 000 frames (which gets its connection closed)."""
+
+    async def _report(self, watts):
+        await super()._report(watts)
+        now = self.boot_time
+        event = {"eventType": "Updated", "timestamp": now, "triggerReason": "MeterValuePeriodic", "seqNo": 99,
+                 "transactionInfo": {"transactionId": "hil-1"},
+                 "meterValue": [{"timestamp": now, "sampledValue": [{"value": 41.0, "measurand": "SoC"},
+                                {"value": 100.0, "measurand": "Power.Active.Import"}]}]}  # fmt: skip
+        text = orjson.dumps(event).decode()
+        frames = [
+            '[2,"x1","TransactionEvent",' + text.replace("41.0", "NaN") + "]",
+            '[2,"x2","TransactionEvent",' + text.replace("100.0", "Infinity") + "]",
+            '[2,"x3","TransactionEvent",' + text.replace("100.0", "1e12") + "]",
+            '[2,"x4","TransactionEvent",' + text.replace(now, "yesterday") + "]",
+            '[2,17,"Heartbeat",{}]',
+            '[7,"x6"]',
+        ]
+        if len(self.reported) == 12:
+            frames += ['[2,"f","Heartbeat",{}]'] * 5_000
+        for frame in frames:
+            await self.ws.send(frame)
+
+
+def test_a_hostile_external_charge_point_cannot_stop_the_day_or_load_the_grid(tmp_path, replay):
+    path, day = replay
+    config = stack_config(
+        tmp_path, path, chargers_via="ocpp", csms_port=free_port(), external_charge_points=(7,), step_seconds=0.2
+    )
+    with LocalStack(config) as stack:
+        card = orjson.loads((config.charge_points / "7.json").read_bytes())
+        hardware = HostileChargePoint(card)
+        stack.start_all(before_simulator=hardware.start)
+        summary = stack.wait_simulator(timeout_s=240)
+        status = stack.get_json("/status")
+        hardware.stop()
+        for service in ("csms", "cpo_agent", "dso_feed"):
+            stack.check_running(service)  # still up after the whole day
+    csms = orjson.loads((tmp_path / "stack" / "csms_summary.json").read_bytes())
+    refused = csms["refused_frames"]
+    for reason in ("non_finite_number", "power_out_of_range", "bad_timestamp", "bad_message_id", "rate_limited"):
+        assert refused.get(f"CP0007:{reason}", 0) > 0, (reason, refused)
+    assert csms["closed"] == {"CP0007:rate_limited": 1}
+    assert all(key.startswith("CP0007:") for key in refused)
+    # The other ports: every step decided and steered, every profile accepted.
+    assert summary["missed_setpoints"] == 0 and status["decisions"] == {"normal": day.n_steps}
+    assert {k for k in csms["profile_failures"]} <= {"CP0007:unanswered", "CP0007:offline", "CP0007:disconnected"}
+    applied = np.load(tmp_path / "stack" / "power_kw.npy")
+    assert np.abs(applied[:, 7]).max() <= 22.0 * 1.1  # never 1e12 W on its bus
+    vm = np.load(tmp_path / "stack" / "vm_pu.npy")
+    assert np.isfinite(vm).all() and vm.min() > 0.8 and vm.max() < 1.2
+
+
 def test_the_launcher_runs_the_day_through_ocpp_and_prints_the_csms_url(tmp_path, replay):
     import subprocess
     import sys

@@ -34,6 +34,10 @@ class CsmsSettings(StackSettings):
     """Where /metrics listens."""
     metrics_port: int = Field(default=0, ge=0, le=65535)
     """Prometheus /metrics port; 0: none (the launcher uses 9103)."""
+    rate_limit_frames_per_s: float = Field(default=50.0, gt=0)
+    """Inbound frames per second each charge point connection may send, sustained; more are dropped (counted)."""
+    rate_limit_burst: int = Field(default=200, gt=0)
+    """Inbound frames a connection may send at once; after this many dropped in a row it is closed (1008)."""
     max_frame_bytes: int = Field(default=65536, gt=0)
     """Largest OCPP frame accepted; a larger one closes that charge point's connection (counted)."""
     summary_dir: Path | None = None

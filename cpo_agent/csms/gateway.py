@@ -16,21 +16,21 @@ from __future__ import annotations
 
 import asyncio
 import base64
-import json
 import logging
 import time
 from collections import Counter
 from dataclasses import asdict, dataclass, field
 from datetime import UTC, datetime, timedelta
+from types import ModuleType
 from typing import Any
 
 import numpy as np
-import ocpp.messages
 from ocpp import v21, v201
-from ocpp.exceptions import NotImplementedError as NotImplementedError_
 from ocpp.exceptions import OCPPError
-from ocpp.messages import MessageType, unpack, validate_payload
+from ocpp.messages import MessageType
 from ocpp.routing import on
+from ocpp.v21.enums import Action as Action21
+from ocpp.v201.enums import Action as Action201
 from websockets.asyncio.server import ServerConnection
 from websockets.exceptions import ConnectionClosed
 
@@ -39,10 +39,28 @@ from services.clock import ocpp_timestamp, parse_ocpp_timestamp
 from services.schemas import Clock, FleetTelemetry, MeteredPower, Setpoints
 from simulator.fleet import EVParameters
 
+from .boundary import (
+    CALL_RESULT_ERROR,
+    RATING_MARGIN,
+    SEND,
+    Frame,
+    Plausibility,
+    Refusal,
+    check_schema,
+    error_frame,
+    parse_frame,
+)
+from .limits import LogLimiter, RateLimitFilter, TokenBucket
+
 log = logging.getLogger("csms")
-# Validate each frame's schema in-line: the library's default hands every validation to a thread pool, which at
-# hundreds of small frames per step costs more than the validation itself (measured: about 2x per step).
-ocpp.messages.ASYNC_VALIDATION = False
+OCPP_LOG = logging.getLogger("csms.ocpp")
+"""The ``ocpp`` library's own log lines for our connections (a handler's error, with its traceback): one line
+per message template every 10 s, whatever a charge point sends."""
+OCPP_LOG.addFilter(RateLimitFilter(interval_s=10.0))
+RATE_LIMIT_FRAMES_PER_S = 50.0
+"""Default sustained inbound frames per second and connection (an accelerated day sends a few per step)."""
+RATE_LIMIT_BURST = 200
+"""Default inbound burst per connection; after that many frames dropped in a row the connection is closed."""
 
 SUBPROTOCOLS = ("ocpp2.1", "ocpp2.0.1")
 """Offered in order of preference; the charge point picks (OCPP-J: Sec-WebSocket-Protocol)."""
@@ -97,6 +115,8 @@ class Port:
     entry: RegistryEntry
     bus: int
     connection: CsmsChargePoint | None = None
+    websocket: ServerConnection | None = None
+    """The open websocket of ``connection`` (to close it when the charge point connects again)."""
     version: str | None = None
     bidirectional: bool = False
     session: EVSession | None = None
@@ -121,7 +141,13 @@ class Counts:
     clipped: Counter[tuple[str, str]] = field(default_factory=Counter)
     """(charge point, reason): discharge setpoints sent as 0 W."""
     malformed: Counter[tuple[str, str]] = field(default_factory=Counter)
-    """(charge point, OCPP error code) of frames answered with a CALLERROR."""
+    """(charge point, OCPP error code) of frames refused at the boundary (answered with a CALLERROR where
+    OCPP-J answers the message type)."""
+    rejected: Counter[tuple[str, str]] = field(default_factory=Counter)
+    """(charge point, reason) of every frame refused at the boundary (`cpo_agent.csms.boundary`) or dropped by
+    the inbound rate limit (``rate_limited``)."""
+    closed: Counter[tuple[str, str]] = field(default_factory=Counter)
+    """(charge point, reason) of connections the gateway closed (``rate_limited``, ``replaced``)."""
 
 
 @dataclass(frozen=True)
@@ -134,53 +160,50 @@ class SteerReport:
     seconds: float
 
 
+CALLS: dict[str, ModuleType] = {"ocpp2.0.1": v201.call, "ocpp2.1": v21.call}
+"""The requests the CSMS sends, per subprotocol (the ``ocpp`` package's public modules)."""
+RESULTS: dict[str, ModuleType] = {"ocpp2.0.1": v201.call_result, "ocpp2.1": v21.call_result}
+"""The answers the CSMS gives, per subprotocol."""
+ACTIONS: dict[str, set[str]] = {
+    "ocpp2.0.1": {a.value for a in Action201},
+    "ocpp2.1": {a.value for a in Action21},
+}
+"""Every action each version defines: an unhandled one is NotImplemented, any other NotSupported (OCPP-J)."""
+HANDLED_ACTIONS = frozenset(
+    {
+        "BootNotification",
+        "Heartbeat",
+        "StatusNotification",
+        "Authorize",
+        "TransactionEvent",
+        "MeterValues",
+        "NotifyEVChargingNeeds",
+    }
+)
+"""The requests a charge point may send (each has an ``@on`` handler below; a test checks the two agree)."""
+
+
 class CsmsHandlers:
-    """The OCPP requests a charge point sends, for both versions (mixed into each version's ``ChargePoint``)."""
+    """The OCPP requests a charge point sends, for both versions (mixed into each version's ``ChargePoint``).
+
+    Frames reach these handlers through the library's public ``route_message`` only after `Gateway.receive`
+    has screened them (`cpo_agent.csms.boundary`), so the handlers skip the library's schema validation."""
 
     gateway: Gateway
     port: Port
     id: str
-    _call_result: Any
-    _ocpp_version: str
+    version: str
+    """The connection's subprotocol, ``ocpp2.0.1`` or ``ocpp2.1``."""
 
-    async def route_message(self, raw_msg: str) -> None:
-        """The library's routing, plus a CALLERROR for frames it cannot even unpack, and a count of each."""
-        try:
-            msg = unpack(raw_msg)
-        except OCPPError as error:
-            self.gateway.counts.malformed[(self.id, error.code)] += 1
-            log.warning("%s: malformed frame (%s): %.200s", self.id, error.code, raw_msg)
-            unique_id = _unique_id(raw_msg)
-            frame = [MessageType.CallError, unique_id, error.code, str(error.description), {}]
-            await self._send(json.dumps(frame))  # type: ignore[attr-defined]
-            return
-        if msg.message_type_id == MessageType.Call:
-            if msg.action not in self.route_map:  # type: ignore[attr-defined]
-                # ocpp 2.1.0 answers nothing to an action without a handler under OCPP 2.1: answer it here
-                missing = NotImplementedError_(details={"cause": f"{msg.action} is not handled by this CSMS"})
-                self.gateway.counts.requests[(self.id, msg.action, missing.code)] += 1
-                await self._send(msg.create_call_error(missing).to_json())  # type: ignore[attr-defined]
-                return
-            try:
-                # Every request is validated against its schema here, once; the handlers skip the library's
-                # second pass, which would also validate the CSMS's own answers (built from typed results).
-                await validate_payload(msg, self._ocpp_version)
-                await self._handle_call(msg)  # type: ignore[attr-defined]
-            except OCPPError as error:
-                self.gateway.counts.malformed[(self.id, error.code)] += 1
-                self.gateway.counts.requests[(self.id, msg.action, error.code)] += 1
-                log.warning("%s: %s refused (%s): %s", self.id, msg.action, error.code, error.description)
-                await self._send(msg.create_call_error(error).to_json())  # type: ignore[attr-defined]
-            else:
-                self.gateway.counts.requests[(self.id, msg.action, "ok")] += 1
-        elif msg.message_type_id in (MessageType.CallResult, MessageType.CallError):
-            self._response_queue.put_nowait(msg)  # type: ignore[attr-defined]
+    @property
+    def results(self) -> ModuleType:
+        return RESULTS[self.version]
 
     @on("BootNotification", skip_schema_validation=True)
     def on_boot_notification(self, charging_station: dict[str, Any], reason: str, **_: Any) -> Any:
         self.port.booted = True
-        log.info("%s boots (%s, %s %s)", self.id, reason, charging_station.get("vendor_name"), self._ocpp_version)
-        return self._call_result.BootNotification(
+        log.info("%s boots (%s, %s %s)", self.id, reason, charging_station.get("vendor_name"), self.version)
+        return self.results.BootNotification(
             current_time=ocpp_timestamp(self.gateway.clock.now()),
             interval=self.gateway.heartbeat_interval_s,
             status="Accepted",
@@ -188,16 +211,16 @@ class CsmsHandlers:
 
     @on("Heartbeat", skip_schema_validation=True)
     def on_heartbeat(self, **_: Any) -> Any:
-        return self._call_result.Heartbeat(current_time=ocpp_timestamp(self.gateway.clock.now()))
+        return self.results.Heartbeat(current_time=ocpp_timestamp(self.gateway.clock.now()))
 
     @on("StatusNotification", skip_schema_validation=True)
     def on_status_notification(self, connector_status: str, **_: Any) -> Any:
         self.port.connector_status = connector_status
-        return self._call_result.StatusNotification()
+        return self.results.StatusNotification()
 
     @on("Authorize", skip_schema_validation=True)
     def on_authorize(self, id_token: dict[str, Any], **_: Any) -> Any:
-        return self._call_result.Authorize(id_token_info={"status": "Accepted"})
+        return self.results.Authorize(id_token_info={"status": "Accepted"})
 
     @on("TransactionEvent", skip_schema_validation=True)
     def on_transaction_event(
@@ -211,18 +234,18 @@ class CsmsHandlers:
         self.gateway.transaction_event(
             self.port, event_type, parse_ocpp_timestamp(timestamp), transaction_info, meter_value
         )
-        return self._call_result.TransactionEvent()
+        return self.results.TransactionEvent()
 
     @on("MeterValues", skip_schema_validation=True)
     def on_meter_values(self, meter_value: list[dict[str, Any]], **_: Any) -> Any:
         if self.port.session is not None:
             self.gateway.read_meter(self.port.session, meter_value)
-        return self._call_result.MeterValues()
+        return self.results.MeterValues()
 
     @on("NotifyEVChargingNeeds", skip_schema_validation=True)
     def on_notify_ev_charging_needs(self, charging_needs: dict[str, Any], **_: Any) -> Any:
-        self.gateway.charging_needs(self.port, charging_needs, self.port.version or "")
-        return self._call_result.NotifyEVChargingNeeds(status="Accepted")
+        self.gateway.charging_needs(self.port, charging_needs, self.version)
+        return self.results.NotifyEVChargingNeeds(status="Accepted")
 
 
 class Csms201(CsmsHandlers, v201.ChargePoint):
@@ -235,17 +258,6 @@ class Csms21(CsmsHandlers, v21.ChargePoint):
 
 CsmsChargePoint = Csms201 | Csms21
 HANDLERS: dict[str, type[Csms201] | type[Csms21]] = {"ocpp2.0.1": Csms201, "ocpp2.1": Csms21}
-
-
-def _unique_id(raw: str) -> str:
-    """The message id of a broken frame when one can be read, else "-1" (OCPP-J's id for an unreadable frame)."""
-    try:
-        frame = json.loads(raw)
-        if isinstance(frame, list) and len(frame) > 1 and isinstance(frame[1], str):
-            return frame[1]
-    except ValueError:
-        pass
-    return "-1"
 
 
 class Gateway:
@@ -261,8 +273,16 @@ class Gateway:
         clock: SimulatedClock,
         profile_timeout_s: float = 2.0,
         heartbeat_interval_s: int = 300,
+        rate_limit_frames_per_s: float = RATE_LIMIT_FRAMES_PER_S,
+        rate_limit_burst: int = RATE_LIMIT_BURST,
+        rating_kw: float | None = None,
     ) -> None:
         self.site, self.ev, self.clock = site, ev, clock
+        self.rate_limit_frames_per_s, self.rate_limit_burst = rate_limit_frames_per_s, rate_limit_burst
+        self.rating_kw = rating_kw if rating_kw is not None else max(ev.max_charge_kw, ev.max_discharge_kw)
+        """The EVSE's rating [kW]: reported power beyond it + 10 % is refused."""
+        self.plausibility = Plausibility(rating_kw=self.rating_kw, capacity_kwh=ev.capacity_kwh)
+        self.refusals = LogLimiter(log)
         self.profile_timeout_s, self.heartbeat_interval_s = profile_timeout_s, heartbeat_interval_s
         self.charger_ids = np.arange(charger_bus.size)
         self.charger_bus = charger_bus
@@ -302,29 +322,99 @@ class Gateway:
         return port, "ok"
 
     async def serve(self, port: Port, connection: ServerConnection) -> None:
-        """Run one charge point's connection until it closes; the port keeps its session afterwards."""
+        """Run one charge point's connection until it closes; the port keeps its session afterwards. Every frame
+        goes through `receive`; beyond the inbound rate limit frames are dropped (counted), and after
+        ``rate_limit_burst`` dropped in a row the connection is closed (1008)."""
+        cp_id = port.entry.charge_point_id
         version = connection.subprotocol
         if version not in HANDLERS:
             self.counts.refused["no_ocpp_subprotocol"] += 1
             await connection.close(1002, "no OCPP subprotocol: offer ocpp2.1 or ocpp2.0.1")
             return
-        handler = HANDLERS[version](port.entry.charge_point_id, connection, response_timeout=self.profile_timeout_s)
-        handler.gateway, handler.port = self, port
-        previous = port.connection
-        port.connection, port.version = handler, version
+        handler = HANDLERS[version](cp_id, connection, response_timeout=self.profile_timeout_s, logger=OCPP_LOG)
+        handler.gateway, handler.port, handler.version = self, port, version
+        previous = port.websocket
+        port.connection, port.websocket, port.version = handler, connection, version
         if previous is not None:  # the same charge point again: the new connection wins
-            await previous._connection.close(1000, "replaced by a new connection")
-        log.info("%s connected (%s)%s", port.entry.charge_point_id, version, " with an EV session" * bool(port.session))
+            self.counts.closed[(cp_id, "replaced")] += 1
+            await previous.close(1000, "replaced by a new connection")
+        log.info("%s connected (%s)%s", cp_id, version, " with an EV session" * bool(port.session))
+        bucket = TokenBucket(self.rate_limit_frames_per_s, self.rate_limit_burst)
+        dropped, closing = 0, None
         try:
-            await handler.start()
+            async for raw in connection:
+                if closing is not None:  # read on, unanswered, so that the peer's close frame is seen
+                    continue
+                if not bucket.take():
+                    dropped += 1
+                    self.counts.rejected[(cp_id, "rate_limited")] += 1
+                    self.refusals.warning((cp_id, "rate_limited"), "%s: inbound rate limit, frames dropped", cp_id)
+                    if dropped >= self.rate_limit_burst:
+                        self.counts.closed[(cp_id, "rate_limited")] += 1
+                        log.warning("%s: %d frames over the rate limit in a row, connection closed", cp_id, dropped)
+                        closing = asyncio.create_task(connection.close(1008, "inbound rate limit exceeded"))
+                    continue
+                dropped = 0
+                await self.receive(handler, connection, raw)
         except ConnectionClosed:
             pass
         except Exception:  # a charge point can end its own connection, never the gateway
-            log.exception("%s: connection ended by an error", port.entry.charge_point_id)
+            log.exception("%s: connection ended by an error", cp_id)
         finally:
             if port.connection is handler:
-                port.connection = None
-                log.info("%s disconnected; its session is kept", port.entry.charge_point_id)
+                port.connection = port.websocket = None
+                log.info("%s disconnected; its session is kept", cp_id)
+
+    async def receive(self, handler: CsmsChargePoint, connection: ServerConnection, raw: str | bytes) -> None:
+        """Screen one frame at the boundary, then hand it to the library's routing; a refused frame is answered
+        (where OCPP-J answers it), counted per charge point and reason, and logged at most once per 10 s."""
+        port, cp_id = handler.port, handler.port.entry.charge_point_id
+        frame: Frame | None = None
+        register = None
+        try:
+            frame = parse_frame(raw, version=handler.version)
+            if frame.message_type in (SEND, CALL_RESULT_ERROR):
+                # OCPP 2.1: neither is answered; the CSMS handles no SEND message, and a CALLRESULTERROR is
+                # about an answer it gave (nothing to undo).
+                kind = "send" if frame.message_type == SEND else "call_result_error"
+                self.counts.requests[(cp_id, frame.action or kind, "ignored")] += 1
+                return
+            if frame.message_type == MessageType.Call:
+                assert frame.action is not None
+                if frame.action not in HANDLED_ACTIONS:
+                    defined = frame.action in ACTIONS[handler.version]
+                    what = "not handled by this CSMS" if defined else f"no {handler.version} action"
+                    raise Refusal(
+                        "NotImplemented" if defined else "NotSupported",
+                        f"{frame.action} is {what}",
+                        reason="not_implemented" if defined else "not_supported",
+                        unique_id=frame.unique_id,
+                    )
+                check_schema(frame, version=handler.version)
+                register = self.plausibility.check(
+                    frame.action, frame.payload, now=self.clock.now(), unique_id=frame.unique_id
+                )
+        except Refusal as refusal:
+            self.counts.rejected[(cp_id, refusal.reason)] += 1
+            if frame is not None and frame.message_type == MessageType.Call:
+                self.counts.requests[(cp_id, str(frame.action), refusal.code)] += 1
+            self.refusals.warning(
+                (cp_id, refusal.reason), "%s: frame refused (%s): %s", cp_id, refusal.reason, refusal.description
+            )
+            if refusal.answer:
+                self.counts.malformed[(cp_id, refusal.code)] += 1
+                await connection.send(error_frame(refusal.unique_id, refusal.code, refusal.description))
+            return
+        assert frame is not None
+        await handler.route_message(raw)
+        if frame.message_type == MessageType.Call:
+            self.counts.requests[(cp_id, str(frame.action), "ok")] += 1
+            transaction = (frame.payload.get("transactionInfo") or {}).get("transactionId")
+            if frame.action == "TransactionEvent" and transaction is not None:
+                ended = frame.payload.get("eventType") == "Ended"
+                self.plausibility.accept_register(str(transaction), register, ended=ended)
+            elif frame.action == "MeterValues" and port.session is not None:
+                self.plausibility.accept_register(port.session.transaction_id, register)
 
     # -- what charge points report ------------------------------------------------------------------------------
 
@@ -403,9 +493,12 @@ class Gateway:
             session = port.session
             if session is None:
                 continue
-            present[charger], energy[charger] = 1, min(session.energy_kwh, self.ev.capacity_kwh)
+            # The boundary refused every implausible value; bounded again here so that no state a charge point
+            # left behind can make the telemetry invalid for the whole site.
+            present[charger] = 1
+            energy[charger] = float(np.clip(np.nan_to_num(session.energy_kwh), 0.0, self.ev.capacity_kwh))
             left = day_end if session.departure is None else round((session.departure - clock.time) / step)
-            steps_left[charger] = max(int(left), 1)
+            steps_left[charger] = min(max(int(left), 1), 10 * clock.n_steps)
         return FleetTelemetry(
             epoch=clock.epoch,
             step=clock.step,
@@ -425,10 +518,15 @@ class Gateway:
     def metered(self, clock: Clock) -> MeteredPower:
         """The power each port's charge point last reported (0 without a session)."""
         ids = sorted(self.ports)
-        power = [self.ports[c].session.power_kw if self.ports[c].session is not None else 0.0 for c in ids]  # type: ignore[union-attr]
+        limit = self.rating_kw * RATING_MARGIN
+        power = [float(np.clip(np.nan_to_num(self._reported_kw(self.ports[c])), -limit, limit)) for c in ids]
         return MeteredPower(
             epoch=clock.epoch, step=clock.step, time=clock.time, site=self.site, charger_ids=ids, power_kw=power
         )
+
+    @staticmethod
+    def _reported_kw(port: Port) -> float:
+        return port.session.power_kw if port.session is not None else 0.0
 
     # -- steering ------------------------------------------------------------------------------------------------
 
@@ -484,7 +582,7 @@ class Gateway:
 
     async def _send_profile(self, port: Port, handler: CsmsChargePoint, profile: dict[str, Any]) -> bool:
         cp_id = port.entry.charge_point_id
-        request = handler._call.SetChargingProfile(evse_id=1, charging_profile=profile)
+        request = CALLS[handler.version].SetChargingProfile(evse_id=1, charging_profile=profile)
         try:
             # The request is built here (its schema is checked in the tests); the answer's status is checked below.
             answer = await handler.call(request, suppress=False, skip_schema_validation=True)

@@ -11,9 +11,12 @@ import asyncio
 import gc
 import json
 import logging
+import sys
 import threading
 import time
+import traceback
 from collections import Counter, deque
+from pathlib import Path
 from typing import Any
 
 from services import codec
@@ -28,6 +31,7 @@ from simulator.fleet import EVParameters, charger_buses
 
 from .config import CsmsSettings
 from .gateway import Gateway, SimulatedClock
+from .limits import LogLimiter
 from .metrics import registry_for
 from .server import server_tls, start_server
 
@@ -50,7 +54,17 @@ def build_gateway(settings: CsmsSettings) -> Gateway:
         clock=SimulatedClock(settings.clock_start, step_seconds=settings.step_seconds),
         profile_timeout_s=settings.profile_timeout_s,
         heartbeat_interval_s=settings.heartbeat_interval_s,
+        rate_limit_frames_per_s=settings.rate_limit_frames_per_s,
+        rate_limit_burst=settings.rate_limit_burst,
     )
+
+
+def traceback_line() -> str:
+    """The current exception as one line: its type, message and where it was raised."""
+    kind, error, trace = sys.exc_info()
+    where = traceback.extract_tb(trace)[-1] if trace is not None else None
+    place = f" at {Path(where.filename).name}:{where.lineno}" if where is not None else ""
+    return f"{kind.__name__ if kind else 'error'}: {error}{place}"
 
 
 def url(settings: CsmsSettings) -> str:
@@ -64,6 +78,7 @@ class Bridge:
     def __init__(self, gateway: Gateway, session: ZenohSession, keys: Keys) -> None:
         self.gateway, self.session, self.keys = gateway, session, keys
         self.window = StepWindow()
+        self.errors = LogLimiter(log)
         self.rejected: Counter[str] = Counter()
         self.steer_seconds: deque[float] = deque(maxlen=100_000)
         self.late_setpoints = 0
@@ -80,6 +95,11 @@ class Bridge:
         except codec.MessageError as exc:
             self.rejected[exc.reason] += 1
             log.warning("rejected message on %s: %s", received.key, exc)
+        except Exception:
+            # Whatever a charge point left behind, one step's failure must not end the gateway: counted, logged
+            # (at most once per 10 s), and the next step is served as usual.
+            self.rejected["internal_error"] += 1
+            self.errors.warning(("bridge", received.key), "step on %s failed: %s", received.key, traceback_line())
 
     def on_clock(self, clock: Clock) -> None:
         reason = self.window.check(clock.epoch, clock.step)
@@ -144,7 +164,7 @@ async def serve(settings: CsmsSettings, stop: threading.Event) -> dict[str, Any]
         bridge = Bridge(gateway, session, keys)
         setting = "CSMS_METRICS_PORT (launcher: --csms-metrics-port)"
         metrics = serve_metrics(
-            registry_for(gateway, bridge.steer_seconds, bridge.rejected),  # type: ignore[arg-type]
+            registry_for(gateway, bridge.steer_seconds, bridge.rejected),
             host=settings.metrics_host,
             port=settings.metrics_port,
             setting=setting,
@@ -176,6 +196,8 @@ async def serve(settings: CsmsSettings, stop: threading.Event) -> dict[str, Any]
         "refused": dict(gateway.counts.refused),
         "profile_failures": {f"{cp}:{r}": n for (cp, r), n in gateway.counts.profile_failures.items()},
         "clipped": {f"{cp}:{r}": n for (cp, r), n in gateway.counts.clipped.items()},
+        "refused_frames": {f"{cp}:{r}": n for (cp, r), n in gateway.counts.rejected.items()},
+        "closed": {f"{cp}:{r}": n for (cp, r), n in gateway.counts.closed.items()},
     }
     log.info("stopped; %s", summary)
     if settings.summary_dir is not None:

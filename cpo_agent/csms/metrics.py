@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterator, Mapping
+from collections.abc import Iterator, Mapping, Sequence
 from typing import Any
 
 from prometheus_client import CollectorRegistry
@@ -22,7 +22,7 @@ def counter(name: str, documentation: str, labels: list[str], counts: Mapping[An
 class GatewayCollector:
     """v2g_ocpp_* metrics of one gateway."""
 
-    def __init__(self, gateway: Gateway, steer_seconds: list[float], rejected: dict[str, int]) -> None:
+    def __init__(self, gateway: Gateway, steer_seconds: Sequence[float], rejected: Mapping[str, int]) -> None:
         self.gateway, self.steer_seconds, self.rejected = gateway, steer_seconds, rejected
 
     def collect(self) -> Iterator[Any]:
@@ -52,6 +52,18 @@ class GatewayCollector:
             ["charge_point", "code"],
             counts.malformed,
         )
+        yield counter(
+            "v2g_ocpp_rejected_frames",
+            "Frames refused at the charge-point boundary or dropped by the rate limit, by charge point and reason.",
+            ["charge_point", "reason"],
+            counts.rejected,
+        )
+        yield counter(
+            "v2g_ocpp_closed_connections",
+            "Connections the gateway closed, by charge point and reason.",
+            ["charge_point", "reason"],
+            counts.closed,
+        )
         yield counter("v2g_rejected_messages", "Zenoh messages rejected per reason.", ["reason"], self.rejected)
         ports = self.gateway.ports.values()
         connected = GaugeMetricFamily("v2g_ocpp_connected_charge_points", "Charge points connected now.")
@@ -76,7 +88,7 @@ class GatewayCollector:
         yield steer
 
 
-def registry_for(gateway: Gateway, steer_seconds: list[float], rejected: dict[str, int]) -> CollectorRegistry:
+def registry_for(gateway: Gateway, steer_seconds: Sequence[float], rejected: Mapping[str, int]) -> CollectorRegistry:
     registry = CollectorRegistry()
     registry.register(GatewayCollector(gateway, steer_seconds, rejected))
     return registry

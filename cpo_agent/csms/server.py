@@ -1,48 +1,87 @@
 """The OCPP-J websocket server: ``ws(s)://HOST:PORT/ocpp/<charge point id>``, HTTP basic auth per charge point
-(security profile 2 with TLS, profile 1 without), subprotocols ``ocpp2.1`` and ``ocpp2.0.1``."""
+(security profile 2 with TLS, profile 1 without), subprotocols ``ocpp2.1`` and ``ocpp2.0.1``.
+
+An unknown id, a missing or wrong password and a foreign username all get the same 401, so the answer does not
+tell which charge point ids exist; only a path outside ``/ocpp/`` gets 404. A failed login delays the next answer
+for that id and for that source address (`LoginThrottle`: 0.25 s doubling to 8 s), so passwords cannot be guessed
+at line rate. A client that offers no OCPP subprotocol gets 400. Every refusal is counted by reason."""
 
 from __future__ import annotations
 
+import asyncio
 import logging
 import ssl
+from collections.abc import Sequence
 from http import HTTPStatus
 from pathlib import Path
 
 from websockets.asyncio.server import Server, ServerConnection, serve
+from websockets.exceptions import NegotiationError
 from websockets.http11 import Request, Response
+from websockets.typing import Subprotocol
 
 from .gateway import SUBPROTOCOLS, Gateway
+from .limits import LoginThrottle
 
 log = logging.getLogger("csms")
 
-REFUSAL_STATUS = {"wrong_path": HTTPStatus.NOT_FOUND, "unknown_charge_point": HTTPStatus.NOT_FOUND}
-"""An unknown charge point id gets 404; missing or wrong credentials 401 (OCPP-J)."""
+REFUSAL_STATUS = {"wrong_path": HTTPStatus.NOT_FOUND}
+"""Only a path outside /ocpp/ gets 404; every refusal of a charge point's login is the same 401."""
+TLS12_CIPHERS = "ECDHE+AESGCM:ECDHE+CHACHA20"
+"""TLS 1.2 suites offered: forward secrecy and AEAD only (no CBC); TLS 1.3's suites are all AEAD."""
 
 
 def server_tls(certificate: Path, key: Path) -> ssl.SSLContext:
     """TLS 1.2+ with the CSMS's certificate (charge points trust the deployment's CA)."""
     context = ssl.SSLContext(ssl.PROTOCOL_TLS_SERVER)
     context.minimum_version = ssl.TLSVersion.TLSv1_2
+    context.set_ciphers(TLS12_CIPHERS)
     context.load_cert_chain(certificate, key)
     return context
 
 
 async def start_server(
-    gateway: Gateway, *, host: str, port: int, tls: ssl.SSLContext | None, max_frame_bytes: int = 65536
+    gateway: Gateway,
+    *,
+    host: str,
+    port: int,
+    tls: ssl.SSLContext | None,
+    max_frame_bytes: int = 65536,
+    throttle: LoginThrottle | None = None,
 ) -> Server:
     """Listen for charge points; every connection is authenticated before the websocket opens."""
 
-    def process_request(connection: ServerConnection, request: Request) -> Response | None:
+    throttle = LoginThrottle() if throttle is None else throttle
+
+    async def process_request(connection: ServerConnection, request: Request) -> Response | None:
+        source = f"ip:{connection.remote_address[0] if connection.remote_address else '?'}"
+        claimed = f"id:{request.path.removeprefix('/ocpp/').strip('/')}"
+        delay = throttle.delay_s(claimed, source)
+        if delay > 0:  # a recent failure for this id or from this address: answer later, right or wrong
+            gateway.counts.refused["login_delayed"] += 1
+            await asyncio.sleep(delay)
         found, reason = gateway.authenticate(request.path, request.headers.get("Authorization"))
         if found is None:
             gateway.counts.refused[reason] += 1
-            log.warning("refused %s from %s: %s", request.path, connection.remote_address, reason)
+            throttle.failed(claimed, source)
+            log.warning("refused %s from %s: %s", request.path[:80], connection.remote_address, reason)
             status = REFUSAL_STATUS.get(reason, HTTPStatus.UNAUTHORIZED)
-            response = connection.respond(status, f"{reason}\n")
+            response = connection.respond(
+                status, "unauthorized\n" if status == HTTPStatus.UNAUTHORIZED else "not found\n"
+            )
             if status == HTTPStatus.UNAUTHORIZED:
                 response.headers["WWW-Authenticate"] = 'Basic realm="csms", charset="UTF-8"'
             return response
+        throttle.succeeded(claimed)
         return None
+
+    def select_subprotocol(connection: ServerConnection, offered: Sequence[Subprotocol]) -> Subprotocol | None:
+        for name in SUBPROTOCOLS:
+            if name in offered:
+                return Subprotocol(name)
+        gateway.counts.refused["no_ocpp_subprotocol"] += 1
+        log.warning("refused %s: no OCPP subprotocol in %s", connection.remote_address, list(offered)[:5])
+        raise NegotiationError(f"no OCPP subprotocol offered; expected one of {', '.join(SUBPROTOCOLS)}")
 
     async def handler(connection: ServerConnection) -> None:
         assert connection.request is not None
@@ -55,8 +94,9 @@ async def start_server(
         host,
         port,
         ssl=tls,
-        subprotocols=list(SUBPROTOCOLS),  # type: ignore[arg-type]
+        subprotocols=[Subprotocol(name) for name in SUBPROTOCOLS],
         process_request=process_request,
+        select_subprotocol=select_subprotocol,
         max_size=max_frame_bytes,
         compression=None,  # OCPP frames are a few hundred bytes: per-message deflate costs more than it saves
         ping_interval=None,  # OCPP has its own Heartbeat; the simulated clock may pause the charge points
