@@ -17,7 +17,7 @@ from ocpp.messages import Call, validate_payload
 from websockets.asyncio.client import connect
 from websockets.exceptions import ConnectionClosed, InvalidStatus
 
-from cpo_agent.csms.gateway import Gateway, SimulatedClock
+from cpo_agent.csms.gateway import EVSession, Gateway, SimulatedClock
 from cpo_agent.csms.server import server_tls, start_server
 from services import certs, charge_points
 from services.schemas import Clock, FleetTelemetry, Setpoints
@@ -138,9 +138,9 @@ def test_the_profiles_the_gateway_builds_validate_against_the_ocpp_schema(issued
     h = Harness(issued, tmp_path)
     port = h.gateway.ports[0]
     port.version, port.bidirectional = f"ocpp{version}", version == "2.1"
-    port.session = type("S", (), {"transaction_id": "abc"})()
+    port.session = EVSession("abc", energy_kwh=20.0)
     for power_kw in (-3.3, 0.0, 11.05):
-        profile = h.gateway.profile(port, power_kw, step=4, start=START, seconds=900)
+        profile = h.gateway.profile(port, power_kw, step=4, seconds=900)
         calls = {"2.0.1": v201.call, "2.1": v21.call}[version]
         request = calls.SetChargingProfile(evse_id=1, charging_profile=profile)
         payload = snake_to_camel_case(remove_nones(serialize_as_dict(request)))
@@ -422,3 +422,86 @@ def test_the_csms_offers_tls_1_2_with_aead_suites_only(issued):
     context = server_tls(issued / "csms.pem", issued / "csms.key")
     suites = {c["name"] for c in context.get_ciphers() if c["protocol"] == "TLSv1.2"}
     assert suites and all("GCM" in s or "CHACHA20" in s for s in suites), suites
+
+
+class ClockedStation:
+    """An independent 2.1 station on the external port (the ``ocpp`` library's charge point side): it sets its
+    clock from BootNotification and lets it run at wall rate, announces an EV of +-11 kW, and applies a profile
+    only if its schedule is active in its own clock when it arrives."""
+
+    def __init__(self, h):
+        self.h, self.profiles, self.clock = h, [], None
+
+    def now(self):
+        import time
+
+        stamp, at = self.clock
+        return stamp + timedelta(seconds=time.monotonic() - at)
+
+    async def start(self):
+        import time
+
+        from ocpp.routing import on
+        from ocpp.v21 import ChargePoint, call, call_result
+
+        outer = self
+
+        class Station(ChargePoint):
+            @on("SetChargingProfile")
+            def on_profile(self, evse_id, charging_profile, **_):
+                schedule = charging_profile["charging_schedule"][0]
+                start = datetime.fromisoformat(schedule["start_schedule"].replace("Z", "+00:00"))
+                now = outer.now()
+                active = start <= now < start + timedelta(seconds=schedule["duration"])
+                outer.profiles.append((active, schedule["charging_schedule_period"][0]))
+                return call_result.SetChargingProfile(status="Accepted" if active else "Rejected")
+
+        cred = self.h.credentials[5]
+        self.ws = await open_as(self.h, cred.charge_point_id, basic(cred.charge_point_id, cred.password), "ocpp2.1")
+        self.cp = Station(cred.charge_point_id, self.ws)
+        self.task = asyncio.ensure_future(self.cp.start())
+        boot = await self.cp.call(call.BootNotification(charging_station={"model": "m", "vendor_name": "v"},
+                                                        reason="PowerUp"))  # fmt: skip
+        self.clock = (datetime.fromisoformat(boot.current_time.replace("Z", "+00:00")), time.monotonic())
+        stamp = self.now().isoformat()
+        soc = [{"timestamp": stamp, "sampled_value": [{"value": 40.0, "measurand": "SoC"}]}]
+        await self.cp.call(call.TransactionEvent(event_type="Started", timestamp=stamp, trigger_reason="CablePluggedIn",
+                                                 seq_no=1, transaction_info={"transaction_id": "clocked"},
+                                                 meter_value=soc))  # fmt: skip
+        needs = {"requested_energy_transfer": "AC_BPT", "departure_time": (self.now() + timedelta(hours=8)).isoformat(),
+                 "v2x_charging_parameters": {"max_charge_power": 11_000.0, "max_discharge_power": 11_000.0},
+                 "ac_charging_parameters": {"energy_amount": 30_000, "ev_min_current": 6, "ev_max_current": 16,
+                                            "ev_max_voltage": 400}}  # fmt: skip
+        await self.cp.call(call.NotifyEVChargingNeeds(evse_id=1, charging_needs=needs))
+
+    async def stop(self):
+        await self.ws.close()
+        await asyncio.gather(self.task, return_exceptions=True)
+
+
+def test_profiles_are_active_in_the_stations_own_clock_and_within_the_evs_announced_limits(issued, tmp_path):
+    """The replay runs 15 simulated minutes per step in milliseconds; a station whose clock was set at boot and
+    runs at wall rate still finds every profile active on arrival, and never a setpoint beyond +-11 kW."""
+    setpoints = [20.0, -20.0, 5.0, -5.0, 22.0, 0.0] * 3
+
+    async def scenario():
+        async with Harness(issued, tmp_path) as h:
+            station = ClockedStation(h)
+            await station.start()
+            for t, power in enumerate(setpoints):
+                await h.step(t, PRESENT, ENERGY, LEFT, [power] * N, arrivals=[0, 1, 2, 4] if t == 0 else ())
+            await station.stop()
+            return h, station
+
+    h, station = asyncio.run(scenario())
+    session = h.gateway.ports[5].session
+    assert (session.max_charge_kw, session.max_discharge_kw, session.energy_amount_kwh) == (11.0, 11.0, 30.0)
+    assert len(station.profiles) == len(setpoints)
+    assert all(active for active, _ in station.profiles)  # every one active in the station's clock
+    sent = [period["setpoint"] / 1000.0 for _, period in station.profiles]
+    assert sent == [min(max(p, -11.0), 11.0) for p in setpoints]
+    limited = h.gateway.counts.limited
+    assert limited[("CP0005", "ev_max_charge")] == 6 and limited[("CP0005", "ev_max_discharge")] == 3
+    assert limited[("CP0005", "evse_rating")] == 0  # 22 kW is the rating itself
+    # The emulated stations, whose clock is the simulated one, found theirs active too: 4 profiles every step.
+    assert h.gateway.counts.profile_failures == {}

@@ -57,6 +57,8 @@ OCPP_LOG = logging.getLogger("csms.ocpp")
 """The ``ocpp`` library's own log lines for our connections (a handler's error, with its traceback): one line
 per message template every 10 s, whatever a charge point sends."""
 OCPP_LOG.addFilter(RateLimitFilter(interval_s=10.0))
+PROFILE_LEAD = timedelta(seconds=1)
+"""How far before the charge point's clock a profile starts, so that it is active when it arrives."""
 RATE_LIMIT_FRAMES_PER_S = 50.0
 """Default sustained inbound frames per second and connection (an accelerated day sends a few per step)."""
 RATE_LIMIT_BURST = 200
@@ -106,6 +108,14 @@ class EVSession:
     power_kw: float = 0.0
     """Last reported active power (import positive)."""
     started: datetime | None = None
+    max_charge_kw: float | None = None
+    """The EV's own charging limit from NotifyEVChargingNeeds (None: not announced)."""
+    max_discharge_kw: float | None = None
+    """The EV's own discharging limit (OCPP 2.1 V2X parameters; None: not announced)."""
+    energy_amount_kwh: float | None = None
+    """The energy the EV asked for in NotifyEVChargingNeeds."""
+    capacity_kwh: float | None = None
+    """The battery capacity the EV announced (DC parameters)."""
 
 
 @dataclass
@@ -117,6 +127,9 @@ class Port:
     connection: CsmsChargePoint | None = None
     websocket: ServerConnection | None = None
     """The open websocket of ``connection`` (to close it when the charge point connects again)."""
+    station_clock: tuple[datetime, float] | None = None
+    """The charge point's own clock: its latest timestamp (or the currentTime it was told at boot) and when that
+    arrived (time.monotonic()); profiles are anchored in this clock (`station_now`)."""
     version: str | None = None
     bidirectional: bool = False
     session: EVSession | None = None
@@ -140,6 +153,8 @@ class Counts:
     """(charge point, reason): SetChargingProfile Rejected, CALLERROR, unanswered, offline."""
     clipped: Counter[tuple[str, str]] = field(default_factory=Counter)
     """(charge point, reason): discharge setpoints sent as 0 W."""
+    limited: Counter[tuple[str, str]] = field(default_factory=Counter)
+    """(charge point, limit): setpoints cut to the EVSE's rating or the EV's announced charge/discharge limit."""
     malformed: Counter[tuple[str, str]] = field(default_factory=Counter)
     """(charge point, OCPP error code) of frames refused at the boundary (answered with a CALLERROR where
     OCPP-J answers the message type)."""
@@ -203,8 +218,10 @@ class CsmsHandlers:
     def on_boot_notification(self, charging_station: dict[str, Any], reason: str, **_: Any) -> Any:
         self.port.booted = True
         log.info("%s boots (%s, %s %s)", self.id, reason, charging_station.get("vendor_name"), self.version)
+        now = self.gateway.clock.now()
+        self.gateway.saw_clock(self.port, now)  # a station sets its clock from this answer
         return self.results.BootNotification(
-            current_time=ocpp_timestamp(self.gateway.clock.now()),
+            current_time=ocpp_timestamp(now),
             interval=self.gateway.heartbeat_interval_s,
             status="Accepted",
         )
@@ -214,8 +231,9 @@ class CsmsHandlers:
         return self.results.Heartbeat(current_time=ocpp_timestamp(self.gateway.clock.now()))
 
     @on("StatusNotification", skip_schema_validation=True)
-    def on_status_notification(self, connector_status: str, **_: Any) -> Any:
+    def on_status_notification(self, connector_status: str, timestamp: str, **_: Any) -> Any:
         self.port.connector_status = connector_status
+        self.gateway.saw_clock(self.port, parse_ocpp_timestamp(timestamp))
         return self.results.StatusNotification()
 
     @on("Authorize", skip_schema_validation=True)
@@ -231,9 +249,9 @@ class CsmsHandlers:
         meter_value: list[dict[str, Any]] | None = None,
         **_: Any,
     ) -> Any:
-        self.gateway.transaction_event(
-            self.port, event_type, parse_ocpp_timestamp(timestamp), transaction_info, meter_value
-        )
+        moment = parse_ocpp_timestamp(timestamp)
+        self.gateway.saw_clock(self.port, moment)
+        self.gateway.transaction_event(self.port, event_type, moment, transaction_info, meter_value)
         return self.results.TransactionEvent()
 
     @on("MeterValues", skip_schema_validation=True)
@@ -462,14 +480,46 @@ class Gateway:
             session.power_kw = (imported or 0.0) - (exported or 0.0)
 
     def charging_needs(self, port: Port, needs: dict[str, Any], version: str) -> None:
-        if port.session is None:
+        """Departure, requested energy, battery capacity and the EV's power limits, as the EV stated them
+        (2.0.1 AC/DC parameters, 2.1 V2X parameters; the boundary has bounded every number)."""
+        session = port.session
+        if session is None:
             return
         if needs.get("departure_time"):
-            port.session.departure = parse_ocpp_timestamp(needs["departure_time"])
+            session.departure = parse_ocpp_timestamp(needs["departure_time"])
         transfers = {needs.get("requested_energy_transfer", "")} | set(needs.get("available_energy_transfer") or [])
         v2x = needs.get("v2x_charging_parameters") or {}
+        dc = needs.get("dc_charging_parameters") or {}
+        ac = needs.get("ac_charging_parameters") or {}
         bidirectional = bool(transfers & BIDIRECTIONAL_TRANSFERS) or float(v2x.get("max_discharge_power", 0)) > 0
         port.bidirectional = version == "ocpp2.1" and bidirectional
+        # The EV's charging limit: the V2X power, else the DC power, else AC current x voltage (one phase's reading;
+        # OCPP's AC parameters do not say how many phases).
+        if v2x.get("max_charge_power") is not None:
+            session.max_charge_kw = float(v2x["max_charge_power"]) / 1000.0
+        elif dc.get("ev_max_power") is not None:
+            session.max_charge_kw = float(dc["ev_max_power"]) / 1000.0
+        elif ac.get("ev_max_current") is not None and ac.get("ev_max_voltage") is not None:
+            session.max_charge_kw = float(ac["ev_max_current"]) * float(ac["ev_max_voltage"]) / 1000.0
+        if v2x.get("max_discharge_power") is not None:
+            session.max_discharge_kw = float(v2x["max_discharge_power"]) / 1000.0
+        amount = dc.get("energy_amount", ac.get("energy_amount"))
+        if amount is not None:
+            session.energy_amount_kwh = float(amount) / 1000.0
+        if dc.get("ev_energy_capacity") is not None:
+            session.capacity_kwh = float(dc["ev_energy_capacity"]) / 1000.0
+
+    def saw_clock(self, port: Port, stamp: datetime) -> None:
+        """A timestamp in the charge point's own clock (or one it was told to set at boot), arrived now."""
+        port.station_clock = (stamp, time.monotonic())
+
+    def station_now(self, port: Port) -> datetime:
+        """The charge point's clock now: its latest timestamp advanced by the wall time since it arrived (the
+        CSMS's clock for one that has sent none)."""
+        if port.station_clock is None:
+            return self.clock.now()
+        stamp, at = port.station_clock
+        return stamp + timedelta(seconds=time.monotonic() - at)
 
     # -- what the CSMS publishes ---------------------------------------------------------------------------------
 
@@ -530,11 +580,34 @@ class Gateway:
 
     # -- steering ------------------------------------------------------------------------------------------------
 
-    def profile(self, port: Port, power_kw: float, *, step: int, start: datetime, seconds: int) -> dict[str, Any]:
-        """The TxProfile of one step for one port: W to 0.1 W (OCPP's resolution); discharge only as a 2.1
-        setpoint to a charge point that announced bidirectional transfer, else 0 W and counted."""
+    def limit_kw(self, port: Port, power_kw: float) -> float:
+        """The setpoint within the EVSE's rating and the EV's announced charge and discharge limits, each cut
+        counted (``evse_rating``, ``ev_max_charge``, ``ev_max_discharge``)."""
         assert port.session is not None
-        watts = round(power_kw * 1000.0, 1)
+        cp_id, session = port.entry.charge_point_id, port.session
+        limits = (
+            ("evse_rating", -self.rating_kw, self.rating_kw),
+            ("ev_max_charge", -np.inf, session.max_charge_kw if session.max_charge_kw is not None else np.inf),
+            (
+                "ev_max_discharge",
+                -(session.max_discharge_kw if session.max_discharge_kw is not None else np.inf),
+                np.inf,
+            ),
+        )
+        for reason, low, high in limits:
+            if not low - 1e-9 <= power_kw <= high + 1e-9:
+                self.counts.limited[(cp_id, reason)] += 1
+                power_kw = float(min(max(power_kw, low), high))
+        return power_kw
+
+    def profile(self, port: Port, power_kw: float, *, step: int, seconds: int) -> dict[str, Any]:
+        """The TxProfile of one step for one port: W to 0.1 W (OCPP's resolution), within the EVSE's and the EV's
+        limits; discharge only as a 2.1 setpoint to a charge point that announced bidirectional transfer, else
+        0 W and counted. Absolute, starting a second before the charge point's own clock reads now
+        (`station_now`, floored to the second) and lasting one step, so that a station applies it on arrival
+        whatever the replay's pace; the next step's profile (same stack level and purpose) replaces it."""
+        assert port.session is not None
+        watts = round(self.limit_kw(port, power_kw) * 1000.0, 1)
         if watts < 0 and not port.bidirectional:
             reason = "ocpp2.0.1_no_discharge" if port.version == "ocpp2.0.1" else "not_bidirectional"
             self.counts.clipped[(port.entry.charge_point_id, reason)] += 1
@@ -546,6 +619,7 @@ class Gateway:
             period |= {"limit": watts, "operation_mode": "ChargingOnly"}
         else:
             period |= {"limit": watts}
+        start = self.station_now(port).replace(microsecond=0) - PROFILE_LEAD
         schedule = {
             "id": step + 1,
             "start_schedule": ocpp_timestamp(start),
@@ -575,7 +649,7 @@ class Gateway:
             if port.connection is None:
                 self.counts.profile_failures[(port.entry.charge_point_id, "offline")] += 1
                 continue
-            profile = self.profile(port, power_kw, step=setpoints.step, start=setpoints.time, seconds=seconds)
+            profile = self.profile(port, power_kw, step=setpoints.step, seconds=seconds)
             calls.append(self._send_profile(port, port.connection, profile))
         results = await asyncio.gather(*calls)
         return SteerReport(setpoints.step, len(calls), sum(results), time.perf_counter() - started)

@@ -196,6 +196,7 @@ async def serve(settings: CsmsSettings, stop: threading.Event) -> dict[str, Any]
         "refused": dict(gateway.counts.refused),
         "profile_failures": {f"{cp}:{r}": n for (cp, r), n in gateway.counts.profile_failures.items()},
         "clipped": {f"{cp}:{r}": n for (cp, r), n in gateway.counts.clipped.items()},
+        "limited": {f"{cp}:{r}": n for (cp, r), n in gateway.counts.limited.items()},
         "refused_frames": {f"{cp}:{r}": n for (cp, r), n in gateway.counts.rejected.items()},
         "closed": {f"{cp}:{r}": n for (cp, r), n in gateway.counts.closed.items()},
     }

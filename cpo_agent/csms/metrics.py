@@ -47,6 +47,12 @@ class GatewayCollector:
             counts.clipped,
         )
         yield counter(
+            "v2g_ocpp_setpoints_limited",
+            "Setpoints cut to the EVSE's rating or the EV's announced limit, by charge point and limit.",
+            ["charge_point", "limit"],
+            counts.limited,
+        )
+        yield counter(
             "v2g_ocpp_malformed_frames",
             "Frames answered with a CALLERROR, by charge point and error code.",
             ["charge_point", "code"],

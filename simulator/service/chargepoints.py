@@ -19,17 +19,19 @@ import asyncio
 import base64
 import logging
 import ssl
+import time
 import uuid
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from datetime import UTC, datetime, timedelta
 from pathlib import Path
+from types import ModuleType
 from typing import Any
 
-import ocpp.messages
 from ocpp import v21, v201
 from ocpp.routing import on
 from websockets.asyncio.client import ClientConnection, connect
+from websockets.typing import Subprotocol
 
 from services.charge_points import ChargePointCredentials
 from services.clock import ocpp_timestamp, parse_ocpp_timestamp
@@ -37,9 +39,6 @@ from services.schemas import FleetTelemetry
 from simulator.fleet import EVParameters
 
 log = logging.getLogger("simulator")
-# Validate each frame's schema in-line: the library's default hands every validation to a thread pool, which at
-# hundreds of small frames per step costs more than the validation itself (measured: about 2x per step).
-ocpp.messages.ASYNC_VALIDATION = False
 
 VENDOR = "v2g-pi-td3"
 DC_MAX_VOLTAGE_V = 500
@@ -48,29 +47,38 @@ DC_MAX_VOLTAGE_V = 500
 
 @dataclass
 class Received:
-    """The profile a charge point holds for one step: watts, or None when it rejected it."""
+    """The latest profile a charge point was sent: watts (None when it rejected it), and whether its schedule was
+    active in the station's clock when it arrived, during the step whose report set that clock (``step``)."""
 
     watts: float | None
+    active: bool
+    step: datetime
 
 
 class ProfileInbox:
-    """The profiles of the site's charge points by step start, with a condition to wait on."""
+    """The latest profile of each of the site's charge points, with a condition to wait on. A station keeps the
+    TxProfile it was sent until the next replaces it, and applies it only while its schedule is active in the
+    station's own clock (the emulated stations' clock is the simulated one they report)."""
 
     def __init__(self) -> None:
-        self.by_start: dict[datetime, dict[int, Received]] = {}
+        self.latest: dict[int, Received] = {}
         self.changed = asyncio.Condition()
 
-    async def put(self, start: datetime, charger: int, received: Received) -> None:
+    async def put(self, charger: int, received: Received) -> None:
         async with self.changed:
-            self.by_start.setdefault(start, {})[charger] = received
+            self.latest[charger] = received
             self.changed.notify_all()
+
+
+CALLS: dict[str, ModuleType] = {"ocpp2.0.1": v201.call, "ocpp2.1": v21.call}
+"""The requests a charge point sends, per version (the ``ocpp`` package's public modules)."""
+RESULTS: dict[str, ModuleType] = {"ocpp2.0.1": v201.call_result, "ocpp2.1": v21.call_result}
 
 
 class SiteChargePoint:
     """The requests the CSMS sends a charge point (mixed into each version's ``ChargePoint``)."""
 
     emulated: EmulatedChargePoint
-    _call_result: Any
 
     @on("SetChargingProfile", skip_schema_validation=True)  # test equipment: the CSMS's profiles are schema-checked
     # in its tests; what matters here is what the gateway does
@@ -83,14 +91,19 @@ class SiteChargePoint:
         accepted = (
             not emulated.rejects_profiles
             and charging_profile.get("charging_profile_purpose") == "TxProfile"
+            and charging_profile.get("charging_profile_kind") == "Absolute"
             and schedule.get("charging_rate_unit") == "W"
             and charging_profile.get("transaction_id") == emulated.transaction_id
         )
         watts = period.get("setpoint", period.get("limit")) if accepted else None
         if watts is not None and watts < 0 and not emulated.bidirectional:
             watts = None  # a unidirectional charge point cannot discharge: it refuses the profile
-        await emulated.inbox.put(start, emulated.credentials.charger_id, Received(watts))
-        return self._call_result.SetChargingProfile(status="Accepted" if watts is not None else "Rejected")
+        # Applied only while active in the station's own clock: the simulated time of its last report, advanced by
+        # the wall time since (a real station's clock runs at wall rate after it was set).
+        step, now = emulated.clock_now()
+        active = start <= now < start + timedelta(seconds=float(schedule.get("duration", 0)))
+        await emulated.inbox.put(emulated.credentials.charger_id, Received(watts, active, step))
+        return RESULTS[emulated.version].SetChargingProfile(status="Accepted" if watts is not None else "Rejected")
 
 
 class Site201(SiteChargePoint, v201.ChargePoint):
@@ -119,6 +132,16 @@ class EmulatedChargePoint:
     task: asyncio.Task[None] | None = None
     booted: bool = False
     pending: list[Any] = field(default_factory=list)
+    clock: tuple[datetime, float] | None = None
+    """The station's clock: the simulated time of its last report and when it made it (time.monotonic())."""
+
+    def clock_now(self) -> tuple[datetime, datetime]:
+        """(the step of the last report, the station's clock now)."""
+        if self.clock is None:
+            now = datetime.now(UTC)
+            return now, now
+        stamp, at = self.clock
+        return stamp, stamp + timedelta(seconds=time.monotonic() - at)
 
     @property
     def bidirectional(self) -> bool:
@@ -133,7 +156,7 @@ class EmulatedChargePoint:
         token = base64.b64encode(f"{cred.charge_point_id}:{cred.password}".encode()).decode()
         self.connection = await connect(
             f"{url.rstrip('/')}/{cred.charge_point_id}",
-            subprotocols=[self.version],  # type: ignore[list-item]
+            subprotocols=[Subprotocol(self.version)],
             additional_headers={"Authorization": f"Basic {token}"},
             ssl=tls,
             ping_interval=None,
@@ -146,11 +169,11 @@ class EmulatedChargePoint:
         self.task = asyncio.create_task(self._listen(self.handler))
         if not self.booted:  # a reconnection after a network loss is not a reboot: no BootNotification
             station = {"model": "emulated V2G DC", "vendor_name": VENDOR}
-            await self.call(self.handler._call.BootNotification(charging_station=station, reason="PowerUp"))
+            await self.call(CALLS[self.version].BootNotification(charging_station=station, reason="PowerUp"))
             self.booted = True
         status = "Occupied" if self.transaction_id else "Available"
         await self.call(
-            self.handler._call.StatusNotification(
+            CALLS[self.version].StatusNotification(
                 timestamp=ocpp_timestamp(now), connector_status=status, evse_id=1, connector_id=1
             )
         )
@@ -209,9 +232,10 @@ class EmulatedChargePoint:
         step_h: float,
     ) -> None:
         """Tell the CSMS what changed at this port since the last report (nothing when disconnected)."""
+        self.clock = (now, time.monotonic())
         if self.handler is None:
             return
-        call = self.handler._call
+        call = CALLS[self.version]
         if self.transaction_id is not None and (not present or arriving):
             self.energy_register_wh += max(last_power_kw, 0.0) * step_h * 1000.0
             await self.call(self._event(call, "Ended", "EVDeparted", now, self._meter(now, energy_kwh, 0.0)))
@@ -338,23 +362,22 @@ class EmulatedSite:
         await asyncio.gather(*calls)
 
     async def profiles(self, start: datetime, *, timeout_s: float) -> dict[int, float]:
-        """The kW each connected charge point with a transaction holds for the step at ``start`` (waits at most
-        ``timeout_s`` for all of them); 0 where rejected, missing chargers are left out."""
+        """The kW each connected charge point with a transaction holds for the step at ``start``: the latest
+        profile it was sent during that step, if its schedule was active on arrival (waits at most ``timeout_s``
+        for all of them); 0 where rejected, missing chargers are left out."""
         start = start.astimezone(UTC)
         expected = {c for c, p in self.points.items() if p.connected and p.transaction_id is not None}
 
-        def complete() -> bool:
-            return expected <= set(self.inbox.by_start.get(start, {}))
+        def active() -> dict[int, Received]:
+            return {c: r for c, r in self.inbox.latest.items() if c in expected and r.step == start and r.active}
 
         async with self.inbox.changed:
             try:
-                await asyncio.wait_for(self.inbox.changed.wait_for(complete), timeout_s)
+                await asyncio.wait_for(self.inbox.changed.wait_for(lambda: expected <= set(active())), timeout_s)
             except TimeoutError:
-                missing = sorted(expected - set(self.inbox.by_start.get(start, {})))
+                missing = sorted(expected - set(active()))
                 log.warning("no profile for step %s from %d charge points: %s", start, len(missing), missing[:10])
-            got = self.inbox.by_start.pop(start, {})
-        for old in [s for s in self.inbox.by_start if s < start]:
-            del self.inbox.by_start[old]
+            got = active()
         return {c: (r.watts or 0.0) / 1000.0 for c, r in got.items()}
 
     async def close(self) -> None:
