@@ -8,7 +8,8 @@
 # The chargers are reached through OCPP: the CSMS gateway (wss://, basic auth per charge point, published on the
 # host's loopback port 9000) steers the simulator's emulated charge points; real ones connect the same way.
 # Each container mounts the CA and its own certificate and key, read-only, and nothing else (the CSMS also its
-# charge point registry, the simulator its emulated charge points' credentials).
+# wss:// certificate and charge point registry, the simulator the OCPP CA and its emulated charge points'
+# credentials). The CA keys stay in deploy/certs-ca/, which no container mounts.
 x-service: &service
   image: v2g-pi-td3:0.1.0
   build:
@@ -114,6 +115,8 @@ services:
       - ./certs/ca.pem:/certs/ca.pem:ro
       - ./certs/csms.pem:/certs/csms.pem:ro
       - ./certs/csms.key:/certs/csms.key:ro
+      - ./certs/csms_wss.pem:/certs/csms_wss.pem:ro  # the wss:// server certificate, under the OCPP CA
+      - ./certs/csms_wss.key:/certs/csms_wss.key:ro
       - ./charge_points/registry.json:/charge_points/registry.json:ro
     ports:
       - "127.0.0.1:9000:9000"
@@ -151,6 +154,7 @@ services:
       - ./certs/ca.pem:/certs/ca.pem:ro
       - ./certs/simulator.pem:/certs/simulator.pem:ro
       - ./certs/simulator.key:/certs/simulator.key:ro
+      - ./certs/ocpp_ca.pem:/certs/ocpp_ca.pem:ro  # what its emulated charge points trust for wss://
       - ./charge_points/site.json:/charge_points/site.json:ro
     healthcheck:
       test: ["CMD", "python", "-m", "services.health", "--token", "alive/site1/simulator", "--router", "tls/router:7447",

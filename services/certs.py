@@ -1,13 +1,21 @@
-"""Certificates for mutual TLS between the services and the router: one CA per deployment, one EC P-256 key and
-certificate per identity, whose common name is the identity the router's access control knows it by.
+"""Certificates for the deployment's links, each with one purpose.
 
-    python -m services.certs --out DIR [--identity NAME]... [--days 365]
+- zenoh, mutual TLS between the services and the router, under the deployment CA (``ca.pem``): the router's
+  certificate serves (serverAuth, valid for ``router``, ``localhost`` and ``127.0.0.1``), every service's
+  identity only connects (clientAuth, valid for its own name). Its common name is the identity the router's
+  access control knows it by. A service's key therefore cannot serve as a router: clients verify the router's
+  purpose and name (rustls; ``verify_name_on_connect``).
+- OCPP, the CSMS's ``wss://`` server for charge points, under a CA of its own (``ocpp_ca.pem``, what charge
+  points trust): `CSMS_SERVER` (serverAuth, valid for ``csms``, ``localhost`` and ``127.0.0.1``). A zenoh client
+  trusts only the deployment CA, so not even this key can stand in for the router.
 
-writes ``DIR/ca.pem`` (and ``DIR/ca.key``, kept by whoever issues certificates) and, per identity,
-``DIR/<identity>.pem`` and ``DIR/<identity>.key``. Without ``--identity`` it issues every identity of the stack
-(`IDENTITIES`). The router's and the CSMS's certificates are valid for ``localhost`` and ``127.0.0.1``; every one
-is valid from one hour before it was issued (clock skew) for ``--days`` days. Keys are written readable by their
-owner only.
+    python -m services.certs --out DIR [--identity NAME]... [--days 365] [--ca-dir DIR-ca] [--owner UID:GID]
+
+writes ``DIR/ca.pem``, ``DIR/ocpp_ca.pem`` and, per identity, ``DIR/<identity>.pem`` and ``DIR/<identity>.key``.
+The two CA keys are kept apart, in ``--ca-dir`` (default: ``DIR-ca`` beside ``DIR``), with whoever issues
+certificates: nothing that a service mounts holds them. Without ``--identity`` it issues every identity of the
+stack (`IDENTITIES` and `CSMS_SERVER`). Every certificate is valid from one hour before it was issued (clock skew)
+for ``--days`` days. Keys are written readable by their owner only.
 """
 
 from __future__ import annotations
@@ -27,14 +35,16 @@ from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
 from services.ownership import CONTAINER_USER, give_to, parse_owner
 
-__all__ = ["IDENTITIES", "ROUTER", "CertificateSet", "issue"]
+__all__ = ["CSMS_SERVER", "IDENTITIES", "ROUTER", "CertificateSet", "default_ca_dir", "issue"]
 
 ROUTER = "router"
 IDENTITIES = (ROUTER, "dso_feed", "simulator", "cpo_agent", "csms")
-SERVERS = (ROUTER, "csms")
-"""Identities that serve on a host name: the zenoh router, and the CSMS for its wss:// charge points."""
-"""Every identity of the stack: the router, the three services and the OCPP gateway (CSMS)."""
+"""Every zenoh identity of the stack: the router, the three services and the OCPP gateway (CSMS)."""
+CSMS_SERVER = "csms_wss"
+"""The CSMS's server certificate for charge points (``wss://``), under the OCPP CA."""
+ALL_IDENTITIES = (*IDENTITIES, CSMS_SERVER)
 VALID_DAYS = 365
+LOOPBACK_NAMES: list[x509.GeneralName] = [x509.DNSName("localhost"), x509.IPAddress(ipaddress.ip_address("127.0.0.1"))]
 
 app = typer.Typer(add_completion=False, pretty_exceptions_enable=False, rich_markup_mode=None)
 
@@ -47,8 +57,13 @@ class CertificateSet:
 
     @property
     def ca(self) -> Path:
-        """The CA certificate every link trusts."""
+        """The deployment CA every zenoh link trusts."""
         return self.folder / "ca.pem"
+
+    @property
+    def ocpp_ca(self) -> Path:
+        """The CA charge points trust for the CSMS's ``wss://`` (its `CSMS_SERVER` certificate)."""
+        return self.folder / "ocpp_ca.pem"
 
     def certificate(self, identity: str) -> Path:
         """The certificate of ``identity`` (PEM)."""
@@ -64,6 +79,12 @@ class CertificateSet:
         return [path for path in paths if not path.is_file()]
 
 
+def default_ca_dir(folder: Path) -> Path:
+    """Where the CA keys of a certificate folder are kept by default: ``<folder>-ca`` beside it."""
+    folder = Path(folder)
+    return folder.with_name(folder.name + "-ca")
+
+
 def _write_key(path: Path, key: ec.EllipticCurvePrivateKey) -> None:
     data = key.private_bytes(
         serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8, serialization.NoEncryption()
@@ -77,44 +98,77 @@ def _name(common_name: str) -> x509.Name:
     return x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, common_name)])
 
 
-def issue(folder: Path, identities: Sequence[str] = IDENTITIES, *, days: int = VALID_DAYS) -> CertificateSet:
-    """Write a CA (unless ``folder`` has one) and a key and certificate per identity; returns the set."""
+def _authority(
+    certificate: Path, key_path: Path, common_name: str, start: dt.datetime, end: dt.datetime
+) -> tuple[x509.Certificate, ec.EllipticCurvePrivateKey]:
+    """A CA: the one whose certificate and key exist, or a new one written to both paths."""
+    if certificate.is_file() and key_path.is_file():
+        loaded = serialization.load_pem_private_key(key_path.read_bytes(), password=None)
+        if not isinstance(loaded, ec.EllipticCurvePrivateKey):
+            raise ValueError(f"{key_path} is not an EC key")
+        return x509.load_pem_x509_certificate(certificate.read_bytes()), loaded
+    key = ec.generate_private_key(ec.SECP256R1())
+    cert = (
+        x509.CertificateBuilder()
+        .subject_name(_name(common_name))
+        .issuer_name(_name(common_name))
+        .public_key(key.public_key())
+        .serial_number(x509.random_serial_number())
+        .not_valid_before(start)
+        .not_valid_after(end)
+        .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
+        .add_extension(x509.KeyUsage(False, False, False, False, False, True, True, False, False), critical=True)
+        .add_extension(x509.SubjectKeyIdentifier.from_public_key(key.public_key()), critical=False)
+        .sign(key, hashes.SHA256())
+    )
+    key_path.parent.mkdir(parents=True, exist_ok=True)
+    os.chmod(key_path.parent, 0o700)
+    _write_key(key_path, key)
+    certificate.write_bytes(cert.public_bytes(serialization.Encoding.PEM))
+    return cert, key
+
+
+def purpose(identity: str) -> tuple[list[x509.ObjectIdentifier], list[x509.GeneralName]]:
+    """The extended key usage and the names of an identity's certificate (see the module doc)."""
+    own: list[x509.GeneralName] = [x509.DNSName(identity.replace("_", "-"))]  # rustls requires a SAN
+    if identity == ROUTER:
+        return [ExtendedKeyUsageOID.SERVER_AUTH], own + LOOPBACK_NAMES
+    if identity == CSMS_SERVER:
+        return [ExtendedKeyUsageOID.SERVER_AUTH], [x509.DNSName("csms"), *LOOPBACK_NAMES]
+    return [ExtendedKeyUsageOID.CLIENT_AUTH], own
+
+
+def issue(
+    folder: Path,
+    identities: Sequence[str] = ALL_IDENTITIES,
+    *,
+    days: int = VALID_DAYS,
+    ca_dir: Path | None = None,
+) -> CertificateSet:
+    """Write the two CAs (unless ``folder`` and ``ca_dir`` hold them) and a key and certificate per identity;
+    returns the set. The CA keys go to ``ca_dir`` (default `default_ca_dir`), never into ``folder``."""
     if days < 1:
         raise ValueError(f"days must be >= 1, got {days}")
+    unknown = sorted(set(identities) - set(ALL_IDENTITIES))
+    if unknown:
+        raise ValueError(f"unknown identities {unknown}; choose from {', '.join(ALL_IDENTITIES)}")
     folder.mkdir(parents=True, exist_ok=True)
+    keys = Path(ca_dir) if ca_dir is not None else default_ca_dir(folder)
     certs = CertificateSet(folder)
     now = dt.datetime.now(dt.UTC)
     start, end = now - dt.timedelta(hours=1), now + dt.timedelta(days=days)
-    ca_key_path = folder / "ca.key"
-    if certs.ca.is_file() and ca_key_path.is_file():
-        ca_cert = x509.load_pem_x509_certificate(certs.ca.read_bytes())
-        loaded = serialization.load_pem_private_key(ca_key_path.read_bytes(), password=None)
-        if not isinstance(loaded, ec.EllipticCurvePrivateKey):
-            raise ValueError(f"{ca_key_path} is not an EC key")
-        ca_key = loaded
-    else:
-        ca_key = ec.generate_private_key(ec.SECP256R1())
-        ca_cert = (
-            x509.CertificateBuilder()
-            .subject_name(_name("v2g-pi-td3 deployment CA"))
-            .issuer_name(_name("v2g-pi-td3 deployment CA"))
-            .public_key(ca_key.public_key())
-            .serial_number(x509.random_serial_number())
-            .not_valid_before(start)
-            .not_valid_after(end)
-            .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
-            .add_extension(x509.KeyUsage(False, False, False, False, False, True, True, False, False), critical=True)
-            .add_extension(x509.SubjectKeyIdentifier.from_public_key(ca_key.public_key()), critical=False)
-            .sign(ca_key, hashes.SHA256())
-        )
-        _write_key(ca_key_path, ca_key)
-        certs.ca.write_bytes(ca_cert.public_bytes(serialization.Encoding.PEM))
+    legacy = folder / "ca.key"  # the layout before the CA keys moved out of the folder
+    if legacy.is_file() and not (keys / "ca.key").is_file():
+        keys.mkdir(parents=True, exist_ok=True)
+        legacy.rename(keys / "ca.key")
+    authorities = {
+        "zenoh": _authority(certs.ca, keys / "ca.key", "v2g-pi-td3 deployment CA", start, end),
+        "ocpp": _authority(certs.ocpp_ca, keys / "ocpp_ca.key", "v2g-pi-td3 OCPP CA", start, end),
+    }
     for identity in identities:
+        ca_cert, ca_key = authorities["ocpp" if identity == CSMS_SERVER else "zenoh"]
+        usages, names = purpose(identity)
         key = ec.generate_private_key(ec.SECP256R1())
-        # Every certificate names its identity as a DNS name too: rustls (zenoh's TLS) requires a SAN.
-        names: list[x509.GeneralName] = [x509.DNSName(identity.replace("_", "-"))]
-        if identity in SERVERS:
-            names += [x509.DNSName("localhost"), x509.IPAddress(ipaddress.ip_address("127.0.0.1"))]
         cert = (
             x509.CertificateBuilder()
             .subject_name(_name(identity))
@@ -125,10 +179,7 @@ def issue(folder: Path, identities: Sequence[str] = IDENTITIES, *, days: int = V
             .not_valid_after(end)
             .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
             .add_extension(x509.SubjectAlternativeName(names), critical=False)
-            .add_extension(
-                x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH, ExtendedKeyUsageOID.CLIENT_AUTH]),
-                critical=False,
-            )
+            .add_extension(x509.ExtendedKeyUsage(usages), critical=False)
             .add_extension(x509.AuthorityKeyIdentifier.from_issuer_public_key(ca_key.public_key()), critical=False)
             .sign(ca_key, hashes.SHA256())
         )
@@ -142,6 +193,9 @@ def main(
     out: Annotated[Path, typer.Option(help="folder for ca.pem and <identity>.pem/.key")],
     identity: Annotated[list[str] | None, typer.Option(help="identity to issue (repeatable); default: all")] = None,
     days: Annotated[int, typer.Option(help="validity in days")] = VALID_DAYS,
+    ca_dir: Annotated[
+        Path | None, typer.Option(help="where the CA keys are kept (default: <out>-ca); never mount it")
+    ] = None,
     owner: Annotated[
         str | None,
         typer.Option(
@@ -151,15 +205,23 @@ def main(
     ] = None,
 ) -> None:
     """Issue a deployment's CA (once) and certificates for its identities."""
-    names = tuple(identity) if identity else IDENTITIES
+    names = tuple(identity) if identity else ALL_IDENTITIES
     try:
         to = parse_owner(owner) if owner is not None else None
     except ValueError as exc:
         raise typer.BadParameter(str(exc), param_hint="--owner") from None
-    certs = issue(out, names, days=days)
-    if to is not None:  # ca.key stays with whoever issues certificates
-        give_to([certs.ca, *(p for name in names for p in (certs.certificate(name), certs.key(name)))], to)
-    typer.echo(f"certificates for {', '.join(names)} in {out} (CA {out / 'ca.pem'}, valid {days} days)")
+    try:
+        certs = issue(out, names, days=days, ca_dir=ca_dir)
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc), param_hint="--identity") from None
+    if to is not None:  # the CA keys stay with whoever issues certificates
+        paths = [certs.ca, certs.ocpp_ca, *(p for name in names for p in (certs.certificate(name), certs.key(name)))]
+        give_to(paths, to)
+    keys = ca_dir or default_ca_dir(out)
+    typer.echo(
+        f"certificates for {', '.join(names)} in {out} (CAs {certs.ca.name}, {certs.ocpp_ca.name}; their keys in "
+        f"{keys}, valid {days} days)"
+    )
 
 
 if __name__ == "__main__":

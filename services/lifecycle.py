@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import re
 import signal
 import socket
 import sys
@@ -47,11 +48,29 @@ def stop_on_signals() -> threading.Event:
     return stop
 
 
+SECRET = re.compile(r"(?i)(authorization:?\s*(?:basic|bearer)\s+|password[\"']?\s*[:=]\s*[\"']?)[^\s\"',}]+")
+"""An HTTP Authorization value or a password in a log line (websockets logs request headers at DEBUG)."""
+
+
+class RedactSecrets(logging.Filter):
+    """Replaces every `SECRET` in a record's final message by ``<redacted>``, at any level, from any library."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        """Always keep the record; redact it first."""
+        message = record.getMessage()
+        redacted = SECRET.sub(r"\1<redacted>", message)
+        if redacted != message:
+            record.msg, record.args = redacted, None
+        return True
+
+
 def configure_logging(level: str, service: str) -> logging.Logger:
-    """Log lines with time, service name and level."""
+    """Log lines with time, service name and level; secrets redacted (`RedactSecrets`) at every level."""
     logging.basicConfig(
         level=level.upper(), format=f"%(asctime)s {service} %(levelname)s %(message)s", datefmt="%H:%M:%S"
     )
+    for handler in logging.getLogger().handlers:
+        handler.addFilter(RedactSecrets())
     if logging.getLogger().level > logging.DEBUG:
         # The ocpp library logs every frame and websockets every connection at INFO: only at DEBUG here.
         for chatty in ("ocpp", "websockets"):

@@ -186,7 +186,7 @@ class LocalStack:
             shutil.rmtree(fresh, ignore_errors=True)  # a fresh CA and set per run: nothing of an older run is trusted
             config.certs = certs.issue(fresh).folder
         if config.chargers_via == "ocpp":
-            ca_file = None if config.insecure or config.certs is None else config.certs / "ca.pem"
+            ca_file = None if config.insecure or config.certs is None else certs.CertificateSet(config.certs).ocpp_ca
             charge_points.issue(
                 config.charge_points,
                 range(config.chargers),
@@ -204,7 +204,10 @@ class LocalStack:
     def start(self, service: str) -> None:
         command = [sys.executable, *SERVICE_COMMANDS[service][1:]]
         environment = self.config.environment(service)
-        log = self._logs.get(service) or (self.config.out / f"{service}.log").open("ab")
+        # Logs are the operator's, readable by the owner only (0600), like the keys and credentials beside them.
+        log = self._logs.get(service) or os.fdopen(
+            os.open(self.config.out / f"{service}.log", os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o600), "ab"
+        )
         self._logs[service] = log
         self.processes[service] = subprocess.Popen(
             command,

@@ -53,12 +53,15 @@ class TlsFiles:
 
     def link(self, side: str) -> dict[str, Any]:
         """The ``transport/link/tls`` section of a zenoh config for mutual TLS; ``side``: "listen" or "connect"."""
-        return {
+        link = {
             "root_ca_certificate": str(self.ca),
             f"{side}_certificate": str(self.certificate),
             f"{side}_private_key": str(self.key),
             "enable_mtls": True,
         }
+        if side == "connect":  # the router must prove its name too, not only the deployment CA's signature
+            link["verify_name_on_connect"] = True
+        return link
 
 
 def config(

@@ -38,12 +38,16 @@ def test_the_router_image_runs_the_generated_mtls_and_access_control_configurati
     assert "./zenoh-router.json5:/etc/zenoh/router.json5:ro" in compose["router"]["volumes"]
 
 
+OCPP_FILES = {"csms": ("csms_wss.pem", "csms_wss.key"), "simulator": ("ocpp_ca.pem",)}
+"""Beyond its zenoh identity: the CSMS's wss:// certificate, the OCPP CA the emulated charge points trust."""
+
+
 @pytest.mark.parametrize("service", ["router", "dso_feed", "cpo_agent", "csms", "simulator"])
 def test_each_container_mounts_only_the_ca_and_its_own_certificate_read_only(compose, service):
-    mounts = [volume for volume in compose[service]["volumes"] if "certs/" in volume]
-    assert sorted(mounts) == sorted(
-        f"./certs/{name}:/certs/{name}:ro" for name in ("ca.pem", f"{service}.pem", f"{service}.key")
-    )
+    mounts = [volume.split("  #")[0] for volume in compose[service]["volumes"] if "certs/" in volume]
+    names = ("ca.pem", f"{service}.pem", f"{service}.key", *OCPP_FILES.get(service, ()))
+    assert sorted(mounts) == sorted(f"./certs/{name}:/certs/{name}:ro" for name in names)
+    assert not any("certs-ca" in volume or ".key:/certs/ca" in volume for volume in compose[service]["volumes"])
 
 
 @pytest.mark.parametrize("service", ["dso_feed", "cpo_agent", "csms", "simulator"])

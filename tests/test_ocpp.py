@@ -33,7 +33,7 @@ EV = EVParameters()
 @pytest.fixture(scope="module")
 def issued(tmp_path_factory):
     folder = tmp_path_factory.mktemp("ocpp")
-    return certs.issue(folder / "certs", ["csms"]).folder
+    return certs.issue(folder / "certs", [certs.CSMS_SERVER]).folder
 
 
 def free_port() -> int:
@@ -48,12 +48,12 @@ class Harness:
     def __init__(self, folder, tmp_path, *, charging_only=(), rejects=()):
         self.port = free_port()
         self.url = f"wss://127.0.0.1:{self.port}/ocpp"
-        self.ca = folder / "ca.pem"
+        self.ca = folder / "ocpp_ca.pem"  # what charge points trust
         self.credentials = charge_points.issue(tmp_path / "cp", range(N), external=[5], url=self.url, ca_file=self.ca)
         registry = charge_points.load_registry(tmp_path / "cp" / "registry.json")
         clock = SimulatedClock(START, step_seconds=0)
         self.gateway = Gateway(registry, site="s", charger_bus=np.arange(N) + 1, ev=EV, clock=clock)
-        self.tls = server_tls(folder / "csms.pem", folder / "csms.key")
+        self.tls = server_tls(folder / "csms_wss.pem", folder / "csms_wss.key")
         self.site = EmulatedSite(
             charge_points.load_site(tmp_path / "cp" / "site.json"),
             url=self.url,
@@ -419,7 +419,7 @@ def test_a_client_without_an_ocpp_subprotocol_is_refused_and_counted(issued, tmp
 
 
 def test_the_csms_offers_tls_1_2_with_aead_suites_only(issued):
-    context = server_tls(issued / "csms.pem", issued / "csms.key")
+    context = server_tls(issued / "csms_wss.pem", issued / "csms_wss.key")
     suites = {c["name"] for c in context.get_ciphers() if c["protocol"] == "TLSv1.2"}
     assert suites and all("GCM" in s or "CHACHA20" in s for s in suites), suites
 

@@ -112,3 +112,34 @@ def test_missing_certificates_are_named(tmp_path):
     certs.issue(tmp_path, ["router"])
     with pytest.raises(FileNotFoundError, match=r"dso_feed\.pem is missing"):
         type("Feed", (StackSettings,), {"identity": "dso_feed"})(router="tls/127.0.0.1:7447", certs=tmp_path).tls()
+
+
+def test_each_certificate_has_one_purpose_and_the_ca_keys_stay_out_of_the_folder(tmp_path):
+    from cryptography.x509.oid import ExtendedKeyUsageOID
+
+    issued = certs.issue(tmp_path / "certs")
+    zenoh_ca = x509.load_pem_x509_certificate(issued.ca.read_bytes())
+    ocpp_ca = x509.load_pem_x509_certificate(issued.ocpp_ca.read_bytes())
+    assert zenoh_ca.subject != ocpp_ca.subject
+
+    def usage(identity):
+        cert = x509.load_pem_x509_certificate(issued.certificate(identity).read_bytes())
+        return list(cert.extensions.get_extension_for_class(x509.ExtendedKeyUsage).value), cert
+
+    assert usage("router")[0] == [ExtendedKeyUsageOID.SERVER_AUTH]
+    for identity in ("dso_feed", "simulator", "cpo_agent", "csms"):
+        eku, cert = usage(identity)
+        assert eku == [ExtendedKeyUsageOID.CLIENT_AUTH], identity
+        names = cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+        assert names.get_values_for_type(x509.IPAddress) == [], identity  # valid for no address to serve on
+    eku, wss = usage(certs.CSMS_SERVER)
+    assert eku == [ExtendedKeyUsageOID.SERVER_AUTH]
+    wss.verify_directly_issued_by(ocpp_ca)  # the charge points' CA, not the zenoh deployment's
+    with pytest.raises(ValueError):
+        wss.verify_directly_issued_by(zenoh_ca)
+    assert not list(issued.folder.glob("*ca.key")) and not list(issued.folder.glob("ocpp_ca.key"))
+    keys = certs.default_ca_dir(issued.folder)
+    assert keys == tmp_path / "certs-ca"
+    assert sorted(p.name for p in keys.iterdir()) == ["ca.key", "ocpp_ca.key"]
+    assert all(stat.S_IMODE(p.stat().st_mode) == 0o600 for p in keys.iterdir())
+    assert stat.S_IMODE(keys.stat().st_mode) == 0o700

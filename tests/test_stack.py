@@ -362,6 +362,55 @@ def test_a_client_without_a_certificate_of_the_deployment_cannot_open_a_session(
         ).close()  # the deployment's own certificate is let in
 
 
+def impostor_router(port, folder, identity):
+    """A zenoh router on ``port`` that presents ``identity``'s certificate and key (not the router's)."""
+    import json
+
+    import zenoh
+
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"router"')
+    conf.insert_json5("listen/endpoints", json.dumps([f"tls/127.0.0.1:{port}"]))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    tls = {
+        "root_ca_certificate": str(folder / "ca.pem"),
+        "listen_certificate": str(folder / f"{identity}.pem"),
+        "listen_private_key": str(folder / f"{identity}.key"),
+        "enable_mtls": True,
+    }
+    conf.insert_json5("transport/link/tls", json.dumps(tls))
+    return zenoh.open(conf)
+
+
+@pytest.mark.parametrize("identity", ["csms", "cpo_agent", "csms_wss", "router"])
+def test_only_the_routers_key_can_serve_as_the_router(tmp_path, identity):
+    """A process holding a service's key (clientAuth only), or the CSMS's wss:// key (another CA), cannot stand in
+    for the router: the services' own client configuration refuses it. The router's key is let in (control)."""
+    import zenoh
+
+    from services import certs
+    from services.zenoh_session import TlsFiles, config
+
+    issued = certs.issue(tmp_path / "certs")
+    port = free_port()
+    router = impostor_router(port, issued.folder, identity)
+    try:
+        client = config(
+            mode="client",
+            endpoint=f"tls/127.0.0.1:{port}",
+            retry_forever=False,
+            tls=TlsFiles.of(issued.folder, "dso_feed"),
+        )
+        if identity == "router":
+            zenoh.open(client).close()
+        else:
+            with pytest.raises(zenoh.ZError):
+                zenoh.open(client).close()
+                pytest.fail(f"a service connected to a router that presents {identity}'s key")
+    finally:
+        router.close()
+
+
 def test_the_dso_feed_identity_cannot_steer_chargers_fake_the_clock_or_the_fleet(tmp_path, replay):
     import threading
 
@@ -826,6 +875,30 @@ def test_a_hostile_external_charge_point_cannot_stop_the_day_or_load_the_grid(tm
     assert np.abs(applied[:, 7]).max() <= 22.0 * 1.1  # never 1e12 W on its bus
     vm = np.load(tmp_path / "stack" / "vm_pu.npy")
     assert np.isfinite(vm).all() and vm.min() > 0.8 and vm.max() < 1.2
+
+
+def test_no_secret_reaches_a_log_at_debug_level_and_logs_are_the_owners_only(tmp_path, replay):
+    import stat
+
+    path, _ = replay
+    config = stack_config(
+        tmp_path, path, chargers_via="ocpp", csms_port=free_port(), external_charge_points=(7,), steps=6,
+        step_seconds=0.1, extra={"csms": {"log_level": "DEBUG"}, "simulator": {"log_level": "DEBUG"}},
+    )  # fmt: skip
+    with LocalStack(config) as stack:
+        card = orjson.loads((config.charge_points / "7.json").read_bytes())
+        hardware = ExternalChargePoint(card)
+        stack.start_all(before_simulator=hardware.start)
+        stack.wait_simulator(timeout_s=240)
+        hardware.stop()
+    site = orjson.loads((config.charge_points / "site.json").read_bytes())
+    secrets = [card["password"], *(c["password"] for c in site)]
+    for log in (tmp_path / "stack").glob("*.log"):
+        text = log.read_text()
+        assert stat.S_IMODE(log.stat().st_mode) == 0o600, log.name
+        assert not any(secret in text for secret in secrets), log.name
+    csms_log = (tmp_path / "stack" / "csms.log").read_text()
+    assert "Authorization: Basic <redacted>" in csms_log  # websockets did log the header, and it was redacted
 
 
 def test_the_launcher_runs_the_day_through_ocpp_and_prints_the_csms_url(tmp_path, replay):

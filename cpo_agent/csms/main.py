@@ -20,12 +20,13 @@ from pathlib import Path
 from typing import Any
 
 from services import codec
+from services.certs import CSMS_SERVER
 from services.charge_points import load_registry
 from services.keys import CONTROL_MESSAGE_BYTES, Keys, payload_limit_bytes
 from services.lifecycle import require_free_port, run_service, serve_metrics
 from services.schemas import Clock, Setpoints
 from services.streams import StepWindow
-from services.zenoh_session import Received, ZenohSession
+from services.zenoh_session import Received, TlsFiles, ZenohSession
 from simulator import feeders
 from simulator.fleet import EVParameters, charger_buses
 
@@ -156,9 +157,10 @@ async def serve(settings: CsmsSettings, stop: threading.Event) -> dict[str, Any]
     keys = Keys(settings.feeder, settings.site)
     tls = None
     if not settings.insecure:
-        files = settings.tls()
-        assert files is not None
-        tls = server_tls(files.certificate, files.key)
+        settings.tls()  # the zenoh identity's files: FileNotFoundError names a missing one (or CSMS_CERTS)
+        assert settings.certs is not None
+        wss = TlsFiles.of(settings.certs, CSMS_SERVER)  # the wss:// server's own certificate, under the OCPP CA
+        tls = server_tls(wss.certificate, wss.key)
     require_free_port(settings.csms_host, settings.csms_port, setting="CSMS_CSMS_PORT (launcher: --csms-port)")
     with settings.open_session() as session:
         bridge = Bridge(gateway, session, keys)

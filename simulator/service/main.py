@@ -153,7 +153,8 @@ class OcppSite:
             )
         self.settings = settings
         self.external = sorted(set(settings.external_charge_points))
-        ca_file = None if settings.insecure or settings.certs is None else settings.certs / "ca.pem"
+        # The charge points trust the OCPP CA, which signs the CSMS's wss:// certificate (services.certs).
+        ca_file = None if settings.insecure or settings.certs is None else settings.certs / "ocpp_ca.pem"
         self.site = EmulatedSite(
             load_site(settings.charge_points),
             url=settings.csms_url,
