@@ -106,6 +106,7 @@ services:
       CSMS_SITE: site1
       CSMS_CHARGERS: "150"
       CSMS_REGISTRY: /charge_points/registry.json
+      CSMS_ID_TOKENS: /charge_points/id_tokens.json
       CSMS_CSMS_HOST: 0.0.0.0
       CSMS_CSMS_PORT: "9000"
       CSMS_STEP_SECONDS: "900"
@@ -118,6 +119,7 @@ services:
       - ./certs/csms_wss.pem:/certs/csms_wss.pem:ro  # the wss:// server certificate, under the OCPP CA
       - ./certs/csms_wss.key:/certs/csms_wss.key:ro
       - ./charge_points/registry.json:/charge_points/registry.json:ro
+      - ./charge_points/id_tokens.json:/charge_points/id_tokens.json:ro
     ports:
       - "127.0.0.1:9000:9000"
     healthcheck:

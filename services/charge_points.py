@@ -6,6 +6,7 @@ TLS, one password per charge point), the files that carry them, and the check th
 - ``registry.json``: what the CSMS needs: each charge point id, its charger id (as in the setpoints) and a
   salted SHA-256 of its password (the passwords are 32 random characters, so a fast hash is enough);
 - ``site.json``: the plaintext credentials of the ports the emulated site serves (its secret store);
+- ``id_tokens.json``: the idToken allow-list (`services.id_tokens`), one token per port (``EV<charger id>``);
 - ``<charger id>.json`` for each port left to an external charge point: ``charge_point_id``, ``url``,
   ``username``, ``password`` and ``ca_file`` (the CA to trust for ``wss://``), everything it needs to connect.
 
@@ -22,8 +23,10 @@ import secrets
 import string
 from collections.abc import Iterable, Sequence
 from dataclasses import asdict, dataclass
+from datetime import UTC, datetime
 from pathlib import Path
 
+from services.id_tokens import TokenEntry, token_for, write_tokens
 from services.ownership import CONTAINER_USER, give_to, parse_owner
 
 __all__ = [
@@ -113,6 +116,9 @@ def issue(
         entry = RegistryEntry(charger, cred.charge_point_id, salt, _digest(salt, cred.password), charger in external)
         registry.append(asdict(entry))
     _write_private(folder / "registry.json", registry)
+    # One idToken per port (external ones too, for bench hardware): the emulated site presents its own.
+    issued_at = datetime.now(UTC).isoformat(timespec="seconds")
+    write_tokens(folder / "id_tokens.json", {token_for(c): TokenEntry("ISO14443", "Accepted", issued_at) for c in ids})
     _write_private(folder / "site.json", [asdict(c) for k, c in credentials.items() if k not in external])
     for charger in external:
         cred = credentials[charger]

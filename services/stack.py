@@ -142,6 +142,7 @@ class StackConfig:
             "summary_dir": self.out,
             "csms_url": self.csms_url,
             "registry": self.charge_points / "registry.json",
+            "id_tokens": self.charge_points / "id_tokens.json",
             "charge_points": self.charge_points / "site.json",
         }
         if self.chargers_via == "ocpp" and settings_class is CsmsSettings:

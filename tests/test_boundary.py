@@ -7,7 +7,9 @@ import asyncio
 import json
 import logging
 import math
+import tempfile
 from datetime import UTC, datetime, timedelta
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -19,6 +21,7 @@ from cpo_agent.csms.boundary import Plausibility, Refusal, check_schema, parse_f
 from cpo_agent.csms.gateway import HANDLED_ACTIONS, HANDLERS, Gateway, SimulatedClock
 from cpo_agent.csms.limits import LoginThrottle, LogLimiter, TokenBucket
 from services.charge_points import RegistryEntry
+from services.id_tokens import IdTokenList, TokenEntry, write_tokens
 from services.schemas import Clock
 from simulator.fleet import EVParameters
 
@@ -43,7 +46,9 @@ class FakeSocket:
 def gateway(n=3):
     registry = {f"CP{k:04d}": RegistryEntry(k, f"CP{k:04d}", "salt", "x") for k in range(n)}
     clock = SimulatedClock(START, step_seconds=0)
-    return Gateway(registry, site="s", charger_bus=np.arange(n) + 1, ev=EV, clock=clock)
+    tokens = Path(tempfile.mkdtemp()) / "id_tokens.json"
+    write_tokens(tokens, {"EV-GOOD": TokenEntry("ISO14443", "Accepted", STAMP)})
+    return Gateway(registry, site="s", charger_bus=np.arange(n) + 1, ev=EV, clock=clock, id_tokens=IdTokenList(tokens))
 
 
 def connect(gw, charger, version="ocpp2.1"):
@@ -62,7 +67,9 @@ def send(gw, handler, socket, frame):
     return socket.sent[before:]
 
 
-def started(transaction="t1", soc=50.0, power=None, timestamp=STAMP, register=None, seq=1, event="Started"):
+def started(
+    transaction="t1", soc=50.0, power=None, timestamp=STAMP, register=None, seq=1, event="Started", token="EV-GOOD"
+):
     samples = [{"value": soc, "measurand": "SoC"}]
     if power is not None:
         samples.append({"value": power, "measurand": "Power.Active.Import", "unitOfMeasure": {"unit": "W"}})
@@ -75,6 +82,7 @@ def started(transaction="t1", soc=50.0, power=None, timestamp=STAMP, register=No
         "seqNo": seq,
         "transactionInfo": {"transactionId": transaction},
         "meterValue": [{"timestamp": timestamp, "sampledValue": samples}],
+        **({"idToken": {"idToken": token, "type": "ISO14443"}} if token else {}),
     }
 
 

@@ -20,6 +20,7 @@ from websockets.exceptions import ConnectionClosed, InvalidStatus
 from cpo_agent.csms.gateway import EVSession, Gateway, SimulatedClock
 from cpo_agent.csms.server import server_tls, start_server
 from services import certs, charge_points
+from services.id_tokens import IdTokenList
 from services.schemas import Clock, FleetTelemetry, Setpoints
 from simulator.fleet import EVParameters
 from simulator.service.chargepoints import EmulatedSite
@@ -52,7 +53,8 @@ class Harness:
         self.credentials = charge_points.issue(tmp_path / "cp", range(N), external=[5], url=self.url, ca_file=self.ca)
         registry = charge_points.load_registry(tmp_path / "cp" / "registry.json")
         clock = SimulatedClock(START, step_seconds=0)
-        self.gateway = Gateway(registry, site="s", charger_bus=np.arange(N) + 1, ev=EV, clock=clock)
+        tokens = IdTokenList(tmp_path / "cp" / "id_tokens.json")
+        self.gateway = Gateway(registry, site="s", charger_bus=np.arange(N) + 1, ev=EV, clock=clock, id_tokens=tokens)
         self.tls = server_tls(folder / "csms_wss.pem", folder / "csms_wss.key")
         self.site = EmulatedSite(
             charge_points.load_site(tmp_path / "cp" / "site.json"),
@@ -467,7 +469,8 @@ class ClockedStation:
         soc = [{"timestamp": stamp, "sampled_value": [{"value": 40.0, "measurand": "SoC"}]}]
         await self.cp.call(call.TransactionEvent(event_type="Started", timestamp=stamp, trigger_reason="CablePluggedIn",
                                                  seq_no=1, transaction_info={"transaction_id": "clocked"},
-                                                 meter_value=soc))  # fmt: skip
+                                                 meter_value=soc, id_token={"id_token": "EV000005",
+                                                                            "type": "ISO14443"}))  # fmt: skip
         needs = {"requested_energy_transfer": "AC_BPT", "departure_time": (self.now() + timedelta(hours=8)).isoformat(),
                  "v2x_charging_parameters": {"max_charge_power": 11_000.0, "max_discharge_power": 11_000.0},
                  "ac_charging_parameters": {"energy_amount": 30_000, "ev_min_current": 6, "ev_max_current": 16,

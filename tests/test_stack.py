@@ -756,7 +756,8 @@ class ExternalChargePoint:
         soc = [{"timestamp": now, "sampled_value": [{"value": 40.0, "measurand": "SoC"}]}]
         await self.cp.call(call.TransactionEvent(event_type="Started", timestamp=now, trigger_reason="CablePluggedIn",
                                                  seq_no=1, transaction_info={"transaction_id": "hil-1"},
-                                                 meter_value=soc, evse={"id": 1, "connector_id": 1}))  # fmt: skip
+                                                 meter_value=soc, evse={"id": 1, "connector_id": 1},
+                                                 id_token={"id_token": "EV000007", "type": "ISO14443"}))  # fmt: skip
         departure = (datetime.fromisoformat(now.replace("Z", "+00:00")) + timedelta(hours=6)).isoformat()
         needs = {"requested_energy_transfer": "DC", "departure_time": departure}
         await self.cp.call(call.NotifyEVChargingNeeds(evse_id=1, charging_needs=needs))
@@ -918,4 +919,5 @@ def test_the_launcher_runs_the_day_through_ocpp_and_prints_the_csms_url(tmp_path
     assert f"CSMS (OCPP 2.0.1/2.1) at wss://127.0.0.1:{ports[2]}/ocpp/<charge point id>" in done.stdout
     assert f"replayed {day.n_steps} steps" in done.stdout and "steps without setpoints: 0" in done.stdout
     assert "| pi_td3 (online, OCPP) |" in done.stdout
-    assert sorted(p.name for p in (tmp_path / "demo" / "charge_points").iterdir()) == ["registry.json", "site.json"]
+    listed = sorted(p.name for p in (tmp_path / "demo" / "charge_points").iterdir())
+    assert listed == ["id_tokens.json", "registry.json", "site.json"]

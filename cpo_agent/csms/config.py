@@ -22,6 +22,8 @@ class CsmsSettings(StackSettings):
     """OCPP websocket port: charge points connect to ws(s)://HOST:PORT/ocpp/<charge point id>."""
     registry: Path | None = None
     """The charge point registry of `services.charge_points` (ids, charger ids, password hashes)."""
+    id_tokens: Path | None = None
+    """The idToken allow-list (`services.id_tokens`; the launcher writes <out>/charge_points/id_tokens.json)."""
     clock_start: datetime | None = None
     """Simulated time to speak before the first clock message (the replay's start; None: the wall clock)."""
     step_seconds: float = Field(default=0.0, ge=0)

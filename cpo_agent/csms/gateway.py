@@ -36,6 +36,7 @@ from websockets.exceptions import ConnectionClosed
 
 from services.charge_points import RegistryEntry, verify_password
 from services.clock import ocpp_timestamp, parse_ocpp_timestamp
+from services.id_tokens import IdTokenList
 from services.schemas import Clock, FleetTelemetry, MeteredPower, Setpoints
 from simulator.fleet import EVParameters
 
@@ -116,6 +117,10 @@ class EVSession:
     """The energy the EV asked for in NotifyEVChargingNeeds."""
     capacity_kwh: float | None = None
     """The battery capacity the EV announced (DC parameters)."""
+    id_token: str | None = None
+    """The idToken the charge point presented for this transaction."""
+    authorized: bool = False
+    """An accepted idToken authorized the session: only then does it get energy."""
 
 
 @dataclass
@@ -153,6 +158,8 @@ class Counts:
     """(charge point, reason): SetChargingProfile Rejected, CALLERROR, unanswered, offline."""
     clipped: Counter[tuple[str, str]] = field(default_factory=Counter)
     """(charge point, reason): discharge setpoints sent as 0 W."""
+    authorizations: Counter[tuple[str, str]] = field(default_factory=Counter)
+    """(charge point, Accepted/Blocked/Invalid) of every idToken checked."""
     limited: Counter[tuple[str, str]] = field(default_factory=Counter)
     """(charge point, limit): setpoints cut to the EVSE's rating or the EV's announced charge/discharge limit."""
     malformed: Counter[tuple[str, str]] = field(default_factory=Counter)
@@ -238,7 +245,7 @@ class CsmsHandlers:
 
     @on("Authorize", skip_schema_validation=True)
     def on_authorize(self, id_token: dict[str, Any], **_: Any) -> Any:
-        return self.results.Authorize(id_token_info={"status": "Accepted"})
+        return self.results.Authorize(id_token_info={"status": self.gateway.authorize(self.port, id_token)})
 
     @on("TransactionEvent", skip_schema_validation=True)
     def on_transaction_event(
@@ -247,12 +254,13 @@ class CsmsHandlers:
         timestamp: str,
         transaction_info: dict[str, Any],
         meter_value: list[dict[str, Any]] | None = None,
+        id_token: dict[str, Any] | None = None,
         **_: Any,
     ) -> Any:
         moment = parse_ocpp_timestamp(timestamp)
         self.gateway.saw_clock(self.port, moment)
-        self.gateway.transaction_event(self.port, event_type, moment, transaction_info, meter_value)
-        return self.results.TransactionEvent()
+        status = self.gateway.transaction_event(self.port, event_type, moment, transaction_info, meter_value, id_token)
+        return self.results.TransactionEvent(id_token_info={"status": status} if status else None)
 
     @on("MeterValues", skip_schema_validation=True)
     def on_meter_values(self, meter_value: list[dict[str, Any]], **_: Any) -> Any:
@@ -294,8 +302,11 @@ class Gateway:
         rate_limit_frames_per_s: float = RATE_LIMIT_FRAMES_PER_S,
         rate_limit_burst: int = RATE_LIMIT_BURST,
         rating_kw: float | None = None,
+        id_tokens: IdTokenList | None = None,
     ) -> None:
         self.site, self.ev, self.clock = site, ev, clock
+        self.id_tokens = id_tokens
+        """The allow-list of idTokens; None: none configured, every token Invalid (no energy without one)."""
         self.rate_limit_frames_per_s, self.rate_limit_burst = rate_limit_frames_per_s, rate_limit_burst
         self.rating_kw = rating_kw if rating_kw is not None else max(ev.max_charge_kw, ev.max_discharge_kw)
         """The EVSE's rating [kW]: reported power beyond it + 10 % is refused."""
@@ -443,21 +454,46 @@ class Gateway:
         timestamp: datetime,
         info: dict[str, Any],
         meter_value: list[dict[str, Any]] | None,
-    ) -> None:
+        id_token: dict[str, Any] | None = None,
+    ) -> str | None:
+        """Start, update or end the port's session; returns the idToken's status when the event carried one.
+
+        The agent sees a session (it arrives, it is steered) only once an accepted idToken authorized it; until
+        then, and after a Blocked or Invalid token, the gateway holds it at 0 W."""
         transaction_id = str(info["transaction_id"])
         session = port.session
         if event_type == "Ended":
             if session is not None and session.transaction_id == transaction_id:
-                port.session, port.departed = None, True
+                port.session, port.departed = None, session.authorized
                 port.bidirectional = False
-            return
+            return self.authorize(port, id_token) if id_token else None
         if session is None or session.transaction_id != transaction_id:
-            if session is not None:  # a new transaction replaces one that never ended
+            if session is not None and session.authorized:  # a new transaction replaces one that never ended
                 port.departed = True
             session = EVSession(transaction_id, energy_kwh=self.ev.min_energy_kwh, started=timestamp)
-            port.session, port.arrived = session, True
+            port.session = session
+        status = None
+        if id_token:
+            status = self.authorize(port, id_token)
+            session.id_token = str(id_token.get("id_token"))
+            if status == "Accepted" and not session.authorized:
+                session.authorized, port.arrived = True, True
+            elif status != "Accepted" and session.authorized:  # revoked mid-session: the agent sees it leave
+                session.authorized, port.departed = False, True
         if meter_value:
             self.read_meter(session, meter_value)
+        return status
+
+    def authorize(self, port: Port, id_token: dict[str, Any]) -> str:
+        """Accepted, Blocked or Invalid for an idToken (`services.id_tokens`; without a list every one is
+        Invalid), counted per charge point and status."""
+        token = str(id_token.get("id_token", ""))
+        status = self.id_tokens.status(token) if self.id_tokens is not None else "Invalid"
+        self.counts.authorizations[(port.entry.charge_point_id, status)] += 1
+        if status != "Accepted":
+            self.refusals.warning((port.entry.charge_point_id, f"token_{status}"), "%s: idToken %s is %s",
+                                  port.entry.charge_point_id, token, status)  # fmt: skip
+        return status
 
     def read_meter(self, session: EVSession, meter_value: list[dict[str, Any]]) -> None:
         """SoC [%] into battery energy, Power.Active.Import/Export [W or kW] into the reported power."""
@@ -541,7 +577,7 @@ class Gateway:
                 departures.append(charger)
             port.arrived = port.departed = False
             session = port.session
-            if session is None:
+            if session is None or not session.authorized:
                 continue
             # The boundary refused every implausible value; bounded again here so that no state a charge point
             # left behind can make the telemetry invalid for the whole site.
@@ -585,6 +621,10 @@ class Gateway:
         counted (``evse_rating``, ``ev_max_charge``, ``ev_max_discharge``)."""
         assert port.session is not None
         cp_id, session = port.entry.charge_point_id, port.session
+        if not session.authorized:  # no accepted idToken: no energy, whatever the setpoint
+            if power_kw != 0.0:
+                self.counts.limited[(cp_id, "not_authorized")] += 1
+            return 0.0
         limits = (
             ("evse_rating", -self.rating_kw, self.rating_kw),
             ("ev_max_charge", -np.inf, session.max_charge_kw if session.max_charge_kw is not None else np.inf),
@@ -637,14 +677,18 @@ class Gateway:
         }
 
     async def steer(self, setpoints: Setpoints) -> SteerReport:
-        """Send every running transaction its profile for the setpoints' step; wait for every answer (at most
-        ``profile_timeout_s``); count what was not accepted."""
+        """Send every running transaction its profile for the setpoints' step, all at once, and wait for every
+        answer (each at most ``profile_timeout_s``, so a silent station delays no other); count what was not
+        accepted. A transaction the setpoints leave out (one not authorized, which the agent never saw) is held
+        at 0 W."""
         started = time.perf_counter()
         seconds = round((self.last_clock.step_minutes if self.last_clock else 15) * 60)
         calls = []
-        for charger, power_kw in zip(setpoints.charger_ids, setpoints.power_kw, strict=True):
-            port = self.ports.get(charger)
-            if port is None or port.session is None:
+        power = dict.fromkeys((c for c, p in self.ports.items() if p.session is not None), 0.0)
+        power.update({c: kw for c, kw in zip(setpoints.charger_ids, setpoints.power_kw, strict=True) if c in power})
+        for charger, power_kw in power.items():
+            port = self.ports[charger]
+            if port.session is None:
                 continue
             if port.connection is None:
                 self.counts.profile_failures[(port.entry.charge_point_id, "offline")] += 1

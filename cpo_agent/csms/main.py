@@ -22,6 +22,7 @@ from typing import Any
 from services import codec
 from services.certs import CSMS_SERVER
 from services.charge_points import load_registry
+from services.id_tokens import IdTokenList
 from services.keys import CONTROL_MESSAGE_BYTES, Keys, payload_limit_bytes
 from services.lifecycle import require_free_port, run_service, serve_metrics
 from services.schemas import Clock, Setpoints
@@ -46,6 +47,11 @@ def build_gateway(settings: CsmsSettings) -> Gateway:
             f"no charge point registry at {settings.registry}: set CSMS_REGISTRY to the registry.json of "
             "python -m services.charge_points (the launcher writes <out>/charge_points/)"
         )
+    if settings.id_tokens is None or not settings.id_tokens.is_file():
+        raise FileNotFoundError(
+            f"no idToken allow-list at {settings.id_tokens}: set CSMS_ID_TOKENS to an id_tokens.json of "
+            "python -m services.id_tokens (python -m services.charge_points writes one with a token per port)"
+        )
     grid = feeders.load(settings.feeder)
     return Gateway(
         load_registry(settings.registry),
@@ -57,6 +63,7 @@ def build_gateway(settings: CsmsSettings) -> Gateway:
         heartbeat_interval_s=settings.heartbeat_interval_s,
         rate_limit_frames_per_s=settings.rate_limit_frames_per_s,
         rate_limit_burst=settings.rate_limit_burst,
+        id_tokens=IdTokenList(settings.id_tokens),
     )
 
 

@@ -35,6 +35,7 @@ from websockets.typing import Subprotocol
 
 from services.charge_points import ChargePointCredentials
 from services.clock import ocpp_timestamp, parse_ocpp_timestamp
+from services.id_tokens import token_for
 from services.schemas import FleetTelemetry
 from simulator.fleet import EVParameters
 
@@ -256,14 +257,26 @@ class EmulatedChargePoint:
                 )
             )
             meter = self._meter(now, energy_kwh, 0.0)
-            await self.call(self._event(call, "Started", "CablePluggedIn", now, meter))
+            # The driver's card, checked first as a station does (the CSMS's allow-list holds the site's tokens).
+            token = {"id_token": token_for(self.credentials.charger_id), "type": "ISO14443"}
+            await self.call(call.Authorize(id_token=token))
+            await self.call(self._event(call, "Started", "CablePluggedIn", now, meter, id_token=token))
             await self.call(call.NotifyEVChargingNeeds(evse_id=1, charging_needs=self._needs(energy_kwh, departure)))
             return
         self.energy_register_wh += max(last_power_kw, 0.0) * step_h * 1000.0
         meter = self._meter(now, energy_kwh, last_power_kw)
         await self.call(self._event(call, "Updated", "MeterValuePeriodic", now, meter))
 
-    def _event(self, call: Any, kind: str, trigger: str, now: datetime, meter: list[dict[str, Any]]) -> Any:
+    def _event(
+        self,
+        call: Any,
+        kind: str,
+        trigger: str,
+        now: datetime,
+        meter: list[dict[str, Any]],
+        *,
+        id_token: dict[str, Any] | None = None,
+    ) -> Any:
         self.seq_no += 1
         info: dict[str, Any] = {"transaction_id": self.transaction_id}
         if kind == "Ended":
@@ -276,6 +289,7 @@ class EmulatedChargePoint:
             transaction_info=info,
             meter_value=meter,
             evse={"id": 1, "connector_id": 1},
+            id_token=id_token,
         )
 
     def _needs(self, energy_kwh: float, departure: datetime) -> dict[str, Any]:
