@@ -24,8 +24,9 @@ lint: $(STAMP)
 	$(BIN)/mypy
 	$(BIN)/lint-imports
 
-# Programs the suite runs beyond Python, as PROGRAM=DEBIAN_PACKAGE (the dashboard's browser test: chromium).
-DEBIAN_PACKAGES := chromium=chromium
+# Programs the suite runs beyond Python, as PROGRAM=DEBIAN_PACKAGE: chromium for the dashboard's browser test,
+# node and npm for the OCPP interop test against ocpp-rpc (tests/interop, installed by the test with npm ci).
+DEBIAN_PACKAGES := chromium=chromium node=nodejs npm=npm
 
 system-packages:
 	@bash scripts/debian-packages.sh $(DEBIAN_PACKAGES)
