@@ -144,6 +144,9 @@ def main(
     external_charge_points: Annotated[
         str, typer.Option(help="charger ids (as in the setpoints) left to real charge points, e.g. 3,7 (ocpp)")
     ] = "",
+    ocpp_versions: Annotated[
+        str, typer.Option(help="OCPP versions of the emulated charge points, dealt out in turn: e.g. 1.6,2.0.1,2.1")
+    ] = "2.1",
     external_wait_s: Annotated[
         float, typer.Option(help="how long the day waits for the external charge points to connect")
     ] = 120.0,
@@ -151,6 +154,9 @@ def main(
     if chargers_via not in ("ocpp", "zenoh"):
         raise typer.BadParameter(f"--chargers-via must be ocpp or zenoh, got {chargers_via!r}")
     external = parse_chargers(external_charge_points)
+    versions = tuple(part.strip() for part in ocpp_versions.split(",") if part.strip())
+    if not versions or not set(versions) <= {"1.6", "2.0.1", "2.1"}:
+        raise typer.BadParameter(f"--ocpp-versions takes some of 1.6, 2.0.1, 2.1, got {ocpp_versions!r}")
     if external and chargers_via != "ocpp":
         raise typer.BadParameter("--external-charge-points needs --chargers-via ocpp")
     if external and csms_metrics_port == 0:
@@ -176,6 +182,7 @@ def main(
         chargers_via=chargers_via,
         csms_port=csms_port,
         external_charge_points=external,
+        ocpp_versions=versions,
         extra={
             "dso_feed": {"metrics_port": feed_metrics_port},
             "csms": {"metrics_port": csms_metrics_port} if chargers_via == "ocpp" else {},
@@ -198,7 +205,7 @@ def main(
             print(f"stack up ({link}); dashboard {stack.url('/')}, status API {stack.url('/status')}, logs in {out}")
             if chargers_via == "ocpp":
                 csms = f"{stack.config.csms_url}/<charge point id>"
-                print(f"CSMS (OCPP 2.0.1/2.1) at {csms}, /metrics on :{csms_metrics_port}")
+                print(f"CSMS (OCPP 1.6/2.0.1/2.1) at {csms}, /metrics on :{csms_metrics_port}")
             started = time.monotonic()
             if realtime:
                 while not stop.wait(1.0):

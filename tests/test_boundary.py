@@ -18,7 +18,7 @@ from hypothesis import strategies as st
 from ocpp.routing import create_route_map
 
 from cpo_agent.csms.boundary import Plausibility, Refusal, check_schema, parse_frame
-from cpo_agent.csms.gateway import HANDLED_ACTIONS, HANDLERS, Gateway, SimulatedClock
+from cpo_agent.csms.gateway import HANDLED, HANDLED_ACTIONS, HANDLERS, Gateway, SimulatedClock
 from cpo_agent.csms.limits import LoginThrottle, LogLimiter, TokenBucket
 from services.charge_points import RegistryEntry
 from services.id_tokens import IdTokenList, TokenEntry, write_tokens
@@ -95,7 +95,7 @@ def test_the_handled_actions_are_the_handlers_route_map():
     for version, cls in HANDLERS.items():
         handler = cls("CP0000", FakeSocket(), response_timeout=1)
         handler.gateway, handler.port, handler.version = gw, gw.ports[0], version
-        assert set(create_route_map(handler)) == set(HANDLED_ACTIONS), version
+        assert set(create_route_map(handler)) == set(HANDLED[version]), version
 
 
 # One case per rule: the frame, the error code it must get (None: no answer at all), the reason counted.

@@ -17,8 +17,9 @@ from tests.test_stack import free_port, replay, stack_config  # noqa: F401 - rep
 
 pytestmark = pytest.mark.stack
 INTEROP = Path(__file__).resolve().parent / "interop"
-MAX_KW = 11.0
-"""What each ocpp-rpc EV announces (charge and discharge): the CSMS must never send more."""
+MAX_KW = {"ocpp2.1": 11.0, "ocpp2.0.1": 11.0, "ocpp1.6": 22.0}
+"""What each ocpp-rpc EV announces (charge and discharge), which the CSMS must never exceed; 1.6 announces
+nothing, so there the bound is the EVSE's rating."""
 
 
 @pytest.fixture(scope="module")
@@ -37,7 +38,7 @@ class RpcStation:
         self.out = out
         self.process = subprocess.Popen(
             [node, str(INTEROP / "station.js"), "--card", str(card_path), "--protocol", protocol, "--token", token,
-             "--max-kw", str(MAX_KW), "--out", str(out)],
+             "--max-kw", str(MAX_KW[protocol]), "--out", str(out)],
             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
         )  # fmt: skip
 
@@ -54,7 +55,7 @@ class RpcStation:
         return json.loads(self.out.read_text())
 
 
-@pytest.mark.parametrize("protocols", [{7: "ocpp2.1", 9: "ocpp2.0.1"}])
+@pytest.mark.parametrize("protocols", [{7: "ocpp2.1", 9: "ocpp2.0.1", 11: "ocpp1.6"}])
 def test_strict_ocpp_rpc_stations_run_a_day_with_no_schema_failure_and_active_profiles_within_limits(
     tmp_path,
     replay,
@@ -83,7 +84,7 @@ def test_strict_ocpp_rpc_stations_run_a_day_with_no_schema_failure_and_active_pr
         assert report["boot_status"] == "Accepted" and report["token_status"] == "Accepted"
         assert report["profiles"] >= day.n_steps - 3, (charger, report["profiles"])
         assert report["active"] == report["profiles"], report["inactive"][:3]  # active in the station's clock
-        assert report["over_limit"] == 0 and 0 < report["max_abs_watts"] <= MAX_KW * 1000
+        assert report["over_limit"] == 0 and 0 < report["max_abs_watts"] <= MAX_KW[report["protocol"]] * 1000
     csms = json.loads((tmp_path / "stack" / "csms_summary.json").read_text())
-    assert all(key.split(":")[0] not in ("CP0007", "CP0009") for key in csms["refused_frames"]), csms
+    assert all(key.split(":")[0] not in ("CP0007", "CP0009", "CP0011") for key in csms["refused_frames"]), csms
     assert any(key.startswith("CP0007:ev_max") or key.startswith("CP0009:ev_max") for key in csms["limited"])

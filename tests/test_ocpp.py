@@ -46,7 +46,7 @@ def free_port() -> int:
 class Harness:
     """A gateway on a free port with TLS, and an emulated site of N charge points (charger 5 left external)."""
 
-    def __init__(self, folder, tmp_path, *, charging_only=(), rejects=()):
+    def __init__(self, folder, tmp_path, *, charging_only=(), rejects=(), versions=("2.1",)):
         self.port = free_port()
         self.url = f"wss://127.0.0.1:{self.port}/ocpp"
         self.ca = folder / "ocpp_ca.pem"  # what charge points trust
@@ -64,6 +64,7 @@ class Harness:
             step_minutes=15,
             charging_only=charging_only,
             rejects_profiles=rejects,
+            versions=versions,
         )
         self.server = None
 
@@ -508,3 +509,49 @@ def test_profiles_are_active_in_the_stations_own_clock_and_within_the_evs_announ
     assert limited[("CP0005", "evse_rating")] == 0  # 22 kW is the rating itself
     # The emulated stations, whose clock is the simulated one, found theirs active too: 4 profiles every step.
     assert h.gateway.counts.profile_failures == {}
+
+
+def test_a_site_mixing_ocpp_1_6_2_0_1_and_2_1_is_seen_and_steered_in_each_version(issued, tmp_path):
+    """Chargers 0 and 3 speak 1.6 (Start/StopTransaction, MeterValues, a TxProfile with one schedule), 1 and 4
+    2.0.1, 2 and 5 2.1. The gateway's telemetry equals what each reported; 1.6 is never asked to discharge unless
+    configured (clipped at 0 W and counted)."""
+
+    async def scenario():
+        async with Harness(issued, tmp_path, versions=("1.6", "2.0.1", "2.1")) as h:
+            seen, report, profiles = await h.step(0, PRESENT, ENERGY, LEFT, [6.5, -4.0, -3.0, 2.0, -8.0, 1.0],
+                                                  arrivals=[0, 1, 2, 4])  # fmt: skip
+            clipped = dict(h.gateway.counts.clipped)
+            energy = [e + 1.5 * p for e, p in zip(ENERGY, PRESENT, strict=True)]
+            seen2, report2, profiles2 = await h.step(1, PRESENT, energy, LEFT, [-5.0] * N,
+                                                     last_power=np.array([6.5, 0, -3.0, 0, 0, 0]))  # fmt: skip
+            return h, seen, report, profiles, seen2, report2, profiles2, clipped
+
+    h, seen, report, profiles, seen2, report2, profiles2, clipped = asyncio.run(scenario())
+    assert [h.gateway.ports[c].version for c in range(5)] == ["ocpp1.6", "ocpp2.0.1", "ocpp2.1", "ocpp1.6", "ocpp2.0.1"]
+    assert seen.present.tolist() == PRESENT and seen.arrivals == [0, 1, 2, 4]
+    np.testing.assert_allclose(seen.energy_kwh, ENERGY, rtol=1e-6)  # 1.6's SoC arrives as a decimal string
+    assert report.sent == report.accepted == 4
+    assert profiles == pytest.approx({0: 6.5, 1: 0.0, 2: -3.0, 4: 0.0})
+    assert clipped == {("CP0001", "ocpp2.0.1_no_discharge"): 1, ("CP0004", "ocpp2.0.1_no_discharge"): 1}
+    assert seen2.energy_kwh[0] == pytest.approx(ENERGY[0] + 1.5, rel=1e-6)
+    assert h.gateway.metered(clock_of(1)).power_kw[0] == pytest.approx(6.5)  # the 1.6 MeterValues' power
+    assert profiles2[0] == 0.0 and profiles2[2] == pytest.approx(-5.0)
+    assert h.gateway.counts.clipped[("CP0000", "ocpp1.6_no_discharge")] == 1
+    assert h.gateway.counts.rejected == {} and h.gateway.counts.malformed == {}
+    transaction = h.gateway.ports[0].session.transaction_id
+    assert transaction.isdigit()  # the CSMS numbered the 1.6 transaction
+
+
+def test_the_1_6_profile_the_gateway_builds_validates_against_the_1_6_schema(issued, tmp_path):
+    from ocpp import v16
+
+    h = Harness(issued, tmp_path)
+    port = h.gateway.ports[0]
+    port.version = "ocpp1.6"
+    port.session = EVSession("17", energy_kwh=20.0, authorized=True)
+    for power_kw in (-3.3, 0.0, 11.05):
+        profile = h.gateway.profile(port, power_kw, step=4, seconds=900)
+        request = v16.call.SetChargingProfile(connector_id=1, cs_charging_profiles=profile)
+        payload = snake_to_camel_case(remove_nones(serialize_as_dict(request)))
+        asyncio.run(validate_payload(Call("1", "SetChargingProfile", payload), "1.6"))
+        assert payload["csChargingProfiles"]["transactionId"] == 17

@@ -902,6 +902,25 @@ def test_no_secret_reaches_a_log_at_debug_level_and_logs_are_the_owners_only(tmp
     assert "Authorization: Basic <redacted>" in csms_log  # websockets did log the header, and it was redacted
 
 
+def test_a_site_of_mixed_ocpp_versions_runs_the_day_steered_in_every_version(tmp_path, replay):
+    path, day = replay
+    config = stack_config(
+        tmp_path, path, chargers_via="ocpp", csms_port=free_port(), ocpp_versions=("1.6", "2.0.1", "2.1")
+    )
+    with LocalStack(config) as stack:
+        stack.start_all()
+        summary = stack.wait_simulator(timeout_s=240)
+        status = stack.get_json("/status")
+    csms = orjson.loads((tmp_path / "stack" / "csms_summary.json").read_bytes())
+    assert summary["missed_setpoints"] == 0 and status["decisions"] == {"normal": day.n_steps}
+    assert csms["profile_failures"] == {} and csms["refused_frames"] == {}
+    clipped = {key.split(":")[1] for key in csms["clipped"]}
+    assert clipped <= {"ocpp1.6_no_discharge", "ocpp2.0.1_no_discharge"} and clipped
+    power = np.load(tmp_path / "stack" / "power_kw.npy")
+    assert (power[:, 0::3] >= 0).all() and (power[:, 1::3] >= 0).all()  # 1.6 and 2.0.1 ports never discharge
+    assert power[:, 0::3].max() > 0 and power[:, 2::3].min() < 0  # 1.6 charges; 2.1 discharges
+
+
 def test_the_launcher_runs_the_day_through_ocpp_and_prints_the_csms_url(tmp_path, replay):
     import subprocess
     import sys
@@ -916,7 +935,7 @@ def test_the_launcher_runs_the_day_through_ocpp_and_prints_the_csms_url(tmp_path
     ]  # fmt: skip
     done = subprocess.run(command, capture_output=True, text=True, timeout=300, check=False)
     assert done.returncode == 0, done.stderr[-2000:]
-    assert f"CSMS (OCPP 2.0.1/2.1) at wss://127.0.0.1:{ports[2]}/ocpp/<charge point id>" in done.stdout
+    assert f"CSMS (OCPP 1.6/2.0.1/2.1) at wss://127.0.0.1:{ports[2]}/ocpp/<charge point id>" in done.stdout
     assert f"replayed {day.n_steps} steps" in done.stdout and "steps without setpoints: 0" in done.stdout
     assert "| pi_td3 (online, OCPP) |" in done.stdout
     listed = sorted(p.name for p in (tmp_path / "demo" / "charge_points").iterdir())

@@ -62,6 +62,9 @@ FUTURE_WINDOW = timedelta(hours=1)
 """How far ahead of the CSMS's clock a charge point's timestamp may be (clock drift)."""
 DEPARTURE_WINDOW = timedelta(days=14)
 """How far ahead an EV's departure time may lie."""
+REGISTER_RESOLUTION_WH = 1.0
+"""An energy register may read up to 1 Wh below an earlier reading (1.6's meterStop is whole Wh, MeterValues may
+carry decimals) before it counts as going backwards."""
 RATING_MARGIN = 1.10
 """Reported power may exceed the EVSE's rating by 10 % (metering tolerance) before it is refused."""
 MAX_ENERGY_WH = 1e6
@@ -247,11 +250,17 @@ class Plausibility:
                 )
         register = None
         for sample in _sampled_values(action, payload):
-            unit = sample.get("unitOfMeasure") or {}
+            unit = dict(sample.get("unitOfMeasure") or {})
+            unit.setdefault("unit", sample.get("unit", ""))  # OCPP 1.6: the unit is on the sample itself
             multiplier = unit.get("multiplier", 0)
             if not -3 <= multiplier <= 3:
                 raise refuse("implausible_multiplier", f"unit multiplier {multiplier} is not within -3..3")
-            value = float(sample["value"]) * 10.0**multiplier
+            try:  # a number in 2.x; a decimal string in 1.6 ("NaN" and "inf" parse, and are refused below)
+                value = float(sample["value"]) * 10.0**multiplier
+            except (TypeError, ValueError):
+                raise refuse("not_a_number", f"sampled value {str(sample['value'])[:40]!r} is not a number") from None
+            if not math.isfinite(value):
+                raise refuse("non_finite_number", f"sampled value {sample['value']!r} is not finite")
             measurand = sample.get("measurand", "Energy.Active.Import.Register")
             if measurand == "SoC" and not 0.0 <= value <= 100.0:
                 raise refuse("soc_out_of_range", f"SoC {value:g} % is not within 0-100 %")
@@ -267,10 +276,12 @@ class Plausibility:
                 if wh < 0 or wh > 1e12:
                     raise refuse("register_out_of_range", f"energy register {wh:g} Wh is not within 0..1e12 Wh")
                 register = wh if register is None else max(register, wh)
-        transaction = (payload.get("transactionInfo") or {}).get("transactionId")
+        transaction = (payload.get("transactionInfo") or {}).get("transactionId", payload.get("transactionId"))
+        if action == "StopTransaction":  # 1.6: the final register reading
+            register = max(register or 0.0, float(payload.get("meterStop", 0)))
         if register is not None and transaction is not None:
             last = self.registers_wh.get(str(transaction))
-            if last is not None and register < last - 1e-6:
+            if last is not None and register < last - REGISTER_RESOLUTION_WH:
                 raise refuse(
                     "register_decreased",
                     f"energy register {register:g} Wh is below {last:g} Wh reported earlier in transaction "
@@ -316,7 +327,8 @@ def _timestamp(text: Any, name: str, refuse: Any) -> datetime:
 
 
 def _timestamps(action: str, payload: dict[str, Any]) -> Iterator[tuple[str, Any]]:
-    if "timestamp" in payload and action in ("StatusNotification", "TransactionEvent"):
+    if "timestamp" in payload and action in ("StatusNotification", "TransactionEvent", "StartTransaction",
+                                             "StopTransaction"):  # fmt: skip
         yield "timestamp", payload["timestamp"]
     for reading in _meter_values(action, payload):
         if "timestamp" in reading:
@@ -328,9 +340,9 @@ def _timestamps(action: str, payload: dict[str, Any]) -> Iterator[tuple[str, Any
 
 
 def _meter_values(action: str, payload: dict[str, Any]) -> list[dict[str, Any]]:
-    if action not in ("TransactionEvent", "MeterValues"):
+    if action not in ("TransactionEvent", "MeterValues", "StopTransaction"):
         return []
-    readings = payload.get("meterValue") or []
+    readings = payload.get("transactionData" if action == "StopTransaction" else "meterValue") or []
     return [r for r in readings if isinstance(r, dict)]
 
 

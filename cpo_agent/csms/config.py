@@ -36,6 +36,9 @@ class CsmsSettings(StackSettings):
     """Where /metrics listens."""
     metrics_port: int = Field(default=0, ge=0, le=65535)
     """Prometheus /metrics port; 0: none (the launcher uses 9103)."""
+    ocpp16_discharge: bool = False
+    """Send OCPP 1.6 stations negative limits to discharge (a vendor convention, not OCPP 1.6's); off: clipped at
+    0 W and counted (ocpp1.6_no_discharge)."""
     rate_limit_frames_per_s: float = Field(default=50.0, gt=0)
     """Inbound frames per second each charge point connection may send, sustained; more are dropped (counted)."""
     rate_limit_burst: int = Field(default=200, gt=0)

@@ -25,10 +25,11 @@ from types import ModuleType
 from typing import Any
 
 import numpy as np
-from ocpp import v21, v201
+from ocpp import v16, v21, v201
 from ocpp.exceptions import OCPPError
 from ocpp.messages import MessageType
 from ocpp.routing import on
+from ocpp.v16.enums import Action as Action16
 from ocpp.v21.enums import Action as Action21
 from ocpp.v201.enums import Action as Action201
 from websockets.asyncio.server import ServerConnection
@@ -65,7 +66,7 @@ RATE_LIMIT_FRAMES_PER_S = 50.0
 RATE_LIMIT_BURST = 200
 """Default inbound burst per connection; after that many frames dropped in a row the connection is closed."""
 
-SUBPROTOCOLS = ("ocpp2.1", "ocpp2.0.1")
+SUBPROTOCOLS = ("ocpp2.1", "ocpp2.0.1", "ocpp1.6")
 """Offered in order of preference; the charge point picks (OCPP-J: Sec-WebSocket-Protocol)."""
 PATH_PREFIX = "/ocpp/"
 BIDIRECTIONAL_TRANSFERS = {"AC_BPT", "AC_BPT_DER", "DC_BPT", "DC_ACDP_BPT"}
@@ -182,16 +183,21 @@ class SteerReport:
     seconds: float
 
 
-CALLS: dict[str, ModuleType] = {"ocpp2.0.1": v201.call, "ocpp2.1": v21.call}
+CALLS: dict[str, ModuleType] = {"ocpp2.0.1": v201.call, "ocpp2.1": v21.call, "ocpp1.6": v16.call}
 """The requests the CSMS sends, per subprotocol (the ``ocpp`` package's public modules)."""
-RESULTS: dict[str, ModuleType] = {"ocpp2.0.1": v201.call_result, "ocpp2.1": v21.call_result}
+RESULTS: dict[str, ModuleType] = {
+    "ocpp2.0.1": v201.call_result,
+    "ocpp2.1": v21.call_result,
+    "ocpp1.6": v16.call_result,
+}
 """The answers the CSMS gives, per subprotocol."""
 ACTIONS: dict[str, set[str]] = {
     "ocpp2.0.1": {a.value for a in Action201},
     "ocpp2.1": {a.value for a in Action21},
+    "ocpp1.6": {a.value for a in Action16},
 }
 """Every action each version defines: an unhandled one is NotImplemented, any other NotSupported (OCPP-J)."""
-HANDLED_ACTIONS = frozenset(
+HANDLED_2X = frozenset(
     {
         "BootNotification",
         "Heartbeat",
@@ -202,7 +208,13 @@ HANDLED_ACTIONS = frozenset(
         "NotifyEVChargingNeeds",
     }
 )
-"""The requests a charge point may send (each has an ``@on`` handler below; a test checks the two agree)."""
+HANDLED_16 = frozenset(
+    {"BootNotification", "Heartbeat", "StatusNotification", "Authorize", "StartTransaction", "StopTransaction",
+     "MeterValues"}
+)  # fmt: skip
+HANDLED: dict[str, frozenset[str]] = {"ocpp2.0.1": HANDLED_2X, "ocpp2.1": HANDLED_2X, "ocpp1.6": HANDLED_16}
+"""The requests a charge point may send, per version (each has an ``@on`` handler; a test checks they agree)."""
+HANDLED_ACTIONS = HANDLED_2X
 
 
 class CsmsHandlers:
@@ -264,6 +276,7 @@ class CsmsHandlers:
 
     @on("MeterValues", skip_schema_validation=True)
     def on_meter_values(self, meter_value: list[dict[str, Any]], **_: Any) -> Any:
+        self.gateway.saw_meter_clock(self.port, meter_value)
         if self.port.session is not None:
             self.gateway.read_meter(self.port.session, meter_value)
         return self.results.MeterValues()
@@ -282,8 +295,79 @@ class Csms21(CsmsHandlers, v21.ChargePoint):
     """An OCPP 2.1 connection."""
 
 
-CsmsChargePoint = Csms201 | Csms21
-HANDLERS: dict[str, type[Csms201] | type[Csms21]] = {"ocpp2.0.1": Csms201, "ocpp2.1": Csms21}
+class Csms16Handlers:
+    """The OCPP 1.6J requests, the installed base: boot, status, Authorize, Start/StopTransaction, MeterValues.
+    The CSMS numbers 1.6 transactions itself; 1.6 announces no EV limits and no departure."""
+
+    gateway: Gateway
+    port: Port
+    id: str
+    version: str
+
+    @on("BootNotification", skip_schema_validation=True)
+    def on_boot_notification(self, charge_point_vendor: str, charge_point_model: str, **_: Any) -> Any:
+        self.port.booted = True
+        log.info("%s boots (%s %s, ocpp1.6)", self.id, charge_point_vendor, charge_point_model)
+        now = self.gateway.clock.now()
+        self.gateway.saw_clock(self.port, now)
+        return v16.call_result.BootNotification(
+            current_time=ocpp_timestamp(now), interval=self.gateway.heartbeat_interval_s, status="Accepted"
+        )
+
+    @on("Heartbeat", skip_schema_validation=True)
+    def on_heartbeat(self, **_: Any) -> Any:
+        return v16.call_result.Heartbeat(current_time=ocpp_timestamp(self.gateway.clock.now()))
+
+    @on("StatusNotification", skip_schema_validation=True)
+    def on_status_notification(self, status: str, timestamp: str | None = None, **_: Any) -> Any:
+        self.port.connector_status = status
+        if timestamp:
+            self.gateway.saw_clock(self.port, parse_ocpp_timestamp(timestamp))
+        return v16.call_result.StatusNotification()
+
+    @on("Authorize", skip_schema_validation=True)
+    def on_authorize(self, id_tag: str, **_: Any) -> Any:
+        status = self.gateway.authorize(self.port, {"id_token": id_tag})
+        return v16.call_result.Authorize(id_tag_info={"status": status})
+
+    @on("StartTransaction", skip_schema_validation=True)
+    def on_start_transaction(self, id_tag: str, timestamp: str, meter_start: int, **_: Any) -> Any:
+        moment = parse_ocpp_timestamp(timestamp)
+        self.gateway.saw_clock(self.port, moment)
+        number = self.gateway.next_transaction_number()
+        self.port.bidirectional = self.gateway.ocpp16_discharge
+        status = self.gateway.transaction_event(
+            self.port, "Started", moment, {"transaction_id": str(number)}, None, {"id_token": id_tag}
+        )
+        self.gateway.plausibility.accept_register(str(number), float(meter_start))
+        return v16.call_result.StartTransaction(transaction_id=number, id_tag_info={"status": status})
+
+    @on("StopTransaction", skip_schema_validation=True)
+    def on_stop_transaction(self, transaction_id: int, timestamp: str, **_: Any) -> Any:
+        moment = parse_ocpp_timestamp(timestamp)
+        self.gateway.saw_clock(self.port, moment)
+        self.gateway.transaction_event(self.port, "Ended", moment, {"transaction_id": str(transaction_id)}, None)
+        self.gateway.plausibility.accept_register(str(transaction_id), None, ended=True)
+        return v16.call_result.StopTransaction()
+
+    @on("MeterValues", skip_schema_validation=True)
+    def on_meter_values(self, meter_value: list[dict[str, Any]], **_: Any) -> Any:
+        self.gateway.saw_meter_clock(self.port, meter_value)
+        if self.port.session is not None:
+            self.gateway.read_meter(self.port.session, meter_value)
+        return v16.call_result.MeterValues()
+
+
+class Csms16(Csms16Handlers, v16.ChargePoint):
+    """An OCPP 1.6J connection (security profile 2 as for 2.x: wss://, basic auth)."""
+
+
+CsmsChargePoint = Csms201 | Csms21 | Csms16
+HANDLERS: dict[str, type[Csms201] | type[Csms21] | type[Csms16]] = {
+    "ocpp2.0.1": Csms201,
+    "ocpp2.1": Csms21,
+    "ocpp1.6": Csms16,
+}
 
 
 class Gateway:
@@ -303,8 +387,14 @@ class Gateway:
         rate_limit_burst: int = RATE_LIMIT_BURST,
         rating_kw: float | None = None,
         id_tokens: IdTokenList | None = None,
+        ocpp16_discharge: bool = False,
     ) -> None:
         self.site, self.ev, self.clock = site, ev, clock
+        self.ocpp16_discharge = ocpp16_discharge
+        """Send 1.6 stations negative limits (a vendor convention, not OCPP's): off unless configured."""
+        self._transaction_number = int(time.time()) % 1_000_000_000
+        """OCPP 1.6 transaction ids are the CSMS's integers: counted on from the clock, so a restart does not
+        hand out the same numbers again."""
         self.id_tokens = id_tokens
         """The allow-list of idTokens; None: none configured, every token Invalid (no energy without one)."""
         self.rate_limit_frames_per_s, self.rate_limit_burst = rate_limit_frames_per_s, rate_limit_burst
@@ -410,7 +500,7 @@ class Gateway:
                 return
             if frame.message_type == MessageType.Call:
                 assert frame.action is not None
-                if frame.action not in HANDLED_ACTIONS:
+                if frame.action not in HANDLED[handler.version]:
                     defined = frame.action in ACTIONS[handler.version]
                     what = "not handled by this CSMS" if defined else f"no {handler.version} action"
                     raise Refusal(
@@ -496,16 +586,19 @@ class Gateway:
         return status
 
     def read_meter(self, session: EVSession, meter_value: list[dict[str, Any]]) -> None:
-        """SoC [%] into battery energy, Power.Active.Import/Export [W or kW] into the reported power."""
+        """SoC [%] into battery energy (of the capacity the EV announced, else the site's EV), Power.Active.
+        Import/Export [W or kW] into the reported power; 2.x units in ``unit_of_measure``, 1.6 on the sample (where
+        values are strings)."""
         imported = exported = None
+        capacity = session.capacity_kwh or self.ev.capacity_kwh
         for reading in meter_value:
             for sample in reading.get("sampled_value", []):
                 measurand = sample.get("measurand", "Energy.Active.Import.Register")
                 value = float(sample["value"])
-                unit = (sample.get("unit_of_measure") or {}).get("unit", "")
+                unit = (sample.get("unit_of_measure") or {}).get("unit", sample.get("unit", ""))
                 scale = 10.0 ** (sample.get("unit_of_measure") or {}).get("multiplier", 0)
                 if measurand == "SoC":
-                    session.energy_kwh = min(max(value, 0.0), 100.0) / 100.0 * self.ev.capacity_kwh
+                    session.energy_kwh = min(max(value, 0.0), 100.0) / 100.0 * capacity
                 elif measurand in ("Power.Active.Import", "Power.Active.Export"):
                     kw = value * scale / (1.0 if unit == "kW" else 1000.0)
                     if measurand.endswith("Import"):
@@ -544,6 +637,18 @@ class Gateway:
             session.energy_amount_kwh = float(amount) / 1000.0
         if dc.get("ev_energy_capacity") is not None:
             session.capacity_kwh = float(dc["ev_energy_capacity"]) / 1000.0
+
+    def next_transaction_number(self) -> int:
+        """A fresh OCPP 1.6 transaction id."""
+        self._transaction_number += 1
+        return self._transaction_number
+
+    def saw_meter_clock(self, port: Port, meter_value: list[dict[str, Any]]) -> None:
+        """The latest timestamp of a meter value report is the station's clock too (1.6 reports only these
+        while a transaction runs)."""
+        stamps = [parse_ocpp_timestamp(r["timestamp"]) for r in meter_value if r.get("timestamp")]
+        if stamps:
+            self.saw_clock(port, max(stamps))
 
     def saw_clock(self, port: Port, stamp: datetime) -> None:
         """A timestamp in the charge point's own clock (or one it was told to set at boot), arrived now."""
@@ -649,7 +754,8 @@ class Gateway:
         assert port.session is not None
         watts = round(self.limit_kw(port, power_kw) * 1000.0, 1)
         if watts < 0 and not port.bidirectional:
-            reason = "ocpp2.0.1_no_discharge" if port.version == "ocpp2.0.1" else "not_bidirectional"
+            reasons = {"ocpp2.0.1": "ocpp2.0.1_no_discharge", "ocpp1.6": "ocpp1.6_no_discharge"}
+            reason = reasons.get(port.version or "", "not_bidirectional")
             self.counts.clipped[(port.entry.charge_point_id, reason)] += 1
             watts = 0.0
         period: dict[str, Any] = {"start_period": 0}
@@ -660,6 +766,20 @@ class Gateway:
         else:
             period |= {"limit": watts}
         start = self.station_now(port).replace(microsecond=0) - PROFILE_LEAD
+        if port.version == "ocpp1.6":  # one schedule (not a list), an integer transaction id
+            return {
+                "charging_profile_id": step + 1,
+                "transaction_id": int(port.session.transaction_id),
+                "stack_level": 0,
+                "charging_profile_purpose": "TxProfile",
+                "charging_profile_kind": "Absolute",
+                "charging_schedule": {
+                    "start_schedule": ocpp_timestamp(start),
+                    "duration": seconds,
+                    "charging_rate_unit": "W",
+                    "charging_schedule_period": [{"start_period": 0, "limit": watts}],
+                },
+            }
         schedule = {
             "id": step + 1,
             "start_schedule": ocpp_timestamp(start),
@@ -700,7 +820,10 @@ class Gateway:
 
     async def _send_profile(self, port: Port, handler: CsmsChargePoint, profile: dict[str, Any]) -> bool:
         cp_id = port.entry.charge_point_id
-        request = CALLS[handler.version].SetChargingProfile(evse_id=1, charging_profile=profile)
+        if handler.version == "ocpp1.6":
+            request = v16.call.SetChargingProfile(connector_id=1, cs_charging_profiles=profile)
+        else:
+            request = CALLS[handler.version].SetChargingProfile(evse_id=1, charging_profile=profile)
         try:
             # The request is built here (its schema is checked in the tests); the answer's status is checked below.
             answer = await handler.call(request, suppress=False, skip_schema_validation=True)

@@ -64,6 +64,7 @@ def build_gateway(settings: CsmsSettings) -> Gateway:
         rate_limit_frames_per_s=settings.rate_limit_frames_per_s,
         rate_limit_burst=settings.rate_limit_burst,
         id_tokens=IdTokenList(settings.id_tokens),
+        ocpp16_discharge=settings.ocpp16_discharge,
     )
 
 

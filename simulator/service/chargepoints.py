@@ -21,14 +21,16 @@ import logging
 import ssl
 import time
 import uuid
-from collections.abc import Iterable
+from collections import Counter
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from datetime import UTC, datetime, timedelta
 from pathlib import Path
 from types import ModuleType
 from typing import Any
 
-from ocpp import v21, v201
+from ocpp import v16, v21, v201
+from ocpp.exceptions import OCPPError
 from ocpp.routing import on
 from websockets.asyncio.client import ClientConnection, connect
 from websockets.typing import Subprotocol
@@ -71,9 +73,15 @@ class ProfileInbox:
             self.changed.notify_all()
 
 
-CALLS: dict[str, ModuleType] = {"ocpp2.0.1": v201.call, "ocpp2.1": v21.call}
+CALLS: dict[str, ModuleType] = {"ocpp2.0.1": v201.call, "ocpp2.1": v21.call, "ocpp1.6": v16.call}
 """The requests a charge point sends, per version (the ``ocpp`` package's public modules)."""
-RESULTS: dict[str, ModuleType] = {"ocpp2.0.1": v201.call_result, "ocpp2.1": v21.call_result}
+RESULTS: dict[str, ModuleType] = {
+    "ocpp2.0.1": v201.call_result,
+    "ocpp2.1": v21.call_result,
+    "ocpp1.6": v16.call_result,
+}
+VERSIONS = {"1.6": "ocpp1.6", "2.0.1": "ocpp2.0.1", "2.1": "ocpp2.1"}
+"""``--ocpp-versions`` names -> subprotocols."""
 
 
 class SiteChargePoint:
@@ -115,6 +123,32 @@ class Site21(SiteChargePoint, v21.ChargePoint):
     """An OCPP 2.1 charge point with bidirectional power transfer."""
 
 
+class Site16(v16.ChargePoint):
+    """An OCPP 1.6J charge point (charging only): a TxProfile in W for its transaction, one schedule."""
+
+    emulated: EmulatedChargePoint
+
+    @on("SetChargingProfile", skip_schema_validation=True)
+    async def on_set_charging_profile(self, connector_id: int, cs_charging_profiles: dict[str, Any], **_: Any) -> Any:
+        emulated, profile = self.emulated, cs_charging_profiles
+        schedule = profile["charging_schedule"]
+        start = parse_ocpp_timestamp(schedule["start_schedule"])
+        accepted = (
+            not emulated.rejects_profiles
+            and profile.get("charging_profile_purpose") == "TxProfile"
+            and profile.get("charging_profile_kind") == "Absolute"
+            and schedule.get("charging_rate_unit") == "W"
+            and str(profile.get("transaction_id")) == emulated.transaction_id
+        )
+        watts = schedule["charging_schedule_period"][0]["limit"] if accepted else None
+        if watts is not None and watts < 0:
+            watts = None  # a 1.6 station here does not discharge: it refuses a negative limit
+        step, now = emulated.clock_now()
+        active = start <= now < start + timedelta(seconds=float(schedule.get("duration", 0)))
+        await emulated.inbox.put(emulated.credentials.charger_id, Received(watts, active, step))
+        return v16.call_result.SetChargingProfile(status="Accepted" if watts is not None else "Rejected")
+
+
 @dataclass
 class EmulatedChargePoint:
     """One port's charge point: its connection, its transaction, its meter."""
@@ -129,10 +163,12 @@ class EmulatedChargePoint:
     energy_register_wh: float = 0.0
     seq_no: int = 0
     connection: ClientConnection | None = None
-    handler: Site201 | Site21 | None = None
+    handler: Site201 | Site21 | Site16 | None = None
     task: asyncio.Task[None] | None = None
     booted: bool = False
     pending: list[Any] = field(default_factory=list)
+    refused: Counter[str] = field(default_factory=Counter)
+    """Requests the CSMS answered with a CALLERROR, by action."""
     clock: tuple[datetime, float] | None = None
     """The station's clock: the simulated time of its last report and when it made it (time.monotonic())."""
 
@@ -164,10 +200,19 @@ class EmulatedChargePoint:
             open_timeout=30,
             compression=None,  # OCPP frames are a few hundred bytes: deflate costs more than it saves
         )
-        handler_class = Site21 if self.version == "ocpp2.1" else Site201
-        self.handler = handler_class(cred.charge_point_id, self.connection, response_timeout=30)
-        self.handler.emulated = self
-        self.task = asyncio.create_task(self._listen(self.handler))
+        handler: Site201 | Site21 | Site16
+        if self.version == "ocpp1.6":
+            handler = Site16(cred.charge_point_id, self.connection, response_timeout=30)
+        elif self.version == "ocpp2.1":
+            handler = Site21(cred.charge_point_id, self.connection, response_timeout=30)
+        else:
+            handler = Site201(cred.charge_point_id, self.connection, response_timeout=30)
+        handler.emulated = self
+        self.handler = handler
+        self.task = asyncio.create_task(self._listen(handler))
+        if self.version == "ocpp1.6":
+            await self._connect_16(now)
+            return
         if not self.booted:  # a reconnection after a network loss is not a reboot: no BootNotification
             station = {"model": "emulated V2G DC", "vendor_name": VENDOR}
             await self.call(CALLS[self.version].BootNotification(charging_station=station, reason="PowerUp"))
@@ -179,7 +224,58 @@ class EmulatedChargePoint:
             )
         )
 
-    async def _listen(self, handler: Site201 | Site21) -> None:
+    async def _connect_16(self, now: datetime) -> None:
+        if not self.booted:
+            await self.call(v16.call.BootNotification(charge_point_vendor=VENDOR, charge_point_model="emulated 1.6"))
+            self.booted = True
+        status = "Charging" if self.transaction_id else "Available"
+        await self.call(
+            v16.call.StatusNotification(
+                connector_id=1, error_code="NoError", status=status, timestamp=ocpp_timestamp(now)
+            )
+        )
+
+    async def _report_16(self, *, now: datetime, present: bool, arriving: bool, energy_kwh: float,
+                         last_power_kw: float, step_h: float) -> None:  # fmt: skip
+        """The 1.6 form of `report`: Start/StopTransaction and MeterValues (no charging needs: 1.6 has none)."""
+        status = v16.call.StatusNotification
+        if self.transaction_id is not None and (not present or arriving):
+            self.energy_register_wh += max(last_power_kw, 0.0) * step_h * 1000.0
+            await self.call(v16.call.StopTransaction(
+                meter_stop=round(self.energy_register_wh), timestamp=ocpp_timestamp(now),
+                transaction_id=int(self.transaction_id), reason="EVDisconnected",
+                id_tag=token_for(self.credentials.charger_id),
+            ))  # fmt: skip
+            self.transaction_id = None
+            await self.call(status(connector_id=1, error_code="NoError", status="Available",
+                                   timestamp=ocpp_timestamp(now)))  # fmt: skip
+            last_power_kw = 0.0
+        if not present:
+            return
+        if self.transaction_id is None:
+            tag = token_for(self.credentials.charger_id)
+            await self.call(status(connector_id=1, error_code="NoError", status="Preparing",
+                                   timestamp=ocpp_timestamp(now)))  # fmt: skip
+            await self.call(v16.call.Authorize(id_tag=tag))
+            started = await self.call(v16.call.StartTransaction(
+                connector_id=1, id_tag=tag, meter_start=round(self.energy_register_wh), timestamp=ocpp_timestamp(now)
+            ))  # fmt: skip
+            if started is None:  # refused: no transaction, no energy (the CSMS would not steer one anyway)
+                return
+            self.transaction_id = str(started.transaction_id)
+        else:
+            self.energy_register_wh += max(last_power_kw, 0.0) * step_h * 1000.0
+        samples = [
+            {"value": f"{max(last_power_kw, 0.0) * 1000.0:.1f}", "measurand": "Power.Active.Import", "unit": "W"},
+            {"value": f"{self.energy_register_wh:.1f}", "measurand": "Energy.Active.Import.Register", "unit": "Wh"},
+            {"value": f"{100.0 * energy_kwh / self.ev.capacity_kwh:.6f}", "measurand": "SoC", "unit": "Percent"},
+        ]
+        meter = [{"timestamp": ocpp_timestamp(now), "sampled_value": samples}]
+        await self.call(
+            v16.call.MeterValues(connector_id=1, meter_value=meter, transaction_id=int(self.transaction_id))
+        )
+
+    async def _listen(self, handler: Site201 | Site21 | Site16) -> None:
         try:
             await handler.start()
         except Exception:  # the connection closed (or broke): the charge point is offline until reconnected
@@ -196,9 +292,17 @@ class EmulatedChargePoint:
         self.handler, self.connection, self.task = None, None, None
 
     async def call(self, request: Any) -> Any:
+        """Send a request; the answer, or None when the CSMS refused it (a CALLERROR: logged and counted in
+        ``refused``, as a station logs it and carries on)."""
         assert self.handler is not None
         # Requests built here; the CSMS validates what it receives (and a test validates these builders' output).
-        return await self.handler.call(request, suppress=False, skip_schema_validation=True)
+        try:
+            return await self.handler.call(request, suppress=False, skip_schema_validation=True)
+        except OCPPError as error:
+            self.refused[type(request).__name__] += 1
+            log.warning("%s: %s refused by the CSMS: %s", self.credentials.charge_point_id, type(request).__name__,
+                        error)  # fmt: skip
+            return None
 
     def _meter(self, now: datetime, energy_kwh: float, power_kw: float) -> list[dict[str, Any]]:
         samples = [
@@ -235,6 +339,10 @@ class EmulatedChargePoint:
         """Tell the CSMS what changed at this port since the last report (nothing when disconnected)."""
         self.clock = (now, time.monotonic())
         if self.handler is None:
+            return
+        if self.version == "ocpp1.6":
+            await self._report_16(now=now, present=present, arriving=arriving, energy_kwh=energy_kwh,
+                                  last_power_kw=last_power_kw, step_h=step_h)  # fmt: skip
             return
         call = CALLS[self.version]
         if self.transaction_id is not None and (not present or arriving):
@@ -340,13 +448,23 @@ class EmulatedSite:
         step_minutes: int,
         charging_only: Iterable[int] = (),
         rejects_profiles: Iterable[int] = (),
+        versions: Sequence[str] = ("2.1",),
     ) -> None:
+        """``versions``: the OCPP versions of the site (``1.6``, ``2.0.1``, ``2.1``), dealt out to the chargers in
+        turn (charger k speaks ``versions[k % len(versions)]``); ``charging_only`` ports speak 2.0.1 whatever."""
+        unknown = sorted(set(versions) - set(VERSIONS))
+        if unknown or not versions:
+            raise ValueError(f"OCPP versions must be some of {', '.join(VERSIONS)}, got {list(versions)}")
         self.url, self.tls, self.step = url, client_tls(ca_file), timedelta(minutes=step_minutes)
         self.inbox = ProfileInbox()
         only, rejecting = set(charging_only), set(rejects_profiles)
         self.points = {
             c.charger_id: EmulatedChargePoint(
-                c, "ocpp2.0.1" if c.charger_id in only else "ocpp2.1", ev, self.inbox, c.charger_id in rejecting
+                c,
+                "ocpp2.0.1" if c.charger_id in only else VERSIONS[versions[c.charger_id % len(versions)]],
+                ev,
+                self.inbox,
+                c.charger_id in rejecting,
             )
             for c in credentials
         }

@@ -43,5 +43,8 @@ class SimSettings(StackSettings):
     there; their reported power is load on their bus."""
     ocpp201_chargers: tuple[int, ...] = ()
     """Emulated charge points that speak OCPP 2.0.1 only (charging only); the others speak 2.1 with V2G."""
+    ocpp_versions: tuple[str, ...] = ("2.1",)
+    """OCPP versions of the emulated site (1.6, 2.0.1, 2.1), dealt out to the chargers in turn (launcher:
+    --ocpp-versions 1.6,2.0.1,2.1)."""
     ocpp_reject_profiles: tuple[int, ...] = ()
     """Emulated charge points that reject every charging profile (to exercise the gateway's handling)."""

@@ -163,6 +163,7 @@ class OcppSite:
             step_minutes=world.scenario.step_minutes,
             charging_only=settings.ocpp201_chargers,
             rejects_profiles=settings.ocpp_reject_profiles,
+            versions=settings.ocpp_versions,
         )
         self.loop = LoopThread()
         self.loop.run(self.site.connect_all(now=world.time.to_pydatetime()), timeout_s=120)
