@@ -58,9 +58,9 @@ class RpcStation:
 @pytest.mark.parametrize("protocols", [{7: "ocpp2.1", 9: "ocpp2.0.1", 11: "ocpp1.6"}])
 def test_strict_ocpp_rpc_stations_run_a_day_with_no_schema_failure_and_active_profiles_within_limits(
     tmp_path,
-    replay,
+    replay,  # noqa: F811 - the fixture imported above
     node,
-    protocols,  # noqa: F811 - the fixture
+    protocols,
 ):
     path, day = replay
     config = stack_config(tmp_path, path, chargers_via="ocpp", csms_port=free_port(),

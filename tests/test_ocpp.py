@@ -526,7 +526,7 @@ def test_a_site_mixing_ocpp_1_6_2_0_1_and_2_1_is_seen_and_steered_in_each_versio
                                                      last_power=np.array([6.5, 0, -3.0, 0, 0, 0]))  # fmt: skip
             return h, seen, report, profiles, seen2, report2, profiles2, clipped
 
-    h, seen, report, profiles, seen2, report2, profiles2, clipped = asyncio.run(scenario())
+    h, seen, report, profiles, seen2, _, profiles2, clipped = asyncio.run(scenario())
     assert [h.gateway.ports[c].version for c in range(5)] == ["ocpp1.6", "ocpp2.0.1", "ocpp2.1", "ocpp1.6", "ocpp2.0.1"]
     assert seen.present.tolist() == PRESENT and seen.arrivals == [0, 1, 2, 4]
     np.testing.assert_allclose(seen.energy_kwh, ENERGY, rtol=1e-6)  # 1.6's SoC arrives as a decimal string
