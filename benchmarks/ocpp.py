@@ -6,9 +6,11 @@ point per charger on loopback, an accelerated replayed day.
 Per step with at least one running transaction: the time from the agent publishing its setpoints (their
 ``published_ns``) to every SetChargingProfile of that step answered (the CSMS's own clock on the same machine;
 ``csms_summary.json``), p50 and p99; the gateway's peak resident memory (VmHWM) and the day's wall time. Cases:
-34-bus with 150 charge points and 123-bus with 500, each twice in the same run, over ``wss://`` (TLS, basic auth,
-the default) and over plain ``ws://`` (``--insecure``): ``tls_over_plain_p99`` is their ratio. The bar of the
-issue is p99 <= 100 ms at 500 charge points; the numbers say whether this machine meets it.
+34-bus with 150 charge points and 123-bus with 500 on OCPP 2.1, and 34-bus with 150 on OCPP 1.6, each twice in the
+same run, over ``wss://`` (TLS, basic auth, the default) and over plain ``ws://`` (``--insecure``):
+``tls_over_plain_p99`` is their ratio. Every frame goes through the charge-point boundary's checks (schema, physics,
+rate limit), as in production. The bar of the issue is p99 <= 100 ms at 500 charge points; the numbers say whether
+this machine meets it.
 """
 
 from __future__ import annotations
@@ -38,9 +40,19 @@ def peak_memory_mb(pid: int) -> float:
     return float("nan")
 
 
-def measure(feeder: str, chargers: int, steps: int, work: Path, port: int, *, insecure: bool) -> dict[str, Any]:
+def measure(
+    feeder: str,
+    chargers: int,
+    steps: int,
+    work: Path,
+    port: int,
+    *,
+    insecure: bool,
+    versions: tuple[str, ...] = ("2.1",),
+) -> dict[str, Any]:
     config = StackConfig(
-        out=work / f"{feeder}-{'ws' if insecure else 'wss'}",
+        out=work / f"{feeder}-{chargers}-{'-'.join(versions)}-{'ws' if insecure else 'wss'}",
+        ocpp_versions=versions,
         insecure=insecure,
         feeder=feeder,
         chargers=chargers,
@@ -62,6 +74,7 @@ def measure(feeder: str, chargers: int, steps: int, work: Path, port: int, *, in
     result: dict[str, Any] = {
         "feeder": feeder,
         "charge_points": chargers,
+        "ocpp_versions": list(versions),
         "link": "ws:// (insecure)" if insecure else "wss:// (TLS, basic auth)",
         "steps": steps,
         "steered_steps": len(steered),
@@ -103,20 +116,33 @@ def latency_stats(steered: list[dict[str, Any]]) -> dict[str, Any]:
     }
 
 
-CASES = ("34bus:150", "123bus:500")
+CASES = ("34bus:150", "123bus:500", "34bus:150:1.6")
+"""The default cases: OCPP 2.1 at both sizes, and the installed base (every charge point on OCPP 1.6)."""
 
 
-def parse_case(text: str) -> tuple[str, int]:
-    """``34bus:150`` -> ("34bus", 150); a clear error for anything else."""
-    feeder, _, chargers = text.partition(":")
-    if feeder not in ("34bus", "123bus") or not chargers.isdigit() or int(chargers) < 1:
-        raise typer.BadParameter(f"expected FEEDER:CHARGE_POINTS like 34bus:150, got {text!r}", param_hint="--case")
-    return feeder, int(chargers)
+def parse_case(text: str) -> tuple[str, int, tuple[str, ...]]:
+    """``34bus:150`` -> ("34bus", 150, ("2.1",)); ``34bus:150:1.6+2.0.1`` names the versions (dealt out in turn);
+    a clear error for anything else."""
+    parts = text.split(":")
+    feeder, chargers = [*parts, ""][:2]
+    versions = tuple(parts[2].split("+")) if len(parts) == 3 else ("2.1",)
+    if (
+        len(parts) not in (2, 3)
+        or feeder not in ("34bus", "123bus")
+        or not chargers.isdigit()
+        or int(chargers) < 1
+        or not set(versions) <= {"1.6", "2.0.1", "2.1"}
+    ):
+        raise typer.BadParameter(
+            f"expected FEEDER:CHARGE_POINTS[:VERSIONS] like 34bus:150 or 34bus:150:1.6+2.1, got {text!r}",
+            param_hint="--case",
+        )
+    return feeder, int(chargers), versions
 
 
 def describe(r: dict[str, Any]) -> str:
     """One line per measured run."""
-    head = f"{r['charge_points']} charge points over {r['link']}: "
+    head = f"{r['charge_points']} charge points (OCPP {'/'.join(r['ocpp_versions'])}) over {r['link']}: "
     tail = f"gateway peak RSS {r['gateway_peak_rss_mib']} MiB; day {r['day_wall_s']} s"
     if r["p99_ms"] is None:
         return (
@@ -137,7 +163,8 @@ def main(
     steps: Annotated[int, typer.Option(help="steps of the replayed day (the first EVs arrive after ~20)")] = 96,
     port: Annotated[int, typer.Option(help="first of the loopback ports used")] = 7610,
     case: Annotated[
-        list[str] | None, typer.Option(help="FEEDER:CHARGE_POINTS, repeatable (default: 34bus:150 and 123bus:500)")
+        list[str] | None,
+        typer.Option(help="FEEDER:CHARGE_POINTS[:VERSIONS], repeatable (default: 34bus:150 123bus:500 34bus:150:1.6)"),
     ] = None,
 ) -> None:
     """Time the OCPP path of the whole stack: setpoints published -> every SetChargingProfile answered."""
@@ -145,11 +172,12 @@ def main(
     set_threads(1)
     results = []
     with tempfile.TemporaryDirectory() as work:
-        for k, (feeder, chargers) in enumerate(cases):
+        for k, (feeder, chargers, versions) in enumerate(cases):
             pair = {}
-            for j, insecure in enumerate(progress((False, True), desc=f"ocpp {feeder}/{chargers}", unit="runs")):
+            label = f"ocpp {feeder}/{chargers} {'/'.join(versions)}"
+            for j, insecure in enumerate(progress((False, True), desc=label, unit="runs")):
                 r = pair[insecure] = measure(
-                    feeder, chargers, steps, Path(work), port + 8 * k + 4 * j, insecure=insecure
+                    feeder, chargers, steps, Path(work), port + 8 * k + 4 * j, insecure=insecure, versions=versions
                 )
                 print(describe(r))
                 results.append(r)

@@ -297,10 +297,11 @@ def test_boundary_functions_refuse_with_a_refusal_only():
     payload = started(register=10.0)
     assert plausibility.check("TransactionEvent", payload, now=START, unique_id="1") == 10.0
     plausibility.accept_register("t1", 10.0)
+    assert plausibility.check("TransactionEvent", started(register=9.5), now=START, unique_id="2") == 9.5  # 1 Wh
     with pytest.raises(Refusal, match="below"):
-        plausibility.check("TransactionEvent", started(register=9.0), now=START, unique_id="2")
+        plausibility.check("TransactionEvent", started(register=8.0), now=START, unique_id="2")
     plausibility.accept_register("t1", None, ended=True)  # a transaction that ended is forgotten
-    assert plausibility.check("TransactionEvent", started(register=9.0), now=START, unique_id="3") == 9.0
+    assert plausibility.check("TransactionEvent", started(register=8.0), now=START, unique_id="3") == 8.0
 
 
 def test_rate_limits_token_bucket_login_throttle_and_log_limiter():

@@ -647,7 +647,7 @@ def test_a_rerun_into_the_same_folder_starts_from_clean_result_files(tmp_path, r
     for stale in ("simulator.log", "summary.json", "vm_pu.npy", "voltage_day.png"):
         (out / stale).write_text("from the previous run")
     LocalStack(stack_config(tmp_path, path))
-    assert sorted(p.name for p in out.iterdir()) == ["certs"]
+    assert sorted(p.name for p in out.iterdir()) == ["certs", "certs-ca"]  # the CA keys beside, not inside
 
 
 STEP = timedelta(minutes=15)
