@@ -120,7 +120,7 @@ def parse(argv: Sequence[str]) -> tuple[TrainArgs, TD3Config]:
         elif arg.startswith("--algo="):
             algo = arg.split("=", 1)[1]
     config_class = checkpoints.CONFIGS.get(algo, PITD3Config)
-    command = tyro.cli(TrainCommand[config_class], args=list(argv), prog="python -m cpo_agent.train")  # type: ignore[valid-type]
+    command = tyro.cli(TrainCommand[config_class], args=list(argv), prog="python -m cpo_agent.train")  # type: ignore[valid-type]  # tyro's subscripted generic at run time
     return command.run, command.config
 
 

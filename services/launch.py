@@ -101,12 +101,15 @@ def compare_offline(stack: LocalStack, online: Any) -> str:
 
 def await_external(stack: LocalStack, timeout_s: float) -> None:
     """Say where each external port's credentials are, then wait for those charge points to connect."""
+    from cpo_agent.csms.config import CsmsSettings
     from services.charge_points import charge_point_id
 
     ids = [charge_point_id(c) for c in stack.config.external_charge_points]
     for charger, cp_id in zip(stack.config.external_charge_points, ids, strict=True):
         print(f"port {charger} waits for charge point {cp_id}: {stack.config.charge_points / f'{charger}.json'}")
-    port = stack.config.settings("csms").metrics_port  # type: ignore[attr-defined]
+    csms = stack.config.settings("csms")
+    assert isinstance(csms, CsmsSettings)
+    port = csms.metrics_port
     missing = wait_for_charge_points(f"http://127.0.0.1:{port}/metrics", ids, timeout_s=timeout_s)
     if missing:
         print(f"not connected after {timeout_s:.0f} s: {', '.join(missing)}; the day starts without them")

@@ -36,6 +36,8 @@ def _int_array(value: Any) -> np.ndarray:
 FloatArray = Annotated[np.ndarray, PlainValidator(_float_array)]
 IntArray = Annotated[np.ndarray, PlainValidator(_int_array)]
 FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
+SetpointsSource = Literal["agent", "idle_fallback"]
+"""Where a step's powers came from: the agent's setpoints, or the chargers idling without them."""
 Mode = Literal["normal", "stale_feed", "safe_fallback", "grid_safe"]
 """How the agent decided a step: with that step's feed, with an older feed, with the safe fallback (no usable
 feed), or grid_safe: the safe fallback because the DSO's topology changed and the policy does not fit it."""
@@ -202,4 +204,4 @@ class Voltages(StepMessage):
     vm_pu: FloatArray
     violation_pu: FiniteFloat = Field(ge=0)
     """Sum over buses of the voltage outside 0.95-1.05 p.u."""
-    setpoints_source: Literal["agent", "idle_fallback"]
+    setpoints_source: SetpointsSource

@@ -107,3 +107,16 @@ def test_a_forbidden_import_breaks_its_contract(tree, module, line, broken):
     verdicts = [line for line in result.stdout.splitlines() if line.endswith((" KEPT", " BROKEN"))]
     named = [line for line in verdicts if line.startswith(broken)]
     assert len(named) == 1 and named[0].endswith(" BROKEN"), result.stdout
+
+
+def test_the_pre_commit_hooks_run_what_make_lint_runs():
+    import yaml
+
+    hooks = yaml.safe_load((ROOT / ".pre-commit-config.yaml").read_text())["repos"][0]["hooks"]
+    entries = {hook["entry"].removeprefix(".venv/bin/") for hook in hooks}
+    lint = (ROOT / "Makefile").read_text().split("\nlint:", 1)[1].split("\n\n", 1)[0]
+    # make lint names the whole tree (" ."), a hook the files of the commit
+    commands = {
+        line.strip().removeprefix("$(BIN)/").removesuffix(" .") for line in lint.splitlines()[1:] if line.strip()
+    }
+    assert entries == commands

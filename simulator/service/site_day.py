@@ -12,7 +12,7 @@ import pandas as pd
 import torch
 
 from services import codec
-from services.schemas import Clock, FleetTelemetry, Setpoints, Voltages
+from services.schemas import Clock, FleetTelemetry, Setpoints, SetpointsSource, Voltages
 from simulator.env import ChargingEnv
 from simulator.scenario import Scenario
 
@@ -108,7 +108,11 @@ class SiteDay:
         return self.apply_power(power, source="agent" if setpoints is not None else "idle_fallback")
 
     def apply_power(
-        self, power_kw: np.ndarray, *, source: str, external_kw: Mapping[int, float] | None = None
+        self,
+        power_kw: np.ndarray,
+        *,
+        source: SetpointsSource,
+        external_kw: Mapping[int, float] | None = None,
     ) -> Voltages:
         """Step the world with a power command per charger [kW], clipped to every limit. ``external_kw``: the power
         real charge points reported at their ports (no scenario EV there), taken as load on their bus."""
@@ -131,7 +135,7 @@ class SiteDay:
             site=self.site,
             vm_pu=result.info["vm_pu"][0].numpy(),
             violation_pu=float(result.info["violation_pu"][0]),
-            setpoints_source=source,  # type: ignore[arg-type]
+            setpoints_source=source,
         )
 
 
