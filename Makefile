@@ -40,9 +40,9 @@ test: system-packages lint
 	@echo "coverage $$($(BIN)/coverage report --format=total)% (floor $(COVERAGE_FLOOR)%); per file: .coverage-report.txt"
 	@$(BIN)/coverage report --format=total --fail-under=$(COVERAGE_FLOOR) > /dev/null
 
-# The inner loop: unit tests only, no coverage, no processes.
+# The inner loop: unit tests only, no coverage, no processes, no training or oracle runs (under 90 s here).
 test-fast: $(STAMP)
-	$(BIN)/python -m pytest -m "not stack"
+	$(BIN)/python -m pytest -m "not stack and not slow"
 
 bench: $(STAMP)
 	$(BIN)/python -m benchmarks.power_flow --json docs/benchmarks/power_flow.json

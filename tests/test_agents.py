@@ -197,6 +197,7 @@ def smoke_run(tmp_path, algo, name, extra=()):
 
 
 @pytest.mark.parametrize("algo", ["td3", "pi_td3"])
+@pytest.mark.slow
 def test_training_smoke_produces_a_loadable_checkpoint(tmp_path, algo):
     run = smoke_run(tmp_path, algo, algo)
     assert (run / "best.pt").exists() and (run / "last.pt").exists()
@@ -219,6 +220,7 @@ def test_training_smoke_produces_a_loadable_checkpoint(tmp_path, algo):
         load_policy(algo, feeder=feeders.load("123bus"), n_chargers=CHARGERS, checkpoint=run / "best.pt")
 
 
+@pytest.mark.slow
 def test_seeded_training_is_deterministic_on_cpu(tmp_path):
     first = checkpoints.load(smoke_run(tmp_path, "pi_td3", "a") / "last.pt")
     second = checkpoints.load(smoke_run(tmp_path, "pi_td3", "b") / "last.pt")
@@ -226,6 +228,7 @@ def test_seeded_training_is_deterministic_on_cpu(tmp_path):
         assert torch.equal(value, second["actor"][key]), key
 
 
+@pytest.mark.slow
 def test_training_resumes_from_last_checkpoint(tmp_path):
     run = smoke_run(tmp_path, "td3", "resume")
     before = checkpoints.load(run / "last.pt")["env_steps"]
@@ -258,6 +261,7 @@ def test_both_architectures_train_and_the_per_charger_layout_reads_each_ports_bu
 
 
 @pytest.mark.parametrize("algo", ["sac", "ppo"])
+@pytest.mark.slow
 def test_stable_baselines3_smoke_training_and_loading(tmp_path, algo):
     from cpo_agent import sb3_baselines
 
@@ -288,6 +292,7 @@ def test_stable_baselines3_smoke_training_and_loading(tmp_path, algo):
         load_policy(algo, feeder=feeder, n_chargers=31, checkpoint=out)
 
 
+@pytest.mark.slow
 def test_training_reward_and_satisfaction_floor_are_recorded_and_applied(tmp_path):
     import csv
 

@@ -79,6 +79,7 @@ def test_discharge_supports_voltage_and_replay_respects_every_bound(tiny):
     assert result.solve_time_s < 10
 
 
+@pytest.mark.slow
 def test_the_reward_exact_oracle_is_above_every_policy_and_its_lp_predicts_the_replay():
     """On held-out 34-bus days the oracle maximises the scored reward itself, so no policy may beat it."""
     from cpo_agent.evaluation import evaluate_policy
@@ -98,6 +99,7 @@ def test_the_reward_exact_oracle_is_above_every_policy_and_its_lp_predicts_the_r
         assert oracle["solve_time_s"] <= 60
 
 
+@pytest.mark.slow
 def test_mpc_decides_from_the_observation_alone_and_the_perfect_one_plans_offline():
     from cpo_agent.evaluation import evaluate_policy
     from cpo_agent.mpc import MPCPolicy, PerfectMPCPolicy

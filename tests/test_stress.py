@@ -7,6 +7,7 @@ from cpo_agent.stress import stress_level
 from simulator import feeders, scenario
 
 
+@pytest.mark.slow
 def test_the_fleet_brackets_the_voltages_between_all_discharging_and_cafap():
     level = stress_level(feeders.load("34bus"), load_multiplier=1.0, scenarios=4, seed=3, n_chargers=150)
     base, cafap, discharge = (level["policies"][name] for name in ("no_charging", "cafap", "discharge_all"))
@@ -20,6 +21,7 @@ def test_the_fleet_brackets_the_voltages_between_all_discharging_and_cafap():
     assert level["stressed"] == (base["out_of_band_share"] >= 0.8 and level["cafap_worse_than_no_charging"] >= 0.1)
 
 
+@pytest.mark.slow
 def test_the_123bus_default_load_stresses_the_feeder_as_the_issue_asks():
     """No Charging out of the band in >= 80 % of 50 scenarios, CAFAP >= 10 % worse in p.u. (issue 13, item 3)."""
     multiplier = scenario.default_load_multiplier("123bus")
