@@ -29,7 +29,7 @@ import typer
 
 from services.clock import REAL_TIME_STEP_SECONDS
 from services.settings import INSECURE_WARNING
-from services.stack import LocalStack, StackConfig, StackError
+from services.stack import LocalStack, RestartPolicy, StackConfig, StackError
 
 app = typer.Typer(add_completion=False, pretty_exceptions_enable=False, rich_markup_mode=None)
 EXTERNAL_STEP_SECONDS = 1.0
@@ -60,6 +60,27 @@ def wait_for_charge_points(metrics_url: str, charge_point_ids: list[str], *, tim
             pass
         time.sleep(0.5)
     return missing
+
+
+def serve_supervisor_metrics(stack: LocalStack, port: int) -> Any:
+    """``v2g_service_restarts_total{service}`` at http://127.0.0.1:PORT/metrics while the stack runs (0: none)."""
+    if port == 0:
+        return None
+    from prometheus_client import CollectorRegistry
+    from prometheus_client.core import CounterMetricFamily
+
+    from services.lifecycle import serve_metrics
+
+    class Restarts:
+        def collect(self) -> Any:
+            family = CounterMetricFamily("v2g_service_restarts", "Services the launcher restarted.", labels=["service"])
+            for service in stack.config.services:
+                family.add_metric([service], stack.supervision.counts().get(service, 0))
+            yield family
+
+    registry = CollectorRegistry()
+    registry.register(Restarts())
+    return serve_metrics(registry, host="127.0.0.1", port=port, setting="--supervisor-metrics-port")
 
 
 def online_evaluation(stack: LocalStack, summary: dict[str, Any], policy: str, decision_ms: float) -> Any:
@@ -150,6 +171,12 @@ def main(
     ocpp_versions: Annotated[
         str, typer.Option(help="OCPP versions of the emulated charge points, dealt out in turn: e.g. 1.6,2.0.1,2.1")
     ] = "2.1",
+    restart_budget: Annotated[
+        int, typer.Option(help="restarts per service and day before a crash ends the stack (0: the first one does)")
+    ] = 10,
+    supervisor_metrics_port: Annotated[
+        int, typer.Option(help="the supervisor's /metrics (v2g_service_restarts_total) on 127.0.0.1 (0: none)")
+    ] = 9104,
     external_wait_s: Annotated[
         float, typer.Option(help="how long the day waits for the external charge points to connect")
     ] = 120.0,
@@ -196,8 +223,10 @@ def main(
     stop = threading.Event()
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    restarts = RestartPolicy(budget_per_day=restart_budget) if restart_budget > 0 else None
     try:
-        with LocalStack(config) as stack:
+        with LocalStack(config, restart=restarts) as stack:
+            serve_supervisor_metrics(stack, supervisor_metrics_port)  # a daemon thread, gone with the launcher
             if external:
                 stack.start_all(before_simulator=lambda: await_external(stack, external_wait_s))
             else:
@@ -212,8 +241,7 @@ def main(
             started = time.monotonic()
             if realtime:
                 while not stop.wait(1.0):
-                    for service in list(stack.processes):
-                        stack.check_running(service)
+                    stack.supervise()
                 print("stopping")
                 return
             summary = stack.wait_simulator(timeout_s=3600)
@@ -224,7 +252,7 @@ def main(
             f"replayed {summary['steps']} steps in {wall_s:.1f} s ({wall_s / max(summary['steps'], 1):.3f} s per "
             f"step); steps without setpoints: {summary['missed_setpoints']}; agent decisions {status['decisions']}, "
             f"decision time mean {latency['mean_decision']:.2f} ms, p99 {latency['p99_decision']:.2f} ms; "
-            f"rejected messages {status['rejected_total']}"
+            f"rejected messages {status['rejected_total']}; service restarts {summary['restarts'] or 'none'}"
         )
         online = online_evaluation(stack, summary, policy, latency["mean_decision"])
         print(compare_offline(stack, online))

@@ -172,11 +172,43 @@ def settings_environment(settings: BaseSettings) -> dict[str, str]:
     return env
 
 
-class LocalStack:
-    """Start, stop, kill and restart the services; always stops everything on exit."""
+@dataclass(frozen=True)
+class RestartPolicy:
+    """How `LocalStack.supervise` restarts a service that died."""
 
-    def __init__(self, config: StackConfig) -> None:
+    first_backoff_s: float = 0.5
+    """Wait before the first restart; doubled for each further one, up to ``max_backoff_s``."""
+    max_backoff_s: float = 10.0
+    budget_per_day: int = 10
+    """Restarts of one service within 24 h of wall time; one more ends the stack (`StackError`)."""
+    healthy_after_s: float = 60.0
+    """A service up this long counts as recovered: its next restart waits ``first_backoff_s`` again."""
+
+
+@dataclass
+class Supervision:
+    """What the supervisor did: restarts per service (with their times), the pending ones."""
+
+    restarts: dict[str, list[float]] = field(default_factory=dict)
+    """Wall times (time.time()) of each service's restarts."""
+    backoff_s: dict[str, float] = field(default_factory=dict)
+    due: dict[str, tuple[float, int | None]] = field(default_factory=dict)
+    """Service -> (time.monotonic() of its restart, the exit code it died with)."""
+    started_at: dict[str, float] = field(default_factory=dict)
+
+    def counts(self) -> dict[str, int]:
+        return {service: len(times) for service, times in self.restarts.items()}
+
+
+class LocalStack:
+    """Start, stop, kill and restart the services; always stops everything on exit. With ``supervise`` on (the
+    launcher's default), a service that dies is restarted (`RestartPolicy`) instead of ending the day."""
+
+    def __init__(self, config: StackConfig, *, restart: RestartPolicy | None = None) -> None:
         self.config = config
+        self.restart_policy = restart
+        """None: a service that dies ends the stack (`check_running` raises), as the tests expect by default."""
+        self.supervision = Supervision()
         self.processes: dict[str, subprocess.Popen[bytes]] = {}
         self._logs: dict[str, IO[bytes]] = {}
         self._sessions: list[ZenohSession] = []
@@ -205,6 +237,7 @@ class LocalStack:
         self.stop_all()
 
     def start(self, service: str) -> None:
+        self.supervision.started_at.setdefault(service, time.monotonic())
         command = [sys.executable, *SERVICE_COMMANDS[service][1:]]
         environment = self.config.environment(service)
         # Logs are the operator's, readable by the owner only (0600), like the keys and credentials beside them.
@@ -328,19 +361,54 @@ class LocalStack:
             log = (self.config.out / f"{service}.log").read_text(errors="replace").strip().splitlines()
             raise StackError(f"{service} exited with code {process.returncode}: {log[-1] if log else 'no output'}")
 
-    def wait_simulator(self, *, timeout_s: float) -> dict[str, Any]:
-        """Wait for the simulator to finish its days; returns its summary."""
-        process = self.processes["simulator"]
-        deadline = time.monotonic() + timeout_s
-        while process.poll() is None:
-            for service in self.processes:
+    def supervise(self) -> None:
+        """One round of supervision: restart every service that died, once its back-off has passed (each
+        restart printed and counted); without a `RestartPolicy`, `check_running` instead. `StackError` once a
+        service has used up its budget for the day. The simulator ending with code 0 has finished its days."""
+        if self.restart_policy is None:
+            for service in list(self.processes):
                 self.check_running(service)
+            return
+        policy, state, now = self.restart_policy, self.supervision, time.monotonic()
+        for service, process in list(self.processes.items()):
+            code = process.poll()
+            if code is None or (service == "simulator" and code == 0) or service in state.due:
+                continue
+            up_s = now - state.started_at.get(service, now)
+            backoff = policy.first_backoff_s if up_s >= policy.healthy_after_s else state.backoff_s.get(
+                service, policy.first_backoff_s
+            )  # fmt: skip
+            day = [t for t in state.restarts.get(service, []) if time.time() - t < 86_400]
+            if len(day) >= policy.budget_per_day:
+                raise StackError(
+                    f"{service} died (exit code {code}) after {len(day)} restarts within 24 h: its restart budget "
+                    f"({policy.budget_per_day}) is used up; see {self.config.out / (service + '.log')}"
+                )
+            state.due[service] = (now + backoff, code)
+            state.backoff_s[service] = min(backoff * 2, policy.max_backoff_s)
+        for service, (at, code) in list(state.due.items()):
+            if now < at:
+                continue
+            del state.due[service]
+            state.restarts.setdefault(service, []).append(time.time())
+            state.started_at[service] = time.monotonic()
+            self.start(service)
+            used, budget = len(state.restarts[service]), policy.budget_per_day
+            print(f"supervisor: {service} died (exit code {code}); restarted ({used} of {budget} today)", flush=True)
+
+    def wait_simulator(self, *, timeout_s: float) -> dict[str, Any]:
+        """Wait for the simulator to finish its days (supervising the services meanwhile); returns its summary."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            process = self.processes["simulator"]
+            if process.poll() == 0:
+                break
+            self.supervise()
             if time.monotonic() > deadline:
                 raise StackError(f"the simulator did not finish within {timeout_s:.0f} s")
             time.sleep(0.2)
-        self.check_running("simulator")
         self.processes.pop("simulator")
-        return self.summary()
+        return self.summary() | {"restarts": self.supervision.counts()}
 
     def summary(self) -> dict[str, Any]:
         summary: dict[str, Any] = json.loads((self.config.out / "summary.json").read_text())

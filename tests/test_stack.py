@@ -921,6 +921,33 @@ def test_a_site_of_mixed_ocpp_versions_runs_the_day_steered_in_every_version(tmp
     assert power[:, 0::3].max() > 0 and power[:, 2::3].min() < 0  # 1.6 charges; 2.1 discharges
 
 
+def test_a_killed_csms_is_restarted_by_the_supervisor_and_the_charge_points_reconnect(tmp_path, replay):
+    """kill -9 of the CSMS mid-day: the supervisor restarts it after its back-off, the emulated stations reconnect
+    with OCPP's back-off (no second BootNotification), and the day completes instead of ending."""
+    import os
+
+    from services.stack import RestartPolicy
+
+    path, day = replay
+    config = stack_config(tmp_path, path, chargers_via="ocpp", csms_port=free_port(), step_seconds=0.15)
+    with LocalStack(config, restart=RestartPolicy(first_backoff_s=0.2)) as stack:
+        stack.start_all()
+        deadline = time.monotonic() + 120
+        while stack.get_json("/status")["step"] < 12:
+            assert time.monotonic() < deadline
+            time.sleep(0.1)
+        os.kill(stack.processes["csms"].pid, signal.SIGKILL)
+        summary = stack.wait_simulator(timeout_s=300)
+        for service in ("csms", "cpo_agent", "dso_feed", "router"):
+            stack.check_running(service)
+    assert summary["restarts"] == {"csms": 1}
+    assert summary["steps"] == day.n_steps and summary["missed_setpoints"] <= 3
+    simulator_log = (tmp_path / "stack" / "simulator.log").read_text()
+    assert simulator_log.count(" reconnected") == CHARGERS  # every emulated station is back
+    csms = orjson.loads((tmp_path / "stack" / "csms_summary.json").read_bytes())  # the restarted CSMS's own
+    assert csms["steps"] and all(s["accepted"] == s["profiles"] for s in csms["steps"])
+
+
 def test_the_launcher_runs_the_day_through_ocpp_and_prints_the_csms_url(tmp_path, replay):
     import subprocess
     import sys
@@ -931,7 +958,7 @@ def test_the_launcher_runs_the_day_through_ocpp_and_prints_the_csms_url(tmp_path
         sys.executable, "-m", "services.launch", "--out", str(tmp_path / "demo"), "--scenario-file", str(path),
         "--scenario-index", "0", "--router-port", str(ports[0]), "--http-port", str(ports[1]),
         "--csms-port", str(ports[2]), "--csms-metrics-port", str(ports[3]), "--feed-metrics-port", str(ports[4]),
-        "--simulator-metrics-port", str(ports[5]),
+        "--simulator-metrics-port", str(ports[5]), "--supervisor-metrics-port", "0",
     ]  # fmt: skip
     done = subprocess.run(command, capture_output=True, text=True, timeout=300, check=False)
     assert done.returncode == 0, done.stderr[-2000:]

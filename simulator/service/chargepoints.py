@@ -18,6 +18,7 @@ from __future__ import annotations
 import asyncio
 import base64
 import logging
+import random
 import ssl
 import time
 import uuid
@@ -33,6 +34,7 @@ from ocpp import v16, v21, v201
 from ocpp.exceptions import OCPPError
 from ocpp.routing import on
 from websockets.asyncio.client import ClientConnection, connect
+from websockets.exceptions import ConnectionClosed, WebSocketException
 from websockets.typing import Subprotocol
 
 from services.charge_points import ChargePointCredentials
@@ -44,6 +46,8 @@ from simulator.fleet import EVParameters
 log = logging.getLogger("simulator")
 
 VENDOR = "v2g-pi-td3"
+RESPONSE_TIMEOUT_S = 10.0
+"""How long an emulated station waits for the CSMS's answer to one of its requests."""
 DC_MAX_VOLTAGE_V = 500
 """The emulated EVs' DC link (OCPP needs a maximum current and voltage; the power limit is what matters here)."""
 
@@ -167,6 +171,10 @@ class EmulatedChargePoint:
     task: asyncio.Task[None] | None = None
     booted: bool = False
     pending: list[Any] = field(default_factory=list)
+    reconnect_attempts: int = 0
+    """Failed reconnection attempts in a row (the back-off's exponent)."""
+    next_reconnect: float = 0.0
+    """time.monotonic() before which it does not try to reconnect."""
     refused: Counter[str] = field(default_factory=Counter)
     """Requests the CSMS answered with a CALLERROR, by action."""
     clock: tuple[datetime, float] | None = None
@@ -188,8 +196,11 @@ class EmulatedChargePoint:
     def connected(self) -> bool:
         return self.handler is not None
 
-    async def connect(self, url: str, tls: ssl.SSLContext | None, *, now: datetime) -> None:
+    async def connect(
+        self, url: str, tls: ssl.SSLContext | None, *, now: datetime, open_timeout_s: float = 30.0
+    ) -> None:
         cred = self.credentials
+        self.next_reconnect = 0.0
         token = base64.b64encode(f"{cred.charge_point_id}:{cred.password}".encode()).decode()
         self.connection = await connect(
             f"{url.rstrip('/')}/{cred.charge_point_id}",
@@ -197,16 +208,16 @@ class EmulatedChargePoint:
             additional_headers={"Authorization": f"Basic {token}"},
             ssl=tls,
             ping_interval=None,
-            open_timeout=30,
+            open_timeout=open_timeout_s,
             compression=None,  # OCPP frames are a few hundred bytes: deflate costs more than it saves
         )
         handler: Site201 | Site21 | Site16
         if self.version == "ocpp1.6":
-            handler = Site16(cred.charge_point_id, self.connection, response_timeout=30)
+            handler = Site16(cred.charge_point_id, self.connection, response_timeout=RESPONSE_TIMEOUT_S)
         elif self.version == "ocpp2.1":
-            handler = Site21(cred.charge_point_id, self.connection, response_timeout=30)
+            handler = Site21(cred.charge_point_id, self.connection, response_timeout=RESPONSE_TIMEOUT_S)
         else:
-            handler = Site201(cred.charge_point_id, self.connection, response_timeout=30)
+            handler = Site201(cred.charge_point_id, self.connection, response_timeout=RESPONSE_TIMEOUT_S)
         handler.emulated = self
         self.handler = handler
         self.task = asyncio.create_task(self._listen(handler))
@@ -285,6 +296,8 @@ class EmulatedChargePoint:
                 self.handler = None
 
     async def disconnect(self) -> None:
+        """Go offline on purpose (a test's network loss): no reconnection until `connect` is called again."""
+        self.next_reconnect = float("inf")
         if self.connection is not None:
             await self.connection.close()
         if self.task is not None:
@@ -292,16 +305,18 @@ class EmulatedChargePoint:
         self.handler, self.connection, self.task = None, None, None
 
     async def call(self, request: Any) -> Any:
-        """Send a request; the answer, or None when the CSMS refused it (a CALLERROR: logged and counted in
-        ``refused``, as a station logs it and carries on)."""
-        assert self.handler is not None
+        """Send a request; the answer, or None when the CSMS refused it (a CALLERROR), did not answer within
+        ``RESPONSE_TIMEOUT_S`` or the connection is gone: logged and counted in ``refused``, as a station logs it
+        and carries on (it reconnects at the next step, `EmulatedSite.reconnect`)."""
+        if self.handler is None:
+            return None
         # Requests built here; the CSMS validates what it receives (and a test validates these builders' output).
         try:
             return await self.handler.call(request, suppress=False, skip_schema_validation=True)
-        except OCPPError as error:
+        except (OCPPError, TimeoutError, ConnectionClosed) as error:
             self.refused[type(request).__name__] += 1
-            log.warning("%s: %s refused by the CSMS: %s", self.credentials.charge_point_id, type(request).__name__,
-                        error)  # fmt: skip
+            log.warning("%s: %s failed (%s): %s", self.credentials.charge_point_id, type(request).__name__,
+                        type(error).__name__, error)  # fmt: skip
             return None
 
     def _meter(self, now: datetime, energy_kwh: float, power_kw: float) -> list[dict[str, Any]]:
@@ -426,6 +441,20 @@ class EmulatedChargePoint:
         return needs | {"dc_charging_parameters": dc}
 
 
+@dataclass(frozen=True)
+class RetryBackOff:
+    """How an emulated station reconnects (OCPP 2.0.1 OCPPCommCtrlr.RetryBackOff* variables)."""
+
+    wait_minimum_s: float = 1.0
+    """RetryBackOffWaitMinimum."""
+    random_range_s: float = 1.0
+    """RetryBackOffRandomRange: up to this much jitter on top."""
+    repeat_times: int = 5
+    """RetryBackOffRepeatTimes: how often the wait doubles."""
+    open_timeout_s: float = 5.0
+    """How long one attempt may take."""
+
+
 def client_tls(ca_file: Path | None) -> ssl.SSLContext | None:
     """Trust the deployment's CA for ``wss://`` (None: plain ``ws://``)."""
     if ca_file is None:
@@ -449,6 +478,7 @@ class EmulatedSite:
         charging_only: Iterable[int] = (),
         rejects_profiles: Iterable[int] = (),
         versions: Sequence[str] = ("2.1",),
+        retry: RetryBackOff | None = None,
     ) -> None:
         """``versions``: the OCPP versions of the site (``1.6``, ``2.0.1``, ``2.1``), dealt out to the chargers in
         turn (charger k speaks ``versions[k % len(versions)]``); ``charging_only`` ports speak 2.0.1 whatever."""
@@ -456,6 +486,10 @@ class EmulatedSite:
         if unknown or not versions:
             raise ValueError(f"OCPP versions must be some of {', '.join(VERSIONS)}, got {list(versions)}")
         self.url, self.tls, self.step = url, client_tls(ca_file), timedelta(minutes=step_minutes)
+        self.retry = retry or RetryBackOff()
+        self.random = random.Random(0)  # the jitter, reproducible
+        self.reconnections: Counter[int] = Counter()
+        """Successful reconnections per charger."""
         self.inbox = ProfileInbox()
         only, rejecting = set(charging_only), set(rejects_profiles)
         self.points = {
@@ -473,9 +507,31 @@ class EmulatedSite:
         await asyncio.gather(*(point.connect(self.url, self.tls, now=now) for point in self.points.values()))
         log.info("%d emulated charge points connected to %s", len(self.points), self.url)
 
+    async def reconnect(self, point: EmulatedChargePoint, *, now: datetime) -> None:
+        """Try once to reconnect a charge point that lost its connection, as a station does: OCPP's back-off
+        (RetryBackOffWaitMinimum doubled for each failed attempt, up to RetryBackOffRepeatTimes doublings, plus up
+        to RetryBackOffRandomRange of jitter). A reconnection is not a reboot: no BootNotification."""
+        if point.connected or not point.booted or time.monotonic() < point.next_reconnect:
+            return
+        try:
+            await point.connect(self.url, self.tls, now=now, open_timeout_s=self.retry.open_timeout_s)
+        except (OSError, TimeoutError, WebSocketException) as error:
+            retry = self.retry
+            wait = retry.wait_minimum_s * 2 ** min(point.reconnect_attempts, retry.repeat_times)
+            point.reconnect_attempts += 1
+            point.next_reconnect = time.monotonic() + wait + self.random.uniform(0.0, retry.random_range_s)
+            log.debug("%s: reconnection %d failed (%s)", point.credentials.charge_point_id, point.reconnect_attempts,
+                      error)  # fmt: skip
+            return
+        self.reconnections[point.credentials.charger_id] += 1
+        point.reconnect_attempts = 0
+        log.info("%s reconnected", point.credentials.charge_point_id)
+
     async def report(self, telemetry: FleetTelemetry, last_power_kw: Any) -> None:
-        """Every charge point's report for the telemetry's step, all answered before this returns."""
+        """Every charge point's report for the telemetry's step, all answered before this returns (those that lost
+        their connection try to reconnect first, `reconnect`)."""
         now = telemetry.time.astimezone(UTC)
+        await asyncio.gather(*(self.reconnect(point, now=now) for point in self.points.values()))
         arrivals = set(telemetry.arrivals)
         step_h = self.step.total_seconds() / 3600.0
         calls = []
