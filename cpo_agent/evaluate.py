@@ -40,6 +40,12 @@ def main(
         str, typer.Option(help="mpc: persistence (what an operator can run) or perfect (the oracle MPC)")
     ] = "persistence",
     mpc_horizon: Annotated[int, typer.Option(help="mpc: steps of the rolling window")] = 16,
+    fleet: Annotated[
+        str,
+        typer.Option(
+            help="homogeneous (the paper's 70 kWh, 22 kW EVs) or mixed (EV2Gym's V2G models by registrations)"
+        ),
+    ] = "homogeneous",
 ) -> None:
     """Evaluate policies on held-out scenarios and print a Table-II-style table."""
     set_threads(1)
@@ -64,7 +70,7 @@ def main(
             load_multiplier = scenario.default_load_multiplier(feeder)
         try:
             evaluation_set = scenario.generate_many(
-                grid, count=scenarios, seed=seed, n_chargers=n_chargers, load_multiplier=load_multiplier
+                grid, count=scenarios, seed=seed, n_chargers=n_chargers, load_multiplier=load_multiplier, fleet=fleet
             )
         except (ValueError, scenario.ScenarioError) as exc:
             raise typer.BadParameter(str(exc)) from exc

@@ -57,7 +57,10 @@ class EpisodeReplay:
             self.action[slot] = action[k]
             self.reward[slot] = reward[k]
             for field in fields(ExogenousSeries):
-                value = getattr(exogenous, field.name)[k].to(torch.float32)
+                series = getattr(exogenous, field.name)
+                if series is None:  # a per-EV field of a homogeneous fleet: the physics uses the fleet's scalars
+                    continue
+                value = series[k].to(torch.float32)
                 if field.name not in self.exo:
                     self.exo[field.name] = torch.zeros((self.capacity, *value.shape), dtype=torch.float32)
                 self.exo[field.name][slot] = value

@@ -88,6 +88,8 @@ class TrainArgs:
     """Stop after this many transitions (deterministic runs)."""
     n_steps: int = scenario.DEFAULT_STEPS
     """Episode length in 15-minute steps."""
+    fleet: str = "homogeneous"
+    """EVs of training and validation scenarios: homogeneous (the paper's) or mixed (EV2Gym's V2G models)."""
     resume: Path | None = None
     """Continue from a last.pt, with its stored algorithm config."""
     user_weight: float = -10.0
@@ -187,6 +189,7 @@ def training_batch(args: TrainArgs, grid: feeders.Feeder, *, batch_index: int) -
             n_chargers=args.chargers,
             n_steps=args.n_steps,
             load_multiplier=multipliers[k],
+            fleet=args.fleet,
         )
         for k in range(args.envs)
     ]
@@ -213,6 +216,7 @@ def train(args: TrainArgs, config: TD3Config) -> Path:
         n_chargers=chargers,
         n_steps=n_steps,
         load_multiplier=args.load_multiplier,
+        fleet=args.fleet,
     )
     first = validation_set[0]
     training_weights = RewardWeights(user=args.user_weight, departure_window_steps=args.departure_window)

@@ -168,6 +168,9 @@ def main(
     external_charge_points: Annotated[
         str, typer.Option(help="charger ids (as in the setpoints) left to real charge points, e.g. 3,7 (ocpp)")
     ] = "",
+    fleet: Annotated[
+        str, typer.Option(help="homogeneous (the paper's EVs) or mixed (EV2Gym's V2G models, each its own limits)")
+    ] = "homogeneous",
     ocpp_versions: Annotated[
         str, typer.Option(help="OCPP versions of the emulated charge points, dealt out in turn: e.g. 1.6,2.0.1,2.1")
     ] = "2.1",
@@ -183,6 +186,8 @@ def main(
 ) -> None:
     if chargers_via not in ("ocpp", "zenoh"):
         raise typer.BadParameter(f"--chargers-via must be ocpp or zenoh, got {chargers_via!r}")
+    if fleet not in ("homogeneous", "mixed"):
+        raise typer.BadParameter(f"--fleet must be homogeneous or mixed, got {fleet!r}")
     external = parse_chargers(external_charge_points)
     versions = tuple(part.strip() for part in ocpp_versions.split(",") if part.strip())
     if not versions or not set(versions) <= {"1.6", "2.0.1", "2.1"}:
@@ -213,6 +218,7 @@ def main(
         csms_port=csms_port,
         external_charge_points=external,
         ocpp_versions=versions,
+        fleet=fleet,
         extra={
             "dso_feed": {"metrics_port": feed_metrics_port},
             "csms": {"metrics_port": csms_metrics_port} if chargers_via == "ocpp" else {},

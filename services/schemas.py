@@ -134,22 +134,39 @@ class FleetTelemetry(StepMessage):
     max_discharge_kw: FiniteFloat = Field(ge=0)
     efficiency: FiniteFloat = Field(gt=0, le=1)
     step_minutes: int = Field(gt=0)
+    ev_capacity_kwh: FloatArray | None = None
+    """Per charger: the connected EV's battery (a mixed fleet; None: every EV has ``capacity_kwh``)."""
+    ev_max_charge_kw: FloatArray | None = None
+    """Per charger: the connected EV's charging limit (None: ``max_charge_kw``)."""
+    ev_max_discharge_kw: FloatArray | None = None
+    """Per charger: the connected EV's discharging limit (None: ``max_discharge_kw``)."""
 
     @model_validator(mode="after")
     def _consistent(self) -> FleetTelemetry:
         n = self.charger_ids.size
-        for name in ("charger_bus", "present", "energy_kwh", "steps_left"):
+        per_ev = [name for name in PER_EV_TELEMETRY if getattr(self, name) is not None]
+        if per_ev and len(per_ev) != len(PER_EV_TELEMETRY):
+            raise ValueError(f"the per-EV fields come together: {', '.join(PER_EV_TELEMETRY)}")
+        for name in ("charger_bus", "present", "energy_kwh", "steps_left", *per_ev):
             if getattr(self, name).size != n:
                 raise ValueError(f"{name} has {getattr(self, name).size} entries for {n} chargers")
+        for name in per_ev:
+            if (getattr(self, name) < 0).any():
+                raise ValueError(f"{name} must be >= 0")
+        capacity = self.ev_capacity_kwh if self.ev_capacity_kwh is not None else self.capacity_kwh
         if np.unique(self.charger_ids).size != n:
             raise ValueError("charger_ids are not unique")
         if ((self.present != 0) & (self.present != 1)).any():
             raise ValueError("present must be 0 or 1")
-        if (self.energy_kwh < 0).any() or (self.energy_kwh > self.capacity_kwh + 1e-9).any():
-            raise ValueError("energy_kwh must lie in [0, capacity_kwh]")
+        if (self.energy_kwh < 0).any() or (self.energy_kwh > capacity + 1e-9).any():
+            raise ValueError("energy_kwh must lie in [0, capacity_kwh] (each EV's own in a mixed fleet)")
         if (self.steps_left < 0).any():
             raise ValueError("steps_left must be >= 0")
         return self
+
+
+PER_EV_TELEMETRY = ("ev_capacity_kwh", "ev_max_charge_kw", "ev_max_discharge_kw")
+"""The `FleetTelemetry` fields of a mixed fleet, all or none."""
 
 
 class Setpoints(StepMessage):

@@ -86,9 +86,11 @@ class StackSettings(LinkSettings):
     """A frozen `.npz` from `simulator.scenario.save_scenarios`; overrides seed."""
     steps: int = Field(default=96, gt=0)
     """Steps of a generated scenario (96 = one day of 15-minute steps)."""
+    fleet: str = "homogeneous"
+    """EVs of a generated scenario: homogeneous (the paper's) or mixed (EV2Gym's V2G models by registrations)."""
     log_level: str = "INFO"
 
     def replay_case(self) -> dict[str, Any]:
         """The replayed case as keyword arguments of `simulator.scenario_source.ScenarioSource`."""
-        names = ("feeder", "chargers", "seed", "scenario_index", "scenario_file", "steps")
+        names = ("feeder", "chargers", "seed", "scenario_index", "scenario_file", "steps", "fleet")
         return {name: getattr(self, name) for name in names}

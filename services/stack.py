@@ -87,6 +87,8 @@ class StackConfig:
     csms_port: int = 9000
     external_charge_points: tuple[int, ...] = ()
     """Chargers left to real charge points (ocpp): their credentials go to ``out/charge_points/<id>.json``."""
+    fleet: str = "homogeneous"
+    """EVs of the generated day: homogeneous or mixed (`simulator.fleet.FLEETS`)."""
     ocpp_versions: tuple[str, ...] = ("2.1",)
     """OCPP versions of the emulated charge points (1.6, 2.0.1, 2.1), dealt out to the chargers in turn."""
     extra: dict[str, dict[str, Any]] = field(default_factory=dict)

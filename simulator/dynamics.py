@@ -26,7 +26,7 @@ from simulator.fleet import EVParameters
 from simulator.layout import ObservationLayout
 from simulator.power_flow import PowerFlowResult
 
-__all__ = ["ChargingPhysics", "Exogenous", "RewardTerms", "RewardWeights"]
+__all__ = ["PER_EV", "ChargingPhysics", "Exogenous", "RewardTerms", "RewardWeights"]
 
 
 @dataclass(frozen=True)
@@ -69,6 +69,16 @@ class Exogenous:
     """1.0 where an EV plugs in at this step [batch, n_chargers]."""
     arrival_energy: torch.Tensor
     """Its energy at arrival in kWh, 0 elsewhere [batch, n_chargers]."""
+    capacity_kwh: torch.Tensor | None = None
+    """The connected EV's battery per port [batch, n_chargers]; None: every EV is the fleet's `EVParameters`."""
+    max_charge_kw: torch.Tensor | None = None
+    """The connected EV's charging limit per port (its own and the charger's lower one); None: the charger's."""
+    max_discharge_kw: torch.Tensor | None = None
+    """The connected EV's discharging limit per port; None: the charger's."""
+
+
+PER_EV = ("capacity_kwh", "max_charge_kw", "max_discharge_kw")
+"""The `Exogenous` fields of a mixed fleet (None for the paper's homogeneous one)."""
 
 
 @dataclass(frozen=True)
@@ -124,11 +134,20 @@ class ChargingPhysics:
         """Length of one observation."""
         return self.layout.size
 
+    def _per_ev(self, exo: Exogenous) -> tuple[torch.Tensor | float, torch.Tensor | float, torch.Tensor | float]:
+        """(capacity, charge limit, discharge limit) per port, or the fleet's scalars."""
+        ev = self.ev
+        return (
+            ev.capacity_kwh if exo.capacity_kwh is None else exo.capacity_kwh,
+            ev.max_charge_kw if exo.max_charge_kw is None else exo.max_charge_kw,
+            ev.max_discharge_kw if exo.max_discharge_kw is None else exo.max_discharge_kw,
+        )
+
     def observe(self, energy: torch.Tensor, exo: Exogenous) -> torch.Tensor:
         """State of eq. (14): [sin h, cos h, price, net injection p and q per non-slack bus (p.u.), SoC,
-        steps left (in days of 96 steps), bus of each port (index / n_buses)]."""
+        steps left (in days of 96 steps), bus of each port (index / n_buses)]. SoC is of each EV's own battery."""
         s_base = self.feeder.s_base_kva
-        soc = energy / self.ev.capacity_kwh
+        soc = energy / self._per_ev(exo)[0]
         batch = energy.shape[0]
         return torch.cat(
             [
@@ -144,9 +163,12 @@ class ChargingPhysics:
             dim=1,
         )
 
-    def command_kw(self, action: torch.Tensor) -> torch.Tensor:
-        """Normalised actions in [-1, 1] as power commands in kW: -1 full discharge, +1 full charge."""
+    def command_kw(self, action: torch.Tensor, exo: Exogenous | None = None) -> torch.Tensor:
+        """Normalised actions in [-1, 1] as power commands in kW: -1 full discharge, +1 full charge (of each
+        port's EV, in a mixed fleet)."""
         ev = self.ev
+        if exo is not None and exo.max_charge_kw is not None and exo.max_discharge_kw is not None:
+            return torch.where(action >= 0, action * exo.max_charge_kw, action * exo.max_discharge_kw)
         command = action * ev.max_discharge_kw
         if ev.max_charge_kw != ev.max_discharge_kw:  # torch.where on large batches costs ~10 multiplies
             command = command + action.clamp(min=0.0) * (ev.max_charge_kw - ev.max_discharge_kw)
@@ -158,8 +180,14 @@ class ChargingPhysics:
         """Clip power commands in kW to charger and battery limits: (power at the port in kW, energy at the end of
         the interval in kWh), both [batch, n_chargers]. Empty ports draw nothing."""
         ev, dt = self.ev, self.dt_h
-        headroom = ((ev.capacity_kwh - energy) / (dt * ev.efficiency)).clamp(min=0.0, max=ev.max_charge_kw)
-        reserve = ((energy - ev.min_energy_kwh) * ev.efficiency / dt).clamp(min=0.0, max=ev.max_discharge_kw)
+        if exo.capacity_kwh is None or exo.max_charge_kw is None or exo.max_discharge_kw is None:
+            headroom = ((ev.capacity_kwh - energy) / (dt * ev.efficiency)).clamp(min=0.0, max=ev.max_charge_kw)
+            reserve = ((energy - ev.min_energy_kwh) * ev.efficiency / dt).clamp(min=0.0, max=ev.max_discharge_kw)
+        else:  # a mixed fleet: each port's EV its own battery and limits
+            headroom = torch.minimum(((exo.capacity_kwh - energy) / (dt * ev.efficiency)).clamp(min=0.0),
+                                     exo.max_charge_kw)  # fmt: skip
+            reserve = torch.minimum(((energy - ev.min_energy_kwh) * ev.efficiency / dt).clamp(min=0.0),
+                                    exo.max_discharge_kw)  # fmt: skip
         power = torch.clamp(power_kw, min=-reserve, max=headroom) * exo.present
         charged = power.clamp(min=0.0)
         discharged = (-power).clamp(min=0.0)
@@ -170,7 +198,7 @@ class ChargingPhysics:
         self, energy: torch.Tensor, action: torch.Tensor, exo: Exogenous
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """`apply_setpoints` of the normalised actions' power commands."""
-        return self.apply_setpoints(energy, self.command_kw(action), exo)
+        return self.apply_setpoints(energy, self.command_kw(action, exo), exo)
 
     def bus_injections(self, power_kw: torch.Tensor, exo: Exogenous) -> tuple[torch.Tensor, torch.Tensor]:
         """Net active and reactive load per bus [batch, n_buses], EV power included (EVs draw no reactive power)."""
@@ -199,9 +227,10 @@ class ChargingPhysics:
         charged = power_kw.clamp(min=0.0).sum(dim=1)
         discharged = (-power_kw).clamp(min=0.0).sum(dim=1)
         profit = self.dt_h * (exo.price_discharge * discharged - exo.price_charge * charged)
+        # SoC* is the fleet's desired share of a battery (full by default), of each EV's own battery.
         target = (ev.desired_energy_kwh / ev.capacity_kwh) if w.soc_target is None else w.soc_target
         near_departure = exo.present * (exo.steps_left < w.departure_window_steps).to(power_kw.dtype)
-        shortfall = torch.relu(target - energy_after / ev.capacity_kwh) * near_departure
+        shortfall = torch.relu(target - energy_after / self._per_ev(exo)[0]) * near_departure
         terms = (w.voltage * violation, w.profit * profit, w.user * shortfall.sum(dim=1))
         return RewardTerms(
             total=terms[0] + terms[1] + terms[2],

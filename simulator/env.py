@@ -11,7 +11,7 @@ import numpy as np
 import torch
 
 from simulator import feeders
-from simulator.dynamics import ChargingPhysics, Exogenous, RewardWeights
+from simulator.dynamics import PER_EV, ChargingPhysics, Exogenous, RewardWeights
 from simulator.feeders import Feeder
 from simulator.layout import ObservationLayout
 from simulator.scenario import Scenario
@@ -35,11 +35,17 @@ class ExogenousSeries:
     steps_left: torch.Tensor
     arriving: torch.Tensor
     arrival_energy: torch.Tensor
+    capacity_kwh: torch.Tensor | None = None
+    """Per-EV fields (`simulator.dynamics.PER_EV`): None unless a scenario of the batch has a mixed fleet."""
+    max_charge_kw: torch.Tensor | None = None
+    max_discharge_kw: torch.Tensor | None = None
 
     @classmethod
     def from_scenarios(cls, scenarios: Sequence[Scenario], dtype: torch.dtype = torch.float64) -> ExogenousSeries:
         """The exogenous inputs of a batch of scenarios, for every step."""
-        columns: dict[str, list[np.ndarray]] = {name: [] for name in cls.__dataclass_fields__}
+        mixed = not all(s.homogeneous for s in scenarios)
+        names = [name for name in cls.__dataclass_fields__ if mixed or name not in PER_EV]
+        columns: dict[str, list[np.ndarray]] = {name: [] for name in names}
         for scenario in scenarios:
             stamps = scenario.timestamps
             hours = (stamps.hour + stamps.minute / 60.0).to_numpy()
@@ -55,11 +61,18 @@ class ExogenousSeries:
             columns["steps_left"].append(np.where(dense["present"], dense["departure"] - steps, 0))
             columns["arriving"].append(dense["arriving"])
             columns["arrival_energy"].append(dense["arrival_energy"])
+            if mixed:
+                for name in PER_EV:
+                    columns[name].append(dense[name])
         return cls(**{name: torch.as_tensor(np.stack(values), dtype=dtype) for name, values in columns.items()})
 
     def at(self, t: int) -> Exogenous:
         """The inputs of step ``t``."""
-        return Exogenous(**{name: getattr(self, name)[:, t] for name in self.__dataclass_fields__})
+        step: dict[str, Any] = {}
+        for name in self.__dataclass_fields__:
+            value = getattr(self, name)
+            step[name] = None if value is None else value[:, t]
+        return Exogenous(**step)
 
 
 @dataclass
@@ -302,7 +315,10 @@ class ChargingEnv:
             leaving = exo.present.bool()  # sessions cut off by the episode's end are scored where they stand
         rows, ports = np.nonzero(leaving.numpy())
         if rows.size:
-            desired = self.scenarios[0].ev.desired_energy_kwh
+            ev = self.scenarios[0].ev
+            desired: Any = ev.desired_energy_kwh
+            if exo.capacity_kwh is not None:  # a mixed fleet: the same share of each EV's own battery
+                desired = ev.desired_energy_kwh / ev.capacity_kwh * exo.capacity_kwh.numpy()[rows, ports]
             final = energy_after.numpy()[rows, ports]
             ratio = np.where(final >= desired - SATISFIED_WITHIN_KWH, 1.0, np.minimum(1.0, final / desired))
             np.add.at(m.departures, rows, 1)

@@ -24,7 +24,22 @@ import pandas as pd
 
 from simulator.feeders import Feeder
 
-__all__ = ["EVParameters", "Session", "SessionModel", "charger_buses", "generate_sessions", "sessions_from_csv"]
+__all__ = [
+    "FLEETS",
+    "EVModel",
+    "EVParameters",
+    "Session",
+    "SessionModel",
+    "charger_buses",
+    "draw_models",
+    "ev_models",
+    "generate_sessions",
+    "sessions_from_csv",
+]
+
+FLEETS = ("homogeneous", "mixed")
+"""``homogeneous``: every EV is `EVParameters` (the paper's setting); ``mixed``: each EV a model of `ev_models`,
+drawn by registrations."""
 
 # Relative arrival intensity per hour of day (index 0 = 00:00-01:00), ElaadNL-like public charging.
 WEEKDAY_ARRIVAL_PROFILE = (
@@ -110,6 +125,50 @@ class EVParameters:
 
 
 @dataclass(frozen=True)
+class EVModel:
+    """One EV model of a mixed fleet (EV2Gym's field-data specifications)."""
+
+    name: str
+    registrations: int
+    """Registrations in the Netherlands: the model's weight in a mixed fleet."""
+    capacity_kwh: float
+    max_charge_kw: float
+    """AC charging limit (the chargers here are AC)."""
+    max_discharge_kw: float
+    """AC discharging limit (V2G)."""
+
+
+EV_SPECS = "ev_specs_v2g_enabled2024.json"
+"""The V2G-capable models the paper's simulator ships (package data of the ``ev2gym`` wheel)."""
+
+
+def ev_models(specs: str = EV_SPECS) -> tuple[EVModel, ...]:
+    """The EV models of ``ev2gym``'s package data ``ev2gym/data/<specs>``, read where the wheel installed them (no
+    copy in this repository); their capacity and AC charge and discharge limits."""
+    import json
+    from importlib import resources
+
+    rows = json.loads((resources.files("ev2gym") / "data" / specs).read_text())
+    return tuple(
+        EVModel(
+            name,
+            int(row["number_of_registrations"]),
+            float(row["battery_capacity"]),
+            float(row["max_ac_charge_power"]),
+            float(row.get("max_ac_discharge_power", 0.0)),
+        )
+        for name, row in rows.items()
+    )
+
+
+def draw_models(rng: np.random.Generator, count: int, models: tuple[EVModel, ...]) -> list[EVModel]:
+    """``count`` EV models drawn with probability proportional to their registrations."""
+    weights = np.array([m.registrations for m in models], dtype=float)
+    picks = rng.choice(len(models), size=count, p=weights / weights.sum())
+    return [models[int(k)] for k in picks]
+
+
+@dataclass(frozen=True)
 class SessionModel:
     """Statistical model of public-charging sessions (see the module doc)."""
 
@@ -148,6 +207,12 @@ class Session:
     arrival_step: int
     departure_step: int
     arrival_energy_kwh: float
+    capacity_kwh: float | None = None
+    """This EV's battery (None: the fleet's `EVParameters`)."""
+    max_charge_kw: float | None = None
+    """This EV's charging limit (None: the charger's)."""
+    max_discharge_kw: float | None = None
+    """This EV's discharging limit (None: the charger's)."""
 
 
 def charger_buses(feeder: Feeder, n_chargers: int) -> np.ndarray:

@@ -9,14 +9,23 @@ from __future__ import annotations
 import json
 import os
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from typing import Any
 
 import numpy as np
 import pandas as pd
 
 from simulator import feeders, timeseries
-from simulator.fleet import EVParameters, Session, SessionModel, charger_buses, generate_sessions
+from simulator.fleet import (
+    FLEETS,
+    EVParameters,
+    Session,
+    SessionModel,
+    charger_buses,
+    draw_models,
+    ev_models,
+    generate_sessions,
+)
 
 __all__ = [
     "DEFAULT_CHARGERS",
@@ -39,7 +48,8 @@ DEFAULT_LOAD_MULTIPLIER: dict[str, float] = {"34bus": 1.0, "123bus": 2.8}
 """The load level of each study case. 34-bus: the paper's overloaded case as calibrated in
 `simulator.timeseries`. 123-bus: the lowest level at which No Charging leaves the band in >= 80 % of 50 scenarios
 and CAFAP is >= 10 % worse in p.u. (``python -m cpo_agent.stress``, see docs/results.md)."""
-_FORMAT_VERSION = 1
+_FORMAT_VERSION = 2
+"""2: per-session battery capacity and charge / discharge limits (mixed fleets); version-1 files are read too."""
 
 
 class ScenarioError(ValueError):
@@ -75,9 +85,35 @@ class Scenario:
     ev: EVParameters = field(default_factory=EVParameters)
     load_multiplier: float = 1.0
     seed: int | None = None
+    session_capacity_kwh: np.ndarray | None = None
+    """Each session's battery capacity; None (or a copy of it): the fleet's `EVParameters` for every EV."""
+    session_max_charge_kw: np.ndarray | None = None
+    """Each session's charging limit (its EV's and the charger's lower one); None: the charger's."""
+    session_max_discharge_kw: np.ndarray | None = None
+    """Each session's discharging limit; None: the charger's."""
 
     def __post_init__(self) -> None:
+        n = self.session_charger.shape[0]
+        defaults = {
+            "session_capacity_kwh": self.ev.capacity_kwh,
+            "session_max_charge_kw": self.ev.max_charge_kw,
+            "session_max_discharge_kw": self.ev.max_discharge_kw,
+        }
+        for name, value in defaults.items():  # frozen: filled once, so every session has its EV's numbers
+            if getattr(self, name) is None:
+                object.__setattr__(self, name, np.full(n, value, dtype=np.float64))
         self.validate()
+
+    @property
+    def homogeneous(self) -> bool:
+        """Whether every EV is the fleet's `EVParameters` (the paper's setting)."""
+        assert self.session_capacity_kwh is not None and self.session_max_charge_kw is not None
+        assert self.session_max_discharge_kw is not None
+        return bool(
+            np.all(self.session_capacity_kwh == self.ev.capacity_kwh)
+            and np.all(self.session_max_charge_kw == self.ev.max_charge_kw)
+            and np.all(self.session_max_discharge_kw == self.ev.max_discharge_kw)
+        )
 
     @property
     def n_steps(self) -> int:
@@ -101,13 +137,18 @@ class Scenario:
 
     def sessions(self) -> list[Session]:
         """The EV sessions as records."""
+        assert self.session_capacity_kwh is not None and self.session_max_charge_kw is not None
+        assert self.session_max_discharge_kw is not None
         return [
-            Session(int(c), int(a), int(d), float(e))
-            for c, a, d, e in zip(
+            Session(int(c), int(a), int(d), float(e), float(cap), float(pc), float(pd_))
+            for c, a, d, e, cap, pc, pd_ in zip(
                 self.session_charger,
                 self.session_arrival,
                 self.session_departure,
                 self.session_energy_kwh,
+                self.session_capacity_kwh,
+                self.session_max_charge_kw,
+                self.session_max_discharge_kw,
                 strict=True,
             )
         ]
@@ -130,6 +171,16 @@ class Scenario:
             raise ScenarioError(f"charger_bus must index non-slack buses 1..{n - 1}")
         if not np.isfinite(self.load_multiplier) or self.load_multiplier < 0:
             raise ScenarioError(f"load_multiplier must be finite and >= 0, got {self.load_multiplier}")
+        per_session = (self.session_capacity_kwh, self.session_max_charge_kw, self.session_max_discharge_kw)
+        for name, values in zip(("session_capacity_kwh", "session_max_charge_kw", "session_max_discharge_kw"),
+                                per_session, strict=True):  # fmt: skip
+            if values is None or values.shape != self.session_charger.shape:
+                raise ScenarioError(f"{name} needs one value per session")
+            if not np.all(np.isfinite(values)) or np.any(values < 0):
+                raise ScenarioError(f"{name} must be finite and >= 0")
+        assert self.session_capacity_kwh is not None
+        if np.any(self.session_capacity_kwh <= self.ev.min_energy_kwh):
+            raise ScenarioError(f"every battery must hold more than the V2G floor of {self.ev.min_energy_kwh} kWh")
         order = np.lexsort((self.session_arrival, self.session_charger))
         previous_charger, previous_departure = -1, -1
         for k in order:
@@ -140,27 +191,42 @@ class Scenario:
                 raise ScenarioError(f"{where}: unknown charger; ports are 0..{self.n_chargers - 1}")
             if not 0 <= arrival < departure <= t:
                 raise ScenarioError(f"{where}: need 0 <= arrival < departure <= {t}")
-            if not (np.isfinite(energy) and 0 <= energy <= self.ev.capacity_kwh):
-                raise ScenarioError(f"{where}: arrival energy {energy} kWh outside [0, {self.ev.capacity_kwh}]")
+            capacity = float(self.session_capacity_kwh[k])
+            if not (np.isfinite(energy) and 0 <= energy <= capacity):
+                raise ScenarioError(f"{where}: arrival energy {energy} kWh outside [0, {capacity}]")
             if charger == previous_charger and arrival < previous_departure:
                 raise ScenarioError(f"{where}: overlaps the previous session on the same charger")
             previous_charger, previous_departure = charger, departure
 
     def dense_sessions(self) -> dict[str, np.ndarray]:
-        """Per-step, per-port arrays [T, n_chargers]: present, arriving, arrival energy, departure step."""
+        """Per-step, per-port arrays [T, n_chargers]: present, arriving, arrival energy, departure step, and the
+        connected EV's capacity and charge / discharge limits (the fleet's `EVParameters` at empty ports)."""
         t, ports = self.n_steps, self.n_chargers
         present = np.zeros((t, ports), dtype=bool)
         arriving = np.zeros((t, ports), dtype=bool)
         arrival_energy = np.zeros((t, ports))
         departure = np.zeros((t, ports), dtype=np.int64)
-        for charger, arrival, leave, energy in zip(
-            self.session_charger, self.session_arrival, self.session_departure, self.session_energy_kwh, strict=True
-        ):
+        capacity = np.full((t, ports), self.ev.capacity_kwh)
+        max_charge = np.full((t, ports), self.ev.max_charge_kw)
+        max_discharge = np.full((t, ports), self.ev.max_discharge_kw)
+        for session in self.sessions():
+            charger, arrival, leave = session.charger, session.arrival_step, session.departure_step
             present[arrival:leave, charger] = True
             departure[arrival:leave, charger] = leave
             arriving[arrival, charger] = True
-            arrival_energy[arrival, charger] = energy
-        return {"present": present, "arriving": arriving, "arrival_energy": arrival_energy, "departure": departure}
+            arrival_energy[arrival, charger] = session.arrival_energy_kwh
+            capacity[arrival:leave, charger] = session.capacity_kwh
+            max_charge[arrival:leave, charger] = session.max_charge_kw
+            max_discharge[arrival:leave, charger] = session.max_discharge_kw
+        return {
+            "present": present,
+            "arriving": arriving,
+            "arrival_energy": arrival_energy,
+            "departure": departure,
+            "capacity_kwh": capacity,
+            "max_charge_kw": max_charge,
+            "max_discharge_kw": max_discharge,
+        }
 
     def to_arrays(self) -> dict[str, np.ndarray]:
         """The scenario as named arrays (for .npz files)."""
@@ -177,6 +243,9 @@ class Scenario:
                 "session_arrival",
                 "session_departure",
                 "session_energy_kwh",
+                "session_capacity_kwh",
+                "session_max_charge_kw",
+                "session_max_discharge_kw",
             )
         }
         meta = {
@@ -195,6 +264,8 @@ class Scenario:
     def from_arrays(cls, arrays: dict[str, np.ndarray]) -> Scenario:
         """The inverse of `to_arrays`."""
         meta = json.loads(bytes(arrays["meta"]).decode())
+        if meta.get("version") == 1:  # before per-EV fleets: every EV is the file's EVParameters (filled below)
+            meta["version"] = _FORMAT_VERSION
         if meta.get("version") != _FORMAT_VERSION:
             raise ScenarioError(f"unsupported scenario format version {meta.get('version')}")
         fields = {k: np.array(v) for k, v in arrays.items() if k != "meta"}
@@ -210,7 +281,6 @@ class Scenario:
 
     def with_sessions(self, sessions: Sequence[Session]) -> Scenario:
         """The same grid inputs with other EV sessions (e.g. real ones from `fleet.sessions_from_csv`)."""
-        columns = _session_columns(sessions)
         return Scenario(
             feeder=self.feeder,
             start=self.start,
@@ -224,17 +294,27 @@ class Scenario:
             ev=self.ev,
             load_multiplier=self.load_multiplier,
             seed=self.seed,
-            **columns,
+            **_session_columns(sessions, self.ev),
         )
 
 
-def _session_columns(sessions: Sequence[Session]) -> dict[str, np.ndarray]:
-    return {
+def _session_columns(sessions: Sequence[Session], ev: EVParameters | None = None) -> dict[str, Any]:
+    ev = ev or EVParameters()
+    columns: dict[str, Any] = {
         "session_charger": np.array([s.charger for s in sessions], dtype=np.int64),
         "session_arrival": np.array([s.arrival_step for s in sessions], dtype=np.int64),
         "session_departure": np.array([s.departure_step for s in sessions], dtype=np.int64),
         "session_energy_kwh": np.array([s.arrival_energy_kwh for s in sessions], dtype=np.float64),
     }
+    per_ev = {
+        "session_capacity_kwh": ("capacity_kwh", ev.capacity_kwh),
+        "session_max_charge_kw": ("max_charge_kw", ev.max_charge_kw),
+        "session_max_discharge_kw": ("max_discharge_kw", ev.max_discharge_kw),
+    }
+    for column, (name, default) in per_ev.items():
+        values = [getattr(s, name) for s in sessions]
+        columns[column] = np.array([default if v is None else v for v in values], dtype=np.float64)
+    return columns
 
 
 def default_chargers(feeder: str) -> int:
@@ -258,10 +338,16 @@ def generate(
     model: SessionModel | None = None,
     discharge_price_factor: float = 1.0,
     start: pd.Timestamp | str | None = None,
+    fleet: str = "homogeneous",
 ) -> Scenario:
     """A scenario from a seed: a random start day (05:00 UTC) in the rl-adn series, and EV sessions drawn from
     the fleet's statistical model. The same arguments always give the same scenario. ``load_multiplier``
-    defaults to the feeder's study case (`default_load_multiplier`)."""
+    defaults to the feeder's study case (`default_load_multiplier`). ``fleet="mixed"`` gives each EV a model of
+    `simulator.fleet.ev_models` (capacity, AC charge and discharge limits, each capped by the charger's), drawn
+    by registrations from a stream of its own, so the sessions and grid inputs stay those of the homogeneous
+    scenario of the same seed; the arrival SoC is kept, so the arrival energy scales with the battery."""
+    if fleet not in FLEETS:
+        raise ScenarioError(f"fleet must be one of {', '.join(FLEETS)}, got {fleet!r}")
     feeder = feeders.load(feeder) if isinstance(feeder, str) else feeder
     if load_multiplier is None:
         load_multiplier = default_load_multiplier(feeder.name)
@@ -289,6 +375,18 @@ def generate(
     sessions = generate_sessions(
         rng, n_chargers=n_chargers, n_steps=n_steps, start=begin, step_minutes=step_minutes, model=model, ev=ev
     )
+    if fleet == "mixed":
+        models = draw_models(np.random.default_rng([seed, 0x4D495844]), len(sessions), ev_models())
+        sessions = [
+            replace(
+                s,
+                arrival_energy_kwh=s.arrival_energy_kwh / ev.capacity_kwh * m.capacity_kwh,
+                capacity_kwh=m.capacity_kwh,
+                max_charge_kw=min(m.max_charge_kw, ev.max_charge_kw),
+                max_discharge_kw=min(m.max_discharge_kw, ev.max_discharge_kw),
+            )
+            for s, m in zip(sessions, models, strict=True)
+        ]
     price = series.price_eur_mwh[rows].copy()
     return Scenario(
         feeder=feeder.name,
@@ -303,7 +401,7 @@ def generate(
         ev=ev,
         load_multiplier=float(load_multiplier),
         seed=seed,
-        **_session_columns(sessions),
+        **_session_columns(sessions, ev),
     )
 
 

@@ -24,8 +24,10 @@ class ScenarioSource:
         scenario_index: int = 0,
         scenario_file: Path | None = None,
         steps: int = 96,
+        fleet: str = "homogeneous",
     ) -> None:
         self.feeder_name, self.chargers, self.seed, self.steps = feeder, chargers, seed, steps
+        self.fleet = fleet
         self.scenario_index = scenario_index
         self.feeder = feeders.load(feeder)
         self._frozen = scenario.load_scenarios(scenario_file) if scenario_file else None
@@ -49,6 +51,7 @@ class ScenarioSource:
             seed=self.seed * 100_003 + index,  # the derivation of scenario.generate_many
             n_chargers=self.chargers,
             n_steps=self.steps,
+            fleet=self.fleet,
         )
 
     def locate(self, step: int) -> tuple[Scenario, int]:

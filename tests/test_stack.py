@@ -679,6 +679,37 @@ def test_online_through_ocpp_equals_offline_within_its_resolution(tmp_path, repl
     assert "CSMS listening at wss://127.0.0.1:" in csms_log and "WARNING" not in csms_log
 
 
+@pytest.fixture(scope="module")
+def mixed_replay(tmp_path_factory):
+    """The same morning with a mixed fleet: each EV one of EV2Gym's V2G models, its own battery and limits."""
+    feeder = feeders.load("34bus")
+    day = scenario.generate(feeder, seed=17, n_chargers=CHARGERS, n_steps=40, start="2020-08-03 05:00", fleet="mixed")
+    path = tmp_path_factory.mktemp("mixed") / "day.npz"
+    scenario.save_scenarios(path, [day])
+    return path, day
+
+
+def test_a_mixed_fleet_through_ocpp_equals_offline_each_ev_within_its_own_limits(tmp_path, mixed_replay):
+    """The EVs announce their battery and limits (NotifyEVChargingNeeds), the gateway passes them to the agent
+    with the fleet telemetry, and the agent, the CSMS and the physics hold each EV to them: the day equals the
+    offline one (commands rounded to 0.1 W)."""
+    path, day = mixed_replay
+    with LocalStack(stack_config(tmp_path, path, chargers_via="ocpp", csms_port=free_port())) as stack:
+        stack.start_all()
+        summary = stack.wait_simulator(timeout_s=240)
+    online = np.load(tmp_path / "stack" / "power_kw.npy")
+    power, metrics = offline(day, watts_to_one_decimal=True)
+    np.testing.assert_allclose(online, power, rtol=0, atol=1e-9)
+    assert_same_metrics(summary["days"][0], metrics)
+    dense = day.dense_sessions()
+    assert (online <= dense["max_charge_kw"][: len(online)] + 1e-9).all()
+    assert (-online <= dense["max_discharge_kw"][: len(online)] + 1e-9).all()
+    limits = set(np.unique(dense["max_charge_kw"][dense["present"]]))
+    assert limits == {7.4, 11.0}  # both kinds of EV took part (the Peugeot's 7.4 kW, the others' 11)
+    csms = orjson.loads((tmp_path / "stack" / "csms_summary.json").read_bytes())
+    assert csms["limited"] == {} and summary["missed_setpoints"] == 0  # the agent already kept to every limit
+
+
 def test_the_ocpp_day_stays_in_lockstep_while_no_ev_is_connected(tmp_path, replay):
     """With no EV plugged in no charging profile paces the simulator, so it must wait for the agent's decision of
     each step: otherwise its clock runs ahead of the fleet telemetry and the agent rejects feed steps."""

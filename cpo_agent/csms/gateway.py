@@ -120,6 +120,8 @@ class EVSession:
     """The battery capacity the EV announced (DC parameters)."""
     id_token: str | None = None
     """The idToken the charge point presented for this transaction."""
+    soc_pct: float | None = None
+    """The last reported SoC: battery energy again once the EV announces its capacity."""
     authorized: bool = False
     """An accepted idToken authorized the session: only then does it get energy."""
 
@@ -598,7 +600,8 @@ class Gateway:
                 unit = (sample.get("unit_of_measure") or {}).get("unit", sample.get("unit", ""))
                 scale = 10.0 ** (sample.get("unit_of_measure") or {}).get("multiplier", 0)
                 if measurand == "SoC":
-                    session.energy_kwh = min(max(value, 0.0), 100.0) / 100.0 * capacity
+                    session.soc_pct = min(max(value, 0.0), 100.0)
+                    session.energy_kwh = session.soc_pct / 100.0 * capacity
                 elif measurand in ("Power.Active.Import", "Power.Active.Export"):
                     kw = value * scale / (1.0 if unit == "kW" else 1000.0)
                     if measurand.endswith("Import"):
@@ -637,6 +640,8 @@ class Gateway:
             session.energy_amount_kwh = float(amount) / 1000.0
         if dc.get("ev_energy_capacity") is not None:
             session.capacity_kwh = float(dc["ev_energy_capacity"]) / 1000.0
+            if session.soc_pct is not None:  # the SoC came first (TransactionEvent Started): its energy again
+                session.energy_kwh = session.soc_pct / 100.0 * session.capacity_kwh
 
     def next_transaction_number(self) -> int:
         """A fresh OCPP 1.6 transaction id."""
@@ -672,6 +677,9 @@ class Gateway:
         """The site's fleet at ``clock``'s step, from what the charge points reported."""
         n = self.charger_ids.size
         present, energy, steps_left = np.zeros(n, np.int64), np.zeros(n), np.zeros(n, np.int64)
+        ev = self.ev
+        capacity = np.full(n, ev.capacity_kwh)
+        max_charge, max_discharge = np.full(n, ev.max_charge_kw), np.full(n, ev.max_discharge_kw)
         step = timedelta(minutes=clock.step_minutes)
         day_end = clock.n_steps - clock.step % clock.n_steps
         arrivals, departures = [], []
@@ -687,9 +695,22 @@ class Gateway:
             # The boundary refused every implausible value; bounded again here so that no state a charge point
             # left behind can make the telemetry invalid for the whole site.
             present[charger] = 1
-            energy[charger] = float(np.clip(np.nan_to_num(session.energy_kwh), 0.0, self.ev.capacity_kwh))
+            # What the EV announced (NotifyEVChargingNeeds), within the EVSE's rating; the site's EV otherwise.
+            capacity[charger] = session.capacity_kwh or ev.capacity_kwh
+            announced_charge = session.max_charge_kw if session.max_charge_kw is not None else ev.max_charge_kw
+            announced_discharge = (
+                session.max_discharge_kw if session.max_discharge_kw is not None else ev.max_discharge_kw
+            )
+            max_charge[charger] = min(announced_charge, self.rating_kw)
+            max_discharge[charger] = min(announced_discharge, self.rating_kw)
+            energy[charger] = float(np.clip(np.nan_to_num(session.energy_kwh), 0.0, capacity[charger]))
             left = day_end if session.departure is None else round((session.departure - clock.time) / step)
             steps_left[charger] = min(max(int(left), 1), 10 * clock.n_steps)
+        uniform = bool(
+            np.all(capacity == ev.capacity_kwh)
+            and np.all(max_charge == ev.max_charge_kw)
+            and np.all(max_discharge == ev.max_discharge_kw)
+        )
         return FleetTelemetry(
             epoch=clock.epoch,
             step=clock.step,
@@ -704,6 +725,10 @@ class Gateway:
             departures=sorted(departures),
             step_minutes=clock.step_minutes,
             **asdict(self.ev),
+            # Per-EV fields only when some EV is not the site's (the homogeneous fleet's messages stay as they were).
+            ev_capacity_kwh=None if uniform else capacity,
+            ev_max_charge_kw=None if uniform else max_charge,
+            ev_max_discharge_kw=None if uniform else max_discharge,
         )
 
     def metered(self, clock: Clock) -> MeteredPower:

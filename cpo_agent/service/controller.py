@@ -296,7 +296,9 @@ class Controller:
         if feed is None:
             ev = physics.ev
             steps = exo.steps_left.clamp(min=1.0)
-            flat = (ev.desired_energy_kwh - energy).clamp(min=0.0) / (ev.efficiency * physics.dt_h * steps)
+            share = ev.desired_energy_kwh / ev.capacity_kwh
+            desired = share * (exo.capacity_kwh if exo.capacity_kwh is not None else ev.capacity_kwh)
+            flat = (desired - energy).clamp(min=0.0) / (ev.efficiency * physics.dt_h * steps)
             power, _ = physics.apply_setpoints(energy, flat, exo)
         else:
             action = self.policy.act(physics.observe(energy, exo))
@@ -352,4 +354,11 @@ def exogenous(fleet: FleetTelemetry, feed: FeedStep | None, n_buses: int) -> Exo
         "arriving": np.zeros((1, fleet.present.size)),
         "arrival_energy": np.zeros((1, fleet.present.size)),
     }
+    if fleet.ev_capacity_kwh is not None:  # a mixed fleet: each EV's battery and limits, as the environment's
+        assert fleet.ev_max_charge_kw is not None and fleet.ev_max_discharge_kw is not None
+        values |= {
+            "capacity_kwh": fleet.ev_capacity_kwh[None, :],
+            "max_charge_kw": fleet.ev_max_charge_kw[None, :],
+            "max_discharge_kw": fleet.ev_max_discharge_kw[None, :],
+        }
     return Exogenous(**{name: torch.as_tensor(value, dtype=torch.float64) for name, value in values.items()})

@@ -24,7 +24,7 @@ import time
 import uuid
 from collections import Counter
 from collections.abc import Iterable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from datetime import UTC, datetime, timedelta
 from pathlib import Path
 from types import ModuleType
@@ -179,6 +179,13 @@ class EmulatedChargePoint:
     """Requests the CSMS answered with a CALLERROR, by action."""
     clock: tuple[datetime, float] | None = None
     """The station's clock: the simulated time of its last report and when it made it (time.monotonic())."""
+    current_ev: EVParameters | None = None
+    """The EV at the port this step when it is not the fleet's ``ev`` (a mixed fleet)."""
+
+    @property
+    def battery(self) -> EVParameters:
+        """The connected EV's parameters (what it announces in NotifyEVChargingNeeds)."""
+        return self.current_ev or self.ev
 
     def clock_now(self) -> tuple[datetime, datetime]:
         """(the step of the last report, the station's clock now)."""
@@ -279,7 +286,7 @@ class EmulatedChargePoint:
         samples = [
             {"value": f"{max(last_power_kw, 0.0) * 1000.0:.1f}", "measurand": "Power.Active.Import", "unit": "W"},
             {"value": f"{self.energy_register_wh:.1f}", "measurand": "Energy.Active.Import.Register", "unit": "Wh"},
-            {"value": f"{100.0 * energy_kwh / self.ev.capacity_kwh:.6f}", "measurand": "SoC", "unit": "Percent"},
+            {"value": f"{100.0 * energy_kwh / self.battery.capacity_kwh:.6f}", "measurand": "SoC", "unit": "Percent"},
         ]
         meter = [{"timestamp": ocpp_timestamp(now), "sampled_value": samples}]
         await self.call(
@@ -333,7 +340,7 @@ class EmulatedChargePoint:
             },
             {"value": self.energy_register_wh, "measurand": "Energy.Active.Import.Register"},
             {
-                "value": 100.0 * energy_kwh / self.ev.capacity_kwh,
+                "value": 100.0 * energy_kwh / self.battery.capacity_kwh,
                 "measurand": "SoC",
                 "unit_of_measure": {"unit": "Percent"},
             },
@@ -416,7 +423,7 @@ class EmulatedChargePoint:
         )
 
     def _needs(self, energy_kwh: float, departure: datetime) -> dict[str, Any]:
-        ev = self.ev
+        ev = self.battery  # the EV now at the port: its own battery and limits in a mixed fleet
         wanted_wh = max(ev.desired_energy_kwh - energy_kwh, 0.0) * 1000.0
         max_current = round(ev.max_charge_kw * 1000.0 / DC_MAX_VOLTAGE_V)
         dc = {
@@ -486,6 +493,7 @@ class EmulatedSite:
         if unknown or not versions:
             raise ValueError(f"OCPP versions must be some of {', '.join(VERSIONS)}, got {list(versions)}")
         self.url, self.tls, self.step = url, client_tls(ca_file), timedelta(minutes=step_minutes)
+        self.ev = ev
         self.retry = retry or RetryBackOff()
         self.random = random.Random(0)  # the jitter, reproducible
         self.reconnections: Counter[int] = Counter()
@@ -532,6 +540,18 @@ class EmulatedSite:
         their connection try to reconnect first, `reconnect`)."""
         now = telemetry.time.astimezone(UTC)
         await asyncio.gather(*(self.reconnect(point, now=now) for point in self.points.values()))
+        if telemetry.ev_capacity_kwh is not None:  # a mixed fleet: each port's EV its own battery and limits
+            assert telemetry.ev_max_charge_kw is not None and telemetry.ev_max_discharge_kw is not None
+            share = self.ev.desired_energy_kwh / self.ev.capacity_kwh
+            for charger, point in self.points.items():
+                capacity = float(telemetry.ev_capacity_kwh[charger])
+                point.current_ev = replace(
+                    self.ev,
+                    capacity_kwh=capacity,
+                    desired_energy_kwh=share * capacity,
+                    max_charge_kw=float(telemetry.ev_max_charge_kw[charger]),
+                    max_discharge_kw=float(telemetry.ev_max_discharge_kw[charger]),
+                )
         arrivals = set(telemetry.arrivals)
         step_h = self.step.total_seconds() / 3600.0
         calls = []

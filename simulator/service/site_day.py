@@ -19,6 +19,11 @@ from simulator.scenario import Scenario
 log = logging.getLogger("simulator")
 
 
+def first_row(values: torch.Tensor | None) -> np.ndarray | None:
+    """The single scenario's row of a per-EV field, or None."""
+    return None if values is None else values[0].numpy()
+
+
 class SiteDay:
     """A batch-of-one `ChargingEnv` on one scenario, its clock offset, and the setpoints' bookkeeping."""
 
@@ -72,6 +77,10 @@ class SiteDay:
             departures=self.charger_ids[departed].tolist(),
             step_minutes=self.scenario.step_minutes,
             **asdict(self.scenario.ev),
+            # A mixed fleet's per-charger battery and limits (None for the homogeneous one).
+            ev_capacity_kwh=first_row(exo.capacity_kwh),
+            ev_max_charge_kw=first_row(exo.max_charge_kw),
+            ev_max_discharge_kw=first_row(exo.max_discharge_kw),
         )
 
     def check_setpoints(self, payload: bytes, rejected: Counter[str]) -> Setpoints | None:
