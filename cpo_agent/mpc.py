@@ -150,6 +150,7 @@ class MPCPolicy:
         h = max(1, min(self.config.horizon, day.n_steps - t))
         ev = day.ev
         chargers, arrivals, departures, energies, true_departure = [], [], [], [], np.zeros((h, self.n_chargers))
+        per_ev: list[tuple[float | None, float | None, float | None]] = []
         for s in day.sessions():
             if s.departure_step <= t or s.arrival_step >= t + h:
                 continue
@@ -158,7 +159,8 @@ class MPCPolicy:
             chargers.append(s.charger)
             arrivals.append(arrival)
             departures.append(min(s.departure_step - t, h))
-            energies.append(np.clip(energy, 0.0, ev.capacity_kwh))
+            energies.append(np.clip(energy, 0.0, s.capacity_kwh or ev.capacity_kwh))
+            per_ev.append((s.capacity_kwh, s.max_charge_kw, s.max_discharge_kw))
             inside = np.arange(arrival, min(s.departure_step - t, h))
             true_departure[inside, s.charger] = s.departure_step - t - inside  # steps left at each window step
         self._true_departure[row] = true_departure
@@ -173,6 +175,10 @@ class MPCPolicy:
             session_arrival=np.asarray(arrivals, dtype=np.int64),
             session_departure=np.asarray(departures, dtype=np.int64),
             session_energy_kwh=np.asarray(energies, dtype=float),
+            # each EV's own battery and limits, as its sessions carry them (the fleet's in a homogeneous one)
+            session_capacity_kwh=np.array([c[0] for c in per_ev], dtype=float),
+            session_max_charge_kw=np.array([c[1] for c in per_ev], dtype=float),
+            session_max_discharge_kw=np.array([c[2] for c in per_ev], dtype=float),
         )
         return window
 

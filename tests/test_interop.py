@@ -87,4 +87,5 @@ def test_strict_ocpp_rpc_stations_run_a_day_with_no_schema_failure_and_active_pr
         assert report["over_limit"] == 0 and 0 < report["max_abs_watts"] <= MAX_KW[report["protocol"]] * 1000
     csms = json.loads((tmp_path / "stack" / "csms_summary.json").read_text())
     assert all(key.split(":")[0] not in ("CP0007", "CP0009", "CP0011") for key in csms["refused_frames"]), csms
-    assert any(key.startswith("CP0007:ev_max") or key.startswith("CP0009:ev_max") for key in csms["limited"])
+    # The announced limits reached the agent with the fleet telemetry: it decided within them, nothing to cut.
+    assert not any(key.startswith(("CP0007:ev_max", "CP0009:ev_max")) for key in csms["limited"]), csms["limited"]

@@ -80,3 +80,16 @@ def test_full_discharge_means_each_evs_own_limit(days):
     exo = env.exo_now
     command = env.physics.command_kw(-torch.ones(len(mixed), CHARGERS, dtype=torch.float64), exo)
     torch.testing.assert_close(command, -exo.max_discharge_kw)
+
+
+def test_a_scenario_file_of_the_format_before_mixed_fleets_still_reads(days):
+    import json
+
+    _, (homogeneous, *_) = days
+    arrays = homogeneous.to_arrays()
+    for name in ("session_capacity_kwh", "session_max_charge_kw", "session_max_discharge_kw"):
+        del arrays[name]
+    meta = json.loads(bytes(arrays["meta"]).decode()) | {"version": 1}
+    arrays["meta"] = np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)
+    old = scenario.Scenario.from_arrays(arrays)
+    assert old.homogeneous and np.all(old.session_capacity_kwh == old.ev.capacity_kwh)

@@ -555,3 +555,39 @@ def test_the_1_6_profile_the_gateway_builds_validates_against_the_1_6_schema(iss
         payload = snake_to_camel_case(remove_nones(serialize_as_dict(request)))
         asyncio.run(validate_payload(Call("1", "SetChargingProfile", payload), "1.6"))
         assert payload["csChargingProfiles"]["transactionId"] == 17
+
+
+def test_the_evse_rating_is_asked_of_the_station_and_setpoints_stay_within_it(issued, tmp_path):
+    """After BootNotification the CSMS asks GetVariables EVSE.Power (MaxSet); a station rated 7.4 kW gets no more,
+    the emulated ones report their 22 kW, and one that answers with an error keeps the site's rating."""
+    boot = {"chargingStation": {"model": "m", "vendorName": "v"}, "reason": "PowerUp"}
+    started = {
+        "eventType": "Started", "timestamp": "2020-08-03T05:00:00.000Z", "triggerReason": "Authorized", "seqNo": 1,
+        "transactionInfo": {"transactionId": "rated"}, "idToken": {"idToken": "EV000005", "type": "ISO14443"},
+        "meterValue": [{"timestamp": "2020-08-03T05:00:00.000Z", "sampledValue": [{"value": 40.0, "measurand": "SoC"}]}],
+    }  # fmt: skip
+
+    async def scenario():
+        async with Harness(issued, tmp_path) as h:
+            cred = h.credentials[5]
+            async with open_as(h, cred.charge_point_id, basic(cred.charge_point_id, cred.password), "ocpp2.1") as ws:
+                await ws.send(json.dumps([2, "b", "BootNotification", boot]))
+                frames = [json.loads(await asyncio.wait_for(ws.recv(), 5)) for _ in range(2)]
+                ask = next(f for f in frames if f[0] == 2)
+                result = {"getVariableResult": [{"attributeStatus": "Accepted", "attributeValue": "7400",
+                          "component": {"name": "EVSE", "evse": {"id": 1}}, "variable": {"name": "Power"}}]}  # fmt: skip
+                await ws.send(json.dumps([3, ask[1], result]))
+                await ws.send(json.dumps([2, "s", "TransactionEvent", started]))
+                assert json.loads(await ws.recv())[0] == 3
+                step = asyncio.ensure_future(h.step(0, PRESENT, ENERGY, LEFT, [20.0] * N, arrivals=[0, 1, 2, 4]))
+                profile = json.loads(await asyncio.wait_for(ws.recv(), 5))
+                await ws.send(json.dumps([3, profile[1], {"status": "Accepted"}]))
+                await step
+            return h, ask, profile
+
+    h, ask, profile = asyncio.run(scenario())
+    assert ask[2] == "GetVariables" and ask[3]["getVariableData"][0]["variable"]["name"] == "Power"
+    assert h.gateway.ports[5].rating_kw == 7.4
+    assert all(h.gateway.ports[c].rating_kw == 22.0 for c in range(5))  # the emulated stations' own answer
+    period = profile[3]["chargingProfile"]["chargingSchedule"][0]["chargingSchedulePeriod"][0]
+    assert period["limit"] == 7400.0 and h.gateway.counts.limited[("CP0005", "evse_rating")] == 1

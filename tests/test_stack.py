@@ -716,7 +716,7 @@ def test_the_ocpp_day_stays_in_lockstep_while_no_ev_is_connected(tmp_path, repla
     _, day = replay
     arrays = day.to_arrays()
     late = arrays["session_arrival"] >= 16  # the first 16 steps without any EV
-    for name in ("session_charger", "session_arrival", "session_departure", "session_energy_kwh"):
+    for name in [name for name in arrays if name.startswith("session_")]:
         arrays[name] = arrays[name][late]
     quiet = scenario.Scenario.from_arrays(arrays)
     path = tmp_path / "quiet.npz"

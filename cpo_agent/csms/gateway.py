@@ -17,6 +17,7 @@ from __future__ import annotations
 import asyncio
 import base64
 import logging
+import math
 import time
 from collections import Counter
 from dataclasses import asdict, dataclass, field
@@ -28,7 +29,7 @@ import numpy as np
 from ocpp import v16, v21, v201
 from ocpp.exceptions import OCPPError
 from ocpp.messages import MessageType
-from ocpp.routing import on
+from ocpp.routing import after, on
 from ocpp.v16.enums import Action as Action16
 from ocpp.v21.enums import Action as Action21
 from ocpp.v201.enums import Action as Action201
@@ -135,6 +136,8 @@ class Port:
     connection: CsmsChargePoint | None = None
     websocket: ServerConnection | None = None
     """The open websocket of ``connection`` (to close it when the charge point connects again)."""
+    rating_kw: float | None = None
+    """The EVSE's rating as the station reports it (GetVariables EVSE.Power, MaxSet); None: the site's."""
     station_clock: tuple[datetime, float] | None = None
     """The charge point's own clock: its latest timestamp (or the currentTime it was told at boot) and when that
     arrived (time.monotonic()); profiles are anchored in this clock (`station_now`)."""
@@ -246,6 +249,12 @@ class CsmsHandlers:
             interval=self.gateway.heartbeat_interval_s,
             status="Accepted",
         )
+
+    @after("BootNotification")
+    def after_boot_notification(self, **_: Any) -> Any:
+        """Once the boot is answered: ask the station for its EVSE's rating (a coroutine the library runs on)."""
+        connection = self.port.connection  # this handler, typed as the gateway holds it
+        return None if connection is None else self.gateway.read_rating(self.port, connection)
 
     @on("Heartbeat", skip_schema_validation=True)
     def on_heartbeat(self, **_: Any) -> Any:
@@ -648,6 +657,29 @@ class Gateway:
         self._transaction_number += 1
         return self._transaction_number
 
+    async def read_rating(self, port: Port, handler: CsmsChargePoint) -> None:
+        """Ask a 2.x station for its EVSE's power rating (device model ``EVSE.Power``, attribute MaxSet, W) and
+        keep it when plausible (0 to the site's rating); a station that does not answer, or answers something
+        else, keeps the site's rating (counted: ``rating_unknown``)."""
+        cp_id = port.entry.charge_point_id
+        query = {"component": {"name": "EVSE", "evse": {"id": 1}}, "variable": {"name": "Power"},
+                 "attribute_type": "MaxSet"}  # fmt: skip
+        try:
+            answer = await handler.call(CALLS[handler.version].GetVariables(get_variable_data=[query]), suppress=False)
+            result = answer.get_variable_result[0]
+            watts = float(result["attribute_value"]) if result.get("attribute_status") == "Accepted" else None
+        except (OCPPError, TimeoutError, ConnectionClosed, TypeError, KeyError, IndexError, ValueError):
+            watts = None
+        if watts is not None and math.isfinite(watts) and 0 < watts <= self.rating_kw * 1000.0 + 1e-6:
+            port.rating_kw = watts / 1000.0
+            self.counts.requests[(cp_id, "GetVariables", "rating")] += 1
+        else:
+            self.counts.requests[(cp_id, "GetVariables", "rating_unknown")] += 1
+
+    def port_rating_kw(self, port: Port) -> float:
+        """The EVSE's rating: the station's own, else the site's."""
+        return port.rating_kw if port.rating_kw is not None else self.rating_kw
+
     def saw_meter_clock(self, port: Port, meter_value: list[dict[str, Any]]) -> None:
         """The latest timestamp of a meter value report is the station's clock too (1.6 reports only these
         while a transaction runs)."""
@@ -701,8 +733,8 @@ class Gateway:
             announced_discharge = (
                 session.max_discharge_kw if session.max_discharge_kw is not None else ev.max_discharge_kw
             )
-            max_charge[charger] = min(announced_charge, self.rating_kw)
-            max_discharge[charger] = min(announced_discharge, self.rating_kw)
+            max_charge[charger] = min(announced_charge, self.port_rating_kw(port))
+            max_discharge[charger] = min(announced_discharge, self.port_rating_kw(port))
             energy[charger] = float(np.clip(np.nan_to_num(session.energy_kwh), 0.0, capacity[charger]))
             left = day_end if session.departure is None else round((session.departure - clock.time) / step)
             steps_left[charger] = min(max(int(left), 1), 10 * clock.n_steps)
@@ -755,8 +787,9 @@ class Gateway:
             if power_kw != 0.0:
                 self.counts.limited[(cp_id, "not_authorized")] += 1
             return 0.0
+        rating = self.port_rating_kw(port)
         limits = (
-            ("evse_rating", -self.rating_kw, self.rating_kw),
+            ("evse_rating", -rating, rating),
             ("ev_max_charge", -np.inf, session.max_charge_kw if session.max_charge_kw is not None else np.inf),
             (
                 "ev_max_discharge",

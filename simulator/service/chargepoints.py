@@ -119,11 +119,29 @@ class SiteChargePoint:
         return RESULTS[emulated.version].SetChargingProfile(status="Accepted" if watts is not None else "Rejected")
 
 
-class Site201(SiteChargePoint, v201.ChargePoint):
+class DeviceModel:
+    """The one variable of a 2.x station's device model the CSMS asks for: its EVSE's power rating."""
+
+    emulated: EmulatedChargePoint
+
+    @on("GetVariables", skip_schema_validation=True)
+    def on_get_variables(self, get_variable_data: list[dict[str, Any]], **_: Any) -> Any:
+        results = []
+        for query in get_variable_data:
+            known = query["component"]["name"] == "EVSE" and query["variable"]["name"] == "Power"
+            result = {"attribute_status": "Accepted" if known else "UnknownVariable", **{k: query[k] for k in
+                      ("component", "variable")}}  # fmt: skip
+            if known:
+                result["attribute_value"] = f"{self.emulated.ev.max_charge_kw * 1000.0:.0f}"
+            results.append(result)
+        return RESULTS[self.emulated.version].GetVariables(get_variable_result=results)
+
+
+class Site201(DeviceModel, SiteChargePoint, v201.ChargePoint):
     """An OCPP 2.0.1 charge point (charging only)."""
 
 
-class Site21(SiteChargePoint, v21.ChargePoint):
+class Site21(DeviceModel, SiteChargePoint, v21.ChargePoint):
     """An OCPP 2.1 charge point with bidirectional power transfer."""
 
 

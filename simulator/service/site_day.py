@@ -5,7 +5,7 @@ from __future__ import annotations
 import logging
 from collections import Counter
 from collections.abc import Iterable, Mapping
-from dataclasses import asdict, replace
+from dataclasses import asdict
 
 import numpy as np
 import pandas as pd
@@ -151,11 +151,4 @@ class SiteDay:
 def without_ports(scenario: Scenario, chargers: Iterable[int]) -> Scenario:
     """The scenario with no EV sessions at ``chargers`` (ports left to external charge points)."""
     drop = np.isin(scenario.session_charger, list(chargers))
-    keep = ~drop
-    return replace(
-        scenario,
-        session_charger=scenario.session_charger[keep],
-        session_arrival=scenario.session_arrival[keep],
-        session_departure=scenario.session_departure[keep],
-        session_energy_kwh=scenario.session_energy_kwh[keep],
-    )
+    return scenario.with_sessions([s for s, gone in zip(scenario.sessions(), drop, strict=True) if not gone])
