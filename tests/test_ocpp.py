@@ -564,7 +564,8 @@ def test_the_evse_rating_is_asked_of_the_station_and_setpoints_stay_within_it(is
     started = {
         "eventType": "Started", "timestamp": "2020-08-03T05:00:00.000Z", "triggerReason": "Authorized", "seqNo": 1,
         "transactionInfo": {"transactionId": "rated"}, "idToken": {"idToken": "EV000005", "type": "ISO14443"},
-        "meterValue": [{"timestamp": "2020-08-03T05:00:00.000Z", "sampledValue": [{"value": 40.0, "measurand": "SoC"}]}],
+        "meterValue": [{"timestamp": "2020-08-03T05:00:00.000Z",
+                        "sampledValue": [{"value": 40.0, "measurand": "SoC"}]}],
     }  # fmt: skip
 
     async def scenario():
@@ -574,8 +575,9 @@ def test_the_evse_rating_is_asked_of_the_station_and_setpoints_stay_within_it(is
                 await ws.send(json.dumps([2, "b", "BootNotification", boot]))
                 frames = [json.loads(await asyncio.wait_for(ws.recv(), 5)) for _ in range(2)]
                 ask = next(f for f in frames if f[0] == 2)
-                result = {"getVariableResult": [{"attributeStatus": "Accepted", "attributeValue": "7400",
-                          "component": {"name": "EVSE", "evse": {"id": 1}}, "variable": {"name": "Power"}}]}  # fmt: skip
+                rating = {"attributeStatus": "Accepted", "attributeValue": "7400",
+                          "component": {"name": "EVSE", "evse": {"id": 1}}, "variable": {"name": "Power"}}  # fmt: skip
+                result = {"getVariableResult": [rating]}
                 await ws.send(json.dumps([3, ask[1], result]))
                 await ws.send(json.dumps([2, "s", "TransactionEvent", started]))
                 assert json.loads(await ws.recv())[0] == 3
