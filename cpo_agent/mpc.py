@@ -72,9 +72,15 @@ class MPCPolicy:
         started = time.perf_counter()
         obs = observation.detach().to(torch.float64).numpy()
         powers = np.stack([self._decide(row, obs[row]) for row in range(obs.shape[0])])
-        self.t += 1
         ev = self.config.ev
-        limits = np.where(powers >= 0, ev.max_charge_kw, ev.max_discharge_kw)
+        if self.scenarios is not None:  # the perfect forecast knows each EV's own limits
+            dense = [day.dense_sessions() for day in self.scenarios]
+            charge = np.stack([d["max_charge_kw"][self.t] for d in dense])
+            discharge = np.stack([d["max_discharge_kw"][self.t] for d in dense])
+            limits = np.where(powers >= 0, charge, discharge)
+        else:  # the observation alone: the fleet's limits (a mixed fleet's own are not in eq. 14's state)
+            limits = np.where(powers >= 0, ev.max_charge_kw, ev.max_discharge_kw)
+        self.t += 1
         actions = np.clip(np.divide(powers, limits, out=np.zeros_like(powers), where=limits > 0), -1.0, 1.0)
         self.decision_times_s.append(time.perf_counter() - started)
         return torch.as_tensor(actions, dtype=observation.dtype)
@@ -155,7 +161,8 @@ class MPCPolicy:
             if s.departure_step <= t or s.arrival_step >= t + h:
                 continue
             arrival = max(s.arrival_step - t, 0)
-            energy = s.arrival_energy_kwh if s.arrival_step >= t else float(soc[s.charger]) * ev.capacity_kwh
+            own = s.capacity_kwh or ev.capacity_kwh
+            energy = s.arrival_energy_kwh if s.arrival_step >= t else float(soc[s.charger]) * own
             chargers.append(s.charger)
             arrivals.append(arrival)
             departures.append(min(s.departure_step - t, h))

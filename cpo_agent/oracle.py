@@ -88,7 +88,8 @@ def _replay(feeder: Feeder, scenario: Scenario, power_kw: np.ndarray) -> tuple[f
     """Simulated total reward, the port powers the simulator applied and the voltages it saw."""
     env = ChargingEnv(feeder, n_chargers=scenario.n_chargers)
     env.reset([scenario])
-    limits = np.where(power_kw >= 0, scenario.ev.max_charge_kw, scenario.ev.max_discharge_kw)
+    dense = scenario.dense_sessions()  # each EV's own limits (the fleet's for a homogeneous one)
+    limits = np.where(power_kw >= 0, dense["max_charge_kw"], dense["max_discharge_kw"])
     actions = np.clip(np.divide(power_kw, limits, out=np.zeros_like(power_kw), where=limits > 0), -1, 1)
     applied, voltages, total = [], [], 0.0
     for t in range(scenario.n_steps):
@@ -190,11 +191,17 @@ def _solve_lp(
     arrival_energy = np.zeros(n_pairs)
     lower_energy = np.zeros(n_pairs)
     previous = -np.ones(n_pairs, dtype=np.int64)
+    # Each pair's EV: its battery and limits (all the fleet's in a homogeneous scenario).
+    capacity = np.full(n_pairs, ev.capacity_kwh)
+    max_charge, max_discharge = np.full(n_pairs, ev.max_charge_kw), np.full(n_pairs, ev.max_discharge_kw)
     for s in sessions:
         ks = k_of[s.arrival_step : s.departure_step, s.charger]
         previous[ks[1:]] = ks[:-1]
         arrival_energy[ks[0]] = s.arrival_energy_kwh
         lower_energy[ks] = min(ev.min_energy_kwh, s.arrival_energy_kwh)
+        capacity[ks] = s.capacity_kwh if s.capacity_kwh is not None else ev.capacity_kwh
+        max_charge[ks] = s.max_charge_kw if s.max_charge_kw is not None else ev.max_charge_kw
+        max_discharge[ks] = s.max_discharge_kw if s.max_discharge_kw is not None else ev.max_discharge_kw
 
     price_ch = scenario.price_charge_eur_mwh / 1000
     price_dis = scenario.price_discharge_eur_mwh / 1000
@@ -210,10 +217,10 @@ def _solve_lp(
         cost[s_block:] = config.shortfall_weight
     lower = np.zeros(n_cols)
     upper = np.full(n_cols, highspy.kHighsInf)
-    upper[c0 : c0 + n_pairs] = ev.max_charge_kw
-    upper[d0 : d0 + n_pairs] = ev.max_discharge_kw
+    upper[c0 : c0 + n_pairs] = max_charge
+    upper[d0 : d0 + n_pairs] = max_discharge
     lower[e0 : e0 + n_pairs] = lower_energy
-    upper[e0 : e0 + n_pairs] = ev.capacity_kwh
+    upper[e0 : e0 + n_pairs] = capacity
     lower[x_block:u_block] = -highspy.kHighsInf
 
     rows, cols, vals, row_lo, row_hi = [], [], [], [], []
@@ -261,7 +268,7 @@ def _solve_lp(
         j = np.arange(n_short)
         rows += [row + j, row + j]
         cols += [s_block + j, e0 + near]
-        vals += [np.ones(n_short), np.full(n_short, 1.0 / ev.capacity_kwh)]
+        vals += [np.ones(n_short), 1.0 / capacity[near]]
         row_lo.append(np.full(n_short, target))
     else:
         # Departure shortfall: s_j + e_last >= E*.
@@ -270,7 +277,7 @@ def _solve_lp(
         rows += [row + j, row + j]
         cols += [s_block + j, e0 + last]
         vals += [np.ones(n_short), np.ones(n_short)]
-        row_lo.append(np.full(n_short, ev.desired_energy_kwh))
+        row_lo.append(ev.desired_energy_kwh / ev.capacity_kwh * capacity[last])  # the same share of each battery
     row_hi.append(np.full(n_short, highspy.kHighsInf))
     row += n_short
 
@@ -346,12 +353,14 @@ class OraclePolicy:
             self.schedules.append(solve_scenario(self.feeder, day, self.config, initial_kw=initial))
             self.solve_times_s.append(time.perf_counter() - started)
         self.lp_rewards = [s.lp_reward for s in self.schedules]
-        self.max_charge_kw, self.max_discharge_kw = scenarios[0].ev.max_charge_kw, scenarios[0].ev.max_discharge_kw
+        dense = [day.dense_sessions() for day in scenarios]  # each EV's own limits, per step and port
+        self.max_charge_kw = np.stack([d["max_charge_kw"] for d in dense])
+        self.max_discharge_kw = np.stack([d["max_discharge_kw"] for d in dense])
         self.t = 0
 
     def act(self, observation: torch.Tensor) -> torch.Tensor:
         """The planned powers of the current step as normalised actions."""
         powers = np.stack([s.power_kw[self.t] for s in self.schedules])
+        limits = np.where(powers >= 0, self.max_charge_kw[:, self.t], self.max_discharge_kw[:, self.t])
         self.t += 1
-        limits = np.where(powers >= 0, self.max_charge_kw, self.max_discharge_kw)
         return torch.as_tensor(np.clip(powers / limits, -1, 1), dtype=observation.dtype)

@@ -93,3 +93,20 @@ def test_a_scenario_file_of_the_format_before_mixed_fleets_still_reads(days):
     arrays["meta"] = np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)
     old = scenario.Scenario.from_arrays(arrays)
     assert old.homogeneous and np.all(old.session_capacity_kwh == old.ev.capacity_kwh)
+
+
+@pytest.mark.slow
+def test_the_reward_exact_oracle_stays_above_the_heuristics_on_a_mixed_fleet():
+    """The LP bounds each pair by its own EV's battery and limits, so the bound still holds and the LP still
+    predicts the replay."""
+    from cpo_agent.evaluation import evaluate_policy
+
+    grid = feeders.load("34bus")
+    day = scenario.generate(grid, seed=41, n_chargers=CHARGERS, fleet="mixed")
+    rows = {}
+    for name in ("oracle", "cafap", "no_charging", "discharge_all"):
+        policy = load_policy(name, feeder=grid, n_chargers=CHARGERS)
+        rows[name] = evaluate_policy(policy, grid, [day], batch_size=1).scenarios[0]
+    oracle = rows.pop("oracle")
+    assert all(oracle["total_reward"] >= row["total_reward"] - 1e-6 for row in rows.values()), rows
+    assert oracle["lp_reward"] == pytest.approx(oracle["total_reward"], rel=0.01)
