@@ -38,9 +38,11 @@ IntArray = Annotated[np.ndarray, PlainValidator(_int_array)]
 FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
 SetpointsSource = Literal["agent", "idle_fallback"]
 """Where a step's powers came from: the agent's setpoints, or the chargers idling without them."""
-Mode = Literal["normal", "stale_feed", "safe_fallback", "grid_safe"]
+Mode = Literal["normal", "stale_feed", "safe_fallback", "grid_safe", "chargers_unreachable"]
 """How the agent decided a step: with that step's feed, with an older feed, with the safe fallback (no usable
-feed), or grid_safe: the safe fallback because the DSO's topology changed and the policy does not fit it."""
+feed), grid_safe: the safe fallback because the DSO's topology changed and the policy does not fit it, or
+chargers_unreachable: the service that reaches the chargers (CSMS or simulator) is gone, so nothing is steered
+(0 kW everywhere) and the step is only paced."""
 
 
 class Message(BaseModel):

@@ -338,7 +338,7 @@ class LocalStack:
             for service in list(self.processes):
                 self.check_running(service)
             try:
-                if self.get_json("/health").get("status") == "ok":
+                if self.get_json("/health").get("status") in ("ok", "degraded"):  # degraded: no chargers yet
                     return
             except (urllib.error.URLError, ConnectionError, TimeoutError):
                 pass

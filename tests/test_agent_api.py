@@ -41,7 +41,7 @@ def agent():
 
 def test_health(agent):
     *_, client = agent
-    assert client.get("/health").json() == {"status": "ok"}
+    assert client.get("/health").json() == {"status": "ok", "reasons": []}
 
 
 def test_latest_setpoints_is_404_with_a_reason_then_the_decision(agent):
@@ -198,3 +198,17 @@ def test_the_api_is_read_only(agent):
     ):
         for method in ("post", "put", "delete", "patch"):
             assert getattr(client, method)(path).status_code == 405, (method, path)
+
+
+def test_health_is_degraded_and_the_mode_says_so_while_the_chargers_are_unreachable(agent):
+    controller, *_, client = agent
+    controller.set_charger_link(True)
+    controller.set_charger_link(False)
+    try:
+        assert client.get("/health").json() == {"status": "degraded", "reasons": ["chargers_unreachable"]}
+        status = client.get("/status").json()
+        assert status["mode"] == "chargers_unreachable" and status["charger_link"] is False
+        assert status["charger_link_outages"] == 1
+    finally:
+        controller.set_charger_link(True)
+    assert client.get("/health").json()["status"] == "ok"

@@ -953,26 +953,38 @@ def test_a_site_of_mixed_ocpp_versions_runs_the_day_steered_in_every_version(tmp
 
 
 def test_a_killed_csms_is_restarted_by_the_supervisor_and_the_charge_points_reconnect(tmp_path, replay):
-    """kill -9 of the CSMS mid-day: the supervisor restarts it after its back-off, the emulated stations reconnect
-    with OCPP's back-off (no second BootNotification), and the day completes instead of ending."""
+    """kill -9 of the CSMS mid-day: the agent sees its chargers unreachable (its mode, /health degraded) and keeps
+    pacing the day at 0 kW; the supervisor restarts the CSMS after its back-off, the emulated stations reconnect
+    with OCPP's back-off (no second BootNotification), the agent is back to normal, and the day completes."""
     import os
 
     from services.stack import RestartPolicy
 
     path, day = replay
-    config = stack_config(tmp_path, path, chargers_via="ocpp", csms_port=free_port(), step_seconds=0.15)
-    with LocalStack(config, restart=RestartPolicy(first_backoff_s=0.2)) as stack:
+    config = stack_config(tmp_path, path, chargers_via="ocpp", csms_port=free_port(), step_seconds=0.4)
+    with LocalStack(config, restart=RestartPolicy(first_backoff_s=1.5)) as stack:
         stack.start_all()
         deadline = time.monotonic() + 120
         while stack.get_json("/status")["step"] < 12:
             assert time.monotonic() < deadline
             time.sleep(0.1)
         os.kill(stack.processes["csms"].pid, signal.SIGKILL)
+        while stack.get_json("/status")["mode"] != "chargers_unreachable":
+            assert time.monotonic() < deadline, "the agent did not notice"
+            stack.supervise()
+            time.sleep(0.1)
+        health = stack.get_json("/health")
         summary = stack.wait_simulator(timeout_s=300)
+        status = stack.get_json("/status")
         for service in ("csms", "cpo_agent", "dso_feed", "router"):
             stack.check_running(service)
     assert summary["restarts"] == {"csms": 1}
-    assert summary["steps"] == day.n_steps and summary["missed_setpoints"] <= 3
+    assert health == {"status": "degraded", "reasons": ["chargers_unreachable"]}
+    assert status["mode"] == "normal" and status["charger_link"] and status["charger_link_outages"] == 1
+    assert status["decisions"].get("chargers_unreachable", 0) >= 1  # the outage's steps, paced at 0 kW
+    # The outage lasts the back-off and a CSMS start, about 3 s or 8 steps at this pace: no profile reaches the
+    # chargers meanwhile (they idle at 0 kW), and the steps go on at their pace instead of waiting 2 s each.
+    assert summary["steps"] == day.n_steps and summary["missed_setpoints"] <= 10
     simulator_log = (tmp_path / "stack" / "simulator.log").read_text()
     assert simulator_log.count(" reconnected") == CHARGERS  # every emulated station is back
     csms = orjson.loads((tmp_path / "stack" / "csms_summary.json").read_bytes())  # the restarted CSMS's own

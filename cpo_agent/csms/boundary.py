@@ -231,15 +231,19 @@ class Plausibility:
         self.registers_wh: dict[str, float] = {}
         """The last accepted Energy.Active.Import.Register per transaction id [Wh]."""
 
-    def check(self, action: str, payload: dict[str, Any], *, now: datetime, unique_id: str) -> float | None:
+    def check(self, action: str, payload: dict[str, Any], *, now: datetime | None, unique_id: str) -> float | None:
         """Raise `Refusal` for an implausible value; returns the frame's highest energy register [Wh] when it
-        carries one (to `accept_register` once the frame is handled)."""
+        carries one (to `accept_register` once the frame is handled). ``now``: the CSMS's clock, None while it
+        does not know the time yet (a CSMS restarted mid-day, before the next clock message): timestamps are then
+        checked for their form only."""
 
         def refuse(reason: str, description: str) -> Refusal:
             return Refusal("PropertyConstraintViolation", description, reason=reason, unique_id=unique_id)
 
         for name, text in _timestamps(action, payload):
             moment = _timestamp(text, name, refuse)
+            if now is None:
+                continue
             if name == "departureTime":
                 if not now - PAST_WINDOW <= moment <= now + DEPARTURE_WINDOW:
                     raise refuse("implausible_timestamp", f"{name} {text} is not within 14 days of {now:%Y-%m-%d}")

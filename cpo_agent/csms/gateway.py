@@ -90,6 +90,11 @@ class SimulatedClock:
         self._base, self._base_at = clock.time.astimezone(UTC), time.monotonic()
         self._step = timedelta(minutes=clock.step_minutes)
 
+    @property
+    def knows_time(self) -> bool:
+        """Whether a clock message came (before it, `now` is the configured start, a guess after a restart)."""
+        return self._base_at is not None
+
     def now(self) -> datetime:
         if self._base is None:
             return datetime.now(UTC)
@@ -521,9 +526,8 @@ class Gateway:
                         unique_id=frame.unique_id,
                     )
                 check_schema(frame, version=handler.version)
-                register = self.plausibility.check(
-                    frame.action, frame.payload, now=self.clock.now(), unique_id=frame.unique_id
-                )
+                now = self.clock.now() if self.clock.knows_time else None
+                register = self.plausibility.check(frame.action, frame.payload, now=now, unique_id=frame.unique_id)
         except Refusal as refusal:
             self.counts.rejected[(cp_id, refusal.reason)] += 1
             if frame is not None and frame.message_type == MessageType.Call:

@@ -98,6 +98,10 @@ class Controller:
         self.topology_change: str | None = None
         """Why the DSO's current topology is not the policy's (a switching operation), or None."""
         self.started = time.monotonic()
+        self.charger_link: bool | None = None
+        """Whether the service that reaches the chargers (CSMS or simulator) is alive (its liveliness token); None
+        until the first look (at start it may not be up yet: that is no outage)."""
+        self.charger_link_outages = 0
 
     # ---- inputs ----------------------------------------------------------------------------------------------
     def receive(self, received: Received) -> None:
@@ -124,7 +128,11 @@ class Controller:
         feed = codec.decode(received.payload, FeedStep)
         if feed.feeder != self.feeder.name or feed.load_kw.size != self.feeder.n_buses:
             raise codec.MessageError("wrong_shape", f"feed for {feed.feeder} with {feed.load_kw.size} buses")
-        reason = self.feed_window.check(feed.epoch, feed.step, around=self.fleet_window)
+        # Judged around the fleet telemetry's clock; while the chargers are unreachable no fleet comes, so the
+        # feed (the simulated clock's other voice) is judged on its own and paces the outage's decisions.
+        reason = self.feed_window.check(
+            feed.epoch, feed.step, around=self.fleet_window if self.charger_link is not False else None
+        )
         if reason is not None:
             raise codec.MessageError(
                 reason, f"feed step {feed.step} of {feed.epoch} (fleet at {self.fleet_window.last})"
@@ -211,9 +219,34 @@ class Controller:
             )
         self.topology_verified = True
 
+    def set_charger_link(self, alive: bool) -> None:
+        """The liveliness of the charger link (`cpo_agent.service.main` polls it): logged when it changes."""
+        with self.lock:
+            if alive == self.charger_link:
+                return
+            first, self.charger_link = self.charger_link is None, alive
+            if first:
+                return
+            self.charger_link_outages += not alive
+        if alive:
+            log.warning("the chargers are reachable again: normal decisions")
+        else:
+            log.warning("the chargers are unreachable (their service's liveliness token is gone): chargers_unreachable")
+
+    def _unreachable_feed(self) -> FeedStep | None:
+        """With the charger link down, the newest feed step not decided yet (the step to pace), else None."""
+        if self.charger_link is not False or self.pending is not None or self.last_feed is None:
+            return None
+        last = self.last_feed
+        latest = self.latest
+        decided = latest is not None and (latest.epoch, latest.step) >= (last.epoch, last.step)
+        return None if decided else last
+
     # ---- decisions -------------------------------------------------------------------------------------------
     def ready(self, now: float) -> bool:
         with self.lock:
+            if self._unreachable_feed() is not None:
+                return True
             return self.pending is not None and (
                 (self.pending.epoch, self.pending.step) in self.feeds or now >= self.pending_deadline
             )
@@ -222,7 +255,35 @@ class Controller:
         with self.lock:
             return 0.2 if self.pending is None else max(0.0, min(0.2, self.pending_deadline - now))
 
+    def decide_unreachable(self, feed: FeedStep) -> Setpoints:
+        """A step while the chargers cannot be reached: 0 kW everywhere (nothing can be steered), published so
+        that whatever waits for the step's decision (the simulator's pace) goes on; counted as its mode."""
+        message = Setpoints(
+            epoch=feed.epoch,
+            step=feed.step,
+            time=feed.time,
+            site=self.keys.site,
+            charger_ids=self.charger_ids.tolist(),
+            power_kw=[0.0] * self.n_chargers,
+            mode="chargers_unreachable",
+            policy=self.policy.name,
+            decision_ms=0.0,
+            published_ns=time.time_ns(),
+        )
+        with self.lock:
+            self.latest = message
+            self.last_decided_step = feed.step
+            self.modes["chargers_unreachable"] += 1
+            # The clock moved on without fleet telemetry: the fleet's window follows, so the telemetry of the
+            # step the link comes back at is accepted (else it would look like a jump and be refused for good).
+            self.fleet_window.check(feed.epoch, feed.step)
+        return message
+
     def decide(self) -> Setpoints:
+        with self.lock:
+            unreachable = self._unreachable_feed()
+        if unreachable is not None:
+            return self.decide_unreachable(unreachable)
         with self.lock:
             fleet = self.pending
             assert fleet is not None
@@ -314,7 +375,11 @@ class Controller:
             decisions = np.array(self.decision_ms) if self.decision_ms else np.zeros(1)
             return {
                 "step": self.last_decided_step,
-                "mode": self.latest.mode if self.latest is not None else "waiting",
+                "mode": "chargers_unreachable"
+                if self.charger_link is False
+                else (self.latest.mode if self.latest is not None else "waiting"),
+                "charger_link": self.charger_link is not False,
+                "charger_link_outages": self.charger_link_outages,
                 "decisions": dict(self.modes),
                 "latency_ms": {
                     "last_decision": float(decisions[-1]),

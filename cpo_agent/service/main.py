@@ -102,6 +102,10 @@ def run(settings: AgentSettings, stop: threading.Event) -> None:
         setpoints_size = 24 * settings.chargers + 256
         steered = "csms" if settings.chargers_via == "ocpp" else "simulator"  # who subscribes to the setpoints
         session.warm_when_alive(keys.setpoints, token=keys.alive(steered), size=setpoints_size, stop=stop)
+        watch = threading.Thread(
+            target=watch_charger_link, args=(session, controller, keys.alive(steered), stop), daemon=True
+        )
+        watch.start()
         log.info(
             "running %s for %s/%d chargers; status on http://%s:%d/status",
             info["name"],
@@ -121,6 +125,17 @@ def run(settings: AgentSettings, stop: threading.Event) -> None:
             server.should_exit = True
             http.join(timeout=5)
     log.info("stopped at step %d", controller.last_decided_step)
+
+
+def watch_charger_link(session: ZenohSession, controller: Controller, token: str, stop: threading.Event) -> None:
+    """Poll the liveliness token of the service that reaches the chargers (the CSMS on the OCPP path, the
+    simulator on the direct one) about once a second; a token gone is the mode ``chargers_unreachable``."""
+    while not stop.is_set():
+        try:
+            controller.set_charger_link(session.alive(token, timeout_s=0.5))
+        except Exception:  # a session closing at shutdown: nothing to report
+            return
+        stop.wait(0.5)
 
 
 def main() -> None:

@@ -10,7 +10,10 @@ from services.schemas import Mode
 
 
 class Health(BaseModel):
-    status: Literal["ok"] = Field(description="Always ok while the agent's HTTP server answers.")
+    status: Literal["ok", "degraded"] = Field(
+        description="ok, or degraded while the chargers cannot be reached (the HTTP server answers either way)."
+    )
+    reasons: list[str] = Field(default_factory=list, description="Why degraded (empty when ok).")
 
 
 class PolicyInfo(BaseModel):
@@ -60,6 +63,10 @@ class Status(BaseModel):
     rejected_total: int = Field(description="All rejected messages.")
     input_age_s: dict[str, float] = Field(description="Seconds since the newest feed, fleet, voltages, topology.")
     topology_verified: bool = Field(description="Whether the DSO's topology matches the policy's feeder.")
+    charger_link: bool = Field(
+        default=True, description="Whether the service that reaches the chargers (CSMS or simulator) is alive."
+    )
+    charger_link_outages: int = Field(default=0, description="Times the charger link was lost.")
     topology_change: str | None = Field(
         description="How the DSO's topology differs from the policy's since a switching operation (grid_safe mode)."
     )

@@ -88,6 +88,8 @@ def build_app(controller: Controller, policy_info: dict[str, Any]) -> FastAPI:
 
     @router.get("/health")
     def health() -> Health:
+        if controller.charger_link is False:
+            return Health(status="degraded", reasons=["chargers_unreachable"])
         return Health(status="ok")
 
     @router.get("/status")
