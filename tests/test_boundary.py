@@ -48,7 +48,9 @@ def gateway(n=3):
     clock = SimulatedClock(START, step_seconds=0)
     tokens = Path(tempfile.mkdtemp()) / "id_tokens.json"
     write_tokens(tokens, {"EV-GOOD": TokenEntry("ISO14443", "Accepted", STAMP)})
-    return Gateway(registry, site="s", charger_bus=np.arange(n) + 1, ev=EV, clock=clock, id_tokens=IdTokenList(tokens))
+    gw = Gateway(registry, site="s", charger_bus=np.arange(n) + 1, ev=EV, clock=clock, id_tokens=IdTokenList(tokens))
+    gw.on_clock(clock_at())  # the CSMS knows the time (a first clock message came)
+    return gw
 
 
 def connect(gw, charger, version="ocpp2.1"):
@@ -153,6 +155,19 @@ def test_each_rule_answers_with_the_code_ocpp_j_names_and_counts_the_reason(fram
     if reason is not None:
         assert gw.counts.rejected == {("CP0000", reason): 1}
     assert gw.ports[0].session is None  # nothing refused reached a handler
+
+
+def test_a_csms_that_does_not_know_the_time_yet_checks_timestamps_for_form_only():
+    """Restarted mid-day, before its first clock message, the CSMS's clock is only the replay's start: a station's
+    current timestamp must not be refused as implausible then (its form still is checked)."""
+    registry = {"CP0000": RegistryEntry(0, "CP0000", "salt", "x")}
+    gw = Gateway(registry, site="s", charger_bus=np.arange(1) + 1, ev=EV, clock=SimulatedClock(START, step_seconds=0))
+    handler, socket = connect(gw, 0)
+    later = (START + timedelta(hours=9)).isoformat().replace("+00:00", "Z")
+    status = {"timestamp": later, "connectorStatus": "Occupied", "evseId": 1, "connectorId": 1}
+    assert send(gw, handler, socket, [2, "a", "StatusNotification", status])[0][0] == 3
+    status["timestamp"] = "yesterday"
+    assert send(gw, handler, socket, [2, "b", "StatusNotification", status])[0][2] == "PropertyConstraintViolation"
 
 
 def test_a_2_0_1_connection_does_not_know_the_2_1_message_types():
