@@ -96,27 +96,7 @@ class SiteChargePoint:
     @on("SetChargingProfile", skip_schema_validation=True)  # test equipment: the CSMS's profiles are schema-checked
     # in its tests; what matters here is what the gateway does
     async def on_set_charging_profile(self, evse_id: int, charging_profile: dict[str, Any], **_: Any) -> Any:
-        emulated = self.emulated
-        schedule = charging_profile["charging_schedule"]
-        schedule = schedule[0] if isinstance(schedule, list) else schedule
-        start = parse_ocpp_timestamp(schedule["start_schedule"])
-        period = schedule["charging_schedule_period"][0]
-        accepted = (
-            not emulated.rejects_profiles
-            and charging_profile.get("charging_profile_purpose") == "TxProfile"
-            and charging_profile.get("charging_profile_kind") == "Absolute"
-            and schedule.get("charging_rate_unit") == "W"
-            and charging_profile.get("transaction_id") == emulated.transaction_id
-        )
-        watts = period.get("setpoint", period.get("limit")) if accepted else None
-        if watts is not None and watts < 0 and not emulated.bidirectional:
-            watts = None  # a unidirectional charge point cannot discharge: it refuses the profile
-        # Applied only while active in the station's own clock: the simulated time of its last report, advanced by
-        # the wall time since (a real station's clock runs at wall rate after it was set).
-        step, now = emulated.clock_now()
-        active = start <= now < start + timedelta(seconds=float(schedule.get("duration", 0)))
-        await emulated.inbox.put(emulated.credentials.charger_id, Received(watts, active, step))
-        return RESULTS[emulated.version].SetChargingProfile(status="Accepted" if watts is not None else "Rejected")
+        return await self.emulated.take_profile(charging_profile)
 
 
 class DeviceModel:
@@ -152,23 +132,7 @@ class Site16(v16.ChargePoint):
 
     @on("SetChargingProfile", skip_schema_validation=True)
     async def on_set_charging_profile(self, connector_id: int, cs_charging_profiles: dict[str, Any], **_: Any) -> Any:
-        emulated, profile = self.emulated, cs_charging_profiles
-        schedule = profile["charging_schedule"]
-        start = parse_ocpp_timestamp(schedule["start_schedule"])
-        accepted = (
-            not emulated.rejects_profiles
-            and profile.get("charging_profile_purpose") == "TxProfile"
-            and profile.get("charging_profile_kind") == "Absolute"
-            and schedule.get("charging_rate_unit") == "W"
-            and str(profile.get("transaction_id")) == emulated.transaction_id
-        )
-        watts = schedule["charging_schedule_period"][0]["limit"] if accepted else None
-        if watts is not None and watts < 0:
-            watts = None  # a 1.6 station here does not discharge: it refuses a negative limit
-        step, now = emulated.clock_now()
-        active = start <= now < start + timedelta(seconds=float(schedule.get("duration", 0)))
-        await emulated.inbox.put(emulated.credentials.charger_id, Received(watts, active, step))
-        return v16.call_result.SetChargingProfile(status="Accepted" if watts is not None else "Rejected")
+        return await self.emulated.take_profile(cs_charging_profiles)
 
 
 @dataclass
@@ -199,6 +163,30 @@ class EmulatedChargePoint:
     """The station's clock: the simulated time of its last report and when it made it (time.monotonic())."""
     current_ev: EVParameters | None = None
     """The EV at the port this step when it is not the fleet's ``ev`` (a mixed fleet)."""
+
+    async def take_profile(self, profile: dict[str, Any]) -> Any:
+        """A SetChargingProfile of any version (2.x: a list of schedules, 1.6: one; 1.6's transaction id is a
+        number): kept if it is a TxProfile in W for this transaction, refused otherwise or when it discharges a
+        charge point that cannot; applied only while active in the station's own clock (the simulated time of its
+        last report, advanced by the wall time since: a real station's clock runs at wall rate once set)."""
+        schedule = profile["charging_schedule"]
+        schedule = schedule[0] if isinstance(schedule, list) else schedule
+        start = parse_ocpp_timestamp(schedule["start_schedule"])
+        period = schedule["charging_schedule_period"][0]
+        accepted = (
+            not self.rejects_profiles
+            and profile.get("charging_profile_purpose") == "TxProfile"
+            and profile.get("charging_profile_kind") == "Absolute"
+            and schedule.get("charging_rate_unit") == "W"
+            and str(profile.get("transaction_id")) == self.transaction_id
+        )
+        watts = period.get("setpoint", period.get("limit")) if accepted else None
+        if watts is not None and watts < 0 and not self.bidirectional:
+            watts = None  # a unidirectional charge point cannot discharge: it refuses the profile
+        step, now = self.clock_now()
+        active = start <= now < start + timedelta(seconds=float(schedule.get("duration", 0)))
+        await self.inbox.put(self.credentials.charger_id, Received(watts, active, step))
+        return RESULTS[self.version].SetChargingProfile(status="Accepted" if watts is not None else "Rejected")
 
     @property
     def battery(self) -> EVParameters:
