@@ -18,7 +18,7 @@ from hypothesis import strategies as st
 from ocpp.routing import create_route_map
 
 from cpo_agent.csms.boundary import Plausibility, Refusal, check_schema, parse_frame
-from cpo_agent.csms.gateway import HANDLED, HANDLED_ACTIONS, HANDLERS, Gateway, SimulatedClock
+from cpo_agent.csms.gateway import HANDLED, HANDLERS, Gateway, SimulatedClock
 from cpo_agent.csms.limits import LoginThrottle, LogLimiter, TokenBucket
 from services.charge_points import RegistryEntry
 from services.id_tokens import IdTokenList, TokenEntry, write_tokens
@@ -255,7 +255,7 @@ def transaction_events(draw):
 frames = st.one_of(
     transaction_events(),
     transaction_events(),
-    st.builds(lambda a, p: [2, "f", a, p], st.sampled_from([*sorted(HANDLED_ACTIONS), "Reset", "X"]), json_values),
+    st.builds(lambda a, p: [2, "f", a, p], st.sampled_from([*sorted(HANDLED["ocpp2.1"]), "Reset", "X"]), json_values),
     st.lists(json_values, max_size=6),
     json_values,
     st.text(max_size=60),
@@ -308,7 +308,7 @@ def test_boundary_functions_refuse_with_a_refusal_only():
     with pytest.raises(Refusal) as refused:
         check_schema(frame, version="ocpp2.1")
     assert refused.value.code == "FormatViolation"  # a property the PDU does not have
-    plausibility = Plausibility(rating_kw=22.0, capacity_kwh=70.0)
+    plausibility = Plausibility(rating_kw=22.0)
     payload = started(register=10.0)
     assert plausibility.check("TransactionEvent", payload, now=START, unique_id="1") == 10.0
     plausibility.accept_register("t1", 10.0)

@@ -223,11 +223,11 @@ def _short(error: SchemaError) -> str:
 class Plausibility:
     """Physical and temporal bounds on what a charge point reports (see the module doc).
 
-    ``rating_kw``: the EVSE's rating; ``capacity_kwh``: the largest battery the site expects (bounds energy
-    amounts). `check` is pure but for the energy registers it remembers per transaction (`accept_register`)."""
+    ``rating_kw``: the EVSE's rating (energies are bounded by `MAX_ENERGY_WH`). `check` is pure but for the
+    energy registers it remembers per transaction (`accept_register`)."""
 
-    def __init__(self, *, rating_kw: float, capacity_kwh: float) -> None:
-        self.rating_kw, self.capacity_kwh = rating_kw, capacity_kwh
+    def __init__(self, *, rating_kw: float) -> None:
+        self.rating_kw = rating_kw
         self.registers_wh: dict[str, float] = {}
         """The last accepted Energy.Active.Import.Register per transaction id [Wh]."""
 

@@ -224,7 +224,6 @@ HANDLED_16 = frozenset(
 )  # fmt: skip
 HANDLED: dict[str, frozenset[str]] = {"ocpp2.0.1": HANDLED_2X, "ocpp2.1": HANDLED_2X, "ocpp1.6": HANDLED_16}
 """The requests a charge point may send, per version (each has an ``@on`` handler; a test checks they agree)."""
-HANDLED_ACTIONS = HANDLED_2X
 
 
 class CsmsHandlers:
@@ -245,15 +244,8 @@ class CsmsHandlers:
 
     @on("BootNotification", skip_schema_validation=True)
     def on_boot_notification(self, charging_station: dict[str, Any], reason: str, **_: Any) -> Any:
-        self.port.booted = True
         log.info("%s boots (%s, %s %s)", self.id, reason, charging_station.get("vendor_name"), self.version)
-        now = self.gateway.clock.now()
-        self.gateway.saw_clock(self.port, now)  # a station sets its clock from this answer
-        return self.results.BootNotification(
-            current_time=ocpp_timestamp(now),
-            interval=self.gateway.heartbeat_interval_s,
-            status="Accepted",
-        )
+        return self.results.BootNotification(**self.gateway.boot(self.port))
 
     @after("BootNotification")
     def after_boot_notification(self, **_: Any) -> Any:
@@ -322,13 +314,8 @@ class Csms16Handlers:
 
     @on("BootNotification", skip_schema_validation=True)
     def on_boot_notification(self, charge_point_vendor: str, charge_point_model: str, **_: Any) -> Any:
-        self.port.booted = True
         log.info("%s boots (%s %s, ocpp1.6)", self.id, charge_point_vendor, charge_point_model)
-        now = self.gateway.clock.now()
-        self.gateway.saw_clock(self.port, now)
-        return v16.call_result.BootNotification(
-            current_time=ocpp_timestamp(now), interval=self.gateway.heartbeat_interval_s, status="Accepted"
-        )
+        return v16.call_result.BootNotification(**self.gateway.boot(self.port))
 
     @on("Heartbeat", skip_schema_validation=True)
     def on_heartbeat(self, **_: Any) -> Any:
@@ -416,7 +403,7 @@ class Gateway:
         self.rate_limit_frames_per_s, self.rate_limit_burst = rate_limit_frames_per_s, rate_limit_burst
         self.rating_kw = rating_kw if rating_kw is not None else max(ev.max_charge_kw, ev.max_discharge_kw)
         """The EVSE's rating [kW]: reported power beyond it + 10 % is refused."""
-        self.plausibility = Plausibility(rating_kw=self.rating_kw, capacity_kwh=ev.capacity_kwh)
+        self.plausibility = Plausibility(rating_kw=self.rating_kw)
         self.refusals = LogLimiter(log)
         self.profile_timeout_s, self.heartbeat_interval_s = profile_timeout_s, heartbeat_interval_s
         self.charger_ids = np.arange(charger_bus.size)
@@ -655,6 +642,14 @@ class Gateway:
             session.capacity_kwh = float(dc["ev_energy_capacity"]) / 1000.0
             if session.soc_pct is not None:  # the SoC came first (TransactionEvent Started): its energy again
                 session.energy_kwh = session.soc_pct / 100.0 * session.capacity_kwh
+
+    def boot(self, port: Port) -> dict[str, Any]:
+        """A BootNotification accepted, in any version: the answer's fields. The station sets its clock from
+        ``current_time``, so that is its clock from now on (`saw_clock`)."""
+        port.booted = True
+        now = self.clock.now()
+        self.saw_clock(port, now)
+        return {"current_time": ocpp_timestamp(now), "interval": self.heartbeat_interval_s, "status": "Accepted"}
 
     def next_transaction_number(self) -> int:
         """A fresh OCPP 1.6 transaction id."""
