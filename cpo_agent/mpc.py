@@ -66,6 +66,8 @@ class MPCPolicy:
         self.decision_times_s: list[float] = []
         self._previous: dict[int, np.ndarray] = {}
         self._true_departure: dict[int, np.ndarray] = {}
+        self._limits: tuple[np.ndarray, np.ndarray] | None = None
+        """Each EV's charge and discharge limits [batch, T, n_chargers], from `plan` (the perfect forecast)."""
 
     def act(self, observation: torch.Tensor) -> torch.Tensor:
         """Normalised actions [batch, n_chargers]: the first step of each row's window solution."""
@@ -73,11 +75,9 @@ class MPCPolicy:
         obs = observation.detach().to(torch.float64).numpy()
         powers = np.stack([self._decide(row, obs[row]) for row in range(obs.shape[0])])
         ev = self.config.ev
-        if self.scenarios is not None:  # the perfect forecast knows each EV's own limits
-            dense = [day.dense_sessions() for day in self.scenarios]
-            charge = np.stack([d["max_charge_kw"][self.t] for d in dense])
-            discharge = np.stack([d["max_discharge_kw"][self.t] for d in dense])
-            limits = np.where(powers >= 0, charge, discharge)
+        if self._limits is not None:  # the perfect forecast knows each EV's own limits
+            charge, discharge = self._limits
+            limits = np.where(powers >= 0, charge[:, self.t], discharge[:, self.t])
         else:  # the observation alone: the fleet's limits (a mixed fleet's own are not in eq. 14's state)
             limits = np.where(powers >= 0, ev.max_charge_kw, ev.max_discharge_kw)
         self.t += 1
@@ -200,6 +200,11 @@ class PerfectMPCPolicy(MPCPolicy):
         """Keep the batch's scenarios; the clock starts again."""
         self.scenarios, self.t, self._previous = list(scenarios), 0, {}
         self.config = replace(self.config, ev=scenarios[0].ev, step_minutes=scenarios[0].step_minutes)
+        dense = [day.dense_sessions() for day in self.scenarios]
+        self._limits = (
+            np.stack([d["max_charge_kw"] for d in dense]),
+            np.stack([d["max_discharge_kw"] for d in dense]),
+        )
 
 
 def perfect_schedule(feeder: Feeder, day: Scenario, *, horizon: int = 16) -> np.ndarray:
