@@ -820,17 +820,27 @@ class ExternalChargePoint:
         self.loop.call_soon_threadsafe(self.loop.stop)
 
 
-def test_an_external_charge_point_on_a_reserved_port_is_steered_and_its_power_reaches_the_grid(tmp_path, replay):
-    path, day = replay
-    config = stack_config(
-        tmp_path, path, chargers_via="ocpp", csms_port=free_port(), external_charge_points=(7,), step_seconds=0.2
-    )
+def day_with_external_port_7(tmp_path, path, hardware_class, **options):
+    """A day with charger 7 left to ``hardware_class`` (one of the external charge points here), which connects with
+    the credentials file the launcher wrote; returns the config, that card, the hardware, the simulator's summary
+    and the agent's last /status. Every service but the simulator must still run at the end."""
+    config = stack_config(tmp_path, path, chargers_via="ocpp", csms_port=free_port(), external_charge_points=(7,),
+                          **({"step_seconds": 0.2} | options))  # fmt: skip
     with LocalStack(config) as stack:
         card = orjson.loads((config.charge_points / "7.json").read_bytes())
-        hardware = ExternalChargePoint(card)
+        hardware = hardware_class(card)
         stack.start_all(before_simulator=hardware.start)
         summary = stack.wait_simulator(timeout_s=240)
+        status = stack.get_json("/status")
         hardware.stop()
+        for service in ("csms", "cpo_agent", "dso_feed"):
+            stack.check_running(service)  # still up after the whole day
+    return config, card, hardware, summary, status
+
+
+def test_an_external_charge_point_on_a_reserved_port_is_steered_and_its_power_reaches_the_grid(tmp_path, replay):
+    path, day = replay
+    config, card, hardware, summary, _ = day_with_external_port_7(tmp_path, path, ExternalChargePoint)
     assert card["url"] == f"wss://127.0.0.1:{config.csms_port}/ocpp/CP0007" and card["username"] == "CP0007"
     # The CSMS speaks the simulated clock: the replay's first step, not the wall clock.
     start = day.start.to_pydatetime().replace(tzinfo=UTC)
@@ -882,18 +892,7 @@ class HostileChargePoint(ExternalChargePoint):
 
 def test_a_hostile_external_charge_point_cannot_stop_the_day_or_load_the_grid(tmp_path, replay):
     path, day = replay
-    config = stack_config(
-        tmp_path, path, chargers_via="ocpp", csms_port=free_port(), external_charge_points=(7,), step_seconds=0.2
-    )
-    with LocalStack(config) as stack:
-        card = orjson.loads((config.charge_points / "7.json").read_bytes())
-        hardware = HostileChargePoint(card)
-        stack.start_all(before_simulator=hardware.start)
-        summary = stack.wait_simulator(timeout_s=240)
-        status = stack.get_json("/status")
-        hardware.stop()
-        for service in ("csms", "cpo_agent", "dso_feed"):
-            stack.check_running(service)  # still up after the whole day
+    _, _, _, summary, status = day_with_external_port_7(tmp_path, path, HostileChargePoint)
     csms = orjson.loads((tmp_path / "stack" / "csms_summary.json").read_bytes())
     refused = csms["refused_frames"]
     for reason in ("non_finite_number", "power_out_of_range", "bad_timestamp", "bad_message_id", "rate_limited"):
@@ -913,16 +912,10 @@ def test_no_secret_reaches_a_log_at_debug_level_and_logs_are_the_owners_only(tmp
     import stat
 
     path, _ = replay
-    config = stack_config(
-        tmp_path, path, chargers_via="ocpp", csms_port=free_port(), external_charge_points=(7,), steps=6,
-        step_seconds=0.1, extra={"csms": {"log_level": "DEBUG"}, "simulator": {"log_level": "DEBUG"}},
-    )  # fmt: skip
-    with LocalStack(config) as stack:
-        card = orjson.loads((config.charge_points / "7.json").read_bytes())
-        hardware = ExternalChargePoint(card)
-        stack.start_all(before_simulator=hardware.start)
-        stack.wait_simulator(timeout_s=240)
-        hardware.stop()
+    debug = {"csms": {"log_level": "DEBUG"}, "simulator": {"log_level": "DEBUG"}}
+    config, card, *_ = day_with_external_port_7(
+        tmp_path, path, ExternalChargePoint, steps=6, step_seconds=0.1, extra=debug
+    )
     site = orjson.loads((config.charge_points / "site.json").read_bytes())
     secrets = [card["password"], *(c["password"] for c in site)]
     for log in (tmp_path / "stack").glob("*.log"):
