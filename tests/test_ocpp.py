@@ -593,3 +593,19 @@ def test_the_evse_rating_is_asked_of_the_station_and_setpoints_stay_within_it(is
     assert all(h.gateway.ports[c].rating_kw == 22.0 for c in range(5))  # the emulated stations' own answer
     period = profile[3]["chargingProfile"]["chargingSchedule"][0]["chargingSchedulePeriod"][0]
     assert period["limit"] == 7400.0 and h.gateway.counts.limited[("CP0005", "evse_rating")] == 1
+
+
+@pytest.mark.parametrize("answer", ["NaN", "1e12", "abc", "-5", "0"])
+def test_an_implausible_rating_answer_keeps_the_sites_rating(issued, tmp_path, answer):
+    class Station:
+        version, port = "ocpp2.1", None
+
+        async def call(self, request, suppress=True, **_):
+            rating = {"attribute_status": "Accepted", "attribute_value": answer}
+            return type("Answer", (), {"get_variable_result": [rating]})()
+
+    h = Harness(issued, tmp_path)
+    port = h.gateway.ports[5]
+    asyncio.run(h.gateway.read_rating(port, Station()))
+    assert port.rating_kw is None and h.gateway.port_rating_kw(port) == h.gateway.rating_kw
+    assert h.gateway.counts.requests[("CP0005", "GetVariables", "rating_unknown")] == 1

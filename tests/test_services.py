@@ -120,6 +120,26 @@ def test_frames_reject_nan_negative_capacity_and_truncation(world):
         codec.decode(codec.encode(telemetry)[:-3], FleetTelemetry)
 
 
+def test_the_per_ev_fields_of_a_mixed_fleet_reject_nan_negative_partial_and_overfull(world):
+    telemetry = world.telemetry()
+    n = telemetry.charger_ids.size
+    full = {"ev_capacity_kwh": np.full(n, 57.5), "ev_max_charge_kw": np.full(n, 11.0), "ev_max_discharge_kw":
+            np.full(n, 11.0)}  # fmt: skip
+    codec.decode(codec.encode(telemetry.model_copy(update=full)), FleetTelemetry)  # a valid mixed fleet
+    nan, negative, small, energy = np.full(n, 11.0), np.full(n, 11.0), np.full(n, 46.3), telemetry.energy_kwh.copy()
+    nan[0], negative[1], energy[0] = np.nan, -1.0, 50.0
+    bad = [
+        full | {"ev_max_charge_kw": nan},
+        full | {"ev_max_discharge_kw": negative},
+        {"ev_capacity_kwh": full["ev_capacity_kwh"]},  # the three come together or not at all
+        full | {"ev_capacity_kwh": small, "energy_kwh": energy},  # 50 kWh in a 46.3 kWh battery
+    ]
+    codec.decode(codec.encode(telemetry.model_copy(update=full | {"energy_kwh": energy})), FleetTelemetry)
+    for update in bad:
+        with pytest.raises(codec.MessageError, match="invalid"):
+            codec.decode(codec.encode(telemetry.model_copy(update=update)), FleetTelemetry)
+
+
 def test_step_setpoints_equals_step_with_the_same_commands(source):
     day = source.day(0)
     by_action, by_power = (
