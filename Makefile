@@ -25,8 +25,9 @@ lint: $(STAMP)
 	$(BIN)/lint-imports
 
 # Programs the suite runs beyond Python, as PROGRAM=DEBIAN_PACKAGE: chromium for the dashboard's browser test,
-# node and npm for the OCPP interop test against ocpp-rpc (tests/interop, installed by the test with npm ci).
-DEBIAN_PACKAGES := chromium=chromium node=nodejs npm=npm
+# node and npm for the OCPP interop test against ocpp-rpc (tests/interop, installed by the test with npm ci),
+# postgresql for the records tests on a real server (a throwaway cluster per test session, tests/postgres.py).
+DEBIAN_PACKAGES := chromium=chromium node=nodejs npm=npm pg_ctlcluster=postgresql
 
 system-packages:
 	@bash scripts/debian-packages.sh $(DEBIAN_PACKAGES)

@@ -180,6 +180,14 @@ def main(
     supervisor_metrics_port: Annotated[
         int, typer.Option(help="the supervisor's /metrics (v2g_service_restarts_total) on 127.0.0.1 (0: none)")
     ] = 9104,
+    database_url: Annotated[
+        str | None,
+        typer.Option(
+            help="the records database: postgresql+psycopg://USER@HOST/DB or sqlite:///PATH; default: a fresh "
+            "<out>/records.sqlite per run"
+        ),
+    ] = None,
+    records: Annotated[bool, typer.Option(help="keep the system of record (/sessions, /decisions)")] = True,
     external_wait_s: Annotated[
         float, typer.Option(help="how long the day waits for the external charge points to connect")
     ] = 120.0,
@@ -219,6 +227,8 @@ def main(
         external_charge_points=external,
         ocpp_versions=versions,
         fleet=fleet,
+        records=records,
+        database_url=database_url,
         extra={
             "dso_feed": {"metrics_port": feed_metrics_port},
             "csms": {"metrics_port": csms_metrics_port} if chargers_via == "ocpp" else {},

@@ -31,6 +31,7 @@ from cpo_agent.csms.config import CsmsSettings
 from cpo_agent.service.config import AgentSettings
 from dso_feed.config import FeedSettings
 from services import certs, charge_points
+from services.records import connect, ensure_schema, sqlite_url
 from services.router import RouterSettings
 from services.settings import StackSettings
 from services.zenoh_session import TlsFiles, ZenohSession
@@ -52,7 +53,9 @@ SERVICE_SETTINGS: dict[str, type[BaseSettings]] = {
 }
 START_ORDER = ("router", "dso_feed", "cpo_agent", "csms", "simulator")
 """The CSMS gateway runs only when the chargers are reached through OCPP (`StackConfig.chargers_via`)."""
-RESULT_FILES = ("*.log", "summary.json", "csms_summary.json", "power_kw.npy", "vm_pu.npy", "voltage_*.png")
+RESULT_FILES = (
+    "*.log", "summary.json", "csms_summary.json", "power_kw.npy", "vm_pu.npy", "voltage_*.png", "records.sqlite*",
+)  # fmt: skip
 """What a stack run writes into its folder (removed when the next one starts there)."""
 
 
@@ -91,6 +94,10 @@ class StackConfig:
     """EVs of the generated day: homogeneous or mixed (`simulator.fleet.FLEETS`)."""
     ocpp_versions: tuple[str, ...] = ("2.1",)
     """OCPP versions of the emulated charge points (1.6, 2.0.1, 2.1), dealt out to the chargers in turn."""
+    records: bool = True
+    """Keep the system of record (`services.records`); off: no database, no /sessions."""
+    database_url: str | None = None
+    """The records database; None: a fresh SQLite file per run at ``out/records.sqlite``."""
     extra: dict[str, dict[str, Any]] = field(default_factory=dict)
     """More settings per service by field name: {"simulator": {"setpoint_timeout_s": 1}}."""
 
@@ -107,6 +114,13 @@ class StackConfig:
     def charge_points(self) -> Path:
         """The folder of the OCPP credentials (`services.charge_points`)."""
         return self.out / "charge_points"
+
+    @property
+    def records_url(self) -> str | None:
+        """The database every service that writes records uses (None: records off)."""
+        if not self.records:
+            return None
+        return self.database_url or sqlite_url(self.out / "records.sqlite")
 
     @property
     def services(self) -> tuple[str, ...]:
@@ -148,6 +162,7 @@ class StackConfig:
             "registry": self.charge_points / "registry.json",
             "id_tokens": self.charge_points / "id_tokens.json",
             "charge_points": self.charge_points / "site.json",
+            "database_url": self.records_url,
         }
         if self.chargers_via == "ocpp" and settings_class is CsmsSettings:
             derived["clock_start"] = self.replay_start()
@@ -265,7 +280,17 @@ class LocalStack:
         self, *, health_timeout_s: float = 120.0, before_simulator: Callable[[], None] | None = None
     ) -> None:
         """Start the services (the router is up), the simulator once the agent answers /health (and after
-        ``before_simulator``, e.g. waiting for external charge points)."""
+        ``before_simulator``, e.g. waiting for external charge points). The records database is migrated first,
+        once (services that start together would otherwise race to create its tables)."""
+        url = self.config.records_url
+        if url is not None:
+            engine = connect(url)
+            try:
+                ensure_schema(engine)
+            except Exception as error:  # the services degrade loudly and queue their facts until it is back
+                print(f"WARNING: records database {engine.url} not ready: {error}", file=sys.stderr)
+            finally:
+                engine.dispose()
         for service in self.config.services[1:]:
             if service == "simulator" and before_simulator is not None:
                 before_simulator()

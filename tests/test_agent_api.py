@@ -212,3 +212,88 @@ def test_health_is_degraded_and_the_mode_says_so_while_the_chargers_are_unreacha
     finally:
         controller.set_charger_link(True)
     assert client.get("/health").json()["status"] == "ok"
+
+
+# ---- the operator's records ----------------------------------------------------------------------------------------
+def records_client(agent, tmp_path, *, writer_url=None):
+    from datetime import UTC, datetime, timedelta
+
+    from services.records import Records, RecordWriter, connect, migrate, sqlite_url
+
+    controller, *_ = agent
+    url = sqlite_url(tmp_path / "records.sqlite")
+    engine = connect(url)
+    migrate(engine)
+    t0 = datetime(2020, 8, 3, 5, 0, tzinfo=UTC)
+    writer = RecordWriter(connect(writer_url or url), service="cpo_agent", flush_interval_s=0.05, retry_s=0.1)
+    if writer_url is None:
+        for k, (cp, hours) in enumerate((("CP0001", 2), ("CP0002", None))):
+            writer.submit("transactions", {
+                "transaction_id": f"tx{k}", "charge_point_id": cp, "evse_id": 1, "id_token": f"TOKEN{k}",
+                "authorized": True, "bidirectional": True, "started_at": t0 + timedelta(hours=k),
+                "ended_at": None if hours is None else t0 + timedelta(hours=hours), "stop_reason": "EVDisconnected",
+                "energy_charged_kwh": 12.5, "energy_discharged_kwh": 1.25, "soc_start": 30.0, "soc_end": 80.0,
+            })  # fmt: skip
+        writer.submit("meter_values", {"transaction_id": "tx0", "charge_point_id": "CP0001", "measured_at": t0,
+                                       "energy_import_wh": 100.0, "power_kw": 11.0, "soc_pct": 30.0})  # fmt: skip
+        writer.submit("charging_profiles", {"epoch": "e", "step": 0, "charge_point_id": "CP0001",
+                                            "transaction_id": "tx0", "limit_kw": 11.0, "status": "Accepted",
+                                            "sent_at": t0})  # fmt: skip
+        decision = {"epoch": "e", "step": 0, "site": "site1", "time": t0, "mode": "normal", "policy": "cafap",
+                    "decision_ms": 0.4, "charge_kw": 11.0, "discharge_kw": 0.0, "sessions": 1,
+                    "vm_min_pu_predicted": 0.97, "vm_max_pu_predicted": 1.0}  # fmt: skip
+        writer.submit("decisions", decision)
+        assert writer.wait_written(10)
+    return writer, TestClient(build_app(controller, POLICY_INFO, records=Records(engine), writer=writer))
+
+
+def test_sessions_decisions_and_the_charge_detail_records_over_rest(agent, tmp_path):
+    writer, client = records_client(agent, tmp_path)
+    sessions = client.get("/sessions").json()["sessions"]
+    assert [s["transaction_id"] for s in sessions] == ["tx0", "tx1"]
+    assert set(sessions[0]) == {
+        "transaction_id", "charge_point_id", "evse_id", "id_token", "started_at", "ended_at", "energy_charged_kwh",
+        "energy_discharged_kwh", "soc_start", "soc_end", "status",
+    }  # fmt: skip
+    assert [s["status"] for s in sessions] == ["ended", "active"]
+    assert [s["transaction_id"] for s in client.get("/sessions?charge_point=CP0002").json()["sessions"]] == ["tx1"]
+    late = client.get("/sessions", params={"since": "2020-08-03T07:30:00Z"}).json()["sessions"]
+    assert [s["transaction_id"] for s in late] == ["tx1"]  # tx0 ended at 07:00
+    assert client.get("/sessions?since=yesterday").status_code == 422
+    detail = client.get("/sessions/tx0").json()
+    assert detail["meter_values"][0]["power_kw"] == 11.0 and detail["profiles"][0]["status"] == "Accepted"
+    assert client.get("/sessions/nope").status_code == 404
+    csv = client.get("/sessions.csv")
+    assert csv.headers["content-type"].startswith("text/csv")
+    header, *rows = csv.text.strip().splitlines()
+    assert header.split(",")[:4] == ["id", "start_date_time", "end_date_time", "session_id"]
+    assert len(rows) == 1 and rows[0].split(",")[7] == "12.500000" and rows[0].split(",")[9] == "2.0000"
+    decisions = client.get("/decisions").json()["decisions"]
+    assert decisions[0]["mode"] == "normal" and decisions[0]["vm_min_pu_predicted"] == 0.97
+    assert client.get("/decisions", params={"since": "2020-08-03T06:00:00Z"}).json() == {"decisions": []}
+    assert client.get("/health").json() == {"status": "ok", "reasons": []}
+    assert client.get("/status").json()["records"]["healthy"] is True
+    assert 'v2g_records_written_total{table="transactions"} 2.0' in client.get("/metrics").text
+    for path in ("/sessions", "/sessions.csv", "/sessions/tx0", "/decisions"):
+        assert client.post(path).status_code == 405
+    writer.close()
+
+
+def test_records_away_degrade_health_and_the_records_routes_say_why(agent, tmp_path):
+    import time
+
+    from tests.postgres import free_port
+
+    writer, client = records_client(agent, tmp_path, writer_url=f"postgresql+psycopg://u@127.0.0.1:{free_port()}/r")
+    writer.submit("decisions", {"epoch": "e", "step": 0})
+    writer.flush()
+    deadline = time.monotonic() + 10
+    while writer.healthy:
+        assert time.monotonic() < deadline
+        time.sleep(0.05)
+    assert client.get("/health").json() == {"status": "degraded", "reasons": ["records_unavailable"]}
+    assert client.get("/status").json()["records"]["queued"] == 1
+    assert "v2g_records_healthy 0.0" in client.get("/metrics").text
+    *_, plain = agent
+    assert plain.get("/sessions").status_code == 404  # records off: says so
+    writer.close(timeout_s=0.2)

@@ -63,7 +63,7 @@ def steer(gw, power_kw):
 
     async def fake_send(port, handler, profile):
         sent.append((port.entry.charger_id, profile["charging_schedule"][0]["charging_schedule_period"][0]))
-        return True
+        return "Accepted"
 
     gw._send_profile = fake_send
     asyncio.run(gw.steer(setpoints))

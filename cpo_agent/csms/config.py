@@ -45,6 +45,9 @@ class CsmsSettings(StackSettings):
     """Inbound frames a connection may send at once; after this many dropped in a row it is closed (1008)."""
     max_frame_bytes: int = Field(default=65536, gt=0)
     """Largest OCPP frame accepted; a larger one closes that charge point's connection (counted)."""
+    database_url: str | None = None
+    """The system of record (`services.records`): sqlite:///PATH or postgresql+psycopg://USER@HOST/DB; None:
+    records off. The launcher sets <out>/records.sqlite (or --database-url)."""
     summary_dir: Path | None = None
     """Where to write csms_summary.json at the end: per step, profiles sent and accepted and the time from the
     agent publishing the setpoints to every SetChargingProfile answered; what was refused and counted."""

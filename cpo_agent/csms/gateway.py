@@ -53,6 +53,7 @@ from .boundary import (
     error_frame,
     parse_frame,
 )
+from .ledger import Ledger
 from .limits import LogLimiter, RateLimitFilter, TokenBucket
 
 log = logging.getLogger("csms")
@@ -130,6 +131,33 @@ class EVSession:
     """The last reported SoC: battery energy again once the EV announces its capacity."""
     authorized: bool = False
     """An accepted idToken authorized the session: only then does it get energy."""
+    soc_start_pct: float | None = None
+    """The SoC the transaction's first report gave."""
+    import_start_wh: float | None = None
+    """Energy.Active.Import.Register at the transaction's first report [Wh]."""
+    import_wh: float | None = None
+    """Energy.Active.Import.Register at the latest report [Wh]."""
+    export_start_wh: float | None = None
+    """Energy.Active.Export.Register at the transaction's first report [Wh] (V2G: energy fed back)."""
+    export_wh: float | None = None
+    """Energy.Active.Export.Register at the latest report [Wh]."""
+    ended: datetime | None = None
+    stop_reason: str | None = None
+    last_seq_no: int | None = None
+
+    @property
+    def energy_charged_kwh(self) -> float:
+        """Energy into the EV since the transaction started, from the station's import register."""
+        if self.import_wh is None or self.import_start_wh is None:
+            return 0.0
+        return max(self.import_wh - self.import_start_wh, 0.0) / 1000.0
+
+    @property
+    def energy_discharged_kwh(self) -> float:
+        """Energy out of the EV since the transaction started, from the station's export register."""
+        if self.export_wh is None or self.export_start_wh is None:
+            return 0.0
+        return max(self.export_wh - self.export_start_wh, 0.0) / 1000.0
 
 
 @dataclass
@@ -191,6 +219,13 @@ class SteerReport:
     sent: int
     accepted: int
     seconds: float
+
+
+def profile_watts(profile: dict[str, Any]) -> float:
+    """The power a TxProfile of `Gateway.profile` sets [W] (2.1 setpoint or limit, 1.6's one schedule)."""
+    schedule = profile["charging_schedule"]
+    period = (schedule[0] if isinstance(schedule, list) else schedule)["charging_schedule_period"][0]
+    return float(period.get("setpoint", period.get("limit", 0.0)))
 
 
 CALLS: dict[str, ModuleType] = {"ocpp2.0.1": v201.call, "ocpp2.1": v21.call, "ocpp1.6": v16.call}
@@ -275,18 +310,25 @@ class CsmsHandlers:
         transaction_info: dict[str, Any],
         meter_value: list[dict[str, Any]] | None = None,
         id_token: dict[str, Any] | None = None,
+        seq_no: int | None = None,
+        offline: bool = False,
+        trigger_reason: str | None = None,
         **_: Any,
     ) -> Any:
         moment = parse_ocpp_timestamp(timestamp)
-        self.gateway.saw_clock(self.port, moment)
-        status = self.gateway.transaction_event(self.port, event_type, moment, transaction_info, meter_value, id_token)
+        if not offline:  # an event queued while offline carries the time it happened, not the station's now
+            self.gateway.saw_clock(self.port, moment)
+        status = self.gateway.transaction_event(
+            self.port, event_type, moment, transaction_info, meter_value, id_token,
+            seq_no=seq_no, offline=offline, trigger=trigger_reason,
+        )  # fmt: skip
         return self.results.TransactionEvent(id_token_info={"status": status} if status else None)
 
     @on("MeterValues", skip_schema_validation=True)
     def on_meter_values(self, meter_value: list[dict[str, Any]], **_: Any) -> Any:
         self.gateway.saw_meter_clock(self.port, meter_value)
         if self.port.session is not None:
-            self.gateway.read_meter(self.port.session, meter_value)
+            self.gateway.read_meter(self.port, self.port.session, meter_value)
         return self.results.MeterValues()
 
     @on("NotifyEVChargingNeeds", skip_schema_validation=True)
@@ -301,6 +343,12 @@ class Csms201(CsmsHandlers, v201.ChargePoint):
 
 class Csms21(CsmsHandlers, v21.ChargePoint):
     """An OCPP 2.1 connection."""
+
+
+def register_reading(timestamp: str, register_wh: float) -> list[dict[str, Any]]:
+    """A 1.6 meterStart/meterStop as the meter value it is (the import register, Wh)."""
+    sample = {"value": str(register_wh), "measurand": "Energy.Active.Import.Register", "unit": "Wh"}
+    return [{"timestamp": timestamp, "sampled_value": [sample]}]
 
 
 class Csms16Handlers:
@@ -340,16 +388,24 @@ class Csms16Handlers:
         number = self.gateway.next_transaction_number()
         self.port.bidirectional = self.gateway.ocpp16_discharge
         status = self.gateway.transaction_event(
-            self.port, "Started", moment, {"transaction_id": str(number)}, None, {"id_token": id_tag}
+            self.port,
+            "Started",
+            moment,
+            {"transaction_id": str(number)},
+            register_reading(timestamp, meter_start),
+            {"id_token": id_tag},
         )
         self.gateway.plausibility.accept_register(str(number), float(meter_start))
         return v16.call_result.StartTransaction(transaction_id=number, id_tag_info={"status": status})
 
     @on("StopTransaction", skip_schema_validation=True)
-    def on_stop_transaction(self, transaction_id: int, timestamp: str, **_: Any) -> Any:
+    def on_stop_transaction(
+        self, transaction_id: int, timestamp: str, meter_stop: int, reason: str | None = None, **_: Any
+    ) -> Any:
         moment = parse_ocpp_timestamp(timestamp)
         self.gateway.saw_clock(self.port, moment)
-        self.gateway.transaction_event(self.port, "Ended", moment, {"transaction_id": str(transaction_id)}, None)
+        info = {"transaction_id": str(transaction_id), "stopped_reason": reason or "Local"}
+        self.gateway.transaction_event(self.port, "Ended", moment, info, register_reading(timestamp, meter_stop))
         self.gateway.plausibility.accept_register(str(transaction_id), None, ended=True)
         return v16.call_result.StopTransaction()
 
@@ -357,7 +413,7 @@ class Csms16Handlers:
     def on_meter_values(self, meter_value: list[dict[str, Any]], **_: Any) -> Any:
         self.gateway.saw_meter_clock(self.port, meter_value)
         if self.port.session is not None:
-            self.gateway.read_meter(self.port.session, meter_value)
+            self.gateway.read_meter(self.port, self.port.session, meter_value)
         return v16.call_result.MeterValues()
 
 
@@ -391,8 +447,11 @@ class Gateway:
         rating_kw: float | None = None,
         id_tokens: IdTokenList | None = None,
         ocpp16_discharge: bool = False,
+        ledger: Ledger | None = None,
     ) -> None:
         self.site, self.ev, self.clock = site, ev, clock
+        self.ledger = ledger or Ledger()
+        """Where the facts go (`cpo_agent.csms.ledger`; records off: nowhere)."""
         self.ocpp16_discharge = ocpp16_discharge
         """Send 1.6 stations negative limits (a vendor convention, not OCPP's): off unless configured."""
         self._transaction_number = int(time.time()) % 1_000_000_000
@@ -416,6 +475,8 @@ class Gateway:
         self.by_id = {port.entry.charge_point_id: port for port in self.ports.values()}
         self.counts = Counts()
         self.last_clock: Clock | None = None
+        self.ended_transactions: set[str] = set()
+        """Transactions that ended in this run: a late event of one is recorded, never a new session."""
 
     # -- connections -------------------------------------------------------------------------------------------
 
@@ -547,21 +608,47 @@ class Gateway:
         info: dict[str, Any],
         meter_value: list[dict[str, Any]] | None,
         id_token: dict[str, Any] | None = None,
+        *,
+        seq_no: int | None = None,
+        offline: bool = False,
+        trigger: str | None = None,
     ) -> str | None:
         """Start, update or end the port's session; returns the idToken's status when the event carried one.
 
         The agent sees a session (it arrives, it is steered) only once an accepted idToken authorized it; until
-        then, and after a Blocked or Invalid token, the gateway holds it at 0 W."""
+        then, and after a Blocked or Invalid token, the gateway holds it at 0 W. An event the CSMS has seen
+        already (same transaction, seqNo not above the last) changes nothing: a station resending what it queued
+        offline counts no energy twice. An event of a transaction that ended before (a late offline one) is
+        recorded, not reopened."""
         transaction_id = str(info["transaction_id"])
         session = port.session
+        if seq_no is not None:
+            self.ledger.event(port, transaction_id, seq_no=seq_no, event_type=event_type, trigger=trigger,
+                              timestamp=timestamp, offline=offline)  # fmt: skip
+            current = session is not None and session.transaction_id == transaction_id
+            if current and session is not None and session.last_seq_no is not None and seq_no <= session.last_seq_no:
+                self.counts.requests[(port.entry.charge_point_id, "TransactionEvent", "repeated")] += 1
+                return self.authorize(port, id_token) if id_token else None
+            if not current and transaction_id in self.ended_transactions:
+                self.counts.requests[(port.entry.charge_point_id, "TransactionEvent", "after_end")] += 1
+                return self.authorize(port, id_token) if id_token else None
         if event_type == "Ended":
             if session is not None and session.transaction_id == transaction_id:
+                if meter_value:
+                    self.read_meter(port, session, meter_value)
+                session.ended, session.last_seq_no = timestamp, seq_no
+                session.stop_reason = str(info.get("stopped_reason") or "Other")
+                self.ledger.transaction(port, session, timestamp)
+                self.ended_transactions.add(transaction_id)
                 port.session, port.departed = None, session.authorized
                 port.bidirectional = False
             return self.authorize(port, id_token) if id_token else None
         if session is None or session.transaction_id != transaction_id:
             if session is not None and session.authorized:  # a new transaction replaces one that never ended
                 port.departed = True
+            if session is not None:
+                session.ended, session.stop_reason = timestamp, "Replaced"
+                self.ledger.transaction(port, session, timestamp)
             session = EVSession(transaction_id, energy_kwh=self.ev.min_energy_kwh, started=timestamp)
             port.session = session
         status = None
@@ -573,8 +660,45 @@ class Gateway:
             elif status != "Accepted" and session.authorized:  # revoked mid-session: the agent sees it leave
                 session.authorized, port.departed = False, True
         if meter_value:
-            self.read_meter(session, meter_value)
+            self.read_meter(port, session, meter_value)
+        if seq_no is not None:
+            session.last_seq_no = seq_no
+        self.ledger.transaction(port, session, timestamp)
         return status
+
+    def restore(self, rows: list[dict[str, Any]]) -> int:
+        """The open transactions a previous run recorded, back at their ports (a restarted CSMS steers the
+        sessions it had: the station reconnects and reports on, the agent sees no EV leave); returns how many."""
+        restored = 0
+        for row in rows:
+            port = self.by_id.get(row["charge_point_id"])
+            if port is None or port.session is not None:
+                continue
+            session = EVSession(
+                row["transaction_id"],
+                energy_kwh=self.ev.min_energy_kwh,
+                departure=row["departure_at"],
+                started=row["started_at"],
+                max_charge_kw=row["max_charge_kw"],
+                max_discharge_kw=row["max_discharge_kw"],
+                energy_amount_kwh=row["requested_energy_kwh"],
+                capacity_kwh=row["capacity_kwh"],
+                id_token=row["id_token"],
+                authorized=bool(row["authorized"]),
+                soc_start_pct=row["soc_start"],
+                import_start_wh=row["import_start_wh"],
+                import_wh=row["import_wh"],
+                export_start_wh=row["export_start_wh"],
+                export_wh=row["export_wh"],
+                last_seq_no=row["last_seq_no"],
+            )
+            port.session, port.bidirectional = session, bool(row["bidirectional"])
+            if row["import_wh"] is not None:
+                self.plausibility.accept_register(session.transaction_id, float(row["import_wh"]))
+            if session.transaction_id.isdigit():
+                self._transaction_number = max(self._transaction_number, int(session.transaction_id))
+            restored += 1
+        return restored
 
     def authorize(self, port: Port, id_token: dict[str, Any]) -> str:
         """Accepted, Blocked or Invalid for an idToken (`services.id_tokens`; without a list every one is
@@ -587,7 +711,7 @@ class Gateway:
                                   port.entry.charge_point_id, token, status)  # fmt: skip
         return status
 
-    def read_meter(self, session: EVSession, meter_value: list[dict[str, Any]]) -> None:
+    def read_meter(self, port: Port, session: EVSession, meter_value: list[dict[str, Any]]) -> None:
         """SoC [%] into battery energy (of the capacity the EV announced, else the site's EV), Power.Active.
         Import/Export [W or kW] into the reported power; 2.x units in ``unit_of_measure``, 1.6 on the sample (where
         values are strings)."""
@@ -601,7 +725,16 @@ class Gateway:
                 scale = 10.0 ** (sample.get("unit_of_measure") or {}).get("multiplier", 0)
                 if measurand == "SoC":
                     session.soc_pct = min(max(value, 0.0), 100.0)
+                    session.soc_start_pct = session.soc_pct if session.soc_start_pct is None else session.soc_start_pct
                     session.energy_kwh = session.soc_pct / 100.0 * capacity
+                elif measurand in ("Energy.Active.Import.Register", "Energy.Active.Export.Register"):
+                    wh = value * scale * (1000.0 if unit == "kWh" else 1.0)
+                    if measurand == "Energy.Active.Import.Register":
+                        session.import_wh = wh
+                        session.import_start_wh = wh if session.import_start_wh is None else session.import_start_wh
+                    else:
+                        session.export_wh = wh
+                        session.export_start_wh = wh if session.export_start_wh is None else session.export_start_wh
                 elif measurand in ("Power.Active.Import", "Power.Active.Export"):
                     kw = value * scale / (1.0 if unit == "kW" else 1000.0)
                     if measurand.endswith("Import"):
@@ -610,6 +743,7 @@ class Gateway:
                         exported = kw
         if imported is not None or exported is not None:
             session.power_kw = (imported or 0.0) - (exported or 0.0)
+        self.ledger.meter(port, session, meter_value, parse_ocpp_timestamp)
 
     def charging_needs(self, port: Port, needs: dict[str, Any], version: str) -> None:
         """Departure, requested energy, battery capacity and the EV's power limits, as the EV stated them
@@ -649,6 +783,7 @@ class Gateway:
         port.booted = True
         now = self.clock.now()
         self.saw_clock(port, now)
+        self.ledger.boot(port, now)
         return {"current_time": ocpp_timestamp(now), "interval": self.heartbeat_interval_s, "status": "Accepted"}
 
     def next_transaction_number(self) -> int:
@@ -861,6 +996,7 @@ class Gateway:
         started = time.perf_counter()
         seconds = round((self.last_clock.step_minutes if self.last_clock else 15) * 60)
         calls = []
+        sent: list[tuple[Port, str, dict[str, Any]]] = []
         power = dict.fromkeys((c for c, p in self.ports.items() if p.session is not None), 0.0)
         power.update({c: kw for c, kw in zip(setpoints.charger_ids, setpoints.power_kw, strict=True) if c in power})
         for charger, power_kw in power.items():
@@ -872,10 +1008,19 @@ class Gateway:
                 continue
             profile = self.profile(port, power_kw, step=setpoints.step, seconds=seconds)
             calls.append(self._send_profile(port, port.connection, profile))
+            sent.append((port, port.session.transaction_id, profile))
         results = await asyncio.gather(*calls)
-        return SteerReport(setpoints.step, len(calls), sum(results), time.perf_counter() - started)
+        at = self.clock.now()
+        for (port, transaction_id, profile), status in zip(sent, results, strict=True):
+            self.ledger.profile(port, transaction_id, epoch=setpoints.epoch, step=setpoints.step,
+                                limit_kw=profile_watts(profile) / 1000.0, status=status, at=at)  # fmt: skip
+        self.ledger.seen([p for p in self.ports.values() if p.connection is not None], at)
+        self.ledger.step_done()
+        accepted = sum(status == "Accepted" for status in results)
+        return SteerReport(setpoints.step, len(calls), accepted, time.perf_counter() - started)
 
-    async def _send_profile(self, port: Port, handler: CsmsChargePoint, profile: dict[str, Any]) -> bool:
+    async def _send_profile(self, port: Port, handler: CsmsChargePoint, profile: dict[str, Any]) -> str:
+        """Send one profile; its answer's status (``Accepted``, ``Rejected``) or why there was none."""
         cp_id = port.entry.charge_point_id
         if handler.version == "ocpp1.6":
             request = v16.call.SetChargingProfile(connector_id=1, cs_charging_profiles=profile)
@@ -895,12 +1040,12 @@ class Gateway:
         else:
             if answer.status == "Accepted":
                 self.counts.requests[(cp_id, "SetChargingProfile", "Accepted")] += 1
-                return True
+                return "Accepted"
             reason = str(answer.status)
         self.counts.requests[(cp_id, "SetChargingProfile", reason)] += 1
         self.counts.profile_failures[(cp_id, reason)] += 1
         log.warning("%s: SetChargingProfile %s", cp_id, reason)
-        return False
+        return reason
 
 
 __all__ = ["Counts", "EVSession", "Gateway", "Port", "SimulatedClock", "SteerReport"]

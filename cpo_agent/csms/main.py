@@ -25,6 +25,7 @@ from services.charge_points import load_registry
 from services.id_tokens import IdTokenList
 from services.keys import CONTROL_MESSAGE_BYTES, Keys, payload_limit_bytes
 from services.lifecycle import require_free_port, run_service, serve_metrics
+from services.records import Records, RecordWriter, connect, ensure_schema
 from services.schemas import Clock, Setpoints
 from services.streams import StepWindow
 from services.zenoh_session import Received, TlsFiles, ZenohSession
@@ -33,6 +34,7 @@ from simulator.fleet import EVParameters, charger_buses
 
 from .config import CsmsSettings
 from .gateway import Gateway, SimulatedClock
+from .ledger import Ledger
 from .limits import LogLimiter
 from .metrics import registry_for
 from .server import server_tls, start_server
@@ -40,8 +42,22 @@ from .server import server_tls, start_server
 log = logging.getLogger("csms")
 
 
-def build_gateway(settings: CsmsSettings) -> Gateway:
-    """The gateway of the configured site; `FileNotFoundError` when the registry is missing."""
+def open_records(settings: CsmsSettings) -> RecordWriter | None:
+    """The records writer (None: CSMS_DATABASE_URL unset, records off), the database migrated to the newest
+    revision. A database that cannot be reached at start is retried by the writer: the CSMS serves anyway."""
+    if settings.database_url is None:
+        return None
+    engine = connect(settings.database_url)
+    try:
+        ensure_schema(engine)
+    except Exception as error:  # unreachable or locked now: the writer queues and retries; steering goes on
+        log.error("records database %s not ready (%s): facts are queued until it is", engine.url, error)
+    return RecordWriter(engine, service="csms")
+
+
+def build_gateway(settings: CsmsSettings, records: RecordWriter | None = None) -> Gateway:
+    """The gateway of the configured site; `FileNotFoundError` when the registry is missing. With records, the
+    open transactions of the last run are read back (`Gateway.restore`)."""
     if settings.registry is None or not settings.registry.is_file():
         raise FileNotFoundError(
             f"no charge point registry at {settings.registry}: set CSMS_REGISTRY to the registry.json of "
@@ -53,7 +69,7 @@ def build_gateway(settings: CsmsSettings) -> Gateway:
             "python -m services.id_tokens (python -m services.charge_points writes one with a token per port)"
         )
     grid = feeders.load(settings.feeder)
-    return Gateway(
+    gateway = Gateway(
         load_registry(settings.registry),
         site=settings.site,
         charger_bus=charger_buses(grid, settings.chargers),
@@ -65,7 +81,25 @@ def build_gateway(settings: CsmsSettings) -> Gateway:
         rate_limit_burst=settings.rate_limit_burst,
         id_tokens=IdTokenList(settings.id_tokens),
         ocpp16_discharge=settings.ocpp16_discharge,
+        ledger=Ledger(records),
     )
+    if records is not None:
+        try:
+            restored = gateway.restore(Records(records.engine).open_transactions())
+        except Exception as error:
+            log.error("open transactions not read back (%s): sessions start again when stations report", error)
+        else:
+            if restored:
+                log.info("%d open transactions read back from the records", restored)
+    return gateway
+
+
+def records_summary(records: RecordWriter) -> dict[str, Any]:
+    """What the writer did (written, lost, failed batches, queued now, the database's last error)."""
+    records.wait_written(5.0)
+    counts = records.counts
+    return {"written": counts.written, "lost": counts.lost, "write_errors": counts.write_errors,
+            "queued": records.queued, "error": records.error, "by_table": dict(counts.by_table)}  # fmt: skip
 
 
 def traceback_line() -> str:
@@ -161,7 +195,16 @@ class Bridge:
 
 
 async def serve(settings: CsmsSettings, stop: threading.Event) -> dict[str, Any]:
-    gateway = build_gateway(settings)
+    records = open_records(settings)
+    try:
+        return await serve_with(settings, stop, records)
+    finally:
+        if records is not None:
+            records.close()
+
+
+async def serve_with(settings: CsmsSettings, stop: threading.Event, records: RecordWriter | None) -> dict[str, Any]:
+    gateway = build_gateway(settings, records)
     keys = Keys(settings.feeder, settings.site)
     tls = None
     if not settings.insecure:
@@ -174,7 +217,7 @@ async def serve(settings: CsmsSettings, stop: threading.Event) -> dict[str, Any]
         bridge = Bridge(gateway, session, keys)
         setting = "CSMS_METRICS_PORT (launcher: --csms-metrics-port)"
         metrics = serve_metrics(
-            registry_for(gateway, bridge.steer_seconds, bridge.rejected),
+            registry_for(gateway, bridge.steer_seconds, bridge.rejected, records),
             host=settings.metrics_host,
             port=settings.metrics_port,
             setting=setting,
@@ -209,6 +252,7 @@ async def serve(settings: CsmsSettings, stop: threading.Event) -> dict[str, Any]
         "limited": {f"{cp}:{r}": n for (cp, r), n in gateway.counts.limited.items()},
         "refused_frames": {f"{cp}:{r}": n for (cp, r), n in gateway.counts.rejected.items()},
         "closed": {f"{cp}:{r}": n for (cp, r), n in gateway.counts.closed.items()},
+        "records": None if records is None else records_summary(records),
     }
     log.info("stopped; %s", summary)
     if settings.summary_dir is not None:

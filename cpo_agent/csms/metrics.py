@@ -8,6 +8,9 @@ from typing import Any
 from prometheus_client import CollectorRegistry
 from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, HistogramMetricFamily
 
+from services.records import RecordWriter
+from services.records.metrics import RecordsCollector
+
 from .gateway import Gateway
 
 
@@ -94,7 +97,14 @@ class GatewayCollector:
         yield steer
 
 
-def registry_for(gateway: Gateway, steer_seconds: Sequence[float], rejected: Mapping[str, int]) -> CollectorRegistry:
+def registry_for(
+    gateway: Gateway,
+    steer_seconds: Sequence[float],
+    rejected: Mapping[str, int],
+    records: RecordWriter | None = None,
+) -> CollectorRegistry:
     registry = CollectorRegistry()
     registry.register(GatewayCollector(gateway, steer_seconds, rejected))
+    if records is not None:
+        registry.register(RecordsCollector(records))
     return registry

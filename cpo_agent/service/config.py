@@ -28,5 +28,8 @@ class AgentSettings(StackSettings):
     """Up to this many steps old, the last feed stands in for a missing one; beyond, the safe fallback."""
     topology_timeout_s: float = Field(default=10.0, ge=0)
     """How long to wait at start for the DSO's topology before running unverified."""
+    database_url: str | None = None
+    """The system of record (`services.records`): sqlite:///PATH or postgresql+psycopg://USER@HOST/DB; None:
+    records off (no /sessions). The launcher sets <out>/records.sqlite (or --database-url)."""
     chargers_via: Literal["zenoh", "ocpp"] = "zenoh"
     """Where the fleet telemetry comes from: the simulator's chargers (zenoh) or the CSMS gateway (ocpp)."""

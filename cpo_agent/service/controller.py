@@ -36,6 +36,8 @@ from simulator.dynamics import ChargingPhysics, Exogenous
 from simulator.feeders import Feeder
 from simulator.fleet import EVParameters, charger_buses
 
+from .journal import Decided, Journal
+
 log = logging.getLogger("cpo_agent")
 DECISION_BUCKETS_S = (0.0005, 0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.25, 0.5, 1.0, float("inf"))
 """Upper bounds of the decision-latency histogram (`v2g_decision_seconds`) [s]."""
@@ -59,6 +61,7 @@ class Controller:
         policy: Policy,
         limits: Limits,
         fleet_key: str | None = None,
+        journal: Journal | None = None,
     ) -> None:
         self.keys, self.feeder, self.n_chargers, self.policy, self.limits = keys, feeder, n_chargers, policy, limits
         self.fleet_key = fleet_key or keys.fleet
@@ -102,6 +105,12 @@ class Controller:
         """Whether the service that reaches the chargers (CSMS or simulator) is alive (its liveliness token); None
         until the first look (at start it may not be up yet: that is no outage)."""
         self.charger_link_outages = 0
+        self.journal = journal
+        """Where decisions are recorded (None: records off)."""
+        self.unrecorded: list[Decided] = []
+        """Decisions not handed to the journal yet (`record`, after the setpoints are published)."""
+        self.resumed_from: dict[str, Any] | None = None
+        """The last decision a previous run of the agent recorded (where this one picked up), or None."""
 
     # ---- inputs ----------------------------------------------------------------------------------------------
     def receive(self, received: Received) -> None:
@@ -176,6 +185,8 @@ class Controller:
             if record["epoch"] == voltages.epoch and record["step"] == voltages.step:
                 record["vm_min_pu"] = float(voltages.vm_pu.min())
                 record["vm_max_pu"] = float(voltages.vm_pu.max())
+                if self.journal is not None:
+                    self.journal.measured(voltages)
                 break
         self.last_seen["voltages"] = received.at
 
@@ -277,6 +288,8 @@ class Controller:
             # The clock moved on without fleet telemetry: the fleet's window follows, so the telemetry of the
             # step the link comes back at is accepted (else it would look like a jump and be refused for good).
             self.fleet_window.check(feed.epoch, feed.step)
+            if self.journal is not None:
+                self.unrecorded.append(Decided(message, None, feed))
         return message
 
     def decide(self) -> Setpoints:
@@ -339,9 +352,24 @@ class Controller:
                     "vm_max_pu": None,
                 }
             )
+            if self.journal is not None:
+                self.unrecorded.append(Decided(message, fleet, feed))
         if mode in ("stale_feed", "safe_fallback"):
             log.warning("step %d: no feed data for this step, %s", fleet.step, mode)
         return message
+
+    def record(self) -> None:
+        """Hand the decisions made since the last call to the journal (after publishing: off the decision path)."""
+        with self.lock:
+            decided, self.unrecorded = self.unrecorded, []
+        if self.journal is None:
+            return
+        for item in decided:
+            if item.fleet is None or item.feed is None:  # no grid data to predict with
+                self.journal.record(item)
+                continue
+            exo = exogenous(item.fleet, item.feed, self.feeder.n_buses)
+            self.journal.record(item, physics=self.physics(item.fleet), exogenous=exo)
 
     def physics(self, fleet: FleetTelemetry) -> ChargingPhysics:
         ev = EVParameters(**{field.name: getattr(fleet, field.name) for field in fields(EVParameters)})

@@ -16,6 +16,7 @@ from services import codec
 from services.codec import MessageError
 from services.keys import Keys, payload_limit_bytes
 from services.lifecycle import require_free_port, run_service
+from services.records import Records, RecordWriter, connect, ensure_schema
 from services.schemas import Topology
 from services.zenoh_session import ZenohSession
 from simulator import feeders
@@ -24,6 +25,7 @@ from simulator.runtime import set_threads
 
 from .config import AgentSettings
 from .controller import Controller, Limits
+from .journal import Journal
 from .routes import build_app
 
 log = logging.getLogger("cpo_agent")
@@ -39,7 +41,7 @@ def policy_info(policy: Any, settings: AgentSettings) -> dict[str, Any]:
     }
 
 
-def build_controller(settings: AgentSettings) -> tuple[Controller, dict[str, Any]]:
+def build_controller(settings: AgentSettings, journal: Journal | None = None) -> tuple[Controller, dict[str, Any]]:
     feeder = feeders.load(settings.feeder)
     policy = registry.load_policy(
         settings.policy, feeder=feeder, n_chargers=settings.chargers, checkpoint=settings.checkpoint
@@ -55,10 +57,48 @@ def build_controller(settings: AgentSettings) -> tuple[Controller, dict[str, Any
         policy=policy,
         limits=limits,
         fleet_key=keys.fleet_of(settings.chargers_via),
+        journal=journal,
     )
     observation_size = ObservationLayout(feeder.n_buses, settings.chargers).size
     policy.act(torch.zeros(1, observation_size, dtype=torch.float64))  # warm up torch before the first step
     return controller, policy_info(policy, settings)
+
+
+def open_records(settings: AgentSettings) -> tuple[RecordWriter | None, Records | None]:
+    """The writer of decisions and the reader behind /sessions and /decisions (None, None: records off). A
+    database that cannot be reached at start degrades the agent (/health), it does not stop it."""
+    if settings.database_url is None:
+        return None, None
+    engine = connect(settings.database_url)
+    try:
+        ensure_schema(engine)
+    except Exception as error:
+        log.error("records database %s not ready (%s): decisions are queued until it is", engine.url, error)
+    return RecordWriter(engine, service="cpo_agent"), Records(connect(settings.database_url))
+
+
+def resume(controller: Controller, records: Records) -> None:
+    """Pick up where a previous run of the agent was: its last recorded decision, the day's decisions per mode
+    and the dashboard's history (the next step's telemetry decides as usual)."""
+    try:
+        last = records.last_decision()
+        if last is None:
+            return
+        recorded = records.decisions(epoch=last["epoch"])
+    except Exception as error:
+        log.error("no resume from the records (%s): starting afresh", error)
+        return
+    with controller.lock:
+        controller.resumed_from = {"epoch": last["epoch"], "step": last["step"], "time": last["time"]}
+        controller.last_decided_step = int(last["step"])
+        controller.modes.update(d["mode"] for d in recorded)
+        for d in recorded[-controller.history.maxlen if controller.history.maxlen else 0 :]:
+            controller.history.append({
+                "epoch": d["epoch"], "step": d["step"], "time": d["time"], "mode": d["mode"],
+                "charge_kw": d["charge_kw"], "discharge_kw": d["discharge_kw"],
+                "vm_min_pu": d["vm_min_pu_measured"], "vm_max_pu": d["vm_max_pu_measured"],
+            })  # fmt: skip
+    log.info("resuming after step %d of replay %s (%d decisions recorded)", last["step"], last["epoch"], len(recorded))
 
 
 def verify_topology(
@@ -78,11 +118,22 @@ def verify_topology(
 def run(settings: AgentSettings, stop: threading.Event) -> None:
     require_free_port(settings.http_host, settings.http_port, setting="CPO_AGENT_HTTP_PORT (launcher: --http-port)")
     set_threads(1)
-    controller, info = build_controller(settings)
+    writer, records = open_records(settings)
+    try:
+        serve(settings, stop, writer, records)
+    finally:
+        if writer is not None:
+            writer.close()
+
+
+def serve(settings: AgentSettings, stop: threading.Event, writer: RecordWriter | None, records: Records | None) -> None:
+    controller, info = build_controller(settings, Journal(writer) if writer is not None else None)
+    if records is not None:
+        resume(controller, records)
     keys = controller.keys
     server = uvicorn.Server(
         uvicorn.Config(
-            build_app(controller, info),
+            build_app(controller, info, records=records, writer=writer),
             host=settings.http_host,
             port=settings.http_port,
             log_level="warning",
@@ -121,6 +172,7 @@ def run(settings: AgentSettings, stop: threading.Event) -> None:
                     controller.receive(received)
                 if controller.ready(time.monotonic()):
                     session.publish(keys.setpoints, codec.encode(controller.decide()))
+                    controller.record()  # after publishing: the records never delay the setpoints
         finally:
             server.should_exit = True
             http.join(timeout=5)

@@ -48,6 +48,17 @@ class Violations(BaseModel):
     violation_pu: float = Field(description="Sum over steps and buses of the voltage outside the band [p.u.].")
 
 
+class RecordsState(BaseModel):
+    """The system of record as the agent writes it."""
+
+    healthy: bool = Field(description="Whether the last write succeeded.")
+    written: int = Field(description="Facts written.")
+    queued: int = Field(description="Facts waiting (the database away: written once it is back).")
+    lost: int = Field(description="Facts dropped because the queue was full.")
+    write_errors: int = Field(description="Batches that failed (each retried).")
+    error: str | None = Field(description="The database's last error while it is away.")
+
+
 class Status(BaseModel):
     """What the agent is doing and how it got there."""
 
@@ -71,6 +82,11 @@ class Status(BaseModel):
         description="How the DSO's topology differs from the policy's since a switching operation (grid_safe mode)."
     )
     uptime_s: float = Field(description="Seconds since the agent started [s].")
+    resumed_from: dict[str, Any] | None = Field(
+        default=None,
+        description="The last decision a previous run recorded (epoch, step, time), where this one went on.",
+    )
+    records: RecordsState | None = Field(default=None, description="The records writer (None: records off).")
 
 
 class ChargerState(BaseModel):
@@ -110,3 +126,74 @@ class FeedLatest(BaseModel):
     load_kw: list[float] = Field(description="Active load per bus, slack first [kW].")
     load_kvar: list[float] = Field(description="Reactive load per bus [kvar].")
     pv_kw: list[float] = Field(description="PV generation per bus [kW].")
+
+
+class Session(BaseModel):
+    """One EV charging session (an OCPP transaction), as the CSMS recorded it."""
+
+    transaction_id: str = Field(description="OCPP transactionId.")
+    charge_point_id: str = Field(description="The charge point's identity.")
+    evse_id: int = Field(description="EVSE of the charge point.")
+    id_token: str | None = Field(description="The idToken that started it.")
+    started_at: str = Field(description="Start (ISO 8601, UTC, the site's clock).")
+    ended_at: str | None = Field(description="End, None while it runs.")
+    energy_charged_kwh: float = Field(description="Energy into the EV, from the station's import register [kWh].")
+    energy_discharged_kwh: float = Field(description="Energy out of the EV (V2G), export register [kWh].")
+    soc_start: float | None = Field(description="State of charge at the start [%].")
+    soc_end: float | None = Field(description="State of charge at the end [%].")
+    status: Literal["active", "ended", "not_authorized"] = Field(description="Where the session stands.")
+
+
+class SessionList(BaseModel):
+    sessions: list[Session]
+
+
+class MeterValue(BaseModel):
+    measured_at: str = Field(description="Sample time (ISO 8601, UTC).")
+    energy_import_wh: float | None = Field(description="Energy.Active.Import.Register [Wh].")
+    energy_export_wh: float | None = Field(description="Energy.Active.Export.Register [Wh].")
+    power_kw: float | None = Field(description="Active power, import positive [kW].")
+    soc_pct: float | None = Field(description="State of charge [%].")
+
+
+class ProfileSent(BaseModel):
+    epoch: str = Field(description="The replay the step belongs to.")
+    step: int = Field(description="Global step of the setpoint.")
+    limit_kw: float = Field(description="The TxProfile's power: positive charges, negative discharges [kW].")
+    status: str = Field(description="The station's answer (Accepted, Rejected) or why none came.")
+    sent_at: str = Field(description="When it was answered (ISO 8601, UTC, the site's clock).")
+
+
+class SessionDetail(Session):
+    """A session with its meter values and every charging profile it was sent."""
+
+    stop_reason: str | None = Field(description="OCPP stoppedReason.")
+    requested_energy_kwh: float | None = Field(description="Energy the EV asked for (NotifyEVChargingNeeds) [kWh].")
+    departure_at: str | None = Field(description="Departure the EV announced (ISO 8601, UTC).")
+    authorized: bool = Field(description="An accepted idToken authorized it.")
+    bidirectional: bool = Field(description="The charge point announced V2G (OCPP 2.1 bidirectional transfer).")
+    meter_values: list[MeterValue]
+    profiles: list[ProfileSent]
+
+
+class Decision(BaseModel):
+    """One step's decision as the agent recorded it."""
+
+    epoch: str = Field(description="The replay the step belongs to.")
+    step: int = Field(description="Global step.")
+    site: str
+    time: str = Field(description="Start of the step (ISO 8601, UTC).")
+    mode: str = Field(description="normal, stale_feed, safe_fallback, grid_safe or chargers_unreachable.")
+    policy: str
+    decision_ms: float = Field(description="Time to decide [ms].")
+    charge_kw: float = Field(description="Sum of charging setpoints [kW].")
+    discharge_kw: float = Field(description="Sum of discharging setpoints [kW].")
+    sessions: int = Field(description="EVs present at the step.")
+    vm_min_pu_predicted: float | None = Field(description="Lowest bus voltage the power flow predicted [p.u.].")
+    vm_max_pu_predicted: float | None = Field(description="Highest bus voltage predicted [p.u.].")
+    vm_min_pu_measured: float | None = Field(description="Lowest bus voltage the simulator measured [p.u.].")
+    vm_max_pu_measured: float | None = Field(description="Highest bus voltage measured [p.u.].")
+
+
+class DecisionList(BaseModel):
+    decisions: list[Decision]

@@ -1,33 +1,89 @@
 """The agent's HTTP API, read-only: the live dashboard (/), server-sent events (/events), Prometheus metrics
-(/metrics), /health, /status, /setpoints/latest, /chargers, /chargers/{id}, /voltages/latest, /feed/latest.
+(/metrics), /health, /status, /setpoints/latest, /chargers, /chargers/{id}, /voltages/latest, /feed/latest, and
+the operator's records: /sessions, /sessions/{transaction_id}, /sessions.csv (charge detail records), /decisions.
 OpenAPI docs at /docs with Swagger UI's assets served from the installed fastapi-offline package (no CDN)."""
 
 from __future__ import annotations
 
 import asyncio
+import csv
+import io
 import json
 import time
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Callable
+from datetime import datetime
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import plotly
-from fastapi import APIRouter, FastAPI, HTTPException, Request
+from fastapi import APIRouter, FastAPI, HTTPException, Query, Request
 from fastapi.responses import FileResponse, HTMLResponse, Response, StreamingResponse
 from fastapi.templating import Jinja2Templates
 from fastapi_offline import FastAPIOffline
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 
+from services.records import Records, RecordWriter
+from services.records.metrics import RecordsCollector
 from services.schemas import Setpoints
 
 from .controller import Controller
 from .metrics import registry_for
-from .models import ChargerState, FeedLatest, Health, PolicyInfo, Status, VoltagesLatest
+from .models import (
+    ChargerState,
+    DecisionList,
+    FeedLatest,
+    Health,
+    PolicyInfo,
+    RecordsState,
+    SessionDetail,
+    SessionList,
+    Status,
+    VoltagesLatest,
+)
 
 TEMPLATES = Jinja2Templates(directory=str(Path(__file__).parent / "templates"))
 PLOTLY_JS = Path(plotly.__file__).parent / "package_data" / "plotly.min.js"
 """The chart library of the dashboard, from the plotly package (served at /static/plotly.min.js)."""
 EVENT_INTERVAL_S = 0.5
+CDR_COLUMNS = (
+    "id", "start_date_time", "end_date_time", "session_id", "cdr_token_uid", "cdr_location_evse_uid",
+    "cdr_location_connector_id", "total_energy", "total_energy_discharged", "total_time", "stop_reason",
+    "last_updated",
+)  # fmt: skip
+"""``/sessions.csv``: one charge detail record per ended session, OCPI 2.2.1 CDR field names (flattened with _;
+``total_energy`` kWh charged, ``total_time`` hours), plus the V2G energy fed back (``total_energy_discharged``)."""
+T = TypeVar("T")
+
+
+def records_state(writer: RecordWriter) -> RecordsState:
+    counts = writer.counts
+    return RecordsState(healthy=writer.healthy, written=counts.written, queued=writer.queued, lost=counts.lost,
+                        write_errors=counts.write_errors, error=writer.error)  # fmt: skip
+
+
+def read_records(records: Records | None, query: Callable[[Records], T]) -> T:
+    """A query on the records, or the HTTP error that says why there is none (404 records off, 503 away)."""
+    if records is None:
+        raise HTTPException(status_code=404, detail="records are off: start the agent with CPO_AGENT_DATABASE_URL")
+    try:
+        return query(records)
+    except Exception as error:
+        raise HTTPException(status_code=503, detail=f"records database unavailable: {type(error).__name__}") from None
+
+
+def cdr_rows(sessions: list[dict[str, Any]]) -> str:
+    """Charge detail records of ended sessions as CSV."""
+    out = io.StringIO()
+    writer = csv.writer(out, lineterminator="\n")
+    writer.writerow(CDR_COLUMNS)
+    for s in sessions:
+        start, end = datetime.fromisoformat(s["started_at"]), datetime.fromisoformat(s["ended_at"])
+        writer.writerow([
+            s["transaction_id"], s["started_at"], s["ended_at"], s["transaction_id"], s["id_token"] or "",
+            s["charge_point_id"], s["evse_id"], f"{s['energy_charged_kwh']:.6f}", f"{s['energy_discharged_kwh']:.6f}",
+            f"{(end - start).total_seconds() / 3600.0:.4f}", s.get("stop_reason") or "", s["ended_at"],
+        ])  # fmt: skip
+    return out.getvalue()
 
 
 def snapshot(controller: Controller) -> dict[str, Any]:
@@ -50,12 +106,20 @@ def snapshot(controller: Controller) -> dict[str, Any]:
     }
 
 
-def build_app(controller: Controller, policy_info: dict[str, Any]) -> FastAPI:
-    """The agent's HTTP app over its controller."""
+def build_app(
+    controller: Controller,
+    policy_info: dict[str, Any],
+    *,
+    records: Records | None = None,
+    writer: RecordWriter | None = None,
+) -> FastAPI:
+    """The agent's HTTP app over its controller (and the records, when on)."""
     app = FastAPIOffline(title="CPO agent", description="PI-TD3 setpoints for a V2G charging site", version="1")
     router = APIRouter()
     policy = PolicyInfo(**policy_info)
     metrics = registry_for(controller)
+    if writer is not None:
+        metrics.register(RecordsCollector(writer))
 
     @router.get("/", response_class=HTMLResponse, include_in_schema=False)
     def dashboard(request: Request) -> HTMLResponse:
@@ -88,14 +152,53 @@ def build_app(controller: Controller, policy_info: dict[str, Any]) -> FastAPI:
 
     @router.get("/health")
     def health() -> Health:
+        reasons = []
         if controller.charger_link is False:
-            return Health(status="degraded", reasons=["chargers_unreachable"])
-        return Health(status="ok")
+            reasons.append("chargers_unreachable")
+        if writer is not None and not writer.healthy:
+            reasons.append("records_unavailable")
+        return Health(status="degraded" if reasons else "ok", reasons=reasons)
 
     @router.get("/status")
     def status() -> Status:
         now = time.monotonic()
-        return Status(site=controller.keys.site, feeder=controller.feeder.name, policy=policy, **controller.status(now))
+        state = None if writer is None else records_state(writer)
+        return Status(site=controller.keys.site, feeder=controller.feeder.name, policy=policy,
+                      resumed_from=controller.resumed_from, records=state, **controller.status(now))  # fmt: skip
+
+    window = {
+        "since": Query(default=None, description="From this time (ISO 8601; sessions ending after it)."),
+        "until": Query(default=None, description="Before this time (ISO 8601; sessions starting before it)."),
+    }
+
+    @router.get("/sessions", responses={404: {"description": "Records off."}, 503: {"description": "Database away."}})
+    def sessions(
+        since: datetime | None = window["since"],
+        until: datetime | None = window["until"],
+        charge_point: str | None = Query(default=None, description="Only this charge point's sessions."),
+    ) -> SessionList:
+        found = read_records(records, lambda r: r.sessions(since=since, until=until, charge_point=charge_point))
+        return SessionList.model_validate({"sessions": found})
+
+    @router.get("/sessions.csv", response_class=Response, responses={200: {"content": {"text/csv": {}}}})
+    def sessions_csv(since: datetime | None = window["since"], until: datetime | None = window["until"]) -> Response:
+        def ended(r: Records) -> list[dict[str, Any]]:
+            return [r.session(s["transaction_id"]) or s for s in r.sessions(since=since, until=until, ended_only=True)]
+
+        headers = {"Content-Disposition": 'attachment; filename="cdrs.csv"'}
+        return Response(cdr_rows(read_records(records, ended)), media_type="text/csv", headers=headers)
+
+    @router.get("/sessions/{transaction_id}", responses={404: {"description": "No such session, or records off."}})
+    def session(transaction_id: str) -> SessionDetail:
+        found = read_records(records, lambda r: r.session(transaction_id))
+        if found is None:
+            raise HTTPException(status_code=404, detail=f"no session with transaction id {transaction_id!r}")
+        return SessionDetail.model_validate(found)
+
+    @router.get("/decisions", responses={404: {"description": "Records off."}, 503: {"description": "Database away."}})
+    def decisions(since: datetime | None = window["since"], until: datetime | None = window["until"]) -> DecisionList:
+        found = read_records(records, lambda r: r.decisions(since=since, until=until))
+        return DecisionList.model_validate({"decisions": found})
 
     @router.get("/setpoints/latest", responses={404: {"description": "No setpoints decided yet."}})
     def latest_setpoints() -> Setpoints:

@@ -147,7 +147,19 @@ class EmulatedChargePoint:
     rejects_profiles: bool = False
     transaction_id: str | None = None
     energy_register_wh: float = 0.0
+    """Energy.Active.Import.Register: energy into EVs at this port since it was installed [Wh]."""
+    export_register_wh: float = 0.0
+    """Energy.Active.Export.Register: energy out of EVs (V2G) [Wh]."""
     seq_no: int = 0
+    offline_events: list[Any] = field(default_factory=list)
+    """TransactionEvents queued while offline (or unanswered), sent in order with ``offline: true`` on
+    reconnection (OCPP 2.x E04/E12: seqNo continuous, the CSMS drops what it saw already)."""
+    needs_pending: tuple[float, datetime] | None = None
+    """The charging needs of a transaction started offline (energy [kWh], departure), sent once back."""
+    energy_kwh_by_transaction: dict[str, list[float]] = field(default_factory=dict)
+    """Per transaction: [kWh charged, kWh discharged] as the simulator applied them (what the meter counts)."""
+    last_failure: str | None = None
+    """Why the last request got no answer (the exception's name), None after an answer."""
     connection: ClientConnection | None = None
     handler: Site201 | Site21 | Site16 | None = None
     task: asyncio.Task[None] | None = None
@@ -247,6 +259,29 @@ class EmulatedChargePoint:
                 timestamp=ocpp_timestamp(now), connector_status=status, evse_id=1, connector_id=1
             )
         )
+        await self.send_queued()
+
+    async def send_queued(self) -> None:
+        """Send the TransactionEvents queued while offline, oldest first (stopping at the first that gets no
+        answer again), then the charging needs of a transaction that started offline."""
+        while self.offline_events and self.handler is not None:
+            if await self.call(self.offline_events[0]) is None and self.last_failure != "OCPPError":
+                return  # unreachable again: kept for the next reconnection
+            self.offline_events.pop(0)
+        if self.needs_pending is not None and self.transaction_id is not None and self.handler is not None:
+            energy_kwh, departure = self.needs_pending
+            self.needs_pending = None
+            call = CALLS[self.version]
+            await self.call(call.NotifyEVChargingNeeds(evse_id=1, charging_needs=self._needs(energy_kwh, departure)))
+
+    async def send_event(self, request: Any) -> None:
+        """A TransactionEvent now, or queued with ``offline: true`` while the CSMS cannot be reached (an
+        unanswered one too: the CSMS ignores a seqNo it has seen, so resending never counts twice)."""
+        if self.handler is None or self.offline_events:
+            self.offline_events.append(replace(request, offline=True))
+            return
+        if await self.call(request) is None and self.last_failure != "OCPPError":
+            self.offline_events.append(replace(request, offline=True))
 
     async def _connect_16(self, now: datetime) -> None:
         if not self.booted:
@@ -264,7 +299,7 @@ class EmulatedChargePoint:
         """The 1.6 form of `report`: Start/StopTransaction and MeterValues (no charging needs: 1.6 has none)."""
         status = v16.call.StatusNotification
         if self.transaction_id is not None and (not present or arriving):
-            self.energy_register_wh += max(last_power_kw, 0.0) * step_h * 1000.0
+            self.meter_step(max(last_power_kw, 0.0), step_h)
             await self.call(v16.call.StopTransaction(
                 meter_stop=round(self.energy_register_wh), timestamp=ocpp_timestamp(now),
                 transaction_id=int(self.transaction_id), reason="EVDisconnected",
@@ -288,7 +323,7 @@ class EmulatedChargePoint:
                 return
             self.transaction_id = str(started.transaction_id)
         else:
-            self.energy_register_wh += max(last_power_kw, 0.0) * step_h * 1000.0
+            self.meter_step(max(last_power_kw, 0.0), step_h)
         samples = [
             {"value": f"{max(last_power_kw, 0.0) * 1000.0:.1f}", "measurand": "Power.Active.Import", "unit": "W"},
             {"value": f"{self.energy_register_wh:.1f}", "measurand": "Energy.Active.Import.Register", "unit": "Wh"},
@@ -325,12 +360,15 @@ class EmulatedChargePoint:
             return None
         # Requests built here; the CSMS validates what it receives (and a test validates these builders' output).
         try:
-            return await self.handler.call(request, suppress=False, skip_schema_validation=True)
+            answer = await self.handler.call(request, suppress=False, skip_schema_validation=True)
         except (OCPPError, TimeoutError, ConnectionClosed) as error:
+            self.last_failure = "OCPPError" if isinstance(error, OCPPError) else type(error).__name__
             self.refused[type(request).__name__] += 1
             log.warning("%s: %s failed (%s): %s", self.credentials.charge_point_id, type(request).__name__,
                         type(error).__name__, error)  # fmt: skip
             return None
+        self.last_failure = None
+        return answer
 
     def _meter(self, now: datetime, energy_kwh: float, power_kw: float) -> list[dict[str, Any]]:
         samples = [
@@ -345,6 +383,7 @@ class EmulatedChargePoint:
                 "unit_of_measure": {"unit": "W"},
             },
             {"value": self.energy_register_wh, "measurand": "Energy.Active.Import.Register"},
+            {"value": self.export_register_wh, "measurand": "Energy.Active.Export.Register"},
             {
                 "value": 100.0 * energy_kwh / self.battery.capacity_kwh,
                 "measurand": "SoC",
@@ -364,44 +403,60 @@ class EmulatedChargePoint:
         last_power_kw: float,
         step_h: float,
     ) -> None:
-        """Tell the CSMS what changed at this port since the last report (nothing when disconnected)."""
+        """Tell the CSMS what changed at this port since the last report. Offline (2.x), the transaction goes on
+        and its events are queued (`send_event`); status notifications and Authorize wait for the connection."""
         self.clock = (now, time.monotonic())
-        if self.handler is None:
-            return
         if self.version == "ocpp1.6":
-            await self._report_16(now=now, present=present, arriving=arriving, energy_kwh=energy_kwh,
-                                  last_power_kw=last_power_kw, step_h=step_h)  # fmt: skip
+            if self.handler is not None:
+                await self._report_16(now=now, present=present, arriving=arriving, energy_kwh=energy_kwh,
+                                      last_power_kw=last_power_kw, step_h=step_h)  # fmt: skip
             return
         call = CALLS[self.version]
+        online = self.handler is not None
         if self.transaction_id is not None and (not present or arriving):
-            self.energy_register_wh += max(last_power_kw, 0.0) * step_h * 1000.0
-            await self.call(self._event(call, "Ended", "EVDeparted", now, self._meter(now, energy_kwh, 0.0)))
+            self.meter_step(last_power_kw, step_h)
+            await self.send_event(self._event(call, "Ended", "EVDeparted", now, self._meter(now, energy_kwh, 0.0)))
             self.transaction_id = None
-            await self.call(
-                call.StatusNotification(
+            if online:
+                await self.call(call.StatusNotification(
                     timestamp=ocpp_timestamp(now), connector_status="Available", evse_id=1, connector_id=1
-                )
-            )
+                ))  # fmt: skip
             last_power_kw = 0.0
         if not present:
             return
         if self.transaction_id is None:
             self.transaction_id = uuid.uuid4().hex
-            await self.call(
-                call.StatusNotification(
-                    timestamp=ocpp_timestamp(now), connector_status="Occupied", evse_id=1, connector_id=1
-                )
-            )
+            self.energy_kwh_by_transaction[self.transaction_id] = [0.0, 0.0]
             meter = self._meter(now, energy_kwh, 0.0)
-            # The driver's card, checked first as a station does (the CSMS's allow-list holds the site's tokens).
+            # The driver's card, checked first as a station does (the CSMS's allow-list holds the site's tokens);
+            # offline, the station starts on its local authorization and the CSMS checks the token on delivery.
             token = {"id_token": token_for(self.credentials.charger_id), "type": "ISO14443"}
-            await self.call(call.Authorize(id_token=token))
-            await self.call(self._event(call, "Started", "CablePluggedIn", now, meter, id_token=token))
-            await self.call(call.NotifyEVChargingNeeds(evse_id=1, charging_needs=self._needs(energy_kwh, departure)))
+            if online:
+                await self.call(call.StatusNotification(
+                    timestamp=ocpp_timestamp(now), connector_status="Occupied", evse_id=1, connector_id=1
+                ))  # fmt: skip
+                await self.call(call.Authorize(id_token=token))
+            await self.send_event(self._event(call, "Started", "CablePluggedIn", now, meter, id_token=token))
+            if self.handler is not None and not self.offline_events:
+                needs = self._needs(energy_kwh, departure)
+                await self.call(call.NotifyEVChargingNeeds(evse_id=1, charging_needs=needs))
+            else:
+                self.needs_pending = (energy_kwh, departure)
             return
-        self.energy_register_wh += max(last_power_kw, 0.0) * step_h * 1000.0
+        self.meter_step(last_power_kw, step_h)
         meter = self._meter(now, energy_kwh, last_power_kw)
-        await self.call(self._event(call, "Updated", "MeterValuePeriodic", now, meter))
+        await self.send_event(self._event(call, "Updated", "MeterValuePeriodic", now, meter))
+
+    def meter_step(self, power_kw: float, step_h: float) -> None:
+        """The meter over the last step: the power the simulator applied, into the registers and the
+        transaction's own count."""
+        charged, discharged = max(power_kw, 0.0) * step_h, max(-power_kw, 0.0) * step_h
+        self.energy_register_wh += charged * 1000.0
+        self.export_register_wh += discharged * 1000.0
+        if self.transaction_id is not None:
+            count = self.energy_kwh_by_transaction.setdefault(self.transaction_id, [0.0, 0.0])
+            count[0] += charged
+            count[1] += discharged
 
     def _event(
         self,

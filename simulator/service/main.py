@@ -127,12 +127,16 @@ def run(settings: SimSettings, stop: threading.Event) -> dict[str, Any]:
                 vm_pu.extend(world.vm_pu)
                 day += 1
         finally:
+            transactions = site.transactions() if site is not None else {}
             if site is not None:
                 site.close()
     if metrics is not None:
         metrics.shutdown()
     rejected, missed = dict(tally.rejections()), tally.missed_setpoints
     summary = {"days": days, "rejected": rejected, "missed_setpoints": missed, "steps": len(applied)}
+    if site is not None:
+        # Each emulated station's transactions with the energy the simulator applied (what a CSMS should bill).
+        summary["transactions"] = transactions
     if settings.summary_dir is not None:
         settings.summary_dir.mkdir(parents=True, exist_ok=True)
         (settings.summary_dir / "summary.json").write_text(json.dumps(summary, indent=2))
@@ -169,6 +173,18 @@ class OcppSite:
         self.loop.run(self.site.connect_all(now=world.time.to_pydatetime()), timeout_s=120)
         gc.freeze()  # connected charge points live all day: keep full collections off them (as the CSMS does)
         self.metered: dict[int, float] = {}
+
+    def transactions(self) -> dict[str, dict[str, Any]]:
+        """Every transaction the emulated stations ran: charge point, kWh charged and discharged as applied."""
+        return {
+            transaction: {
+                "charge_point_id": point.credentials.charge_point_id,
+                "energy_charged_kwh": charged,
+                "energy_discharged_kwh": discharged,
+            }
+            for point in self.site.points.values()
+            for transaction, (charged, discharged) in point.energy_kwh_by_transaction.items()
+        }
 
     def step(self, session: ZenohSession, world: SiteDay, keys: Keys, tally: Tally, stop: threading.Event) -> Any:
         """One step through OCPP: reports, clock, the agent's decision, profiles, then the power flow.

@@ -1,0 +1,82 @@
+"""What the agent learns, as facts for the system of record (`services.records`): every decision (step, mode,
+policy, decision time, the setpoints' totals, the lowest and highest voltage the power flow predicts for them,
+and once the simulator has applied them the measured ones) and the DSO feed steps it decided on.
+
+`Controller.decide` only notes what it decided; `record` runs after the setpoints are published (the predicted
+voltages cost a power flow) and queues the facts, which the writer's thread writes (`RecordWriter`).
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from services.records import RecordWriter
+from services.schemas import FeedStep, FleetTelemetry, Setpoints, Voltages
+from simulator.dynamics import ChargingPhysics, Exogenous
+
+log = logging.getLogger("cpo_agent.records")
+
+
+@dataclass(frozen=True)
+class Decided:
+    """One decision, as `Controller.decide` left it for the journal."""
+
+    setpoints: Setpoints
+    fleet: FleetTelemetry | None
+    """None: decided without fleet telemetry (``chargers_unreachable``)."""
+    feed: FeedStep | None
+    """The DSO feed step decided on (None: the safe fallback's flat charging, or none at all)."""
+
+
+class Journal:
+    """The agent's side of the records."""
+
+    def __init__(self, writer: RecordWriter) -> None:
+        self.writer = writer
+
+    def record(
+        self, decided: Decided, *, physics: ChargingPhysics | None = None, exogenous: Exogenous | None = None
+    ) -> None:
+        """Queue a decision and the feed step it used; with the step's physics and inputs, the lowest and highest
+        voltage the power flow predicts for the setpoints."""
+        setpoints = decided.setpoints
+        power = np.asarray(setpoints.power_kw, dtype=float)
+        low = high = None
+        if physics is not None and exogenous is not None:
+            try:
+                result = physics.voltages(torch.as_tensor(power, dtype=torch.float64)[None, :], exogenous)
+                vm = result.vm_pu[0]
+                low, high = float(vm.min()), float(vm.max())
+            except Exception as error:  # a prediction that fails must not lose the decision's record
+                log.warning("step %d: no voltage prediction for the record (%s)", setpoints.step, error)
+        sessions = 0 if decided.fleet is None else int(decided.fleet.present.sum())
+        self.writer.submit("decisions", {
+            "epoch": setpoints.epoch, "step": setpoints.step, "site": setpoints.site, "time": setpoints.time,
+            "mode": setpoints.mode, "policy": setpoints.policy, "decision_ms": setpoints.decision_ms,
+            "charge_kw": float(power[power > 0].sum()), "discharge_kw": float(-power[power < 0].sum()),
+            "sessions": sessions, "vm_min_pu_predicted": low, "vm_max_pu_predicted": high,
+        })  # fmt: skip
+        feed = decided.feed
+        if feed is not None:
+            self.writer.submit("feed_steps", {
+                "epoch": feed.epoch, "step": feed.step, "time": feed.time, "feeder": feed.feeder,
+                "price_charge_eur_mwh": feed.price_charge_eur_mwh,
+                "price_discharge_eur_mwh": feed.price_discharge_eur_mwh,
+                "load_kw_total": float(feed.load_kw.sum()), "load_kvar_total": float(feed.load_kvar.sum()),
+                "pv_kw_total": float(feed.pv_kw.sum()),
+            })  # fmt: skip
+        self.writer.flush()
+
+    def measured(self, voltages: Voltages) -> None:
+        """The voltages the simulator measured for a decided step, onto that decision's row."""
+        self.writer.update("decisions", {
+            "epoch": voltages.epoch, "step": voltages.step,
+            "vm_min_pu_measured": float(voltages.vm_pu.min()), "vm_max_pu_measured": float(voltages.vm_pu.max()),
+        })  # fmt: skip
+
+
+__all__ = ["Decided", "Journal"]

@@ -1,0 +1,1 @@
+"""One module per revision, oldest first (r0001, r0002, ...)."""

@@ -1,0 +1,154 @@
+"""The system of record's tables (SQLAlchemy Core): what the site did, written by the service that learned it.
+
+Times are UTC in the simulated clock of the site (the charge points' and the replay's timestamps). Energy in kWh
+or Wh and power in kW as the column names say. No foreign keys: each service writes its own facts on its own
+schedule (the CSMS its charge points, transactions, meter values and profiles; the agent its decisions and the
+DSO feed steps it used), so no write waits for another service's.
+
+The tables are created and changed only by the Alembic migrations next to this module (`services.records.migrate`);
+a test checks that the migrated database matches these definitions.
+"""
+
+from __future__ import annotations
+
+from sqlalchemy import (
+    Boolean,
+    Column,
+    DateTime,
+    Double,
+    Integer,
+    MetaData,
+    String,
+    Table,
+    UniqueConstraint,
+)
+
+metadata = MetaData()
+
+ID = String(64)
+"""OCPP identifiers (charge point id, transaction id, idToken) are at most 36 to 64 characters."""
+
+
+def stamp(name: str, *, nullable: bool = True) -> Column[object]:
+    return Column(name, DateTime(timezone=True), nullable=nullable)
+
+
+charge_points = Table(
+    "charge_points",
+    metadata,
+    Column("charge_point_id", ID, primary_key=True),
+    Column("charger_id", Integer, nullable=True),
+    Column("ocpp_version", String(16), nullable=True),
+    stamp("last_boot_at"),
+    stamp("last_seen_at"),
+)
+
+transactions = Table(
+    "transactions",
+    metadata,
+    Column("transaction_id", ID, primary_key=True),
+    Column("charge_point_id", ID, nullable=False, index=True),
+    Column("evse_id", Integer, nullable=False),
+    Column("id_token", ID, nullable=True),
+    Column("authorized", Boolean, nullable=False),
+    Column("bidirectional", Boolean, nullable=False),
+    stamp("started_at", nullable=False),
+    stamp("ended_at"),
+    Column("stop_reason", String(32), nullable=True),
+    Column("soc_start", Double, nullable=True),
+    Column("soc_end", Double, nullable=True),
+    Column("requested_energy_kwh", Double, nullable=True),
+    stamp("departure_at"),
+    Column("capacity_kwh", Double, nullable=True),
+    Column("max_charge_kw", Double, nullable=True),
+    Column("max_discharge_kw", Double, nullable=True),
+    Column("import_start_wh", Double, nullable=True),
+    Column("import_wh", Double, nullable=True),
+    Column("export_start_wh", Double, nullable=True),
+    Column("export_wh", Double, nullable=True),
+    Column("energy_charged_kwh", Double, nullable=False),
+    Column("energy_discharged_kwh", Double, nullable=False),
+    Column("last_seq_no", Integer, nullable=True),
+    stamp("updated_at"),
+)
+
+transaction_events = Table(
+    "transaction_events",
+    metadata,
+    Column("transaction_id", ID, primary_key=True),
+    Column("seq_no", Integer, primary_key=True),
+    Column("charge_point_id", ID, nullable=False),
+    Column("event_type", String(16), nullable=False),
+    Column("trigger_reason", String(32), nullable=True),
+    stamp("timestamp", nullable=False),
+    Column("offline", Boolean, nullable=False),
+)
+
+meter_values = Table(
+    "meter_values",
+    metadata,
+    Column("id", Integer, primary_key=True, autoincrement=True),
+    Column("transaction_id", ID, nullable=False, index=True),
+    Column("charge_point_id", ID, nullable=False),
+    stamp("measured_at", nullable=False),
+    Column("energy_import_wh", Double, nullable=True),
+    Column("energy_export_wh", Double, nullable=True),
+    Column("power_kw", Double, nullable=True),
+    Column("soc_pct", Double, nullable=True),
+    UniqueConstraint("transaction_id", "measured_at", name="uq_meter_values_transaction_time"),
+)
+
+charging_profiles = Table(
+    "charging_profiles",
+    metadata,
+    Column("id", Integer, primary_key=True, autoincrement=True),
+    Column("epoch", ID, nullable=False),
+    Column("step", Integer, nullable=False),
+    Column("charge_point_id", ID, nullable=False),
+    Column("transaction_id", ID, nullable=False, index=True),
+    Column("limit_kw", Double, nullable=False),
+    Column("status", String(32), nullable=False),
+    stamp("sent_at", nullable=False),
+)
+
+decisions = Table(
+    "decisions",
+    metadata,
+    Column("epoch", ID, primary_key=True),
+    Column("step", Integer, primary_key=True),
+    Column("site", ID, nullable=False),
+    Column("time", DateTime(timezone=True), nullable=False, index=True),
+    Column("mode", String(32), nullable=False),
+    Column("policy", String(32), nullable=False),
+    Column("decision_ms", Double, nullable=False),
+    Column("charge_kw", Double, nullable=False),
+    Column("discharge_kw", Double, nullable=False),
+    Column("sessions", Integer, nullable=False),
+    Column("vm_min_pu_predicted", Double, nullable=True),
+    Column("vm_max_pu_predicted", Double, nullable=True),
+    Column("vm_min_pu_measured", Double, nullable=True),
+    Column("vm_max_pu_measured", Double, nullable=True),
+)
+
+feed_steps = Table(
+    "feed_steps",
+    metadata,
+    Column("epoch", ID, primary_key=True),
+    Column("step", Integer, primary_key=True),
+    stamp("time", nullable=False),
+    Column("feeder", String(32), nullable=False),
+    Column("price_charge_eur_mwh", Double, nullable=False),
+    Column("price_discharge_eur_mwh", Double, nullable=False),
+    Column("load_kw_total", Double, nullable=False),
+    Column("load_kvar_total", Double, nullable=False),
+    Column("pv_kw_total", Double, nullable=False),
+)
+
+TABLES = {table.name: table for table in metadata.sorted_tables}
+"""Every table by name (what a fact names)."""
+UPSERT = frozenset({"charge_points", "transactions", "decisions", "feed_steps"})
+"""Tables whose rows a later fact updates (by primary key: the columns it gives, the others kept)."""
+ONCE = {"transaction_events": ("transaction_id", "seq_no"), "meter_values": ("transaction_id", "measured_at")}
+"""Tables whose rows are written once: a fact again (a late or repeated OCPP message) is ignored, by these keys."""
+
+__all__ = ["ONCE", "TABLES", "UPSERT", "metadata"]

@@ -1,0 +1,228 @@
+"""The system of record (`services.records`) on SQLite and on a real PostgreSQL server: migrations, the writer's
+batching, idempotence and degradation, and the queries behind the agent's /sessions and /decisions."""
+
+from __future__ import annotations
+
+import itertools
+import sqlite3
+import time
+from datetime import UTC, datetime, timedelta
+
+import pytest
+from alembic.autogenerate import compare_metadata
+from alembic.migration import MigrationContext
+from sqlalchemy import inspect, text
+
+from services.records import Records, RecordWriter, connect, current_revision, head_revision, metadata, migrate
+from services.records import sqlite_url as sqlite_file_url
+
+from .postgres import throwaway_server
+
+T0 = datetime(2020, 8, 3, 5, 0, tzinfo=UTC)
+NAMES = itertools.count()
+
+
+@pytest.fixture(scope="session")
+def postgres_server():
+    with throwaway_server() as url:
+        yield url
+
+
+@pytest.fixture(params=["sqlite", "postgresql"])
+def url(request, tmp_path):
+    """An empty database of each kind (PostgreSQL: a fresh database on the session's throwaway server)."""
+    if request.param == "sqlite":
+        return sqlite_file_url(tmp_path / "records.sqlite")
+    server = request.getfixturevalue("postgres_server")
+    name = f"t{next(NAMES)}"
+    admin = connect(server).execution_options(isolation_level="AUTOCOMMIT")
+    with admin.connect() as connection:
+        connection.execute(text(f"CREATE DATABASE {name}"))
+    admin.dispose()
+    return server.rsplit("/", 1)[0] + "/" + name
+
+
+def transaction(tid, cp="cp-0", *, started=T0, ended=None, charged=0.0, **more):
+    return {
+        "transaction_id": tid, "charge_point_id": cp, "evse_id": 1, "id_token": "TOKEN", "authorized": True,
+        "bidirectional": True, "started_at": started, "ended_at": ended, "energy_charged_kwh": charged,
+        "energy_discharged_kwh": 0.0, "soc_start": 20.0, "soc_end": None, **more,
+    }  # fmt: skip
+
+
+def written(url, facts, *, update=()):
+    engine = connect(url)
+    migrate(engine)
+    writer = RecordWriter(engine, service="test", flush_interval_s=0.05)
+    for table, row in facts:
+        writer.submit(table, row)
+    for table, row in update:
+        writer.update(table, row)
+    assert writer.wait_written(20)
+    return writer, Records(connect(url))
+
+
+# ---- migrations -------------------------------------------------------------------------------------------------
+def test_migrations_upgrade_an_empty_database_and_match_the_tables(url):
+    engine = connect(url)
+    assert current_revision(engine) is None
+    migrate(engine)
+    assert current_revision(engine) == head_revision() == "0002"
+    with engine.connect() as connection:
+        differences = compare_metadata(MigrationContext.configure(connection), metadata)
+    assert differences == []  # the migrations build exactly the tables services.records.schema declares
+
+
+def test_migrations_upgrade_from_the_previous_revision_keeping_its_rows_and_downgrade_one_step(url):
+    engine = connect(url)
+    migrate(engine, "0001")
+    assert set(inspect(engine).get_table_names()) >= {"transactions", "meter_values"}
+    assert "decisions" not in inspect(engine).get_table_names()
+    with engine.begin() as connection:
+        connection.execute(metadata.tables["transactions"].insert(), [transaction("kept")])
+    migrate(engine)  # 0001 -> 0002
+    assert current_revision(engine) == "0002" and "decisions" in inspect(engine).get_table_names()
+    assert [s["transaction_id"] for s in Records(engine).sessions()] == ["kept"]
+    migrate(engine, "-1")
+    assert current_revision(engine) == "0001" and "decisions" not in inspect(engine).get_table_names()
+    assert [s["transaction_id"] for s in Records(engine).sessions()] == ["kept"]
+
+
+# ---- writing ----------------------------------------------------------------------------------------------------
+def test_upserts_keep_the_last_values_and_write_once_rows_ignore_a_repeat(url):
+    facts = [
+        ("transactions", transaction("a", charged=1.0)),
+        ("transactions", transaction("a", charged=2.5)),  # the same transaction later in the batch: one row
+        ("transaction_events", {"transaction_id": "a", "seq_no": 1, "charge_point_id": "cp-0",
+                                "event_type": "Started", "timestamp": T0, "offline": False}),
+        ("transaction_events", {"transaction_id": "a", "seq_no": 1, "charge_point_id": "cp-0",
+                                "event_type": "Started", "timestamp": T0, "offline": True}),  # a resent event
+        ("meter_values", {"transaction_id": "a", "charge_point_id": "cp-0", "measured_at": T0, "power_kw": 7.0}),
+        ("meter_values", {"transaction_id": "a", "charge_point_id": "cp-0", "measured_at": T0, "power_kw": 7.0}),
+    ]  # fmt: skip
+    writer, records = written(url, facts)
+    # and again in a later batch: still one row each
+    writer.submit("transactions", transaction("a", charged=3.0, ended=T0 + timedelta(hours=2), soc_end=80.0))
+    writer.submit("meter_values", {"transaction_id": "a", "charge_point_id": "cp-0", "measured_at": T0})
+    assert writer.wait_written(20)
+    detail = records.session("a")
+    assert detail is not None and detail["energy_charged_kwh"] == 3.0 and detail["status"] == "ended"
+    assert detail["soc_end"] == 80.0 and len(detail["meter_values"]) == 1
+    with writer.engine.connect() as connection:
+        assert connection.execute(text("select count(*) from transaction_events")).scalar() == 1
+    assert writer.counts.lost == 0 and writer.counts.invalid == 0
+    writer.close()
+
+
+def test_an_update_lands_on_its_row_in_the_same_or_a_later_batch_and_a_bad_fact_holds_up_no_other(url):
+    decision = {"epoch": "e", "site": "s", "time": T0, "mode": "normal", "policy": "pi_td3", "decision_ms": 1.0,
+                "charge_kw": 10.0, "discharge_kw": 0.0, "sessions": 2}  # fmt: skip
+    facts = [
+        ("decisions", decision | {"step": 0}),
+        ("decisions", decision | {"step": 1, "time": T0 + timedelta(minutes=15)}),
+    ]
+    measured = {"epoch": "e", "vm_min_pu_measured": 0.97, "vm_max_pu_measured": 1.0}
+    writer, records = written(url, facts, update=[("decisions", measured | {"step": 0})])
+    writer.update("decisions", measured | {"step": 1})
+    writer.update("decisions", measured | {"step": 7})  # no such decision: nothing changes, nothing fails
+    writer.submit("transactions", {"transaction_id": "incomplete"})  # NOT NULL columns missing: refused alone
+    writer.submit("transactions", transaction("fine"))
+    assert writer.wait_written(20)
+    rows = records.decisions()
+    assert [r["vm_min_pu_measured"] for r in rows] == [0.97, 0.97]
+    assert writer.counts.invalid == 1 and [s["transaction_id"] for s in records.sessions()] == ["fine"]
+    assert writer.healthy
+    writer.close()
+
+
+def test_sessions_filter_by_time_and_charge_point_identically_on_both_databases(url):
+    facts = [
+        ("transactions", transaction("early", "cp-1", started=T0, ended=T0 + timedelta(hours=1), charged=5.0)),
+        ("transactions", transaction("late", "cp-2", started=T0 + timedelta(hours=3))),
+        ("transactions", transaction("mid", "cp-1", started=T0 + timedelta(hours=2), ended=T0 + timedelta(hours=4))),
+    ]
+    _, records = written(url, facts)
+    assert [s["transaction_id"] for s in records.sessions()] == ["early", "mid", "late"]
+    after = records.sessions(since=T0 + timedelta(hours=1, minutes=30))
+    assert [s["transaction_id"] for s in after] == ["mid", "late"]  # "early" ended before
+    assert [s["transaction_id"] for s in records.sessions(until=T0 + timedelta(hours=2))] == ["early"]
+    assert [s["transaction_id"] for s in records.sessions(charge_point="cp-1")] == ["early", "mid"]
+    naive = records.sessions(since=(T0 + timedelta(hours=1, minutes=30)).replace(tzinfo=None))  # taken as UTC
+    assert [s["transaction_id"] for s in naive] == ["mid", "late"]
+    first = records.sessions()[0]
+    assert first == {
+        "transaction_id": "early", "charge_point_id": "cp-1", "evse_id": 1, "id_token": "TOKEN",
+        "started_at": "2020-08-03T05:00:00+00:00", "ended_at": "2020-08-03T06:00:00+00:00",
+        "energy_charged_kwh": 5.0, "energy_discharged_kwh": 0.0, "soc_start": 20.0, "soc_end": None,
+        "status": "ended",
+    }  # fmt: skip
+    assert [t["transaction_id"] for t in records.open_transactions()] == ["late"]
+
+
+# ---- a database that is away ------------------------------------------------------------------------------------
+def test_a_locked_sqlite_database_degrades_the_writer_loudly_and_the_queued_facts_land_when_it_is_free(tmp_path):
+    path = tmp_path / "records.sqlite"
+    engine = connect(sqlite_file_url(path), busy_timeout_s=0.2)
+    migrate(engine)
+    writer = RecordWriter(engine, service="test", flush_interval_s=0.05, retry_s=0.1)
+    lock = sqlite3.connect(path, isolation_level=None)
+    lock.execute("BEGIN EXCLUSIVE")  # another process holds the database
+    for k in range(50):
+        writer.submit("transactions", transaction(f"t{k}"))
+    writer.flush()
+    deadline = time.monotonic() + 10
+    while writer.healthy:
+        assert time.monotonic() < deadline, "the writer never noticed the lock"
+        time.sleep(0.05)
+    assert "locked" in (writer.error or "") and writer.queued == 50 and writer.counts.write_errors >= 1
+    lock.execute("ROLLBACK")
+    lock.close()
+    assert writer.wait_written(20) and writer.healthy
+    assert writer.counts.lost == 0 and len(Records(engine).sessions()) == 50
+    writer.close()
+
+
+def test_an_unreachable_server_queues_facts_up_to_the_bound_and_counts_the_rest_as_lost():
+    from .postgres import free_port
+
+    engine = connect(f"postgresql+psycopg://cpo@127.0.0.1:{free_port()}/records", busy_timeout_s=1)
+    writer = RecordWriter(engine, service="test", max_queued=10, flush_interval_s=0.05, retry_s=0.1)
+    for k in range(25):
+        writer.submit("transactions", transaction(f"t{k}"))
+    writer.flush()
+    deadline = time.monotonic() + 10
+    while writer.healthy:
+        assert time.monotonic() < deadline
+        time.sleep(0.05)
+    assert writer.queued == 10 and writer.counts.lost == 15 and "OperationalError" in (writer.error or "")
+    writer.close(timeout_s=0.5)
+    assert writer.counts.lost == 25  # what could not be written at shutdown is counted too, never silent
+
+
+def test_a_full_sqlite_database_is_a_write_error_not_a_crash(tmp_path):
+    path = tmp_path / "records.sqlite"
+    engine = connect(sqlite_file_url(path))
+    migrate(engine)
+    with engine.connect() as connection:
+        pages = connection.execute(text("PRAGMA page_count")).scalar()
+
+    from sqlalchemy import event
+
+    @event.listens_for(engine, "connect")
+    def _full(connection, _):  # the disk is full: no page beyond those used now
+        connection.execute(f"PRAGMA max_page_count={pages}")
+
+    engine.dispose()
+    writer = RecordWriter(engine, service="test", flush_interval_s=0.05, retry_s=0.1)
+    for k in range(2000):
+        writer.submit(
+            "meter_values", {"transaction_id": "t", "charge_point_id": "cp", "measured_at": T0 + timedelta(seconds=k)}
+        )
+    writer.flush()
+    deadline = time.monotonic() + 10
+    while writer.healthy:
+        assert time.monotonic() < deadline
+        time.sleep(0.05)
+    assert "full" in (writer.error or "") and writer.queued == 2000
+    writer.close(timeout_s=0.5)
+    assert writer.counts.lost == 2000
