@@ -578,6 +578,7 @@ def test_the_dashboard_shows_live_data_in_a_real_browser_and_asks_no_other_host(
         browser.wait(2.0)
         later = int(browser.evaluate("document.getElementById('step').textContent"))
         plots = browser.evaluate("document.querySelectorAll('.main-svg').length")
+        sessions_note = browser.evaluate("document.getElementById('sessions-note').textContent")
         shot = browser.screenshot(tmp_path / "dashboard.png")
         dashboard_requests = list(browser.requested)
         browser.navigate(stack.url("/docs"), settle_s=2.0)
@@ -588,7 +589,8 @@ def test_the_dashboard_shows_live_data_in_a_real_browser_and_asks_no_other_host(
     assert plots >= 4  # the four charts were drawn by the served chart library
     pixels = matplotlib.image.imread(shot)[..., :3]
     assert pixels.std() > 0.05 and (pixels < 0.5).mean() > 0.005  # not blank: ink on the page
-    assert title and title.startswith("CPO agent") and operations == 7  # Swagger UI rendered from local assets
+    assert title and title.startswith("CPO agent") and operations == 11  # Swagger UI rendered from local assets
+    assert sessions_note.endswith("sessions on this day"), sessions_note  # the records panel read /sessions
     own = stack.url("")
     for url in dashboard_requests + docs_requests:
         assert url.startswith((own, "data:", "blob:")), f"requested another host: {url}"
@@ -969,6 +971,7 @@ def test_a_killed_csms_is_restarted_by_the_supervisor_and_the_charge_points_reco
         health = stack.get_json("/health")
         summary = stack.wait_simulator(timeout_s=300)
         status = stack.get_json("/status")
+        sessions = stack.get_json("/sessions")["sessions"]
         for service in ("csms", "cpo_agent", "dso_feed", "router"):
             stack.check_running(service)
     assert summary["restarts"] == {"csms": 1}
@@ -982,6 +985,66 @@ def test_a_killed_csms_is_restarted_by_the_supervisor_and_the_charge_points_reco
     assert simulator_log.count(" reconnected") == CHARGERS  # every emulated station is back
     csms = orjson.loads((tmp_path / "stack" / "csms_summary.json").read_bytes())  # the restarted CSMS's own
     assert csms["steps"] and all(s["accepted"] == s["profiles"] for s in csms["steps"])
+    assert "open transactions read back from the records" in (tmp_path / "stack" / "csms.log").read_text()
+    assert_records_match_the_simulator(sessions, summary)
+
+
+def assert_records_match_the_simulator(sessions, summary):
+    """The CSMS's records hold every transaction the emulated stations ran, once, each with the energy the
+    simulator applied (as the stations metered it) within 0.1 %."""
+    truth = summary["transactions"]
+    ids = [s["transaction_id"] for s in sessions]
+    assert len(ids) == len(set(ids)), "a transaction recorded twice"
+    assert set(ids) == set(truth), (set(truth) - set(ids), set(ids) - set(truth))
+    assert truth, "the day ran no transaction"
+    for session in sessions:
+        expected = truth[session["transaction_id"]]
+        assert session["charge_point_id"] == expected["charge_point_id"]
+        for field in ("energy_charged_kwh", "energy_discharged_kwh"):
+            assert session[field] == pytest.approx(expected[field], rel=1e-3, abs=1e-6), (session, field)
+        assert session["status"] in ("active", "ended")
+
+
+def current_step(stack):
+    """The agent's last decided step, -1 while it does not answer (restarting)."""
+    try:
+        return int(stack.get_json("/status")["step"])
+    except OSError:
+        return -1
+
+
+@pytest.mark.slow
+def test_kill_9_of_each_service_in_turn_loses_no_transaction_and_no_energy(tmp_path, replay):
+    """Fault injection over a paced OCPP day under the supervisor: kill -9 of the router, the DSO feed, the agent
+    and the CSMS, one after another at random steps; the day completes, at most 3 steps per kill go without fresh
+    setpoints, and the records hold the same transactions as the stations ran, each with its energy. (The
+    simulator is the world itself: killing it ends the replayed day, see the issue's note.)"""
+    import os
+    import random
+
+    from services.stack import RestartPolicy
+
+    path, day = replay
+    victims = ("router", "dso_feed", "cpo_agent", "csms")
+    chosen = random.Random(21).sample(range(4, day.n_steps - 4), len(victims))
+    at = dict(zip(victims, sorted(chosen), strict=True))
+    config = stack_config(tmp_path, path, chargers_via="ocpp", csms_port=free_port(), step_seconds=1.0)
+    with LocalStack(config, restart=RestartPolicy(first_backoff_s=0.5)) as stack:
+        stack.start_all()
+        deadline = time.monotonic() + 240
+        for service, step in at.items():
+            while current_step(stack) < step:
+                assert time.monotonic() < deadline
+                stack.supervise()  # the previous victim comes back meanwhile
+                time.sleep(0.1)
+            os.kill(stack.processes[service].pid, signal.SIGKILL)
+        summary = stack.wait_simulator(timeout_s=240)  # supervising on
+        wait_status(stack, lambda s: True)  # the agent answers (it may be the last one restarted)
+        sessions = stack.get_json("/sessions")["sessions"]
+    assert summary["steps"] == day.n_steps
+    assert summary["restarts"] == dict.fromkeys(victims, 1)
+    assert summary["missed_setpoints"] <= 3 * len(victims), summary["missed_setpoints"]
+    assert_records_match_the_simulator(sessions, summary)
 
 
 def test_the_launcher_runs_the_day_through_ocpp_and_prints_the_csms_url(tmp_path, replay):
