@@ -26,7 +26,7 @@ lint: $(STAMP)
 
 # Programs the suite runs beyond Python, as PROGRAM=DEBIAN_PACKAGE: chromium for the dashboard's browser test,
 # node and npm for the OCPP interop test against ocpp-rpc (tests/interop, installed by the test with npm ci),
-# postgresql for the records tests on a real server (a throwaway cluster per test session, tests/postgres.py).
+# postgresql for the records tests on a real server (a throwaway cluster per test session, benchmarks/postgres.py).
 DEBIAN_PACKAGES := chromium=chromium node=nodejs npm=npm pg_ctlcluster=postgresql
 
 system-packages:

@@ -49,10 +49,12 @@ def measure(
     *,
     insecure: bool,
     versions: tuple[str, ...] = ("2.1",),
+    records: bool = True,
 ) -> dict[str, Any]:
     config = StackConfig(
-        out=work / f"{feeder}-{chargers}-{'-'.join(versions)}-{'ws' if insecure else 'wss'}",
+        out=work / f"{feeder}-{chargers}-{'-'.join(versions)}-{'ws' if insecure else 'wss'}-{int(records)}",
         ocpp_versions=versions,
+        records=records,
         insecure=insecure,
         feeder=feeder,
         chargers=chargers,
@@ -76,6 +78,9 @@ def measure(
         "charge_points": chargers,
         "ocpp_versions": list(versions),
         "link": "ws:// (insecure)" if insecure else "wss:// (TLS, basic auth)",
+        "records": records,
+        "records_written": (csms.get("records") or {}).get("written", 0),
+        "records_lost": (csms.get("records") or {}).get("lost", 0),
         "steps": steps,
         "steered_steps": len(steered),
         "profiles_not_accepted": sum(csms["profile_failures"].values()),
@@ -142,7 +147,12 @@ def parse_case(text: str) -> tuple[str, int, tuple[str, ...]]:
 
 def describe(r: dict[str, Any]) -> str:
     """One line per measured run."""
-    head = f"{r['charge_points']} charge points (OCPP {'/'.join(r['ocpp_versions'])}) over {r['link']}: "
+    records = (
+        f"records on ({r['records_written']} facts written, {r['records_lost']} lost)"
+        if r["records"]
+        else "records off"
+    )
+    head = f"{r['charge_points']} charge points (OCPP {'/'.join(r['ocpp_versions'])}) over {r['link']}, {records}: "
     tail = f"gateway peak RSS {r['gateway_peak_rss_mib']} MiB; day {r['day_wall_s']} s"
     if r["p99_ms"] is None:
         return (
@@ -187,6 +197,14 @@ def main(
             ratio = pair[False]["p99_ms"] / max(pair[True]["p99_ms"], 1e-9)
             pair[False]["tls_over_plain_p99"] = round(ratio, 2)
             print(f"{chargers} charge points: wss / ws p99 = {ratio:.2f}")
+            # The same wss:// day with the records off: what recording costs the steering.
+            off = measure(feeder, chargers, steps, Path(work), port + 8 * k + 40, insecure=False, versions=versions,
+                          records=False)  # fmt: skip
+            print(describe(off))
+            results.append(off)
+            if off["p99_ms"] is not None:
+                pair[False]["records_on_over_off_p99"] = round(pair[False]["p99_ms"] / max(off["p99_ms"], 1e-9), 2)
+                print(f"{chargers} charge points: records on / off p99 = {pair[False]['records_on_over_off_p99']}")
     write_json(
         str(json_path) if json_path else None, {"machine": machine(), "bar_p99_ms_at_500": 100, "results": results}
     )

@@ -96,13 +96,16 @@ def in_process_ms(config: StackConfig, checkpoint: Path) -> np.ndarray:
     return np.array(times)
 
 
-def measure(feeder_name: str, chargers: int, steps: int, work: Path, port: int, *, insecure: bool) -> dict[str, Any]:
+def measure(
+    feeder_name: str, chargers: int, steps: int, work: Path, port: int, *, insecure: bool, records: bool = True
+) -> dict[str, Any]:
     feeder = feeders.load(feeder_name)
     shipped = shipped_checkpoint("pi_td3", feeder_name, chargers)
     checkpoint = shipped if shipped.exists() else untrained_checkpoint(work / f"{feeder_name}.pt", feeder, chargers)
     config = StackConfig(
-        out=work / f"{feeder_name}-{'tcp' if insecure else 'tls'}",
+        out=work / f"{feeder_name}-{'tcp' if insecure else 'tls'}-{'records' if records else 'no-records'}",
         insecure=insecure,
+        records=records,
         feeder=feeder_name,
         chargers=chargers,
         steps=steps,
@@ -184,6 +187,13 @@ def main(
             ratio = pair[False]["p99_ms_after_first_2_steps"] / max(pair[True]["p99_ms_after_first_2_steps"], 1e-9)
             pair[False]["tls_over_insecure_p99"] = round(ratio, 2)
             print(f"{feeder}/{chargers}: TLS / TCP steady-state p99 = {ratio:.2f}")
+            # The same TLS day with the records off: what writing decisions costs the decision path.
+            off = measure(feeder, chargers, steps, Path(work), port + 4 * k + 40, insecure=False, records=False)
+            results.append(off)
+            ratio = pair[False]["p99_ms_after_first_2_steps"] / max(off["p99_ms_after_first_2_steps"], 1e-9)
+            pair[False]["records_on_over_off_p99"] = round(ratio, 2)
+            print(f"{feeder}/{chargers}: records on / off steady-state p99 = {ratio:.2f} "
+                  f"(off: {off['p99_ms_after_first_2_steps']} ms)")  # fmt: skip
     write_json(str(json_path) if json_path else None, {"machine": machine(), "results": results})
 
 

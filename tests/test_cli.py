@@ -123,6 +123,10 @@ def test_the_ocpp_benchmark_survives_a_day_too_short_for_any_ev(tmp_path):
     )
     assert result.returncode == 0, result.stderr[-2000:]
     rows = json.loads(out.read_text())["results"]
-    assert [r["link"].split(" ")[0] for r in rows] == ["wss://", "ws://"]
+    assert [(r["link"].split(" ")[0], r["records"]) for r in rows] == [
+        ("wss://", True),
+        ("ws://", True),
+        ("wss://", False),
+    ]
     assert all(r["steered_steps"] == 0 and r["p99_ms"] is None for r in rows)
     assert "use --steps 40 or more" in result.stdout

@@ -13,10 +13,9 @@ from alembic.autogenerate import compare_metadata
 from alembic.migration import MigrationContext
 from sqlalchemy import inspect, text
 
+from benchmarks.postgres import throwaway_server
 from services.records import Records, RecordWriter, connect, current_revision, head_revision, metadata, migrate
 from services.records import sqlite_url as sqlite_file_url
-
-from .postgres import throwaway_server
 
 T0 = datetime(2020, 8, 3, 5, 0, tzinfo=UTC)
 NAMES = itertools.count()
@@ -183,7 +182,7 @@ def test_a_locked_sqlite_database_degrades_the_writer_loudly_and_the_queued_fact
 
 
 def test_an_unreachable_server_queues_facts_up_to_the_bound_and_counts_the_rest_as_lost():
-    from .postgres import free_port
+    from benchmarks.postgres import free_port
 
     engine = connect(f"postgresql+psycopg://cpo@127.0.0.1:{free_port()}/records", busy_timeout_s=1)
     writer = RecordWriter(engine, service="test", max_queued=10, flush_interval_s=0.05, retry_s=0.1)

@@ -1005,6 +1005,36 @@ def assert_records_match_the_simulator(sessions, summary):
         assert session["status"] in ("active", "ended")
 
 
+@pytest.mark.slow
+def test_sqlite_and_postgresql_record_the_same_day_identically(tmp_path, replay):
+    """The same OCPP day on the embedded SQLite file and on a real PostgreSQL server (a throwaway cluster, started
+    as a non-root user): the same /sessions (transaction ids are the stations' own random UUIDs, so compared by
+    charge point and start) and the same /decisions, each session's energy the stations' own."""
+    from benchmarks.postgres import throwaway_server
+
+    path, _ = replay
+    found = {}
+    with throwaway_server() as url:
+        for name, database_url in (("sqlite", None), ("postgresql", url)):
+            config = stack_config(tmp_path / name, path, chargers_via="ocpp", csms_port=free_port(),
+                                  database_url=database_url)  # fmt: skip
+            with LocalStack(config) as stack:
+                stack.start_all()
+                summary = stack.wait_simulator(timeout_s=240)
+                sessions = stack.get_json("/sessions")["sessions"]
+                decisions = stack.get_json("/decisions")["decisions"]
+            assert_records_match_the_simulator(sessions, summary)
+            keyed = {(s["charge_point_id"], s["started_at"]): {k: v for k, v in s.items() if k != "transaction_id"}
+                     for s in sessions}  # fmt: skip
+            same = [{k: v for k, v in d.items() if k not in ("epoch", "decision_ms")} for d in decisions]
+            found[name] = keyed, same
+    assert (tmp_path / "sqlite" / "stack" / "records.sqlite").is_file()
+    assert not (tmp_path / "postgresql" / "stack" / "records.sqlite").exists()
+    (sqlite_sessions, sqlite_decisions), (pg_sessions, pg_decisions) = found["sqlite"], found["postgresql"]
+    assert sqlite_sessions == pg_sessions and len(sqlite_sessions) > 0
+    assert sqlite_decisions == pg_decisions and len(sqlite_decisions) == replay[1].n_steps
+
+
 def current_step(stack):
     """The agent's last decided step, -1 while it does not answer (restarting)."""
     try:

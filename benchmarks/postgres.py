@@ -1,6 +1,6 @@
-"""A throwaway PostgreSQL server for the records tests: a fresh cluster in a temporary folder, started as a
-non-root user (postgres refuses root; as root the folder goes to Debian's ``postgres`` user) on a free loopback
-port, stopped and removed at the end. Needs Debian's ``postgresql`` (``make test`` installs it)."""
+"""A throwaway PostgreSQL server for the records tests and benchmarks: a fresh cluster in a temporary folder,
+started as a non-root user (postgres refuses root; as root the folder goes to Debian's ``postgres`` user) on a
+free loopback port, stopped and removed at the end. Needs Debian's ``postgresql`` (``make test`` installs it)."""
 
 from __future__ import annotations
 
