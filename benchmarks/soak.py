@@ -46,9 +46,10 @@ def per_day(url: str, *, steps: int, days: int) -> list[dict[str, int]]:
     d, t, m, p = (TABLES[n] for n in ("decisions", "transactions", "meter_values", "charging_profiles"))
     rows = []
     with engine.connect() as connection:
-        start = connection.execute(select(func.min(d.c.time))).scalar()
-        assert start is not None, "no decision recorded"
-        start = utc(start)
+        first = utc(connection.execute(select(func.min(d.c.time))).scalar())
+        assert first is not None, "no decision recorded"
+        # The replay starts at midnight of its first day; the first decision may come a step or two later.
+        start = first.replace(hour=0, minute=0, second=0, microsecond=0)
         for day in range(days):
             begin, end = start + timedelta(days=day), start + timedelta(days=day + 1)
             naive = engine.dialect.name == "sqlite"  # SQLite keeps UTC times without their zone
