@@ -55,6 +55,7 @@ START_ORDER = ("router", "dso_feed", "cpo_agent", "csms", "simulator")
 """The CSMS gateway runs only when the chargers are reached through OCPP (`StackConfig.chargers_via`)."""
 RESULT_FILES = (
     "*.log", "summary.json", "csms_summary.json", "power_kw.npy", "vm_pu.npy", "voltage_*.png", "records.sqlite*",
+    "simulator_state*",
 )  # fmt: skip
 """What a stack run writes into its folder (removed when the next one starts there)."""
 
@@ -163,6 +164,7 @@ class StackConfig:
             "id_tokens": self.charge_points / "id_tokens.json",
             "charge_points": self.charge_points / "site.json",
             "database_url": self.records_url,
+            "state_file": self.out / "simulator_state.json",
         }
         if self.chargers_via == "ocpp" and settings_class is CsmsSettings:
             derived["clock_start"] = self.replay_start()

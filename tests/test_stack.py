@@ -1045,17 +1045,18 @@ def current_step(stack):
 
 @pytest.mark.slow
 def test_kill_9_of_each_service_in_turn_loses_no_transaction_and_no_energy(tmp_path, replay):
-    """Fault injection over a paced OCPP day under the supervisor: kill -9 of the router, the DSO feed, the agent
-    and the CSMS, one after another at random steps; the day completes, at most 3 steps per kill go without fresh
-    setpoints, and the records hold the same transactions as the stations ran, each with its energy. (The
-    simulator is the world itself: killing it ends the replayed day, see the issue's note.)"""
+    """Fault injection over a paced OCPP day under the supervisor: kill -9 of the router, the DSO feed, the agent,
+    the CSMS and the simulator, one after another at random steps; the day completes (the simulator resumes it
+    from its snapshot), at most 3 steps per kill go without fresh setpoints, the day's metrics are those of a
+    world that saw every applied step, and the records hold the same transactions as the stations ran, once,
+    each with its energy."""
     import os
     import random
 
     from services.stack import RestartPolicy
 
     path, day = replay
-    victims = ("router", "dso_feed", "cpo_agent", "csms")
+    victims = ("router", "dso_feed", "cpo_agent", "csms", "simulator")
     chosen = random.Random(21).sample(range(4, day.n_steps - 4), len(victims))
     at = dict(zip(victims, sorted(chosen), strict=True))
     config = stack_config(tmp_path, path, chargers_via="ocpp", csms_port=free_port(), step_seconds=1.0)
@@ -1071,8 +1072,9 @@ def test_kill_9_of_each_service_in_turn_loses_no_transaction_and_no_energy(tmp_p
         summary = stack.wait_simulator(timeout_s=240)  # supervising on
         wait_status(stack, lambda s: True)  # the agent answers (it may be the last one restarted)
         sessions = stack.get_json("/sessions")["sessions"]
-    assert summary["steps"] == day.n_steps
+    assert summary["steps"] == day.n_steps and len(summary["days"]) == 1
     assert summary["restarts"] == dict.fromkeys(victims, 1)
+    assert "resuming replay" in (tmp_path / "stack" / "simulator.log").read_text()
     assert summary["missed_setpoints"] <= 3 * len(victims), summary["missed_setpoints"]
     assert_records_match_the_simulator(sessions, summary)
 

@@ -173,6 +173,8 @@ class EmulatedChargePoint:
     """Requests the CSMS answered with a CALLERROR, by action."""
     clock: tuple[datetime, float] | None = None
     """The station's clock: the simulated time of its last report and when it made it (time.monotonic())."""
+    replay: str = ""
+    """The replay this station runs in (the simulator's epoch): part of its transaction ids."""
     current_ev: EVParameters | None = None
     """The EV at the port this step when it is not the fleet's ``ev`` (a mixed fleet)."""
 
@@ -425,7 +427,10 @@ class EmulatedChargePoint:
         if not present:
             return
         if self.transaction_id is None:
-            self.transaction_id = uuid.uuid4().hex
+            # Named by the replay, the station and the moment: a station that reports a step again (its simulator
+            # resumed mid-step, `simulator.service.snapshot`) starts the same transaction, which the CSMS knows.
+            name = f"{self.replay}/{self.credentials.charge_point_id}/{now.isoformat()}"
+            self.transaction_id = uuid.uuid5(uuid.NAMESPACE_URL, name).hex
             self.energy_kwh_by_transaction[self.transaction_id] = [0.0, 0.0]
             meter = self._meter(now, energy_kwh, 0.0)
             # The driver's card, checked first as a station does (the CSMS's allow-list holds the site's tokens);

@@ -28,6 +28,10 @@ class SimSettings(StackSettings):
     """How long a step waits for the agent's setpoints before the chargers idle at 0 kW."""
     wait_for_peers_s: float = Field(default=60.0, ge=0)
     """How long to wait at start for the feed's and the agent's liveliness before starting anyway."""
+    state_file: Path | None = None
+    """Where the replay's progress is kept after every step (`simulator.service.snapshot`), so that a restarted
+    simulator resumes the day where it was; None: a restart starts a new replay (the launcher keeps
+    <out>/simulator_state.json, fresh per run)."""
     summary_dir: Path | None = None
     """Where to write summary.json (metrics, counters) and power_kw.npy (applied setpoints) at the end."""
 

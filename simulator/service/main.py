@@ -31,6 +31,7 @@ from simulator.env import ChargingEnv
 from simulator.runtime import set_threads
 from simulator.scenario_source import ScenarioSource
 
+from . import snapshot
 from .chargepoints import EmulatedSite, LoopThread
 from .config import SimSettings
 from .metrics import Tally, registry_for
@@ -78,24 +79,38 @@ def run(settings: SimSettings, stop: threading.Event) -> dict[str, Any]:
         session.declare(keys.clock, keys.voltages, *(() if ocpp else (keys.fleet,)))
         session.announce(keys.alive("simulator"))
         wait_for_peers(session, keys, settings, stop)
-        epoch = uuid.uuid4().hex[:16]  # a new replay: receivers recognise the restart by it
-        log.info("replay epoch %s", epoch)
-        world = SiteDay(env, without_ports(source.day(0), external), site=settings.site, first_step=0, epoch=epoch)
+        case = {k: str(v) for k, v in settings.replay_case().items()} | {"site": settings.site}
+        saved = snapshot.load(settings.state_file, case) if settings.state_file is not None else None
+        day = saved.day if saved is not None else 0
+        epoch = saved.epoch if saved is not None else uuid.uuid4().hex[:16]  # receivers recognise a new replay
+        if saved is not None and settings.state_file is not None:
+            days = saved.days
+            applied, vm_pu = snapshot.load_days(settings.state_file)
+        world = SiteDay(env, without_ports(source.day(day), external), site=settings.site,
+                        first_step=day * source.n_steps, epoch=epoch)  # fmt: skip
+        if saved is not None:
+            fast_forward(world, saved.applied, external, tally)
+            tally.missed_setpoints = saved.missed_setpoints
+            tally.rejected.update(saved.rejected)
+            log.info("resuming replay %s at step %d (day %d) from %s", epoch, world.step, day, settings.state_file)
+        else:
+            log.info("replay epoch %s", epoch)
         session.warm(keys.clock, size=len(codec.encode(world.clock())))
         if not ocpp:
             session.warm(keys.fleet, size=len(codec.encode(world.telemetry())))
         session.warm(keys.voltages, size=16 * source.feeder.n_buses + 256)
         if ocpp:
-            site = OcppSite(settings, world)
+            site = OcppSite(settings, world, points=saved.points if saved is not None else None)
         stop.wait(WARMUP_GRACE_S)
-        day = 0
         clock = StepClock(settings.step_seconds)
+        first = True
         try:
             while not stop.is_set() and (settings.days == 0 or day < settings.days):
-                if day > 0:
+                if not first:
                     first_step = day * source.n_steps
                     scenario = without_ports(source.day(day), external)
                     world = SiteDay(env, scenario, site=settings.site, first_step=first_step, epoch=epoch)
+                first = False
                 log.info("day %d: %s, %d EV sessions", day, world.time, world.scenario.n_sessions)
                 while not world.done and not stop.is_set():
                     if not clock.wait_next(stop):
@@ -113,6 +128,8 @@ def run(settings: SimSettings, stop: threading.Event) -> dict[str, Any]:
                     session.publish(keys.voltages, codec.encode(voltages))
                     dt_h = world.scenario.step_minutes / 60.0
                     tally.step(world.applied[-1], voltages.vm_pu, voltages.violation_pu, dt_h=dt_h)
+                    if settings.state_file is not None:
+                        keep(settings.state_file, case, epoch, day, world, days, site, tally)
                 if world.done:
                     days.append(
                         {
@@ -126,6 +143,9 @@ def run(settings: SimSettings, stop: threading.Event) -> dict[str, Any]:
                 applied.extend(world.applied)
                 vm_pu.extend(world.vm_pu)
                 day += 1
+                if world.done and settings.state_file is not None:
+                    snapshot.save_days(settings.state_file, applied, vm_pu)
+                    keep(settings.state_file, case, epoch, day, None, days, site, tally)
         finally:
             transactions = site.transactions() if site is not None else {}
             if site is not None:
@@ -146,10 +166,31 @@ def run(settings: SimSettings, stop: threading.Event) -> dict[str, Any]:
     return summary
 
 
+def fast_forward(world: SiteDay, applied: list[list[float]], external: list[int], tally: Tally) -> None:
+    """Step a fresh world through the powers a previous run applied: the same energies, metrics and voltages."""
+    for row in applied:
+        power = np.asarray(row, dtype=float)
+        voltages = world.apply_power(power, source="agent", external_kw={c: float(power[c]) for c in external})
+        tally.step(world.applied[-1], voltages.vm_pu, voltages.violation_pu, dt_h=world.scenario.step_minutes / 60.0)
+
+
+def keep(
+    path: Any, case: dict[str, Any], epoch: str, day: int, world: SiteDay | None, days: list[dict[str, Any]],
+    site: OcppSite | None, tally: Tally,
+) -> None:  # fmt: skip
+    """The replay's progress after a step (``world`` None: the day is over, the next starts from its first step)."""
+    applied = snapshot.as_rows(world.applied) if world is not None else []
+    points = snapshot.points_state(site.site) if site is not None else {}
+    snapshot.save(path, snapshot.Snapshot(
+        case=case, epoch=epoch, day=day, applied=applied, days=days, points=points,
+        missed_setpoints=tally.missed_setpoints, rejected=dict(tally.rejected),
+    ))  # fmt: skip
+
+
 class OcppSite:
     """The emulated OCPP charge points of the site, on their own event loop, stepped with the world."""
 
-    def __init__(self, settings: SimSettings, world: SiteDay) -> None:
+    def __init__(self, settings: SimSettings, world: SiteDay, *, points: dict[str, Any] | None = None) -> None:
         if settings.charge_points is None or not settings.charge_points.is_file():
             raise FileNotFoundError(
                 f"no charge point credentials at {settings.charge_points}: set SIM_CHARGE_POINTS to the site.json "
@@ -169,6 +210,10 @@ class OcppSite:
             rejects_profiles=settings.ocpp_reject_profiles,
             versions=settings.ocpp_versions,
         )
+        for point in self.site.points.values():
+            point.replay = world.epoch
+        if points:  # resumed: the charge points keep their transactions, registers and seqNo (no reboot)
+            snapshot.restore_points(self.site, points)
         self.loop = LoopThread()
         self.loop.run(self.site.connect_all(now=world.time.to_pydatetime()), timeout_s=120)
         gc.freeze()  # connected charge points live all day: keep full collections off them (as the CSMS does)
