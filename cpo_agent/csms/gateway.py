@@ -303,7 +303,7 @@ class CsmsHandlers:
         return self.results.Authorize(id_token_info={"status": self.gateway.authorize(self.port, id_token)})
 
     @on("TransactionEvent", skip_schema_validation=True)
-    def on_transaction_event(
+    async def on_transaction_event(
         self,
         event_type: str,
         timestamp: str,
@@ -322,6 +322,7 @@ class CsmsHandlers:
             self.port, event_type, moment, transaction_info, meter_value, id_token,
             seq_no=seq_no, offline=offline, trigger=trigger_reason,
         )  # fmt: skip
+        await self.gateway.ledger.durable()  # recorded before the station takes it as delivered
         return self.results.TransactionEvent(id_token_info={"status": status} if status else None)
 
     @on("MeterValues", skip_schema_validation=True)
@@ -382,7 +383,7 @@ class Csms16Handlers:
         return v16.call_result.Authorize(id_tag_info={"status": status})
 
     @on("StartTransaction", skip_schema_validation=True)
-    def on_start_transaction(self, id_tag: str, timestamp: str, meter_start: int, **_: Any) -> Any:
+    async def on_start_transaction(self, id_tag: str, timestamp: str, meter_start: int, **_: Any) -> Any:
         moment = parse_ocpp_timestamp(timestamp)
         self.gateway.saw_clock(self.port, moment)
         number = self.gateway.next_transaction_number()
@@ -396,10 +397,11 @@ class Csms16Handlers:
             {"id_token": id_tag},
         )
         self.gateway.plausibility.accept_register(str(number), float(meter_start))
+        await self.gateway.ledger.durable()
         return v16.call_result.StartTransaction(transaction_id=number, id_tag_info={"status": status})
 
     @on("StopTransaction", skip_schema_validation=True)
-    def on_stop_transaction(
+    async def on_stop_transaction(
         self, transaction_id: int, timestamp: str, meter_stop: int, reason: str | None = None, **_: Any
     ) -> Any:
         moment = parse_ocpp_timestamp(timestamp)
@@ -407,6 +409,7 @@ class Csms16Handlers:
         info = {"transaction_id": str(transaction_id), "stopped_reason": reason or "Local"}
         self.gateway.transaction_event(self.port, "Ended", moment, info, register_reading(timestamp, meter_stop))
         self.gateway.plausibility.accept_register(str(transaction_id), None, ended=True)
+        await self.gateway.ledger.durable()
         return v16.call_result.StopTransaction()
 
     @on("MeterValues", skip_schema_validation=True)

@@ -8,6 +8,7 @@ handlers and the steering never wait for the database.
 
 from __future__ import annotations
 
+import asyncio
 import logging
 from datetime import datetime
 from typing import Any
@@ -93,6 +94,17 @@ class Ledger:
                 "epoch": epoch, "step": step, "charge_point_id": port.entry.charge_point_id,
                 "transaction_id": transaction_id, "limit_kw": limit_kw, "status": status, "sent_at": at,
             })  # fmt: skip
+
+    async def durable(self, *, timeout_s: float = 1.0) -> None:
+        """Wait until what was submitted so far is written (before a TransactionEvent is answered: a CSMS killed
+        right after answering must not have lost what the station now takes as delivered). Skipped while the
+        database is away: the facts stay queued, the answer is not held up."""
+        writer = self.writer
+        if writer is None or not writer.healthy:
+            return
+        seq = writer.last_seq
+        if not await asyncio.to_thread(writer.wait_for, seq, timeout_s):
+            log.warning("records: facts not written within %.1f s; answered anyway (they stay queued)", timeout_s)
 
     def step_done(self) -> None:
         if self.writer is not None:

@@ -172,6 +172,9 @@ class RecordWriter:
         self._queue: deque[tuple[int, str, dict[str, Any]]] = deque()
         """(sequence number, table, row): a batch written pops what it held, not what overflow left behind."""
         self._seq = 0
+        self._written_seq = 0
+        """Every fact up to this sequence number is written."""
+        self._written = threading.Condition()
         self._lock = threading.Lock()
         self._wake = threading.Event()
         self._idle = threading.Event()
@@ -182,8 +185,9 @@ class RecordWriter:
 
     # -- the service's side ---------------------------------------------------------------------------------------
 
-    def submit(self, table: str, row: Mapping[str, Any]) -> None:
-        """Queue one fact (never blocks, never raises for the database's sake)."""
+    def submit(self, table: str, row: Mapping[str, Any]) -> int:
+        """Queue one fact (never blocks, never raises for the database's sake); returns its sequence number
+        (`wait_for`)."""
         if table.removeprefix(UPDATE_PREFIX) not in TABLES:
             raise KeyError(f"no records table {table!r}")
         # Every time in UTC: SQLite keeps a time's digits, not its offset.
@@ -198,12 +202,27 @@ class RecordWriter:
                 self.counts.lost += 1
         if overflow > 0:
             log.error("records queue full (%d facts): %d oldest lost", self.max_queued, overflow)
+        return self._seq
 
-    def update(self, table: str, row: Mapping[str, Any]) -> None:
+    @property
+    def last_seq(self) -> int:
+        """The sequence number of the latest fact submitted."""
+        return self._seq
+
+    def wait_for(self, seq: int, timeout_s: float) -> bool:
+        """Block until the fact ``seq`` (and every one before) is written; False after ``timeout_s`` or at once
+        while the database is away (the fact stays queued: the caller goes on, the outage is counted)."""
+        self.flush()
+        with self._written:
+            return self._written.wait_for(lambda: self._written_seq >= seq or self.error is not None, timeout_s) and (
+                self._written_seq >= seq
+            )
+
+    def update(self, table: str, row: Mapping[str, Any]) -> int:
         """Queue a change to some columns of a row written before (by primary key; no row: nothing changes)."""
         if table not in UPSERT:
             raise KeyError(f"records table {table!r} is not updated in place")
-        self.submit(UPDATE_PREFIX + table, row)
+        return self.submit(UPDATE_PREFIX + table, row)
 
     def flush(self) -> None:
         """Ask for the queue to be written now (the end of a step); does not wait."""
@@ -270,6 +289,8 @@ class RecordWriter:
                 (log.error if first else log.debug)(
                     "records database unavailable (%s): %d facts queued, steering goes on", self.error, len(batch)
                 )
+                with self._written:
+                    self._written.notify_all()
                 continue
             if self.error is not None:
                 log.warning("records database back: %d queued facts written", len(batch))
@@ -284,6 +305,9 @@ class RecordWriter:
                     self._queue.popleft()
                 if not self._queue:
                     self._idle.set()
+            with self._written:
+                self._written_seq = held[-1][0]
+                self._written.notify_all()
 
 
 def _merged(batch: Iterable[Fact]) -> dict[str, list[dict[str, Any]]]:
