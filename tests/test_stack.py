@@ -956,7 +956,7 @@ def test_a_killed_csms_is_restarted_by_the_supervisor_and_the_charge_points_reco
     from services.stack import RestartPolicy
 
     path, day = replay
-    config = stack_config(tmp_path, path, chargers_via="ocpp", csms_port=free_port(), step_seconds=0.4)
+    config = stack_config(tmp_path, path, chargers_via="ocpp", csms_port=free_port(), step_seconds=1.0)
     with LocalStack(config, restart=RestartPolicy(first_backoff_s=1.5)) as stack:
         stack.start_all()
         deadline = time.monotonic() + 120
@@ -978,9 +978,10 @@ def test_a_killed_csms_is_restarted_by_the_supervisor_and_the_charge_points_reco
     assert health == {"status": "degraded", "reasons": ["chargers_unreachable"]}
     assert status["mode"] == "normal" and status["charger_link"] and status["charger_link_outages"] == 1
     assert status["decisions"].get("chargers_unreachable", 0) >= 1  # the outage's steps, paced at 0 kW
-    # The outage lasts the back-off and a CSMS start, about 3 s or 8 steps at this pace: no profile reaches the
-    # chargers meanwhile (they idle at 0 kW), and the steps go on at their pace instead of waiting 2 s each.
-    assert summary["steps"] == day.n_steps and summary["missed_setpoints"] <= 10
+    # The outage lasts the back-off and a CSMS start, about 3-4 s or steps at this pace (more on a loaded
+    # machine): no profile reaches the chargers meanwhile (they idle at 0 kW), and the steps go on at their pace
+    # instead of waiting 2 s each.
+    assert summary["steps"] == day.n_steps and summary["missed_setpoints"] <= 6
     simulator_log = (tmp_path / "stack" / "simulator.log").read_text()
     assert simulator_log.count(" reconnected") == CHARGERS  # every emulated station is back
     csms = orjson.loads((tmp_path / "stack" / "csms_summary.json").read_bytes())  # the restarted CSMS's own
