@@ -12,5 +12,7 @@ COPY benchmarks benchmarks
 RUN pip install --no-cache-dir --extra-index-url https://download.pytorch.org/whl/cpu torch==2.13.0 \
     && pip install --no-cache-dir .
 # A fixed uid (services.ownership.CONTAINER_UID): the host issues keys and credentials for it with --owner.
-RUN groupadd --gid 10001 stack && useradd --uid 10001 --gid 10001 --create-home stack
+RUN groupadd --gid 10001 stack && useradd --uid 10001 --gid 10001 --create-home stack \
+    && mkdir /state && chown stack:stack /state
+# /state: the simulator's replay progress (a named volume in docker-compose.yml takes its owner from here).
 USER stack

@@ -2,6 +2,7 @@
 # The containers run as uid 10001 (deploy/Dockerfile) and the keys are mode 0600, so issue them for that user:
 #   sudo python -m services.certs --out deploy/certs --owner 10001:10001        # once per deployment
 #   sudo python -m services.charge_points --out deploy/charge_points --chargers 150 --owner 10001:10001
+#   sudo python -m services.records issue-secrets --out deploy/records --owner 10001:10001
 #   docker compose -f deploy/docker-compose.yml up
 # Each service's command is the one the local launcher runs (services/stack.py SERVICE_COMMANDS; checked by
 # tests/test_deploy.py). Start order is gated by healthchecks: router -> dso_feed -> cpo_agent -> csms -> simulator.
@@ -10,6 +11,9 @@
 # Each container mounts the CA and its own certificate and key, read-only, and nothing else (the CSMS also its
 # wss:// certificate and charge point registry, the simulator the OCPP CA and its emulated charge points'
 # credentials). The CA keys stay in deploy/certs-ca/, which no container mounts.
+# The system of record is PostgreSQL (services.records; not published on the host, password authentication):
+# the CSMS and the agent reach it by URL with libpq's PGPASSFILE, and migrate it at start. The simulator keeps
+# its replay's progress in a volume, so that a restarted simulator resumes the day.
 x-service: &service
   image: v2g-pi-td3:0.1.0
   build:
@@ -33,6 +37,25 @@ services:
       - "127.0.0.1:7447:7447"
     healthcheck:
       test: ["CMD", "wget", "-q", "-O", "/dev/null", "http://127.0.0.1:8000/@/local/router"]
+      interval: 5s
+      timeout: 3s
+      retries: 10
+    restart: unless-stopped
+
+  postgres:
+    image: postgres:17.6
+    user: "10001:10001"  # owns deploy/records/ (--owner), as every service's secrets
+    environment:
+      POSTGRES_USER: cpo
+      POSTGRES_DB: records
+      POSTGRES_PASSWORD_FILE: /run/records/password
+      POSTGRES_INITDB_ARGS: --auth-host=scram-sha-256
+      PGDATA: /var/lib/postgresql/data/pgdata
+    volumes:
+      - ./records/password:/run/records/password:ro
+      - ./records/data:/var/lib/postgresql/data
+    healthcheck:
+      test: ["CMD", "pg_isready", "-U", "cpo", "-d", "records", "-h", "127.0.0.1"]
       interval: 5s
       timeout: 3s
       retries: 10
@@ -80,10 +103,13 @@ services:
       CPO_AGENT_HTTP_PORT: "8000"
       CPO_AGENT_FEED_TIMEOUT_S: "30"
       CPO_AGENT_CHARGERS_VIA: ocpp
+      CPO_AGENT_DATABASE_URL: postgresql+psycopg://cpo@postgres:5432/records
+      PGPASSFILE: /run/records/pgpass  # libpq's: the password, never in the URL or the environment
     volumes:
       - ./certs/ca.pem:/certs/ca.pem:ro
       - ./certs/cpo_agent.pem:/certs/cpo_agent.pem:ro
       - ./certs/cpo_agent.key:/certs/cpo_agent.key:ro
+      - ./records/pgpass:/run/records/pgpass:ro
     ports:
       - "127.0.0.1:8000:8000"
     healthcheck:
@@ -94,6 +120,8 @@ services:
       start_period: 30s
     depends_on:
       dso_feed:
+        condition: service_healthy
+      postgres:
         condition: service_healthy
 
   csms:
@@ -112,6 +140,8 @@ services:
       CSMS_STEP_SECONDS: "900"
       CSMS_METRICS_HOST: 0.0.0.0
       CSMS_METRICS_PORT: "9103"
+      CSMS_DATABASE_URL: postgresql+psycopg://cpo@postgres:5432/records
+      PGPASSFILE: /run/records/pgpass
     volumes:
       - ./certs/ca.pem:/certs/ca.pem:ro
       - ./certs/csms.pem:/certs/csms.pem:ro
@@ -120,6 +150,7 @@ services:
       - ./certs/csms_wss.key:/certs/csms_wss.key:ro
       - ./charge_points/registry.json:/charge_points/registry.json:ro
       - ./charge_points/id_tokens.json:/charge_points/id_tokens.json:ro
+      - ./records/pgpass:/run/records/pgpass:ro
     ports:
       - "127.0.0.1:9000:9000"
     healthcheck:
@@ -131,6 +162,8 @@ services:
       start_period: 20s
     depends_on:
       cpo_agent:
+        condition: service_healthy
+      postgres:
         condition: service_healthy
 
   simulator:
@@ -152,7 +185,9 @@ services:
       SIM_CHARGERS_VIA: ocpp
       SIM_CSMS_URL: wss://csms:9000/ocpp
       SIM_CHARGE_POINTS: /charge_points/site.json
+      SIM_STATE_FILE: /state/simulator_state.json
     volumes:
+      - simulator_state:/state  # the replay's progress: a restarted simulator resumes the day
       - ./certs/ca.pem:/certs/ca.pem:ro
       - ./certs/simulator.pem:/certs/simulator.pem:ro
       - ./certs/simulator.key:/certs/simulator.key:ro
@@ -180,3 +215,6 @@ services:
       cpo_agent:
         condition: service_healthy
     restart: unless-stopped
+
+volumes:
+  simulator_state:  # created from the image's /state, owned by its user

@@ -50,6 +50,10 @@ def test_each_container_mounts_only_the_ca_and_its_own_certificate_read_only(com
     assert not any("certs-ca" in volume or ".key:/certs/ca" in volume for volume in compose[service]["volumes"])
 
 
+LIBRARY_VARIABLES = {"PGPASSFILE"}
+"""Variables a library reads, not a setting: libpq's password file (the records database)."""
+
+
 @pytest.mark.parametrize("service", ["dso_feed", "cpo_agent", "csms", "simulator"])
 def test_services_run_the_launcher_command_with_known_settings(compose, service):
     spec = compose[service]
@@ -59,6 +63,7 @@ def test_services_run_the_launcher_command_with_known_settings(compose, service)
     assert environment[f"{PREFIXES[service]}ROUTER"] == "tls/router:7447"
     assert environment[f"{PREFIXES[service]}CERTS"] == "/certs"
     fields = set(SERVICE_SETTINGS[service].model_fields)
+    environment = {k: v for k, v in environment.items() if k not in LIBRARY_VARIABLES}
     for name in environment:
         assert name.startswith(PREFIXES[service]), name
         assert name.removeprefix(PREFIXES[service]).lower() in fields, f"{name} is not a setting of {service}"
@@ -68,9 +73,10 @@ def test_services_run_the_launcher_command_with_known_settings(compose, service)
 
 
 def test_start_order_is_gated_by_health(compose):
-    order = {"dso_feed": "router", "cpo_agent": "dso_feed", "csms": "cpo_agent", "simulator": "csms"}
-    for service, dependency in order.items():
-        assert compose[service]["depends_on"] == {dependency: {"condition": "service_healthy"}}
+    order = {"dso_feed": ["router"], "cpo_agent": ["dso_feed", "postgres"], "csms": ["cpo_agent", "postgres"],
+             "simulator": ["csms"]}  # fmt: skip
+    for service, dependencies in order.items():
+        assert compose[service]["depends_on"] == {key: {"condition": "service_healthy"} for key in dependencies}
     assert compose["cpo_agent"]["environment"]["CPO_AGENT_HTTP_HOST"] == "0.0.0.0"
     assert "127.0.0.1:8000:8000" in compose["cpo_agent"]["ports"]
 
@@ -160,3 +166,46 @@ def test_owner_hands_the_issued_files_to_a_uid_and_keeps_their_modes(tmp_path):
 
         charge_points.main(["--out", str(tmp_path / "c2"), "--chargers", "1", "--owner", str(CONTAINER_UID)])
         assert {p.stat().st_uid for p in (tmp_path / "c2").iterdir()} == {CONTAINER_UID}
+
+
+def test_the_records_live_in_postgresql_behind_a_password_file_and_the_simulator_keeps_its_progress(compose):
+    from services.ownership import CONTAINER_USER
+
+    db = compose["postgres"]
+    assert db["image"].startswith("postgres:") and db["user"] == CONTAINER_USER
+    assert "ports" not in db  # only the stack's own network reaches it
+    assert db["environment"]["POSTGRES_PASSWORD_FILE"] == "/run/records/password"
+    assert "--auth-host=scram-sha-256" in db["environment"]["POSTGRES_INITDB_ARGS"]
+    assert "./records/password:/run/records/password:ro" in db["volumes"]
+    assert db["healthcheck"]["test"][:2] == ["CMD", "pg_isready"]
+    for service, prefix in (("csms", "CSMS_"), ("cpo_agent", "CPO_AGENT_")):
+        environment = compose[service]["environment"]
+        url = environment[f"{prefix}DATABASE_URL"]
+        assert url == "postgresql+psycopg://cpo@postgres:5432/records" and ":" not in url.split("//")[1].split("@")[0]
+        assert environment["PGPASSFILE"] == "/run/records/pgpass"
+        assert "./records/pgpass:/run/records/pgpass:ro" in compose[service]["volumes"]
+    for service in ("router", "dso_feed", "simulator", "prometheus"):  # no one else holds the password
+        assert not any("records/" in volume for volume in compose[service].get("volumes", []))
+    simulator = compose["simulator"]
+    assert simulator["environment"]["SIM_STATE_FILE"] == "/state/simulator_state.json"
+    assert any(volume.startswith("simulator_state:/state") for volume in simulator["volumes"])
+    assert "chown stack:stack /state" in (DEPLOY / "Dockerfile").read_text()
+    readme = (DEPLOY / "README.md").read_text()
+    assert f"services.records issue-secrets --out deploy/records --owner {CONTAINER_USER}" in readme
+
+
+def test_issue_secrets_writes_a_password_and_a_pgpass_only_their_owner_reads(tmp_path):
+    import stat
+
+    from typer.testing import CliRunner
+
+    from services.records.__main__ import app
+
+    result = CliRunner().invoke(app, ["issue-secrets", "--out", str(tmp_path / "records")])
+    assert result.exit_code == 0, result.output
+    password = (tmp_path / "records" / "password").read_text().strip()
+    assert len(password) >= 24
+    assert (tmp_path / "records" / "pgpass").read_text() == f"postgres:5432:records:cpo:{password}\n"
+    for name in ("password", "pgpass"):
+        assert stat.S_IMODE((tmp_path / "records" / name).stat().st_mode) == 0o600
+    assert stat.S_IMODE((tmp_path / "records" / "data").stat().st_mode) == 0o700
