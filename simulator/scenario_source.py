@@ -40,7 +40,9 @@ class ScenarioSource:
                     )
         self.n_steps = self.day(0).n_steps
 
-    @lru_cache(maxsize=4)  # noqa: B019 - one source per process, a handful of days
+    # The day asked for and the one before (a step at a day's boundary): with 4 the DSO feed's RSS grew by 25 %
+    # over the first four days of benchmarks.soak and only then stayed flat.
+    @lru_cache(maxsize=2)  # noqa: B019 - one source per process
     def day(self, day: int) -> Scenario:
         """The scenario of replay day ``day``."""
         index = self.scenario_index + day
