@@ -51,3 +51,5 @@ bench: $(STAMP)
 	$(BIN)/python -m benchmarks.env_step --batches 1 64 256 1024 --json docs/benchmarks/env_step.json
 	$(BIN)/python -m benchmarks.stack_latency --json docs/benchmarks/stack_latency.json
 	$(BIN)/python -m benchmarks.ocpp --json docs/benchmarks/ocpp.json
+	$(BIN)/python -m benchmarks.records --json docs/benchmarks/records.json
+	$(BIN)/python -m benchmarks.soak --days 7 --json docs/benchmarks/soak.json

@@ -191,20 +191,20 @@ def main(
                 )
                 print(describe(r))
                 results.append(r)
+            # The same wss:// day with the records off: what recording costs the steering.
+            off = measure(feeder, chargers, steps, Path(work), port + 8 * k + 40, insecure=False, versions=versions,
+                          records=False)  # fmt: skip
+            print(describe(off))
+            results.append(off)
+            if off["p99_ms"] is not None and pair[False]["p99_ms"] is not None:
+                pair[False]["records_on_over_off_p99"] = round(pair[False]["p99_ms"] / max(off["p99_ms"], 1e-9), 2)
+                print(f"{chargers} charge points: records on / off p99 = {pair[False]['records_on_over_off_p99']}")
             if pair[False]["p99_ms"] is None or pair[True]["p99_ms"] is None:
                 pair[False]["tls_over_plain_p99"] = None
                 continue
             ratio = pair[False]["p99_ms"] / max(pair[True]["p99_ms"], 1e-9)
             pair[False]["tls_over_plain_p99"] = round(ratio, 2)
             print(f"{chargers} charge points: wss / ws p99 = {ratio:.2f}")
-            # The same wss:// day with the records off: what recording costs the steering.
-            off = measure(feeder, chargers, steps, Path(work), port + 8 * k + 40, insecure=False, versions=versions,
-                          records=False)  # fmt: skip
-            print(describe(off))
-            results.append(off)
-            if off["p99_ms"] is not None:
-                pair[False]["records_on_over_off_p99"] = round(pair[False]["p99_ms"] / max(off["p99_ms"], 1e-9), 2)
-                print(f"{chargers} charge points: records on / off p99 = {pair[False]['records_on_over_off_p99']}")
     write_json(
         str(json_path) if json_path else None, {"machine": machine(), "bar_p99_ms_at_500": 100, "results": results}
     )

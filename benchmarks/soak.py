@@ -41,28 +41,30 @@ def database_mib(out: Path) -> float:
 
 
 def per_day(url: str, *, steps: int, days: int) -> list[dict[str, int]]:
-    """Decisions, transactions (by start), meter values and profiles of each replayed day, from the records."""
+    """Decisions, transactions (by start), meter values and profiles of each replayed day, from the records. The
+    generated days are not consecutive dates, so a day's time window is that of its steps' decisions."""
     engine = connect(url)
     d, t, m, p = (TABLES[n] for n in ("decisions", "transactions", "meter_values", "charging_profiles"))
+    naive = engine.dialect.name == "sqlite"  # SQLite keeps UTC times without their zone
     rows = []
     with engine.connect() as connection:
-        first = utc(connection.execute(select(func.min(d.c.time))).scalar())
-        assert first is not None, "no decision recorded"
-        # The replay starts at midnight of its first day; the first decision may come a step or two later.
-        start = first.replace(hour=0, minute=0, second=0, microsecond=0)
+
+        def count(table: Any, column: Any, low: Any, high: Any) -> int:
+            query = select(func.count()).select_from(table).where(column >= low, column < high)
+            return int(connection.execute(query).scalar() or 0)
+
         for day in range(days):
-            begin, end = start + timedelta(days=day), start + timedelta(days=day + 1)
-            naive = engine.dialect.name == "sqlite"  # SQLite keeps UTC times without their zone
-            begin_q, end_q = (begin.replace(tzinfo=None), end.replace(tzinfo=None)) if naive else (begin, end)
-
-            def count(table: Any, column: Any, low: Any, high: Any) -> int:
-                query = select(func.count()).select_from(table).where(column >= low, column < high)
-                return int(connection.execute(query).scalar() or 0)
-
+            in_day = (d.c.step >= day * steps, d.c.step < (day + 1) * steps)
+            begin, last = connection.execute(select(func.min(d.c.time), func.max(d.c.time)).where(*in_day)).one()
+            begin, end = utc(begin), utc(last)
+            assert begin is not None and end is not None, f"no decision recorded on day {day}"
+            end += timedelta(minutes=15)
+            if naive:
+                begin, end = begin.replace(tzinfo=None), end.replace(tzinfo=None)
             rows.append({
                 "decisions": count(d, d.c.step, day * steps, (day + 1) * steps),
-                "transactions": count(t, t.c.started_at, begin_q, end_q),
-                "meter_values": count(m, m.c.measured_at, begin_q, end_q),
+                "transactions": count(t, t.c.started_at, begin, end),
+                "meter_values": count(m, m.c.measured_at, begin, end),
                 "charging_profiles": count(p, p.c.step, day * steps, (day + 1) * steps),
             })  # fmt: skip
     engine.dispose()

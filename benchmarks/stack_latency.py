@@ -148,6 +148,7 @@ def measure(
         "feeder": feeder_name,
         "chargers": chargers,
         "link": "tcp (insecure)" if insecure else "mutual TLS + access control",
+        "records": records,
         "steps": steps,
         "p50_ms": round(float(np.percentile(latency_ms, 50)), 3),
         "p99_ms": round(float(np.percentile(latency_ms, 99)), 3),

@@ -28,6 +28,7 @@ import numpy as np
 import typer
 
 from services.clock import REAL_TIME_STEP_SECONDS
+from services.records import Records, connect
 from services.settings import INSECURE_WARNING
 from services.stack import LocalStack, RestartPolicy, StackConfig, StackError
 
@@ -118,6 +119,24 @@ def compare_offline(stack: LocalStack, online: Any) -> str:
     ]
     plots = voltage_plots([online, *peers], stack.config.out, feeder=source.feeder.name)
     return markdown_table([online, *peers]) + "\n\nplots: " + ", ".join(str(p) for p in plots)
+
+
+def records_line(url: str) -> str:
+    """What the system of record holds after the day, and where."""
+    engine = connect(url)
+    try:
+        records = Records(engine)
+        sessions, decisions = records.sessions(), records.decisions()
+    except Exception as error:  # the day is over either way: say what went wrong, do not hide the table
+        return f"records: not readable at {engine.url} ({type(error).__name__})"
+    finally:
+        engine.dispose()
+    ended = sum(s["status"] == "ended" for s in sessions)
+    charged = sum(s["energy_charged_kwh"] for s in sessions)
+    return (
+        f"records: {len(sessions)} sessions ({ended} ended, {charged:.1f} kWh charged), {len(decisions)} decisions "
+        f"in {engine.url.render_as_string(hide_password=True)}"
+    )
 
 
 def await_external(stack: LocalStack, timeout_s: float) -> None:
@@ -270,6 +289,8 @@ def main(
             f"decision time mean {latency['mean_decision']:.2f} ms, p99 {latency['p99_decision']:.2f} ms; "
             f"rejected messages {status['rejected_total']}; service restarts {summary['restarts'] or 'none'}"
         )
+        if stack.config.records_url is not None:
+            print(records_line(stack.config.records_url))
         online = online_evaluation(stack, summary, policy, latency["mean_decision"])
         print(compare_offline(stack, online))
     except StackError as exc:

@@ -15,6 +15,7 @@ from cpo_agent.registry import load_policy
 from dso_feed.feed import feed_message, topology_message
 from services import codec
 from services.keys import Keys
+from services.records import Records, connect, sqlite_url
 from services.schemas import Clock, FeedStep, FleetTelemetry
 from services.stack import LocalStack, StackConfig, StackError
 from simulator import feeders, scenario
@@ -1097,5 +1098,9 @@ def test_the_launcher_runs_the_day_through_ocpp_and_prints_the_csms_url(tmp_path
     assert f"CSMS (OCPP 1.6/2.0.1/2.1) at wss://127.0.0.1:{ports[2]}/ocpp/<charge point id>" in done.stdout
     assert f"replayed {day.n_steps} steps" in done.stdout and "steps without setpoints: 0" in done.stdout
     assert "| pi_td3 (online, OCPP) |" in done.stdout
+    line = next(line for line in done.stdout.splitlines() if line.startswith("records: "))
+    sessions = Records(connect(sqlite_url(tmp_path / "demo" / "records.sqlite"))).sessions()
+    assert line.startswith(f"records: {len(sessions)} sessions (") and f"{day.n_steps} decisions in sqlite:///" in line
+    assert sessions and all(s["energy_charged_kwh"] >= 0 for s in sessions)
     listed = sorted(p.name for p in (tmp_path / "demo" / "charge_points").iterdir())
     assert listed == ["id_tokens.json", "registry.json", "site.json"]
