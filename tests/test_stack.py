@@ -1037,6 +1037,31 @@ def test_sqlite_and_postgresql_record_the_same_day_identically(tmp_path, replay)
     assert sqlite_decisions == pg_decisions and len(sqlite_decisions) == replay[1].n_steps
 
 
+def test_a_records_database_that_cannot_be_reached_degrades_loudly_and_the_day_goes_on(tmp_path, replay):
+    """The records on a PostgreSQL server that is not there: every service starts and the OCPP day completes as
+    usual, the agent's /health says degraded (records_unavailable), /status and the CSMS's summary count what is
+    queued and, at shutdown, lost: nothing silently."""
+    from benchmarks.postgres import free_port as closed_port
+
+    path, day = replay
+    url = f"postgresql+psycopg://cpo@127.0.0.1:{closed_port()}/records"
+    config = stack_config(tmp_path, path, chargers_via="ocpp", csms_port=free_port(), database_url=url)
+    with LocalStack(config) as stack:
+        stack.start_all()
+        summary = stack.wait_simulator(timeout_s=240)
+        health = stack.get_json("/health")
+        status = stack.get_json("/status")
+    assert summary["steps"] == day.n_steps and summary["missed_setpoints"] == 0
+    assert status["decisions"] == {"normal": day.n_steps}
+    assert health == {"status": "degraded", "reasons": ["records_unavailable"]}
+    records = status["records"]
+    assert not records["healthy"] and records["queued"] > 0 and "OperationalError" in records["error"]
+    csms = orjson.loads((tmp_path / "stack" / "csms_summary.json").read_bytes())["records"]
+    assert csms["written"] == 0 and csms["lost"] > 0 and csms["write_errors"] > 0  # counted at shutdown
+    for service in ("csms", "cpo_agent"):
+        assert "records database" in (tmp_path / "stack" / f"{service}.log").read_text(), service
+
+
 def current_step(stack):
     """The agent's last decided step, -1 while it does not answer (restarting)."""
     try:

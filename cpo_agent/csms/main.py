@@ -95,8 +95,8 @@ def build_gateway(settings: CsmsSettings, records: RecordWriter | None = None) -
 
 
 def records_summary(records: RecordWriter) -> dict[str, Any]:
-    """What the writer did (written, lost, failed batches, queued now, the database's last error)."""
-    records.wait_written(5.0)
+    """What the writer did, once closed (written, lost, failed batches, the database's last error)."""
+    records.close()
     counts = records.counts
     return {"written": counts.written, "lost": counts.lost, "write_errors": counts.write_errors,
             "queued": records.queued, "error": records.error, "by_table": dict(counts.by_table)}  # fmt: skip

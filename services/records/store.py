@@ -244,12 +244,16 @@ class RecordWriter:
         self.flush()
         return self._idle.wait(timeout_s)
 
-    def close(self, timeout_s: float = 10.0) -> None:
-        """Write what is queued (at most ``timeout_s``), then stop; what could not be written is counted lost."""
-        self.wait_written(timeout_s)
+    def close(self, timeout_s: float = 5.0) -> None:
+        """Write what is queued (at most ``timeout_s``; at once while the database is away: a shutdown must not
+        wait on a server that is not there), then stop; what could not be written is counted lost. Once only."""
+        if self._stop.is_set():
+            return
+        if self.healthy:
+            self.wait_written(timeout_s)
         self._stop.set()
         self._wake.set()
-        self._thread.join(timeout=timeout_s)
+        self._thread.join(timeout=timeout_s if self.healthy else 0.5)
         left = self.queued
         if left:
             self.counts.lost += left
