@@ -26,12 +26,14 @@ def main(
     step_seconds: Annotated[float, typer.Option(help="wall seconds per simulated step")] = 0.15,
     http_port: Annotated[int, typer.Option(help="agent HTTP port on 127.0.0.1")] = 8010,
     router_port: Annotated[int, typer.Option(help="router port on 127.0.0.1")] = 7460,
+    csms_port: Annotated[int, typer.Option(help="CSMS gateway port on 127.0.0.1")] = 9010,
 ) -> None:
-    """Run the demo's day and photograph the dashboard mid-day."""
+    """Run the demo's day (through OCPP, as the demo) and photograph the dashboard mid-day."""
     with tempfile.TemporaryDirectory() as work:
         config = StackConfig(
-            out=Path(work), scenario_index=1, step_seconds=step_seconds, http_port=http_port, router_port=router_port
-        )
+            out=Path(work), scenario_index=1, step_seconds=step_seconds, http_port=http_port, router_port=router_port,
+            chargers_via="ocpp", csms_port=csms_port,
+        )  # fmt: skip
         with LocalStack(config) as stack, HeadlessChromium() as browser:
             stack.start_all()
             browser.navigate(stack.url("/"), settle_s=1.0)

@@ -568,7 +568,7 @@ def test_the_dashboard_shows_live_data_in_a_real_browser_and_asks_no_other_host(
 
     assert chromium_path(), "install Debian's chromium (apt-get install -y chromium); .ci/run does"
     path, _ = replay
-    config = stack_config(tmp_path, path, step_seconds=0.25)
+    config = stack_config(tmp_path, path, step_seconds=0.25, chargers_via="ocpp", csms_port=free_port())
     with LocalStack(config) as stack, HeadlessChromium() as browser:
         stack.start_all()
         browser.navigate(stack.url("/"), settle_s=2.0)
@@ -579,7 +579,14 @@ def test_the_dashboard_shows_live_data_in_a_real_browser_and_asks_no_other_host(
         browser.wait(2.0)
         later = int(browser.evaluate("document.getElementById('step').textContent"))
         plots = browser.evaluate("document.querySelectorAll('.main-svg').length")
+        deadline = time.monotonic() + 60  # the panel refreshes every 5 s; EVs arrive from about step 12
+        while (rows := browser.evaluate("document.querySelectorAll('#sessions tbody tr').length")) == 0:
+            assert time.monotonic() < deadline, "the sessions panel never listed a session"
+            browser.wait(0.5)
         sessions_note = browser.evaluate("document.getElementById('sessions-note').textContent")
+        cells = "[...document.querySelectorAll('#sessions tbody tr td')].map(td => td.textContent)"
+        first_row = browser.evaluate(cells)
+        recorded = stack.get_json("/sessions")["sessions"]
         shot = browser.screenshot(tmp_path / "dashboard.png")
         dashboard_requests = list(browser.requested)
         browser.navigate(stack.url("/docs"), settle_s=2.0)
@@ -591,7 +598,9 @@ def test_the_dashboard_shows_live_data_in_a_real_browser_and_asks_no_other_host(
     pixels = matplotlib.image.imread(shot)[..., :3]
     assert pixels.std() > 0.05 and (pixels < 0.5).mean() > 0.005  # not blank: ink on the page
     assert title and title.startswith("CPO agent") and operations == 11  # Swagger UI rendered from local assets
-    assert sessions_note.endswith("sessions on this day"), sessions_note  # the records panel read /sessions
+    # The records panel lists the day's sessions from /sessions: the newest first, with its charge point.
+    assert rows >= 1 and sessions_note.endswith(" sessions on 2020-08-03"), sessions_note
+    assert first_row[1] in {s["charge_point_id"] for s in recorded} and first_row[7] in ("active", "ended")
     own = stack.url("")
     for url in dashboard_requests + docs_requests:
         assert url.startswith((own, "data:", "blob:")), f"requested another host: {url}"
@@ -1005,6 +1014,8 @@ def assert_records_match_the_simulator(sessions, summary):
         for field in ("energy_charged_kwh", "energy_discharged_kwh"):
             assert session[field] == pytest.approx(expected[field], rel=1e-3, abs=1e-6), (session, field)
         assert session["status"] in ("active", "ended")
+        if session["status"] == "ended":  # the SoC it left with, not the empty port's 0
+            assert session["soc_end"] is not None and session["soc_end"] > 0, session
 
 
 @pytest.mark.slow

@@ -158,6 +158,8 @@ class EmulatedChargePoint:
     """The charging needs of a transaction started offline (energy [kWh], departure), sent once back."""
     energy_kwh_by_transaction: dict[str, list[float]] = field(default_factory=dict)
     """Per transaction: [kWh charged, kWh discharged] as the simulator applied them (what the meter counts)."""
+    last_energy_kwh: float = 0.0
+    """The EV's battery energy at the latest report (what its SoC at departure follows from)."""
     last_failure: str | None = None
     """Why the last request got no answer (the exception's name), None after an answer."""
     connection: ClientConnection | None = None
@@ -417,7 +419,12 @@ class EmulatedChargePoint:
         online = self.handler is not None
         if self.transaction_id is not None and (not present or arriving):
             self.meter_step(last_power_kw, step_h)
-            await self.send_event(self._event(call, "Ended", "EVDeparted", now, self._meter(now, energy_kwh, 0.0)))
+            # The EV left with the energy the last step gave it (the world's own update; it is gone from the
+            # telemetry, so its SoC comes from here).
+            efficiency = self.battery.efficiency
+            change = max(last_power_kw, 0.0) * efficiency - max(-last_power_kw, 0.0) / efficiency
+            final = self._meter(now, self.last_energy_kwh + change * step_h, 0.0)
+            await self.send_event(self._event(call, "Ended", "EVDeparted", now, final))
             self.transaction_id = None
             if online:
                 await self.call(call.StatusNotification(
@@ -426,6 +433,7 @@ class EmulatedChargePoint:
             last_power_kw = 0.0
         if not present:
             return
+        self.last_energy_kwh = energy_kwh
         if self.transaction_id is None:
             # Named by the replay, the station and the moment: a station that reports a step again (its simulator
             # resumed mid-step, `simulator.service.snapshot`) starts the same transaction, which the CSMS knows.

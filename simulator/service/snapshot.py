@@ -20,7 +20,7 @@ import numpy as np
 
 from .chargepoints import EmulatedSite
 
-POINT_FIELDS = ("transaction_id", "energy_register_wh", "export_register_wh", "seq_no", "booted")
+POINT_FIELDS = ("transaction_id", "energy_register_wh", "export_register_wh", "seq_no", "booted", "last_energy_kwh")
 
 
 @dataclass
