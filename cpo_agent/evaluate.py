@@ -46,6 +46,13 @@ def main(
             help="homogeneous (the paper's 70 kWh, 22 kW EVs) or mixed (EV2Gym's V2G models by registrations)"
         ),
     ] = "homogeneous",
+    shield: Annotated[
+        bool,
+        typer.Option(
+            help="also run every step-by-step policy through the voltage shield (rows <policy>+shield); a policy "
+            "named NAME+shield is shielded alone"
+        ),
+    ] = False,
 ) -> None:
     """Evaluate policies on held-out scenarios and print a Table-II-style table."""
     set_threads(1)
@@ -78,7 +85,8 @@ def main(
     if checkpoints and len(checkpoints) != len(policy):
         raise typer.BadParameter("give one --checkpoint per --policy, or none", param_hint="--checkpoint")
     evaluations = []
-    for k, name in enumerate(policy):
+    for k, requested in enumerate(policy):
+        name, shielded_only = requested.removesuffix("+shield"), requested.endswith("+shield")
         try:
             agent = load_policy(
                 name,
@@ -90,16 +98,22 @@ def main(
             )
         except PolicyError as exc:
             raise typer.BadParameter(str(exc), param_hint="--policy") from exc
-        evaluations.append(
-            evaluate_policy(
-                agent,
-                grid,
-                evaluation_set,
-                batch_size=batch_size,
-                record_voltages=plots is not None,
-                show_progress=True,
+        planner = hasattr(agent, "plan")
+        if shielded_only and planner:
+            raise typer.BadParameter(f"{name} plans whole scenarios; the shield is for step-by-step policies")
+        runs = [True] if shielded_only else ([False, True] if shield and not planner else [False])
+        for shielded in runs:
+            evaluations.append(
+                evaluate_policy(
+                    agent,
+                    grid,
+                    evaluation_set,
+                    batch_size=batch_size,
+                    record_voltages=plots is not None,
+                    show_progress=True,
+                    shield=shielded,
+                )
             )
-        )
     print(
         f"{feeder}, {n_chargers} chargers, {len(evaluation_set)} scenarios "
         f"({'file ' + str(scenario_file) if scenario_file else f'seed {seed}'}), load x{load_multiplier:g}\n"
@@ -113,7 +127,9 @@ def main(
             "chargers": n_chargers,
             "load_multiplier": load_multiplier,
             "scenario_file": str(scenario_file) if scenario_file else None,
-            "policies": {e.policy: {"scenarios": e.scenarios} for e in evaluations},
+            "policies": {
+                e.policy: {"scenarios": e.scenarios} | ({"shield": e.shield} if e.shield else {}) for e in evaluations
+            },
         }
         json_path.write_text(json.dumps(payload, indent=1) + "\n")
         print(f"\nwrote {json_path}")

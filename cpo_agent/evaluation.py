@@ -10,6 +10,7 @@ import numpy as np
 
 from cpo_agent.policies import Policy
 from cpo_agent.progress import Progress
+from cpo_agent.shield import ShieldStats, VoltageShield
 from simulator.env import ChargingEnv
 from simulator.feeders import Feeder
 from simulator.scenario import Scenario
@@ -34,6 +35,8 @@ class Evaluation:
     scenarios: list[dict[str, float]]
     voltages: np.ndarray | None
     """[T, n_scenarios, n_buses] when recorded."""
+    shield: dict[str, float] | None = None
+    """What the shield did (activations, scenario-steps, violation removed [p.u.], setpoints moved [kW])."""
 
 
 def evaluate_policy(
@@ -44,14 +47,20 @@ def evaluate_policy(
     batch_size: int = 50,
     record_voltages: bool = False,
     show_progress: bool = False,
+    shield: bool = False,
 ) -> Evaluation:
     """One episode per scenario, ``batch_size`` scenarios stepped together; step_time_s is the policy's
-    decision time per step and scenario (batched calls amortised over the batch). ``show_progress`` counts
-    scenario-steps (`cpo_agent.progress`)."""
+    decision time per step and scenario (batched calls amortised over the batch), the shield's included.
+    ``shield``: every step's setpoints through `cpo_agent.shield.VoltageShield` (the row is named
+    ``<policy>+shield``; a planner is never shielded). ``show_progress`` counts scenario-steps."""
+    if shield and hasattr(policy, "plan"):
+        raise ValueError(f"{policy.name} plans whole scenarios: the shield is for step-by-step policies")
+    name = f"{policy.name}+shield" if shield else policy.name
+    stats = ShieldStats()
     rows: list[dict[str, float]] = []
     voltages = []
     total = sum(s.n_steps for s in scenarios)
-    bar = Progress(total, desc=f"evaluate {policy.name}", unit="scenario-steps", enabled=show_progress)
+    bar = Progress(total, desc=f"evaluate {name}", unit="scenario-steps", enabled=show_progress)
     for start in range(0, len(scenarios), batch_size):
         chunk = list(scenarios[start : start + batch_size])
         env = ChargingEnv(feeder, n_chargers=chunk[0].n_chargers, record_voltages=record_voltages)
@@ -62,11 +71,16 @@ def evaluate_policy(
             started = time.perf_counter()
             plan(chunk)
             decision_s += time.perf_counter() - started
+        assert env.physics is not None
+        guard = VoltageShield(env.physics, stats=stats) if shield else None
         while not done:
             started = time.perf_counter()
             action = policy.act(observation)
+            if guard is not None:
+                power, _ = env.physics.apply_action(env.energy, action.clamp(-1.0, 1.0), env.exo_now)
+                power = guard.project(env.energy, power, env.exo_now)
             decision_s += time.perf_counter() - started
-            result = env.step(action)
+            result = env.step(action) if guard is None else env.step_setpoints(power)
             observation, done = result.observation, result.done
             bar.update(len(chunk))
         solve_times = getattr(policy, "solve_times_s", None)
@@ -81,7 +95,15 @@ def evaluate_policy(
         if record_voltages:
             voltages.append(np.stack(env.voltage_history))
     bar.close()
-    return Evaluation(policy.name, rows, np.concatenate(voltages, axis=1) if voltages else None)
+    evaluation = Evaluation(name, rows, np.concatenate(voltages, axis=1) if voltages else None)
+    if shield:
+        evaluation.shield = {
+            "activations": stats.activations,
+            "steps": stats.steps,
+            "removed_violation_pu": stats.removed_violation_pu,
+            "moved_kw": stats.moved_kw,
+        }
+    return evaluation
 
 
 def markdown_table(evaluations: Sequence[Evaluation]) -> str:

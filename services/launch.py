@@ -207,6 +207,9 @@ def main(
         ),
     ] = None,
     records: Annotated[bool, typer.Option(help="keep the system of record (/sessions, /decisions)")] = True,
+    shield: Annotated[
+        bool, typer.Option(help="project the policy's setpoints onto the voltage band at every step (the shield)")
+    ] = True,
     external_wait_s: Annotated[
         float, typer.Option(help="how long the day waits for the external charge points to connect")
     ] = 120.0,
@@ -247,6 +250,7 @@ def main(
         ocpp_versions=versions,
         fleet=fleet,
         records=records,
+        shield=shield,
         database_url=database_url,
         extra={
             "dso_feed": {"metrics_port": feed_metrics_port},
@@ -291,7 +295,7 @@ def main(
         )
         if stack.config.records_url is not None:
             print(records_line(stack.config.records_url))
-        online = online_evaluation(stack, summary, policy, latency["mean_decision"])
+        online = online_evaluation(stack, summary, policy + "+shield" * shield, latency["mean_decision"])
         print(compare_offline(stack, online))
     except StackError as exc:
         typer.echo(f"error: {exc}", err=True)

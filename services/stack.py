@@ -95,6 +95,8 @@ class StackConfig:
     """EVs of the generated day: homogeneous or mixed (`simulator.fleet.FLEETS`)."""
     ocpp_versions: tuple[str, ...] = ("2.1",)
     """OCPP versions of the emulated charge points (1.6, 2.0.1, 2.1), dealt out to the chargers in turn."""
+    shield: bool = True
+    """The agent's voltage shield (`cpo_agent.shield`) on the policy's setpoints."""
     records: bool = True
     """Keep the system of record (`services.records`); off: no database, no /sessions."""
     database_url: str | None = None

@@ -4,6 +4,7 @@ online equals offline, bad input is rejected and counted, faults are survived, s
 import signal
 import socket
 import time
+import urllib.request
 from datetime import UTC, datetime, timedelta
 
 import numpy as np
@@ -50,24 +51,28 @@ def stack_config(tmp_path, replay_path, **options):
     )
 
 
-def offline(day, policy_name="pi_td3", *, watts_to_one_decimal=False):
-    """The day offline; ``watts_to_one_decimal``: each command rounded to 0.1 W first, as OCPP carries it."""
+def offline(day, policy_name="pi_td3", *, watts_to_one_decimal=False, shield=True):
+    """The day offline; ``watts_to_one_decimal``: each command rounded to 0.1 W first, as OCPP carries it;
+    ``shield``: through the voltage shield, as the agent runs by default."""
+    from cpo_agent.shield import VoltageShield
+
     feeder = feeders.load("34bus")
     policy = load_policy(policy_name, feeder=feeder, n_chargers=CHARGERS)
     env = ChargingEnv(feeder, n_chargers=CHARGERS)
     observation, done, power = env.reset([day]), False, []
+    assert env.physics is not None
+    guard = VoltageShield(env.physics) if shield else None
     while not done:
         action = policy.act(observation)
+        command, _ = env.physics.apply_action(env.energy, action.clamp(-1.0, 1.0), env.exo_now)
+        if guard is not None:
+            command = guard.project(env.energy, command, env.exo_now)
         if watts_to_one_decimal:
-            assert env.physics is not None
-            command, _ = env.physics.apply_action(env.energy, action.clamp(-1.0, 1.0), env.exo_now)
-            rounded = [round(kw * 1000.0, 1) / 1000.0 for kw in command[0].tolist()]
-            result = env.step_setpoints(torch.tensor([rounded], dtype=torch.float64))
-        else:
-            result = env.step(action)
+            command = torch.tensor([[round(kw * 1000.0, 1) / 1000.0 for kw in command[0].tolist()]])
+        result = env.step_setpoints(command.to(torch.float64))
         observation, done = result.observation, result.done
         power.append(result.info["power_kw"][0].numpy())
-    return np.array(power), env.metrics.per_scenario()[0]
+    return np.array(power), env.metrics.per_scenario()[0], guard.stats if guard is not None else None
 
 
 def assert_same_metrics(online, expected):
@@ -82,7 +87,7 @@ def test_online_equals_offline(tmp_path, replay):
         summary = stack.wait_simulator(timeout_s=120)
         status = stack.get_json("/status")
         latest = stack.get_json("/setpoints/latest")
-    power, metrics = offline(day)
+    power, metrics, _ = offline(day)
     assert summary["missed_setpoints"] == 0 and summary["rejected"] == {}
     np.testing.assert_allclose(np.load(tmp_path / "stack" / "power_kw.npy"), power, rtol=0, atol=1e-9)
     assert_same_metrics(summary["days"][0], metrics)
@@ -90,6 +95,39 @@ def test_online_equals_offline(tmp_path, replay):
     assert status["violations"]["steps_measured"] == day.n_steps
     assert latest["step"] == day.n_steps - 1
     assert np.allclose(latest["power_kw"], power[-1], atol=1e-9)
+
+
+@pytest.fixture(scope="module")
+def demo_day(tmp_path_factory):
+    """The demo's day (seed 1, scenario 1, 96 steps), on which PI-TD3 alone leaves buses below the band."""
+    from simulator.scenario_source import ScenarioSource
+
+    day = ScenarioSource("34bus", chargers=CHARGERS, seed=1, steps=96, scenario_index=1).day(0)
+    path = tmp_path_factory.mktemp("demo_day") / "day.npz"
+    scenario.save_scenarios(path, [day])
+    return path, day
+
+
+def test_online_with_the_shield_equals_offline_with_the_shield(tmp_path, demo_day):
+    """The agent's default: every decision through the voltage shield. On the demo's day it changes the setpoints
+    of some steps, and the online day equals the offline one through the same shield, step by step; it leaves
+    less violation than the policy alone."""
+    path, day = demo_day
+    with LocalStack(stack_config(tmp_path, path)) as stack:
+        stack.start_all()
+        summary = stack.wait_simulator(timeout_s=240)
+        status = stack.get_json("/status")
+        metrics_text = urllib.request.urlopen(stack.url("/metrics"), timeout=5).read().decode()
+        latest = stack.get_json("/setpoints/latest")
+    power, metrics, stats = offline(day)
+    _, unshielded, _ = offline(day, shield=False)
+    np.testing.assert_allclose(np.load(tmp_path / "stack" / "power_kw.npy"), power, rtol=0, atol=1e-9)
+    assert_same_metrics(summary["days"][0], metrics)
+    assert stats.activations > 0 and status["shield"]["activations"] == stats.activations
+    assert status["shield"]["removed_violation_pu"] == pytest.approx(stats.removed_violation_pu, abs=1e-6)
+    assert f"v2g_shield_activations_total {float(stats.activations)}" in metrics_text
+    assert latest["policy"] == "pi_td3+shield"
+    assert metrics["voltage_violation_pu"] > unshielded["voltage_violation_pu"]  # negative: less violation
 
 
 def collect(sessions, until, timeout_s=60.0):
@@ -218,7 +256,7 @@ def test_bad_input_is_rejected_counted_and_survived(tmp_path, replay):
     assert feed_log.count("implausible_step") == 2 and "stopped; rejected" in feed_log
     # Nothing lost: every step decided normally, the run equals the offline one.
     assert summary["missed_setpoints"] == 0 and status["decisions"] == {"normal": day.n_steps}
-    power, metrics = offline(day)
+    power, metrics, _ = offline(day)
     np.testing.assert_allclose(np.load(tmp_path / "stack" / "power_kw.npy"), power, rtol=0, atol=1e-9)
     assert_same_metrics(summary["days"][0], metrics)
     assert max(times.values()) < 5.0, times
@@ -454,7 +492,7 @@ def test_the_dso_feed_identity_cannot_steer_chargers_fake_the_clock_or_the_fleet
         thread.join(timeout=5)
         status = stack.get_json("/status")
     assert attacks["answered"] >= day.n_steps // 2  # the attacker saw the clock and answered it
-    power, metrics = offline(day)
+    power, metrics, _ = offline(day)
     assert summary["rejected"] == {} and status["rejected_total"] == 0  # nothing of it arrived anywhere
     np.testing.assert_allclose(np.load(tmp_path / "stack" / "power_kw.npy"), power, rtol=0, atol=1e-9)
     assert_same_metrics(summary["days"][0], metrics)
@@ -470,7 +508,7 @@ def test_a_new_replay_from_step_0_is_followed_by_the_feed_and_the_agent(tmp_path
         status = stack.get_json("/status")
     assert first["missed_setpoints"] == second["missed_setpoints"] == 0
     assert status["decisions"] == {"normal": 2 * day.n_steps} and status["rejected_total"] == 0
-    power, metrics = offline(day)
+    power, metrics, _ = offline(day)
     np.testing.assert_allclose(np.load(tmp_path / "stack" / "power_kw.npy"), power, rtol=0, atol=1e-9)
     assert_same_metrics(second["days"][0], metrics)
 
@@ -676,12 +714,12 @@ def test_online_through_ocpp_equals_offline_within_its_resolution(tmp_path, repl
     online = np.load(tmp_path / "stack" / "power_kw.npy")
     # Against the offline day with every command rounded to 0.1 W as OCPP carries it: the same powers and metrics
     # (the SoC in % round trip leaves 1e-15 in the energies).
-    power, metrics = offline(day, watts_to_one_decimal=True)
+    power, metrics, _ = offline(day, watts_to_one_decimal=True)
     np.testing.assert_allclose(online, power, rtol=0, atol=1e-9)
     assert_same_metrics(summary["days"][0], metrics)
     # Against the unrounded offline day: the rounding (at most 0.05 W, 12.5 mWh a step) and the policy's answer to
     # the energies it moved stay below 1 W on every charger and step, and 1e-5 on the day's metrics.
-    exact, exact_metrics = offline(day)
+    exact, exact_metrics, _ = offline(day)
     assert np.abs(online - exact).max() < 10 * OCPP_RESOLUTION_KW
     for key, value in exact_metrics.items():
         assert summary["days"][0][key] == pytest.approx(value, rel=1e-5, abs=1e-5), key
@@ -710,7 +748,7 @@ def test_a_mixed_fleet_through_ocpp_equals_offline_each_ev_within_its_own_limits
         stack.start_all()
         summary = stack.wait_simulator(timeout_s=240)
     online = np.load(tmp_path / "stack" / "power_kw.npy")
-    power, metrics = offline(day, watts_to_one_decimal=True)
+    power, metrics, _ = offline(day, watts_to_one_decimal=True)
     np.testing.assert_allclose(online, power, rtol=0, atol=1e-9)
     assert_same_metrics(summary["days"][0], metrics)
     dense = day.dense_sessions()
@@ -739,7 +777,7 @@ def test_the_ocpp_day_stays_in_lockstep_while_no_ev_is_connected(tmp_path, repla
         status = stack.get_json("/status")
     assert summary["missed_setpoints"] == 0 and summary["rejected"] == {}
     assert status["decisions"] == {"normal": quiet.n_steps} and status["rejected_total"] == 0
-    power, metrics = offline(quiet, watts_to_one_decimal=True)
+    power, metrics, _ = offline(quiet, watts_to_one_decimal=True)
     np.testing.assert_allclose(np.load(tmp_path / "stack" / "power_kw.npy"), power, rtol=0, atol=1e-9)
     assert_same_metrics(summary["days"][0], metrics)
 
@@ -1133,7 +1171,7 @@ def test_the_launcher_runs_the_day_through_ocpp_and_prints_the_csms_url(tmp_path
     assert done.returncode == 0, done.stderr[-2000:]
     assert f"CSMS (OCPP 1.6/2.0.1/2.1) at wss://127.0.0.1:{ports[2]}/ocpp/<charge point id>" in done.stdout
     assert f"replayed {day.n_steps} steps" in done.stdout and "steps without setpoints: 0" in done.stdout
-    assert "| pi_td3 (online, OCPP) |" in done.stdout
+    assert "| pi_td3+shield (online, OCPP) |" in done.stdout
     line = next(line for line in done.stdout.splitlines() if line.startswith("records: "))
     sessions = Records(connect(sqlite_url(tmp_path / "demo" / "records.sqlite"))).sessions()
     assert line.startswith(f"records: {len(sessions)} sessions (") and f"{day.n_steps} decisions in sqlite:///" in line

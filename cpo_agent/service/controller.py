@@ -27,6 +27,7 @@ import numpy as np
 import torch
 
 from cpo_agent.policies import Policy
+from cpo_agent.shield import ShieldStats, VoltageShield
 from services import codec
 from services.keys import Keys
 from services.schemas import FeedStep, FleetTelemetry, Mode, Setpoints, Topology, Voltages
@@ -62,6 +63,7 @@ class Controller:
         limits: Limits,
         fleet_key: str | None = None,
         journal: Journal | None = None,
+        shield: bool = False,
     ) -> None:
         self.keys, self.feeder, self.n_chargers, self.policy, self.limits = keys, feeder, n_chargers, policy, limits
         self.fleet_key = fleet_key or keys.fleet
@@ -107,6 +109,12 @@ class Controller:
         self.charger_link_outages = 0
         self.journal = journal
         """Where decisions are recorded (None: records off)."""
+        self.shield = shield
+        """Project the policy's setpoints onto the voltage band (`cpo_agent.shield`) whenever the grid data is in."""
+        self.shield_stats = ShieldStats()
+        self._shields: dict[int, VoltageShield] = {}
+        self.policy_name = f"{policy.name}+shield" if shield else policy.name
+        """What the setpoints and the records name the deciding policy."""
         self.unrecorded: list[Decided] = []
         """Decisions not handed to the journal yet (`record`, after the setpoints are published)."""
         self.resumed_from: dict[str, Any] | None = None
@@ -277,7 +285,7 @@ class Controller:
             charger_ids=self.charger_ids.tolist(),
             power_kw=[0.0] * self.n_chargers,
             mode="chargers_unreachable",
-            policy=self.policy.name,
+            policy=self.policy_name,
             decision_ms=0.0,
             published_ns=time.time_ns(),
         )
@@ -324,7 +332,7 @@ class Controller:
             charger_ids=self.charger_ids.tolist(),
             power_kw=power.tolist(),
             mode=mode,
-            policy=self.policy.name,
+            policy=self.policy_name,
             decision_ms=elapsed_ms,
             published_ns=time.time_ns(),
         )
@@ -392,6 +400,9 @@ class Controller:
         else:
             action = self.policy.act(physics.observe(energy, exo))
             power, _ = physics.apply_action(energy, action.clamp(-1.0, 1.0), exo)
+            if self.shield:
+                shield = self._shields.setdefault(id(physics), VoltageShield(physics, stats=self.shield_stats))
+                power = shield.project(energy, power, exo)
         return power[0].numpy()
 
     # ---- reporting -------------------------------------------------------------------------------------------
@@ -424,6 +435,12 @@ class Controller:
                 "rejected_total": sum(sum(counts.values()) for counts in rejected.values()),
                 "input_age_s": {name: round(now - at, 3) for name, at in self.last_seen.items()},
                 "topology_verified": self.topology_verified,
+                "shield": {
+                    "on": self.shield,
+                    "activations": self.shield_stats.activations,
+                    "removed_violation_pu": round(self.shield_stats.removed_violation_pu, 6),
+                    "moved_kw": round(self.shield_stats.moved_kw, 3),
+                },
                 "topology_change": self.topology_change,
                 "uptime_s": round(now - self.started, 1),
             }

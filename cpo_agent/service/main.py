@@ -58,6 +58,7 @@ def build_controller(settings: AgentSettings, journal: Journal | None = None) ->
         limits=limits,
         fleet_key=keys.fleet_of(settings.chargers_via),
         journal=journal,
+        shield=settings.shield,
     )
     observation_size = ObservationLayout(feeder.n_buses, settings.chargers).size
     policy.act(torch.zeros(1, observation_size, dtype=torch.float64))  # warm up torch before the first step

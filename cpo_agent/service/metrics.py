@@ -84,6 +84,17 @@ class AgentCollector(Collector):
         yield CounterMetricFamily(
             "v2g_energy_discharged_kwh", "Energy of the discharging (V2G) setpoints so far [kWh].", value=discharged
         )
+        shield = self.controller.shield_stats
+        yield CounterMetricFamily(
+            "v2g_shield_activations",
+            "Decisions whose setpoints the voltage shield changed.",
+            value=shield.activations,
+        )
+        yield CounterMetricFamily(
+            "v2g_shield_removed_violation_pu",
+            "Predicted voltage violation the shield removed from the policy's setpoints, summed [p.u.].",
+            value=shield.removed_violation_pu,
+        )
 
 
 def registry_for(controller: Controller) -> CollectorRegistry:

@@ -48,6 +48,15 @@ class Violations(BaseModel):
     violation_pu: float = Field(description="Sum over steps and buses of the voltage outside the band [p.u.].")
 
 
+class ShieldState(BaseModel):
+    """What the voltage shield did so far."""
+
+    on: bool = Field(description="Whether the policy's setpoints go through the shield.")
+    activations: int = Field(description="Decisions whose setpoints it changed.")
+    removed_violation_pu: float = Field(description="Voltage violation removed, by the exact power flow [p.u.].")
+    moved_kw: float = Field(description="Sum of the setpoint changes [kW].")
+
+
 class RecordsState(BaseModel):
     """The system of record as the agent writes it."""
 
@@ -82,6 +91,7 @@ class Status(BaseModel):
         description="How the DSO's topology differs from the policy's since a switching operation (grid_safe mode)."
     )
     uptime_s: float = Field(description="Seconds since the agent started [s].")
+    shield: ShieldState | None = Field(default=None, description="The voltage shield (cpo_agent.shield).")
     resumed_from: dict[str, Any] | None = Field(
         default=None,
         description="The last decision a previous run recorded (epoch, step, time), where this one went on.",

@@ -99,6 +99,7 @@ def snapshot(controller: Controller) -> dict[str, Any]:
         "rejected": status["rejected"],
         "rejected_total": status["rejected_total"],
         "topology_change": status["topology_change"],
+        "shield": status["shield"],
         "voltages": None
         if voltages is None
         else {"step": voltages.step, "vm_pu": [round(float(v), 5) for v in voltages.vm_pu]},
