@@ -119,6 +119,8 @@ def test_metrics_have_their_types_and_labels_and_agree_with_status(agent):
         "v2g_evs_connected": "gauge",
         "v2g_energy_charged_kwh": "counter",
         "v2g_energy_discharged_kwh": "counter",
+        "v2g_shield_activations": "counter",
+        "v2g_shield_removed_violation_pu": "counter",
     }
     assert {name: families[name].type for name in expected_types} == expected_types
 

@@ -1073,7 +1073,10 @@ def test_sqlite_and_postgresql_record_the_same_day_identically(tmp_path, replay)
                 stack.start_all()
                 summary = stack.wait_simulator(timeout_s=240)
                 sessions = stack.get_json("/sessions")["sessions"]
-                decisions = stack.get_json("/decisions")["decisions"]
+                deadline = time.monotonic() + 10  # the last step's measured voltages reach the records last
+                while (decisions := stack.get_json("/decisions")["decisions"])[-1]["vm_min_pu_measured"] is None:
+                    assert time.monotonic() < deadline, "the last decision's measured voltages were never recorded"
+                    time.sleep(0.2)
             assert_records_match_the_simulator(sessions, summary)
             keyed = {(s["charge_point_id"], s["started_at"]): {k: v for k, v in s.items() if k != "transaction_id"}
                      for s in sessions}  # fmt: skip

@@ -81,6 +81,8 @@ def run(settings: SimSettings, stop: threading.Event) -> dict[str, Any]:
         wait_for_peers(session, keys, settings, stop)
         case = {k: str(v) for k, v in settings.replay_case().items()} | {"site": settings.site}
         saved = snapshot.load(settings.state_file, case) if settings.state_file is not None else None
+        if saved is not None and settings.days and saved.day >= settings.days:
+            saved = None  # that replay finished its days: a simulator started again begins a new one
         day = saved.day if saved is not None else 0
         epoch = saved.epoch if saved is not None else uuid.uuid4().hex[:16]  # receivers recognise a new replay
         if saved is not None and settings.state_file is not None:
