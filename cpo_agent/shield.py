@@ -5,7 +5,8 @@ Each step, for each scenario of the batch: the exact power flow of the proposed 
 band, the smallest weighted change of the setpoints that removes the predicted violation (or as much of it as the
 chargers can) within every charger, battery and EV limit, one LP in HiGHS on the implicit voltage sensitivities
 (`simulator.power_flow.voltage_sensitivities`, p.u. per kW of load at each bus); then the exact power flow of the
-projected setpoints, re-linearised there while some violation is left (at most ``iterations`` LPs). The result
+projected setpoints, and while some violation is left another LP from the voltages there (the sensitivities of the
+first point kept: a chord step; at most ``iterations`` LPs). The result
 is kept only where the exact violation went down: the shield never makes a step worse than the policy's own.
 
 The LP: minimise ``violation_weight`` × (slack below 0.95 + above 1.05, summed over buses) + Σ |Δp_i| / rating_i,
@@ -61,14 +62,16 @@ class VoltageShield:
         iterations: int = 3,
         violation_weight: float = 1e4,
         margin_pu: float = 1e-4,
+        watch_pu: float = 0.01,
         stats: ShieldStats | None = None,
     ) -> None:
         """``stats``: counts to add to (several environments' shields can share one)."""
         self.physics, self.iterations = physics, iterations
-        self.violation_weight, self.margin_pu = violation_weight, margin_pu
+        self.violation_weight, self.margin_pu, self.watch_pu = violation_weight, margin_pu, watch_pu
         weights = physics.weights
         self.low, self.high = float(weights.v_min), float(weights.v_max)
         self.stats = stats if stats is not None else ShieldStats()
+        self._solver: highspy.Highs | None = None
 
     def _limits(self, energy: torch.Tensor, exo: Exogenous) -> tuple[np.ndarray, np.ndarray]:
         """[-reserve, headroom] per port [kW] (0 where no EV), the environment's own clipping."""
@@ -95,13 +98,14 @@ class VoltageShield:
         low, high = self._limits(energy, exo)
         p_bus, q_bus = (x.detach().numpy() for x in self.physics.bus_injections(torch.as_tensor(proposed), exo))
         buses = np.asarray(self.physics.charger_bus)
-        incidence = self.physics.incidence.numpy()
         for k in (int(r) for r in rows):
             current, current_violation = proposed[k].copy(), before[k]
-            point_p, point_q = p_bus[k : k + 1].copy(), q_bus[k : k + 1]
+            vm_k, jacobian = voltage_sensitivities(self.physics.feeder, p_bus[k : k + 1], q_bus[k : k + 1])
+            vm_now = vm_k[0]
             for _ in range(self.iterations):
-                vm_k, jacobian = voltage_sensitivities(self.physics.feeder, point_p, point_q)
-                step = self._solve(vm_k[0], jacobian[0], current, low[k], high[k], buses)
+                # The sensitivities of the policy's operating point, the voltages of the current one: a chord
+                # step (the sensitivities change little over a step's EV power; the exact check guards it).
+                step = self._solve(vm_now, jacobian[0], current, low[k], high[k], buses)
                 if step is None:
                     break
                 candidate = np.clip(current + step, low[k], high[k])
@@ -110,9 +114,7 @@ class VoltageShield:
                 candidate_violation = float(violation_pu(candidate_vm, self.low, self.high))
                 if candidate_violation >= current_violation - 1e-12:
                     break
-                current, current_violation = candidate, candidate_violation
-                # Linearise again where the projection landed: the bus loads with the shielded setpoints.
-                point_p = p_bus[k : k + 1] + ((current - proposed[k]) @ incidence)[None, :]
+                current, current_violation, vm_now = candidate, candidate_violation, candidate_vm
                 if current_violation <= 0:
                     break
             if current_violation < before[k]:
@@ -131,44 +133,59 @@ class VoltageShield:
         high: np.ndarray,
         buses: np.ndarray,
     ) -> np.ndarray | None:
-        """The LP's setpoint change for one scenario, or None when HiGHS finds none."""
-        movable = np.flatnonzero(high - low > 1e-9)
-        n, m = movable.size, vm.size
-        if n == 0:
+        """The LP's setpoint change for one scenario, or None when HiGHS finds none. Ports at one bus share their
+        sensitivities, so the LP moves each bus's EV power (within the sum of its ports' ranges, at the cost of
+        their mean rating) and the change is dealt out to the ports in proportion to the room each has left in
+        that direction: the same optimum, with the feeder's bus count of columns instead of the fleet's."""
+        movable = high - low > 1e-9
+        if not movable.any():
             return None
+        n_buses = jacobian.shape[0]
+        up_room = np.bincount(buses, weights=np.where(movable, high - power, 0.0), minlength=n_buses)
+        down_room = np.bincount(buses, weights=np.where(movable, power - low, 0.0), minlength=n_buses)
+        ports = np.bincount(buses, weights=movable.astype(float), minlength=n_buses)
+        rating = np.bincount(buses, weights=np.where(movable, np.maximum(high, -low), 0.0), minlength=n_buses)
+        at = np.flatnonzero(ports > 0)
+        rating = np.maximum(rating[at] / ports[at], 1e-3)
+        # Rows: the buses out of the band or within ``watch_pu`` of it (a bus deep inside cannot leave it for the
+        # changes at stake; if one does, the exact check sees it and the next LP has its row).
+        watched = np.flatnonzero((vm < self.low + self.watch_pu) | (vm > self.high - self.watch_pu))
+        vm = vm[watched]
+        n, m = at.size, vm.size
         band_low, band_high = self.low + self.margin_pu, self.high - self.margin_pu
-        # Columns: up_i, down_i (n each, Δp = up − down), below_b, above_b (m each).
-        sensitivity = jacobian[:, buses[movable]]  # [m buses, n ports]: d|V_b| / dp_i
-        rating = np.maximum(np.maximum(high[movable], -low[movable]), 1e-3)
+        # Columns: up_b, down_b (n each: the EV power at bus b moves by up − down), below_k, above_k (m each).
+        s = sparse.csc_matrix(jacobian[np.ix_(watched, at)])  # [m watched buses, n buses with EVs]: d|V_k| / dP_b
         cost = np.concatenate([1.0 / rating, 1.0 / rating, np.full(2 * m, self.violation_weight)])
         lower = np.zeros(2 * n + 2 * m)
-        upper = np.concatenate([
-            np.maximum(high[movable] - power[movable], 0.0), np.maximum(power[movable] - low[movable], 0.0),
-            np.full(2 * m, highspy.kHighsInf),
-        ])  # fmt: skip
+        upper = np.concatenate([np.maximum(up_room[at], 0.0), np.maximum(down_room[at], 0.0),
+                                np.full(2 * m, highspy.kHighsInf)])  # fmt: skip
         eye = sparse.identity(m, format="csc")
         zero = sparse.csc_matrix((m, m))
-        s = sparse.csc_matrix(sensitivity)
         # |V| + S(up − down) + below >= band_low ;  |V| + S(up − down) − above <= band_high
         a = sparse.vstack([sparse.hstack([s, -s, eye, zero]), sparse.hstack([s, -s, zero, -eye])], format="csc")
-        row_lower = np.concatenate([band_low - vm, np.full(m, -highspy.kHighsInf)])
-        row_upper = np.concatenate([np.full(m, highspy.kHighsInf), band_high - vm])
         lp = highspy.HighsLp()
         lp.num_col_, lp.num_row_ = 2 * n + 2 * m, 2 * m
         lp.col_cost_, lp.col_lower_, lp.col_upper_ = cost, lower, upper
-        lp.row_lower_, lp.row_upper_ = row_lower, row_upper
+        lp.row_lower_ = np.concatenate([band_low - vm, np.full(m, -highspy.kHighsInf)])
+        lp.row_upper_ = np.concatenate([np.full(m, highspy.kHighsInf), band_high - vm])
         lp.a_matrix_.format_ = highspy.MatrixFormat.kColwise
         lp.a_matrix_.start_, lp.a_matrix_.index_, lp.a_matrix_.value_ = a.indptr, a.indices, a.data
-        solver = quiet_highs()
+        if self._solver is None:
+            self._solver = quiet_highs()
+        solver = self._solver
+        solver.clearModel()
         solver.passModel(lp)
         solver.run()
         self.stats.lp_solves += 1
         if solver.getModelStatus() != highspy.HighsModelStatus.kOptimal:
             return None
         values = np.asarray(solver.getSolution().col_value)
-        change = np.zeros_like(power)
-        change[movable] = values[:n] - values[n : 2 * n]
-        return change
+        bus_change = np.zeros(n_buses)
+        bus_change[at] = values[:n] - values[n : 2 * n]
+        share_up = np.where(movable, high - power, 0.0) / np.maximum(up_room[buses], 1e-12)
+        share_down = np.where(movable, power - low, 0.0) / np.maximum(down_room[buses], 1e-12)
+        change = bus_change[buses]
+        return np.where(change > 0, change * share_up, change * share_down)
 
 
 def _row(exo: Exogenous, k: int) -> Exogenous:

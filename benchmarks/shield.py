@@ -1,0 +1,100 @@
+"""Decision time per step with and without the voltage shield, as the agent decides online (a batch of one, one
+torch thread), over a replayed day per case: the shipped PI-TD3 on 34-bus/150 (the demo's day) and on 123-bus/500
+(the feeder's stressed default).
+
+    python -m benchmarks.shield --json docs/benchmarks/shield.json
+
+The peer is the same policy's decision without the shield, in the same run; the shield's cost is on the steps where
+a bus is predicted out of the band (elsewhere it is one power flow). Bars (issue: the brain): p99 ≤ 5 ms at 150
+chargers and ≤ 30 ms at 500.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Annotated, Any
+
+import numpy as np
+import torch
+import typer
+
+from benchmarks.common import machine, write_json
+from cpo_agent.registry import load_policy
+from cpo_agent.shield import VoltageShield
+from simulator.env import ChargingEnv
+from simulator.runtime import set_threads
+from simulator.scenario_source import ScenarioSource
+
+app = typer.Typer(add_completion=False, pretty_exceptions_enable=False, rich_markup_mode=None)
+CASES = (("34bus", 150, 1), ("123bus", 500, 1))
+"""(feeder, chargers, scenario index of seed 1)."""
+
+
+def measure(feeder: str, chargers: int, index: int) -> dict[str, Any]:
+    source = ScenarioSource(feeder, chargers=chargers, seed=1, steps=96, scenario_index=index)
+    policy = load_policy("pi_td3", feeder=source.feeder, n_chargers=chargers)
+    env = ChargingEnv(source.feeder, n_chargers=chargers)
+    observation, done = env.reset([source.day(0)]), False
+    assert env.physics is not None
+    shield = VoltageShield(env.physics)
+    plain_ms, shielded_ms, active_ms = [], [], []
+    while not done:
+        started = time.perf_counter()
+        action = policy.act(observation)
+        power, _ = env.physics.apply_action(env.energy, action.clamp(-1.0, 1.0), env.exo_now)
+        plain = time.perf_counter() - started
+        before = shield.stats.activations
+        started = time.perf_counter()
+        shielded = shield.project(env.energy, power, env.exo_now)
+        extra = time.perf_counter() - started
+        plain_ms.append(plain * 1000)
+        shielded_ms.append((plain + extra) * 1000)
+        if shield.stats.activations > before:
+            active_ms.append((plain + extra) * 1000)
+        result = env.step_setpoints(torch.as_tensor(shielded))
+        observation, done = result.observation, result.done
+
+    def stats(values: list[float]) -> dict[str, float | None]:
+        if not values:
+            return {"p50_ms": None, "p99_ms": None, "max_ms": None}
+        return {
+            "p50_ms": round(float(np.percentile(values, 50)), 3),
+            "p99_ms": round(float(np.percentile(values, 99)), 3),
+            "max_ms": round(float(np.max(values)), 3),
+        }
+
+    return {
+        "feeder": feeder,
+        "chargers": chargers,
+        "steps": len(plain_ms),
+        "activations": shield.stats.activations,
+        "lp_solves": shield.stats.lp_solves,
+        "without_shield": stats(plain_ms),
+        "with_shield": stats(shielded_ms),
+        "activated_steps": stats(active_ms),
+        "p99_with_over_without": round(float(np.percentile(shielded_ms, 99) / np.percentile(plain_ms, 99)), 2),
+    }
+
+
+@app.command()
+def main(json_path: Annotated[Path | None, typer.Option("--json", help="write the results here")] = None) -> None:
+    """Time each step's decision with and without the shield."""
+    set_threads(1)
+    results = []
+    for feeder, chargers, index in CASES:
+        r = measure(feeder, chargers, index)
+        results.append(r)
+        w, wo, act = r["with_shield"], r["without_shield"], r["activated_steps"]
+        print(
+            f"{feeder}/{chargers}: decision p50/p99 {wo['p50_ms']}/{wo['p99_ms']} ms alone, {w['p50_ms']}/{w['p99_ms']}"
+            f" ms with the shield ({r['activations']} of {r['steps']} steps changed; those p99 {act['p99_ms']} ms)"
+        )
+    write_json(
+        str(json_path) if json_path else None,
+        {"machine": machine(), "bars_p99_ms": {"150": 5, "500": 30}, "results": results},
+    )
+
+
+if __name__ == "__main__":
+    app()
