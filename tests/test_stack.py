@@ -1135,6 +1135,10 @@ def test_kill_9_of_each_service_in_turn_loses_no_transaction_and_no_energy(tmp_p
     from services.stack import RestartPolicy
 
     path, day = replay
+    with LocalStack(stack_config(tmp_path / "clean", path, chargers_via="ocpp", csms_port=free_port())) as stack:
+        stack.start_all()
+        stack.wait_simulator(timeout_s=240)
+        clean = {(s["charge_point_id"], s["started_at"]) for s in stack.get_json("/sessions")["sessions"]}
     victims = ("router", "dso_feed", "cpo_agent", "csms", "simulator")
     chosen = random.Random(21).sample(range(4, day.n_steps - 4), len(victims))
     at = dict(zip(victims, sorted(chosen), strict=True))
@@ -1156,6 +1160,8 @@ def test_kill_9_of_each_service_in_turn_loses_no_transaction_and_no_energy(tmp_p
     assert "resuming replay" in (tmp_path / "stack" / "simulator.log").read_text()
     assert summary["missed_setpoints"] <= 3 * len(victims), summary["missed_setpoints"]
     assert_records_match_the_simulator(sessions, summary)
+    # The same transactions as a clean run of the day (the EVs come and go with the scenario, faults or not).
+    assert {(s["charge_point_id"], s["started_at"]) for s in sessions} == clean
 
 
 def test_the_launcher_runs_the_day_through_ocpp_and_prints_the_csms_url(tmp_path, replay):
