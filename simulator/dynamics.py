@@ -81,6 +81,40 @@ PER_EV = ("capacity_kwh", "max_charge_kw", "max_discharge_kw")
 """The `Exogenous` fields of a mixed fleet (None for the paper's homogeneous one)."""
 
 
+def exogenous_values(
+    *,
+    hours: np.ndarray,
+    price_charge_eur_mwh: np.ndarray,
+    price_discharge_eur_mwh: np.ndarray,
+    net_load_kw: np.ndarray,
+    load_kvar: np.ndarray,
+    present: np.ndarray,
+    steps_left: np.ndarray,
+    arriving: np.ndarray,
+    arrival_energy: np.ndarray,
+    **per_ev: np.ndarray,
+) -> dict[str, np.ndarray]:
+    """The `Exogenous` fields from what a site knows of a step (or of every step: any leading shape): the time of
+    day as its sine and cosine, prices in EUR/kWh, the rest as given. The one definition of these inputs of eq.
+    (14), used by the environment (`simulator.env.ExogenousSeries`) and the online agent alike."""
+    unknown = sorted(set(per_ev) - set(PER_EV))
+    if unknown:
+        raise TypeError(f"not an Exogenous per-EV field: {', '.join(unknown)}")
+    return {
+        "hour_sin": np.sin(2 * np.pi * hours / 24),
+        "hour_cos": np.cos(2 * np.pi * hours / 24),
+        "price_charge": np.asarray(price_charge_eur_mwh) / 1000.0,
+        "price_discharge": np.asarray(price_discharge_eur_mwh) / 1000.0,
+        "net_load_kw": net_load_kw,
+        "load_kvar": load_kvar,
+        "present": present,
+        "steps_left": steps_left,
+        "arriving": arriving,
+        "arrival_energy": arrival_energy,
+        **per_ev,
+    }
+
+
 @dataclass(frozen=True)
 class RewardTerms:
     """The reward of eq. (15)-(16) and its three weighted terms."""

@@ -11,7 +11,7 @@ import numpy as np
 import torch
 
 from simulator import feeders
-from simulator.dynamics import PER_EV, ChargingPhysics, Exogenous, RewardWeights
+from simulator.dynamics import PER_EV, ChargingPhysics, Exogenous, RewardWeights, exogenous_values
 from simulator.feeders import Feeder
 from simulator.layout import ObservationLayout
 from simulator.scenario import Scenario
@@ -22,49 +22,33 @@ SATISFIED_WITHIN_KWH = 1e-3
 
 
 @dataclass(frozen=True)
-class ExogenousSeries:
-    """The exogenous inputs of a batch of scenarios for every step, tensors [batch, T, ...]."""
-
-    hour_sin: torch.Tensor
-    hour_cos: torch.Tensor
-    price_charge: torch.Tensor
-    price_discharge: torch.Tensor
-    net_load_kw: torch.Tensor
-    load_kvar: torch.Tensor
-    present: torch.Tensor
-    steps_left: torch.Tensor
-    arriving: torch.Tensor
-    arrival_energy: torch.Tensor
-    capacity_kwh: torch.Tensor | None = None
-    """Per-EV fields (`simulator.dynamics.PER_EV`): None unless a scenario of the batch has a mixed fleet."""
-    max_charge_kw: torch.Tensor | None = None
-    max_discharge_kw: torch.Tensor | None = None
+class ExogenousSeries(Exogenous):
+    """The exogenous inputs of a batch of scenarios for every step: the fields of `Exogenous` (declared there
+    once), each with a step axis after the batch, [batch, T, ...]; the per-EV fields are None unless a scenario of
+    the batch has a mixed fleet."""
 
     @classmethod
     def from_scenarios(cls, scenarios: Sequence[Scenario], dtype: torch.dtype = torch.float64) -> ExogenousSeries:
         """The exogenous inputs of a batch of scenarios, for every step."""
         mixed = not all(s.homogeneous for s in scenarios)
-        names = [name for name in cls.__dataclass_fields__ if mixed or name not in PER_EV]
-        columns: dict[str, list[np.ndarray]] = {name: [] for name in names}
+        rows = []
         for scenario in scenarios:
             stamps = scenario.timestamps
-            hours = (stamps.hour + stamps.minute / 60.0).to_numpy()
             dense = scenario.dense_sessions()
             steps = np.arange(scenario.n_steps)[:, None]
-            columns["hour_sin"].append(np.sin(2 * np.pi * hours / 24))
-            columns["hour_cos"].append(np.cos(2 * np.pi * hours / 24))
-            columns["price_charge"].append(scenario.price_charge_eur_mwh / 1000.0)
-            columns["price_discharge"].append(scenario.price_discharge_eur_mwh / 1000.0)
-            columns["net_load_kw"].append(scenario.load_kw - scenario.pv_kw)
-            columns["load_kvar"].append(scenario.load_kvar)
-            columns["present"].append(dense["present"])
-            columns["steps_left"].append(np.where(dense["present"], dense["departure"] - steps, 0))
-            columns["arriving"].append(dense["arriving"])
-            columns["arrival_energy"].append(dense["arrival_energy"])
-            if mixed:
-                for name in PER_EV:
-                    columns[name].append(dense[name])
-        return cls(**{name: torch.as_tensor(np.stack(values), dtype=dtype) for name, values in columns.items()})
+            rows.append(exogenous_values(
+                hours=(stamps.hour + stamps.minute / 60.0).to_numpy(),
+                price_charge_eur_mwh=scenario.price_charge_eur_mwh,
+                price_discharge_eur_mwh=scenario.price_discharge_eur_mwh,
+                net_load_kw=scenario.load_kw - scenario.pv_kw,
+                load_kvar=scenario.load_kvar,
+                present=dense["present"],
+                steps_left=np.where(dense["present"], dense["departure"] - steps, 0),
+                arriving=dense["arriving"],
+                arrival_energy=dense["arrival_energy"],
+                **({name: dense[name] for name in PER_EV} if mixed else {}),
+            ))  # fmt: skip
+        return cls(**{name: torch.as_tensor(np.stack([row[name] for row in rows]), dtype=dtype) for name in rows[0]})
 
     def at(self, t: int) -> Exogenous:
         """The inputs of step ``t``."""

@@ -68,7 +68,9 @@ def offline(day, policy_name="pi_td3", *, watts_to_one_decimal=False, shield=Tru
         if guard is not None:
             command = guard.project(env.energy, command, env.exo_now)
         if watts_to_one_decimal:
-            command = torch.tensor([[round(kw * 1000.0, 1) / 1000.0 for kw in command[0].tolist()]])
+            command = torch.tensor(
+                [[round(kw * 1000.0, 1) / 1000.0 for kw in command[0].tolist()]], dtype=torch.float64
+            )
         result = env.step_setpoints(command.to(torch.float64))
         observation, done = result.observation, result.done
         power.append(result.info["power_kw"][0].numpy())

@@ -33,7 +33,7 @@ from services.keys import Keys
 from services.schemas import FeedStep, FleetTelemetry, Mode, Setpoints, Topology, Voltages
 from services.streams import PAST_STEPS, StepWindow
 from services.zenoh_session import Received
-from simulator.dynamics import ChargingPhysics, Exogenous
+from simulator.dynamics import ChargingPhysics, Exogenous, exogenous_values
 from simulator.feeders import Feeder
 from simulator.fleet import EVParameters, charger_buses
 
@@ -447,28 +447,24 @@ class Controller:
 
 
 def exogenous(fleet: FleetTelemetry, feed: FeedStep | None, n_buses: int) -> Exogenous:
-    """The inputs of eq. (14) for a batch of one, computed exactly as `simulator.env.ExogenousSeries` does."""
-    hours = np.array([fleet.time.hour + fleet.time.minute / 60.0])
+    """The inputs of eq. (14) for a batch of one, by the environment's own definition
+    (`simulator.dynamics.exogenous_values`); without a feed, no load and no price."""
     zeros = np.zeros((1, n_buses))
-    price = np.array([feed.price_charge_eur_mwh if feed else 0.0]) / 1000.0
-    price_discharge = np.array([feed.price_discharge_eur_mwh if feed else 0.0]) / 1000.0
-    values = {
-        "hour_sin": np.sin(2 * np.pi * hours / 24),
-        "hour_cos": np.cos(2 * np.pi * hours / 24),
-        "price_charge": price,
-        "price_discharge": price_discharge,
-        "net_load_kw": (feed.load_kw - feed.pv_kw)[None, :] if feed else zeros,
-        "load_kvar": feed.load_kvar[None, :] if feed else zeros,
-        "present": fleet.present[None, :],
-        "steps_left": fleet.steps_left[None, :],
-        "arriving": np.zeros((1, fleet.present.size)),
-        "arrival_energy": np.zeros((1, fleet.present.size)),
-    }
+    per_ev = {}
     if fleet.ev_capacity_kwh is not None:  # a mixed fleet: each EV's battery and limits, as the environment's
         assert fleet.ev_max_charge_kw is not None and fleet.ev_max_discharge_kw is not None
-        values |= {
-            "capacity_kwh": fleet.ev_capacity_kwh[None, :],
-            "max_charge_kw": fleet.ev_max_charge_kw[None, :],
-            "max_discharge_kw": fleet.ev_max_discharge_kw[None, :],
-        }
+        per_ev = {"capacity_kwh": fleet.ev_capacity_kwh[None, :], "max_charge_kw": fleet.ev_max_charge_kw[None, :],
+                  "max_discharge_kw": fleet.ev_max_discharge_kw[None, :]}  # fmt: skip
+    values = exogenous_values(
+        hours=np.array([fleet.time.hour + fleet.time.minute / 60.0]),
+        price_charge_eur_mwh=np.array([feed.price_charge_eur_mwh if feed else 0.0]),
+        price_discharge_eur_mwh=np.array([feed.price_discharge_eur_mwh if feed else 0.0]),
+        net_load_kw=(feed.load_kw - feed.pv_kw)[None, :] if feed else zeros,
+        load_kvar=feed.load_kvar[None, :] if feed else zeros,
+        present=fleet.present[None, :],
+        steps_left=fleet.steps_left[None, :],
+        arriving=np.zeros((1, fleet.present.size)),
+        arrival_energy=np.zeros((1, fleet.present.size)),
+        **per_ev,
+    )
     return Exogenous(**{name: torch.as_tensor(value, dtype=torch.float64) for name, value in values.items()})
