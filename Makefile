@@ -53,3 +53,4 @@ bench: $(STAMP)
 	$(BIN)/python -m benchmarks.ocpp --json docs/benchmarks/ocpp.json
 	$(BIN)/python -m benchmarks.records --json docs/benchmarks/records.json
 	$(BIN)/python -m benchmarks.soak --days 7 --json docs/benchmarks/soak.json
+	$(BIN)/python -m benchmarks.shield --json docs/benchmarks/shield.json
