@@ -14,6 +14,7 @@ import typer
 
 from cpo_agent.evaluation import evaluate_policy, markdown_table
 from cpo_agent.plots import voltage_plots
+from cpo_agent.policies import is_planner
 from cpo_agent.registry import POLICY_NAMES, PolicyError, load_policy
 from simulator import feeders, scenario
 from simulator.runtime import set_threads
@@ -98,7 +99,7 @@ def main(
             )
         except PolicyError as exc:
             raise typer.BadParameter(str(exc), param_hint="--policy") from exc
-        planner = hasattr(agent, "plan")
+        planner = is_planner(agent)
         if shielded_only and planner:
             raise typer.BadParameter(f"{name} plans whole scenarios; the shield is for step-by-step policies")
         runs = [True] if shielded_only else ([False, True] if shield and not planner else [False])

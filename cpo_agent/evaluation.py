@@ -8,7 +8,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from cpo_agent.policies import Policy
+from cpo_agent.policies import PlanningPolicy, Policy, is_planner
 from cpo_agent.progress import Progress
 from cpo_agent.shield import ShieldStats, VoltageShield
 from simulator.env import ChargingEnv
@@ -53,7 +53,7 @@ def evaluate_policy(
     decision time per step and scenario (batched calls amortised over the batch), the shield's included.
     ``shield``: every step's setpoints through `cpo_agent.shield.VoltageShield` (the row is named
     ``<policy>+shield``; a planner is never shielded). ``show_progress`` counts scenario-steps."""
-    if shield and hasattr(policy, "plan"):
+    if shield and is_planner(policy):
         raise ValueError(f"{policy.name} plans whole scenarios: the shield is for step-by-step policies")
     name = f"{policy.name}+shield" if shield else policy.name
     stats = ShieldStats()
@@ -66,10 +66,9 @@ def evaluate_policy(
         env = ChargingEnv(feeder, n_chargers=chunk[0].n_chargers, record_voltages=record_voltages)
         observation = env.reset(chunk)
         decision_s, done = 0.0, False
-        plan = getattr(policy, "plan", None)
-        if plan is not None:  # planners (the oracle) see the whole batch of scenarios up front
+        if isinstance(policy, PlanningPolicy):  # planners (the oracle) see the whole batch of scenarios up front
             started = time.perf_counter()
-            plan(chunk)
+            policy.plan(chunk)
             decision_s += time.perf_counter() - started
         assert env.physics is not None
         guard = VoltageShield(env.physics, stats=stats) if shield else None

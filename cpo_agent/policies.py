@@ -2,14 +2,25 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
-from typing import Protocol
+from collections.abc import Callable, Sequence
+from typing import Protocol, runtime_checkable
 
 import torch
 
-__all__ = ["ChargeAsFastAsPossible", "DischargeAsFastAsPossible", "NoCharging", "Policy", "heuristic"]
+from simulator.scenario import Scenario
+
+__all__ = [
+    "ChargeAsFastAsPossible",
+    "DischargeAsFastAsPossible",
+    "NoCharging",
+    "PlanningPolicy",
+    "Policy",
+    "heuristic",
+    "is_planner",
+]
 
 
+@runtime_checkable
 class Policy(Protocol):
     """Maps observations [batch, layout size] to normalised actions [batch, n_chargers] in [-1, 1]."""
 
@@ -17,6 +28,20 @@ class Policy(Protocol):
 
     def act(self, observation: torch.Tensor) -> torch.Tensor:
         """Actions [batch, n_chargers] in [-1, 1] for observations [batch, layout size]."""
+
+
+@runtime_checkable
+class PlanningPolicy(Policy, Protocol):
+    """A policy that sees the whole batch of scenarios before the first step (the oracle, the perfect-forecast
+    MPC): it cannot run online, and the shield does not apply to it."""
+
+    def plan(self, scenarios: Sequence[Scenario]) -> None:
+        """Take the batch's scenarios before their first step."""
+
+
+def is_planner(policy: Policy) -> bool:
+    """Whether a policy plans whole scenarios (`PlanningPolicy`)."""
+    return isinstance(policy, PlanningPolicy)
 
 
 class ChargeAsFastAsPossible:

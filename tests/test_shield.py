@@ -86,3 +86,15 @@ def test_the_evaluation_names_shielded_rows_and_refuses_to_shield_a_planner(tmp_
     assert "| cafap+shield |" in result.output
     refused = CliRunner().invoke(app, ["--policy", "oracle+shield", "--scenarios", "1"])
     assert refused.exit_code == 2 and "step-by-step" in refused.output
+
+
+def test_planners_are_told_apart_by_their_protocol_not_by_an_attribute_probe():
+    from cpo_agent.policies import PlanningPolicy, is_planner
+    from cpo_agent.registry import load_policy
+
+    feeder = feeders.load("34bus")
+    kinds = {name: is_planner(load_policy(name, feeder=feeder, n_chargers=150, **extra))
+             for name, extra in (("oracle", {}), ("mpc", {}), ("cafap", {}), ("pi_td3", {}))}  # fmt: skip
+    assert kinds == {"oracle": True, "mpc": False, "cafap": False, "pi_td3": False}
+    perfect = load_policy("mpc", feeder=feeder, n_chargers=150, forecast="perfect")
+    assert isinstance(perfect, PlanningPolicy)

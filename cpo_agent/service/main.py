@@ -12,6 +12,7 @@ import torch
 import uvicorn
 
 from cpo_agent import registry
+from cpo_agent.policies import is_planner
 from services import codec
 from services.codec import MessageError
 from services.keys import Keys, payload_limit_bytes
@@ -46,7 +47,7 @@ def build_controller(settings: AgentSettings, journal: Journal | None = None) ->
     policy = registry.load_policy(
         settings.policy, feeder=feeder, n_chargers=settings.chargers, checkpoint=settings.checkpoint
     )
-    if hasattr(policy, "plan"):
+    if is_planner(policy):
         raise registry.PolicyError(f"policy {settings.policy!r} plans whole scenarios and cannot run online")
     limits = Limits(feed_timeout_s=settings.feed_timeout_s, max_feed_age_steps=settings.max_feed_age_steps)
     keys = Keys(settings.feeder, settings.site)
