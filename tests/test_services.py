@@ -192,7 +192,7 @@ def test_controller_decides_normally_then_stale_then_safe(source, world):
         assert controller.ready(at + 0.6)
         decided = controller.decide()
         assert decided.mode == expected and decided.step == step
-    assert controller.status(time.monotonic())["decisions"] == {"normal": 1, "stale_feed": 1, "safe_fallback": 1}
+    assert controller.status(time.monotonic()).decisions == {"normal": 1, "stale_feed": 1, "safe_fallback": 1}
 
 
 def test_safe_fallback_charges_flat_to_each_departure_target(source, world):
@@ -223,7 +223,7 @@ def test_controller_counts_duplicates_out_of_order_and_foreign_messages(source, 
     controller.receive(received(KEYS.voltages, b"garbage"))
     other = topology_message(feeders.load("123bus"))
     controller.receive(received(KEYS.topology, codec.encode(other)))
-    rejected = controller.status(time.monotonic())["rejected"]
+    rejected = controller.status(time.monotonic()).rejected
     assert rejected[KEYS.feed_step] == {"duplicate": 1, "out_of_order": 1}
     assert rejected[KEYS.fleet] == {"unknown_charger": 1, "duplicate": 1}
     assert rejected[KEYS.voltages] == {"malformed": 1}
@@ -383,14 +383,14 @@ def test_a_topology_change_puts_the_agent_in_grid_safe_mode_until_it_is_undone(s
     feeder = source.feeder
     switched = topology_message(feeder).model_copy(update={"r_ohm": [float(r) * 2 for r in feeder.r_ohm]})
     controller.receive(received(KEYS.topology, codec.encode(switched)))
-    assert "differ" in controller.status(time.monotonic())["topology_change"]
+    assert "differ" in controller.status(time.monotonic()).topology_change
     controller.receive(received(KEYS.feed_step, codec.encode(feed_message(source, 0, EPOCH))))
     controller.receive(received(KEYS.fleet, codec.encode(world.telemetry())))
     decided = controller.decide()
     assert decided.mode == "grid_safe" and min(decided.power_kw) >= 0  # the flat fallback, no V2G
     controller.receive(received(KEYS.topology, codec.encode(topology_message(feeder))))
     status = controller.status(time.monotonic())
-    assert status["topology_change"] is None and status["topology_verified"]
+    assert status.topology_change is None and status.topology_verified
 
 
 def test_a_flooded_key_drops_its_own_oldest_samples_and_delays_no_other():

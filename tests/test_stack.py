@@ -1155,11 +1155,14 @@ def test_kill_9_of_each_service_in_turn_loses_no_transaction_and_no_energy(tmp_p
                 time.sleep(0.1)
             os.kill(stack.processes[service].pid, signal.SIGKILL)
         summary = stack.wait_simulator(timeout_s=240)  # supervising on
-        wait_status(stack, lambda s: True)  # the agent answers (it may be the last one restarted)
+        status = wait_status(stack, lambda s: True)  # the agent answers (it may be the last one restarted)
         sessions = stack.get_json("/sessions")["sessions"]
     assert summary["steps"] == day.n_steps and len(summary["days"]) == 1
     assert summary["restarts"] == dict.fromkeys(victims, 1)
     assert "resuming replay" in (tmp_path / "stack" / "simulator.log").read_text()
+    # The restarted agent went on from its last recorded decision: the day's decisions counted across both runs.
+    assert status["resumed_from"] is not None and status["resumed_from"]["step"] >= at["cpo_agent"] - 1
+    assert sum(status["decisions"].values()) >= day.n_steps - summary["missed_setpoints"] - 1
     assert summary["missed_setpoints"] <= 3 * len(victims), summary["missed_setpoints"]
     assert_records_match_the_simulator(sessions, summary)
     # The same transactions as a clean run of the day (the EVs come and go with the scenario, faults or not).

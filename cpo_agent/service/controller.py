@@ -38,6 +38,7 @@ from simulator.feeders import Feeder
 from simulator.fleet import EVParameters, charger_buses
 
 from .journal import Decided, Journal
+from .models import AgentState
 
 log = logging.getLogger("cpo_agent")
 DECISION_BUCKETS_S = (0.0005, 0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.25, 0.5, 1.0, float("inf"))
@@ -406,44 +407,48 @@ class Controller:
         return power[0].numpy()
 
     # ---- reporting -------------------------------------------------------------------------------------------
-    def status(self, now: float) -> dict[str, Any]:
+    def status(self, now: float) -> AgentState:
+        """The controller's state as `/status` serves it (the response model itself)."""
         with self.lock:
             rejected = {key: Counter(counts) for key, counts in self.rejected.items()}
             for key, counts in list(self.transport_drops.items()):
                 rejected.setdefault(key, Counter()).update(counts)
             decisions = np.array(self.decision_ms) if self.decision_ms else np.zeros(1)
-            return {
-                "step": self.last_decided_step,
-                "mode": "chargers_unreachable"
-                if self.charger_link is False
-                else (self.latest.mode if self.latest is not None else "waiting"),
-                "charger_link": self.charger_link is not False,
-                "charger_link_outages": self.charger_link_outages,
-                "decisions": dict(self.modes),
-                "latency_ms": {
-                    "last_decision": float(decisions[-1]),
-                    "p50_decision": float(np.percentile(decisions, 50)),
-                    "p99_decision": float(np.percentile(decisions, 99)),
-                    "mean_decision": float(decisions.mean()),
-                },
-                "violations": {
-                    "steps_measured": self.voltage_steps,
-                    "violating_steps": int(self.violating_steps),
-                    "violation_pu": self.violation_pu,
-                },
-                "rejected": {key: dict(counts) for key, counts in rejected.items()},
-                "rejected_total": sum(sum(counts.values()) for counts in rejected.values()),
-                "input_age_s": {name: round(now - at, 3) for name, at in self.last_seen.items()},
-                "topology_verified": self.topology_verified,
-                "shield": {
-                    "on": self.shield,
-                    "activations": self.shield_stats.activations,
-                    "removed_violation_pu": round(self.shield_stats.removed_violation_pu, 6),
-                    "moved_kw": round(self.shield_stats.moved_kw, 3),
-                },
-                "topology_change": self.topology_change,
-                "uptime_s": round(now - self.started, 1),
-            }
+            return AgentState.model_validate(
+                {
+                    "step": self.last_decided_step,
+                    "mode": "chargers_unreachable"
+                    if self.charger_link is False
+                    else (self.latest.mode if self.latest is not None else "waiting"),
+                    "charger_link": self.charger_link is not False,
+                    "charger_link_outages": self.charger_link_outages,
+                    "decisions": dict(self.modes),
+                    "latency_ms": {
+                        "last_decision": float(decisions[-1]),
+                        "p50_decision": float(np.percentile(decisions, 50)),
+                        "p99_decision": float(np.percentile(decisions, 99)),
+                        "mean_decision": float(decisions.mean()),
+                    },
+                    "violations": {
+                        "steps_measured": self.voltage_steps,
+                        "violating_steps": int(self.violating_steps),
+                        "violation_pu": self.violation_pu,
+                    },
+                    "rejected": {key: dict(counts) for key, counts in rejected.items()},
+                    "rejected_total": sum(sum(counts.values()) for counts in rejected.values()),
+                    "input_age_s": {name: round(now - at, 3) for name, at in self.last_seen.items()},
+                    "topology_verified": self.topology_verified,
+                    "shield": {
+                        "on": self.shield,
+                        "activations": self.shield_stats.activations,
+                        "removed_violation_pu": round(self.shield_stats.removed_violation_pu, 6),
+                        "moved_kw": round(self.shield_stats.moved_kw, 3),
+                    },
+                    "topology_change": self.topology_change,
+                    "uptime_s": round(now - self.started, 1),
+                    "resumed_from": self.resumed_from,
+                }
+            )
 
 
 def exogenous(fleet: FleetTelemetry, feed: FeedStep | None, n_buses: int) -> Exogenous:

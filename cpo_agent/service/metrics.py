@@ -30,8 +30,8 @@ class AgentCollector(Collector):
             charged, discharged = c.energy_charged_kwh, c.energy_discharged_kwh
             voltages, fleet = c.last_voltages, c.last_fleet
         decisions = CounterMetricFamily("v2g_decisions", "Decisions taken per mode.", labels=["mode"])
-        for mode in sorted(set(MODES) | set(status["decisions"])):
-            decisions.add_metric([mode], status["decisions"].get(mode, 0))
+        for mode in sorted(set(MODES) | set(status.decisions)):
+            decisions.add_metric([mode], status.decisions.get(mode, 0))
         yield decisions
         cumulative = counts.cumsum()
         buckets = [
@@ -44,14 +44,14 @@ class AgentCollector(Collector):
         rejected = CounterMetricFamily(
             "v2g_rejected_messages", "Messages rejected per key expression and reason.", labels=["key", "reason"]
         )
-        for key, reasons in sorted(status["rejected"].items()):
+        for key, reasons in sorted(status.rejected.items()):
             for reason, count in sorted(reasons.items()):
                 rejected.add_metric([key, reason], count)
         yield rejected
         age = GaugeMetricFamily(
             "v2g_input_age_seconds", "Seconds since the newest message of each input.", labels=["input"]
         )
-        for name, seconds in sorted(status["input_age_s"].items()):
+        for name, seconds in sorted(status.input_age_s.items()):
             age.add_metric([name], seconds)
         yield age
         if voltages is not None:
@@ -65,16 +65,16 @@ class AgentCollector(Collector):
                 "Highest bus voltage of the last measured step [p.u.].",
                 value=float(voltages.vm_pu.max()),
             )
-        violations = status["violations"]
+        violations = status.violations
         yield CounterMetricFamily(
             "v2g_voltage_violation_pu",
             "Summed bus voltage outside 0.95-1.05 p.u. so far [p.u.].",
-            value=violations["violation_pu"],
+            value=violations.violation_pu,
         )
         yield CounterMetricFamily(
             "v2g_violating_steps",
             "Measured steps with any bus outside the band so far.",
-            value=violations["violating_steps"],
+            value=violations.violating_steps,
         )
         connected = 0 if fleet is None else int(fleet.present.sum())
         yield GaugeMetricFamily("v2g_evs_connected", "EVs connected at the last fleet telemetry.", value=connected)

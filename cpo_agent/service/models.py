@@ -68,12 +68,9 @@ class RecordsState(BaseModel):
     error: str | None = Field(description="The database's last error while it is away.")
 
 
-class Status(BaseModel):
-    """What the agent is doing and how it got there."""
+class AgentState(BaseModel):
+    """What the controller knows of its own work (`Controller.status`); `/status` adds who and where."""
 
-    site: str = Field(description="Charging site name of the key expressions.")
-    feeder: str = Field(description="Feeder the policy was trained for.")
-    policy: PolicyInfo
     step: int = Field(description="Last decided global step (-1 before the first).")
     mode: Mode | Literal["waiting"] = Field(description="Mode of the last decision; waiting before the first.")
     decisions: dict[str, int] = Field(description="Decisions so far per mode.")
@@ -96,6 +93,14 @@ class Status(BaseModel):
         default=None,
         description="The last decision a previous run recorded (epoch, step, time), where this one went on.",
     )
+
+
+class Status(AgentState):
+    """What the agent is doing and how it got there."""
+
+    site: str = Field(description="Charging site name of the key expressions.")
+    feeder: str = Field(description="Feeder the policy was trained for.")
+    policy: PolicyInfo
     records: RecordsState | None = Field(default=None, description="The records writer (None: records off).")
 
 

@@ -93,13 +93,8 @@ def snapshot(controller: Controller) -> dict[str, Any]:
         voltages = controller.last_voltages
         history = [dict(record) for record in controller.history]
     return {
-        "step": status["step"],
-        "mode": status["mode"],
-        "decisions": status["decisions"],
-        "rejected": status["rejected"],
-        "rejected_total": status["rejected_total"],
-        "topology_change": status["topology_change"],
-        "shield": status["shield"],
+        **status.model_dump(include={"step", "mode", "decisions", "rejected", "rejected_total", "topology_change"}),
+        "shield": None if status.shield is None else status.shield.model_dump(),
         "voltages": None
         if voltages is None
         else {"step": voltages.step, "vm_pu": [round(float(v), 5) for v in voltages.vm_pu]},
@@ -164,8 +159,8 @@ def build_app(
     def status() -> Status:
         now = time.monotonic()
         state = None if writer is None else records_state(writer)
-        return Status(site=controller.keys.site, feeder=controller.feeder.name, policy=policy,
-                      resumed_from=controller.resumed_from, records=state, **controller.status(now))  # fmt: skip
+        return Status(site=controller.keys.site, feeder=controller.feeder.name, policy=policy, records=state,
+                      **controller.status(now).model_dump())  # fmt: skip
 
     window = {
         "since": Query(default=None, description="From this time (ISO 8601; sessions ending after it)."),
