@@ -38,7 +38,11 @@ def main(
     plots: Annotated[Path | None, typer.Option(help="write voltage figures into this folder")] = None,
     batch_size: Annotated[int, typer.Option(help="scenarios stepped together")] = 50,
     forecast: Annotated[
-        str, typer.Option(help="mpc: persistence (what an operator can run) or perfect (the oracle MPC)")
+        str,
+        typer.Option(
+            help="mpc: persistence (what an operator can run), dso (the DSO's forecast of loads, PV and prices "
+            "with its error model, simulator.forecast) or perfect (the oracle MPC)"
+        ),
     ] = "persistence",
     mpc_horizon: Annotated[int, typer.Option(help="mpc: steps of the rolling window")] = 16,
     fleet: Annotated[

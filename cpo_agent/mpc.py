@@ -9,6 +9,9 @@ Two forecasts (`MPCConfig.forecast`):
   charging price (the observation has only the latter; the rl-adn prices are equal).
 - ``"perfect"`` (the paper's "oracle MPC"): the scenario's true loads, prices and future arrivals over the window
   (`plan` receives the scenarios, so it runs in the evaluation only).
+- ``"dso"``: the DSO's forecast of loads, PV and prices (`simulator.forecast.dso_forecast`, its error model
+  stated there, ``forecast_error``) with the persistence forecast's EVs (the connected ones stay until their
+  departures, nobody new arrives). In the evaluation `plan` hands it the scenarios the forecast is made from.
 
 The power flow is linearised once per step around the window's base load plus the previous step's plan, shifted.
 """
@@ -30,10 +33,11 @@ from simulator.dynamics import RewardWeights
 from simulator.env import ChargingEnv
 from simulator.feeders import Feeder
 from simulator.fleet import EVParameters, charger_buses
+from simulator.forecast import DEFAULT_FORECAST_ERROR, dso_forecast
 from simulator.layout import ObservationLayout
 from simulator.scenario import Scenario
 
-__all__ = ["MPCConfig", "MPCPolicy", "PerfectMPCPolicy", "perfect_schedule"]
+__all__ = ["ForecastMPCPolicy", "MPCConfig", "MPCPolicy", "PerfectMPCPolicy", "perfect_schedule"]
 
 
 @dataclass(frozen=True)
@@ -42,8 +46,10 @@ class MPCConfig:
 
     horizon: int = 16
     """Steps of the window re-solved every step."""
-    forecast: Literal["persistence", "perfect"] = "persistence"
+    forecast: Literal["persistence", "perfect", "dso"] = "persistence"
     """What the window assumes of the future (module doc)."""
+    forecast_error: float = DEFAULT_FORECAST_ERROR
+    """``dso``: the forecast's relative error at the horizon (one standard deviation)."""
     weights: RewardWeights = field(default_factory=RewardWeights)
     """The reward the window maximises (the evaluation's)."""
     ev: EVParameters = field(default_factory=EVParameters)
@@ -57,7 +63,7 @@ class MPCPolicy:
     def __init__(self, feeder: Feeder, n_chargers: int, config: MPCConfig | None = None) -> None:
         self.feeder, self.n_chargers = feeder, n_chargers
         self.config = config or MPCConfig()
-        self.name = "mpc" if self.config.forecast == "persistence" else "mpc_perfect"
+        self.name = {"persistence": "mpc", "perfect": "mpc_perfect", "dso": "mpc_dso"}[self.config.forecast]
         self.layout = ObservationLayout(feeder.n_buses, n_chargers)
         self.charger_bus = charger_buses(feeder, n_chargers)
         self.lp = OracleConfig(objective="reward", weights=self.config.weights, passes=1)
@@ -116,7 +122,7 @@ class MPCPolicy:
 
     def _steps_left(self, row: int, obs: np.ndarray, window: Scenario, present: np.ndarray) -> np.ndarray:
         """Steps to the true departure (it may lie beyond the window) per (window step, port)."""
-        if self.scenarios is not None:  # perfect: each session in the window with its own departure
+        if self.scenarios is not None and self.config.forecast == "perfect":  # each session its own departure
             return self._true_departure[row]
         now = np.rint(obs[self.layout.block("steps_left")] * 96).astype(np.int64)
         return np.where(present, now[None, :] - np.arange(window.n_steps)[:, None], 0)
@@ -126,9 +132,11 @@ class MPCPolicy:
         soc = obs[layout.block("soc")]
         steps_left = np.rint(obs[layout.block("steps_left")] * 96).astype(np.int64)
         connected = np.flatnonzero(steps_left > 0)
-        if self.scenarios is not None:
+        if self.scenarios is not None and cfg.forecast == "perfect":
             return self._perfect_window(row, soc)
         h = max(1, min(cfg.horizon, int(steps_left.max(initial=1))))
+        if self.scenarios is not None and cfg.forecast == "dso":
+            return self._dso_window(row, h, soc, steps_left, connected)
         s_base = self.feeder.s_base_kva
         net_p = np.concatenate([[0.0], -obs[layout.block("p")] * s_base])
         net_q = np.concatenate([[0.0], -obs[layout.block("q")] * s_base])
@@ -142,6 +150,29 @@ class MPCPolicy:
             pv_kw=np.zeros((h, self.feeder.n_buses)),
             price_charge_eur_mwh=np.full(h, price),
             price_discharge_eur_mwh=np.full(h, price),
+            charger_bus=self.charger_bus,
+            session_charger=connected,
+            session_arrival=np.zeros(connected.size, dtype=np.int64),
+            session_departure=np.minimum(steps_left[connected], h),
+            session_energy_kwh=np.clip(soc[connected] * ev.capacity_kwh, 0.0, ev.capacity_kwh),
+            ev=ev,
+        )
+
+    def _dso_window(self, row: int, h: int, soc: np.ndarray, steps_left: np.ndarray, connected: np.ndarray) -> Scenario:
+        """The DSO's forecast of the grid over the window, the persistence forecast's EVs."""
+        assert self.scenarios is not None
+        day, ev = self.scenarios[row], self.config.ev
+        forecast = dso_forecast(day, self.t, horizon=h, error=self.config.forecast_error, seed=row)
+        h = forecast.load_kw.shape[0]
+        return Scenario(
+            feeder=self.feeder.name,
+            start=pd.Timestamp("2020-01-01", tz="UTC"),
+            step_minutes=self.config.step_minutes,
+            load_kw=forecast.load_kw,
+            load_kvar=forecast.load_kvar,
+            pv_kw=forecast.pv_kw,
+            price_charge_eur_mwh=forecast.price_charge_eur_mwh,
+            price_discharge_eur_mwh=forecast.price_discharge_eur_mwh,
             charger_bus=self.charger_bus,
             session_charger=connected,
             session_arrival=np.zeros(connected.size, dtype=np.int64),
@@ -188,6 +219,18 @@ class MPCPolicy:
             session_max_discharge_kw=np.array([c[2] for c in per_ev], dtype=float),
         )
         return window
+
+
+class ForecastMPCPolicy(MPCPolicy):
+    """The MPC on the DSO's forecast (offline: `plan` hands it the scenarios the forecast is made from)."""
+
+    def __init__(self, feeder: Feeder, n_chargers: int, config: MPCConfig | None = None) -> None:
+        super().__init__(feeder, n_chargers, replace(config or MPCConfig(), forecast="dso"))
+
+    def plan(self, scenarios: Sequence[Scenario]) -> None:
+        """Keep the batch's scenarios (the forecast's truth); the clock starts again."""
+        self.scenarios, self.t, self._previous = list(scenarios), 0, {}
+        self.config = replace(self.config, ev=scenarios[0].ev, step_minutes=scenarios[0].step_minutes)
 
 
 class PerfectMPCPolicy(MPCPolicy):

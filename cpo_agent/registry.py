@@ -69,18 +69,15 @@ def load_policy(
         except ValueError as exc:
             raise PolicyError(str(exc)) from exc
     if name == "mpc":
-        from cpo_agent.mpc import MPCConfig, MPCPolicy, PerfectMPCPolicy
+        from cpo_agent.mpc import ForecastMPCPolicy, MPCConfig, MPCPolicy, PerfectMPCPolicy
 
-        if forecast not in ("persistence", "perfect") or horizon < 1:
+        if forecast not in ("persistence", "perfect", "dso") or horizon < 1:
             raise PolicyError(
-                f"mpc needs --forecast persistence|perfect and a horizon >= 1, got {forecast!r}, {horizon}"
+                f"mpc needs --forecast persistence|perfect|dso and a horizon >= 1, got {forecast!r}, {horizon}"
             )
         config = MPCConfig(horizon=horizon)
-        return (
-            MPCPolicy(feeder, n_chargers, config)
-            if forecast == "persistence"
-            else PerfectMPCPolicy(feeder, n_chargers, config)
-        )
+        kinds = {"persistence": MPCPolicy, "perfect": PerfectMPCPolicy, "dso": ForecastMPCPolicy}
+        return kinds[forecast](feeder, n_chargers, config)
     if name == "oracle":
         from cpo_agent.mpc import perfect_schedule
         from cpo_agent.oracle import OracleConfig, OraclePolicy
