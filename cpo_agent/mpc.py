@@ -221,29 +221,32 @@ class MPCPolicy:
         return window
 
 
-class ForecastMPCPolicy(MPCPolicy):
+class _PlannedMPC(MPCPolicy):
+    """An MPC the evaluation hands the scenarios to before the first step (`plan`): offline only."""
+
+    def plan(self, scenarios: Sequence[Scenario]) -> None:
+        """Keep the batch's scenarios; the clock starts again."""
+        self.scenarios, self.t, self._previous = list(scenarios), 0, {}
+        self.config = replace(self.config, ev=scenarios[0].ev, step_minutes=scenarios[0].step_minutes)
+
+
+class ForecastMPCPolicy(_PlannedMPC):
     """The MPC on the DSO's forecast (offline: `plan` hands it the scenarios the forecast is made from)."""
 
     def __init__(self, feeder: Feeder, n_chargers: int, config: MPCConfig | None = None) -> None:
         super().__init__(feeder, n_chargers, replace(config or MPCConfig(), forecast="dso"))
 
-    def plan(self, scenarios: Sequence[Scenario]) -> None:
-        """Keep the batch's scenarios (the forecast's truth); the clock starts again."""
-        self.scenarios, self.t, self._previous = list(scenarios), 0, {}
-        self.config = replace(self.config, ev=scenarios[0].ev, step_minutes=scenarios[0].step_minutes)
 
-
-class PerfectMPCPolicy(MPCPolicy):
+class PerfectMPCPolicy(_PlannedMPC):
     """The MPC with the scenario's true future (`plan` hands it the scenarios; offline only)."""
 
     def __init__(self, feeder: Feeder, n_chargers: int, config: MPCConfig | None = None) -> None:
         super().__init__(feeder, n_chargers, replace(config or MPCConfig(), forecast="perfect"))
 
     def plan(self, scenarios: Sequence[Scenario]) -> None:
-        """Keep the batch's scenarios; the clock starts again."""
-        self.scenarios, self.t, self._previous = list(scenarios), 0, {}
-        self.config = replace(self.config, ev=scenarios[0].ev, step_minutes=scenarios[0].step_minutes)
-        dense = [day.dense_sessions() for day in self.scenarios]
+        """Keep the batch's scenarios and each EV's own limits; the clock starts again."""
+        super().plan(scenarios)
+        dense = [day.dense_sessions() for day in scenarios]
         self._limits = (
             np.stack([d["max_charge_kw"] for d in dense]),
             np.stack([d["max_discharge_kw"] for d in dense]),

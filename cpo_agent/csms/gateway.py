@@ -628,12 +628,13 @@ class Gateway:
         if seq_no is not None:
             self.ledger.event(port, transaction_id, seq_no=seq_no, event_type=event_type, trigger=trigger,
                               timestamp=timestamp, offline=offline)  # fmt: skip
-            current = session is not None and session.transaction_id == transaction_id
-            if current and session is not None and session.last_seq_no is not None and seq_no <= session.last_seq_no:
-                self.counts.requests[(port.entry.charge_point_id, "TransactionEvent", "repeated")] += 1
-                return self.authorize(port, id_token) if id_token else None
-            if not current and transaction_id in self.ended_transactions:
-                self.counts.requests[(port.entry.charge_point_id, "TransactionEvent", "after_end")] += 1
+            current = session if session is not None and session.transaction_id == transaction_id else None
+            seen = current is not None and current.last_seq_no is not None and seq_no <= current.last_seq_no
+            ended = current is None and transaction_id in self.ended_transactions
+            if seen or ended:  # recorded above; the session is left as it is
+                self.counts.requests[
+                    (port.entry.charge_point_id, "TransactionEvent", "repeated" if seen else "after_end")
+                ] += 1
                 return self.authorize(port, id_token) if id_token else None
         if event_type == "Ended":
             if session is not None and session.transaction_id == transaction_id:

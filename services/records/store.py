@@ -177,8 +177,6 @@ class RecordWriter:
         self._written = threading.Condition()
         self._lock = threading.Lock()
         self._wake = threading.Event()
-        self._idle = threading.Event()
-        self._idle.set()
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name=f"records-{service}", daemon=True)
         self._thread.start()
@@ -195,7 +193,6 @@ class RecordWriter:
         with self._lock:
             self._seq += 1
             self._queue.append((self._seq, table, fact))
-            self._idle.clear()
             overflow = len(self._queue) - self.max_queued
             for _ in range(max(overflow, 0)):
                 self._queue.popleft()
@@ -209,14 +206,16 @@ class RecordWriter:
         """The sequence number of the latest fact submitted."""
         return self._seq
 
-    def wait_for(self, seq: int, timeout_s: float) -> bool:
-        """Block until the fact ``seq`` (and every one before) is written; False after ``timeout_s`` or at once
-        while the database is away (the fact stays queued: the caller goes on, the outage is counted)."""
+    def wait_for(self, seq: int, timeout_s: float, *, through_outage: bool = False) -> bool:
+        """Block until the fact ``seq`` (and every one before) is written; False after ``timeout_s``, or at once
+        while the database is away unless ``through_outage`` (the fact stays queued either way)."""
         self.flush()
+
+        def done() -> bool:
+            return self._written_seq >= seq or (not through_outage and self.error is not None)
+
         with self._written:
-            return self._written.wait_for(lambda: self._written_seq >= seq or self.error is not None, timeout_s) and (
-                self._written_seq >= seq
-            )
+            return self._written.wait_for(done, timeout_s) and self._written_seq >= seq
 
     def update(self, table: str, row: Mapping[str, Any]) -> int:
         """Queue a change to some columns of a row written before (by primary key; no row: nothing changes)."""
@@ -241,8 +240,7 @@ class RecordWriter:
 
     def wait_written(self, timeout_s: float = 10.0) -> bool:
         """Block until everything submitted so far is written (tests, shutdown); False on timeout."""
-        self.flush()
-        return self._idle.wait(timeout_s)
+        return self.wait_for(self.last_seq, timeout_s, through_outage=True)
 
     def close(self, timeout_s: float = 5.0) -> None:
         """Write what is queued (at most ``timeout_s``; at once while the database is away: a shutdown must not
@@ -279,7 +277,6 @@ class RecordWriter:
                 held = list(self._queue)
             batch = [(table, row) for _, table, row in held]
             if not batch:
-                self._idle.set()
                 continue
             try:
                 try:
@@ -307,8 +304,6 @@ class RecordWriter:
             with self._lock:
                 while self._queue and self._queue[0][0] <= held[-1][0]:
                     self._queue.popleft()
-                if not self._queue:
-                    self._idle.set()
             with self._written:
                 self._written_seq = held[-1][0]
                 self._written.notify_all()
