@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import platform
+import socket
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -26,6 +27,21 @@ def best_time(fn: Callable[[], object], *, min_seconds: float = 0.3, repeats: in
                 break
         best = min(best, elapsed / calls)
     return best
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that is free now (for a service a benchmark or test starts)."""
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return int(sock.getsockname()[1])
+
+
+def process_memory_mib(pid: int, field: str = "VmRSS") -> float:
+    """A memory figure of a process from /proc/<pid>/status [MiB] (Linux): VmRSS now, VmHWM its peak."""
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith(f"{field}:"):
+            return int(line.split()[1]) / 1024.0
+    return float("nan")
 
 
 def machine() -> dict[str, Any]:

@@ -24,20 +24,12 @@ from typing import Annotated, Any
 import numpy as np
 import typer
 
-from benchmarks.common import machine, write_json
+from benchmarks.common import machine, process_memory_mib, write_json
 from cpo_agent.progress import progress
 from services.stack import LocalStack, StackConfig
 from simulator.runtime import set_threads
 
 app = typer.Typer(add_completion=False, pretty_exceptions_enable=False, rich_markup_mode=None)
-
-
-def peak_memory_mb(pid: int) -> float:
-    """VmHWM of a process [MiB] (Linux)."""
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith("VmHWM:"):
-            return int(line.split()[1]) / 1024.0
-    return float("nan")
 
 
 def measure(
@@ -70,7 +62,7 @@ def measure(
         started = time.monotonic()
         summary = stack.wait_simulator(timeout_s=1800)
         day_wall_s = time.monotonic() - started
-        memory_mb = peak_memory_mb(stack.processes["csms"].pid)
+        memory_mb = process_memory_mib(stack.processes["csms"].pid, "VmHWM")
     csms = json.loads((config.out / "csms_summary.json").read_text())
     steered = [s for s in csms["steps"] if s["profiles"] > 0 and s["published_to_answered_ms"] is not None]
     result: dict[str, Any] = {

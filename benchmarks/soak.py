@@ -21,19 +21,11 @@ from typing import Annotated, Any
 import typer
 from sqlalchemy import func, select
 
-from benchmarks.common import machine, write_json
+from benchmarks.common import machine, process_memory_mib, write_json
 from services.records import TABLES, Records, connect, utc
 from services.stack import LocalStack, StackConfig
 
 app = typer.Typer(add_completion=False, pretty_exceptions_enable=False, rich_markup_mode=None)
-
-
-def rss_mib(pid: int) -> float:
-    """VmRSS of a process [MiB] (Linux)."""
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
-            return int(line.split()[1]) / 1024.0
-    return float("nan")
 
 
 def database_mib(out: Path) -> float:
@@ -99,7 +91,7 @@ def main(
                     rows.append({
                         "day": day,
                         "wall_s": round(time.monotonic() - started, 1),
-                        "rss_mib": {s: round(rss_mib(pid), 1) for s, pid in alive.items()},
+                        "rss_mib": {s: round(process_memory_mib(pid), 1) for s, pid in alive.items()},
                         "database_mib": round(database_mib(config.out), 2),
                     })  # fmt: skip
                     print(json.dumps(rows[-1]))

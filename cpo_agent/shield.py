@@ -16,7 +16,7 @@ clipping of `ChargingPhysics.apply_setpoints`). Only ports with an EV move.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 
 import highspy
 import numpy as np
@@ -71,6 +71,9 @@ class VoltageShield:
         weights = physics.weights
         self.low, self.high = float(weights.v_min), float(weights.v_max)
         self.stats = stats if stats is not None else ShieldStats()
+        self.last_vm_pu: np.ndarray | None = None
+        """|V| [batch, n_buses] by the exact power flow of the setpoints `project` returned last (what a caller
+        records as the decision's predicted voltages without solving again)."""
         self._solver: highspy.Highs | None = None
 
     def _limits(self, energy: torch.Tensor, exo: Exogenous) -> tuple[np.ndarray, np.ndarray]:
@@ -93,6 +96,7 @@ class VoltageShield:
         self.stats.steps += len(proposed)
         out = proposed.copy()
         rows = np.flatnonzero(before > 0)
+        self.last_vm_pu = vm.copy()
         if rows.size == 0:
             return power_kw
         low, high = self._limits(energy, exo)
@@ -109,7 +113,7 @@ class VoltageShield:
                 if step is None:
                     break
                 candidate = np.clip(current + step, low[k], high[k])
-                exo_k = _row(exo, k)
+                exo_k = exo.row(k)
                 candidate_vm = self._exact(candidate[None, :], exo_k)[0]
                 candidate_violation = float(violation_pu(candidate_vm, self.low, self.high))
                 if candidate_violation >= current_violation - 1e-12:
@@ -118,7 +122,7 @@ class VoltageShield:
                 if current_violation <= 0:
                     break
             if current_violation < before[k]:
-                out[k] = current
+                out[k], self.last_vm_pu[k] = current, vm_now
                 self.stats.activations += 1
                 self.stats.removed_violation_pu += float(before[k] - current_violation)
                 self.stats.moved_kw += float(np.abs(current - proposed[k]).sum())
@@ -186,12 +190,3 @@ class VoltageShield:
         share_down = np.where(movable, power - low, 0.0) / np.maximum(down_room[buses], 1e-12)
         change = bus_change[buses]
         return np.where(change > 0, change * share_up, change * share_down)
-
-
-def _row(exo: Exogenous, k: int) -> Exogenous:
-    """Scenario k of a batch of inputs, as a batch of one."""
-    values = {f.name: getattr(exo, f.name) for f in fields(exo)}
-    return Exogenous(**{
-        name: (value[k : k + 1] if isinstance(value, torch.Tensor) and value.dim() > 0 else value)
-        for name, value in values.items()
-    })  # fmt: skip

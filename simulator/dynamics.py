@@ -15,7 +15,8 @@ K-step rollouts: one implementation. Time convention for decision step t:
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
+from typing import Any
 
 import numpy as np
 import torch
@@ -75,6 +76,14 @@ class Exogenous:
     """The connected EV's charging limit per port (its own and the charger's lower one); None: the charger's."""
     max_discharge_kw: torch.Tensor | None = None
     """The connected EV's discharging limit per port; None: the charger's."""
+
+    def row(self, k: int) -> Exogenous:
+        """Scenario ``k`` of the batch, as a batch of one."""
+        rows: dict[str, Any] = {}
+        for f in fields(self):
+            value = getattr(self, f.name)
+            rows[f.name] = None if value is None else value[k : k + 1]
+        return Exogenous(**rows)
 
 
 PER_EV = ("capacity_kwh", "max_charge_kw", "max_discharge_kw")

@@ -284,7 +284,7 @@ def test_sessions_decisions_and_the_charge_detail_records_over_rest(agent, tmp_p
 def test_records_away_degrade_health_and_the_records_routes_say_why(agent, tmp_path):
     import time
 
-    from benchmarks.postgres import free_port
+    from benchmarks.common import free_port
 
     writer, client = records_client(agent, tmp_path, writer_url=f"postgresql+psycopg://u@127.0.0.1:{free_port()}/r")
     writer.submit("decisions", {"epoch": "e", "step": 0})

@@ -5,7 +5,6 @@ refused and counted. (Through the whole stack: tests/test_stack.py.)"""
 import asyncio
 import base64
 import json
-import socket
 import ssl
 from datetime import UTC, datetime, timedelta
 
@@ -17,6 +16,7 @@ from ocpp.messages import Call, validate_payload
 from websockets.asyncio.client import connect
 from websockets.exceptions import ConnectionClosed, InvalidStatus
 
+from benchmarks.common import free_port
 from cpo_agent.csms.gateway import EVSession, Gateway, SimulatedClock
 from cpo_agent.csms.server import server_tls, start_server
 from services import certs, charge_points
@@ -35,12 +35,6 @@ EV = EVParameters()
 def issued(tmp_path_factory):
     folder = tmp_path_factory.mktemp("ocpp")
     return certs.issue(folder / "certs", [certs.CSMS_SERVER]).folder
-
-
-def free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return int(sock.getsockname()[1])
 
 
 class Harness:

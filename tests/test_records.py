@@ -182,7 +182,7 @@ def test_a_locked_sqlite_database_degrades_the_writer_loudly_and_the_queued_fact
 
 
 def test_an_unreachable_server_queues_facts_up_to_the_bound_and_counts_the_rest_as_lost():
-    from benchmarks.postgres import free_port
+    from benchmarks.common import free_port
 
     engine = connect(f"postgresql+psycopg://cpo@127.0.0.1:{free_port()}/records", busy_timeout_s=1)
     writer = RecordWriter(engine, service="test", max_queued=10, flush_interval_s=0.05, retry_s=0.1)

@@ -12,6 +12,7 @@ import orjson
 import pytest
 import torch
 
+from benchmarks.common import free_port
 from cpo_agent.registry import load_policy
 from dso_feed.feed import feed_message, topology_message
 from services import codec
@@ -27,12 +28,6 @@ CHARGERS = 150
 pytestmark = pytest.mark.stack
 
 KEYS = Keys("34bus", "site1")
-
-
-def free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return int(sock.getsockname()[1])
 
 
 @pytest.fixture(scope="module")
@@ -1080,6 +1075,7 @@ def test_sqlite_and_postgresql_record_the_same_day_identically(tmp_path, replay)
                     assert time.monotonic() < deadline, "the last decision's measured voltages were never recorded"
                     time.sleep(0.2)
             assert_records_match_the_simulator(sessions, summary)
+            assert all(d["vm_min_pu_predicted"] is not None for d in decisions)  # the shield's own power flow
             keyed = {(s["charge_point_id"], s["started_at"]): {k: v for k, v in s.items() if k != "transaction_id"}
                      for s in sessions}  # fmt: skip
             same = [{k: v for k, v in d.items() if k not in ("epoch", "decision_ms")} for d in decisions]
@@ -1095,10 +1091,8 @@ def test_a_records_database_that_cannot_be_reached_degrades_loudly_and_the_day_g
     """The records on a PostgreSQL server that is not there: every service starts and the OCPP day completes as
     usual, the agent's /health says degraded (records_unavailable), /status and the CSMS's summary count what is
     queued and, at shutdown, lost: nothing silently."""
-    from benchmarks.postgres import free_port as closed_port
-
     path, day = replay
-    url = f"postgresql+psycopg://cpo@127.0.0.1:{closed_port()}/records"
+    url = f"postgresql+psycopg://cpo@127.0.0.1:{free_port()}/records"  # nothing listens there
     config = stack_config(tmp_path, path, chargers_via="ocpp", csms_port=free_port(), database_url=url)
     with LocalStack(config) as stack:
         stack.start_all()

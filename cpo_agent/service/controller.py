@@ -114,6 +114,8 @@ class Controller:
         """Project the policy's setpoints onto the voltage band (`cpo_agent.shield`) whenever the grid data is in."""
         self.shield_stats = ShieldStats()
         self._shields: dict[int, VoltageShield] = {}
+        self._predicted_vm_pu: np.ndarray | None = None
+        """|V| the shield solved for the last setpoints (None: not shielded), handed to the journal."""
         self.policy_name = f"{policy.name}+shield" if shield else policy.name
         """What the setpoints and the records name the deciding policy."""
         self.unrecorded: list[Decided] = []
@@ -362,7 +364,7 @@ class Controller:
                 }
             )
             if self.journal is not None:
-                self.unrecorded.append(Decided(message, fleet, feed))
+                self.unrecorded.append(Decided(message, fleet, feed, self._predicted_vm_pu))
         if mode in ("stale_feed", "safe_fallback"):
             log.warning("step %d: no feed data for this step, %s", fleet.step, mode)
         return message
@@ -374,8 +376,8 @@ class Controller:
         if self.journal is None:
             return
         for item in decided:
-            if item.fleet is None or item.feed is None:  # no grid data to predict with
-                self.journal.record(item)
+            if item.fleet is None or item.feed is None or item.predicted_vm_pu is not None:
+                self.journal.record(item)  # no grid data to predict with, or solved already while deciding
                 continue
             exo = exogenous(item.fleet, item.feed, self.feeder.n_buses)
             self.journal.record(item, physics=self.physics(item.fleet), exogenous=exo)
@@ -388,6 +390,8 @@ class Controller:
         return self._physics[key]
 
     def setpoints_kw(self, fleet: FleetTelemetry, feed: FeedStep | None) -> np.ndarray:
+        """The step's setpoints [kW]; with the shield, its exact voltages of them are kept for the journal."""
+        self._predicted_vm_pu = None
         physics = self.physics(fleet)
         energy = torch.as_tensor(fleet.energy_kwh, dtype=torch.float64)[None, :]
         exo = exogenous(fleet, feed, self.feeder.n_buses)
@@ -402,8 +406,12 @@ class Controller:
             action = self.policy.act(physics.observe(energy, exo))
             power, _ = physics.apply_action(energy, action.clamp(-1.0, 1.0), exo)
             if self.shield:
-                shield = self._shields.setdefault(id(physics), VoltageShield(physics, stats=self.shield_stats))
+                shield = self._shields.get(id(physics))
+                if shield is None:
+                    shield = self._shields[id(physics)] = VoltageShield(physics, stats=self.shield_stats)
                 power = shield.project(energy, power, exo)
+                assert shield.last_vm_pu is not None
+                self._predicted_vm_pu = shield.last_vm_pu[0]
         return power[0].numpy()
 
     # ---- reporting -------------------------------------------------------------------------------------------

@@ -30,6 +30,8 @@ class Decided:
     """None: decided without fleet telemetry (``chargers_unreachable``)."""
     feed: FeedStep | None
     """The DSO feed step decided on (None: the safe fallback's flat charging, or none at all)."""
+    predicted_vm_pu: np.ndarray | None = None
+    """|V| per bus the exact power flow gave for these setpoints while deciding (the shield's), if any."""
 
 
 class Journal:
@@ -41,12 +43,14 @@ class Journal:
     def record(
         self, decided: Decided, *, physics: ChargingPhysics | None = None, exogenous: Exogenous | None = None
     ) -> None:
-        """Queue a decision and the feed step it used; with the step's physics and inputs, the lowest and highest
-        voltage the power flow predicts for the setpoints."""
+        """Queue a decision and the feed step it used, with the lowest and highest voltage predicted for the
+        setpoints: those the decision already solved for, else the power flow of the step's physics and inputs."""
         setpoints = decided.setpoints
         power = np.asarray(setpoints.power_kw, dtype=float)
         low = high = None
-        if physics is not None and exogenous is not None:
+        if decided.predicted_vm_pu is not None:
+            low, high = float(decided.predicted_vm_pu.min()), float(decided.predicted_vm_pu.max())
+        elif physics is not None and exogenous is not None:
             try:
                 result = physics.voltages(torch.as_tensor(power, dtype=torch.float64)[None, :], exogenous)
                 vm = result.vm_pu[0]
