@@ -69,7 +69,8 @@ def untrained_checkpoint(path: Path, feeder: feeders.Feeder, chargers: int) -> P
 
 def in_process_ms(config: StackConfig, checkpoint: Path) -> np.ndarray:
     """The peer: the same step without processes or zenoh, per step in ms: the fleet telemetry and feed
-    encoded, decoded and checked by the agent's controller, the decision, the setpoints encoded."""
+    encoded, decoded and checked by the agent's controller, the decision (through the shield when the stack's
+    agent has it), the setpoints encoded."""
     source = ScenarioSource(**config.stack_settings().replay_case())
     env = ChargingEnv(source.feeder, n_chargers=config.chargers)
     world = SiteDay(env, source.day(0), site="site1", first_step=0, epoch="in-process")
@@ -81,6 +82,7 @@ def in_process_ms(config: StackConfig, checkpoint: Path) -> np.ndarray:
         n_chargers=config.chargers,
         policy=policy,
         limits=Limits(feed_timeout_s=0.5, max_feed_age_steps=4),
+        shield=config.shield,
     )
     times = []
     for step in range(source.n_steps):
