@@ -88,6 +88,12 @@ def started(
     }
 
 
+def with_export(frame, wh):
+    """The frame with an export (V2G) energy register reading added."""
+    frame["meterValue"][0]["sampledValue"].append({"value": wh, "measurand": "Energy.Active.Export.Register"})
+    return frame
+
+
 def clock_at(step=0):
     return Clock(epoch="e", step=step, time=START + timedelta(minutes=15 * step), site="s", n_steps=96, step_minutes=15)
 
@@ -131,6 +137,10 @@ CASES = [
     ([2, "d3", "TransactionEvent", started(power=1e12)], "PropertyConstraintViolation", "power_out_of_range"),
     ([2, "d4", "TransactionEvent", started(power=-30_000.0)], "PropertyConstraintViolation", "power_out_of_range"),
     ([2, "d5", "TransactionEvent", started(register=-5.0)], "PropertyConstraintViolation", "register_out_of_range"),
+    ([2, "d6", "TransactionEvent", started(seq=2**40)], "PropertyConstraintViolation", "implausible_seq_no"),
+    ([2, "d7", "TransactionEvent", started(seq=-1)], "PropertyConstraintViolation", "schema_minimum"),  # 2.1 says so
+    ([2, "d8", "TransactionEvent", with_export(started(), 1e15)], "PropertyConstraintViolation",
+     "register_out_of_range"),
     ([3, 5, {}], None, "bad_message_id"),  # a CALLRESULT is never answered, not even when broken
     ([6, "s1", "NotifyPeriodicEventStream", {}], None, None),  # 2.1 SEND: never answered
     ([5, "e1", "InternalError", "oops", {}], None, None),  # 2.1 CALLRESULTERROR: never answered

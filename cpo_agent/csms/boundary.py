@@ -56,6 +56,8 @@ MAX_MESSAGE_ID_CHARS = 36
 """OCPP-J: the MessageId is a string of at most 36 characters."""
 UNREADABLE_ID = "-1"
 """OCPP-J: the MessageId to answer with when the frame's own cannot be read."""
+MAX_SEQ_NO = 2**31 - 1
+"""Largest TransactionEvent seqNo taken (a station counts from 0, one per event; beyond, it cannot be recorded)."""
 PAST_WINDOW = timedelta(days=7)
 """How far behind the CSMS's clock a charge point's timestamp may be (events queued while offline)."""
 FUTURE_WINDOW = timedelta(hours=1)
@@ -275,11 +277,15 @@ class Plausibility:
                         "power_out_of_range",
                         f"{measurand} {kw:g} kW exceeds the EVSE's rating of {self.rating_kw:g} kW + 10 %",
                     )
-            if measurand == "Energy.Active.Import.Register":
+            if measurand in ("Energy.Active.Import.Register", "Energy.Active.Export.Register"):
                 wh = value * 1000.0 if unit.get("unit") == "kWh" else value
                 if wh < 0 or wh > 1e12:
                     raise refuse("register_out_of_range", f"energy register {wh:g} Wh is not within 0..1e12 Wh")
-                register = wh if register is None else max(register, wh)
+                if measurand == "Energy.Active.Import.Register":  # the one the CSMS follows per transaction
+                    register = wh if register is None else max(register, wh)
+        seq_no = payload.get("seqNo") if action == "TransactionEvent" else None
+        if seq_no is not None and not 0 <= seq_no <= MAX_SEQ_NO:  # the schema only says "integer"
+            raise refuse("implausible_seq_no", f"seqNo {seq_no} is not within 0..{MAX_SEQ_NO}")
         transaction = (payload.get("transactionInfo") or {}).get("transactionId", payload.get("transactionId"))
         if action == "StopTransaction":  # 1.6: the final register reading
             register = max(register or 0.0, float(payload.get("meterStop", 0)))
