@@ -14,9 +14,9 @@ $(STAMP): pyproject.toml
 	$(BIN)/python -m pip install --quiet --disable-pip-version-check -e '.[dev]'
 	@touch $(STAMP)
 
-# Options for the launcher: make demo ARGS="--http-port 8001 --insecure" (python -m services.launch --help).
+# Options for the launcher: make demo ARGS="--http-port 8001 --insecure" (python -m stack.launch --help).
 demo: $(STAMP)
-	$(BIN)/python -m services.launch $(ARGS)
+	$(BIN)/python -m stack.launch $(ARGS)
 
 lint: $(STAMP)
 	$(BIN)/ruff check .
@@ -25,7 +25,7 @@ lint: $(STAMP)
 	$(BIN)/lint-imports
 
 # Programs the suite runs beyond Python, as PROGRAM=DEBIAN_PACKAGE: chromium for the dashboard's browser test,
-# node and npm for the OCPP interop test against ocpp-rpc (tests/interop, installed by the test with npm ci),
+# node and npm for the OCPP interop test against ocpp-rpc (tests/stack/interop, installed by the test with npm ci),
 # postgresql for the records tests on a real server (a throwaway cluster per test session, benchmarks/postgres.py).
 DEBIAN_PACKAGES := chromium=chromium node=nodejs npm=npm pg_ctlcluster=postgresql
 

@@ -15,11 +15,11 @@ import argparse
 import time
 
 from benchmarks.common import machine, write_json
-from cpo_agent.policies import ChargeAsFastAsPossible
-from cpo_agent.progress import progress
-from simulator import feeders, scenario
-from simulator.env import ChargingEnv
-from simulator.runtime import set_threads
+from cpo_agent.algorithms.policies import ChargeAsFastAsPossible
+from cpo_agent.algorithms.progress import progress
+from simulator.physics import feeders, scenario
+from simulator.physics.env import ChargingEnv
+from simulator.physics.runtime import set_threads
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -25,9 +25,9 @@ import numpy as np
 import typer
 
 from benchmarks.common import machine, process_memory_mib, write_json
-from cpo_agent.progress import progress
-from services.stack import LocalStack, StackConfig
-from simulator.runtime import set_threads
+from cpo_agent.algorithms.progress import progress
+from simulator.physics.runtime import set_threads
+from stack.local import LocalStack, StackConfig
 
 app = typer.Typer(add_completion=False, pretty_exceptions_enable=False, rich_markup_mode=None)
 

@@ -8,7 +8,7 @@ tolerance 1e-10 MVA, one core); its time per solve does not depend on the batch,
 feeder and each batch's ratio is taken against it. Both sides report the best of several rounds. The voltage
 difference is the largest |V_ours - V_NR| over those scenarios and all buses. This solver is timed
 single-threaded and with the batch split over 2 worker threads
-(`simulator.runtime.set_threads(power_flow_workers=2)`; batches under 256 scenarios stay on one thread).
+(`simulator.physics.runtime.set_threads(power_flow_workers=2)`; batches under 256 scenarios stay on one thread).
 """
 
 from __future__ import annotations
@@ -20,9 +20,9 @@ import warnings
 import numpy as np
 
 from benchmarks.common import best_time, machine, write_json
-from cpo_agent.progress import progress
-from simulator import feeders, power_flow
-from simulator.runtime import set_threads
+from cpo_agent.algorithms.progress import progress
+from simulator.physics import feeders, power_flow
+from simulator.physics.runtime import set_threads
 
 
 def random_loads(feeder: feeders.Feeder, batch: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:

@@ -15,12 +15,12 @@ import argparse
 import torch
 
 from benchmarks.common import machine, write_json
-from simulator import feeders, power_flow
-from simulator.runtime import set_threads
+from simulator.physics import feeders, power_flow
+from simulator.physics.runtime import set_threads
 
 ITERATIONS = (3, 5, 7, 10, 15, 20, 30)
 MULTIPLIERS = (0.5, 1.0, 1.25, 2.0, 2.24)
-"""2.24: the 123-bus case's peak, load x2.8 on series that peak at 0.8 x nominal (`simulator.timeseries`)."""
+"""2.24: the 123-bus case's peak, load x2.8 on series that peak at 0.8 x nominal (`simulator.physics.timeseries`)."""
 
 
 def main(argv: list[str] | None = None) -> None:

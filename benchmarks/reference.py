@@ -1,5 +1,5 @@
 """pandapower Newton-Raphson as the reference solver for the project's own power flow, shared by the tests
-(`tests/test_power_flow.py`) and `benchmarks.power_flow`; it lives in the installed `benchmarks` package so that
+(`tests/physics/test_power_flow.py`) and `benchmarks.power_flow`; it lives in the installed `benchmarks` package so that
 the benchmark runs from any folder (pandapower comes with the ``dev`` extra)."""
 
 from __future__ import annotations
@@ -8,7 +8,7 @@ import warnings
 
 import numpy as np
 
-from simulator.feeders import Feeder
+from simulator.physics.feeders import Feeder
 
 with warnings.catch_warnings():
     warnings.simplefilter("ignore")

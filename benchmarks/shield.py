@@ -20,11 +20,11 @@ import torch
 import typer
 
 from benchmarks.common import machine, write_json
-from cpo_agent.registry import load_policy
-from cpo_agent.shield import VoltageShield
-from simulator.env import ChargingEnv
-from simulator.runtime import set_threads
-from simulator.scenario_source import ScenarioSource
+from cpo_agent.algorithms.registry import load_policy
+from cpo_agent.algorithms.shield import VoltageShield
+from simulator.physics.env import ChargingEnv
+from simulator.physics.runtime import set_threads
+from simulator.physics.scenario_source import ScenarioSource
 
 app = typer.Typer(add_completion=False, pretty_exceptions_enable=False, rich_markup_mode=None)
 CASES = (("34bus", 150, 1), ("123bus", 500, 1))

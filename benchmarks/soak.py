@@ -23,7 +23,7 @@ from sqlalchemy import func, select
 
 from benchmarks.common import machine, process_memory_mib, write_json
 from services.records import TABLES, Records, connect, utc
-from services.stack import LocalStack, StackConfig
+from stack.local import LocalStack, StackConfig
 
 app = typer.Typer(add_completion=False, pretty_exceptions_enable=False, rich_markup_mode=None)
 

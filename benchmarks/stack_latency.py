@@ -24,24 +24,24 @@ import numpy as np
 import typer
 
 from benchmarks.common import machine, write_json
-from cpo_agent import checkpoints
-from cpo_agent.networks import build_networks
-from cpo_agent.pi_td3 import PITD3Config
-from cpo_agent.progress import progress
-from cpo_agent.registry import load_policy, shipped_checkpoint
+from cpo_agent.algorithms import checkpoints
+from cpo_agent.algorithms.networks import build_networks
+from cpo_agent.algorithms.pi_td3 import PITD3Config
+from cpo_agent.algorithms.progress import progress
+from cpo_agent.algorithms.registry import load_policy, shipped_checkpoint
 from cpo_agent.service.controller import Controller, Limits
 from dso_feed.feed import feed_message
 from services import codec
 from services.keys import Keys
 from services.schemas import FeedStep, Setpoints
-from services.stack import LocalStack, StackConfig
 from services.zenoh_session import Received
-from simulator import feeders
-from simulator.env import ChargingEnv
-from simulator.layout import ObservationLayout
-from simulator.runtime import set_threads
-from simulator.scenario_source import ScenarioSource
+from simulator.physics import feeders
+from simulator.physics.env import ChargingEnv
+from simulator.physics.layout import ObservationLayout
+from simulator.physics.runtime import set_threads
+from simulator.physics.scenario_source import ScenarioSource
 from simulator.service.site_day import SiteDay
+from stack.local import LocalStack, StackConfig
 
 app = typer.Typer(add_completion=False, pretty_exceptions_enable=False, rich_markup_mode=None)
 

@@ -4,8 +4,8 @@
 #   sudo python -m services.charge_points --out deploy/charge_points --chargers 150 --owner 10001:10001
 #   sudo python -m services.records issue-secrets --out deploy/records --owner 10001:10001
 #   docker compose -f deploy/docker-compose.yml up
-# Each service's command is the one the local launcher runs (services/stack.py SERVICE_COMMANDS; checked by
-# tests/test_deploy.py). Start order is gated by healthchecks: router -> dso_feed -> cpo_agent -> csms -> simulator.
+# Each service's command is the one the local launcher runs (stack/local.py SERVICE_COMMANDS; checked by
+# tests/stack/test_deploy.py). Start order is gated by healthchecks: router -> dso_feed -> cpo_agent -> csms -> simulator.
 # The chargers are reached through OCPP: the CSMS gateway (wss://, basic auth per charge point, published on the
 # host's loopback port 9000) steers the simulator's emulated charge points; real ones connect the same way.
 # Each container mounts the CA and its own certificate and key, read-only, and nothing else (the CSMS also its
@@ -71,7 +71,7 @@ services:
       DSO_FEED_SITE: site1
       DSO_FEED_CHARGERS: "150"
       DSO_FEED_SEED: "1"
-      DSO_FEED_SCENARIO_INDEX: "1"  # the day the demo replays (services.launch --scenario-index)
+      DSO_FEED_SCENARIO_INDEX: "1"  # the day the demo replays (stack.launch --scenario-index)
       DSO_FEED_METRICS_HOST: 0.0.0.0  # reachable by prometheus on the stack's network, not published
       DSO_FEED_METRICS_PORT: "9101"
     volumes:

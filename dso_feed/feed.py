@@ -6,8 +6,8 @@ from __future__ import annotations
 import pandas as pd
 
 from services.schemas import FeedStep, Topology
-from simulator.feeders import Feeder
-from simulator.scenario_source import ScenarioSource
+from simulator.physics.feeders import Feeder
+from simulator.physics.scenario_source import ScenarioSource
 
 
 def topology_message(feeder: Feeder) -> Topology:

@@ -16,7 +16,7 @@ from services.keys import CONTROL_MESSAGE_BYTES, Keys
 from services.lifecycle import run_service, serve_metrics
 from services.schemas import Clock
 from services.streams import StepWindow
-from simulator.scenario_source import ScenarioSource
+from simulator.physics.scenario_source import ScenarioSource
 
 from .config import FeedSettings
 from .feed import feed_message, topology_message

@@ -83,7 +83,7 @@ class StackSettings(LinkSettings):
     scenario_index: int = Field(default=0, ge=0)
     """Which scenario of the seed (or of the file) to replay."""
     scenario_file: Path | None = None
-    """A frozen `.npz` from `simulator.scenario.save_scenarios`; overrides seed."""
+    """A frozen `.npz` from `simulator.physics.scenario.save_scenarios`; overrides seed."""
     steps: int = Field(default=96, gt=0)
     """Steps of a generated scenario (96 = one day of 15-minute steps)."""
     fleet: str = "homogeneous"
@@ -91,6 +91,6 @@ class StackSettings(LinkSettings):
     log_level: str = "INFO"
 
     def replay_case(self) -> dict[str, Any]:
-        """The replayed case as keyword arguments of `simulator.scenario_source.ScenarioSource`."""
+        """The replayed case as keyword arguments of `simulator.physics.scenario_source.ScenarioSource`."""
         names = ("feeder", "chargers", "seed", "scenario_index", "scenario_file", "steps", "fleet")
         return {name: getattr(self, name) for name in names}

@@ -40,7 +40,7 @@ from services.charge_points import RegistryEntry, verify_password
 from services.clock import ocpp_timestamp, parse_ocpp_timestamp
 from services.id_tokens import IdTokenList
 from services.schemas import Clock, FleetTelemetry, MeteredPower, Setpoints
-from simulator.fleet import EVParameters
+from simulator.physics.fleet import EVParameters
 
 from .boundary import (
     CALL_RESULT_ERROR,

@@ -29,8 +29,8 @@ from services.records import Records, RecordWriter, connect, ensure_schema
 from services.schemas import Clock, Setpoints
 from services.streams import StepWindow
 from services.zenoh_session import Received, TlsFiles, ZenohSession
-from simulator import feeders
-from simulator.fleet import EVParameters, charger_buses
+from simulator.physics import feeders
+from simulator.physics.fleet import EVParameters, charger_buses
 
 from .config import CsmsSettings
 from .gateway import Gateway, SimulatedClock

@@ -30,7 +30,7 @@ class AgentSettings(StackSettings):
     """How long to wait at start for the DSO's topology before running unverified."""
     shield: bool = True
     """Project the policy's setpoints onto the 0.95-1.05 p.u. band linearised at each step's operating point
-    (`cpo_agent.shield`; the setpoints then name the policy <policy>+shield); off: the policy's own."""
+    (`cpo_agent.algorithms.shield`; the setpoints then name the policy <policy>+shield); off: the policy's own."""
     database_url: str | None = None
     """The system of record (`services.records`): sqlite:///PATH or postgresql+psycopg://USER@HOST/DB; None:
     records off (no /sessions). The launcher sets <out>/records.sqlite (or --database-url)."""

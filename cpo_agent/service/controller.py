@@ -26,16 +26,16 @@ from typing import Any
 import numpy as np
 import torch
 
-from cpo_agent.policies import Policy
-from cpo_agent.shield import ShieldStats, VoltageShield
+from cpo_agent.algorithms.policies import Policy
+from cpo_agent.algorithms.shield import ShieldStats, VoltageShield
 from services import codec
 from services.keys import Keys
 from services.schemas import FeedStep, FleetTelemetry, Mode, Setpoints, Topology, Voltages
 from services.streams import PAST_STEPS, StepWindow
 from services.zenoh_session import Received
-from simulator.dynamics import ChargingPhysics, Exogenous, exogenous_values
-from simulator.feeders import Feeder
-from simulator.fleet import EVParameters, charger_buses
+from simulator.physics.dynamics import ChargingPhysics, Exogenous, exogenous_values
+from simulator.physics.feeders import Feeder
+from simulator.physics.fleet import EVParameters, charger_buses
 
 from .journal import Decided, Journal
 from .models import AgentState
@@ -111,7 +111,8 @@ class Controller:
         self.journal = journal
         """Where decisions are recorded (None: records off)."""
         self.shield = shield
-        """Project the policy's setpoints onto the voltage band (`cpo_agent.shield`) whenever the grid data is in."""
+        """Project the policy's setpoints onto the voltage band (`cpo_agent.algorithms.shield`) whenever the grid data
+        is in."""
         self.shield_stats = ShieldStats()
         self._shields: dict[int, VoltageShield] = {}
         self._predicted_vm_pu: np.ndarray | None = None
@@ -461,7 +462,7 @@ class Controller:
 
 def exogenous(fleet: FleetTelemetry, feed: FeedStep | None, n_buses: int) -> Exogenous:
     """The inputs of eq. (14) for a batch of one, by the environment's own definition
-    (`simulator.dynamics.exogenous_values`); without a feed, no load and no price."""
+    (`simulator.physics.dynamics.exogenous_values`); without a feed, no load and no price."""
     zeros = np.zeros((1, n_buses))
     per_ev = {}
     if fleet.ev_capacity_kwh is not None:  # a mixed fleet: each EV's battery and limits, as the environment's

@@ -16,7 +16,7 @@ import torch
 
 from services.records import RecordWriter
 from services.schemas import FeedStep, FleetTelemetry, Setpoints, Voltages
-from simulator.dynamics import ChargingPhysics, Exogenous
+from simulator.physics.dynamics import ChargingPhysics, Exogenous
 
 log = logging.getLogger("cpo_agent.records")
 

@@ -11,8 +11,8 @@ from typing import Any
 import torch
 import uvicorn
 
-from cpo_agent import registry
-from cpo_agent.policies import is_planner
+from cpo_agent.algorithms import registry
+from cpo_agent.algorithms.policies import is_planner
 from services import codec
 from services.codec import MessageError
 from services.keys import Keys, payload_limit_bytes
@@ -20,9 +20,9 @@ from services.lifecycle import require_free_port, run_service
 from services.records import Records, RecordWriter, connect, ensure_schema
 from services.schemas import Topology
 from services.zenoh_session import ZenohSession
-from simulator import feeders
-from simulator.layout import ObservationLayout
-from simulator.runtime import set_threads
+from simulator.physics import feeders
+from simulator.physics.layout import ObservationLayout
+from simulator.physics.runtime import set_threads
 
 from .config import AgentSettings
 from .controller import Controller, Limits

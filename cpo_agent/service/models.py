@@ -88,7 +88,7 @@ class AgentState(BaseModel):
         description="How the DSO's topology differs from the policy's since a switching operation (grid_safe mode)."
     )
     uptime_s: float = Field(description="Seconds since the agent started [s].")
-    shield: ShieldState | None = Field(default=None, description="The voltage shield (cpo_agent.shield).")
+    shield: ShieldState | None = Field(default=None, description="The voltage shield (cpo_agent.algorithms.shield).")
     resumed_from: dict[str, Any] | None = Field(
         default=None,
         description="The last decision a previous run recorded (epoch, step, time), where this one went on.",

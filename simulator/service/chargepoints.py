@@ -7,7 +7,7 @@ NotifyEVChargingNeeds (departure time in the simulated clock, energy amount, bat
 transfer for 2.1 charge points); one that stays sends its meter values (the power it applied last step, the energy
 register, the SoC). Every request is answered before the clock goes out, so the CSMS's fleet telemetry for the step
 is complete. Then each charge point keeps the TxProfile the CSMS sends it for the step (`EmulatedSite.profiles`),
-and the grid simulator applies those powers through the battery model of `simulator.dynamics`.
+and the grid simulator applies those powers through the battery model of `simulator.physics.dynamics`.
 
 What a charge point does not get (it rejected the profile, it is disconnected, none came in time) it does not
 draw: 0 kW for that step, as the direct path idles without setpoints.
@@ -41,7 +41,7 @@ from services.charge_points import ChargePointCredentials
 from services.clock import ocpp_timestamp, parse_ocpp_timestamp
 from services.id_tokens import token_for
 from services.schemas import FleetTelemetry
-from simulator.fleet import EVParameters
+from simulator.physics.fleet import EVParameters
 
 log = logging.getLogger("simulator")
 

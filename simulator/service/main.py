@@ -27,9 +27,9 @@ from services.keys import Keys, payload_limit_bytes
 from services.lifecycle import run_service, serve_metrics
 from services.schemas import MeteredPower, Setpoints
 from services.zenoh_session import Received, ZenohSession
-from simulator.env import ChargingEnv
-from simulator.runtime import set_threads
-from simulator.scenario_source import ScenarioSource
+from simulator.physics.env import ChargingEnv
+from simulator.physics.runtime import set_threads
+from simulator.physics.scenario_source import ScenarioSource
 
 from . import snapshot
 from .chargepoints import EmulatedSite, LoopThread

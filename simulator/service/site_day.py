@@ -13,8 +13,8 @@ import torch
 
 from services import codec
 from services.schemas import Clock, FleetTelemetry, Setpoints, SetpointsSource, Voltages
-from simulator.env import ChargingEnv
-from simulator.scenario import Scenario
+from simulator.physics.env import ChargingEnv
+from simulator.physics.scenario import Scenario
 
 log = logging.getLogger("simulator")
 

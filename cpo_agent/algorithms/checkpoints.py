@@ -1,0 +1,113 @@
+"""Checkpoints: networks with their config, feeder, fleet shape, training time and validation metrics.
+
+Format 2 stores the case as the feeder's name, its bus count and the charger count (the observation layout of
+eq. (14) follows from them, `simulator.physics.layout.ObservationLayout`), the algorithm config whole (``asdict``) and
+the run options whole. Format 1 files (an ``obs_size`` instead of the bus count) are migrated when read.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, fields
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from cpo_agent.algorithms.networks import build_networks
+from cpo_agent.algorithms.pi_td3 import PITD3Config
+from cpo_agent.algorithms.td3 import TD3Config
+from simulator.physics import feeders
+from simulator.physics.layout import ObservationLayout
+
+CONFIGS: dict[str, type[TD3Config]] = {"td3": TD3Config, "pi_td3": PITD3Config}
+FORMAT_VERSION = 2
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that cannot be read or does not fit the environment it is loaded into."""
+
+
+def config_from_dict(algo: str, values: dict[str, Any]) -> TD3Config:
+    """The algorithm config stored in a checkpoint (lists back to tuples; fields of later versions ignored)."""
+    cls = CONFIGS[algo]
+    known = {f.name for f in fields(cls)}
+    cleaned: dict[str, Any] = {k: tuple(v) if isinstance(v, list) else v for k, v in values.items() if k in known}
+    cleaned.setdefault("architecture", "mlp")
+    return cls(**cleaned)
+
+
+def save(path: Path, payload: dict[str, Any]) -> None:
+    """Write atomically (a reader never sees half a file)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    temporary = path.with_suffix(".tmp")
+    torch.save({**payload, "format_version": FORMAT_VERSION}, temporary)
+    temporary.replace(path)
+
+
+def load(path: Path) -> dict[str, Any]:
+    """A checkpoint's payload in the current format."""
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=False)
+    except (OSError, RuntimeError, EOFError) as exc:
+        raise CheckpointError(f"cannot read checkpoint {path}: {exc}") from exc
+    if not isinstance(payload, dict) or payload.get("format_version") not in (1, FORMAT_VERSION):
+        raise CheckpointError(f"{path} is not a checkpoint of this project (format {FORMAT_VERSION})")
+    if payload["format_version"] == 1:
+        payload = migrate_v1(payload, path)
+    return payload
+
+
+def migrate_v1(payload: dict[str, Any], path: Path) -> dict[str, Any]:
+    """Format 1 stored the observation size; format 2 the bus count of the named feeder, checked against it."""
+    try:
+        n_buses = feeders.load(payload["feeder"]).n_buses
+    except (KeyError, feeders.FeederError) as exc:
+        raise CheckpointError(f"{path}: format 1 checkpoint of an unknown feeder ({exc})") from exc
+    expected = ObservationLayout(n_buses, payload["n_chargers"]).size
+    if payload.get("obs_size") != expected:
+        raise CheckpointError(
+            f"{path}: format 1 checkpoint with observation size {payload.get('obs_size')}, but {payload['feeder']} "
+            f"with {payload['n_chargers']} chargers has {expected}"
+        )
+    migrated = {key: value for key, value in payload.items() if key != "obs_size"}
+    migrated.update(format_version=FORMAT_VERSION, n_buses=n_buses)
+    return migrated
+
+
+def check_shape(payload: dict[str, Any], *, feeder: feeders.Feeder, n_chargers: int, path: Path) -> None:
+    """Refuse a checkpoint trained for another feeder or fleet size than the environment's."""
+    expected = {"feeder": feeder.name, "n_buses": feeder.n_buses, "n_chargers": n_chargers}
+    found = {key: payload.get(key) for key in expected}
+    if found != expected:
+        raise CheckpointError(
+            f"checkpoint {path} was trained for feeder {found['feeder']!r} ({found['n_buses']} buses) with "
+            f"{found['n_chargers']} chargers; this environment is {feeder.name!r} ({feeder.n_buses} buses) with "
+            f"{n_chargers} chargers"
+        )
+
+
+class ActorPolicy:
+    """A trained actor behind the `Policy` interface (deterministic, no exploration noise)."""
+
+    def __init__(self, name: str, actor: torch.nn.Module, metadata: dict[str, Any]) -> None:
+        self.name = name
+        self.actor = actor.eval()
+        self.metadata = metadata
+
+    def act(self, observation: torch.Tensor) -> torch.Tensor:
+        """Actions [batch, n_chargers] in [-1, 1] for observations [batch, layout size]."""
+        with torch.no_grad():
+            return self.actor(observation.to(torch.float32)).to(observation.dtype)
+
+
+def load_actor_policy(path: Path, *, name: str, feeder: feeders.Feeder, n_chargers: int) -> ActorPolicy:
+    """The actor of a checkpoint, for an environment of ``feeder`` with ``n_chargers`` ports."""
+    payload = load(path)
+    check_shape(payload, feeder=feeder, n_chargers=n_chargers, path=path)
+    config = config_from_dict(payload["algo"], payload["config"])
+    layout = ObservationLayout(payload["n_buses"], payload["n_chargers"])
+    actor, _ = build_networks(config.architecture, layout, tuple(config.hidden), config.port_width)
+    actor.load_state_dict(payload["actor"])
+    metadata = {k: v for k, v in payload.items() if k not in ("actor", "agent_state")}
+    metadata["config"] = asdict(config)
+    return ActorPolicy(name, actor, metadata)

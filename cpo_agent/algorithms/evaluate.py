@@ -1,0 +1,148 @@
+"""Evaluate policies on held-out scenarios and print a Table-II-style table.
+
+Run as ``python -m cpo_agent.algorithms.evaluate --policy cafap --policy no_charging --feeder 34bus --scenarios 50
+--seed 1
+--json out/eval.json`` (options: ``--chargers 150 --load-multiplier 1.0 --scenario-file PATH --plots DIR``).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from cpo_agent.algorithms.evaluation import evaluate_policy, markdown_table
+from cpo_agent.algorithms.plots import voltage_plots
+from cpo_agent.algorithms.policies import is_planner
+from cpo_agent.algorithms.registry import POLICY_NAMES, PolicyError, load_policy
+from simulator.physics import feeders, scenario
+from simulator.physics.runtime import set_threads
+
+app = typer.Typer(add_completion=False, pretty_exceptions_enable=False, rich_markup_mode=None)
+
+
+@app.command()
+def main(
+    policy: Annotated[list[str], typer.Option(help=f"one of {', '.join(POLICY_NAMES)}; repeat for several")],
+    feeder: Annotated[str, typer.Option(help="34bus or 123bus")] = "34bus",
+    scenarios: Annotated[int, typer.Option(help="number of scenarios drawn from --seed")] = 50,
+    seed: Annotated[int, typer.Option(help="seed of the evaluation scenarios")] = 1,
+    chargers: Annotated[int | None, typer.Option(help="ports (default 150 on 34bus, 500 on 123bus)")] = None,
+    load_multiplier: Annotated[
+        float | None, typer.Option(help="scales every bus load (default: the feeder's case, 1.0 on 34bus)")
+    ] = None,
+    scenario_file: Annotated[Path | None, typer.Option(help="frozen scenarios (.npz) instead of --seed")] = None,
+    checkpoint: Annotated[list[Path] | None, typer.Option(help="agent checkpoint(s), one per --policy")] = None,
+    json_path: Annotated[Path | None, typer.Option("--json", help="write per-scenario metrics here")] = None,
+    plots: Annotated[Path | None, typer.Option(help="write voltage figures into this folder")] = None,
+    batch_size: Annotated[int, typer.Option(help="scenarios stepped together")] = 50,
+    forecast: Annotated[
+        str,
+        typer.Option(
+            help="mpc: persistence (what an operator can run), dso (the DSO's forecast of loads, PV and prices "
+            "with its error model, simulator.physics.forecast) or perfect (the oracle MPC)"
+        ),
+    ] = "persistence",
+    mpc_horizon: Annotated[int, typer.Option(help="mpc: steps of the rolling window")] = 16,
+    fleet: Annotated[
+        str,
+        typer.Option(
+            help="homogeneous (the paper's 70 kWh, 22 kW EVs) or mixed (EV2Gym's V2G models by registrations)"
+        ),
+    ] = "homogeneous",
+    shield: Annotated[
+        bool,
+        typer.Option(
+            help="also run every step-by-step policy through the voltage shield (rows <policy>+shield); a policy "
+            "named NAME+shield is shielded alone"
+        ),
+    ] = False,
+) -> None:
+    """Evaluate policies on held-out scenarios and print a Table-II-style table."""
+    set_threads(1)
+    try:
+        grid = feeders.load(feeder)
+    except feeders.FeederError as exc:
+        raise typer.BadParameter(str(exc), param_hint="--feeder") from exc
+    if scenario_file is not None:
+        try:
+            evaluation_set = scenario.load_scenarios(scenario_file)
+        except scenario.ScenarioError as exc:
+            raise typer.BadParameter(str(exc), param_hint="--scenario-file") from exc
+        if not evaluation_set:
+            raise typer.BadParameter("the scenario file holds no scenarios", param_hint="--scenario-file")
+        n_chargers = evaluation_set[0].n_chargers
+        load_multiplier = evaluation_set[0].load_multiplier
+    else:
+        if scenarios < 1:
+            raise typer.BadParameter("must be >= 1", param_hint="--scenarios")
+        n_chargers = chargers or scenario.default_chargers(feeder)
+        if load_multiplier is None:
+            load_multiplier = scenario.default_load_multiplier(feeder)
+        try:
+            evaluation_set = scenario.generate_many(
+                grid, count=scenarios, seed=seed, n_chargers=n_chargers, load_multiplier=load_multiplier, fleet=fleet
+            )
+        except (ValueError, scenario.ScenarioError) as exc:
+            raise typer.BadParameter(str(exc)) from exc
+    checkpoints = list(checkpoint or [])
+    if checkpoints and len(checkpoints) != len(policy):
+        raise typer.BadParameter("give one --checkpoint per --policy, or none", param_hint="--checkpoint")
+    evaluations = []
+    for k, requested in enumerate(policy):
+        name, shielded_only = requested.removesuffix("+shield"), requested.endswith("+shield")
+        try:
+            agent = load_policy(
+                name,
+                feeder=grid,
+                n_chargers=n_chargers,
+                checkpoint=checkpoints[k] if checkpoints else None,
+                forecast=forecast,
+                horizon=mpc_horizon,
+            )
+        except PolicyError as exc:
+            raise typer.BadParameter(str(exc), param_hint="--policy") from exc
+        planner = is_planner(agent)
+        if shielded_only and planner:
+            raise typer.BadParameter(f"{name} plans whole scenarios; the shield is for step-by-step policies")
+        runs = [True] if shielded_only else ([False, True] if shield and not planner else [False])
+        for shielded in runs:
+            evaluations.append(
+                evaluate_policy(
+                    agent,
+                    grid,
+                    evaluation_set,
+                    batch_size=batch_size,
+                    record_voltages=plots is not None,
+                    show_progress=True,
+                    shield=shielded,
+                )
+            )
+    print(
+        f"{feeder}, {n_chargers} chargers, {len(evaluation_set)} scenarios "
+        f"({'file ' + str(scenario_file) if scenario_file else f'seed {seed}'}), load x{load_multiplier:g}\n"
+    )
+    print(markdown_table(evaluations))
+    if json_path is not None:
+        json_path.parent.mkdir(parents=True, exist_ok=True)
+        payload = {
+            "feeder": feeder,
+            "seed": seed if scenario_file is None else None,
+            "chargers": n_chargers,
+            "load_multiplier": load_multiplier,
+            "scenario_file": str(scenario_file) if scenario_file else None,
+            "policies": {
+                e.policy: {"scenarios": e.scenarios} | ({"shield": e.shield} if e.shield else {}) for e in evaluations
+            },
+        }
+        json_path.write_text(json.dumps(payload, indent=1) + "\n")
+        print(f"\nwrote {json_path}")
+    if plots is not None:
+        for path in voltage_plots(evaluations, plots, feeder=feeder):
+            print(f"wrote {path}")
+
+
+if __name__ == "__main__":
+    app()

@@ -1,0 +1,120 @@
+"""Run policies over scenarios and collect the metrics of Table II."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from cpo_agent.algorithms.policies import PlanningPolicy, Policy, is_planner
+from cpo_agent.algorithms.progress import Progress
+from cpo_agent.algorithms.shield import ShieldStats, VoltageShield
+from simulator.physics.env import ChargingEnv
+from simulator.physics.feeders import Feeder
+from simulator.physics.scenario import Scenario
+
+METRICS: tuple[tuple[str, str, str], ...] = (
+    ("costs_eur", "Costs [€]", "{:.0f}"),
+    ("user_satisfaction_pct", "User satisfaction [%]", "{:.1f}"),
+    ("voltage_violations_per_bus", "Total V.V. per bus [-]", "{:.1f}"),
+    ("voltage_violation_steps", "Total V.V. per step [-]", "{:.1f}"),
+    ("voltage_violation_pu", "Voltage violation [p.u.]", "{:.3f}"),
+    ("energy_charged_mwh", "Tot. energy ch. [MWh]", "{:.2f}"),
+    ("energy_discharged_mwh", "Tot. energy dis. [MWh]", "{:.2f}"),
+    ("total_reward", "Total reward [-]", "{:.4g}"),
+)
+
+
+@dataclass
+class Evaluation:
+    """One policy's per-scenario Table II metrics (and voltages, when recorded)."""
+
+    policy: str
+    scenarios: list[dict[str, float]]
+    voltages: np.ndarray | None
+    """[T, n_scenarios, n_buses] when recorded."""
+    shield: dict[str, float] | None = None
+    """What the shield did (activations, scenario-steps, violation removed [p.u.], setpoints moved [kW])."""
+
+
+def evaluate_policy(
+    policy: Policy,
+    feeder: Feeder,
+    scenarios: Sequence[Scenario],
+    *,
+    batch_size: int = 50,
+    record_voltages: bool = False,
+    show_progress: bool = False,
+    shield: bool = False,
+) -> Evaluation:
+    """One episode per scenario, ``batch_size`` scenarios stepped together; step_time_s is the policy's
+    decision time per step and scenario (batched calls amortised over the batch), the shield's included.
+    ``shield``: every step's setpoints through `cpo_agent.algorithms.shield.VoltageShield` (the row is named
+    ``<policy>+shield``; a planner is never shielded). ``show_progress`` counts scenario-steps."""
+    if shield and is_planner(policy):
+        raise ValueError(f"{policy.name} plans whole scenarios: the shield is for step-by-step policies")
+    name = f"{policy.name}+shield" if shield else policy.name
+    stats = ShieldStats()
+    rows: list[dict[str, float]] = []
+    voltages = []
+    total = sum(s.n_steps for s in scenarios)
+    bar = Progress(total, desc=f"evaluate {name}", unit="scenario-steps", enabled=show_progress)
+    for start in range(0, len(scenarios), batch_size):
+        chunk = list(scenarios[start : start + batch_size])
+        env = ChargingEnv(feeder, n_chargers=chunk[0].n_chargers, record_voltages=record_voltages)
+        observation = env.reset(chunk)
+        decision_s, done = 0.0, False
+        if isinstance(policy, PlanningPolicy):  # planners (the oracle) see the whole batch of scenarios up front
+            started = time.perf_counter()
+            policy.plan(chunk)
+            decision_s += time.perf_counter() - started
+        assert env.physics is not None
+        guard = VoltageShield(env.physics, stats=stats) if shield else None
+        while not done:
+            started = time.perf_counter()
+            action = policy.act(observation)
+            if guard is not None:
+                power, _ = env.physics.apply_action(env.energy, action.clamp(-1.0, 1.0), env.exo_now)
+                power = guard.project(env.energy, power, env.exo_now)
+            decision_s += time.perf_counter() - started
+            result = env.step(action) if guard is None else env.step_setpoints(power)
+            observation, done = result.observation, result.done
+            bar.update(len(chunk))
+        solve_times = getattr(policy, "solve_times_s", None)
+        lp_rewards = getattr(policy, "lp_rewards", None)
+        for k, row in enumerate(env.metrics.per_scenario()):
+            row["step_time_s"] = decision_s / env.n_steps / len(chunk)
+            if solve_times is not None:
+                row["solve_time_s"] = float(solve_times[k])
+            if lp_rewards is not None:
+                row["lp_reward"] = float(lp_rewards[k])
+            rows.append(row)
+        if record_voltages:
+            voltages.append(np.stack(env.voltage_history))
+    bar.close()
+    evaluation = Evaluation(name, rows, np.concatenate(voltages, axis=1) if voltages else None)
+    if shield:
+        evaluation.shield = {
+            "activations": stats.activations,
+            "steps": stats.steps,
+            "removed_violation_pu": stats.removed_violation_pu,
+            "moved_kw": stats.moved_kw,
+        }
+    return evaluation
+
+
+def markdown_table(evaluations: Sequence[Evaluation]) -> str:
+    """Mean ± std over scenarios per policy, in the layout of the paper's Table II."""
+    header = ["Algorithm", *[label for _, label, _ in METRICS], "Step time [s/step]"]
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    for evaluation in evaluations:
+        cells = [evaluation.policy]
+        for key, _, fmt in METRICS:
+            values = np.array([row[key] for row in evaluation.scenarios], dtype=float)
+            cells.append(f"{fmt.format(values.mean())} ± {fmt.format(values.std())}")
+        step = np.mean([row["step_time_s"] for row in evaluation.scenarios])
+        cells.append(f"{step:.2g}")
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)

@@ -1,0 +1,268 @@
+"""Online model-predictive control (`--policy mpc`): every step, the reward-exact LP of
+`cpo_agent.algorithms.oracle` over a
+rolling window of the next ``horizon`` steps, of which only the first step's powers are applied.
+
+Two forecasts (`MPCConfig.forecast`):
+
+- ``"persistence"`` (what an operator can run, also online as ``CPO_AGENT_POLICY=mpc``): built from the
+  observation of eq. (14) alone. The current net loads and charging price persist over the window, the
+  connected EVs stay until their known departures, nobody new arrives; the discharge price is taken equal to the
+  charging price (the observation has only the latter; the rl-adn prices are equal).
+- ``"perfect"`` (the paper's "oracle MPC"): the scenario's true loads, prices and future arrivals over the window
+  (`plan` receives the scenarios, so it runs in the evaluation only).
+- ``"dso"``: the DSO's forecast of loads, PV and prices (`simulator.physics.forecast.dso_forecast`, its error model
+  stated there, ``forecast_error``) with the persistence forecast's EVs (the connected ones stay until their
+  departures, nobody new arrives). In the evaluation `plan` hands it the scenarios the forecast is made from.
+
+The power flow is linearised once per step around the window's base load plus the previous step's plan, shifted.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field, replace
+from typing import Literal
+
+import numpy as np
+import pandas as pd
+import torch
+
+from cpo_agent.algorithms.oracle import OracleConfig, _solve_lp
+from simulator.physics import power_flow
+from simulator.physics.dynamics import RewardWeights
+from simulator.physics.env import ChargingEnv
+from simulator.physics.feeders import Feeder
+from simulator.physics.fleet import EVParameters, charger_buses
+from simulator.physics.forecast import DEFAULT_FORECAST_ERROR, dso_forecast
+from simulator.physics.layout import ObservationLayout
+from simulator.physics.scenario import Scenario
+
+__all__ = ["ForecastMPCPolicy", "MPCConfig", "MPCPolicy", "PerfectMPCPolicy", "perfect_schedule"]
+
+
+@dataclass(frozen=True)
+class MPCConfig:
+    """The rolling horizon and its forecast."""
+
+    horizon: int = 16
+    """Steps of the window re-solved every step."""
+    forecast: Literal["persistence", "perfect", "dso"] = "persistence"
+    """What the window assumes of the future (module doc)."""
+    forecast_error: float = DEFAULT_FORECAST_ERROR
+    """``dso``: the forecast's relative error at the horizon (one standard deviation)."""
+    weights: RewardWeights = field(default_factory=RewardWeights)
+    """The reward the window maximises (the evaluation's)."""
+    ev: EVParameters = field(default_factory=EVParameters)
+    """Battery and charger limits (the scenarios' defaults)."""
+    step_minutes: int = 15
+
+
+class MPCPolicy:
+    """Decides each step by solving the window's LP (see the module doc); ``decision_times_s`` per `act`."""
+
+    def __init__(self, feeder: Feeder, n_chargers: int, config: MPCConfig | None = None) -> None:
+        self.feeder, self.n_chargers = feeder, n_chargers
+        self.config = config or MPCConfig()
+        self.name = {"persistence": "mpc", "perfect": "mpc_perfect", "dso": "mpc_dso"}[self.config.forecast]
+        self.layout = ObservationLayout(feeder.n_buses, n_chargers)
+        self.charger_bus = charger_buses(feeder, n_chargers)
+        self.lp = OracleConfig(objective="reward", weights=self.config.weights, passes=1)
+        self.scenarios: list[Scenario] | None = None
+        self.t = 0
+        self.decision_times_s: list[float] = []
+        self._previous: dict[int, np.ndarray] = {}
+        self._true_departure: dict[int, np.ndarray] = {}
+        self._limits: tuple[np.ndarray, np.ndarray] | None = None
+        """Each EV's charge and discharge limits [batch, T, n_chargers], from `plan` (the perfect forecast)."""
+
+    def act(self, observation: torch.Tensor) -> torch.Tensor:
+        """Normalised actions [batch, n_chargers]: the first step of each row's window solution."""
+        started = time.perf_counter()
+        obs = observation.detach().to(torch.float64).numpy()
+        powers = np.stack([self._decide(row, obs[row]) for row in range(obs.shape[0])])
+        ev = self.config.ev
+        if self._limits is not None:  # the perfect forecast knows each EV's own limits
+            charge, discharge = self._limits
+            limits = np.where(powers >= 0, charge[:, self.t], discharge[:, self.t])
+        else:  # the observation alone: the fleet's limits (a mixed fleet's own are not in eq. 14's state)
+            limits = np.where(powers >= 0, ev.max_charge_kw, ev.max_discharge_kw)
+        self.t += 1
+        actions = np.clip(np.divide(powers, limits, out=np.zeros_like(powers), where=limits > 0), -1.0, 1.0)
+        self.decision_times_s.append(time.perf_counter() - started)
+        return torch.as_tensor(actions, dtype=observation.dtype)
+
+    def _decide(self, row: int, obs: np.ndarray) -> np.ndarray:
+        window = self._window(row, obs)
+        h = window.n_steps
+        dense = window.dense_sessions()
+        present = dense["present"]
+        pairs = np.argwhere(present)
+        k_of = -np.ones(present.shape, dtype=np.int64)
+        k_of[pairs[:, 0], pairs[:, 1]] = np.arange(len(pairs))
+        steps_left = self._steps_left(row, obs, window, present)
+        if len(pairs) == 0:
+            return np.zeros(self.n_chargers)
+        incidence = np.zeros((self.n_chargers, self.feeder.n_buses))
+        incidence[np.arange(self.n_chargers), self.charger_bus] = 1
+        previous = self._previous.get(row)
+        plan = np.zeros((h, self.n_chargers))
+        if previous is not None:
+            shifted = previous[1 : h + 1]
+            plan[: len(shifted)] = shifted
+        x0 = (plan * present) @ incidence
+        v0, jac = power_flow.voltage_sensitivities(self.feeder, window.load_kw - window.pv_kw + x0, window.load_kvar)
+        power, _ = _solve_lp(self.feeder, window, self.lp, pairs, k_of, steps_left, v0, jac, x0, window.ev, self.dt_h)
+        self._previous[row] = power
+        return power[0]
+
+    @property
+    def dt_h(self) -> float:
+        """Step length [h]."""
+        return self.config.step_minutes / 60.0
+
+    def _steps_left(self, row: int, obs: np.ndarray, window: Scenario, present: np.ndarray) -> np.ndarray:
+        """Steps to the true departure (it may lie beyond the window) per (window step, port)."""
+        if self.scenarios is not None and self.config.forecast == "perfect":  # each session its own departure
+            return self._true_departure[row]
+        now = np.rint(obs[self.layout.block("steps_left")] * 96).astype(np.int64)
+        return np.where(present, now[None, :] - np.arange(window.n_steps)[:, None], 0)
+
+    def _window(self, row: int, obs: np.ndarray) -> Scenario:
+        cfg, ev, layout = self.config, self.config.ev, self.layout
+        soc = obs[layout.block("soc")]
+        steps_left = np.rint(obs[layout.block("steps_left")] * 96).astype(np.int64)
+        connected = np.flatnonzero(steps_left > 0)
+        if self.scenarios is not None and cfg.forecast == "perfect":
+            return self._perfect_window(row, soc)
+        h = max(1, min(cfg.horizon, int(steps_left.max(initial=1))))
+        if self.scenarios is not None and cfg.forecast == "dso":
+            return self._dso_window(row, h, soc, steps_left, connected)
+        s_base = self.feeder.s_base_kva
+        net_p = np.concatenate([[0.0], -obs[layout.block("p")] * s_base])
+        net_q = np.concatenate([[0.0], -obs[layout.block("q")] * s_base])
+        price = obs[2] / 10.0 * 1000.0  # EUR/MWh
+        return Scenario(
+            feeder=self.feeder.name,
+            start=pd.Timestamp("2020-01-01", tz="UTC"),
+            step_minutes=cfg.step_minutes,
+            load_kw=np.tile(net_p, (h, 1)),
+            load_kvar=np.tile(net_q, (h, 1)),
+            pv_kw=np.zeros((h, self.feeder.n_buses)),
+            price_charge_eur_mwh=np.full(h, price),
+            price_discharge_eur_mwh=np.full(h, price),
+            charger_bus=self.charger_bus,
+            session_charger=connected,
+            session_arrival=np.zeros(connected.size, dtype=np.int64),
+            session_departure=np.minimum(steps_left[connected], h),
+            session_energy_kwh=np.clip(soc[connected] * ev.capacity_kwh, 0.0, ev.capacity_kwh),
+            ev=ev,
+        )
+
+    def _dso_window(self, row: int, h: int, soc: np.ndarray, steps_left: np.ndarray, connected: np.ndarray) -> Scenario:
+        """The DSO's forecast of the grid over the window, the persistence forecast's EVs."""
+        assert self.scenarios is not None
+        day, ev = self.scenarios[row], self.config.ev
+        forecast = dso_forecast(day, self.t, horizon=h, error=self.config.forecast_error, seed=row)
+        h = forecast.load_kw.shape[0]
+        return Scenario(
+            feeder=self.feeder.name,
+            start=pd.Timestamp("2020-01-01", tz="UTC"),
+            step_minutes=self.config.step_minutes,
+            load_kw=forecast.load_kw,
+            load_kvar=forecast.load_kvar,
+            pv_kw=forecast.pv_kw,
+            price_charge_eur_mwh=forecast.price_charge_eur_mwh,
+            price_discharge_eur_mwh=forecast.price_discharge_eur_mwh,
+            charger_bus=self.charger_bus,
+            session_charger=connected,
+            session_arrival=np.zeros(connected.size, dtype=np.int64),
+            session_departure=np.minimum(steps_left[connected], h),
+            session_energy_kwh=np.clip(soc[connected] * ev.capacity_kwh, 0.0, ev.capacity_kwh),
+            ev=ev,
+        )
+
+    def _perfect_window(self, row: int, soc: np.ndarray) -> Scenario:
+        assert self.scenarios is not None
+        day, t = self.scenarios[row], self.t
+        h = max(1, min(self.config.horizon, day.n_steps - t))
+        ev = day.ev
+        chargers, arrivals, departures, energies, true_departure = [], [], [], [], np.zeros((h, self.n_chargers))
+        per_ev: list[tuple[float | None, float | None, float | None]] = []
+        for s in day.sessions():
+            if s.departure_step <= t or s.arrival_step >= t + h:
+                continue
+            arrival = max(s.arrival_step - t, 0)
+            own = s.capacity_kwh or ev.capacity_kwh
+            energy = s.arrival_energy_kwh if s.arrival_step >= t else float(soc[s.charger]) * own
+            chargers.append(s.charger)
+            arrivals.append(arrival)
+            departures.append(min(s.departure_step - t, h))
+            energies.append(np.clip(energy, 0.0, s.capacity_kwh or ev.capacity_kwh))
+            per_ev.append((s.capacity_kwh, s.max_charge_kw, s.max_discharge_kw))
+            inside = np.arange(arrival, min(s.departure_step - t, h))
+            true_departure[inside, s.charger] = s.departure_step - t - inside  # steps left at each window step
+        self._true_departure[row] = true_departure
+        window = replace(
+            day,
+            load_kw=day.load_kw[t : t + h],
+            load_kvar=day.load_kvar[t : t + h],
+            pv_kw=day.pv_kw[t : t + h],
+            price_charge_eur_mwh=day.price_charge_eur_mwh[t : t + h],
+            price_discharge_eur_mwh=day.price_discharge_eur_mwh[t : t + h],
+            session_charger=np.asarray(chargers, dtype=np.int64),
+            session_arrival=np.asarray(arrivals, dtype=np.int64),
+            session_departure=np.asarray(departures, dtype=np.int64),
+            session_energy_kwh=np.asarray(energies, dtype=float),
+            # each EV's own battery and limits, as its sessions carry them (the fleet's in a homogeneous one)
+            session_capacity_kwh=np.array([c[0] for c in per_ev], dtype=float),
+            session_max_charge_kw=np.array([c[1] for c in per_ev], dtype=float),
+            session_max_discharge_kw=np.array([c[2] for c in per_ev], dtype=float),
+        )
+        return window
+
+
+class _PlannedMPC(MPCPolicy):
+    """An MPC the evaluation hands the scenarios to before the first step (`plan`): offline only."""
+
+    def plan(self, scenarios: Sequence[Scenario]) -> None:
+        """Keep the batch's scenarios; the clock starts again."""
+        self.scenarios, self.t, self._previous = list(scenarios), 0, {}
+        self.config = replace(self.config, ev=scenarios[0].ev, step_minutes=scenarios[0].step_minutes)
+
+
+class ForecastMPCPolicy(_PlannedMPC):
+    """The MPC on the DSO's forecast (offline: `plan` hands it the scenarios the forecast is made from)."""
+
+    def __init__(self, feeder: Feeder, n_chargers: int, config: MPCConfig | None = None) -> None:
+        super().__init__(feeder, n_chargers, replace(config or MPCConfig(), forecast="dso"))
+
+
+class PerfectMPCPolicy(_PlannedMPC):
+    """The MPC with the scenario's true future (`plan` hands it the scenarios; offline only)."""
+
+    def __init__(self, feeder: Feeder, n_chargers: int, config: MPCConfig | None = None) -> None:
+        super().__init__(feeder, n_chargers, replace(config or MPCConfig(), forecast="perfect"))
+
+    def plan(self, scenarios: Sequence[Scenario]) -> None:
+        """Keep the batch's scenarios and each EV's own limits; the clock starts again."""
+        super().plan(scenarios)
+        dense = [day.dense_sessions() for day in scenarios]
+        self._limits = (
+            np.stack([d["max_charge_kw"] for d in dense]),
+            np.stack([d["max_discharge_kw"] for d in dense]),
+        )
+
+
+def perfect_schedule(feeder: Feeder, day: Scenario, *, horizon: int = 16) -> np.ndarray:
+    """The port powers [T, n_chargers] the perfect-forecast MPC applies over a whole scenario (the oracle's warm
+    start)."""
+    policy = PerfectMPCPolicy(feeder, day.n_chargers, MPCConfig(horizon=horizon))
+    policy.plan([day])
+    env = ChargingEnv(feeder, n_chargers=day.n_chargers)
+    observation, done, applied = env.reset([day]), False, []
+    while not done:
+        result = env.step(policy.act(observation))
+        observation, done = result.observation, result.done
+        applied.append(result.info["power_kw"][0].numpy())
+    return np.stack(applied)

@@ -1,0 +1,103 @@
+"""Actor and twin critics shared by TD3 and PI-TD3 (Linear -> LayerNorm -> SiLU blocks, tanh actor)."""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from simulator.physics.layout import PORT_FEATURES, ObservationLayout
+
+
+def mlp(inputs: int, outputs: int, hidden: tuple[int, ...]) -> nn.Sequential:
+    """Linear -> LayerNorm -> SiLU blocks of the given widths, then a linear output layer."""
+    layers: list[nn.Module] = []
+    width = inputs
+    for size in hidden:
+        layers += [nn.Linear(width, size), nn.LayerNorm(size), nn.SiLU()]
+        width = size
+    layers.append(nn.Linear(width, outputs))
+    return nn.Sequential(*layers)
+
+
+class Actor(nn.Module):
+    """The paper's flat actor: observation -> tanh actions, one per charger."""
+
+    def __init__(self, obs_size: int, n_actions: int, hidden: tuple[int, ...]) -> None:
+        super().__init__()
+        self.body = mlp(obs_size, n_actions, hidden)
+
+    def forward(self, observation: torch.Tensor) -> torch.Tensor:
+        """Actions in [-1, 1], [batch, n_chargers]."""
+        return torch.tanh(self.body(observation))
+
+
+class TwinCritic(nn.Module):
+    """The paper's flat twin critics Q1, Q2 over (observation, action)."""
+
+    def __init__(self, obs_size: int, n_actions: int, hidden: tuple[int, ...]) -> None:
+        super().__init__()
+        self.q1 = mlp(obs_size + n_actions, 1, hidden)
+        self.q2 = mlp(obs_size + n_actions, 1, hidden)
+
+    def forward(self, observation: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(Q1, Q2), each [batch]."""
+        x = torch.cat([observation, action], dim=1)
+        return self.q1(x).squeeze(1), self.q2(x).squeeze(1)
+
+
+def soft_update(target: nn.Module, source: nn.Module, tau: float) -> None:
+    """Polyak averaging: target <- (1 - tau) target + tau source."""
+    with torch.no_grad():
+        for t, s in zip(target.parameters(), source.parameters(), strict=True):
+            t.lerp_(s, tau)
+
+
+class PerChargerActor(nn.Module):
+    """One small network shared by all chargers: each port's action from its own features and an embedding of
+    the grid state. Learns from every port's experience at once, and fits any number of chargers."""
+
+    def __init__(self, layout: ObservationLayout, hidden: tuple[int, ...], port_width: int) -> None:
+        super().__init__()
+        self.layout = layout
+        self.context = mlp(layout.global_size, port_width, hidden)
+        self.port = nn.Linear(PORT_FEATURES, port_width)
+        self.head = nn.Sequential(nn.LayerNorm(port_width), nn.SiLU(), mlp(port_width, 1, (port_width,)))
+
+    def forward(self, observation: torch.Tensor) -> torch.Tensor:
+        """Actions in [-1, 1], [batch, n_chargers]."""
+        context, ports = self.layout.split(observation)
+        features = self.context(context)[:, None, :] + self.port(ports)
+        return torch.tanh(self.head(features).squeeze(2))
+
+
+class PerChargerTwinCritic(nn.Module):
+    """Q(s, a) from the grid-state embedding and the mean and sum of per-port embeddings of (features, action)."""
+
+    def __init__(self, layout: ObservationLayout, hidden: tuple[int, ...], port_width: int) -> None:
+        super().__init__()
+        self.layout = layout
+        self.contexts = nn.ModuleList([mlp(layout.global_size, hidden[0], hidden[:1]) for _ in range(2)])
+        self.ports = nn.ModuleList([mlp(PORT_FEATURES + 1, port_width, (port_width,)) for _ in range(2)])
+        self.heads = nn.ModuleList([mlp(hidden[0] + 2 * port_width, 1, hidden) for _ in range(2)])
+
+    def forward(self, observation: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(Q1, Q2), each [batch]."""
+        context, ports = self.layout.split(observation)
+        per_port = torch.cat([ports, action[:, :, None]], dim=2)
+        values = []
+        for head, encode_context, encode_port in zip(self.heads, self.contexts, self.ports, strict=True):
+            embedded = encode_port(per_port)
+            pooled = torch.cat([encode_context(context), embedded.mean(dim=1), embedded.sum(dim=1) / 10.0], dim=1)
+            values.append(head(pooled).squeeze(1))
+        return values[0], values[1]
+
+
+def build_networks(
+    architecture: str, layout: ObservationLayout, hidden: tuple[int, ...], port_width: int = 32
+) -> tuple[nn.Module, nn.Module]:
+    """(actor, twin critic) of the named architecture: "mlp" (the paper's) or "per_charger"."""
+    if architecture == "mlp":
+        return Actor(layout.size, layout.n_chargers, hidden), TwinCritic(layout.size, layout.n_chargers, hidden)
+    if architecture == "per_charger":
+        return PerChargerActor(layout, hidden, port_width), PerChargerTwinCritic(layout, hidden, port_width)
+    raise ValueError(f"unknown architecture {architecture!r}; choose mlp or per_charger")

@@ -1,0 +1,98 @@
+"""The policy interface shared by heuristics and trained agents, and the heuristics of the paper."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from typing import Protocol, runtime_checkable
+
+import torch
+
+from simulator.physics.scenario import Scenario
+
+__all__ = [
+    "ChargeAsFastAsPossible",
+    "DischargeAsFastAsPossible",
+    "NoCharging",
+    "PlanningPolicy",
+    "Policy",
+    "heuristic",
+    "is_planner",
+]
+
+
+@runtime_checkable
+class Policy(Protocol):
+    """Maps observations [batch, layout size] to normalised actions [batch, n_chargers] in [-1, 1]."""
+
+    name: str
+
+    def act(self, observation: torch.Tensor) -> torch.Tensor:
+        """Actions [batch, n_chargers] in [-1, 1] for observations [batch, layout size]."""
+
+
+@runtime_checkable
+class PlanningPolicy(Policy, Protocol):
+    """A policy that sees the whole batch of scenarios before the first step (the oracle, the perfect-forecast
+    MPC): it cannot run online, and the shield does not apply to it."""
+
+    def plan(self, scenarios: Sequence[Scenario]) -> None:
+        """Take the batch's scenarios before their first step."""
+
+
+def is_planner(policy: Policy) -> bool:
+    """Whether a policy plans whole scenarios (`PlanningPolicy`)."""
+    return isinstance(policy, PlanningPolicy)
+
+
+class ChargeAsFastAsPossible:
+    """CAFAP: every connected EV charges at the charger's limit until full (the env clips at the bounds)."""
+
+    name = "cafap"
+
+    def __init__(self, n_chargers: int) -> None:
+        self.n_chargers = n_chargers
+
+    def act(self, observation: torch.Tensor) -> torch.Tensor:
+        """Full charging power at every port (+1)."""
+        return torch.ones(observation.shape[0], self.n_chargers, dtype=observation.dtype)
+
+
+class NoCharging:
+    """The reference with no EV power at all."""
+
+    name = "no_charging"
+
+    def __init__(self, n_chargers: int) -> None:
+        self.n_chargers = n_chargers
+
+    def act(self, observation: torch.Tensor) -> torch.Tensor:
+        """Zero power at every port."""
+        return torch.zeros(observation.shape[0], self.n_chargers, dtype=observation.dtype)
+
+
+class DischargeAsFastAsPossible:
+    """Every connected EV discharges at the charger's limit down to its V2G floor: the opposite end from CAFAP
+    of what the fleet can do to the voltages (with CAFAP it brackets the range the EVs control)."""
+
+    name = "discharge_all"
+
+    def __init__(self, n_chargers: int) -> None:
+        self.n_chargers = n_chargers
+
+    def act(self, observation: torch.Tensor) -> torch.Tensor:
+        """Full discharging power at every port (-1)."""
+        return -torch.ones(observation.shape[0], self.n_chargers, dtype=observation.dtype)
+
+
+HEURISTICS: dict[str, Callable[[int], Policy]] = {
+    "cafap": ChargeAsFastAsPossible,
+    "no_charging": NoCharging,
+    "discharge_all": DischargeAsFastAsPossible,
+}
+
+
+def heuristic(name: str, n_chargers: int) -> Policy:
+    """A heuristic policy by name (see `HEURISTICS`)."""
+    if name not in HEURISTICS:
+        raise KeyError(name)
+    return HEURISTICS[name](n_chargers)

@@ -1,0 +1,192 @@
+"""A voltage shield at inference: the policy's setpoints projected onto the 0.95–1.05 p.u. band, linearised at
+the step's operating point.
+
+Each step, for each scenario of the batch: the exact power flow of the proposed setpoints; if a bus is out of the
+band, the smallest weighted change of the setpoints that removes the predicted violation (or as much of it as the
+chargers can) within every charger, battery and EV limit, one LP in HiGHS on the implicit voltage sensitivities
+(`simulator.physics.power_flow.voltage_sensitivities`, p.u. per kW of load at each bus); then the exact power flow of
+the projected setpoints, and while some violation is left another LP from the voltages there (the sensitivities
+of the first point kept: a chord step; at most ``iterations`` LPs). The result
+is kept only where the exact violation went down: the shield never makes a step worse than the policy's own.
+
+The LP: minimise ``violation_weight`` × (slack below 0.95 + above 1.05, summed over buses) + Σ |Δp_i| / rating_i,
+subject to |V| + S Δp within the band up to the slacks and p_i + Δp_i within [−reserve_i, headroom_i] (the
+clipping of `ChargingPhysics.apply_setpoints`). Only ports with an EV move.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import highspy
+import numpy as np
+import torch
+from scipy import sparse
+
+from simulator.physics.dynamics import ChargingPhysics, Exogenous
+from simulator.physics.power_flow import voltage_sensitivities
+
+from .oracle import quiet_highs
+
+__all__ = ["ShieldStats", "VoltageShield", "violation_pu"]
+
+
+def violation_pu(vm_pu: np.ndarray, low: float = 0.95, high: float = 1.05) -> np.ndarray:
+    """Sum over buses of the voltage outside the band [p.u.], per row (the reward's violation term)."""
+    return (np.maximum(low - vm_pu, 0.0) + np.maximum(vm_pu - high, 0.0)).sum(axis=-1)
+
+
+@dataclass
+class ShieldStats:
+    """What the shield did so far (what /metrics and the evaluation report)."""
+
+    steps: int = 0
+    """Scenario-steps seen."""
+    activations: int = 0
+    """Scenario-steps whose setpoints it changed."""
+    removed_violation_pu: float = 0.0
+    """Exact violation of the policy's setpoints minus that of the shielded ones, summed [p.u.]."""
+    moved_kw: float = 0.0
+    """Sum of |setpoint change| [kW]."""
+    lp_solves: int = 0
+    last: dict[str, float] = field(default_factory=dict)
+
+
+class VoltageShield:
+    """Projects setpoints onto the voltage band; `project` is the whole interface."""
+
+    def __init__(
+        self,
+        physics: ChargingPhysics,
+        *,
+        iterations: int = 3,
+        violation_weight: float = 1e4,
+        margin_pu: float = 1e-4,
+        watch_pu: float = 0.01,
+        stats: ShieldStats | None = None,
+    ) -> None:
+        """``stats``: counts to add to (several environments' shields can share one)."""
+        self.physics, self.iterations = physics, iterations
+        self.violation_weight, self.margin_pu, self.watch_pu = violation_weight, margin_pu, watch_pu
+        weights = physics.weights
+        self.low, self.high = float(weights.v_min), float(weights.v_max)
+        self.stats = stats if stats is not None else ShieldStats()
+        self.last_vm_pu: np.ndarray | None = None
+        """|V| [batch, n_buses] by the exact power flow of the setpoints `project` returned last (what a caller
+        records as the decision's predicted voltages without solving again)."""
+        self._solver: highspy.Highs | None = None
+
+    def _limits(self, energy: torch.Tensor, exo: Exogenous) -> tuple[np.ndarray, np.ndarray]:
+        """[-reserve, headroom] per port [kW] (0 where no EV), the environment's own clipping."""
+        big = torch.full_like(energy, 1e9)
+        high, _ = self.physics.apply_setpoints(energy, big, exo)
+        low, _ = self.physics.apply_setpoints(energy, -big, exo)
+        return low.numpy(), high.numpy()
+
+    def _exact(self, power_kw: np.ndarray, exo: Exogenous) -> np.ndarray:
+        flow = self.physics.voltages(torch.as_tensor(power_kw, dtype=torch.float64), exo)
+        return flow.vm_pu.numpy()
+
+    def project(self, energy: torch.Tensor, power_kw: torch.Tensor, exo: Exogenous) -> torch.Tensor:
+        """The shielded setpoints [batch, n_chargers] for setpoints already within the limits (as
+        `ChargingPhysics.apply_setpoints` returns them)."""
+        proposed = power_kw.detach().numpy().astype(float)
+        vm = self._exact(proposed, exo)
+        before = violation_pu(vm, self.low, self.high)
+        self.stats.steps += len(proposed)
+        out = proposed.copy()
+        rows = np.flatnonzero(before > 0)
+        self.last_vm_pu = vm.copy()
+        if rows.size == 0:
+            return power_kw
+        low, high = self._limits(energy, exo)
+        p_bus, q_bus = (x.detach().numpy() for x in self.physics.bus_injections(torch.as_tensor(proposed), exo))
+        buses = np.asarray(self.physics.charger_bus)
+        for k in (int(r) for r in rows):
+            current, current_violation = proposed[k].copy(), before[k]
+            vm_k, jacobian = voltage_sensitivities(self.physics.feeder, p_bus[k : k + 1], q_bus[k : k + 1])
+            vm_now = vm_k[0]
+            for _ in range(self.iterations):
+                # The sensitivities of the policy's operating point, the voltages of the current one: a chord
+                # step (the sensitivities change little over a step's EV power; the exact check guards it).
+                step = self._solve(vm_now, jacobian[0], current, low[k], high[k], buses)
+                if step is None:
+                    break
+                candidate = np.clip(current + step, low[k], high[k])
+                exo_k = exo.row(k)
+                candidate_vm = self._exact(candidate[None, :], exo_k)[0]
+                candidate_violation = float(violation_pu(candidate_vm, self.low, self.high))
+                if candidate_violation >= current_violation - 1e-12:
+                    break
+                current, current_violation, vm_now = candidate, candidate_violation, candidate_vm
+                if current_violation <= 0:
+                    break
+            if current_violation < before[k]:
+                out[k], self.last_vm_pu[k] = current, vm_now
+                self.stats.activations += 1
+                self.stats.removed_violation_pu += float(before[k] - current_violation)
+                self.stats.moved_kw += float(np.abs(current - proposed[k]).sum())
+        return torch.as_tensor(out, dtype=power_kw.dtype)
+
+    def _solve(
+        self,
+        vm: np.ndarray,
+        jacobian: np.ndarray,
+        power: np.ndarray,
+        low: np.ndarray,
+        high: np.ndarray,
+        buses: np.ndarray,
+    ) -> np.ndarray | None:
+        """The LP's setpoint change for one scenario, or None when HiGHS finds none. Ports at one bus share their
+        sensitivities, so the LP moves each bus's EV power (within the sum of its ports' ranges, at the cost of
+        their mean rating) and the change is dealt out to the ports in proportion to the room each has left in
+        that direction: the same optimum, with the feeder's bus count of columns instead of the fleet's."""
+        movable = high - low > 1e-9
+        if not movable.any():
+            return None
+        n_buses = jacobian.shape[0]
+        up_room = np.bincount(buses, weights=np.where(movable, high - power, 0.0), minlength=n_buses)
+        down_room = np.bincount(buses, weights=np.where(movable, power - low, 0.0), minlength=n_buses)
+        ports = np.bincount(buses, weights=movable.astype(float), minlength=n_buses)
+        rating = np.bincount(buses, weights=np.where(movable, np.maximum(high, -low), 0.0), minlength=n_buses)
+        at = np.flatnonzero(ports > 0)
+        rating = np.maximum(rating[at] / ports[at], 1e-3)
+        # Rows: the buses out of the band or within ``watch_pu`` of it (a bus deep inside cannot leave it for the
+        # changes at stake; if one does, the exact check sees it and the next LP has its row).
+        watched = np.flatnonzero((vm < self.low + self.watch_pu) | (vm > self.high - self.watch_pu))
+        vm = vm[watched]
+        n, m = at.size, vm.size
+        band_low, band_high = self.low + self.margin_pu, self.high - self.margin_pu
+        # Columns: up_b, down_b (n each: the EV power at bus b moves by up − down), below_k, above_k (m each).
+        s = sparse.csc_matrix(jacobian[np.ix_(watched, at)])  # [m watched buses, n buses with EVs]: d|V_k| / dP_b
+        cost = np.concatenate([1.0 / rating, 1.0 / rating, np.full(2 * m, self.violation_weight)])
+        lower = np.zeros(2 * n + 2 * m)
+        upper = np.concatenate([np.maximum(up_room[at], 0.0), np.maximum(down_room[at], 0.0),
+                                np.full(2 * m, highspy.kHighsInf)])  # fmt: skip
+        eye = sparse.identity(m, format="csc")
+        zero = sparse.csc_matrix((m, m))
+        # |V| + S(up − down) + below >= band_low ;  |V| + S(up − down) − above <= band_high
+        a = sparse.vstack([sparse.hstack([s, -s, eye, zero]), sparse.hstack([s, -s, zero, -eye])], format="csc")
+        lp = highspy.HighsLp()
+        lp.num_col_, lp.num_row_ = 2 * n + 2 * m, 2 * m
+        lp.col_cost_, lp.col_lower_, lp.col_upper_ = cost, lower, upper
+        lp.row_lower_ = np.concatenate([band_low - vm, np.full(m, -highspy.kHighsInf)])
+        lp.row_upper_ = np.concatenate([np.full(m, highspy.kHighsInf), band_high - vm])
+        lp.a_matrix_.format_ = highspy.MatrixFormat.kColwise
+        lp.a_matrix_.start_, lp.a_matrix_.index_, lp.a_matrix_.value_ = a.indptr, a.indices, a.data
+        if self._solver is None:
+            self._solver = quiet_highs()
+        solver = self._solver
+        solver.clearModel()
+        solver.passModel(lp)
+        solver.run()
+        self.stats.lp_solves += 1
+        if solver.getModelStatus() != highspy.HighsModelStatus.kOptimal:
+            return None
+        values = np.asarray(solver.getSolution().col_value)
+        bus_change = np.zeros(n_buses)
+        bus_change[at] = values[:n] - values[n : 2 * n]
+        share_up = np.where(movable, high - power, 0.0) / np.maximum(up_room[buses], 1e-12)
+        share_down = np.where(movable, power - low, 0.0) / np.maximum(down_room[buses], 1e-12)
+        change = bus_change[buses]
+        return np.where(change > 0, change * share_up, change * share_down)

@@ -1,0 +1,355 @@
+"""Offline training of PI-TD3 or TD3 on generated scenarios.
+
+    python -m cpo_agent.algorithms.train --algo pi_td3 --feeder 34bus --chargers 150 --budget-minutes 30 --seed 0 \
+        --out runs/pi
+
+Collects episodes with ``--envs`` scenarios stepped together, updates after every batched env step once the
+replay holds ``--learning-starts`` transitions, evaluates the deterministic actor on a fixed validation set
+every ``--eval-every`` transitions, keeps ``best.pt`` (highest mean validation reward) and ``last.pt``
+(resumable; the replay is not saved, so a resumed run refills it with its current policy before updating
+again), and logs every evaluation to ``evaluations.csv``. Deterministic for a seed on CPU when stopped by
+``--max-env-steps`` (a wall-clock budget stops wherever the clock says).
+
+The command line is `TrainArgs` (the run) plus the chosen algorithm's config (`TD3Config` or `PITD3Config`),
+field by field (tyro): ``--help`` lists both with their doc lines. Every checkpoint stores both whole and the
+full command that reproduces the run; ``--resume`` continues with the stored algorithm config.
+"""
+
+from __future__ import annotations
+
+import csv
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, fields, replace
+from pathlib import Path
+from typing import Annotated, Any, Generic, Literal, TypeVar
+
+import numpy as np
+import torch
+import tyro
+
+from cpo_agent.algorithms import checkpoints
+from cpo_agent.algorithms.checkpoints import ActorPolicy
+from cpo_agent.algorithms.evaluation import evaluate_policy
+from cpo_agent.algorithms.pi_td3 import PITD3, PITD3Config
+from cpo_agent.algorithms.progress import Progress
+from cpo_agent.algorithms.replay import EpisodeReplay
+from cpo_agent.algorithms.td3 import TD3, TD3Config
+from simulator.physics import feeders, scenario
+from simulator.physics.dynamics import ChargingPhysics, RewardWeights
+from simulator.physics.env import ChargingEnv
+from simulator.physics.runtime import set_threads
+
+VALIDATION_SEED = 900_001
+EVAL_FIELDS = (
+    "env_steps",
+    "updates",
+    "wall_s",
+    "mean_reward",
+    "user_satisfaction_pct",
+    "voltage_violation_pu",
+    "costs_eur",
+)
+
+
+@dataclass(frozen=True)
+class TrainArgs:
+    """The run: what to train on, for how long, and where to write it (the algorithm's config is apart)."""
+
+    algo: Literal["pi_td3", "td3"]
+    """Algorithm to train."""
+    out: Path
+    """Run folder (checkpoints, evaluations.csv)."""
+    feeder: str = "34bus"
+    """34bus or 123bus."""
+    chargers: int = 150
+    """Charging ports."""
+    budget_minutes: float = 60.0
+    """Wall-clock training budget [min] (validation time excluded)."""
+    seed: int = 0
+    """Seeds networks, noise and training scenarios."""
+    envs: int = 8
+    """Scenarios collected together."""
+    learning_starts: int = 2400
+    """Transitions before the first update."""
+    updates_per_step: int = 1
+    """Critic updates per batched env step."""
+    eval_every: int = 4800
+    """Transitions between validations."""
+    validation_scenarios: int = 8
+    """Size of the fixed validation set (seed 900001, never an evaluation seed)."""
+    replay_episodes: int = 200
+    """Episodes kept in the replay."""
+    load_multiplier: float | None = None
+    """Scales every bus load of training and validation scenarios (default: the feeder's study case, 1.0 on 34bus)."""
+    load_multiplier_range: tuple[float, float] | None = None
+    """Draw each training scenario's load multiplier uniformly in [LOW, HIGH] (validation keeps --load-multiplier)."""
+    max_env_steps: int | None = None
+    """Stop after this many transitions (deterministic runs)."""
+    n_steps: int = scenario.DEFAULT_STEPS
+    """Episode length in 15-minute steps."""
+    fleet: str = "homogeneous"
+    """EVs of training and validation scenarios: homogeneous (the paper's) or mixed (EV2Gym's V2G models)."""
+    resume: Path | None = None
+    """Continue from a last.pt, with its stored algorithm config."""
+    user_weight: float = -10.0
+    """lambda_3 of the training reward (validation and evaluation keep the paper's -10)."""
+    departure_window: int = 4
+    """epsilon of the training reward, in steps (validation and evaluation keep the paper's 4)."""
+    min_satisfaction: float = 0.0
+    """best.pt only from validations at or above this user satisfaction [%], when any is."""
+    progress: bool = True
+    """Show progress: a bar on a terminal, a line every 30 s otherwise."""
+
+
+C = TypeVar("C", bound=TD3Config)
+
+
+@dataclass(frozen=True)
+class TrainCommand(Generic[C]):
+    """The whole command line: the run options and the algorithm config, both without a flag prefix."""
+
+    run: Annotated[TrainArgs, tyro.conf.OmitArgPrefixes]
+    config: Annotated[C, tyro.conf.OmitArgPrefixes]
+
+
+def parse(argv: Sequence[str]) -> tuple[TrainArgs, TD3Config]:
+    """Run options and algorithm config from a command line; ``--algo`` picks which config's flags exist."""
+    algo = "pi_td3"
+    for k, arg in enumerate(argv):
+        if arg == "--algo" and k + 1 < len(argv):
+            algo = argv[k + 1]
+        elif arg.startswith("--algo="):
+            algo = arg.split("=", 1)[1]
+    config_class = checkpoints.CONFIGS.get(algo, PITD3Config)
+    command = tyro.cli(TrainCommand[config_class], args=list(argv), prog="python -m cpo_agent.algorithms.train")  # type: ignore[valid-type]  # tyro's subscripted generic at run time
+    return command.run, command.config
+
+
+def command_line(args: TrainArgs, config: TD3Config) -> str:
+    """The command that reproduces a run: every run option and every config field, defaults included."""
+    parts = ["python -m cpo_agent.algorithms.train"]
+    for item in (args, config):
+        for field in fields(item):
+            value = getattr(item, field.name)
+            flag = "--" + field.name.replace("_", "-")
+            if isinstance(value, bool):
+                parts.append(flag if value else f"--no-{flag[2:]}")
+            elif value is None:
+                continue
+            elif isinstance(value, tuple):
+                parts.append(f"{flag} {' '.join(_format(v) for v in value)}")
+            else:
+                parts.append(f"{flag} {_format(value)}")
+    return " ".join(parts)
+
+
+def _format(value: Any) -> str:
+    return f"{value:g}" if isinstance(value, float) else str(value)
+
+
+def build_agent(algo: str, physics: ChargingPhysics, config: TD3Config, generator: torch.Generator) -> TD3:
+    """The agent of ``algo`` on the training physics."""
+    if algo == "pi_td3":
+        assert isinstance(config, PITD3Config)
+        return PITD3(physics, config, generator)
+    return TD3(physics, config, generator)
+
+
+def validate(agent: TD3, feeder: feeders.Feeder, scenarios: list[scenario.Scenario]) -> dict[str, float]:
+    """Mean validation reward (the paper's), satisfaction, violation and costs of the deterministic actor."""
+    policy = ActorPolicy(agent.algo, agent.actor, {})
+    rows = evaluate_policy(policy, feeder, scenarios, batch_size=len(scenarios)).scenarios
+    agent.actor.train()
+    return {
+        "mean_reward": float(np.mean([r["total_reward"] for r in rows])),
+        "user_satisfaction_pct": float(np.mean([r["user_satisfaction_pct"] for r in rows])),
+        "voltage_violation_pu": float(np.mean([r["voltage_violation_pu"] for r in rows])),
+        "costs_eur": float(np.mean([r["costs_eur"] for r in rows])),
+    }
+
+
+def training_batch(args: TrainArgs, grid: feeders.Feeder, *, batch_index: int) -> list[scenario.Scenario]:
+    """The ``envs`` training scenarios of one batch: seeds as `scenario.generate_many` derives them.
+
+    With ``load_multiplier_range`` each scenario draws its own multiplier from a generator seeded by the run's seed
+    and the batch, so a run stays reproducible and the torch generator (noise, minibatches) is not disturbed.
+    """
+    batch_seed = args.seed * 1_000 + batch_index
+    if args.load_multiplier_range is None:
+        multipliers = [args.load_multiplier] * args.envs
+    else:
+        low, high = args.load_multiplier_range
+        draws = np.random.default_rng([args.seed, batch_index]).uniform(low, high, size=args.envs)
+        multipliers = [float(m) for m in draws]
+    return [
+        scenario.generate(
+            grid,
+            seed=batch_seed * 100_003 + k,
+            n_chargers=args.chargers,
+            n_steps=args.n_steps,
+            load_multiplier=multipliers[k],
+            fleet=args.fleet,
+        )
+        for k in range(args.envs)
+    ]
+
+
+def train(args: TrainArgs, config: TD3Config) -> Path:
+    """Train until the budget or ``max_env_steps``; returns the run folder."""
+    if args.load_multiplier is None:  # stored and replayed as the number it stood for
+        args = replace(args, load_multiplier=scenario.default_load_multiplier(args.feeder))
+    algo, feeder, chargers, seed = args.algo, args.feeder, args.chargers, args.seed
+    n_steps, envs = args.n_steps, args.envs
+    if args.load_multiplier_range is not None:
+        low, high = args.load_multiplier_range
+        if not 0 <= low <= high:
+            raise ValueError(f"--load-multiplier-range needs 0 <= LOW <= HIGH, got {low} {high}")
+    set_threads(1)
+    torch.manual_seed(seed)
+    generator = torch.Generator().manual_seed(seed)
+    grid = feeders.load(feeder)
+    validation_set = scenario.generate_many(
+        grid,
+        count=args.validation_scenarios,
+        seed=VALIDATION_SEED,
+        n_chargers=chargers,
+        n_steps=n_steps,
+        load_multiplier=args.load_multiplier,
+        fleet=args.fleet,
+    )
+    first = validation_set[0]
+    training_weights = RewardWeights(user=args.user_weight, departure_window_steps=args.departure_window)
+    physics = ChargingPhysics(
+        grid,
+        first.charger_bus,
+        ev=first.ev,
+        step_minutes=first.step_minutes,
+        weights=training_weights,
+        dtype=torch.float32,
+    )
+    agent = build_agent(algo, physics, config, generator)
+    replay = EpisodeReplay(args.replay_episodes, n_steps, chargers, grid.n_buses)
+    env = ChargingEnv(grid, n_chargers=chargers, weights=training_weights)
+    env_steps, episodes, trained_s, best_reward = 0, 0, 0.0, -np.inf
+    best_meets_satisfaction = False
+    if args.resume is not None:
+        state = checkpoints.load(args.resume)
+        checkpoints.check_shape(state, feeder=grid, n_chargers=chargers, path=args.resume)
+        if state["algo"] != algo:
+            raise ValueError(f"--resume: {args.resume} is a {state['algo']} run, not {algo}")
+        config = checkpoints.config_from_dict(algo, state["config"])
+        agent = build_agent(algo, physics, config, generator)
+        agent.load_state(state["agent_state"])
+        generator.set_state(state["generator"])
+        env_steps, episodes, trained_s = state["env_steps"], state["episodes"], state["training_time_s"]
+        best_reward = state.get("best_reward", -np.inf)
+        best_meets_satisfaction = state.get("best_meets_satisfaction", False)
+    out = args.out
+    out.mkdir(parents=True, exist_ok=True)
+    log_path = out / "evaluations.csv"
+    if args.resume is None or not log_path.exists():
+        with log_path.open("w", newline="") as handle:
+            csv.writer(handle).writerow(EVAL_FIELDS)
+
+    def checkpoint_payload(validation: dict[str, float]) -> dict[str, Any]:
+        return {
+            "algo": algo,
+            "config": asdict(config),
+            "args": {key: str(value) if isinstance(value, Path) else value for key, value in asdict(args).items()},
+            "feeder": feeder,
+            "n_buses": grid.n_buses,
+            "n_chargers": chargers,
+            "seed": seed,
+            "load_multiplier": args.load_multiplier,
+            "env_steps": env_steps,
+            "episodes": episodes,
+            "training_time_s": trained_s,
+            "validation": validation,
+            "best_reward": best_reward,
+            "best_meets_satisfaction": best_meets_satisfaction,
+            "training_reward": asdict(training_weights),
+            "command": command_line(args, config),
+            "actor": agent.actor.state_dict(),
+        }
+
+    # A resumed run's last.pt was written by the evaluation at its env_steps: that row is in the CSV already.
+    evaluated_at = env_steps if args.resume is not None else None
+
+    def evaluate_and_log() -> None:
+        nonlocal best_reward, best_meets_satisfaction, evaluated_at
+        if evaluated_at == env_steps:  # one row per evaluation point, also when the budget ends on one
+            return
+        evaluated_at = env_steps
+        validation = validate(agent, grid, validation_set)
+        with log_path.open("a", newline="") as handle:
+            row = {"env_steps": env_steps, "updates": agent.updates, "wall_s": round(trained_s, 1), **validation}
+            csv.writer(handle).writerow([row[name] for name in EVAL_FIELDS])
+        # A checkpoint that meets the satisfaction floor always beats one that does not, whatever its reward.
+        meets = validation["user_satisfaction_pct"] >= args.min_satisfaction
+        better = validation["mean_reward"] > best_reward
+        if (meets and not best_meets_satisfaction) or (meets == best_meets_satisfaction and better):
+            best_reward, best_meets_satisfaction = validation["mean_reward"], meets
+            checkpoints.save(out / "best.pt", checkpoint_payload(validation))
+        payload = checkpoint_payload(validation)
+        payload.update(agent_state=agent.state(), generator=generator.get_state())
+        checkpoints.save(out / "last.pt", payload)
+
+    budget_s = args.budget_minutes * 60
+    limit = args.max_env_steps
+    eval_every = args.eval_every
+    next_eval = (env_steps // eval_every + 1) * eval_every
+    with Progress(budget_s, desc=f"{algo} {feeder}/{chargers}", unit="s", enabled=args.progress) as bar:
+        bar.set(min(trained_s, budget_s))
+        if args.resume is None:
+            evaluate_and_log()
+        while trained_s < budget_s and (limit is None or env_steps < limit):
+            started = time.perf_counter()
+            batch = training_batch(args, grid, batch_index=episodes // envs)
+            episodes += envs
+            observation = env.reset(batch)
+            energies, actions, rewards = [], [], []
+            for _ in range(n_steps):
+                energies.append(env.energy.to(torch.float32))
+                if replay.transitions < args.learning_starts and agent.updates == 0:  # warm-up, not after a resume
+                    action = torch.rand(envs, chargers, generator=generator) * 2 - 1
+                else:
+                    action = agent.explore(observation.to(torch.float32))
+                result = env.step(action.to(torch.float64))
+                actions.append(action)
+                rewards.append(result.reward.to(torch.float32))
+                observation = result.observation
+                env_steps += envs
+                if replay.transitions >= args.learning_starts:
+                    for _ in range(args.updates_per_step):
+                        agent.update(replay)
+            assert env.exogenous is not None
+            replay.add_episodes(
+                env.exogenous, torch.stack(energies, 1), torch.stack(actions, 1), torch.stack(rewards, 1)
+            )
+            trained_s += time.perf_counter() - started
+            if env_steps >= next_eval:
+                evaluate_and_log()
+                next_eval += eval_every
+            bar.set(round(min(trained_s, budget_s)), steps=env_steps, best=f"{best_reward:.6g}")
+        evaluate_and_log()
+        bar.set(round(min(trained_s, budget_s)), steps=env_steps, best=f"{best_reward:.6g}")  # as the summary says
+    print(
+        f"{algo}: {env_steps} env steps, {agent.updates} updates, {trained_s / 60:.1f} min; best validation "
+        f"reward {best_reward:.6g}; checkpoints in {out}"
+    )
+    return out
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    """``python -m cpo_agent.algorithms.train``: parse, train, and end with one line for a bad option."""
+    args, config = parse(sys.argv[1:] if argv is None else argv)
+    try:
+        train(args, config)
+    except ValueError as exc:
+        raise SystemExit(f"error: {exc}") from None
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,446 @@
+"""The local stack as real processes: a zenoh router and the services (the CSMS gateway on the OCPP path), each
+started with the same command as its container in ``deploy/docker-compose.yml`` (`SERVICE_COMMANDS`), configured
+by environment.
+
+The environment of every service is derived from that service's own settings class (`SERVICE_SETTINGS`): a
+`StackConfig` field goes to each service whose settings have a field of the same name, `extra` adds
+service-specific fields by name, and the class validates the values and names the variables by its prefix.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+import urllib.error
+import urllib.request
+from collections.abc import Callable
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import IO, Any
+
+from pydantic import ValidationError
+from pydantic_settings import BaseSettings
+
+from cpo_agent.csms.config import CsmsSettings
+from cpo_agent.service.config import AgentSettings
+from dso_feed.config import FeedSettings
+from services import certs, charge_points
+from services.records import connect, ensure_schema, sqlite_url
+from services.router import RouterSettings
+from services.settings import StackSettings
+from services.zenoh_session import TlsFiles, ZenohSession
+from simulator.service.config import SimSettings
+
+SERVICE_COMMANDS: dict[str, list[str]] = {
+    "router": ["python", "-m", "services.router"],
+    "dso_feed": ["python", "-m", "dso_feed"],
+    "cpo_agent": ["python", "-m", "cpo_agent.service"],
+    "simulator": ["python", "-m", "simulator.service"],
+    "csms": ["python", "-m", "cpo_agent.csms"],
+}
+SERVICE_SETTINGS: dict[str, type[BaseSettings]] = {
+    "router": RouterSettings,
+    "dso_feed": FeedSettings,
+    "cpo_agent": AgentSettings,
+    "simulator": SimSettings,
+    "csms": CsmsSettings,
+}
+START_ORDER = ("router", "dso_feed", "cpo_agent", "csms", "simulator")
+"""The CSMS gateway runs only when the chargers are reached through OCPP (`StackConfig.chargers_via`)."""
+RESULT_FILES = (
+    "*.log", "summary.json", "csms_summary.json", "power_kw.npy", "vm_pu.npy", "voltage_*.png", "records.sqlite*",
+    "simulator_state*",
+)  # fmt: skip
+"""What a stack run writes into its folder (removed when the next one starts there)."""
+
+
+class StackError(RuntimeError):
+    """A service that did not start, or ended with an error."""
+
+
+@dataclass
+class StackConfig:
+    """One local stack. Fields named like a service setting are that setting (see the module doc)."""
+
+    out: Path
+    """Logs, and the simulator's summary.json / power_kw.npy / vm_pu.npy."""
+    feeder: str = "34bus"
+    chargers: int = 150
+    seed: int = 1
+    scenario_index: int = 0
+    steps: int = 96
+    scenario_file: Path | None = None
+    policy: str = "pi_td3"
+    checkpoint: Path | None = None
+    step_seconds: float = 0.0
+    days: int = 1
+    router_port: int = 7447
+    http_port: int = 8000
+    certs: Path | None = None
+    """Folder of `services.certs`; None: `LocalStack` issues a fresh set under ``out/certs``."""
+    insecure: bool = False
+    """Plain TCP, no certificates, no access control (development only)."""
+    chargers_via: str = "zenoh"
+    """zenoh: setpoints straight to the simulator; ocpp: through the CSMS gateway to emulated OCPP charge points."""
+    csms_port: int = 9000
+    external_charge_points: tuple[int, ...] = ()
+    """Chargers left to real charge points (ocpp): their credentials go to ``out/charge_points/<id>.json``."""
+    fleet: str = "homogeneous"
+    """EVs of the generated day: homogeneous or mixed (`simulator.physics.fleet.FLEETS`)."""
+    ocpp_versions: tuple[str, ...] = ("2.1",)
+    """OCPP versions of the emulated charge points (1.6, 2.0.1, 2.1), dealt out to the chargers in turn."""
+    shield: bool = True
+    """The agent's voltage shield (`cpo_agent.algorithms.shield`) on the policy's setpoints."""
+    records: bool = True
+    """Keep the system of record (`services.records`); off: no database, no /sessions."""
+    database_url: str | None = None
+    """The records database; None: a fresh SQLite file per run at ``out/records.sqlite``."""
+    extra: dict[str, dict[str, Any]] = field(default_factory=dict)
+    """More settings per service by field name: {"simulator": {"setpoint_timeout_s": 1}}."""
+
+    @property
+    def router_endpoint(self) -> str:
+        return f"{'tcp' if self.insecure else 'tls'}/127.0.0.1:{self.router_port}"
+
+    @property
+    def csms_url(self) -> str:
+        """Where charge points connect (append their id)."""
+        return f"{'ws' if self.insecure else 'wss'}://127.0.0.1:{self.csms_port}/ocpp"
+
+    @property
+    def charge_points(self) -> Path:
+        """The folder of the OCPP credentials (`services.charge_points`)."""
+        return self.out / "charge_points"
+
+    @property
+    def records_url(self) -> str | None:
+        """The database every service that writes records uses (None: records off)."""
+        if not self.records:
+            return None
+        return self.database_url or sqlite_url(self.out / "records.sqlite")
+
+    @property
+    def services(self) -> tuple[str, ...]:
+        """The services this stack runs, in start order."""
+        return tuple(s for s in START_ORDER if s != "csms" or self.chargers_via == "ocpp")
+
+    def stack_settings(self) -> StackSettings:
+        """The case the services replay, as they read it from their environment."""
+        return StackSettings.model_validate(self._values(StackSettings))
+
+    def settings(self, service: str) -> BaseSettings:
+        """The settings ``service`` will read from its environment, validated here first."""
+        settings_class = SERVICE_SETTINGS[service]
+        extra = {key.lower(): value for key, value in self.extra.get(service, {}).items()}
+        unknown = sorted(set(extra) - set(settings_class.model_fields))
+        if unknown:
+            raise StackError(f"{service} has no setting {', '.join(unknown)}")
+        values = self._values(settings_class) | extra
+        try:
+            return settings_class(**values)
+        except ValidationError as exc:
+            raise StackError(f"invalid settings for {service}: {exc}") from None
+
+    def environment(self, service: str) -> dict[str, str]:
+        """The process environment of ``service``: ours without any service's variables, plus its settings."""
+        prefixes = tuple(cls.model_config.get("env_prefix", "") for cls in SERVICE_SETTINGS.values())
+        env = {k: v for k, v in os.environ.items() if not k.startswith(prefixes)}
+        env["PYTHONUNBUFFERED"] = "1"
+        env.update(settings_environment(self.settings(service)))
+        return env
+
+    def _values(self, settings_class: type[BaseSettings]) -> dict[str, Any]:
+        names = settings_class.model_fields
+        derived: dict[str, Any] = {
+            "router": self.router_endpoint,
+            "listen": self.router_endpoint,
+            "summary_dir": self.out,
+            "csms_url": self.csms_url,
+            "registry": self.charge_points / "registry.json",
+            "id_tokens": self.charge_points / "id_tokens.json",
+            "charge_points": self.charge_points / "site.json",
+            "database_url": self.records_url,
+            "state_file": self.out / "simulator_state.json",
+        }
+        if self.chargers_via == "ocpp" and settings_class is CsmsSettings:
+            derived["clock_start"] = self.replay_start()
+        if self.insecure:
+            derived["certs"] = None
+        values = {f.name: getattr(self, f.name) for f in fields(self) if f.name in names}
+        return values | {name: value for name, value in derived.items() if name in names}
+
+    def replay_start(self) -> Any:
+        """When the replayed day begins (the simulated clock the CSMS speaks before the first step)."""
+        from simulator.physics.scenario_source import ScenarioSource
+
+        return ScenarioSource(**self.stack_settings().replay_case()).day(0).start.to_pydatetime()
+
+
+def settings_environment(settings: BaseSettings) -> dict[str, str]:
+    """Settings as the environment variables its class reads (None values left out: they are the default)."""
+    prefix = type(settings).model_config.get("env_prefix", "")
+    env = {}
+    for name, value in settings.model_dump(mode="json").items():
+        if value is not None:
+            text = value if isinstance(value, str) else json.dumps(value)
+            env[f"{prefix}{name.upper()}"] = text
+    return env
+
+
+@dataclass(frozen=True)
+class RestartPolicy:
+    """How `LocalStack.supervise` restarts a service that died."""
+
+    first_backoff_s: float = 0.5
+    """Wait before the first restart; doubled for each further one, up to ``max_backoff_s``."""
+    max_backoff_s: float = 10.0
+    budget_per_day: int = 10
+    """Restarts of one service within 24 h of wall time; one more ends the stack (`StackError`)."""
+    healthy_after_s: float = 60.0
+    """A service up this long counts as recovered: its next restart waits ``first_backoff_s`` again."""
+
+
+@dataclass
+class Supervision:
+    """What the supervisor did: restarts per service (with their times), the pending ones."""
+
+    restarts: dict[str, list[float]] = field(default_factory=dict)
+    """Wall times (time.time()) of each service's restarts."""
+    backoff_s: dict[str, float] = field(default_factory=dict)
+    due: dict[str, tuple[float, int | None]] = field(default_factory=dict)
+    """Service -> (time.monotonic() of its restart, the exit code it died with)."""
+    started_at: dict[str, float] = field(default_factory=dict)
+
+    def counts(self) -> dict[str, int]:
+        return {service: len(times) for service, times in self.restarts.items()}
+
+
+class LocalStack:
+    """Start, stop, kill and restart the services; always stops everything on exit. With ``supervise`` on (the
+    launcher's default), a service that dies is restarted (`RestartPolicy`) instead of ending the day."""
+
+    def __init__(self, config: StackConfig, *, restart: RestartPolicy | None = None) -> None:
+        self.config = config
+        self.restart_policy = restart
+        """None: a service that dies ends the stack (`check_running` raises), as the tests expect by default."""
+        self.supervision = Supervision()
+        self.processes: dict[str, subprocess.Popen[bytes]] = {}
+        self._logs: dict[str, IO[bytes]] = {}
+        self._sessions: list[ZenohSession] = []
+        config.out.mkdir(parents=True, exist_ok=True)
+        for stale in RESULT_FILES:  # a rerun into the same folder starts from clean result files
+            for path in config.out.glob(stale):
+                path.unlink()
+        if config.certs is None and not config.insecure:
+            fresh = config.out / "certs"
+            shutil.rmtree(fresh, ignore_errors=True)  # a fresh CA and set per run: nothing of an older run is trusted
+            config.certs = certs.issue(fresh).folder
+        if config.chargers_via == "ocpp":
+            ca_file = None if config.insecure or config.certs is None else certs.CertificateSet(config.certs).ocpp_ca
+            charge_points.issue(
+                config.charge_points,
+                range(config.chargers),
+                external=config.external_charge_points,
+                url=config.csms_url,
+                ca_file=ca_file,
+            )
+
+    def __enter__(self) -> LocalStack:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop_all()
+
+    def start(self, service: str) -> None:
+        self.supervision.started_at.setdefault(service, time.monotonic())
+        command = [sys.executable, *SERVICE_COMMANDS[service][1:]]
+        environment = self.config.environment(service)
+        # Logs are the operator's, readable by the owner only (0600), like the keys and credentials beside them.
+        log = self._logs.get(service) or os.fdopen(
+            os.open(self.config.out / f"{service}.log", os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o600), "ab"
+        )
+        self._logs[service] = log
+        self.processes[service] = subprocess.Popen(
+            command,
+            env=environment,
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            cwd=Path(__file__).resolve().parent.parent,
+        )
+
+    def start_all(self, *, health_timeout_s: float = 120.0, before_simulator: Callable[[], None] | None = None) -> None:
+        self.start("router")
+        time.sleep(0.5)
+        self.check_running("router")  # e.g. its port is taken: say so now, not after the health timeout
+        self.start_all_after_router(health_timeout_s=health_timeout_s, before_simulator=before_simulator)
+
+    def start_all_after_router(
+        self, *, health_timeout_s: float = 120.0, before_simulator: Callable[[], None] | None = None
+    ) -> None:
+        """Start the services (the router is up), the simulator once the agent answers /health (and after
+        ``before_simulator``, e.g. waiting for external charge points). The records database is migrated first,
+        once (services that start together would otherwise race to create its tables)."""
+        url = self.config.records_url
+        if url is not None:
+            engine = connect(url)
+            try:
+                ensure_schema(engine)
+            except Exception as error:  # the services degrade loudly and queue their facts until it is back
+                print(f"WARNING: records database {engine.url} not ready: {error}", file=sys.stderr)
+            finally:
+                engine.dispose()
+        for service in self.config.services[1:]:
+            if service == "simulator" and before_simulator is not None:
+                before_simulator()
+            self.start(service)
+            if service == "cpo_agent":
+                self.wait_healthy(timeout_s=health_timeout_s)
+            if service == "csms":
+                self.wait_listening("csms", self.config.csms_port, timeout_s=health_timeout_s)
+
+    def stop(self, service: str, *, sig: int = signal.SIGTERM, timeout_s: float = 10.0) -> float:
+        """Signal a service and wait for it; returns how long it took to exit (kills it past the timeout)."""
+        process = self.processes.pop(service, None)
+        if process is None or process.poll() is not None:
+            return 0.0
+        started = time.monotonic()
+        process.send_signal(sig)
+        try:
+            process.wait(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            process.kill()
+            process.wait()
+            name = signal.Signals(sig).name
+            raise StackError(f"{service} did not exit within {timeout_s:.0f} s of {name}") from None
+        return time.monotonic() - started
+
+    def kill(self, service: str) -> None:
+        process = self.processes.pop(service)
+        process.kill()
+        process.wait()
+
+    def enter_session(self, identity: str | None = "simulator") -> ZenohSession:
+        """A client session of the caller's own on this stack's router as ``identity`` (its certificate; None:
+        none), closed with the stack. Start the router first: opening waits for it."""
+        tls = None
+        if not self.config.insecure and identity is not None:
+            assert self.config.certs is not None
+            tls = TlsFiles.of(self.config.certs, identity)
+        session = ZenohSession(self.config.router_endpoint, tls=tls).__enter__()
+        self._sessions.append(session)
+        return session
+
+    def stop_all(self) -> dict[str, float]:
+        for session in self._sessions:
+            session.close()
+        self._sessions.clear()
+        times: dict[str, float] = {}
+        errors = []
+        for service in reversed(self.config.services):
+            try:
+                times[service] = self.stop(service)
+            except StackError as exc:
+                errors.append(str(exc))
+        for log in self._logs.values():
+            log.close()
+        self._logs.clear()
+        if errors:
+            raise StackError("; ".join(errors))
+        return times
+
+    def url(self, path: str) -> str:
+        return f"http://127.0.0.1:{self.config.http_port}{path}"
+
+    def get_json(self, path: str, *, timeout_s: float = 2.0) -> Any:
+        with urllib.request.urlopen(self.url(path), timeout=timeout_s) as response:
+            return json.loads(response.read())
+
+    def wait_healthy(self, *, timeout_s: float) -> None:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            for service in list(self.processes):
+                self.check_running(service)
+            try:
+                if self.get_json("/health").get("status") in ("ok", "degraded"):  # degraded: no chargers yet
+                    return
+            except (urllib.error.URLError, ConnectionError, TimeoutError):
+                pass
+            time.sleep(0.2)
+        raise StackError(f"the agent's /health did not answer within {timeout_s:.0f} s; see {self.config.out}")
+
+    def wait_listening(self, service: str, port: int, *, timeout_s: float) -> None:
+        """Wait until ``service`` accepts connections on ``port`` (e.g. the CSMS's OCPP websocket server)."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            self.check_running(service)
+            with socket.socket() as probe:
+                probe.settimeout(0.5)
+                if probe.connect_ex(("127.0.0.1", port)) == 0:
+                    return
+            time.sleep(0.2)
+        raise StackError(f"{service} is not listening on port {port} after {timeout_s:.0f} s; see {self.config.out}")
+
+    def check_running(self, service: str) -> None:
+        process = self.processes.get(service)
+        if process is not None and process.poll() not in (None, 0):
+            log = (self.config.out / f"{service}.log").read_text(errors="replace").strip().splitlines()
+            raise StackError(f"{service} exited with code {process.returncode}: {log[-1] if log else 'no output'}")
+
+    def supervise(self) -> None:
+        """One round of supervision: restart every service that died, once its back-off has passed (each
+        restart printed and counted); without a `RestartPolicy`, `check_running` instead. `StackError` once a
+        service has used up its budget for the day. The simulator ending with code 0 has finished its days."""
+        if self.restart_policy is None:
+            for service in list(self.processes):
+                self.check_running(service)
+            return
+        policy, state, now = self.restart_policy, self.supervision, time.monotonic()
+        for service, process in list(self.processes.items()):
+            code = process.poll()
+            if code is None or (service == "simulator" and code == 0) or service in state.due:
+                continue
+            up_s = now - state.started_at.get(service, now)
+            backoff = policy.first_backoff_s if up_s >= policy.healthy_after_s else state.backoff_s.get(
+                service, policy.first_backoff_s
+            )  # fmt: skip
+            day = [t for t in state.restarts.get(service, []) if time.time() - t < 86_400]
+            if len(day) >= policy.budget_per_day:
+                raise StackError(
+                    f"{service} died (exit code {code}) after {len(day)} restarts within 24 h: its restart budget "
+                    f"({policy.budget_per_day}) is used up; see {self.config.out / (service + '.log')}"
+                )
+            state.due[service] = (now + backoff, code)
+            state.backoff_s[service] = min(backoff * 2, policy.max_backoff_s)
+        for service, (at, code) in list(state.due.items()):
+            if now < at:
+                continue
+            del state.due[service]
+            state.restarts.setdefault(service, []).append(time.time())
+            state.started_at[service] = time.monotonic()
+            self.start(service)
+            used, budget = len(state.restarts[service]), policy.budget_per_day
+            print(f"supervisor: {service} died (exit code {code}); restarted ({used} of {budget} today)", flush=True)
+
+    def wait_simulator(self, *, timeout_s: float) -> dict[str, Any]:
+        """Wait for the simulator to finish its days (supervising the services meanwhile); returns its summary."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            process = self.processes["simulator"]
+            if process.poll() == 0:
+                break
+            self.supervise()
+            if time.monotonic() > deadline:
+                raise StackError(f"the simulator did not finish within {timeout_s:.0f} s")
+            time.sleep(0.2)
+        self.processes.pop("simulator")
+        return self.summary() | {"restarts": self.supervision.counts()}
+
+    def summary(self) -> dict[str, Any]:
+        summary: dict[str, Any] = json.loads((self.config.out / "summary.json").read_text())
+        return summary

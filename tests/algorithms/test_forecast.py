@@ -1,0 +1,49 @@
+"""The DSO's forecast (`simulator.physics.forecast`) and the MPC that plans on it (`--forecast dso`)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from cpo_agent.algorithms.evaluation import evaluate_policy
+from cpo_agent.algorithms.registry import load_policy
+from simulator.physics import feeders, scenario
+from simulator.physics.forecast import dso_forecast
+
+
+@pytest.fixture(scope="module")
+def day():
+    return scenario.generate(feeders.load("34bus"), seed=31, n_chargers=30, n_steps=96)
+
+
+def test_the_forecast_is_exact_now_and_errs_more_with_lead_time_as_stated(day):
+    exact = dso_forecast(day, 10, horizon=16, error=0.0)
+    np.testing.assert_array_equal(exact.load_kw, day.load_kw[10:26])
+    np.testing.assert_array_equal(exact.price_charge_eur_mwh, day.price_charge_eur_mwh[10:26])
+    errs = []
+    for t in range(0, 60):
+        f = dso_forecast(day, t, horizon=16, error=0.05, seed=3)
+        np.testing.assert_array_equal(f.load_kw[0], day.load_kw[t])  # step t itself is the feed's: exact
+        assert (f.pv_kw >= 0).all()
+        truth = day.load_kw[t : t + 16]
+        busy = truth > 1.0
+        errs.append(np.where(busy, f.load_kw / np.where(busy, truth, 1.0) - 1.0, np.nan))
+    relative = np.stack(errs)  # [t, lead, bus]
+    sd_at = [float(np.nanstd(relative[:, k])) for k in (1, 8, 15)]
+    assert sd_at[0] < sd_at[1] < sd_at[2]
+    assert sd_at[2] == pytest.approx(0.05 * np.sqrt(15 / 16), rel=0.15)  # the stated error at that lead time
+    again = dso_forecast(day, 7, horizon=16, error=0.05, seed=3)
+    np.testing.assert_array_equal(again.load_kw, dso_forecast(day, 7, horizon=16, error=0.05, seed=3).load_kw)
+    assert dso_forecast(day, 90, horizon=16).load_kw.shape[0] == 6  # the day's end
+    with pytest.raises(ValueError, match=">= 0"):
+        dso_forecast(day, 0, error=-0.1)
+
+
+def test_the_mpc_on_the_dso_forecast_is_its_own_row_and_needs_the_scenarios(day):
+    feeder = feeders.load("34bus")
+    policy = load_policy("mpc", feeder=feeder, n_chargers=30, forecast="dso", horizon=8)
+    result = evaluate_policy(policy, feeder, [day], batch_size=1)
+    assert result.policy == "mpc_dso" and len(result.scenarios) == 1
+    persistence = evaluate_policy(load_policy("mpc", feeder=feeder, n_chargers=30, horizon=8), feeder, [day])
+    assert persistence.policy == "mpc"
+    assert np.isfinite(result.scenarios[0]["total_reward"])

@@ -1,0 +1,115 @@
+"""Who may charge: the idToken allow-list (`services.id_tokens`) and the gateway's answers to Authorize and
+TransactionEvent. An unknown or revoked token never gets energy."""
+
+import asyncio
+import json
+import stat
+
+import numpy as np
+import pytest
+
+from cpo_agent.csms.gateway import EVSession
+from services import id_tokens
+from services.id_tokens import IdTokenList, TokenEntry, write_tokens
+from services.schemas import Setpoints
+from tests.applications.test_boundary import STAMP, clock_at, connect, gateway, send, started
+
+
+def test_the_cli_adds_revokes_removes_and_lists_and_the_list_follows_the_file(tmp_path, capsys):
+    path = tmp_path / "id_tokens.json"
+    id_tokens.main(["--file", str(path), "add", "CARD-1"])
+    id_tokens.main(["--file", str(path), "add", "CARD-2", "--type", "eMAID"])
+    tokens = IdTokenList(path)
+    assert (tokens.status("CARD-1"), tokens.status("CARD-2"), tokens.status("nobody")) == (
+        "Accepted", "Accepted", "Invalid",
+    )  # fmt: skip
+    id_tokens.main(["--file", str(path), "revoke", "CARD-1"])
+    assert tokens.status("CARD-1") == "Blocked"  # read again: the running CSMS sees it at once
+    id_tokens.main(["--file", str(path), "remove", "CARD-2"])
+    assert tokens.status("CARD-2") == "Invalid"
+    capsys.readouterr()
+    id_tokens.main(["--file", str(path), "list"])
+    assert capsys.readouterr().out.split("\t")[:3] == ["CARD-1", "ISO14443", "Blocked"]
+    assert stat.S_IMODE(path.stat().st_mode) == 0o600
+    path.write_text("{half a file")  # an editor mid-save: the last list read stays
+    assert tokens.status("CARD-1") == "Blocked"
+    with pytest.raises(SystemExit):  # and the CLI says the file is broken instead of overwriting it
+        id_tokens.main(["--file", str(path), "add", "CARD-3"])
+    assert path.read_text() == "{half a file"
+    path.unlink()
+    with pytest.raises(SystemExit):
+        id_tokens.main(["--file", str(path), "add", "x" * 37])
+
+
+def test_authorize_answers_accepted_blocked_and_invalid():
+    gw = gateway()
+    write_tokens(gw.id_tokens.path, {"EV-GOOD": TokenEntry("ISO14443", "Accepted", STAMP),
+                                     "EV-LOST": TokenEntry("ISO14443", "Blocked", STAMP)})  # fmt: skip
+    handler, socket = connect(gw, 0)
+    answers = [
+        send(gw, handler, socket, [2, f"a{k}", "Authorize", {"idToken": {"idToken": token, "type": "ISO14443"}}])[0]
+        for k, token in enumerate(("EV-GOOD", "EV-LOST", "EV-WHO"))
+    ]
+    assert [a[2]["idTokenInfo"]["status"] for a in answers] == ["Accepted", "Blocked", "Invalid"]
+    assert gw.counts.authorizations == {("CP0000", "Accepted"): 1, ("CP0000", "Blocked"): 1, ("CP0000", "Invalid"): 1}
+
+
+def steer(gw, power_kw):
+    setpoints = Setpoints(
+        epoch="e", step=0, time=clock_at().time, site="s", charger_ids=[0, 1, 2], power_kw=[power_kw] * 3,
+        mode="normal", policy="test", decision_ms=0.1,
+    )  # fmt: skip
+    sent = []
+
+    async def fake_send(port, handler, profile):
+        sent.append((port.entry.charger_id, profile["charging_schedule"][0]["charging_schedule_period"][0]))
+        return "Accepted"
+
+    gw._send_profile = fake_send
+    asyncio.run(gw.steer(setpoints))
+    return {charger: period.get("setpoint", period.get("limit")) for charger, period in sent}
+
+
+def test_an_unknown_token_never_gets_energy_and_a_revoked_one_stops_getting_it():
+    gw = gateway()
+    good, good_socket = connect(gw, 0)
+    unknown, unknown_socket = connect(gw, 1)
+    answer = send(gw, good, good_socket, [2, "g", "TransactionEvent", started(transaction="g")])[0]
+    assert answer[2] == {"idTokenInfo": {"status": "Accepted"}}
+    answer = send(gw, unknown, unknown_socket, [2, "u", "TransactionEvent", started(transaction="u", token="EV-WHO")])
+    assert answer[0][2] == {"idTokenInfo": {"status": "Invalid"}}
+    send(gw, unknown, unknown_socket, [2, "n", "TransactionEvent", started(transaction="n2", token=None)])
+    telemetry = gw.telemetry(clock_at())
+    assert telemetry.present.tolist() == [1, 0, 0] and telemetry.arrivals == [0]  # the agent sees only the good one
+    assert steer(gw, 7.0) == {0: 7000.0, 1: 0.0}  # held at 0 W, whatever the setpoint
+    assert gw.counts.limited[("CP0001", "not_authorized")] == 1
+    # Revoked mid-session: the next event's token is Blocked, the agent sees the EV leave, no more energy.
+    write_tokens(gw.id_tokens.path, {"EV-GOOD": TokenEntry("ISO14443", "Blocked", STAMP)})
+    update = started(transaction="g", seq=2, event="Updated")
+    assert (
+        send(gw, good, good_socket, [2, "g2", "TransactionEvent", update])[0][2]["idTokenInfo"]["status"] == "Blocked"
+    )
+    telemetry = gw.telemetry(clock_at())
+    assert telemetry.present.tolist() == [0, 0, 0] and telemetry.departures == [0]
+    assert steer(gw, 7.0) == {0: 0.0, 1: 0.0}
+
+
+def test_a_gateway_without_an_allow_list_accepts_no_token():
+    gw = gateway()
+    gw.id_tokens = None
+    handler, socket = connect(gw, 0)
+    assert send(gw, handler, socket, [2, "a", "TransactionEvent", started()])[0][2]["idTokenInfo"] == {
+        "status": "Invalid"
+    }
+    assert isinstance(gw.ports[0].session, EVSession) and not gw.ports[0].session.authorized
+    assert np.all(gw.telemetry(clock_at()).present == 0)
+
+
+def test_issued_credentials_carry_an_allow_list_with_one_token_per_port(tmp_path):
+    from services import charge_points
+
+    charge_points.issue(tmp_path, range(3), external=[2], url="wss://x/ocpp", ca_file=None)
+    listed = json.loads((tmp_path / "id_tokens.json").read_text())["id_tokens"]
+    assert sorted(listed) == ["EV000000", "EV000001", "EV000002"]
+    assert {entry["status"] for entry in listed.values()} == {"Accepted"}
+    assert stat.S_IMODE((tmp_path / "id_tokens.json").stat().st_mode) == 0o600

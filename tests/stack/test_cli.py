@@ -1,0 +1,134 @@
+"""Every command that README.md, docs/ and deploy/README.md name answers ``--help`` from any folder: exit 0, a
+usage line, and nothing on stderr but warnings. The list is read from the documents themselves, so a command
+added to the docs is checked without editing this file."""
+
+import json
+import os
+import re
+import subprocess
+import sys
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[2]
+DOCUMENTS = [ROOT / "README.md", ROOT / "deploy" / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
+NOT_OURS = {"pip", "pytest"}
+SERVICES = {"dso_feed", "simulator.service", "cpo_agent.service", "cpo_agent.csms", "services.router"}
+
+
+def documented_modules() -> list[str]:
+    found = set()
+    for document in DOCUMENTS:
+        found.update(re.findall(r"python -m ([a-z_][a-z0-9_.]*[a-z0-9_])", document.read_text()))
+    return sorted(found - NOT_OURS)
+
+
+def test_the_documents_name_the_commands_this_test_expects():
+    modules = documented_modules()
+    assert set(modules) >= SERVICES, SERVICES - set(modules)
+    assert {"stack.launch", "cpo_agent.algorithms.train", "cpo_agent.algorithms.evaluate", "benchmarks.ocpp"} <= set(
+        modules
+    )
+
+
+def help_of(module: str, cwd: Path) -> subprocess.CompletedProcess[str]:
+    # No variables of the services' own: --help must not need a valid configuration.
+    env = {
+        k: v for k, v in os.environ.items() if not k.startswith(("DSO_FEED_", "SIM_", "CPO_AGENT_", "CSMS_", "ROUTER_"))
+    }
+    return subprocess.run(
+        [sys.executable, "-m", module, "--help"], cwd=cwd, env=env, capture_output=True, text=True, timeout=120
+    )
+
+
+@pytest.mark.stack
+def test_every_documented_command_answers_help_from_another_folder(tmp_path):
+    modules = documented_modules()
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        results = dict(zip(modules, pool.map(lambda m: help_of(m, tmp_path), modules), strict=True))
+    failures = {m: (r.returncode, r.stderr[-400:]) for m, r in results.items() if r.returncode != 0}
+    assert not failures, failures
+    for module, result in results.items():
+        assert "usage" in result.stdout.lower(), (module, result.stdout[:200])
+        assert "Traceback" not in result.stderr, (module, result.stderr[-400:])
+    for service in SERVICES:  # the services document their environment variables
+        assert "Configured by environment variables" in results[service].stdout, service
+    assert list(tmp_path.iterdir()) == [], "a --help wrote files"
+
+
+@pytest.mark.stack
+def test_a_service_refuses_arguments_it_does_not_take(tmp_path):
+    result = subprocess.run(
+        [sys.executable, "-m", "dso_feed", "--feeder", "34bus"], cwd=tmp_path, capture_output=True, text=True
+    )
+    assert result.returncode == 2 and "DSO_FEED_" in result.stderr and "--help" in result.stderr
+
+
+@pytest.mark.stack
+def test_the_routers_configuration_error_names_its_variables(tmp_path):
+    env = {k: v for k, v in os.environ.items() if not k.startswith("ROUTER_")}
+    result = subprocess.run(
+        [sys.executable, "-m", "services.router"], cwd=tmp_path, env=env, capture_output=True, text=True
+    )
+    assert result.returncode == 2
+    assert "ROUTER_CERTS" in result.stderr and "ROUTER_INSECURE=true" in result.stderr
+    assert "ROUTER_:" not in result.stderr
+
+
+@pytest.mark.stack
+def test_the_launchers_help_shows_whole_option_names_on_80_columns(tmp_path):
+    env = {**os.environ, "COLUMNS": "80"}
+    result = subprocess.run(
+        [sys.executable, "-m", "stack.launch", "--help"], cwd=tmp_path, env=env, capture_output=True, text=True
+    )
+    assert result.returncode == 0
+    for option in ("--simulator-metrics-port", "--external-charge-points", "--csms-metrics-port"):
+        assert option in result.stdout, option
+    assert "…" not in result.stdout
+
+
+def test_highs_prints_no_banner_in_an_oracle_or_mpc_run(tmp_path):
+    code = "from cpo_agent.algorithms.oracle import quiet_highs; quiet_highs(); quiet_highs(); print('ok')"
+    result = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True)
+    assert result.returncode == 0 and result.stdout == "ok\n", result.stdout
+
+
+def test_the_readmes_demo_table_has_the_columns_the_demo_prints():
+    from cpo_agent.algorithms.evaluation import Evaluation, markdown_table
+
+    readme = (ROOT / "README.md").read_text()
+    section = readme[readme.index("What `make demo` printed") :]
+    header = next(line for line in section.splitlines() if line.startswith("| Algorithm"))
+    printed = markdown_table([Evaluation("x", [dict.fromkeys(("step_time_s", *_metric_keys()), 0.0)], None)])
+    assert header == printed.splitlines()[0]
+    assert "(online, OCPP)" in section.split("## ")[0]
+
+
+def _metric_keys():
+    from cpo_agent.algorithms.evaluation import METRICS
+
+    return [key for key, _, _ in METRICS]
+
+
+@pytest.mark.stack
+def test_the_ocpp_benchmark_survives_a_day_too_short_for_any_ev(tmp_path):
+    """The first ~20 steps of its day have no EV, so nothing is steered: None, not a crash on an empty array."""
+    out = tmp_path / "ocpp.json"
+    result = subprocess.run(
+        [sys.executable, "-m", "benchmarks.ocpp", "--steps", "4", "--case", "34bus:150", "--json", str(out)],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert result.returncode == 0, result.stderr[-2000:]
+    rows = json.loads(out.read_text())["results"]
+    assert [(r["link"].split(" ")[0], r["records"]) for r in rows] == [
+        ("wss://", True),
+        ("ws://", True),
+        ("wss://", False),
+    ]
+    assert all(r["steered_steps"] == 0 and r["p99_ms"] is None for r in rows)
+    assert "use --steps 40 or more" in result.stdout
