@@ -26,6 +26,7 @@ import typer
 
 from benchmarks.common import machine, process_memory_mib, write_json
 from cpo_agent.algorithms.progress import progress
+from services.keys import ChargersVia
 from simulator.physics.runtime import set_threads
 from stack.local import LocalStack, StackConfig
 
@@ -51,7 +52,7 @@ def measure(
         feeder=feeder,
         chargers=chargers,
         steps=steps,
-        chargers_via="ocpp",
+        chargers_via=ChargersVia.OCPP,
         router_port=port,
         http_port=port + 1,
         csms_port=port + 2,

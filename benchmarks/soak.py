@@ -22,6 +22,7 @@ import typer
 from sqlalchemy import func, select
 
 from benchmarks.common import machine, process_memory_mib, write_json
+from services.keys import ChargersVia
 from services.records import TABLES, Records, connect, utc
 from stack.local import LocalStack, StackConfig
 
@@ -74,7 +75,7 @@ def main(
     rows: list[dict[str, Any]] = []
     with tempfile.TemporaryDirectory() as work:
         config = StackConfig(
-            out=Path(work) / "soak", chargers=chargers, days=days, chargers_via="ocpp", scenario_index=1,
+            out=Path(work) / "soak", chargers=chargers, days=days, chargers_via=ChargersVia.OCPP, scenario_index=1,
             router_port=port, http_port=port + 1, csms_port=port + 2,
         )  # fmt: skip
         url = config.records_url

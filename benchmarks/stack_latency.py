@@ -32,7 +32,7 @@ from cpo_agent.algorithms.registry import load_policy, shipped_checkpoint
 from cpo_agent.service.controller import Controller, Limits
 from dso_feed.feed import feed_message
 from services import codec
-from services.keys import Keys
+from services.keys import ChargersVia, Keys
 from services.schemas import FeedStep, Setpoints
 from services.zenoh_session import Received
 from simulator.physics import feeders
@@ -114,6 +114,7 @@ def measure(
         checkpoint=checkpoint,
         router_port=port,
         http_port=port + 1,
+        chargers_via=ChargersVia.ZENOH,  # the direct path; benchmarks.ocpp measures the OCPP one
     )
     keys = Keys(feeder_name, "site1")
     published: dict[int, int] = {}

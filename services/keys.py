@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from enum import StrEnum
 
 CONTROL_MESSAGE_BYTES = 4096
 """Largest clock or other control message a receiver accepts [bytes] (they are about 200)."""
@@ -12,6 +13,15 @@ def payload_limit_bytes(n_buses: int, n_chargers: int) -> int:
     """Largest step message a receiver accepts for a feeder and fleet size [bytes]: about four times the largest
     legitimate one (fleet telemetry, 40 bytes of arrays and two id lists per charger; a feed step 24 per bus)."""
     return 16384 + 256 * (n_buses + n_chargers)
+
+
+class ChargersVia(StrEnum):
+    """How the agent's setpoints reach the chargers: one choice for the whole stack, made at start."""
+
+    ZENOH = "zenoh"
+    """Straight to the simulator's chargers, as zenoh setpoints."""
+    OCPP = "ocpp"
+    """Through the CSMS gateway, as OCPP charging profiles, to one charge point per charger."""
 
 
 @dataclass(frozen=True)
@@ -61,9 +71,9 @@ class Keys:
         """The power each charge point last reported over OCPP (the grid simulator takes the external ones)."""
         return f"cpo/{self.site}/csms/metered"
 
-    def fleet_of(self, chargers_via: str) -> str:
+    def fleet_of(self, chargers_via: ChargersVia) -> str:
         """Where the fleet telemetry comes from: the simulator's chargers (zenoh) or the CSMS gateway (ocpp)."""
-        return self.csms_fleet if chargers_via == "ocpp" else self.fleet
+        return self.csms_fleet if chargers_via is ChargersVia.OCPP else self.fleet
 
     def alive(self, service: str) -> str:
         """Liveliness token of a running service."""

@@ -28,9 +28,10 @@ import numpy as np
 import typer
 
 from services.clock import REAL_TIME_STEP_SECONDS
+from services.keys import ChargersVia
 from services.records import Records, connect
 from services.settings import INSECURE_WARNING
-from stack.local import LocalStack, RestartPolicy, StackConfig, StackError
+from stack.local import LocalStack, RestartPolicy, StackConfig, StackError, field_docs
 
 app = typer.Typer(add_completion=False, pretty_exceptions_enable=False, rich_markup_mode=None)
 EXTERNAL_STEP_SECONDS = 1.0
@@ -91,7 +92,7 @@ def online_evaluation(stack: LocalStack, summary: dict[str, Any], policy: str, d
 
     vm = np.load(stack.config.out / "vm_pu.npy")
     rows = [{**day, "step_time_s": decision_ms / 1000.0} for day in summary["days"]]
-    via = "OCPP" if stack.config.chargers_via == "ocpp" else "zenoh"
+    via = "OCPP" if stack.config.chargers_via is ChargersVia.OCPP else "zenoh"
     return Evaluation(f"{policy} (online, {via})", rows, vm[:, None, :])
 
 
@@ -155,79 +156,69 @@ def await_external(stack: LocalStack, timeout_s: float) -> None:
         print(f"not connected after {timeout_s:.0f} s: {', '.join(missing)}; the day starts without them")
 
 
+DEFAULT = StackConfig()
+"""The stack `make demo` runs: every option below that is a `StackConfig` field takes its default from here."""
+HELP = field_docs(StackConfig)
+
+
+def joined(values: tuple[Any, ...]) -> str:
+    return ",".join(str(value) for value in values)
+
+
 @app.command()
 def main(
-    out: Annotated[Path, typer.Option(help="logs, summary and plots")] = Path("runs/demo"),
-    feeder: Annotated[str, typer.Option(help="34bus or 123bus")] = "34bus",
-    chargers: Annotated[int, typer.Option(help="charging ports")] = 150,
-    seed: Annotated[int, typer.Option(help="scenario seed (evaluation CLI convention)")] = 1,
-    scenario_index: Annotated[int, typer.Option(help="scenario k of the seed (1: a day with voltage stress)")] = 1,
-    steps: Annotated[int, typer.Option(help="steps per day")] = 96,
-    scenario_file: Annotated[Path | None, typer.Option(help="a frozen .npz replay instead of the seed")] = None,
-    policy: Annotated[str, typer.Option(help="any step-by-step policy of the evaluation CLI")] = "pi_td3",
-    checkpoint: Annotated[Path | None, typer.Option(help="instead of the shipped policy")] = None,
+    out: Annotated[Path, typer.Option(help=HELP["out"])] = DEFAULT.out,
+    feeder: Annotated[str, typer.Option(help=HELP["feeder"])] = DEFAULT.feeder,
+    chargers: Annotated[int, typer.Option(help=HELP["chargers"])] = DEFAULT.chargers,
+    seed: Annotated[int, typer.Option(help=HELP["seed"])] = DEFAULT.seed,
+    scenario_index: Annotated[int | None, typer.Option(help=HELP["scenario_index"])] = DEFAULT.scenario_index,
+    steps: Annotated[int, typer.Option(help=HELP["steps"])] = DEFAULT.steps,
+    scenario_file: Annotated[Path | None, typer.Option(help=HELP["scenario_file"])] = DEFAULT.scenario_file,
+    policy: Annotated[str, typer.Option(help=HELP["policy"])] = DEFAULT.policy,
+    checkpoint: Annotated[Path | None, typer.Option(help=HELP["checkpoint"])] = DEFAULT.checkpoint,
     step_seconds: Annotated[
-        float | None,
-        typer.Option(help="wall seconds per step; 0 = as fast as possible (default; 1 with external charge points)"),
+        float | None, typer.Option(help=HELP["step_seconds"] + " (the default: 1 with external charge points)")
     ] = None,
     realtime: Annotated[bool, typer.Option(help="15 minutes per step, until stopped")] = False,
-    router_port: Annotated[int, typer.Option(help="zenoh router port on 127.0.0.1")] = 7447,
-    http_port: Annotated[int, typer.Option(help="status API port on 127.0.0.1")] = 8000,
-    certs: Annotated[
-        Path | None, typer.Option(help="folder of python -m services.certs; default: a fresh set in <out>/certs")
-    ] = None,
-    insecure: Annotated[bool, typer.Option(help="plain TCP, no certificates, no access control (development)")] = False,
+    router_port: Annotated[int, typer.Option(help=HELP["router_port"])] = DEFAULT.router_port,
+    http_port: Annotated[int, typer.Option(help=HELP["http_port"])] = DEFAULT.http_port,
+    certs: Annotated[Path | None, typer.Option(help=HELP["certs"])] = DEFAULT.certs,
+    insecure: Annotated[bool, typer.Option(help=HELP["insecure"])] = DEFAULT.insecure,
     feed_metrics_port: Annotated[int, typer.Option(help="DSO feed /metrics on 127.0.0.1 (0: none)")] = 9101,
     simulator_metrics_port: Annotated[int, typer.Option(help="simulator /metrics on 127.0.0.1 (0: none)")] = 9102,
-    chargers_via: Annotated[
-        str, typer.Option(help="ocpp: through the CSMS gateway to OCPP charge points; zenoh: setpoints direct")
-    ] = "ocpp",
-    csms_port: Annotated[int, typer.Option(help="CSMS gateway (OCPP websocket) port on 127.0.0.1")] = 9000,
+    chargers_via: Annotated[ChargersVia, typer.Option(help=HELP["chargers_via"])] = DEFAULT.chargers_via,
+    csms_port: Annotated[int, typer.Option(help=HELP["csms_port"])] = DEFAULT.csms_port,
     csms_metrics_port: Annotated[int, typer.Option(help="CSMS gateway /metrics on 127.0.0.1 (0: none)")] = 9103,
-    external_charge_points: Annotated[
-        str, typer.Option(help="charger ids (as in the setpoints) left to real charge points, e.g. 3,7 (ocpp)")
-    ] = "",
-    fleet: Annotated[
-        str, typer.Option(help="homogeneous (the paper's EVs) or mixed (EV2Gym's V2G models, each its own limits)")
-    ] = "homogeneous",
-    ocpp_versions: Annotated[
-        str, typer.Option(help="OCPP versions of the emulated charge points, dealt out in turn: e.g. 1.6,2.0.1,2.1")
-    ] = "2.1",
+    external_charge_points: Annotated[str, typer.Option(help=HELP["external_charge_points"])] = joined(
+        DEFAULT.external_charge_points
+    ),
+    fleet: Annotated[str, typer.Option(help=HELP["fleet"])] = DEFAULT.fleet,
+    ocpp_versions: Annotated[str, typer.Option(help=HELP["ocpp_versions"])] = joined(DEFAULT.ocpp_versions),
     restart_budget: Annotated[
         int, typer.Option(help="restarts per service and day before a crash ends the stack (0: the first one does)")
     ] = 10,
     supervisor_metrics_port: Annotated[
         int, typer.Option(help="the supervisor's /metrics (v2g_service_restarts_total) on 127.0.0.1 (0: none)")
     ] = 9104,
-    database_url: Annotated[
-        str | None,
-        typer.Option(
-            help="the records database: postgresql+psycopg://USER@HOST/DB or sqlite:///PATH; default: a fresh "
-            "<out>/records.sqlite per run"
-        ),
-    ] = None,
-    records: Annotated[bool, typer.Option(help="keep the system of record (/sessions, /decisions)")] = True,
-    shield: Annotated[
-        bool, typer.Option(help="project the policy's setpoints onto the voltage band at every step (the shield)")
-    ] = True,
+    database_url: Annotated[str | None, typer.Option(help=HELP["database_url"])] = DEFAULT.database_url,
+    records: Annotated[bool, typer.Option(help=HELP["records"])] = DEFAULT.records,
+    shield: Annotated[bool, typer.Option(help=HELP["shield"])] = DEFAULT.shield,
     external_wait_s: Annotated[
         float, typer.Option(help="how long the day waits for the external charge points to connect")
     ] = 120.0,
 ) -> None:
-    if chargers_via not in ("ocpp", "zenoh"):
-        raise typer.BadParameter(f"--chargers-via must be ocpp or zenoh, got {chargers_via!r}")
     if fleet not in ("homogeneous", "mixed"):
         raise typer.BadParameter(f"--fleet must be homogeneous or mixed, got {fleet!r}")
     external = parse_chargers(external_charge_points)
     versions = tuple(part.strip() for part in ocpp_versions.split(",") if part.strip())
     if not versions or not set(versions) <= {"1.6", "2.0.1", "2.1"}:
         raise typer.BadParameter(f"--ocpp-versions takes some of 1.6, 2.0.1, 2.1, got {ocpp_versions!r}")
-    if external and chargers_via != "ocpp":
+    if external and chargers_via is not ChargersVia.OCPP:
         raise typer.BadParameter("--external-charge-points needs --chargers-via ocpp")
     if external and csms_metrics_port == 0:
         raise typer.BadParameter("--external-charge-points needs the CSMS's /metrics (--csms-metrics-port)")
     # Hardware in the loop needs time to answer: a second per step unless told otherwise (the day takes 96 s).
-    pace = step_seconds if step_seconds is not None else (EXTERNAL_STEP_SECONDS if external else 0.0)
+    pace = step_seconds if step_seconds is not None else (EXTERNAL_STEP_SECONDS if external else DEFAULT.step_seconds)
     config = StackConfig(
         out=out,
         feeder=feeder,
@@ -239,7 +230,7 @@ def main(
         policy=policy,
         checkpoint=checkpoint,
         step_seconds=REAL_TIME_STEP_SECONDS if realtime else pace,
-        days=0 if realtime else 1,
+        days=0 if realtime else DEFAULT.days,
         router_port=router_port,
         http_port=http_port,
         certs=certs,
@@ -254,7 +245,7 @@ def main(
         database_url=database_url,
         extra={
             "dso_feed": {"metrics_port": feed_metrics_port},
-            "csms": {"metrics_port": csms_metrics_port} if chargers_via == "ocpp" else {},
+            "csms": {"metrics_port": csms_metrics_port} if chargers_via is ChargersVia.OCPP else {},
             "simulator": {"metrics_port": simulator_metrics_port} | ({"setpoint_timeout_s": 60} if realtime else {}),
             "cpo_agent": {"feed_timeout_s": 30} if realtime else {},
         },
@@ -274,7 +265,7 @@ def main(
                 typer.echo(f"WARNING: {INSECURE_WARNING}", err=True)
             link = "plain TCP (insecure)" if insecure else f"mutual TLS, certificates in {stack.config.certs}"
             print(f"stack up ({link}); dashboard {stack.url('/')}, status API {stack.url('/status')}, logs in {out}")
-            if chargers_via == "ocpp":
+            if chargers_via is ChargersVia.OCPP:
                 csms = f"{stack.config.csms_url}/<charge point id>"
                 print(f"CSMS (OCPP 1.6/2.0.1/2.1) at {csms}, /metrics on :{csms_metrics_port}")
             started = time.monotonic()

@@ -9,6 +9,9 @@ service-specific fields by name, and the class validates the values and names th
 
 from __future__ import annotations
 
+import ast
+import inspect
+import itertools
 import json
 import os
 import shutil
@@ -16,6 +19,7 @@ import signal
 import socket
 import subprocess
 import sys
+import textwrap
 import time
 import urllib.error
 import urllib.request
@@ -31,6 +35,7 @@ from cpo_agent.csms.config import CsmsSettings
 from cpo_agent.service.config import AgentSettings
 from dso_feed.config import FeedSettings
 from services import certs, charge_points
+from services.keys import ChargersVia
 from services.records import connect, ensure_schema, sqlite_url
 from services.router import RouterSettings
 from services.settings import StackSettings
@@ -60,49 +65,98 @@ RESULT_FILES = (
 """What a stack run writes into its folder (removed when the next one starts there)."""
 
 
+DEMO_SCENARIO_INDEX = 1
+"""The scenario of a seed the stack replays unless told: a day with voltage stress (k = 1 of seed 1)."""
+
+
+def field_docs(cls: type) -> dict[str, str]:
+    """The docstring under each field of a class, one line each (the launcher's help is these)."""
+    tree = ast.parse(textwrap.dedent(inspect.getsource(cls)))
+    body = tree.body[0].body if isinstance(tree.body[0], ast.ClassDef) else []
+    docs = {}
+    for node, following in itertools.pairwise(body):
+        if (
+            isinstance(node, ast.AnnAssign)
+            and isinstance(node.target, ast.Name)
+            and isinstance(following, ast.Expr)
+            and isinstance(following.value, ast.Constant)
+            and isinstance(following.value.value, str)
+        ):
+            docs[node.target.id] = " ".join(following.value.value.split())
+    return docs
+
+
 class StackError(RuntimeError):
     """A service that did not start, or ended with an error."""
 
 
 @dataclass
 class StackConfig:
-    """One local stack. Fields named like a service setting are that setting (see the module doc)."""
+    """One local stack, declared once: the launcher's options and defaults are these fields (`stack.launch`).
+    Fields named like a service setting are that setting (see the module doc)."""
 
-    out: Path
-    """Logs, and the simulator's summary.json / power_kw.npy / vm_pu.npy."""
+    out: Path = Path("runs/demo")
+    """Logs, summary and plots (the simulator's summary.json / power_kw.npy / vm_pu.npy)."""
     feeder: str = "34bus"
+    """34bus or 123bus."""
     chargers: int = 150
+    """Charging ports of the site."""
     seed: int = 1
-    scenario_index: int = 0
+    """Scenario seed (the evaluation CLI's convention)."""
+    scenario_index: int | None = None
+    """Scenario k of the seed or of the scenario file; default: 1 of a seed (a day with voltage stress), 0 of a
+    file."""
     steps: int = 96
+    """Steps per day."""
     scenario_file: Path | None = None
+    """A frozen .npz replay instead of the seed."""
     policy: str = "pi_td3"
+    """Any step-by-step policy of the evaluation CLI."""
     checkpoint: Path | None = None
+    """A checkpoint instead of the shipped policy."""
     step_seconds: float = 0.0
+    """Wall seconds per step; 0 = as fast as possible."""
     days: int = 1
+    """Days to replay; 0 runs until stopped."""
     router_port: int = 7447
+    """Zenoh router port on 127.0.0.1."""
     http_port: int = 8000
+    """Status API and dashboard port on 127.0.0.1."""
     certs: Path | None = None
-    """Folder of `services.certs`; None: `LocalStack` issues a fresh set under ``out/certs``."""
+    """Folder of python -m services.certs; default: a fresh set in <out>/certs."""
     insecure: bool = False
     """Plain TCP, no certificates, no access control (development only)."""
-    chargers_via: str = "zenoh"
-    """zenoh: setpoints straight to the simulator; ocpp: through the CSMS gateway to emulated OCPP charge points."""
+    chargers_via: ChargersVia = ChargersVia.OCPP
+    """ocpp: through the CSMS gateway to OCPP charge points; zenoh: the agent's setpoints direct to the simulator."""
     csms_port: int = 9000
+    """CSMS gateway (OCPP websocket) port on 127.0.0.1."""
     external_charge_points: tuple[int, ...] = ()
-    """Chargers left to real charge points (ocpp): their credentials go to ``out/charge_points/<id>.json``."""
+    """Charger ids (as in the setpoints) left to real charge points, e.g. 3,7 (ocpp); their credentials go to
+    <out>/charge_points/<id>.json."""
     fleet: str = "homogeneous"
-    """EVs of the generated day: homogeneous or mixed (`simulator.physics.fleet.FLEETS`)."""
+    """EVs of the generated day: homogeneous (the paper's EVs) or mixed (EV2Gym's V2G models, each its own
+    limits; `simulator.physics.fleet.FLEETS`)."""
     ocpp_versions: tuple[str, ...] = ("2.1",)
     """OCPP versions of the emulated charge points (1.6, 2.0.1, 2.1), dealt out to the chargers in turn."""
     shield: bool = True
-    """The agent's voltage shield (`cpo_agent.algorithms.shield`) on the policy's setpoints."""
+    """Project the policy's setpoints onto the voltage band at every step (`cpo_agent.algorithms.shield`)."""
     records: bool = True
-    """Keep the system of record (`services.records`); off: no database, no /sessions."""
+    """Keep the system of record (`services.records`: /sessions, /decisions); off: no database."""
     database_url: str | None = None
-    """The records database; None: a fresh SQLite file per run at ``out/records.sqlite``."""
+    """The records database: postgresql+psycopg://USER@HOST/DB or sqlite:///PATH; default: a fresh
+    <out>/records.sqlite per run."""
     extra: dict[str, dict[str, Any]] = field(default_factory=dict)
     """More settings per service by field name: {"simulator": {"setpoint_timeout_s": 1}}."""
+
+    def __post_init__(self) -> None:
+        self.chargers_via = ChargersVia(self.chargers_via)  # "ocpp" as well as ChargersVia.OCPP
+
+    @property
+    def replay_index(self) -> int:
+        """The scenario the stack replays (`scenario_index` with its default resolved)."""
+        if self.scenario_index is not None:
+            return self.scenario_index
+        return 0 if self.scenario_file is not None else DEMO_SCENARIO_INDEX
 
     @property
     def router_endpoint(self) -> str:
@@ -128,7 +182,7 @@ class StackConfig:
     @property
     def services(self) -> tuple[str, ...]:
         """The services this stack runs, in start order."""
-        return tuple(s for s in START_ORDER if s != "csms" or self.chargers_via == "ocpp")
+        return tuple(s for s in START_ORDER if s != "csms" or self.chargers_via is ChargersVia.OCPP)
 
     def stack_settings(self) -> StackSettings:
         """The case the services replay, as they read it from their environment."""
@@ -167,8 +221,9 @@ class StackConfig:
             "charge_points": self.charge_points / "site.json",
             "database_url": self.records_url,
             "state_file": self.out / "simulator_state.json",
+            "scenario_index": self.replay_index,
         }
-        if self.chargers_via == "ocpp" and settings_class is CsmsSettings:
+        if self.chargers_via is ChargersVia.OCPP and settings_class is CsmsSettings:
             derived["clock_start"] = self.replay_start()
         if self.insecure:
             derived["certs"] = None
@@ -241,7 +296,7 @@ class LocalStack:
             fresh = config.out / "certs"
             shutil.rmtree(fresh, ignore_errors=True)  # a fresh CA and set per run: nothing of an older run is trusted
             config.certs = certs.issue(fresh).folder
-        if config.chargers_via == "ocpp":
+        if config.chargers_via is ChargersVia.OCPP:
             ca_file = None if config.insecure or config.certs is None else certs.CertificateSet(config.certs).ocpp_ca
             charge_points.issue(
                 config.charge_points,

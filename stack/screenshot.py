@@ -13,6 +13,7 @@ from typing import Annotated
 
 import typer
 
+from services.keys import ChargersVia
 from stack.browser import HeadlessChromium
 from stack.local import LocalStack, StackConfig
 
@@ -32,7 +33,7 @@ def main(
     with tempfile.TemporaryDirectory() as work:
         config = StackConfig(
             out=Path(work), scenario_index=1, step_seconds=step_seconds, http_port=http_port, router_port=router_port,
-            chargers_via="ocpp", csms_port=csms_port,
+            chargers_via=ChargersVia.OCPP, csms_port=csms_port,
         )  # fmt: skip
         with LocalStack(config) as stack, HeadlessChromium() as browser:
             stack.start_all()

@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import ClassVar, Literal
+from typing import ClassVar
 
 from pydantic import Field
 from pydantic_settings import SettingsConfigDict
 
+from services.keys import ChargersVia
 from services.settings import StackSettings
 
 
@@ -34,5 +35,5 @@ class AgentSettings(StackSettings):
     database_url: str | None = None
     """The system of record (`services.records`): sqlite:///PATH or postgresql+psycopg://USER@HOST/DB; None:
     records off (no /sessions). The launcher sets <out>/records.sqlite (or --database-url)."""
-    chargers_via: Literal["zenoh", "ocpp"] = "zenoh"
+    chargers_via: ChargersVia = ChargersVia.ZENOH
     """Where the fleet telemetry comes from: the simulator's chargers (zenoh) or the CSMS gateway (ocpp)."""

@@ -15,7 +15,7 @@ from cpo_agent.algorithms import registry
 from cpo_agent.algorithms.policies import is_planner
 from services import codec
 from services.codec import MessageError
-from services.keys import Keys, payload_limit_bytes
+from services.keys import ChargersVia, Keys, payload_limit_bytes
 from services.lifecycle import require_free_port, run_service
 from services.records import Records, RecordWriter, connect, ensure_schema
 from services.schemas import Topology
@@ -93,9 +93,9 @@ def resume(controller: Controller, records: Records) -> None:
     with controller.lock:
         controller.resumed_from = {"epoch": last["epoch"], "step": last["step"], "time": last["time"]}
         controller.last_decided_step = int(last["step"])
-        controller.modes.update(d["mode"] for d in recorded)
-        for d in recorded[-controller.history.maxlen if controller.history.maxlen else 0 :]:
-            controller.history.append({
+        controller.stats.modes.update(d["mode"] for d in recorded)
+        for d in recorded[-controller.stats.history.maxlen if controller.stats.history.maxlen else 0 :]:
+            controller.stats.history.append({
                 "epoch": d["epoch"], "step": d["step"], "time": d["time"], "mode": d["mode"],
                 "charge_kw": d["charge_kw"], "discharge_kw": d["discharge_kw"],
                 "vm_min_pu": d["vm_min_pu_measured"], "vm_max_pu": d["vm_max_pu_measured"],
@@ -143,9 +143,9 @@ def serve(settings: AgentSettings, stop: threading.Event, writer: RecordWriter |
         )
     )
     with settings.open_session() as session:
-        controller.transport_drops = session.dropped
+        controller.gate.transport_drops = session.dropped
         limit = payload_limit_bytes(controller.feeder.n_buses, settings.chargers)
-        for key in (keys.feed_step, controller.fleet_key, keys.voltages, keys.topology):
+        for key in (keys.feed_step, controller.gate.fleet_key, keys.voltages, keys.topology):
             session.subscribe(key, max_bytes=limit)
         session.declare(keys.setpoints)
         verify_topology(session, controller, settings, stop)
@@ -153,7 +153,9 @@ def serve(settings: AgentSettings, stop: threading.Event, writer: RecordWriter |
         http.start()
         session.announce(keys.alive("cpo_agent"))
         setpoints_size = 24 * settings.chargers + 256
-        steered = "csms" if settings.chargers_via == "ocpp" else "simulator"  # who subscribes to the setpoints
+        steered = (
+            "csms" if settings.chargers_via is ChargersVia.OCPP else "simulator"
+        )  # who subscribes to the setpoints
         session.warm_when_alive(keys.setpoints, token=keys.alive(steered), size=setpoints_size, stop=stop)
         watch = threading.Thread(
             target=watch_charger_link, args=(session, controller, keys.alive(steered), stop), daemon=True

@@ -10,7 +10,8 @@ from prometheus_client import CollectorRegistry
 from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, HistogramMetricFamily, Metric
 from prometheus_client.registry import Collector
 
-from .controller import DECISION_BUCKETS_S, Controller
+from .controller import Controller
+from .statistics import DECISION_BUCKETS_S
 
 MODES = ("normal", "stale_feed", "safe_fallback", "grid_safe")
 
@@ -25,10 +26,10 @@ class AgentCollector(Collector):
         c = self.controller
         status = c.status(time.monotonic())
         with c.lock:
-            counts = c.decision_counts.copy()
-            seconds_sum = c.decision_seconds_sum
-            charged, discharged = c.energy_charged_kwh, c.energy_discharged_kwh
-            voltages, fleet = c.last_voltages, c.last_fleet
+            counts = c.stats.decision_counts.copy()
+            seconds_sum = c.stats.decision_seconds_sum
+            charged, discharged = c.stats.energy_charged_kwh, c.stats.energy_discharged_kwh
+            voltages, fleet = c.gate.last_voltages, c.gate.last_fleet
         decisions = CounterMetricFamily("v2g_decisions", "Decisions taken per mode.", labels=["mode"])
         for mode in sorted(set(MODES) | set(status.decisions)):
             decisions.add_metric([mode], status.decisions.get(mode, 0))

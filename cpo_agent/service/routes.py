@@ -90,8 +90,8 @@ def snapshot(controller: Controller) -> dict[str, Any]:
     """What the dashboard shows, as one JSON-able document."""
     status = controller.status(time.monotonic())
     with controller.lock:
-        voltages = controller.last_voltages
-        history = [dict(record) for record in controller.history]
+        voltages = controller.gate.last_voltages
+        history = [dict(record) for record in controller.stats.history]
     return {
         **status.model_dump(include={"step", "mode", "decisions", "rejected", "rejected_total", "topology_change"}),
         "shield": None if status.shield is None else status.shield.model_dump(),
@@ -149,7 +149,7 @@ def build_app(
     @router.get("/health")
     def health() -> Health:
         reasons = []
-        if controller.charger_link is False:
+        if controller.gate.charger_link is False:
             reasons.append("chargers_unreachable")
         if writer is not None and not writer.healthy:
             reasons.append("records_unavailable")
@@ -206,7 +206,7 @@ def build_app(
 
     def charger_states() -> list[ChargerState]:
         with controller.lock:
-            fleet, latest = controller.last_fleet, controller.latest
+            fleet, latest = controller.gate.last_fleet, controller.latest
         if fleet is None:
             raise HTTPException(status_code=404, detail="no fleet telemetry received yet from the simulator")
         power = dict(zip(latest.charger_ids, latest.power_kw, strict=True)) if latest is not None else {}
@@ -240,7 +240,7 @@ def build_app(
     @router.get("/voltages/latest", responses={404: {"description": "No voltages measured yet."}})
     def latest_voltages() -> VoltagesLatest:
         with controller.lock:
-            voltages = controller.last_voltages
+            voltages = controller.gate.last_voltages
         if voltages is None:
             raise HTTPException(status_code=404, detail="no voltages measured yet: no step has been applied")
         return VoltagesLatest(
@@ -256,7 +256,7 @@ def build_app(
     @router.get("/feed/latest", responses={404: {"description": "No DSO feed yet."}})
     def latest_feed() -> FeedLatest:
         with controller.lock:
-            feed = controller.last_feed
+            feed = controller.gate.last_feed
         if feed is None:
             raise HTTPException(status_code=404, detail="no DSO feed received yet")
         return FeedLatest(

@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import ClassVar, Literal
+from typing import ClassVar
 
 from pydantic import Field
 from pydantic_settings import SettingsConfigDict
 
+from services.keys import ChargersVia
 from services.settings import StackSettings
 
 
@@ -35,7 +36,7 @@ class SimSettings(StackSettings):
     summary_dir: Path | None = None
     """Where to write summary.json (metrics, counters) and power_kw.npy (applied setpoints) at the end."""
 
-    chargers_via: Literal["zenoh", "ocpp"] = "zenoh"
+    chargers_via: ChargersVia = ChargersVia.ZENOH
     """zenoh: the agent's setpoints reach the chargers directly; ocpp: through the CSMS gateway, to one emulated
     OCPP charge point per charger."""
     csms_url: str = "wss://127.0.0.1:9000/ocpp"

@@ -139,7 +139,7 @@ def test_metrics_have_their_types_and_labels_and_agree_with_status(agent):
     assert samples("v2g_bus_voltage_min_pu", "")[()] == pytest.approx(latest["min_pu"])
     applied = sum(power[power > 0].sum() for power in day.applied) * 0.25
     assert samples("v2g_energy_charged_kwh")[()] == pytest.approx(applied)  # the agent's tally is the world's
-    assert samples("v2g_evs_connected", "")[()] == int(controller.last_fleet.present.sum())
+    assert samples("v2g_evs_connected", "")[()] == int(controller.gate.last_fleet.present.sum())
 
 
 def test_rest_resources_and_their_404s(agent):

@@ -3,6 +3,7 @@ the controller's checks, fallbacks and state assembly."""
 
 import time
 from datetime import UTC, datetime
+from types import SimpleNamespace
 
 import numpy as np
 import orjson
@@ -200,12 +201,42 @@ def test_safe_fallback_charges_flat_to_each_departure_target(source, world):
     while not world.telemetry().present.any():
         world.apply(None)
     telemetry = world.telemetry()
-    power = controller.setpoints_kw(telemetry, None)
+    from cpo_agent.service.decision import setpoints_kw
+
+    power, predicted = setpoints_kw(telemetry, None, physics=controller.physics.of(telemetry), policy=controller.policy)
+    assert predicted is None  # no feed: nothing for the shield to predict with
     present = telemetry.present.astype(bool)
     assert (power[~present] == 0).all() and (power >= 0).all()
     need = (telemetry.desired_energy_kwh - telemetry.energy_kwh) / (0.25 * np.maximum(telemetry.steps_left, 1))
     expected = np.clip(need, 0, telemetry.max_charge_kw)
     assert np.allclose(power[present], expected[present])
+
+
+FEED_CASES = [
+    # (feed of the step in, last feed's step, topology changed) -> (which feed, mode)
+    ((True, 5, False), ("own", "normal")),
+    ((False, 5, False), ("last", "stale_feed")),  # one step old
+    ((False, 2, False), ("last", "stale_feed")),  # max_feed_age_steps old
+    ((False, 1, False), (None, "safe_fallback")),  # older than that
+    ((False, None, False), (None, "safe_fallback")),  # no feed ever
+    ((False, 7, False), (None, "safe_fallback")),  # a last feed ahead of the fleet is not this step's
+    ((True, 6, True), (None, "grid_safe")),  # the grid is not the policy's: no feed is trusted
+]
+
+
+@pytest.mark.parametrize(("case", "expected"), FEED_CASES)
+def test_a_steps_feed_and_mode_follow_the_fallback_rules(source, case, expected):
+    from cpo_agent.service.decision import choose_feed
+
+    own_in, last_step, topology_changed = case
+    fleet = SimpleNamespace(epoch=EPOCH, step=6)
+    own = feed_message(source, 6, EPOCH) if own_in else None
+    last = feed_message(source, last_step, EPOCH) if last_step is not None else None
+    feed, mode = choose_feed(
+        fleet, own, last, max_feed_age_steps=4, topology_change="lines [3] differ" if topology_changed else None
+    )
+    assert mode == expected[1]
+    assert feed is {"own": own, "last": last, None: None}[expected[0]]
 
 
 def test_controller_counts_duplicates_out_of_order_and_foreign_messages(source, world):
@@ -228,12 +259,12 @@ def test_controller_counts_duplicates_out_of_order_and_foreign_messages(source, 
     assert rejected[KEYS.fleet] == {"unknown_charger": 1, "duplicate": 1}
     assert rejected[KEYS.voltages] == {"malformed": 1}
     assert rejected[KEYS.topology] == {"wrong_feeder": 1}
-    assert controller.pending is not None and controller.pending.step == 0
+    assert controller.gate.pending is not None and controller.gate.pending.step == 0
 
 
 def test_agent_state_matches_the_environment_observation(source, world):
     """The observation assembled from messages equals the environment's, bit for bit, step after step."""
-    from cpo_agent.service.controller import exogenous
+    from cpo_agent.service.decision import exogenous
 
     env = ChargingEnv(source.feeder, n_chargers=CHARGERS)
     observation = env.reset([source.day(0)])
@@ -241,7 +272,7 @@ def test_agent_state_matches_the_environment_observation(source, world):
     for step in range(source.n_steps):
         telemetry = codec.decode(codec.encode(world.telemetry()), FleetTelemetry)
         feed = codec.decode(codec.encode(feed_message(source, step, EPOCH)), FeedStep)
-        physics = controller.physics(telemetry)
+        physics = controller.physics.of(telemetry)
         energy = torch.as_tensor(telemetry.energy_kwh)[None, :]
         assembled = physics.observe(energy, exogenous(telemetry, feed, source.feeder.n_buses))
         assert torch.equal(assembled, observation), step
@@ -366,16 +397,16 @@ def test_controller_rejects_forged_steps_and_follows_a_new_replay(source, world)
     for message in forged:
         controller.receive(received(KEYS.fleet, codec.encode(message)))
     controller.receive(received(KEYS.feed_step, codec.encode(feed_message(source, 10**9, EPOCH))))
-    assert controller.rejected[KEYS.fleet] == {"implausible_step": 2}
-    assert controller.rejected[KEYS.feed_step] == {"implausible_step": 1}
-    assert controller.fleet_window.last == 0  # the forged steps moved nothing
+    assert controller.gate.rejected[KEYS.fleet] == {"implausible_step": 2}
+    assert controller.gate.rejected[KEYS.feed_step] == {"implausible_step": 1}
+    assert controller.gate.fleet_window.last == 0  # the forged steps moved nothing
     controller.decide()
     restarted = telemetry.model_copy(update={"epoch": "replay-2"})
     controller.receive(received(KEYS.feed_step, codec.encode(feed_message(source, 0, "replay-2"))))
     controller.receive(received(KEYS.fleet, codec.encode(restarted)))
     assert controller.ready(time.monotonic()) and controller.decide().mode == "normal"
     controller.receive(received(KEYS.fleet, codec.encode(telemetry.model_copy(update={"step": 1}))))
-    assert controller.rejected[KEYS.fleet]["stale_epoch"] == 1
+    assert controller.gate.rejected[KEYS.fleet]["stale_epoch"] == 1
 
 
 def test_a_topology_change_puts_the_agent_in_grid_safe_mode_until_it_is_undone(source, world):
@@ -412,7 +443,7 @@ def test_a_flooded_key_drops_its_own_oldest_samples_and_delays_no_other():
 def test_at_start_the_dsos_topology_must_be_the_policys_feeder(source):
     controller = make_controller(source)
     controller.verify_topology(topology_message(source.feeder))
-    assert controller.topology_verified
+    assert controller.gate.topology_verified
     feeder = source.feeder
     switched = topology_message(feeder).model_copy(update={"x_ohm": [float(x) * 3 for x in feeder.x_ohm]})
     for wrong, detail in ((topology_message(feeders.load("123bus")), "another feeder"), (switched, "differ")):

@@ -132,3 +132,32 @@ def test_the_ocpp_benchmark_survives_a_day_too_short_for_any_ev(tmp_path):
     ]
     assert all(r["steered_steps"] == 0 and r["p99_ms"] is None for r in rows)
     assert "use --steps 40 or more" in result.stdout
+
+
+def test_the_launchers_options_are_the_stack_config_declared_once():
+    """Every `StackConfig` field is a launcher option of the same name, default and help: one declaration."""
+    import dataclasses
+
+    import typer.main
+
+    from stack import launch
+    from stack.local import StackConfig, field_docs
+
+    options = {p.name: p for p in typer.main.get_command(launch.app).params}
+    docs = field_docs(StackConfig)
+    demo = StackConfig()
+    for field in dataclasses.fields(StackConfig):
+        if field.name == "extra":  # per-service settings by name: the launcher fills it from its own options
+            continue
+        if field.name == "days":  # one day, or --realtime: until stopped (days=0)
+            assert "days" not in options and demo.days == 1 and "realtime" in options
+            continue
+        assert field.name in options, f"--{field.name.replace('_', '-')} is missing"
+        assert docs[field.name] in (options[field.name].help or ""), field.name
+        default, value = options[field.name].default, getattr(demo, field.name)
+        if field.name == "step_seconds":  # None: the stack's default, or 1 s with external charge points
+            assert default is None and value == 0.0
+        elif isinstance(value, tuple):
+            assert default == ",".join(map(str, value)), field.name
+        else:
+            assert default == value, (field.name, default, value)

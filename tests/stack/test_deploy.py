@@ -131,16 +131,14 @@ def test_the_containers_user_is_the_one_the_docs_issue_the_secrets_for(compose):
 
 
 def test_compose_replays_the_demos_day(compose):
-    """The feed and the simulator replay the same scenario as `make demo` (the launcher's defaults)."""
-    import inspect
+    """The feed and the simulator replay the same scenario as `make demo` (the stack's declared defaults)."""
+    from stack.local import StackConfig
 
-    from stack import launch
-
-    defaults = {name: p.default for name, p in inspect.signature(launch.main).parameters.items()}
+    demo = StackConfig()
     for service, prefix in (("dso_feed", "DSO_FEED_"), ("simulator", "SIM_")):
         environment = compose[service]["environment"]
-        assert int(environment[f"{prefix}SEED"]) == defaults["seed"]
-        assert int(environment[f"{prefix}SCENARIO_INDEX"]) == defaults["scenario_index"]
+        assert int(environment[f"{prefix}SEED"]) == demo.seed
+        assert int(environment[f"{prefix}SCENARIO_INDEX"]) == demo.replay_index
 
 
 def test_owner_hands_the_issued_files_to_a_uid_and_keeps_their_modes(tmp_path):

@@ -41,6 +41,8 @@ def replay(tmp_path_factory):
 
 
 def stack_config(tmp_path, replay_path, **options):
+    """The replay's stack; the chargers on the direct zenoh path unless a test asks for OCPP."""
+    options.setdefault("chargers_via", "zenoh")
     return StackConfig(
         out=tmp_path / "stack", scenario_file=replay_path, router_port=free_port(), http_port=free_port(), **options
     )

@@ -1,0 +1,120 @@
+"""The agent's decision as functions of their inputs: which feed a step uses (and so its mode), the inputs of
+eq. (14), and the setpoints of a step (the policy, the shield, or the safe fallback's flat charging).
+
+Fallback when the feed is late or missing (the step never waits longer than ``feed_timeout_s`` for it):
+  - ``stale_feed``: the last feed is at most ``max_feed_age_steps`` old; the policy acts on it with the fleet's
+    current state and time (loads and prices change slowly over an hour);
+  - ``safe_fallback``: no usable feed; every EV charges at the flat rate that reaches its departure target
+    exactly (no V2G), the least grid impact that still keeps every user's target.
+  - ``grid_safe``: the DSO's topology changed at runtime (a switching operation), so the policy's feeder is not
+    the grid any more; the safe fallback's flat charging until the topology is the policy's again or a policy
+    for the new one is loaded (restart with it).
+Setpoints are always clipped to charger and battery limits by the same code as the environment.
+"""
+
+from __future__ import annotations
+
+from dataclasses import fields
+
+import numpy as np
+import torch
+
+from cpo_agent.algorithms.policies import Policy
+from cpo_agent.algorithms.shield import VoltageShield
+from services.schemas import FeedStep, FleetTelemetry, Mode
+from simulator.physics.dynamics import ChargingPhysics, Exogenous, exogenous_values
+from simulator.physics.feeders import Feeder
+from simulator.physics.fleet import EVParameters
+
+__all__ = ["PhysicsCache", "choose_feed", "exogenous", "setpoints_kw"]
+
+
+def choose_feed(
+    fleet: FleetTelemetry,
+    feed: FeedStep | None,
+    last_feed: FeedStep | None,
+    *,
+    max_feed_age_steps: int,
+    topology_change: str | None,
+) -> tuple[FeedStep | None, Mode]:
+    """The feed a step decides on and the mode that says why (``feed``: the step's own, None when not in)."""
+    if topology_change is not None:
+        return None, "grid_safe"
+    if feed is not None:
+        return feed, "normal"
+    usable = (
+        last_feed is not None
+        and last_feed.epoch == fleet.epoch
+        and 0 <= fleet.step - last_feed.step <= max_feed_age_steps
+    )
+    return (last_feed, "stale_feed") if usable else (None, "safe_fallback")
+
+
+class PhysicsCache:
+    """One `ChargingPhysics` per EV type and step length the telemetry announces (built once, then reused)."""
+
+    def __init__(self, feeder: Feeder, charger_bus: np.ndarray) -> None:
+        self.feeder, self.charger_bus = feeder, charger_bus
+        self._physics: dict[tuple[EVParameters, int], ChargingPhysics] = {}
+
+    def of(self, fleet: FleetTelemetry) -> ChargingPhysics:
+        ev = EVParameters(**{field.name: getattr(fleet, field.name) for field in fields(EVParameters)})
+        key = (ev, fleet.step_minutes)
+        if key not in self._physics:
+            self._physics[key] = ChargingPhysics(self.feeder, self.charger_bus, ev=ev, step_minutes=fleet.step_minutes)
+        return self._physics[key]
+
+
+def setpoints_kw(
+    fleet: FleetTelemetry,
+    feed: FeedStep | None,
+    *,
+    physics: ChargingPhysics,
+    policy: Policy,
+    shield: VoltageShield | None = None,
+) -> tuple[np.ndarray, np.ndarray | None]:
+    """The step's setpoints [kW] and, with the shield, the exact |V| [p.u.] of them it solved (else None).
+
+    Without a feed: flat charging to each EV's departure target (no V2G); with one: the policy's action on the
+    observation of eq. (14), clipped to the limits, then projected by the shield when one is given."""
+    energy = torch.as_tensor(fleet.energy_kwh, dtype=torch.float64)[None, :]
+    exo = exogenous(fleet, feed, physics.feeder.n_buses)
+    if feed is None:
+        ev = physics.ev
+        steps = exo.steps_left.clamp(min=1.0)
+        share = ev.desired_energy_kwh / ev.capacity_kwh
+        desired = share * (exo.capacity_kwh if exo.capacity_kwh is not None else ev.capacity_kwh)
+        flat = (desired - energy).clamp(min=0.0) / (ev.efficiency * physics.dt_h * steps)
+        power, _ = physics.apply_setpoints(energy, flat, exo)
+        return power[0].numpy(), None
+    action = policy.act(physics.observe(energy, exo))
+    power, _ = physics.apply_action(energy, action.clamp(-1.0, 1.0), exo)
+    if shield is None:
+        return power[0].numpy(), None
+    power = shield.project(energy, power, exo)
+    assert shield.last_vm_pu is not None
+    return power[0].numpy(), shield.last_vm_pu[0]
+
+
+def exogenous(fleet: FleetTelemetry, feed: FeedStep | None, n_buses: int) -> Exogenous:
+    """The inputs of eq. (14) for a batch of one, by the environment's own definition
+    (`simulator.physics.dynamics.exogenous_values`); without a feed, no load and no price."""
+    zeros = np.zeros((1, n_buses))
+    per_ev = {}
+    if fleet.ev_capacity_kwh is not None:  # a mixed fleet: each EV's battery and limits, as the environment's
+        assert fleet.ev_max_charge_kw is not None and fleet.ev_max_discharge_kw is not None
+        per_ev = {"capacity_kwh": fleet.ev_capacity_kwh[None, :], "max_charge_kw": fleet.ev_max_charge_kw[None, :],
+                  "max_discharge_kw": fleet.ev_max_discharge_kw[None, :]}  # fmt: skip
+    values = exogenous_values(
+        hours=np.array([fleet.time.hour + fleet.time.minute / 60.0]),
+        price_charge_eur_mwh=np.array([feed.price_charge_eur_mwh if feed else 0.0]),
+        price_discharge_eur_mwh=np.array([feed.price_discharge_eur_mwh if feed else 0.0]),
+        net_load_kw=(feed.load_kw - feed.pv_kw)[None, :] if feed else zeros,
+        load_kvar=feed.load_kvar[None, :] if feed else zeros,
+        present=fleet.present[None, :],
+        steps_left=fleet.steps_left[None, :],
+        arriving=np.zeros((1, fleet.present.size)),
+        arrival_energy=np.zeros((1, fleet.present.size)),
+        **per_ev,
+    )
+    return Exogenous(**{name: torch.as_tensor(value, dtype=torch.float64) for name, value in values.items()})

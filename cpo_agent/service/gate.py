@@ -1,0 +1,212 @@
+"""The agent's input gate: every message is checked here and only what passes is kept (no policy, no counters
+of decisions). Each stream's steps are judged by `services.streams.StepWindow` (fleet telemetry on its own,
+feed and voltages around the fleet's step), so a forged far-future or far-past step is rejected without moving
+anything; the DSO's topology is compared with the policy's feeder; the charger link's liveliness is tracked."""
+
+from __future__ import annotations
+
+import logging
+from collections import Counter
+from dataclasses import dataclass
+
+import numpy as np
+
+from services import codec
+from services.keys import Keys
+from services.schemas import FeedStep, FleetTelemetry, Topology, Voltages
+from services.streams import PAST_STEPS, StepWindow
+from services.zenoh_session import Received
+from simulator.physics.feeders import Feeder
+from simulator.physics.fleet import charger_buses
+
+log = logging.getLogger("cpo_agent")
+
+
+@dataclass(frozen=True)
+class Limits:
+    feed_timeout_s: float
+    """How long a step waits for its DSO feed data once the fleet telemetry is in."""
+    max_feed_age_steps: int
+    """Up to this many steps old, the last feed stands in for a missing one."""
+
+
+class InputGate:
+    """What the agent accepted from its four inputs (feed, fleet telemetry, voltages, topology); not locked
+    itself (the controller holds its lock around every call)."""
+
+    def __init__(self, *, keys: Keys, feeder: Feeder, n_chargers: int, limits: Limits, fleet_key: str) -> None:
+        self.keys, self.feeder, self.n_chargers, self.limits = keys, feeder, n_chargers, limits
+        self.fleet_key = fleet_key
+        """Where the fleet telemetry comes from: the simulator (zenoh path) or the CSMS gateway (OCPP path)."""
+        self.charger_ids = np.arange(n_chargers)
+        self.charger_bus = charger_buses(feeder, n_chargers)
+        self.feeds: dict[tuple[str, int], FeedStep] = {}
+        self.last_feed: FeedStep | None = None
+        self.pending: FleetTelemetry | None = None
+        """The fleet telemetry of the step to decide next (None: nothing to decide)."""
+        self.pending_deadline = 0.0
+        # The fleet telemetry follows the simulated clock; the feed and the voltages are judged around it.
+        self.fleet_window, self.feed_window, self.voltage_window = StepWindow(), StepWindow(), StepWindow()
+        self.rejected: dict[str, Counter[str]] = {}
+        self.transport_drops: dict[str, Counter[str]] = {}
+        """Samples the zenoh session dropped per key (full inbox, oversize), merged into the status."""
+        self.last_seen: dict[str, float] = {}
+        self.last_fleet: FleetTelemetry | None = None
+        self.last_voltages: Voltages | None = None
+        self.topology_verified = False
+        self.topology_change: str | None = None
+        """Why the DSO's current topology is not the policy's (a switching operation), or None."""
+        self.charger_link: bool | None = None
+        """Whether the service that reaches the chargers (CSMS or simulator) is alive (its liveliness token); None
+        until the first look (at start it may not be up yet: that is no outage)."""
+        self.charger_link_outages = 0
+
+    def receive(self, received: Received) -> Voltages | None:
+        """Check one sample and keep it if it passes (a rejection is counted and logged); the accepted voltages
+        are returned for the statistics."""
+        handlers = {
+            self.keys.feed_step: self._on_feed,
+            self.fleet_key: self._on_fleet,
+            self.keys.voltages: self._on_voltages,
+            self.keys.topology: self._on_topology,
+        }
+        handler = handlers.get(received.key)
+        if handler is None:
+            return None
+        try:
+            return handler(received)
+        except codec.MessageError as exc:
+            self.rejected.setdefault(received.key, Counter())[exc.reason] += 1
+            log.warning("rejected message on %s: %s", received.key, exc)
+            return None
+
+    def rejections(self) -> dict[str, Counter[str]]:
+        """Rejected messages per key and reason, the transport's drops included."""
+        rejected = {key: Counter(counts) for key, counts in self.rejected.items()}
+        for key, counts in list(self.transport_drops.items()):
+            rejected.setdefault(key, Counter()).update(counts)
+        return rejected
+
+    def _on_feed(self, received: Received) -> None:
+        feed = codec.decode(received.payload, FeedStep)
+        if feed.feeder != self.feeder.name or feed.load_kw.size != self.feeder.n_buses:
+            raise codec.MessageError("wrong_shape", f"feed for {feed.feeder} with {feed.load_kw.size} buses")
+        # Judged around the fleet telemetry's clock; while the chargers are unreachable no fleet comes, so the
+        # feed (the simulated clock's other voice) is judged on its own and paces the outage's decisions.
+        reason = self.feed_window.check(
+            feed.epoch, feed.step, around=self.fleet_window if self.charger_link is not False else None
+        )
+        if reason is not None:
+            raise codec.MessageError(
+                reason, f"feed step {feed.step} of {feed.epoch} (fleet at {self.fleet_window.last})"
+            )
+        self.feeds[(feed.epoch, feed.step)] = feed
+        self.last_feed = feed
+        self.last_seen["feed"] = received.at
+        # A feed older than the window can never be accepted again, nor used: keep only the window's.
+        for old in [key for key in self.feeds if key[0] != feed.epoch or key[1] < feed.step - PAST_STEPS]:
+            del self.feeds[old]
+
+    def _on_fleet(self, received: Received) -> None:
+        fleet = codec.decode(received.payload, FleetTelemetry)
+        if fleet.charger_ids.size != self.n_chargers or not np.array_equal(fleet.charger_ids, self.charger_ids):
+            unknown = sorted(set(fleet.charger_ids.tolist()) - set(self.charger_ids.tolist()))
+            raise codec.MessageError("unknown_charger", f"charger ids {unknown[:5]} are not this site's")
+        if not np.array_equal(fleet.charger_bus, self.charger_bus):
+            raise codec.MessageError("wrong_shape", "chargers sit on other buses than the policy was trained for")
+        reason = self.fleet_window.check(fleet.epoch, fleet.step)
+        if reason is not None:
+            raise codec.MessageError(reason, f"fleet step {fleet.step} of {fleet.epoch} after {self.fleet_window.last}")
+        if self.pending is not None:
+            log.warning(
+                "fleet step %d arrived before step %d was decided; dropping the older", fleet.step, self.pending.step
+            )
+        self.pending = fleet
+        self.last_fleet = fleet
+        self.pending_deadline = received.at + self.limits.feed_timeout_s
+        self.last_seen["fleet"] = received.at
+
+    def _on_voltages(self, received: Received) -> Voltages:
+        voltages = codec.decode(received.payload, Voltages)
+        reason = self.voltage_window.check(voltages.epoch, voltages.step, around=self.fleet_window)
+        if reason is not None:
+            raise codec.MessageError(reason, f"voltages of step {voltages.step} (fleet at {self.fleet_window.last})")
+        self.last_voltages = voltages
+        self.last_seen["voltages"] = received.at
+        return voltages
+
+    def _on_topology(self, received: Received) -> None:
+        topology = codec.decode(received.payload, Topology)
+        if topology.feeder != self.feeder.name:
+            raise codec.MessageError("wrong_feeder", f"topology of {topology.feeder} on {self.feeder.name}'s key")
+        self.last_seen["topology"] = received.at
+        change = self.topology_difference(topology)
+        if change != self.topology_change:
+            if change is None:
+                log.warning("the DSO's topology is the policy's again: back to normal decisions")
+            else:
+                log.warning("the DSO's topology changed (%s): grid_safe decisions until a fitting policy", change)
+        self.topology_change = change
+        self.topology_verified = change is None
+
+    def topology_difference(self, topology: Topology) -> str | None:
+        """What differs between the DSO's topology and the policy's feeder, or None."""
+        f = self.feeder
+        if topology.n_buses != f.n_buses or len(topology.line_from) != f.n_lines:
+            return (
+                f"{topology.n_buses} buses and {len(topology.line_from)} lines, the policy's {f.name} has "
+                f"{f.n_buses} and {f.n_lines}"
+            )
+        switched = np.flatnonzero(
+            (np.asarray(topology.line_from) != f.line_from) | (np.asarray(topology.line_to) != f.line_to)
+        )
+        changed = np.flatnonzero(~np.isclose(topology.r_ohm, f.r_ohm) | ~np.isclose(topology.x_ohm, f.x_ohm))
+        if switched.size or changed.size:
+            return f"lines {sorted({*switched.tolist(), *changed.tolist()})[:5]} differ from the policy's {f.name}"
+        return None
+
+    def verify_topology(self, topology: Topology) -> None:
+        """At start: the DSO's topology must be the policy's feeder (`MessageError` ends the service)."""
+        f = self.feeder
+        difference = "another feeder" if topology.feeder != f.name else self.topology_difference(topology)
+        if difference is not None:
+            raise codec.MessageError(
+                "wrong_topology", f"the DSO's {topology.feeder} is not the policy's {f.name}: {difference}"
+            )
+        self.topology_verified = True
+
+    def set_charger_link(self, alive: bool) -> bool:
+        """Take the charger link's liveliness; True when it changed after the first look (worth a log line)."""
+        if alive == self.charger_link:
+            return False
+        first, self.charger_link = self.charger_link is None, alive
+        if first:
+            return False
+        self.charger_link_outages += not alive
+        return True
+
+    def unreachable_feed(self, decided: tuple[str, int] | None) -> FeedStep | None:
+        """With the charger link down, the newest feed step not decided yet (the step to pace), else None;
+        ``decided``: the (epoch, step) of the last decision."""
+        if self.charger_link is not False or self.pending is not None or self.last_feed is None:
+            return None
+        last = self.last_feed
+        done = decided is not None and decided >= (last.epoch, last.step)
+        return None if done else last
+
+    def pending_ready(self, now: float) -> bool:
+        """Whether the pending step can be decided: its feed is in, or its wait for the feed is over."""
+        return self.pending is not None and (
+            (self.pending.epoch, self.pending.step) in self.feeds or now >= self.pending_deadline
+        )
+
+    def wait_s(self, now: float) -> float:
+        """How long the service may wait for the next sample before looking again."""
+        return 0.2 if self.pending is None else max(0.0, min(0.2, self.pending_deadline - now))
+
+    def take_pending(self) -> tuple[FleetTelemetry, FeedStep | None]:
+        """The fleet telemetry to decide and the feed of its step (None: not in); the step is no longer pending."""
+        fleet = self.pending
+        assert fleet is not None, "take_pending() only when pending_ready()"
+        self.pending = None
+        return fleet, self.feeds.get((fleet.epoch, fleet.step))
