@@ -7,10 +7,10 @@ from typing import ClassVar
 from pydantic import Field
 from pydantic_settings import SettingsConfigDict
 
-from services.settings import StackSettings
+from services.settings import ReplaySettings
 
 
-class FeedSettings(StackSettings):
+class FeedSettings(ReplaySettings):
     model_config = SettingsConfigDict(env_prefix="DSO_FEED_", extra="ignore", frozen=True)
     identity: ClassVar[str] = "dso_feed"
 

@@ -70,14 +70,23 @@ class LinkSettings(BaseSettings):
             log.warning(INSECURE_WARNING)
 
 
-class StackSettings(LinkSettings):
-    """The case being run and where the router is. Subclasses set ``env_prefix`` and ``identity``."""
+class SiteSettings(LinkSettings):
+    """The site a service serves and where the router is: what every service reads. Subclasses set
+    ``env_prefix`` and ``identity``."""
 
     feeder: str = "34bus"
     """34bus or 123bus."""
     site: str = "site1"
     """Charging site name used in key expressions."""
     chargers: int = Field(default=150, gt=0)
+    """Charging ports of the site."""
+    log_level: str = "INFO"
+
+
+class ReplaySettings(SiteSettings):
+    """A site and the day it replays: what the services that make the day read (the DSO feed and the
+    simulator); the agent and the CSMS learn the day from their messages."""
+
     seed: int = 1
     """Scenario seed when no scenario file is given (the offline evaluation's ``--seed`` convention)."""
     scenario_index: int = Field(default=0, ge=0)
@@ -88,7 +97,6 @@ class StackSettings(LinkSettings):
     """Steps of a generated scenario (96 = one day of 15-minute steps)."""
     fleet: str = "homogeneous"
     """EVs of a generated scenario: homogeneous (the paper's) or mixed (EV2Gym's V2G models by registrations)."""
-    log_level: str = "INFO"
 
     def replay_case(self) -> dict[str, Any]:
         """The replayed case as keyword arguments of `simulator.physics.scenario_source.ScenarioSource`."""

@@ -38,7 +38,7 @@ from services import certs, charge_points
 from services.keys import ChargersVia
 from services.records import connect, ensure_schema, sqlite_url
 from services.router import RouterSettings
-from services.settings import StackSettings
+from services.settings import ReplaySettings
 from services.zenoh_session import TlsFiles, ZenohSession
 from simulator.service.config import SimSettings
 
@@ -184,9 +184,9 @@ class StackConfig:
         """The services this stack runs, in start order."""
         return tuple(s for s in START_ORDER if s != "csms" or self.chargers_via is ChargersVia.OCPP)
 
-    def stack_settings(self) -> StackSettings:
+    def stack_settings(self) -> ReplaySettings:
         """The case the services replay, as they read it from their environment."""
-        return StackSettings.model_validate(self._values(StackSettings))
+        return ReplaySettings.model_validate(self._values(ReplaySettings))
 
     def settings(self, service: str) -> BaseSettings:
         """The settings ``service`` will read from its environment, validated here first."""

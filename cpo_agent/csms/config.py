@@ -9,10 +9,10 @@ from typing import ClassVar
 from pydantic import Field
 from pydantic_settings import SettingsConfigDict
 
-from services.settings import StackSettings
+from services.settings import SiteSettings
 
 
-class CsmsSettings(StackSettings):
+class CsmsSettings(SiteSettings):
     model_config = SettingsConfigDict(env_prefix="CSMS_", extra="ignore", frozen=True)
     identity: ClassVar[str] = "csms"
 

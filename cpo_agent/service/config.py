@@ -9,10 +9,10 @@ from pydantic import Field
 from pydantic_settings import SettingsConfigDict
 
 from services.keys import ChargersVia
-from services.settings import StackSettings
+from services.settings import SiteSettings
 
 
-class AgentSettings(StackSettings):
+class AgentSettings(SiteSettings):
     model_config = SettingsConfigDict(env_prefix="CPO_AGENT_", extra="ignore", frozen=True)
     identity: ClassVar[str] = "cpo_agent"
 

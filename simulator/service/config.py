@@ -9,10 +9,10 @@ from pydantic import Field
 from pydantic_settings import SettingsConfigDict
 
 from services.keys import ChargersVia
-from services.settings import StackSettings
+from services.settings import ReplaySettings
 
 
-class SimSettings(StackSettings):
+class SimSettings(ReplaySettings):
     model_config = SettingsConfigDict(env_prefix="SIM_", extra="ignore", frozen=True)
     identity: ClassVar[str] = "simulator"
 

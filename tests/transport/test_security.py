@@ -10,7 +10,7 @@ from cryptography.x509.oid import NameOID
 from services import acl, certs
 from services.keys import Keys
 from services.router import RouterSettings, router_config
-from services.settings import StackSettings
+from services.settings import SiteSettings
 
 KEYS = Keys("34bus", "site1")
 
@@ -102,16 +102,16 @@ def test_the_matrix_lists_every_grant():
 )
 def test_a_link_that_is_not_what_it_says_is_refused(values, error):
     with pytest.raises(ValueError, match=error):
-        StackSettings(**values)
+        SiteSettings(**values)
 
 
 def test_missing_certificates_are_named(tmp_path):
-    settings = StackSettings(router="tls/127.0.0.1:7447")
+    settings = SiteSettings(router="tls/127.0.0.1:7447")
     with pytest.raises(FileNotFoundError, match="set CERTS"):
         settings.tls()
     certs.issue(tmp_path, ["router"])
     with pytest.raises(FileNotFoundError, match=r"dso_feed\.pem is missing"):
-        type("Feed", (StackSettings,), {"identity": "dso_feed"})(router="tls/127.0.0.1:7447", certs=tmp_path).tls()
+        type("Feed", (SiteSettings,), {"identity": "dso_feed"})(router="tls/127.0.0.1:7447", certs=tmp_path).tls()
 
 
 def test_each_certificate_has_one_purpose_and_the_ca_keys_stay_out_of_the_folder(tmp_path):
