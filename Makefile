@@ -35,7 +35,7 @@ system-packages:
 # Every test (unit and process-level stack tests) under coverage, then the floor.
 test: system-packages lint
 	$(BIN)/coverage erase
-	$(BIN)/coverage run -m pytest
+	$(BIN)/coverage run -m pytest --durations=25
 	$(BIN)/coverage combine --quiet
 	@$(BIN)/coverage report > .coverage-report.txt
 	@echo "coverage $$($(BIN)/coverage report --format=total)% (floor $(COVERAGE_FLOOR)%); per file: .coverage-report.txt"

@@ -1,12 +1,13 @@
-"""The DSO feed's messages: the feeder topology and one step's bus loads, PV and prices of the replayed
-scenario."""
+"""The DSO feed's messages: the feeder topology, one step's bus loads, PV and prices of the replayed scenario, and
+the rolling forecast of the next steps made at each step (`simulator.physics.forecast`, its error model)."""
 
 from __future__ import annotations
 
 import pandas as pd
 
-from services.schemas import FeedStep, Topology
+from services.schemas import FeedForecast, FeedStep, Topology
 from simulator.physics.feeders import Feeder
+from simulator.physics.forecast import dso_forecast
 from simulator.physics.scenario_source import ScenarioSource
 
 
@@ -37,5 +38,29 @@ def feed_message(source: ScenarioSource, step: int, epoch: str) -> FeedStep:
         load_kw=day.load_kw[t],
         load_kvar=day.load_kvar[t],
         pv_kw=day.pv_kw[t],
+        published_ns=0,
+    )
+
+
+def forecast_message(
+    source: ScenarioSource, step: int, epoch: str, *, horizon_steps: int, error: float, seed: int
+) -> FeedForecast:
+    """The forecast made at a global step of replay ``epoch`` for the next ``horizon_steps`` steps of its day
+    (fewer at the day's end; the noise is drawn from ``seed`` and the step of the day, so it is reproducible)."""
+    day, t = source.locate(step)
+    forecast = dso_forecast(day, t, horizon=horizon_steps, error=error, seed=seed)
+    return FeedForecast(
+        epoch=epoch,
+        step=step,
+        time=pd.Timestamp(day.timestamps[t]).to_pydatetime(),
+        feeder=day.feeder,
+        horizon_steps=forecast.load_kw.shape[0],
+        n_buses=forecast.load_kw.shape[1],
+        error=error,
+        price_charge_eur_mwh=forecast.price_charge_eur_mwh,
+        price_discharge_eur_mwh=forecast.price_discharge_eur_mwh,
+        load_kw=forecast.load_kw.ravel(),
+        load_kvar=forecast.load_kvar.ravel(),
+        pv_kw=forecast.pv_kw.ravel(),
         published_ns=0,
     )

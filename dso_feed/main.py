@@ -14,12 +14,12 @@ from prometheus_client import Counter as Counter_
 from services import codec
 from services.keys import CONTROL_MESSAGE_BYTES, Keys
 from services.lifecycle import run_service, serve_metrics
-from services.schemas import Clock
+from services.schemas import Clock, FeedForecast
 from services.streams import StepWindow
 from simulator.physics.scenario_source import ScenarioSource
 
 from .config import FeedSettings
-from .feed import feed_message, topology_message
+from .feed import feed_message, forecast_message, topology_message
 
 log = logging.getLogger("dso_feed")
 
@@ -35,17 +35,28 @@ def run(settings: FeedSettings, stop: threading.Event) -> Counter[str]:
         "v2g_rejected_messages", "Clock messages rejected per reason.", ["key", "reason"], registry=registry
     )
     published_total = Counter_("v2g_feed_steps", "Feed steps published.", registry=registry)
+    forecasts_total = Counter_("v2g_feed_forecasts", "Rolling forecasts published.", registry=registry)
+    horizon = settings.forecast_horizon_steps
+
+    def forecast(step: int, epoch: str) -> FeedForecast:
+        return forecast_message(
+            source, step, epoch, horizon_steps=horizon, error=settings.forecast_error, seed=settings.forecast_seed
+        )
+
     setting = "DSO_FEED_METRICS_PORT (launcher: --feed-metrics-port)"
     metrics = serve_metrics(registry, host=settings.metrics_host, port=settings.metrics_port, setting=setting)
     with settings.open_session() as session:
         topology = codec.encode(topology_message(source.feeder))
         session.serve(keys.topology, topology)
         session.subscribe(keys.clock, max_bytes=CONTROL_MESSAGE_BYTES)
-        session.declare(keys.feed_step)
+        session.declare(keys.feed_step, *((keys.forecast,) if horizon else ()))
         session.publish(keys.topology, topology)
         session.announce(keys.alive("dso_feed"))
         step_size = len(codec.encode(feed_message(source, 0, "warm-up-epoch")))
         session.warm_when_alive(keys.feed_step, token=keys.alive("cpo_agent"), size=step_size, stop=stop)
+        if horizon:
+            size = len(codec.encode(forecast(0, "warm-up-epoch")))
+            session.warm_when_alive(keys.forecast, token=keys.alive("cpo_agent"), size=size, stop=stop)
         log.info("serving %s (%d buses) to site %s", source.feeder.name, source.feeder.n_buses, settings.site)
         while not stop.is_set():
             received = session.next(timeout_s=0.2)
@@ -68,6 +79,10 @@ def run(settings: FeedSettings, stop: threading.Event) -> Counter[str]:
             message = message.model_copy(update={"published_ns": time.time_ns()})
             session.publish(keys.feed_step, codec.encode(message))
             published_total.inc()
+            if horizon:  # after the step itself: a policy that does not read the forecast never waits for it
+                ahead = forecast(clock.step, clock.epoch).model_copy(update={"published_ns": time.time_ns()})
+                session.publish(keys.forecast, codec.encode(ahead))
+                forecasts_total.inc()
         rejected.update(session.dropped.get(keys.clock, Counter()))
     if metrics is not None:
         metrics.shutdown()

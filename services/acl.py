@@ -50,6 +50,7 @@ def grants(keys: Keys) -> list[Grant]:
         "dso_feed": [
             ("publish", keys.topology),
             ("publish", keys.feed_step),
+            ("publish", keys.forecast),
             ("serve", keys.topology),
             ("subscribe", keys.clock),
             ("liveliness_token", keys.alive("dso_feed")),
@@ -72,6 +73,7 @@ def grants(keys: Keys) -> list[Grant]:
             ("publish", keys.setpoints),
             ("subscribe", keys.topology),
             ("subscribe", keys.feed_step),
+            ("subscribe", keys.forecast),
             ("subscribe", keys.fleet),
             ("subscribe", keys.csms_fleet),
             ("subscribe", keys.voltages),

@@ -15,6 +15,12 @@ def payload_limit_bytes(n_buses: int, n_chargers: int) -> int:
     return 16384 + 256 * (n_buses + n_chargers)
 
 
+def forecast_limit_bytes(n_buses: int, horizon_steps: int = 96) -> int:
+    """Largest forecast message a receiver accepts [bytes]: twice the largest legitimate one (three bus arrays
+    and two price arrays of ``horizon_steps`` rows, 8 bytes a value, plus the header)."""
+    return 4096 + 2 * 8 * horizon_steps * (3 * n_buses + 2)
+
+
 class ChargersVia(StrEnum):
     """How the agent's setpoints reach the chargers: one choice for the whole stack, made at start."""
 
@@ -35,6 +41,11 @@ class Keys:
     def topology(self) -> str:
         """Published once by the DSO feed at start and answered by query for late joiners."""
         return f"dso/{self.feeder}/topology"
+
+    @property
+    def forecast(self) -> str:
+        """The DSO's rolling forecast of the next steps' loads, PV and prices (only the DSO feed may put it)."""
+        return f"dso/{self.feeder}/forecast"
 
     @property
     def feed_step(self) -> str:

@@ -111,6 +111,44 @@ class FeedStep(StepMessage):
         return self
 
 
+class FeedForecast(StepMessage):
+    """The DSO's rolling forecast made at ``step``: bus loads [kW, kvar], PV [kW] and prices [EUR/MWh] of steps
+    step … step + horizon_steps − 1 (row 0 is the step itself, exact), with the error model it was made under
+    (`simulator.physics.forecast`). Arrays are row-major [horizon_steps, n_buses] flattened (`rows`)."""
+
+    kind = "feed_forecast"
+    feeder: str
+    horizon_steps: int = Field(gt=0, le=96)
+    n_buses: int = Field(gt=1)
+    error: FiniteFloat = Field(ge=0, le=1)
+    """Relative error (one standard deviation) at the horizon, as the DSO states it."""
+    price_charge_eur_mwh: FloatArray
+    """[horizon_steps]."""
+    price_discharge_eur_mwh: FloatArray
+    load_kw: FloatArray
+    """[horizon_steps × n_buses]."""
+    load_kvar: FloatArray
+    pv_kw: FloatArray
+    published_ns: int = Field(ge=0)
+
+    @model_validator(mode="after")
+    def _consistent(self) -> FeedForecast:
+        h, n = self.horizon_steps, self.n_buses
+        for name in ("price_charge_eur_mwh", "price_discharge_eur_mwh"):
+            if getattr(self, name).size != h:
+                raise ValueError(f"{name} has {getattr(self, name).size} values, not horizon_steps = {h}")
+        for name in ("load_kw", "load_kvar", "pv_kw"):
+            if getattr(self, name).size != h * n:
+                raise ValueError(f"{name} has {getattr(self, name).size} values, not {h} steps × {n} buses")
+        if (self.pv_kw < 0).any():
+            raise ValueError("pv_kw must be >= 0")
+        return self
+
+    def rows(self, name: str) -> np.ndarray:
+        """One bus quantity as [horizon_steps, n_buses] (load_kw, load_kvar or pv_kw)."""
+        return np.asarray(getattr(self, name)).reshape(self.horizon_steps, self.n_buses)
+
+
 class FleetTelemetry(StepMessage):
     """One step of charger and EV state at a site."""
 

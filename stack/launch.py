@@ -175,6 +175,8 @@ def main(
     steps: Annotated[int, typer.Option(help=HELP["steps"])] = DEFAULT.steps,
     scenario_file: Annotated[Path | None, typer.Option(help=HELP["scenario_file"])] = DEFAULT.scenario_file,
     policy: Annotated[str, typer.Option(help=HELP["policy"])] = DEFAULT.policy,
+    forecast: Annotated[str, typer.Option(help=HELP["forecast"])] = DEFAULT.forecast,
+    forecast_error: Annotated[float, typer.Option(help=HELP["forecast_error"])] = DEFAULT.forecast_error,
     checkpoint: Annotated[Path | None, typer.Option(help=HELP["checkpoint"])] = DEFAULT.checkpoint,
     step_seconds: Annotated[
         float | None, typer.Option(help=HELP["step_seconds"] + " (the default: 1 with external charge points)")
@@ -207,6 +209,8 @@ def main(
         float, typer.Option(help="how long the day waits for the external charge points to connect")
     ] = 120.0,
 ) -> None:
+    if forecast not in ("persistence", "dso"):
+        raise typer.BadParameter(f"--forecast must be persistence or dso, got {forecast!r}")
     if fleet not in ("homogeneous", "mixed"):
         raise typer.BadParameter(f"--fleet must be homogeneous or mixed, got {fleet!r}")
     external = parse_chargers(external_charge_points)
@@ -228,6 +232,8 @@ def main(
         steps=steps,
         scenario_file=scenario_file,
         policy=policy,
+        forecast=forecast,
+        forecast_error=forecast_error,
         checkpoint=checkpoint,
         step_seconds=REAL_TIME_STEP_SECONDS if realtime else pace,
         days=0 if realtime else DEFAULT.days,
@@ -286,7 +292,8 @@ def main(
         )
         if stack.config.records_url is not None:
             print(records_line(stack.config.records_url))
-        online = online_evaluation(stack, summary, policy + "+shield" * shield, latency["mean_decision"])
+        deciding = status["policy"]["name"] + "+shield" * shield  # the agent's own name (mpc on dso: mpc_dso)
+        online = online_evaluation(stack, summary, deciding, latency["mean_decision"])
         print(compare_offline(stack, online))
     except StackError as exc:
         typer.echo(f"error: {exc}", err=True)

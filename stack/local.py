@@ -40,6 +40,7 @@ from services.records import connect, ensure_schema, sqlite_url
 from services.router import RouterSettings
 from services.settings import ReplaySettings
 from services.zenoh_session import TlsFiles, ZenohSession
+from simulator.physics.forecast import DEFAULT_FORECAST_ERROR
 from simulator.service.config import SimSettings
 
 SERVICE_COMMANDS: dict[str, list[str]] = {
@@ -112,6 +113,10 @@ class StackConfig:
     """A frozen .npz replay instead of the seed."""
     policy: str = "pi_td3"
     """Any step-by-step policy of the evaluation CLI."""
+    forecast: str = "persistence"
+    """What --policy mpc plans on: persistence, or dso (the DSO feed's rolling forecast, dso/<feeder>/forecast)."""
+    forecast_error: float = DEFAULT_FORECAST_ERROR
+    """The DSO feed's forecast error at its 16-step horizon, one standard deviation (simulator.physics.forecast)."""
     checkpoint: Path | None = None
     """A checkpoint instead of the shipped policy."""
     step_seconds: float = 0.0

@@ -8,11 +8,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from cpo_agent.algorithms.policies import PlanningPolicy, Policy, is_planner
+from cpo_agent.algorithms.policies import ForecastPolicy, PlanningPolicy, Policy, is_planner
 from cpo_agent.algorithms.progress import Progress
 from cpo_agent.algorithms.shield import ShieldStats, VoltageShield
 from simulator.physics.env import ChargingEnv
 from simulator.physics.feeders import Feeder
+from simulator.physics.forecast import dso_forecast
 from simulator.physics.scenario import Scenario
 
 METRICS: tuple[tuple[str, str, str], ...] = (
@@ -73,6 +74,10 @@ def evaluate_policy(
         assert env.physics is not None
         guard = VoltageShield(env.physics, stats=stats) if shield else None
         while not done:
+            if isinstance(policy, ForecastPolicy):  # the DSO's forecast of this step, drawn as the feed does
+                h, error = policy.forecast_horizon, policy.forecast_error
+                made = [dso_forecast(s, env.t, horizon=h, error=error, seed=start + k) for k, s in enumerate(chunk)]
+                policy.take_forecasts(made)
             started = time.perf_counter()
             action = policy.act(observation)
             if guard is not None:

@@ -11,8 +11,10 @@ Two forecasts (`MPCConfig.forecast`):
 - ``"perfect"`` (the paper's "oracle MPC"): the scenario's true loads, prices and future arrivals over the window
   (`plan` receives the scenarios, so it runs in the evaluation only).
 - ``"dso"``: the DSO's forecast of loads, PV and prices (`simulator.physics.forecast.dso_forecast`, its error model
-  stated there, ``forecast_error``) with the persistence forecast's EVs (the connected ones stay until their
-  departures, nobody new arrives). In the evaluation `plan` hands it the scenarios the forecast is made from.
+  stated there, ``forecast_error``) over the first steps of its ``horizon``-step forecast, with the persistence
+  forecast's EVs (the connected ones stay until their departures, nobody new arrives). It is handed the forecast
+  before each step (`ForecastPolicy`): online the DSO feed's ``dso/<feeder>/forecast``, offline the evaluation
+  draws it with the same model; a step without one falls back to the persistence window.
 
 The power flow is linearised once per step around the window's base load plus the previous step's plan, shifted.
 """
@@ -34,7 +36,7 @@ from simulator.physics.dynamics import RewardWeights
 from simulator.physics.env import ChargingEnv
 from simulator.physics.feeders import Feeder
 from simulator.physics.fleet import EVParameters, charger_buses
-from simulator.physics.forecast import DEFAULT_FORECAST_ERROR, dso_forecast
+from simulator.physics.forecast import DEFAULT_FORECAST_ERROR, Forecast
 from simulator.physics.layout import ObservationLayout
 from simulator.physics.scenario import Scenario
 
@@ -73,6 +75,8 @@ class MPCPolicy:
         self.decision_times_s: list[float] = []
         self._previous: dict[int, np.ndarray] = {}
         self._true_departure: dict[int, np.ndarray] = {}
+        self._forecasts: list[Forecast | None] = []
+        """The DSO's forecast per row for the coming step (`ForecastMPCPolicy.take_forecasts`)."""
         self._limits: tuple[np.ndarray, np.ndarray] | None = None
         """Each EV's charge and discharge limits [batch, T, n_chargers], from `plan` (the perfect forecast)."""
 
@@ -136,8 +140,9 @@ class MPCPolicy:
         if self.scenarios is not None and cfg.forecast == "perfect":
             return self._perfect_window(row, soc)
         h = max(1, min(cfg.horizon, int(steps_left.max(initial=1))))
-        if self.scenarios is not None and cfg.forecast == "dso":
-            return self._dso_window(row, h, soc, steps_left, connected)
+        forecast = self._forecasts[row] if cfg.forecast == "dso" and row < len(self._forecasts) else None
+        if forecast is not None:
+            return self._dso_window(forecast, h, soc, steps_left, connected)
         s_base = self.feeder.s_base_kva
         net_p = np.concatenate([[0.0], -obs[layout.block("p")] * s_base])
         net_q = np.concatenate([[0.0], -obs[layout.block("q")] * s_base])
@@ -159,21 +164,21 @@ class MPCPolicy:
             ev=ev,
         )
 
-    def _dso_window(self, row: int, h: int, soc: np.ndarray, steps_left: np.ndarray, connected: np.ndarray) -> Scenario:
-        """The DSO's forecast of the grid over the window, the persistence forecast's EVs."""
-        assert self.scenarios is not None
-        day, ev = self.scenarios[row], self.config.ev
-        forecast = dso_forecast(day, self.t, horizon=h, error=self.config.forecast_error, seed=row)
-        h = forecast.load_kw.shape[0]
+    def _dso_window(
+        self, forecast: Forecast, h: int, soc: np.ndarray, steps_left: np.ndarray, connected: np.ndarray
+    ) -> Scenario:
+        """The DSO's forecast of the grid over the window (its first ``h`` steps), the persistence forecast's EVs."""
+        ev = self.config.ev
+        h = min(h, forecast.load_kw.shape[0])
         return Scenario(
             feeder=self.feeder.name,
             start=pd.Timestamp("2020-01-01", tz="UTC"),
             step_minutes=self.config.step_minutes,
-            load_kw=forecast.load_kw,
-            load_kvar=forecast.load_kvar,
-            pv_kw=forecast.pv_kw,
-            price_charge_eur_mwh=forecast.price_charge_eur_mwh,
-            price_discharge_eur_mwh=forecast.price_discharge_eur_mwh,
+            load_kw=forecast.load_kw[:h],
+            load_kvar=forecast.load_kvar[:h],
+            pv_kw=forecast.pv_kw[:h],
+            price_charge_eur_mwh=forecast.price_charge_eur_mwh[:h],
+            price_discharge_eur_mwh=forecast.price_discharge_eur_mwh[:h],
             charger_bus=self.charger_bus,
             session_charger=connected,
             session_arrival=np.zeros(connected.size, dtype=np.int64),
@@ -231,11 +236,17 @@ class _PlannedMPC(MPCPolicy):
         self.config = replace(self.config, ev=scenarios[0].ev, step_minutes=scenarios[0].step_minutes)
 
 
-class ForecastMPCPolicy(_PlannedMPC):
-    """The MPC on the DSO's forecast (offline: `plan` hands it the scenarios the forecast is made from)."""
+class ForecastMPCPolicy(MPCPolicy):
+    """The MPC on the DSO's forecast, step by step (a `ForecastPolicy`: online as well as offline)."""
 
     def __init__(self, feeder: Feeder, n_chargers: int, config: MPCConfig | None = None) -> None:
         super().__init__(feeder, n_chargers, replace(config or MPCConfig(), forecast="dso"))
+        self.forecast_horizon = self.config.horizon
+        self.forecast_error = self.config.forecast_error
+
+    def take_forecasts(self, forecasts: Sequence[Forecast | None]) -> None:
+        """The forecast made at the coming step, per row (None: that row plans on persistence this step)."""
+        self._forecasts = list(forecasts)
 
 
 class PerfectMPCPolicy(_PlannedMPC):

@@ -7,16 +7,19 @@ from typing import Protocol, runtime_checkable
 
 import torch
 
+from simulator.physics.forecast import Forecast
 from simulator.physics.scenario import Scenario
 
 __all__ = [
     "ChargeAsFastAsPossible",
     "DischargeAsFastAsPossible",
+    "ForecastPolicy",
     "NoCharging",
     "PlanningPolicy",
     "Policy",
     "heuristic",
     "is_planner",
+    "takes_forecasts",
 ]
 
 
@@ -42,6 +45,26 @@ class PlanningPolicy(Policy, Protocol):
 def is_planner(policy: Policy) -> bool:
     """Whether a policy plans whole scenarios (`PlanningPolicy`)."""
     return isinstance(policy, PlanningPolicy)
+
+
+@runtime_checkable
+class ForecastPolicy(Policy, Protocol):
+    """A step-by-step policy that also reads the DSO's rolling forecast (the MPC on it): before each `act` it
+    is handed the forecast made at that step, online from ``dso/<feeder>/forecast``, offline made by the
+    evaluation with the same error model (`simulator.physics.forecast.dso_forecast`)."""
+
+    forecast_horizon: int
+    """Steps of the forecast it asks for."""
+    forecast_error: float
+    """The error model's relative error at the horizon (what the evaluation draws with)."""
+
+    def take_forecasts(self, forecasts: Sequence[Forecast | None]) -> None:
+        """The forecast made at the coming step, per row of the batch (None: none came; it decides without)."""
+
+
+def takes_forecasts(policy: Policy) -> bool:
+    """Whether a policy reads the DSO's forecast (`ForecastPolicy`)."""
+    return isinstance(policy, ForecastPolicy)
 
 
 class ChargeAsFastAsPossible:

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import ClassVar
+from typing import ClassVar, Literal
 
 from pydantic import Field
 from pydantic_settings import SettingsConfigDict
@@ -21,6 +21,9 @@ class AgentSettings(SiteSettings):
     (persistence forecast); not the oracle or the perfect-forecast MPC, which need the whole scenario."""
     checkpoint: Path | None = None
     """A checkpoint (or SB3 folder) instead of the shipped one."""
+    forecast: Literal["persistence", "dso"] = "persistence"
+    """What the mpc policy plans on: persistence (the current loads and price persist), or dso: the DSO feed's
+    rolling forecast on dso/<feeder>/forecast (a step without one plans on persistence)."""
     http_host: str = "127.0.0.1"
     http_port: int = 8000
     feed_timeout_s: float = Field(default=0.5, gt=0)

@@ -13,7 +13,7 @@ import threading
 import time
 from typing import Any
 
-from cpo_agent.algorithms.policies import Policy
+from cpo_agent.algorithms.policies import Policy, takes_forecasts
 from cpo_agent.algorithms.shield import ShieldStats, VoltageShield
 from services.keys import Keys
 from services.schemas import FeedStep, Setpoints, Topology
@@ -47,7 +47,12 @@ class Controller:
         self.keys, self.feeder, self.n_chargers, self.policy, self.limits = keys, feeder, n_chargers, policy, limits
         self.lock = threading.Lock()
         self.gate = InputGate(
-            keys=keys, feeder=feeder, n_chargers=n_chargers, limits=limits, fleet_key=fleet_key or keys.fleet
+            keys=keys,
+            feeder=feeder,
+            n_chargers=n_chargers,
+            limits=limits,
+            fleet_key=fleet_key or keys.fleet,
+            wants_forecast=takes_forecasts(policy),
         )
         self.stats = Statistics()
         self.physics = PhysicsCache(feeder, self.gate.charger_bus)
@@ -136,7 +141,7 @@ class Controller:
         if unreachable is not None:
             return self.decide_unreachable(unreachable)
         with self.lock:
-            fleet, own_feed = self.gate.take_pending()
+            fleet, own_feed, forecast = self.gate.take_pending()
             feed, mode = choose_feed(
                 fleet,
                 own_feed,
@@ -147,7 +152,11 @@ class Controller:
         started = time.perf_counter()
         physics = self.physics.of(fleet)
         shield = self._shield_of(physics) if self.shield else None
-        power, predicted_vm_pu = setpoints_kw(fleet, feed, physics=physics, policy=self.policy, shield=shield)
+        # The forecast made at this step goes with this step's own feed only (a stale step plans on persistence).
+        forecast = forecast if mode == "normal" else None
+        power, predicted_vm_pu = setpoints_kw(
+            fleet, feed, physics=physics, policy=self.policy, shield=shield, forecast=forecast
+        )
         elapsed_ms = (time.perf_counter() - started) * 1000
         message = Setpoints(
             epoch=fleet.epoch,

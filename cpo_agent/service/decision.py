@@ -19,14 +19,15 @@ from dataclasses import fields
 import numpy as np
 import torch
 
-from cpo_agent.algorithms.policies import Policy
+from cpo_agent.algorithms.policies import ForecastPolicy, Policy
 from cpo_agent.algorithms.shield import VoltageShield
-from services.schemas import FeedStep, FleetTelemetry, Mode
+from services.schemas import FeedForecast, FeedStep, FleetTelemetry, Mode
 from simulator.physics.dynamics import ChargingPhysics, Exogenous, exogenous_values
 from simulator.physics.feeders import Feeder
 from simulator.physics.fleet import EVParameters
+from simulator.physics.forecast import Forecast
 
-__all__ = ["PhysicsCache", "choose_feed", "exogenous", "setpoints_kw"]
+__all__ = ["PhysicsCache", "choose_feed", "exogenous", "forecast_of", "setpoints_kw"]
 
 
 def choose_feed(
@@ -48,6 +49,17 @@ def choose_feed(
         and 0 <= fleet.step - last_feed.step <= max_feed_age_steps
     )
     return (last_feed, "stale_feed") if usable else (None, "safe_fallback")
+
+
+def forecast_of(message: FeedForecast) -> Forecast:
+    """The DSO feed's forecast message as the policies read it (bus arrays [horizon, n_buses])."""
+    return Forecast(
+        load_kw=message.rows("load_kw"),
+        load_kvar=message.rows("load_kvar"),
+        pv_kw=message.rows("pv_kw"),
+        price_charge_eur_mwh=np.asarray(message.price_charge_eur_mwh),
+        price_discharge_eur_mwh=np.asarray(message.price_discharge_eur_mwh),
+    )
 
 
 class PhysicsCache:
@@ -72,11 +84,13 @@ def setpoints_kw(
     physics: ChargingPhysics,
     policy: Policy,
     shield: VoltageShield | None = None,
+    forecast: FeedForecast | None = None,
 ) -> tuple[np.ndarray, np.ndarray | None]:
     """The step's setpoints [kW] and, with the shield, the exact |V| [p.u.] of them it solved (else None).
 
     Without a feed: flat charging to each EV's departure target (no V2G); with one: the policy's action on the
-    observation of eq. (14), clipped to the limits, then projected by the shield when one is given."""
+    observation of eq. (14) (a `ForecastPolicy` handed the step's forecast first, None when it did not come),
+    clipped to the limits, then projected by the shield when one is given."""
     energy = torch.as_tensor(fleet.energy_kwh, dtype=torch.float64)[None, :]
     exo = exogenous(fleet, feed, physics.feeder.n_buses)
     if feed is None:
@@ -87,6 +101,8 @@ def setpoints_kw(
         flat = (desired - energy).clamp(min=0.0) / (ev.efficiency * physics.dt_h * steps)
         power, _ = physics.apply_setpoints(energy, flat, exo)
         return power[0].numpy(), None
+    if isinstance(policy, ForecastPolicy):
+        policy.take_forecasts([forecast_of(forecast) if forecast is not None else None])
     action = policy.act(physics.observe(energy, exo))
     power, _ = physics.apply_action(energy, action.clamp(-1.0, 1.0), exo)
     if shield is None:

@@ -13,7 +13,7 @@ import numpy as np
 
 from services import codec
 from services.keys import Keys
-from services.schemas import FeedStep, FleetTelemetry, Topology, Voltages
+from services.schemas import FeedForecast, FeedStep, FleetTelemetry, Topology, Voltages
 from services.streams import PAST_STEPS, StepWindow
 from services.zenoh_session import Received
 from simulator.physics.feeders import Feeder
@@ -34,8 +34,13 @@ class InputGate:
     """What the agent accepted from its four inputs (feed, fleet telemetry, voltages, topology); not locked
     itself (the controller holds its lock around every call)."""
 
-    def __init__(self, *, keys: Keys, feeder: Feeder, n_chargers: int, limits: Limits, fleet_key: str) -> None:
+    def __init__(
+        self, *, keys: Keys, feeder: Feeder, n_chargers: int, limits: Limits, fleet_key: str, wants_forecast: bool
+    ) -> None:
         self.keys, self.feeder, self.n_chargers, self.limits = keys, feeder, n_chargers, limits
+        self.wants_forecast = wants_forecast
+        """Whether the policy reads the DSO's forecast: then it is taken in, and a step waits for it too."""
+        self.forecasts: dict[tuple[str, int], FeedForecast] = {}
         self.fleet_key = fleet_key
         """Where the fleet telemetry comes from: the simulator (zenoh path) or the CSMS gateway (OCPP path)."""
         self.charger_ids = np.arange(n_chargers)
@@ -47,6 +52,7 @@ class InputGate:
         self.pending_deadline = 0.0
         # The fleet telemetry follows the simulated clock; the feed and the voltages are judged around it.
         self.fleet_window, self.feed_window, self.voltage_window = StepWindow(), StepWindow(), StepWindow()
+        self.forecast_window = StepWindow()
         self.rejected: dict[str, Counter[str]] = {}
         self.transport_drops: dict[str, Counter[str]] = {}
         """Samples the zenoh session dropped per key (full inbox, oversize), merged into the status."""
@@ -69,6 +75,7 @@ class InputGate:
             self.fleet_key: self._on_fleet,
             self.keys.voltages: self._on_voltages,
             self.keys.topology: self._on_topology,
+            **({self.keys.forecast: self._on_forecast} if self.wants_forecast else {}),
         }
         handler = handlers.get(received.key)
         if handler is None:
@@ -106,6 +113,18 @@ class InputGate:
         # A feed older than the window can never be accepted again, nor used: keep only the window's.
         for old in [key for key in self.feeds if key[0] != feed.epoch or key[1] < feed.step - PAST_STEPS]:
             del self.feeds[old]
+
+    def _on_forecast(self, received: Received) -> None:
+        forecast = codec.decode(received.payload, FeedForecast)
+        if forecast.feeder != self.feeder.name or forecast.n_buses != self.feeder.n_buses:
+            raise codec.MessageError("wrong_shape", f"forecast for {forecast.feeder} with {forecast.n_buses} buses")
+        reason = self.forecast_window.check(forecast.epoch, forecast.step, around=self.fleet_window)
+        if reason is not None:
+            raise codec.MessageError(reason, f"forecast of step {forecast.step} (fleet at {self.fleet_window.last})")
+        self.forecasts[(forecast.epoch, forecast.step)] = forecast
+        self.last_seen["forecast"] = received.at
+        for old in [k for k in self.forecasts if k[0] != forecast.epoch or k[1] < forecast.step - PAST_STEPS]:
+            del self.forecasts[old]
 
     def _on_fleet(self, received: Received) -> None:
         fleet = codec.decode(received.payload, FleetTelemetry)
@@ -195,18 +214,23 @@ class InputGate:
         return None if done else last
 
     def pending_ready(self, now: float) -> bool:
-        """Whether the pending step can be decided: its feed is in, or its wait for the feed is over."""
-        return self.pending is not None and (
-            (self.pending.epoch, self.pending.step) in self.feeds or now >= self.pending_deadline
-        )
+        """Whether the pending step can be decided: its feed (and, for a forecast policy, its forecast) is in, or
+        its wait for them is over."""
+        if self.pending is None:
+            return False
+        step = (self.pending.epoch, self.pending.step)
+        inputs = step in self.feeds and (not self.wants_forecast or step in self.forecasts)
+        return inputs or now >= self.pending_deadline
 
     def wait_s(self, now: float) -> float:
         """How long the service may wait for the next sample before looking again."""
         return 0.2 if self.pending is None else max(0.0, min(0.2, self.pending_deadline - now))
 
-    def take_pending(self) -> tuple[FleetTelemetry, FeedStep | None]:
-        """The fleet telemetry to decide and the feed of its step (None: not in); the step is no longer pending."""
+    def take_pending(self) -> tuple[FleetTelemetry, FeedStep | None, FeedForecast | None]:
+        """The fleet telemetry to decide, the feed and the forecast of its step (None: not in); the step is no
+        longer pending."""
         fleet = self.pending
         assert fleet is not None, "take_pending() only when pending_ready()"
         self.pending = None
-        return fleet, self.feeds.get((fleet.epoch, fleet.step))
+        step = (fleet.epoch, fleet.step)
+        return fleet, self.feeds.get(step), self.forecasts.get(step)

@@ -15,7 +15,7 @@ from cpo_agent.algorithms import registry
 from cpo_agent.algorithms.policies import is_planner
 from services import codec
 from services.codec import MessageError
-from services.keys import ChargersVia, Keys, payload_limit_bytes
+from services.keys import ChargersVia, Keys, forecast_limit_bytes, payload_limit_bytes
 from services.lifecycle import require_free_port, run_service
 from services.records import Records, RecordWriter, connect, ensure_schema
 from services.schemas import Topology
@@ -45,7 +45,11 @@ def policy_info(policy: Any, settings: AgentSettings) -> dict[str, Any]:
 def build_controller(settings: AgentSettings, journal: Journal | None = None) -> tuple[Controller, dict[str, Any]]:
     feeder = feeders.load(settings.feeder)
     policy = registry.load_policy(
-        settings.policy, feeder=feeder, n_chargers=settings.chargers, checkpoint=settings.checkpoint
+        settings.policy,
+        feeder=feeder,
+        n_chargers=settings.chargers,
+        checkpoint=settings.checkpoint,
+        forecast=settings.forecast,
     )
     if is_planner(policy):
         raise registry.PolicyError(f"policy {settings.policy!r} plans whole scenarios and cannot run online")
@@ -147,6 +151,8 @@ def serve(settings: AgentSettings, stop: threading.Event, writer: RecordWriter |
         limit = payload_limit_bytes(controller.feeder.n_buses, settings.chargers)
         for key in (keys.feed_step, controller.gate.fleet_key, keys.voltages, keys.topology):
             session.subscribe(key, max_bytes=limit)
+        if controller.gate.wants_forecast:
+            session.subscribe(keys.forecast, max_bytes=forecast_limit_bytes(controller.feeder.n_buses))
         session.declare(keys.setpoints)
         verify_topology(session, controller, settings, stop)
         http = threading.Thread(target=server.run, name="http", daemon=True)

@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
+import torch
 
 from cpo_agent.algorithms.evaluation import evaluate_policy
 from cpo_agent.algorithms.registry import load_policy
@@ -39,7 +42,7 @@ def test_the_forecast_is_exact_now_and_errs_more_with_lead_time_as_stated(day):
         dso_forecast(day, 0, error=-0.1)
 
 
-def test_the_mpc_on_the_dso_forecast_is_its_own_row_and_needs_the_scenarios(day):
+def test_the_mpc_on_the_dso_forecast_is_its_own_row_and_steps_without_the_scenarios(day):
     feeder = feeders.load("34bus")
     policy = load_policy("mpc", feeder=feeder, n_chargers=30, forecast="dso", horizon=8)
     result = evaluate_policy(policy, feeder, [day], batch_size=1)
@@ -47,3 +50,27 @@ def test_the_mpc_on_the_dso_forecast_is_its_own_row_and_needs_the_scenarios(day)
     persistence = evaluate_policy(load_policy("mpc", feeder=feeder, n_chargers=30, horizon=8), feeder, [day])
     assert persistence.policy == "mpc"
     assert np.isfinite(result.scenarios[0]["total_reward"])
+
+
+def test_the_forecast_mpc_decides_step_by_step_on_what_it_is_handed():
+    """Not a planner (it runs online); handed a forecast it plans on it, without one on persistence."""
+    from cpo_agent.algorithms.policies import is_planner, takes_forecasts
+    from simulator.physics.env import ChargingEnv
+    from simulator.physics.layout import ObservationLayout
+
+    feeder = feeders.load("34bus")
+    day = scenario.generate(feeder, seed=5, n_chargers=30, n_steps=96)
+    policy = load_policy("mpc", feeder=feeder, n_chargers=30, forecast="dso", horizon=8)
+    assert takes_forecasts(policy) and not is_planner(policy)
+    env = ChargingEnv(feeder, n_chargers=30)
+    observation = env.reset([day])
+    for _ in range(40):  # to mid-morning, EVs connected
+        observation = env.step(torch.zeros(1, 30, dtype=torch.float64)).observation
+    assert (observation[0, ObservationLayout(feeder.n_buses, 30).block("steps_left")] > 0).any()
+    persistence = load_policy("mpc", feeder=feeder, n_chargers=30, horizon=8)
+    policy.take_forecasts([None])
+    assert torch.equal(policy.act(observation), persistence.act(observation))
+    exact = dso_forecast(day, env.t, horizon=8, error=0.0)
+    changed = dataclasses.replace(exact, load_kw=exact.load_kw * 1.5)
+    policy.take_forecasts([changed])
+    assert not torch.equal(policy.act(observation), persistence.act(observation))

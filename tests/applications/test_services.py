@@ -450,3 +450,66 @@ def test_at_start_the_dsos_topology_must_be_the_policys_feeder(source):
         with pytest.raises(codec.MessageError, match=detail) as error:
             make_controller(source).verify_topology(wrong)
         assert error.value.reason == "wrong_topology"
+
+
+def test_the_feeds_forecast_travels_as_the_model_made_it(source):
+    from dso_feed.feed import forecast_message
+    from services.schemas import FeedForecast
+    from simulator.physics.forecast import dso_forecast
+
+    last = source.n_steps - 6
+    message = forecast_message(source, last, EPOCH, horizon_steps=16, error=0.03, seed=0)
+    assert message.horizon_steps == 6  # the day's end: its last six steps
+    back = codec.decode(codec.encode(message), FeedForecast)
+    made = dso_forecast(source.day(0), last, horizon=16, error=0.03, seed=0)
+    np.testing.assert_array_equal(back.rows("load_kw"), made.load_kw)
+    np.testing.assert_array_equal(back.rows("pv_kw"), made.pv_kw)
+    np.testing.assert_array_equal(back.price_charge_eur_mwh, made.price_charge_eur_mwh)
+    assert back.error == 0.03 and back.n_buses == source.feeder.n_buses
+    short = message.model_dump() | {"load_kw": message.load_kw[:-1]}
+    with pytest.raises(codec.MessageError, match="load_kw has"):
+        codec.decode(codec.encode(FeedForecast.model_construct(**short)), FeedForecast)
+    nan = message.model_dump() | {"pv_kw": np.full(message.pv_kw.size, np.nan)}
+    with pytest.raises(codec.MessageError, match="invalid"):
+        codec.decode(codec.encode(FeedForecast.model_construct(**nan)), FeedForecast)
+
+
+def test_a_forecast_policy_waits_for_the_steps_forecast_and_plans_on_it(source, world):
+    from dso_feed.feed import forecast_message
+    from services.schemas import FeedForecast
+
+    class Recorder(ChargeAsFastAsPossible):
+        forecast_horizon, forecast_error = 16, 0.03
+
+        def take_forecasts(self, forecasts):
+            self.seen = list(forecasts)
+
+    policy = Recorder(CHARGERS)
+    controller = make_controller(source, policy)
+    assert controller.gate.wants_forecast
+    at = time.monotonic()
+    controller.receive(received(KEYS.feed_step, codec.encode(feed_message(source, 0, EPOCH)), at=at))
+    controller.receive(received(KEYS.fleet, codec.encode(world.telemetry()), at=at))
+    assert not controller.ready(at)  # the feed is in, the forecast not yet
+    forecast = forecast_message(source, 0, EPOCH, horizon_steps=16, error=0.03, seed=0)
+    controller.receive(received(KEYS.forecast, codec.encode(forecast), at=at))
+    controller.receive(received(KEYS.forecast, codec.encode(forecast), at=at))  # again: a duplicate
+    assert controller.ready(at)
+    controller.decide()
+    assert policy.seen[0] is not None
+    np.testing.assert_array_equal(
+        policy.seen[0].load_kw, codec.decode(codec.encode(forecast), FeedForecast).rows("load_kw")
+    )
+    assert controller.status(at).rejected[KEYS.forecast] == {"duplicate": 1}
+    # without a forecast the step goes on at its deadline, the policy handed None
+    world.apply(None)
+    controller.receive(received(KEYS.feed_step, codec.encode(feed_message(source, 1, EPOCH)), at=at))
+    controller.receive(received(KEYS.fleet, codec.encode(world.telemetry()), at=at))
+    assert not controller.ready(at) and controller.ready(at + 0.6)
+    controller.decide()
+    assert policy.seen == [None]
+    # a policy that does not read the forecast neither waits for it nor takes it in
+    plain = make_controller(source)
+    assert not plain.gate.wants_forecast
+    plain.receive(received(KEYS.forecast, codec.encode(forecast), at=at))
+    assert plain.status(at).rejected == {}

@@ -48,18 +48,24 @@ def stack_config(tmp_path, replay_path, **options):
     )
 
 
-def offline(day, policy_name="pi_td3", *, watts_to_one_decimal=False, shield=True):
+def offline(day, policy_name="pi_td3", *, watts_to_one_decimal=False, shield=True, forecast="persistence"):
     """The day offline; ``watts_to_one_decimal``: each command rounded to 0.1 W first, as OCPP carries it;
-    ``shield``: through the voltage shield, as the agent runs by default."""
+    ``shield``: through the voltage shield, as the agent runs by default; ``forecast``: the mpc's (dso: drawn
+    as the DSO feed draws it by default, seed 0)."""
+    from cpo_agent.algorithms.policies import ForecastPolicy
     from cpo_agent.algorithms.shield import VoltageShield
+    from simulator.physics.forecast import dso_forecast
 
     feeder = feeders.load("34bus")
-    policy = load_policy(policy_name, feeder=feeder, n_chargers=CHARGERS)
+    policy = load_policy(policy_name, feeder=feeder, n_chargers=CHARGERS, forecast=forecast)
     env = ChargingEnv(feeder, n_chargers=CHARGERS)
     observation, done, power = env.reset([day]), False, []
     assert env.physics is not None
     guard = VoltageShield(env.physics) if shield else None
     while not done:
+        if isinstance(policy, ForecastPolicy):
+            h, error = policy.forecast_horizon, policy.forecast_error
+            policy.take_forecasts([dso_forecast(day, env.t, horizon=h, error=error, seed=0)])
         action = policy.act(observation)
         command, _ = env.physics.apply_action(env.energy, action.clamp(-1.0, 1.0), env.exo_now)
         if guard is not None:
@@ -127,6 +133,54 @@ def test_online_with_the_shield_equals_offline_with_the_shield(tmp_path, demo_da
     assert f"v2g_shield_activations_total {float(stats.activations)}" in metrics_text
     assert latest["policy"] == "pi_td3+shield"
     assert metrics["voltage_violation_pu"] > unshielded["voltage_violation_pu"]  # negative: less violation
+
+
+def test_online_mpc_on_the_dsos_forecast_equals_offline(tmp_path, replay):
+    """The DSO feed publishes its rolling forecast every step; the agent's MPC plans on it (CPO_AGENT_FORECAST=dso)
+    and the online day equals the offline one on the same forecasts, through the shield."""
+    path, day = replay
+    metrics_port = free_port()
+    config = stack_config(
+        tmp_path, path, policy="mpc", forecast="dso", extra={"dso_feed": {"metrics_port": metrics_port}}
+    )
+    with LocalStack(config) as stack:
+        stack.start_all()
+        summary = stack.wait_simulator(timeout_s=240)
+        status = stack.get_json("/status")
+        feed_metrics = urllib.request.urlopen(f"http://127.0.0.1:{metrics_port}/metrics", timeout=5).read().decode()
+    power, metrics, _ = offline(day, "mpc", forecast="dso")
+    persistence, _, _ = offline(day, "mpc")
+    assert summary["missed_setpoints"] == 0 and status["rejected_total"] == 0
+    assert status["policy"]["name"] == "mpc_dso" and status["decisions"] == {"normal": day.n_steps}
+    assert "forecast" in status["input_age_s"]
+    assert f"v2g_feed_forecasts_total {float(day.n_steps)}" in feed_metrics
+    np.testing.assert_allclose(np.load(tmp_path / "stack" / "power_kw.npy"), power, rtol=0, atol=1e-6)
+    assert_same_metrics(summary["days"][0], metrics)
+    assert not np.allclose(power, persistence)  # the forecast changed the plan
+
+
+def test_only_the_dso_feed_may_put_the_forecast(tmp_path, replay):
+    """The router's access control: a forecast put by any identity but the DSO feed's never reaches the agent."""
+    path, _ = replay
+    with LocalStack(stack_config(tmp_path, path)) as stack:
+        stack.start("router")
+        time.sleep(0.5)
+        agent = stack.enter_session("cpo_agent")
+        agent.subscribe(KEYS.forecast)
+        writers = {
+            identity: stack.enter_session(identity) for identity in ("simulator", "csms", "cpo_agent", "dso_feed")
+        }
+        for writer in writers.values():
+            writer.declare(KEYS.forecast)
+        time.sleep(0.5)
+        seen: set[bytes] = set()
+        deadline = time.monotonic() + 10
+        while b"dso_feed" not in seen and time.monotonic() < deadline:
+            for identity, writer in writers.items():
+                writer.publish(KEYS.forecast, identity.encode())
+            while (received := agent.next(timeout_s=0.1)) is not None:
+                seen.add(bytes(received.payload))
+    assert seen == {b"dso_feed"}
 
 
 def collect(sessions, until, timeout_s=60.0):
