@@ -32,10 +32,11 @@ DEBIAN_PACKAGES := chromium=chromium node=nodejs npm=npm pg_ctlcluster=postgresq
 system-packages:
 	@bash scripts/debian-packages.sh $(DEBIAN_PACKAGES)
 
-# Every test (unit and process-level stack tests) under coverage, then the floor.
+# Every test (unit and process-level stack tests) under coverage, then the floor; two pytest-xdist workers, one
+# per core of the development machine (each stack test starts its own router and services on free ports).
 test: system-packages lint
 	$(BIN)/coverage erase
-	$(BIN)/coverage run -m pytest --durations=25
+	$(BIN)/coverage run -m pytest -n 2 --durations=25
 	$(BIN)/coverage combine --quiet
 	@$(BIN)/coverage report > .coverage-report.txt
 	@echo "coverage $$($(BIN)/coverage report --format=total)% (floor $(COVERAGE_FLOOR)%); per file: .coverage-report.txt"
