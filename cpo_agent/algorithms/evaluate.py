@@ -52,6 +52,16 @@ def main(
             help="homogeneous (the paper's 70 kWh, 22 kW EVs) or mixed (EV2Gym's V2G models by registrations)"
         ),
     ] = "homogeneous",
+    arrivals: Annotated[
+        str,
+        typer.Option(
+            help="default (this project's session model) or elaadnl (the paper's: EV2Gym's spawner on ElaadNL "
+            "public-charging statistics, simulator.physics.elaad)"
+        ),
+    ] = "default",
+    prices: Annotated[
+        str, typer.Option(help="rl-adn (the rl-adn package's series) or nl-day-ahead (Dutch day-ahead, as the paper)")
+    ] = "rl-adn",
     shield: Annotated[
         bool,
         typer.Option(
@@ -83,7 +93,14 @@ def main(
             load_multiplier = scenario.default_load_multiplier(feeder)
         try:
             evaluation_set = scenario.generate_many(
-                grid, count=scenarios, seed=seed, n_chargers=n_chargers, load_multiplier=load_multiplier, fleet=fleet
+                grid,
+                count=scenarios,
+                seed=seed,
+                n_chargers=n_chargers,
+                load_multiplier=load_multiplier,
+                fleet=fleet,
+                arrivals=arrivals,
+                prices=prices,
             )
         except (ValueError, scenario.ScenarioError) as exc:
             raise typer.BadParameter(str(exc)) from exc

@@ -16,6 +16,7 @@ import numpy as np
 import pandas as pd
 
 from simulator.physics import feeders, timeseries
+from simulator.physics.elaad import ARRIVALS, PRICES, elaadnl_sessions, nl_day_ahead_prices
 from simulator.physics.fleet import (
     FLEETS,
     EVParameters,
@@ -340,15 +341,24 @@ def generate(
     discharge_price_factor: float = 1.0,
     start: pd.Timestamp | str | None = None,
     fleet: str = "homogeneous",
+    arrivals: str = "default",
+    prices: str = "rl-adn",
 ) -> Scenario:
     """A scenario from a seed: a random start day (05:00 UTC) in the rl-adn series, and EV sessions drawn from
     the fleet's statistical model. The same arguments always give the same scenario. ``load_multiplier``
     defaults to the feeder's study case (`default_load_multiplier`). ``fleet="mixed"`` gives each EV a model of
     `simulator.physics.fleet.ev_models` (capacity, AC charge and discharge limits, each capped by the charger's), drawn
     by registrations from a stream of its own, so the sessions and grid inputs stay those of the homogeneous
-    scenario of the same seed; the arrival SoC is kept, so the arrival energy scales with the battery."""
+    scenario of the same seed; the arrival SoC is kept, so the arrival energy scales with the battery.
+    ``arrivals="elaadnl"`` draws the sessions as the paper's EV2Gym does from ElaadNL's public-charging statistics,
+    ``prices="nl-day-ahead"`` takes the Dutch day-ahead prices of the scenario's dates instead of the rl-adn
+    series (`simulator.physics.elaad`; both read from the ``ev2gym`` wheel)."""
     if fleet not in FLEETS:
         raise ScenarioError(f"fleet must be one of {', '.join(FLEETS)}, got {fleet!r}")
+    if arrivals not in ARRIVALS:
+        raise ScenarioError(f"arrivals must be one of {', '.join(ARRIVALS)}, got {arrivals!r}")
+    if prices not in PRICES:
+        raise ScenarioError(f"prices must be one of {', '.join(PRICES)}, got {prices!r}")
     feeder = feeders.load(feeder) if isinstance(feeder, str) else feeder
     if load_multiplier is None:
         load_multiplier = default_load_multiplier(feeder.name)
@@ -373,9 +383,14 @@ def generate(
     if first + n_steps > len(series) or series.timestamps[first] != begin:
         raise ScenarioError(f"no {n_steps} steps of data from {begin}")
     rows = slice(first, first + n_steps)
-    sessions = generate_sessions(
-        rng, n_chargers=n_chargers, n_steps=n_steps, start=begin, step_minutes=step_minutes, model=model, ev=ev
-    )
+    if arrivals == "elaadnl":
+        sessions = elaadnl_sessions(
+            rng, n_chargers=n_chargers, n_steps=n_steps, start=begin, step_minutes=step_minutes, ev=ev
+        )
+    else:
+        sessions = generate_sessions(
+            rng, n_chargers=n_chargers, n_steps=n_steps, start=begin, step_minutes=step_minutes, model=model, ev=ev
+        )
     if fleet == "mixed":
         models = draw_models(np.random.default_rng([seed, 0x4D495844]), len(sessions), ev_models())
         sessions = [
@@ -388,7 +403,10 @@ def generate(
             )
             for s, m in zip(sessions, models, strict=True)
         ]
-    price = series.price_eur_mwh[rows].copy()
+    if prices == "nl-day-ahead":
+        price = nl_day_ahead_prices(begin, n_steps=n_steps, step_minutes=step_minutes)
+    else:
+        price = series.price_eur_mwh[rows].copy()
     return Scenario(
         feeder=feeder.name,
         start=begin,
