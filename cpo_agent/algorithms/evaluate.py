@@ -62,6 +62,10 @@ def main(
     prices: Annotated[
         str, typer.Option(help="rl-adn (the rl-adn package's series) or nl-day-ahead (Dutch day-ahead, as the paper)")
     ] = "rl-adn",
+    price_year: Annotated[
+        int | None,
+        typer.Option(help="nl-day-ahead: the same dates in this year (EV2Gym's configurations use 2022)"),
+    ] = None,
     shield: Annotated[
         bool,
         typer.Option(
@@ -101,6 +105,7 @@ def main(
                 fleet=fleet,
                 arrivals=arrivals,
                 prices=prices,
+                price_year=price_year,
             )
         except (ValueError, scenario.ScenarioError) as exc:
             raise typer.BadParameter(str(exc)) from exc

@@ -4,7 +4,9 @@ ElaadNL arrival, energy and connection-time statistics, and Dutch day-ahead pric
 Sessions (`elaadnl_sessions`) follow EV2Gym 2.0.0's spawner (``ev2gym/utilities/utils.py``), which the paper used:
 
 - arrivals: at each 15-minute step from step 2 on, a port free for the last two steps sees an EV arrive with
-  probability τ · (step minutes / 60) / 100, τ the ElaadNL arrival rate of the location at that quarter hour
+  probability τ · (step minutes / 60) · ``spawn_multiplier`` / 100, τ the ElaadNL arrival rate of the location at
+  that quarter hour (the multiplier 5 of EV2Gym's grid configuration ``V2Ggrid.yaml``: "with 1 often only 1/5 EVs
+  show up")
   (``distribution-of-arrival.csv`` on weekdays, ``-weekend.csv`` on Saturdays and Sundays; ``workplace`` has
   no weekend arrivals and none before 06:00 or after 18:00);
 - energy asked for: normal with mean the location's mean demand for the arrival's half hour
@@ -15,7 +17,8 @@ Sessions (`elaadnl_sessions`) follow EV2Gym 2.0.0's spawner (``ev2gym/utilities/
   EV that would still be there four steps before the episode's end is not spawned.
 
 Prices (`nl_day_ahead_prices`): the hourly Dutch day-ahead price of each step's UTC hour on the scenario's own
-calendar date (``Netherlands_day-ahead-2015-2024.csv``, EUR/MWh).
+calendar date, or on the same date of another ``year`` (EV2Gym's configurations use 2022)
+(``Netherlands_day-ahead-2015-2024.csv``, EUR/MWh).
 """
 
 from __future__ import annotations
@@ -38,6 +41,8 @@ LOCATIONS = ("public", "private", "workplace")
 """ElaadNL's charging locations (EV2Gym's ``scenario``)."""
 MIN_STAY_MINUTES = 180.0
 """EV2Gym's default ``min_time_of_stay`` of its V2G configurations [min]."""
+SPAWN_MULTIPLIER = 5.0
+"""EV2Gym's ``spawn_multiplier`` in its grid configuration (``example_config_files/V2Ggrid.yaml``)."""
 
 
 def _data(name: str) -> pd.DataFrame:
@@ -69,6 +74,7 @@ def elaadnl_sessions(
     ev: EVParameters,
     location: str = "public",
     min_stay_minutes: float = MIN_STAY_MINUTES,
+    spawn_multiplier: float = SPAWN_MULTIPLIER,
 ) -> list[Session]:
     """Sessions for every port over an episode, drawn as EV2Gym draws them (module doc)."""
     if location not in LOCATIONS:
@@ -87,7 +93,7 @@ def elaadnl_sessions(
         quarter = when.hour * 4 + when.minute // 15
         tau = float(stats["weekend" if weekend else "weekday"][location].iloc[quarter])
         draws = rng.random(n_chargers)  # one per port and step, as EV2Gym's arrival_probabilities
-        for port in np.flatnonzero((busy_until + 2 <= t) & (draws * 100 < tau * step_minutes / 60)):
+        for port in np.flatnonzero((busy_until + 2 <= t) & (draws * 100 < tau * step_minutes / 60 * spawn_multiplier)):
             half_hour = f"{when.hour:02d}:{0 if when.minute < 30 else 30:02d}"
             demand_mean = float(stats["demand"].loc[half_hour, location])
             demand = rng.normal(demand_mean, 0.5 * demand_mean)
@@ -115,10 +121,14 @@ def _day_ahead() -> pd.Series:
     return pd.Series(frame["Price (EUR/MWhe)"].to_numpy(dtype=float), index=when).sort_index()
 
 
-def nl_day_ahead_prices(start: pd.Timestamp, *, n_steps: int, step_minutes: int) -> np.ndarray:
-    """The Dutch day-ahead price of each step's UTC hour [EUR/MWh], from the scenario's own dates."""
+def nl_day_ahead_prices(start: pd.Timestamp, *, n_steps: int, step_minutes: int, year: int | None = None) -> np.ndarray:
+    """The Dutch day-ahead price of each step's UTC hour [EUR/MWh], from the scenario's own dates or, with
+    ``year``, from the same month, day and hour of that year."""
     series = _day_ahead()
-    times = start.tz_convert("UTC") + pd.to_timedelta(np.arange(n_steps) * step_minutes, unit="min")
+    first = start.tz_convert("UTC")
+    if year is not None:
+        first = first.replace(year=year)
+    times = first + pd.to_timedelta(np.arange(n_steps) * step_minutes, unit="min")
     hours = times.floor("h")
     missing = hours.difference(series.index)
     if len(missing):

@@ -343,6 +343,7 @@ def generate(
     fleet: str = "homogeneous",
     arrivals: str = "default",
     prices: str = "rl-adn",
+    price_year: int | None = None,
 ) -> Scenario:
     """A scenario from a seed: a random start day (05:00 UTC) in the rl-adn series, and EV sessions drawn from
     the fleet's statistical model. The same arguments always give the same scenario. ``load_multiplier``
@@ -351,8 +352,8 @@ def generate(
     by registrations from a stream of its own, so the sessions and grid inputs stay those of the homogeneous
     scenario of the same seed; the arrival SoC is kept, so the arrival energy scales with the battery.
     ``arrivals="elaadnl"`` draws the sessions as the paper's EV2Gym does from ElaadNL's public-charging statistics,
-    ``prices="nl-day-ahead"`` takes the Dutch day-ahead prices of the scenario's dates instead of the rl-adn
-    series (`simulator.physics.elaad`; both read from the ``ev2gym`` wheel)."""
+    ``prices="nl-day-ahead"`` takes the Dutch day-ahead prices of the scenario's dates (or of the same dates in
+    ``price_year``) instead of the rl-adn series (`simulator.physics.elaad`; both read from the ``ev2gym`` wheel)."""
     if fleet not in FLEETS:
         raise ScenarioError(f"fleet must be one of {', '.join(FLEETS)}, got {fleet!r}")
     if arrivals not in ARRIVALS:
@@ -404,7 +405,7 @@ def generate(
             for s, m in zip(sessions, models, strict=True)
         ]
     if prices == "nl-day-ahead":
-        price = nl_day_ahead_prices(begin, n_steps=n_steps, step_minutes=step_minutes)
+        price = nl_day_ahead_prices(begin, n_steps=n_steps, step_minutes=step_minutes, year=price_year)
     else:
         price = series.price_eur_mwh[rows].copy()
     return Scenario(

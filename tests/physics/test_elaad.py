@@ -26,13 +26,15 @@ def sessions(location="public", *, seed=0, n_chargers=400, start=START, n_steps=
 
 
 def test_arrivals_follow_the_elaadnl_rate_of_each_quarter_hour():
-    """Per free port and quarter hour, P(arrival) = τ · 0.25 / 100 (EV2Gym's rule); counted over many ports."""
-    drawn = sessions(n_chargers=4000)
+    """Per free port and quarter hour, P(arrival) = τ · 0.25 · 5 / 100 (EV2Gym's rule and its grid configuration's
+    spawn multiplier); counted over many ports."""
+    drawn = sessions(n_chargers=20_000)
     rates = elaad._statistics()["weekday"]["public"].to_numpy()
     counts = np.bincount([s.arrival_step for s in drawn], minlength=96)
-    # the morning, before most ports are taken: arrivals ≈ free ports × probability
-    expected = 4000 * rates[8:24] * 0.25 / 100
+    # the small hours, before many ports are taken: arrivals ≈ free ports × probability
+    expected = 20_000 * rates[8:24] * 0.25 * elaad.SPAWN_MULTIPLIER / 100
     assert counts[8:24].sum() == pytest.approx(expected.sum(), rel=0.1)
+    assert counts[2:8].sum() > 0
     assert counts[:2].sum() == 0  # none before step 2
 
 
@@ -67,6 +69,12 @@ def test_the_dutch_day_ahead_price_is_each_hours_repeated_over_its_quarters():
     prices = elaad.nl_day_ahead_prices(pd.Timestamp("2015-01-01 00:00", tz="UTC"), n_steps=8, step_minutes=15)
     # the first two hours of the series, as the CSV states them (34.94 and 32.19 EUR/MWh)
     np.testing.assert_allclose(prices, [34.94] * 4 + [32.19] * 4)
+    same_day_2022 = elaad.nl_day_ahead_prices(
+        pd.Timestamp("2020-01-01 00:00", tz="UTC"), n_steps=4, step_minutes=15, year=2022
+    )
+    np.testing.assert_array_equal(
+        same_day_2022, elaad.nl_day_ahead_prices(pd.Timestamp("2022-01-01", tz="UTC"), n_steps=4, step_minutes=15)
+    )
     with pytest.raises(ValueError, match="no Dutch day-ahead price"):
         elaad.nl_day_ahead_prices(pd.Timestamp("2030-01-01", tz="UTC"), n_steps=4, step_minutes=15)
 
