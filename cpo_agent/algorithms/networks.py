@@ -19,16 +19,28 @@ def mlp(inputs: int, outputs: int, hidden: tuple[int, ...]) -> nn.Sequential:
     return nn.Sequential(*layers)
 
 
-class Actor(nn.Module):
+class TanhActor(nn.Module):
+    """An actor whose actions are the tanh of its pre-activations (both architectures)."""
+
+    def preactivation(self, observation: torch.Tensor) -> torch.Tensor:
+        """The actions before the tanh, [batch, n_chargers]."""
+        raise NotImplementedError
+
+    def forward(self, observation: torch.Tensor) -> torch.Tensor:
+        """Actions in [-1, 1], [batch, n_chargers]."""
+        return torch.tanh(self.preactivation(observation))
+
+
+class Actor(TanhActor):
     """The paper's flat actor: observation -> tanh actions, one per charger."""
 
     def __init__(self, obs_size: int, n_actions: int, hidden: tuple[int, ...]) -> None:
         super().__init__()
         self.body = mlp(obs_size, n_actions, hidden)
 
-    def forward(self, observation: torch.Tensor) -> torch.Tensor:
-        """Actions in [-1, 1], [batch, n_chargers]."""
-        return torch.tanh(self.body(observation))
+    def preactivation(self, observation: torch.Tensor) -> torch.Tensor:
+        """The actions before the tanh, [batch, n_chargers]."""
+        return self.body(observation)
 
 
 class TwinCritic(nn.Module):
@@ -52,7 +64,7 @@ def soft_update(target: nn.Module, source: nn.Module, tau: float) -> None:
             t.lerp_(s, tau)
 
 
-class PerChargerActor(nn.Module):
+class PerChargerActor(TanhActor):
     """One small network shared by all chargers: each port's action from its own features and an embedding of
     the grid state. Learns from every port's experience at once, and fits any number of chargers."""
 
@@ -63,11 +75,11 @@ class PerChargerActor(nn.Module):
         self.port = nn.Linear(PORT_FEATURES, port_width)
         self.head = nn.Sequential(nn.LayerNorm(port_width), nn.SiLU(), mlp(port_width, 1, (port_width,)))
 
-    def forward(self, observation: torch.Tensor) -> torch.Tensor:
-        """Actions in [-1, 1], [batch, n_chargers]."""
+    def preactivation(self, observation: torch.Tensor) -> torch.Tensor:
+        """The actions before the tanh, [batch, n_chargers]."""
         context, ports = self.layout.split(observation)
         features = self.context(context)[:, None, :] + self.port(ports)
-        return torch.tanh(self.head(features).squeeze(2))
+        return self.head(features).squeeze(2)
 
 
 class PerChargerTwinCritic(nn.Module):
@@ -94,7 +106,7 @@ class PerChargerTwinCritic(nn.Module):
 
 def build_networks(
     architecture: str, layout: ObservationLayout, hidden: tuple[int, ...], port_width: int = 32
-) -> tuple[nn.Module, nn.Module]:
+) -> tuple[TanhActor, nn.Module]:
     """(actor, twin critic) of the named architecture: "mlp" (the paper's) or "per_charger"."""
     if architecture == "mlp":
         return Actor(layout.size, layout.n_chargers, hidden), TwinCritic(layout.size, layout.n_chargers, hidden)

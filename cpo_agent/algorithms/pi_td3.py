@@ -53,20 +53,25 @@ class PITD3(TD3):
         self.critic_optimizer = torch.optim.AdamW(self.critic.parameters(), lr=config.critic_lr, betas=config.betas)
 
     def actor_loss(self, replay: EpisodeReplay) -> torch.Tensor:
-        """Minus the K-step model return of eq. (19) plus the discounted critic value at step K."""
+        """Minus the K-step model return of eq. (19) plus the discounted critic value at step K, plus the saturation
+        penalty averaged over the K + 1 actor calls."""
         cfg, physics = self.config, self.physics
         window = replay.sample(cfg.actor_batch_size, cfg.horizon, self.generator)
         energy = window.energy[:, 0]
         objective = torch.zeros(energy.shape[0])
+        penalty = torch.zeros(())
         for j in range(cfg.horizon):
             exo = window.exogenous[j]
             observation = physics.observe(energy, exo)
-            power, energy_after = physics.apply_action(energy, self.actor(observation), exo)
+            action, step_penalty = self.act_for_loss(observation)
+            penalty = penalty + step_penalty
+            power, energy_after = physics.apply_action(energy, action, exo)
             flow = physics.voltages(power, exo, pf_iterations=cfg.power_flow_iterations)
             reward = physics.reward(power, energy_after, flow.vm_pu, exo).total
             objective = objective + cfg.gamma**j * cfg.reward_scale * reward
             energy = physics.next_energy(energy_after, window.exogenous[j + 1])
         final = physics.observe(energy, window.exogenous[cfg.horizon])
-        q1, _ = self.critic(final, self.actor(final))
+        action, step_penalty = self.act_for_loss(final)
+        q1, _ = self.critic(final, action)
         objective = objective + cfg.gamma**cfg.horizon * q1
-        return -objective.mean()
+        return -objective.mean() + (penalty + step_penalty) / (cfg.horizon + 1)

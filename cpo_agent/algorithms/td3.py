@@ -46,6 +46,10 @@ class TD3Config:
     """Clip of the target policy smoothing noise."""
     reward_scale: float = 1e-3
     """Rewards are multiplied by this before learning (the voltage term reaches 1e4 per step)."""
+    saturation_penalty: float = 0.0
+    """β of the actor's pre-activation penalty, β · (batch mean of Σ over chargers of u²), u the actions before
+    the tanh: it pulls a saturated actor back, where the policy gradient through the tanh vanishes; the same for
+    both agents (0: none)."""
 
 
 class TD3:
@@ -90,12 +94,21 @@ class TD3:
         self.critic_optimizer.step()
         return {"critic_loss": loss.item()}
 
+    def act_for_loss(self, observation: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The actor's actions and their pre-activation penalty (`TD3Config.saturation_penalty`), for a loss."""
+        beta = self.config.saturation_penalty
+        if beta == 0.0:
+            return self.actor(observation), torch.zeros(())
+        before = self.actor.preactivation(observation)
+        return torch.tanh(before), beta * before.square().sum(dim=1).mean()
+
     def actor_loss(self, replay: EpisodeReplay) -> torch.Tensor:
-        """Minus Q1 of the actor's actions on replayed observations."""
+        """Minus Q1 of the actor's actions on replayed observations, plus the saturation penalty."""
         window = replay.sample(self.config.batch_size, 1, self.generator)
         observation = self.physics.observe(window.energy[:, 0], window.exogenous[0])
-        q1, _ = self.critic(observation, self.actor(observation))
-        return -q1.mean()
+        action, penalty = self.act_for_loss(observation)
+        q1, _ = self.critic(observation, action)
+        return -q1.mean() + penalty
 
     def update(self, replay: EpisodeReplay) -> dict[str, float]:
         """One critic update; every ``policy_delay``-th call also an actor update and soft target updates."""

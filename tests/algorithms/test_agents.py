@@ -385,3 +385,31 @@ def test_training_batches_match_generate_many_and_the_load_range_draws_per_scena
     assert [a.load_multiplier for a in again] == [d.load_multiplier for d in drawn]
     with pytest.raises(SystemExit, match="load-multiplier-range"):
         train.main(["--algo", "td3", "--out", "unused", "--load-multiplier-range", "1.3", "0.8"])
+
+
+@pytest.mark.parametrize("algo", ["td3", "pi_td3"])
+def test_the_saturation_penalty_is_the_same_term_for_both_agents_and_pulls_a_saturated_actor_back(world, algo):
+    """β · batch mean of Σ u² (u before the tanh) is added to each agent's actor loss, and with a saturated actor
+    (where -Q's gradient through the tanh vanishes) its gradient alone moves the pre-activations toward 0."""
+    config = TD3Config(saturation_penalty=0.01) if algo == "td3" else PITD3Config(saturation_penalty=0.01, horizon=3)
+    agent = (TD3 if algo == "td3" else PITD3)(world["physics"], config, torch.Generator().manual_seed(3))
+    layout = ObservationLayout(world["feeder"].n_buses, CHARGERS)
+    probe = torch.rand(5, layout.size, generator=torch.Generator().manual_seed(4))
+    action, penalty = agent.act_for_loss(probe)
+    before = agent.actor.preactivation(probe)
+    assert torch.allclose(action, torch.tanh(before))
+    assert penalty.item() == pytest.approx(0.01 * before.square().sum(dim=1).mean().item(), rel=1e-6)
+    cls = TD3 if algo == "td3" else PITD3
+    unpenalised = cls(world["physics"], replace(config, saturation_penalty=0.0), torch.Generator())
+    assert unpenalised.act_for_loss(probe)[1].item() == 0.0
+    with torch.no_grad():  # saturate: a large bias on the output layer
+        last = [m for m in agent.actor.modules() if isinstance(m, torch.nn.Linear)][-1]
+        last.bias.fill_(6.0)
+    saturated = agent.actor.preactivation(probe).abs().mean().item()
+    optimizer = torch.optim.SGD(agent.actor.parameters(), lr=0.05)
+    for _ in range(20):
+        _, penalty = agent.act_for_loss(probe)
+        optimizer.zero_grad()
+        penalty.backward()
+        optimizer.step()
+    assert agent.actor.preactivation(probe).abs().mean().item() < saturated
