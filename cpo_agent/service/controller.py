@@ -154,6 +154,12 @@ class Controller:
         shield = self._shield_of(physics) if self.shield else None
         # The forecast made at this step goes with this step's own feed only (a stale step plans on persistence).
         forecast = forecast if mode == "normal" else None
+        if self.gate.wants_forecast and mode == "normal":
+            with self.lock:
+                if forecast is None:
+                    self.stats.forecasts_missing += 1
+                else:
+                    self.stats.forecasts_used += 1
         power, predicted_vm_pu = setpoints_kw(
             fleet, feed, physics=physics, policy=self.policy, shield=shield, forecast=forecast
         )
@@ -231,6 +237,9 @@ class Controller:
                         "moved_kw": round(self.shield_stats.moved_kw, 3),
                     },
                     "topology_change": gate.topology_change,
+                    "forecast": {"used": stats.forecasts_used, "missing": stats.forecasts_missing}
+                    if gate.wants_forecast
+                    else None,
                     "uptime_s": round(now - self.started, 1),
                     "resumed_from": self.resumed_from,
                 }

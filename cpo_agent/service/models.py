@@ -57,6 +57,13 @@ class ShieldState(BaseModel):
     moved_kw: float = Field(description="Sum of the setpoint changes [kW].")
 
 
+class ForecastState(BaseModel):
+    """The DSO's forecast as a policy that reads it used it (the MPC with CPO_AGENT_FORECAST=dso)."""
+
+    used: int = Field(description="Decisions planned on the forecast made at their step.")
+    missing: int = Field(description="Decisions on their own feed without their forecast (planned on persistence).")
+
+
 class RecordsState(BaseModel):
     """The system of record as the agent writes it."""
 
@@ -89,6 +96,9 @@ class AgentState(BaseModel):
     )
     uptime_s: float = Field(description="Seconds since the agent started [s].")
     shield: ShieldState | None = Field(default=None, description="The voltage shield (cpo_agent.algorithms.shield).")
+    forecast: ForecastState | None = Field(
+        default=None, description="The DSO's forecast (dso/<feeder>/forecast); null when the policy does not read it."
+    )
     resumed_from: dict[str, Any] | None = Field(
         default=None,
         description="The last decision a previous run recorded (epoch, step, time), where this one went on.",

@@ -29,6 +29,9 @@ class Statistics:
         self.voltage_steps = 0
         self.violating_steps = 0
         self.violation_pu = 0.0
+        self.forecasts_used = 0
+        self.forecasts_missing = 0
+        """Decisions on their own feed planned on the step's forecast, and those whose forecast did not come."""
         self.history: deque[dict[str, Any]] = deque(maxlen=HISTORY_STEPS)
         """Per decided step: step, time, mode, site charge and discharge [kW], and once measured the lowest and
         highest bus voltage [p.u.]."""

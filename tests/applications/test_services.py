@@ -508,8 +508,9 @@ def test_a_forecast_policy_waits_for_the_steps_forecast_and_plans_on_it(source, 
     assert not controller.ready(at) and controller.ready(at + 0.6)
     controller.decide()
     assert policy.seen == [None]
+    assert controller.status(at).forecast.model_dump() == {"used": 1, "missing": 1}
     # a policy that does not read the forecast neither waits for it nor takes it in
     plain = make_controller(source)
     assert not plain.gate.wants_forecast
     plain.receive(received(KEYS.forecast, codec.encode(forecast), at=at))
-    assert plain.status(at).rejected == {}
+    assert plain.status(at).rejected == {} and plain.status(at).forecast is None

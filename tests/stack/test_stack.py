@@ -152,7 +152,7 @@ def test_online_mpc_on_the_dsos_forecast_equals_offline(tmp_path, replay):
     persistence, _, _ = offline(day, "mpc")
     assert summary["missed_setpoints"] == 0 and status["rejected_total"] == 0
     assert status["policy"]["name"] == "mpc_dso" and status["decisions"] == {"normal": day.n_steps}
-    assert "forecast" in status["input_age_s"]
+    assert "forecast" in status["input_age_s"] and status["forecast"] == {"used": day.n_steps, "missing": 0}
     assert f"v2g_feed_forecasts_total {float(day.n_steps)}" in feed_metrics
     np.testing.assert_allclose(np.load(tmp_path / "stack" / "power_kw.npy"), power, rtol=0, atol=1e-6)
     assert_same_metrics(summary["days"][0], metrics)
