@@ -33,6 +33,7 @@ def config_from_dict(algo: str, values: dict[str, Any]) -> TD3Config:
     known = {f.name for f in fields(cls)}
     cleaned: dict[str, Any] = {k: tuple(v) if isinstance(v, list) else v for k, v in values.items() if k in known}
     cleaned.setdefault("architecture", "mlp")
+    cleaned.setdefault("saturation_penalty", 0.0)  # trained before the penalty existed
     return cls(**cleaned)
 
 

@@ -46,10 +46,11 @@ class TD3Config:
     """Clip of the target policy smoothing noise."""
     reward_scale: float = 1e-3
     """Rewards are multiplied by this before learning (the voltage term reaches 1e4 per step)."""
-    saturation_penalty: float = 0.0
+    saturation_penalty: float = 1e-3
     """β of the actor's pre-activation penalty, β · (batch mean of Σ over chargers of u²), u the actions before
     the tanh: it pulls a saturated actor back, where the policy gradient through the tanh vanishes; the same for
-    both agents (0: none)."""
+    both agents (0: none; checkpoints from before it read as 0). With 1e-3 no TD3 seed collapsed to the
+    CAFAP-like corner (docs/results.md, "A TD3 that does not collapse")."""
 
 
 class TD3:
