@@ -114,6 +114,21 @@ class Status(AgentState):
     records: RecordsState | None = Field(default=None, description="The records writer (None: records off).")
 
 
+class SiteSummary(BaseModel):
+    """One site this agent decides, in a line of the fleet overview."""
+
+    site: str = Field(description="Charging site name of the key expressions.")
+    feeder: str = Field(description="Feeder the site is on.")
+    chargers: int = Field(description="Charging ports of the site.")
+    policy: str = Field(description="The deciding policy as the setpoints name it (e.g. pi_td3+shield).")
+    mode: Mode | Literal["waiting"] = Field(description="Mode of the last decision; waiting before the first.")
+    step: int = Field(description="Last decided global step (-1 before the first).")
+    evs_connected: int = Field(description="EVs plugged in at the last fleet telemetry.")
+    vm_min_pu: float | None = Field(description="Lowest bus voltage measured after the last applied step [p.u.].")
+    vm_max_pu: float | None = Field(description="Highest bus voltage measured after the last applied step [p.u.].")
+    violation_pu: float | None = Field(description="Voltage outside 0.95-1.05 p.u. at that step, summed [p.u.].")
+
+
 class ChargerState(BaseModel):
     """One charging port as the agent last saw it."""
 

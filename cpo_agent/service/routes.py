@@ -37,6 +37,7 @@ from .models import (
     RecordsState,
     SessionDetail,
     SessionList,
+    SiteSummary,
     Status,
     VoltagesLatest,
 )
@@ -155,12 +156,43 @@ def build_app(
             reasons.append("records_unavailable")
         return Health(status="degraded" if reasons else "ok", reasons=reasons)
 
-    @router.get("/status")
-    def status() -> Status:
+    def this_site(site: str | None) -> None:
+        if site is not None and site != controller.keys.site:
+            decided = controller.keys.site
+            raise HTTPException(status_code=404, detail=f"site {site!r} is not decided here (this agent: {decided!r})")
+
+    @router.get("/status", responses={404: {"description": "Another site than this agent's."}})
+    def status(site: str | None = Query(default=None, description="This site only (404 for another).")) -> Status:
+        this_site(site)
         now = time.monotonic()
         state = None if writer is None else records_state(writer)
         return Status(site=controller.keys.site, feeder=controller.feeder.name, policy=policy, records=state,
                       **controller.status(now).model_dump())  # fmt: skip
+
+    @router.get("/sites/{site}/status", responses={404: {"description": "Another site than this agent's."}})
+    def site_status(site: str) -> Status:
+        return status(site)
+
+    @router.get("/sites")
+    def sites() -> list[SiteSummary]:
+        """Every site this agent decides (one per agent process today), as the fleet overview lists them."""
+        state = controller.status(time.monotonic())
+        with controller.lock:
+            fleet, voltages = controller.gate.last_fleet, controller.gate.last_voltages
+        return [
+            SiteSummary(
+                site=controller.keys.site,
+                feeder=controller.feeder.name,
+                chargers=controller.n_chargers,
+                policy=controller.policy_name,
+                mode=state.mode,
+                step=state.step,
+                evs_connected=int(fleet.present.sum()) if fleet is not None else 0,
+                vm_min_pu=float(voltages.vm_pu.min()) if voltages is not None else None,
+                vm_max_pu=float(voltages.vm_pu.max()) if voltages is not None else None,
+                violation_pu=voltages.violation_pu if voltages is not None else None,
+            )
+        ]
 
     window = {
         "since": Query(default=None, description="From this time (ISO 8601; sessions ending after it)."),

@@ -197,6 +197,8 @@ def test_the_api_is_read_only(agent):
         "/chargers/0",
         "/voltages/latest",
         "/feed/latest",
+        "/sites",
+        "/sites/site1/status",
     ):
         for method in ("post", "put", "delete", "patch"):
             assert getattr(client, method)(path).status_code == 405, (method, path)
@@ -299,3 +301,26 @@ def test_records_away_degrade_health_and_the_records_routes_say_why(agent, tmp_p
     *_, plain = agent
     assert plain.get("/sessions").status_code == 404  # records off: says so
     writer.close(timeout_s=0.2)
+
+
+def test_the_fleet_view_lists_this_agents_site_and_its_status(agent):
+    controller, source, day, client = agent
+    before = client.get("/sites").json()
+    assert before == [
+        {"site": "site1", "feeder": "34bus", "chargers": CHARGERS, "policy": "cafap", "mode": "waiting", "step": -1,
+         "evs_connected": 0, "vm_min_pu": None, "vm_max_pu": None, "violation_pu": None}
+    ]  # fmt: skip
+    decide_steps(controller, source, day, 3)
+    (summary,) = client.get("/sites").json()
+    voltages = client.get("/voltages/latest").json()
+    assert summary["step"] == 2 and summary["mode"] == "normal"
+    assert summary["vm_min_pu"] == voltages["min_pu"] and summary["violation_pu"] == voltages["violation_pu"]
+    assert summary["evs_connected"] == sum(c["present"] for c in client.get("/chargers").json())
+    moving = {"uptime_s", "input_age_s"}  # clocks
+    by_path, by_query = client.get("/sites/site1/status").json(), client.get("/status?site=site1").json()
+    assert {k: v for k, v in by_path.items() if k not in moving} == {
+        k: v for k, v in by_query.items() if k not in moving
+    }
+    for path in ("/sites/site2/status", "/status?site=site2"):
+        missing = client.get(path)
+        assert missing.status_code == 404 and "site1" in missing.json()["detail"], path
