@@ -133,7 +133,7 @@ class MPCPolicy:
         return np.where(present, now[None, :] - np.arange(window.n_steps)[:, None], 0)
 
     def _window(self, row: int, obs: np.ndarray) -> Scenario:
-        cfg, ev, layout = self.config, self.config.ev, self.layout
+        cfg, layout = self.config, self.layout
         soc = obs[layout.block("soc")]
         steps_left = np.rint(obs[layout.block("steps_left")] * 96).astype(np.int64)
         connected = np.flatnonzero(steps_left > 0)
@@ -141,44 +141,36 @@ class MPCPolicy:
             return self._perfect_window(row, soc)
         h = max(1, min(cfg.horizon, int(steps_left.max(initial=1))))
         forecast = self._forecasts[row] if cfg.forecast == "dso" and row < len(self._forecasts) else None
-        if forecast is not None:
-            return self._dso_window(forecast, h, soc, steps_left, connected)
-        s_base = self.feeder.s_base_kva
-        net_p = np.concatenate([[0.0], -obs[layout.block("p")] * s_base])
-        net_q = np.concatenate([[0.0], -obs[layout.block("q")] * s_base])
-        price = obs[2] / 10.0 * 1000.0  # EUR/MWh
-        return Scenario(
-            feeder=self.feeder.name,
-            start=pd.Timestamp("2020-01-01", tz="UTC"),
-            step_minutes=cfg.step_minutes,
-            load_kw=np.tile(net_p, (h, 1)),
-            load_kvar=np.tile(net_q, (h, 1)),
-            pv_kw=np.zeros((h, self.feeder.n_buses)),
-            price_charge_eur_mwh=np.full(h, price),
-            price_discharge_eur_mwh=np.full(h, price),
-            charger_bus=self.charger_bus,
-            session_charger=connected,
-            session_arrival=np.zeros(connected.size, dtype=np.int64),
-            session_departure=np.minimum(steps_left[connected], h),
-            session_energy_kwh=np.clip(soc[connected] * ev.capacity_kwh, 0.0, ev.capacity_kwh),
-            ev=ev,
-        )
+        if forecast is None:  # persistence: the current net loads and charging price over the window
+            s_base = self.feeder.s_base_kva
+            net_p = np.concatenate([[0.0], -obs[layout.block("p")] * s_base])
+            net_q = np.concatenate([[0.0], -obs[layout.block("q")] * s_base])
+            price = obs[2] / 10.0 * 1000.0  # EUR/MWh
+            forecast = Forecast(
+                load_kw=np.tile(net_p, (h, 1)),
+                load_kvar=np.tile(net_q, (h, 1)),
+                pv_kw=np.zeros((h, self.feeder.n_buses)),
+                price_charge_eur_mwh=np.full(h, price),
+                price_discharge_eur_mwh=np.full(h, price),
+            )
+        return self._connected_window(forecast, h, soc, steps_left, connected)
 
-    def _dso_window(
-        self, forecast: Forecast, h: int, soc: np.ndarray, steps_left: np.ndarray, connected: np.ndarray
+    def _connected_window(
+        self, grid: Forecast, h: int, soc: np.ndarray, steps_left: np.ndarray, connected: np.ndarray
     ) -> Scenario:
-        """The DSO's forecast of the grid over the window (its first ``h`` steps), the persistence forecast's EVs."""
+        """The window of the grid's first ``h`` steps (fewer if the forecast is shorter) with the persistence
+        forecast's EVs: the connected ones stay until their departures, nobody new arrives."""
         ev = self.config.ev
-        h = min(h, forecast.load_kw.shape[0])
+        h = min(h, grid.load_kw.shape[0])
         return Scenario(
             feeder=self.feeder.name,
             start=pd.Timestamp("2020-01-01", tz="UTC"),
             step_minutes=self.config.step_minutes,
-            load_kw=forecast.load_kw[:h],
-            load_kvar=forecast.load_kvar[:h],
-            pv_kw=forecast.pv_kw[:h],
-            price_charge_eur_mwh=forecast.price_charge_eur_mwh[:h],
-            price_discharge_eur_mwh=forecast.price_discharge_eur_mwh[:h],
+            load_kw=grid.load_kw[:h],
+            load_kvar=grid.load_kvar[:h],
+            pv_kw=grid.pv_kw[:h],
+            price_charge_eur_mwh=grid.price_charge_eur_mwh[:h],
+            price_discharge_eur_mwh=grid.price_discharge_eur_mwh[:h],
             charger_bus=self.charger_bus,
             session_charger=connected,
             session_arrival=np.zeros(connected.size, dtype=np.int64),
