@@ -91,18 +91,20 @@ class SiteDay:
             rejected[exc.reason] += 1
             log.warning("rejected setpoints: %s", exc)
             return None
+        # What the message is about (site, chargers) before when it is for: a message naming chargers that are
+        # not this site's is unknown_charger whatever step it names, however late it is read.
         problem = None
         if message.site != self.site:
             problem = "wrong_site", f"site {message.site!r}"
+        elif sorted(message.charger_ids) != self.charger_ids.tolist():
+            unknown = sorted(set(message.charger_ids) - set(self.charger_ids.tolist()))
+            missing = len(set(self.charger_ids.tolist()) - set(message.charger_ids))
+            problem = "unknown_charger", f"unknown charger ids {unknown[:5]}, {missing} chargers missing"
         elif message.epoch != self.epoch:
             problem = "wrong_epoch", f"setpoints of replay {message.epoch!r}, this replay is {self.epoch!r}"
         elif message.step != self.step:
             reason = "out_of_order" if message.step > self.step else "stale_step"
             problem = reason, f"step {message.step} while the world is at step {self.step}"
-        elif sorted(message.charger_ids) != self.charger_ids.tolist():
-            unknown = sorted(set(message.charger_ids) - set(self.charger_ids.tolist()))
-            missing = len(set(self.charger_ids.tolist()) - set(message.charger_ids))
-            problem = "unknown_charger", f"unknown charger ids {unknown[:5]}, {missing} chargers missing"
         if problem is not None:
             rejected[problem[0]] += 1
             log.warning("rejected setpoints: %s", problem[1])

@@ -684,11 +684,13 @@ def test_the_dashboard_shows_live_data_in_a_real_browser_and_asks_no_other_host(
         title = browser.evaluate("document.querySelector('.swagger-ui .info .title')?.textContent")
         operations = browser.evaluate("document.querySelectorAll('.opblock').length")
         docs_requests = list(browser.requested)
+        documented = sum(len(methods) for methods in stack.get_json("/openapi.json")["paths"].values())
     assert later > first >= 0, (first, later)  # live: the page's current step advanced by itself
     assert plots >= 4  # the four charts were drawn by the served chart library
     pixels = matplotlib.image.imread(shot)[..., :3]
     assert pixels.std() > 0.05 and (pixels < 0.5).mean() > 0.005  # not blank: ink on the page
-    assert title and title.startswith("CPO agent") and operations == 11  # Swagger UI rendered from local assets
+    # Swagger UI rendered from local assets: one block per operation of the OpenAPI document
+    assert title and title.startswith("CPO agent") and operations == documented >= 13
     # The records panel lists the day's sessions from /sessions: the newest first, with its charge point.
     assert rows >= 1 and sessions_note.endswith(" sessions on 2020-08-03"), sessions_note
     assert first_row[1] in {s["charge_point_id"] for s in recorded} and first_row[7] in ("active", "ended")
