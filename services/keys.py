@@ -29,6 +29,11 @@ class ChargersVia(StrEnum):
     OCPP = "ocpp"
     """Through the CSMS gateway, as OCPP charging profiles, to one charge point per charger."""
 
+    @property
+    def steering_service(self) -> str:
+        """The service that subscribes to the agent's setpoints: the CSMS gateway, or the simulator itself."""
+        return "csms" if self is ChargersVia.OCPP else "simulator"
+
 
 @dataclass(frozen=True)
 class Keys:

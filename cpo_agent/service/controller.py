@@ -18,6 +18,7 @@ from cpo_agent.algorithms.shield import ShieldStats, VoltageShield
 from services.keys import Keys
 from services.schemas import FeedStep, Setpoints, Topology
 from services.zenoh_session import Received
+from simulator.physics.dynamics import ChargingPhysics
 from simulator.physics.feeders import Feeder
 
 from .decision import PhysicsCache, choose_feed, exogenous, setpoints_kw
@@ -154,12 +155,6 @@ class Controller:
         shield = self._shield_of(physics) if self.shield else None
         # The forecast made at this step goes with this step's own feed only (a stale step plans on persistence).
         forecast = forecast if mode == "normal" else None
-        if self.gate.wants_forecast and mode == "normal":
-            with self.lock:
-                if forecast is None:
-                    self.stats.forecasts_missing += 1
-                else:
-                    self.stats.forecasts_used += 1
         power, predicted_vm_pu = setpoints_kw(
             fleet, feed, physics=physics, policy=self.policy, shield=shield, forecast=forecast
         )
@@ -179,14 +174,15 @@ class Controller:
         with self.lock:
             self.latest = message
             self.last_decided_step = fleet.step
-            self.stats.decided(message, step_minutes=fleet.step_minutes)
+            used = (forecast is not None) if self.gate.wants_forecast and mode == "normal" else None
+            self.stats.decided(message, step_minutes=fleet.step_minutes, forecast_used=used)
             if self.journal is not None:
                 self.unrecorded.append(Decided(message, fleet, feed, predicted_vm_pu))
         if mode in ("stale_feed", "safe_fallback"):
             log.warning("step %d: no feed data for this step, %s", fleet.step, mode)
         return message
 
-    def _shield_of(self, physics: Any) -> VoltageShield:
+    def _shield_of(self, physics: ChargingPhysics) -> VoltageShield:
         shield = self._shields.get(id(physics))
         if shield is None:
             shield = self._shields[id(physics)] = VoltageShield(physics, stats=self.shield_stats)

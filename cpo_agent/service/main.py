@@ -15,7 +15,7 @@ from cpo_agent.algorithms import registry
 from cpo_agent.algorithms.policies import is_planner
 from services import codec
 from services.codec import MessageError
-from services.keys import ChargersVia, Keys, forecast_limit_bytes, payload_limit_bytes
+from services.keys import Keys, forecast_limit_bytes, payload_limit_bytes
 from services.lifecycle import require_free_port, run_service
 from services.records import Records, RecordWriter, connect, ensure_schema
 from services.schemas import Topology
@@ -159,9 +159,7 @@ def serve(settings: AgentSettings, stop: threading.Event, writer: RecordWriter |
         http.start()
         session.announce(keys.alive("cpo_agent"))
         setpoints_size = 24 * settings.chargers + 256
-        steered = (
-            "csms" if settings.chargers_via is ChargersVia.OCPP else "simulator"
-        )  # who subscribes to the setpoints
+        steered = settings.chargers_via.steering_service
         session.warm_when_alive(keys.setpoints, token=keys.alive(steered), size=setpoints_size, stop=stop)
         watch = threading.Thread(
             target=watch_charger_link, args=(session, controller, keys.alive(steered), stop), daemon=True

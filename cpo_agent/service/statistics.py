@@ -36,8 +36,12 @@ class Statistics:
         """Per decided step: step, time, mode, site charge and discharge [kW], and once measured the lowest and
         highest bus voltage [p.u.]."""
 
-    def decided(self, message: Setpoints, *, step_minutes: float) -> None:
-        """Count a decision the policy (or a fallback) made from fleet telemetry."""
+    def decided(self, message: Setpoints, *, step_minutes: float, forecast_used: bool | None = None) -> None:
+        """Count a decision the policy (or a fallback) made from fleet telemetry; ``forecast_used``: whether a
+        decision that should have planned on the DSO's forecast had it (None: none was due)."""
+        if forecast_used is not None:
+            self.forecasts_used += forecast_used
+            self.forecasts_missing += not forecast_used
         power = np.asarray(message.power_kw, dtype=float)
         charge_kw, discharge_kw = float(power[power > 0].sum()), float(-power[power < 0].sum())
         self.modes[message.mode] += 1
