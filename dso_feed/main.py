@@ -12,7 +12,7 @@ from prometheus_client import CollectorRegistry
 from prometheus_client import Counter as Counter_
 
 from services import codec
-from services.keys import CONTROL_MESSAGE_BYTES, Keys
+from services.keys import CONTROL_MESSAGE_BYTES
 from services.lifecycle import run_service, serve_metrics
 from services.schemas import Clock, FeedForecast
 from services.streams import StepWindow
@@ -27,7 +27,7 @@ log = logging.getLogger("dso_feed")
 def run(settings: FeedSettings, stop: threading.Event) -> Counter[str]:
     """Serve until ``stop`` is set; returns the counts of rejected clock messages by reason."""
     source = ScenarioSource(**settings.replay_case())
-    keys = Keys(settings.feeder, settings.site)
+    keys = settings.keys
     rejected: Counter[str] = Counter()
     window = StepWindow()
     registry = CollectorRegistry()

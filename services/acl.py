@@ -95,14 +95,16 @@ def grants(keys: Keys) -> list[Grant]:
     return [Grant(identity, action, key) for identity, rows in table.items() for action, key in rows]
 
 
-def access_control(keys: Keys) -> dict[str, Any]:
-    """The router's ``access_control`` configuration: deny by default, one rule per grant, subjects by
-    certificate common name."""
+def access_control(*sites: Keys) -> dict[str, Any]:
+    """The router's ``access_control`` configuration for the keys of one site or more: deny by default, one rule
+    per grant, subjects by certificate common name (an identity may act on every site's keys it serves)."""
+    every = [grant for keys in sites for grant in grants(keys)]
+    every = list(dict.fromkeys(every))  # two sites on one feeder instance share its dso/ grants
     rules, policies = [], []
-    identities = sorted({grant.identity for grant in grants(keys)})
+    identities = sorted({grant.identity for grant in every})
     for identity in identities:
         ids = []
-        for k, grant in enumerate(g for g in grants(keys) if g.identity == identity):
+        for k, grant in enumerate(g for g in every if g.identity == identity):
             by_flow: dict[str, list[str]] = {}
             for message, flow in _MESSAGES[grant.action]:
                 by_flow.setdefault(flow, []).append(message)

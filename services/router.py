@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Any, ClassVar
 
 import zenoh
-from pydantic import model_validator
+from pydantic import Field, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from services import acl
@@ -48,7 +48,15 @@ class RouterSettings(BaseSettings):
     """Feeder whose dso/<feeder> keys the access control names."""
     site: str = "site1"
     """Charging site whose sim/<site>, cpo/<site> and alive/<site> keys the access control names."""
+    sites: list[tuple[str, str]] = Field(default_factory=list)
+    """More than one site: (feeder id, site) of each, whose keys the access control names (then instead of
+    ``feeder`` and ``site``; `services.sites`)."""
     log_level: str = "INFO"
+
+    def site_keys(self) -> list[Keys]:
+        """The keys of every site the access control names."""
+        pairs = self.sites or [(self.feeder, self.site)]
+        return [Keys(feeder_id, site) for feeder_id, site in pairs]
 
     @model_validator(mode="after")
     def _link_is_consistent(self) -> RouterSettings:
@@ -73,7 +81,7 @@ def router_config(settings: RouterSettings, *, rest_port: int | None = None) -> 
         assert settings.certs is not None
         conf["transport"]["link"]["protocols"] = ["tls"]
         conf["transport"]["link"]["tls"] = TlsFiles.named(settings.certs, "router").link("listen")
-        conf["access_control"] = acl.access_control(Keys(settings.feeder, settings.site))
+        conf["access_control"] = acl.access_control(*settings.site_keys())
     if rest_port is not None:
         conf["plugins"] = {"rest": {"http_port": f"127.0.0.1:{rest_port}"}}
     return conf

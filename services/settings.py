@@ -9,6 +9,7 @@ from typing import Any, ClassVar
 from pydantic import Field, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from services.keys import Keys
 from services.zenoh_session import TlsFiles, ZenohSession
 
 INSECURE_WARNING = (
@@ -78,9 +79,17 @@ class SiteSettings(LinkSettings):
     """34bus or 123bus."""
     site: str = "site1"
     """Charging site name used in key expressions."""
+    feeder_id: str | None = None
+    """The site's feeder instance in key expressions (dso/<feeder id>/...); default: the feeder's name (a stack
+    of one site per network; `services.sites` numbers the instances of a fleet)."""
     chargers: int = Field(default=150, gt=0)
     """Charging ports of the site."""
     log_level: str = "INFO"
+
+    @property
+    def keys(self) -> Keys:
+        """The key expressions of this site and its feeder instance."""
+        return Keys(self.feeder_id or self.feeder, self.site)
 
 
 class ReplaySettings(SiteSettings):

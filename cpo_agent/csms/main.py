@@ -205,7 +205,7 @@ async def serve(settings: CsmsSettings, stop: threading.Event) -> dict[str, Any]
 
 async def serve_with(settings: CsmsSettings, stop: threading.Event, records: RecordWriter | None) -> dict[str, Any]:
     gateway = build_gateway(settings, records)
-    keys = Keys(settings.feeder, settings.site)
+    keys = settings.keys
     tls = None
     if not settings.insecure:
         settings.tls()  # the zenoh identity's files: FileNotFoundError names a missing one (or CSMS_CERTS)

@@ -10,6 +10,7 @@ from pydantic_settings import SettingsConfigDict
 
 from services.keys import ChargersVia
 from services.settings import SiteSettings
+from services.sites import SiteSpec
 
 
 class AgentSettings(SiteSettings):
@@ -38,5 +39,9 @@ class AgentSettings(SiteSettings):
     database_url: str | None = None
     """The system of record (`services.records`): sqlite:///PATH or postgresql+psycopg://USER@HOST/DB; None:
     records off (no /sessions). The launcher sets <out>/records.sqlite (or --database-url)."""
+    sites: list[SiteSpec] = Field(default_factory=list)
+    """Every site this agent decides, as JSON: [{"site": "site1", "feeder": "34bus", "feeder_id": "34bus-1",
+    "chargers": 150}, ...] (`services.sites`; the launcher's --sites writes it); empty: the one site of
+    CPO_AGENT_SITE, CPO_AGENT_FEEDER, CPO_AGENT_FEEDER_ID and CPO_AGENT_CHARGERS."""
     chargers_via: ChargersVia = ChargersVia.ZENOH
     """Where the fleet telemetry comes from: the simulator's chargers (zenoh) or the CSMS gateway (ocpp)."""

@@ -11,25 +11,42 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from dataclasses import dataclass
 from typing import Any
+
+import torch
 
 from cpo_agent.algorithms.policies import Policy, takes_forecasts
 from cpo_agent.algorithms.shield import ShieldStats, VoltageShield
 from services.keys import Keys
-from services.schemas import FeedStep, Setpoints, Topology
+from services.schemas import FeedStep, FleetTelemetry, Mode, Setpoints, Topology
 from services.zenoh_session import Received
 from simulator.physics.dynamics import ChargingPhysics
 from simulator.physics.feeders import Feeder
 
-from .decision import PhysicsCache, choose_feed, exogenous, setpoints_kw
+from .decision import Observed, PhysicsCache, act, choose_feed, exogenous, observe, power_kw
 from .gate import InputGate, Limits
 from .journal import Decided, Journal
 from .models import AgentState
 from .statistics import Statistics
 
-__all__ = ["Controller", "Limits"]
+__all__ = ["Controller", "Limits", "Prepared"]
 
 log = logging.getLogger("cpo_agent")
+
+
+@dataclass
+class Prepared:
+    """A step half decided (`Controller.prepare`): what the policy acts on, and what the setpoints need after."""
+
+    fleet: FleetTelemetry
+    feed: FeedStep | None
+    mode: Mode
+    physics: ChargingPhysics
+    observed: Observed
+    forecast_used: bool
+    started: float
+    """time.perf_counter() when the decision began (its decision_ms counts from here)."""
 
 
 class Controller:
@@ -137,6 +154,19 @@ class Controller:
         return message
 
     def decide(self) -> Setpoints:
+        """Decide the pending step alone (`prepare`, the policy, `finish`); a fleet of sites batches instead
+        (`cpo_agent.service.sites`)."""
+        prepared = self.prepare()
+        if isinstance(prepared, Setpoints):
+            return prepared
+        observed = prepared.observed
+        action = act(self.policy, [observed])[0] if observed.observation is not None else None
+        return self.finish(prepared, action)
+
+    def prepare(self) -> Prepared | Setpoints:
+        """The first half of deciding the pending step: its feed, mode and observation (the policy's action is
+        the caller's, so that many sites share one forward pass); a step while the chargers are unreachable is
+        decided at once (its setpoints returned)."""
         with self.lock:
             unreachable = self._unreachable_feed()
         if unreachable is not None:
@@ -152,13 +182,17 @@ class Controller:
             )
         started = time.perf_counter()
         physics = self.physics.of(fleet)
-        shield = self._shield_of(physics) if self.shield else None
         # The forecast made at this step goes with this step's own feed only (a stale step plans on persistence).
         forecast = forecast if mode == "normal" else None
-        power, predicted_vm_pu = setpoints_kw(
-            fleet, feed, physics=physics, policy=self.policy, shield=shield, forecast=forecast
-        )
-        elapsed_ms = (time.perf_counter() - started) * 1000
+        observed = observe(fleet, feed, physics=physics, forecast=forecast)
+        return Prepared(fleet, feed, mode, physics, observed, forecast is not None, started)
+
+    def finish(self, prepared: Prepared, action: torch.Tensor | None) -> Setpoints:
+        """The second half: the setpoints of the policy's action (shielded), counted and queued for the journal."""
+        fleet, feed, mode, physics = prepared.fleet, prepared.feed, prepared.mode, prepared.physics
+        shield = self._shield_of(physics) if self.shield else None
+        power, predicted_vm_pu = power_kw(prepared.observed, action, physics=physics, shield=shield)
+        elapsed_ms = (time.perf_counter() - prepared.started) * 1000
         message = Setpoints(
             epoch=fleet.epoch,
             step=fleet.step,
@@ -174,12 +208,12 @@ class Controller:
         with self.lock:
             self.latest = message
             self.last_decided_step = fleet.step
-            used = (forecast is not None) if self.gate.wants_forecast and mode == "normal" else None
+            used = prepared.forecast_used if self.gate.wants_forecast and mode == "normal" else None
             self.stats.decided(message, step_minutes=fleet.step_minutes, forecast_used=used)
             if self.journal is not None:
                 self.unrecorded.append(Decided(message, fleet, feed, predicted_vm_pu))
         if mode in ("stale_feed", "safe_fallback"):
-            log.warning("step %d: no feed data for this step, %s", fleet.step, mode)
+            log.warning("site %s, step %d: no feed data for this step, %s", self.keys.site, fleet.step, mode)
         return message
 
     def _shield_of(self, physics: ChargingPhysics) -> VoltageShield:

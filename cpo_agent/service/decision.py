@@ -14,7 +14,8 @@ Setpoints are always clipped to charger and battery limits by the same code as t
 
 from __future__ import annotations
 
-from dataclasses import fields
+from collections.abc import Sequence
+from dataclasses import dataclass, fields
 
 import numpy as np
 import torch
@@ -27,7 +28,9 @@ from simulator.physics.feeders import Feeder
 from simulator.physics.fleet import EVParameters
 from simulator.physics.forecast import Forecast
 
-__all__ = ["PhysicsCache", "choose_feed", "exogenous", "forecast_of", "setpoints_kw"]
+__all__ = [
+    "Observed", "PhysicsCache", "act", "choose_feed", "exogenous", "forecast_of", "observe", "power_kw", "setpoints_kw",
+]  # fmt: skip
 
 
 def choose_feed(
@@ -77,6 +80,61 @@ class PhysicsCache:
         return self._physics[key]
 
 
+@dataclass
+class Observed:
+    """A step's inputs to the policy (the first half of a decision): the fleet's energy, the inputs of eq. (14)
+    and, when a feed is in, the observation (None: the safe fallback's flat charging, no policy)."""
+
+    energy: torch.Tensor
+    exo: Exogenous
+    observation: torch.Tensor | None
+    forecast: Forecast | None = None
+    """The DSO's forecast for a `ForecastPolicy` (None: it plans on persistence)."""
+
+
+def observe(
+    fleet: FleetTelemetry, feed: FeedStep | None, *, physics: ChargingPhysics, forecast: FeedForecast | None = None
+) -> Observed:
+    """What the policy acts on at this step (batch of one); no observation without a feed."""
+    energy = torch.as_tensor(fleet.energy_kwh, dtype=torch.float64)[None, :]
+    exo = exogenous(fleet, feed, physics.feeder.n_buses)
+    if feed is None:
+        return Observed(energy, exo, None)
+    return Observed(energy, exo, physics.observe(energy, exo), forecast_of(forecast) if forecast is not None else None)
+
+
+def act(policy: Policy, observed: Sequence[Observed]) -> list[torch.Tensor]:
+    """The policy's actions for several observations of the same feeder and fleet size in one forward pass (a
+    `ForecastPolicy` handed each row's forecast first)."""
+    if isinstance(policy, ForecastPolicy):
+        policy.take_forecasts([o.forecast for o in observed])
+    batch = torch.cat([o.observation for o in observed if o.observation is not None])
+    return list(policy.act(batch).split(1))
+
+
+def power_kw(
+    observed: Observed, action: torch.Tensor | None, *, physics: ChargingPhysics, shield: VoltageShield | None = None
+) -> tuple[np.ndarray, np.ndarray | None]:
+    """The second half of a decision: the setpoints [kW] of the policy's action (clipped to the limits, then
+    projected by the shield when one is given) and the exact |V| [p.u.] the shield solved (else None); without
+    an action, flat charging to each EV's departure target (no V2G)."""
+    energy, exo = observed.energy, observed.exo
+    if action is None:
+        ev = physics.ev
+        steps = exo.steps_left.clamp(min=1.0)
+        share = ev.desired_energy_kwh / ev.capacity_kwh
+        desired = share * (exo.capacity_kwh if exo.capacity_kwh is not None else ev.capacity_kwh)
+        flat = (desired - energy).clamp(min=0.0) / (ev.efficiency * physics.dt_h * steps)
+        power, _ = physics.apply_setpoints(energy, flat, exo)
+        return power[0].numpy(), None
+    power, _ = physics.apply_action(energy, action.clamp(-1.0, 1.0), exo)
+    if shield is None:
+        return power[0].numpy(), None
+    power = shield.project(energy, power, exo)
+    assert shield.last_vm_pu is not None
+    return power[0].numpy(), shield.last_vm_pu[0]
+
+
 def setpoints_kw(
     fleet: FleetTelemetry,
     feed: FeedStep | None,
@@ -86,30 +144,15 @@ def setpoints_kw(
     shield: VoltageShield | None = None,
     forecast: FeedForecast | None = None,
 ) -> tuple[np.ndarray, np.ndarray | None]:
-    """The step's setpoints [kW] and, with the shield, the exact |V| [p.u.] of them it solved (else None).
+    """One site's whole decision (`observe`, `act`, `power_kw`): the step's setpoints [kW] and, with the shield,
+    the exact |V| [p.u.] of them it solved (else None).
 
     Without a feed: flat charging to each EV's departure target (no V2G); with one: the policy's action on the
     observation of eq. (14) (a `ForecastPolicy` handed the step's forecast first, None when it did not come),
     clipped to the limits, then projected by the shield when one is given."""
-    energy = torch.as_tensor(fleet.energy_kwh, dtype=torch.float64)[None, :]
-    exo = exogenous(fleet, feed, physics.feeder.n_buses)
-    if feed is None:
-        ev = physics.ev
-        steps = exo.steps_left.clamp(min=1.0)
-        share = ev.desired_energy_kwh / ev.capacity_kwh
-        desired = share * (exo.capacity_kwh if exo.capacity_kwh is not None else ev.capacity_kwh)
-        flat = (desired - energy).clamp(min=0.0) / (ev.efficiency * physics.dt_h * steps)
-        power, _ = physics.apply_setpoints(energy, flat, exo)
-        return power[0].numpy(), None
-    if isinstance(policy, ForecastPolicy):
-        policy.take_forecasts([forecast_of(forecast) if forecast is not None else None])
-    action = policy.act(physics.observe(energy, exo))
-    power, _ = physics.apply_action(energy, action.clamp(-1.0, 1.0), exo)
-    if shield is None:
-        return power[0].numpy(), None
-    power = shield.project(energy, power, exo)
-    assert shield.last_vm_pu is not None
-    return power[0].numpy(), shield.last_vm_pu[0]
+    observed = observe(fleet, feed, physics=physics, forecast=forecast)
+    action = act(policy, [observed])[0] if observed.observation is not None else None
+    return power_kw(observed, action, physics=physics, shield=shield)
 
 
 def exogenous(fleet: FleetTelemetry, feed: FeedStep | None, n_buses: int) -> Exogenous:

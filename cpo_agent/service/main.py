@@ -6,19 +6,21 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from collections.abc import Callable
 from typing import Any
 
 import torch
 import uvicorn
 
 from cpo_agent.algorithms import registry
-from cpo_agent.algorithms.policies import is_planner
+from cpo_agent.algorithms.policies import ForecastPolicy, is_planner
 from services import codec
 from services.codec import MessageError
-from services.keys import Keys, forecast_limit_bytes, payload_limit_bytes
+from services.keys import forecast_limit_bytes, payload_limit_bytes
 from services.lifecycle import require_free_port, run_service
 from services.records import Records, RecordWriter, connect, ensure_schema
 from services.schemas import Topology
+from services.sites import SiteSpec
 from services.zenoh_session import ZenohSession
 from simulator.physics import feeders
 from simulator.physics.layout import ObservationLayout
@@ -28,6 +30,7 @@ from .config import AgentSettings
 from .controller import Controller, Limits
 from .journal import Journal
 from .routes import build_app
+from .sites import SiteFleet, subscriptions
 
 log = logging.getLogger("cpo_agent")
 
@@ -42,32 +45,61 @@ def policy_info(policy: Any, settings: AgentSettings) -> dict[str, Any]:
     }
 
 
+def agent_sites(settings: AgentSettings) -> list[SiteSpec]:
+    """The sites this agent decides: ``CPO_AGENT_SITES``, or else the one site of its site settings."""
+    if settings.sites:
+        return list(settings.sites)
+    feeder_id = settings.feeder_id or settings.feeder
+    return [SiteSpec(site=settings.site, feeder=settings.feeder, feeder_id=feeder_id, chargers=settings.chargers)]
+
+
 def build_controller(settings: AgentSettings, journal: Journal | None = None) -> tuple[Controller, dict[str, Any]]:
-    feeder = feeders.load(settings.feeder)
-    policy = registry.load_policy(
-        settings.policy,
-        feeder=feeder,
-        n_chargers=settings.chargers,
-        checkpoint=settings.checkpoint,
-        forecast=settings.forecast,
-    )
-    if is_planner(policy):
-        raise registry.PolicyError(f"policy {settings.policy!r} plans whole scenarios and cannot run online")
+    """The controller of the agent's (first) site."""
+    fleet, info = build_fleet(settings, lambda: journal)
+    return fleet.first, info
+
+
+def build_fleet(
+    settings: AgentSettings, journal: Callable[[], Journal | None] = lambda: None
+) -> tuple[SiteFleet, dict[str, Any]]:
+    """One controller per site; sites of the same network and size share the policy (one forward pass for all of
+    them that are ready together), except a policy with state per batch row (`SiteFleet`)."""
+    shared: dict[tuple[str, int], Any] = {}
+    controllers, info = [], None
     limits = Limits(feed_timeout_s=settings.feed_timeout_s, max_feed_age_steps=settings.max_feed_age_steps)
-    keys = Keys(settings.feeder, settings.site)
-    controller = Controller(
-        keys=keys,
-        feeder=feeder,
-        n_chargers=settings.chargers,
-        policy=policy,
-        limits=limits,
-        fleet_key=keys.fleet_of(settings.chargers_via),
-        journal=journal,
-        shield=settings.shield,
-    )
-    observation_size = ObservationLayout(feeder.n_buses, settings.chargers).size
-    policy.act(torch.zeros(1, observation_size, dtype=torch.float64))  # warm up torch before the first step
-    return controller, policy_info(policy, settings)
+    for spec in agent_sites(settings):
+        feeder = feeders.load(spec.feeder)
+        policy = shared.get((spec.feeder, spec.chargers))
+        if policy is None:
+            policy = registry.load_policy(
+                settings.policy,
+                feeder=feeder,
+                n_chargers=spec.chargers,
+                checkpoint=settings.checkpoint,
+                forecast=settings.forecast,
+            )
+            if is_planner(policy):
+                raise registry.PolicyError(f"policy {settings.policy!r} plans whole scenarios and cannot run online")
+            observation_size = ObservationLayout(feeder.n_buses, spec.chargers).size
+            policy.act(torch.zeros(1, observation_size, dtype=torch.float64))  # warm up torch before the first step
+            if not isinstance(policy, ForecastPolicy):
+                shared[(spec.feeder, spec.chargers)] = policy
+        keys = spec.keys
+        controllers.append(
+            Controller(
+                keys=keys,
+                feeder=feeder,
+                n_chargers=spec.chargers,
+                policy=policy,
+                limits=limits,
+                fleet_key=keys.fleet_of(settings.chargers_via),
+                journal=journal(),
+                shield=settings.shield,
+            )
+        )
+        info = info or policy_info(policy, settings)
+    assert info is not None
+    return SiteFleet(controllers), info
 
 
 def open_records(settings: AgentSettings) -> tuple[RecordWriter | None, Records | None]:
@@ -87,7 +119,7 @@ def resume(controller: Controller, records: Records) -> None:
     """Pick up where a previous run of the agent was: its last recorded decision, the day's decisions per mode
     and the dashboard's history (the next step's telemetry decides as usual)."""
     try:
-        last = records.last_decision()
+        last = records.last_decision(site=controller.keys.site)
         if last is None:
             return
         recorded = records.decisions(epoch=last["epoch"])
@@ -104,7 +136,10 @@ def resume(controller: Controller, records: Records) -> None:
                 "charge_kw": d["charge_kw"], "discharge_kw": d["discharge_kw"],
                 "vm_min_pu": d["vm_min_pu_measured"], "vm_max_pu": d["vm_max_pu_measured"],
             })  # fmt: skip
-    log.info("resuming after step %d of replay %s (%d decisions recorded)", last["step"], last["epoch"], len(recorded))
+    log.info(
+        "site %s: resuming after step %d of replay %s (%d decisions recorded)",
+        controller.keys.site, last["step"], last["epoch"], len(recorded),
+    )  # fmt: skip
 
 
 def verify_topology(
@@ -115,7 +150,7 @@ def verify_topology(
         payload = session.query(controller.keys.topology, timeout_s=1.0)
         if payload is not None:
             controller.verify_topology(codec.decode(payload, Topology))  # a wrong feeder ends the service
-            log.info("topology of %s verified against the DSO feed", settings.feeder)
+            log.info("topology of %s verified against the DSO feed", controller.keys.feeder)
             return
         time.sleep(0.2)
     log.warning("no topology from the DSO feed after %.0f s; running unverified", settings.topology_timeout_s)
@@ -133,68 +168,76 @@ def run(settings: AgentSettings, stop: threading.Event) -> None:
 
 
 def serve(settings: AgentSettings, stop: threading.Event, writer: RecordWriter | None, records: Records | None) -> None:
-    controller, info = build_controller(settings, Journal(writer) if writer is not None else None)
+    fleet, info = build_fleet(settings, lambda: Journal(writer) if writer is not None else None)
+    controllers = list(fleet.controllers.values())
     if records is not None:
-        resume(controller, records)
-    keys = controller.keys
+        for controller in controllers:
+            resume(controller, records)
     server = uvicorn.Server(
         uvicorn.Config(
-            build_app(controller, info, records=records, writer=writer),
+            build_app(fleet, info, records=records, writer=writer),
             host=settings.http_host,
             port=settings.http_port,
             log_level="warning",
             timeout_graceful_shutdown=1,  # open dashboards (server-sent events) must not hold up SIGTERM
         )
     )
+    steered = settings.chargers_via.steering_service
     with settings.open_session() as session:
-        controller.gate.transport_drops = session.dropped
-        limit = payload_limit_bytes(controller.feeder.n_buses, settings.chargers)
-        for key in (keys.feed_step, controller.gate.fleet_key, keys.voltages, keys.topology):
-            session.subscribe(key, max_bytes=limit)
-        if controller.gate.wants_forecast:
-            session.subscribe(keys.forecast, max_bytes=forecast_limit_bytes(controller.feeder.n_buses))
-        session.declare(keys.setpoints)
-        verify_topology(session, controller, settings, stop)
+        for controller in controllers:
+            controller.gate.transport_drops = session.dropped
+            limit = payload_limit_bytes(controller.feeder.n_buses, controller.n_chargers)
+            for key in subscriptions(controller):
+                if key == controller.keys.forecast:
+                    session.subscribe(key, max_bytes=forecast_limit_bytes(controller.feeder.n_buses))
+                else:
+                    session.subscribe(key, max_bytes=limit)
+            session.declare(controller.keys.setpoints)
+        for controller in controllers:
+            verify_topology(session, controller, settings, stop)
         http = threading.Thread(target=server.run, name="http", daemon=True)
         http.start()
-        session.announce(keys.alive("cpo_agent"))
-        setpoints_size = 24 * settings.chargers + 256
-        steered = settings.chargers_via.steering_service
-        session.warm_when_alive(keys.setpoints, token=keys.alive(steered), size=setpoints_size, stop=stop)
-        watch = threading.Thread(
-            target=watch_charger_link, args=(session, controller, keys.alive(steered), stop), daemon=True
-        )
+        for controller in controllers:
+            keys = controller.keys
+            session.announce(keys.alive("cpo_agent"))
+            setpoints_size = 24 * controller.n_chargers + 256
+            session.warm_when_alive(keys.setpoints, token=keys.alive(steered), size=setpoints_size, stop=stop)
+        watch = threading.Thread(target=watch_charger_links, args=(session, fleet, steered, stop), daemon=True)
         watch.start()
         log.info(
-            "running %s for %s/%d chargers; status on http://%s:%d/status",
+            "running %s for %s; status on http://%s:%d/status",
             info["name"],
-            settings.feeder,
-            settings.chargers,
+            ", ".join(f"{c.keys.site} ({c.feeder.name}/{c.n_chargers} chargers)" for c in controllers),
             settings.http_host,
             settings.http_port,
         )
         try:
             while not stop.is_set():
-                received = session.next(timeout_s=controller.wait_s(time.monotonic()))
-                if received is not None:
-                    controller.receive(received)
-                if controller.ready(time.monotonic()):
-                    session.publish(keys.setpoints, codec.encode(controller.decide()))
-                    controller.record()  # after publishing: the records never delay the setpoints
+                received = session.next(timeout_s=fleet.wait_s(time.monotonic()))
+                while received is not None:  # take in everything that is there, so that sites ready together batch
+                    fleet.receive(received)
+                    received = session.next(timeout_s=0.0)
+                ready = fleet.ready(time.monotonic())
+                if ready:
+                    for setpoints in fleet.decide(ready):
+                        session.publish(fleet.controllers[setpoints.site].keys.setpoints, codec.encode(setpoints))
+                    for controller in ready:
+                        controller.record()  # after publishing: the records never delay the setpoints
         finally:
             server.should_exit = True
             http.join(timeout=5)
-    log.info("stopped at step %d", controller.last_decided_step)
+    log.info("stopped at step %s", ", ".join(f"{c.keys.site} {c.last_decided_step}" for c in controllers))
 
 
-def watch_charger_link(session: ZenohSession, controller: Controller, token: str, stop: threading.Event) -> None:
-    """Poll the liveliness token of the service that reaches the chargers (the CSMS on the OCPP path, the
-    simulator on the direct one) about once a second; a token gone is the mode ``chargers_unreachable``."""
+def watch_charger_links(session: ZenohSession, fleet: SiteFleet, steered: str, stop: threading.Event) -> None:
+    """Poll the liveliness token of the service that reaches each site's chargers (the CSMS on the OCPP path,
+    the simulator on the direct one) about once a second; a token gone is that site's ``chargers_unreachable``."""
     while not stop.is_set():
-        try:
-            controller.set_charger_link(session.alive(token, timeout_s=0.5))
-        except Exception:  # a session closing at shutdown: nothing to report
-            return
+        for controller in fleet.controllers.values():
+            try:
+                controller.set_charger_link(session.alive(controller.keys.alive(steered), timeout_s=0.5))
+            except Exception:  # a session closing at shutdown: nothing to report
+                return
         stop.wait(0.5)
 
 

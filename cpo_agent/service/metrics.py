@@ -1,105 +1,137 @@
-"""The agent's Prometheus metrics (`GET /metrics`), read from the controller at scrape time so that they always
-agree with `/status`."""
+"""The agent's Prometheus metrics (`GET /metrics`), read from the controllers at scrape time so that they always
+agree with `/status`; every per-site series carries the label ``site``."""
 
 from __future__ import annotations
 
 import time
 from collections.abc import Iterator
+from dataclasses import dataclass
 
 from prometheus_client import CollectorRegistry
 from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, HistogramMetricFamily, Metric
 from prometheus_client.registry import Collector
 
 from .controller import Controller
+from .models import AgentState
+from .sites import SiteFleet
 from .statistics import DECISION_BUCKETS_S
 
 MODES = ("normal", "stale_feed", "safe_fallback", "grid_safe")
 
 
-class AgentCollector(Collector):
-    """Every metric of the agent, from one consistent snapshot of the controller."""
+@dataclass
+class _Snapshot:
+    site: str
+    status: AgentState
+    counts: list[int]
+    seconds_sum: float
+    charged_kwh: float
+    discharged_kwh: float
+    vm_min_pu: float | None
+    vm_max_pu: float | None
+    connected: int
+    shield_activations: int
+    shield_removed_pu: float
 
-    def __init__(self, controller: Controller) -> None:
-        self.controller = controller
+
+def _snapshot(c: Controller) -> _Snapshot:
+    status = c.status(time.monotonic())
+    with c.lock:
+        voltages, fleet = c.gate.last_voltages, c.gate.last_fleet
+        return _Snapshot(
+            site=c.keys.site,
+            status=status,
+            counts=[int(n) for n in c.stats.decision_counts.cumsum()],
+            seconds_sum=c.stats.decision_seconds_sum,
+            charged_kwh=c.stats.energy_charged_kwh,
+            discharged_kwh=c.stats.energy_discharged_kwh,
+            vm_min_pu=None if voltages is None else float(voltages.vm_pu.min()),
+            vm_max_pu=None if voltages is None else float(voltages.vm_pu.max()),
+            connected=0 if fleet is None else int(fleet.present.sum()),
+            shield_activations=c.shield_stats.activations,
+            shield_removed_pu=c.shield_stats.removed_violation_pu,
+        )
+
+
+class AgentCollector(Collector):
+    """Every metric of the agent, from one consistent snapshot of each site's controller."""
+
+    def __init__(self, fleet: SiteFleet) -> None:
+        self.fleet = fleet
 
     def collect(self) -> Iterator[Metric]:
-        c = self.controller
-        status = c.status(time.monotonic())
-        with c.lock:
-            counts = c.stats.decision_counts.copy()
-            seconds_sum = c.stats.decision_seconds_sum
-            charged, discharged = c.stats.energy_charged_kwh, c.stats.energy_discharged_kwh
-            voltages, fleet = c.gate.last_voltages, c.gate.last_fleet
-        decisions = CounterMetricFamily("v2g_decisions", "Decisions taken per mode.", labels=["mode"])
-        for mode in sorted(set(MODES) | set(status.decisions)):
-            decisions.add_metric([mode], status.decisions.get(mode, 0))
+        sites = [_snapshot(c) for c in self.fleet.controllers.values()]
+        decisions = CounterMetricFamily("v2g_decisions", "Decisions taken per mode.", labels=["site", "mode"])
+        for s in sites:
+            for mode in sorted(set(MODES) | set(s.status.decisions)):
+                decisions.add_metric([s.site, mode], s.status.decisions.get(mode, 0))
         yield decisions
-        cumulative = counts.cumsum()
-        buckets = [
-            (("+Inf" if le == float("inf") else repr(le)), int(n))
-            for le, n in zip(DECISION_BUCKETS_S, cumulative, strict=True)
-        ]
-        yield HistogramMetricFamily(
-            "v2g_decision_seconds", "Time the policy took to decide a step [s].", buckets=buckets, sum_value=seconds_sum
+        histogram = HistogramMetricFamily(
+            "v2g_decision_seconds", "Time the policy took to decide a step [s].", labels=["site"]
         )
+        for s in sites:
+            buckets = [
+                (("+Inf" if le == float("inf") else repr(le)), n)
+                for le, n in zip(DECISION_BUCKETS_S, s.counts, strict=True)
+            ]
+            histogram.add_metric([s.site], buckets, sum_value=s.seconds_sum)
+        yield histogram
         rejected = CounterMetricFamily(
-            "v2g_rejected_messages", "Messages rejected per key expression and reason.", labels=["key", "reason"]
+            "v2g_rejected_messages",
+            "Messages rejected per key expression and reason.",
+            labels=["site", "key", "reason"],
         )
-        for key, reasons in sorted(status.rejected.items()):
-            for reason, count in sorted(reasons.items()):
-                rejected.add_metric([key, reason], count)
-        yield rejected
         age = GaugeMetricFamily(
-            "v2g_input_age_seconds", "Seconds since the newest message of each input.", labels=["input"]
+            "v2g_input_age_seconds", "Seconds since the newest message of each input.", labels=["site", "input"]
         )
-        for name, seconds in sorted(status.input_age_s.items()):
-            age.add_metric([name], seconds)
+        for s in sites:
+            for key, reasons in sorted(s.status.rejected.items()):
+                for reason, count in sorted(reasons.items()):
+                    rejected.add_metric([s.site, key, reason], count)
+            for name, seconds in sorted(s.status.input_age_s.items()):
+                age.add_metric([s.site, name], seconds)
+        yield rejected
         yield age
-        if voltages is not None:
-            yield GaugeMetricFamily(
-                "v2g_bus_voltage_min_pu",
-                "Lowest bus voltage of the last measured step [p.u.].",
-                value=float(voltages.vm_pu.min()),
-            )
-            yield GaugeMetricFamily(
-                "v2g_bus_voltage_max_pu",
-                "Highest bus voltage of the last measured step [p.u.].",
-                value=float(voltages.vm_pu.max()),
-            )
-        violations = status.violations
-        yield CounterMetricFamily(
-            "v2g_voltage_violation_pu",
-            "Summed bus voltage outside 0.95-1.05 p.u. so far [p.u.].",
-            value=violations.violation_pu,
-        )
-        yield CounterMetricFamily(
-            "v2g_violating_steps",
-            "Measured steps with any bus outside the band so far.",
-            value=violations.violating_steps,
-        )
-        connected = 0 if fleet is None else int(fleet.present.sum())
-        yield GaugeMetricFamily("v2g_evs_connected", "EVs connected at the last fleet telemetry.", value=connected)
-        yield CounterMetricFamily(
-            "v2g_energy_charged_kwh", "Energy of the charging setpoints so far [kWh].", value=charged
-        )
-        yield CounterMetricFamily(
-            "v2g_energy_discharged_kwh", "Energy of the discharging (V2G) setpoints so far [kWh].", value=discharged
-        )
-        shield = self.controller.shield_stats
-        yield CounterMetricFamily(
-            "v2g_shield_activations",
-            "Decisions whose setpoints the voltage shield changed.",
-            value=shield.activations,
-        )
-        yield CounterMetricFamily(
-            "v2g_shield_removed_violation_pu",
-            "Predicted voltage violation the shield removed from the policy's setpoints, summed [p.u.].",
-            value=shield.removed_violation_pu,
-        )
+        per_site: list[tuple[type[CounterMetricFamily] | type[GaugeMetricFamily], str, str, str]] = [
+            (GaugeMetricFamily, "v2g_bus_voltage_min_pu", "Lowest bus voltage of the last measured step [p.u.].",
+             "vm_min_pu"),
+            (GaugeMetricFamily, "v2g_bus_voltage_max_pu", "Highest bus voltage of the last measured step [p.u.].",
+             "vm_max_pu"),
+            (CounterMetricFamily, "v2g_voltage_violation_pu",
+             "Summed bus voltage outside 0.95-1.05 p.u. so far [p.u.].", "violation_pu"),
+            (CounterMetricFamily, "v2g_violating_steps", "Measured steps with any bus outside the band so far.",
+             "violating_steps"),
+            (GaugeMetricFamily, "v2g_evs_connected", "EVs connected at the last fleet telemetry.", "connected"),
+            (CounterMetricFamily, "v2g_energy_charged_kwh", "Energy of the charging setpoints so far [kWh].",
+             "charged_kwh"),
+            (CounterMetricFamily, "v2g_energy_discharged_kwh",
+             "Energy of the discharging (V2G) setpoints so far [kWh].", "discharged_kwh"),
+            (CounterMetricFamily, "v2g_shield_activations", "Decisions whose setpoints the voltage shield changed.",
+             "shield_activations"),
+            (CounterMetricFamily, "v2g_shield_removed_violation_pu",
+             "Predicted voltage violation the shield removed from the policy's setpoints, summed [p.u.].",
+             "shield_removed_pu"),
+        ]  # fmt: skip
+        for family, name, documentation, field in per_site:
+            metric = family(name, documentation, labels=["site"])
+            for s in sites:
+                value = _value(s, field)
+                if value is not None:  # no voltages measured yet: no series (as before the first step)
+                    metric.add_metric([s.site], value)
+            yield metric
 
 
-def registry_for(controller: Controller) -> CollectorRegistry:
+def _value(s: _Snapshot, field: str) -> float | None:
+    if field == "violation_pu":
+        return s.status.violations.violation_pu
+    if field == "violating_steps":
+        return s.status.violations.violating_steps
+    value: float | None = getattr(s, field)
+    return value
+
+
+def registry_for(fleet: SiteFleet | Controller) -> CollectorRegistry:
     """A registry holding only the agent's metrics (no process defaults, so tests see exactly these)."""
     registry = CollectorRegistry(auto_describe=True)
-    registry.register(AgentCollector(controller))
+    registry.register(AgentCollector(fleet if isinstance(fleet, SiteFleet) else SiteFleet([fleet])))
     return registry

@@ -41,6 +41,7 @@ from .models import (
     Status,
     VoltagesLatest,
 )
+from .sites import SiteFleet
 
 TEMPLATES = Jinja2Templates(directory=str(Path(__file__).parent / "templates"))
 PLOTLY_JS = Path(plotly.__file__).parent / "package_data" / "plotly.min.js"
@@ -104,23 +105,39 @@ def snapshot(controller: Controller) -> dict[str, Any]:
 
 
 def build_app(
-    controller: Controller,
+    sites: SiteFleet | Controller,
     policy_info: dict[str, Any],
     *,
     records: Records | None = None,
     writer: RecordWriter | None = None,
 ) -> FastAPI:
-    """The agent's HTTP app over its controller (and the records, when on)."""
-    app = FastAPIOffline(title="CPO agent", description="PI-TD3 setpoints for a V2G charging site", version="1")
+    """The agent's HTTP app over the sites it decides (and the records, when on). Every per-site route takes
+    ``?site=`` (default: the first configured site; 404 for a site not decided here)."""
+    fleet = sites if isinstance(sites, SiteFleet) else SiteFleet([sites])
+    app = FastAPIOffline(title="CPO agent", description="PI-TD3 setpoints for V2G charging sites", version="1")
     router = APIRouter()
     policy = PolicyInfo(**policy_info)
-    metrics = registry_for(controller)
+    metrics = registry_for(fleet)
+    site_query = Query(default=None, description="The site (default: the agent's first; 404 for one not decided here).")
+    not_here: dict[int | str, dict[str, Any]] = {404: {"description": "A site not decided here."}}
+
+    def pick(site: str | None) -> Controller:
+        if site is None:
+            return fleet.first
+        controller = fleet.controllers.get(site)
+        if controller is None:
+            decided = ", ".join(fleet.controllers)
+            raise HTTPException(status_code=404, detail=f"site {site!r} is not decided here (this agent: {decided})")
+        return controller
+
     if writer is not None:
         metrics.register(RecordsCollector(writer))
 
     @router.get("/", response_class=HTMLResponse, include_in_schema=False)
-    def dashboard(request: Request) -> HTMLResponse:
-        context = {"site": controller.keys.site, "feeder": controller.feeder.name, "policy": policy.name}
+    def dashboard(request: Request, site: str | None = site_query) -> HTMLResponse:
+        controller = pick(site)
+        context = {"site": controller.keys.site, "feeder": controller.feeder.name, "policy": policy.name,
+                   "sites": list(fleet.controllers)}  # fmt: skip
         return TEMPLATES.TemplateResponse(request, "dashboard.html", context)
 
     @router.get("/static/plotly.min.js", include_in_schema=False)
@@ -128,7 +145,9 @@ def build_app(
         return FileResponse(PLOTLY_JS, media_type="text/javascript")
 
     @router.get("/events", include_in_schema=False)
-    async def events(request: Request) -> StreamingResponse:
+    async def events(request: Request, site: str | None = site_query) -> StreamingResponse:
+        controller = pick(site)
+
         async def stream() -> AsyncIterator[str]:
             last = None
             while not await request.is_disconnected():
@@ -150,49 +169,45 @@ def build_app(
     @router.get("/health")
     def health() -> Health:
         reasons = []
-        if controller.gate.charger_link is False:
+        if any(c.gate.charger_link is False for c in fleet.controllers.values()):
             reasons.append("chargers_unreachable")
         if writer is not None and not writer.healthy:
             reasons.append("records_unavailable")
         return Health(status="degraded" if reasons else "ok", reasons=reasons)
 
-    def this_site(site: str | None) -> None:
-        if site is not None and site != controller.keys.site:
-            decided = controller.keys.site
-            raise HTTPException(status_code=404, detail=f"site {site!r} is not decided here (this agent: {decided!r})")
-
-    @router.get("/status", responses={404: {"description": "Another site than this agent's."}})
-    def status(site: str | None = Query(default=None, description="This site only (404 for another).")) -> Status:
-        this_site(site)
+    @router.get("/status", responses=not_here)
+    def status(site: str | None = site_query) -> Status:
+        controller = pick(site)
         now = time.monotonic()
         state = None if writer is None else records_state(writer)
         return Status(site=controller.keys.site, feeder=controller.feeder.name, policy=policy, records=state,
                       **controller.status(now).model_dump())  # fmt: skip
 
-    @router.get("/sites/{site}/status", responses={404: {"description": "Another site than this agent's."}})
+    @router.get("/sites/{site}/status", responses=not_here)
     def site_status(site: str) -> Status:
         return status(site)
 
     @router.get("/sites")
-    def sites() -> list[SiteSummary]:
-        """Every site this agent decides (one per agent process today), as the fleet overview lists them."""
+    def all_sites() -> list[SiteSummary]:
+        """Every site this agent decides, as the fleet overview lists them."""
+        return [site_summary(controller) for controller in fleet.controllers.values()]
+
+    def site_summary(controller: Controller) -> SiteSummary:
         state = controller.status(time.monotonic())
         with controller.lock:
-            fleet, voltages = controller.gate.last_fleet, controller.gate.last_voltages
-        return [
-            SiteSummary(
-                site=controller.keys.site,
-                feeder=controller.feeder.name,
-                chargers=controller.n_chargers,
-                policy=controller.policy_name,
-                mode=state.mode,
-                step=state.step,
-                evs_connected=int(fleet.present.sum()) if fleet is not None else 0,
-                vm_min_pu=float(voltages.vm_pu.min()) if voltages is not None else None,
-                vm_max_pu=float(voltages.vm_pu.max()) if voltages is not None else None,
-                violation_pu=voltages.violation_pu if voltages is not None else None,
-            )
-        ]
+            telemetry, voltages = controller.gate.last_fleet, controller.gate.last_voltages
+        return SiteSummary(
+            site=controller.keys.site,
+            feeder=controller.feeder.name,
+            chargers=controller.n_chargers,
+            policy=controller.policy_name,
+            mode=state.mode,
+            step=state.step,
+            evs_connected=int(telemetry.present.sum()) if telemetry is not None else 0,
+            vm_min_pu=float(voltages.vm_pu.min()) if voltages is not None else None,
+            vm_max_pu=float(voltages.vm_pu.max()) if voltages is not None else None,
+            violation_pu=voltages.violation_pu if voltages is not None else None,
+        )
 
     window = {
         "since": Query(default=None, description="From this time (ISO 8601; sessions ending after it)."),
@@ -228,41 +243,43 @@ def build_app(
         found = read_records(records, lambda r: r.decisions(since=since, until=until))
         return DecisionList.model_validate({"decisions": found})
 
-    @router.get("/setpoints/latest", responses={404: {"description": "No setpoints decided yet."}})
-    def latest_setpoints() -> Setpoints:
+    @router.get("/setpoints/latest", responses={404: {"description": "No setpoints decided yet, or not here."}})
+    def latest_setpoints(site: str | None = site_query) -> Setpoints:
+        controller = pick(site)
         with controller.lock:
             latest = controller.latest
         if latest is None:
             raise HTTPException(status_code=404, detail="no setpoints decided yet: the first step has not arrived")
         return latest
 
-    def charger_states() -> list[ChargerState]:
+    def charger_states(controller: Controller) -> list[ChargerState]:
         with controller.lock:
-            fleet, latest = controller.gate.last_fleet, controller.latest
-        if fleet is None:
+            telemetry, latest = controller.gate.last_fleet, controller.latest
+        if telemetry is None:
             raise HTTPException(status_code=404, detail="no fleet telemetry received yet from the simulator")
         power = dict(zip(latest.charger_ids, latest.power_kw, strict=True)) if latest is not None else {}
         return [
             ChargerState(
                 id=int(cid),
-                bus=int(fleet.charger_bus[k]),
-                present=bool(fleet.present[k]),
-                energy_kwh=float(fleet.energy_kwh[k]),
-                steps_left=int(fleet.steps_left[k]),
+                bus=int(telemetry.charger_bus[k]),
+                present=bool(telemetry.present[k]),
+                energy_kwh=float(telemetry.energy_kwh[k]),
+                steps_left=int(telemetry.steps_left[k]),
                 last_setpoint_kw=power.get(int(cid)),
                 mode=latest.mode if latest is not None else None,
-                step=fleet.step,
+                step=telemetry.step,
             )
-            for k, cid in enumerate(fleet.charger_ids.tolist())
+            for k, cid in enumerate(telemetry.charger_ids.tolist())
         ]
 
     @router.get("/chargers", responses={404: {"description": "No fleet telemetry yet."}})
-    def chargers() -> list[ChargerState]:
-        return charger_states()
+    def chargers(site: str | None = site_query) -> list[ChargerState]:
+        return charger_states(pick(site))
 
     @router.get("/chargers/{charger_id}", responses={404: {"description": "Unknown charger, or no telemetry yet."}})
-    def charger(charger_id: int) -> ChargerState:
-        for state in charger_states():
+    def charger(charger_id: int, site: str | None = site_query) -> ChargerState:
+        controller = pick(site)
+        for state in charger_states(controller):
             if state.id == charger_id:
                 return state
         raise HTTPException(
@@ -270,7 +287,8 @@ def build_app(
         )
 
     @router.get("/voltages/latest", responses={404: {"description": "No voltages measured yet."}})
-    def latest_voltages() -> VoltagesLatest:
+    def latest_voltages(site: str | None = site_query) -> VoltagesLatest:
+        controller = pick(site)
         with controller.lock:
             voltages = controller.gate.last_voltages
         if voltages is None:
@@ -286,7 +304,8 @@ def build_app(
         )
 
     @router.get("/feed/latest", responses={404: {"description": "No DSO feed yet."}})
-    def latest_feed() -> FeedLatest:
+    def latest_feed(site: str | None = site_query) -> FeedLatest:
+        controller = pick(site)
         with controller.lock:
             feed = controller.gate.last_feed
         if feed is None:

@@ -510,10 +510,12 @@ class Records:
         with self.engine.connect() as connection:
             return [_plain(row._mapping) for row in connection.execute(query)]
 
-    def last_decision(self) -> dict[str, Any] | None:
-        """The latest recorded decision (where an agent that restarts picks up)."""
+    def last_decision(self, *, site: str | None = None) -> dict[str, Any] | None:
+        """The latest recorded decision (of one site; where an agent that restarts picks up)."""
         d = TABLES["decisions"]
         query = select(d).order_by(d.c.time.desc(), d.c.step.desc()).limit(1)
+        if site is not None:
+            query = query.where(d.c.site == site)
         with self.engine.connect() as connection:
             row = connection.execute(query).first()
         return (

@@ -53,7 +53,7 @@ def run(settings: SimSettings, stop: threading.Event) -> dict[str, Any]:
     """Replay ``settings.days`` days (or until ``stop``); returns the summary it also writes."""
     set_threads(1)
     source = ScenarioSource(**settings.replay_case())
-    keys = Keys(settings.feeder, settings.site)
+    keys = settings.keys
     env = ChargingEnv(source.feeder, n_chargers=settings.chargers)
     tally = Tally(keys)
     setting = "SIM_METRICS_PORT (launcher: --simulator-metrics-port)"

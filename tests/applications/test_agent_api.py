@@ -127,19 +127,20 @@ def test_metrics_have_their_types_and_labels_and_agree_with_status(agent):
     def samples(name, suffix="_total"):
         return {tuple(sorted(s.labels.items())): s.value for s in families[name].samples if s.name == name + suffix}
 
+    SITE = (("site", "site1"),)  # every per-site series is labelled by its site
     decisions = samples("v2g_decisions")
-    assert decisions[(("mode", "normal"),)] == status["decisions"]["normal"] == 6
+    assert decisions[(("mode", "normal"), ("site", "site1"))] == status["decisions"]["normal"] == 6
     assert set(dict(k)["mode"] for k in decisions) >= {"normal", "stale_feed", "safe_fallback", "grid_safe"}
-    assert samples("v2g_rejected_messages") == {(("key", KEYS.fleet), ("reason", "malformed")): 1}
-    assert samples("v2g_decision_seconds", "_count")[()] == 6
-    assert samples("v2g_voltage_violation_pu")[()] == pytest.approx(status["violations"]["violation_pu"])
-    assert samples("v2g_violating_steps")[()] == status["violations"]["violating_steps"]
+    assert samples("v2g_rejected_messages") == {(("key", KEYS.fleet), ("reason", "malformed"), ("site", "site1")): 1}
+    assert samples("v2g_decision_seconds", "_count")[SITE] == 6
+    assert samples("v2g_voltage_violation_pu")[SITE] == pytest.approx(status["violations"]["violation_pu"])
+    assert samples("v2g_violating_steps")[SITE] == status["violations"]["violating_steps"]
     assert set(dict(k)["input"] for k in samples("v2g_input_age_seconds", "")) == {"feed", "fleet", "voltages"}
     latest = client.get("/voltages/latest").json()
-    assert samples("v2g_bus_voltage_min_pu", "")[()] == pytest.approx(latest["min_pu"])
+    assert samples("v2g_bus_voltage_min_pu", "")[SITE] == pytest.approx(latest["min_pu"])
     applied = sum(power[power > 0].sum() for power in day.applied) * 0.25
-    assert samples("v2g_energy_charged_kwh")[()] == pytest.approx(applied)  # the agent's tally is the world's
-    assert samples("v2g_evs_connected", "")[()] == int(controller.gate.last_fleet.present.sum())
+    assert samples("v2g_energy_charged_kwh")[SITE] == pytest.approx(applied)  # the agent's tally is the world's
+    assert samples("v2g_evs_connected", "")[SITE] == int(controller.gate.last_fleet.present.sum())
 
 
 def test_rest_resources_and_their_404s(agent):

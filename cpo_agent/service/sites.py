@@ -1,0 +1,89 @@
+"""Many sites in one agent process: one `Controller` per site (its own gate, statistics, shield and journal),
+the policy's forward pass shared by every site ready at the same moment.
+
+Sites on the same network and fleet size share one policy object, so the observations of all of them that are
+ready together go through it as one batch (`decision.act`); a policy that keeps state per batch row between
+steps (a `ForecastPolicy`, the MPC) gets one object per site instead, since the rows of a batch change from step
+to step. Everything else of a decision (feed choice, mode, clipping, the shield, the records) stays per site.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from collections.abc import Sequence
+
+import torch
+
+from cpo_agent.algorithms.policies import Policy
+from services.schemas import Setpoints
+from services.zenoh_session import Received
+
+from .controller import Controller, Prepared
+from .decision import act
+
+__all__ = ["SiteFleet"]
+
+
+class SiteFleet:
+    """The sites one agent decides, by site name (in the configured order; the first is the default site of the
+    status API)."""
+
+    def __init__(self, controllers: Sequence[Controller]) -> None:
+        if not controllers:
+            raise ValueError("an agent decides at least one site")
+        self.controllers = {c.keys.site: c for c in controllers}
+        if len(self.controllers) != len(controllers):
+            raise ValueError("two controllers for one site")
+        self._by_key: dict[str, list[Controller]] = {}
+        for controller in controllers:
+            for key in subscriptions(controller):
+                self._by_key.setdefault(key, []).append(controller)
+        self.batch_rows: Counter[int] = Counter()
+        """Forward passes by the number of sites they decided (how much batching the timing allowed)."""
+
+    @property
+    def first(self) -> Controller:
+        return next(iter(self.controllers.values()))
+
+    def keys(self) -> list[str]:
+        """Every key expression the sites subscribe to."""
+        return list(self._by_key)
+
+    def receive(self, received: Received) -> None:
+        """Hand a sample to the site(s) whose key it came on (a site's feeder instance is its own, so one)."""
+        for controller in self._by_key.get(received.key, ()):
+            controller.receive(received)
+
+    def wait_s(self, now: float) -> float:
+        return min(c.wait_s(now) for c in self.controllers.values())
+
+    def ready(self, now: float) -> list[Controller]:
+        return [c for c in self.controllers.values() if c.ready(now)]
+
+    def decide(self, ready: Sequence[Controller]) -> list[Setpoints]:
+        """Decide every ready site: the observations of those sharing a policy in one forward pass each."""
+        prepared: list[tuple[Controller, Prepared | Setpoints]] = [(c, c.prepare()) for c in ready]
+        groups: dict[int, tuple[Policy, list[tuple[Controller, Prepared]]]] = {}
+        for controller, half in prepared:
+            if isinstance(half, Prepared) and half.observed.observation is not None:
+                groups.setdefault(id(controller.policy), (controller.policy, []))[1].append((controller, half))
+        actions: dict[str, torch.Tensor] = {}
+        for policy, members in groups.values():  # each site's decision_ms includes the pass it shared
+            batch = act(policy, [half.observed for _, half in members])
+            for (controller, _), action in zip(members, batch, strict=True):
+                actions[controller.keys.site] = action
+            self.batch_rows[len(members)] += 1
+        decided = []
+        for controller, half in prepared:
+            if isinstance(half, Setpoints):
+                decided.append(half)
+            else:
+                decided.append(controller.finish(half, actions.get(controller.keys.site)))
+        return decided
+
+
+def subscriptions(controller: Controller) -> list[str]:
+    """The key expressions one site's controller takes in (the agent subscribes to each)."""
+    keys, gate = controller.keys, controller.gate
+    wanted = [keys.feed_step, gate.fleet_key, keys.voltages, keys.topology]
+    return wanted + ([keys.forecast] if gate.wants_forecast else [])
