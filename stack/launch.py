@@ -156,6 +156,27 @@ def await_external(stack: LocalStack, timeout_s: float) -> None:
         print(f"not connected after {timeout_s:.0f} s: {', '.join(missing)}; the day starts without them")
 
 
+def fleet_report(stack: LocalStack, summary: dict[str, Any], fleet: list[dict[str, Any]], wall_s: float) -> str:
+    """What a stack of many sites did: one line per site (its day's reward and what the agent decided there)."""
+    lines = [f"replayed {len(fleet)} sites in {wall_s:.1f} s; service restarts {summary['restarts'] or 'none'}"]
+    header = "| site | feeder | chargers | steps | missed setpoints | decisions | p99 decision [ms] | reward | "
+    lines += [header + "satisfaction [%] | V.V. [p.u.] |", "|---" * 10 + "|"]
+    for line in fleet:
+        site = line["site"]
+        day = summary["sites"][site]
+        status = stack.get_json(f"/sites/{site}/status")
+        rows = day["days"]
+        reward = sum(r["total_reward"] for r in rows)
+        satisfaction = sum(r["user_satisfaction_pct"] for r in rows) / max(len(rows), 1)
+        violation = sum(r["voltage_violation_pu"] for r in rows)
+        lines.append(
+            f"| {site} | {line['feeder']} | {line['chargers']} | {day['steps']} | {day['missed_setpoints']} | "
+            f"{status['decisions']} | {status['latency_ms']['p99_decision']:.1f} | {reward:.0f} | {satisfaction:.1f} "
+            f"| {violation:.3f} |"
+        )
+    return "\n".join(lines)
+
+
 DEFAULT = StackConfig()
 """The stack `make demo` runs: every option below that is a `StackConfig` field takes its default from here."""
 HELP = field_docs(StackConfig)
@@ -205,6 +226,7 @@ def main(
     database_url: Annotated[str | None, typer.Option(help=HELP["database_url"])] = DEFAULT.database_url,
     records: Annotated[bool, typer.Option(help=HELP["records"])] = DEFAULT.records,
     shield: Annotated[bool, typer.Option(help=HELP["shield"])] = DEFAULT.shield,
+    sites: Annotated[str | None, typer.Option(help=HELP["sites"])] = DEFAULT.sites,
     external_wait_s: Annotated[
         float, typer.Option(help="how long the day waits for the external charge points to connect")
     ] = 120.0,
@@ -223,39 +245,44 @@ def main(
         raise typer.BadParameter("--external-charge-points needs the CSMS's /metrics (--csms-metrics-port)")
     # Hardware in the loop needs time to answer: a second per step unless told otherwise (the day takes 96 s).
     pace = step_seconds if step_seconds is not None else (EXTERNAL_STEP_SECONDS if external else DEFAULT.step_seconds)
-    config = StackConfig(
-        out=out,
-        feeder=feeder,
-        chargers=chargers,
-        seed=seed,
-        scenario_index=scenario_index,
-        steps=steps,
-        scenario_file=scenario_file,
-        policy=policy,
-        forecast=forecast,
-        forecast_error=forecast_error,
-        checkpoint=checkpoint,
-        step_seconds=REAL_TIME_STEP_SECONDS if realtime else pace,
-        days=0 if realtime else DEFAULT.days,
-        router_port=router_port,
-        http_port=http_port,
-        certs=certs,
-        insecure=insecure,
-        chargers_via=chargers_via,
-        csms_port=csms_port,
-        external_charge_points=external,
-        ocpp_versions=versions,
-        fleet=fleet,
-        records=records,
-        shield=shield,
-        database_url=database_url,
-        extra={
-            "dso_feed": {"metrics_port": feed_metrics_port},
-            "csms": {"metrics_port": csms_metrics_port} if chargers_via is ChargersVia.OCPP else {},
-            "simulator": {"metrics_port": simulator_metrics_port} | ({"setpoint_timeout_s": 60} if realtime else {}),
-            "cpo_agent": {"feed_timeout_s": 30} if realtime else {},
-        },
-    )
+    try:
+        config = StackConfig(
+            out=out,
+            feeder=feeder,
+            chargers=chargers,
+            seed=seed,
+            scenario_index=scenario_index,
+            steps=steps,
+            scenario_file=scenario_file,
+            policy=policy,
+            forecast=forecast,
+            forecast_error=forecast_error,
+            checkpoint=checkpoint,
+            step_seconds=REAL_TIME_STEP_SECONDS if realtime else pace,
+            days=0 if realtime else DEFAULT.days,
+            router_port=router_port,
+            http_port=http_port,
+            certs=certs,
+            insecure=insecure,
+            chargers_via=chargers_via,
+            csms_port=csms_port,
+            external_charge_points=external,
+            ocpp_versions=versions,
+            fleet=fleet,
+            records=records,
+            shield=shield,
+            database_url=database_url,
+            extra={
+                "dso_feed": {"metrics_port": feed_metrics_port},
+                "csms": {"metrics_port": csms_metrics_port} if chargers_via is ChargersVia.OCPP else {},
+                "simulator": {"metrics_port": simulator_metrics_port}
+                | ({"setpoint_timeout_s": 60} if realtime else {}),
+                "cpo_agent": {"feed_timeout_s": 30} if realtime else {},
+            },
+            sites=sites,
+        )
+    except StackError as exc:
+        raise typer.BadParameter(str(exc)) from None
     stop = threading.Event()
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
@@ -283,6 +310,9 @@ def main(
             summary = stack.wait_simulator(timeout_s=3600)
             wall_s = time.monotonic() - started
             status = stack.get_json("/status")
+            if stack.config.many_sites:
+                print(fleet_report(stack, summary, stack.get_json("/sites"), wall_s))
+                return
         latency = status["latency_ms"]
         print(
             f"replayed {summary['steps']} steps in {wall_s:.1f} s ({wall_s / max(summary['steps'], 1):.3f} s per "

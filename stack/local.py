@@ -39,6 +39,7 @@ from services.keys import ChargersVia
 from services.records import connect, ensure_schema, sqlite_url
 from services.router import RouterSettings
 from services.settings import ReplaySettings
+from services.sites import SitesError, SiteSpec, parse_sites
 from services.zenoh_session import TlsFiles, ZenohSession
 from simulator.physics.forecast import DEFAULT_FORECAST_ERROR
 from simulator.service.config import SimSettings
@@ -150,11 +151,44 @@ class StackConfig:
     database_url: str | None = None
     """The records database: postgresql+psycopg://USER@HOST/DB or sqlite:///PATH; default: a fresh
     <out>/records.sqlite per run."""
+    sites: str | None = None
+    """Many sites in one stack: KIND:COUNT[:CHARGERS],... (e.g. 34bus:4,123bus:1; `services.sites`): each site on a
+    feeder instance of its own with its own day (scenario index + k for site k), DSO feed and simulator process,
+    every site decided by one agent; more than one site runs with --chargers-via zenoh. Default: one site of
+    --feeder and --chargers."""
     extra: dict[str, dict[str, Any]] = field(default_factory=dict)
     """More settings per service by field name: {"simulator": {"setpoint_timeout_s": 1}}."""
 
     def __post_init__(self) -> None:
         self.chargers_via = ChargersVia(self.chargers_via)  # "ocpp" as well as ChargersVia.OCPP
+        if self.sites is not None:
+            try:
+                specs = parse_sites(self.sites, chargers=self.chargers)
+            except SitesError as error:
+                raise StackError(str(error)) from None
+            if len(specs) == 1:  # one site: the stack of --feeder and --chargers, as before
+                self.feeder, self.chargers, self.sites = specs[0].feeder, specs[0].chargers, None
+            elif self.chargers_via is not ChargersVia.ZENOH:
+                raise StackError(
+                    f"--sites {self.sites} is {len(specs)} sites: more than one runs with --chargers-via zenoh "
+                    "(one CSMS gateway serving many sites is not built yet)"
+                )
+
+    @property
+    def site_specs(self) -> list[SiteSpec]:
+        """Every site of the stack, in order (one: the site of ``feeder`` and ``chargers``)."""
+        if self.sites is None:
+            return [SiteSpec(site="site1", feeder=self.feeder, feeder_id=self.feeder, chargers=self.chargers)]
+        return parse_sites(self.sites, chargers=self.chargers)
+
+    @property
+    def many_sites(self) -> bool:
+        """More than one site: a DSO feed and a simulator process per site (named ``<service>@<site>``)."""
+        return self.sites is not None
+
+    def site_out(self, site: str) -> Path:
+        """Where one site's simulator writes its summary, arrays and state (a stack of many sites)."""
+        return self.out / "sites" / site
 
     @property
     def replay_index(self) -> int:
@@ -186,7 +220,11 @@ class StackConfig:
 
     @property
     def services(self) -> tuple[str, ...]:
-        """The services this stack runs, in start order."""
+        """The processes this stack runs, in start order (many sites: ``dso_feed@<site>`` and
+        ``simulator@<site>`` for each)."""
+        if self.many_sites:
+            names = [spec.site for spec in self.site_specs]
+            return ("router", *(f"dso_feed@{n}" for n in names), "cpo_agent", *(f"simulator@{n}" for n in names))
         return tuple(s for s in START_ORDER if s != "csms" or self.chargers_via is ChargersVia.OCPP)
 
     def stack_settings(self) -> ReplaySettings:
@@ -194,13 +232,17 @@ class StackConfig:
         return ReplaySettings.model_validate(self._values(ReplaySettings))
 
     def settings(self, service: str) -> BaseSettings:
-        """The settings ``service`` will read from its environment, validated here first."""
-        settings_class = SERVICE_SETTINGS[service]
-        extra = {key.lower(): value for key, value in self.extra.get(service, {}).items()}
+        """The settings ``service`` (a process name: ``simulator@site2`` is site2's simulator) will read from its
+        environment, validated here first."""
+        base, _, site = service.partition("@")
+        settings_class = SERVICE_SETTINGS[base]
+        extra = {key.lower(): value for key, value in self.extra.get(base, {}).items()}
         unknown = sorted(set(extra) - set(settings_class.model_fields))
         if unknown:
             raise StackError(f"{service} has no setting {', '.join(unknown)}")
         values = self._values(settings_class) | extra
+        if site:
+            values |= self._site_values(settings_class, site)
         try:
             return settings_class(**values)
         except ValidationError as exc:
@@ -232,8 +274,30 @@ class StackConfig:
             derived["clock_start"] = self.replay_start()
         if self.insecure:
             derived["certs"] = None
-        values = {f.name: getattr(self, f.name) for f in fields(self) if f.name in names}
+        if self.many_sites and settings_class is AgentSettings:
+            derived["sites"] = self.site_specs
+        if self.many_sites and settings_class is RouterSettings:
+            derived["sites"] = [(spec.feeder_id, spec.site) for spec in self.site_specs]
+        values = {f.name: getattr(self, f.name) for f in fields(self) if f.name in names and f.name != "sites"}
         return values | {name: value for name, value in derived.items() if name in names}
+
+    def _site_values(self, settings_class: type[BaseSettings], site: str) -> dict[str, Any]:
+        """One site's process of a stack of many: its site, feeder instance, chargers and day, its own output
+        folder, and its /metrics port moved by 10 per site (site1 keeps the launcher's)."""
+        specs = self.site_specs
+        k = [spec.site for spec in specs].index(site)
+        spec, out = specs[k], self.site_out(site)
+        values: dict[str, Any] = {
+            "site": spec.site, "feeder": spec.feeder, "feeder_id": spec.feeder_id, "chargers": spec.chargers,
+            "scenario_index": self.replay_index + k, "summary_dir": out, "state_file": out / "simulator_state.json",
+        }  # fmt: skip
+        names = settings_class.model_fields
+        values = {name: value for name, value in values.items() if name in names}
+        if "metrics_port" in names:
+            base = {FeedSettings: "dso_feed", SimSettings: "simulator"}.get(settings_class)
+            port = self.extra.get(base or "", {}).get("metrics_port", 0)
+            values["metrics_port"] = port + 10 * k if port else 0
+        return values
 
     def replay_start(self) -> Any:
         """When the replayed day begins (the simulated clock the CSMS speaks before the first step)."""
@@ -297,6 +361,10 @@ class LocalStack:
         for stale in RESULT_FILES:  # a rerun into the same folder starts from clean result files
             for path in config.out.glob(stale):
                 path.unlink()
+        shutil.rmtree(config.out / "sites", ignore_errors=True)
+        if config.many_sites:
+            for spec in config.site_specs:
+                config.site_out(spec.site).mkdir(parents=True)
         if config.certs is None and not config.insecure:
             fresh = config.out / "certs"
             shutil.rmtree(fresh, ignore_errors=True)  # a fresh CA and set per run: nothing of an older run is trusted
@@ -319,7 +387,7 @@ class LocalStack:
 
     def start(self, service: str) -> None:
         self.supervision.started_at.setdefault(service, time.monotonic())
-        command = [sys.executable, *SERVICE_COMMANDS[service][1:]]
+        command = [sys.executable, *SERVICE_COMMANDS[service.partition("@")[0]][1:]]
         environment = self.config.environment(service)
         # Logs are the operator's, readable by the owner only (0600), like the keys and credentials beside them.
         log = self._logs.get(service) or os.fdopen(
@@ -463,7 +531,7 @@ class LocalStack:
         policy, state, now = self.restart_policy, self.supervision, time.monotonic()
         for service, process in list(self.processes.items()):
             code = process.poll()
-            if code is None or (service == "simulator" and code == 0) or service in state.due:
+            if code is None or (service.startswith("simulator") and code == 0) or service in state.due:
                 continue
             up_s = now - state.started_at.get(service, now)
             backoff = policy.first_backoff_s if up_s >= policy.healthy_after_s else state.backoff_s.get(
@@ -488,19 +556,24 @@ class LocalStack:
             print(f"supervisor: {service} died (exit code {code}); restarted ({used} of {budget} today)", flush=True)
 
     def wait_simulator(self, *, timeout_s: float) -> dict[str, Any]:
-        """Wait for the simulator to finish its days (supervising the services meanwhile); returns its summary."""
+        """Wait for the simulator(s) to finish their days (supervising the services meanwhile); returns the
+        summary (of many sites: ``{"sites": {site: summary}}``)."""
         deadline = time.monotonic() + timeout_s
+        simulators = [name for name in self.config.services if name.partition("@")[0] == "simulator"]
         while True:
-            process = self.processes["simulator"]
-            if process.poll() == 0:
+            if all(name in self.processes and self.processes[name].poll() == 0 for name in simulators):
                 break
             self.supervise()
             if time.monotonic() > deadline:
                 raise StackError(f"the simulator did not finish within {timeout_s:.0f} s")
             time.sleep(0.2)
-        self.processes.pop("simulator")
+        for name in simulators:
+            self.processes.pop(name)
         return self.summary() | {"restarts": self.supervision.counts()}
 
     def summary(self) -> dict[str, Any]:
+        if self.config.many_sites:
+            sites = [spec.site for spec in self.config.site_specs]
+            return {"sites": {s: json.loads((self.config.site_out(s) / "summary.json").read_text()) for s in sites}}
         summary: dict[str, Any] = json.loads((self.config.out / "summary.json").read_text())
         return summary

@@ -130,7 +130,7 @@ def test_online_with_the_shield_equals_offline_with_the_shield(tmp_path, demo_da
     assert_same_metrics(summary["days"][0], metrics)
     assert stats.activations > 0 and status["shield"]["activations"] == stats.activations
     assert status["shield"]["removed_violation_pu"] == pytest.approx(stats.removed_violation_pu, abs=1e-6)
-    assert f"v2g_shield_activations_total {float(stats.activations)}" in metrics_text
+    assert f'v2g_shield_activations_total{{site="site1"}} {float(stats.activations)}' in metrics_text
     assert latest["policy"] == "pi_td3+shield"
     assert metrics["voltage_violation_pu"] > unshielded["voltage_violation_pu"]  # negative: less violation
 
@@ -713,7 +713,8 @@ def test_every_service_serves_its_metrics_and_the_energy_agrees(tmp_path, replay
     def scrape(url):
         with urllib.request.urlopen(url, timeout=5) as response:
             text = response.read().decode()
-        return {s.name: s.value for f in text_string_to_metric_families(text) for s in f.samples if not s.labels}
+        samples = (s for f in text_string_to_metric_families(text) for s in f.samples)
+        return {s.name: s.value for s in samples if not set(s.labels) - {"site"}}  # the agent's: one site, labelled
 
     with LocalStack(config) as stack:
         stack.start_all()

@@ -1,0 +1,57 @@
+"""A stack of many sites as real processes (`--sites`): a DSO feed and a simulator per site, one agent deciding
+them all over mutual TLS; every site steered at every step, each on its own day, records and metrics per site."""
+
+import urllib.request
+
+import numpy as np
+import pytest
+from prometheus_client.parser import text_string_to_metric_families
+
+from benchmarks.common import free_port
+from services.records import Records, connect
+from stack.local import LocalStack, StackConfig, StackError
+
+pytestmark = pytest.mark.stack
+STEPS = 40
+
+
+def test_one_agent_steers_every_site_of_the_stack(tmp_path):
+    config = StackConfig(
+        out=tmp_path / "stack", sites="34bus:2,123bus:1:500", steps=STEPS, chargers_via="zenoh",
+        router_port=free_port(), http_port=free_port(),
+    )  # fmt: skip
+    assert config.services == (
+        "router", "dso_feed@site1", "dso_feed@site2", "dso_feed@site3", "cpo_agent",
+        "simulator@site1", "simulator@site2", "simulator@site3",
+    )  # fmt: skip
+    with LocalStack(config) as stack:
+        stack.start_all()
+        summary = stack.wait_simulator(timeout_s=240)
+        sites = stack.get_json("/sites")
+        statuses = {s["site"]: stack.get_json(f"/sites/{s['site']}/status") for s in sites}
+        text = urllib.request.urlopen(stack.url("/metrics"), timeout=5).read().decode()
+    assert [(s["site"], s["feeder"], s["chargers"]) for s in sites] == [
+        ("site1", "34bus", 150), ("site2", "34bus", 150), ("site3", "123bus", 500)
+    ]  # fmt: skip
+    for site, day in summary["sites"].items():
+        assert day["steps"] == STEPS and day["missed_setpoints"] == 0 and day["rejected"] == {}, site
+        assert statuses[site]["decisions"] == {"normal": STEPS} and statuses[site]["topology_verified"], site
+    power = {s: np.load(config.site_out(s) / "power_kw.npy") for s in summary["sites"]}
+    assert power["site1"].shape == (STEPS, 150) and power["site3"].shape == (STEPS, 500)
+    assert not np.allclose(power["site1"], power["site2"])  # each site its own day
+    decisions = Records(connect(config.records_url)).decisions()
+    assert sorted({d["site"] for d in decisions}) == ["site1", "site2", "site3"] and len(decisions) == 3 * STEPS
+    counted = {
+        s.labels["site"]: s.value
+        for f in text_string_to_metric_families(text)
+        for s in f.samples
+        if s.name == "v2g_decisions_total" and s.labels["mode"] == "normal"
+    }
+    assert counted == {"site1": STEPS, "site2": STEPS, "site3": STEPS}
+
+
+def test_many_sites_through_one_csms_is_refused_with_the_reason(tmp_path):
+    with pytest.raises(StackError, match="more than one runs with --chargers-via zenoh"):
+        StackConfig(out=tmp_path, sites="34bus:2", chargers_via="ocpp")
+    one = StackConfig(out=tmp_path, sites="123bus:1:500", chargers_via="ocpp")
+    assert (one.feeder, one.chargers, one.many_sites) == ("123bus", 500, False)  # one site: the stack of before
