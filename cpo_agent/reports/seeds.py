@@ -4,8 +4,8 @@ r"""Table II over training seeds: mean ± sd across seeds of each seed's mean ov
         --run "TD3=runs/t3/eval_1.0.json" ... --json docs/results/seeds_34bus.json
 
 Each ``--run`` is LABEL=FILE, FILE an evaluation JSON (``python -m cpo_agent.algorithms.evaluate --json``) of one
-trained
-policy; repeat a label once per seed. Files of several load multipliers give one row per label and load. Every
+trained policy, or FILE#POLICY for that policy's row of a file of several (``eval.json#pi_td3+shield``); repeat a
+label once per seed. Files of several load multipliers give one row per label and load. Every
 seed of a row must have been evaluated on the same scenarios (feeder, seed, count, load): the scores are the
 paper's reward whatever the training reward was. The sd is over seeds (ddof 1), so it says how much the result
 depends on the training seed, not how the scenarios vary.
@@ -27,11 +27,17 @@ app = typer.Typer(add_completion=False, pretty_exceptions_enable=False, rich_mar
 
 
 def read(path: Path) -> tuple[tuple[Any, ...], dict[str, np.ndarray]]:
-    """(the evaluated case, per-scenario arrays of each metric) of a one-policy evaluation JSON."""
-    data = json.loads(path.read_text())
+    """(the evaluated case, per-scenario arrays of each metric) of an evaluation JSON of one policy, or of the
+    policy named after a ``#`` (``eval.json#pi_td3+shield``)."""
+    file, _, policy = str(path).partition("#")
+    data = json.loads(Path(file).read_text())
     policies = data["policies"]
+    if policy:
+        if policy not in policies:
+            raise typer.BadParameter(f"{file} has no policy {policy!r} (it has {', '.join(policies)})")
+        policies = {policy: policies[policy]}
     if len(policies) != 1:
-        raise typer.BadParameter(f"{path} holds {len(policies)} policies; one per file")
+        raise typer.BadParameter(f"{path} holds {len(policies)} policies; one per file, or name one: FILE#POLICY")
     scenarios = next(iter(policies.values()))["scenarios"]
     case = (data["feeder"], data["seed"], data["chargers"], data["load_multiplier"], len(scenarios))
     return case, {name: np.array([s[name] for s in scenarios], dtype=float) for name, _, _ in METRICS}
@@ -102,7 +108,10 @@ def markdown(rows: list[dict[str, Any]]) -> str:
 
 @app.command()
 def main(
-    run: Annotated[list[str], typer.Option(help="LABEL=EVALUATION_JSON, one per seed; repeat the label")],
+    run: Annotated[
+        list[str],
+        typer.Option(help="LABEL=EVALUATION_JSON[#POLICY], one per seed (POLICY: its row of a file of several)"),
+    ],
     json_path: Annotated[Path | None, typer.Option("--json", help="write rows (per-seed values included) here")] = None,
     bound: Annotated[
         Path | None, typer.Option(help="an evaluation JSON with an oracle row on the same scenarios, to check against")
