@@ -227,6 +227,7 @@ def main(
     records: Annotated[bool, typer.Option(help=HELP["records"])] = DEFAULT.records,
     shield: Annotated[bool, typer.Option(help=HELP["shield"])] = DEFAULT.shield,
     sites: Annotated[str | None, typer.Option(help=HELP["sites"])] = DEFAULT.sites,
+    standby_agent: Annotated[bool, typer.Option(help=HELP["standby_agent"])] = DEFAULT.standby_agent,
     external_wait_s: Annotated[
         float, typer.Option(help="how long the day waits for the external charge points to connect")
     ] = 120.0,
@@ -280,6 +281,7 @@ def main(
                 "cpo_agent": {"feed_timeout_s": 30} if realtime else {},
             },
             sites=sites,
+            standby_agent=standby_agent,
         )
     except StackError as exc:
         raise typer.BadParameter(str(exc)) from None

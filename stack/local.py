@@ -156,6 +156,9 @@ class StackConfig:
     feeder instance of its own with its own day (scenario index + k for site k), DSO feed and simulator process,
     every site decided by one agent; more than one site runs with --chargers-via zenoh. Default: one site of
     --feeder and --chargers."""
+    standby_agent: bool = False
+    """A second agent process (cpo_agent@standby, status API on --http-port + 1) as the standby of every site:
+    it takes a site over when the deciding agent's liveliness token goes (CPO_AGENT_STANDBY)."""
     extra: dict[str, dict[str, Any]] = field(default_factory=dict)
     """More settings per service by field name: {"simulator": {"setpoint_timeout_s": 1}}."""
 
@@ -222,10 +225,13 @@ class StackConfig:
     def services(self) -> tuple[str, ...]:
         """The processes this stack runs, in start order (many sites: ``dso_feed@<site>`` and
         ``simulator@<site>`` for each)."""
+        agents = ("cpo_agent", "cpo_agent@standby") if self.standby_agent else ("cpo_agent",)
         if self.many_sites:
             names = [spec.site for spec in self.site_specs]
-            return ("router", *(f"dso_feed@{n}" for n in names), "cpo_agent", *(f"simulator@{n}" for n in names))
-        return tuple(s for s in START_ORDER if s != "csms" or self.chargers_via is ChargersVia.OCPP)
+            return ("router", *(f"dso_feed@{n}" for n in names), *agents, *(f"simulator@{n}" for n in names))
+        single = [s for s in START_ORDER if s != "csms" or self.chargers_via is ChargersVia.OCPP]
+        at = single.index("cpo_agent")
+        return tuple(single[:at] + list(agents) + single[at + 1 :])
 
     def stack_settings(self) -> ReplaySettings:
         """The case the services replay, as they read it from their environment."""
@@ -241,7 +247,9 @@ class StackConfig:
         if unknown:
             raise StackError(f"{service} has no setting {', '.join(unknown)}")
         values = self._values(settings_class) | extra
-        if site:
+        if base == "cpo_agent" and site == "standby":
+            values |= {"standby": True, "http_port": self.http_port + 1}
+        elif site:
             values |= self._site_values(settings_class, site)
         try:
             return settings_class(**values)
@@ -278,7 +286,8 @@ class StackConfig:
             derived["sites"] = self.site_specs
         if self.many_sites and settings_class is RouterSettings:
             derived["sites"] = [(spec.feeder_id, spec.site) for spec in self.site_specs]
-        values = {f.name: getattr(self, f.name) for f in fields(self) if f.name in names and f.name != "sites"}
+        own = ("sites", "standby_agent")  # the stack's, not the services' fields of those names
+        values = {f.name: getattr(self, f.name) for f in fields(self) if f.name in names and f.name not in own}
         return values | {name: value for name, value in derived.items() if name in names}
 
     def _site_values(self, settings_class: type[BaseSettings], site: str) -> dict[str, Any]:

@@ -43,5 +43,9 @@ class AgentSettings(SiteSettings):
     """Every site this agent decides, as JSON: [{"site": "site1", "feeder": "34bus", "feeder_id": "34bus-1",
     "chargers": 150}, ...] (`services.sites`; the launcher's --sites writes it); empty: the one site of
     CPO_AGENT_SITE, CPO_AGENT_FEEDER, CPO_AGENT_FEEDER_ID and CPO_AGENT_CHARGERS."""
+    standby: bool = False
+    """Start as the standby of every site: take the inputs in, decide nothing, and take a site over once the
+    liveliness token of the agent deciding it (alive/<site>/cpo_agent) is gone. An agent that starts while another
+    holds a site's token is that site's standby too, so a restarted agent does not take its sites back."""
     chargers_via: ChargersVia = ChargersVia.ZENOH
     """Where the fleet telemetry comes from: the simulator's chargers (zenoh) or the CSMS gateway (ocpp)."""

@@ -90,6 +90,10 @@ class Controller:
         """Decisions not handed to the journal yet (`record`, after the setpoints are published)."""
         self.resumed_from: dict[str, Any] | None = None
         """The last decision a previous run of the agent recorded (where this one picked up), or None."""
+        self.active = True
+        """Whether this agent decides the site; False: a standby that takes the inputs in and decides nothing
+        while another agent holds the site (`cpo_agent.service.main`)."""
+        self.takeovers = 0
 
     # ---- inputs ----------------------------------------------------------------------------------------------
     def receive(self, received: Received) -> None:
@@ -121,7 +125,17 @@ class Controller:
     # ---- decisions -------------------------------------------------------------------------------------------
     def ready(self, now: float) -> bool:
         with self.lock:
+            if not self.active:  # a standby: the step's inputs were taken in (the windows follow), none decided
+                if self.gate.pending is not None and self.gate.pending_ready(now):
+                    self.gate.take_pending()
+                return False
             return self._unreachable_feed() is not None or self.gate.pending_ready(now)
+
+    def take_over(self) -> None:
+        """Become the site's deciding agent (the one that held it is gone)."""
+        with self.lock:
+            self.active = True
+            self.takeovers += 1
 
     def wait_s(self, now: float) -> float:
         with self.lock:
@@ -271,6 +285,8 @@ class Controller:
                     if gate.wants_forecast
                     else None,
                     "uptime_s": round(now - self.started, 1),
+                    "role": "active" if self.active else "standby",
+                    "takeovers": self.takeovers,
                     "resumed_from": self.resumed_from,
                 }
             )

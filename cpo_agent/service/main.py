@@ -6,6 +6,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from collections import Counter
 from collections.abc import Callable
 from typing import Any
 
@@ -199,6 +200,10 @@ def serve(settings: AgentSettings, stop: threading.Event, writer: RecordWriter |
         http.start()
         for controller in controllers:
             keys = controller.keys
+            if settings.standby or session.alive(keys.alive("cpo_agent"), timeout_s=1.0):
+                controller.active = False
+                log.warning("site %s: standby (another agent decides it; taken over when its token goes)", keys.site)
+                continue
             session.announce(keys.alive("cpo_agent"))
             setpoints_size = 24 * controller.n_chargers + 256
             session.warm_when_alive(keys.setpoints, token=keys.alive(steered), size=setpoints_size, stop=stop)
@@ -229,13 +234,30 @@ def serve(settings: AgentSettings, stop: threading.Event, writer: RecordWriter |
     log.info("stopped at step %s", ", ".join(f"{c.keys.site} {c.last_decided_step}" for c in controllers))
 
 
+TAKEOVER_POLLS = 2
+"""A standby takes a site over once the deciding agent's token was missing at this many polls in a row (0.5 s
+apart): one missed poll can be a slow liveliness query, two are an agent gone."""
+
+
 def watch_charger_links(session: ZenohSession, fleet: SiteFleet, steered: str, stop: threading.Event) -> None:
-    """Poll the liveliness token of the service that reaches each site's chargers (the CSMS on the OCPP path,
-    the simulator on the direct one) about once a second; a token gone is that site's ``chargers_unreachable``."""
+    """Poll, about twice a second, the liveliness token of the service that reaches each site's chargers (the
+    CSMS on the OCPP path, the simulator on the direct one; a token gone is that site's ``chargers_unreachable``)
+    and, for the sites this agent is the standby of, the deciding agent's token (gone: take the site over)."""
+    missing: Counter[str] = Counter()
     while not stop.is_set():
         for controller in fleet.controllers.values():
+            keys = controller.keys
             try:
-                controller.set_charger_link(session.alive(controller.keys.alive(steered), timeout_s=0.5))
+                controller.set_charger_link(session.alive(keys.alive(steered), timeout_s=0.5))
+                if controller.active:
+                    continue
+                missing[keys.site] = (
+                    0 if session.alive(keys.alive("cpo_agent"), timeout_s=0.5) else missing[keys.site] + 1
+                )
+                if missing[keys.site] >= TAKEOVER_POLLS:
+                    session.announce(keys.alive("cpo_agent"))
+                    controller.take_over()
+                    log.warning("site %s: its deciding agent is gone; this agent takes it over", keys.site)
             except Exception:  # a session closing at shutdown: nothing to report
                 return
         stop.wait(0.5)

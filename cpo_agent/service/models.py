@@ -95,6 +95,12 @@ class AgentState(BaseModel):
         description="How the DSO's topology differs from the policy's since a switching operation (grid_safe mode)."
     )
     uptime_s: float = Field(description="Seconds since the agent started [s].")
+    role: Literal["active", "standby"] = Field(
+        default="active",
+        description="active: this agent decides the site; standby: another does (its liveliness token "
+        "alive/<site>/cpo_agent is up), and this one takes the site over when that token goes.",
+    )
+    takeovers: int = Field(default=0, description="Times this agent took the site over from one that disappeared.")
     shield: ShieldState | None = Field(default=None, description="The voltage shield (cpo_agent.algorithms.shield).")
     forecast: ForecastState | None = Field(
         default=None, description="The DSO's forecast (dso/<feeder>/forecast); null when the policy does not read it."
@@ -122,6 +128,7 @@ class SiteSummary(BaseModel):
     chargers: int = Field(description="Charging ports of the site.")
     policy: str = Field(description="The deciding policy as the setpoints name it (e.g. pi_td3+shield).")
     mode: Mode | Literal["waiting"] = Field(description="Mode of the last decision; waiting before the first.")
+    role: Literal["active", "standby"] = Field(default="active", description="Whether this agent decides the site.")
     step: int = Field(description="Last decided global step (-1 before the first).")
     evs_connected: int = Field(description="EVs plugged in at the last fleet telemetry.")
     vm_min_pu: float | None = Field(description="Lowest bus voltage measured after the last applied step [p.u.].")

@@ -202,6 +202,7 @@ def build_app(
             chargers=controller.n_chargers,
             policy=controller.policy_name,
             mode=state.mode,
+            role=state.role,
             step=state.step,
             evs_connected=int(telemetry.present.sum()) if telemetry is not None else 0,
             vm_min_pu=float(voltages.vm_pu.min()) if voltages is not None else None,

@@ -1,6 +1,7 @@
 """A stack of many sites as real processes (`--sites`): a DSO feed and a simulator per site, one agent deciding
 them all over mutual TLS; every site steered at every step, each on its own day, records and metrics per site."""
 
+import time
 import urllib.request
 
 import numpy as np
@@ -55,3 +56,46 @@ def test_many_sites_through_one_csms_is_refused_with_the_reason(tmp_path):
         StackConfig(out=tmp_path, sites="34bus:2", chargers_via="ocpp")
     one = StackConfig(out=tmp_path, sites="123bus:1:500", chargers_via="ocpp")
     assert (one.feeder, one.chargers, one.many_sites) == ("123bus", 500, False)  # one site: the stack of before
+
+
+def test_a_standby_agent_takes_the_sites_over_when_the_deciding_one_dies(tmp_path):
+    """kill -9 of the deciding agent mid-day: the standby sees its liveliness tokens go, takes both sites over
+    within TAKEOVER_STEPS steps, and no step of a site is decided twice (the simulator would reject a second
+    setpoints of a step; the records hold each step once)."""
+    steps, step_seconds = 48, 0.25
+    config = StackConfig(
+        out=tmp_path / "stack", sites="34bus:2", steps=steps, chargers_via="zenoh", standby_agent=True,
+        step_seconds=step_seconds, router_port=free_port(), http_port=free_port(),
+    )  # fmt: skip
+    assert "cpo_agent@standby" in config.services
+    with LocalStack(config) as stack:
+        stack.start_all()
+        standby_url = f"http://127.0.0.1:{config.http_port + 1}"
+        deadline = time.monotonic() + 60
+        while stack.get_json("/status")["step"] < 12 and time.monotonic() < deadline:
+            time.sleep(0.1)
+        before = {s["site"]: s["role"] for s in json_at(f"{standby_url}/sites")}
+        stack.kill("cpo_agent")
+        summary = stack.wait_simulator(timeout_s=120)
+        after = {s: json_at(f"{standby_url}/sites/{s}/status") for s in ("site1", "site2")}
+    assert before == {"site1": "standby", "site2": "standby"}
+    decisions = Records(connect(config.records_url)).decisions()
+    for site, day in summary["sites"].items():
+        assert day["steps"] == steps and day["rejected"] == {}, site  # no second setpoints for a step
+        assert day["missed_setpoints"] <= TAKEOVER_STEPS, site
+        assert after[site]["role"] == "active" and after[site]["takeovers"] == 1, site
+        recorded = [d["step"] for d in decisions if d["site"] == site]
+        assert len(recorded) == len(set(recorded)) == steps - day["missed_setpoints"], site
+
+
+TAKEOVER_STEPS = 4
+"""Steps of 0.25 s a site may miss between the kill and the standby's first decision: two liveliness polls 0.5 s
+apart once the router has dropped the dead agent's session (measured: the standby active 0.75-1.04 s after the
+kill, one step missed per site, in three runs)."""
+
+
+def json_at(url):
+    import json
+
+    with urllib.request.urlopen(url, timeout=5) as response:
+        return json.loads(response.read())
