@@ -95,12 +95,22 @@ def grants(keys: Keys) -> list[Grant]:
     return [Grant(identity, action, key) for identity, rows in table.items() for action, key in rows]
 
 
-def access_control(*sites: Keys) -> dict[str, Any]:
+MESH_KEY_SPACE = ("dso/**", "sim/**", "cpo/**", "alive/**")
+"""What a router relays to and from a peered router: the stack's key space, nothing else (no admin space)."""
+MESH_SUBJECTS = ("router", "router_link")
+"""A peered router's link, by the certificate it shows: router_link when it connected to this one, router (its
+serving certificate) when this one connected to it."""
+
+
+def access_control(*sites: Keys, mesh: bool = False) -> dict[str, Any]:
     """The router's ``access_control`` configuration for the keys of one site or more: deny by default, one rule
-    per grant, subjects by certificate common name (an identity may act on every site's keys it serves)."""
+    per grant, subjects by certificate common name (an identity may act on every site's keys it serves). With
+    ``mesh``, a peered router's link may relay every message on the stack's key space: each router checks its own
+    clients, so what a peer relays was allowed at the edge where it entered."""
     every = [grant for keys in sites for grant in grants(keys)]
     every = list(dict.fromkeys(every))  # two sites on one feeder instance share its dso/ grants
-    rules, policies = [], []
+    rules: list[dict[str, Any]] = []
+    policies: list[dict[str, Any]] = []
     identities = sorted({grant.identity for grant in every})
     for identity in identities:
         ids = []
@@ -114,7 +124,15 @@ def access_control(*sites: Keys) -> dict[str, Any]:
                 rules.append({"id": rule_id, **rule})
                 ids.append(rule_id)
         policies.append({"rules": ids, "subjects": [identity]})
-    subjects = [{"id": identity, "cert_common_names": [identity]} for identity in identities]
+    subjects: list[dict[str, Any]] = [{"id": identity, "cert_common_names": [identity]} for identity in identities]
+    if mesh:
+        relayed = sorted(
+            {m for flows in _MESSAGES.values() for m, _ in flows} | {"delete", "declare_liveliness_subscriber"}
+        )
+        rules.append({"id": "mesh-relay", "permission": "allow", "flows": ["ingress", "egress"], "messages": relayed,
+                      "key_exprs": list(MESH_KEY_SPACE)})  # fmt: skip
+        subjects.append({"id": "mesh", "cert_common_names": list(MESH_SUBJECTS)})
+        policies.append({"rules": ["mesh-relay"], "subjects": ["mesh"]})
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
 
 

@@ -2,7 +2,8 @@
 
 - zenoh, mutual TLS between the services and the router, under the deployment CA (``ca.pem``): the router's
   certificate serves (serverAuth, valid for ``router``, ``localhost`` and ``127.0.0.1``), every service's
-  identity only connects (clientAuth, valid for its own name). Its common name is the identity the router's
+  identity only connects (clientAuth, valid for its own name), and so does ``router_link``, what a router of a mesh
+  presents to the routers it connects to. Its common name is the identity the router's
   access control knows it by. A service's key therefore cannot serve as a router: clients verify the router's
   purpose and name (rustls; ``verify_name_on_connect``).
 - OCPP, the CSMS's ``wss://`` server for charge points, under a CA of its own (``ocpp_ca.pem``, what charge
@@ -35,11 +36,15 @@ from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
 from services.ownership import CONTAINER_USER, give_to, parse_owner
 
-__all__ = ["CSMS_SERVER", "IDENTITIES", "ROUTER", "CertificateSet", "default_ca_dir", "issue"]
+__all__ = ["CSMS_SERVER", "IDENTITIES", "ROUTER", "ROUTER_LINK", "CertificateSet", "default_ca_dir", "issue"]
 
 ROUTER = "router"
-IDENTITIES = (ROUTER, "dso_feed", "simulator", "cpo_agent", "csms")
-"""Every zenoh identity of the stack: the router, the three services and the OCPP gateway (CSMS)."""
+ROUTER_LINK = "router_link"
+"""What a router presents when it connects to another router of a mesh (clientAuth): a purpose of its own, so
+that the access control knows a peered router's link from a service and from a router's serving certificate."""
+IDENTITIES = (ROUTER, ROUTER_LINK, "dso_feed", "simulator", "cpo_agent", "csms")
+"""Every zenoh identity of the stack: the router (serving, and linking to its peers), the three services and
+the OCPP gateway (CSMS)."""
 CSMS_SERVER = "csms_wss"
 """The CSMS's server certificate for charge points (``wss://``), under the OCPP CA."""
 ALL_IDENTITIES = (*IDENTITIES, CSMS_SERVER)

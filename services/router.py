@@ -22,6 +22,7 @@ from pydantic import Field, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from services import acl
+from services.certs import ROUTER_LINK
 from services.keys import Keys
 from services.lifecycle import require_free_port, run_service
 from services.settings import INSECURE_WARNING, check_link
@@ -48,6 +49,12 @@ class RouterSettings(BaseSettings):
     """Feeder whose dso/<feeder> keys the access control names."""
     site: str = "site1"
     """Charging site whose sim/<site>, cpo/<site> and alive/<site> keys the access control names."""
+    peers: list[str] = Field(default_factory=list)
+    """The other routers of a mesh this one connects to (tls/HOST:PORT; they connect to it too or not, a link
+    either way suffices), over mutual TLS with the router_link certificate."""
+    mesh: bool = False
+    """This router is one of a mesh: the routers that connect to it (router_link certificate) may relay the stack's
+    keys (implied by ``peers``)."""
     sites: list[tuple[str, str]] = Field(default_factory=list)
     """More than one site: (feeder id, site) of each, whose keys the access control names (then instead of
     ``feeder`` and ``site``; `services.sites`)."""
@@ -61,6 +68,8 @@ class RouterSettings(BaseSettings):
     @model_validator(mode="after")
     def _link_is_consistent(self) -> RouterSettings:
         check_link(self.listen, insecure=self.insecure, prefix="ROUTER_", name="LISTEN")
+        for peer in self.peers:
+            check_link(peer, insecure=self.insecure, prefix="ROUTER_", name="PEERS")
         if not self.insecure and self.certs is None:
             raise ValueError(
                 "no certificates: set ROUTER_CERTS to a python -m services.certs folder, or ROUTER_INSECURE=true"
@@ -77,11 +86,16 @@ def router_config(settings: RouterSettings, *, rest_port: int | None = None) -> 
         "scouting": {"multicast": {"enabled": False}},
         "transport": {"link": {"rx": {"max_message_size": MAX_MESSAGE_BYTES}}},
     }
+    if settings.peers:  # a mesh: keep trying a peer that is down, and take it back when it returns
+        conf["connect"] = {"endpoints": list(settings.peers), "timeout_ms": -1, "exit_on_failure": False}
     if not settings.insecure:
         assert settings.certs is not None
         conf["transport"]["link"]["protocols"] = ["tls"]
-        conf["transport"]["link"]["tls"] = TlsFiles.named(settings.certs, "router").link("listen")
-        conf["access_control"] = acl.access_control(*settings.site_keys())
+        tls = TlsFiles.named(settings.certs, "router").link("listen")
+        if settings.peers:
+            tls |= TlsFiles.named(settings.certs, ROUTER_LINK).link("connect")
+        conf["transport"]["link"]["tls"] = tls
+        conf["access_control"] = acl.access_control(*settings.site_keys(), mesh=settings.mesh or bool(settings.peers))
     if rest_port is not None:
         conf["plugins"] = {"rest": {"http_port": f"127.0.0.1:{rest_port}"}}
     return conf

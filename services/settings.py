@@ -20,12 +20,19 @@ INSECURE_WARNING = (
 
 def check_link(endpoint: str, *, insecure: bool, prefix: str = "", name: str = "ROUTER") -> None:
     """Refuse an endpoint that is not what the mode says: tls/ when secure, tcp/ only with insecure (the message
-    names the variables ``{prefix}{name}`` and ``{prefix}INSECURE``)."""
-    scheme = endpoint.split("/", 1)[0]
-    if insecure and scheme != "tcp":
-        raise ValueError(f"{prefix}INSECURE=true needs a tcp/ endpoint in {prefix}{name}, got {endpoint}")
-    if not insecure and scheme != "tls":
-        raise ValueError(f"{prefix}{name}={endpoint} is not tls/...; set {prefix}INSECURE=true for plain TCP")
+    names the variables ``{prefix}{name}`` and ``{prefix}INSECURE``). Several endpoints, comma-separated, are
+    the routers of a mesh, nearest first: each must be so."""
+    for one in endpoints(endpoint):
+        scheme = one.split("/", 1)[0]
+        if insecure and scheme != "tcp":
+            raise ValueError(f"{prefix}INSECURE=true needs a tcp/ endpoint in {prefix}{name}, got {one}")
+        if not insecure and scheme != "tls":
+            raise ValueError(f"{prefix}{name}={one} is not tls/...; set {prefix}INSECURE=true for plain TCP")
+
+
+def endpoints(text: str) -> list[str]:
+    """The endpoints of a comma-separated list (one router, or a mesh's routers nearest first)."""
+    return [part.strip() for part in text.split(",") if part.strip()]
 
 
 class LinkSettings(BaseSettings):
@@ -37,7 +44,8 @@ class LinkSettings(BaseSettings):
     """Common name of this process's certificate (set by each service's settings class)."""
 
     router: str = "tls/127.0.0.1:7447"
-    """Zenoh endpoint of the router: tls/HOST:PORT, or tcp/HOST:PORT with insecure."""
+    """Zenoh endpoint of the router: tls/HOST:PORT, or tcp/HOST:PORT with insecure; a router mesh: its routers
+    comma-separated, the nearest first (the others are where the session goes when that one is gone)."""
     certs: Path | None = None
     """Folder of `python -m services.certs`: ca.pem and <identity>.pem/.key."""
     insecure: bool = False

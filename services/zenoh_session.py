@@ -80,7 +80,10 @@ def config(
     """
     conf = zenoh.Config()
     conf.insert_json5("mode", f'"{mode}"')
-    conf.insert_json5("listen/endpoints" if mode == "router" else "connect/endpoints", f'["{endpoint}"]')
+    # Several endpoints, comma-separated: the routers of a mesh, nearest first (a client takes the first that
+    # answers and goes to another when its router is gone).
+    listed = [part.strip() for part in endpoint.split(",") if part.strip()]
+    conf.insert_json5("listen/endpoints" if mode == "router" else "connect/endpoints", json.dumps(listed))
     conf.insert_json5("scouting/multicast/enabled", "false")
     if tls is not None:
         conf.insert_json5("transport/link/tls", json.dumps(tls.link("listen" if mode == "router" else "connect")))

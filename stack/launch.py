@@ -228,6 +228,7 @@ def main(
     shield: Annotated[bool, typer.Option(help=HELP["shield"])] = DEFAULT.shield,
     sites: Annotated[str | None, typer.Option(help=HELP["sites"])] = DEFAULT.sites,
     standby_agent: Annotated[bool, typer.Option(help=HELP["standby_agent"])] = DEFAULT.standby_agent,
+    routers: Annotated[int, typer.Option(help=HELP["routers"])] = DEFAULT.routers,
     external_wait_s: Annotated[
         float, typer.Option(help="how long the day waits for the external charge points to connect")
     ] = 120.0,
@@ -282,6 +283,7 @@ def main(
             },
             sites=sites,
             standby_agent=standby_agent,
+            routers=routers,
         )
     except StackError as exc:
         raise typer.BadParameter(str(exc)) from None

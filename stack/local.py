@@ -156,6 +156,9 @@ class StackConfig:
     feeder instance of its own with its own day (scenario index + k for site k), DSO feed and simulator process,
     every site decided by one agent; more than one site runs with --chargers-via zenoh. Default: one site of
     --feeder and --chargers."""
+    routers: int = 1
+    """Zenoh routers, peered into a mesh over mutual TLS (their own router_link certificates) on --router-port,
+    +1, ...; the services connect to them in turn, each with the others as fall-back."""
     standby_agent: bool = False
     """A second agent process (cpo_agent@standby, status API on --http-port + 1) as the standby of every site:
     it takes a site over when the deciding agent's liveliness token goes (CPO_AGENT_STANDBY)."""
@@ -164,6 +167,8 @@ class StackConfig:
 
     def __post_init__(self) -> None:
         self.chargers_via = ChargersVia(self.chargers_via)  # "ocpp" as well as ChargersVia.OCPP
+        if self.routers < 1:
+            raise StackError(f"--routers must be at least 1, got {self.routers}")
         if self.sites is not None:
             try:
                 specs = parse_sites(self.sites, chargers=self.chargers)
@@ -202,7 +207,21 @@ class StackConfig:
 
     @property
     def router_endpoint(self) -> str:
-        return f"{'tcp' if self.insecure else 'tls'}/127.0.0.1:{self.router_port}"
+        """The first router's endpoint (where the stack's own probes connect)."""
+        return self.router_endpoints[0]
+
+    @property
+    def router_endpoints(self) -> list[str]:
+        """Every router's endpoint, in order."""
+        scheme = "tcp" if self.insecure else "tls"
+        return [f"{scheme}/127.0.0.1:{self.router_port + k}" for k in range(self.routers)]
+
+    def routers_of(self, service: str) -> str:
+        """The routers a service connects to, nearest first: the services take the routers in turn."""
+        others = [name for name in self.services if name.partition("@")[0] != "router"]
+        start = others.index(service) % self.routers if service in others else 0
+        ring = self.router_endpoints[start:] + self.router_endpoints[:start]
+        return ",".join(ring)
 
     @property
     def csms_url(self) -> str:
@@ -226,12 +245,13 @@ class StackConfig:
         """The processes this stack runs, in start order (many sites: ``dso_feed@<site>`` and
         ``simulator@<site>`` for each)."""
         agents = ("cpo_agent", "cpo_agent@standby") if self.standby_agent else ("cpo_agent",)
+        routers = ("router", *(f"router@{k}" for k in range(2, self.routers + 1)))
         if self.many_sites:
             names = [spec.site for spec in self.site_specs]
-            return ("router", *(f"dso_feed@{n}" for n in names), *agents, *(f"simulator@{n}" for n in names))
+            return (*routers, *(f"dso_feed@{n}" for n in names), *agents, *(f"simulator@{n}" for n in names))
         single = [s for s in START_ORDER if s != "csms" or self.chargers_via is ChargersVia.OCPP]
         at = single.index("cpo_agent")
-        return tuple(single[:at] + list(agents) + single[at + 1 :])
+        return (*routers, *single[1:at], *agents, *single[at + 1 :])
 
     def stack_settings(self) -> ReplaySettings:
         """The case the services replay, as they read it from their environment."""
@@ -249,8 +269,13 @@ class StackConfig:
         values = self._values(settings_class) | extra
         if base == "cpo_agent" and site == "standby":
             values |= {"standby": True, "http_port": self.http_port + 1}
-        elif site:
+        elif site and base != "router":
             values |= self._site_values(settings_class, site)
+        if self.routers > 1 and base == "router":
+            k = int(site or 1) - 1
+            values |= {"listen": self.router_endpoints[k], "peers": self.router_endpoints[:k], "mesh": True}
+        elif self.routers > 1:
+            values |= {"router": self.routers_of(service)}
         try:
             return settings_class(**values)
         except ValidationError as exc:
@@ -286,7 +311,7 @@ class StackConfig:
             derived["sites"] = self.site_specs
         if self.many_sites and settings_class is RouterSettings:
             derived["sites"] = [(spec.feeder_id, spec.site) for spec in self.site_specs]
-        own = ("sites", "standby_agent")  # the stack's, not the services' fields of those names
+        own = ("sites", "standby_agent", "routers")  # the stack's, not the services' fields of those names
         values = {f.name: getattr(self, f.name) for f in fields(self) if f.name in names and f.name not in own}
         return values | {name: value for name, value in derived.items() if name in names}
 
@@ -412,9 +437,12 @@ class LocalStack:
         )
 
     def start_all(self, *, health_timeout_s: float = 120.0, before_simulator: Callable[[], None] | None = None) -> None:
-        self.start("router")
+        routers = [name for name in self.config.services if name.partition("@")[0] == "router"]
+        for router in routers:
+            self.start(router)
         time.sleep(0.5)
-        self.check_running("router")  # e.g. its port is taken: say so now, not after the health timeout
+        for router in routers:
+            self.check_running(router)  # e.g. its port is taken: say so now, not after the health timeout
         self.start_all_after_router(health_timeout_s=health_timeout_s, before_simulator=before_simulator)
 
     def start_all_after_router(
@@ -432,7 +460,9 @@ class LocalStack:
                 print(f"WARNING: records database {engine.url} not ready: {error}", file=sys.stderr)
             finally:
                 engine.dispose()
-        for service in self.config.services[1:]:
+        for service in self.config.services:
+            if service.partition("@")[0] == "router":
+                continue
             if service == "simulator" and before_simulator is not None:
                 before_simulator()
             self.start(service)
