@@ -4,8 +4,9 @@
 #   sudo python -m services.charge_points --out deploy/charge_points --chargers 150 --owner 10001:10001
 #   sudo python -m services.records issue-secrets --out deploy/records --owner 10001:10001
 #   docker compose -f deploy/docker-compose.yml up
+# Two zenoh routers in a mesh (router, router2), services split between them (python -m stack.launch --routers 2).
 # Each service's command is the one the local launcher runs (stack/local.py SERVICE_COMMANDS; checked by
-# tests/stack/test_deploy.py). Start order is gated by healthchecks: router -> dso_feed -> cpo_agent -> csms -> simulator.
+# tests/stack/test_deploy.py). Start order is gated by healthchecks: router -> router2, dso_feed -> cpo_agent -> csms -> simulator.
 # The chargers are reached through OCPP: the CSMS gateway (wss://, basic auth per charge point, published on the
 # host's loopback port 9000) steers the simulator's emulated charge points; real ones connect the same way.
 # Each container mounts the CA and its own certificate and key, read-only, and nothing else (the CSMS also its
@@ -42,6 +43,30 @@ services:
       retries: 10
     restart: unless-stopped
 
+  router2:
+    # The mesh's second router (zenoh-router-2.json5: connects to router over mutual TLS with the router_link
+    # certificate; the access control on both). The agent and the simulator connect here first, the feed and the
+    # CSMS to router: each falls back to the other router when its own is gone.
+    image: eclipse/zenoh:1.10.2
+    user: "10001:10001"
+    command: ["-c", "/etc/zenoh/router.json5"]
+    volumes:
+      - ./zenoh-router-2.json5:/etc/zenoh/router.json5:ro
+      - ./certs/ca.pem:/certs/ca.pem:ro
+      - ./certs/router.pem:/certs/router.pem:ro
+      - ./certs/router.key:/certs/router.key:ro
+      - ./certs/router_link.pem:/certs/router_link.pem:ro
+      - ./certs/router_link.key:/certs/router_link.key:ro
+    healthcheck:
+      test: ["CMD", "wget", "-q", "-O", "/dev/null", "http://127.0.0.1:8000/@/local/router"]
+      interval: 5s
+      timeout: 3s
+      retries: 10
+    depends_on:
+      router:
+        condition: service_healthy
+    restart: unless-stopped
+
   postgres:
     image: postgres:17.6
     user: "10001:10001"  # owns deploy/records/ (--owner), as every service's secrets
@@ -65,7 +90,7 @@ services:
     <<: *service
     command: ["python", "-m", "dso_feed"]
     environment:
-      DSO_FEED_ROUTER: tls/router:7447
+      DSO_FEED_ROUTER: tls/router:7447,tls/router2:7447  # the nearest first, the other as fall-back
       DSO_FEED_CERTS: /certs
       DSO_FEED_FEEDER: 34bus
       DSO_FEED_SITE: site1
@@ -93,7 +118,7 @@ services:
     <<: *service
     command: ["python", "-m", "cpo_agent.service"]
     environment:
-      CPO_AGENT_ROUTER: tls/router:7447
+      CPO_AGENT_ROUTER: tls/router2:7447,tls/router:7447
       CPO_AGENT_CERTS: /certs
       CPO_AGENT_FEEDER: 34bus
       CPO_AGENT_SITE: site1
@@ -121,6 +146,8 @@ services:
     depends_on:
       dso_feed:
         condition: service_healthy
+      router2:
+        condition: service_healthy
       postgres:
         condition: service_healthy
 
@@ -128,7 +155,7 @@ services:
     <<: *service
     command: ["python", "-m", "cpo_agent.csms"]
     environment:
-      CSMS_ROUTER: tls/router:7447
+      CSMS_ROUTER: tls/router:7447,tls/router2:7447
       CSMS_CERTS: /certs
       CSMS_FEEDER: 34bus
       CSMS_SITE: site1
@@ -170,7 +197,7 @@ services:
     <<: *service
     command: ["python", "-m", "simulator.service"]
     environment:
-      SIM_ROUTER: tls/router:7447
+      SIM_ROUTER: tls/router2:7447,tls/router:7447
       SIM_CERTS: /certs
       SIM_FEEDER: 34bus
       SIM_SITE: site1

@@ -1,7 +1,7 @@
 """Certificates for the deployment's links, each with one purpose.
 
 - zenoh, mutual TLS between the services and the router, under the deployment CA (``ca.pem``): the router's
-  certificate serves (serverAuth, valid for ``router``, ``localhost`` and ``127.0.0.1``), every service's
+  certificate serves (serverAuth, valid for ``router``, ``router2``, ``localhost`` and ``127.0.0.1``), every service's
   identity only connects (clientAuth, valid for its own name), and so does ``router_link``, what a router of a mesh
   presents to the routers it connects to. Its common name is the identity the router's
   access control knows it by. A service's key therefore cannot serve as a router: clients verify the router's
@@ -136,8 +136,8 @@ def _authority(
 def purpose(identity: str) -> tuple[list[x509.ObjectIdentifier], list[x509.GeneralName]]:
     """The extended key usage and the names of an identity's certificate (see the module doc)."""
     own: list[x509.GeneralName] = [x509.DNSName(identity.replace("_", "-"))]  # rustls requires a SAN
-    if identity == ROUTER:
-        return [ExtendedKeyUsageOID.SERVER_AUTH], own + LOOPBACK_NAMES
+    if identity == ROUTER:  # router2: the compose stack's second router of the mesh
+        return [ExtendedKeyUsageOID.SERVER_AUTH], [*own, x509.DNSName("router2"), *LOOPBACK_NAMES]
     if identity == CSMS_SERVER:
         return [ExtendedKeyUsageOID.SERVER_AUTH], [x509.DNSName("csms"), *LOOPBACK_NAMES]
     return [ExtendedKeyUsageOID.CLIENT_AUTH], own

@@ -102,12 +102,16 @@ def router_config(settings: RouterSettings, *, rest_port: int | None = None) -> 
 
 
 COMPOSE_CONFIG = Path(__file__).resolve().parent.parent / "deploy" / "zenoh-router.json5"
-COMPOSE_SETTINGS = {"listen": "tls/0.0.0.0:7447", "certs": "/certs", "feeder": "34bus", "site": "site1"}
+COMPOSE_CONFIGS = (COMPOSE_CONFIG, COMPOSE_CONFIG.with_name("zenoh-router-2.json5"))
+"""The compose stack's two routers, ``router`` and ``router2``, a mesh: router2 connects to router."""
+COMPOSE_SETTINGS = {"listen": "tls/0.0.0.0:7447", "certs": "/certs", "feeder": "34bus", "site": "site1", "mesh": True}
+COMPOSE_PEERS = ([], ["tls/router:7447"])
 
 
-def compose_config_text() -> str:
-    """`deploy/zenoh-router.json5`: the configuration the official router image runs in the compose stack."""
-    settings = RouterSettings.model_validate(COMPOSE_SETTINGS)
+def compose_config_text(router: int = 1) -> str:
+    """`deploy/zenoh-router.json5` (router 1) or `deploy/zenoh-router-2.json5` (router 2): the configuration the
+    official router image runs in the compose stack."""
+    settings = RouterSettings.model_validate(COMPOSE_SETTINGS | {"peers": COMPOSE_PEERS[router - 1]})
     body = json.dumps(router_config(settings, rest_port=8000), indent=2)
     header = "// Written by python -m services.router --write-compose-config (services/router.py); do not edit.\n"
     return header + body + "\n"
@@ -143,8 +147,9 @@ def run(settings: RouterSettings, stop: threading.Event) -> None:
 def main() -> None:
     """``python -m services.router``; ``--write-compose-config`` rewrites `deploy/zenoh-router.json5` instead."""
     if sys.argv[1:] == ["--write-compose-config"]:
-        COMPOSE_CONFIG.write_text(compose_config_text())
-        print(f"wrote {COMPOSE_CONFIG}")
+        for k, path in enumerate(COMPOSE_CONFIGS, start=1):
+            path.write_text(compose_config_text(k))
+            print(f"wrote {path}")
         return
     run_service(
         RouterSettings, "router", run, fatal=(FileNotFoundError, zenoh.ZError), command="python -m services.router"

@@ -27,9 +27,15 @@ def test_router_is_the_zenoh_image_of_the_python_package_version(compose):
 
 
 def test_the_router_image_runs_the_generated_mtls_and_access_control_configuration(compose):
-    from services.router import COMPOSE_CONFIG, compose_config_text
+    from services.router import COMPOSE_CONFIG, COMPOSE_CONFIGS, compose_config_text
 
-    assert COMPOSE_CONFIG.read_text() == compose_config_text(), "run python -m services.router --write-compose-config"
+    for k, path in enumerate(COMPOSE_CONFIGS, start=1):
+        assert path.read_text() == compose_config_text(k), "run python -m services.router --write-compose-config"
+    second = json.loads(COMPOSE_CONFIGS[1].read_text().split("\n", 1)[1])
+    assert second["connect"]["endpoints"] == ["tls/router:7447"]  # router2 joins router: a mesh of two
+    assert second["transport"]["link"]["tls"]["connect_certificate"] == "/certs/router_link.pem"
+    assert "./zenoh-router-2.json5:/etc/zenoh/router.json5:ro" in compose["router2"]["volumes"]
+    assert {"mesh-relay"} <= {rule["id"] for rule in second["access_control"]["rules"]}
     conf = json.loads(COMPOSE_CONFIG.read_text().split("\n", 1)[1])
     assert conf["listen"]["endpoints"] == ["tls/0.0.0.0:7447"]
     assert conf["transport"]["link"]["tls"]["enable_mtls"] is True
@@ -38,14 +44,19 @@ def test_the_router_image_runs_the_generated_mtls_and_access_control_configurati
     assert "./zenoh-router.json5:/etc/zenoh/router.json5:ro" in compose["router"]["volumes"]
 
 
-OCPP_FILES = {"csms": ("csms_wss.pem", "csms_wss.key"), "simulator": ("ocpp_ca.pem",)}
-"""Beyond its zenoh identity: the CSMS's wss:// certificate, the OCPP CA the emulated charge points trust."""
+OCPP_FILES = {
+    "csms": ("csms_wss.pem", "csms_wss.key"), "simulator": ("ocpp_ca.pem",),
+    "router2": ("router_link.pem", "router_link.key"),
+}  # fmt: skip
+"""Beyond its zenoh identity: the CSMS's wss:// certificate, the OCPP CA the emulated charge points trust, the
+certificate router2 links to router with."""
 
 
-@pytest.mark.parametrize("service", ["router", "dso_feed", "cpo_agent", "csms", "simulator"])
+@pytest.mark.parametrize("service", ["router", "router2", "dso_feed", "cpo_agent", "csms", "simulator"])
 def test_each_container_mounts_only_the_ca_and_its_own_certificate_read_only(compose, service):
     mounts = [volume.split("  #")[0] for volume in compose[service]["volumes"] if "certs/" in volume]
-    names = ("ca.pem", f"{service}.pem", f"{service}.key", *OCPP_FILES.get(service, ()))
+    identity = "router" if service == "router2" else service
+    names = ("ca.pem", f"{identity}.pem", f"{identity}.key", *OCPP_FILES.get(service, ()))
     assert sorted(mounts) == sorted(f"./certs/{name}:/certs/{name}:ro" for name in names)
     assert not any("certs-ca" in volume or ".key:/certs/ca" in volume for volume in compose[service]["volumes"])
 
@@ -60,7 +71,9 @@ def test_services_run_the_launcher_command_with_known_settings(compose, service)
     assert spec["command"] == SERVICE_COMMANDS[service]
     assert spec["build"]["dockerfile"] == "deploy/Dockerfile"
     environment = spec["environment"]
-    assert environment[f"{PREFIXES[service]}ROUTER"] == "tls/router:7447"
+    mesh = {"tls/router:7447", "tls/router2:7447"}  # the nearest router first, the other as its fall-back
+    routers = environment[f"{PREFIXES[service]}ROUTER"].split(",")
+    assert len(routers) == 2 and set(routers) == mesh
     assert environment[f"{PREFIXES[service]}CERTS"] == "/certs"
     fields = set(SERVICE_SETTINGS[service].model_fields)
     environment = {k: v for k, v in environment.items() if k not in LIBRARY_VARIABLES}
@@ -73,8 +86,8 @@ def test_services_run_the_launcher_command_with_known_settings(compose, service)
 
 
 def test_start_order_is_gated_by_health(compose):
-    order = {"dso_feed": ["router"], "cpo_agent": ["dso_feed", "postgres"], "csms": ["cpo_agent", "postgres"],
-             "simulator": ["csms"]}  # fmt: skip
+    order = {"router2": ["router"], "dso_feed": ["router"], "cpo_agent": ["dso_feed", "router2", "postgres"],
+             "csms": ["cpo_agent", "postgres"], "simulator": ["csms"]}  # fmt: skip
     for service, dependencies in order.items():
         assert compose[service]["depends_on"] == {key: {"condition": "service_healthy"} for key in dependencies}
     assert compose["cpo_agent"]["environment"]["CPO_AGENT_HTTP_HOST"] == "0.0.0.0"
