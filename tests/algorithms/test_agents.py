@@ -317,7 +317,8 @@ SHIPPED_ACTIONS = Path(__file__).parent / "cases" / "shipped_actions.json"
 @pytest.mark.parametrize("name", sorted(json.loads(SHIPPED_ACTIONS.read_text())))
 def test_shipped_checkpoints_load_and_act_as_before_the_format_change(name):
     """Actions recorded from the shipped files before checkpoints stored bus counts instead of sizes (the 123-bus
-    entries again when those policies were retrained on the new loads, issue 13)."""
+    entries again when those policies were retrained on the new loads, issue 13; the 34-bus ones when both were
+    retrained on drawn loads, issue 22)."""
     algo, feeder_name, chargers = name.rsplit("_", 2)
     feeder, n = feeders.load(feeder_name), int(chargers)
     policy = load_policy(algo, feeder=feeder, n_chargers=n)
