@@ -15,7 +15,7 @@ from services import codec
 from services.keys import CONTROL_MESSAGE_BYTES
 from services.lifecycle import run_service, serve_metrics
 from services.schemas import Clock, FeedForecast
-from services.streams import StepWindow
+from services.streams import RESYNC_STEPS, StepWindow
 from simulator.physics.scenario_source import ScenarioSource
 
 from .config import FeedSettings
@@ -29,7 +29,7 @@ def run(settings: FeedSettings, stop: threading.Event) -> Counter[str]:
     source = ScenarioSource(**settings.replay_case())
     keys = settings.keys
     rejected: Counter[str] = Counter()
-    window = StepWindow()
+    window = StepWindow(resync_after=RESYNC_STEPS)  # the simulated clock may return steps ahead
     registry = CollectorRegistry()
     rejected_total = Counter_(
         "v2g_rejected_messages", "Clock messages rejected per reason.", ["key", "reason"], registry=registry

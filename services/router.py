@@ -105,7 +105,7 @@ COMPOSE_CONFIG = Path(__file__).resolve().parent.parent / "deploy" / "zenoh-rout
 COMPOSE_CONFIGS = (COMPOSE_CONFIG, COMPOSE_CONFIG.with_name("zenoh-router-2.json5"))
 """The compose stack's two routers, ``router`` and ``router2``, a mesh: router2 connects to router."""
 COMPOSE_SETTINGS = {"listen": "tls/0.0.0.0:7447", "certs": "/certs", "feeder": "34bus", "site": "site1", "mesh": True}
-COMPOSE_PEERS = ([], ["tls/router:7447"])
+COMPOSE_PEERS: tuple[list[str], ...] = ([], ["tls/router:7447"])
 
 
 def compose_config_text(router: int = 1) -> str:

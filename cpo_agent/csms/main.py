@@ -27,7 +27,7 @@ from services.keys import CONTROL_MESSAGE_BYTES, Keys, payload_limit_bytes
 from services.lifecycle import require_free_port, run_service, serve_metrics
 from services.records import Records, RecordWriter, connect, ensure_schema
 from services.schemas import Clock, Setpoints
-from services.streams import StepWindow
+from services.streams import RESYNC_STEPS, StepWindow
 from services.zenoh_session import Received, TlsFiles, ZenohSession
 from simulator.physics import feeders
 from simulator.physics.fleet import EVParameters, charger_buses
@@ -120,7 +120,7 @@ class Bridge:
 
     def __init__(self, gateway: Gateway, session: ZenohSession, keys: Keys) -> None:
         self.gateway, self.session, self.keys = gateway, session, keys
-        self.window = StepWindow()
+        self.window = StepWindow(resync_after=RESYNC_STEPS)  # the simulated clock may return steps ahead
         self.errors = LogLimiter(log)
         self.rejected: Counter[str] = Counter()
         self.steer_seconds: deque[float] = deque(maxlen=100_000)

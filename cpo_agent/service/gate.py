@@ -14,7 +14,7 @@ import numpy as np
 from services import codec
 from services.keys import Keys
 from services.schemas import FeedForecast, FeedStep, FleetTelemetry, Topology, Voltages
-from services.streams import PAST_STEPS, StepWindow
+from services.streams import PAST_STEPS, RESYNC_STEPS, StepWindow
 from services.zenoh_session import Received
 from simulator.physics.feeders import Feeder
 from simulator.physics.fleet import charger_buses
@@ -51,7 +51,9 @@ class InputGate:
         """The fleet telemetry of the step to decide next (None: nothing to decide)."""
         self.pending_deadline = 0.0
         # The fleet telemetry follows the simulated clock; the feed and the voltages are judged around it.
-        self.fleet_window, self.feed_window, self.voltage_window = StepWindow(), StepWindow(), StepWindow()
+        # The fleet telemetry is the simulated clock: after a partition it may come back steps ahead (resync).
+        self.fleet_window = StepWindow(resync_after=RESYNC_STEPS)
+        self.feed_window, self.voltage_window = StepWindow(), StepWindow()
         self.forecast_window = StepWindow()
         self.rejected: dict[str, Counter[str]] = {}
         self.transport_drops: dict[str, Counter[str]] = {}
