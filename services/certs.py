@@ -133,11 +133,23 @@ def _authority(
     return cert, key
 
 
-def purpose(identity: str) -> tuple[list[x509.ObjectIdentifier], list[x509.GeneralName]]:
-    """The extended key usage and the names of an identity's certificate (see the module doc)."""
+def general_name(name: str) -> x509.GeneralName:
+    """An IP address as such, anything else as a DNS name."""
+    try:
+        return x509.IPAddress(ipaddress.ip_address(name))
+    except ValueError:
+        return x509.DNSName(name)
+
+
+def purpose(
+    identity: str, *, router_names: Sequence[str] = ()
+) -> tuple[list[x509.ObjectIdentifier], list[x509.GeneralName]]:
+    """The extended key usage and the names of an identity's certificate (see the module doc); the router's
+    also ``router_names``, the names and addresses other hosts reach it by (a mesh across hosts)."""
     own: list[x509.GeneralName] = [x509.DNSName(identity.replace("_", "-"))]  # rustls requires a SAN
     if identity == ROUTER:  # router2: the compose stack's second router of the mesh
-        return [ExtendedKeyUsageOID.SERVER_AUTH], [*own, x509.DNSName("router2"), *LOOPBACK_NAMES]
+        extra = [general_name(name) for name in router_names]
+        return [ExtendedKeyUsageOID.SERVER_AUTH], [*own, x509.DNSName("router2"), *LOOPBACK_NAMES, *extra]
     if identity == CSMS_SERVER:
         return [ExtendedKeyUsageOID.SERVER_AUTH], [x509.DNSName("csms"), *LOOPBACK_NAMES]
     return [ExtendedKeyUsageOID.CLIENT_AUTH], own
@@ -149,6 +161,7 @@ def issue(
     *,
     days: int = VALID_DAYS,
     ca_dir: Path | None = None,
+    router_names: Sequence[str] = (),
 ) -> CertificateSet:
     """Write the two CAs (unless ``folder`` and ``ca_dir`` hold them) and a key and certificate per identity;
     returns the set. The CA keys go to ``ca_dir`` (default `default_ca_dir`), never into ``folder``."""
@@ -172,7 +185,7 @@ def issue(
     }
     for identity in identities:
         ca_cert, ca_key = authorities["ocpp" if identity == CSMS_SERVER else "zenoh"]
-        usages, names = purpose(identity)
+        usages, names = purpose(identity, router_names=router_names)
         key = ec.generate_private_key(ec.SECP256R1())
         cert = (
             x509.CertificateBuilder()
@@ -201,6 +214,10 @@ def main(
     ca_dir: Annotated[
         Path | None, typer.Option(help="where the CA keys are kept (default: <out>-ca); never mount it")
     ] = None,
+    router_name: Annotated[
+        list[str] | None,
+        typer.Option(help="another name or IP address the router is reached by (repeatable; a mesh across hosts)"),
+    ] = None,
     owner: Annotated[
         str | None,
         typer.Option(
@@ -216,7 +233,7 @@ def main(
     except ValueError as exc:
         raise typer.BadParameter(str(exc), param_hint="--owner") from None
     try:
-        certs = issue(out, names, days=days, ca_dir=ca_dir)
+        certs = issue(out, names, days=days, ca_dir=ca_dir, router_names=tuple(router_name or ()))
     except ValueError as exc:
         raise typer.BadParameter(str(exc), param_hint="--identity") from None
     if to is not None:  # the CA keys stay with whoever issues certificates
