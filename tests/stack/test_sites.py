@@ -10,6 +10,7 @@ from prometheus_client.parser import text_string_to_metric_families
 
 from benchmarks.common import free_port
 from services.records import Records, connect
+from stack.browser import HeadlessChromium
 from stack.local import LocalStack, StackConfig, StackError
 
 pytestmark = pytest.mark.stack
@@ -31,6 +32,14 @@ def test_one_agent_steers_every_site_of_the_stack(tmp_path):
         sites = stack.get_json("/sites")
         statuses = {s["site"]: stack.get_json(f"/sites/{s['site']}/status") for s in sites}
         text = urllib.request.urlopen(stack.url("/metrics"), timeout=5).read().decode()
+        with HeadlessChromium() as browser:  # the fleet overview and the site picker, in a real browser
+            browser.navigate(stack.url("/?site=site2"), settle_s=3.0)
+            rows = browser.evaluate("[...document.querySelectorAll('#fleet tbody tr')].map(r => r.cells[0].innerText)")
+            picked = browser.evaluate("document.getElementById('site-picker').value")
+            heading = browser.evaluate("document.querySelector('h1').innerText")
+            shot = browser.screenshot(tmp_path / "fleet.png")
+    assert rows == ["site1", "site2", "site3"] and picked == "site2" and heading.startswith("Site site2")
+    assert shot.stat().st_size > 10_000
     assert [(s["site"], s["feeder"], s["chargers"]) for s in sites] == [
         ("site1", "34bus", 150), ("site2", "34bus", 150), ("site3", "123bus", 500)
     ]  # fmt: skip
