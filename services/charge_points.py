@@ -44,9 +44,10 @@ PASSWORD_LENGTH = 32
 """OCPP 2.0.1 BasicAuthPassword: 16 to 40 characters."""
 
 
-def charge_point_id(charger_id: int) -> str:
-    """The charge point id (and basic-auth username) of a charger: ``CP0007`` for charger 7."""
-    return f"CP{charger_id:04d}"
+def charge_point_id(charger_id: int, *, prefix: str = "") -> str:
+    """The charge point id (and basic-auth username) of a charger: ``CP0007`` for charger 7; with a site's
+    ``prefix`` (a CSMS serving many sites: ids unique across them) ``SITE2-CP0007``."""
+    return f"{prefix}CP{charger_id:04d}"
 
 
 @dataclass(frozen=True)
@@ -91,6 +92,7 @@ def issue(
     external: Sequence[int] = (),
     url: str,
     ca_file: Path | None,
+    prefix: str = "",
 ) -> dict[int, ChargePointCredentials]:
     """Fresh credentials for every charger: the registry, the emulated site's store and one file per external
     port (see the module doc); ``url`` is the CSMS's base URL (``wss://HOST:PORT/ocpp``). Returns them all."""
@@ -105,7 +107,7 @@ def issue(
     credentials = {
         charger: ChargePointCredentials(
             charger,
-            charge_point_id(charger),
+            charge_point_id(charger, prefix=prefix),
             "".join(secrets.choice(PASSWORD_ALPHABET) for _ in range(PASSWORD_LENGTH)),
         )
         for charger in ids

@@ -146,7 +146,15 @@ class HeadlessChromium:
             self._process.wait(timeout=10)
         except subprocess.TimeoutExpired:
             self._process.kill()
-        self._profile.cleanup()
+        # Chromium's helper processes may still write into the profile for a moment after the browser exits
+        # (seen as "Directory not empty" under a loaded machine): try again, then leave what they still hold.
+        for _ in range(10):
+            try:
+                self._profile.cleanup()
+                return
+            except OSError:
+                time.sleep(0.2)
+        shutil.rmtree(self._profile.name, ignore_errors=True)
 
     def __enter__(self) -> HeadlessChromium:
         return self

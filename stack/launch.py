@@ -56,7 +56,9 @@ def wait_for_charge_points(metrics_url: str, charge_point_ids: list[str], *, tim
         try:
             with urllib.request.urlopen(metrics_url, timeout=2) as response:
                 text = response.read().decode()
-            connected = set(re.findall(r'v2g_ocpp_charge_point_connected\{charge_point="([^"]+)"\} 1\.0', text))
+            connected = set(
+                re.findall(r'v2g_ocpp_charge_point_connected\{[^}]*charge_point="([^"]+)"[^}]*\} 1\.0', text)
+            )
             missing = [cp for cp in charge_point_ids if cp not in connected]
         except (urllib.error.URLError, ConnectionError, TimeoutError):
             pass

@@ -31,7 +31,7 @@ from typing import IO, Any
 from pydantic import ValidationError
 from pydantic_settings import BaseSettings
 
-from cpo_agent.csms.config import CsmsSettings
+from cpo_agent.csms.config import CsmsSettings, CsmsSite
 from cpo_agent.service.config import AgentSettings
 from dso_feed.config import FeedSettings
 from services import certs, charge_points
@@ -176,10 +176,9 @@ class StackConfig:
                 raise StackError(str(error)) from None
             if len(specs) == 1:  # one site: the stack of --feeder and --chargers, as before
                 self.feeder, self.chargers, self.sites = specs[0].feeder, specs[0].chargers, None
-            elif self.chargers_via is not ChargersVia.ZENOH:
+            elif self.external_charge_points:
                 raise StackError(
-                    f"--sites {self.sites} is {len(specs)} sites: more than one runs with --chargers-via zenoh "
-                    "(one CSMS gateway serving many sites is not built yet)"
+                    f"--external-charge-points runs with one site; --sites {self.sites} is {len(specs)} sites"
                 )
 
     @property
@@ -197,6 +196,22 @@ class StackConfig:
     def site_out(self, site: str) -> Path:
         """Where one site's simulator writes its summary, arrays and state (a stack of many sites)."""
         return self.out / "sites" / site
+
+    def site_charge_points(self, site: str) -> Path:
+        """One site's OCPP credentials (a stack of many sites: their ids prefixed by the site, SITE2-CP0001)."""
+        return self.site_out(site) / "charge_points"
+
+    def csms_sites(self) -> list[CsmsSite]:
+        """Every site as the CSMS serves it: its charge point files and its replay's start."""
+        return [
+            CsmsSite(
+                site=spec.site, feeder=spec.feeder, feeder_id=spec.feeder_id, chargers=spec.chargers,
+                registry=self.site_charge_points(spec.site) / "registry.json",
+                id_tokens=self.site_charge_points(spec.site) / "id_tokens.json",
+                clock_start=self.replay_start(k),
+            )
+            for k, spec in enumerate(self.site_specs)
+        ]  # fmt: skip
 
     @property
     def replay_index(self) -> int:
@@ -248,7 +263,8 @@ class StackConfig:
         routers = ("router", *(f"router@{k}" for k in range(2, self.routers + 1)))
         if self.many_sites:
             names = [spec.site for spec in self.site_specs]
-            return (*routers, *(f"dso_feed@{n}" for n in names), *agents, *(f"simulator@{n}" for n in names))
+            csms = ("csms",) if self.chargers_via is ChargersVia.OCPP else ()
+            return (*routers, *(f"dso_feed@{n}" for n in names), *agents, *csms, *(f"simulator@{n}" for n in names))
         single = [s for s in START_ORDER if s != "csms" or self.chargers_via is ChargersVia.OCPP]
         at = single.index("cpo_agent")
         return (*routers, *single[1:at], *agents, *single[at + 1 :])
@@ -309,6 +325,8 @@ class StackConfig:
             derived["certs"] = None
         if self.many_sites and settings_class is AgentSettings:
             derived["sites"] = self.site_specs
+        if self.many_sites and settings_class is CsmsSettings:
+            derived["sites"] = self.csms_sites()
         if self.many_sites and settings_class is RouterSettings:
             derived["sites"] = [(spec.feeder_id, spec.site) for spec in self.site_specs]
         own = ("sites", "standby_agent", "routers")  # the stack's, not the services' fields of those names
@@ -324,6 +342,7 @@ class StackConfig:
         values: dict[str, Any] = {
             "site": spec.site, "feeder": spec.feeder, "feeder_id": spec.feeder_id, "chargers": spec.chargers,
             "scenario_index": self.replay_index + k, "summary_dir": out, "state_file": out / "simulator_state.json",
+            "charge_points": self.site_charge_points(site) / "site.json",
         }  # fmt: skip
         names = settings_class.model_fields
         values = {name: value for name, value in values.items() if name in names}
@@ -333,11 +352,15 @@ class StackConfig:
             values["metrics_port"] = port + 10 * k if port else 0
         return values
 
-    def replay_start(self) -> Any:
-        """When the replayed day begins (the simulated clock the CSMS speaks before the first step)."""
+    def replay_start(self, k: int = 0) -> Any:
+        """When the replayed day (of site k) begins: the simulated clock the CSMS speaks before the first step."""
         from simulator.physics.scenario_source import ScenarioSource
 
-        return ScenarioSource(**self.stack_settings().replay_case()).day(0).start.to_pydatetime()
+        case = self.stack_settings().replay_case()
+        if self.many_sites:
+            spec = self.site_specs[k]
+            case |= {"feeder": spec.feeder, "chargers": spec.chargers, "scenario_index": self.replay_index + k}
+        return ScenarioSource(**case).day(0).start.to_pydatetime()
 
 
 def settings_environment(settings: BaseSettings) -> dict[str, str]:
@@ -405,13 +428,20 @@ class LocalStack:
             config.certs = certs.issue(fresh).folder
         if config.chargers_via is ChargersVia.OCPP:
             ca_file = None if config.insecure or config.certs is None else certs.CertificateSet(config.certs).ocpp_ca
-            charge_points.issue(
-                config.charge_points,
-                range(config.chargers),
-                external=config.external_charge_points,
-                url=config.csms_url,
-                ca_file=ca_file,
-            )
+            if config.many_sites:  # ids unique across the sites the one CSMS serves
+                for spec in config.site_specs:
+                    charge_points.issue(
+                        config.site_charge_points(spec.site), range(spec.chargers), url=config.csms_url,
+                        ca_file=ca_file, prefix=f"{spec.site.upper()}-",
+                    )  # fmt: skip
+            else:
+                charge_points.issue(
+                    config.charge_points,
+                    range(config.chargers),
+                    external=config.external_charge_points,
+                    url=config.csms_url,
+                    ca_file=ca_file,
+                )
 
     def __enter__(self) -> LocalStack:
         return self

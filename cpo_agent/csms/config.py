@@ -6,10 +6,30 @@ from datetime import datetime
 from pathlib import Path
 from typing import ClassVar
 
-from pydantic import Field
+from pydantic import BaseModel, Field
 from pydantic_settings import SettingsConfigDict
 
+from services.keys import Keys
 from services.settings import SiteSettings
+
+
+class CsmsSite(BaseModel):
+    """One site of a CSMS that serves many (``CSMS_SITES``): its keys, chargers and charge point files."""
+
+    model_config = {"frozen": True}
+    site: str
+    feeder: str
+    feeder_id: str
+    chargers: int = Field(gt=0)
+    registry: Path
+    """Its charge point registry (ids unique across the sites: the launcher prefixes them, SITE2-CP0001)."""
+    id_tokens: Path
+    clock_start: datetime | None = None
+    """The site's replay start (its simulated time before its first clock message)."""
+
+    @property
+    def keys(self) -> Keys:
+        return Keys(self.feeder_id, self.site)
 
 
 class CsmsSettings(SiteSettings):
@@ -20,6 +40,9 @@ class CsmsSettings(SiteSettings):
     """Where the OCPP websocket server listens (loopback unless configured)."""
     csms_port: int = Field(default=9000, ge=1, le=65535)
     """OCPP websocket port: charge points connect to ws(s)://HOST:PORT/ocpp/<charge point id>."""
+    sites: list[CsmsSite] = Field(default_factory=list)
+    """Every site this CSMS serves, as JSON (one gateway each behind one websocket server; the launcher's --sites
+    writes it); empty: the one site of CSMS_SITE, CSMS_FEEDER, CSMS_CHARGERS, CSMS_REGISTRY, CSMS_ID_TOKENS."""
     registry: Path | None = None
     """The charge point registry of `services.charge_points` (ids, charger ids, password hashes)."""
     id_tokens: Path | None = None

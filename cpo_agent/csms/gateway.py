@@ -432,6 +432,22 @@ HANDLERS: dict[str, type[Csms201] | type[Csms21] | type[Csms16]] = {
 }
 
 
+class TransactionNumbers:
+    """OCPP 1.6 transaction ids are the CSMS's integers: one sequence for every site the CSMS serves (the records
+    key transactions by id), counted on from the clock, so a restart does not hand out the same numbers again."""
+
+    def __init__(self) -> None:
+        self.last = int(time.time()) % 1_000_000_000
+
+    def next(self) -> int:
+        self.last += 1
+        return self.last
+
+    def seen(self, number: int) -> None:
+        """A number already handed out (read back from the records): the next ones come after it."""
+        self.last = max(self.last, number)
+
+
 class Gateway:
     """The site as the CSMS sees it: one `Port` per registered charger, whatever is connected."""
 
@@ -451,15 +467,15 @@ class Gateway:
         id_tokens: IdTokenList | None = None,
         ocpp16_discharge: bool = False,
         ledger: Ledger | None = None,
+        transaction_numbers: TransactionNumbers | None = None,
     ) -> None:
         self.site, self.ev, self.clock = site, ev, clock
         self.ledger = ledger or Ledger()
         """Where the facts go (`cpo_agent.csms.ledger`; records off: nowhere)."""
         self.ocpp16_discharge = ocpp16_discharge
         """Send 1.6 stations negative limits (a vendor convention, not OCPP's): off unless configured."""
-        self._transaction_number = int(time.time()) % 1_000_000_000
-        """OCPP 1.6 transaction ids are the CSMS's integers: counted on from the clock, so a restart does not
-        hand out the same numbers again."""
+        self.transaction_numbers = transaction_numbers or TransactionNumbers()
+        """Where OCPP 1.6 transaction ids come from (shared by the gateways of one CSMS)."""
         self.id_tokens = id_tokens
         """The allow-list of idTokens; None: none configured, every token Invalid (no energy without one)."""
         self.rate_limit_frames_per_s, self.rate_limit_burst = rate_limit_frames_per_s, rate_limit_burst
@@ -700,7 +716,7 @@ class Gateway:
             if row["import_wh"] is not None:
                 self.plausibility.accept_register(session.transaction_id, float(row["import_wh"]))
             if session.transaction_id.isdigit():
-                self._transaction_number = max(self._transaction_number, int(session.transaction_id))
+                self.transaction_numbers.seen(int(session.transaction_id))
             restored += 1
         return restored
 
@@ -792,8 +808,7 @@ class Gateway:
 
     def next_transaction_number(self) -> int:
         """A fresh OCPP 1.6 transaction id."""
-        self._transaction_number += 1
-        return self._transaction_number
+        return self.transaction_numbers.next()
 
     async def read_rating(self, port: Port, handler: CsmsChargePoint) -> None:
         """Ask a 2.x station for its EVSE's power rating (device model ``EVSE.Power``, attribute MaxSet, W) and

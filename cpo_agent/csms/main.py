@@ -32,12 +32,12 @@ from services.zenoh_session import Received, TlsFiles, ZenohSession
 from simulator.physics import feeders
 from simulator.physics.fleet import EVParameters, charger_buses
 
-from .config import CsmsSettings
-from .gateway import Gateway, SimulatedClock
+from .config import CsmsSettings, CsmsSite
+from .gateway import Gateway, SimulatedClock, TransactionNumbers
 from .ledger import Ledger
 from .limits import LogLimiter
-from .metrics import registry_for
-from .server import server_tls, start_server
+from .metrics import SiteMetrics, registry_for
+from .server import GatewaySet, server_tls, start_server
 
 log = logging.getLogger("csms")
 
@@ -55,33 +55,62 @@ def open_records(settings: CsmsSettings) -> RecordWriter | None:
     return RecordWriter(engine, service="csms")
 
 
-def build_gateway(settings: CsmsSettings, records: RecordWriter | None = None) -> Gateway:
-    """The gateway of the configured site; `FileNotFoundError` when the registry is missing. With records, the
-    open transactions of the last run are read back (`Gateway.restore`)."""
-    if settings.registry is None or not settings.registry.is_file():
-        raise FileNotFoundError(
-            f"no charge point registry at {settings.registry}: set CSMS_REGISTRY to the registry.json of "
-            "python -m services.charge_points (the launcher writes <out>/charge_points/)"
-        )
-    if settings.id_tokens is None or not settings.id_tokens.is_file():
-        raise FileNotFoundError(
-            f"no idToken allow-list at {settings.id_tokens}: set CSMS_ID_TOKENS to an id_tokens.json of "
-            "python -m services.id_tokens (python -m services.charge_points writes one with a token per port)"
-        )
-    grid = feeders.load(settings.feeder)
+def csms_sites(settings: CsmsSettings) -> list[CsmsSite]:
+    """The sites this CSMS serves: ``CSMS_SITES``, or else the one site of its site settings; `FileNotFoundError`
+    when a registry or idToken allow-list is missing."""
+    if settings.sites:
+        sites = list(settings.sites)
+    else:
+        if settings.registry is None or not settings.registry.is_file():
+            raise FileNotFoundError(
+                f"no charge point registry at {settings.registry}: set CSMS_REGISTRY to the registry.json of "
+                "python -m services.charge_points (the launcher writes <out>/charge_points/)"
+            )
+        if settings.id_tokens is None or not settings.id_tokens.is_file():
+            raise FileNotFoundError(
+                f"no idToken allow-list at {settings.id_tokens}: set CSMS_ID_TOKENS to an id_tokens.json of "
+                "python -m services.id_tokens (python -m services.charge_points writes one with a token per port)"
+            )
+        sites = [
+            CsmsSite(
+                site=settings.site, feeder=settings.feeder, feeder_id=settings.feeder_id or settings.feeder,
+                chargers=settings.chargers, registry=settings.registry, id_tokens=settings.id_tokens,
+                clock_start=settings.clock_start,
+            )
+        ]  # fmt: skip
+    for site in sites:
+        for path in (site.registry, site.id_tokens):
+            if not path.is_file():
+                raise FileNotFoundError(f"site {site.site}: {path} is missing (python -m services.charge_points)")
+    return sites
+
+
+def build_gateway(
+    settings: CsmsSettings,
+    records: RecordWriter | None = None,
+    *,
+    site: CsmsSite | None = None,
+    transaction_numbers: TransactionNumbers | None = None,
+) -> Gateway:
+    """The gateway of one site (default: the configured one); `FileNotFoundError` when its registry is missing.
+    With records, the open transactions of the last run are read back (`Gateway.restore`: each gateway takes
+    those of its own charge points)."""
+    site = site or csms_sites(settings)[0]
+    grid = feeders.load(site.feeder)
     gateway = Gateway(
-        load_registry(settings.registry),
-        site=settings.site,
-        charger_bus=charger_buses(grid, settings.chargers),
+        load_registry(site.registry),
+        site=site.site,
+        charger_bus=charger_buses(grid, site.chargers),
         ev=EVParameters(),
-        clock=SimulatedClock(settings.clock_start, step_seconds=settings.step_seconds),
+        clock=SimulatedClock(site.clock_start, step_seconds=settings.step_seconds),
         profile_timeout_s=settings.profile_timeout_s,
         heartbeat_interval_s=settings.heartbeat_interval_s,
         rate_limit_frames_per_s=settings.rate_limit_frames_per_s,
         rate_limit_burst=settings.rate_limit_burst,
-        id_tokens=IdTokenList(settings.id_tokens),
+        id_tokens=IdTokenList(site.id_tokens),
         ocpp16_discharge=settings.ocpp16_discharge,
         ledger=Ledger(records),
+        transaction_numbers=transaction_numbers,
     )
     if records is not None:
         try:
@@ -90,7 +119,7 @@ def build_gateway(settings: CsmsSettings, records: RecordWriter | None = None) -
             log.error("open transactions not read back (%s): sessions start again when stations report", error)
         else:
             if restored:
-                log.info("%d open transactions read back from the records", restored)
+                log.info("site %s: %d open transactions read back from the records", site.site, restored)
     return gateway
 
 
@@ -120,6 +149,7 @@ class Bridge:
 
     def __init__(self, gateway: Gateway, session: ZenohSession, keys: Keys) -> None:
         self.gateway, self.session, self.keys = gateway, session, keys
+        self._in_order = asyncio.Lock()
         self.window = StepWindow(resync_after=RESYNC_STEPS)  # the simulated clock may return steps ahead
         self.errors = LogLimiter(log)
         self.rejected: Counter[str] = Counter()
@@ -128,6 +158,11 @@ class Bridge:
         self.steps: deque[dict[str, Any]] = deque(maxlen=10_000)
         """Per steered step: profiles sent and accepted, steering time, setpoints published -> all answered."""
         """Setpoints of a step the site had already left (it does not wait when no EV is connected)."""
+
+    async def handle_in_order(self, received: Received) -> None:
+        """`handle`, after every earlier message of this site (a CSMS of many sites steers them side by side)."""
+        async with self._in_order:
+            await self.handle(received)
 
     async def handle(self, received: Received) -> None:
         try:
@@ -204,8 +239,9 @@ async def serve(settings: CsmsSettings, stop: threading.Event) -> dict[str, Any]
 
 
 async def serve_with(settings: CsmsSettings, stop: threading.Event, records: RecordWriter | None) -> dict[str, Any]:
-    gateway = build_gateway(settings, records)
-    keys = settings.keys
+    sites = csms_sites(settings)
+    numbers = TransactionNumbers()  # one sequence of OCPP 1.6 transaction ids for every site
+    gateways = [build_gateway(settings, records, site=site, transaction_numbers=numbers) for site in sites]
     tls = None
     if not settings.insecure:
         settings.tls()  # the zenoh identity's files: FileNotFoundError names a missing one (or CSMS_CERTS)
@@ -213,37 +249,74 @@ async def serve_with(settings: CsmsSettings, stop: threading.Event, records: Rec
         wss = TlsFiles.of(settings.certs, CSMS_SERVER)  # the wss:// server's own certificate, under the OCPP CA
         tls = server_tls(wss.certificate, wss.key)
     require_free_port(settings.csms_host, settings.csms_port, setting="CSMS_CSMS_PORT (launcher: --csms-port)")
+    front = gateways[0] if len(gateways) == 1 else GatewaySet(gateways)
     with settings.open_session() as session:
-        bridge = Bridge(gateway, session, keys)
+        bridges = [Bridge(gateway, session, site.keys) for site, gateway in zip(sites, gateways, strict=True)]
+        by_key = {key: bridge for bridge in bridges for key in (bridge.keys.clock, bridge.keys.setpoints)}
         setting = "CSMS_METRICS_PORT (launcher: --csms-metrics-port)"
         metrics = serve_metrics(
-            registry_for(gateway, bridge.steer_seconds, bridge.rejected, records),
+            registry_for(
+                [SiteMetrics(b.gateway.site, b.gateway, b.steer_seconds, b.rejected) for b in bridges],
+                records,
+                unplaced=front.counts if isinstance(front, GatewaySet) else None,
+            ),
             host=settings.metrics_host,
             port=settings.metrics_port,
             setting=setting,
-        )
-        limit = payload_limit_bytes(feeders.load(settings.feeder).n_buses, settings.chargers)
-        session.subscribe(keys.clock, max_bytes=CONTROL_MESSAGE_BYTES)
-        session.subscribe(keys.setpoints, max_bytes=limit)
-        session.declare(keys.csms_fleet, keys.csms_metered)
+        )  # fmt: skip
+        for site, bridge in zip(sites, bridges, strict=True):
+            session.subscribe(bridge.keys.clock, max_bytes=CONTROL_MESSAGE_BYTES)
+            session.subscribe(
+                bridge.keys.setpoints, max_bytes=payload_limit_bytes(feeders.load(site.feeder).n_buses, site.chargers)
+            )
+            session.declare(bridge.keys.csms_fleet, bridge.keys.csms_metered)
         server = await start_server(
-            gateway, host=settings.csms_host, port=settings.csms_port, tls=tls, max_frame_bytes=settings.max_frame_bytes
+            front, host=settings.csms_host, port=settings.csms_port, tls=tls, max_frame_bytes=settings.max_frame_bytes
         )
-        session.announce(keys.alive("csms"))
+        for bridge in bridges:
+            session.announce(bridge.keys.alive("csms"))
         gc.freeze()  # the imports and the server: long-lived (see Bridge.on_clock)
-        log.info("CSMS listening at %s/<charge point id> for %d charge points", url(settings), len(gateway.ports))
+        ports = sum(len(g.ports) for g in gateways)
+        log.info(
+            "CSMS listening at %s/<charge point id> for %d charge points of %d sites", url(settings), ports, len(sites)
+        )
+        running: set[asyncio.Task[None]] = set()
         try:
             while not stop.is_set():
                 received = await asyncio.to_thread(session.next, timeout_s=0.2)
-                if received is not None:
-                    await bridge.handle(received)
+                to = by_key.get(received.key) if received is not None else None
+                if received is None or to is None:
+                    continue
+                if len(bridges) == 1:
+                    await to.handle(received)
+                else:  # the sites steer side by side; each site's messages in order (Bridge.handle_in_order)
+                    task = asyncio.create_task(to.handle_in_order(received))
+                    running.add(task)
+                    task.add_done_callback(running.discard)
         finally:
             server.close()
             await server.wait_closed()
             if metrics is not None:
                 metrics.shutdown()
-        bridge.rejected.update(session.dropped.get(keys.setpoints, Counter()))
-    summary = {
+        for bridge in bridges:
+            bridge.rejected.update(session.dropped.get(bridge.keys.setpoints, Counter()))
+    per_site = {bridge.gateway.site: site_summary(bridge) for bridge in bridges}
+    summary = (
+        per_site[sites[0].site] if len(sites) == 1 else {"sites": per_site, "refused": dict(front.counts.refused)}
+    ) | {"records": None if records is None else records_summary(records)}
+    log.info("stopped; %s", summary)
+    if settings.summary_dir is not None:
+        settings.summary_dir.mkdir(parents=True, exist_ok=True)
+        steps = {bridge.gateway.site: list(bridge.steps) for bridge in bridges}
+        payload = summary | {"steps": steps[sites[0].site] if len(sites) == 1 else steps}
+        (settings.summary_dir / "csms_summary.json").write_text(json.dumps(payload, indent=1))
+    return summary
+
+
+def site_summary(bridge: Bridge) -> dict[str, Any]:
+    """What one site's gateway refused and counted."""
+    gateway = bridge.gateway
+    return {
         "rejected": dict(bridge.rejected),
         "late_setpoints": bridge.late_setpoints,
         "refused": dict(gateway.counts.refused),
@@ -252,14 +325,7 @@ async def serve_with(settings: CsmsSettings, stop: threading.Event, records: Rec
         "limited": {f"{cp}:{r}": n for (cp, r), n in gateway.counts.limited.items()},
         "refused_frames": {f"{cp}:{r}": n for (cp, r), n in gateway.counts.rejected.items()},
         "closed": {f"{cp}:{r}": n for (cp, r), n in gateway.counts.closed.items()},
-        "records": None if records is None else records_summary(records),
     }
-    log.info("stopped; %s", summary)
-    if settings.summary_dir is not None:
-        settings.summary_dir.mkdir(parents=True, exist_ok=True)
-        payload = summary | {"steps": list(bridge.steps)}
-        (settings.summary_dir / "csms_summary.json").write_text(json.dumps(payload, indent=1))
-    return summary
 
 
 def run(settings: CsmsSettings, stop: threading.Event) -> dict[str, Any]:

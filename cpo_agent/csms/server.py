@@ -20,7 +20,7 @@ from websockets.exceptions import NegotiationError
 from websockets.http11 import Request, Response
 from websockets.typing import Subprotocol
 
-from .gateway import SUBPROTOCOLS, Gateway
+from .gateway import SUBPROTOCOLS, Counts, Gateway, Port
 from .limits import LoginThrottle
 
 log = logging.getLogger("csms")
@@ -40,8 +40,34 @@ def server_tls(certificate: Path, key: Path) -> ssl.SSLContext:
     return context
 
 
+class GatewaySet:
+    """The gateways of many sites behind one websocket server: a charge point's id, unique across the sites,
+    picks the gateway of its site. Refusals before a site is known (unknown ids, throttled logins) are counted
+    here, every other fact by the site's own gateway."""
+
+    def __init__(self, gateways: Sequence[Gateway]) -> None:
+        self.gateways = list(gateways)
+        self.counts = Counts()
+        self._owner = {cp_id: g for g in self.gateways for cp_id in g.by_id}
+
+    def _gateway_at(self, path: str) -> Gateway | None:
+        return self._owner.get(path.removeprefix("/ocpp/").strip("/"))
+
+    def port_at(self, path: str) -> Port | None:
+        gateway = self._gateway_at(path)
+        return gateway.port_at(path) if gateway is not None else None
+
+    def authenticate(self, path: str, authorization: str | None) -> tuple[Port | None, str]:
+        # An unknown id gets the first gateway's answer: the same refusal, whichever site it claims.
+        return (self._gateway_at(path) or self.gateways[0]).authenticate(path, authorization)
+
+    async def serve(self, port: Port, connection: ServerConnection) -> None:
+        gateway = self._owner[port.entry.charge_point_id]
+        await gateway.serve(port, connection)
+
+
 async def start_server(
-    gateway: Gateway,
+    gateway: Gateway | GatewaySet,
     *,
     host: str,
     port: int,

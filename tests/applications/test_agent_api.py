@@ -308,8 +308,8 @@ def test_the_fleet_view_lists_this_agents_site_and_its_status(agent):
     controller, source, day, client = agent
     before = client.get("/sites").json()
     assert before == [
-        {"site": "site1", "feeder": "34bus", "chargers": CHARGERS, "policy": "cafap", "mode": "waiting", "step": -1,
-         "evs_connected": 0, "vm_min_pu": None, "vm_max_pu": None, "violation_pu": None}
+        {"site": "site1", "feeder": "34bus", "chargers": CHARGERS, "policy": "cafap", "mode": "waiting",
+         "role": "active", "step": -1, "evs_connected": 0, "vm_min_pu": None, "vm_max_pu": None, "violation_pu": None}
     ]  # fmt: skip
     decide_steps(controller, source, day, 3)
     (summary,) = client.get("/sites").json()

@@ -282,7 +282,7 @@ def test_credentials_files_carry_what_an_external_charge_point_needs(issued, tmp
 def test_the_gateway_metrics_name_every_counter_by_charge_point_and_reason(issued, tmp_path):
     from prometheus_client import generate_latest
 
-    from cpo_agent.csms.metrics import registry_for
+    from cpo_agent.csms.metrics import SiteMetrics, registry_for
 
     async def scenario():
         async with Harness(issued, tmp_path, charging_only=[1], rejects=[4]) as h:
@@ -290,15 +290,16 @@ def test_the_gateway_metrics_name_every_counter_by_charge_point_and_reason(issue
             return h
 
     h = asyncio.run(scenario())
-    text = generate_latest(registry_for(h.gateway, [0.02, 0.04], {"stale_step": 1})).decode()
+    site = SiteMetrics("site1", h.gateway, [0.02, 0.04], {"stale_step": 1})
+    text = generate_latest(registry_for([site])).decode()
     for line in (
-        'v2g_ocpp_requests_total{action="SetChargingProfile",charge_point="CP0000",result="Accepted"} 1.0',
-        'v2g_ocpp_profile_failures_total{charge_point="CP0004",reason="Rejected"} 1.0',
-        'v2g_ocpp_discharge_clipped_total{charge_point="CP0001",reason="ocpp2.0.1_no_discharge"} 1.0',
-        'v2g_ocpp_charge_point_connected{charge_point="CP0005"} 0.0',
-        "v2g_ocpp_ev_sessions 4.0",
-        'v2g_ocpp_steer_seconds_bucket{le="0.025"} 1.0',
-        'v2g_rejected_messages_total{reason="stale_step"} 1.0',
+        'v2g_ocpp_requests_total{action="SetChargingProfile",charge_point="CP0000",result="Accepted",site="site1"} 1.0',
+        'v2g_ocpp_profile_failures_total{charge_point="CP0004",reason="Rejected",site="site1"} 1.0',
+        'v2g_ocpp_discharge_clipped_total{charge_point="CP0001",reason="ocpp2.0.1_no_discharge",site="site1"} 1.0',
+        'v2g_ocpp_charge_point_connected{charge_point="CP0005",site="site1"} 0.0',
+        'v2g_ocpp_ev_sessions{site="site1"} 4.0',
+        'v2g_ocpp_steer_seconds_bucket{le="0.025",site="site1"} 1.0',
+        'v2g_rejected_messages_total{reason="stale_step",site="site1"} 1.0',
     ):
         assert line in text, line
 

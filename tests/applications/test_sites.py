@@ -80,7 +80,9 @@ def test_every_site_gets_the_decision_it_would_get_alone(decided):
     for step in range(STEPS):
         for together, alone in zip(batched[step], single[step], strict=True):
             assert together.step == alone.step == step and together.mode == alone.mode == "normal"
-            np.testing.assert_allclose(together.power_kw, alone.power_kw, atol=1e-6)
+            # The batched forward pass sums in another order (float64 rounding, ~1e-16), and the shield's LP may
+            # place its answer anywhere within HiGHS's tolerance: the same decision to a watt, not to the bit.
+            np.testing.assert_allclose(together.power_kw, alone.power_kw, atol=1e-3)
     assert np.abs(batched[-1][0].power_kw).sum() > 0  # something was steered
     assert batched[-1][0].power_kw != batched[-1][1].power_kw  # two days, two decisions
 

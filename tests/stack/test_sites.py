@@ -1,6 +1,7 @@
 """A stack of many sites as real processes (`--sites`): a DSO feed and a simulator per site, one agent deciding
 them all over mutual TLS; every site steered at every step, each on its own day, records and metrics per site."""
 
+import json
 import time
 import urllib.request
 
@@ -60,9 +61,35 @@ def test_one_agent_steers_every_site_of_the_stack(tmp_path):
     assert counted == {"site1": STEPS, "site2": STEPS, "site3": STEPS}
 
 
-def test_many_sites_through_one_csms_is_refused_with_the_reason(tmp_path):
-    with pytest.raises(StackError, match="more than one runs with --chargers-via zenoh"):
-        StackConfig(out=tmp_path, sites="34bus:2", chargers_via="ocpp")
+def test_one_csms_serves_every_sites_charge_points(tmp_path):
+    """Many sites through OCPP: one CSMS gateway per site behind one websocket server, charge point ids unique
+    across the sites (SITE2-CP0001), each site's emulated charge points steered by its own gateway."""
+    steps = 32
+    config = StackConfig(
+        out=tmp_path / "stack", sites="34bus:2:40", steps=steps, chargers_via="ocpp", policy="cafap",
+        router_port=free_port(), http_port=free_port(), csms_port=free_port(),
+    )  # fmt: skip
+    assert "csms" in config.services
+    with LocalStack(config) as stack:
+        stack.start_all()
+        summary = stack.wait_simulator(timeout_s=240)
+        statuses = {s: stack.get_json(f"/sites/{s}/status") for s in ("site1", "site2")}
+    csms = json.loads((config.out / "csms_summary.json").read_text())
+    assert set(csms["sites"]) == {"site1", "site2"} and csms["records"]["lost"] == 0
+    for site, day in summary["sites"].items():
+        assert day["steps"] == steps and day["missed_setpoints"] == 0 and day["rejected"] == {}, site
+        assert statuses[site]["decisions"] == {"normal": steps}, site
+        assert csms["sites"][site]["rejected"] == {} and csms["sites"][site]["profile_failures"] == {}, site
+        assert len(csms["steps"][site]) > 0, site  # its gateway steered its charge points
+    sessions = Records(connect(config.records_url)).sessions()
+    ids = {s["charge_point_id"] for s in sessions}
+    assert ids and all(i.startswith(("SITE1-CP", "SITE2-CP")) for i in ids)
+    assert any(i.startswith("SITE1-") for i in ids) and any(i.startswith("SITE2-") for i in ids)
+
+
+def test_a_site_specification_of_one_site_is_the_stack_of_before(tmp_path):
+    with pytest.raises(StackError, match="--external-charge-points runs with one site"):
+        StackConfig(out=tmp_path, sites="34bus:2", external_charge_points=(3,))
     one = StackConfig(out=tmp_path, sites="123bus:1:500", chargers_via="ocpp")
     assert (one.feeder, one.chargers, one.many_sites) == ("123bus", 500, False)  # one site: the stack of before
 
@@ -104,7 +131,5 @@ kill, one step missed per site, in three runs)."""
 
 
 def json_at(url):
-    import json
-
     with urllib.request.urlopen(url, timeout=5) as response:
         return json.loads(response.read())
