@@ -2,13 +2,29 @@
 
 from __future__ import annotations
 
-from typing import ClassVar
+from typing import Any, ClassVar
 
-from pydantic import Field
+from pydantic import BaseModel, Field
 from pydantic_settings import SettingsConfigDict
 
+from services.keys import Keys
 from services.settings import ReplaySettings
 from simulator.physics.forecast import DEFAULT_FORECAST_ERROR
+
+
+class FeedSite(BaseModel):
+    """One feeder instance the feed serves (``DSO_FEED_SITES``): the site whose clock it follows and its day."""
+
+    model_config = {"frozen": True}
+    site: str
+    feeder: str
+    feeder_id: str
+    chargers: int = Field(gt=0)
+    scenario_index: int = Field(ge=0)
+
+    @property
+    def keys(self) -> Keys:
+        return Keys(self.feeder_id, self.site)
 
 
 class FeedSettings(ReplaySettings):
@@ -24,5 +40,21 @@ class FeedSettings(ReplaySettings):
     forecast_error: float = Field(default=DEFAULT_FORECAST_ERROR, ge=0, le=1)
     """Relative error of the forecast at its horizon, one standard deviation (`simulator.physics.forecast`: it
     grows with the square root of the lead time; 3 %, of the order of a DSO's day-ahead error for feeder load)."""
+    sites: list[FeedSite] = Field(default_factory=list)
+    """Every feeder instance this feed serves, as JSON (the launcher's --sites writes it); empty: the one of
+    DSO_FEED_FEEDER, DSO_FEED_FEEDER_ID, DSO_FEED_SITE, DSO_FEED_CHARGERS and DSO_FEED_SCENARIO_INDEX."""
     forecast_seed: int = 0
     """Seed of the forecast's errors (with the step of the day: the same forecast on every replay of a day)."""
+
+    def feed_sites(self) -> list[FeedSite]:
+        """The feeder instances served, in order."""
+        if self.sites:
+            return list(self.sites)
+        feeder_id = self.feeder_id or self.feeder
+        return [FeedSite(site=self.site, feeder=self.feeder, feeder_id=feeder_id, chargers=self.chargers,
+                         scenario_index=self.scenario_index)]  # fmt: skip
+
+    def case_of(self, site: FeedSite) -> dict[str, Any]:
+        """The replayed case of one feeder instance (`simulator.physics.scenario_source.ScenarioSource`)."""
+        return self.replay_case() | {"feeder": site.feeder, "chargers": site.chargers,
+                                     "scenario_index": site.scenario_index}  # fmt: skip

@@ -7,12 +7,13 @@ import logging
 import threading
 import time
 from collections import Counter
+from dataclasses import dataclass, field
 
 from prometheus_client import CollectorRegistry
 from prometheus_client import Counter as Counter_
 
 from services import codec
-from services.keys import CONTROL_MESSAGE_BYTES
+from services.keys import CONTROL_MESSAGE_BYTES, Keys
 from services.lifecycle import run_service, serve_metrics
 from services.schemas import Clock, FeedForecast
 from services.streams import RESYNC_STEPS, StepWindow
@@ -24,12 +25,21 @@ from .feed import feed_message, forecast_message, topology_message
 log = logging.getLogger("dso_feed")
 
 
+@dataclass
+class Served:
+    """One feeder instance the feed serves: its keys, its day and the window of its site's clock."""
+
+    keys: Keys
+    source: ScenarioSource
+    window: StepWindow = field(default_factory=lambda: StepWindow(resync_after=RESYNC_STEPS))
+    """The simulated clock may return steps ahead (a healed partition): it resyncs."""
+
+
 def run(settings: FeedSettings, stop: threading.Event) -> Counter[str]:
     """Serve until ``stop`` is set; returns the counts of rejected clock messages by reason."""
-    source = ScenarioSource(**settings.replay_case())
-    keys = settings.keys
+    served = [Served(site.keys, ScenarioSource(**settings.case_of(site))) for site in settings.feed_sites()]
+    by_clock = {s.keys.clock: s for s in served}
     rejected: Counter[str] = Counter()
-    window = StepWindow(resync_after=RESYNC_STEPS)  # the simulated clock may return steps ahead
     registry = CollectorRegistry()
     rejected_total = Counter_(
         "v2g_rejected_messages", "Clock messages rejected per reason.", ["key", "reason"], registry=registry
@@ -38,7 +48,7 @@ def run(settings: FeedSettings, stop: threading.Event) -> Counter[str]:
     forecasts_total = Counter_("v2g_feed_forecasts", "Rolling forecasts published.", registry=registry)
     horizon = settings.forecast_horizon_steps
 
-    def forecast(step: int, epoch: str) -> FeedForecast:
+    def forecast(source: ScenarioSource, step: int, epoch: str) -> FeedForecast:
         return forecast_message(
             source, step, epoch, horizon_steps=horizon, error=settings.forecast_error, seed=settings.forecast_seed
         )
@@ -46,22 +56,26 @@ def run(settings: FeedSettings, stop: threading.Event) -> Counter[str]:
     setting = "DSO_FEED_METRICS_PORT (launcher: --feed-metrics-port)"
     metrics = serve_metrics(registry, host=settings.metrics_host, port=settings.metrics_port, setting=setting)
     with settings.open_session() as session:
-        topology = codec.encode(topology_message(source.feeder))
-        session.serve(keys.topology, topology)
-        session.subscribe(keys.clock, max_bytes=CONTROL_MESSAGE_BYTES)
-        session.declare(keys.feed_step, *((keys.forecast,) if horizon else ()))
-        session.publish(keys.topology, topology)
-        session.announce(keys.alive("dso_feed"))
-        step_size = len(codec.encode(feed_message(source, 0, "warm-up-epoch")))
-        session.warm_when_alive(keys.feed_step, token=keys.alive("cpo_agent"), size=step_size, stop=stop)
-        if horizon:
-            size = len(codec.encode(forecast(0, "warm-up-epoch")))
-            session.warm_when_alive(keys.forecast, token=keys.alive("cpo_agent"), size=size, stop=stop)
-        log.info("serving %s (%d buses) to site %s", source.feeder.name, source.feeder.n_buses, settings.site)
+        for one in served:
+            keys, source = one.keys, one.source
+            topology = codec.encode(topology_message(source.feeder))
+            session.serve(keys.topology, topology)
+            session.subscribe(keys.clock, max_bytes=CONTROL_MESSAGE_BYTES)
+            session.declare(keys.feed_step, *((keys.forecast,) if horizon else ()))
+            session.publish(keys.topology, topology)
+            session.announce(keys.alive("dso_feed"))
+            step_size = len(codec.encode(feed_message(source, 0, "warm-up-epoch")))
+            session.warm_when_alive(keys.feed_step, token=keys.alive("cpo_agent"), size=step_size, stop=stop)
+            if horizon:
+                size = len(codec.encode(forecast(source, 0, "warm-up-epoch")))
+                session.warm_when_alive(keys.forecast, token=keys.alive("cpo_agent"), size=size, stop=stop)
+            log.info("serving %s (%d buses) to site %s", keys.feeder, source.feeder.n_buses, keys.site)
         while not stop.is_set():
             received = session.next(timeout_s=0.2)
-            if received is None:
+            one_of = by_clock.get(received.key) if received is not None else None
+            if received is None or one_of is None:
                 continue
+            keys, source = one_of.keys, one_of.source
             try:
                 clock = codec.decode(received.payload, Clock)
             except codec.MessageError as exc:
@@ -69,7 +83,7 @@ def run(settings: FeedSettings, stop: threading.Event) -> Counter[str]:
                 rejected_total.labels(keys.clock, exc.reason).inc()
                 log.warning("rejected clock message on %s: %s", received.key, exc)
                 continue
-            reason = window.check(clock.epoch, clock.step)
+            reason = one_of.window.check(clock.epoch, clock.step)
             if reason is not None:
                 rejected[reason] += 1
                 rejected_total.labels(keys.clock, reason).inc()
@@ -80,10 +94,11 @@ def run(settings: FeedSettings, stop: threading.Event) -> Counter[str]:
             session.publish(keys.feed_step, codec.encode(message))
             published_total.inc()
             if horizon:  # after the step itself: a policy that does not read the forecast never waits for it
-                ahead = forecast(clock.step, clock.epoch).model_copy(update={"published_ns": time.time_ns()})
+                ahead = forecast(source, clock.step, clock.epoch).model_copy(update={"published_ns": time.time_ns()})
                 session.publish(keys.forecast, codec.encode(ahead))
                 forecasts_total.inc()
-        rejected.update(session.dropped.get(keys.clock, Counter()))
+        for one in served:
+            rejected.update(session.dropped.get(one.keys.clock, Counter()))
     if metrics is not None:
         metrics.shutdown()
     log.info("stopped; rejected %s", dict(rejected) or "nothing")

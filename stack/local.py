@@ -33,7 +33,7 @@ from pydantic_settings import BaseSettings
 
 from cpo_agent.csms.config import CsmsSettings, CsmsSite
 from cpo_agent.service.config import AgentSettings
-from dso_feed.config import FeedSettings
+from dso_feed.config import FeedSettings, FeedSite
 from services import certs, charge_points
 from services.keys import ChargersVia
 from services.records import connect, ensure_schema, sqlite_url
@@ -257,14 +257,14 @@ class StackConfig:
 
     @property
     def services(self) -> tuple[str, ...]:
-        """The processes this stack runs, in start order (many sites: ``dso_feed@<site>`` and
-        ``simulator@<site>`` for each)."""
+        """The processes this stack runs, in start order (many sites: one DSO feed serving every feeder instance,
+        ``simulator@<site>`` for each site)."""
         agents = ("cpo_agent", "cpo_agent@standby") if self.standby_agent else ("cpo_agent",)
         routers = ("router", *(f"router@{k}" for k in range(2, self.routers + 1)))
         if self.many_sites:
             names = [spec.site for spec in self.site_specs]
             csms = ("csms",) if self.chargers_via is ChargersVia.OCPP else ()
-            return (*routers, *(f"dso_feed@{n}" for n in names), *agents, *csms, *(f"simulator@{n}" for n in names))
+            return (*routers, "dso_feed", *agents, *csms, *(f"simulator@{n}" for n in names))
         single = [s for s in START_ORDER if s != "csms" or self.chargers_via is ChargersVia.OCPP]
         at = single.index("cpo_agent")
         return (*routers, *single[1:at], *agents, *single[at + 1 :])
@@ -325,6 +325,12 @@ class StackConfig:
             derived["certs"] = None
         if self.many_sites and settings_class is AgentSettings:
             derived["sites"] = self.site_specs
+        if self.many_sites and settings_class is FeedSettings:
+            derived["sites"] = [
+                FeedSite(site=spec.site, feeder=spec.feeder, feeder_id=spec.feeder_id, chargers=spec.chargers,
+                         scenario_index=self.replay_index + k)
+                for k, spec in enumerate(self.site_specs)
+            ]  # fmt: skip
         if self.many_sites and settings_class is CsmsSettings:
             derived["sites"] = self.csms_sites()
         if self.many_sites and settings_class is RouterSettings:
@@ -343,6 +349,7 @@ class StackConfig:
             "site": spec.site, "feeder": spec.feeder, "feeder_id": spec.feeder_id, "chargers": spec.chargers,
             "scenario_index": self.replay_index + k, "summary_dir": out, "state_file": out / "simulator_state.json",
             "charge_points": self.site_charge_points(site) / "site.json",
+            "sites": [],  # one site's process (a feed of one feeder instance, e.g. on a host of its own)
         }  # fmt: skip
         names = settings_class.model_fields
         values = {name: value for name, value in values.items() if name in names}

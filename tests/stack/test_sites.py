@@ -24,7 +24,7 @@ def test_one_agent_steers_every_site_of_the_stack(tmp_path):
         router_port=free_port(), http_port=free_port(),
     )  # fmt: skip
     assert config.services == (
-        "router", "dso_feed@site1", "dso_feed@site2", "dso_feed@site3", "cpo_agent",
+        "router", "dso_feed", "cpo_agent",
         "simulator@site1", "simulator@site2", "simulator@site3",
     )  # fmt: skip
     with LocalStack(config) as stack:
