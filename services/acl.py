@@ -102,12 +102,19 @@ MESH_SUBJECTS = ("router", "router_link")
 serving certificate) when this one connected to it."""
 
 
+FLEET_WATCHED = ("simulator", "csms", "cpo_agent")
+"""The liveliness tokens an agent of many sites watches by one wildcard query each (``alive/*/<service>``): who is
+alive only, nothing to publish."""
+
+
 def access_control(*sites: Keys, mesh: bool = False) -> dict[str, Any]:
     """The router's ``access_control`` configuration for the keys of one site or more: deny by default, one rule
     per grant, subjects by certificate common name (an identity may act on every site's keys it serves). With
     ``mesh``, a peered router's link may relay every message on the stack's key space: each router checks its own
     clients, so what a peer relays was allowed at the edge where it entered."""
     every = [grant for keys in sites for grant in grants(keys)]
+    if len(sites) > 1:  # an agent of many sites watches each kind of token with one query for all of them
+        every += [Grant("cpo_agent", "liveliness_query", f"alive/*/{service}") for service in FLEET_WATCHED]
     every = list(dict.fromkeys(every))  # two sites on one feeder instance share its dso/ grants
     rules: list[dict[str, Any]] = []
     policies: list[dict[str, Any]] = []

@@ -272,6 +272,11 @@ class ZenohSession:
         """Whether a liveliness token matching ``key`` exists."""
         return any(reply.ok is not None for reply in self._session.liveliness().get(key, timeout=timeout_s))
 
+    def alive_keys(self, key: str, *, timeout_s: float = 1.0) -> set[str]:
+        """The liveliness tokens matching ``key`` (a wildcard: one query for many sites' tokens)."""
+        replies = self._session.liveliness().get(key, timeout=timeout_s)
+        return {str(reply.ok.key_expr) for reply in replies if reply.ok is not None}
+
     def next(self, *, timeout_s: float) -> Received | None:
         """The next received sample (keys in turn), or None after ``timeout_s``."""
         return self.inbox.get(timeout_s)

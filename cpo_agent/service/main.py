@@ -242,24 +242,41 @@ apart): one missed poll can be a slow liveliness query, two are an agent gone.""
 def watch_charger_links(session: ZenohSession, fleet: SiteFleet, steered: str, stop: threading.Event) -> None:
     """Poll, about twice a second, the liveliness token of the service that reaches each site's chargers (the
     CSMS on the OCPP path, the simulator on the direct one; a token gone is that site's ``chargers_unreachable``)
-    and, for the sites this agent is the standby of, the deciding agent's token (gone: take the site over)."""
+    and, for the sites this agent is the standby of, the deciding agent's token (gone: take the site over). An
+    agent of many sites asks once per kind of token for every site (``alive/*/<service>``), so the polling does
+    not grow with the sites."""
     missing: Counter[str] = Counter()
+    controllers = list(fleet.controllers.values())
+    many = len(controllers) > 1
+
+    def alive_of(service: str, standby_only: bool = False) -> dict[str, bool]:
+        wanted = [c for c in controllers if not (standby_only and c.active)]
+        if not wanted:
+            return {}
+        if many:
+            present = session.alive_keys(f"alive/*/{service}", timeout_s=0.5)
+            return {c.keys.site: c.keys.alive(service) in present for c in wanted}
+        return {c.keys.site: session.alive(c.keys.alive(service), timeout_s=0.5) for c in wanted}
+
     while not stop.is_set():
-        for controller in fleet.controllers.values():
+        try:
+            links = alive_of(steered)
+            agents = alive_of("cpo_agent", standby_only=True)
+        except Exception:  # a session closing at shutdown: nothing to report
+            return
+        for controller in controllers:
             keys = controller.keys
-            try:
-                controller.set_charger_link(session.alive(keys.alive(steered), timeout_s=0.5))
-                if controller.active:
-                    continue
-                missing[keys.site] = (
-                    0 if session.alive(keys.alive("cpo_agent"), timeout_s=0.5) else missing[keys.site] + 1
-                )
-                if missing[keys.site] >= TAKEOVER_POLLS:
+            controller.set_charger_link(links[keys.site])
+            if controller.active or keys.site not in agents:
+                continue
+            missing[keys.site] = 0 if agents[keys.site] else missing[keys.site] + 1
+            if missing[keys.site] >= TAKEOVER_POLLS:
+                try:
                     session.announce(keys.alive("cpo_agent"))
-                    controller.take_over()
-                    log.warning("site %s: its deciding agent is gone; this agent takes it over", keys.site)
-            except Exception:  # a session closing at shutdown: nothing to report
-                return
+                except Exception:
+                    return
+                controller.take_over()
+                log.warning("site %s: its deciding agent is gone; this agent takes it over", keys.site)
         stop.wait(0.5)
 
 

@@ -30,6 +30,11 @@ def test_one_agent_steers_every_site_of_the_stack(tmp_path):
     with LocalStack(config) as stack:
         stack.start_all()
         summary = stack.wait_simulator(timeout_s=240)
+        # The simulators are gone: the agent's one wildcard poll per kind of token sees each site's go.
+        deadline = time.monotonic() + 10
+        while {s["mode"] for s in stack.get_json("/sites")} != {"chargers_unreachable"}:
+            assert time.monotonic() < deadline, stack.get_json("/sites")
+            time.sleep(0.2)
         sites = stack.get_json("/sites")
         statuses = {s["site"]: stack.get_json(f"/sites/{s['site']}/status") for s in sites}
         text = urllib.request.urlopen(stack.url("/metrics"), timeout=5).read().decode()

@@ -56,7 +56,12 @@ def test_the_router_grants_every_site_its_own_keys_and_nothing_between_them():
     keys = {key for rule in rules for key in rule["key_exprs"]}
     for site in sites:
         assert {site.keys.feed_step, site.keys.fleet, site.keys.setpoints, site.keys.alive("cpo_agent")} <= keys
-    assert not any("*" in key for key in keys)  # no wildcard reaches across sites
+    # The only wildcards: the agent's one liveliness query per kind of token for all sites, which reads who is
+    # alive and lets nothing be published, served or held.
+    wild = [rule for rule in rules if any("*" in key for key in rule["key_exprs"])]
+    assert {key for rule in wild for key in rule["key_exprs"]} == {f"alive/*/{s}" for s in acl.FLEET_WATCHED}
+    assert all(rule["id"].startswith("cpo_agent-") and "liveliness_query" in rule["id"] for rule in wild)
+    assert {m for rule in wild for m in rule["messages"]} == {"liveliness_query", "liveliness_token", "reply"}
     assert len({rule["id"] for rule in rules}) == len(rules)
     one = acl.access_control(*RouterSettings(insecure=True, listen="tcp/127.0.0.1:7447").site_keys())["rules"]
-    assert len(rules) == 2 * len(one)
+    assert len(rules) - len(wild) == 2 * len(one)
