@@ -10,9 +10,10 @@ to each site's own day (`simulator.service.site_day.SiteDay`, the simulator's ow
 measured voltages, as the simulator does. The sites step in lockstep, the hardest case for one agent: every
 site's inputs arrive at once.
 
-Measured per N: each site's feed -> setpoints latency (setpoints received minus the later of the site's two
-inputs published, on one machine clock), its p99 over all site-steps and the worst site's p99; the agent's own
-per-site decision p99 (its /sites/<site>/status); the agent's CPU seconds per site-step (/proc/<pid>/stat over
+Each fleet size runs ``--repeats`` days (3): the cost per site-step is the least of them, the latencies and the
+memory the worst. Measured per N: each site's feed -> setpoints latency (setpoints received minus the later of the
+site's two inputs published, on one machine clock), its p99 over all site-steps and the worst site's p99; the agent's
+own per-site decision p99 (its /sites/<site>/status); the agent's CPU seconds per site-step (/proc/<pid>/stat over
 the day) and its resident memory (VmRSS after the day, VmHWM its peak). The peer, in the same run: the same N
 sites decided in one process without zenoh (`cpo_agent.service.sites.SiteFleet`), CPU seconds per site-step;
 ``cost_over_one_site`` is each N's cost per site-step over N = 1's.
@@ -160,15 +161,24 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="python -m benchmarks.sites", description=__doc__.split("\n")[0])
     parser.add_argument("--sites", type=int, nargs="+", default=[1, 5, 20], help="fleet sizes (34-bus, 150 chargers)")
     parser.add_argument("--steps", type=int, default=96, help="steps of each site's replayed day")
+    parser.add_argument("--repeats", type=int, default=3, help="days per fleet size (the machine is noisy)")
     parser.add_argument("--json", dest="json_path", type=Path, default=None, help="write the results here")
     args = parser.parse_args(argv)
-    sites, steps, json_path = args.sites, args.steps, args.json_path
+    sites, steps, json_path, repeats = args.sites, args.steps, args.json_path, args.repeats
     set_threads(1)
     results = []
     with tempfile.TemporaryDirectory() as work:
         for n in sites:
-            result = over_zenoh(n, steps, Path(work))
-            result["in_process_cpu_s_per_site_step"] = round(in_process(n, steps), 5)
+            runs = [over_zenoh(n, steps, Path(work) / f"run{k}") for k in range(repeats)]
+            # The cost: the least of the days (what the work takes when the machine lets it); the latencies and
+            # memory: the worst of them.
+            result = min(runs, key=lambda r: r["agent_cpu_s_per_site_step"]) | {
+                key: max(r[key] for r in runs)
+                for key in ("feed_to_setpoints_p99_ms", "worst_site_feed_to_setpoints_p99_ms",
+                            "decision_p99_ms_worst_site", "agent_rss_mib", "agent_peak_rss_mib")
+            }  # fmt: skip
+            result["agent_cpu_s_per_site_step_runs"] = [r["agent_cpu_s_per_site_step"] for r in runs]
+            result["in_process_cpu_s_per_site_step"] = round(min(in_process(n, steps) for _ in range(repeats)), 5)
             results.append(result)
             print(
                 f"{n} sites ({result['chargers']} chargers): feed->setpoints p99 {result['feed_to_setpoints_p99_ms']} "
@@ -185,7 +195,8 @@ def main(argv: list[str] | None = None) -> None:
         r["zenoh_over_in_process_cost"] = round(r["agent_cpu_s_per_site_step"] / r["in_process_cpu_s_per_site_step"], 2)
     write_json(
         str(json_path) if json_path else None,
-        {"benchmark": "sites", "command": "python -m benchmarks.sites --sites " + " ".join(map(str, sites)),
+        {"benchmark": "sites",
+         "command": f"python -m benchmarks.sites --sites {' '.join(map(str, sites))} --repeats {repeats}",
          "machine": machine() | {"cpus": os.cpu_count()}, "results": results},
     )  # fmt: skip
 

@@ -118,12 +118,15 @@ DEFAULT_MAX_PAYLOAD = 1 << 20
 
 class Inboxes:
     """One bounded queue per subscribed key, read in turn: a flood on one key delays no other key, and what a
-    full or oversize key drops is counted per key and reason (``inbox_full``, ``oversize``)."""
+    full or oversize key drops is counted per key and reason (``inbox_full``, ``oversize``). The keys with samples
+    wait in a ring of their own, so taking one costs the same however many keys are subscribed (an agent of many
+    sites subscribes to five per site)."""
 
     def __init__(self) -> None:
         self._queues: dict[str, deque[Received]] = {}
         self._limits: dict[str, int] = {}
         self._order: deque[str] = deque()
+        """The keys that have samples, each once, in the order they are served."""
         self._ready = threading.Condition()
         self.dropped: dict[str, Counter[str]] = {}
 
@@ -132,7 +135,6 @@ class Inboxes:
         with self._ready:
             self._queues[key] = deque(maxlen=capacity)
             self._limits[key] = max_bytes
-            self._order.append(key)
 
     def put(self, key: str, received: Received) -> None:
         """Queue a sample that arrived on subscription ``key``."""
@@ -143,6 +145,8 @@ class Inboxes:
                 return
             if len(box) == box.maxlen:
                 self.dropped.setdefault(key, Counter())["inbox_full"] += 1
+            if not box:
+                self._order.append(key)
             box.append(received)
             self._ready.notify()
 
@@ -151,11 +155,13 @@ class Inboxes:
         deadline = time.monotonic() + max(timeout_s, 0.0)
         with self._ready:
             while True:
-                for _ in range(len(self._order)):
-                    key = self._order[0]
-                    self._order.rotate(-1)
-                    if self._queues[key]:
-                        return self._queues[key].popleft()
+                if self._order:
+                    key = self._order.popleft()
+                    box = self._queues[key]
+                    received = box.popleft()
+                    if box:  # more of this key: its turn comes again after the others'
+                        self._order.append(key)
+                    return received
                 remaining = deadline - time.monotonic()
                 if remaining <= 0:
                     return None
