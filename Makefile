@@ -55,5 +55,5 @@ bench: $(STAMP)
 	$(BIN)/python -m benchmarks.records --json docs/benchmarks/records.json
 	$(BIN)/python -m benchmarks.soak --days 7 --json docs/benchmarks/soak.json
 	$(BIN)/python -m benchmarks.shield --json docs/benchmarks/shield.json
-	$(BIN)/python -m benchmarks.sites --sites 1 5 20 50 --json docs/benchmarks/sites.json
+	$(BIN)/python -m benchmarks.sites --sites 1 5 20 50 --steps 64 --json docs/benchmarks/sites.json
 	$(BIN)/python -m benchmarks.mesh --json docs/benchmarks/mesh.json

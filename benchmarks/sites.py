@@ -146,8 +146,8 @@ def in_process(n_sites: int, steps: int) -> float:
         started = time.process_time()
         for controller, feed, fleet_bytes in inputs:
             now = time.monotonic()
-            controller.receive(Received(controller.keys.feed_step, feed, now))
-            controller.receive(Received(controller.keys.fleet, fleet_bytes, now))
+            fleet.receive(Received(controller.keys.feed_step, feed, now))
+            fleet.receive(Received(controller.keys.fleet, fleet_bytes, now))
         decided = fleet.decide(fleet.ready(time.monotonic()))
         encoded = [codec.encode(s) for s in decided]
         spent += time.process_time() - started

@@ -137,6 +137,11 @@ class Controller:
             self.active = True
             self.takeovers += 1
 
+    def idle(self) -> bool:
+        """Nothing pending: no input can make this site ready but a new one."""
+        with self.lock:
+            return self.gate.pending is None and self._unreachable_feed() is None
+
     def wait_s(self, now: float) -> float:
         with self.lock:
             return self.gate.wait_s(now)

@@ -267,6 +267,8 @@ def watch_charger_links(session: ZenohSession, fleet: SiteFleet, steered: str, s
         for controller in controllers:
             keys = controller.keys
             controller.set_charger_link(links[keys.site])
+            if not links[keys.site]:
+                fleet.touch(controller)  # a step can be decided at 0 kW without any new input
             if controller.active or keys.site not in agents:
                 continue
             missing[keys.site] = 0 if agents[keys.site] else missing[keys.site] + 1

@@ -9,6 +9,7 @@ to step. Everything else of a decision (feed choice, mode, clipping, the shield,
 
 from __future__ import annotations
 
+import threading
 from collections import Counter
 from collections.abc import Sequence
 
@@ -22,6 +23,9 @@ from .controller import Controller, Prepared
 from .decision import act
 
 __all__ = ["SiteFleet"]
+
+IDLE_WAIT_S = 0.2
+"""How long the loop waits for a sample when no site has a step pending (as one controller's `wait_s`)."""
 
 
 class SiteFleet:
@@ -38,6 +42,11 @@ class SiteFleet:
         for controller in controllers:
             for key in subscriptions(controller):
                 self._by_key.setdefault(key, []).append(controller)
+        self._rank = {site: k for k, site in enumerate(self.controllers)}
+        self._watching = threading.Lock()
+        self._watch: dict[str, Controller] = {}
+        """The sites that may be ready: those that took input since they were last seen idle (the main loop
+        looks at these only, so its work per message does not grow with the sites decided)."""
         self.batch_rows: Counter[int] = Counter()
         """Forward passes by the number of sites they decided (how much batching the timing allowed)."""
 
@@ -53,12 +62,33 @@ class SiteFleet:
         """Hand a sample to the site(s) whose key it came on (a site's feeder instance is its own, so one)."""
         for controller in self._by_key.get(received.key, ()):
             controller.receive(received)
+            self.touch(controller)
+
+    def touch(self, controller: Controller) -> None:
+        """Look at this site again (an input came, or its charger link changed)."""
+        with self._watching:
+            self._watch[controller.keys.site] = controller
 
     def wait_s(self, now: float) -> float:
-        return min(c.wait_s(now) for c in self.controllers.values())
+        """How long the loop may wait for the next sample: until the earliest pending site's feed wait is over."""
+        with self._watching:
+            watched = list(self._watch.values())
+        return min((c.wait_s(now) for c in watched), default=IDLE_WAIT_S)
 
     def ready(self, now: float) -> list[Controller]:
-        return [c for c in self.controllers.values() if c.ready(now)]
+        """The sites whose step can be decided now (in the configured order)."""
+        with self._watching:
+            watched = list(self._watch.values())
+        ready, idle = [], []
+        for controller in watched:
+            if controller.ready(now):
+                ready.append(controller)
+            elif controller.idle():
+                idle.append(controller.keys.site)  # nothing to decide until its next input
+        with self._watching:
+            for site in idle:
+                self._watch.pop(site, None)
+        return sorted(ready, key=lambda c: self._rank[c.keys.site])
 
     def decide(self, ready: Sequence[Controller]) -> list[Setpoints]:
         """Decide every ready site: the observations of those sharing a policy in one forward pass each."""

@@ -39,11 +39,11 @@ def worlds(sites):
     return out
 
 
-def deliver(controller, source, day, step):
-    keys = controller.keys
+def deliver(to, keys, source, day, step):
+    """A step's feed and fleet telemetry, handed to ``to`` (a fleet of sites, or one controller) as zenoh would."""
     feed = feed_message(source, step, day.epoch)
-    controller.receive(Received(keys.feed_step, codec.encode(feed), time.monotonic()))
-    controller.receive(Received(keys.fleet, codec.encode(day.telemetry()), time.monotonic()))
+    to.receive(Received(keys.feed_step, codec.encode(feed), time.monotonic()))
+    to.receive(Received(keys.fleet, codec.encode(day.telemetry()), time.monotonic()))
 
 
 @pytest.fixture(scope="module")
@@ -56,7 +56,7 @@ def decided():
     batched, single = [], []
     for step in range(STEPS):
         for site, controller in fleet.controllers.items():
-            deliver(controller, *together[site], step)
+            deliver(fleet, controller.keys, *together[site], step)
         ready = fleet.ready(time.monotonic())
         assert [c.keys.site for c in ready] == ["site1", "site2", "site3"]
         out = fleet.decide(ready)
@@ -67,7 +67,7 @@ def decided():
         for site, controller in alone.items():
             # the lone agent's keys are site1's; its day is the fleet site's own
             source, day = apart[site]
-            deliver(controller, source, day, step)
+            deliver(controller, controller.keys, source, day, step)
             setpoints = controller.decide()
             row.append(setpoints)
             day.apply(setpoints.model_copy(update={"site": site}))
