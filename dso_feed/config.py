@@ -4,27 +4,19 @@ from __future__ import annotations
 
 from typing import Any, ClassVar
 
-from pydantic import BaseModel, Field
+from pydantic import Field
 from pydantic_settings import SettingsConfigDict
 
-from services.keys import Keys
 from services.settings import ReplaySettings
+from services.sites import SiteFields
 from simulator.physics.forecast import DEFAULT_FORECAST_ERROR
 
 
-class FeedSite(BaseModel):
+class FeedSite(SiteFields):
     """One feeder instance the feed serves (``DSO_FEED_SITES``): the site whose clock it follows and its day."""
 
-    model_config = {"frozen": True}
-    site: str
-    feeder: str
-    feeder_id: str
-    chargers: int = Field(gt=0)
     scenario_index: int = Field(ge=0)
-
-    @property
-    def keys(self) -> Keys:
-        return Keys(self.feeder_id, self.site)
+    """Which scenario of the seed (or file) this instance replays."""
 
 
 class FeedSettings(ReplaySettings):

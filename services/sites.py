@@ -16,9 +16,11 @@ import re
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+from pydantic import BaseModel, ConfigDict, Field
+
 from services.keys import Keys
 
-__all__ = ["FEEDER_NETWORKS", "SiteSpec", "SitesError", "parse_sites", "sites_text"]
+__all__ = ["FEEDER_NETWORKS", "SiteFields", "SiteSpec", "SitesError", "parse_sites", "sites_text"]
 
 FEEDER_NETWORKS = ("34bus", "123bus")
 """The feeder networks a site may sit on (`simulator.physics.feeders`)."""
@@ -57,6 +59,26 @@ class SiteSpec:
             problems.append(f"chargers {self.chargers} must be positive")
         if problems:
             raise SitesError("; ".join(problems))
+
+    @property
+    def keys(self) -> Keys:
+        """The site's key expressions."""
+        return Keys(self.feeder_id, self.site)
+
+
+class SiteFields(BaseModel):
+    """A site as a service's settings list it (``<PREFIX>SITES`` JSON): `SiteSpec`'s fields, which each service's
+    own site model extends with what it needs of that site."""
+
+    model_config = ConfigDict(frozen=True)
+    site: str
+    """The site's name in key expressions."""
+    feeder: str
+    """Its network: 34bus or 123bus."""
+    feeder_id: str
+    """Its feeder instance in key expressions."""
+    chargers: int = Field(gt=0)
+    """Its charging ports."""
 
     @property
     def keys(self) -> Keys:

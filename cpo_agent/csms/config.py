@@ -6,30 +6,21 @@ from datetime import datetime
 from pathlib import Path
 from typing import ClassVar
 
-from pydantic import BaseModel, Field
+from pydantic import Field
 from pydantic_settings import SettingsConfigDict
 
-from services.keys import Keys
 from services.settings import SiteSettings
+from services.sites import SiteFields
 
 
-class CsmsSite(BaseModel):
+class CsmsSite(SiteFields):
     """One site of a CSMS that serves many (``CSMS_SITES``): its keys, chargers and charge point files."""
 
-    model_config = {"frozen": True}
-    site: str
-    feeder: str
-    feeder_id: str
-    chargers: int = Field(gt=0)
     registry: Path
     """Its charge point registry (ids unique across the sites: the launcher prefixes them, SITE2-CP0001)."""
     id_tokens: Path
     clock_start: datetime | None = None
     """The site's replay start (its simulated time before its first clock message)."""
-
-    @property
-    def keys(self) -> Keys:
-        return Keys(self.feeder_id, self.site)
 
 
 class CsmsSettings(SiteSettings):
