@@ -33,6 +33,22 @@ def test_a_router_dies_its_services_move_to_the_other_and_the_mesh_heals(tmp_pat
         while stack.get_json("/status")["step"] < 16 and time.monotonic() < deadline:
             time.sleep(0.1)
         assert stack.get_json("/status")["mode"] == "normal"  # decided across the mesh
+        # Each router keeps its own clients to their grants: a feed step put as the simulator on the second
+        # router reaches no one on the first (the relay carries only what an edge allowed in).
+        forged = b"forged feed step"
+        with (
+            ZenohSession(config.router_endpoints[0], tls=TlsFiles.of(config.certs, "cpo_agent")) as probe,
+            ZenohSession(config.router_endpoints[1], tls=TlsFiles.of(config.certs, "simulator")) as forger,
+        ):
+            probe.subscribe("dso/34bus/step", capacity=256)
+            time.sleep(0.5)
+            for _ in range(3):
+                forger.publish("dso/34bus/step", forged)
+            time.sleep(1.0)
+            seen = []
+            while (sample := probe.next(timeout_s=0.1)) is not None:
+                seen.append(sample.payload)
+        assert seen and forged not in seen  # the real feed's steps arrive, the forged ones do not
         stack.kill("router@2")
         while stack.get_json("/status")["step"] < 40 and time.monotonic() < deadline + 60:
             time.sleep(0.1)
