@@ -10,7 +10,7 @@ from pydantic import Field, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from services.keys import Keys
-from services.zenoh_session import TlsFiles, ZenohSession
+from services.zenoh_session import TlsFiles, ZenohSession, endpoints
 
 INSECURE_WARNING = (
     "INSECURE MODE: plain TCP to the router, no certificate, no access control; any client on the router can "
@@ -29,10 +29,6 @@ def check_link(endpoint: str, *, insecure: bool, prefix: str = "", name: str = "
         if not insecure and scheme != "tls":
             raise ValueError(f"{prefix}{name}={one} is not tls/...; set {prefix}INSECURE=true for plain TCP")
 
-
-def endpoints(text: str) -> list[str]:
-    """The endpoints of a comma-separated list (one router, or a mesh's routers nearest first)."""
-    return [part.strip() for part in text.split(",") if part.strip()]
 
 
 class LinkSettings(BaseSettings):

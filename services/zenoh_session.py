@@ -64,6 +64,11 @@ class TlsFiles:
         return link
 
 
+def endpoints(text: str) -> list[str]:
+    """The endpoints of a comma-separated list: one router, or the routers of a mesh, nearest first."""
+    return [part.strip() for part in text.split(",") if part.strip()]
+
+
 def config(
     *,
     mode: str,
@@ -80,10 +85,10 @@ def config(
     """
     conf = zenoh.Config()
     conf.insert_json5("mode", f'"{mode}"')
-    # Several endpoints, comma-separated: the routers of a mesh, nearest first (a client takes the first that
-    # answers and goes to another when its router is gone).
-    listed = [part.strip() for part in endpoint.split(",") if part.strip()]
-    conf.insert_json5("listen/endpoints" if mode == "router" else "connect/endpoints", json.dumps(listed))
+    # Several endpoints: the routers of a mesh, nearest first (a client takes the first that answers and goes to
+    # another when its router is gone).
+    listed = json.dumps(endpoints(endpoint))
+    conf.insert_json5("listen/endpoints" if mode == "router" else "connect/endpoints", listed)
     conf.insert_json5("scouting/multicast/enabled", "false")
     if tls is not None:
         conf.insert_json5("transport/link/tls", json.dumps(tls.link("listen" if mode == "router" else "connect")))
