@@ -2,6 +2,7 @@
 them all over mutual TLS; every site steered at every step, each on its own day, records and metrics per site."""
 
 import json
+import socket
 import time
 import urllib.request
 
@@ -106,13 +107,16 @@ def test_a_standby_agent_takes_the_sites_over_when_the_deciding_one_dies(tmp_pat
     steps, step_seconds = 48, 0.25
     config = StackConfig(
         out=tmp_path / "stack", sites="34bus:2", steps=steps, chargers_via="zenoh", standby_agent=True,
-        step_seconds=step_seconds, router_port=free_port(), http_port=free_port(),
+        step_seconds=step_seconds, router_port=free_port(), http_port=free_port_pair(),
     )  # fmt: skip
     assert "cpo_agent@standby" in config.services
     with LocalStack(config) as stack:
         stack.start_all()
         standby_url = f"http://127.0.0.1:{config.http_port + 1}"
         deadline = time.monotonic() + 60
+        while not answers(f"{standby_url}/health"):  # a loaded machine may take a while to load torch
+            assert time.monotonic() < deadline, "the standby agent's status API did not come up"
+            time.sleep(0.2)
         while stack.get_json("/status")["step"] < 12 and time.monotonic() < deadline:
             time.sleep(0.1)
         before = {s["site"]: s["role"] for s in json_at(f"{standby_url}/sites")}
@@ -133,6 +137,26 @@ TAKEOVER_STEPS = 4
 """Steps of 0.25 s a site may miss between the kill and the standby's first decision: two liveliness polls 0.5 s
 apart once the router has dropped the dead agent's session (measured: the standby active 0.75-1.04 s after the
 kill, one step missed per site, in three runs)."""
+
+
+def free_port_pair():
+    """A free port whose next one is free too (the standby's status API is on --http-port + 1)."""
+    while True:
+        port = free_port()
+        with socket.socket() as other:
+            try:
+                other.bind(("127.0.0.1", port + 1))
+            except OSError:
+                continue
+        return port
+
+
+def answers(url):
+    try:
+        json_at(url)
+    except OSError:
+        return False
+    return True
 
 
 def json_at(url):
