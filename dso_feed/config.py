@@ -40,11 +40,7 @@ class FeedSettings(ReplaySettings):
 
     def feed_sites(self) -> list[FeedSite]:
         """The feeder instances served, in order."""
-        if self.sites:
-            return list(self.sites)
-        feeder_id = self.feeder_id or self.feeder
-        return [FeedSite(site=self.site, feeder=self.feeder, feeder_id=feeder_id, chargers=self.chargers,
-                         scenario_index=self.scenario_index)]  # fmt: skip
+        return list(self.sites) if self.sites else [FeedSite(**self.own_site(), scenario_index=self.scenario_index)]
 
     def case_of(self, site: FeedSite) -> dict[str, Any]:
         """The replayed case of one feeder instance (`simulator.physics.scenario_source.ScenarioSource`)."""

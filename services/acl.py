@@ -15,7 +15,8 @@ from typing import Annotated, Any, Literal
 
 import typer
 
-from services.keys import Keys
+from services.certs import ROUTER, ROUTER_LINK
+from services.keys import Keys, alive_at_every_site
 
 __all__ = ["Grant", "access_control", "grants", "matrix_markdown"]
 
@@ -97,7 +98,7 @@ def grants(keys: Keys) -> list[Grant]:
 
 MESH_KEY_SPACE = ("dso/**", "sim/**", "cpo/**", "alive/**")
 """What a router relays to and from a peered router: the stack's key space, nothing else (no admin space)."""
-MESH_SUBJECTS = ("router", "router_link")
+MESH_SUBJECTS = (ROUTER, ROUTER_LINK)
 """A peered router's link, by the certificate it shows: router_link when it connected to this one, router (its
 serving certificate) when this one connected to it."""
 
@@ -114,7 +115,7 @@ def access_control(*sites: Keys, mesh: bool = False) -> dict[str, Any]:
     clients, so what a peer relays was allowed at the edge where it entered."""
     every = [grant for keys in sites for grant in grants(keys)]
     if len(sites) > 1:  # an agent of many sites watches each kind of token with one query for all of them
-        every += [Grant("cpo_agent", "liveliness_query", f"alive/*/{service}") for service in FLEET_WATCHED]
+        every += [Grant("cpo_agent", "liveliness_query", alive_at_every_site(service)) for service in FLEET_WATCHED]
     every = list(dict.fromkeys(every))  # two sites on one feeder instance share its dso/ grants
     rules: list[dict[str, Any]] = []
     policies: list[dict[str, Any]] = []

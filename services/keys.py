@@ -94,3 +94,8 @@ class Keys:
     def alive(self, service: str) -> str:
         """Liveliness token of a running service."""
         return f"alive/{self.site}/{service}"
+
+
+def alive_at_every_site(service: str) -> str:
+    """The liveliness tokens of one service at every site (`Keys.alive` of each): one query for many sites."""
+    return f"alive/*/{service}"

@@ -30,7 +30,6 @@ def check_link(endpoint: str, *, insecure: bool, prefix: str = "", name: str = "
             raise ValueError(f"{prefix}{name}={one} is not tls/...; set {prefix}INSECURE=true for plain TCP")
 
 
-
 class LinkSettings(BaseSettings):
     """How a process reaches the router: mutual TLS with its identity's certificate, or, when asked for
     explicitly, plain TCP (``insecure``)."""
@@ -94,6 +93,11 @@ class SiteSettings(LinkSettings):
     def keys(self) -> Keys:
         """The key expressions of this site and its feeder instance."""
         return Keys(self.feeder_id or self.feeder, self.site)
+
+    def own_site(self) -> dict[str, Any]:
+        """The one site these settings name, as the fields of a site list's entry (`services.sites.SiteFields`,
+        `SiteSpec`): what a service serves when it is given no list of sites."""
+        return {"site": self.site, "feeder": self.feeder, "feeder_id": self.keys.feeder, "chargers": self.chargers}
 
 
 class ReplaySettings(SiteSettings):

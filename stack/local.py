@@ -24,7 +24,8 @@ import time
 import urllib.error
 import urllib.request
 from collections.abc import Callable
-from dataclasses import dataclass, field, fields
+from dataclasses import asdict, dataclass, field, fields
+from functools import cached_property
 from pathlib import Path
 from typing import IO, Any
 
@@ -65,6 +66,11 @@ RESULT_FILES = (
     "simulator_state*",
 )  # fmt: skip
 """What a stack run writes into its folder (removed when the next one starts there)."""
+
+
+def service_of(process: str) -> str:
+    """The service a process of the stack runs: ``simulator@site2`` is a ``simulator``, ``router@2`` a ``router``."""
+    return process.partition("@")[0]
 
 
 DEMO_SCENARIO_INDEX = 1
@@ -153,9 +159,8 @@ class StackConfig:
     <out>/records.sqlite per run."""
     sites: str | None = None
     """Many sites in one stack: KIND:COUNT[:CHARGERS],... (e.g. 34bus:4,123bus:1; `services.sites`): each site on a
-    feeder instance of its own with its own day (scenario index + k for site k), DSO feed and simulator process,
-    every site decided by one agent; more than one site runs with --chargers-via zenoh. Default: one site of
-    --feeder and --chargers."""
+    feeder instance of its own with its own day (scenario index + k for site k) and simulator process; one DSO
+    feed, one agent and (ocpp) one CSMS serve them all. Default: one site of --feeder and --chargers."""
     routers: int = 1
     """Zenoh routers, peered into a mesh over mutual TLS (their own router_link certificates) on --router-port,
     +1, ...; the services connect to them in turn, each with the others as fall-back."""
@@ -181,17 +186,21 @@ class StackConfig:
                     f"--external-charge-points runs with one site; --sites {self.sites} is {len(specs)} sites"
                 )
 
-    @property
+    @cached_property
     def site_specs(self) -> list[SiteSpec]:
-        """Every site of the stack, in order (one: the site of ``feeder`` and ``chargers``)."""
+        """Every site of the stack, in order (one: the site of ``feeder`` and ``chargers``); read once."""
         if self.sites is None:
             return [SiteSpec(site="site1", feeder=self.feeder, feeder_id=self.feeder, chargers=self.chargers)]
         return parse_sites(self.sites, chargers=self.chargers)
 
     @property
     def many_sites(self) -> bool:
-        """More than one site: a DSO feed and a simulator process per site (named ``<service>@<site>``)."""
+        """More than one site: a simulator process per site (named ``simulator@<site>``), one feed serving all."""
         return self.sites is not None
+
+    def site_scenario_index(self, k: int) -> int:
+        """The scenario site k replays (each site its own day: the stack's scenario index + k)."""
+        return self.replay_index + k
 
     def site_out(self, site: str) -> Path:
         """Where one site's simulator writes its summary, arrays and state (a stack of many sites)."""
@@ -205,7 +214,7 @@ class StackConfig:
         """Every site as the CSMS serves it: its charge point files and its replay's start."""
         return [
             CsmsSite(
-                site=spec.site, feeder=spec.feeder, feeder_id=spec.feeder_id, chargers=spec.chargers,
+                **asdict(spec),
                 registry=self.site_charge_points(spec.site) / "registry.json",
                 id_tokens=self.site_charge_points(spec.site) / "id_tokens.json",
                 clock_start=self.replay_start(k),
@@ -233,7 +242,7 @@ class StackConfig:
 
     def routers_of(self, service: str) -> str:
         """The routers a service connects to, nearest first: the services take the routers in turn."""
-        others = [name for name in self.services if name.partition("@")[0] != "router"]
+        others = [name for name in self.services if service_of(name) != "router"]
         start = others.index(service) % self.routers if service in others else 0
         ring = self.router_endpoints[start:] + self.router_endpoints[:start]
         return ",".join(ring)
@@ -268,6 +277,10 @@ class StackConfig:
         single = [s for s in START_ORDER if s != "csms" or self.chargers_via is ChargersVia.OCPP]
         at = single.index("cpo_agent")
         return (*routers, *single[1:at], *agents, *single[at + 1 :])
+
+    def processes_of(self, service: str) -> list[str]:
+        """The processes of one service, in start order (the routers of a mesh, the simulators of many sites)."""
+        return [name for name in self.services if service_of(name) == service]
 
     def stack_settings(self) -> ReplaySettings:
         """The case the services replay, as they read it from their environment."""
@@ -327,10 +340,9 @@ class StackConfig:
             derived["sites"] = self.site_specs
         if self.many_sites and settings_class is FeedSettings:
             derived["sites"] = [
-                FeedSite(site=spec.site, feeder=spec.feeder, feeder_id=spec.feeder_id, chargers=spec.chargers,
-                         scenario_index=self.replay_index + k)
+                FeedSite(**asdict(spec), scenario_index=self.site_scenario_index(k))
                 for k, spec in enumerate(self.site_specs)
-            ]  # fmt: skip
+            ]
         if self.many_sites and settings_class is CsmsSettings:
             derived["sites"] = self.csms_sites()
         if self.many_sites and settings_class is RouterSettings:
@@ -346,8 +358,8 @@ class StackConfig:
         k = [spec.site for spec in specs].index(site)
         spec, out = specs[k], self.site_out(site)
         values: dict[str, Any] = {
-            "site": spec.site, "feeder": spec.feeder, "feeder_id": spec.feeder_id, "chargers": spec.chargers,
-            "scenario_index": self.replay_index + k, "summary_dir": out, "state_file": out / "simulator_state.json",
+            **asdict(spec), "scenario_index": self.site_scenario_index(k),
+            "summary_dir": out, "state_file": out / "simulator_state.json",
             "charge_points": self.site_charge_points(site) / "site.json",
             "sites": [],  # one site's process (a feed of one feeder instance, e.g. on a host of its own)
         }  # fmt: skip
@@ -366,7 +378,7 @@ class StackConfig:
         case = self.stack_settings().replay_case()
         if self.many_sites:
             spec = self.site_specs[k]
-            case |= {"feeder": spec.feeder, "chargers": spec.chargers, "scenario_index": self.replay_index + k}
+            case |= {"feeder": spec.feeder, "chargers": spec.chargers, "scenario_index": self.site_scenario_index(k)}
         return ScenarioSource(**case).day(0).start.to_pydatetime()
 
 
@@ -458,7 +470,7 @@ class LocalStack:
 
     def start(self, service: str) -> None:
         self.supervision.started_at.setdefault(service, time.monotonic())
-        command = [sys.executable, *SERVICE_COMMANDS[service.partition("@")[0]][1:]]
+        command = [sys.executable, *SERVICE_COMMANDS[service_of(service)][1:]]
         environment = self.config.environment(service)
         # Logs are the operator's, readable by the owner only (0600), like the keys and credentials beside them.
         log = self._logs.get(service) or os.fdopen(
@@ -474,7 +486,7 @@ class LocalStack:
         )
 
     def start_all(self, *, health_timeout_s: float = 120.0, before_simulator: Callable[[], None] | None = None) -> None:
-        routers = [name for name in self.config.services if name.partition("@")[0] == "router"]
+        routers = self.config.processes_of("router")
         for router in routers:
             self.start(router)
         time.sleep(0.5)
@@ -498,7 +510,7 @@ class LocalStack:
             finally:
                 engine.dispose()
         for service in self.config.services:
-            if service.partition("@")[0] == "router":
+            if service_of(service) == "router":
                 continue
             if service == "simulator" and before_simulator is not None:
                 before_simulator()
@@ -607,7 +619,7 @@ class LocalStack:
         policy, state, now = self.restart_policy, self.supervision, time.monotonic()
         for service, process in list(self.processes.items()):
             code = process.poll()
-            if code is None or (service.startswith("simulator") and code == 0) or service in state.due:
+            if code is None or (service_of(service) == "simulator" and code == 0) or service in state.due:
                 continue
             up_s = now - state.started_at.get(service, now)
             backoff = policy.first_backoff_s if up_s >= policy.healthy_after_s else state.backoff_s.get(
@@ -635,7 +647,7 @@ class LocalStack:
         """Wait for the simulator(s) to finish their days (supervising the services meanwhile); returns the
         summary (of many sites: ``{"sites": {site: summary}}``)."""
         deadline = time.monotonic() + timeout_s
-        simulators = [name for name in self.config.services if name.partition("@")[0] == "simulator"]
+        simulators = self.config.processes_of("simulator")
         while True:
             if all(name in self.processes and self.processes[name].poll() == 0 for name in simulators):
                 break

@@ -59,30 +59,23 @@ def csms_sites(settings: CsmsSettings) -> list[CsmsSite]:
     """The sites this CSMS serves: ``CSMS_SITES``, or else the one site of its site settings; `FileNotFoundError`
     when a registry or idToken allow-list is missing."""
     if settings.sites:
-        sites = list(settings.sites)
-    else:
-        if settings.registry is None or not settings.registry.is_file():
-            raise FileNotFoundError(
-                f"no charge point registry at {settings.registry}: set CSMS_REGISTRY to the registry.json of "
-                "python -m services.charge_points (the launcher writes <out>/charge_points/)"
-            )
-        if settings.id_tokens is None or not settings.id_tokens.is_file():
-            raise FileNotFoundError(
-                f"no idToken allow-list at {settings.id_tokens}: set CSMS_ID_TOKENS to an id_tokens.json of "
-                "python -m services.id_tokens (python -m services.charge_points writes one with a token per port)"
-            )
-        sites = [
-            CsmsSite(
-                site=settings.site, feeder=settings.feeder, feeder_id=settings.feeder_id or settings.feeder,
-                chargers=settings.chargers, registry=settings.registry, id_tokens=settings.id_tokens,
-                clock_start=settings.clock_start,
-            )
-        ]  # fmt: skip
-    for site in sites:
-        for path in (site.registry, site.id_tokens):
-            if not path.is_file():
-                raise FileNotFoundError(f"site {site.site}: {path} is missing (python -m services.charge_points)")
-    return sites
+        for site in settings.sites:
+            for path in (site.registry, site.id_tokens):
+                if not path.is_file():
+                    raise FileNotFoundError(f"site {site.site}: {path} is missing (python -m services.charge_points)")
+        return list(settings.sites)
+    if settings.registry is None or not settings.registry.is_file():
+        raise FileNotFoundError(
+            f"no charge point registry at {settings.registry}: set CSMS_REGISTRY to the registry.json of "
+            "python -m services.charge_points (the launcher writes <out>/charge_points/)"
+        )
+    if settings.id_tokens is None or not settings.id_tokens.is_file():
+        raise FileNotFoundError(
+            f"no idToken allow-list at {settings.id_tokens}: set CSMS_ID_TOKENS to an id_tokens.json of "
+            "python -m services.id_tokens (python -m services.charge_points writes one with a token per port)"
+        )
+    own = settings.own_site() | {"registry": settings.registry, "id_tokens": settings.id_tokens}
+    return [CsmsSite(**own, clock_start=settings.clock_start)]
 
 
 def build_gateway(

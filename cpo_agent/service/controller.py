@@ -30,7 +30,7 @@ from .journal import Decided, Journal
 from .models import AgentState
 from .statistics import Statistics
 
-__all__ = ["Controller", "Limits", "Prepared"]
+__all__ = ["Controller", "LastMeasured", "Limits", "Prepared"]
 
 log = logging.getLogger("cpo_agent")
 
@@ -47,6 +47,17 @@ class Prepared:
     forecast_used: bool
     started: float
     """time.perf_counter() when the decision began (its decision_ms counts from here)."""
+
+
+@dataclass(frozen=True)
+class LastMeasured:
+    """What the site last reported: its bus voltages after the last applied step and the EVs plugged in."""
+
+    vm_min_pu: float | None
+    vm_max_pu: float | None
+    violation_pu: float | None
+    """Voltage outside the band at that step, summed [p.u.] (None: nothing measured yet)."""
+    evs_connected: int
 
 
 class Controller:
@@ -255,6 +266,17 @@ class Controller:
             self.journal.record(item, physics=self.physics.of(item.fleet), exogenous=exo)
 
     # ---- reporting -------------------------------------------------------------------------------------------
+    def last_measured(self) -> LastMeasured:
+        """The last measured voltages and fleet telemetry, as the fleet overview and the metrics show them."""
+        with self.lock:
+            voltages, fleet = self.gate.last_voltages, self.gate.last_fleet
+        return LastMeasured(
+            vm_min_pu=None if voltages is None else float(voltages.vm_pu.min()),
+            vm_max_pu=None if voltages is None else float(voltages.vm_pu.max()),
+            violation_pu=None if voltages is None else voltages.violation_pu,
+            evs_connected=0 if fleet is None else int(fleet.present.sum()),
+        )
+
     def status(self, now: float) -> AgentState:
         """The controller's state as `/status` serves it (the response model itself)."""
         with self.lock:

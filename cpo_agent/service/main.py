@@ -17,7 +17,7 @@ from cpo_agent.algorithms import registry
 from cpo_agent.algorithms.policies import ForecastPolicy, is_planner
 from services import codec
 from services.codec import MessageError
-from services.keys import forecast_limit_bytes, payload_limit_bytes
+from services.keys import alive_at_every_site, forecast_limit_bytes, payload_limit_bytes
 from services.lifecycle import require_free_port, run_service
 from services.records import Records, RecordWriter, connect, ensure_schema
 from services.schemas import Topology
@@ -48,10 +48,7 @@ def policy_info(policy: Any, settings: AgentSettings) -> dict[str, Any]:
 
 def agent_sites(settings: AgentSettings) -> list[SiteSpec]:
     """The sites this agent decides: ``CPO_AGENT_SITES``, or else the one site of its site settings."""
-    if settings.sites:
-        return list(settings.sites)
-    feeder_id = settings.feeder_id or settings.feeder
-    return [SiteSpec(site=settings.site, feeder=settings.feeder, feeder_id=feeder_id, chargers=settings.chargers)]
+    return list(settings.sites) if settings.sites else [SiteSpec(**settings.own_site())]
 
 
 def build_controller(settings: AgentSettings, journal: Journal | None = None) -> tuple[Controller, dict[str, Any]]:
@@ -254,7 +251,7 @@ def watch_charger_links(session: ZenohSession, fleet: SiteFleet, steered: str, s
         if not wanted:
             return {}
         if many:
-            present = session.alive_keys(f"alive/*/{service}", timeout_s=0.5)
+            present = session.alive_keys(alive_at_every_site(service), timeout_s=0.5)
             return {c.keys.site: c.keys.alive(service) in present for c in wanted}
         return {c.keys.site: session.alive(c.keys.alive(service), timeout_s=0.5) for c in wanted}
 

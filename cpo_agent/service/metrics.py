@@ -35,9 +35,8 @@ class _Snapshot:
 
 
 def _snapshot(c: Controller) -> _Snapshot:
-    status = c.status(time.monotonic())
+    status, measured = c.status(time.monotonic()), c.last_measured()
     with c.lock:
-        voltages, fleet = c.gate.last_voltages, c.gate.last_fleet
         return _Snapshot(
             site=c.keys.site,
             status=status,
@@ -45,9 +44,9 @@ def _snapshot(c: Controller) -> _Snapshot:
             seconds_sum=c.stats.decision_seconds_sum,
             charged_kwh=c.stats.energy_charged_kwh,
             discharged_kwh=c.stats.energy_discharged_kwh,
-            vm_min_pu=None if voltages is None else float(voltages.vm_pu.min()),
-            vm_max_pu=None if voltages is None else float(voltages.vm_pu.max()),
-            connected=0 if fleet is None else int(fleet.present.sum()),
+            vm_min_pu=measured.vm_min_pu,
+            vm_max_pu=measured.vm_max_pu,
+            connected=measured.evs_connected,
             shield_activations=c.shield_stats.activations,
             shield_removed_pu=c.shield_stats.removed_violation_pu,
         )

@@ -11,6 +11,7 @@ import io
 import json
 import time
 from collections.abc import AsyncIterator, Callable
+from dataclasses import asdict
 from datetime import datetime
 from pathlib import Path
 from typing import Any, TypeVar
@@ -193,9 +194,7 @@ def build_app(
         return [site_summary(controller) for controller in fleet.controllers.values()]
 
     def site_summary(controller: Controller) -> SiteSummary:
-        state = controller.status(time.monotonic())
-        with controller.lock:
-            telemetry, voltages = controller.gate.last_fleet, controller.gate.last_voltages
+        state, measured = controller.status(time.monotonic()), controller.last_measured()
         return SiteSummary(
             site=controller.keys.site,
             feeder=controller.feeder.name,
@@ -204,10 +203,7 @@ def build_app(
             mode=state.mode,
             role=state.role,
             step=state.step,
-            evs_connected=int(telemetry.present.sum()) if telemetry is not None else 0,
-            vm_min_pu=float(voltages.vm_pu.min()) if voltages is not None else None,
-            vm_max_pu=float(voltages.vm_pu.max()) if voltages is not None else None,
-            violation_pu=voltages.violation_pu if voltages is not None else None,
+            **asdict(measured),
         )
 
     window = {

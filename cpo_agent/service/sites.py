@@ -54,10 +54,6 @@ class SiteFleet:
     def first(self) -> Controller:
         return next(iter(self.controllers.values()))
 
-    def keys(self) -> list[str]:
-        """Every key expression the sites subscribe to."""
-        return list(self._by_key)
-
     def receive(self, received: Received) -> None:
         """Hand a sample to the site(s) whose key it came on (a site's feeder instance is its own, so one)."""
         for controller in self._by_key.get(received.key, ()):
