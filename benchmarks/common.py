@@ -36,6 +36,17 @@ def free_port() -> int:
         return int(sock.getsockname()[1])
 
 
+def stack_ports(first: int, offset: int) -> tuple[int, int, int]:
+    """(router, status API, CSMS) ports of one benchmarked stack: ``first + offset`` and the two after it, or, with
+    ``first`` 0, three ports the system reports free now (so the benchmark runs beside another stack)."""
+    if first:
+        return first + offset, first + offset + 1, first + offset + 2
+    with socket.socket() as a, socket.socket() as b, socket.socket() as c:
+        for sock in (a, b, c):
+            sock.bind(("127.0.0.1", 0))
+        return a.getsockname()[1], b.getsockname()[1], c.getsockname()[1]
+
+
 def process_memory_mib(pid: int, field: str = "VmRSS") -> float:
     """A memory figure of a process from /proc/<pid>/status [MiB] (Linux): VmRSS now, VmHWM its peak."""
     for line in Path(f"/proc/{pid}/status").read_text().splitlines():

@@ -24,7 +24,7 @@ from typing import Annotated, Any
 import numpy as np
 import typer
 
-from benchmarks.common import machine, process_memory_mib, write_json
+from benchmarks.common import machine, process_memory_mib, stack_ports, write_json
 from cpo_agent.algorithms.progress import progress
 from services.keys import ChargersVia
 from simulator.physics.runtime import set_threads
@@ -38,7 +38,7 @@ def measure(
     chargers: int,
     steps: int,
     work: Path,
-    port: int,
+    ports: tuple[int, int, int],
     *,
     insecure: bool,
     versions: tuple[str, ...] = ("2.1",),
@@ -53,9 +53,9 @@ def measure(
         chargers=chargers,
         steps=steps,
         chargers_via=ChargersVia.OCPP,
-        router_port=port,
-        http_port=port + 1,
-        csms_port=port + 2,
+        router_port=ports[0],
+        http_port=ports[1],
+        csms_port=ports[2],
         extra={"simulator": {"setpoint_timeout_s": 10.0}, "csms": {"profile_timeout_s": 10.0}},
     )
     with LocalStack(config) as stack:
@@ -164,7 +164,9 @@ def describe(r: dict[str, Any]) -> str:
 def main(
     json_path: Annotated[Path | None, typer.Option("--json", help="write the results here")] = None,
     steps: Annotated[int, typer.Option(help="steps of the replayed day (the first EVs arrive after ~20)")] = 96,
-    port: Annotated[int, typer.Option(help="first of the loopback ports used")] = 7610,
+    port: Annotated[
+        int, typer.Option(help="first of the loopback ports used; 0: free ones at each run (another stack beside)")
+    ] = 0,
     case: Annotated[
         list[str] | None,
         typer.Option(help="FEEDER:CHARGE_POINTS[:VERSIONS], repeatable (default: 34bus:150 123bus:500 34bus:150:1.6)"),
@@ -179,14 +181,15 @@ def main(
             pair = {}
             label = f"ocpp {feeder}/{chargers} {'/'.join(versions)}"
             for j, insecure in enumerate(progress((False, True), desc=label, unit="runs")):
+                ports = stack_ports(port, 8 * k + 4 * j)
                 r = pair[insecure] = measure(
-                    feeder, chargers, steps, Path(work), port + 8 * k + 4 * j, insecure=insecure, versions=versions
+                    feeder, chargers, steps, Path(work), ports, insecure=insecure, versions=versions
                 )
                 print(describe(r))
                 results.append(r)
             # The same wss:// day with the records off: what recording costs the steering.
-            off = measure(feeder, chargers, steps, Path(work), port + 8 * k + 40, insecure=False, versions=versions,
-                          records=False)  # fmt: skip
+            ports = stack_ports(port, 8 * k + 40)
+            off = measure(feeder, chargers, steps, Path(work), ports, insecure=False, versions=versions, records=False)
             print(describe(off))
             results.append(off)
             if off["p99_ms"] is not None and pair[False]["p99_ms"] is not None:

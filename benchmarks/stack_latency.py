@@ -23,7 +23,7 @@ from typing import Annotated, Any
 import numpy as np
 import typer
 
-from benchmarks.common import machine, write_json
+from benchmarks.common import machine, stack_ports, write_json
 from cpo_agent.algorithms import checkpoints
 from cpo_agent.algorithms.networks import build_networks
 from cpo_agent.algorithms.pi_td3 import PITD3Config
@@ -98,8 +98,42 @@ def in_process_ms(config: StackConfig, checkpoint: Path) -> np.ndarray:
     return np.array(times)
 
 
+def collect(
+    feed_probe: Any,
+    setpoints_probe: Any,
+    keys: Keys,
+    steps: int,
+    published: dict[int, int],
+    received: dict[int, int],
+    *,
+    quiet_s: float = 60.0,
+) -> None:
+    """Read both probes until every step has both ends (its feed's publication time, its setpoints' arrival), or
+    until ``quiet_s`` pass without a message; what is still missing is then reported, not raised on."""
+    quiet_since = time.monotonic()
+    while len(published.keys() & received.keys() & set(range(steps))) < steps:
+        message = feed_probe.next(timeout_s=0.01) or setpoints_probe.next(timeout_s=0.01)
+        if message is None:
+            if time.monotonic() - quiet_since > quiet_s:
+                return
+            continue
+        quiet_since = time.monotonic()
+        if message.key == keys.feed_step:
+            feed = codec.decode(message.payload, FeedStep)
+            published[feed.step] = feed.published_ns
+        else:
+            received[codec.decode(message.payload, Setpoints).step] = message.wall_ns
+
+
 def measure(
-    feeder_name: str, chargers: int, steps: int, work: Path, port: int, *, insecure: bool, records: bool = True
+    feeder_name: str,
+    chargers: int,
+    steps: int,
+    work: Path,
+    ports: tuple[int, int, int],
+    *,
+    insecure: bool,
+    records: bool = True,
 ) -> dict[str, Any]:
     feeder = feeders.load(feeder_name)
     shipped = shipped_checkpoint("pi_td3", feeder_name, chargers)
@@ -112,8 +146,9 @@ def measure(
         chargers=chargers,
         steps=steps,
         checkpoint=checkpoint,
-        router_port=port,
-        http_port=port + 1,
+        router_port=ports[0],
+        http_port=ports[1],
+        csms_port=ports[2],
         chargers_via=ChargersVia.ZENOH,  # the direct path; benchmarks.ocpp measures the OCPP one
     )
     keys = Keys(feeder_name, "site1")
@@ -130,23 +165,16 @@ def measure(
             stack.start(service)
         stack.wait_healthy(timeout_s=120)
         stack.start("simulator")
-        quiet_since = time.monotonic()
-        while len(received) < steps:
-            message = feed_probe.next(timeout_s=0.01) or setpoints_probe.next(timeout_s=0.01)
-            if message is None:
-                if time.monotonic() - quiet_since > 60:
-                    raise RuntimeError(f"no message for 60 s after {len(received)} steps; logs in {config.out}")
-                continue
-            quiet_since = time.monotonic()
-            if message.key == keys.feed_step:
-                feed = codec.decode(message.payload, FeedStep)
-                published[feed.step] = feed.published_ns
-            else:
-                received[codec.decode(message.payload, Setpoints).step] = message.wall_ns
+        collect(feed_probe, setpoints_probe, keys, steps, published, received)
         summary = stack.wait_simulator(timeout_s=600)
-    latency_ms = np.array([(received[t] - published[t]) / 1e6 for t in range(steps)])
+        # The probes read on after the simulator's day: a step's feed may reach a probe after its setpoints did.
+        collect(feed_probe, setpoints_probe, keys, steps, published, received, quiet_s=2.0)
+    both = [t for t in range(steps) if t in published and t in received]
+    if not both:
+        raise RuntimeError(f"no step was seen at both ends; logs in {config.out}")
+    latency_ms = np.array([(received[t] - published[t]) / 1e6 for t in both])
     peer_ms = in_process_ms(config, checkpoint)
-    day_wall_s = (received[steps - 1] - published[0]) / 1e9
+    day_wall_s = (received[both[-1]] - published[both[0]]) / 1e9
     return {
         "feeder": feeder_name,
         "chargers": chargers,
@@ -164,6 +192,9 @@ def measure(
         "p50_over_in_process": round(float(np.percentile(latency_ms, 50) / np.percentile(peer_ms, 50)), 2),
         "policy_checkpoint": "shipped" if checkpoint == shipped else "untrained, same shape",
         "missed_setpoints": summary["missed_setpoints"],
+        "steps_measured": len(both),
+        "steps_without_feed_seen": sorted(set(range(steps)) - set(published)),
+        "steps_without_setpoints_seen": sorted(set(range(steps)) - set(received)),
     }
 
 
@@ -171,7 +202,9 @@ def measure(
 def main(
     json_path: Annotated[Path | None, typer.Option("--json", help="write the results here")] = None,
     steps: Annotated[int, typer.Option(help="steps of the replayed day")] = 96,
-    port: Annotated[int, typer.Option(help="first of the loopback ports used")] = 7570,
+    port: Annotated[
+        int, typer.Option(help="first of the loopback ports used; 0: free ones at each run (another stack beside)")
+    ] = 0,
 ) -> None:
     set_threads(1)
     results = []
@@ -179,7 +212,8 @@ def main(
         for k, (feeder, chargers) in enumerate((("34bus", 150), ("123bus", 500))):
             pair = {}
             for j, insecure in enumerate(progress((False, True), desc=f"stack {feeder}/{chargers}", unit="runs")):
-                result = measure(feeder, chargers, steps, Path(work), port + 4 * k + 2 * j, insecure=insecure)
+                ports = stack_ports(port, 4 * k + 2 * j)
+                result = measure(feeder, chargers, steps, Path(work), ports, insecure=insecure)
                 r = pair[insecure] = result
                 print(
                     f"{feeder}/{chargers} over {r['link']}: p50 {r['p50_ms']} ms, p99 {r['p99_ms']} ms (steps 2+: "
@@ -192,7 +226,8 @@ def main(
             pair[False]["tls_over_insecure_p99"] = round(ratio, 2)
             print(f"{feeder}/{chargers}: TLS / TCP steady-state p99 = {ratio:.2f}")
             # The same TLS day with the records off: what writing decisions costs the decision path.
-            off = measure(feeder, chargers, steps, Path(work), port + 4 * k + 40, insecure=False, records=False)
+            ports = stack_ports(port, 4 * k + 40)
+            off = measure(feeder, chargers, steps, Path(work), ports, insecure=False, records=False)
             results.append(off)
             ratio = pair[False]["p99_ms_after_first_2_steps"] / max(off["p99_ms_after_first_2_steps"], 1e-9)
             pair[False]["records_on_over_off_p99"] = round(ratio, 2)

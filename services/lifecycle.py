@@ -3,11 +3,14 @@
 from __future__ import annotations
 
 import logging
+import math
+import os
 import re
 import signal
 import socket
 import sys
 import threading
+import time
 from collections.abc import Callable
 from typing import Any, TypeVar
 
@@ -35,13 +38,46 @@ def require_free_port(host: str, port: int, *, setting: str) -> None:
             ) from None
 
 
-def stop_on_signals() -> threading.Event:
-    """An event set by SIGINT or SIGTERM; service loops poll it between steps and then close their session."""
+SHUTDOWN_DEADLINE_S = 5.0
+"""How long a service may take to close after SIGINT or SIGTERM before it exits regardless: nothing its peers did
+may hold it (a zenoh router's close after refused TLS handshakes, a half-open websocket, a peer that vanished);
+`stack.local.LocalStack.stop` waits twice as long before it kills."""
+EXIT_FORCED = 3
+"""Exit status of a service that did not close within `SHUTDOWN_DEADLINE_S` (it logged which deadline passed)."""
+
+
+def exit_after(deadline_s: float, *, code: int = EXIT_FORCED) -> None:
+    """End the process ``deadline_s`` from now, whatever it is doing: a daemon thread logs and exits, and, should
+    the interpreter be too far into its own shutdown to run that thread, SIGALRM (its default action ends the
+    process) two seconds later."""
+
+    def force() -> None:
+        time.sleep(deadline_s)
+        logging.getLogger("services").error(
+            "did not close within %.0f s of the stop signal; exiting now (status %d)", deadline_s, code
+        )
+        for handler in logging.getLogger().handlers:
+            handler.flush()
+        os._exit(code)
+
+    threading.Thread(target=force, name="exit-deadline", daemon=True).start()
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGALRM, signal.SIG_DFL)
+        signal.alarm(math.ceil(deadline_s) + 2)
+
+
+def stop_on_signals(deadline_s: float | None = None) -> threading.Event:
+    """An event set by SIGINT or SIGTERM; service loops poll it between steps and then close their session. The
+    first signal also starts the exit deadline (`exit_after`); a later one changes nothing (Ctrl-C reaches a
+    service and then its launcher's SIGTERM: the deadline stays the first one's)."""
     stop = threading.Event()
 
     def handler(signum: int, _frame: object) -> None:
+        if stop.is_set():
+            return
         logging.getLogger("services").info("received %s, shutting down", signal.Signals(signum).name)
         stop.set()
+        exit_after(SHUTDOWN_DEADLINE_S if deadline_s is None else deadline_s)
 
     signal.signal(signal.SIGINT, handler)
     signal.signal(signal.SIGTERM, handler)

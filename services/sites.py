@@ -13,7 +13,7 @@ per instance (``34bus-1`` … ``34bus-4``). ``KIND:COUNT:CHARGERS`` gives those 
 from __future__ import annotations
 
 import re
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 from pydantic import BaseModel, ConfigDict, Field
@@ -86,9 +86,9 @@ class SiteFields(BaseModel):
         return Keys(self.feeder_id, self.site)
 
 
-def parse_sites(spec: str, *, chargers: int) -> list[SiteSpec]:
-    """The sites of ``KIND:COUNT[:CHARGERS],…`` (``chargers`` where a part names none); `SitesError` lists every
-    part that cannot be read."""
+def parse_sites(spec: str, *, chargers: int | Mapping[str, int]) -> list[SiteSpec]:
+    """The sites of ``KIND:COUNT[:CHARGERS],…`` (``chargers`` where a part names none: one count for every kind, or
+    one per kind); `SitesError` lists every part that cannot be read."""
     parts = [part.strip() for part in spec.split(",") if part.strip()]
     problems, counted = [], []
     for part in parts:
@@ -99,7 +99,8 @@ def parse_sites(spec: str, *, chargers: int) -> list[SiteSpec]:
             continue
         if kind not in FEEDER_NETWORKS:
             problems.append(f"{part!r}: feeder {kind!r} is none of {', '.join(FEEDER_NETWORKS)}")
-        count, ports = int(numbers[0]), int(numbers[1]) if len(numbers) == 2 else chargers
+        default = chargers if isinstance(chargers, int) else chargers.get(kind, 0)
+        count, ports = int(numbers[0]), int(numbers[1]) if len(numbers) == 2 else default
         if count <= 0 or ports <= 0:
             problems.append(f"{part!r}: the count and the chargers must be positive")
         counted.append((kind, count, ports))

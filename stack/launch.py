@@ -192,7 +192,7 @@ def joined(values: tuple[Any, ...]) -> str:
 def main(
     out: Annotated[Path, typer.Option(help=HELP["out"])] = DEFAULT.out,
     feeder: Annotated[str, typer.Option(help=HELP["feeder"])] = DEFAULT.feeder,
-    chargers: Annotated[int, typer.Option(help=HELP["chargers"])] = DEFAULT.chargers,
+    chargers: Annotated[int, typer.Option(help=HELP["chargers"])] = 0,  # the feeder's default, resolved by StackConfig
     seed: Annotated[int, typer.Option(help=HELP["seed"])] = DEFAULT.seed,
     scenario_index: Annotated[int | None, typer.Option(help=HELP["scenario_index"])] = DEFAULT.scenario_index,
     steps: Annotated[int, typer.Option(help=HELP["steps"])] = DEFAULT.steps,

@@ -43,6 +43,7 @@ from services.settings import ReplaySettings
 from services.sites import SitesError, SiteSpec, parse_sites
 from services.zenoh_session import TlsFiles, ZenohSession
 from simulator.physics.forecast import DEFAULT_FORECAST_ERROR
+from simulator.physics.scenario import DEFAULT_CHARGERS, default_chargers
 from simulator.service.config import SimSettings
 
 SERVICE_COMMANDS: dict[str, list[str]] = {
@@ -107,8 +108,9 @@ class StackConfig:
     """Logs, summary and plots (the simulator's summary.json / power_kw.npy / vm_pu.npy)."""
     feeder: str = "34bus"
     """34bus or 123bus."""
-    chargers: int = 150
-    """Charging ports of the site."""
+    chargers: int = 0
+    """Charging ports of the site, and of every --sites part that names none; 0: the feeder's own default (150 on
+    34bus, 500 on 123bus: the shipped policies' sizes)."""
     seed: int = 1
     """Scenario seed (the evaluation CLI's convention)."""
     scenario_index: int | None = None
@@ -174,9 +176,11 @@ class StackConfig:
         self.chargers_via = ChargersVia(self.chargers_via)  # "ocpp" as well as ChargersVia.OCPP
         if self.routers < 1:
             raise StackError(f"--routers must be at least 1, got {self.routers}")
+        # Read once: what --chargers said (0: nothing), for the sites' parts that name no count of their own.
+        self.chargers_given = self.chargers
         if self.sites is not None:
             try:
-                specs = parse_sites(self.sites, chargers=self.chargers)
+                specs = parse_sites(self.sites, chargers=self.site_chargers)
             except SitesError as error:
                 raise StackError(str(error)) from None
             if len(specs) == 1:  # one site: the stack of --feeder and --chargers, as before
@@ -185,13 +189,20 @@ class StackConfig:
                 raise StackError(
                     f"--external-charge-points runs with one site; --sites {self.sites} is {len(specs)} sites"
                 )
+        if not self.chargers:
+            self.chargers = default_chargers(self.feeder)
 
     @cached_property
     def site_specs(self) -> list[SiteSpec]:
         """Every site of the stack, in order (one: the site of ``feeder`` and ``chargers``); read once."""
         if self.sites is None:
             return [SiteSpec(site="site1", feeder=self.feeder, feeder_id=self.feeder, chargers=self.chargers)]
-        return parse_sites(self.sites, chargers=self.chargers)
+        return parse_sites(self.sites, chargers=self.site_chargers)
+
+    @property
+    def site_chargers(self) -> int | dict[str, int]:
+        """The chargers of a --sites part that names none: --chargers, or else each feeder's default."""
+        return self.chargers_given or DEFAULT_CHARGERS
 
     @property
     def many_sites(self) -> bool:

@@ -27,6 +27,7 @@ from cpo_agent.algorithms.progress import Progress
 from cpo_agent.algorithms.td3 import TD3Config
 from simulator.physics.gym_env import ChargingGymEnv
 from simulator.physics.runtime import set_threads
+from simulator.physics.scenario import default_chargers
 
 app = typer.Typer(add_completion=False, pretty_exceptions_enable=False, rich_markup_mode=None)
 ALGORITHMS: dict[str, type[BaseAlgorithm]] = {"sac": SAC, "ppo": PPO}
@@ -95,7 +96,7 @@ def main(
     algo: Annotated[str, typer.Option(help="sac or ppo")],
     out: Annotated[Path, typer.Option(help="run folder")],
     feeder: Annotated[str, typer.Option(help="34bus or 123bus")] = "34bus",
-    chargers: Annotated[int, typer.Option(help="ports")] = 150,
+    chargers: Annotated[int | None, typer.Option(help="ports (default 150 on 34bus, 500 on 123bus)")] = None,
     budget_minutes: Annotated[float, typer.Option(help="wall-clock training budget")] = 60.0,
     seed: Annotated[int, typer.Option(help="seed")] = 0,
     max_env_steps: Annotated[int, typer.Option(help="upper bound on environment steps")] = 10_000_000,
@@ -106,6 +107,7 @@ def main(
     if algo not in ALGORITHMS:
         raise typer.BadParameter(f"unknown algorithm {algo!r}; choose sac or ppo", param_hint="--algo")
     set_threads(1)
+    chargers = chargers or default_chargers(feeder)
     env = ScaledReward(ChargingGymEnv(feeder, n_chargers=chargers, n_steps=n_steps), TD3Config().reward_scale)
     env.reset(seed=seed)
     policy_kwargs = {"net_arch": [128, 128]}

@@ -63,8 +63,8 @@ class TrainArgs:
     """Run folder (checkpoints, evaluations.csv)."""
     feeder: str = "34bus"
     """34bus or 123bus."""
-    chargers: int = 150
-    """Charging ports."""
+    chargers: int = 0
+    """Charging ports; 0: the feeder's default (150 on 34bus, 500 on 123bus)."""
     budget_minutes: float = 60.0
     """Wall-clock training budget [min] (validation time excluded)."""
     seed: int = 0
@@ -101,6 +101,10 @@ class TrainArgs:
     """best.pt only from validations at or above this user satisfaction [%], when any is."""
     progress: bool = True
     """Show progress: a bar on a terminal, a line every 30 s otherwise."""
+
+    def __post_init__(self) -> None:
+        if not self.chargers:  # one default per feeder, as every command has (scenario.DEFAULT_CHARGERS)
+            object.__setattr__(self, "chargers", scenario.default_chargers(self.feeder))
 
 
 C = TypeVar("C", bound=TD3Config)

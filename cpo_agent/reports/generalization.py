@@ -55,13 +55,14 @@ def main(
     out: Annotated[Path, typer.Option(help="folder for the JSON files, table and figure")],
     policy: Annotated[list[str] | None, typer.Option(help="policies to evaluate")] = None,
     feeder: Annotated[str, typer.Option(help="34bus or 123bus")] = "34bus",
-    chargers: Annotated[int, typer.Option(help="ports")] = 150,
+    chargers: Annotated[int | None, typer.Option(help="ports (default 150 on 34bus, 500 on 123bus)")] = None,
     scenarios: Annotated[int, typer.Option(help="scenarios per load level")] = 20,
     seed: Annotated[int, typer.Option(help="seed of the scenarios")] = 2,
     from_json: Annotated[bool, typer.Option(help="only redraw from the JSON files in --out")] = False,
 ) -> None:
     """Evaluate policies at several load multipliers and plot how they generalise."""
     set_threads(1)
+    chargers = chargers or scenario.default_chargers(feeder)
     out.mkdir(parents=True, exist_ok=True)
     if not from_json:
         grid = feeders.load(feeder)

@@ -1,6 +1,7 @@
 """TD3 and PI-TD3: updates, the physics-informed actor objective, checkpoints, determinism, and one test per
 defect of the paper's public code (../shared/reference-notes.md)."""
 
+import copy
 import csv
 import json
 from dataclasses import asdict, replace
@@ -20,6 +21,7 @@ from simulator.physics import feeders, power_flow, scenario
 from simulator.physics.dynamics import ChargingPhysics
 from simulator.physics.env import ChargingEnv
 from simulator.physics.layout import ObservationLayout
+from tests.algorithms import rounding
 
 CHARGERS, STEPS = 30, 48
 
@@ -314,20 +316,59 @@ def test_training_reward_and_satisfaction_floor_are_recorded_and_applied(tmp_pat
 SHIPPED_ACTIONS = Path(__file__).parent / "cases" / "shipped_actions.json"
 
 
-@pytest.mark.parametrize("name", sorted(json.loads(SHIPPED_ACTIONS.read_text())))
-def test_shipped_checkpoints_load_and_act_as_before_the_format_change(name):
-    """Actions recorded from the shipped files before checkpoints stored bus counts instead of sizes (the 123-bus
-    entries again when those policies were retrained on the new loads, issue 13; the 34-bus ones when both were
-    retrained on drawn loads, issue 22)."""
+def shipped_case(name):
+    """(policy, observations, recorded actions) of one entry of `SHIPPED_ACTIONS`."""
     algo, feeder_name, chargers = name.rsplit("_", 2)
     feeder, n = feeders.load(feeder_name), int(chargers)
     policy = load_policy(algo, feeder=feeder, n_chargers=n)
     generator = torch.Generator().manual_seed(0)
     observation = torch.rand(2, ObservationLayout(feeder.n_buses, n).size, generator=generator, dtype=torch.float64)
     observation[:, -n:] = torch.randint(1, feeder.n_buses, (2, n), generator=generator).double() / feeder.n_buses
-    expected = torch.tensor(json.loads(SHIPPED_ACTIONS.read_text())[name], dtype=torch.float64)
-    torch.testing.assert_close(policy.act(observation).flatten(), expected, atol=2e-7, rtol=0)
-    assert checkpoints.load(checkpoints_path(algo, feeder_name, n))["format_version"] == checkpoints.FORMAT_VERSION
+    recorded = torch.tensor(json.loads(SHIPPED_ACTIONS.read_text())[name], dtype=torch.float64).reshape(2, n)
+    return policy, observation, recorded
+
+
+@pytest.mark.parametrize("name", sorted(json.loads(SHIPPED_ACTIONS.read_text())))
+def test_shipped_checkpoints_load_and_act_as_before_the_format_change(name):
+    """Actions recorded from the shipped files before checkpoints stored bus counts instead of sizes (the 123-bus
+    entries again when those policies were retrained on the new loads, issue 13; the 34-bus ones when both were
+    retrained on drawn loads, issue 22). They are one CPU's float32 evaluation: this CPU's and that one's must
+    each lie within `rounding.SIGMAS` deviations of the exact actions, the deviation of a float32 forward pass
+    derived from its arithmetic (tests/algorithms/rounding.py: 3e-7 to 2e-5 of an action here, where the
+    errors measured lie within 1.3 deviations)."""
+    policy, observation, recorded = shipped_case(name)
+    exact, deviation = rounding.actor_deviation(policy.actor, observation)
+    tolerance = rounding.SIGMAS * deviation
+    for label, actions in (("this CPU's", policy.act(observation)), ("the recorded", recorded)):
+        excess = ((actions - exact).abs() / tolerance).max().item()
+        assert excess <= 1, f"{label} actions lie {excess:.3g} tolerances from the exact ones"
+    algo, feeder_name, chargers = name.rsplit("_", 2)
+    assert checkpoints.load(checkpoints_path(algo, feeder_name, int(chargers)))["format_version"] == (
+        checkpoints.FORMAT_VERSION
+    )
+
+
+@pytest.mark.parametrize(
+    "broken, at_least",
+    [("last layer re-initialised", 1e4), ("weights stored as float16", 5), ("first layer 1 % larger", 10)],
+)
+def test_the_rounding_tolerance_rejects_a_changed_policy_by_orders_of_magnitude(broken, at_least):
+    """The tolerance above is tight: a changed layer misses it by four orders of magnitude or more, a lossy storage
+    format (float16 weights) by more than five times, and a 1 % change of one layer by more than ten."""
+    policy, observation, _ = shipped_case("td3_123bus_500")
+    exact, deviation = rounding.actor_deviation(policy.actor, observation)
+    actor = copy.deepcopy(policy.actor)
+    with torch.no_grad():
+        if broken == "last layer re-initialised":
+            torch.manual_seed(1)
+            actor.head[-1][-1].reset_parameters()
+        elif broken == "weights stored as float16":
+            for parameter in actor.parameters():
+                parameter.copy_(parameter.half().float())
+        else:
+            next(actor.parameters()).mul_(1.01)
+        actions = actor(observation.float()).double()
+    assert ((actions - exact).abs() / (rounding.SIGMAS * deviation)).max().item() > at_least
 
 
 def checkpoints_path(algo, feeder_name, n):

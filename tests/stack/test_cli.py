@@ -43,18 +43,68 @@ def help_of(module: str, cwd: Path) -> subprocess.CompletedProcess[str]:
     )
 
 
+HELP_OF_EACH = """
+import contextlib, io, json, runpy, sys
+results = {}
+for module in sys.argv[1:]:
+    out, err = io.StringIO(), io.StringIO()
+    sys.argv = [module, "--help"]
+    code = 0
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        try:
+            runpy.run_module(module, run_name="__main__", alter_sys=True)
+        except SystemExit as exit:
+            code = exit.code if isinstance(exit.code, int) else (0 if exit.code is None else 1)
+        except BaseException:
+            import traceback
+            traceback.print_exc()
+            code = 1
+    results[module] = {"returncode": code, "stdout": out.getvalue(), "stderr": err.getvalue()}
+print(json.dumps(results))
+"""
+
+
+def help_of_family(modules: list[str], cwd: Path) -> dict[str, subprocess.CompletedProcess[str]]:
+    """``--help`` of several modules of one family in one interpreter (their imports paid once), each as
+    ``python -m MODULE --help`` runs it (`runpy`, its exit code, its own stdout and stderr)."""
+    env = {
+        k: v for k, v in os.environ.items() if not k.startswith(("DSO_FEED_", "SIM_", "CPO_AGENT_", "CSMS_", "ROUTER_"))
+    }
+    run = subprocess.run(
+        [sys.executable, "-c", HELP_OF_EACH, *modules], cwd=cwd, env=env, capture_output=True, text=True, timeout=300
+    )
+    assert run.returncode == 0, run.stderr[-2000:]
+    results = json.loads(run.stdout.strip().splitlines()[-1])
+    return {
+        m: subprocess.CompletedProcess([m, "--help"], r["returncode"], r["stdout"], r["stderr"])
+        for m, r in results.items()
+    }
+
+
 @pytest.mark.stack
 def test_every_documented_command_answers_help_from_another_folder(tmp_path):
+    """The services' --help each in its own process, as an operator calls it (their help reads the settings'
+    attribute docstrings from the module's source, which runpy's __main__ does not name); every other command in
+    one interpreter per family (its top-level folder: benchmarks, cpo_agent, ...), two processes at a time."""
     modules = documented_modules()
+    families: dict[str, list[str]] = {}
+    for module in modules:
+        if module not in SERVICES:
+            families.setdefault(module.split(".")[0], []).append(module)
+    results: dict[str, subprocess.CompletedProcess[str]] = {}
     with ThreadPoolExecutor(max_workers=2) as pool:
-        results = dict(zip(modules, pool.map(lambda m: help_of(m, tmp_path), modules), strict=True))
+        for found in pool.map(lambda family: help_of_family(family, tmp_path), families.values()):
+            results |= found
+        results |= dict(zip(SERVICES, pool.map(lambda m: help_of(m, tmp_path), SERVICES), strict=True))
+    assert set(results) == set(modules)
     failures = {m: (r.returncode, r.stderr[-400:]) for m, r in results.items() if r.returncode != 0}
     assert not failures, failures
     for module, result in results.items():
         assert "usage" in result.stdout.lower(), (module, result.stdout[:200])
         assert "Traceback" not in result.stderr, (module, result.stderr[-400:])
-    for service in SERVICES:  # the services document their environment variables
+    for service in SERVICES:  # the services document their environment variables, one line each
         assert "Configured by environment variables" in results[service].stdout, service
+    assert "Endpoint the router listens on" in results["services.router"].stdout  # a field's doc line
     assert list(tmp_path.iterdir()) == [], "a --help wrote files"
 
 
@@ -157,7 +207,22 @@ def test_the_launchers_options_are_the_stack_config_declared_once():
         default, value = options[field.name].default, getattr(demo, field.name)
         if field.name == "step_seconds":  # None: the stack's default, or 1 s with external charge points
             assert default is None and value == 0.0
+        elif field.name == "chargers":  # 0: the feeder's default, which the config resolves
+            assert default == 0 and value == 150 and StackConfig(feeder="123bus").chargers == 500
         elif isinstance(value, tuple):
             assert default == ",".join(map(str, value)), field.name
         else:
             assert default == value, (field.name, default, value)
+
+
+def test_a_charger_count_left_out_is_the_feeders_default_wherever_it_is_left_out():
+    """The shipped policies' sizes: 150 on 34bus, 500 on 123bus, for one site, for --sites parts, for training."""
+    from cpo_agent.algorithms.train import TrainArgs
+    from stack.local import StackConfig
+
+    assert StackConfig(feeder="123bus").chargers == 500 and StackConfig().chargers == 150
+    mixed = StackConfig(sites="34bus:4,123bus:1")
+    assert [s.chargers for s in mixed.site_specs] == [150] * 4 + [500]
+    assert [s.chargers for s in StackConfig(sites="34bus:1,123bus:1", chargers=20).site_specs] == [20, 20]
+    assert StackConfig(sites="123bus:1").chargers == 500
+    assert TrainArgs(algo="td3", out=Path("unused"), feeder="123bus").chargers == 500

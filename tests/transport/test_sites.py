@@ -65,3 +65,8 @@ def test_the_router_grants_every_site_its_own_keys_and_nothing_between_them():
     assert len({rule["id"] for rule in rules}) == len(rules)
     one = acl.access_control(*RouterSettings(insecure=True, listen="tcp/127.0.0.1:7447").site_keys())["rules"]
     assert len(rules) - len(wild) == 2 * len(one)
+
+
+def test_a_part_without_chargers_takes_its_own_feeders_default_when_given_one_per_kind():
+    sites = parse_sites("34bus:2,123bus:1,34bus:1:40", chargers={"34bus": 150, "123bus": 500})
+    assert [(s.feeder, s.chargers) for s in sites] == [("34bus", 150), ("34bus", 150), ("123bus", 500), ("34bus", 40)]
