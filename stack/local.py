@@ -35,7 +35,7 @@ from pydantic_settings import BaseSettings
 from cpo_agent.csms.config import CsmsSettings, CsmsSite
 from cpo_agent.service.config import AgentSettings
 from dso_feed.config import FeedSettings, FeedSite
-from services import certs, charge_points
+from services import certs, charge_points, lifecycle
 from services.keys import ChargersVia
 from services.records import connect, ensure_schema, sqlite_url
 from services.router import RouterSettings
@@ -442,6 +442,8 @@ class LocalStack:
         """None: a service that dies ends the stack (`check_running` raises), as the tests expect by default."""
         self.supervision = Supervision()
         self.processes: dict[str, subprocess.Popen[bytes]] = {}
+        self.exit_status: dict[str, int] = {}
+        """How each service stopped by `stop` exited (0; `services.lifecycle.EXIT_FORCED` past its deadline)."""
         self._logs: dict[str, IO[bytes]] = {}
         self._sessions: list[ZenohSession] = []
         config.out.mkdir(parents=True, exist_ok=True)
@@ -531,15 +533,18 @@ class LocalStack:
             if service == "csms":
                 self.wait_listening("csms", self.config.csms_port, timeout_s=health_timeout_s)
 
-    def stop(self, service: str, *, sig: int = signal.SIGTERM, timeout_s: float = 10.0) -> float:
-        """Signal a service and wait for it; returns how long it took to exit (kills it past the timeout)."""
+    def stop(
+        self, service: str, *, sig: int = signal.SIGTERM, timeout_s: float = 2 * lifecycle.SHUTDOWN_DEADLINE_S
+    ) -> float:
+        """Signal a service and wait for it; returns how long it took to exit (kills it past the timeout: twice the
+        services' own exit deadline). Its exit status is kept in ``exit_status``."""
         process = self.processes.pop(service, None)
         if process is None or process.poll() is not None:
             return 0.0
         started = time.monotonic()
         process.send_signal(sig)
         try:
-            process.wait(timeout=timeout_s)
+            self.exit_status[service] = process.wait(timeout=timeout_s)
         except subprocess.TimeoutExpired:
             process.kill()
             process.wait()

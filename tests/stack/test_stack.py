@@ -17,6 +17,7 @@ from cpo_agent.algorithms.registry import load_policy
 from dso_feed.feed import feed_message, topology_message
 from services import codec
 from services.keys import Keys
+from services.lifecycle import EXIT_FORCED, SHUTDOWN_DEADLINE_S
 from services.records import Records, connect, sqlite_url
 from services.schemas import Clock, FeedStep, FleetTelemetry
 from simulator.physics import feeders, scenario
@@ -452,6 +453,10 @@ def test_a_client_without_a_certificate_of_the_deployment_cannot_open_a_session(
         zenoh.open(
             tls_client_config(config.router_port, ca=ca, certificate=own / "dso_feed.pem", key=own / "dso_feed.key")
         ).close()  # the deployment's own certificate is let in
+        # After refused handshakes the router still exits within its deadline of SIGTERM (zenoh's close has hung
+        # there on a loaded machine: then it is the deadline that ends it, with its own status).
+        took_s = stack.stop("router")
+    assert took_s <= SHUTDOWN_DEADLINE_S + 3 and stack.exit_status["router"] in (0, EXIT_FORCED)
 
 
 def impostor_router(port, folder, identity):
