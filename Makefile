@@ -36,7 +36,7 @@ system-packages:
 # per core of the development machine (each stack test starts its own router and services on free ports).
 test: system-packages lint
 	$(BIN)/coverage erase
-	$(BIN)/coverage run -m pytest -n 2 --durations=25
+	$(BIN)/coverage run -m pytest -n 2 --dist loadgroup --durations=25
 	$(BIN)/coverage combine --quiet
 	@$(BIN)/coverage report > .coverage-report.txt
 	@echo "coverage $$($(BIN)/coverage report --format=total)% (floor $(COVERAGE_FLOOR)%); per file: .coverage-report.txt"

@@ -766,13 +766,25 @@ OCPP_RESOLUTION_KW = 1e-4
 """OCPP charging limits carry one decimal in W: 0.1 W."""
 
 
-def test_online_through_ocpp_equals_offline_within_its_resolution(tmp_path, replay):
-    path, day = replay
+@pytest.fixture(scope="module")
+def ocpp_day(tmp_path_factory, replay):
+    """The replay's day through OCPP, unpaced, run once for the tests that read it (they share an xdist group,
+    so one worker runs it): (its output folder, the simulator's summary, /status and /sessions at its end)."""
+    path, _ = replay
+    tmp_path = tmp_path_factory.mktemp("ocpp_day")
     with LocalStack(stack_config(tmp_path, path, chargers_via="ocpp", csms_port=free_port())) as stack:
         stack.start_all()
         summary = stack.wait_simulator(timeout_s=240)
         status = stack.get_json("/status")
-    online = np.load(tmp_path / "stack" / "power_kw.npy")
+        sessions = stack.get_json("/sessions")["sessions"]
+    return tmp_path / "stack", summary, status, sessions
+
+
+@pytest.mark.xdist_group("ocpp_day")
+def test_online_through_ocpp_equals_offline_within_its_resolution(replay, ocpp_day):
+    _, day = replay
+    out, summary, status, _ = ocpp_day
+    online = np.load(out / "power_kw.npy")
     # Against the offline day with every command rounded to 0.1 W as OCPP carries it: the same powers and metrics
     # (the SoC in % round trip leaves 1e-15 in the energies).
     power, metrics, _ = offline(day, watts_to_one_decimal=True)
@@ -786,7 +798,7 @@ def test_online_through_ocpp_equals_offline_within_its_resolution(tmp_path, repl
         assert summary["days"][0][key] == pytest.approx(value, rel=1e-5, abs=1e-5), key
     assert summary["missed_setpoints"] == 0 and summary["rejected"] == {}
     assert status["decisions"] == {"normal": day.n_steps}
-    csms_log = (tmp_path / "stack" / "csms.log").read_text()
+    csms_log = (out / "csms.log").read_text()
     assert "CSMS listening at wss://127.0.0.1:" in csms_log and "WARNING" not in csms_log
 
 
@@ -1183,7 +1195,8 @@ def current_step(stack):
 
 
 @pytest.mark.slow
-def test_kill_9_of_each_service_in_turn_loses_no_transaction_and_no_energy(tmp_path, replay):
+@pytest.mark.xdist_group("ocpp_day")
+def test_kill_9_of_each_service_in_turn_loses_no_transaction_and_no_energy(tmp_path, replay, ocpp_day):
     """Fault injection over a paced OCPP day under the supervisor: kill -9 of the router, the DSO feed, the agent,
     the CSMS and the simulator, one after another at random steps; the day completes (the simulator resumes it
     from its snapshot), at most 3 steps per kill go without fresh setpoints, the day's metrics are those of a
@@ -1195,10 +1208,7 @@ def test_kill_9_of_each_service_in_turn_loses_no_transaction_and_no_energy(tmp_p
     from stack.local import RestartPolicy
 
     path, day = replay
-    with LocalStack(stack_config(tmp_path / "clean", path, chargers_via="ocpp", csms_port=free_port())) as stack:
-        stack.start_all()
-        stack.wait_simulator(timeout_s=240)
-        clean = {(s["charge_point_id"], s["started_at"]) for s in stack.get_json("/sessions")["sessions"]}
+    clean = {(s["charge_point_id"], s["started_at"]) for s in ocpp_day[3]}  # the same day without faults
     victims = ("router", "dso_feed", "cpo_agent", "csms", "simulator")
     chosen = random.Random(21).sample(range(4, day.n_steps - 4), len(victims))
     at = dict(zip(victims, sorted(chosen), strict=True))
