@@ -38,9 +38,11 @@ def require_free_port(host: str, port: int, *, setting: str) -> None:
             ) from None
 
 
-SHUTDOWN_DEADLINE_S = 5.0
+SHUTDOWN_DEADLINE_S = 8.0
 """How long a service may take to close after SIGINT or SIGTERM before it exits regardless: nothing its peers did
-may hold it (a zenoh router's close after refused TLS handshakes, a half-open websocket, a peer that vanished);
+may hold it (a zenoh router's close after refused TLS handshakes, a half-open websocket, a peer that vanished).
+Longer than the system of record's own close (`services.records.store`: at most 5 s to write what is queued), so
+no fact is cut off while it is being written; shorter than the 10 s a container runtime grants before SIGKILL.
 `stack.local.LocalStack.stop` waits twice as long before it kills."""
 EXIT_FORCED = 3
 """Exit status of a service that did not close within `SHUTDOWN_DEADLINE_S` (it logged which deadline passed)."""
