@@ -617,6 +617,7 @@ def test_a_flood_on_one_key_leaves_the_others_on_time_and_is_counted(tmp_path, r
         thread.join(timeout=5)
         summary = stack.wait_simulator(timeout_s=120)
         status = stack.get_json("/status")
+        assert_stops_within_the_deadline(stack)  # after the flood
     latency_ms = np.array([(answered[t] - published[t]) / 1e6 for t in range(day.n_steps) if t in published])
     assert status["decisions"] == {"normal": day.n_steps} and summary["missed_setpoints"] == 0
     assert np.percentile(latency_ms, 99) <= FLOOD_BOUND_MS, np.percentile(latency_ms, 99)
@@ -955,10 +956,22 @@ def day_with_external_port_7(tmp_path, path, hardware_class, **options):
         stack.start_all(before_simulator=hardware.start)
         summary = stack.wait_simulator(timeout_s=240)
         status = stack.get_json("/status")
-        hardware.stop()
         for service in ("csms", "cpo_agent", "dso_feed"):
             stack.check_running(service)  # still up after the whole day
+        assert_stops_within_the_deadline(stack)  # the CSMS with the external station still connected
+        hardware.stop()
     return config, card, hardware, summary, status
+
+
+def assert_stops_within_the_deadline(stack):
+    """SIGTERM to every service (`LocalStack.stop_all`): each exits within its exit deadline, whatever the day's
+    hostile input left open (a forced exit, `EXIT_FORCED`, still counts as bounded, and is named)."""
+    times = stack.stop_all()
+    late = {name: took for name, took in times.items() if took > SHUTDOWN_DEADLINE_S + 2}
+    assert not late, (late, stack.exit_status)
+    forced = [name for name, status in stack.exit_status.items() if status == EXIT_FORCED]
+    if forced:
+        print(f"forced past the exit deadline: {forced}")
 
 
 def test_an_external_charge_point_on_a_reserved_port_is_steered_and_its_power_reaches_the_grid(tmp_path, replay):
