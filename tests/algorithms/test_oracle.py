@@ -81,12 +81,14 @@ def test_discharge_supports_voltage_and_replay_respects_every_bound(tiny):
 
 @pytest.mark.slow
 def test_the_reward_exact_oracle_is_above_every_policy_and_its_lp_predicts_the_replay():
-    """On held-out 34-bus days the oracle maximises the scored reward itself, so no policy may beat it."""
+    """On held-out 34-bus days the oracle maximises the scored reward itself, so no policy may beat it. Days of
+    150 steps, half the default: each LP then solves in about 7 s instead of 15 (one a quiet day, one of voltage
+    stress: oracle -169 and -3 232 against PI-TD3's -189 and -9 769 here); docs/results.md has the full days."""
     from cpo_agent.algorithms.evaluation import evaluate_policy
     from cpo_agent.algorithms.registry import load_policy
 
     feeder = feeders.load("34bus")
-    days = scenario.generate_many(feeder, count=2, seed=1, n_chargers=150)
+    days = scenario.generate_many(feeder, count=2, seed=1, n_chargers=150, n_steps=150)
     results = {
         name: evaluate_policy(load_policy(name, feeder=feeder, n_chargers=150), feeder, days).scenarios
         for name in ("oracle", "pi_td3", "td3", "cafap", "no_charging")
