@@ -769,22 +769,34 @@ OCPP_RESOLUTION_KW = 1e-4
 
 @pytest.fixture(scope="module")
 def ocpp_day(tmp_path_factory, replay):
-    """The replay's day through OCPP, unpaced, run once for the tests that read it (they share an xdist group,
-    so one worker runs it): (its output folder, the simulator's summary, /status and /sessions at its end)."""
+    """The replay's day through OCPP, unpaced, records in SQLite, run once for the tests that read it (they share
+    an xdist group, so one worker runs it): (its output folder, the simulator's summary, /status, /sessions and
+    /decisions at its end)."""
     path, _ = replay
     tmp_path = tmp_path_factory.mktemp("ocpp_day")
     with LocalStack(stack_config(tmp_path, path, chargers_via="ocpp", csms_port=free_port())) as stack:
         stack.start_all()
         summary = stack.wait_simulator(timeout_s=240)
         status = stack.get_json("/status")
-        sessions = stack.get_json("/sessions")["sessions"]
-    return tmp_path / "stack", summary, status, sessions
+        sessions, decisions = recorded_at_the_end(stack)
+    return tmp_path / "stack", summary, status, sessions, decisions
+
+
+def recorded_at_the_end(stack):
+    """(/sessions, /decisions) once the day's last decision has its measured voltages (they reach the records
+    last)."""
+    sessions = stack.get_json("/sessions")["sessions"]
+    deadline = time.monotonic() + 10
+    while (decisions := stack.get_json("/decisions")["decisions"])[-1]["vm_min_pu_measured"] is None:
+        assert time.monotonic() < deadline, "the last decision's measured voltages were never recorded"
+        time.sleep(0.2)
+    return sessions, decisions
 
 
 @pytest.mark.xdist_group("ocpp_day")
 def test_online_through_ocpp_equals_offline_within_its_resolution(replay, ocpp_day):
     _, day = replay
-    out, summary, status, _ = ocpp_day
+    out, summary, status, _, _ = ocpp_day
     online = np.load(out / "power_kw.npy")
     # Against the offline day with every command rounded to 0.1 W as OCPP carries it: the same powers and metrics
     # (the SoC in % round trip leaves 1e-15 in the energies).
@@ -1143,37 +1155,37 @@ def assert_records_match_the_simulator(sessions, summary):
 
 
 @pytest.mark.slow
-def test_sqlite_and_postgresql_record_the_same_day_identically(tmp_path, replay):
-    """The same OCPP day on the embedded SQLite file and on a real PostgreSQL server (a throwaway cluster, started
-    as a non-root user): the same /sessions (transaction ids are the stations' own random UUIDs, so compared by
-    charge point and start) and the same /decisions, each session's energy the stations' own."""
+@pytest.mark.xdist_group("ocpp_day")
+def test_sqlite_and_postgresql_record_the_same_day_identically(tmp_path, replay, ocpp_day):
+    """The same OCPP day on the embedded SQLite file (the shared `ocpp_day`) and on a real PostgreSQL server (a
+    throwaway cluster, started as a non-root user): the same /sessions (transaction ids are the stations' own
+    random UUIDs, so compared by charge point and start) and the same /decisions, each session's energy the
+    stations' own."""
     from benchmarks.postgres import throwaway_server
 
     path, _ = replay
-    found = {}
+    sqlite_out, sqlite_summary, _, sqlite_sessions, sqlite_decisions = ocpp_day
+    days = {"sqlite": (sqlite_summary, sqlite_sessions, sqlite_decisions)}
     with throwaway_server() as url:
-        for name, database_url in (("sqlite", None), ("postgresql", url)):
-            config = stack_config(tmp_path / name, path, chargers_via="ocpp", csms_port=free_port(),
-                                  database_url=database_url)  # fmt: skip
-            with LocalStack(config) as stack:
-                stack.start_all()
-                summary = stack.wait_simulator(timeout_s=240)
-                sessions = stack.get_json("/sessions")["sessions"]
-                deadline = time.monotonic() + 10  # the last step's measured voltages reach the records last
-                while (decisions := stack.get_json("/decisions")["decisions"])[-1]["vm_min_pu_measured"] is None:
-                    assert time.monotonic() < deadline, "the last decision's measured voltages were never recorded"
-                    time.sleep(0.2)
-            assert_records_match_the_simulator(sessions, summary)
-            assert all(d["vm_min_pu_predicted"] is not None for d in decisions)  # the shield's own power flow
-            keyed = {(s["charge_point_id"], s["started_at"]): {k: v for k, v in s.items() if k != "transaction_id"}
-                     for s in sessions}  # fmt: skip
-            same = [{k: v for k, v in d.items() if k not in ("epoch", "decision_ms")} for d in decisions]
-            found[name] = keyed, same
-    assert (tmp_path / "sqlite" / "stack" / "records.sqlite").is_file()
+        config = stack_config(tmp_path / "postgresql", path, chargers_via="ocpp", csms_port=free_port(),
+                              database_url=url)  # fmt: skip
+        with LocalStack(config) as stack:
+            stack.start_all()
+            summary = stack.wait_simulator(timeout_s=240)
+            days["postgresql"] = (summary, *recorded_at_the_end(stack))
+    found = {}
+    for name, (summary, sessions, decisions) in days.items():
+        assert_records_match_the_simulator(sessions, summary)
+        assert all(d["vm_min_pu_predicted"] is not None for d in decisions)  # the shield's own power flow
+        keyed = {(s["charge_point_id"], s["started_at"]): {k: v for k, v in s.items() if k != "transaction_id"}
+                 for s in sessions}  # fmt: skip
+        same = [{k: v for k, v in d.items() if k not in ("epoch", "decision_ms")} for d in decisions]
+        found[name] = keyed, same
+    assert (sqlite_out / "records.sqlite").is_file()
     assert not (tmp_path / "postgresql" / "stack" / "records.sqlite").exists()
-    (sqlite_sessions, sqlite_decisions), (pg_sessions, pg_decisions) = found["sqlite"], found["postgresql"]
-    assert sqlite_sessions == pg_sessions and len(sqlite_sessions) > 0
-    assert sqlite_decisions == pg_decisions and len(sqlite_decisions) == replay[1].n_steps
+    (sqlite_keyed, sqlite_same), (pg_keyed, pg_same) = found["sqlite"], found["postgresql"]
+    assert sqlite_keyed == pg_keyed and len(sqlite_keyed) > 0
+    assert sqlite_same == pg_same and len(sqlite_same) == replay[1].n_steps
 
 
 def test_a_records_database_that_cannot_be_reached_degrades_loudly_and_the_day_goes_on(tmp_path, replay):
