@@ -35,11 +35,10 @@ system-packages:
 # Every test (unit and process-level stack tests) under coverage, then the floor; three pytest-xdist workers on
 # the development machine's two cores: a stack test spends most of its time waiting on a paced day or a restart,
 # so a third worker fills the idle core time (each stack test starts its own router and services on free ports;
-# the whole suite also passes on one core, `taskset -c 0`). loadgroup: tests that share one expensive fixture
-# (xdist_group) run on one worker.
+# the whole suite also passes on one core, `taskset -c 0`).
 test: system-packages lint
 	$(BIN)/coverage erase
-	$(BIN)/coverage run -m pytest -n 3 --dist loadgroup --durations=30
+	$(BIN)/coverage run -m pytest -n 3 --durations=30
 	$(BIN)/coverage combine --quiet
 	@$(BIN)/coverage report > .coverage-report.txt
 	@echo "coverage $$($(BIN)/coverage report --format=total)% (floor $(COVERAGE_FLOOR)%); per file: .coverage-report.txt"

@@ -26,6 +26,8 @@ from .limits import LoginThrottle
 log = logging.getLogger("csms")
 
 REFUSAL_STATUS = {"wrong_path": HTTPStatus.NOT_FOUND}
+CLOSE_TIMEOUT_S = 2.0
+"""How long the CSMS waits for a station's closing handshake at shutdown [s] (websockets' default is 10)."""
 """Only a path outside /ocpp/ gets 404; every refusal of a charge point's login is the same 401."""
 TLS12_CIPHERS = "ECDHE+AESGCM:ECDHE+CHACHA20"
 """TLS 1.2 suites offered: forward secrecy and AEAD only (no CBC); TLS 1.3's suites are all AEAD."""
@@ -126,4 +128,7 @@ async def start_server(
         max_size=max_frame_bytes,
         compression=None,  # OCPP frames are a few hundred bytes: per-message deflate costs more than it saves
         ping_interval=None,  # OCPP has its own Heartbeat; the simulated clock may pause the charge points
+        # A station that vanished (a half-open TCP link) answers no closing handshake: two seconds, not the
+        # library's ten, so that the CSMS's close, its records' flush included, fits its exit deadline.
+        close_timeout=CLOSE_TIMEOUT_S,
     )

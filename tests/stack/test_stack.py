@@ -24,6 +24,7 @@ from simulator.physics import feeders, scenario
 from simulator.physics.env import ChargingEnv
 from simulator.physics.scenario_source import ScenarioSource
 from stack.local import LocalStack, StackConfig, StackError
+from tests.once import run_once
 
 CHARGERS = 150
 pytestmark = pytest.mark.stack
@@ -31,11 +32,15 @@ pytestmark = pytest.mark.stack
 KEYS = Keys("34bus", "site1")
 
 
+def morning():
+    """A 40-step morning with arrivals (the same on every call)."""
+    return scenario.generate(feeders.load("34bus"), seed=17, n_chargers=CHARGERS, n_steps=40, start="2020-08-03 05:00")
+
+
 @pytest.fixture(scope="module")
 def replay(tmp_path_factory):
     """A frozen 40-step morning with arrivals, saved the way an operator would replay one."""
-    feeder = feeders.load("34bus")
-    day = scenario.generate(feeder, seed=17, n_chargers=CHARGERS, n_steps=40, start="2020-08-03 05:00")
+    day = morning()
     path = tmp_path_factory.mktemp("replay") / "day.npz"
     scenario.save_scenarios(path, [day])
     return path, day
@@ -767,19 +772,24 @@ OCPP_RESOLUTION_KW = 1e-4
 """OCPP charging limits carry one decimal in W: 0.1 W."""
 
 
-@pytest.fixture(scope="module")
-def ocpp_day(tmp_path_factory, replay):
-    """The replay's day through OCPP, unpaced, records in SQLite, run once for the tests that read it (they share
-    an xdist group, so one worker runs it): (its output folder, the simulator's summary, /status, /sessions and
-    /decisions at its end)."""
-    path, _ = replay
-    tmp_path = tmp_path_factory.mktemp("ocpp_day")
-    with LocalStack(stack_config(tmp_path, path, chargers_via="ocpp", csms_port=free_port())) as stack:
-        stack.start_all()
-        summary = stack.wait_simulator(timeout_s=240)
-        status = stack.get_json("/status")
-        sessions, decisions = recorded_at_the_end(stack)
-    return tmp_path / "stack", summary, status, sessions, decisions
+@pytest.fixture(scope="session")
+def ocpp_day(tmp_path_factory):
+    """The replay's day through OCPP, unpaced, records in SQLite, run once per test run for the tests that read
+    it (`tests.once`): (its output folder, the simulator's summary, /status, /sessions and /decisions at its
+    end)."""
+
+    def run(folder):
+        path = folder / "day.npz"
+        scenario.save_scenarios(path, [morning()])
+        with LocalStack(stack_config(folder, path, chargers_via="ocpp", csms_port=free_port())) as stack:
+            stack.start_all()
+            summary = stack.wait_simulator(timeout_s=240)
+            status = stack.get_json("/status")
+            sessions, decisions = recorded_at_the_end(stack)
+        return summary, status, sessions, decisions
+
+    folder, (summary, status, sessions, decisions) = run_once(tmp_path_factory, "ocpp_day", run)
+    return folder / "stack", summary, status, sessions, decisions
 
 
 def recorded_at_the_end(stack):
@@ -793,7 +803,6 @@ def recorded_at_the_end(stack):
     return sessions, decisions
 
 
-@pytest.mark.xdist_group("ocpp_day")
 def test_online_through_ocpp_equals_offline_within_its_resolution(replay, ocpp_day):
     _, day = replay
     out, summary, status, _, _ = ocpp_day
@@ -945,15 +954,28 @@ class ExternalChargePoint:
         )
         await self.cp.call(event)
 
+    async def _close(self):
+        import asyncio
+
+        await self.ws.close()
+        await asyncio.gather(self.task, *self.reports, return_exceptions=True)
+
     def stop(self):
         import asyncio
 
-        async def close():
-            await self.ws.close()
-            await asyncio.gather(self.task, *self.reports, return_exceptions=True)
-
-        asyncio.run_coroutine_threadsafe(close(), self.loop).result(10)
+        asyncio.run_coroutine_threadsafe(self._close(), self.loop).result(10)
         self.loop.call_soon_threadsafe(self.loop.stop)
+
+    def vanish(self):
+        """The station drops off the network without a word: its loop stops and its TCP link stays open, so
+        nothing answers the CSMS's closing handshake (a half-open peer, as a station whose uplink died)."""
+        self.loop.call_soon_threadsafe(self.loop.stop)
+        self.thread.join(timeout=5)
+
+    def clean_up_after_vanishing(self):
+        """Close what `vanish` left open, once the CSMS is gone (its side of the link is already closed)."""
+        self.loop.run_until_complete(self._close())
+        self.loop.close()
 
 
 def day_with_external_port_7(tmp_path, path, hardware_class, **options):
@@ -970,8 +992,10 @@ def day_with_external_port_7(tmp_path, path, hardware_class, **options):
         status = stack.get_json("/status")
         for service in ("csms", "cpo_agent", "dso_feed"):
             stack.check_running(service)  # still up after the whole day
-        assert_stops_within_the_deadline(stack)  # the CSMS with the external station still connected
-        hardware.stop()
+        hardware.vanish()
+        assert_stops_within_the_deadline(stack)  # the CSMS with a station that answers nothing any more
+        assert stack.exit_status["csms"] == 0, "the CSMS's own close did not fit its exit deadline"
+        hardware.clean_up_after_vanishing()
     return config, card, hardware, summary, status
 
 
@@ -1155,7 +1179,6 @@ def assert_records_match_the_simulator(sessions, summary):
 
 
 @pytest.mark.slow
-@pytest.mark.xdist_group("ocpp_day")
 def test_sqlite_and_postgresql_record_the_same_day_identically(tmp_path, replay, ocpp_day):
     """The same OCPP day on the embedded SQLite file (the shared `ocpp_day`) and on a real PostgreSQL server (a
     throwaway cluster, started as a non-root user): the same /sessions (transaction ids are the stations' own
@@ -1220,7 +1243,6 @@ def current_step(stack):
 
 
 @pytest.mark.slow
-@pytest.mark.xdist_group("ocpp_day")
 def test_kill_9_of_each_service_in_turn_loses_no_transaction_and_no_energy(tmp_path, replay, ocpp_day):
     """Fault injection over a paced OCPP day under the supervisor: kill -9 of the router, the DSO feed, the agent,
     the CSMS and the simulator, one after another at random steps; the day completes (the simulator resumes it
