@@ -336,7 +336,9 @@ def wait_status(stack, predicate, timeout_s=60.0):
 
 def test_faults_feed_agent_and_router_restarts(tmp_path):
     feeder = feeders.load("34bus")
-    day = scenario.generate(feeder, seed=23, n_chargers=CHARGERS, n_steps=200, start="2020-08-03 05:00")
+    # 100 steps: the last check below passes at about step 25 here (an outage slows the steps to the simulator's
+    # setpoint timeout), so a machine four times slower still finishes every check within the day.
+    day = scenario.generate(feeder, seed=23, n_chargers=CHARGERS, n_steps=100, start="2020-08-03 05:00")
     path = tmp_path / "day.npz"
     scenario.save_scenarios(path, [day])
     extra = {"simulator": {"setpoint_timeout_s": 1.0}, "cpo_agent": {"max_feed_age_steps": 3}}
