@@ -348,6 +348,24 @@ def test_shipped_checkpoints_load_and_act_as_before_the_format_change(name):
     )
 
 
+@pytest.mark.parametrize("name", sorted(json.loads(SHIPPED_ACTIONS.read_text())))
+def test_another_summation_order_stays_within_the_rounding_tolerance(name):
+    """What another CPU does: the widest dot products (the grid context's first layer, its inputs and weight
+    columns permuted alike: the same sum in another order) in float32 stay within the tolerance (measured: at most
+    0.13 of it over five orders of each file)."""
+    policy, observation, _ = shipped_case(name)
+    exact, deviation = rounding.actor_deviation(policy.actor, observation)
+    for seed in range(5):
+        actor = copy.deepcopy(policy.actor)
+        order = torch.randperm(actor.context[0].in_features, generator=torch.Generator().manual_seed(seed))
+        with torch.no_grad():
+            actor.context[0].weight.copy_(actor.context[0].weight[:, order])
+            context, ports = actor.layout.split(observation.float())
+            features = actor.context(context[:, order])[:, None, :] + actor.port(ports)
+            actions = torch.tanh(actor.head(features).squeeze(2)).double()
+        assert ((actions - exact).abs() <= rounding.SIGMAS * deviation).all(), seed
+
+
 @pytest.mark.parametrize(
     "broken, at_least",
     [("last layer re-initialised", 1e4), ("weights stored as float16", 5), ("first layer 1 % larger", 10)],
