@@ -24,7 +24,7 @@ from simulator.physics import feeders, scenario
 from simulator.physics.env import ChargingEnv
 from simulator.physics.scenario_source import ScenarioSource
 from stack.local import LocalStack, StackConfig, StackError
-from tests.once import run_once
+from tests.stack.once import run_once
 
 CHARGERS = 150
 pytestmark = pytest.mark.stack
@@ -777,7 +777,7 @@ OCPP_RESOLUTION_KW = 1e-4
 @pytest.fixture(scope="session")
 def ocpp_day(tmp_path_factory):
     """The replay's day through OCPP, unpaced, records in SQLite, run once per test run for the tests that read
-    it (`tests.once`): (its output folder, the simulator's summary, /status, /sessions and /decisions at its
+    it (`tests.stack.once`): (its output folder, the simulator's summary, /status, /sessions and /decisions at its
     end)."""
 
     def run(folder):
