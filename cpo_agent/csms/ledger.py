@@ -100,7 +100,7 @@ class Ledger:
         right after answering must not have lost what the station now takes as delivered). Skipped while the
         database is away: the facts stay queued, the answer is not held up."""
         writer = self.writer
-        if writer is None or not writer.healthy:
+        if writer is None or not writer.reachable:
             return
         seq = writer.last_seq
         if not await asyncio.to_thread(writer.wait_for, seq, timeout_s):

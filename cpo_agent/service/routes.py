@@ -172,8 +172,10 @@ def build_app(
         reasons = []
         if any(c.gate.charger_link is False for c in fleet.controllers.values()):
             reasons.append("chargers_unreachable")
-        if writer is not None and not writer.healthy:
+        if writer is not None and not writer.reachable:
             reasons.append("records_unavailable")
+        elif writer is not None and not writer.healthy:
+            reasons.append("records_writer_errors")  # the database answers; a write broke in the last minute
         return Health(status="degraded" if reasons else "ok", reasons=reasons)
 
     @router.get("/status", responses=not_here)

@@ -11,7 +11,8 @@ from .store import RecordWriter
 
 
 class RecordsCollector:
-    """Facts written, lost and queued, failed batches, and whether the database answers, of one writer."""
+    """Facts written, lost, refused and queued, failed batches, unexpected errors, and whether the writer is
+    healthy, of one writer."""
 
     def __init__(self, writer: RecordWriter) -> None:
         self.writer = writer
@@ -31,6 +32,17 @@ class RecordsCollector:
         errors = CounterMetricFamily("v2g_records_write_errors", "Record batches that failed (each retried).")
         errors.add_metric([], counts.write_errors)
         yield errors
+        invalid = CounterMetricFamily(
+            "v2g_records_invalid", "Facts refused as such (at submit or by the database) and dropped.", labels=["table"]
+        )
+        for table, n in sorted(counts.invalid_by_table.items()):
+            invalid.add_metric([table], n)
+        yield invalid
+        unexpected = CounterMetricFamily(
+            "v2g_records_unexpected_errors", "Writer errors that were neither an outage nor a refused fact."
+        )
+        unexpected.add_metric([], counts.unexpected_errors)
+        yield unexpected
         queued = GaugeMetricFamily("v2g_records_queued", "Facts waiting to be written.")
         queued.add_metric([], writer.queued)
         yield queued

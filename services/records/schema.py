@@ -11,6 +11,11 @@ a test checks that the migrated database matches these definitions.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+from datetime import datetime
+from numbers import Real
+from typing import Any
+
 from sqlalchemy import (
     Boolean,
     Column,
@@ -26,7 +31,9 @@ from sqlalchemy import (
 metadata = MetaData()
 
 ID = String(64)
-"""OCPP identifiers (charge point id, transaction id, idToken) are at most 36 to 64 characters."""
+"""OCPP identifiers (charge point id, transaction id) are at most 36 to 48 characters."""
+ID_TOKEN = String(255)
+"""An idToken: at most 255 characters in OCPP 2.1 (36 in 2.0.1, 20 in 1.6); migration 0003."""
 
 
 def stamp(name: str, *, nullable: bool = True) -> Column[object]:
@@ -49,7 +56,7 @@ transactions = Table(
     Column("transaction_id", ID, primary_key=True),
     Column("charge_point_id", ID, nullable=False, index=True),
     Column("evse_id", Integer, nullable=False),
-    Column("id_token", ID, nullable=True),
+    Column("id_token", ID_TOKEN, nullable=True),
     Column("authorized", Boolean, nullable=False),
     Column("bidirectional", Boolean, nullable=False),
     stamp("started_at", nullable=False),
@@ -150,5 +157,50 @@ UPSERT = frozenset({"charge_points", "transactions", "decisions", "feed_steps"})
 """Tables whose rows a later fact updates (by primary key: the columns it gives, the others kept)."""
 ONCE = {"transaction_events": ("transaction_id", "seq_no"), "meter_values": ("transaction_id", "measured_at")}
 """Tables whose rows are written once: a fact again (a late or repeated OCPP message) is ignored, by these keys."""
+UPDATE_PREFIX = "update:"
+"""A fact for table ``UPDATE_PREFIX + name`` changes columns of a row that exists (`RecordWriter.update`)."""
 
-__all__ = ["ONCE", "TABLES", "UPSERT", "metadata"]
+
+def fact_problems(table: str, row: Mapping[str, Any]) -> list[str]:
+    """Every reason the database would refuse ``row`` for ``table`` (or its driver fail on it), named by column and
+    never with the value (an idToken is personal data): an unknown column, a missing primary key, text that is not
+    text, not encodable as UTF-8 (a lone surrogate), holds NUL (PostgreSQL refuses it) or is longer than its
+    column, a time that is not a time, a number that is not a number. An update names a subset of columns; an
+    insert may too (the database then checks its NOT NULL columns, `RecordWriter` drops the fact alone)."""
+    name = table.removeprefix(UPDATE_PREFIX)
+    if name not in TABLES:
+        return [f"no table {name!r}"]
+    columns = TABLES[name].c
+    problems = [f"unknown column {key!r}" for key in row if key not in columns]
+    for column in TABLES[name].primary_key.columns:
+        if column.name not in row and column.autoincrement is not True:
+            problems.append(f"{column.name}: missing (primary key)")
+    for key, value in row.items():
+        if key not in columns or value is None:
+            continue
+        kind = columns[key].type
+        if isinstance(kind, String):
+            if not isinstance(value, str):
+                problems.append(f"{key}: {type(value).__name__}, not text")
+            elif "\x00" in value:
+                problems.append(f"{key}: holds NUL")
+            elif not _utf8(value):
+                problems.append(f"{key}: not encodable as UTF-8")
+            elif kind.length is not None and len(value) > kind.length:
+                problems.append(f"{key}: {len(value)} characters, more than {kind.length}")
+        elif isinstance(kind, DateTime) and not isinstance(value, datetime):
+            problems.append(f"{key}: {type(value).__name__}, not a time")
+        elif isinstance(kind, Double | Integer) and (isinstance(value, str | bytes) or not isinstance(value, Real)):
+            problems.append(f"{key}: {type(value).__name__}, not a number")
+    return problems
+
+
+def _utf8(text: str) -> bool:
+    try:
+        text.encode("utf-8")
+    except UnicodeEncodeError:
+        return False
+    return True
+
+
+__all__ = ["ONCE", "TABLES", "UPDATE_PREFIX", "UPSERT", "fact_problems", "metadata"]

@@ -25,11 +25,13 @@ from alembic.script import ScriptDirectory
 from sqlalchemy import ColumnElement, Engine, and_, create_engine, event, or_, select, true
 from sqlalchemy import update as sql_update
 from sqlalchemy.dialects import postgresql, sqlite
-from sqlalchemy.exc import DataError, IntegrityError, SQLAlchemyError
+from sqlalchemy.exc import DataError, DBAPIError, IntegrityError, InterfaceError, OperationalError, SQLAlchemyError
 
-from .schema import ONCE, TABLES, UPSERT
+from .schema import ONCE, TABLES, UPDATE_PREFIX, UPSERT, fact_problems
 
 log = logging.getLogger("records")
+UNEXPECTED_HOLD_S = 60.0
+"""How long an unexpected writer error keeps `RecordWriter.healthy` false [s]."""
 
 MIGRATIONS = Path(__file__).parent / "migrations"
 MAX_QUEUED_FACTS = 200_000
@@ -132,7 +134,6 @@ Fact = tuple[str, dict[str, Any]]
 """(table name, row): a row for an upsert table may give only some columns beyond its key, as long as they hold
 every column that cannot be empty (the database checks that before it sees the key exists); the table named
 ``UPDATE_PREFIX + name`` changes columns of a row that exists (`RecordWriter.update`)."""
-UPDATE_PREFIX = "update:"
 
 
 @dataclass
@@ -147,8 +148,12 @@ class WriterCounts:
     """Batches that failed (each retried)."""
     batches: int = 0
     invalid: int = 0
-    """Facts the database refused as such (a constraint, a value): dropped, counted and logged, so that one bad
-    fact never holds up the others."""
+    """Facts refused as such, at `RecordWriter.submit` (`schema.fact_problems`) or by the database (a constraint,
+    a value): dropped, counted and logged without their values, so that one bad fact never holds up the others."""
+    invalid_by_table: dict[str, int] = field(default_factory=dict)
+    unexpected_errors: int = 0
+    """Errors of the writer that were neither the database away nor a fact it refused (a driver that raised on a
+    value): counted, logged, the facts that raised dropped alone, and the writer goes on."""
     by_table: dict[str, int] = field(default_factory=dict)
 
 
@@ -178,6 +183,7 @@ class RecordWriter:
         self._lock = threading.Lock()
         self._wake = threading.Event()
         self._stop = threading.Event()
+        self._unexpected_at = -float("inf")
         self._thread = threading.Thread(target=self._run, name=f"records-{service}", daemon=True)
         self._thread.start()
 
@@ -188,6 +194,10 @@ class RecordWriter:
         (`wait_for`)."""
         if table.removeprefix(UPDATE_PREFIX) not in TABLES:
             raise KeyError(f"no records table {table!r}")
+        problems = fact_problems(table, row)
+        if problems:
+            self._refuse(table, "; ".join(problems))
+            return self._seq
         # Every time in UTC: SQLite keeps a time's digits, not its offset.
         fact = {k: (v.astimezone(UTC) if isinstance(v, datetime) and v.tzinfo else v) for k, v in row.items()}
         with self._lock:
@@ -234,9 +244,16 @@ class RecordWriter:
             return len(self._queue)
 
     @property
-    def healthy(self) -> bool:
-        """The last write succeeded (or none was tried)."""
+    def reachable(self) -> bool:
+        """The database answered the last write (or none was tried): what is queued can be waited for."""
         return self.error is None
+
+    @property
+    def healthy(self) -> bool:
+        """The last write succeeded (or none was tried), and no unexpected error broke a write in the last
+        `UNEXPECTED_HOLD_S` (so /health and v2g_records_healthy show it to a scrape, not only for one batch)."""
+        recent = time.monotonic() - self._unexpected_at < UNEXPECTED_HOLD_S
+        return self.error is None and not recent
 
     def wait_written(self, timeout_s: float = 10.0) -> bool:
         """Block until everything submitted so far is written (tests, shutdown); False on timeout."""
@@ -247,11 +264,12 @@ class RecordWriter:
         wait on a server that is not there), then stop; what could not be written is counted lost. Once only."""
         if self._stop.is_set():
             return
-        if self.healthy:
+        reachable = self.reachable  # what is queued can still be written
+        if reachable:
             self.wait_written(timeout_s)
         self._stop.set()
         self._wake.set()
-        self._thread.join(timeout=timeout_s if self.healthy else 0.5)
+        self._thread.join(timeout=timeout_s if reachable else 0.5)
         left = self.queued
         if left:
             self.counts.lost += left
@@ -260,14 +278,27 @@ class RecordWriter:
 
     # -- the writer thread ----------------------------------------------------------------------------------------
 
+    def _refuse(self, table: str, reason: str) -> None:
+        """Count and log one fact dropped as such (its table and why, never its values: personal data)."""
+        name = table.removeprefix(UPDATE_PREFIX)
+        self.counts.invalid += 1
+        self.counts.invalid_by_table[name] = self.counts.invalid_by_table.get(name, 0) + 1
+        log.error("records: a %s fact refused, dropped: %s", name, reason)
+
     def _write_each(self, batch: list[Fact]) -> None:
-        """A batch the database refused: fact by fact, the refused ones dropped and counted (``invalid``)."""
+        """A batch the database refused, or that broke the writer: fact by fact, the refused ones dropped and counted
+        (``invalid``); the database going away meanwhile is raised as for a batch."""
         for table, row in batch:
             try:
                 write_batch(self.engine, [(table, row)])
             except (IntegrityError, DataError) as error:
-                self.counts.invalid += 1
-                log.error("records: a %s fact refused (%s), dropped: %s", table, type(error).__name__, row)
+                self._refuse(table, type(error).__name__)
+            except (SQLAlchemyError, OSError) as error:
+                if _database_away(error):
+                    raise
+                self._refuse(table, f"{type(error).__name__} in the driver")
+            except Exception as error:  # a driver's own error on one value must not stop the writer
+                self._refuse(table, f"{type(error).__name__} in the driver")
 
     def _run(self) -> None:
         while not self._stop.is_set():
@@ -278,10 +309,19 @@ class RecordWriter:
             batch = [(table, row) for _, table, row in held]
             if not batch:
                 continue
+            refused_before = self.counts.invalid
             try:
                 try:
                     write_batch(self.engine, batch)
                 except (IntegrityError, DataError):
+                    self._write_each(batch)
+                except Exception as error:  # whatever broke it, the writer goes on
+                    if isinstance(error, SQLAlchemyError | OSError) and _database_away(error):
+                        raise
+                    self.counts.unexpected_errors += 1
+                    self._unexpected_at = time.monotonic()
+                    log.error("records writer: %s on a batch of %d facts; writing them one by one",
+                              type(error).__name__, len(batch))  # fmt: skip
                     self._write_each(batch)
             except (SQLAlchemyError, OSError) as error:
                 self.counts.write_errors += 1
@@ -296,7 +336,7 @@ class RecordWriter:
             if self.error is not None:
                 log.warning("records database back: %d queued facts written", len(batch))
             self.error = None
-            self.counts.written += len(batch)
+            self.counts.written += len(batch) - (self.counts.invalid - refused_before)
             self.counts.batches += 1
             for table, _ in batch:
                 name = table.removeprefix(UPDATE_PREFIX)
@@ -307,6 +347,13 @@ class RecordWriter:
             with self._written:
                 self._written_seq = held[-1][0]
                 self._written.notify_all()
+
+
+def _database_away(error: BaseException) -> bool:
+    """The database cannot be reached or written now (connection, lock, disk): retried, not dropped."""
+    return isinstance(error, OperationalError | InterfaceError | OSError) or (
+        isinstance(error, DBAPIError) and error.connection_invalidated
+    )
 
 
 def _merged(batch: Iterable[Fact]) -> dict[str, list[dict[str, Any]]]:

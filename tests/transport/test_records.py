@@ -66,7 +66,7 @@ def test_migrations_upgrade_an_empty_database_and_match_the_tables(url):
     engine = connect(url)
     assert current_revision(engine) is None
     migrate(engine)
-    assert current_revision(engine) == head_revision() == "0002"
+    assert current_revision(engine) == head_revision() == "0003"
     with engine.connect() as connection:
         differences = compare_metadata(MigrationContext.configure(connection), metadata)
     assert differences == []  # the migrations build exactly the tables services.records.schema declares
@@ -79,12 +79,21 @@ def test_migrations_upgrade_from_the_previous_revision_keeping_its_rows_and_down
     assert "decisions" not in inspect(engine).get_table_names()
     with engine.begin() as connection:
         connection.execute(metadata.tables["transactions"].insert(), [transaction("kept")])
-    migrate(engine)  # 0001 -> 0002
+    migrate(engine, "0002")  # 0001 -> 0002
     assert current_revision(engine) == "0002" and "decisions" in inspect(engine).get_table_names()
     assert [s["transaction_id"] for s in Records(engine).sessions()] == ["kept"]
     migrate(engine, "-1")
     assert current_revision(engine) == "0001" and "decisions" not in inspect(engine).get_table_names()
     assert [s["transaction_id"] for s in Records(engine).sessions()] == ["kept"]
+    migrate(engine)  # 0001 -> 0003: the idToken column widened (SQLite: its table rebuilt), the row kept
+    assert current_revision(engine) == "0003"
+    assert [s["transaction_id"] for s in Records(engine).sessions()] == ["kept"]
+    migrate(engine, "-1")
+    assert current_revision(engine) == "0002" and [s["transaction_id"] for s in Records(engine).sessions()] == ["kept"]
+    migrate(engine)
+    with engine.begin() as connection:  # what OCPP 2.1 allows, on both databases
+        connection.execute(metadata.tables["transactions"].insert(), [transaction("long", id_token="T" * 255)])
+    assert {s["transaction_id"]: s["id_token"] for s in Records(engine).sessions()}["long"] == "T" * 255
 
 
 # ---- writing ----------------------------------------------------------------------------------------------------
@@ -225,3 +234,79 @@ def test_a_full_sqlite_database_is_a_write_error_not_a_crash(tmp_path):
     assert "full" in (writer.error or "") and writer.queued == 2000
     writer.close(timeout_s=0.5)
     assert writer.counts.lost == 2000
+
+
+@pytest.mark.parametrize(
+    "bad, reason",
+    [
+        ({"id_token": "\ud800"}, "id_token: not encodable as UTF-8"),
+        ({"id_token": "A\x00B"}, "id_token: holds NUL"),
+        ({"id_token": "T" * 300}, "id_token: 300 characters, more than 255"),
+        ({"colour": "red"}, "unknown column 'colour'"),
+        ({"transaction_id": None}, ""),  # replaced below: the key left out
+        ({"energy_charged_kwh": "lots"}, "energy_charged_kwh: str, not a number"),
+        ({"started_at": "yesterday"}, "started_at: str, not a time"),
+    ],
+)
+def test_a_fact_the_database_would_refuse_is_dropped_alone_at_submit_counted_and_logged_without_its_values(
+    url, bad, reason, caplog
+):
+    """One bad idToken (a lone surrogate, a NUL, 300 characters), an unknown column, a missing key or a value of
+    the wrong kind: refused at `submit` with every reason named by column, never the value; the writer goes on,
+    healthy, and writes the next fact."""
+    from services.records.metrics import RecordsCollector
+
+    fact = transaction("bad") | bad
+    if "transaction_id" in bad:
+        del fact["transaction_id"]
+        reason = "transaction_id: missing (primary key)"
+    engine = connect(url)
+    migrate(engine)
+    writer = RecordWriter(engine, service="test", flush_interval_s=0.05)
+    with caplog.at_level("ERROR", logger="records"):
+        writer.submit("transactions", fact)
+    writer.submit("transactions", transaction("fine", id_token="\u00e9\u00e8-255-" + "x" * 200))
+    assert writer.wait_written(20)
+    assert [s["transaction_id"] for s in Records(connect(url)).sessions()] == ["fine"]
+    assert writer.counts.invalid == 1 and writer.counts.invalid_by_table == {"transactions": 1}
+    assert writer.healthy and writer.counts.unexpected_errors == 0
+    logged = caplog.text
+    assert reason in logged and "red" not in logged and "lots" not in logged and "TTTT" not in logged
+    metrics = {m.name: m for m in RecordsCollector(writer).collect()}
+    assert metrics["v2g_records_invalid"].samples[0].value == 1
+    writer.close()
+
+
+def test_an_unexpected_error_in_the_writer_is_counted_unhealthy_and_the_writer_goes_on(url, monkeypatch):
+    """Whatever a driver raises on a batch (not an outage, not a refused fact): counted, v2g_records_healthy 0 and
+    the writer's `healthy` false for `UNEXPECTED_HOLD_S`, the fact that raises dropped alone, the others written,
+    and later facts too."""
+    from services.records import store
+    from services.records.metrics import RecordsCollector
+
+    real = store.write_batch
+
+    def breaks_on_poison(engine, batch):
+        batch = list(batch)
+        if any(row.get("transaction_id") == "poison" for _, row in batch):
+            raise RuntimeError("a driver's own bug")
+        return real(engine, batch)
+
+    monkeypatch.setattr(store, "write_batch", breaks_on_poison)
+    engine = connect(url)
+    migrate(engine)
+    writer = RecordWriter(engine, service="test", flush_interval_s=0.05)
+    for tid in ("before", "poison", "after"):
+        writer.submit("transactions", transaction(tid))
+    assert writer.wait_written(20)
+    assert writer.counts.unexpected_errors == 1 and writer.counts.invalid == 1
+    assert not writer.healthy and writer.error is None  # the database is fine; the writer says what happened
+    metrics = {m.name: m for m in RecordsCollector(writer).collect()}
+    assert metrics["v2g_records_healthy"].samples[0].value == 0
+    assert metrics["v2g_records_unexpected_errors"].samples[0].value == 1
+    writer.submit("transactions", transaction("later"))
+    assert writer.wait_written(20)
+    assert sorted(s["transaction_id"] for s in Records(connect(url)).sessions()) == ["after", "before", "later"]
+    monkeypatch.setattr(store, "UNEXPECTED_HOLD_S", 0.0)
+    assert writer.healthy
+    writer.close()
