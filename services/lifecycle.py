@@ -102,13 +102,34 @@ class RedactSecrets(logging.Filter):
         return True
 
 
+CONTROL = re.compile(r"[\x00-\x08\x0a-\x1f\x7f-\x9f\u2028\u2029]")
+"""Characters that could end or rewrite a log line (newline, carriage return, escape sequences, Unicode line
+separators); a tab stays."""
+
+
+class EscapeControl(logging.Filter):
+    """Writes every `CONTROL` character of a record's final message as an escape (a newline as backslash-n), so that
+    text from outside (a charge point's vendorName, a frame) cannot forge a log line; a traceback, added by the
+    formatter afterwards, keeps its lines."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        """Always keep the record; escape it first."""
+        message = record.getMessage()
+        escaped = CONTROL.sub(lambda match: match.group().encode("unicode_escape").decode("ascii"), message)
+        if escaped != message:
+            record.msg, record.args = escaped, None
+        return True
+
+
 def configure_logging(level: str, service: str) -> logging.Logger:
-    """Log lines with time, service name and level; secrets redacted (`RedactSecrets`) at every level."""
+    """Log lines with time, service name and level; secrets redacted (`RedactSecrets`) and control characters
+    escaped (`EscapeControl`) at every level."""
     logging.basicConfig(
         level=level.upper(), format=f"%(asctime)s {service} %(levelname)s %(message)s", datefmt="%H:%M:%S"
     )
     for handler in logging.getLogger().handlers:
         handler.addFilter(RedactSecrets())
+        handler.addFilter(EscapeControl())
     if logging.getLogger().level > logging.DEBUG:
         # The ocpp library logs every frame and websockets every connection at INFO: only at DEBUG here.
         for chatty in ("ocpp", "websockets"):

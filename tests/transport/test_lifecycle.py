@@ -1,6 +1,7 @@
 """A service exits within a bounded time of SIGTERM whatever holds it: `services.lifecycle`'s exit deadline, on a
 real process with the shared entry point (`run_service`)."""
 
+import logging
 import signal
 import subprocess
 import sys
@@ -76,3 +77,22 @@ def test_a_second_signal_keeps_the_first_deadline(tmp_path):
     process.send_signal(signal.SIGTERM)
     _, stderr = process.communicate(timeout=DEADLINE_S + 5)
     assert process.returncode == EXIT_FORCED and stderr.count("shutting down") == 1
+
+
+@pytest.mark.parametrize(
+    "outside, shown",
+    [
+        ("evil\n12:00:00 csms INFO forged", "evil\\n12:00:00 csms INFO forged"),
+        ("a\rb", "a\\rb"),
+        ("\x1b[2Jclear", "\\x1b[2Jclear"),
+        ("line\u2028separator", "line\\u2028separator"),
+        ("tab\tstays é", "tab\tstays é"),
+    ],
+)
+def test_text_from_outside_cannot_forge_a_log_line(outside, shown):
+    """A charge point's vendorName with a newline (issue 33): one line, the characters escaped."""
+    from services.lifecycle import EscapeControl
+
+    record = logging.LogRecord("csms", logging.INFO, __file__, 1, "boot from vendor %s", (outside,), None)
+    assert EscapeControl().filter(record)
+    assert record.getMessage() == f"boot from vendor {shown}"
