@@ -25,7 +25,7 @@ from alembic.script import ScriptDirectory
 from sqlalchemy import ColumnElement, Engine, and_, create_engine, event, or_, select, true
 from sqlalchemy import update as sql_update
 from sqlalchemy.dialects import postgresql, sqlite
-from sqlalchemy.exc import DataError, DBAPIError, IntegrityError, InterfaceError, OperationalError, SQLAlchemyError
+from sqlalchemy.exc import DataError, DBAPIError, IntegrityError, SQLAlchemyError
 
 from .schema import ONCE, TABLES, UPDATE_PREFIX, UPSERT, fact_problems
 
@@ -293,11 +293,9 @@ class RecordWriter:
                 write_batch(self.engine, [(table, row)])
             except (IntegrityError, DataError) as error:
                 self._refuse(table, type(error).__name__)
-            except (SQLAlchemyError, OSError) as error:
+            except Exception as error:  # a driver's own error on one value must not stop the writer
                 if _database_away(error):
                     raise
-                self._refuse(table, f"{type(error).__name__} in the driver")
-            except Exception as error:  # a driver's own error on one value must not stop the writer
                 self._refuse(table, f"{type(error).__name__} in the driver")
 
     def _run(self) -> None:
@@ -316,14 +314,14 @@ class RecordWriter:
                 except (IntegrityError, DataError):
                     self._write_each(batch)
                 except Exception as error:  # whatever broke it, the writer goes on
-                    if isinstance(error, SQLAlchemyError | OSError) and _database_away(error):
+                    if _database_away(error):
                         raise
                     self.counts.unexpected_errors += 1
                     self._unexpected_at = time.monotonic()
                     log.error("records writer: %s on a batch of %d facts; writing them one by one",
                               type(error).__name__, len(batch))  # fmt: skip
                     self._write_each(batch)
-            except (SQLAlchemyError, OSError) as error:
+            except (DBAPIError, OSError) as error:  # `_database_away`: the batch stays queued
                 self.counts.write_errors += 1
                 first = self.error is None
                 self.error = f"{type(error).__name__}: {str(error).splitlines()[0][:200]}"
@@ -350,10 +348,10 @@ class RecordWriter:
 
 
 def _database_away(error: BaseException) -> bool:
-    """The database cannot be reached or written now (connection, lock, disk): retried, not dropped."""
-    return isinstance(error, OperationalError | InterfaceError | OSError) or (
-        isinstance(error, DBAPIError) and error.connection_invalidated
-    )
+    """An error of the database itself (connection, lock, disk, a table not there yet: every driver error but a
+    refused fact, which the callers catch first) or of the link to it: the batch is retried, not dropped. What
+    else raises is the fact's (a value the driver cannot bind) or a bug."""
+    return isinstance(error, DBAPIError | OSError)
 
 
 def _merged(batch: Iterable[Fact]) -> dict[str, list[dict[str, Any]]]:

@@ -310,3 +310,21 @@ def test_an_unexpected_error_in_the_writer_is_counted_unhealthy_and_the_writer_g
     monkeypatch.setattr(store, "UNEXPECTED_HOLD_S", 0.0)
     assert writer.healthy
     writer.close()
+
+
+def test_a_database_without_its_tables_yet_keeps_the_facts_queued_until_it_is_migrated(url):
+    """The database's own errors are retried, never taken for a bad fact: before the migration (a service that
+    started while the server was away) SQLite says no such table and PostgreSQL undefined table; nothing is
+    dropped, and once the tables are there every fact lands."""
+    engine = connect(url)
+    writer = RecordWriter(engine, service="test", flush_interval_s=0.05, retry_s=0.1)
+    writer.submit("transactions", transaction("waiting"))
+    deadline = time.monotonic() + 20
+    while writer.reachable:
+        assert time.monotonic() < deadline, "the missing tables were not reported"
+        time.sleep(0.05)
+    assert writer.counts.invalid == 0 and writer.counts.unexpected_errors == 0 and writer.queued == 1
+    migrate(connect(url))
+    assert writer.wait_written(20)
+    assert [s["transaction_id"] for s in Records(connect(url)).sessions()] == ["waiting"]
+    writer.close()
