@@ -110,8 +110,8 @@ def collect(
 ) -> None:
     """Read both probes until every step has both ends (its feed's publication time, its setpoints' arrival), or
     until ``quiet_s`` pass without a message; what is still missing is then reported, not raised on."""
-    quiet_since = time.monotonic()
-    while len(published.keys() & received.keys() & set(range(steps))) < steps:
+    wanted, quiet_since = set(range(steps)), time.monotonic()
+    while not wanted <= published.keys() & received.keys():
         message = feed_probe.next(timeout_s=0.01) or setpoints_probe.next(timeout_s=0.01)
         if message is None:
             if time.monotonic() - quiet_since > quiet_s:

@@ -48,7 +48,7 @@ EXIT_FORCED = 3
 """Exit status of a service that did not close within `SHUTDOWN_DEADLINE_S` (it logged which deadline passed)."""
 
 
-def exit_after(deadline_s: float, *, code: int = EXIT_FORCED) -> None:
+def exit_after(deadline_s: float) -> None:
     """End the process ``deadline_s`` from now, whatever it is doing: a daemon thread logs and exits, and, should
     the interpreter be too far into its own shutdown to run that thread, SIGALRM (its default action ends the
     process) two seconds later."""
@@ -56,11 +56,11 @@ def exit_after(deadline_s: float, *, code: int = EXIT_FORCED) -> None:
     def force() -> None:
         time.sleep(deadline_s)
         logging.getLogger("services").error(
-            "did not close within %.0f s of the stop signal; exiting now (status %d)", deadline_s, code
+            "did not close within %.0f s of the stop signal; exiting now (status %d)", deadline_s, EXIT_FORCED
         )
         for handler in logging.getLogger().handlers:
             handler.flush()
-        os._exit(code)
+        os._exit(EXIT_FORCED)
 
     threading.Thread(target=force, name="exit-deadline", daemon=True).start()
     if threading.current_thread() is threading.main_thread():
@@ -68,7 +68,7 @@ def exit_after(deadline_s: float, *, code: int = EXIT_FORCED) -> None:
         signal.alarm(math.ceil(deadline_s) + 2)
 
 
-def stop_on_signals(deadline_s: float | None = None) -> threading.Event:
+def stop_on_signals() -> threading.Event:
     """An event set by SIGINT or SIGTERM; service loops poll it between steps and then close their session. The
     first signal also starts the exit deadline (`exit_after`); a later one changes nothing (Ctrl-C reaches a
     service and then its launcher's SIGTERM: the deadline stays the first one's)."""
@@ -79,7 +79,7 @@ def stop_on_signals(deadline_s: float | None = None) -> threading.Event:
             return
         logging.getLogger("services").info("received %s, shutting down", signal.Signals(signum).name)
         stop.set()
-        exit_after(SHUTDOWN_DEADLINE_S if deadline_s is None else deadline_s)
+        exit_after(SHUTDOWN_DEADLINE_S)  # read at the signal, so a test may shorten it
 
     signal.signal(signal.SIGINT, handler)
     signal.signal(signal.SIGTERM, handler)

@@ -190,7 +190,7 @@ def fact_problems(table: str, row: Mapping[str, Any]) -> list[str]:
                 problems.append(f"{key}: {len(value)} characters, more than {kind.length}")
         elif isinstance(kind, DateTime) and not isinstance(value, datetime):
             problems.append(f"{key}: {type(value).__name__}, not a time")
-        elif isinstance(kind, Double | Integer) and (isinstance(value, str | bytes) or not isinstance(value, Real)):
+        elif isinstance(kind, Double | Integer) and not isinstance(value, Real):
             problems.append(f"{key}: {type(value).__name__}, not a number")
     return problems
 
