@@ -16,7 +16,7 @@ and magnitude at most u = 2^-24 (float32), independent of the others. Then
 `actor_deviation` returns the exact actions (float64 beside the float32 weights, which are exact numbers) and the
 standard deviation of a float32 evaluation's error from them. A float32 evaluation on any CPU lies within
 ``SIGMAS`` deviations of the exact actions (a Gaussian tail of 6 sigma: 2e-9 per action); two evaluations on two
-CPUs within sqrt(2) times that of each other. The deviation is 3e-7 to 2e-5 of an action for the shipped files: a
+CPUs within sqrt(2) times that of each other. The deviation is 5e-8 to 2e-5 of an action for the shipped files: a
 changed layer or a lossy checkpoint format moves them by one to four orders of magnitude more."""
 
 from __future__ import annotations

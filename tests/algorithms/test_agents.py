@@ -334,13 +334,15 @@ def test_shipped_checkpoints_load_and_act_as_before_the_format_change(name):
     entries again when those policies were retrained on the new loads, issue 13; the 34-bus ones when both were
     retrained on drawn loads, issue 22). They are one CPU's float32 evaluation: this CPU's and that one's must
     each lie within `rounding.SIGMAS` deviations of the exact actions, the deviation of a float32 forward pass
-    derived from its arithmetic (tests/algorithms/rounding.py: 3e-7 to 2e-5 of an action here, where the
-    errors measured lie within 1.3 deviations)."""
+    derived from its arithmetic (tests/algorithms/rounding.py). What it measured prints with ``pytest -s -k
+    format_change``: the deviations' range and the largest error as a fraction of the tolerance."""
     policy, observation, recorded = shipped_case(name)
     exact, deviation = rounding.actor_deviation(policy.actor, observation)
     tolerance = rounding.SIGMAS * deviation
     for label, actions in (("this CPU's", policy.act(observation)), ("the recorded", recorded)):
         excess = ((actions - exact).abs() / tolerance).max().item()
+        spread = f"{deviation.min():.1e} to {deviation.max():.1e}"
+        print(f"{name}: deviation {spread}, {label} actions {excess:.3f} of the tolerance")
         assert excess <= 1, f"{label} actions lie {excess:.3g} tolerances from the exact ones"
     algo, feeder_name, chargers = name.rsplit("_", 2)
     assert checkpoints.load(checkpoints_path(algo, feeder_name, int(chargers)))["format_version"] == (
@@ -351,8 +353,8 @@ def test_shipped_checkpoints_load_and_act_as_before_the_format_change(name):
 @pytest.mark.parametrize("name", sorted(json.loads(SHIPPED_ACTIONS.read_text())))
 def test_another_summation_order_stays_within_the_rounding_tolerance(name):
     """What another CPU does: the widest dot products (the grid context's first layer, its inputs and weight
-    columns permuted alike: the same sum in another order) in float32 stay within the tolerance (measured: at most
-    0.13 of it over five orders of each file)."""
+    columns permuted alike: the same sum in another order) in float32 stay within the tolerance (the largest
+    fraction of it prints with ``pytest -s -k summation_order``)."""
     policy, observation, _ = shipped_case(name)
     exact, deviation = rounding.actor_deviation(policy.actor, observation)
     for seed in range(5):
@@ -363,7 +365,9 @@ def test_another_summation_order_stays_within_the_rounding_tolerance(name):
             context, ports = actor.layout.split(observation.float())
             features = actor.context(context[:, order])[:, None, :] + actor.port(ports)
             actions = torch.tanh(actor.head(features).squeeze(2)).double()
-        assert ((actions - exact).abs() <= rounding.SIGMAS * deviation).all(), seed
+        excess = ((actions - exact).abs() / (rounding.SIGMAS * deviation)).max().item()
+        print(f"{name}, order {seed}: {excess:.3f} of the tolerance")
+        assert excess <= 1, seed
 
 
 @pytest.mark.parametrize(

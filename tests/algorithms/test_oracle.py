@@ -82,8 +82,8 @@ def test_discharge_supports_voltage_and_replay_respects_every_bound(tiny):
 @pytest.mark.slow
 def test_the_reward_exact_oracle_is_above_every_policy_and_its_lp_predicts_the_replay():
     """On held-out 34-bus days the oracle maximises the scored reward itself, so no policy may beat it. Days of
-    150 steps, half the default: each LP then solves in about 7 s instead of 15 (one a quiet day, one of voltage
-    stress: oracle -169 and -3 232 against PI-TD3's -189 and -9 769 here); docs/results.md has the full days."""
+    150 steps, half the default, so each LP solves in about half the time (the rewards and solve times print with
+    ``pytest -s -k above_every_policy``); docs/results.md has the full days."""
     from cpo_agent.algorithms.evaluation import evaluate_policy
     from cpo_agent.algorithms.registry import load_policy
 
@@ -95,6 +95,9 @@ def test_the_reward_exact_oracle_is_above_every_policy_and_its_lp_predicts_the_r
     }
     for k in range(len(days)):
         oracle = results["oracle"][k]
+        print(
+            f"day {k}: LP {oracle['solve_time_s']:.1f} s,", {n: round(r[k]["total_reward"]) for n, r in results.items()}
+        )
         for name, rows in results.items():
             assert oracle["total_reward"] >= rows[k]["total_reward"], (k, name)
         assert abs(oracle["lp_reward"] - oracle["total_reward"]) <= 0.03 * abs(oracle["total_reward"])
