@@ -336,8 +336,8 @@ def wait_status(stack, predicate, timeout_s=60.0):
 
 def test_faults_feed_agent_and_router_restarts(tmp_path):
     feeder = feeders.load("34bus")
-    # 100 steps: the last check below passed at step 25 here, in two runs (it prints it; an outage slows the steps to the
-    # simulator's setpoint timeout), so a machine three times slower still finishes every check within the day.
+    # 100 steps: the last check below passed at step 25 here, in two runs (it prints it; an outage slows the steps
+    # to the simulator's setpoint timeout), so a machine three times slower still finishes every check in the day.
     day = scenario.generate(feeder, seed=23, n_chargers=CHARGERS, n_steps=100, start="2020-08-03 05:00")
     path = tmp_path / "day.npz"
     scenario.save_scenarios(path, [day])
