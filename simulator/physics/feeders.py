@@ -1,4 +1,5 @@
-"""Radial distribution feeders: a small typed model, the two feeders of the paper, and a CSV loader.
+"""Radial distribution feeders: a small typed model, the two feeders of the paper, a CSV loader, and the names of
+the grids `simulator.physics.grids` imports from pandapower (``simbench:<code>``, ``pandapower:<path.json>``).
 
 The CSV format is RL-ADN's two-table format: a node table (``NODES, Tb, PD, QD[, Pct, Ict, Zct]``; ``Tb = 1``
 marks the slack, PD/QD in kW/kvar) and a line table (``FROM, TO, R, X[, B, STATUS, TAP]``; R and X in total
@@ -10,12 +11,14 @@ from __future__ import annotations
 import io
 import os
 from collections.abc import Mapping
-from dataclasses import dataclass
-from functools import cache, cached_property
+from functools import cache
 from importlib import resources
 
 import numpy as np
 import pandas as pd
+
+from simulator.physics import grids
+from simulator.physics.network import Feeder, FeederError
 
 __all__ = [
     "FEEDER_NAMES",
@@ -37,96 +40,6 @@ _PACKAGED = {
 FEEDER_NAMES: tuple[str, ...] = tuple(_PACKAGED)
 
 PathOrBuffer = str | os.PathLike[str] | io.TextIOBase
-
-
-class FeederError(ValueError):
-    """Feeder tables that cannot describe a valid radial network: ``problems`` lists every one found, each
-    naming its row; the message joins them."""
-
-    def __init__(self, problems: str | list[str]) -> None:
-        self.problems = [problems] if isinstance(problems, str) else list(problems)
-        super().__init__("; ".join(self.problems))
-
-
-@dataclass(frozen=True, eq=False)
-class Feeder:
-    """A balanced, radial distribution feeder with constant-power loads.
-
-    Buses are indexed 0..n_buses-1 in node-table order; index 0 is the slack bus. Arrays are read-only. Plain
-    data: solvers keep their own per-feeder state (`simulator.physics.power_flow.solver`).
-    """
-
-    name: str
-    bus_ids: np.ndarray
-    """Bus identifiers as written in the node table, shape [n_buses]."""
-    line_from: np.ndarray
-    """Sending-end bus index of each line, shape [n_lines]."""
-    line_to: np.ndarray
-    """Receiving-end bus index of each line, shape [n_lines]."""
-    r_ohm: np.ndarray
-    """Series resistance of each line in total ohms."""
-    x_ohm: np.ndarray
-    """Series reactance of each line in total ohms."""
-    pd_kw: np.ndarray
-    """Nominal active load per bus in kW (0 at the slack)."""
-    qd_kvar: np.ndarray
-    """Nominal reactive load per bus in kvar (0 at the slack)."""
-    s_base_kva: float = 1000.0
-    v_base_kv: float = 11.0
-    notes: str = ""
-    """How the data was obtained, e.g. where nominal loads come from."""
-
-    @property
-    def n_buses(self) -> int:
-        """Buses, slack included."""
-        return int(self.bus_ids.shape[0])
-
-    @property
-    def n_lines(self) -> int:
-        """In-service lines."""
-        return int(self.line_from.shape[0])
-
-    @property
-    def slack_index(self) -> int:
-        """Index of the slack bus (always 0)."""
-        return 0
-
-    @property
-    def z_base_ohm(self) -> float:
-        """Impedance base [ohm]."""
-        return self.v_base_kv**2 * 1000.0 / self.s_base_kva
-
-    @cached_property
-    def admittance_matrix(self) -> np.ndarray:
-        """Bus admittance matrix Y in per unit, complex [n_buses, n_buses]."""
-        y_series = 1.0 / ((self.r_ohm + 1j * self.x_ohm) / self.z_base_ohm)
-        n = self.n_buses
-        ybus = np.zeros((n, n), dtype=np.complex128)
-        np.add.at(ybus, (self.line_from, self.line_from), y_series)
-        np.add.at(ybus, (self.line_to, self.line_to), y_series)
-        np.add.at(ybus, (self.line_from, self.line_to), -y_series)
-        np.add.at(ybus, (self.line_to, self.line_from), -y_series)
-        return ybus
-
-    def to_tables(self) -> tuple[pd.DataFrame, pd.DataFrame]:
-        """The feeder as (nodes, lines) tables in the RL-ADN CSV format."""
-        nodes = pd.DataFrame(
-            {
-                "NODES": self.bus_ids,
-                "Tb": (np.arange(self.n_buses) == 0).astype(int),
-                "PD": self.pd_kw,
-                "QD": self.qd_kvar,
-            }
-        )
-        lines = pd.DataFrame(
-            {
-                "FROM": self.bus_ids[self.line_from],
-                "TO": self.bus_ids[self.line_to],
-                "R": self.r_ohm,
-                "X": self.x_ohm,
-            }
-        )
-        return nodes, lines
 
 
 PAPER_123BUS_PD_KW = 32_000.0
@@ -160,14 +73,20 @@ def _loaded_34bus_nodes() -> tuple[int, ...]:
 
 
 def load(name: str) -> Feeder:
-    """One of the paper's feeders: ``"34bus"`` (34-bus 11 kV radial) or ``"123bus"``, as published with RL-ADN.
+    """A feeder by name: one of the paper's, ``"34bus"`` (34-bus 11 kV radial) or ``"123bus"``, as published with
+    RL-ADN, or a pandapower network, ``simbench:<code>`` or ``pandapower:<path.json>`` (`simulator.physics.grids`).
 
     The 123-bus node table carries no loads. Every non-slack bus gets the nominal PD/QD of its `donor_nodes`
     (the loaded 34-bus buses repeated in order, 33.5 MW / 22.1 Mvar in all), scaled by one factor so that
     ΣPD is the paper's 32.0 MW (ΣQD is then 21.1 Mvar, its figure too; each bus keeps its power factor).
     """
+    if grids.is_grid_name(name):
+        return grids.load(name).feeder
     if name not in _PACKAGED:
-        raise FeederError(f"unknown feeder {name!r}; choose one of {', '.join(FEEDER_NAMES)}")
+        raise FeederError(
+            f"unknown feeder {name!r}; choose one of {', '.join(FEEDER_NAMES)}, simbench:<code> (e.g. "
+            "simbench:1-LV-semiurb4--0-sw) or pandapower:<path.json>"
+        )
     nodes, lines = _read_packaged(name)
     notes = f"RL-ADN {_PACKAGED[name][0]} tables from the rl-adn package"
     if name == "123bus":
@@ -232,7 +151,19 @@ def from_tables(
         raise FeederError(problems)
     for array in checked.values():
         array.setflags(write=False)
-    return Feeder(name=name, s_base_kva=float(s_base_kva), v_base_kv=float(v_base_kv), notes=notes, **checked)
+    return Feeder(
+        name=name,
+        s_base_kva=float(s_base_kva),
+        v_base_kv=float(v_base_kv),
+        notes=notes,
+        bus_ids=checked["bus_ids"],
+        line_from=checked["line_from"],
+        line_to=checked["line_to"],
+        r_ohm=checked["r_ohm"],
+        x_ohm=checked["x_ohm"],
+        pd_kw=checked["pd_kw"],
+        qd_kvar=checked["qd_kvar"],
+    )
 
 
 def validate_tables(

@@ -1,8 +1,10 @@
 """Batched, differentiable fixed-point power flow (Z-bus / current injection), eq. (3)-(6) of the paper.
 
 With Y_dd, Y_ds the slack-reduced blocks of the bus admittance matrix, L = -Y_dd^-1 and Z = L Y_ds v_slack
-(the no-load voltage), the non-slack voltages solve v = Z + L conj(s / v), s in p.u., load convention. The
-iteration starts flat (v = 1) and is contractive for loads well below the feeder's loadability limit.
+(the no-load voltage; v_slack is the feeder's ``slack_vm_pu``), the non-slack voltages solve
+v = Z + L conj(s / v), s in p.u., load convention. The iteration starts flat (v = 1) and is contractive for loads
+well below the feeder's loadability limit. Branch currents and loadings follow from the voltages
+(`simulator.physics.branches`).
 
 Two kernels run the same iteration on the same precomputed matrices:
 
@@ -21,6 +23,7 @@ docs/benchmarks.md.
 from __future__ import annotations
 
 import weakref
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import numpy as np
@@ -31,7 +34,15 @@ from scipy.sparse.linalg import splu
 from simulator.physics import runtime
 from simulator.physics.feeders import Feeder
 
-__all__ = ["PowerFlow", "PowerFlowError", "PowerFlowResult", "solve", "solver", "voltage_sensitivities"]
+__all__ = [
+    "PowerFlow",
+    "PowerFlowError",
+    "PowerFlowResult",
+    "complex_voltage_sensitivities",
+    "solve",
+    "solver",
+    "voltage_sensitivities",
+]
 
 ArrayLike = torch.Tensor | np.ndarray
 # Scenarios per NumPy kernel call: keeps the work arrays in cache (larger batches ran ~2x slower per solve).
@@ -84,7 +95,8 @@ class PowerFlow:
         self.n_buses = feeder.n_buses
         self._s_base_kva = feeder.s_base_kva
         self._l_transposed = np.ascontiguousarray(reduced.T)
-        self._no_load_voltage = reduced @ ybus[1:, 0]
+        self._slack_vm_pu = float(feeder.slack_vm_pu)
+        self._no_load_voltage = (reduced @ ybus[1:, 0]) * self._slack_vm_pu
         # [L^T; Z^T]: a trailing column of ones in the iterate adds Z inside the matrix product.
         augmented = np.vstack([self._l_transposed, self._no_load_voltage[None, :]])
         self._numpy_constants = {
@@ -155,7 +167,7 @@ class PowerFlow:
         v_start = None if start is None else start[:, 1:].numpy().astype(complex_dtype)
         batch = s.shape[0]
         v_full = np.empty((batch, self.n_buses), dtype=complex_dtype)
-        v_full[:, 0] = 1.0
+        v_full[:, 0] = self._slack_vm_pu
         used = np.empty(batch, dtype=np.int64)
         converged = np.empty(batch, dtype=bool)
         workers = runtime.power_flow_workers()
@@ -223,7 +235,7 @@ class PowerFlow:
                 if bool(done.all()):
                     break
         converged = step < tol
-        slack = torch.ones((batch, 1), dtype=v.dtype, device=v.device)
+        slack = torch.full((batch, 1), self._slack_vm_pu, dtype=v.dtype, device=v.device)
         v_full = torch.cat([slack, v], dim=1)
         used = first_converged if iterations is None else torch.full_like(first_converged, limit)
         return PowerFlowResult(v_pu=v_full, vm_pu=v_full.abs(), iterations=used, converged=converged)
@@ -378,6 +390,34 @@ def voltage_sensitivities(
     buses' columns at once; d|V| = Re(conj(v) dv) / |v|. Autograd through the iterations gives the same numbers
     with one backward pass per bus, an order of magnitude slower on the 123-bus feeder.
     """
+    result, v, parts = _voltage_derivatives(feeder, p_kw, q_kvar, tol=tol)
+    m = v.shape[1]
+    jacobian = np.zeros((v.shape[0], feeder.n_buses, feeder.n_buses))
+    for t, solution in parts:
+        dvm = v[t].real[:, None] * solution[:m] + v[t].imag[:, None] * solution[m:]
+        jacobian[t, 1:, 1:] = dvm / np.abs(v[t])[:, None]
+    return result.vm_pu.numpy(), jacobian
+
+
+def complex_voltage_sensitivities(
+    feeder: Feeder, p_kw: np.ndarray, q_kvar: np.ndarray, *, tol: float = 1e-10
+) -> tuple[np.ndarray, np.ndarray]:
+    """The complex voltages V [batch, n_buses] and dV_n/dp_b [batch, n_buses, n_buses] (complex p.u. per kW of load
+    at bus b; the slack's rows and columns zero), from the system of `voltage_sensitivities` (what branch current
+    sensitivities are made of, `simulator.physics.branches.loading_sensitivities`)."""
+    result, v, parts = _voltage_derivatives(feeder, p_kw, q_kvar, tol=tol)
+    m = v.shape[1]
+    dv = np.zeros((v.shape[0], feeder.n_buses, feeder.n_buses), dtype=np.complex128)
+    for t, solution in parts:
+        dv[t, 1:, 1:] = solution[:m] + 1j * solution[m:]
+    return result.v_pu.numpy(), dv
+
+
+def _voltage_derivatives(
+    feeder: Feeder, p_kw: np.ndarray, q_kvar: np.ndarray, *, tol: float
+) -> tuple[PowerFlowResult, np.ndarray, Iterator[tuple[int, np.ndarray]]]:
+    """The solved batch, its non-slack voltages [batch, m] and, one operating point t at a time, (t, the solution
+    [2m, m] of `voltage_sensitivities`' real system: rows :m are d Re(v) / dp_b, rows m: d Im(v) / dp_b)."""
     p_kw, q_kvar = np.asarray(p_kw, dtype=float), np.asarray(q_kvar, dtype=float)
     result = solver(feeder).solve(p_kw, q_kvar, tol=tol).raise_if_not_converged()
     v = result.v_pu.numpy()[:, 1:]
@@ -392,14 +432,14 @@ def voltage_sensitivities(
     k = np.arange(m)
     rows = np.concatenate([row, row, row + m, row + m, k, k, k + m, k + m])
     cols = np.concatenate([col, col + m, col, col + m, k, k + m, k, k + m])
-    jacobian = np.zeros((v.shape[0], feeder.n_buses, feeder.n_buses))
-    rhs = np.zeros((2 * m, m))
-    for t in range(v.shape[0]):
-        cr, ci = c[t].real, c[t].imag
-        data = np.concatenate([-g, b, -b, -g, cr, ci, ci, -cr])
-        system = sparse.csc_matrix((data, (rows, cols)), shape=(2 * m, 2 * m))
-        rhs[k, k], rhs[m + k, k] = d[t].real, d[t].imag
-        solution = splu(system, permc_spec="MMD_AT_PLUS_A").solve(rhs)
-        dvm = v[t].real[:, None] * solution[:m] + v[t].imag[:, None] * solution[m:]
-        jacobian[t, 1:, 1:] = dvm / np.abs(v[t])[:, None]
-    return result.vm_pu.numpy(), jacobian
+
+    def parts() -> Iterator[tuple[int, np.ndarray]]:  # one at a time: T solutions of [2m, m] at once are ~100 MB
+        rhs = np.zeros((2 * m, m))
+        for t in range(v.shape[0]):
+            cr, ci = c[t].real, c[t].imag
+            data = np.concatenate([-g, b, -b, -g, cr, ci, ci, -cr])
+            system = sparse.csc_matrix((data, (rows, cols)), shape=(2 * m, 2 * m))
+            rhs[k, k], rhs[m + k, k] = d[t].real, d[t].imag
+            yield t, splu(system, permc_spec="MMD_AT_PLUS_A").solve(rhs)
+
+    return result, v, parts()
