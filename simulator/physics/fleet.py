@@ -216,10 +216,25 @@ class Session:
 
 
 def charger_buses(feeder: Feeder, n_chargers: int) -> np.ndarray:
-    """Bus index of each charger, spread evenly over the non-slack buses (earlier buses get the extra ones)."""
+    """Bus index of each charger, by the feeder's ``charger_placement`` rule (the same ports in every scenario).
+
+    - ``"even"`` (the paper's feeders): spread evenly over the non-slack buses, earlier buses get the extra ones;
+    - ``"load"`` (imported grids): at the buses with load, in proportion to their nominal (peak) load ``pd_kw``,
+      by largest remainders (Hamilton's apportionment; ties to the lower bus index), so a household bus of a
+      SimBench LV grid gets about one charger per household of its size and a bus without load gets none.
+    """
     if n_chargers < 1:
         raise ValueError(f"n_chargers must be >= 1, got {n_chargers}")
     buses = feeder.n_buses - 1
+    if feeder.charger_placement == "load":
+        weight = np.clip(np.asarray(feeder.pd_kw[1:], dtype=float), 0.0, None)
+        if weight.sum() > 0:
+            quota = n_chargers * weight / weight.sum()
+            per_bus = np.floor(quota).astype(np.int64)
+            remainder = quota - per_bus
+            order = np.lexsort((np.arange(buses), -remainder))
+            per_bus[order[: n_chargers - int(per_bus.sum())]] += 1
+            return np.repeat(np.arange(1, feeder.n_buses), per_bus)
     per_bus = np.full(buses, n_chargers // buses)
     per_bus[: n_chargers % buses] += 1
     return np.repeat(np.arange(1, feeder.n_buses), per_bus)

@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from simulator.physics import feeders, timeseries
+from simulator.physics import feeders, grids, timeseries
 from simulator.physics.elaad import ARRIVALS, PRICES, elaadnl_sessions, nl_day_ahead_prices
 from simulator.physics.fleet import (
     FLEETS,
@@ -29,16 +29,20 @@ from simulator.physics.fleet import (
 )
 
 __all__ = [
+    "DAY_SPLITS",
     "DEFAULT_CHARGERS",
     "DEFAULT_LOAD_MULTIPLIER",
+    "PROFILES",
     "Scenario",
     "ScenarioError",
+    "day_split",
     "default_chargers",
     "default_load_multiplier",
     "generate",
     "generate_many",
     "load_scenarios",
     "save_scenarios",
+    "start_days",
 ]
 
 DEFAULT_STEPS = 300
@@ -50,6 +54,11 @@ DEFAULT_LOAD_MULTIPLIER: dict[str, float] = {"34bus": 1.0, "123bus": 2.8}
 `simulator.physics.timeseries`. 123-bus: the lowest level at which No Charging leaves the band in >= 80 % of 50
 scenarios
 and CAFAP is >= 10 % worse in p.u. (``python -m cpo_agent.reports.stress``, see docs/results.md)."""
+PROFILES = ("generated", "simbench")
+"""Where a scenario's loads and PV come from: the rl-adn series mapped onto the feeder, or a SimBench grid's year."""
+DAY_SPLITS = ("train", "validation", "test")
+"""Splits of a series' days (`day_split`): training draws from ``train``, selection uses ``validation``, tables
+``test``."""
 _FORMAT_VERSION = 2
 """2: per-session battery capacity and charge / discharge limits (mixed fleets); version-1 files are read too."""
 
@@ -320,7 +329,10 @@ def _session_columns(sessions: Sequence[Session], ev: EVParameters | None = None
 
 
 def default_chargers(feeder: str) -> int:
-    """The study case's fleet size for a feeder by name (150 for feeders without one)."""
+    """The study case's fleet size for a feeder by name: the paper's on its feeders, one charger per load (per
+    household on a SimBench LV grid) on an imported grid, 150 on any other."""
+    if grids.is_grid_name(feeder):
+        return max(1, int(grids.load(feeder).load_ids.size))
     return DEFAULT_CHARGERS.get(feeder, 150)
 
 
@@ -344,6 +356,8 @@ def generate(
     arrivals: str = "default",
     prices: str = "rl-adn",
     price_year: int | None = None,
+    profiles: str = "generated",
+    days: str | None = None,
 ) -> Scenario:
     """A scenario from a seed: a random start day (05:00 UTC) in the rl-adn series, and EV sessions drawn from
     the fleet's statistical model. The same arguments always give the same scenario. ``load_multiplier``
@@ -353,7 +367,13 @@ def generate(
     scenario of the same seed; the arrival SoC is kept, so the arrival energy scales with the battery.
     ``arrivals="elaadnl"`` draws the sessions as the paper's EV2Gym does from ElaadNL's public-charging statistics,
     ``prices="nl-day-ahead"`` takes the Dutch day-ahead prices of the scenario's dates (or of the same dates in
-    ``price_year``) instead of the rl-adn series (`simulator.physics.elaad`; both read from the ``ev2gym`` wheel)."""
+    ``price_year``) instead of the rl-adn series (`simulator.physics.elaad`; both read from the ``ev2gym`` wheel).
+
+    ``profiles="simbench"`` takes the loads and PV of a ``simbench:`` grid's own year
+    (`simulator.physics.timeseries.simbench_series`; its price, for ``prices="rl-adn"``, is the day-ahead price of
+    its dates). ``days`` picks the start day among a date (``"2016-01-10"``), an inclusive range
+    (``"2016-01-10:2016-01-16"``) or a split of the series (`DAY_SPLITS`); the default is the whole series for
+    generated profiles (as before) and ``"train"`` for SimBench's."""
     if fleet not in FLEETS:
         raise ScenarioError(f"fleet must be one of {', '.join(FLEETS)}, got {fleet!r}")
     if arrivals not in ARRIVALS:
@@ -369,9 +389,20 @@ def generate(
         raise ScenarioError(f"n_steps must be >= 1, got {n_steps}")
     if not np.isfinite(load_multiplier) or load_multiplier < 0:
         raise ScenarioError(f"load_multiplier must be finite and >= 0, got {load_multiplier}")
-    series = timeseries.for_feeder(feeder)
+    if profiles not in PROFILES:
+        raise ScenarioError(f"profiles must be one of {', '.join(PROFILES)}, got {profiles!r}")
+    if profiles == "simbench":
+        if not feeder.name.startswith("simbench:"):
+            raise ScenarioError(f"profiles simbench needs a simbench:<code> feeder, got {feeder.name!r}")
+        series = timeseries.simbench_series(feeder)
+        days = days or "train"
+    else:
+        series = timeseries.for_feeder(feeder)
     rng = np.random.default_rng(seed)
     step_minutes = timeseries.STEP_MINUTES
+    if start is None and days is not None:
+        choices = start_days(series.timestamps, days, n_steps=n_steps, step_minutes=step_minutes)
+        start = choices[int(rng.integers(0, len(choices)))] + pd.Timedelta(hours=DEFAULT_START_HOUR)
     if start is None:
         first_day = series.timestamps[0].normalize()
         span_days = (series.timestamps[-1] - first_day).days - int(np.ceil(n_steps * step_minutes / 1440)) - 1
@@ -423,6 +454,44 @@ def generate(
         seed=seed,
         **_session_columns(sessions, ev),
     )
+
+
+def day_split(day_index: int) -> str:
+    """The split a day of a series belongs to, by its 7-day block counted from the series' first day: block
+    b % 5 == 3 is ``"validation"``, b % 5 == 4 ``"test"``, the rest ``"train"`` (a fifth of the weeks each for
+    validation and test, spread over the seasons)."""
+    block = day_index // 7
+    return {3: "validation", 4: "test"}.get(block % 5, "train")
+
+
+def start_days(timestamps: pd.DatetimeIndex, days: str, *, n_steps: int, step_minutes: int) -> list[pd.Timestamp]:
+    """The days (midnight, UTC) a scenario of ``n_steps`` may start on (at `DEFAULT_START_HOUR`) within ``days``:
+    a split of `DAY_SPLITS` (every day the scenario spans is in the split, so none is shared between splits), a
+    date, or an inclusive range ``first:last`` (the scenario starts in the range and may run past its end)."""
+    first_day = timestamps[0].normalize()
+    last_time = timestamps[-1] + pd.Timedelta(minutes=step_minutes)
+    span = pd.Timedelta(hours=DEFAULT_START_HOUR, minutes=n_steps * step_minutes)
+    span_days = int(np.ceil(span / pd.Timedelta(days=1)))
+    every = pd.date_range(first_day, timestamps[-1].normalize(), freq="D")
+    fits = [d for d in every if d + span <= last_time]
+    if days in DAY_SPLITS:
+        index = {d: int((d - first_day) / pd.Timedelta(days=1)) for d in fits}
+        chosen = [d for d in fits if all(day_split(index[d] + k) == days for k in range(span_days))]
+    else:
+        try:
+            bounds = [pd.Timestamp(part.strip(), tz="UTC") for part in days.split(":")]
+        except ValueError as exc:
+            raise ScenarioError(f"days must be a date, a range first:last or one of {', '.join(DAY_SPLITS)}; "
+                                f"got {days!r} ({exc})") from exc  # fmt: skip
+        if len(bounds) not in (1, 2) or bounds[0] > bounds[-1]:
+            raise ScenarioError(f"days must be a date or a range first:last with first <= last, got {days!r}")
+        chosen = [d for d in fits if bounds[0] <= d <= bounds[-1]]
+    if not chosen:
+        raise ScenarioError(
+            f"no {n_steps}-step scenario starts within days {days!r} of the data "
+            f"({timestamps[0]:%Y-%m-%d} to {timestamps[-1]:%Y-%m-%d})"
+        )
+    return chosen
 
 
 def generate_many(feeder: str | feeders.Feeder, *, count: int, seed: int, **options: Any) -> list[Scenario]:

@@ -15,21 +15,32 @@ in kW and a day-ahead price in EUR/MWh. Mapping onto a feeder, per bus n with so
   (`simulator.physics.feeders.donor_nodes`), so each bus keeps its donor's load shape and PV/load ratio.
 
 The source has one timestamp with missing PV and price values; they are filled from the previous step.
+
+An imported grid (`simulator.physics.grids`) that comes without series gets these generated days scaled to its own
+loads and generators: the load rule above with its buses' nominal loads, and its PV pv_n(t) = PVN_n S(t) / max_t S
+with PVN_n the bus's rated static generation and S the sum of the source's PV columns (every generator follows
+one regional PV shape and peaks at its rating). A SimBench grid also has its own year (`simbench_series`).
+
+`simbench_series`: the 15-minute profiles of every load and static generator of a SimBench grid over its year
+(2016, 35 136 quarter-hours, ``simbench.get_absolute_values``), summed per bus; the timestamps are SimBench's,
+read as UTC (the data has no daylight-saving change), and the price is the Dutch day-ahead price of the same hour
+(`simulator.physics.elaad`).
 """
 
 from __future__ import annotations
 
 import io
 from dataclasses import dataclass
-from functools import cache
+from functools import cache, lru_cache
 from importlib import resources
 
 import numpy as np
 import pandas as pd
 
+from simulator.physics import elaad, grids
 from simulator.physics.feeders import Feeder, donor_nodes
 
-__all__ = ["PEAK_TO_NOMINAL", "STEP_MINUTES", "FeederSeries", "for_feeder", "raw_series"]
+__all__ = ["PEAK_TO_NOMINAL", "STEP_MINUTES", "FeederSeries", "for_feeder", "raw_series", "simbench_series"]
 
 STEP_MINUTES = 15
 PEAK_TO_NOMINAL = 0.8
@@ -89,11 +100,38 @@ def for_feeder(feeder: Feeder) -> FeederSeries:
     scale = PEAK_TO_NOMINAL / active.max(axis=0)[columns]
     load_kw = active[:, columns] * scale * feeder.pd_kw
     load_kvar = active[:, columns] * scale * feeder.qd_kvar
-    pv_kw = pv[:, columns] * scale * feeder.pd_kw
+    if feeder.pv_kw is None:
+        pv_kw = pv[:, columns] * scale * feeder.pd_kw
+    else:  # an imported grid's own generators, on one regional shape (module doc)
+        shape = pv.sum(axis=1)
+        pv_kw = (shape / shape.max())[:, None] * feeder.pv_kw[None, :]
     return FeederSeries(
         timestamps=pd.DatetimeIndex(frame.index),
         load_kw=load_kw,
         load_kvar=load_kvar,
         pv_kw=np.clip(pv_kw, 0.0, None),
         price_eur_mwh=frame["price"].to_numpy(dtype=float),
+    )
+
+
+@lru_cache(maxsize=2)
+def simbench_series(feeder: Feeder) -> FeederSeries:
+    """A SimBench grid's year on its buses (module doc); ``feeder`` is `simulator.physics.grids.load`'s."""
+    import simbench
+
+    if not feeder.name.startswith("simbench:"):
+        raise ValueError(f"--profiles simbench needs a simbench:<code> feeder, got {feeder.name!r}")
+    grid = grids.load(feeder.name)
+    profiles = simbench.get_absolute_values(grid.net, profiles_instead_of_study_cases=True)
+    times = pd.to_datetime(grid.net.profiles["load"]["time"], format="%d.%m.%Y %H:%M", utc=True)
+    load_p = profiles[("load", "p_mw")][list(grid.load_ids)].to_numpy(dtype=float) * 1000.0
+    load_q = profiles[("load", "q_mvar")][list(grid.load_ids)].to_numpy(dtype=float) * 1000.0
+    sgen_p = profiles[("sgen", "p_mw")][list(grid.sgen_ids)].to_numpy(dtype=float) * 1000.0
+    stamps = pd.DatetimeIndex(times)
+    return FeederSeries(
+        timestamps=stamps,
+        load_kw=grid.on_buses("load", load_p),
+        load_kvar=grid.on_buses("load", load_q),
+        pv_kw=np.clip(grid.on_buses("sgen", sgen_p), 0.0, None),
+        price_eur_mwh=elaad.nl_day_ahead_prices(stamps[0], n_steps=len(stamps), step_minutes=STEP_MINUTES),
     )
