@@ -26,7 +26,10 @@ app = typer.Typer(add_completion=False, pretty_exceptions_enable=False, rich_mar
 @app.command()
 def main(
     policy: Annotated[list[str], typer.Option(help=f"one of {', '.join(POLICY_NAMES)}; repeat for several")],
-    feeder: Annotated[str, typer.Option(help="34bus or 123bus")] = "34bus",
+    feeder: Annotated[
+        str,
+        typer.Option(help="34bus, 123bus, simbench:<code> (simbench:1-LV-semiurb4--0-sw, …) or pandapower:<path.json>"),
+    ] = "34bus",
     scenarios: Annotated[int, typer.Option(help="number of scenarios drawn from --seed")] = 50,
     seed: Annotated[int, typer.Option(help="seed of the evaluation scenarios")] = 1,
     chargers: Annotated[int | None, typer.Option(help="ports (default 150 on 34bus, 500 on 123bus)")] = None,
@@ -65,6 +68,19 @@ def main(
     price_year: Annotated[
         int | None,
         typer.Option(help="nl-day-ahead: the same dates in this year (EV2Gym's configurations use 2022)"),
+    ] = None,
+    profiles: Annotated[
+        str,
+        typer.Option(
+            help="generated (the rl-adn series mapped onto the grid) or simbench (a simbench: grid's own year)"
+        ),
+    ] = "generated",
+    days: Annotated[
+        str | None,
+        typer.Option(
+            help="start days: a date, first:last, or train / validation / test (default: test with --profiles "
+            "simbench, the whole series otherwise)"
+        ),
     ] = None,
     shield: Annotated[
         bool,
@@ -106,6 +122,8 @@ def main(
                 arrivals=arrivals,
                 prices=prices,
                 price_year=price_year,
+                profiles=profiles,
+                days=days or ("test" if profiles == "simbench" else None),
             )
         except (ValueError, scenario.ScenarioError) as exc:
             raise typer.BadParameter(str(exc)) from exc

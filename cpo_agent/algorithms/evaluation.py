@@ -26,6 +26,11 @@ METRICS: tuple[tuple[str, str, str], ...] = (
     ("energy_discharged_mwh", "Tot. energy dis. [MWh]", "{:.2f}"),
     ("total_reward", "Total reward [-]", "{:.4g}"),
 )
+THERMAL_METRICS: tuple[tuple[str, str, str], ...] = (
+    ("overloaded_branch_steps", "Overloaded branch-steps [-]", "{:.1f}"),
+    ("worst_loading_pct", "Worst loading [%]", "{:.1f}"),
+)
+"""Columns a table adds on a grid with rated branches (an imported one; the paper's feeders have no ratings)."""
 
 
 @dataclass
@@ -111,12 +116,15 @@ def evaluate_policy(
 
 
 def markdown_table(evaluations: Sequence[Evaluation]) -> str:
-    """Mean ± std over scenarios per policy, in the layout of the paper's Table II."""
-    header = ["Algorithm", *[label for _, label, _ in METRICS], "Step time [s/step]"]
+    """Mean ± std over scenarios per policy, in the layout of the paper's Table II (with `THERMAL_METRICS` where
+    any branch was loaded, i.e. on a rated grid)."""
+    rated = any(row.get("worst_loading_pct", 0.0) > 0 for e in evaluations for row in e.scenarios)
+    metrics = METRICS + (THERMAL_METRICS if rated else ())
+    header = ["Algorithm", *[label for _, label, _ in metrics], "Step time [s/step]"]
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     for evaluation in evaluations:
         cells = [evaluation.policy]
-        for key, _, fmt in METRICS:
+        for key, _, fmt in metrics:
             values = np.array([row[key] for row in evaluation.scenarios], dtype=float)
             cells.append(f"{fmt.format(values.mean())} ± {fmt.format(values.std())}")
         step = np.mean([row["step_time_s"] for row in evaluation.scenarios])

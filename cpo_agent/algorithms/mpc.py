@@ -32,6 +32,7 @@ import torch
 
 from cpo_agent.algorithms.oracle import OracleConfig, _solve_lp
 from simulator.physics import power_flow
+from simulator.physics.branches import loading_sensitivities
 from simulator.physics.dynamics import RewardWeights
 from simulator.physics.env import ChargingEnv
 from simulator.physics.feeders import Feeder
@@ -115,8 +116,12 @@ class MPCPolicy:
             shifted = previous[1 : h + 1]
             plan[: len(shifted)] = shifted
         x0 = (plan * present) @ incidence
-        v0, jac = power_flow.voltage_sensitivities(self.feeder, window.load_kw - window.pv_kw + x0, window.load_kvar)
-        power, _ = _solve_lp(self.feeder, window, self.lp, pairs, k_of, steps_left, v0, jac, x0, window.ev, self.dt_h)
+        net_kw = window.load_kw - window.pv_kw + x0
+        v0, jac = power_flow.voltage_sensitivities(self.feeder, net_kw, window.load_kvar)
+        loading = loading_sensitivities(self.feeder, net_kw, window.load_kvar) if self.feeder.rated else None
+        power, _ = _solve_lp(
+            self.feeder, window, self.lp, pairs, k_of, steps_left, v0, jac, x0, window.ev, self.dt_h, loading=loading
+        )
         self._previous[row] = power
         return power[0]
 

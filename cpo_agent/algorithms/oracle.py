@@ -40,6 +40,7 @@ import torch
 
 from cpo_agent.algorithms.progress import progress
 from simulator.physics import power_flow
+from simulator.physics.branches import LoadingSensitivities, loading_sensitivities
 from simulator.physics.dynamics import RewardWeights
 from simulator.physics.env import ChargingEnv
 from simulator.physics.feeders import Feeder
@@ -127,7 +128,10 @@ def solve_scenario(
     for pass_index in range(config.passes):
         x0 = power @ incidence
         v0, jac = power_flow.voltage_sensitivities(feeder, base_p + x0, scenario.load_kvar)
-        solution, lp_reward = _solve_lp(feeder, scenario, config, pairs, k_of, steps_left, v0, jac, x0, ev, dt)
+        loading = loading_sensitivities(feeder, base_p + x0, scenario.load_kvar) if feeder.rated else None
+        solution, lp_reward = _solve_lp(
+            feeder, scenario, config, pairs, k_of, steps_left, v0, jac, x0, ev, dt, loading=loading
+        )
         if config.objective == "targets" or best is None:
             candidates = [(1.0, solution)]
         else:
@@ -162,8 +166,11 @@ def _solve_lp(
     x0: np.ndarray,
     ev: EVParameters,
     dt: float,
+    loading: LoadingSensitivities | None = None,
 ) -> tuple[np.ndarray, float]:
-    """Port powers [T, n_chargers] of the LP's optimum and the LP's reward (minus its objective)."""
+    """Port powers [T, n_chargers] of the LP's optimum and the LP's reward (minus its objective). ``loading``
+    (a rated grid's branch loadings and sensitivities at the same operating points) adds the thermal term: an
+    overload slack o >= (L0 + S (x - x0)) / 100 - 1 per branch end and step, priced at -lambda_4."""
     steps, n_buses = v0.shape
     n_pairs = len(pairs)
     buses = np.arange(1, n_buses)
@@ -180,7 +187,9 @@ def _solve_lp(
         n_short = near.size
     else:  # one per session, at its last connected step
         n_short = len(sessions)
-    n_cols = s_block + n_short
+    o_block = s_block + n_short
+    thermal_rows = _thermal_candidates(loading, scenario, w) if loading is not None and w.thermal != 0 else None
+    n_cols = o_block + (0 if thermal_rows is None else len(thermal_rows[0]))
 
     def x_col(t: np.ndarray | int, b: np.ndarray | int) -> np.ndarray | int:
         return x_block + np.asarray(t) * len(buses) + (np.asarray(b) - 1)
@@ -210,7 +219,8 @@ def _solve_lp(
     cost[d0 : d0 + n_pairs] = -dt * price_dis[t_of]
     if config.objective == "reward":
         cost[u_block:s_block] = -w.voltage
-        cost[s_block:] = -w.user
+        cost[s_block:o_block] = -w.user
+        cost[o_block:] = -w.thermal
         cost[:u_block] *= w.profit
     else:
         cost[u_block:s_block] = config.voltage_weight
@@ -280,6 +290,20 @@ def _solve_lp(
         row_lo.append(ev.desired_energy_kwh / ev.capacity_kwh * capacity[last])  # the same share of each battery
     row_hi.append(np.full(n_short, highspy.kHighsInf))
     row += n_short
+    if thermal_rows is not None and loading is not None:
+        # Overload: o_j - S_j x / 100 >= (L0_j - S_j x0) / 100 - 1 for each kept (step, branch end) j.
+        t_rows, ends = thermal_rows
+        ev_buses = np.unique(scenario.charger_bus)
+        sens = loading.d_loading_d_p[t_rows, ends][:, ev_buses]  # [J, EV buses]
+        affine = loading.loading_percent[t_rows, ends] - np.einsum("jb,jb->j", sens, x0[t_rows][:, ev_buses])
+        j = np.arange(len(t_rows))
+        jj, bb = np.meshgrid(j, ev_buses, indexing="ij")
+        rows += [row + j, row + jj.ravel()]
+        cols += [o_block + j, np.asarray(x_col(t_rows[jj.ravel()], bb.ravel()))]
+        vals += [np.ones(j.size), -sens.ravel() / 100.0]
+        row_lo.append(affine / 100.0 - 1.0)
+        row_hi.append(np.full(j.size, highspy.kHighsInf))
+        row += j.size
 
     matrix = sp.csc_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(row, n_cols))
     lp = highspy.HighsLp()
@@ -299,6 +323,21 @@ def _solve_lp(
     power = np.zeros((steps, scenario.n_chargers))
     power[t_of, port_of] = values[c0 : c0 + n_pairs] - values[d0 : d0 + n_pairs]
     return power, -float(solver.getInfo().objective_function_value)
+
+
+def _thermal_candidates(
+    loading: LoadingSensitivities, scenario: Scenario, weights: RewardWeights
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """The (step, branch end) pairs that could overload: those whose linearised loading, with every bus's EV
+    power moved by the most its chargers can move it (full discharge to full charge), reaches 100 %; the others
+    need no row. None when there is none."""
+    if not np.any(loading.loading_percent > 0):
+        return None
+    ev_buses, per_bus = np.unique(scenario.charger_bus, return_counts=True)
+    swing_kw = per_bus * (scenario.ev.max_charge_kw + scenario.ev.max_discharge_kw)
+    reach = loading.loading_percent + np.abs(loading.d_loading_d_p[:, :, ev_buses]) @ swing_kw
+    t_rows, ends = np.nonzero(reach >= 100.0)
+    return (t_rows, ends) if t_rows.size else None
 
 
 _banner_shown = False

@@ -67,7 +67,7 @@ class PITD3(TD3):
             penalty = penalty + step_penalty
             power, energy_after = physics.apply_action(energy, action, exo)
             flow = physics.voltages(power, exo, pf_iterations=cfg.power_flow_iterations)
-            reward = physics.reward(power, energy_after, flow.vm_pu, exo).total
+            reward = physics.reward(power, energy_after, flow.vm_pu, exo, flow.v_pu).total
             objective = objective + cfg.gamma**j * cfg.reward_scale * reward
             energy = physics.next_energy(energy_after, window.exogenous[j + 1])
         final = physics.observe(energy, window.exogenous[cfg.horizon])

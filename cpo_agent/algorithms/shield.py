@@ -1,5 +1,5 @@
-"""A voltage shield at inference: the policy's setpoints projected onto the 0.95–1.05 p.u. band, linearised at
-the step's operating point.
+"""A voltage shield at inference: the policy's setpoints projected onto the 0.95–1.05 p.u. band (and, on a grid with
+rated branches, every branch's loading onto <= 100 %), linearised at the step's operating point.
 
 Each step, for each scenario of the batch: the exact power flow of the proposed setpoints; if a bus is out of the
 band, the smallest weighted change of the setpoints that removes the predicted violation (or as much of it as the
@@ -12,6 +12,12 @@ is kept only where the exact violation went down: the shield never makes a step 
 The LP: minimise ``violation_weight`` × (slack below 0.95 + above 1.05, summed over buses) + Σ |Δp_i| / rating_i,
 subject to |V| + S Δp within the band up to the slacks and p_i + Δp_i within [−reserve_i, headroom_i] (the
 clipping of `ChargingPhysics.apply_setpoints`). Only ports with an EV move.
+
+On a rated grid (`simulator.physics.branches`) the LP also has a row per branch end loaded within ``watch_pct``
+of 100 %: L + S_L Δp - over <= 100 % (S_L the loading sensitivities,
+`simulator.physics.branches.loading_sensitivities`), the overload slack priced in proportion to the reward's
+lambda_4 / lambda_1; what the shield reduces, and checks by the exact power flow, is then the voltage violation
+plus lambda_4 / lambda_1 times the overload (the reward's two grid terms in one unit).
 """
 
 from __future__ import annotations
@@ -23,6 +29,7 @@ import numpy as np
 import torch
 from scipy import sparse
 
+from simulator.physics.branches import branch_flows, loading_sensitivities
 from simulator.physics.dynamics import ChargingPhysics, Exogenous
 from simulator.physics.power_flow import voltage_sensitivities
 
@@ -63,13 +70,19 @@ class VoltageShield:
         violation_weight: float = 1e4,
         margin_pu: float = 1e-4,
         watch_pu: float = 0.01,
+        watch_pct: float = 5.0,
+        margin_pct: float = 0.01,
         stats: ShieldStats | None = None,
     ) -> None:
         """``stats``: counts to add to (several environments' shields can share one)."""
         self.physics, self.iterations = physics, iterations
         self.violation_weight, self.margin_pu, self.watch_pu = violation_weight, margin_pu, watch_pu
+        self.watch_pct, self.margin_pct = watch_pct, margin_pct
         weights = physics.weights
         self.low, self.high = float(weights.v_min), float(weights.v_max)
+        self.thermal = physics.feeder.rated and weights.thermal != 0.0
+        self.overload_ratio = weights.thermal / weights.voltage if self.thermal else 0.0
+        """p.u. of voltage violation per unit of overload: the reward's lambda_4 / lambda_1."""
         self.stats = stats if stats is not None else ShieldStats()
         self.last_vm_pu: np.ndarray | None = None
         """|V| [batch, n_buses] by the exact power flow of the setpoints `project` returned last (what a caller
@@ -83,16 +96,23 @@ class VoltageShield:
         low, _ = self.physics.apply_setpoints(energy, -big, exo)
         return low.numpy(), high.numpy()
 
-    def _exact(self, power_kw: np.ndarray, exo: Exogenous) -> np.ndarray:
+    def _exact(self, power_kw: np.ndarray, exo: Exogenous) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """|V| [batch, n_buses], the loading of each branch end [batch, 2 n_branches] (empty on an unrated feeder)
+        and the badness the shield reduces: the voltage violation plus the weighted overload [batch]."""
         flow = self.physics.voltages(torch.as_tensor(power_kw, dtype=torch.float64), exo)
-        return flow.vm_pu.numpy()
+        vm = flow.vm_pu.numpy()
+        badness = violation_pu(vm, self.low, self.high)
+        if not self.thermal:
+            return vm, np.zeros((len(vm), 0)), badness
+        flows = branch_flows(self.physics.feeder, flow.v_pu)
+        overload = np.maximum(flows.loading_percent.numpy() / 100.0 - 1.0, 0.0).sum(axis=1)
+        return vm, flows.loading_ends_percent.numpy(), badness + self.overload_ratio * overload
 
     def project(self, energy: torch.Tensor, power_kw: torch.Tensor, exo: Exogenous) -> torch.Tensor:
         """The shielded setpoints [batch, n_chargers] for setpoints already within the limits (as
         `ChargingPhysics.apply_setpoints` returns them)."""
         proposed = power_kw.detach().numpy().astype(float)
-        vm = self._exact(proposed, exo)
-        before = violation_pu(vm, self.low, self.high)
+        vm, _, before = self._exact(proposed, exo)
         self.stats.steps += len(proposed)
         out = proposed.copy()
         rows = np.flatnonzero(before > 0)
@@ -104,21 +124,33 @@ class VoltageShield:
         buses = np.asarray(self.physics.charger_bus)
         for k in (int(r) for r in rows):
             current, current_violation = proposed[k].copy(), before[k]
-            vm_k, jacobian = voltage_sensitivities(self.physics.feeder, p_bus[k : k + 1], q_bus[k : k + 1])
+            feeder = self.physics.feeder
+            vm_k, jacobian = voltage_sensitivities(feeder, p_bus[k : k + 1], q_bus[k : k + 1])
             vm_now = vm_k[0]
+            thermal = loading_sensitivities(feeder, p_bus[k : k + 1], q_bus[k : k + 1]) if self.thermal else None
+            loading_now = None if thermal is None else thermal.loading_percent[0]
             for _ in range(self.iterations):
                 # The sensitivities of the policy's operating point, the voltages of the current one: a chord
                 # step (the sensitivities change little over a step's EV power; the exact check guards it).
-                step = self._solve(vm_now, jacobian[0], current, low[k], high[k], buses)
+                step = self._solve(
+                    vm_now,
+                    jacobian[0],
+                    current,
+                    low[k],
+                    high[k],
+                    buses,
+                    loading=None if thermal is None or loading_now is None else (loading_now, thermal.d_loading_d_p[0]),
+                )
                 if step is None:
                     break
                 candidate = np.clip(current + step, low[k], high[k])
                 exo_k = exo.row(k)
-                candidate_vm = self._exact(candidate[None, :], exo_k)[0]
-                candidate_violation = float(violation_pu(candidate_vm, self.low, self.high))
+                candidate_vm, candidate_loading, candidate_badness = self._exact(candidate[None, :], exo_k)
+                candidate_violation = float(candidate_badness[0])
                 if candidate_violation >= current_violation - 1e-12:
                     break
-                current, current_violation, vm_now = candidate, candidate_violation, candidate_vm
+                current, current_violation, vm_now = candidate, candidate_violation, candidate_vm[0]
+                loading_now = candidate_loading[0] if self.thermal else None
                 if current_violation <= 0:
                     break
             if current_violation < before[k]:
@@ -136,6 +168,7 @@ class VoltageShield:
         low: np.ndarray,
         high: np.ndarray,
         buses: np.ndarray,
+        loading: tuple[np.ndarray, np.ndarray] | None = None,
     ) -> np.ndarray | None:
         """The LP's setpoint change for one scenario, or None when HiGHS finds none. Ports at one bus share their
         sensitivities, so the LP moves each bus's EV power (within the sum of its ports' ranges, at the cost of
@@ -155,11 +188,23 @@ class VoltageShield:
         # changes at stake; if one does, the exact check sees it and the next LP has its row).
         watched = np.flatnonzero((vm < self.low + self.watch_pu) | (vm > self.high - self.watch_pu))
         vm = vm[watched]
+        # Branch ends loaded within watch_pct of their rating, in per unit of it (rows like the buses' upper ones).
+        ends = np.zeros(0, dtype=np.int64) if loading is None else np.flatnonzero(loading[0] >= 100.0 - self.watch_pct)
+        if ends.size:
+            assert loading is not None
+            vm = np.concatenate([vm, loading[0][ends] / 100.0])
+            sensitivity = np.vstack([jacobian[np.ix_(watched, at)], loading[1][np.ix_(ends, at)] / 100.0])
+        else:
+            sensitivity = jacobian[np.ix_(watched, at)]
         n, m = at.size, vm.size
-        band_low, band_high = self.low + self.margin_pu, self.high - self.margin_pu
+        n_bus_rows = watched.size
+        band_low = np.concatenate([np.full(n_bus_rows, self.low + self.margin_pu), np.full(m - n_bus_rows, -np.inf)])
+        band_high = np.concatenate([np.full(n_bus_rows, self.high - self.margin_pu),
+                                    np.full(m - n_bus_rows, 1.0 - self.margin_pct / 100.0)])  # fmt: skip
         # Columns: up_b, down_b (n each: the EV power at bus b moves by up − down), below_k, above_k (m each).
-        s = sparse.csc_matrix(jacobian[np.ix_(watched, at)])  # [m watched buses, n buses with EVs]: d|V_k| / dP_b
-        cost = np.concatenate([1.0 / rating, 1.0 / rating, np.full(2 * m, self.violation_weight)])
+        s = sparse.csc_matrix(sensitivity)  # [m watched buses and branch ends, n buses with EVs]: d|V_k| / dP_b
+        row_weight = np.concatenate([np.full(n_bus_rows, 1.0), np.full(m - n_bus_rows, max(self.overload_ratio, 1e-6))])
+        cost = np.concatenate([1.0 / rating, 1.0 / rating, np.tile(self.violation_weight * row_weight, 2)])
         lower = np.zeros(2 * n + 2 * m)
         upper = np.concatenate([np.maximum(up_room[at], 0.0), np.maximum(down_room[at], 0.0),
                                 np.full(2 * m, highspy.kHighsInf)])  # fmt: skip

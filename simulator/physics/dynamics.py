@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from simulator.physics import power_flow
+from simulator.physics import branches, power_flow
 from simulator.physics.feeders import Feeder
 from simulator.physics.fleet import EVParameters
 from simulator.physics.layout import ObservationLayout
@@ -46,6 +46,11 @@ class RewardWeights:
     """epsilon: psi applies while the steps left to departure are below this."""
     v_min: float = 0.95
     v_max: float = 1.05
+    thermal: float = -5e3
+    """lambda_4, per unit of branch overload (loading / 100 % - 1 where above its rating), summed over branches.
+    Only rated branches can overload (imported grids, `simulator.physics.branches`); the paper's feeders have no
+    ratings, so there the term is 0 and their results do not move. -5e3 makes a 10 % transformer overload cost
+    as much as a bus 0.01 p.u. outside the band."""
 
 
 @dataclass(frozen=True)
@@ -139,6 +144,10 @@ class RewardTerms:
     """Unweighted profit of the step [batch]."""
     violation_pu: torch.Tensor
     """Sum over buses of max(0, |1 - V| - band) [batch]."""
+    thermal: torch.Tensor | float = 0.0
+    """lambda_4 * overload [batch] (0 on unrated feeders)."""
+    overload: torch.Tensor | float = 0.0
+    """Sum over branches of max(0, loading / 100 % - 1) [batch]."""
 
 
 class ChargingPhysics:
@@ -260,9 +269,15 @@ class ChargingPhysics:
         return self.solver.solve(p, q, iterations=pf_iterations, initial_v_pu=initial_v_pu)
 
     def reward(
-        self, power_kw: torch.Tensor, energy_after: torch.Tensor, vm_pu: torch.Tensor, exo: Exogenous
+        self,
+        power_kw: torch.Tensor,
+        energy_after: torch.Tensor,
+        vm_pu: torch.Tensor,
+        exo: Exogenous,
+        v_pu: torch.Tensor | None = None,
     ) -> RewardTerms:
-        """Eq. (15)-(16) for one interval."""
+        """Eq. (15)-(16) for one interval, plus the thermal term on a rated feeder (its complex voltages ``v_pu``
+        give the branch loadings; required there)."""
         w, ev = self.weights, self.ev
         band = (w.v_max - w.v_min) / 2
         center = (w.v_max + w.v_min) / 2
@@ -275,14 +290,30 @@ class ChargingPhysics:
         near_departure = exo.present * (exo.steps_left < w.departure_window_steps).to(power_kw.dtype)
         shortfall = torch.relu(target - energy_after / self._per_ev(exo)[0]) * near_departure
         terms = (w.voltage * violation, w.profit * profit, w.user * shortfall.sum(dim=1))
+        total = terms[0] + terms[1] + terms[2]
+        thermal: torch.Tensor | float = 0.0
+        overload: torch.Tensor | float = 0.0
+        if self.feeder.rated and w.thermal != 0.0:
+            if v_pu is None:
+                raise ValueError(f"feeder {self.feeder.name!r} has rated branches: reward() needs v_pu")
+            overload = self.overload(v_pu)
+            thermal = w.thermal * overload
+            total = total + thermal
         return RewardTerms(
-            total=terms[0] + terms[1] + terms[2],
+            total=total,
             voltage=terms[0],
             profit=terms[1],
             user=terms[2],
             profit_eur=profit,
             violation_pu=violation,
+            thermal=thermal,
+            overload=overload,
         )
+
+    def overload(self, v_pu: torch.Tensor) -> torch.Tensor:
+        """Sum over branches of max(0, loading / 100 % - 1) at the complex voltages ``v_pu`` [batch]."""
+        loading = branches.branch_flows(self.feeder, v_pu).loading_percent
+        return torch.relu(loading / 100.0 - 1.0).sum(dim=1)
 
     def next_energy(self, energy_after: torch.Tensor, exo_next: Exogenous) -> torch.Tensor:
         """e_{t+1}: departed EVs leave (empty port = 0 kWh), arriving EVs bring their arrival energy."""

@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from simulator.physics import feeders
+from simulator.physics import branches, feeders
 from simulator.physics.dynamics import PER_EV, ChargingPhysics, Exogenous, RewardWeights, exogenous_values
 from simulator.physics.feeders import Feeder
 from simulator.physics.layout import ObservationLayout
@@ -86,6 +86,10 @@ class EpisodeMetrics:
     """EVs that left, per scenario."""
     satisfaction_sum: np.ndarray = field(init=False)
     """Sum over departed EVs of min(1, E_dep / E*) (1 within 0.001 kWh of E*)."""
+    overloaded_branch_steps: np.ndarray = field(init=False)
+    """Branch-steps above 100 % loading (0 on the paper's unrated feeders)."""
+    worst_loading_pct: np.ndarray = field(init=False)
+    """The highest branch loading of the episode [%]."""
 
     def __post_init__(self) -> None:
         for name in (
@@ -99,6 +103,8 @@ class EpisodeMetrics:
             "power_flow_failures",
             "departures",
             "satisfaction_sum",
+            "overloaded_branch_steps",
+            "worst_loading_pct",
         ):
             setattr(self, name, np.zeros(self.batch))
 
@@ -122,6 +128,8 @@ class EpisodeMetrics:
                 "total_reward": float(self.total_reward[k]),
                 "ev_departures": int(self.departures[k]),
                 "power_flow_failures": int(self.power_flow_failures[k]),
+                "overloaded_branch_steps": int(self.overloaded_branch_steps[k]),
+                "worst_loading_pct": float(self.worst_loading_pct[k]),
             }
             for k in range(self.batch)
         ]
@@ -244,8 +252,12 @@ class ChargingEnv:
         # Warm start from the previous step's voltages: same fixed point, about half the updates.
         flow = physics.voltages(power, exo, initial_v_pu=self.last_voltage)
         self.last_voltage = flow.v_pu
-        terms = physics.reward(power, energy_after, flow.vm_pu, exo)
+        terms = physics.reward(power, energy_after, flow.vm_pu, exo, flow.v_pu)
         self._record(power, energy_after, flow.vm_pu, terms.total, terms.profit_eur, flow.converged, exo)
+        if self.feeder.rated:
+            loading = branches.branch_flows(self.feeder, flow.v_pu).loading_percent.numpy()
+            self.metrics.overloaded_branch_steps += (loading > 100.0 + 1e-9).sum(axis=1)
+            self.metrics.worst_loading_pct = np.maximum(self.metrics.worst_loading_pct, loading.max(axis=1))
         self.t += 1
         done = self.t >= self.n_steps
         if done:
@@ -266,6 +278,7 @@ class ChargingEnv:
             "reward_user": terms.user,
             "profit_eur": terms.profit_eur,
             "violation_pu": terms.violation_pu,
+            "reward_thermal": terms.thermal,
         }
         return StepResult(observation=observation, reward=terms.total, done=done, info=info)
 
