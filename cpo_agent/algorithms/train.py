@@ -62,7 +62,7 @@ class TrainArgs:
     out: Path
     """Run folder (checkpoints, evaluations.csv)."""
     feeder: str = "34bus"
-    """34bus or 123bus."""
+    """34bus, 123bus, simbench:<code> or pandapower:<path.json> (simulator.physics.grids)."""
     chargers: int = 0
     """Charging ports; 0: the feeder's default (150 on 34bus, 500 on 123bus)."""
     budget_minutes: float = 60.0
@@ -91,6 +91,11 @@ class TrainArgs:
     """Episode length in 15-minute steps."""
     fleet: str = "homogeneous"
     """EVs of training and validation scenarios: homogeneous (the paper's) or mixed (EV2Gym's V2G models)."""
+    profiles: str = "generated"
+    """Loads and PV: generated (the rl-adn series mapped onto the grid) or simbench (a simbench: grid's own year)."""
+    days: str | None = None
+    """Training start days (a date, first:last or a split; default: train with --profiles simbench); validation
+    then uses the validation split, so selection never sees a training or test day."""
     resume: Path | None = None
     """Continue from a last.pt, with its stored algorithm config."""
     user_weight: float = -10.0
@@ -195,6 +200,8 @@ def training_batch(args: TrainArgs, grid: feeders.Feeder, *, batch_index: int) -
             n_steps=args.n_steps,
             load_multiplier=multipliers[k],
             fleet=args.fleet,
+            profiles=args.profiles,
+            days=args.days,
         )
         for k in range(args.envs)
     ]
@@ -222,6 +229,8 @@ def train(args: TrainArgs, config: TD3Config) -> Path:
         n_steps=n_steps,
         load_multiplier=args.load_multiplier,
         fleet=args.fleet,
+        profiles=args.profiles,
+        days="validation" if args.profiles == "simbench" else None,
     )
     first = validation_set[0]
     training_weights = RewardWeights(user=args.user_weight, departure_window_steps=args.departure_window)

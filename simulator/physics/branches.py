@@ -84,8 +84,8 @@ def branch_flows(feeder: Feeder, v_pu: torch.Tensor | np.ndarray) -> BranchFlows
     def constant(values: np.ndarray) -> torch.Tensor:
         return torch.as_tensor(values, dtype=v.dtype if np.iscomplexobj(values) else real, device=v.device)
 
-    index_from = torch.as_tensor(feeder.line_from, device=v.device)
-    index_to = torch.as_tensor(feeder.line_to, device=v.device)
+    index_from = torch.as_tensor(np.array(feeder.line_from), device=v.device)  # a copy: the feeder's are read-only
+    index_to = torch.as_tensor(np.array(feeder.line_to), device=v.device)
     v_from, v_to = v[:, index_from], v[:, index_to]
     i_from = (constant(terms.y_ff) * v_from + constant(terms.y_ft) * v_to).abs()
     i_to = (constant(terms.y_tf) * v_from + constant(terms.y_tt) * v_to).abs()

@@ -174,6 +174,7 @@ def from_pandapower(net: Any, *, name: str) -> Grid:
     elif len(grids) > 1:
         problems.append(f"{len(grids)} external grids in service (ext_grid {', '.join(map(str, grids.index))}): "
                         "exactly one is needed as the slack")  # fmt: skip
+    _load_model_problems(net, problems)
     parent = {b: b for b in bus_name}
     _join_switched_buses(net, parent, bus_name, problems)
     rep = {b: _root(parent, b) for b in bus_name}
@@ -426,14 +427,21 @@ def _ratio(trafo: pd.Series, column: str) -> float:
     return 0.5 if value is None or pd.isna(value) else float(value)
 
 
+def _load_model_problems(net: Any, problems: list[str]) -> None:
+    """Loads and generators whose power depends on the voltage (only constant power is modelled)."""
+    for kind in ("load", "sgen"):
+        table = net[kind]
+        table = table[table["in_service"].astype(bool)]
+        for column in _LOAD_DEPENDENCE:
+            if column in table and (table[column].fillna(0.0) != 0).any():
+                ids = ", ".join(str(i) for i in table.index[table[column].fillna(0.0) != 0][:5])
+                problems.append(f"{kind} {ids}: {column} != 0; only constant-power {kind}s are supported")
+
+
 def _elements(net: Any, kind: str, bus_index: dict[int, int], problems: list[str]) -> dict[str, np.ndarray]:
     """The in-service loads or static generators on in-service buses: ids, feeder bus, p [kW], q [kvar]."""
     table = net[kind]
     table = table[table["in_service"].astype(bool) & table["bus"].astype(int).isin(list(bus_index))]
-    for column in _LOAD_DEPENDENCE:
-        if column in table and (table[column].fillna(0.0) != 0).any():
-            ids = ", ".join(str(i) for i in table.index[table[column].fillna(0.0) != 0][:5])
-            problems.append(f"{kind} {ids}: {column} != 0; only constant-power {kind}s are supported")
     scaling = table["scaling"].astype(float).to_numpy() if "scaling" in table else 1.0
     p = table["p_mw"].astype(float).to_numpy() * scaling * 1000.0
     q = table["q_mvar"].astype(float).to_numpy() * scaling * 1000.0
