@@ -3,6 +3,9 @@ the rolling forecast of the next steps made at each step (`simulator.physics.for
 
 from __future__ import annotations
 
+from typing import Any
+
+import numpy as np
 import pandas as pd
 
 from services.schemas import FeedForecast, FeedStep, Topology
@@ -12,7 +15,25 @@ from simulator.physics.scenario_source import ScenarioSource
 
 
 def topology_message(feeder: Feeder) -> Topology:
-    """The feeder as the DSO publishes it (lines in ohms, bases)."""
+    """The feeder as the DSO publishes it (branches in ohms, bases; a multi-level grid's ratios, shunts, ratings)."""
+    assert feeder.bus_vn_kv is not None and feeder.tap_ratio is not None and feeder.shunt_bus_pu is not None
+    assert feeder.shunt_from_pu is not None and feeder.shunt_to_pu is not None
+    assert feeder.rating_from_ka is not None and feeder.rating_to_ka is not None
+    extra: dict[str, Any] = {}
+    if feeder.multi_level or feeder.rated:
+        extra = {
+            "bus_vn_kv": feeder.bus_vn_kv.tolist(),
+            "tap_ratio": feeder.tap_ratio.tolist(),
+            "branch_shunt_pu": [
+                (float(f.real), float(f.imag), float(t.real), float(t.imag))
+                for f, t in zip(feeder.shunt_from_pu, feeder.shunt_to_pu, strict=True)
+            ],
+            "bus_shunt_pu": [(float(y.real), float(y.imag)) for y in feeder.shunt_bus_pu],
+            "rating_from_ka": [float(r) if np.isfinite(r) else None for r in feeder.rating_from_ka],
+            "rating_to_ka": [float(r) if np.isfinite(r) else None for r in feeder.rating_to_ka],
+            "branch_names": list(feeder.branch_names or ()),
+            "slack_vm_pu": feeder.slack_vm_pu,
+        }
     return Topology(
         feeder=feeder.name,
         n_buses=feeder.n_buses,
@@ -22,6 +43,7 @@ def topology_message(feeder: Feeder) -> Topology:
         line_to=feeder.line_to.tolist(),
         r_ohm=feeder.r_ohm.tolist(),
         x_ohm=feeder.x_ohm.tolist(),
+        **extra,
     )
 
 

@@ -17,6 +17,7 @@ import typer
 
 from services.certs import ROUTER, ROUTER_LINK
 from services.keys import Keys, alive_at_every_site
+from services.sites import feeder_id_of
 
 __all__ = ["Grant", "access_control", "grants", "matrix_markdown"]
 
@@ -167,7 +168,7 @@ def main(
     site: Annotated[str, typer.Option(help="charging site of the simulator and agent keys")] = "site1",
 ) -> None:
     """Print the permission matrix (Markdown)."""
-    typer.echo(matrix_markdown(Keys(feeder, site)))
+    typer.echo(matrix_markdown(Keys(feeder_id_of(feeder), site)))
 
 
 if __name__ == "__main__":

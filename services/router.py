@@ -26,6 +26,7 @@ from services.certs import ROUTER_LINK
 from services.keys import Keys
 from services.lifecycle import require_free_port, run_service
 from services.settings import INSECURE_WARNING, check_link
+from services.sites import feeder_id_of
 from services.zenoh_session import TlsFiles
 
 log = logging.getLogger("router")
@@ -46,7 +47,7 @@ class RouterSettings(BaseSettings):
     insecure: bool = False
     """Plain TCP, no certificates, no access control (development only; says so at start)."""
     feeder: str = "34bus"
-    """Feeder whose dso/<feeder> keys the access control names."""
+    """Feeder whose dso/<feeder id> keys the access control names (`services.sites.feeder_id_of`)."""
     site: str = "site1"
     """Charging site whose sim/<site>, cpo/<site> and alive/<site> keys the access control names."""
     peers: list[str] = Field(default_factory=list)
@@ -62,7 +63,7 @@ class RouterSettings(BaseSettings):
 
     def site_keys(self) -> list[Keys]:
         """The keys of every site the access control names."""
-        pairs = self.sites or [(self.feeder, self.site)]
+        pairs = self.sites or [(feeder_id_of(self.feeder), self.site)]
         return [Keys(feeder_id, site) for feeder_id, site in pairs]
 
     @model_validator(mode="after")

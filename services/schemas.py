@@ -55,7 +55,10 @@ class Message(BaseModel):
 
 
 class Topology(Message):
-    """The DSO's feeder topology (lines in total ohms)."""
+    """The DSO's feeder topology: branches (lines and transformers) in total ohms at their receiving bus's voltage,
+    and, for a grid of several voltage levels (`simulator.physics.grids`), what that needs: each bus's nominal
+    voltage, each branch's off-nominal ratio, shunts and thermal ratings, the slack's voltage. The paper's feeders
+    leave those out (one level, no shunts, no ratings)."""
 
     kind = "topology"
     feeder: str
@@ -66,6 +69,22 @@ class Topology(Message):
     line_to: list[int]
     r_ohm: list[FiniteFloat]
     x_ohm: list[FiniteFloat]
+    bus_vn_kv: list[FiniteFloat] | None = None
+    """Nominal voltage of each bus [kV]; None: ``v_base_kv`` everywhere."""
+    tap_ratio: list[FiniteFloat] | None = None
+    """Off-nominal ratio of each branch at its sending end; None: 1."""
+    branch_shunt_pu: list[tuple[FiniteFloat, FiniteFloat, FiniteFloat, FiniteFloat]] | None = None
+    """Per branch (g, b) at the sending end and (g, b) at the receiving end, p.u. on the system base; None: 0."""
+    bus_shunt_pu: list[tuple[FiniteFloat, FiniteFloat]] | None = None
+    """Per bus (g, b) p.u.; None: 0."""
+    rating_from_ka: list[FiniteFloat | None] | None = None
+    """Each branch's rated current at its sending end [kA] (None: unrated); None: no ratings at all."""
+    rating_to_ka: list[FiniteFloat | None] | None = None
+    """The same at its receiving end [kA]."""
+    branch_names: list[str] | None = None
+    """What each branch is in the DSO's model (``line 12``, ``trafo 0``)."""
+    slack_vm_pu: FiniteFloat = 1.0
+    """The voltage the substation holds [p.u.]."""
 
 
 class StepMessage(Message):

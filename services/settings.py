@@ -10,6 +10,7 @@ from pydantic import Field, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from services.keys import Keys
+from services.sites import feeder_id_of
 from services.zenoh_session import TlsFiles, ZenohSession, endpoints
 
 INSECURE_WARNING = (
@@ -79,7 +80,7 @@ class SiteSettings(LinkSettings):
     ``env_prefix`` and ``identity``."""
 
     feeder: str = "34bus"
-    """34bus or 123bus."""
+    """34bus, 123bus, simbench:<code> or pandapower:<path.json> (`simulator.physics.grids`)."""
     site: str = "site1"
     """Charging site name used in key expressions."""
     feeder_id: str | None = None
@@ -92,7 +93,7 @@ class SiteSettings(LinkSettings):
     @property
     def keys(self) -> Keys:
         """The key expressions of this site and its feeder instance."""
-        return Keys(self.feeder_id or self.feeder, self.site)
+        return Keys(self.feeder_id or feeder_id_of(self.feeder), self.site)
 
     def own_site(self) -> dict[str, Any]:
         """The one site these settings name, as the fields of a site list's entry (`services.sites.SiteFields`,
@@ -114,8 +115,11 @@ class ReplaySettings(SiteSettings):
     """Steps of a generated scenario (96 = one day of 15-minute steps)."""
     fleet: str = "homogeneous"
     """EVs of a generated scenario: homogeneous (the paper's) or mixed (EV2Gym's V2G models by registrations)."""
+    profiles: str = "auto"
+    """Loads and PV of a generated scenario: generated, simbench (a simbench: grid's own year, its test days) or
+    auto (simbench on a simbench: grid, generated otherwise)."""
 
     def replay_case(self) -> dict[str, Any]:
         """The replayed case as keyword arguments of `simulator.physics.scenario_source.ScenarioSource`."""
-        names = ("feeder", "chargers", "seed", "scenario_index", "scenario_file", "steps", "fleet")
+        names = ("feeder", "chargers", "seed", "scenario_index", "scenario_file", "steps", "fleet", "profiles")
         return {name: getattr(self, name) for name in names}

@@ -218,6 +218,7 @@ def main(
         DEFAULT.external_charge_points
     ),
     fleet: Annotated[str, typer.Option(help=HELP["fleet"])] = DEFAULT.fleet,
+    profiles: Annotated[str, typer.Option(help=HELP["profiles"])] = DEFAULT.profiles,
     ocpp_versions: Annotated[str, typer.Option(help=HELP["ocpp_versions"])] = joined(DEFAULT.ocpp_versions),
     restart_budget: Annotated[
         int, typer.Option(help="restarts per service and day before a crash ends the stack (0: the first one does)")
@@ -239,6 +240,8 @@ def main(
         raise typer.BadParameter(f"--forecast must be persistence or dso, got {forecast!r}")
     if fleet not in ("homogeneous", "mixed"):
         raise typer.BadParameter(f"--fleet must be homogeneous or mixed, got {fleet!r}")
+    if profiles not in ("auto", "generated", "simbench"):
+        raise typer.BadParameter(f"--profiles must be auto, generated or simbench, got {profiles!r}")
     external = parse_chargers(external_charge_points)
     versions = tuple(part.strip() for part in ocpp_versions.split(",") if part.strip())
     if not versions or not set(versions) <= {"1.6", "2.0.1", "2.1"}:
@@ -273,6 +276,7 @@ def main(
             external_charge_points=external,
             ocpp_versions=versions,
             fleet=fleet,
+            profiles=profiles,
             records=records,
             shield=shield,
             database_url=database_url,

@@ -40,10 +40,11 @@ from services.keys import ChargersVia
 from services.records import connect, ensure_schema, sqlite_url
 from services.router import RouterSettings
 from services.settings import ReplaySettings
-from services.sites import SitesError, SiteSpec, parse_sites
+from services.sites import SitesError, SiteSpec, feeder_id_of, parse_sites
 from services.zenoh_session import TlsFiles, ZenohSession
+from simulator.physics import feeders
 from simulator.physics.forecast import DEFAULT_FORECAST_ERROR
-from simulator.physics.scenario import DEFAULT_CHARGERS, default_chargers
+from simulator.physics.scenario import default_chargers
 from simulator.service.config import SimSettings
 
 SERVICE_COMMANDS: dict[str, list[str]] = {
@@ -107,7 +108,7 @@ class StackConfig:
     out: Path = Path("runs/demo")
     """Logs, summary and plots (the simulator's summary.json / power_kw.npy / vm_pu.npy)."""
     feeder: str = "34bus"
-    """34bus or 123bus."""
+    """34bus, 123bus, simbench:<code> (e.g. simbench:1-LV-semiurb4--0-sw) or pandapower:<path.json>."""
     chargers: int = 0
     """Charging ports of the site, and of every --sites part that names none; 0: the feeder's own default (150 on
     34bus, 500 on 123bus: the shipped policies' sizes)."""
@@ -150,6 +151,9 @@ class StackConfig:
     fleet: str = "homogeneous"
     """EVs of the generated day: homogeneous (the paper's EVs) or mixed (EV2Gym's V2G models, each its own
     limits; `simulator.physics.fleet.FLEETS`)."""
+    profiles: str = "auto"
+    """Loads and PV of the generated day: generated (the rl-adn series on the grid), simbench (a simbench: grid's
+    own year, its held-out test days) or auto (simbench on a simbench: grid, generated otherwise)."""
     ocpp_versions: tuple[str, ...] = ("2.1",)
     """OCPP versions of the emulated charge points (1.6, 2.0.1, 2.1), dealt out to the chargers in turn."""
     shield: bool = True
@@ -189,6 +193,12 @@ class StackConfig:
                 raise StackError(
                     f"--external-charge-points runs with one site; --sites {self.sites} is {len(specs)} sites"
                 )
+        networks = {self.feeder} if self.sites is None else {s.feeder for s in parse_sites(self.sites, chargers=1)}
+        for name in sorted(networks):
+            try:  # a grid the importer cannot take is named before anything starts
+                feeders.load(name)
+            except feeders.FeederError as error:
+                raise StackError(f"--feeder {name}: {error}") from None
         if not self.chargers:
             self.chargers = default_chargers(self.feeder)
 
@@ -196,13 +206,15 @@ class StackConfig:
     def site_specs(self) -> list[SiteSpec]:
         """Every site of the stack, in order (one: the site of ``feeder`` and ``chargers``); read once."""
         if self.sites is None:
-            return [SiteSpec(site="site1", feeder=self.feeder, feeder_id=self.feeder, chargers=self.chargers)]
+            return [
+                SiteSpec(site="site1", feeder=self.feeder, feeder_id=feeder_id_of(self.feeder), chargers=self.chargers)
+            ]
         return parse_sites(self.sites, chargers=self.site_chargers)
 
     @property
-    def site_chargers(self) -> int | dict[str, int]:
+    def site_chargers(self) -> int | Callable[[str], int]:
         """The chargers of a --sites part that names none: --chargers, or else each feeder's default."""
-        return self.chargers_given or DEFAULT_CHARGERS
+        return self.chargers_given or default_chargers
 
     @property
     def many_sites(self) -> bool:

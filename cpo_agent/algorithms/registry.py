@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 from cpo_agent.algorithms import checkpoints
@@ -15,8 +16,14 @@ POLICY_NAMES: tuple[str, ...] = (*HEURISTICS, *AGENTS, *SB3_AGENTS, "oracle", "o
 
 
 def shipped_checkpoint(algo: str, feeder: str, n_chargers: int) -> Path:
-    """Where the project-trained policy for this case lives in the repository."""
-    return SHIPPED / f"{algo}_{feeder}_{n_chargers}.pt"
+    """Where the project-trained policy for this case lives in the repository (a grid's name as a file name:
+    ``simbench:1-LV-semiurb4--0-sw`` as ``simbench-1-LV-semiurb4--0-sw``)."""
+    return SHIPPED / f"{algo}_{file_name(feeder)}_{n_chargers}.pt"
+
+
+def file_name(feeder: str) -> str:
+    """A feeder's name as it appears in file names: the colon of a grid name a dash, any other odd character _."""
+    return re.sub(r"[^A-Za-z0-9_.-]", "_", feeder.replace(":", "-", 1))
 
 
 class PolicyError(ValueError):
@@ -52,7 +59,7 @@ def load_policy(
         except checkpoints.CheckpointError as exc:
             raise PolicyError(str(exc)) from exc
     if name in SB3_AGENTS:
-        folder = checkpoint or SHIPPED / f"{name}_{feeder.name}_{n_chargers}"
+        folder = checkpoint or SHIPPED / f"{name}_{file_name(feeder.name)}_{n_chargers}"
         if not (folder / "model.zip").exists():
             shipped = ", ".join(sorted(p.name for p in SHIPPED.glob(f"{name}_*") if (p / "model.zip").exists()))
             run = f"runs/{name}_{feeder.name}_{n_chargers}"

@@ -184,6 +184,15 @@ class InputGate:
         changed = np.flatnonzero(~np.isclose(topology.r_ohm, f.r_ohm) | ~np.isclose(topology.x_ohm, f.x_ohm))
         if switched.size or changed.size:
             return f"lines {sorted({*switched.tolist(), *changed.tolist()})[:5]} differ from the policy's {f.name}"
+        return self._level_difference(topology)
+
+    def _level_difference(self, topology: Topology) -> str | None:
+        """A multi-level grid's ratios, bus voltages, slack voltage, ratings and shunts against the policy's feeder
+        (a message without them says the paper's defaults: one level, t = 1, no shunts, no ratings)."""
+        f = self.feeder
+        for (what, said), (_, own) in zip(_levels(topology, f.n_buses, f.n_lines), _levels_of_feeder(f), strict=True):
+            if said.shape != own.shape or not np.allclose(said, own, rtol=1e-9, atol=1e-12):  # inf == inf: unrated
+                return f"{what} differ from the policy's {f.name}"
         return None
 
     def verify_topology(self, topology: Topology) -> None:
@@ -236,3 +245,39 @@ class InputGate:
         self.pending = None
         step = (fleet.epoch, fleet.step)
         return fleet, self.feeds.get(step), self.forecasts.get(step)
+
+
+def _levels(topology: Topology, n_buses: int, n_branches: int) -> list[tuple[str, np.ndarray]]:
+    """What a topology message says of a grid's levels, ratios, shunts and ratings (its defaults where absent)."""
+
+    def rated(values: list[float | None] | None) -> np.ndarray:
+        return np.full(n_branches, np.inf) if values is None else np.array([np.inf if v is None else v for v in values])
+
+    return [
+        ("bus voltage levels", np.full(n_buses, topology.v_base_kv) if topology.bus_vn_kv is None
+         else np.asarray(topology.bus_vn_kv)),
+        ("transformer ratios", np.ones(n_branches) if topology.tap_ratio is None else np.asarray(topology.tap_ratio)),
+        ("substation voltages", np.array([topology.slack_vm_pu])),
+        ("ratings at the sending ends", rated(topology.rating_from_ka)),
+        ("ratings at the receiving ends", rated(topology.rating_to_ka)),
+        ("branch shunts", np.zeros((n_branches, 4)) if topology.branch_shunt_pu is None
+         else np.asarray(topology.branch_shunt_pu)),
+        ("bus shunts", np.zeros((n_buses, 2)) if topology.bus_shunt_pu is None else np.asarray(topology.bus_shunt_pu)),
+    ]  # fmt: skip
+
+
+def _levels_of_feeder(f: Feeder) -> list[tuple[str, np.ndarray]]:
+    """The same of the policy's feeder, in `_levels`' order."""
+    assert f.bus_vn_kv is not None and f.tap_ratio is not None and f.rating_from_ka is not None
+    assert f.rating_to_ka is not None and f.shunt_from_pu is not None and f.shunt_to_pu is not None
+    assert f.shunt_bus_pu is not None
+    return [
+        ("bus voltage levels", f.bus_vn_kv),
+        ("transformer ratios", f.tap_ratio),
+        ("substation voltages", np.array([f.slack_vm_pu])),
+        ("ratings at the sending ends", f.rating_from_ka),
+        ("ratings at the receiving ends", f.rating_to_ka),
+        ("branch shunts", np.stack([f.shunt_from_pu.real, f.shunt_from_pu.imag, f.shunt_to_pu.real,
+                                    f.shunt_to_pu.imag], axis=1)),
+        ("bus shunts", np.stack([f.shunt_bus_pu.real, f.shunt_bus_pu.imag], axis=1)),
+    ]  # fmt: skip

@@ -38,6 +38,7 @@ __all__ = [
     "day_split",
     "default_chargers",
     "default_load_multiplier",
+    "default_profiles",
     "generate",
     "generate_many",
     "load_scenarios",
@@ -334,6 +335,11 @@ def default_chargers(feeder: str) -> int:
     if grids.is_grid_name(feeder):
         return max(1, int(grids.load(feeder).load_ids.size))
     return DEFAULT_CHARGERS.get(feeder, 150)
+
+
+def default_profiles(feeder: str) -> str:
+    """Where a feeder's scenario loads come from by default: a SimBench grid's own year, else generated."""
+    return "simbench" if feeder.startswith("simbench:") else "generated"
 
 
 def default_load_multiplier(feeder: str) -> float:

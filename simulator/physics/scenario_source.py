@@ -25,9 +25,13 @@ class ScenarioSource:
         scenario_file: Path | None = None,
         steps: int = 96,
         fleet: str = "homogeneous",
+        profiles: str = "auto",
     ) -> None:
         self.feeder_name, self.chargers, self.seed, self.steps = feeder, chargers, seed, steps
         self.fleet = fleet
+        # A SimBench grid replays its own year's held-out (test) days unless told otherwise.
+        self.profiles = scenario.default_profiles(feeder) if profiles == "auto" else profiles
+        self.days = "test" if self.profiles == "simbench" else None
         self.scenario_index = scenario_index
         self.feeder = feeders.load(feeder)
         self._frozen = scenario.load_scenarios(scenario_file) if scenario_file else None
@@ -54,6 +58,8 @@ class ScenarioSource:
             n_chargers=self.chargers,
             n_steps=self.steps,
             fleet=self.fleet,
+            profiles=self.profiles,
+            days=self.days,
         )
 
     def locate(self, step: int) -> tuple[Scenario, int]:
