@@ -1,8 +1,16 @@
 """Per-solve time of the fixed-point power flow against pandapower Newton-Raphson, in the same run.
 
     python -m benchmarks.power_flow [--json PATH] [--batches 1 100 1000 10000] [--pandapower-scenarios 30]
+                                    [--feeder NAME ...]
 
-Random scenarios: every bus load drawn uniformly in [0.5, 1.25] x nominal (P and Q independently), seed 0.
+``--feeder`` (repeatable) takes any feeder name, ``simbench:<code>`` and ``pandapower:<path.json>`` included; the
+default is the paper's two, the largest radial SimBench MV grid (``1-MV-urban--0-sw``, 139 buses once its closed
+bus-bus switches join their buses) and one LV grid (``1-LV-semiurb4--0-sw``). An imported grid is compared with
+pandapower NR on its own net (`benchmarks.reference.grid_net`): its transformers and line shunts as pandapower
+models them, and voltage magnitudes compared, since the power flow drops the transformers' phase shift.
+
+Random scenarios: every bus load drawn uniformly in [0.5, 1.25] x nominal (P and Q independently), seed 0, less
+the bus's rated PV times a uniform draw in [0, 1] on an imported grid.
 pandapower solves the first ``--pandapower-scenarios`` scenarios one by one (numba on, flat start, NR,
 tolerance 1e-10 MVA, one core); its time per solve does not depend on the batch, so it is measured once per
 feeder and each batch's ratio is taken against it. Both sides report the best of several rounds. The voltage
@@ -21,14 +29,18 @@ import numpy as np
 
 from benchmarks.common import best_time, machine, write_json
 from cpo_agent.algorithms.progress import progress
-from simulator.physics import feeders, power_flow
+from simulator.physics import feeders, grids, power_flow
 from simulator.physics.runtime import set_threads
+
+DEFAULT_FEEDERS = (*feeders.FEEDER_NAMES, "simbench:1-MV-urban--0-sw", "simbench:1-LV-semiurb4--0-sw")
 
 
 def random_loads(feeder: feeders.Feeder, batch: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
-    rng_p, rng_q = np.random.default_rng(seed).spawn(2)
+    rng_p, rng_q, rng_pv = np.random.default_rng(seed).spawn(3)
     p = feeder.pd_kw * rng_p.uniform(0.5, 1.25, size=(batch, feeder.n_buses))
     q = feeder.qd_kvar * rng_q.uniform(0.5, 1.25, size=(batch, feeder.n_buses))
+    if feeder.pv_kw is not None:  # an imported grid's own generators (the paper's feeders' draws are unchanged)
+        p = p - feeder.pv_kw * rng_pv.uniform(0.0, 1.0, size=(batch, 1))
     return p, q
 
 
@@ -49,17 +61,20 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--json", help="write the results here")
     parser.add_argument("--batches", type=int, nargs="+", default=[1, 100, 1000, 10000])
     parser.add_argument("--pandapower-scenarios", type=int, default=30)
-    parser.add_argument("--feeders", nargs="+", default=list(feeders.FEEDER_NAMES))
+    parser.add_argument("--feeders", nargs="+", default=None, help="feeder names (as --feeder, several at once)")
+    parser.add_argument("--feeder", action="append", default=None, help="a feeder name; repeat for several")
     args = parser.parse_args(argv)
+    names = [*(args.feeders or []), *(args.feeder or [])] or list(DEFAULT_FEEDERS)
     set_threads(1)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        from benchmarks.reference import build_net, solve_newton_raphson
+        from benchmarks.reference import build_net, grid_net, solve_newton_raphson
 
     results = []
-    for name in progress(args.feeders, desc="power_flow", unit="feeders"):
+    for name in progress(names, desc="power_flow", unit="feeders"):
         feeder = feeders.load(name)
-        net = build_net(feeder)
+        imported = grids.is_grid_name(name)
+        net = grid_net(name) if imported else build_net(feeder)
         p_ref, q_ref = random_loads(feeder, args.pandapower_scenarios)
         v_ref = solve_newton_raphson(net, p_ref, q_ref)
         pandapower_us = _pandapower_us_per_solve(net, p_ref, q_ref)
@@ -78,7 +93,10 @@ def main(argv: list[str] | None = None) -> None:
             set_threads(1)
             ours_us = timings[1]
             compared = min(batch, args.pandapower_scenarios)
-            dv = float(np.abs(result.v_pu.numpy()[:compared] - v_ref[:compared]).max())
+            ours_v, reference_v = result.v_pu.numpy()[:compared], v_ref[:compared]
+            if imported:  # magnitudes: the transformers' phase shift turns the angles (module doc)
+                ours_v, reference_v = np.abs(ours_v), np.abs(reference_v)
+            dv = float(np.abs(ours_v - reference_v).max())
             row = {
                 "feeder": name,
                 "batch": batch,
@@ -88,6 +106,8 @@ def main(argv: list[str] | None = None) -> None:
                 "us_per_solve_2_workers": round(timings[2], 3),
                 "speedup_vs_pandapower_2_workers": round(pandapower_us / timings[2], 1),
                 "max_abs_dv_pu": dv,
+                "compared": "magnitude" if imported else "complex voltage",
+                "n_buses": feeder.n_buses,
                 "max_iterations": int(result.iterations.max()),
                 "all_converged": result.all_converged,
             }

@@ -1,6 +1,6 @@
 """pandapower Newton-Raphson as the reference solver for the project's own power flow, shared by the tests
 (`tests/physics/test_power_flow.py`) and `benchmarks.power_flow`; it lives in the installed `benchmarks` package so that
-the benchmark runs from any folder (pandapower comes with the ``dev`` extra)."""
+the benchmark runs from any folder."""
 
 from __future__ import annotations
 
@@ -37,14 +37,40 @@ def build_net(feeder: Feeder) -> pp.pandapowerNet:
     return net
 
 
+def grid_net(name: str) -> pp.pandapowerNet:
+    """An imported grid's own pandapower net (`simulator.physics.grids`), its loads and generators zeroed and one
+    load per feeder bus (at the bus that represents it) in their place: the same net, driven by bus powers like
+    `build_net`'s."""
+    import copy
+
+    from simulator.physics import grids
+
+    grid = grids.load(name)
+    net = copy.deepcopy(grid.net)
+    for kind in ("load", "sgen"):
+        net[kind]["p_mw"] = 0.0
+        net[kind]["q_mvar"] = 0.0
+    net.load.drop(net.load.index, inplace=True)
+    for bus in grid.feeder.bus_ids[1:]:
+        pp.create_load(net, int(bus), p_mw=0.0, q_mvar=0.0)
+    net["feeder_bus_ids"] = grid.feeder.bus_ids
+    return net
+
+
 def solve_newton_raphson(net: pp.pandapowerNet, p_kw: np.ndarray, q_kvar: np.ndarray) -> np.ndarray:
-    """Complex voltages [batch, n_buses] from pandapower NR, one scenario at a time."""
+    """Complex voltages [batch, n_buses] from pandapower NR, one scenario at a time (feeder bus order; on a
+    `grid_net`, angles below a transformer include its phase shift, which the project's power flow drops)."""
     out = np.empty(p_kw.shape, dtype=np.complex128)
-    for row in range(p_kw.shape[0]):
-        net.load["p_mw"] = p_kw[row, 1:] / 1000.0
-        net.load["q_mvar"] = q_kvar[row, 1:] / 1000.0
-        pp.runpp(net, algorithm="nr", tolerance_mva=1e-10, max_iteration=50, init="flat", numba=True)
-        vm = net.res_bus["vm_pu"].to_numpy()
-        va = np.deg2rad(net.res_bus["va_degree"].to_numpy())
-        out[row] = vm * np.exp(1j * va)
+    buses = net["feeder_bus_ids"] if "feeder_bus_ids" in net else net.bus.index.to_numpy()
+    # A flat start does not converge across a transformer's 150-degree phase shift; pandapower's own default does.
+    init = "auto" if "feeder_bus_ids" in net else "flat"
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        for row in range(p_kw.shape[0]):
+            net.load["p_mw"] = p_kw[row, 1:] / 1000.0
+            net.load["q_mvar"] = q_kvar[row, 1:] / 1000.0
+            pp.runpp(net, algorithm="nr", tolerance_mva=1e-10, max_iteration=50, init=init, numba=True)
+            vm = net.res_bus.loc[buses, "vm_pu"].to_numpy()
+            va = np.deg2rad(net.res_bus.loc[buses, "va_degree"].to_numpy())
+            out[row] = vm * np.exp(1j * va)
     return out

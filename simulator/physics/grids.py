@@ -26,8 +26,10 @@ What is kept of pandapower's balanced model (the defaults of ``pandapower.runpp`
 - the **external grid** is the slack, at its ``vm_pu``; parallel branches between two buses stay separate branches
   (each keeps its current and rating) and count as one connection for radiality.
 
+- **shunts** (``shunt``): a bus admittance, pandapower's ``p_mw`` and ``q_mvar`` at 1 p.u. times ``step``.
+
 Anything else the net holds in service (three-winding transformers, voltage-controlled generators, storage,
-shunts, wards, impedances, DC lines, asymmetric elements, voltage- or current-dependent loads, phase-shifting taps)
+wards, impedances, DC lines, asymmetric elements, voltage- or current-dependent loads, phase-shifting taps)
 is named as a problem, together with loops (their buses), buses cut off from the slack, zero-impedance branches
 and a missing or second external grid: `load` raises one `FeederError` that lists every problem.
 """
@@ -51,20 +53,19 @@ __all__ = ["PREFIXES", "Grid", "from_pandapower", "is_grid_name", "load", "load_
 
 PREFIXES = ("simbench:", "pandapower:")
 _UNSUPPORTED = {
-    "trafo3w": "three-winding transformer",
-    "gen": "voltage-controlled generator (PV bus)",
-    "storage": "storage unit",
-    "shunt": "shunt",
-    "ward": "ward equivalent",
-    "xward": "extended ward equivalent",
-    "impedance": "impedance element",
-    "dcline": "DC line",
-    "tcsc": "TCSC",
-    "svc": "SVC",
-    "ssc": "SSC",
-    "motor": "motor",
-    "asymmetric_load": "asymmetric load",
-    "asymmetric_sgen": "asymmetric static generator",
+    "trafo3w": "a three-winding transformer",
+    "gen": "a voltage-controlled generator (PV bus)",
+    "storage": "a storage unit",
+    "ward": "a ward equivalent",
+    "xward": "an extended ward equivalent",
+    "impedance": "an impedance element",
+    "dcline": "a DC line",
+    "tcsc": "a TCSC",
+    "svc": "an SVC",
+    "ssc": "an SSC",
+    "motor": "a motor",
+    "asymmetric_load": "an asymmetric load",
+    "asymmetric_sgen": "an asymmetric static generator",
 }
 _LOAD_DEPENDENCE = ("const_z_percent", "const_i_percent", "const_z_p_percent", "const_i_p_percent",
                     "const_z_q_percent", "const_i_q_percent")  # fmt: skip
@@ -167,7 +168,7 @@ def from_pandapower(net: Any, *, name: str) -> Grid:
         table = net.get(element, None)
         if table is not None and len(table) and table["in_service"].astype(bool).any():
             ids = ", ".join(str(i) for i in table.index[table["in_service"].astype(bool)][:5])
-            problems.append(f"{element} {ids}: a {what} is not supported (radial constant-power model)")
+            problems.append(f"{element} {ids}: {what} is not supported (radial constant-power model)")
     grids = net.ext_grid[net.ext_grid["in_service"].astype(bool)] if "ext_grid" in net else pd.DataFrame()
     if len(grids) == 0:
         problems.append("no external grid in service: exactly one is needed as the slack")
@@ -206,6 +207,10 @@ def from_pandapower(net: Any, *, name: str) -> Grid:
     shunt_bus_pu = np.zeros(n, dtype=np.complex128)
     for bus, y in bus_shunt.items():
         shunt_bus_pu[index[bus]] += y
+    for bus, y in _shunt_elements(net, rep, problems):
+        shunt_bus_pu[index[bus]] += y
+    if problems:
+        raise FeederError(problems)
     columns = {key: np.array([b[key] for b in branches]) for key in branches[0]} if branches else {}
     z_base_to = vn_kv[[index[b["to"]] for b in branches]] ** 2 * 1000.0 / s_base_kva
     arrays: dict[str, np.ndarray] = {
@@ -376,7 +381,8 @@ def _trafo_terms(
     tap_type = trafo.get("tap_changer_type")
     position = float(trafo.get("tap_pos", 0.0)) - float(trafo.get("tap_neutral", 0.0))
     if isinstance(tap_type, str) and tap_type and np.isfinite(position) and position != 0:
-        step_degree = float(trafo.get("tap_step_degree", 0.0) or 0.0)
+        step_degree = trafo.get("tap_step_degree", 0.0)
+        step_degree = 0.0 if step_degree is None or pd.isna(step_degree) else float(step_degree)
         if tap_type not in ("Ratio", "Symmetrical") or step_degree != 0:
             problems.append(f"{where}: a {tap_type} tap changer off its neutral position (step angle "
                             f"{step_degree:g} degrees) is not supported; only ratio taps are")  # fmt: skip
@@ -425,6 +431,27 @@ def _trafo_terms(
 def _ratio(trafo: pd.Series, column: str) -> float:
     value = trafo.get(column)
     return 0.5 if value is None or pd.isna(value) else float(value)
+
+
+def _shunt_elements(net: Any, rep: dict[int, int], problems: list[str]) -> list[tuple[int, complex]]:
+    """In-service ``shunt`` elements as bus admittances: pandapower's p_mw + j q_mvar drawn at 1 p.u. (times
+    ``step``, referred from the shunt's ``vn_kv`` to its bus's), y = (p - j q) / sn_mva."""
+    table = net.get("shunt")
+    if table is None or not len(table):
+        return []
+    out = []
+    for k, shunt in table[table["in_service"].astype(bool)].iterrows():
+        bus = int(shunt["bus"])
+        if bus not in rep:
+            continue
+        if bool(shunt.get("step_dependency_table", False) is True):
+            problems.append(f"shunt {k}: step-dependent tables are not supported")
+            continue
+        vn_bus = float(net.bus.at[bus, "vn_kv"])
+        vn = float(shunt["vn_kv"]) if pd.notna(shunt.get("vn_kv")) else vn_bus
+        scale = float(shunt.get("step", 1) or 1) * (vn_bus / vn) ** 2 / float(net.sn_mva)
+        out.append((rep[bus], complex(float(shunt["p_mw"]) * scale, -float(shunt["q_mvar"]) * scale)))
+    return out
 
 
 def _load_model_problems(net: Any, problems: list[str]) -> None:

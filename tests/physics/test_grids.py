@@ -211,7 +211,7 @@ def test_a_users_network_saved_with_to_json_runs_under_its_name(tmp_path):
 
 
 @pytest.mark.parametrize("variant", ["parallel lines", "parallel trafos", "bus-bus switch", "open far end",
-                                     "tap", "out of service"])  # fmt: skip
+                                     "tap", "out of service", "shunt"])  # fmt: skip
 def test_network_variants_match_pandapower(variant):
     net, mv, lv = small_net()
     if variant == "parallel lines":
@@ -233,6 +233,8 @@ def test_network_variants_match_pandapower(variant):
     elif variant == "tap":
         net.trafo["tap_changer_type"] = "Ratio"
         net.trafo["tap_pos"] = net.trafo["tap_neutral"] + 2
+    elif variant == "shunt":  # a capacitor bank, half of it switched in
+        pp.create_shunt(net, lv[3], q_mvar=-0.05, p_mw=0.001, step=1, max_step=2)
     elif variant == "out of service":
         dead = pp.create_bus(net, vn_kv=0.4, name="dead", in_service=False)
         pp.create_line(net, lv[2], dead, length_km=0.1, std_type="NAYY 4x150 SE")
