@@ -116,8 +116,9 @@ class ReplaySettings(SiteSettings):
     fleet: str = "homogeneous"
     """EVs of a generated scenario: homogeneous (the paper's) or mixed (EV2Gym's V2G models by registrations)."""
     profiles: str = "auto"
-    """Loads and PV of a generated scenario: generated, simbench (a simbench: grid's own year, its test days) or
-    auto (simbench on a simbench: grid, generated otherwise)."""
+    """Loads and PV of a generated scenario: generated, simbench (a simbench: grid's own year, its test days),
+    measured:<path> (a DSO's CSV or Parquet file, `simulator.physics.measured`) or auto (simbench on a simbench:
+    grid, generated otherwise)."""
 
     def replay_case(self) -> dict[str, Any]:
         """The replayed case as keyword arguments of `simulator.physics.scenario_source.ScenarioSource`."""

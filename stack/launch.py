@@ -240,8 +240,8 @@ def main(
         raise typer.BadParameter(f"--forecast must be persistence or dso, got {forecast!r}")
     if fleet not in ("homogeneous", "mixed"):
         raise typer.BadParameter(f"--fleet must be homogeneous or mixed, got {fleet!r}")
-    if profiles not in ("auto", "generated", "simbench"):
-        raise typer.BadParameter(f"--profiles must be auto, generated or simbench, got {profiles!r}")
+    if profiles not in ("auto", "generated", "simbench") and not profiles.startswith("measured:"):
+        raise typer.BadParameter(f"--profiles must be auto, generated, simbench or measured:<path>, got {profiles!r}")
     external = parse_chargers(external_charge_points)
     versions = tuple(part.strip() for part in ocpp_versions.split(",") if part.strip())
     if not versions or not set(versions) <= {"1.6", "2.0.1", "2.1"}:

@@ -153,7 +153,8 @@ class StackConfig:
     limits; `simulator.physics.fleet.FLEETS`)."""
     profiles: str = "auto"
     """Loads and PV of the generated day: generated (the rl-adn series on the grid), simbench (a simbench: grid's
-    own year, its held-out test days) or auto (simbench on a simbench: grid, generated otherwise)."""
+    own year, its held-out test days), measured:<path> (a DSO's CSV or Parquet file of its own measurements,
+    `simulator.physics.measured`) or auto (simbench on a simbench: grid, generated otherwise)."""
     ocpp_versions: tuple[str, ...] = ("2.1",)
     """OCPP versions of the emulated charge points (1.6, 2.0.1, 2.1), dealt out to the chargers in turn."""
     shield: bool = True

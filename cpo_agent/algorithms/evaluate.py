@@ -72,7 +72,8 @@ def main(
     profiles: Annotated[
         str,
         typer.Option(
-            help="generated (the rl-adn series mapped onto the grid) or simbench (a simbench: grid's own year)"
+            help="generated (the rl-adn series mapped onto the grid), simbench (a simbench: grid's own year) or "
+            "measured:<path> (a DSO's CSV or Parquet file, simulator.physics.measured)"
         ),
     ] = "generated",
     days: Annotated[

@@ -92,7 +92,8 @@ class TrainArgs:
     fleet: str = "homogeneous"
     """EVs of training and validation scenarios: homogeneous (the paper's) or mixed (EV2Gym's V2G models)."""
     profiles: str = "generated"
-    """Loads and PV: generated (the rl-adn series mapped onto the grid) or simbench (a simbench: grid's own year)."""
+    """Loads and PV: generated (the rl-adn series mapped onto the grid), simbench (a simbench: grid's own year) or
+    measured:<path> (a DSO's CSV or Parquet file, simulator.physics.measured)."""
     days: str | None = None
     """Training start days (a date, first:last or a split; default: train with --profiles simbench); validation
     then uses the validation split, so selection never sees a training or test day."""

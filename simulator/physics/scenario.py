@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from simulator.physics import feeders, grids, timeseries
+from simulator.physics import feeders, grids, measured, timeseries
 from simulator.physics.elaad import ARRIVALS, PRICES, elaadnl_sessions, nl_day_ahead_prices
 from simulator.physics.fleet import (
     FLEETS,
@@ -56,7 +56,8 @@ DEFAULT_LOAD_MULTIPLIER: dict[str, float] = {"34bus": 1.0, "123bus": 2.8}
 scenarios
 and CAFAP is >= 10 % worse in p.u. (``python -m cpo_agent.reports.stress``, see docs/results.md)."""
 PROFILES = ("generated", "simbench")
-"""Where a scenario's loads and PV come from: the rl-adn series mapped onto the feeder, or a SimBench grid's year."""
+"""Where a scenario's loads and PV come from: the rl-adn series mapped onto the feeder, or a SimBench grid's year;
+``measured:<path>`` names a DSO's own file (`simulator.physics.measured`)."""
 DAY_SPLITS = ("train", "validation", "test")
 """Splits of a series' days (`day_split`): training draws from ``train``, selection uses ``validation``, tables
 ``test``."""
@@ -375,7 +376,8 @@ def generate(
     ``prices="nl-day-ahead"`` takes the Dutch day-ahead prices of the scenario's dates (or of the same dates in
     ``price_year``) instead of the rl-adn series (`simulator.physics.elaad`; both read from the ``ev2gym`` wheel).
 
-    ``profiles="simbench"`` takes the loads and PV of a ``simbench:`` grid's own year
+    ``profiles="measured:<path>"`` takes them from a DSO's file (`simulator.physics.measured`; the whole file
+    unless ``days`` says otherwise); ``profiles="simbench"`` takes the loads and PV of a ``simbench:`` grid's own year
     (`simulator.physics.timeseries.simbench_series`; its price, for ``prices="rl-adn"``, is the day-ahead price of
     its dates). ``days`` picks the start day among a date (``"2016-01-10"``), an inclusive range
     (``"2016-01-10:2016-01-16"``) or a split of the series (`DAY_SPLITS`); the default is the whole series for
@@ -395,9 +397,15 @@ def generate(
         raise ScenarioError(f"n_steps must be >= 1, got {n_steps}")
     if not np.isfinite(load_multiplier) or load_multiplier < 0:
         raise ScenarioError(f"load_multiplier must be finite and >= 0, got {load_multiplier}")
-    if profiles not in PROFILES:
-        raise ScenarioError(f"profiles must be one of {', '.join(PROFILES)}, got {profiles!r}")
-    if profiles == "simbench":
+    if profiles not in PROFILES and not profiles.startswith(measured.PREFIX):
+        raise ScenarioError(f"profiles must be one of {', '.join(PROFILES)} or measured:<path>, got {profiles!r}")
+    if profiles.startswith(measured.PREFIX):
+        try:
+            series = measured.series_for(profiles, feeder)
+        except measured.MeasuredSeriesError as exc:
+            raise ScenarioError(str(exc)) from exc
+        days = days or f"{series.timestamps[0]:%Y-%m-%d}:{series.timestamps[-1]:%Y-%m-%d}"  # the whole file
+    elif profiles == "simbench":
         if not feeder.name.startswith("simbench:"):
             raise ScenarioError(f"profiles simbench needs a simbench:<code> feeder, got {feeder.name!r}")
         series = timeseries.simbench_series(feeder)
