@@ -17,6 +17,7 @@ from services.keys import CONTROL_MESSAGE_BYTES, Keys
 from services.lifecycle import run_service, serve_metrics
 from services.schemas import Clock, FeedForecast
 from services.streams import RESYNC_STEPS, StepWindow
+from simulator.physics.scenario import profiles_note
 from simulator.physics.scenario_source import ScenarioSource
 
 from .config import FeedSettings
@@ -69,7 +70,8 @@ def run(settings: FeedSettings, stop: threading.Event) -> Counter[str]:
             if horizon:
                 size = len(codec.encode(forecast(source, 0, "warm-up-epoch")))
                 session.warm_when_alive(keys.forecast, token=keys.alive("cpo_agent"), size=size, stop=stop)
-            log.info("serving %s (%d buses) to site %s", keys.feeder, source.feeder.n_buses, keys.site)
+            log.info("serving %s (%d buses) to site %s; %s", keys.feeder, source.feeder.n_buses, keys.site,
+                     profiles_note(source.feeder_name, source.profiles))  # fmt: skip
         while not stop.is_set():
             received = session.next(timeout_s=0.2)
             one_of = by_clock.get(received.key) if received is not None else None

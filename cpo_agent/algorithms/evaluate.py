@@ -163,7 +163,8 @@ def main(
             )
     print(
         f"{feeder}, {n_chargers} chargers, {len(evaluation_set)} scenarios "
-        f"({'file ' + str(scenario_file) if scenario_file else f'seed {seed}'}), load x{load_multiplier:g}\n"
+        f"({'file ' + str(scenario_file) if scenario_file else f'seed {seed}'}), load x{load_multiplier:g}; "
+        f"{scenario.profiles_note(feeder, profiles)}\n"
     )
     print(markdown_table(evaluations))
     if json_path is not None:

@@ -219,6 +219,7 @@ def train(args: TrainArgs, config: TD3Config) -> Path:
         if not 0 <= low <= high:
             raise ValueError(f"--load-multiplier-range needs 0 <= LOW <= HIGH, got {low} {high}")
     set_threads(1)
+    print(f"{algo} on {feeder}/{chargers}: {scenario.profiles_note(feeder, args.profiles)}")
     torch.manual_seed(seed)
     generator = torch.Generator().manual_seed(seed)
     grid = feeders.load(feeder)

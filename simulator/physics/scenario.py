@@ -42,6 +42,7 @@ __all__ = [
     "generate",
     "generate_many",
     "load_scenarios",
+    "profiles_note",
     "save_scenarios",
     "start_days",
 ]
@@ -336,6 +337,20 @@ def default_chargers(feeder: str) -> int:
     if grids.is_grid_name(feeder):
         return max(1, int(grids.load(feeder).load_ids.size))
     return DEFAULT_CHARGERS.get(feeder, 150)
+
+
+def profiles_note(feeder: str, profiles: str) -> str:
+    """Where a run's loads and PV come from, in words (what the commands print, so that a grid without series
+    of its own says it runs on generated days)."""
+    if profiles.startswith(measured.PREFIX):
+        return f"loads and PV measured by the DSO ({profiles.removeprefix(measured.PREFIX)})"
+    if profiles == "simbench":
+        return "loads and PV from SimBench's 15-minute profiles of the grid's year (2016)"
+    if grids.is_grid_name(feeder):
+        return ("loads and PV generated: the rl-adn days scaled to the grid's own loads and generators"
+                + (" (--profiles simbench has the grid's own year)" if feeder.startswith("simbench:") else
+                   " (the network came without series; --profiles measured:<path> takes the DSO's own)"))  # fmt: skip
+    return "loads and PV: the rl-adn series mapped onto the feeder"
 
 
 def default_profiles(feeder: str) -> str:
