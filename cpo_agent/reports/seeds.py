@@ -21,7 +21,7 @@ from typing import Annotated, Any
 import numpy as np
 import typer
 
-from cpo_agent.algorithms.evaluation import METRICS
+from cpo_agent.algorithms.evaluation import METRICS, THERMAL_METRICS
 
 app = typer.Typer(add_completion=False, pretty_exceptions_enable=False, rich_markup_mode=None)
 
@@ -40,7 +40,8 @@ def read(path: Path) -> tuple[tuple[Any, ...], dict[str, np.ndarray]]:
         raise typer.BadParameter(f"{path} holds {len(policies)} policies; one per file, or name one: FILE#POLICY")
     scenarios = next(iter(policies.values()))["scenarios"]
     case = (data["feeder"], data["seed"], data["chargers"], data["load_multiplier"], len(scenarios))
-    return case, {name: np.array([s[name] for s in scenarios], dtype=float) for name, _, _ in METRICS}
+    names = [name for name, _, _ in METRICS + THERMAL_METRICS if name in scenarios[0]]
+    return case, {name: np.array([s[name] for s in scenarios], dtype=float) for name in names}
 
 
 def aggregate(runs: list[tuple[str, Path]]) -> list[dict[str, Any]]:
@@ -55,7 +56,12 @@ def aggregate(runs: list[tuple[str, Path]]) -> list[dict[str, Any]]:
         if len(cases) != 1:
             raise typer.BadParameter(f"{label} at load {load}: seeds evaluated on different scenarios {cases}")
         (feeder, seed, chargers, _, count) = cases.pop()
-        per_seed = {name: [float(m[name].mean()) for _, _, m in members] for name, _, _ in METRICS}
+        names = set.intersection(*(set(m) for _, _, m in members))
+        per_seed = {
+            name: [float(m[name].mean()) for _, _, m in members]
+            for name, _, _ in METRICS + THERMAL_METRICS
+            if name in names
+        }
         rewards = np.array([m["total_reward"] for _, _, m in members])  # [seeds, scenarios]
         rows.append(
             {
@@ -94,13 +100,18 @@ def check_bound(rows: list[dict[str, Any]], path: Path, policy: str = "oracle") 
 
 
 def markdown(rows: list[dict[str, Any]]) -> str:
-    """The rows as a Table-II-style Markdown table, mean ± sd over seeds."""
-    header = "| Algorithm | load | seeds | " + " | ".join(title for _, title, _ in METRICS) + " |"
-    lines = [header, "|---" * (len(METRICS) + 3) + "|"]
+    """The rows as a Table-II-style Markdown table, mean ± sd over seeds (with the thermal columns when every row
+    has them and some branch was loaded: an imported grid)."""
+    thermal = all("worst_loading_pct" in row["mean"] for row in rows) and any(
+        row["mean"]["worst_loading_pct"] > 0 for row in rows
+    )
+    metrics = METRICS + (THERMAL_METRICS if thermal else ())
+    header = "| Algorithm | load | seeds | " + " | ".join(title for _, title, _ in metrics) + " |"
+    lines = [header, "|---" * (len(metrics) + 3) + "|"]
     for row in rows:
         cells = [
             f"{fmt.format(row['mean'][name])} ± {fmt.format(row['sd'][name])}".replace("-", "−")
-            for name, _, fmt in METRICS
+            for name, _, fmt in metrics
         ]
         lines.append(f"| {row['label']} | {row['load_multiplier']:g} | {row['seeds']} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
