@@ -45,16 +45,17 @@ def ours(grid, load_p_kw, load_q_kvar, sgen_p_kw):
 
 
 def assert_matches(grid, net, result, flows):
+    """Voltages to `VOLTAGE_TOLERANCE_PU`, loadings to 0.1 %; returns the largest differences (p.u., %)."""
     in_service = [b for b in grid.bus_index]
     expected = net.res_bus.loc[in_service, "vm_pu"].to_numpy()
     got = result.vm_pu.numpy()[0, [grid.bus_index[b] for b in in_service]]
     np.testing.assert_allclose(got, expected, rtol=0, atol=VOLTAGE_TOLERANCE_PU)
     loading = flows.loading_percent.numpy()[0]
-    for k, name in enumerate(grid.feeder.branch_names):
-        kind, index = name.split()
-        np.testing.assert_allclose(
-            loading[k], net[f"res_{kind}"].at[int(index), "loading_percent"], rtol=1e-3, atol=1e-3, err_msg=name
-        )
+    reference_loading = np.array(
+        [net[f"res_{name.split()[0]}"].at[int(name.split()[1]), "loading_percent"] for name in grid.feeder.branch_names]
+    )
+    np.testing.assert_allclose(loading, reference_loading, rtol=1e-3, atol=1e-3)
+    return float(np.abs(got - expected).max()), float(np.abs(loading - reference_loading).max())
 
 
 def profile_steps(grid, count_random=1, seed=0):
@@ -80,10 +81,13 @@ def ev_kw(grid):
 
 def check_grid(code):
     grid = grids.load(f"simbench:{code}")
+    worst = (0.0, 0.0)
     for load_p, load_q, sgen_p in profile_steps(grid):
         with_ev = load_p + ev_kw(grid)
         result, flows = ours(grid, with_ev, load_q, sgen_p)
-        assert_matches(grid, reference(grid, with_ev, load_q, sgen_p), result, flows)
+        dv, dloading = assert_matches(grid, reference(grid, with_ev, load_q, sgen_p), result, flows)
+        worst = (max(worst[0], dv), max(worst[1], dloading))
+    print(f"{code}: largest |dV| {worst[0]:.1e} p.u., |d loading| {worst[1]:.1e} % against pandapower NR")
     return grid
 
 
