@@ -95,7 +95,7 @@ def load_sb3_policy(folder: Path, *, name: str, feeder: str, n_chargers: int) ->
 def main(
     algo: Annotated[str, typer.Option(help="sac or ppo")],
     out: Annotated[Path, typer.Option(help="run folder")],
-    feeder: Annotated[str, typer.Option(help="34bus or 123bus")] = "34bus",
+    feeder: Annotated[str, typer.Option(help="34bus, 123bus, simbench:<code> or pandapower:<path.json>")] = "34bus",
     chargers: Annotated[int | None, typer.Option(help="ports (default 150 on 34bus, 500 on 123bus)")] = None,
     budget_minutes: Annotated[float, typer.Option(help="wall-clock training budget")] = 60.0,
     seed: Annotated[int, typer.Option(help="seed")] = 0,

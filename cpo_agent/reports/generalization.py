@@ -54,7 +54,7 @@ def summarise(folder: Path) -> tuple[list[float], dict[str, dict[str, list[tuple
 def main(
     out: Annotated[Path, typer.Option(help="folder for the JSON files, table and figure")],
     policy: Annotated[list[str] | None, typer.Option(help="policies to evaluate")] = None,
-    feeder: Annotated[str, typer.Option(help="34bus or 123bus")] = "34bus",
+    feeder: Annotated[str, typer.Option(help="34bus, 123bus, simbench:<code> or pandapower:<path.json>")] = "34bus",
     chargers: Annotated[int | None, typer.Option(help="ports (default 150 on 34bus, 500 on 123bus)")] = None,
     scenarios: Annotated[int, typer.Option(help="scenarios per load level")] = 20,
     seed: Annotated[int, typer.Option(help="seed of the scenarios")] = 2,

@@ -81,7 +81,7 @@ def stress_level(
 @app.command()
 def main(
     multiplier: Annotated[list[float], typer.Option(help="load multipliers to scan; repeat for several")],
-    feeder: Annotated[str, typer.Option(help="34bus or 123bus")] = "123bus",
+    feeder: Annotated[str, typer.Option(help="34bus, 123bus, simbench:<code> or pandapower:<path.json>")] = "123bus",
     chargers: Annotated[int | None, typer.Option(help="ports (default 150 on 34bus, 500 on 123bus)")] = None,
     scenarios: Annotated[int, typer.Option(help="scenarios per level")] = 50,
     seed: Annotated[int, typer.Option(help="seed of the scenarios")] = 1,
