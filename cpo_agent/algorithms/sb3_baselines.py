@@ -101,6 +101,12 @@ def main(
     seed: Annotated[int, typer.Option(help="seed")] = 0,
     max_env_steps: Annotated[int, typer.Option(help="upper bound on environment steps")] = 10_000_000,
     n_steps: Annotated[int, typer.Option(help="episode length")] = 300,
+    profiles: Annotated[
+        str, typer.Option(help="generated, simbench (a simbench: grid's own year) or measured:<path>")
+    ] = "generated",
+    days: Annotated[
+        str | None, typer.Option(help="training start days (default: train with --profiles simbench)")
+    ] = None,
     show_progress: Annotated[bool, typer.Option("--progress/--no-progress", help="show training progress")] = True,
 ) -> None:
     """Train SAC or PPO (stable-baselines3) on the gymnasium wrapper within a wall-clock budget."""
@@ -108,7 +114,8 @@ def main(
         raise typer.BadParameter(f"unknown algorithm {algo!r}; choose sac or ppo", param_hint="--algo")
     set_threads(1)
     chargers = chargers or default_chargers(feeder)
-    env = ScaledReward(ChargingGymEnv(feeder, n_chargers=chargers, n_steps=n_steps), TD3Config().reward_scale)
+    gym_env = ChargingGymEnv(feeder, n_chargers=chargers, n_steps=n_steps, profiles=profiles, days=days)
+    env = ScaledReward(gym_env, TD3Config().reward_scale)
     env.reset(seed=seed)
     policy_kwargs = {"net_arch": [128, 128]}
     options: dict[str, Any] = {"learning_starts": 1000, "batch_size": 64} if algo == "sac" else {"n_steps": 600}
@@ -130,7 +137,7 @@ def main(
         "command": f"python -m cpo_agent.algorithms.sb3_baselines --algo {algo} --feeder {feeder} "
         f"--chargers {chargers} "
         f"--budget-minutes {budget_minutes:g} --seed {seed} --max-env-steps {max_env_steps} --n-steps {n_steps} "
-        f"--out {out}",
+        f"--profiles {profiles}" + (f" --days {days}" if days else "") + f" --out {out}",
     }
     (out / "meta.json").write_text(json.dumps(meta, indent=1) + "\n")
     print(f"{algo}: {model.num_timesteps} env steps in {trained_s / 60:.1f} min; saved {out}")

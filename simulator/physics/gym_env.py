@@ -27,8 +27,13 @@ class ChargingGymEnv(gym.Env[np.ndarray, np.ndarray]):
         load_multiplier: float | None = None,
         n_steps: int = scenario.DEFAULT_STEPS,
         scenarios: list[Scenario] | None = None,
+        profiles: str = "generated",
+        days: str | None = None,
     ) -> None:
+        """``profiles`` and ``days`` as `simulator.physics.scenario.generate` takes them (a SimBench grid's year:
+        ``profiles="simbench"``, its training split by default)."""
         super().__init__()
+        self.profiles, self.days = profiles, days
         self.grid = feeders.load(feeder)
         self.env = ChargingEnv(self.grid, n_chargers=n_chargers)
         self.n_chargers = n_chargers
@@ -52,6 +57,8 @@ class ChargingGymEnv(gym.Env[np.ndarray, np.ndarray]):
                 seed=draw,
                 n_steps=self.n_steps,
                 load_multiplier=self.load_multiplier,
+                profiles=self.profiles,
+                days=self.days,
             )
         self.episode += 1
         observation = self.env.reset([current])
@@ -62,6 +69,8 @@ class ChargingGymEnv(gym.Env[np.ndarray, np.ndarray]):
         clipped = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
         result = self.env.step(torch.as_tensor(clipped)[None])
         info = {key: float(result.info[key][0]) for key in ("reward_voltage", "reward_profit", "reward_user")}
+        thermal = result.info["reward_thermal"]
+        info["reward_thermal"] = float(thermal[0]) if isinstance(thermal, torch.Tensor) else float(thermal)
         return (
             result.observation[0].numpy().astype(np.float32),
             float(result.reward[0]),
