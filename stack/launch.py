@@ -142,6 +142,26 @@ def records_line(url: str) -> str:
     )
 
 
+class Interrupted(BaseException):
+    """Ctrl-C or SIGTERM reached the launcher: whatever it waits for (the services' start, the external charge
+    points, a paced day) ends at once, and leaving the stack's ``with`` block stops the services. A BaseException,
+    as KeyboardInterrupt is, so that no ``except Exception`` on the way swallows it."""
+
+
+def interrupt_on_signal(stop: threading.Event) -> None:
+    """The first SIGINT or SIGTERM sets ``stop`` and raises `Interrupted` in the main thread, wherever it waits;
+    later ones only set ``stop``, so that they do not cut the services' shutdown short."""
+
+    def handler(signum: int, _frame: Any) -> None:
+        first = not stop.is_set()
+        stop.set()
+        if first:
+            raise Interrupted(signal.Signals(signum).name)
+
+    signal.signal(signal.SIGINT, handler)
+    signal.signal(signal.SIGTERM, handler)
+
+
 def await_external(stack: LocalStack, timeout_s: float) -> None:
     """Say where each external port's credentials are, then wait for those charge points to connect."""
     from cpo_agent.csms.config import CsmsSettings
@@ -294,8 +314,7 @@ def main(
     except StackError as exc:
         raise typer.BadParameter(str(exc)) from None
     stop = threading.Event()
-    signal.signal(signal.SIGINT, lambda *_: stop.set())
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    interrupt_on_signal(stop)
     restarts = RestartPolicy(budget_per_day=restart_budget) if restart_budget > 0 else None
     try:
         with LocalStack(config, restart=restarts) as stack:
@@ -313,9 +332,8 @@ def main(
                 print(f"CSMS (OCPP 1.6/2.0.1/2.1) at {csms}, /metrics on :{csms_metrics_port}")
             started = time.monotonic()
             if realtime:
-                while not stop.wait(1.0):
+                while not stop.wait(1.0):  # a signal raises Interrupted out of the wait
                     stack.supervise()
-                print("stopping")
                 return
             summary = stack.wait_simulator(timeout_s=3600)
             wall_s = time.monotonic() - started
@@ -335,6 +353,10 @@ def main(
         deciding = status["policy"]["name"] + "+shield" * shield  # the agent's own name (mpc on dso: mpc_dso)
         online = online_evaluation(stack, summary, deciding, latency["mean_decision"])
         print(compare_offline(stack, online))
+    except Interrupted as stopped:
+        # The with block has stopped every service (each within its own exit deadline) on the way out.
+        print(f"stopped by {stopped}")
+        raise typer.Exit(130 if str(stopped) == "SIGINT" else 143) from None
     except StackError as exc:
         typer.echo(f"error: {exc}", err=True)
         option = re.search(r"\(launcher: (--[a-z-]+)\)", str(exc))
