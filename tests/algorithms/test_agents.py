@@ -477,3 +477,22 @@ def test_the_saturation_penalty_is_the_same_term_for_both_agents_and_pulls_a_sat
         penalty.backward()
         optimizer.step()
     assert agent.actor.preactivation(probe).abs().mean().item() < saturated
+
+
+def test_the_shipped_policy_of_a_simbench_grid_is_the_default_there():
+    """`make demo ARGS="--feeder simbench:1-LV-semiurb4--0-sw"` runs PI-TD3 trained on that grid's year: the
+    registry finds its file by the grid's file name, and it acts within [-1, 1] on the grid's observations."""
+    from cpo_agent.algorithms.registry import load_policy, shipped_checkpoint
+    from simulator.physics.env import ChargingEnv
+
+    name = "simbench:1-LV-semiurb4--0-sw"
+    grid = feeders.load(name)
+    chargers = scenario.default_chargers(name)
+    assert shipped_checkpoint("pi_td3", name, chargers).name == "pi_td3_simbench-1-LV-semiurb4--0-sw_41.pt"
+    policy = load_policy("pi_td3", feeder=grid, n_chargers=chargers)
+    day = scenario.generate(grid, n_chargers=chargers, seed=1, n_steps=8, profiles="simbench", days="test")
+    env = ChargingEnv(grid, n_chargers=chargers)
+    observation = env.reset([day])
+    action = policy.act(observation)
+    assert action.shape == (1, chargers) and bool((action.abs() <= 1).all())
+    assert checkpoints.load(shipped_checkpoint("pi_td3", name, chargers))["args"]["profiles"] == "simbench"
