@@ -62,6 +62,10 @@ class OracleConfig:
     """"targets" only: EUR-equivalent per kWh missing at departure."""
     voltage_margin_pu: float = 0.0
     """The LP's band is [0.95 + margin, 1.05 - margin], against the linearisation error."""
+    loading_margin_pct: float = 1.0
+    """A rated grid's branches are planned to 100 % - margin of their ratings, against the linearisation error:
+    without it the optimum sits on the rating and the replay overloads by a hair at many steps (each costing
+    lambda_4). Unused on the paper's unrated feeders."""
     passes: int = 6
     """Linearise-solve-replay passes (at most: the "reward" line search stops when nothing improves)."""
     step_sizes: tuple[float, ...] = (1.0, 0.5, 0.25)
@@ -170,7 +174,8 @@ def _solve_lp(
 ) -> tuple[np.ndarray, float]:
     """Port powers [T, n_chargers] of the LP's optimum and the LP's reward (minus its objective). ``loading``
     (a rated grid's branch loadings and sensitivities at the same operating points) adds the thermal term: an
-    overload slack o >= (L0 + S (x - x0)) / 100 - 1 per branch end and step, priced at -lambda_4."""
+    overload slack o >= (L0 + S (x - x0)) / 100 - (1 - margin) per branch end and step, priced at -lambda_4
+    (the margin: ``config.loading_margin_pct``)."""
     steps, n_buses = v0.shape
     n_pairs = len(pairs)
     buses = np.arange(1, n_buses)
@@ -301,7 +306,7 @@ def _solve_lp(
         rows += [row + j, row + jj.ravel()]
         cols += [o_block + j, np.asarray(x_col(t_rows[jj.ravel()], bb.ravel()))]
         vals += [np.ones(j.size), -sens.ravel() / 100.0]
-        row_lo.append(affine / 100.0 - 1.0)
+        row_lo.append(affine / 100.0 - (1.0 - config.loading_margin_pct / 100.0))
         row_hi.append(np.full(j.size, highspy.kHighsInf))
         row += j.size
 
@@ -336,7 +341,7 @@ def _thermal_candidates(
     ev_buses, per_bus = np.unique(scenario.charger_bus, return_counts=True)
     swing_kw = per_bus * (scenario.ev.max_charge_kw + scenario.ev.max_discharge_kw)
     reach = loading.loading_percent + np.abs(loading.d_loading_d_p[:, :, ev_buses]) @ swing_kw
-    t_rows, ends = np.nonzero(reach >= 100.0)
+    t_rows, ends = np.nonzero(reach >= 90.0)  # 90: room for any planning margin below the rating
     return (t_rows, ends) if t_rows.size else None
 
 
