@@ -129,3 +129,28 @@ def test_mpc_decides_from_the_observation_alone_and_the_perfect_one_plans_offlin
     assert mpc["total_reward"] > cafap["total_reward"] and mpc["step_time_s"] < 1.0
     with pytest.raises(ValueError, match="forecast"):
         load_policy("mpc", feeder=feeder, n_chargers=150, forecast="crystal ball")
+
+
+@pytest.mark.slow
+def test_on_a_rated_grid_the_oracle_is_above_every_policy_the_shielded_ones_included():
+    """A SimBench LV day on which charging at full power overloads the transformer (two chargers per household):
+    the oracle plans the thermal term too and stays above every policy, the shielded heuristics and the shielded
+    MPC on the DSO's forecast included; the shield itself leaves no overload (rewards print with ``pytest -s``)."""
+    from cpo_agent.algorithms.evaluation import evaluate_policy
+    from cpo_agent.algorithms.registry import load_policy
+
+    name, chargers = "simbench:1-LV-semiurb4--0-sw", 82
+    grid = feeders.load(name)
+    day = scenario.generate(grid, n_chargers=chargers, seed=4, n_steps=96, profiles="simbench", days="test")
+    rows = {}
+    for policy in ("oracle", "cafap", "no_charging", "mpc"):
+        agent = load_policy(
+            policy, feeder=grid, n_chargers=chargers, forecast="dso" if policy == "mpc" else "persistence"
+        )
+        rows[policy] = evaluate_policy(agent, grid, [day]).scenarios[0]
+        if policy != "oracle":
+            rows[f"{policy}+shield"] = evaluate_policy(agent, grid, [day], shield=True).scenarios[0]
+    print({k: (round(r["total_reward"], 1), r["overloaded_branch_steps"]) for k, r in rows.items()})
+    assert rows["cafap"]["overloaded_branch_steps"] > 0 and rows["cafap+shield"]["overloaded_branch_steps"] == 0
+    for policy, row in rows.items():
+        assert rows["oracle"]["total_reward"] >= row["total_reward"], policy
