@@ -185,7 +185,10 @@ class Feeder:
         return ybus
 
     def to_tables(self) -> tuple[pd.DataFrame, pd.DataFrame]:
-        """The feeder as (nodes, lines) tables in the RL-ADN CSV format."""
+        """The feeder as (nodes, lines) tables in the RL-ADN CSV format (one voltage level, lines only: an imported
+        grid's transformers, shunts and slack voltage do not fit it, and `FeederError` says so)."""
+        if self.multi_level:
+            raise FeederError(f"{self.name} has transformers, shunts or several voltage levels: no RL-ADN tables")
         nodes = pd.DataFrame(
             {
                 "NODES": self.bus_ids,

@@ -301,6 +301,11 @@ def test_every_problem_is_named_at_once():
     assert len(problems_of(net)) == 4
 
 
+def test_an_imported_grid_has_no_rl_adn_tables():
+    with pytest.raises(feeders.FeederError, match="no RL-ADN tables"):
+        feeders.load("simbench:1-LV-rural1--0-sw").to_tables()
+
+
 def test_bad_names_and_files_get_one_clear_error(tmp_path):
     with pytest.raises(feeders.FeederError, match="unknown SimBench code 'no-such-grid'"):
         feeders.load("simbench:no-such-grid")
