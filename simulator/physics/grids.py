@@ -27,10 +27,12 @@ What is kept of pandapower's balanced model (the defaults of ``pandapower.runpp`
   (each keeps its current and rating) and count as one connection for radiality.
 
 - **shunts** (``shunt``): a bus admittance, pandapower's ``p_mw`` and ``q_mvar`` at 1 p.u. times ``step``.
+- **storage** (``storage``): a constant-power element like a load (``p_mw`` > 0 charging), with its own series (a
+  SimBench future scenario's batteries); not part of the bus's nominal load.
 
-Anything else the net holds in service (three-winding transformers, voltage-controlled generators, storage,
-wards, impedances, DC lines, asymmetric elements, voltage- or current-dependent loads, phase-shifting taps)
-is named as a problem, together with loops (their buses), buses cut off from the slack, zero-impedance branches
+Anything else the net holds in service (three-winding transformers, voltage-controlled generators, wards,
+impedances, DC lines, asymmetric elements, voltage- or current-dependent loads, phase-shifting taps) is named as a
+problem, together with loops (their buses), buses cut off from the slack, zero-impedance branches
 and a missing or second external grid: `load` raises one `FeederError` that lists every problem.
 """
 
@@ -55,7 +57,6 @@ PREFIXES = ("simbench:", "pandapower:")
 _UNSUPPORTED = {
     "trafo3w": "a three-winding transformer",
     "gen": "a voltage-controlled generator (PV bus)",
-    "storage": "a storage unit",
     "ward": "a ward equivalent",
     "xward": "an extended ward equivalent",
     "impedance": "an impedance element",
@@ -87,11 +88,15 @@ class Grid:
     """Feeder bus of each of them."""
     sgen_ids: np.ndarray
     sgen_bus: np.ndarray
+    storage_ids: np.ndarray
+    """pandapower indices of the in-service storage units (constant power, load convention)."""
+    storage_bus: np.ndarray
 
     def on_buses(self, kind: str, values: np.ndarray) -> np.ndarray:
-        """Per-element values [T, elements] of the grid's ``"load"`` or ``"sgen"`` elements (in ``load_ids`` /
-        ``sgen_ids`` order) summed onto the feeder's buses [T, n_buses]; 0 at the slack."""
-        where = {"load": self.load_bus, "sgen": self.sgen_bus}[kind]
+        """Per-element values [T, elements] of the grid's ``"load"``, ``"sgen"`` or ``"storage"`` elements (in
+        ``load_ids`` / ``sgen_ids`` / ``storage_ids`` order) summed onto the feeder's buses [T, n_buses]; 0 at the
+        slack."""
+        where = {"load": self.load_bus, "sgen": self.sgen_bus, "storage": self.storage_bus}[kind]
         values = np.asarray(values, dtype=float)
         if values.ndim != 2 or values.shape[1] != where.size:
             raise ValueError(f"{kind} values must have shape [T, {where.size}], got {values.shape}")
@@ -194,6 +199,7 @@ def from_pandapower(net: Any, *, name: str) -> Grid:
     s_base_kva = float(net.sn_mva) * 1000.0
     loads = _elements(net, "load", bus_index, problems)
     sgens = _elements(net, "sgen", bus_index, problems)
+    storage = _elements(net, "storage", bus_index, problems)
     if problems:
         raise FeederError(problems)
     n = len(order)
@@ -242,7 +248,8 @@ def from_pandapower(net: Any, *, name: str) -> Grid:
         branch_names=tuple(b["name"] for b in branches),
         notes=(
             f"pandapower net {getattr(net, 'name', '') or name}: {n} buses, {kinds['line']} lines, "
-            f"{kinds['trafo']} transformers, {len(loads['bus'])} loads, {len(sgens['bus'])} static generators; "
+            f"{kinds['trafo']} transformers, {len(loads['bus'])} loads, {len(sgens['bus'])} static generators, "
+            f"{len(storage['bus'])} storage units; "
             "transformer phase shifts dropped (magnitudes exact on a radial net)"
         ),
         **arrays,
@@ -256,6 +263,8 @@ def from_pandapower(net: Any, *, name: str) -> Grid:
         load_bus=loads["bus"],
         sgen_ids=sgens["ids"],
         sgen_bus=sgens["bus"],
+        storage_ids=storage["ids"],
+        storage_bus=storage["bus"],
     )
 
 
@@ -466,7 +475,8 @@ def _load_model_problems(net: Any, problems: list[str]) -> None:
 
 
 def _elements(net: Any, kind: str, bus_index: dict[int, int], problems: list[str]) -> dict[str, np.ndarray]:
-    """The in-service loads or static generators on in-service buses: ids, feeder bus, p [kW], q [kvar]."""
+    """The in-service loads, static generators or storage units on in-service buses: ids, feeder bus, p [kW],
+    q [kvar]."""
     table = net[kind]
     table = table[table["in_service"].astype(bool) & table["bus"].astype(int).isin(list(bus_index))]
     scaling = table["scaling"].astype(float).to_numpy() if "scaling" in table else 1.0

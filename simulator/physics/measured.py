@@ -8,7 +8,8 @@ feed and simulator) reads the file once per process. The schema, one row per tim
                the first to the last, none twice for one id
 ``bus``        the network's bus id (`Feeder.bus_ids`: the node number of an RL-ADN table, the bus index of
                a pandapower net; buses a closed switch joins are named by either)
-``element``    instead of ``bus``: ``load <index>`` or ``sgen <index>`` of the imported pandapower net
+``element``    instead of ``bus``: ``load <index>``, ``sgen <index>`` or ``storage <index>`` of the imported
+               pandapower net
 ``p_kw``       active load [kW], load convention, PV not netted in
 ``q_kvar``     reactive load [kvar]
 ``pv_kw``      PV generation [kW], >= 0 (optional: 0)
@@ -173,6 +174,7 @@ def _buses(ids: pd.Series, kind: str, feeder: Feeder, problems: list[str]) -> np
         grid = grids.load(feeder.name)
         lookup = {f"load {i}": int(b) for i, b in zip(grid.load_ids, grid.load_bus, strict=True)}
         lookup |= {f"sgen {i}": int(b) for i, b in zip(grid.sgen_ids, grid.sgen_bus, strict=True)}
+        lookup |= {f"storage {i}": int(b) for i, b in zip(grid.storage_ids, grid.storage_bus, strict=True)}
     known = text.isin(list(lookup))
     if not known.all():
         unknown = sorted(set(text[~known]))

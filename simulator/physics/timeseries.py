@@ -21,7 +21,8 @@ loads and generators: the load rule above with its buses' nominal loads, and its
 with PVN_n the bus's rated static generation and S the sum of the source's PV columns (every generator follows
 one regional PV shape and peaks at its rating). A SimBench grid also has its own year (`simbench_series`).
 
-`simbench_series`: the 15-minute profiles of every load and static generator of a SimBench grid over its year
+`simbench_series`: the 15-minute profiles of every load, static generator and storage unit (SimBench's future
+scenarios 1 and 2 have batteries; they count as load, charging positive) of a SimBench grid over its year
 (2016, 35 136 quarter-hours, ``simbench.get_absolute_values``), summed per bus; the timestamps are SimBench's,
 read as UTC (the data has no daylight-saving change), and the price is the Dutch day-ahead price of the same hour
 (`simulator.physics.elaad`).
@@ -128,9 +129,13 @@ def simbench_series(feeder: Feeder) -> FeederSeries:
     load_q = profiles[("load", "q_mvar")][list(grid.load_ids)].to_numpy(dtype=float) * 1000.0
     sgen_p = profiles[("sgen", "p_mw")][list(grid.sgen_ids)].to_numpy(dtype=float) * 1000.0
     stamps = pd.DatetimeIndex(times)
+    load_kw = grid.on_buses("load", load_p)
+    if grid.storage_ids.size:  # a future scenario's batteries: constant power on their own profiles
+        storage_p = profiles[("storage", "p_mw")][list(grid.storage_ids)].to_numpy(dtype=float) * 1000.0
+        load_kw = load_kw + grid.on_buses("storage", storage_p)
     return FeederSeries(
         timestamps=stamps,
-        load_kw=grid.on_buses("load", load_p),
+        load_kw=load_kw,
         load_kvar=grid.on_buses("load", load_q),
         pv_kw=np.clip(grid.on_buses("sgen", sgen_p), 0.0, None),
         price_eur_mwh=elaad.nl_day_ahead_prices(stamps[0], n_steps=len(stamps), step_minutes=STEP_MINUTES),

@@ -13,18 +13,26 @@ import torch
 
 from simulator.physics import branches, feeders, fleet, grids, power_flow, scenario, timeseries
 
-LOW_VOLTAGE = ["1-LV-rural1--0-sw", "1-LV-rural2--0-sw", "1-LV-rural3--0-sw", "1-LV-semiurb4--0-sw",
-               "1-LV-semiurb5--0-sw", "1-LV-urban6--0-sw"]  # fmt: skip
-MEDIUM_VOLTAGE = ["1-MV-rural--0-sw", "1-MV-semiurb--0-sw", "1-MV-urban--0-sw", "1-MV-comm--0-sw"]
+LOW_VOLTAGE = ["1-LV-rural1", "1-LV-rural2", "1-LV-rural3", "1-LV-semiurb4", "1-LV-semiurb5", "1-LV-urban6"]
+MEDIUM_VOLTAGE = ["1-MV-rural", "1-MV-semiurb", "1-MV-urban", "1-MV-comm"]
+MESHED = [f"{grid}--{case}-no_sw" for grid in ("1-MV-urban", "1-MV-comm") for case in (0, 1, 2)]
+"""Without its switches, the urban and commercial MV grids' rings are closed (the open switches are bus-bus ones)."""
+EVERY_RADIAL = [f"{grid}--{case}-{switches}" for grid in LOW_VOLTAGE + MEDIUM_VOLTAGE for case in (0, 1, 2)
+                for switches in ("sw", "no_sw") if f"{grid}--{case}-{switches}" not in MESHED]  # fmt: skip
+"""Every radial SimBench grid of one voltage level, LV or MV: today's (0) and the two future scenarios with more
+load, PV and batteries (1, 2), with and without their switches modelled (54 of the 60)."""
 VOLTAGE_TOLERANCE_PU = 1e-6
 """The issue's bound where the transformer model is pandapower's (every term kept but the phase shift, which moves
 no magnitude on a radial net); both solvers converge far below it (NR to 1e-10 MVA of mismatch)."""
 EV_KW = 11.0
 
 
-def reference(grid, load_p_kw, load_q_kvar, sgen_p_kw):
-    """pandapower NR on a copy of the grid's net with the given element powers; (res_bus, res_line, res_trafo)."""
+def reference(grid, load_p_kw, load_q_kvar, sgen_p_kw, storage_p_kw=None):
+    """pandapower NR on a copy of the grid's net with the given element powers."""
     net = copy.deepcopy(grid.net)
+    if grid.storage_ids.size:
+        net.storage.loc[grid.storage_ids, "p_mw"] = (0.0 if storage_p_kw is None else storage_p_kw) / 1000.0
+        net.storage["scaling"] = 1.0
     net.load.loc[grid.load_ids, "p_mw"] = load_p_kw / 1000.0
     net.load.loc[grid.load_ids, "q_mvar"] = load_q_kvar / 1000.0
     net.load["scaling"] = 1.0
@@ -36,8 +44,13 @@ def reference(grid, load_p_kw, load_q_kvar, sgen_p_kw):
     return net
 
 
-def ours(grid, load_p_kw, load_q_kvar, sgen_p_kw):
+def ours(grid, load_p_kw, load_q_kvar, sgen_p_kw, storage_p_kw=None):
     p = grid.on_buses("load", load_p_kw[None]) - grid.on_buses("sgen", sgen_p_kw[None])
+    if grid.storage_ids.size:
+        storage = np.zeros(grid.storage_ids.size) if storage_p_kw is None else storage_p_kw
+        p = p + grid.on_buses("storage", storage[None])
+        q_storage = grid.net.storage.loc[grid.storage_ids, "q_mvar"].to_numpy() * 1000.0
+        assert not np.any(q_storage), "the reference keeps the storage's q: this test assumes SimBench's 0"
     q = grid.on_buses("load", load_q_kvar[None]) - grid.on_buses("sgen", np.zeros((1, grid.sgen_ids.size)))
     result = power_flow.solve(grid.feeder, p, q)
     assert result.all_converged
@@ -59,15 +72,20 @@ def assert_matches(grid, net, result, flows):
 
 
 def profile_steps(grid, count_random=1, seed=0):
-    """The year's peak-load quarter-hour, its PV peak and ``count_random`` drawn ones, as element powers."""
+    """The year's peak-load quarter-hour, its PV peak and ``count_random`` drawn ones, as element powers (load p,
+    load q, sgen p, storage p)."""
     profiles = simbench.get_absolute_values(grid.net, profiles_instead_of_study_cases=True)
     load_p = profiles[("load", "p_mw")][list(grid.load_ids)].to_numpy() * 1000.0
     load_q = profiles[("load", "q_mvar")][list(grid.load_ids)].to_numpy() * 1000.0
     sgen_p = profiles[("sgen", "p_mw")][list(grid.sgen_ids)].to_numpy() * 1000.0
+    storage = profiles.get(("storage", "p_mw"))
+    storage_p = (
+        storage[list(grid.storage_ids)].to_numpy() * 1000.0 if grid.storage_ids.size else np.zeros((len(load_p), 0))
+    )
     rng = np.random.default_rng(seed)
     steps = [int(load_p.sum(axis=1).argmax()), int(sgen_p.sum(axis=1).argmax()) if sgen_p.size else 0]
     steps += [int(s) for s in rng.integers(0, len(load_p), count_random)]
-    return [(load_p[t], load_q[t], sgen_p[t]) for t in steps]
+    return [(load_p[t], load_q[t], sgen_p[t], storage_p[t]) for t in steps]
 
 
 def ev_kw(grid):
@@ -82,10 +100,10 @@ def ev_kw(grid):
 def check_grid(code):
     grid = grids.load(f"simbench:{code}")
     worst = (0.0, 0.0)
-    for load_p, load_q, sgen_p in profile_steps(grid):
+    for load_p, load_q, sgen_p, storage_p in profile_steps(grid):
         with_ev = load_p + ev_kw(grid)
-        result, flows = ours(grid, with_ev, load_q, sgen_p)
-        dv, dloading = assert_matches(grid, reference(grid, with_ev, load_q, sgen_p), result, flows)
+        result, flows = ours(grid, with_ev, load_q, sgen_p, storage_p)
+        dv, dloading = assert_matches(grid, reference(grid, with_ev, load_q, sgen_p, storage_p), result, flows)
         worst = (max(worst[0], dv), max(worst[1], dloading))
     print(f"{code}: largest |dV| {worst[0]:.1e} p.u., |d loading| {worst[1]:.1e} % against pandapower NR")
     return grid
@@ -100,15 +118,23 @@ def test_one_low_voltage_grid_matches_pandapower_at_profile_steps_with_evs():
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("code", LOW_VOLTAGE + MEDIUM_VOLTAGE)
+@pytest.mark.parametrize("code", EVERY_RADIAL)
 def test_every_radial_simbench_lv_and_mv_grid_matches_pandapower(code):
     check_grid(code)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("code", MESHED)
+def test_the_meshed_simbench_grids_are_refused_naming_their_loops(code):
+    with pytest.raises(feeders.FeederError) as raised:
+        feeders.load(f"simbench:{code}")
+    assert raised.value.problems and all("closes a loop through" in p for p in raised.value.problems)
 
 
 def test_the_year_s_peak_with_an_ev_per_household_overloads_the_transformer_before_the_band():
     """The issue's figures for 1-LV-semiurb4 (11 kW per household at the year's peak): 145 % and 0.958 p.u."""
     grid = grids.load("simbench:1-LV-semiurb4--0-sw")
-    load_p, load_q, sgen_p = profile_steps(grid, count_random=0)[0]
+    load_p, load_q, sgen_p, _ = profile_steps(grid, count_random=0)[0]
     result, flows = ours(grid, load_p + EV_KW, load_q, sgen_p)
     trafo = grid.feeder.branch_names.index("trafo 0")
     assert flows.loading_percent[0, trafo] == pytest.approx(145, abs=1)
@@ -118,7 +144,7 @@ def test_the_year_s_peak_with_an_ev_per_household_overloads_the_transformer_befo
 def test_gradients_of_voltages_and_loadings_match_finite_differences():
     grid = grids.load("simbench:1-LV-rural1--0-sw")
     feeder = grid.feeder
-    load_p, load_q, sgen_p = profile_steps(grid, count_random=0)[0]
+    load_p, load_q, sgen_p, _ = profile_steps(grid, count_random=0)[0]
     p0 = grid.on_buses("load", (load_p + 3 * EV_KW)[None]) - grid.on_buses("sgen", sgen_p[None])
     q0 = grid.on_buses("load", load_q[None])
     weights = torch.linspace(0.5, 1.5, feeder.n_branches, dtype=torch.float64)

@@ -22,13 +22,13 @@ CHARGERS = 82
 """Two per household: with one, the day's EVs (22 kW each) never load the 400 kVA transformer past its rating."""
 
 
-def test_day():
+def congested_day():
     """A day of the grid's test split (2016-10-01) on which charging at full power overloads the transformer."""
     return scenario.generate(GRID, n_chargers=CHARGERS, seed=4, n_steps=STEPS, profiles="simbench", days="test")
 
 
 def test_a_simbench_grid_runs_through_ocpp(tmp_path):
-    day = test_day()
+    day = congested_day()
     path = tmp_path / "day.npz"
     scenario.save_scenarios(path, [day])
     config = StackConfig(
