@@ -129,6 +129,10 @@ def open_router(settings: RouterSettings) -> Any:
     return zenoh.open(conf)
 
 
+STOP_POLL_S = 0.2
+"""How often the router's main thread looks for a stop signal [s]."""
+
+
 def run(settings: RouterSettings, stop: threading.Event) -> None:
     """Route until ``stop`` is set."""
     if settings.insecure:
@@ -139,7 +143,10 @@ def run(settings: RouterSettings, stop: threading.Event) -> None:
     mode = "plain TCP, no access control" if settings.insecure else "mutual TLS, access control on"
     log.info("zenoh router listening on %s (%s)", settings.listen, mode)
     try:
-        stop.wait()
+        # A timed wait, not stop.wait(): a SIGTERM the kernel hands to one of zenoh's threads wakes no untimed wait
+        # of the main thread, and Python runs the signal's handler only there (seen: a router that ignored SIGTERM).
+        while not stop.wait(STOP_POLL_S):
+            pass
     finally:
         session.close()
         log.info("router stopped")
