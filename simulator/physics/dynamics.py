@@ -144,10 +144,13 @@ class RewardTerms:
     """Unweighted profit of the step [batch]."""
     violation_pu: torch.Tensor
     """Sum over buses of max(0, |1 - V| - band) [batch]."""
-    thermal: torch.Tensor | float = 0.0
+    thermal: torch.Tensor
     """lambda_4 * overload [batch] (0 on unrated feeders)."""
-    overload: torch.Tensor | float = 0.0
+    overload: torch.Tensor
     """Sum over branches of max(0, loading / 100 % - 1) [batch]."""
+    loading_percent: torch.Tensor | None = None
+    """Each branch's loading [batch, n_branches] on a rated feeder (what the environment's metrics read, so that
+    the loadings are computed once a step); None on an unrated one."""
 
 
 class ChargingPhysics:
@@ -291,14 +294,15 @@ class ChargingPhysics:
         shortfall = torch.relu(target - energy_after / self._per_ev(exo)[0]) * near_departure
         terms = (w.voltage * violation, w.profit * profit, w.user * shortfall.sum(dim=1))
         total = terms[0] + terms[1] + terms[2]
-        thermal: torch.Tensor | float = 0.0
-        overload: torch.Tensor | float = 0.0
-        if self.feeder.rated and w.thermal != 0.0:
-            if v_pu is None:
-                raise ValueError(f"feeder {self.feeder.name!r} has rated branches: reward() needs v_pu")
-            overload = self.overload(v_pu)
+        thermal = overload = torch.zeros_like(total)
+        loading = None
+        if self.feeder.rated and v_pu is not None:
+            loading = branches.branch_flows(self.feeder, v_pu).loading_percent
+            overload = torch.relu(loading / 100.0 - 1.0).sum(dim=1)
             thermal = w.thermal * overload
             total = total + thermal
+        elif self.feeder.rated and w.thermal != 0.0:
+            raise ValueError(f"feeder {self.feeder.name!r} has rated branches: reward() needs v_pu")
         return RewardTerms(
             total=total,
             voltage=terms[0],
@@ -308,12 +312,8 @@ class ChargingPhysics:
             violation_pu=violation,
             thermal=thermal,
             overload=overload,
+            loading_percent=loading,
         )
-
-    def overload(self, v_pu: torch.Tensor) -> torch.Tensor:
-        """Sum over branches of max(0, loading / 100 % - 1) at the complex voltages ``v_pu`` [batch]."""
-        loading = branches.branch_flows(self.feeder, v_pu).loading_percent
-        return torch.relu(loading / 100.0 - 1.0).sum(dim=1)
 
     def next_energy(self, energy_after: torch.Tensor, exo_next: Exogenous) -> torch.Tensor:
         """e_{t+1}: departed EVs leave (empty port = 0 kWh), arriving EVs bring their arrival energy."""

@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from simulator.physics import branches, feeders
+from simulator.physics import feeders
 from simulator.physics.dynamics import PER_EV, ChargingPhysics, Exogenous, RewardWeights, exogenous_values
 from simulator.physics.feeders import Feeder
 from simulator.physics.layout import ObservationLayout
@@ -254,8 +254,8 @@ class ChargingEnv:
         self.last_voltage = flow.v_pu
         terms = physics.reward(power, energy_after, flow.vm_pu, exo, flow.v_pu)
         self._record(power, energy_after, flow.vm_pu, terms.total, terms.profit_eur, flow.converged, exo)
-        if self.feeder.rated:
-            loading = branches.branch_flows(self.feeder, flow.v_pu).loading_percent.numpy()
+        if terms.loading_percent is not None:  # a rated feeder: the reward's own loadings
+            loading = terms.loading_percent.numpy()
             self.metrics.overloaded_branch_steps += (loading > 100.0 + 1e-9).sum(axis=1)
             self.metrics.worst_loading_pct = np.maximum(self.metrics.worst_loading_pct, loading.max(axis=1))
         self.t += 1

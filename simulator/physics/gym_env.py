@@ -68,9 +68,10 @@ class ChargingGymEnv(gym.Env[np.ndarray, np.ndarray]):
         """One step of the single-scenario environment."""
         clipped = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
         result = self.env.step(torch.as_tensor(clipped)[None])
-        info = {key: float(result.info[key][0]) for key in ("reward_voltage", "reward_profit", "reward_user")}
-        thermal = result.info["reward_thermal"]
-        info["reward_thermal"] = float(thermal[0]) if isinstance(thermal, torch.Tensor) else float(thermal)
+        info = {
+            key: float(result.info[key][0])
+            for key in ("reward_voltage", "reward_profit", "reward_user", "reward_thermal")
+        }
         return (
             result.observation[0].numpy().astype(np.float32),
             float(result.reward[0]),
