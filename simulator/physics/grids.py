@@ -41,7 +41,7 @@ from __future__ import annotations
 import os
 import warnings
 from collections import deque
-from collections.abc import Iterable
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from functools import cache
 from typing import Any
@@ -174,34 +174,35 @@ def from_pandapower(net: Any, *, name: str) -> Grid:
         if table is not None and len(table) and table["in_service"].astype(bool).any():
             ids = ", ".join(str(i) for i in table.index[table["in_service"].astype(bool)][:5])
             problems.append(f"{element} {ids}: {what} is not supported (radial constant-power model)")
-    grids = net.ext_grid[net.ext_grid["in_service"].astype(bool)] if "ext_grid" in net else pd.DataFrame()
-    if len(grids) == 0:
+    slacks = net.ext_grid[net.ext_grid["in_service"].astype(bool)] if "ext_grid" in net else pd.DataFrame()
+    if len(slacks) == 0:
         problems.append("no external grid in service: exactly one is needed as the slack")
-    elif len(grids) > 1:
-        problems.append(f"{len(grids)} external grids in service (ext_grid {', '.join(map(str, grids.index))}): "
+    elif len(slacks) > 1:
+        problems.append(f"{len(slacks)} external grids in service (ext_grid {', '.join(map(str, slacks.index))}): "
                         "exactly one is needed as the slack")  # fmt: skip
-    _load_model_problems(net, problems)
+    element_problems: list[str] = []  # apart: they do not keep the topology from being checked
+    _element_problems(net, bus_name, element_problems)
     parent = {b: b for b in bus_name}
     _join_switched_buses(net, parent, bus_name, problems)
     rep = {b: _root(parent, b) for b in bus_name}
     branches, bus_shunt = _branches(net, rep, bus_name, problems)
-    if problems or len(grids) != 1:
-        raise FeederError(problems)
-    slack = rep[int(grids.iloc[0]["bus"])]
+    if not branches and not problems:
+        problems.append("no line or transformer in service: a network needs at least one branch")
+    if problems:  # radiality needs one slack and sound branches
+        raise FeederError(problems + element_problems)
+    slack = rep[int(slacks.iloc[0]["bus"])]
     members = sorted(set(rep.values()))
     order = [slack] + [b for b in members if b != slack]
     index = {b: k for k, b in enumerate(order)}
     _check_radial(order, branches, bus_name, problems)
-    if problems:
-        raise FeederError(problems)
+    if problems or element_problems:
+        raise FeederError(problems + element_problems)
     bus_index = {b: index[rep[b]] for b in bus_name}
     vn_kv = np.array([float(buses.at[b, "vn_kv"]) for b in order])
     s_base_kva = float(net.sn_mva) * 1000.0
-    loads = _elements(net, "load", bus_index, problems)
-    sgens = _elements(net, "sgen", bus_index, problems)
-    storage = _elements(net, "storage", bus_index, problems)
-    if problems:
-        raise FeederError(problems)
+    loads = _elements(net, "load", bus_index)
+    sgens = _elements(net, "sgen", bus_index)
+    storage = _elements(net, "storage", bus_index)
     n = len(order)
     pd_kw, qd_kvar, pv_kw = np.zeros(n), np.zeros(n), np.zeros(n)
     np.add.at(pd_kw, loads["bus"], loads["p_kw"])
@@ -213,11 +214,9 @@ def from_pandapower(net: Any, *, name: str) -> Grid:
     shunt_bus_pu = np.zeros(n, dtype=np.complex128)
     for bus, y in bus_shunt.items():
         shunt_bus_pu[index[bus]] += y
-    for bus, y in _shunt_elements(net, rep, problems):
+    for bus, y in _shunt_elements(net, rep):
         shunt_bus_pu[index[bus]] += y
-    if problems:
-        raise FeederError(problems)
-    columns = {key: np.array([b[key] for b in branches]) for key in branches[0]} if branches else {}
+    columns = {key: np.array([b[key] for b in branches]) for key in branches[0]}
     z_base_to = vn_kv[[index[b["to"]] for b in branches]] ** 2 * 1000.0 / s_base_kva
     arrays: dict[str, np.ndarray] = {
         "bus_ids": np.array(order, dtype=np.int64),
@@ -243,7 +242,7 @@ def from_pandapower(net: Any, *, name: str) -> Grid:
         name=name,
         s_base_kva=s_base_kva,
         v_base_kv=float(vn_kv[0]),
-        slack_vm_pu=float(grids.iloc[0]["vm_pu"]),
+        slack_vm_pu=float(slacks.iloc[0]["vm_pu"]),
         charger_placement="load",
         branch_names=tuple(b["name"] for b in branches),
         notes=(
@@ -442,20 +441,13 @@ def _ratio(trafo: pd.Series, column: str) -> float:
     return 0.5 if value is None or pd.isna(value) else float(value)
 
 
-def _shunt_elements(net: Any, rep: dict[int, int], problems: list[str]) -> list[tuple[int, complex]]:
+def _shunt_elements(net: Any, rep: dict[int, int]) -> list[tuple[int, complex]]:
     """In-service ``shunt`` elements as bus admittances: pandapower's p_mw + j q_mvar drawn at 1 p.u. (times
-    ``step``, referred from the shunt's ``vn_kv`` to its bus's), y = (p - j q) / sn_mva."""
-    table = net.get("shunt")
-    if table is None or not len(table):
-        return []
+    ``step``, referred from the shunt's ``vn_kv`` to its bus's), y = (p - j q) / sn_mva (`_element_problems` has
+    refused step-dependent ones)."""
     out = []
-    for k, shunt in table[table["in_service"].astype(bool)].iterrows():
+    for _, shunt in _in_service(net, "shunt", rep).iterrows():
         bus = int(shunt["bus"])
-        if bus not in rep:
-            continue
-        if bool(shunt.get("step_dependency_table", False) is True):
-            problems.append(f"shunt {k}: step-dependent tables are not supported")
-            continue
         vn_bus = float(net.bus.at[bus, "vn_kv"])
         vn = float(shunt["vn_kv"]) if pd.notna(shunt.get("vn_kv")) else vn_bus
         scale = float(shunt.get("step", 1) or 1) * (vn_bus / vn) ** 2 / float(net.sn_mva)
@@ -463,32 +455,49 @@ def _shunt_elements(net: Any, rep: dict[int, int], problems: list[str]) -> list[
     return out
 
 
-def _load_model_problems(net: Any, problems: list[str]) -> None:
-    """Loads and generators whose power depends on the voltage (only constant power is modelled)."""
-    for kind in ("load", "sgen"):
-        table = net[kind]
-        table = table[table["in_service"].astype(bool)]
+def _in_service(net: Any, kind: str, buses: Mapping[int, Any]) -> pd.DataFrame:
+    """The in-service rows of an element table whose bus is in service (in ``buses``); empty if the net has none."""
+    table = net.get(kind)
+    if table is None or not len(table):
+        return pd.DataFrame(columns=["bus", "p_mw", "q_mvar"])
+    return table[table["in_service"].astype(bool) & table["bus"].astype(int).isin(list(buses))]
+
+
+def _powers(table: pd.DataFrame) -> tuple[np.ndarray, np.ndarray]:
+    """(p [kW], q [kvar]) of element rows, ``scaling`` applied."""
+    scaling = table["scaling"].astype(float).to_numpy() if "scaling" in table else 1.0
+    return (table["p_mw"].astype(float).to_numpy() * scaling * 1000.0,
+            table["q_mvar"].astype(float).to_numpy() * scaling * 1000.0)  # fmt: skip
+
+
+def _element_problems(net: Any, buses: Mapping[int, Any], problems: list[str]) -> None:
+    """Loads and generators whose power depends on the voltage (only constant power is modelled), element powers
+    that are not finite numbers, step-dependent shunts: checked before anything is built, so that they are named
+    with every other problem."""
+    for kind in ("load", "sgen", "storage"):
+        table = _in_service(net, kind, buses)
         for column in _LOAD_DEPENDENCE:
-            if column in table and (table[column].fillna(0.0) != 0).any():
+            if kind != "storage" and column in table and (table[column].fillna(0.0) != 0).any():
                 ids = ", ".join(str(i) for i in table.index[table[column].fillna(0.0) != 0][:5])
                 problems.append(f"{kind} {ids}: {column} != 0; only constant-power {kind}s are supported")
+        p, q = _powers(table)
+        for k in table.index[~(np.isfinite(p) & np.isfinite(q))]:
+            problems.append(f"{kind} {k}: p_mw or q_mvar is not a finite number")
+    shunts = _in_service(net, "shunt", buses)
+    for k in shunts.index[shunts.get("step_dependency_table", pd.Series(False, index=shunts.index)).eq(True)]:
+        problems.append(f"shunt {k}: step-dependent tables are not supported")
 
 
-def _elements(net: Any, kind: str, bus_index: dict[int, int], problems: list[str]) -> dict[str, np.ndarray]:
+def _elements(net: Any, kind: str, bus_index: dict[int, int]) -> dict[str, np.ndarray]:
     """The in-service loads, static generators or storage units on in-service buses: ids, feeder bus, p [kW],
-    q [kvar]."""
-    table = net[kind]
-    table = table[table["in_service"].astype(bool) & table["bus"].astype(int).isin(list(bus_index))]
-    scaling = table["scaling"].astype(float).to_numpy() if "scaling" in table else 1.0
-    p = table["p_mw"].astype(float).to_numpy() * scaling * 1000.0
-    q = table["q_mvar"].astype(float).to_numpy() * scaling * 1000.0
-    for k in table.index[~(np.isfinite(p) & np.isfinite(q))]:
-        problems.append(f"{kind} {k}: p_mw or q_mvar is not a finite number")
+    q [kvar] (`_element_problems` has checked them)."""
+    table = _in_service(net, kind, bus_index)
+    p, q = _powers(table)
     return {
         "ids": table.index.to_numpy(dtype=np.int64),
         "bus": np.array([bus_index[int(b)] for b in table["bus"]], dtype=np.int64),
-        "p_kw": np.nan_to_num(p),
-        "q_kvar": np.nan_to_num(q),
+        "p_kw": p,
+        "q_kvar": q,
     }
 
 

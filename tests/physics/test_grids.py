@@ -332,6 +332,19 @@ def test_an_imported_grid_has_no_rl_adn_tables():
         feeders.load("simbench:1-LV-rural1--0-sw").to_tables()
 
 
+def test_element_problems_are_named_with_the_topology_ones():
+    """A NaN load and a loop in one net: both in the one error (the elements are checked before the topology's
+    verdict), and a net of buses without any branch gets its own message."""
+    net, mv, lv = small_net()
+    spoil(net, mv, lv, "loop")
+    net.load.loc[1, "p_mw"] = np.nan
+    message = "; ".join(problems_of(net))
+    assert "load 1: p_mw or q_mvar is not a finite number" in message and "closes a loop" in message
+    lonely = pp.create_empty_network()
+    pp.create_ext_grid(lonely, pp.create_bus(lonely, vn_kv=0.4))
+    assert problems_of(lonely) == ["no line or transformer in service: a network needs at least one branch"]
+
+
 def test_bad_names_and_files_get_one_clear_error(tmp_path):
     with pytest.raises(feeders.FeederError, match="unknown SimBench code 'no-such-grid'"):
         feeders.load("simbench:no-such-grid")
