@@ -24,6 +24,7 @@ from __future__ import annotations
 import argparse
 import time
 import warnings
+from typing import Any
 
 import numpy as np
 
@@ -44,14 +45,14 @@ def random_loads(feeder: feeders.Feeder, batch: int, seed: int = 0) -> tuple[np.
     return p, q
 
 
-def _pandapower_us_per_solve(net: object, p: np.ndarray, q: np.ndarray, rounds: int = 3) -> float:
+def _pandapower_us_per_solve(net: object, p: np.ndarray, q: np.ndarray, rounds: int = 3, **options: Any) -> float:
     """Best of ``rounds`` mean per-solve times, the same best-of rule as for this project's solver."""
     from benchmarks.reference import solve_newton_raphson
 
     best = float("inf")
     for _ in range(rounds):
         started = time.perf_counter()
-        solve_newton_raphson(net, p, q)
+        solve_newton_raphson(net, p, q, **options)
         best = min(best, (time.perf_counter() - started) / p.shape[0])
     return best * 1e6
 
@@ -75,9 +76,10 @@ def main(argv: list[str] | None = None) -> None:
         feeder = feeders.load(name)
         imported = grids.is_grid_name(name)
         net = grid_net(name) if imported else build_net(feeder)
+        options: dict[str, Any] = {"buses": feeder.bus_ids, "init": "auto"} if imported else {}
         p_ref, q_ref = random_loads(feeder, args.pandapower_scenarios)
-        v_ref = solve_newton_raphson(net, p_ref, q_ref)
-        pandapower_us = _pandapower_us_per_solve(net, p_ref, q_ref)
+        v_ref = solve_newton_raphson(net, p_ref, q_ref, **options)
+        pandapower_us = _pandapower_us_per_solve(net, p_ref, q_ref, **options)
         for batch in args.batches:
             p, q = random_loads(feeder, max(batch, args.pandapower_scenarios))
             p, q = p[:batch], q[:batch]

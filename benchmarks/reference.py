@@ -38,32 +38,38 @@ def build_net(feeder: Feeder) -> pp.pandapowerNet:
 
 
 def grid_net(name: str) -> pp.pandapowerNet:
-    """An imported grid's own pandapower net (`simulator.physics.grids`), its loads and generators zeroed and one
-    load per feeder bus (at the bus that represents it) in their place: the same net, driven by bus powers like
-    `build_net`'s."""
+    """An imported grid's own pandapower net (`simulator.physics.grids`), its loads, generators and storage zeroed
+    and one load per feeder bus (at the bus that represents it) in their place: the same net, driven by bus powers
+    like `build_net`'s (solve it with ``buses=feeder.bus_ids, init="auto"``)."""
     import copy
 
     from simulator.physics import grids
 
     grid = grids.load(name)
     net = copy.deepcopy(grid.net)
-    for kind in ("load", "sgen"):
+    for kind in ("load", "sgen", "storage"):
         net[kind]["p_mw"] = 0.0
         net[kind]["q_mvar"] = 0.0
     net.load.drop(net.load.index, inplace=True)
     for bus in grid.feeder.bus_ids[1:]:
         pp.create_load(net, int(bus), p_mw=0.0, q_mvar=0.0)
-    net["feeder_bus_ids"] = grid.feeder.bus_ids
     return net
 
 
-def solve_newton_raphson(net: pp.pandapowerNet, p_kw: np.ndarray, q_kvar: np.ndarray) -> np.ndarray:
-    """Complex voltages [batch, n_buses] from pandapower NR, one scenario at a time (feeder bus order; on a
-    `grid_net`, angles below a transformer include its phase shift, which the project's power flow drops)."""
+def solve_newton_raphson(
+    net: pp.pandapowerNet,
+    p_kw: np.ndarray,
+    q_kvar: np.ndarray,
+    *,
+    buses: np.ndarray | None = None,
+    init: str = "flat",
+) -> np.ndarray:
+    """Complex voltages [batch, n_buses] from pandapower NR, one scenario at a time, at ``buses`` (pandapower bus
+    indices in feeder order; default every bus of the net). On a `grid_net`, pass the feeder's ``bus_ids`` and
+    ``init="auto"``: a flat start does not converge across a transformer's 150-degree phase shift, and the angles
+    below it include that shift, which the project's power flow drops."""
     out = np.empty(p_kw.shape, dtype=np.complex128)
-    buses = net["feeder_bus_ids"] if "feeder_bus_ids" in net else net.bus.index.to_numpy()
-    # A flat start does not converge across a transformer's 150-degree phase shift; pandapower's own default does.
-    init = "auto" if "feeder_bus_ids" in net else "flat"
+    buses = net.bus.index.to_numpy() if buses is None else buses
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         for row in range(p_kw.shape[0]):

@@ -45,7 +45,7 @@ _NAME = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
 
 def is_feeder_name(name: str) -> bool:
     """Whether a site may sit on the network ``name``: one of `FEEDER_NETWORKS` or a grid name."""
-    return name in FEEDER_NETWORKS or (name.startswith(GRID_PREFIXES) and len(name) > len(name.split(":", 1)[0]) + 1)
+    return name in FEEDER_NETWORKS or (name.startswith(GRID_PREFIXES) and name.partition(":")[2] != "")
 
 
 def feeder_id_of(name: str) -> str:
