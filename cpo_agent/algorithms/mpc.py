@@ -31,8 +31,7 @@ import pandas as pd
 import torch
 
 from cpo_agent.algorithms.oracle import OracleConfig, _solve_lp
-from simulator.physics import power_flow
-from simulator.physics.branches import loading_sensitivities
+from simulator.physics.branches import grid_sensitivities
 from simulator.physics.dynamics import RewardWeights
 from simulator.physics.env import ChargingEnv
 from simulator.physics.feeders import Feeder
@@ -117,8 +116,7 @@ class MPCPolicy:
             plan[: len(shifted)] = shifted
         x0 = (plan * present) @ incidence
         net_kw = window.load_kw - window.pv_kw + x0
-        v0, jac = power_flow.voltage_sensitivities(self.feeder, net_kw, window.load_kvar)
-        loading = loading_sensitivities(self.feeder, net_kw, window.load_kvar) if self.feeder.rated else None
+        v0, jac, loading = grid_sensitivities(self.feeder, net_kw, window.load_kvar)
         power, _ = _solve_lp(
             self.feeder, window, self.lp, pairs, k_of, steps_left, v0, jac, x0, window.ev, self.dt_h, loading=loading
         )

@@ -39,8 +39,7 @@ import scipy.sparse as sp
 import torch
 
 from cpo_agent.algorithms.progress import progress
-from simulator.physics import power_flow
-from simulator.physics.branches import LoadingSensitivities, loading_sensitivities
+from simulator.physics.branches import LoadingSensitivities, grid_sensitivities
 from simulator.physics.dynamics import RewardWeights
 from simulator.physics.env import ChargingEnv
 from simulator.physics.feeders import Feeder
@@ -131,8 +130,7 @@ def solve_scenario(
         best, power = OracleSchedule(applied, 0.0, 0, reward), applied
     for pass_index in range(config.passes):
         x0 = power @ incidence
-        v0, jac = power_flow.voltage_sensitivities(feeder, base_p + x0, scenario.load_kvar)
-        loading = loading_sensitivities(feeder, base_p + x0, scenario.load_kvar) if feeder.rated else None
+        v0, jac, loading = grid_sensitivities(feeder, base_p + x0, scenario.load_kvar)
         solution, lp_reward = _solve_lp(
             feeder, scenario, config, pairs, k_of, steps_left, v0, jac, x0, ev, dt, loading=loading
         )

@@ -29,9 +29,8 @@ import numpy as np
 import torch
 from scipy import sparse
 
-from simulator.physics.branches import branch_flows, loading_sensitivities
+from simulator.physics.branches import branch_flows, grid_sensitivities
 from simulator.physics.dynamics import ChargingPhysics, Exogenous
-from simulator.physics.power_flow import voltage_sensitivities
 
 from .oracle import quiet_highs
 
@@ -125,9 +124,9 @@ class VoltageShield:
         for k in (int(r) for r in rows):
             current, current_violation = proposed[k].copy(), before[k]
             feeder = self.physics.feeder
-            vm_k, jacobian = voltage_sensitivities(feeder, p_bus[k : k + 1], q_bus[k : k + 1])
+            vm_k, jacobian, thermal = grid_sensitivities(feeder, p_bus[k : k + 1], q_bus[k : k + 1])
             vm_now = vm_k[0]
-            thermal = loading_sensitivities(feeder, p_bus[k : k + 1], q_bus[k : k + 1]) if self.thermal else None
+            thermal = thermal if self.thermal else None
             loading_now = None if thermal is None else thermal.loading_percent[0]
             for _ in range(self.iterations):
                 # The sensitivities of the policy's operating point, the voltages of the current one: a chord

@@ -20,7 +20,7 @@ import torch
 from simulator.physics import power_flow
 from simulator.physics.network import Feeder
 
-__all__ = ["BranchFlows", "LoadingSensitivities", "branch_flows", "loading_sensitivities"]
+__all__ = ["BranchFlows", "LoadingSensitivities", "branch_flows", "grid_sensitivities", "loading_sensitivities"]
 
 
 @dataclass(frozen=True)
@@ -113,7 +113,26 @@ def loading_sensitivities(feeder: Feeder, p_kw: np.ndarray, q_kvar: np.ndarray) 
     """Loadings and their sensitivities to bus loads (shapes as `simulator.physics.power_flow.solve`), by the chain
     rule through `simulator.physics.power_flow.complex_voltage_sensitivities`: dI = Y_f dV, d|I| = Re(conj(I) dI)/|I|
     (0 where no current flows)."""
+    return _loading_at(feeder, *power_flow.complex_voltage_sensitivities(feeder, p_kw, q_kvar))
+
+
+def grid_sensitivities(
+    feeder: Feeder, p_kw: np.ndarray, q_kvar: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, LoadingSensitivities | None]:
+    """What the oracle, the MPC and the shield linearise, from one factorisation per operating point: |V|,
+    d|V|/dp (as `simulator.physics.power_flow.voltage_sensitivities`) and, on a rated feeder, the loading
+    sensitivities (None on an unrated one, which then costs what `voltage_sensitivities` alone does)."""
+    if not feeder.rated:
+        return (*power_flow.voltage_sensitivities(feeder, p_kw, q_kvar), None)
     v, dv = power_flow.complex_voltage_sensitivities(feeder, p_kw, q_kvar)
+    vm = np.abs(v)
+    # d|V| = Re(conj(v) dv) / |v|, the slack's row 0 (its dv is 0), as voltage_sensitivities forms it.
+    jacobian = (v.real[:, :, None] * dv.real + v.imag[:, :, None] * dv.imag) / vm[:, :, None]
+    return vm, jacobian, _loading_at(feeder, v, dv)
+
+
+def _loading_at(feeder: Feeder, v: np.ndarray, dv: np.ndarray) -> LoadingSensitivities:
+    """`loading_sensitivities` at complex voltages ``v`` [batch, n_buses] with their derivatives ``dv``."""
     terms = _terms(feeder)
     v_from, v_to = v[:, feeder.line_from], v[:, feeder.line_to]
     dv_from, dv_to = dv[:, feeder.line_from, :], dv[:, feeder.line_to, :]

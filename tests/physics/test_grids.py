@@ -191,6 +191,22 @@ def test_loading_sensitivities_match_finite_differences():
         np.testing.assert_allclose(analytic.d_loading_d_p[0, :, b], fd[0], rtol=1e-5, atol=1e-7)
 
 
+def test_grid_sensitivities_are_the_voltage_and_loading_sensitivities_from_one_factorisation():
+    """The LPs' one call gives what the two do apart: the same products of the same solution, so the same bits."""
+    feeder = grids.load("simbench:1-LV-semiurb4--0-sw").feeder
+    p = np.stack([feeder.pd_kw * 2.0, feeder.pd_kw * 4.0])
+    q = np.stack([feeder.qd_kvar, feeder.qd_kvar])
+    vm, jacobian, loading = branches.grid_sensitivities(feeder, p, q)
+    vm_apart, jacobian_apart = power_flow.voltage_sensitivities(feeder, p, q)
+    np.testing.assert_array_equal(vm, vm_apart)
+    np.testing.assert_array_equal(jacobian, jacobian_apart)
+    assert loading is not None
+    apart = branches.loading_sensitivities(feeder, p, q)
+    np.testing.assert_array_equal(loading.loading_percent, apart.loading_percent)
+    np.testing.assert_array_equal(loading.d_loading_d_p, apart.d_loading_d_p)
+    assert branches.grid_sensitivities(feeders.load("34bus"), *(np.zeros((1, 34)),) * 2)[2] is None
+
+
 # Small networks built with pandapower: what the importer keeps and what it must refuse.
 
 
