@@ -82,3 +82,32 @@ def test_grid_names_in_sites_and_keys(tmp_path):
     ]
     with pytest.raises(StackError, match="unknown SimBench code"):
         StackConfig(out=tmp_path, feeder="simbench:1-LV-nowhere--0-sw")
+
+
+def test_the_agent_tells_every_level_field_of_a_changed_multi_level_topology():
+    """The gate compares what a multi-level topology adds (ratios, levels, the slack's voltage, ratings, shunts)
+    with its policy's grid: each change is named and the agent goes grid_safe; the DSO's own message is accepted;
+    a NaN cannot even be sent (the schema's finite floats)."""
+    import pydantic
+
+    from cpo_agent.service.gate import InputGate, Limits
+    from services.keys import Keys
+
+    feeder = feeders.load(GRID)
+    limits = Limits(feed_timeout_s=1.0, max_feed_age_steps=2)
+    keys = Keys(feeder_id_of(GRID), "site1")
+    gate = InputGate(keys=keys, feeder=feeder, n_chargers=41, limits=limits, fleet_key="fleet", wants_forecast=False)
+    message = topology_message(feeder)
+    assert gate.topology_difference(message) is None
+    changes = {
+        "transformer ratios": {"tap_ratio": [r * 1.025 for r in message.tap_ratio or []]},
+        "bus voltage levels": {"bus_vn_kv": [v * 2 for v in message.bus_vn_kv or []]},
+        "substation voltages": {"slack_vm_pu": 1.0},
+        "ratings at the receiving ends": {"rating_to_ka": [r / 2 for r in message.rating_to_ka or [] if r]},
+        "branch shunts": {"branch_shunt_pu": [(0.0, 0.0, 0.0, 0.0)] * feeder.n_branches},
+    }
+    for what, update in changes.items():
+        difference = gate.topology_difference(message.model_copy(update=update))
+        assert difference is not None and what in difference, (what, difference)
+    with pytest.raises(pydantic.ValidationError):
+        Topology.model_validate({**message.model_dump(), "tap_ratio": [float("nan")] * feeder.n_branches})
