@@ -11,13 +11,11 @@ from __future__ import annotations
 import asyncio
 import logging
 from datetime import datetime
-from typing import Any
 
+from services.ocpp.messages import TransactionEvent
 from services.records import RecordWriter
 
-# The gateway's Port and EVSession (`cpo_agent.csms.gateway`, which imports this module): read, never changed.
-Port = Any
-EVSession = Any
+from .state import SESSION_COLUMNS, EVSession, Port
 
 log = logging.getLogger("csms.records")
 
@@ -31,7 +29,7 @@ class Ledger:
     def boot(self, port: Port, at: datetime) -> None:
         if self.writer is not None:
             self.writer.submit("charge_points", {
-                "charge_point_id": port.entry.charge_point_id, "charger_id": port.entry.charger_id,
+                "charge_point_id": port.cp_id, "charger_id": port.entry.charger_id,
                 "ocpp_version": port.version, "last_boot_at": at, "last_seen_at": at,
             })  # fmt: skip
 
@@ -40,7 +38,7 @@ class Ledger:
         if self.writer is not None:
             for port in ports:
                 self.writer.submit("charge_points", {
-                    "charge_point_id": port.entry.charge_point_id, "charger_id": port.entry.charger_id,
+                    "charge_point_id": port.cp_id, "charger_id": port.entry.charger_id,
                     "ocpp_version": port.version, "last_seen_at": at,
                 })  # fmt: skip
 
@@ -48,42 +46,33 @@ class Ledger:
         """The transaction's row as the CSMS now knows it (written whole; the last write wins)."""
         if self.writer is None:
             return
-        soc_end = session.soc_pct if session.ended is not None else None
-        self.writer.submit("transactions", {
-            "transaction_id": session.transaction_id, "charge_point_id": port.entry.charge_point_id, "evse_id": 1,
-            "id_token": session.id_token, "authorized": session.authorized, "bidirectional": port.bidirectional,
-            "started_at": session.started or at, "ended_at": session.ended, "stop_reason": session.stop_reason,
-            "soc_start": session.soc_start_pct, "soc_end": soc_end,
-            "requested_energy_kwh": session.energy_amount_kwh, "departure_at": session.departure,
-            "capacity_kwh": session.capacity_kwh, "max_charge_kw": session.max_charge_kw,
-            "max_discharge_kw": session.max_discharge_kw, "import_start_wh": session.import_start_wh,
-            "import_wh": session.import_wh, "export_start_wh": session.export_start_wh, "export_wh": session.export_wh,
+        row = {column: getattr(session, name) for name, column in SESSION_COLUMNS.items()}
+        self.writer.submit("transactions", row | {
+            "transaction_id": session.transaction_id, "charge_point_id": port.cp_id, "evse_id": 1,
+            "bidirectional": port.bidirectional, "started_at": session.started or at, "ended_at": session.ended,
+            "stop_reason": session.stop_reason, "soc_end": session.soc_pct if session.ended is not None else None,
             "energy_charged_kwh": session.energy_charged_kwh, "energy_discharged_kwh": session.energy_discharged_kwh,
-            "last_seq_no": session.last_seq_no, "updated_at": at,
+            "updated_at": at,
         })  # fmt: skip
 
-    def event(
-        self, port: Port, transaction_id: str, *, seq_no: int, event_type: str, trigger: str | None,
-        timestamp: datetime, offline: bool,
-    ) -> None:  # fmt: skip
+    def event(self, port: Port, event: TransactionEvent) -> None:
         """A TransactionEvent, once per (transaction, seqNo): a repeated or late one is not written again."""
         if self.writer is not None:
             self.writer.submit("transaction_events", {
-                "transaction_id": transaction_id, "seq_no": seq_no, "charge_point_id": port.entry.charge_point_id,
-                "event_type": event_type, "trigger_reason": trigger, "timestamp": timestamp, "offline": offline,
+                "transaction_id": event.transaction_id, "seq_no": event.seq_no, "charge_point_id": port.cp_id,
+                "event_type": event.kind, "trigger_reason": event.trigger, "timestamp": event.timestamp,
+                "offline": event.offline,
             })  # fmt: skip
 
-    def meter(self, port: Port, session: EVSession, meter_value: list[dict[str, Any]], parse: Any) -> None:
+    def meter(self, port: Port, session: EVSession, timestamps: tuple[datetime, ...]) -> None:
         """One row per sampled moment of a transaction (once per (transaction, time))."""
         if self.writer is None:
             return
-        for reading in meter_value:
-            if not reading.get("timestamp"):
-                continue
+        for moment in timestamps:
             self.writer.submit("meter_values", {
-                "transaction_id": session.transaction_id, "charge_point_id": port.entry.charge_point_id,
-                "measured_at": parse(reading["timestamp"]), "energy_import_wh": session.import_wh,
-                "energy_export_wh": session.export_wh, "power_kw": session.power_kw, "soc_pct": session.soc_pct,
+                "transaction_id": session.transaction_id, "charge_point_id": port.cp_id, "measured_at": moment,
+                "energy_import_wh": session.import_wh, "energy_export_wh": session.export_wh,
+                "power_kw": session.power_kw, "soc_pct": session.soc_pct,
             })  # fmt: skip
 
     def profile(
@@ -91,7 +80,7 @@ class Ledger:
     ) -> None:
         if self.writer is not None:
             self.writer.submit("charging_profiles", {
-                "epoch": epoch, "step": step, "charge_point_id": port.entry.charge_point_id,
+                "epoch": epoch, "step": step, "charge_point_id": port.cp_id,
                 "transaction_id": transaction_id, "limit_kw": limit_kw, "status": status, "sent_at": at,
             })  # fmt: skip
 

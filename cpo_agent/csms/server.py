@@ -20,8 +20,11 @@ from websockets.exceptions import NegotiationError
 from websockets.http11 import Request, Response
 from websockets.typing import Subprotocol
 
-from .gateway import SUBPROTOCOLS, Counts, Gateway, Port
+from services.ocpp.dialects import SUBPROTOCOLS
+
+from .gateway import Gateway
 from .limits import LoginThrottle
+from .state import Counts, Port
 
 log = logging.getLogger("csms")
 

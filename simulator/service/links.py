@@ -158,7 +158,7 @@ class OcppLink:
                 "energy_discharged_kwh": discharged,
             }
             for point in self.site.points.values()
-            for transaction, (charged, discharged) in point.energy_kwh_by_transaction.items()
+            for transaction, (charged, discharged) in point.meter.energy_kwh_by_transaction.items()
         }
 
     def step(self, session: ZenohSession, world: SiteDay, keys: Keys, tally: Tally, stop: threading.Event) -> Voltages:

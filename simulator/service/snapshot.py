@@ -20,8 +20,6 @@ import numpy as np
 
 from .chargepoints import EmulatedSite
 
-POINT_FIELDS = ("transaction_id", "energy_register_wh", "export_register_wh", "seq_no", "booted", "last_energy_kwh")
-
 
 @dataclass
 class Snapshot:
@@ -81,11 +79,7 @@ def load_days(path: Path) -> tuple[list[np.ndarray], list[np.ndarray]]:
 
 def points_state(site: EmulatedSite) -> dict[str, dict[str, Any]]:
     """Each emulated charge point's persistent state."""
-    return {
-        str(charger): {name: getattr(point, name) for name in POINT_FIELDS}
-        | {"energy_kwh_by_transaction": point.energy_kwh_by_transaction}
-        for charger, point in site.points.items()
-    }
+    return {str(charger): point.saved() for charger, point in site.points.items()}
 
 
 def restore_points(site: EmulatedSite, state: dict[str, dict[str, Any]]) -> None:
@@ -94,9 +88,7 @@ def restore_points(site: EmulatedSite, state: dict[str, dict[str, Any]]) -> None
         saved = state.get(str(charger))
         if saved is None:
             continue
-        for name in POINT_FIELDS:
-            setattr(point, name, saved[name])
-        point.energy_kwh_by_transaction = {k: list(v) for k, v in saved["energy_kwh_by_transaction"].items()}
+        point.restore(saved)
 
 
 def as_rows(values: list[np.ndarray]) -> list[list[float]]:

@@ -65,7 +65,7 @@ def steer(gw, power_kw):
         sent.append((port.entry.charger_id, profile["charging_schedule"][0]["charging_schedule_period"][0]))
         return "Accepted"
 
-    gw._send_profile = fake_send
+    gw.smart_charging.send_profile = fake_send
     asyncio.run(gw.steer(setpoints))
     return {charger: period.get("setpoint", period.get("limit")) for charger, period in sent}
 

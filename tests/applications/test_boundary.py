@@ -1,5 +1,5 @@
-"""The charge-point boundary (`cpo_agent.csms.boundary`, `Gateway.receive`): every frame a charge point can send,
-hostile ones included, is answered as OCPP-J says, counted, and leaves the site's state valid. Property-based
+"""The charge-point boundary (`services.ocpp.framing`, `services.ocpp.plausibility`, `Gateway.receive`): every frame
+a charge point can send, hostile ones included, is answered as OCPP-J says, counted, and leaves the site's state valid. Property-based
 (Hypothesis) fuzzing drives the gateway's own receive path with thousands of frames; the real-connection cases
 (flood, subprotocol, hostile values next to a stepping site) are in tests/applications/test_ocpp.py."""
 
@@ -17,11 +17,14 @@ from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 from ocpp.routing import create_route_map
 
-from cpo_agent.csms.boundary import Plausibility, Refusal, check_schema, parse_frame
-from cpo_agent.csms.gateway import HANDLED, HANDLERS, Gateway, SimulatedClock
+from cpo_agent.csms.gateway import Gateway, SimulatedClock
+from cpo_agent.csms.handlers import HANDLERS
 from cpo_agent.csms.limits import LoginThrottle, LogLimiter, TokenBucket
 from services.charge_points import RegistryEntry
 from services.id_tokens import IdTokenList, TokenEntry, write_tokens
+from services.ocpp.dialects import DIALECTS
+from services.ocpp.framing import Refusal, check_schema, parse_frame
+from services.ocpp.plausibility import Plausibility
 from services.schemas import Clock
 from simulator.physics.fleet import EVParameters
 
@@ -43,6 +46,9 @@ class FakeSocket:
         raise AssertionError("not used")
 
 
+HANDLED_21 = DIALECTS["ocpp2.1"].handled
+
+
 def gateway(n=3):
     registry = {f"CP{k:04d}": RegistryEntry(k, f"CP{k:04d}", "salt", "x") for k in range(n)}
     clock = SimulatedClock(START, step_seconds=0)
@@ -57,8 +63,8 @@ def connect(gw, charger, version="ocpp2.1"):
     port = gw.ports[charger]
     socket = FakeSocket()
     handler = HANDLERS[version](port.entry.charge_point_id, socket, response_timeout=1)
-    handler.gateway, handler.port, handler.version = gw, port, version
-    port.connection, port.version = handler, version
+    handler.gateway, handler.port, handler.dialect = gw, port, DIALECTS[version]
+    port.connection, port.dialect = handler, DIALECTS[version]
     return handler, socket
 
 
@@ -102,8 +108,8 @@ def test_the_handled_actions_are_the_handlers_route_map():
     gw = gateway()
     for version, cls in HANDLERS.items():
         handler = cls("CP0000", FakeSocket(), response_timeout=1)
-        handler.gateway, handler.port, handler.version = gw, gw.ports[0], version
-        assert set(create_route_map(handler)) == set(HANDLED[version]), version
+        handler.gateway, handler.port, handler.dialect = gw, gw.ports[0], DIALECTS[version]
+        assert set(create_route_map(handler)) == set(DIALECTS[version].handled), version
 
 
 # One case per rule: the frame, the error code it must get (None: no answer at all), the reason counted.
@@ -265,7 +271,9 @@ def transaction_events(draw):
 frames = st.one_of(
     transaction_events(),
     transaction_events(),
-    st.builds(lambda a, p: [2, "f", a, p], st.sampled_from([*sorted(HANDLED["ocpp2.1"]), "Reset", "X"]), json_values),
+    st.builds(
+        lambda a, p: [2, "f", a, p], st.sampled_from([*sorted(DIALECTS["ocpp2.1"].handled), "Reset", "X"]), json_values
+    ),
     st.lists(json_values, max_size=6),
     json_values,
     st.text(max_size=60),
@@ -313,10 +321,10 @@ def fuzz_site():
 
 def test_boundary_functions_refuse_with_a_refusal_only():
     with pytest.raises(Refusal):
-        parse_frame("[", version="ocpp2.1")
-    frame = parse_frame(json.dumps([2, "x", "Heartbeat", {"unexpected": 1}]), version="ocpp2.1")
+        parse_frame("[", dialect=DIALECTS["ocpp2.1"])
+    frame = parse_frame(json.dumps([2, "x", "Heartbeat", {"unexpected": 1}]), dialect=DIALECTS["ocpp2.1"])
     with pytest.raises(Refusal) as refused:
-        check_schema(frame, version="ocpp2.1")
+        check_schema(frame, dialect=DIALECTS["ocpp2.1"])
     assert refused.value.code == "FormatViolation"  # a property the PDU does not have
     plausibility = Plausibility(rating_kw=22.0)
     payload = started(register=10.0)

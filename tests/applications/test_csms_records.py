@@ -30,7 +30,7 @@ def recording_gateway(url):
     migrate(engine)
     writer = RecordWriter(engine, service="csms", flush_interval_s=0.05)
     gw = gateway()
-    gw.ledger = Ledger(writer)
+    gw.state.ledger = Ledger(writer)
     return gw, writer
 
 

@@ -10,7 +10,6 @@ from datetime import UTC, datetime, timedelta
 
 import numpy as np
 import pytest
-from ocpp import v21, v201
 from ocpp.charge_point import remove_nones, serialize_as_dict, snake_to_camel_case
 from ocpp.messages import Call, validate_payload
 from websockets.asyncio.client import connect
@@ -21,6 +20,7 @@ from cpo_agent.csms.gateway import EVSession, Gateway, SimulatedClock
 from cpo_agent.csms.server import server_tls, start_server
 from services import certs, charge_points
 from services.id_tokens import IdTokenList
+from services.ocpp.dialects import DIALECTS
 from services.schemas import Clock, FleetTelemetry, Setpoints
 from simulator.physics.fleet import EVParameters
 from simulator.service.chargepoints import EmulatedSite
@@ -130,18 +130,36 @@ def test_the_gateway_sees_what_the_site_reports_and_profiles_follow_the_setpoint
     assert h.gateway.counts.refused == {} and h.gateway.counts.malformed == {}
 
 
-@pytest.mark.parametrize("version", ["2.0.1", "2.1"])
-def test_the_profiles_the_gateway_builds_validate_against_the_ocpp_schema(issued, tmp_path, version):
+# (version, the EV offered bidirectional transfer, setpoint kW) -> the period the station must get.
+PROFILE_CASES = [
+    ("2.1", True, -3.3, {"setpoint": -3300.0, "operationMode": "CentralSetpoint"}),
+    ("2.1", True, 11.05, {"setpoint": 11050.0, "operationMode": "CentralSetpoint"}),
+    ("2.1", False, -3.3, {"limit": 0.0, "operationMode": "ChargingOnly"}),
+    ("2.1", False, 7.0, {"limit": 7000.0, "operationMode": "ChargingOnly"}),
+    ("2.0.1", False, -3.3, {"limit": 0.0}),
+    ("2.0.1", False, 0.0, {"limit": 0.0}),
+    ("2.0.1", False, 11.05, {"limit": 11050.0}),
+]
+
+
+@pytest.mark.parametrize(("version", "bidirectional", "power_kw", "period"), PROFILE_CASES)
+def test_the_profiles_the_gateway_builds_validate_against_the_ocpp_schema(
+    issued, tmp_path, version, bidirectional, power_kw, period
+):
+    """Authorized sessions, so that charge and discharge bodies are built (an unauthorized one is always 0 W)."""
     h = Harness(issued, tmp_path)
     port = h.gateway.ports[0]
-    port.version, port.bidirectional = f"ocpp{version}", version == "2.1"
-    port.session = EVSession("abc", energy_kwh=20.0)
-    for power_kw in (-3.3, 0.0, 11.05):
-        profile = h.gateway.profile(port, power_kw, step=4, seconds=900)
-        calls = {"2.0.1": v201.call, "2.1": v21.call}[version]
-        request = calls.SetChargingProfile(evse_id=1, charging_profile=profile)
-        payload = snake_to_camel_case(remove_nones(serialize_as_dict(request)))
-        asyncio.run(validate_payload(Call("1", "SetChargingProfile", payload), version))
+    port.dialect, port.bidirectional = DIALECTS[f"ocpp{version}"], bidirectional
+    port.session = EVSession("abc", energy_kwh=20.0, authorized=True)
+    profile = h.gateway.profile(port, power_kw, step=4, seconds=900)
+    request = port.dialect.set_charging_profile(profile)
+    payload = snake_to_camel_case(remove_nones(serialize_as_dict(request)))
+    asyncio.run(validate_payload(Call("1", "SetChargingProfile", payload), version))
+    sent = payload["chargingProfile"]["chargingSchedule"][0]["chargingSchedulePeriod"]
+    assert sent == [{"startPeriod": 0, **period}]
+    assert payload["chargingProfile"]["transactionId"] == "abc"
+    clipped = h.gateway.counts.clipped
+    assert sum(clipped.values()) == (power_kw < 0 and not bidirectional)
 
 
 def test_a_charge_point_that_disconnects_keeps_its_session_and_is_steered_again(issued, tmp_path):
@@ -542,14 +560,21 @@ def test_the_1_6_profile_the_gateway_builds_validates_against_the_1_6_schema(iss
 
     h = Harness(issued, tmp_path)
     port = h.gateway.ports[0]
-    port.version = "ocpp1.6"
+    port.dialect = DIALECTS["ocpp1.6"]
     port.session = EVSession("17", energy_kwh=20.0, authorized=True)
+    limits = []
     for power_kw in (-3.3, 0.0, 11.05):
         profile = h.gateway.profile(port, power_kw, step=4, seconds=900)
         request = v16.call.SetChargingProfile(connector_id=1, cs_charging_profiles=profile)
         payload = snake_to_camel_case(remove_nones(serialize_as_dict(request)))
         asyncio.run(validate_payload(Call("1", "SetChargingProfile", payload), "1.6"))
         assert payload["csChargingProfiles"]["transactionId"] == 17
+        limits.append(payload["csChargingProfiles"]["chargingSchedule"]["chargingSchedulePeriod"][0]["limit"])
+    assert limits == [0.0, 0.0, 11050.0]  # no discharge to 1.6 unless the vendor convention is enabled
+    port.bidirectional = True  # CSMS_OCPP16_DISCHARGE: a negative limit
+    assert h.gateway.profile(port, -3.3, step=5, seconds=900)["charging_schedule"]["charging_schedule_period"] == [
+        {"start_period": 0, "limit": -3300.0}
+    ]
 
 
 def test_the_evse_rating_is_asked_of_the_station_and_setpoints_stay_within_it(issued, tmp_path):
@@ -593,7 +618,7 @@ def test_the_evse_rating_is_asked_of_the_station_and_setpoints_stay_within_it(is
 @pytest.mark.parametrize("answer", ["NaN", "1e12", "abc", "-5", "0"])
 def test_an_implausible_rating_answer_keeps_the_sites_rating(issued, tmp_path, answer):
     class Station:
-        version, port = "ocpp2.1", None
+        dialect, port = DIALECTS["ocpp2.1"], None
 
         async def call(self, request, suppress=True, **_):
             rating = {"attribute_status": "Accepted", "attribute_value": answer}
@@ -601,6 +626,6 @@ def test_an_implausible_rating_answer_keeps_the_sites_rating(issued, tmp_path, a
 
     h = Harness(issued, tmp_path)
     port = h.gateway.ports[5]
-    asyncio.run(h.gateway.read_rating(port, Station()))
-    assert port.rating_kw is None and h.gateway.port_rating_kw(port) == h.gateway.rating_kw
+    asyncio.run(h.gateway.provisioning.read_rating(port, Station()))
+    assert port.rating_kw is None and h.gateway.provisioning.port_rating_kw(port) == h.gateway.rating_kw
     assert h.gateway.counts.requests[("CP0005", "GetVariables", "rating_unknown")] == 1

@@ -52,13 +52,13 @@ def test_the_charge_points_take_back_their_transactions_registers_and_seq_no():
 
     running = site()
     point = running.points[1]
-    point.transaction_id, point.seq_no, point.booted = "tx", 7, True
-    point.energy_register_wh, point.export_register_wh = 1234.5, 67.0
-    point.energy_kwh_by_transaction = {"tx": [1.2, 0.1]}
+    point.transaction_id, point.seq_no, point.link.booted = "tx", 7, True
+    point.meter.energy_register_wh, point.meter.export_register_wh = 1234.5, 67.0
+    point.meter.energy_kwh_by_transaction = {"tx": [1.2, 0.1]}
     state = snapshot.points_state(running)
     again = site()
     snapshot.restore_points(again, state)
     back = again.points[1]
-    assert (back.transaction_id, back.seq_no, back.booted) == ("tx", 7, True)
-    assert (back.energy_register_wh, back.export_register_wh) == (1234.5, 67.0)
-    assert back.energy_kwh_by_transaction == {"tx": [1.2, 0.1]} and again.points[0].transaction_id is None
+    assert (back.transaction_id, back.seq_no, back.link.booted) == ("tx", 7, True)
+    assert (back.meter.energy_register_wh, back.meter.export_register_wh) == (1234.5, 67.0)
+    assert back.meter.energy_kwh_by_transaction == {"tx": [1.2, 0.1]} and again.points[0].transaction_id is None
