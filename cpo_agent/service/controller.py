@@ -19,7 +19,7 @@ import torch
 from cpo_agent.algorithms.policies import Policy, takes_forecasts
 from cpo_agent.algorithms.shield import ShieldStats, VoltageShield
 from services.keys import Keys
-from services.schemas import FeedStep, FleetTelemetry, Mode, Setpoints, Topology
+from services.schemas import FeedStep, FleetTelemetry, Mode, Setpoints, Topology, Voltages
 from services.zenoh_session import Received
 from simulator.physics.dynamics import ChargingPhysics
 from simulator.physics.feeders import Feeder
@@ -58,6 +58,18 @@ class LastMeasured:
     violation_pu: float | None
     """Voltage outside the band at that step, summed [p.u.] (None: nothing measured yet)."""
     evs_connected: int
+
+
+@dataclass(frozen=True)
+class LiveView:
+    """The latest inputs and decision, read together under the controller's lock (what the live routes show)."""
+
+    latest: Setpoints | None
+    fleet: FleetTelemetry | None
+    voltages: Voltages | None
+    feed: FeedStep | None
+    chargers_unreachable: bool
+    history: list[dict[str, Any]]
 
 
 class Controller:
@@ -276,6 +288,15 @@ class Controller:
             violation_pu=None if voltages is None else voltages.violation_pu,
             evs_connected=0 if fleet is None else int(fleet.present.sum()),
         )
+
+    def live(self) -> LiveView:
+        """The latest setpoints, fleet telemetry, voltages and feed, and the dashboard's history, at one moment."""
+        with self.lock:
+            gate = self.gate
+            return LiveView(
+                latest=self.latest, fleet=gate.last_fleet, voltages=gate.last_voltages, feed=gate.last_feed,
+                chargers_unreachable=gate.charger_link is False, history=[dict(r) for r in self.stats.history],
+            )  # fmt: skip
 
     def status(self, now: float) -> AgentState:
         """The controller's state as `/status` serves it (the response model itself)."""

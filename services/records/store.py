@@ -488,8 +488,10 @@ class Records:
         until: datetime | None = None,
         charge_point: str | None = None,
         ended_only: bool = False,
+        details: bool = False,
     ) -> list[dict[str, Any]]:
-        """Sessions that overlap [since, until), oldest first."""
+        """Sessions that overlap [since, until), oldest first (``details``: with stop reason, requested energy,
+        departure, authorization and direction, as `session` gives them, in the same one query)."""
         since, until = self._at(since), self._at(until)
         t = TABLES["transactions"]
         query = select(t).order_by(t.c.started_at, t.c.transaction_id)
@@ -502,7 +504,7 @@ class Records:
         if ended_only:
             query = query.where(t.c.ended_at.is_not(None))
         with self.engine.connect() as connection:
-            return [_session(row._mapping) for row in connection.execute(query)]
+            return [_session(row._mapping, extra=details) for row in connection.execute(query)]
 
     def session(self, transaction_id: str) -> dict[str, Any] | None:
         """One session with its meter values and the profiles it was sent (None: no such transaction)."""

@@ -325,3 +325,24 @@ def test_the_fleet_view_lists_this_agents_site_and_its_status(agent):
     for path in ("/sites/site2/status", "/status?site=site2"):
         missing = client.get(path)
         assert missing.status_code == 404 and "site1" in missing.json()["detail"], path
+
+
+def test_the_records_routes_say_a_bug_is_a_bug_and_an_impossible_date_is_the_callers(agent, tmp_path):
+    """A programming error in a query is a 500 with a log line (not "database away"), extreme dates are a 422,
+    and the charge detail records come from one query whatever their number."""
+    from sqlalchemy import event
+
+    writer, client = records_client(agent, tmp_path)
+    for name in ("since", "until"):
+        answer = client.get("/sessions", params={name: "0001-01-01T00:00:00Z"})
+        assert answer.status_code == 422 and "1970" in answer.json()["detail"]
+    assert client.get("/sessions.csv", params={"until": "9999-12-31T23:59:59Z"}).status_code == 422
+    records = client.app.state.api.records
+    statements = []
+    event.listen(records.engine, "before_cursor_execute", lambda *args: statements.append(args[2]))
+    client.get("/sessions.csv")
+    assert len(statements) == 1
+    records.sessions = lambda **_: 1 / 0  # a bug in a query
+    broken = TestClient(client.app, raise_server_exceptions=False)
+    assert broken.get("/sessions").status_code == 500
+    writer.close()

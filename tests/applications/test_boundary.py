@@ -1,7 +1,8 @@
 """The charge-point boundary (`services.ocpp.framing`, `services.ocpp.plausibility`, `Gateway.receive`): every frame
-a charge point can send, hostile ones included, is answered as OCPP-J says, counted, and leaves the site's state valid. Property-based
-(Hypothesis) fuzzing drives the gateway's own receive path with thousands of frames; the real-connection cases
-(flood, subprotocol, hostile values next to a stepping site) are in tests/applications/test_ocpp.py."""
+a charge point can send, hostile ones included, is answered as OCPP-J says, counted, and leaves the site's state
+valid. Property-based (Hypothesis) fuzzing drives the gateway's own receive path with thousands of frames; the
+real-connection cases (flood, subprotocol, hostile values next to a stepping site) are in
+tests/applications/test_ocpp.py."""
 
 import asyncio
 import json

@@ -1,0 +1,68 @@
+"""The live dashboard (/), its chart library and its server-sent events (/events)."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import time
+from collections.abc import AsyncIterator
+from pathlib import Path
+from typing import Any
+
+import plotly
+from fastapi import APIRouter, Request
+from fastapi.responses import FileResponse, HTMLResponse, StreamingResponse
+from fastapi.templating import Jinja2Templates
+
+from ..controller import Controller
+from ..deps import ApiDep, SiteDep
+
+TEMPLATES = Jinja2Templates(directory=str(Path(__file__).parent.parent / "templates"))
+PLOTLY_JS = Path(plotly.__file__).parent / "package_data" / "plotly.min.js"
+"""The chart library of the dashboard, from the plotly package (served at /static/plotly.min.js)."""
+EVENT_INTERVAL_S = 0.5
+
+router = APIRouter(include_in_schema=False)
+
+
+def snapshot(controller: Controller) -> dict[str, Any]:
+    """What the dashboard shows, as one JSON-able document."""
+    status, live = controller.status(time.monotonic()), controller.live()
+    voltages = live.voltages
+    return {
+        **status.model_dump(include={"step", "mode", "decisions", "rejected", "rejected_total", "topology_change"}),
+        "shield": None if status.shield is None else status.shield.model_dump(),
+        "voltages": None
+        if voltages is None
+        else {"step": voltages.step, "vm_pu": [round(float(v), 5) for v in voltages.vm_pu]},
+        "history": live.history,
+    }
+
+
+@router.get("/", response_class=HTMLResponse)
+def dashboard(request: Request, controller: SiteDep, context: ApiDep) -> HTMLResponse:
+    page = {"site": controller.keys.site, "feeder": controller.feeder.name, "policy": context.policy.name,
+            "sites": list(context.fleet.controllers)}  # fmt: skip
+    return TEMPLATES.TemplateResponse(request, "dashboard.html", page)
+
+
+@router.get("/static/plotly.min.js")
+def chart_library() -> FileResponse:
+    return FileResponse(PLOTLY_JS, media_type="text/javascript")
+
+
+@router.get("/events")
+async def events(request: Request, controller: SiteDep) -> StreamingResponse:
+    async def stream() -> AsyncIterator[str]:
+        last = None
+        while not await request.is_disconnected():
+            data = json.dumps(snapshot(controller))
+            if data != last:
+                last = data
+                yield f"data: {data}\n\n"
+            else:
+                yield ": keep-alive\n\n"
+            await asyncio.sleep(EVENT_INTERVAL_S)
+
+    headers = {"Cache-Control": "no-cache", "X-Accel-Buffering": "no"}
+    return StreamingResponse(stream(), media_type="text/event-stream", headers=headers)
