@@ -98,6 +98,20 @@ class StepMessage(Message):
     """Start of the interval (UTC)."""
 
 
+class SiteEvs(BaseModel):
+    """The site's EVs as the scenario has them (`simulator.physics.fleet.EVParameters`, field for field): what
+    the CSMS takes a session that states nothing over OCPP to be, so that the agent observes the same fleet over
+    OCPP as over zenoh."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+    capacity_kwh: FiniteFloat = Field(gt=0)
+    min_energy_kwh: FiniteFloat = Field(ge=0)
+    desired_energy_kwh: FiniteFloat = Field(gt=0)
+    max_charge_kw: FiniteFloat = Field(ge=0)
+    max_discharge_kw: FiniteFloat = Field(ge=0)
+    efficiency: FiniteFloat = Field(gt=0, le=1)
+
+
 class Clock(StepMessage):
     """The simulated clock: announces a step before it happens."""
 
@@ -105,6 +119,8 @@ class Clock(StepMessage):
     site: str
     n_steps: int = Field(gt=0)
     step_minutes: int = Field(gt=0)
+    ev: SiteEvs | None = None
+    """The site's EVs (the simulator's scenario; None from a clock that does not say)."""
 
 
 class FeedStep(StepMessage):

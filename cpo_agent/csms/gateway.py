@@ -144,8 +144,12 @@ class Gateway(Blocks):
     # -- each step ---------------------------------------------------------------------------------------------
 
     def on_clock(self, clock: Clock) -> None:
+        """A step begins: the CSMS's clock follows it, and the site's EVs are the simulator's scenario's (what a
+        session that states nothing is, `Telemetry.fleet`)."""
         self.state.clock.on_clock(clock)
         self.smart_charging.last_clock = clock
+        if clock.ev is not None:
+            self.state.ev = EVParameters(**clock.ev.model_dump())
 
     def telemetry(self, clock: Clock) -> FleetTelemetry:
         return self.telemetry_block.fleet(clock)

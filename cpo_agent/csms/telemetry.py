@@ -47,7 +47,10 @@ class Telemetry:
             charge = session.max_charge_kw if session.max_charge_kw is not None else ev.max_charge_kw
             discharge = session.max_discharge_kw if session.max_discharge_kw is not None else ev.max_discharge_kw
             max_charge[charger], max_discharge[charger] = min(charge, rating), min(discharge, rating)
-            energy[charger] = float(np.clip(np.nan_to_num(session.energy_kwh), 0.0, capacity[charger]))
+            # From the SoC in the battery the EV announced, else the site's EV as the clock names it now (a
+            # report read before the day's first clock message is read again in the scenario's battery).
+            stored = session.energy_kwh if session.soc_pct is None else session.soc_pct / 100.0 * capacity[charger]
+            energy[charger] = float(np.clip(np.nan_to_num(stored), 0.0, capacity[charger]))
             left = day_end if session.departure is None else round((session.departure - clock.time) / step)
             steps_left[charger] = min(max(int(left), 1), 10 * clock.n_steps)
         uniform = bool(

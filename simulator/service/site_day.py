@@ -12,7 +12,7 @@ import pandas as pd
 import torch
 
 from services import codec
-from services.schemas import Clock, FleetTelemetry, Setpoints, SetpointsSource, Voltages
+from services.schemas import Clock, FleetTelemetry, Setpoints, SetpointsSource, SiteEvs, Voltages
 from simulator.physics.env import ChargingEnv
 from simulator.physics.scenario import Scenario
 
@@ -54,6 +54,7 @@ class SiteDay:
             site=self.site,
             n_steps=self.env.n_steps,
             step_minutes=self.scenario.step_minutes,
+            ev=SiteEvs(**asdict(self.scenario.ev)),
         )
 
     def telemetry(self) -> FleetTelemetry:

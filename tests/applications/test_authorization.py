@@ -113,3 +113,38 @@ def test_issued_credentials_carry_an_allow_list_with_one_token_per_port(tmp_path
     assert sorted(listed) == ["EV000000", "EV000001", "EV000002"]
     assert {entry["status"] for entry in listed.values()} == {"Accepted"}
     assert stat.S_IMODE((tmp_path / "id_tokens.json").stat().st_mode) == 0o600
+
+
+def test_the_site_evs_over_ocpp_are_the_scenarios_that_the_clock_announces():
+    """A session that states nothing over OCPP is the scenario's EV (the clock carries it), as over zenoh."""
+    from dataclasses import asdict, fields
+
+    from services.schemas import SiteEvs
+    from simulator.physics.fleet import EVParameters
+
+    assert [f.name for f in fields(EVParameters)] == list(SiteEvs.model_fields)
+    small = EVParameters(capacity_kwh=40.0, min_energy_kwh=8.0, desired_energy_kwh=36.0, max_charge_kw=11.0,
+                         max_discharge_kw=7.0, efficiency=0.95)  # fmt: skip
+    gw = gateway()
+    handler, socket = connect(gw, 0)
+    send(gw, handler, socket, [2, "g", "TransactionEvent", started(transaction="g", soc=50.0)])
+    announced = clock_at().model_copy(update={"ev": SiteEvs(**asdict(small))})
+    gw.on_clock(announced)
+    telemetry = gw.telemetry(announced)
+    assert telemetry.capacity_kwh == 40.0 and telemetry.max_discharge_kw == 7.0 and telemetry.efficiency == 0.95
+    assert telemetry.energy_kwh[0] == 20.0  # 50 % of the scenario's 40 kWh: the SoC read in the site's battery
+    assert telemetry.ev_capacity_kwh is None  # every EV is the site's: no per-EV fields
+
+
+def test_the_simulators_clock_names_its_scenarios_evs():
+    from dataclasses import replace
+
+    from simulator.physics.env import ChargingEnv
+    from simulator.physics.scenario_source import ScenarioSource
+    from simulator.service.site_day import SiteDay
+
+    source = ScenarioSource("34bus", chargers=4, seed=3, steps=8)
+    scenario = source.day(0)
+    scenario = replace(scenario, ev=replace(scenario.ev, capacity_kwh=40.0, desired_energy_kwh=36.0))
+    day = SiteDay(ChargingEnv(source.feeder, n_chargers=4), scenario, site="s", first_step=0, epoch="e")
+    assert day.clock().ev.capacity_kwh == 40.0 == day.telemetry().capacity_kwh

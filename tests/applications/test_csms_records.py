@@ -4,6 +4,8 @@ back and steers them on."""
 
 from __future__ import annotations
 
+from datetime import UTC, datetime
+
 from sqlalchemy import text
 
 from cpo_agent.csms.ledger import Ledger
@@ -90,3 +92,25 @@ def test_a_restarted_csms_reads_its_open_transactions_back_and_steers_them(tmp_p
     assert writer.wait_written(10)
     assert Records(connect(url)).session("t1")["energy_charged_kwh"] == 5.0
     writer.close()
+
+
+def test_the_ledger_writes_every_column_of_a_transaction_row_and_restore_reads_the_same_names():
+    """One map (`cpo_agent.csms.state.SESSION_COLUMNS`) names the session's fields in the records: the ledger's row
+    is the table's columns, and what a restart reads back is a subset of them."""
+    from cpo_agent.csms.state import SESSION_COLUMNS, EVSession, Port
+    from services.charge_points import RegistryEntry
+    from services.records.schema import TABLES
+
+    class Writer:
+        def __init__(self):
+            self.rows = []
+
+        def submit(self, table, row):
+            self.rows.append((table, row))
+
+    writer = Writer()
+    port = Port(RegistryEntry(0, "CP0000", "salt", "x"), bus=1)
+    Ledger(writer).transaction(port, EVSession("t", energy_kwh=1.0), datetime(2020, 8, 3, tzinfo=UTC))
+    ((table, row),) = writer.rows
+    assert table == "transactions" and set(row) == set(TABLES["transactions"].c.keys())
+    assert set(SESSION_COLUMNS.values()) <= set(row)
