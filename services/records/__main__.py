@@ -17,7 +17,8 @@ import typer
 
 from services.ownership import give_to, parse_owner
 
-from .store import connect, current_revision, head_revision, migrate
+from .engine import connect
+from .revisions import current_revision, head_revision, migrate
 
 app = typer.Typer(add_completion=False, pretty_exceptions_enable=False, rich_markup_mode=None, no_args_is_help=True)
 URL = Annotated[str, typer.Option(help="sqlite:///PATH or postgresql+psycopg://USER@HOST/DB")]

@@ -7,7 +7,7 @@ from typing import Any
 
 from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily
 
-from .store import RecordWriter
+from .writer import RecordWriter
 
 
 class RecordsCollector:

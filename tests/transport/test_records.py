@@ -281,7 +281,7 @@ def test_an_unexpected_error_in_the_writer_is_counted_unhealthy_and_the_writer_g
     """Whatever a driver raises on a batch (not an outage, not a refused fact): counted, v2g_records_healthy 0 and
     the writer's `healthy` false for `UNEXPECTED_HOLD_S`, the fact that raises dropped alone, the others written,
     and later facts too."""
-    from services.records import store
+    from services.records import writer as store
     from services.records.metrics import RecordsCollector
 
     real = store.write_batch
