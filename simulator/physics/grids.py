@@ -40,8 +40,6 @@ from __future__ import annotations
 
 import os
 import warnings
-from collections import deque
-from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from functools import cache
 from typing import Any
@@ -51,25 +49,12 @@ import pandas as pd
 
 from simulator.physics.network import Feeder, FeederError
 
+from .grid_elements import UNSUPPORTED, branch_terms, check_elements, element_powers, shunt_elements
+from .grid_topology import bus_label, check_radial, join_switched_buses, root
+
 __all__ = ["PREFIXES", "Grid", "from_pandapower", "is_grid_name", "load", "load_net", "simbench_codes"]
 
 PREFIXES = ("simbench:", "pandapower:")
-_UNSUPPORTED = {
-    "trafo3w": "a three-winding transformer",
-    "gen": "a voltage-controlled generator (PV bus)",
-    "ward": "a ward equivalent",
-    "xward": "an extended ward equivalent",
-    "impedance": "an impedance element",
-    "dcline": "a DC line",
-    "tcsc": "a TCSC",
-    "svc": "an SVC",
-    "ssc": "an SSC",
-    "motor": "a motor",
-    "asymmetric_load": "an asymmetric load",
-    "asymmetric_sgen": "an asymmetric static generator",
-}
-_LOAD_DEPENDENCE = ("const_z_percent", "const_i_percent", "const_z_p_percent", "const_i_p_percent",
-                    "const_z_q_percent", "const_i_q_percent")  # fmt: skip
 
 
 @dataclass(frozen=True, eq=False)
@@ -166,10 +151,58 @@ def from_pandapower(net: Any, *, name: str) -> Grid:
     Raises:
         FeederError: with every problem found (``FeederError.problems``); nothing is built then.
     """
-    problems: list[str] = []
     buses = net.bus[net.bus["in_service"].astype(bool)]
-    bus_name = {int(b): _bus_label(b, buses.at[b, "name"]) for b in buses.index}
-    for element, what in _UNSUPPORTED.items():
+    bus_name = {int(b): bus_label(b, buses.at[b, "name"]) for b in buses.index}
+    problems, slacks = _unsupported(net)
+    element_problems: list[str] = []  # apart: they do not keep the topology from being checked
+    check_elements(net, bus_name, element_problems)
+    parent = {b: b for b in bus_name}
+    join_switched_buses(net, parent, bus_name, problems)
+    rep = {b: root(parent, b) for b in bus_name}
+    branches, bus_shunt = branch_terms(net, rep, bus_name, problems)
+    if not branches and not problems:
+        problems.append("no line or transformer in service: a network needs at least one branch")
+    if problems:  # radiality needs one slack and sound branches
+        raise FeederError(problems + element_problems)
+    slack = rep[int(slacks.iloc[0]["bus"])]
+    order = [slack] + [b for b in sorted(set(rep.values())) if b != slack]
+    check_radial(order, branches, bus_name, problems)
+    if problems or element_problems:
+        raise FeederError(problems + element_problems)
+    index = {b: k for k, b in enumerate(order)}
+    bus_index = {b: index[rep[b]] for b in bus_name}
+    vn_kv = np.array([float(buses.at[b, "vn_kv"]) for b in order])
+    loads, sgens, storage = (element_powers(net, kind, bus_index) for kind in ("load", "sgen", "storage"))
+    arrays = _bus_arrays(net, order, rep, bus_shunt, loads, sgens) | _branch_arrays(net, branches, index, vn_kv)
+    arrays["bus_vn_kv"] = vn_kv
+    for array in arrays.values():
+        array.setflags(write=False)
+    kinds = {kind: int(sum(b["name"].startswith(kind) for b in branches)) for kind in ("line", "trafo")}
+    feeder = Feeder(
+        name=name,
+        s_base_kva=float(net.sn_mva) * 1000.0,
+        v_base_kv=float(vn_kv[0]),
+        slack_vm_pu=float(slacks.iloc[0]["vm_pu"]),
+        charger_placement="load",
+        branch_names=tuple(b["name"] for b in branches),
+        notes=(
+            f"pandapower net {getattr(net, 'name', '') or name}: {len(order)} buses, {kinds['line']} lines, "
+            f"{kinds['trafo']} transformers, {len(loads['bus'])} loads, {len(sgens['bus'])} static generators, "
+            f"{len(storage['bus'])} storage units; "
+            "transformer phase shifts dropped (magnitudes exact on a radial net)"
+        ),
+        **arrays,
+    )
+    return Grid(
+        name=name, net=net, feeder=feeder, bus_index=bus_index, load_ids=loads["ids"], load_bus=loads["bus"],
+        sgen_ids=sgens["ids"], sgen_bus=sgens["bus"], storage_ids=storage["ids"], storage_bus=storage["bus"],
+    )  # fmt: skip
+
+
+def _unsupported(net: Any) -> tuple[list[str], pd.DataFrame]:
+    """Elements the model cannot take, and the external grids in service (a problem unless exactly one)."""
+    problems = []
+    for element, what in UNSUPPORTED.items():
         table = net.get(element, None)
         if table is not None and len(table) and table["in_service"].astype(bool).any():
             ids = ", ".join(str(i) for i in table.index[table["in_service"].astype(bool)][:5])
@@ -180,29 +213,15 @@ def from_pandapower(net: Any, *, name: str) -> Grid:
     elif len(slacks) > 1:
         problems.append(f"{len(slacks)} external grids in service (ext_grid {', '.join(map(str, slacks.index))}): "
                         "exactly one is needed as the slack")  # fmt: skip
-    element_problems: list[str] = []  # apart: they do not keep the topology from being checked
-    _element_problems(net, bus_name, element_problems)
-    parent = {b: b for b in bus_name}
-    _join_switched_buses(net, parent, bus_name, problems)
-    rep = {b: _root(parent, b) for b in bus_name}
-    branches, bus_shunt = _branches(net, rep, bus_name, problems)
-    if not branches and not problems:
-        problems.append("no line or transformer in service: a network needs at least one branch")
-    if problems:  # radiality needs one slack and sound branches
-        raise FeederError(problems + element_problems)
-    slack = rep[int(slacks.iloc[0]["bus"])]
-    members = sorted(set(rep.values()))
-    order = [slack] + [b for b in members if b != slack]
+    return problems, slacks
+
+
+def _bus_arrays(
+    net: Any, order: list[int], rep: dict[int, int], bus_shunt: dict[int, complex], loads: dict[str, np.ndarray],
+    sgens: dict[str, np.ndarray],
+) -> dict[str, np.ndarray]:  # fmt: skip
+    """Per bus, in the feeder's order: nominal load and PV (none at the slack), shunt admittance [p.u.]."""
     index = {b: k for k, b in enumerate(order)}
-    _check_radial(order, branches, bus_name, problems)
-    if problems or element_problems:
-        raise FeederError(problems + element_problems)
-    bus_index = {b: index[rep[b]] for b in bus_name}
-    vn_kv = np.array([float(buses.at[b, "vn_kv"]) for b in order])
-    s_base_kva = float(net.sn_mva) * 1000.0
-    loads = _elements(net, "load", bus_index)
-    sgens = _elements(net, "sgen", bus_index)
-    storage = _elements(net, "storage", bus_index)
     n = len(order)
     pd_kw, qd_kvar, pv_kw = np.zeros(n), np.zeros(n), np.zeros(n)
     np.add.at(pd_kw, loads["bus"], loads["p_kw"])
@@ -212,340 +231,26 @@ def from_pandapower(net: Any, *, name: str) -> Grid:
     for array in (pd_kw, qd_kvar, pv_kw):
         array[0] = 0.0
     shunt_bus_pu = np.zeros(n, dtype=np.complex128)
-    for bus, y in bus_shunt.items():
+    for bus, y in [*bus_shunt.items(), *shunt_elements(net, rep)]:
         shunt_bus_pu[index[bus]] += y
-    for bus, y in _shunt_elements(net, rep):
-        shunt_bus_pu[index[bus]] += y
+    return {"bus_ids": np.array(order, dtype=np.int64), "pd_kw": pd_kw, "qd_kvar": qd_kvar, "pv_kw": pv_kw,
+            "shunt_bus_pu": shunt_bus_pu}  # fmt: skip
+
+
+def _branch_arrays(
+    net: Any, branches: list[dict[str, Any]], index: dict[int, int], vn_kv: np.ndarray
+) -> dict[str, np.ndarray]:
+    """Per branch: its buses, series impedance in ohm at its receiving bus's voltage, ratio, pi shunts, ratings."""
     columns = {key: np.array([b[key] for b in branches]) for key in branches[0]}
-    z_base_to = vn_kv[[index[b["to"]] for b in branches]] ** 2 * 1000.0 / s_base_kva
-    arrays: dict[str, np.ndarray] = {
-        "bus_ids": np.array(order, dtype=np.int64),
+    z_base_to = vn_kv[[index[b["to"]] for b in branches]] ** 2 * 1000.0 / (float(net.sn_mva) * 1000.0)
+    return {
         "line_from": np.array([index[b["from"]] for b in branches], dtype=np.int64),
         "line_to": np.array([index[b["to"]] for b in branches], dtype=np.int64),
         "r_ohm": columns["z_pu"].real * z_base_to,
         "x_ohm": columns["z_pu"].imag * z_base_to,
-        "pd_kw": pd_kw,
-        "qd_kvar": qd_kvar,
-        "bus_vn_kv": vn_kv,
         "tap_ratio": columns["ratio"].astype(float),
         "shunt_from_pu": columns["y_from"].astype(np.complex128),
         "shunt_to_pu": columns["y_to"].astype(np.complex128),
         "rating_from_ka": columns["rating_from"].astype(float),
         "rating_to_ka": columns["rating_to"].astype(float),
-        "pv_kw": pv_kw,
-        "shunt_bus_pu": shunt_bus_pu,
     }
-    for array in arrays.values():
-        array.setflags(write=False)
-    kinds = {kind: int(sum(b["name"].startswith(kind) for b in branches)) for kind in ("line", "trafo")}
-    feeder = Feeder(
-        name=name,
-        s_base_kva=s_base_kva,
-        v_base_kv=float(vn_kv[0]),
-        slack_vm_pu=float(slacks.iloc[0]["vm_pu"]),
-        charger_placement="load",
-        branch_names=tuple(b["name"] for b in branches),
-        notes=(
-            f"pandapower net {getattr(net, 'name', '') or name}: {n} buses, {kinds['line']} lines, "
-            f"{kinds['trafo']} transformers, {len(loads['bus'])} loads, {len(sgens['bus'])} static generators, "
-            f"{len(storage['bus'])} storage units; "
-            "transformer phase shifts dropped (magnitudes exact on a radial net)"
-        ),
-        **arrays,
-    )
-    return Grid(
-        name=name,
-        net=net,
-        feeder=feeder,
-        bus_index=bus_index,
-        load_ids=loads["ids"],
-        load_bus=loads["bus"],
-        sgen_ids=sgens["ids"],
-        sgen_bus=sgens["bus"],
-        storage_ids=storage["ids"],
-        storage_bus=storage["bus"],
-    )
-
-
-def _bus_label(bus: Any, name: Any) -> str:
-    return f"bus {int(bus)}" + (f" ({name})" if isinstance(name, str) and name else "")
-
-
-def _root(parent: dict[int, int], b: int) -> int:
-    while parent[b] != b:
-        parent[b] = parent[parent[b]]
-        b = parent[b]
-    return b
-
-
-def _join_switched_buses(net: Any, parent: dict[int, int], bus_name: dict[int, str], problems: list[str]) -> None:
-    """Union the buses of every closed bus-bus switch (the lower index represents the group)."""
-    switches = net.switch if "switch" in net else pd.DataFrame(columns=["et", "closed"])
-    closed = switches[(switches["et"] == "b") & switches["closed"].astype(bool)]
-    for k, row in closed.iterrows():
-        a, b = int(row["bus"]), int(row["element"])
-        if a not in parent or b not in parent:
-            continue  # a switch to a bus out of service joins nothing
-        if "z_ohm" in row and float(row["z_ohm"] or 0.0) > 0:
-            problems.append(f"switch {k}: a closed bus-bus switch with z_ohm={row['z_ohm']:g} is not supported")
-            continue
-        ra, rb = _root(parent, a), _root(parent, b)
-        parent[max(ra, rb)] = min(ra, rb)
-
-
-def _open_ends(net: Any, kind: str) -> dict[int, set[int]]:
-    """Branch index -> the buses at which an open switch of type ``kind`` (``"l"`` or ``"t"``) cuts it."""
-    out: dict[int, set[int]] = {}
-    if "switch" not in net or not len(net.switch):
-        return out
-    switches = net.switch
-    for _, row in switches[(switches["et"] == kind) & ~switches["closed"].astype(bool)].iterrows():
-        out.setdefault(int(row["element"]), set()).add(int(row["bus"]))
-    return out
-
-
-def _branches(
-    net: Any, rep: dict[int, int], bus_name: dict[int, str], problems: list[str]
-) -> tuple[list[dict[str, Any]], dict[int, complex]]:
-    """Every in-service line and two-winding transformer whose buses are in service, as pi-section terms in p.u.
-    on the system base (``z_pu``, ``y_from``, ``y_to``, ``ratio``) with its ratings [kA]; and the shunt at each bus
-    of the branches an open switch cuts at one end (pandapower keeps such a branch, open at that end: a cable's
-    charging or a transformer's magnetising current still flows)."""
-    sn_mva = float(net.sn_mva)
-    vn = net.bus["vn_kv"].astype(float)
-    out: list[dict[str, Any]] = []
-    open_lines, open_trafos = _open_ends(net, "l"), _open_ends(net, "t")
-    for k, line in net.line.iterrows():
-        a, b = int(line["from_bus"]), int(line["to_bus"])
-        if not bool(line["in_service"]) or a not in rep or b not in rep:
-            continue
-        where = f"line {k} ({bus_name[a]} -> {bus_name[b]})"
-        if vn[a] != vn[b]:
-            problems.append(f"{where}: joins {vn[a]:g} kV and {vn[b]:g} kV buses (a transformer is needed)")
-            continue
-        parallel = float(line["parallel"])
-        length = float(line["length_km"])
-        z_base = vn[a] ** 2 / sn_mva
-        r = float(line["r_ohm_per_km"]) * length / parallel / z_base
-        x = float(line["x_ohm_per_km"]) * length / parallel / z_base
-        if not (np.isfinite(r) and np.isfinite(x)) or (r == 0 and x == 0) or r < 0:
-            problems.append(f"{where}: series impedance r={r:g}, x={x:g} p.u.; a zero-impedance branch is not "
-                            "supported (join its buses with a bus-bus switch)")  # fmt: skip
-            continue
-        b_pu = 2 * float(net.f_hz) * np.pi * float(line["c_nf_per_km"]) * 1e-9 * z_base * length * parallel
-        g_pu = float(line.get("g_us_per_km", 0.0) or 0.0) * 1e-6 * z_base * length * parallel
-        rating = float(line["max_i_ka"]) * float(line["df"]) * parallel
-        rating = rating if np.isfinite(rating) and rating > 0 else np.inf
-        out.append(
-            {
-                "name": f"line {k}",
-                "from": a,
-                "to": b,
-                "z_pu": complex(r, x),
-                "y_from": complex(g_pu, b_pu) / 2,
-                "y_to": complex(g_pu, b_pu) / 2,
-                "ratio": 1.0,
-                "rating_from": rating,
-                "rating_to": rating,
-                "open_at": open_lines.get(int(k), set()),
-            }
-        )
-    for k, trafo in net.trafo.iterrows():
-        hv, lv = int(trafo["hv_bus"]), int(trafo["lv_bus"])
-        if not bool(trafo["in_service"]) or hv not in rep or lv not in rep:
-            continue
-        where = f"trafo {k} ({bus_name[hv]} -> {bus_name[lv]})"
-        terms = _trafo_terms(trafo, vn[hv], vn[lv], sn_mva, where, problems)
-        if terms is not None:
-            out.append({"name": f"trafo {k}", "from": hv, "to": lv, **terms, "open_at": open_trafos.get(int(k), set())})
-    closed: list[dict[str, Any]] = []
-    bus_shunt: dict[int, complex] = {}
-    for branch in out:
-        a, b, cut = branch["from"], branch["to"], branch.pop("open_at")
-        if a in cut and b in cut:
-            continue
-        y_s, t = 1 / branch["z_pu"], branch["ratio"]
-        y_ff, y_ft, y_tt = (y_s + branch["y_from"]) / t**2, -y_s / t, y_s + branch["y_to"]
-        if b in cut:  # floating receiving end: I_t = 0 gives I_f = (Y_ff - Y_ft Y_tf / Y_tt) V_f
-            bus_shunt[rep[a]] = bus_shunt.get(rep[a], 0j) + y_ff - y_ft * y_ft / y_tt
-        elif a in cut:
-            bus_shunt[rep[b]] = bus_shunt.get(rep[b], 0j) + y_tt - y_ft * y_ft / y_ff
-        elif rep[a] == rep[b]:
-            problems.append(f"{branch['name']} ({bus_name[a]} -> {bus_name[b]}): both ends are one bus "
-                            "(joined by closed switches)")  # fmt: skip
-        else:
-            closed.append({**branch, "from": rep[a], "to": rep[b]})
-    return closed, bus_shunt
-
-
-def _trafo_terms(
-    trafo: pd.Series, vn_hv_bus: float, vn_lv_bus: float, sn_mva: float, where: str, problems: list[str]
-) -> dict[str, Any] | None:
-    """Pandapower's two-winding transformer (T model, no phase shift) as pi-section terms."""
-    vn_hv, vn_lv = float(trafo["vn_hv_kv"]), float(trafo["vn_lv_kv"])
-    if bool(trafo.get("tap_dependency_table", False) is True):
-        problems.append(f"{where}: tap-dependent impedance tables are not supported")
-        return None
-    tap_type = trafo.get("tap_changer_type")
-    position = float(trafo.get("tap_pos", 0.0)) - float(trafo.get("tap_neutral", 0.0))
-    if isinstance(tap_type, str) and tap_type and np.isfinite(position) and position != 0:
-        step_degree = trafo.get("tap_step_degree", 0.0)
-        step_degree = 0.0 if step_degree is None or pd.isna(step_degree) else float(step_degree)
-        if tap_type not in ("Ratio", "Symmetrical") or step_degree != 0:
-            problems.append(f"{where}: a {tap_type} tap changer off its neutral position (step angle "
-                            f"{step_degree:g} degrees) is not supported; only ratio taps are")  # fmt: skip
-            return None
-        factor = 1.0 + position * float(trafo["tap_step_percent"]) / 100.0
-        if trafo.get("tap_side") == "hv":
-            vn_hv *= factor
-        elif trafo.get("tap_side") == "lv":
-            vn_lv *= factor
-    rated_lv = float(trafo["vn_lv_kv"])
-    parallel, sn = float(trafo["parallel"]), float(trafo["sn_mva"])
-    tap_lv = (vn_lv / vn_lv_bus) ** 2 * sn_mva
-    z = float(trafo["vk_percent"]) / 100.0 / sn * tap_lv
-    r = float(trafo["vkr_percent"]) / 100.0 / sn * tap_lv
-    if not (np.isfinite(z) and np.isfinite(r)) or z <= 0 or r < 0 or r > z:
-        problems.append(f"{where}: vk_percent={trafo['vk_percent']:g}, vkr_percent={trafo['vkr_percent']:g}: "
-                        "needs 0 <= vkr <= vk and vk > 0 (a zero-impedance branch is not supported)")  # fmt: skip
-        return None
-    r, x = r / parallel, np.sqrt(z**2 - (r * parallel) ** 2) / parallel
-    base_z = vn_lv_bus**2 / sn_mva
-    pfe_mw = float(trafo["pfe_kw"]) / 1000.0
-    ym_mva = float(trafo["i0_percent"]) / 100.0 * sn
-    b_mva = -np.sqrt(max(ym_mva**2 - pfe_mw**2, 0.0))
-    scale = base_z * parallel / rated_lv**2 / (vn_lv / rated_lv) ** 2
-    y_magnetising = complex(pfe_mw * scale, b_mva * scale)
-    z_series, y_from, y_to = complex(r, x), y_magnetising / 2, y_magnetising / 2
-    if y_magnetising != 0:  # the T model's star as its pi equivalent (pandapower's default trafo_model="t")
-        r_ratio = _ratio(trafo, "leakage_resistance_ratio_hv")
-        x_ratio = _ratio(trafo, "leakage_reactance_ratio_hv")
-        z_a = complex(r * r_ratio, x * x_ratio)
-        z_b = complex(r * (1 - r_ratio), x * (1 - x_ratio))
-        z_c = 1 / y_magnetising
-        z_sum = z_a * z_b + z_a * z_c + z_b * z_c
-        z_series, y_from, y_to = z_sum / z_c, z_b / z_sum, z_a / z_sum
-    rating = sn * float(trafo["df"]) * parallel / np.sqrt(3.0)
-    return {
-        "z_pu": z_series,
-        "y_from": y_from,
-        "y_to": y_to,
-        "ratio": (vn_hv / vn_lv) / (vn_hv_bus / vn_lv_bus),
-        "rating_from": rating / float(trafo["vn_hv_kv"]),
-        "rating_to": rating / rated_lv,
-    }
-
-
-def _ratio(trafo: pd.Series, column: str) -> float:
-    value = trafo.get(column)
-    return 0.5 if value is None or pd.isna(value) else float(value)
-
-
-def _shunt_elements(net: Any, rep: dict[int, int]) -> list[tuple[int, complex]]:
-    """In-service ``shunt`` elements as bus admittances: pandapower's p_mw + j q_mvar drawn at 1 p.u. (times
-    ``step``, referred from the shunt's ``vn_kv`` to its bus's), y = (p - j q) / sn_mva (`_element_problems` has
-    refused step-dependent ones)."""
-    out = []
-    for _, shunt in _in_service(net, "shunt", rep).iterrows():
-        bus = int(shunt["bus"])
-        vn_bus = float(net.bus.at[bus, "vn_kv"])
-        vn = float(shunt["vn_kv"]) if pd.notna(shunt.get("vn_kv")) else vn_bus
-        scale = float(shunt.get("step", 1) or 1) * (vn_bus / vn) ** 2 / float(net.sn_mva)
-        out.append((rep[bus], complex(float(shunt["p_mw"]) * scale, -float(shunt["q_mvar"]) * scale)))
-    return out
-
-
-def _in_service(net: Any, kind: str, buses: Mapping[int, Any]) -> pd.DataFrame:
-    """The in-service rows of an element table whose bus is in service (in ``buses``); empty if the net has none."""
-    table = net.get(kind)
-    if table is None or not len(table):
-        return pd.DataFrame(columns=["bus", "p_mw", "q_mvar"])
-    return table[table["in_service"].astype(bool) & table["bus"].astype(int).isin(list(buses))]
-
-
-def _powers(table: pd.DataFrame) -> tuple[np.ndarray, np.ndarray]:
-    """(p [kW], q [kvar]) of element rows, ``scaling`` applied."""
-    scaling = table["scaling"].astype(float).to_numpy() if "scaling" in table else 1.0
-    return (table["p_mw"].astype(float).to_numpy() * scaling * 1000.0,
-            table["q_mvar"].astype(float).to_numpy() * scaling * 1000.0)  # fmt: skip
-
-
-def _element_problems(net: Any, buses: Mapping[int, Any], problems: list[str]) -> None:
-    """Loads and generators whose power depends on the voltage (only constant power is modelled), element powers
-    that are not finite numbers, step-dependent shunts: checked before anything is built, so that they are named
-    with every other problem."""
-    for kind in ("load", "sgen", "storage"):
-        table = _in_service(net, kind, buses)
-        for column in _LOAD_DEPENDENCE:
-            if kind != "storage" and column in table and (table[column].fillna(0.0) != 0).any():
-                ids = ", ".join(str(i) for i in table.index[table[column].fillna(0.0) != 0][:5])
-                problems.append(f"{kind} {ids}: {column} != 0; only constant-power {kind}s are supported")
-        p, q = _powers(table)
-        for k in table.index[~(np.isfinite(p) & np.isfinite(q))]:
-            problems.append(f"{kind} {k}: p_mw or q_mvar is not a finite number")
-    shunts = _in_service(net, "shunt", buses)
-    for k in shunts.index[shunts.get("step_dependency_table", pd.Series(False, index=shunts.index)).eq(True)]:
-        problems.append(f"shunt {k}: step-dependent tables are not supported")
-
-
-def _elements(net: Any, kind: str, bus_index: dict[int, int]) -> dict[str, np.ndarray]:
-    """The in-service loads, static generators or storage units on in-service buses: ids, feeder bus, p [kW],
-    q [kvar] (`_element_problems` has checked them)."""
-    table = _in_service(net, kind, bus_index)
-    p, q = _powers(table)
-    return {
-        "ids": table.index.to_numpy(dtype=np.int64),
-        "bus": np.array([bus_index[int(b)] for b in table["bus"]], dtype=np.int64),
-        "p_kw": p,
-        "q_kvar": q,
-    }
-
-
-def _check_radial(
-    order: list[int], branches: Iterable[dict[str, Any]], bus_name: dict[int, str], problems: list[str]
-) -> None:
-    """Loops (each with its buses and the branch that closes it) and buses cut off from the slack."""
-    parent = {b: b for b in order}
-    adjacent: dict[int, set[int]] = {b: set() for b in order}
-    seen_pairs: set[tuple[int, int]] = set()
-    for branch in branches:
-        a, b = branch["from"], branch["to"]
-        pair = (min(a, b), max(a, b))
-        if pair in seen_pairs:
-            continue  # a parallel branch: one connection
-        seen_pairs.add(pair)
-        ra, rb = _root(parent, a), _root(parent, b)
-        if ra == rb:
-            loop = _path(adjacent, a, b)
-            shown = ", ".join(bus_name[x] for x in loop[:12]) + (" …" if len(loop) > 12 else "")
-            problems.append(f"{branch['name']} closes a loop through {len(loop)} buses ({shown}): the network must "
-                            "be radial (open a switch in the loop)")  # fmt: skip
-            continue
-        parent[max(ra, rb)] = min(ra, rb)
-        adjacent[a].add(b)
-        adjacent[b].add(a)
-    slack_root = _root(parent, order[0])
-    cut = [b for b in order if _root(parent, b) != slack_root]
-    if cut:
-        shown = ", ".join(bus_name[b] for b in cut[:10]) + (" …" if len(cut) > 10 else "")
-        problems.append(f"{len(cut)} bus(es) not connected to the external grid: {shown}")
-
-
-def _path(adjacent: dict[int, set[int]], start: int, goal: int) -> list[int]:
-    """The buses on the tree path from start to goal (breadth-first)."""
-    came_from: dict[int, int | None] = {start: None}
-    queue = deque([start])
-    while queue:
-        node = queue.popleft()
-        if node == goal:
-            break
-        for nxt in adjacent[node]:
-            if nxt not in came_from:
-                came_from[nxt] = node
-                queue.append(nxt)
-    path: list[int] = []
-    node_or_none: int | None = goal
-    while node_or_none is not None:
-        path.append(node_or_none)
-        node_or_none = came_from[node_or_none]
-    return path[::-1]
