@@ -15,14 +15,15 @@ Prometheus metrics at /metrics (the agent), :9101/metrics (DSO feed), :9102/metr
 
 from __future__ import annotations
 
+import inspect
 import re
 import signal
 import threading
 import time
 import urllib.error
 import urllib.request
-from pathlib import Path
-from typing import Annotated, Any
+from dataclasses import MISSING, dataclass, fields
+from typing import Annotated, Any, get_type_hints
 
 import numpy as np
 import typer
@@ -200,159 +201,110 @@ def fleet_report(stack: LocalStack, summary: dict[str, Any], fleet: list[dict[st
 
 
 DEFAULT = StackConfig()
-"""The stack `make demo` runs: every option below that is a `StackConfig` field takes its default from here."""
-HELP = field_docs(StackConfig)
+"""The stack `make demo` runs."""
+
+
+@dataclass(frozen=True)
+class LaunchOptions:
+    """What the launcher does around the stack: its pace until stopped, the /metrics ports of the services it
+    starts, how it supervises them and waits for real charge points (the options that are not the stack's own
+    configuration, `StackConfig`)."""
+
+    realtime: bool = False
+    """15 minutes per step, until stopped."""
+    feed_metrics_port: int = 9101
+    """DSO feed /metrics on 127.0.0.1 (0: none)."""
+    simulator_metrics_port: int = 9102
+    """Simulator /metrics on 127.0.0.1 (0: none)."""
+    csms_metrics_port: int = 9103
+    """CSMS gateway /metrics on 127.0.0.1 (0: none)."""
+    restart_budget: int = 10
+    """Restarts per service and day before a crash ends the stack (0: the first one does)."""
+    supervisor_metrics_port: int = 9104
+    """The supervisor's /metrics (v2g_service_restarts_total) on 127.0.0.1 (0: none)."""
+    external_wait_s: float = 120.0
+    """How long the day waits for the external charge points to connect."""
+
+
+NOT_OPTIONS = frozenset({"extra", "days", "chargers_given"})
+"""`StackConfig` fields the launcher sets itself: the per-service extras from its own options, one day (or
+--realtime: until stopped), what --chargers said."""
+LISTS = ("external_charge_points", "ocpp_versions")
+"""Tuple fields, given as one comma-separated value (``3,7``; ``1.6,2.1``)."""
+STEP_SECONDS_HELP = " (the default: 1 with external charge points)"
+
+
+def option_parameters() -> list[inspect.Parameter]:
+    """The launcher's options: every field of `StackConfig` (but `NOT_OPTIONS`) and of `LaunchOptions`, each with
+    its type, default and the docstring under the field as its help (the way `cpo_agent.algorithms.train`
+    builds its command line from its dataclasses)."""
+    parameters = []
+    for cls in (StackConfig, LaunchOptions):
+        hints, docs = get_type_hints(cls), field_docs(cls)
+        for item in fields(cls):
+            if item.name in NOT_OPTIONS:
+                continue
+            kind: Any = hints[item.name]
+            factory: Any = item.default_factory
+            default = item.default if item.default is not MISSING else factory()
+            help_text = docs[item.name]
+            if item.name in LISTS:
+                kind, default = str, joined(default)
+            elif item.name == "step_seconds":  # None: the stack's default, or 1 s with external charge points
+                kind, default, help_text = float | None, None, help_text + STEP_SECONDS_HELP
+            option = typer.Option(help=help_text)
+            parameters.append(inspect.Parameter(item.name, inspect.Parameter.KEYWORD_ONLY, default=default,
+                                                annotation=Annotated[kind, option]))  # fmt: skip
+    return parameters
 
 
 def joined(values: tuple[Any, ...]) -> str:
     return ",".join(str(value) for value in values)
 
 
-@app.command()
-def main(
-    out: Annotated[Path, typer.Option(help=HELP["out"])] = DEFAULT.out,
-    feeder: Annotated[str, typer.Option(help=HELP["feeder"])] = DEFAULT.feeder,
-    chargers: Annotated[int, typer.Option(help=HELP["chargers"])] = 0,  # the feeder's default, resolved by StackConfig
-    seed: Annotated[int, typer.Option(help=HELP["seed"])] = DEFAULT.seed,
-    scenario_index: Annotated[int | None, typer.Option(help=HELP["scenario_index"])] = DEFAULT.scenario_index,
-    steps: Annotated[int, typer.Option(help=HELP["steps"])] = DEFAULT.steps,
-    scenario_file: Annotated[Path | None, typer.Option(help=HELP["scenario_file"])] = DEFAULT.scenario_file,
-    policy: Annotated[str, typer.Option(help=HELP["policy"])] = DEFAULT.policy,
-    forecast: Annotated[str, typer.Option(help=HELP["forecast"])] = DEFAULT.forecast,
-    forecast_error: Annotated[float, typer.Option(help=HELP["forecast_error"])] = DEFAULT.forecast_error,
-    checkpoint: Annotated[Path | None, typer.Option(help=HELP["checkpoint"])] = DEFAULT.checkpoint,
-    step_seconds: Annotated[
-        float | None, typer.Option(help=HELP["step_seconds"] + " (the default: 1 with external charge points)")
-    ] = None,
-    realtime: Annotated[bool, typer.Option(help="15 minutes per step, until stopped")] = False,
-    router_port: Annotated[int, typer.Option(help=HELP["router_port"])] = DEFAULT.router_port,
-    http_port: Annotated[int, typer.Option(help=HELP["http_port"])] = DEFAULT.http_port,
-    certs: Annotated[Path | None, typer.Option(help=HELP["certs"])] = DEFAULT.certs,
-    insecure: Annotated[bool, typer.Option(help=HELP["insecure"])] = DEFAULT.insecure,
-    feed_metrics_port: Annotated[int, typer.Option(help="DSO feed /metrics on 127.0.0.1 (0: none)")] = 9101,
-    simulator_metrics_port: Annotated[int, typer.Option(help="simulator /metrics on 127.0.0.1 (0: none)")] = 9102,
-    chargers_via: Annotated[ChargersVia, typer.Option(help=HELP["chargers_via"])] = DEFAULT.chargers_via,
-    csms_port: Annotated[int, typer.Option(help=HELP["csms_port"])] = DEFAULT.csms_port,
-    csms_metrics_port: Annotated[int, typer.Option(help="CSMS gateway /metrics on 127.0.0.1 (0: none)")] = 9103,
-    external_charge_points: Annotated[str, typer.Option(help=HELP["external_charge_points"])] = joined(
-        DEFAULT.external_charge_points
-    ),
-    fleet: Annotated[str, typer.Option(help=HELP["fleet"])] = DEFAULT.fleet,
-    profiles: Annotated[str, typer.Option(help=HELP["profiles"])] = DEFAULT.profiles,
-    ocpp_versions: Annotated[str, typer.Option(help=HELP["ocpp_versions"])] = joined(DEFAULT.ocpp_versions),
-    restart_budget: Annotated[
-        int, typer.Option(help="restarts per service and day before a crash ends the stack (0: the first one does)")
-    ] = 10,
-    supervisor_metrics_port: Annotated[
-        int, typer.Option(help="the supervisor's /metrics (v2g_service_restarts_total) on 127.0.0.1 (0: none)")
-    ] = 9104,
-    database_url: Annotated[str | None, typer.Option(help=HELP["database_url"])] = DEFAULT.database_url,
-    records: Annotated[bool, typer.Option(help=HELP["records"])] = DEFAULT.records,
-    shield: Annotated[bool, typer.Option(help=HELP["shield"])] = DEFAULT.shield,
-    sites: Annotated[str | None, typer.Option(help=HELP["sites"])] = DEFAULT.sites,
-    standby_agent: Annotated[bool, typer.Option(help=HELP["standby_agent"])] = DEFAULT.standby_agent,
-    routers: Annotated[int, typer.Option(help=HELP["routers"])] = DEFAULT.routers,
-    external_wait_s: Annotated[
-        float, typer.Option(help="how long the day waits for the external charge points to connect")
-    ] = 120.0,
-) -> None:
-    if forecast not in ("persistence", "dso"):
-        raise typer.BadParameter(f"--forecast must be persistence or dso, got {forecast!r}")
-    if fleet not in ("homogeneous", "mixed"):
-        raise typer.BadParameter(f"--fleet must be homogeneous or mixed, got {fleet!r}")
-    if profiles not in ("auto", "generated", "simbench") and not profiles.startswith("measured:"):
-        raise typer.BadParameter(f"--profiles must be auto, generated, simbench or measured:<path>, got {profiles!r}")
-    external = parse_chargers(external_charge_points)
-    versions = tuple(part.strip() for part in ocpp_versions.split(",") if part.strip())
-    if not versions or not set(versions) <= {"1.6", "2.0.1", "2.1"}:
-        raise typer.BadParameter(f"--ocpp-versions takes some of 1.6, 2.0.1, 2.1, got {ocpp_versions!r}")
-    if external and chargers_via is not ChargersVia.OCPP:
-        raise typer.BadParameter("--external-charge-points needs --chargers-via ocpp")
-    if external and csms_metrics_port == 0:
+def parse_versions(text: str) -> tuple[str, ...]:
+    """``1.6,2.1`` -> ("1.6", "2.1") (`StackConfig` checks which)."""
+    return tuple(part.strip() for part in text.split(",") if part.strip())
+
+
+def config_of(options: dict[str, Any]) -> tuple[StackConfig, LaunchOptions]:
+    """The stack's configuration and the launcher's own options from the command line's values."""
+    own = LaunchOptions(**{item.name: options[item.name] for item in fields(LaunchOptions)})
+    given = {item.name: options[item.name] for item in fields(StackConfig) if item.name in options}
+    external = given["external_charge_points"] = parse_chargers(given["external_charge_points"])
+    given["ocpp_versions"] = parse_versions(given["ocpp_versions"])
+    if external and own.csms_metrics_port == 0:
         raise typer.BadParameter("--external-charge-points needs the CSMS's /metrics (--csms-metrics-port)")
     # Hardware in the loop needs time to answer: a second per step unless told otherwise (the day takes 96 s).
-    pace = step_seconds if step_seconds is not None else (EXTERNAL_STEP_SECONDS if external else DEFAULT.step_seconds)
+    pace = given["step_seconds"]
+    pace = pace if pace is not None else (EXTERNAL_STEP_SECONDS if external else DEFAULT.step_seconds)
+    ocpp = ChargersVia(given["chargers_via"]) is ChargersVia.OCPP
+    given |= {
+        "step_seconds": REAL_TIME_STEP_SECONDS if own.realtime else pace,
+        "days": 0 if own.realtime else DEFAULT.days,
+        "extra": {
+            "dso_feed": {"metrics_port": own.feed_metrics_port},
+            "csms": {"metrics_port": own.csms_metrics_port} if ocpp else {},
+            "simulator": {"metrics_port": own.simulator_metrics_port}
+            | ({"setpoint_timeout_s": 60} if own.realtime else {}),
+            "cpo_agent": {"feed_timeout_s": 30} if own.realtime else {},
+        },
+    }
     try:
-        config = StackConfig(
-            out=out,
-            feeder=feeder,
-            chargers=chargers,
-            seed=seed,
-            scenario_index=scenario_index,
-            steps=steps,
-            scenario_file=scenario_file,
-            policy=policy,
-            forecast=forecast,
-            forecast_error=forecast_error,
-            checkpoint=checkpoint,
-            step_seconds=REAL_TIME_STEP_SECONDS if realtime else pace,
-            days=0 if realtime else DEFAULT.days,
-            router_port=router_port,
-            http_port=http_port,
-            certs=certs,
-            insecure=insecure,
-            chargers_via=chargers_via,
-            csms_port=csms_port,
-            external_charge_points=external,
-            ocpp_versions=versions,
-            fleet=fleet,
-            profiles=profiles,
-            records=records,
-            shield=shield,
-            database_url=database_url,
-            extra={
-                "dso_feed": {"metrics_port": feed_metrics_port},
-                "csms": {"metrics_port": csms_metrics_port} if chargers_via is ChargersVia.OCPP else {},
-                "simulator": {"metrics_port": simulator_metrics_port}
-                | ({"setpoint_timeout_s": 60} if realtime else {}),
-                "cpo_agent": {"feed_timeout_s": 30} if realtime else {},
-            },
-            sites=sites,
-            standby_agent=standby_agent,
-            routers=routers,
-        )
+        return StackConfig(**given), own
     except StackError as exc:
         raise typer.BadParameter(str(exc)) from None
+
+
+def main(**options: Any) -> None:
+    """Start the stack, replay the day (or run until stopped), print what it did."""
+    config, own = config_of(options)
     stop = threading.Event()
     interrupt_on_signal(stop)
-    restarts = RestartPolicy(budget_per_day=restart_budget) if restart_budget > 0 else None
     try:
-        with LocalStack(config, restart=restarts) as stack:
-            serve_supervisor_metrics(stack, supervisor_metrics_port)  # a daemon thread, gone with the launcher
-            if external:
-                stack.start_all(before_simulator=lambda: await_external(stack, external_wait_s))
-            else:
-                stack.start_all()
-            if insecure:
-                typer.echo(f"WARNING: {INSECURE_WARNING}", err=True)
-            link = "plain TCP (insecure)" if insecure else f"mutual TLS, certificates in {stack.config.certs}"
-            print(f"stack up ({link}); dashboard {stack.url('/')}, status API {stack.url('/status')}, logs in {out}")
-            if chargers_via is ChargersVia.OCPP:
-                csms = f"{stack.config.csms_url}/<charge point id>"
-                print(f"CSMS (OCPP 1.6/2.0.1/2.1) at {csms}, /metrics on :{csms_metrics_port}")
-            started = time.monotonic()
-            if realtime:
-                while not stop.wait(1.0):  # a signal raises Interrupted out of the wait
-                    stack.supervise()
-                return
-            summary = stack.wait_simulator(timeout_s=3600)
-            wall_s = time.monotonic() - started
-            status = stack.get_json("/status")
-            if stack.config.many_sites:
-                print(fleet_report(stack, summary, stack.get_json("/sites"), wall_s))
-                return
-        latency = status["latency_ms"]
-        print(
-            f"replayed {summary['steps']} steps in {wall_s:.1f} s ({wall_s / max(summary['steps'], 1):.3f} s per "
-            f"step); steps without setpoints: {summary['missed_setpoints']}; agent decisions {status['decisions']}, "
-            f"decision time mean {latency['mean_decision']:.2f} ms, p99 {latency['p99_decision']:.2f} ms; "
-            f"rejected messages {status['rejected_total']}; service restarts {summary['restarts'] or 'none'}"
-        )
-        if stack.config.records_url is not None:
-            print(records_line(stack.config.records_url))
-        deciding = status["policy"]["name"] + "+shield" * shield  # the agent's own name (mpc on dso: mpc_dso)
-        online = online_evaluation(stack, summary, deciding, latency["mean_decision"])
-        print(compare_offline(stack, online))
+        report = run(config, own, stop)
+        if report is not None:
+            print(report)
     except Interrupted as stopped:
         # The with block has stopped every service (each within its own exit deadline) on the way out.
         print(f"stopped by {stopped}")
@@ -363,6 +315,57 @@ def main(
         if option:  # the same option through make
             typer.echo(f'with make: make demo ARGS="{option[1]} <another port>"', err=True)
         raise typer.Exit(1) from None
+
+
+main.__signature__ = inspect.Signature(option_parameters(), return_annotation=None)  # type: ignore[attr-defined]
+main.__annotations__ = {p.name: p.annotation for p in inspect.signature(main).parameters.values()}
+app.command()(main)
+
+
+def run(config: StackConfig, own: LaunchOptions, stop: threading.Event) -> str | None:
+    """The stack up, its day replayed (or run until ``stop``); what to print at the end (None: nothing more)."""
+    restarts = RestartPolicy(budget_per_day=own.restart_budget) if own.restart_budget > 0 else None
+    with LocalStack(config, restart=restarts) as stack:
+        serve_supervisor_metrics(stack, own.supervisor_metrics_port)  # a daemon thread, gone with the launcher
+        if config.external_charge_points:
+            stack.start_all(before_simulator=lambda: await_external(stack, own.external_wait_s))
+        else:
+            stack.start_all()
+        if config.insecure:
+            typer.echo(f"WARNING: {INSECURE_WARNING}", err=True)
+        link = "plain TCP (insecure)" if config.insecure else f"mutual TLS, certificates in {stack.config.certs}"
+        print(f"stack up ({link}); dashboard {stack.url('/')}, status API {stack.url('/status')}, logs in {config.out}")
+        if config.chargers_via is ChargersVia.OCPP:
+            csms = f"{stack.config.csms_url}/<charge point id>"
+            print(f"CSMS (OCPP 1.6/2.0.1/2.1) at {csms}, /metrics on :{own.csms_metrics_port}")
+        started = time.monotonic()
+        if own.realtime:
+            while not stop.wait(1.0):  # a signal raises Interrupted out of the wait
+                stack.supervise()
+            return None
+        summary = stack.wait_simulator(timeout_s=3600)
+        wall_s = time.monotonic() - started
+        status = stack.get_json("/status")
+        if stack.config.many_sites:
+            return fleet_report(stack, summary, stack.get_json("/sites"), wall_s)
+    return day_report(stack, summary, status, wall_s)
+
+
+def day_report(stack: LocalStack, summary: dict[str, Any], status: dict[str, Any], wall_s: float) -> str:
+    """The day's line, the records' line, and the online row beside CAFAP's and No Charging's."""
+    latency = status["latency_ms"]
+    lines = [
+        f"replayed {summary['steps']} steps in {wall_s:.1f} s ({wall_s / max(summary['steps'], 1):.3f} s per "
+        f"step); steps without setpoints: {summary['missed_setpoints']}; agent decisions {status['decisions']}, "
+        f"decision time mean {latency['mean_decision']:.2f} ms, p99 {latency['p99_decision']:.2f} ms; "
+        f"rejected messages {status['rejected_total']}; service restarts {summary['restarts'] or 'none'}"
+    ]
+    if stack.config.records_url is not None:
+        lines.append(records_line(stack.config.records_url))
+    print("\n".join(lines))  # before the offline evaluation, which takes a while
+    deciding = status["policy"]["name"] + "+shield" * stack.config.shield  # the agent's own name (mpc on dso: mpc_dso)
+    online = online_evaluation(stack, summary, deciding, latency["mean_decision"])
+    return compare_offline(stack, online)
 
 
 if __name__ == "__main__":

@@ -185,7 +185,8 @@ def test_the_ocpp_benchmark_survives_a_day_too_short_for_any_ev(tmp_path):
 
 
 def test_the_launchers_options_are_the_stack_config_declared_once():
-    """Every `StackConfig` field is a launcher option of the same name, default and help: one declaration."""
+    """Every `StackConfig` and `LaunchOptions` field is a launcher option of the same name, default and help, and
+    the launcher has no other: one declaration."""
     import dataclasses
 
     import typer.main
@@ -197,7 +198,8 @@ def test_the_launchers_options_are_the_stack_config_declared_once():
     docs = field_docs(StackConfig)
     demo = StackConfig()
     for field in dataclasses.fields(StackConfig):
-        if field.name == "extra":  # per-service settings by name: the launcher fills it from its own options
+        if field.name in ("extra", "chargers_given"):  # the launcher fills these from its own options
+            assert field.name not in options
             continue
         if field.name == "days":  # one day, or --realtime: until stopped (days=0)
             assert "days" not in options and demo.days == 1 and "realtime" in options
@@ -213,6 +215,12 @@ def test_the_launchers_options_are_the_stack_config_declared_once():
             assert default == ",".join(map(str, value)), field.name
         else:
             assert default == value, (field.name, default, value)
+    own = launch.LaunchOptions()
+    for field in dataclasses.fields(launch.LaunchOptions):
+        assert options[field.name].default == getattr(own, field.name), field.name
+        assert field_docs(launch.LaunchOptions)[field.name] in (options[field.name].help or ""), field.name
+    declared = {f.name for f in dataclasses.fields(StackConfig)} | {f.name for f in dataclasses.fields(own)}
+    assert set(options) <= declared
 
 
 def test_a_charger_count_left_out_is_the_feeders_default_wherever_it_is_left_out():

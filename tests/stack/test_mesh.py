@@ -37,8 +37,8 @@ def test_a_router_dies_its_services_move_to_the_other_and_the_mesh_heals(tmp_pat
         # router reaches no one on the first (the relay carries only what an edge allowed in).
         forged = b"forged feed step"
         with (
-            ZenohSession(config.router_endpoints[0], tls=TlsFiles.of(config.certs, "cpo_agent")) as probe,
-            ZenohSession(config.router_endpoints[1], tls=TlsFiles.of(config.certs, "simulator")) as forger,
+            ZenohSession(config.router_endpoints[0], tls=TlsFiles.of(stack.config.certs, "cpo_agent")) as probe,
+            ZenohSession(config.router_endpoints[1], tls=TlsFiles.of(stack.config.certs, "simulator")) as forger,
         ):
             probe.subscribe("dso/34bus/step", capacity=256)
             time.sleep(0.5)
@@ -54,7 +54,7 @@ def test_a_router_dies_its_services_move_to_the_other_and_the_mesh_heals(tmp_pat
             time.sleep(0.1)
         stack.start("router@2")  # it returns: a client of it reaches the agent, now on the first router
         healed = None
-        with ZenohSession(config.router_endpoints[1], tls=TlsFiles.of(config.certs, "simulator")) as probe:
+        with ZenohSession(config.router_endpoints[1], tls=TlsFiles.of(stack.config.certs, "simulator")) as probe:
             for _ in range(40):
                 if probe.alive("alive/site1/cpo_agent", timeout_s=0.5):
                     healed = True

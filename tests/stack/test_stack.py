@@ -446,7 +446,7 @@ def test_a_client_without_a_certificate_of_the_deployment_cannot_open_a_session(
     with LocalStack(config) as stack:
         stack.start("router")
         time.sleep(0.5)
-        ca = config.certs / "ca.pem"
+        ca = stack.config.certs / "ca.pem"
         attempts = {
             "no certificate": tls_client_config(config.router_port, ca=ca),
             "another CA's certificate": tls_client_config(
@@ -457,7 +457,7 @@ def test_a_client_without_a_certificate_of_the_deployment_cannot_open_a_session(
             with pytest.raises(zenoh.ZError):
                 zenoh.open(conf).close()
                 pytest.fail(f"{name}: a session opened")
-        own = config.certs
+        own = stack.config.certs
         zenoh.open(
             tls_client_config(config.router_port, ca=ca, certificate=own / "dso_feed.pem", key=own / "dso_feed.key")
         ).close()  # the deployment's own certificate is let in
@@ -766,8 +766,13 @@ def test_a_rerun_into_the_same_folder_starts_from_clean_result_files(tmp_path, r
     out.mkdir()
     for stale in ("simulator.log", "summary.json", "vm_pu.npy", "voltage_day.png"):
         (out / stale).write_text("from the previous run")
-    LocalStack(stack_config(tmp_path, path))
+    stack = LocalStack(stack_config(tmp_path, path))
+    assert sorted(p.name for p in out.iterdir()) == [  # making a stack touches no disk
+        "simulator.log", "summary.json", "vm_pu.npy", "voltage_day.png",
+    ]  # fmt: skip
+    stack.prepare()  # what entering it (or starting a service) does first
     assert sorted(p.name for p in out.iterdir()) == ["certs", "certs-ca"]  # the CA keys beside, not inside
+    assert stack.config.certs == out / "certs"
 
 
 STEP = timedelta(minutes=15)
