@@ -13,6 +13,7 @@ import logging
 import threading
 import time
 import uuid
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -49,6 +50,18 @@ def wait_for_peers(
             time.sleep(0.2)
 
 
+@dataclass
+class Replay:
+    """What a replay has done so far: the day it is on, its epoch, and every day's row, setpoints and voltages
+    (kept in the state file, so that a restarted simulator picks up where it was)."""
+
+    day: int
+    epoch: str
+    days: list[dict[str, Any]] = field(default_factory=list)
+    applied: list[np.ndarray] = field(default_factory=list)
+    vm_pu: list[np.ndarray] = field(default_factory=list)
+
+
 def run(settings: SimSettings, stop: threading.Event) -> dict[str, Any]:
     """Replay ``settings.days`` days (or until ``stop``); returns the summary it also writes."""
     set_threads(1)
@@ -60,9 +73,6 @@ def run(settings: SimSettings, stop: threading.Event) -> dict[str, Any]:
     metrics = serve_metrics(
         registry_for(tally), host=settings.metrics_host, port=settings.metrics_port, setting=setting
     )
-    days: list[dict[str, Any]] = []
-    applied: list[np.ndarray] = []
-    vm_pu: list[np.ndarray] = []
     external = sorted(set(settings.external_charge_points))
     limit = payload_limit_bytes(source.feeder.n_buses, settings.chargers)
     link = link_for(settings)
@@ -76,66 +86,90 @@ def run(settings: SimSettings, stop: threading.Event) -> dict[str, Any]:
         saved = snapshot.load(settings.state_file, case) if settings.state_file is not None else None
         if saved is not None and settings.days and saved.day >= settings.days:
             saved = None  # that replay finished its days: a simulator started again begins a new one
-        day = saved.day if saved is not None else 0
-        epoch = saved.epoch if saved is not None else uuid.uuid4().hex[:16]  # receivers recognise a new replay
-        if saved is not None and settings.state_file is not None:
-            days = saved.days
-            applied, vm_pu = snapshot.load_days(settings.state_file)
-        world = SiteDay(env, without_ports(source.day(day), external), site=settings.site,
-                        first_step=day * source.n_steps, epoch=epoch)  # fmt: skip
+        replay = resume(settings, saved)
+        world = SiteDay(env, without_ports(source.day(replay.day), external), site=settings.site,
+                        first_step=replay.day * source.n_steps, epoch=replay.epoch)  # fmt: skip
         if saved is not None:
             fast_forward(world, saved.applied, external, tally)
             tally.missed_setpoints = saved.missed_setpoints
             tally.rejected.update(saved.rejected)
-            log.info("resuming replay %s at step %d (day %d) from %s", epoch, world.step, day, settings.state_file)
+            log.info("resuming replay %s at step %d (day %d) from %s", replay.epoch, world.step, replay.day,
+                     settings.state_file)  # fmt: skip
         else:
-            log.info("replay epoch %s", epoch)
+            log.info("replay epoch %s", replay.epoch)
         session.warm(keys.clock, size=len(codec.encode(world.clock())))
         session.warm(keys.voltages, size=16 * source.feeder.n_buses + 256)
         link.start(session, world, keys, points=saved.points if saved is not None else None)
         stop.wait(WARMUP_GRACE_S)
-        clock = StepClock(settings.step_seconds)
-        first = True
         try:
-            while not stop.is_set() and (settings.days == 0 or day < settings.days):
-                if not first:
-                    first_step = day * source.n_steps
-                    scenario = without_ports(source.day(day), external)
-                    world = SiteDay(env, scenario, site=settings.site, first_step=first_step, epoch=epoch)
-                first = False
-                log.info("day %d: %s, %d EV sessions", day, world.time, world.scenario.n_sessions)
-                while not world.done and not stop.is_set():
-                    if not clock.wait_next(stop):
-                        break
-                    voltages = link.step(session, world, keys, tally, stop)
-                    session.publish(keys.voltages, codec.encode(voltages))
-                    dt_h = world.scenario.step_minutes / 60.0
-                    tally.step(world.applied[-1], voltages.vm_pu, voltages.violation_pu, dt_h=dt_h)
-                    if settings.state_file is not None:
-                        keep(settings.state_file, case, epoch, day, world, days, link, tally)
-                if world.done:
-                    days.append(
-                        {
-                            "day": day,
-                            "start": str(world.scenario.start),
-                            **env.metrics.per_scenario()[0],
-                            "ev_sessions": world.scenario.n_sessions,
-                        }
-                    )
-                    log.info("day %d done: %s", day, json.dumps(days[-1]))
-                applied.extend(world.applied)
-                vm_pu.extend(world.vm_pu)
-                day += 1
-                if world.done and settings.state_file is not None:
-                    snapshot.save_days(settings.state_file, applied, vm_pu)
-                    keep(settings.state_file, case, epoch, day, None, days, link, tally)
+            replay_days(settings, source, env, session, link, tally, stop, replay, world, case)
         finally:
             transactions = link.transactions()
             link.close()
     if metrics is not None:
         metrics.shutdown()
+    return write_summary(settings, source.feeder.n_buses, replay, tally, transactions)
+
+
+def resume(settings: SimSettings, saved: snapshot.Snapshot | None) -> Replay:
+    """A new replay (its own epoch: receivers recognise it), or the saved one with its days so far."""
+    if saved is None:
+        return Replay(day=0, epoch=uuid.uuid4().hex[:16])
+    replay = Replay(day=saved.day, epoch=saved.epoch)
+    if settings.state_file is not None:
+        replay.days = saved.days
+        replay.applied, replay.vm_pu = snapshot.load_days(settings.state_file)
+    return replay
+
+
+def replay_days(
+    settings: SimSettings, source: ScenarioSource, env: ChargingEnv, session: ZenohSession, link: ChargerLink,
+    tally: Tally, stop: threading.Event, replay: Replay, world: SiteDay, case: dict[str, str],
+) -> None:  # fmt: skip
+    """Step the days at the configured pace, each step's voltages published and counted, the state kept."""
+    keys, clock, external = (
+        settings.keys,
+        StepClock(settings.step_seconds),
+        sorted(set(settings.external_charge_points)),
+    )
+    first = True
+    while not stop.is_set() and (settings.days == 0 or replay.day < settings.days):
+        if not first:
+            scenario = without_ports(source.day(replay.day), external)
+            world = SiteDay(env, scenario, site=settings.site, first_step=replay.day * source.n_steps,
+                            epoch=replay.epoch)  # fmt: skip
+        first = False
+        log.info("day %d: %s, %d EV sessions", replay.day, world.time, world.scenario.n_sessions)
+        while not world.done and not stop.is_set():
+            if not clock.wait_next(stop):
+                break
+            voltages = link.step(session, world, keys, tally, stop)
+            session.publish(keys.voltages, codec.encode(voltages))
+            dt_h = world.scenario.step_minutes / 60.0
+            tally.step(world.applied[-1], voltages.vm_pu, voltages.violation_pu, dt_h=dt_h)
+            if settings.state_file is not None:
+                keep(settings.state_file, case, replay.epoch, replay.day, world, replay.days, link, tally)
+        if world.done:
+            row = {"day": replay.day, "start": str(world.scenario.start), **env.metrics.per_scenario()[0],
+                   "ev_sessions": world.scenario.n_sessions}  # fmt: skip
+            replay.days.append(row)
+            log.info("day %d done: %s", replay.day, json.dumps(row))
+        replay.applied.extend(world.applied)
+        replay.vm_pu.extend(world.vm_pu)
+        replay.day += 1
+        if world.done and settings.state_file is not None:
+            snapshot.save_days(settings.state_file, replay.applied, replay.vm_pu)
+            keep(settings.state_file, case, replay.epoch, replay.day, None, replay.days, link, tally)
+
+
+def write_summary(
+    settings: SimSettings, n_buses: int, replay: Replay, tally: Tally, transactions: dict[str, Any] | None
+) -> dict[str, Any]:
+    """The replay's summary (days, rejections, steps without setpoints; the stations' transactions on OCPP),
+    written with its setpoints and voltages to ``summary_dir``."""
+    applied, vm_pu = replay.applied, replay.vm_pu
     rejected, missed = dict(tally.rejections()), tally.missed_setpoints
-    summary = {"days": days, "rejected": rejected, "missed_setpoints": missed, "steps": len(applied)}
+    summary = {"days": replay.days, "rejected": rejected, "missed_setpoints": missed, "steps": len(applied)}
     if transactions is not None:
         # Each emulated station's transactions with the energy the simulator applied (what a CSMS should bill).
         summary["transactions"] = transactions
@@ -143,7 +177,7 @@ def run(settings: SimSettings, stop: threading.Event) -> dict[str, Any]:
         settings.summary_dir.mkdir(parents=True, exist_ok=True)
         (settings.summary_dir / "summary.json").write_text(json.dumps(summary, indent=2))
         np.save(settings.summary_dir / "power_kw.npy", np.array(applied).reshape(len(applied), settings.chargers))
-        np.save(settings.summary_dir / "vm_pu.npy", np.array(vm_pu).reshape(len(vm_pu), source.feeder.n_buses))
+        np.save(settings.summary_dir / "vm_pu.npy", np.array(vm_pu).reshape(len(vm_pu), n_buses))
     log.info("stopped after %d steps; %d without setpoints; rejected %s", len(applied), missed, rejected)
     return summary
 
