@@ -71,23 +71,15 @@ def read(path: str | os.PathLike[str], feeder: Feeder) -> FeederSeries:
         MeasuredSeriesError: every problem found; nothing is returned then.
     """
     name = os.fspath(path)
-    problems: list[str] = []
     try:
         table = pd.read_parquet(name) if Path(name).suffix.lower() in (".parquet", ".pq") else pd.read_csv(name)
     except (OSError, ValueError, ImportError) as exc:
         raise MeasuredSeriesError(name, [f"cannot read the file: {exc}"]) from exc
     table = table.rename(columns=lambda c: str(c).strip())
-    for column, instead in _WRONG_UNITS.items():
-        if column in table.columns:
-            problems.append(f"column {column!r}: this schema is in kW and kvar, use {instead}")
-    ids = [c for c in ("bus", "element") if c in table.columns]
-    if len(ids) != 1:
-        problems.append("exactly one of the columns 'bus' and 'element' is needed" + (f", got {ids}" if ids else ""))
-    missing = [c for c in ("timestamp", "p_kw", "q_kvar") if c not in table.columns]
-    if missing:
-        problems.append(f"missing column(s) {', '.join(missing)}; the file has {', '.join(map(str, table.columns))}")
+    problems = _column_problems(table)
     if problems:
         raise MeasuredSeriesError(name, problems)
+    id_column = "bus" if "bus" in table.columns else "element"
     if "pv_kw" not in table.columns:
         table["pv_kw"] = 0.0
     if len(table) == 0:
@@ -100,12 +92,48 @@ def read(path: str | os.PathLike[str], feeder: Feeder) -> FeederSeries:
         _report_rows(problems, ~np.isfinite(numbers), f"{column} is not a finite number", table[column])
         values[column] = numbers
     _report_rows(problems, values["pv_kw"] < 0, "pv_kw is negative", table["pv_kw"])
-    bus = _buses(table[ids[0]], ids[0], feeder, problems)
+    bus = _buses(table[id_column], id_column, feeder, problems)
     if problems:
         raise MeasuredSeriesError(name, problems)
     frame = pd.DataFrame({"time": times, "bus": bus, **values})
     step = pd.Timedelta(minutes=STEP_MINUTES)
     grid = pd.date_range(frame["time"].min(), frame["time"].max(), freq=step)
+    _grid_problems(frame, grid, problems)
+    named = table[id_column].astype(str).str.strip()
+    duplicated = pd.DataFrame({"time": times, "id": named}).duplicated()
+    _report_rows(problems, duplicated.to_numpy(), "the same id twice at one time", named)
+    if problems:
+        raise MeasuredSeriesError(name, problems)
+    series = _per_bus(frame, grid, feeder)
+    _implausible_loads(series["p_kw"], feeder, problems)
+    try:
+        price = elaad.nl_day_ahead_prices(grid[0], n_steps=len(grid), step_minutes=STEP_MINUTES)
+    except ValueError as exc:
+        problems.append(f"no price for these dates: {exc}")
+        price = np.zeros(0)
+    if problems:
+        raise MeasuredSeriesError(name, problems)
+    return FeederSeries(timestamps=pd.DatetimeIndex(grid), load_kw=series["p_kw"], load_kvar=series["q_kvar"],
+                        pv_kw=series["pv_kw"], price_eur_mwh=price)  # fmt: skip
+
+
+def _column_problems(table: pd.DataFrame) -> list[str]:
+    """The columns the schema needs and the ones in units it does not take."""
+    problems = []
+    for column, instead in _WRONG_UNITS.items():
+        if column in table.columns:
+            problems.append(f"column {column!r}: this schema is in kW and kvar, use {instead}")
+    ids = [c for c in ("bus", "element") if c in table.columns]
+    if len(ids) != 1:
+        problems.append("exactly one of the columns 'bus' and 'element' is needed" + (f", got {ids}" if ids else ""))
+    missing = [c for c in ("timestamp", "p_kw", "q_kvar") if c not in table.columns]
+    if missing:
+        problems.append(f"missing column(s) {', '.join(missing)}; the file has {', '.join(map(str, table.columns))}")
+    return problems
+
+
+def _grid_problems(frame: pd.DataFrame, grid: pd.DatetimeIndex, problems: list[str]) -> None:
+    """Rows off the 15-minute grid of the first time, and intervals with no row (gaps)."""
     off_grid = ~frame["time"].isin(grid)
     if off_grid.any():
         shown = ", ".join(f"{t:%Y-%m-%d %H:%M}" for t in frame.loc[off_grid, "time"].unique()[:5])
@@ -116,37 +144,26 @@ def read(path: str | os.PathLike[str], feeder: Feeder) -> FeederSeries:
     if len(gaps):
         shown = ", ".join(f"{t:%Y-%m-%d %H:%M}" for t in gaps[:5])
         problems.append(f"{len(gaps)} interval(s) missing (gaps): {shown}" + (" …" if len(gaps) > 5 else ""))
-    named = table[ids[0]].astype(str).str.strip()
-    duplicated = pd.DataFrame({"time": times, "id": named}).duplicated()
-    _report_rows(problems, duplicated.to_numpy(), "the same id twice at one time", named)
-    if problems:
-        raise MeasuredSeriesError(name, problems)
-    rows = ((frame["time"] - grid[0]) / step).astype(int).to_numpy()
-    shape = (len(grid), feeder.n_buses)
-    series = {column: np.zeros(shape) for column in ("p_kw", "q_kvar", "pv_kw")}
+
+
+def _per_bus(frame: pd.DataFrame, grid: pd.DatetimeIndex, feeder: Feeder) -> dict[str, np.ndarray]:
+    """Each column summed per interval and bus (the slack bus's own load changes no voltage: 0)."""
+    rows = ((frame["time"] - grid[0]) / pd.Timedelta(minutes=STEP_MINUTES)).astype(int).to_numpy()
+    series = {column: np.zeros((len(grid), feeder.n_buses)) for column in ("p_kw", "q_kvar", "pv_kw")}
     for column, array in series.items():
         np.add.at(array, (rows, frame["bus"].to_numpy()), frame[column].to_numpy())
-        array[:, 0] = 0.0  # the slack bus's own load changes no voltage
-    peak = np.abs(series["p_kw"]).max(axis=0)
+        array[:, 0] = 0.0
+    return series
+
+
+def _implausible_loads(p_kw: np.ndarray, feeder: Feeder, problems: list[str]) -> None:
+    """Buses whose measured peak is far above their nominal load: a file in W, not kW."""
+    peak = np.abs(p_kw).max(axis=0)
     nominal = np.maximum(np.abs(feeder.pd_kw), 1e-9)
     implausible = np.flatnonzero((peak > _IMPLAUSIBLE * nominal) & (peak > 1000.0))
     for b in implausible[:5]:
         problems.append(f"bus {feeder.bus_ids[b]}: p_kw reaches {peak[b]:.4g}, {peak[b] / nominal[b]:.3g} times its "
                         f"nominal {feeder.pd_kw[b]:.4g} kW: are these W, not kW?")  # fmt: skip
-    try:
-        price = elaad.nl_day_ahead_prices(grid[0], n_steps=len(grid), step_minutes=STEP_MINUTES)
-    except ValueError as exc:
-        problems.append(f"no price for these dates: {exc}")
-        price = np.zeros(0)
-    if problems:
-        raise MeasuredSeriesError(name, problems)
-    return FeederSeries(
-        timestamps=pd.DatetimeIndex(grid),
-        load_kw=series["p_kw"],
-        load_kvar=series["q_kvar"],
-        pv_kw=series["pv_kw"],
-        price_eur_mwh=price,
-    )
 
 
 def _report_rows(problems: list[str], bad: np.ndarray, what: str, column: pd.Series) -> None:
