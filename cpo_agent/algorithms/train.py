@@ -208,151 +208,179 @@ def training_batch(args: TrainArgs, grid: feeders.Feeder, *, batch_index: int) -
     ]
 
 
+@dataclass
+class RunState:
+    """Where a run stands: what it trained so far and its best validation (saved in every checkpoint)."""
+
+    env_steps: int = 0
+    episodes: int = 0
+    trained_s: float = 0.0
+    best_reward: float = -np.inf
+    best_meets_satisfaction: bool = False
+    evaluated_at: int | None = None
+    """The env steps of the last evaluation (a resumed run's last.pt was written at its env_steps: that row is in
+    the CSV already)."""
+
+
+@dataclass
+class Run:
+    """One training run: the grid, the validation set, the agent and its replay, the environment it explores."""
+
+    args: TrainArgs
+    config: TD3Config
+    grid: feeders.Feeder
+    validation_set: list[scenario.Scenario]
+    weights: RewardWeights
+    agent: TD3
+    replay: EpisodeReplay
+    env: ChargingEnv
+    generator: torch.Generator
+    state: RunState
+
+    @property
+    def log_path(self) -> Path:
+        """The validation log, one row per evaluation."""
+        return self.args.out / "evaluations.csv"
+
+    def payload(self, validation: dict[str, float]) -> dict[str, Any]:
+        """A checkpoint of the actor with everything that says how it was made."""
+        args, state = self.args, self.state
+        return {
+            "algo": args.algo,
+            "config": asdict(self.config),
+            "args": {key: str(value) if isinstance(value, Path) else value for key, value in asdict(args).items()},
+            "feeder": args.feeder,
+            "n_buses": self.grid.n_buses,
+            "n_chargers": args.chargers,
+            "seed": args.seed,
+            "load_multiplier": args.load_multiplier,
+            "env_steps": state.env_steps,
+            "episodes": state.episodes,
+            "training_time_s": state.trained_s,
+            "validation": validation,
+            "best_reward": state.best_reward,
+            "best_meets_satisfaction": state.best_meets_satisfaction,
+            "training_reward": asdict(self.weights),
+            "command": command_line(args, self.config),
+            "actor": self.agent.actor.state_dict(),
+        }
+
+    def evaluate_and_log(self) -> None:
+        """Validate, log a row, keep best.pt (selected on validation only) and last.pt (to resume from)."""
+        state, out = self.state, self.args.out
+        if state.evaluated_at == state.env_steps:  # one row per evaluation point, also when the budget ends on one
+            return
+        state.evaluated_at = state.env_steps
+        validation = validate(self.agent, self.grid, self.validation_set)
+        with self.log_path.open("a", newline="") as handle:
+            row = {"env_steps": state.env_steps, "updates": self.agent.updates, "wall_s": round(state.trained_s, 1),
+                   **validation}  # fmt: skip
+            csv.writer(handle).writerow([row[name] for name in EVAL_FIELDS])
+        # A checkpoint that meets the satisfaction floor always beats one that does not, whatever its reward.
+        meets = validation["user_satisfaction_pct"] >= self.args.min_satisfaction
+        better = validation["mean_reward"] > state.best_reward
+        if (meets and not state.best_meets_satisfaction) or (meets == state.best_meets_satisfaction and better):
+            state.best_reward, state.best_meets_satisfaction = validation["mean_reward"], meets
+            checkpoints.save(out / "best.pt", self.payload(validation))
+        payload = self.payload(validation)
+        payload.update(agent_state=self.agent.state(), generator=self.generator.get_state())
+        checkpoints.save(out / "last.pt", payload)
+
+    def episodes(self) -> None:
+        """One batch of episodes (``envs`` at once): explore (uniform actions while warming up), learn every
+        step once the replay holds ``learning_starts`` transitions, then store the episodes."""
+        args, env, agent, replay, state = self.args, self.env, self.agent, self.replay, self.state
+        batch = training_batch(args, self.grid, batch_index=state.episodes // args.envs)
+        state.episodes += args.envs
+        observation = env.reset(batch)
+        energies, actions, rewards = [], [], []
+        for _ in range(args.n_steps):
+            energies.append(env.energy.to(torch.float32))
+            if replay.transitions < args.learning_starts and agent.updates == 0:  # warm-up, not after a resume
+                action = torch.rand(args.envs, args.chargers, generator=self.generator) * 2 - 1
+            else:
+                action = agent.explore(observation.to(torch.float32))
+            result = env.step(action.to(torch.float64))
+            actions.append(action)
+            rewards.append(result.reward.to(torch.float32))
+            observation = result.observation
+            state.env_steps += args.envs
+            if replay.transitions >= args.learning_starts:
+                for _ in range(args.updates_per_step):
+                    agent.update(replay)
+        assert env.exogenous is not None
+        replay.add_episodes(env.exogenous, torch.stack(energies, 1), torch.stack(actions, 1), torch.stack(rewards, 1))
+
+
+def start(args: TrainArgs, config: TD3Config) -> Run:
+    """A run from scratch, or resumed from ``args.resume`` (its agent, generator and standing)."""
+    torch.manual_seed(args.seed)
+    generator = torch.Generator().manual_seed(args.seed)
+    grid = feeders.load(args.feeder)
+    validation_set = scenario.generate_many(
+        grid, count=args.validation_scenarios, seed=VALIDATION_SEED, n_chargers=args.chargers, n_steps=args.n_steps,
+        load_multiplier=args.load_multiplier, fleet=args.fleet, profiles=args.profiles,
+        days="validation" if args.profiles == "simbench" else None,
+    )  # fmt: skip
+    first = validation_set[0]
+    weights = RewardWeights(user=args.user_weight, departure_window_steps=args.departure_window)
+    physics = ChargingPhysics(grid, first.charger_bus, ev=first.ev, step_minutes=first.step_minutes, weights=weights,
+                              dtype=torch.float32)  # fmt: skip
+    agent = build_agent(args.algo, physics, config, generator)
+    replay = EpisodeReplay(args.replay_episodes, args.n_steps, args.chargers, grid.n_buses)
+    env = ChargingEnv(grid, n_chargers=args.chargers, weights=weights)
+    state = RunState()
+    if args.resume is not None:
+        saved = checkpoints.load(args.resume)
+        checkpoints.check_shape(saved, feeder=grid, n_chargers=args.chargers, path=args.resume)
+        if saved["algo"] != args.algo:
+            raise ValueError(f"--resume: {args.resume} is a {saved['algo']} run, not {args.algo}")
+        config = checkpoints.config_from_dict(args.algo, saved["config"])
+        agent = build_agent(args.algo, physics, config, generator)
+        agent.load_state(saved["agent_state"])
+        generator.set_state(saved["generator"])
+        state = RunState(saved["env_steps"], saved["episodes"], saved["training_time_s"],
+                         saved.get("best_reward", -np.inf), saved.get("best_meets_satisfaction", False),
+                         evaluated_at=saved["env_steps"])  # fmt: skip
+    return Run(args, config, grid, validation_set, weights, agent, replay, env, generator, state)
+
+
 def train(args: TrainArgs, config: TD3Config) -> Path:
     """Train until the budget or ``max_env_steps``; returns the run folder."""
     if args.load_multiplier is None:  # stored and replayed as the number it stood for
         args = replace(args, load_multiplier=scenario.default_load_multiplier(args.feeder))
-    algo, feeder, chargers, seed = args.algo, args.feeder, args.chargers, args.seed
-    n_steps, envs = args.n_steps, args.envs
     if args.load_multiplier_range is not None:
         low, high = args.load_multiplier_range
         if not 0 <= low <= high:
             raise ValueError(f"--load-multiplier-range needs 0 <= LOW <= HIGH, got {low} {high}")
     set_threads(1)
-    print(f"{algo} on {feeder}/{chargers}: {scenario.profiles_note(feeder, args.profiles)}")
-    torch.manual_seed(seed)
-    generator = torch.Generator().manual_seed(seed)
-    grid = feeders.load(feeder)
-    validation_set = scenario.generate_many(
-        grid,
-        count=args.validation_scenarios,
-        seed=VALIDATION_SEED,
-        n_chargers=chargers,
-        n_steps=n_steps,
-        load_multiplier=args.load_multiplier,
-        fleet=args.fleet,
-        profiles=args.profiles,
-        days="validation" if args.profiles == "simbench" else None,
-    )
-    first = validation_set[0]
-    training_weights = RewardWeights(user=args.user_weight, departure_window_steps=args.departure_window)
-    physics = ChargingPhysics(
-        grid,
-        first.charger_bus,
-        ev=first.ev,
-        step_minutes=first.step_minutes,
-        weights=training_weights,
-        dtype=torch.float32,
-    )
-    agent = build_agent(algo, physics, config, generator)
-    replay = EpisodeReplay(args.replay_episodes, n_steps, chargers, grid.n_buses)
-    env = ChargingEnv(grid, n_chargers=chargers, weights=training_weights)
-    env_steps, episodes, trained_s, best_reward = 0, 0, 0.0, -np.inf
-    best_meets_satisfaction = False
-    if args.resume is not None:
-        state = checkpoints.load(args.resume)
-        checkpoints.check_shape(state, feeder=grid, n_chargers=chargers, path=args.resume)
-        if state["algo"] != algo:
-            raise ValueError(f"--resume: {args.resume} is a {state['algo']} run, not {algo}")
-        config = checkpoints.config_from_dict(algo, state["config"])
-        agent = build_agent(algo, physics, config, generator)
-        agent.load_state(state["agent_state"])
-        generator.set_state(state["generator"])
-        env_steps, episodes, trained_s = state["env_steps"], state["episodes"], state["training_time_s"]
-        best_reward = state.get("best_reward", -np.inf)
-        best_meets_satisfaction = state.get("best_meets_satisfaction", False)
-    out = args.out
+    print(f"{args.algo} on {args.feeder}/{args.chargers}: {scenario.profiles_note(args.feeder, args.profiles)}")
+    run = start(args, config)
+    state, out = run.state, args.out
     out.mkdir(parents=True, exist_ok=True)
-    log_path = out / "evaluations.csv"
-    if args.resume is None or not log_path.exists():
-        with log_path.open("w", newline="") as handle:
+    if args.resume is None or not run.log_path.exists():
+        with run.log_path.open("w", newline="") as handle:
             csv.writer(handle).writerow(EVAL_FIELDS)
-
-    def checkpoint_payload(validation: dict[str, float]) -> dict[str, Any]:
-        return {
-            "algo": algo,
-            "config": asdict(config),
-            "args": {key: str(value) if isinstance(value, Path) else value for key, value in asdict(args).items()},
-            "feeder": feeder,
-            "n_buses": grid.n_buses,
-            "n_chargers": chargers,
-            "seed": seed,
-            "load_multiplier": args.load_multiplier,
-            "env_steps": env_steps,
-            "episodes": episodes,
-            "training_time_s": trained_s,
-            "validation": validation,
-            "best_reward": best_reward,
-            "best_meets_satisfaction": best_meets_satisfaction,
-            "training_reward": asdict(training_weights),
-            "command": command_line(args, config),
-            "actor": agent.actor.state_dict(),
-        }
-
-    # A resumed run's last.pt was written by the evaluation at its env_steps: that row is in the CSV already.
-    evaluated_at = env_steps if args.resume is not None else None
-
-    def evaluate_and_log() -> None:
-        nonlocal best_reward, best_meets_satisfaction, evaluated_at
-        if evaluated_at == env_steps:  # one row per evaluation point, also when the budget ends on one
-            return
-        evaluated_at = env_steps
-        validation = validate(agent, grid, validation_set)
-        with log_path.open("a", newline="") as handle:
-            row = {"env_steps": env_steps, "updates": agent.updates, "wall_s": round(trained_s, 1), **validation}
-            csv.writer(handle).writerow([row[name] for name in EVAL_FIELDS])
-        # A checkpoint that meets the satisfaction floor always beats one that does not, whatever its reward.
-        meets = validation["user_satisfaction_pct"] >= args.min_satisfaction
-        better = validation["mean_reward"] > best_reward
-        if (meets and not best_meets_satisfaction) or (meets == best_meets_satisfaction and better):
-            best_reward, best_meets_satisfaction = validation["mean_reward"], meets
-            checkpoints.save(out / "best.pt", checkpoint_payload(validation))
-        payload = checkpoint_payload(validation)
-        payload.update(agent_state=agent.state(), generator=generator.get_state())
-        checkpoints.save(out / "last.pt", payload)
-
-    budget_s = args.budget_minutes * 60
-    limit = args.max_env_steps
-    eval_every = args.eval_every
-    next_eval = (env_steps // eval_every + 1) * eval_every
-    with Progress(budget_s, desc=f"{algo} {feeder}/{chargers}", unit="s", enabled=args.progress) as bar:
-        bar.set(min(trained_s, budget_s))
+    budget_s, limit, eval_every = args.budget_minutes * 60, args.max_env_steps, args.eval_every
+    next_eval = (state.env_steps // eval_every + 1) * eval_every
+    with Progress(budget_s, desc=f"{args.algo} {args.feeder}/{args.chargers}", unit="s", enabled=args.progress) as bar:
+        bar.set(min(state.trained_s, budget_s))
         if args.resume is None:
-            evaluate_and_log()
-        while trained_s < budget_s and (limit is None or env_steps < limit):
+            run.evaluate_and_log()
+        while state.trained_s < budget_s and (limit is None or state.env_steps < limit):
             started = time.perf_counter()
-            batch = training_batch(args, grid, batch_index=episodes // envs)
-            episodes += envs
-            observation = env.reset(batch)
-            energies, actions, rewards = [], [], []
-            for _ in range(n_steps):
-                energies.append(env.energy.to(torch.float32))
-                if replay.transitions < args.learning_starts and agent.updates == 0:  # warm-up, not after a resume
-                    action = torch.rand(envs, chargers, generator=generator) * 2 - 1
-                else:
-                    action = agent.explore(observation.to(torch.float32))
-                result = env.step(action.to(torch.float64))
-                actions.append(action)
-                rewards.append(result.reward.to(torch.float32))
-                observation = result.observation
-                env_steps += envs
-                if replay.transitions >= args.learning_starts:
-                    for _ in range(args.updates_per_step):
-                        agent.update(replay)
-            assert env.exogenous is not None
-            replay.add_episodes(
-                env.exogenous, torch.stack(energies, 1), torch.stack(actions, 1), torch.stack(rewards, 1)
-            )
-            trained_s += time.perf_counter() - started
-            if env_steps >= next_eval:
-                evaluate_and_log()
+            run.episodes()
+            state.trained_s += time.perf_counter() - started
+            if state.env_steps >= next_eval:
+                run.evaluate_and_log()
                 next_eval += eval_every
-            bar.set(round(min(trained_s, budget_s)), steps=env_steps, best=f"{best_reward:.6g}")
-        evaluate_and_log()
-        bar.set(round(min(trained_s, budget_s)), steps=env_steps, best=f"{best_reward:.6g}")  # as the summary says
+            bar.set(round(min(state.trained_s, budget_s)), steps=state.env_steps, best=f"{state.best_reward:.6g}")
+        run.evaluate_and_log()
+        # as the summary says
+        bar.set(round(min(state.trained_s, budget_s)), steps=state.env_steps, best=f"{state.best_reward:.6g}")
     print(
-        f"{algo}: {env_steps} env steps, {agent.updates} updates, {trained_s / 60:.1f} min; best validation "
-        f"reward {best_reward:.6g}; checkpoints in {out}"
+        f"{args.algo}: {state.env_steps} env steps, {run.agent.updates} updates, {state.trained_s / 60:.1f} min; "
+        f"best validation reward {state.best_reward:.6g}; checkpoints in {out}"
     )
     return out
 
