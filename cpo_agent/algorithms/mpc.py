@@ -30,7 +30,7 @@ import numpy as np
 import pandas as pd
 import torch
 
-from cpo_agent.algorithms.oracle import OracleConfig, _solve_lp
+from cpo_agent.algorithms.oracle_lp import OracleConfig, solve_lp
 from simulator.physics.branches import grid_sensitivities
 from simulator.physics.dynamics import RewardWeights
 from simulator.physics.env import ChargingEnv
@@ -117,7 +117,7 @@ class MPCPolicy:
         x0 = (plan * present) @ incidence
         net_kw = window.load_kw - window.pv_kw + x0
         v0, jac, loading = grid_sensitivities(self.feeder, net_kw, window.load_kvar)
-        power, _ = _solve_lp(
+        power, _ = solve_lp(
             self.feeder, window, self.lp, pairs, k_of, steps_left, v0, jac, x0, window.ev, self.dt_h, loading=loading
         )
         self._previous[row] = power

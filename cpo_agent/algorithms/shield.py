@@ -32,7 +32,7 @@ from scipy import sparse
 from simulator.physics.branches import branch_flows, grid_sensitivities
 from simulator.physics.dynamics import ChargingPhysics, Exogenous
 
-from .oracle import quiet_highs
+from .oracle_lp import quiet_highs
 
 __all__ = ["ShieldStats", "VoltageShield", "violation_pu"]
 
