@@ -18,6 +18,7 @@ from __future__ import annotations
 import json
 import tempfile
 import time
+from contextlib import nullcontext
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -25,6 +26,7 @@ import numpy as np
 import typer
 
 from benchmarks.common import machine, process_memory_mib, stack_ports, write_json
+from benchmarks.profiling import Sampler
 from cpo_agent.algorithms.progress import progress
 from services.keys import ChargersVia
 from simulator.physics.runtime import set_threads
@@ -43,6 +45,7 @@ def measure(
     insecure: bool,
     versions: tuple[str, ...] = ("2.1",),
     records: bool = True,
+    profile: Path | None = None,
 ) -> dict[str, Any]:
     config = StackConfig(
         out=work / f"{feeder}-{chargers}-{'-'.join(versions)}-{'ws' if insecure else 'wss'}-{int(records)}",
@@ -61,7 +64,9 @@ def measure(
     with LocalStack(config) as stack:
         stack.start_all()
         started = time.monotonic()
-        summary = stack.wait_simulator(timeout_s=1800)
+        pids = {name: stack.processes[name].pid for name in ("csms", "simulator")}
+        with Sampler(pids, profile) if profile is not None else nullcontext():
+            summary = stack.wait_simulator(timeout_s=1800)
         day_wall_s = time.monotonic() - started
         memory_mb = process_memory_mib(stack.processes["csms"].pid, "VmHWM")
     csms = json.loads((config.out / "csms_summary.json").read_text())
@@ -81,6 +86,8 @@ def measure(
         "day_wall_s": round(day_wall_s, 1),
         "missed_setpoints": summary["missed_setpoints"],
     }
+    if profile is not None:
+        result["profile"] = Sampler.summary(profile)
     return result | latency_stats(steered)
 
 
@@ -171,6 +178,13 @@ def main(
         list[str] | None,
         typer.Option(help="FEEDER:CHARGE_POINTS[:VERSIONS], repeatable (default: 34bus:150 123bus:500 34bus:150:1.6)"),
     ] = None,
+    profile: Annotated[
+        Path | None,
+        typer.Option(
+            help="also sample the CSMS and the simulator with py-spy in one more wss:// run per case "
+            "(its raw stacks in this folder, a summary in the JSON; pip install -e '.[profile]')"
+        ),
+    ] = None,
 ) -> None:
     """Time the OCPP path of the whole stack: setpoints published -> every SetChargingProfile answered."""
     cases = [parse_case(text) for text in (case or CASES)]
@@ -192,6 +206,16 @@ def main(
             off = measure(feeder, chargers, steps, Path(work), ports, insecure=False, versions=versions, records=False)
             print(describe(off))
             results.append(off)
+            if profile is not None:  # apart from the timed runs: sampling costs the processes a little
+                folder = profile / f"{feeder}-{chargers}-{'-'.join(versions)}"
+                ports = stack_ports(port, 8 * k + 60)
+                sampled = measure(feeder, chargers, steps, Path(work), ports, insecure=False, versions=versions,
+                                  profile=folder)  # fmt: skip
+                print(describe(sampled) + " (sampled by py-spy)")
+                for process, where in sampled["profile"].items():
+                    groups = ", ".join(f"{name} {pct} %" for name, pct in list(where["self_pct_by_group"].items())[:6])
+                    print(f"  {process}: {where['samples']} samples; self time {groups}")
+                results.append(sampled | {"sampled": True})
             if off["p99_ms"] is not None and pair[False]["p99_ms"] is not None:
                 pair[False]["records_on_over_off_p99"] = round(pair[False]["p99_ms"] / max(off["p99_ms"], 1e-9), 2)
                 print(f"{chargers} charge points: records on / off p99 = {pair[False]['records_on_over_off_p99']}")
