@@ -213,8 +213,8 @@ def main(
                                   profile=folder)  # fmt: skip
                 print(describe(sampled) + " (sampled by py-spy)")
                 for process, where in sampled["profile"].items():
-                    groups = ", ".join(f"{name} {pct} %" for name, pct in list(where["self_pct_by_group"].items())[:6])
-                    print(f"  {process}: {where['samples']} samples; self time {groups}")
+                    ours = list(where["pct_by_project_function"].items())[:5]
+                    print(f"  {process}: {where['samples']} samples; " + ", ".join(f"{n} {p} %" for n, p in ours))
                 results.append(sampled | {"sampled": True})
             if off["p99_ms"] is not None and pair[False]["p99_ms"] is not None:
                 pair[False]["records_on_over_off_p99"] = round(pair[False]["p99_ms"] / max(off["p99_ms"], 1e-9), 2)

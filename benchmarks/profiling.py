@@ -20,24 +20,21 @@ from typing import Any
 
 RATE_HZ = 200
 """Samples per second and process (py-spy's default is 100)."""
-GROUPS = (
-    ("project: CSMS blocks", re.compile(r"cpo_agent/csms/")),
-    ("project: services.ocpp", re.compile(r"services/ocpp/")),
-    ("project: records", re.compile(r"services/records/")),
-    ("project: emulated site", re.compile(r"simulator/service/")),
-    ("project: physics", re.compile(r"simulator/physics/")),
-    ("project: transport", re.compile(r"services/")),
-    ("ocpp library", re.compile(r"site-packages/ocpp/")),
-    ("jsonschema", re.compile(r"site-packages/(jsonschema|referencing|rpds)")),
-    ("websockets", re.compile(r"site-packages/websockets/")),
-    ("sqlalchemy / sqlite", re.compile(r"site-packages/sqlalchemy/|sqlite3")),
+PROJECT = re.compile(r"^(cpo_agent|services|simulator|dso_feed|stack|benchmarks)/")
+"""A frame of this project (py-spy names files from their sys.path entry: ``cpo_agent/csms/connection.py``)."""
+LIBRARIES = (
+    ("ocpp library", re.compile(r"^ocpp/")),
+    ("jsonschema", re.compile(r"^(jsonschema|referencing|rpds)/")),
+    ("websockets", re.compile(r"^websockets/")),
+    ("sqlalchemy / sqlite", re.compile(r"^sqlalchemy/|sqlite3")),
+    ("ssl", re.compile(r"^ssl\.py")),
+    ("asyncio", re.compile(r"^asyncio/")),
+    ("json / dataclasses / re", re.compile(r"^(json/|dataclasses\.py|re/|copy\.py)")),
     ("zenoh", re.compile(r"zenoh")),
-    ("torch / numpy", re.compile(r"site-packages/(torch|numpy)/")),
-    ("ssl", re.compile(r"ssl\.py|_ssl")),
-    ("asyncio", re.compile(r"asyncio/")),
-    ("json", re.compile(r"json/|orjson")),
+    ("torch / numpy", re.compile(r"^(torch|numpy)/")),
+    ("start-up (imports)", re.compile(r"importlib")),
 )
-"""Module groups, first match wins, matched on the innermost frame (self time)."""
+"""Where the innermost frame of a sample is (self time), first match wins; the rest is "other"."""
 FRAME = re.compile(r"^(?P<function>.*) \((?P<file>[^()]*?)(?::\d+)?\)$")
 
 
@@ -79,9 +76,11 @@ class Sampler:
 
 
 def summarise(lines: list[str], *, top: int = 12) -> dict[str, Any]:
-    """py-spy's raw (collapsed) stacks, ``frame;frame;... count`` per line, as shares of the samples."""
-    groups: Counter[str] = Counter()
-    functions: Counter[str] = Counter()
+    """py-spy's raw (collapsed) stacks, ``frame;frame;... count`` per line, as shares of the samples: self time
+    by library (the innermost frame), and time by the innermost frame of this project's code (what our function
+    spent, the library calls it made included)."""
+    libraries: Counter[str] = Counter()
+    ours: Counter[str] = Counter()
     total = 0
     for line in lines:
         stack, _, count = line.rpartition(" ")
@@ -89,27 +88,25 @@ def summarise(lines: list[str], *, top: int = 12) -> dict[str, Any]:
             continue
         n = int(count)
         total += n
-        leaf = stack.split(";")[-1]
-        match = FRAME.match(leaf)
-        function, file = (match["function"], match["file"]) if match else (leaf, "")
-        functions[f"{function} ({short(file)})"] += n
-        groups[next((name for name, pattern in GROUPS if pattern.search(file)), "other")] += n
-    share = {name: round(100.0 * n / max(total, 1), 1) for name, n in groups.most_common()}
-    hot = [
-        {"function": name, "self_pct": round(100.0 * n / max(total, 1), 1)} for name, n in functions.most_common(top)
-    ]
-    return {"samples": total, "self_pct_by_group": share, "top_self": hot}
+        frames = [_frame(frame) for frame in stack.split(";")]
+        leaf_file = frames[-1][1]
+        if PROJECT.search(leaf_file):
+            libraries["this project"] += n
+        else:
+            libraries[next((name for name, pattern in LIBRARIES if pattern.search(leaf_file)), "other")] += n
+        own = next((f for f in reversed(frames) if PROJECT.search(f[1])), None)
+        ours["(no project frame)" if own is None else f"{own[0]} ({own[1]})"] += n
+
+    def shares(counts: Counter[str], limit: int | None = None) -> dict[str, float]:
+        return {name: round(100.0 * n / max(total, 1), 1) for name, n in counts.most_common(limit)}
+
+    return {"samples": total, "self_pct_by_library": shares(libraries), "pct_by_project_function": shares(ours, top)}
 
 
-ROOT = str(Path(__file__).resolve().parents[1])
-
-
-def short(file: str) -> str:
-    """A frame's file from the package root (``cpo_agent/csms/connection.py``, ``websockets/frames.py``)."""
-    for marker in ("site-packages/", ROOT + "/", "python3.11/"):
-        if marker in file:
-            file = file.split(marker, 1)[1]
-    return file
+def _frame(text: str) -> tuple[str, str]:
+    """(function, file) of one py-spy frame ``function (file:line)``."""
+    match = FRAME.match(text)
+    return (match["function"], match["file"]) if match else (text, "")
 
 
 __all__ = ["Sampler", "summarise"]
