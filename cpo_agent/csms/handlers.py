@@ -152,7 +152,7 @@ class Csms16Handlers(Handlers):
         reading = MeterReading.of(Ocpp16.register_reading(timestamp, meter_start))
         event = TransactionEvent("Started", str(number), moment, meter=reading, id_token=id_tag)
         status = self.gateway.transactions.event(self.port, event)
-        self.gateway.state.plausibility.accept_register(str(number), float(meter_start))
+        self.gateway.state.plausibility.accept_register(str(number), float(meter_start), charge_point=self.port.cp_id)
         await self.gateway.state.ledger.durable()
         return v16.call_result.StartTransaction(transaction_id=number, id_tag_info={"status": status})
 
@@ -165,7 +165,8 @@ class Csms16Handlers(Handlers):
         reading = MeterReading.of(Ocpp16.register_reading(timestamp, meter_stop))
         event = TransactionEvent("Ended", str(transaction_id), moment, meter=reading, stop_reason=reason or "Local")
         self.gateway.transactions.event(self.port, event)
-        self.gateway.state.plausibility.accept_register(str(transaction_id), None, ended=True)
+        self.gateway.state.plausibility.accept_register(str(transaction_id), None, ended=True,
+                                                        charge_point=self.port.cp_id)  # fmt: skip
         await self.gateway.state.ledger.durable()
         return v16.call_result.StopTransaction()
 

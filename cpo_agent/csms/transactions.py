@@ -20,8 +20,12 @@ class Transactions:
         self.state, self.authorization = state, authorization
         self.numbers = numbers or TransactionNumbers()
         """Where OCPP 1.6 transaction ids come from (shared by the gateways of one CSMS)."""
-        self.ended: set[str] = set()
-        """Transactions that ended in this run: a late event of one is recorded, never a new session."""
+        self.ended: set[tuple[str, str]] = set()
+        """(charge point, transaction) that ended in this run: a late event of one is recorded, never a new
+        session."""
+        self.owners: dict[str, str] = {}
+        """Transaction id -> the charge point whose it is (every transaction of this run and those restored): an
+        event another station sends about it is refused at the boundary (`owner_of`)."""
 
     def event(self, port: Port, event: TransactionEvent) -> str | None:
         """Start, update or end the port's session; returns the idToken's status when the event carried one.
@@ -36,7 +40,8 @@ class Transactions:
         if event.seq_no is not None:
             self.state.ledger.event(port, event)
             seen = current is not None and current.last_seq_no is not None and event.seq_no <= current.last_seq_no
-            if seen or (current is None and event.transaction_id in self.ended):  # recorded; the session stays
+            late = current is None and (port.cp_id, event.transaction_id) in self.ended
+            if seen or late:  # recorded; the session stays
                 result = "repeated" if seen else "after_end"
                 self.state.counts.requests[(port.cp_id, "TransactionEvent", result)] += 1
                 return self._status(port, event)
@@ -73,6 +78,7 @@ class Transactions:
             self.state.ledger.transaction(port, previous, event.timestamp)
         session = EVSession(event.transaction_id, energy_kwh=self.state.ev.min_energy_kwh, started=event.timestamp)
         port.session = session
+        self.owners.setdefault(event.transaction_id, port.cp_id)
         return session
 
     def _end(self, port: Port, session: EVSession, event: TransactionEvent) -> None:
@@ -81,7 +87,7 @@ class Transactions:
         session.ended, session.last_seq_no = event.timestamp, event.seq_no
         session.stop_reason = event.stop_reason or "Other"
         self.state.ledger.transaction(port, session, event.timestamp)
-        self.ended.add(event.transaction_id)
+        self.ended.add((port.cp_id, event.transaction_id))
         port.session, port.departed = None, session.authorized
         port.bidirectional = False
 
@@ -128,11 +134,17 @@ class Transactions:
             session.authorized = bool(session.authorized)
             port.session, port.bidirectional = session, bool(row["bidirectional"])
             if session.import_wh is not None:
-                self.state.plausibility.accept_register(session.transaction_id, float(session.import_wh))
+                self.state.plausibility.accept_register(session.transaction_id, float(session.import_wh),
+                                                        charge_point=port.cp_id)  # fmt: skip
+            self.owners[session.transaction_id] = port.cp_id
             if session.transaction_id.isdigit():
                 self.numbers.seen(int(session.transaction_id))
             restored += 1
         return restored
+
+    def owner_of(self, transaction_id: str | None) -> str | None:
+        """The charge point a transaction belongs to (None: a transaction this CSMS does not know yet)."""
+        return None if transaction_id is None else self.owners.get(transaction_id)
 
     def next_number(self) -> int:
         """A fresh OCPP 1.6 transaction id."""

@@ -50,14 +50,17 @@ class Plausibility:
     """Physical and temporal bounds on what a charge point reports (see the module doc).
 
     ``rating_kw``: the EVSE's rating (energies are bounded by `MAX_ENERGY_WH`). `check` is pure but for the
-    energy registers it remembers per transaction (`accept_register`)."""
+    energy registers it remembers per charge point and transaction (`accept_register`): a station's register is
+    its own, whatever another station says about a transaction of the same id."""
 
     def __init__(self, *, rating_kw: float) -> None:
         self.rating_kw = rating_kw
-        self.registers_wh: dict[str, float] = {}
-        """The last accepted Energy.Active.Import.Register per transaction id [Wh]."""
+        self.registers_wh: dict[tuple[str, str], float] = {}
+        """The last accepted Energy.Active.Import.Register per (charge point, transaction id) [Wh]."""
 
-    def check(self, action: str, payload: dict[str, Any], *, now: datetime | None, unique_id: str) -> float | None:
+    def check(
+        self, action: str, payload: dict[str, Any], *, now: datetime | None, unique_id: str, charge_point: str = ""
+    ) -> float | None:
         """Raise `Refusal` for an implausible value; returns the frame's highest energy register [Wh] when it
         carries one (to `accept_register` once the frame is handled). ``now``: the CSMS's clock, None while it
         does not know the time yet (a CSMS restarted mid-day, before the next clock message): timestamps are then
@@ -79,7 +82,7 @@ class Plausibility:
         if action == "StopTransaction":  # 1.6: the final register reading
             register = max(register or 0.0, float(payload.get("meterStop", 0)))
         if register is not None and transaction is not None:
-            last = self.registers_wh.get(str(transaction))
+            last = self.registers_wh.get((charge_point, str(transaction)))
             if last is not None and register < last - REGISTER_RESOLUTION_WH:
                 raise refuse(
                     "register_decreased",
@@ -90,12 +93,15 @@ class Plausibility:
             self._check_needs(payload.get("chargingNeeds") or {}, refuse)
         return register
 
-    def accept_register(self, transaction_id: str, register_wh: float | None, *, ended: bool = False) -> None:
+    def accept_register(
+        self, transaction_id: str, register_wh: float | None, *, ended: bool = False, charge_point: str = ""
+    ) -> None:
         """Remember a handled frame's register (and forget a transaction that ended)."""
+        key = (charge_point, transaction_id)
         if ended:
-            self.registers_wh.pop(transaction_id, None)
+            self.registers_wh.pop(key, None)
         elif register_wh is not None:
-            self.registers_wh[transaction_id] = max(register_wh, self.registers_wh.get(transaction_id, 0.0))
+            self.registers_wh[key] = max(register_wh, self.registers_wh.get(key, 0.0))
 
     @staticmethod
     def _check_timestamps(action: str, payload: dict[str, Any], now: datetime | None, refuse: Refuse) -> None:

@@ -53,6 +53,14 @@ def _session(row: Any, *, extra: bool = False) -> dict[str, Any]:
     return record
 
 
+class AmbiguousTransaction(LookupError):
+    """Several charge points recorded a transaction of this id (OCPP 2.x ids are unique per station only)."""
+
+    def __init__(self, transaction_id: str) -> None:
+        super().__init__(f"several charge points have a transaction {transaction_id!r}: name one (?charge_point=)")
+        self.transaction_id = transaction_id
+
+
 class Records:
     """Read-only queries over the records (the agent's ``/sessions`` and ``/decisions``)."""
 
@@ -91,18 +99,31 @@ class Records:
         with self.engine.connect() as connection:
             return [_session(row._mapping, extra=details) for row in connection.execute(query)]
 
-    def session(self, transaction_id: str) -> dict[str, Any] | None:
-        """One session with its meter values and the profiles it was sent (None: no such transaction)."""
+    def session(self, transaction_id: str, *, charge_point: str | None = None) -> dict[str, Any] | None:
+        """One session with its meter values and the profiles it was sent (None: no such transaction). A
+        transaction is its charge point's: `AmbiguousTransaction` when several charge points recorded this id and
+        ``charge_point`` does not say whose."""
         t, m, p = TABLES["transactions"], TABLES["meter_values"], TABLES["charging_profiles"]
+        query = select(t).where(t.c.transaction_id == transaction_id)
+        if charge_point is not None:
+            query = query.where(t.c.charge_point_id == charge_point)
         with self.engine.connect() as connection:
-            row = connection.execute(select(t).where(t.c.transaction_id == transaction_id)).first()
-            if row is None:
+            rows = connection.execute(query.limit(2)).all()
+            if not rows:
                 return None
+            if len(rows) > 1:
+                raise AmbiguousTransaction(transaction_id)
+            row = rows[0]
+            cp = row.charge_point_id
             meters = connection.execute(
-                select(m).where(m.c.transaction_id == transaction_id).order_by(m.c.measured_at)
+                select(m)
+                .where(m.c.transaction_id == transaction_id, m.c.charge_point_id == cp)
+                .order_by(m.c.measured_at)
             ).all()
             profiles = connection.execute(
-                select(p).where(p.c.transaction_id == transaction_id).order_by(p.c.step, p.c.id)
+                select(p)
+                .where(p.c.transaction_id == transaction_id, p.c.charge_point_id == cp)
+                .order_by(p.c.step, p.c.id)
             ).all()
         return _session(row._mapping, extra=True) | {
             "meter_values": [
@@ -169,4 +190,4 @@ class Records:
         return max((int(i) for i in ids if i.isdigit()), default=0)
 
 
-__all__ = ["SESSION_FIELDS", "Records"]
+__all__ = ["SESSION_FIELDS", "AmbiguousTransaction", "Records"]

@@ -53,8 +53,9 @@ charge_points = Table(
 transactions = Table(
     "transactions",
     metadata,
+    # A transaction is its charge point's: OCPP 2.x ids are unique per station only (migration 0004).
     Column("transaction_id", ID, primary_key=True),
-    Column("charge_point_id", ID, nullable=False, index=True),
+    Column("charge_point_id", ID, primary_key=True, index=True),
     Column("evse_id", Integer, nullable=False),
     Column("id_token", ID_TOKEN, nullable=True),
     Column("authorized", Boolean, nullable=False),
@@ -84,7 +85,7 @@ transaction_events = Table(
     metadata,
     Column("transaction_id", ID, primary_key=True),
     Column("seq_no", Integer, primary_key=True),
-    Column("charge_point_id", ID, nullable=False),
+    Column("charge_point_id", ID, primary_key=True),
     Column("event_type", String(16), nullable=False),
     Column("trigger_reason", String(32), nullable=True),
     stamp("timestamp", nullable=False),
@@ -102,7 +103,7 @@ meter_values = Table(
     Column("energy_export_wh", Double, nullable=True),
     Column("power_kw", Double, nullable=True),
     Column("soc_pct", Double, nullable=True),
-    UniqueConstraint("transaction_id", "measured_at", name="uq_meter_values_transaction_time"),
+    UniqueConstraint("transaction_id", "charge_point_id", "measured_at", name="uq_meter_values_transaction_time"),
 )
 
 charging_profiles = Table(
@@ -155,7 +156,10 @@ TABLES = {table.name: table for table in metadata.sorted_tables}
 """Every table by name (what a fact names)."""
 UPSERT = frozenset({"charge_points", "transactions", "decisions", "feed_steps"})
 """Tables whose rows a later fact updates (by primary key: the columns it gives, the others kept)."""
-ONCE = {"transaction_events": ("transaction_id", "seq_no"), "meter_values": ("transaction_id", "measured_at")}
+ONCE = {
+    "transaction_events": ("transaction_id", "seq_no", "charge_point_id"),
+    "meter_values": ("transaction_id", "charge_point_id", "measured_at"),
+}
 """Tables whose rows are written once: a fact again (a late or repeated OCPP message) is ignored, by these keys."""
 UPDATE_PREFIX = "update:"
 """A fact for table ``UPDATE_PREFIX + name`` changes columns of a row that exists (`RecordWriter.update`)."""

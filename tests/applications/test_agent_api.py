@@ -2,6 +2,7 @@
 documenting each field."""
 
 import time
+from datetime import UTC, datetime
 
 import pytest
 from fastapi.testclient import TestClient
@@ -345,4 +346,18 @@ def test_the_records_routes_say_a_bug_is_a_bug_and_an_impossible_date_is_the_cal
     records.sessions = lambda **_: 1 / 0  # a bug in a query
     broken = TestClient(client.app, raise_server_exceptions=False)
     assert broken.get("/sessions").status_code == 500
+    writer.close()
+
+
+def test_a_transaction_id_two_charge_points_recorded_is_asked_for_with_whose_it_is(agent, tmp_path):
+    writer, client = records_client(agent, tmp_path)
+    row = {"transaction_id": "tx0", "charge_point_id": "CP0009", "evse_id": 1, "id_token": "T", "authorized": True,
+           "bidirectional": False, "started_at": datetime(2020, 8, 3, 6, tzinfo=UTC), "energy_charged_kwh": 1.0,
+           "energy_discharged_kwh": 0.0}  # fmt: skip
+    writer.submit("transactions", row)
+    assert writer.wait_written(10)
+    ambiguous = client.get("/sessions/tx0")
+    assert ambiguous.status_code == 409 and "charge_point" in ambiguous.json()["detail"]
+    assert client.get("/sessions/tx0", params={"charge_point": "CP0001"}).json()["charge_point_id"] == "CP0001"
+    assert client.get("/sessions/tx0", params={"charge_point": "CP0009"}).json()["meter_values"] == []
     writer.close()

@@ -629,3 +629,47 @@ def test_an_implausible_rating_answer_keeps_the_sites_rating(issued, tmp_path, a
     asyncio.run(h.gateway.provisioning.read_rating(port, Station()))
     assert port.rating_kw is None and h.gateway.provisioning.port_rating_kw(port) == h.gateway.rating_kw
     assert h.gateway.counts.requests[("CP0005", "GetVariables", "rating_unknown")] == 1
+
+
+def test_a_charge_point_cannot_take_over_another_stations_transaction(issued, tmp_path):
+    """The attack of the trust issue: the external charge point (CP0005) sends a TransactionEvent with CP0002's
+    transaction id and an energy register of 5e10 Wh, then a MeterValues-free Ended of it. Both are refused with
+    a CALLERROR (SecurityError), counted, and change nothing: CP0002's session stays its own, its next updates and
+    its Ended are taken (no "register decreased"), and it is steered every step."""
+
+    async def scenario():
+        async with Harness(issued, tmp_path) as h:
+            await h.step(0, PRESENT, ENERGY, LEFT, [2.0] * N, arrivals=[0, 1, 2, 4])
+            victim = h.gateway.ports[2].session
+            forged = {
+                "eventType": "Updated", "timestamp": "2020-08-03T05:01:00.000Z", "triggerReason": "MeterValuePeriodic",
+                "seqNo": 99, "transactionInfo": {"transactionId": victim.transaction_id},
+                "meterValue": [{"timestamp": "2020-08-03T05:01:00.000Z", "sampledValue": [
+                    {"value": 5e10, "measurand": "Energy.Active.Import.Register"}]}],
+            }  # fmt: skip
+            info = {"transactionId": victim.transaction_id, "stoppedReason": "Local"}
+            ended = forged | {
+                "eventType": "Ended",
+                "seqNo": 100,
+                "triggerReason": "EVDeparted",
+                "transactionInfo": info,
+            }
+            cred = h.credentials[5]
+            async with open_as(h, cred.charge_point_id, basic(cred.charge_point_id, cred.password), "ocpp2.1") as ws:
+                answers = []
+                for k, payload in enumerate((forged, ended)):
+                    await ws.send(json.dumps([2, f"x{k}", "TransactionEvent", payload]))
+                    answers.append(json.loads(await asyncio.wait_for(ws.recv(), 5)))
+            after = (victim.transaction_id, victim.import_wh, h.gateway.ports[2].session is victim)
+            steps = [await h.step(t, PRESENT, ENERGY, LEFT, [3.0] * N, last_power=np.full(N, 2.0)) for t in (1, 2)]
+            return h, victim, answers, after, steps
+
+    h, victim, answers, after, steps = asyncio.run(scenario())
+    assert [(a[0], a[2]) for a in answers] == [(4, "SecurityError"), (4, "SecurityError")]
+    assert h.gateway.counts.rejected[("CP0005", "foreign_transaction")] == 2
+    assert after[0] == victim.transaction_id and after[1] < 1e9 and after[2]  # nothing of the forgery stuck
+    assert h.gateway.ports[5].session is None  # the attacker opened nothing either
+    for _, report, profiles in steps:
+        assert report.accepted == report.sent and profiles[2] == pytest.approx(3.0)
+    assert not any(reason == "register_decreased" for (_, reason) in h.gateway.counts.rejected)
+    assert h.gateway.ports[2].session is victim and victim.import_wh > 0

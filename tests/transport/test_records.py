@@ -66,7 +66,7 @@ def test_migrations_upgrade_an_empty_database_and_match_the_tables(url):
     engine = connect(url)
     assert current_revision(engine) is None
     migrate(engine)
-    assert current_revision(engine) == head_revision() == "0003"
+    assert current_revision(engine) == head_revision() == "0004"
     with engine.connect() as connection:
         differences = compare_metadata(MigrationContext.configure(connection), metadata)
     assert differences == []  # the migrations build exactly the tables services.records.schema declares
@@ -85,9 +85,16 @@ def test_migrations_upgrade_from_the_previous_revision_keeping_its_rows_and_down
     migrate(engine, "-1")
     assert current_revision(engine) == "0001" and "decisions" not in inspect(engine).get_table_names()
     assert [s["transaction_id"] for s in Records(engine).sessions()] == ["kept"]
-    migrate(engine)  # 0001 -> 0003: the idToken column widened (SQLite: its table rebuilt), the row kept
-    assert current_revision(engine) == "0003"
+    migrate(engine)  # 0001 -> 0004: the idToken column widened, the keys per charge point (SQLite: tables rebuilt)
+    assert current_revision(engine) == "0004"
     assert [s["transaction_id"] for s in Records(engine).sessions()] == ["kept"]
+    with engine.begin() as connection:  # the same id at another charge point is a transaction of its own now
+        connection.execute(metadata.tables["transactions"].insert(), [transaction("kept", cp="cp-9")])
+    assert [s["charge_point_id"] for s in Records(engine).sessions()] == ["cp-0", "cp-9"]
+    with engine.begin() as connection:
+        connection.execute(metadata.tables["transactions"].delete().where(text("charge_point_id = 'cp-9'")))
+    migrate(engine, "-1")
+    assert current_revision(engine) == "0003" and [s["transaction_id"] for s in Records(engine).sessions()] == ["kept"]
     migrate(engine, "-1")
     assert current_revision(engine) == "0002" and [s["transaction_id"] for s in Records(engine).sessions()] == ["kept"]
     migrate(engine)
@@ -327,4 +334,28 @@ def test_a_database_without_its_tables_yet_keeps_the_facts_queued_until_it_is_mi
     migrate(connect(url))
     assert writer.wait_written(20)
     assert [s["transaction_id"] for s in Records(connect(url)).sessions()] == ["waiting"]
+    writer.close()
+
+
+def test_a_transaction_is_its_charge_points_and_the_same_id_elsewhere_is_another_session(url):
+    """OCPP 2.x transaction ids are unique per station only: two stations' "1" are two rows, each with its own
+    events and meter values; asking for "1" without saying whose is `AmbiguousTransaction`."""
+    from services.records.queries import AmbiguousTransaction
+
+    facts = [("transactions", transaction("1", cp=cp, charged=k + 1.0)) for k, cp in enumerate(("cp-a", "cp-b"))]
+    event = {"transaction_id": "1", "seq_no": 1, "event_type": "Started", "trigger_reason": "CablePluggedIn",
+             "timestamp": T0, "offline": False}  # fmt: skip
+    facts += [("transaction_events", event | {"charge_point_id": cp}) for cp in ("cp-a", "cp-b")]
+    facts += [("meter_values", {"transaction_id": "1", "charge_point_id": cp, "measured_at": T0, "power_kw": kw})
+              for cp, kw in (("cp-a", 7.0), ("cp-b", 11.0))]  # fmt: skip
+    writer, records = written(url, facts)
+    assert sorted((s["charge_point_id"], s["energy_charged_kwh"]) for s in records.sessions()) == [
+        ("cp-a", 1.0), ("cp-b", 2.0)
+    ]  # fmt: skip
+    with pytest.raises(AmbiguousTransaction):
+        records.session("1")
+    assert records.session("1", charge_point="cp-b")["meter_values"][0]["power_kw"] == 11.0
+    assert records.session("1", charge_point="cp-c") is None
+    with records.engine.connect() as connection:
+        assert connection.execute(text("select count(*) from transaction_events")).scalar() == 2
     writer.close()

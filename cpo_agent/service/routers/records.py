@@ -11,6 +11,8 @@ from typing import Any
 
 from fastapi import APIRouter, HTTPException, Query, Response
 
+from services.records.queries import AmbiguousTransaction
+
 from ..deps import RecordsDep, SinceDep, UntilDep, query
 from ..models import DecisionList, SessionDetail, SessionList
 
@@ -59,9 +61,22 @@ def sessions_csv(records: RecordsDep, since: SinceDep, until: UntilDep) -> Respo
     return Response(cdr_rows(ended), media_type="text/csv", headers=headers)
 
 
-@router.get("/sessions/{transaction_id}", responses={404: {"description": "No such session, or records off."}})
-def session(transaction_id: str, records: RecordsDep) -> SessionDetail:
-    found = query(lambda: records.session(transaction_id))
+@router.get(
+    "/sessions/{transaction_id}",
+    responses={
+        404: {"description": "No such session, or records off."},
+        409: {"description": "Several charge points have a transaction of this id: name one with ?charge_point=."},
+    },
+)
+def session(
+    transaction_id: str,
+    records: RecordsDep,
+    charge_point: str | None = Query(default=None, description="Whose transaction (ids are unique per station)."),
+) -> SessionDetail:
+    try:
+        found = query(lambda: records.session(transaction_id, charge_point=charge_point))
+    except AmbiguousTransaction as error:
+        raise HTTPException(status_code=409, detail=str(error)) from None
     if found is None:
         raise HTTPException(status_code=404, detail=f"no session with transaction id {transaction_id!r}")
     return SessionDetail.model_validate(found)
