@@ -37,9 +37,10 @@ class TokenBucket:
 
 @dataclass
 class LoginThrottle:
-    """An increasing delay before answering a login of a charge point id or from a source address that failed
-    recently: ``base_s`` after the first failure, doubling per failure up to ``max_s``; forgotten after
-    ``forget_s`` without a failure. A successful login clears its id (not its source)."""
+    """An increasing delay before refusing a login that failed recently for the same key (a charge point id, or
+    a source address for ids the CSMS does not know, `cpo_agent.csms.server`): ``base_s`` after the first
+    failure, doubling per failure up to ``max_s``; forgotten after ``forget_s`` without a failure. A successful
+    login clears its id; it is never delayed."""
 
     base_s: float = 0.25
     max_s: float = 8.0

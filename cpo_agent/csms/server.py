@@ -32,6 +32,9 @@ REFUSAL_STATUS = {"wrong_path": HTTPStatus.NOT_FOUND}
 CLOSE_TIMEOUT_S = 2.0
 """How long the CSMS waits for a station's closing handshake at shutdown [s] (websockets' default is 10)."""
 """Only a path outside /ocpp/ gets 404; every refusal of a charge point's login is the same 401."""
+MAX_PENDING_LOGINS = 64
+"""Refused logins waiting out their throttle delay at once; beyond, a wrong login gets 429 at once (so that a
+flood of wrong passwords holds no more sockets and tasks than this)."""
 TLS12_CIPHERS = "ECDHE+AESGCM:ECDHE+CHACHA20"
 """TLS 1.2 suites offered: forward secrecy and AEAD only (no CBC); TLS 1.3's suites are all AEAD."""
 
@@ -79,32 +82,44 @@ async def start_server(
     tls: ssl.SSLContext | None,
     max_frame_bytes: int = 65536,
     throttle: LoginThrottle | None = None,
+    max_pending_logins: int = MAX_PENDING_LOGINS,
 ) -> Server:
     """Listen for charge points; every connection is authenticated before the websocket opens."""
 
     throttle = LoginThrottle() if throttle is None else throttle
+    pending = [0]  # refusals waiting out their delay now
 
     async def process_request(connection: ServerConnection, request: Request) -> Response | None:
-        source = f"ip:{connection.remote_address[0] if connection.remote_address else '?'}"
-        claimed = f"id:{request.path.removeprefix('/ocpp/').strip('/')}"
-        delay = throttle.delay_s(claimed, source)
-        if delay > 0:  # a recent failure for this id or from this address: answer later, right or wrong
-            gateway.counts.refused["login_delayed"] += 1
-            await asyncio.sleep(delay)
+        """Credentials first: the real station's correct password is never delayed, whatever others tried in
+        its name or from its address. A wrong answer waits the throttle's delay, keyed by the charge point id it
+        claimed (by the source address only for an id the CSMS does not know), and at most
+        ``max_pending_logins`` wait at once: beyond, a wrong login is refused at once (429, counted)."""
         found, reason = gateway.authenticate(request.path, request.headers.get("Authorization"))
-        if found is None:
-            gateway.counts.refused[reason] += 1
-            throttle.failed(claimed, source)
-            log.warning("refused %s from %s: %s", request.path[:80], connection.remote_address, reason)
-            status = REFUSAL_STATUS.get(reason, HTTPStatus.UNAUTHORIZED)
-            response = connection.respond(
-                status, "unauthorized\n" if status == HTTPStatus.UNAUTHORIZED else "not found\n"
-            )
-            if status == HTTPStatus.UNAUTHORIZED:
-                response.headers["WWW-Authenticate"] = 'Basic realm="csms", charset="UTF-8"'
-            return response
-        throttle.succeeded(claimed)
-        return None
+        claimed = f"id:{request.path.removeprefix('/ocpp/').strip('/')}"
+        if found is not None:
+            throttle.succeeded(claimed)
+            return None
+        gateway.counts.refused[reason] += 1
+        source = f"ip:{connection.remote_address[0] if connection.remote_address else '?'}"
+        key = source if reason in ("unknown_charge_point", "wrong_path") else claimed
+        delay = throttle.delay_s(key)
+        throttle.failed(key)
+        log.warning("refused %s from %s: %s", request.path[:80], connection.remote_address, reason)
+        if delay > 0 and pending[0] >= max_pending_logins:
+            gateway.counts.refused["login_overload"] += 1
+            return connection.respond(HTTPStatus.TOO_MANY_REQUESTS, "too many failed logins, try later\n")
+        if delay > 0:  # a recent failure for this id (or, unknown ids, from this address): answer later
+            gateway.counts.refused["login_delayed"] += 1
+            pending[0] += 1
+            try:
+                await asyncio.sleep(delay)
+            finally:
+                pending[0] -= 1
+        status = REFUSAL_STATUS.get(reason, HTTPStatus.UNAUTHORIZED)
+        response = connection.respond(status, "unauthorized\n" if status == HTTPStatus.UNAUTHORIZED else "not found\n")
+        if status == HTTPStatus.UNAUTHORIZED:
+            response.headers["WWW-Authenticate"] = 'Basic realm="csms", charset="UTF-8"'
+        return response
 
     def select_subprotocol(connection: ServerConnection, offered: Sequence[Subprotocol]) -> Subprotocol | None:
         for name in SUBPROTOCOLS:

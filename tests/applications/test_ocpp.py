@@ -240,7 +240,8 @@ def test_wrong_passwords_unknown_ids_and_missing_credentials_are_refused(issued,
     h, statuses, answer = asyncio.run(scenario())
     assert statuses == [401, 401, 401, 401]  # an unknown id is not told apart from a wrong password
     refused = dict(h.gateway.counts.refused)
-    assert refused.pop("login_delayed") == 4  # every login after the first failure from this address waited
+    # Keyed by the id claimed: CP0005's second and third failures waited; the unknown id's first did not.
+    assert refused.pop("login_delayed") == 2
     assert refused == {"wrong_password": 1, "unknown_charge_point": 1, "no_credentials": 1, "wrong_username": 1}
     assert answer[0] == 3 and answer[2]["currentTime"] == "2020-08-03T05:00:00.000Z"  # the simulated clock
 
@@ -673,3 +674,45 @@ def test_a_charge_point_cannot_take_over_another_stations_transaction(issued, tm
         assert report.accepted == report.sent and profiles[2] == pytest.approx(3.0)
     assert not any(reason == "register_decreased" for (_, reason) in h.gateway.counts.rejected)
     assert h.gateway.ports[2].session is victim and victim.import_wh > 0
+
+
+def test_a_flood_of_wrong_passwords_locks_out_neither_the_real_station_nor_the_others(issued, tmp_path):
+    """The throttle cannot be turned on others: a wrong-password loop in CP0005's name and a scan of unknown ids
+    from the same address delay only those refusals (at most ``max_pending_logins`` wait at once: the rest get
+    429), while CP0005 itself, with its password, and every other station connect at once."""
+    import time as clock
+
+    async def scenario():
+        async with Harness(issued, tmp_path) as h:
+            h.server.close()
+            await h.server.wait_closed()
+            h.server = await start_server(h.gateway, host="127.0.0.1", port=h.port, tls=h.tls, max_pending_logins=2)
+            cred = h.credentials[5]
+
+            async def attempt(path_id, headers):
+                try:
+                    async with open_as(h, path_id, headers):
+                        return 101
+                except InvalidStatus as refused:
+                    return refused.response.status_code
+
+            wrong = basic(cred.charge_point_id, "guess")
+            for _ in range(3):  # the id's delay grows: 0, 0.25, 0.5 s
+                await attempt(cred.charge_point_id, wrong)
+            flood = [asyncio.create_task(attempt(cred.charge_point_id, wrong)) for _ in range(6)]
+            flood += [asyncio.create_task(attempt(f"CP9{k:03d}", basic(f"CP9{k:03d}", "x"))) for k in range(4)]
+            await asyncio.sleep(0.05)
+            started = clock.monotonic()
+            real = await attempt(cred.charge_point_id, basic(cred.charge_point_id, cred.password))
+            others = [
+                await attempt(c.charge_point_id, basic(c.charge_point_id, c.password))
+                for c in (h.credentials[0], h.credentials[1])
+            ]
+            waited = clock.monotonic() - started
+            return h, real, others, waited, await asyncio.gather(*flood)
+
+    h, real, others, waited, flood = asyncio.run(scenario())
+    assert real == 101 and others == [101, 101] and waited < 1.0  # nobody with the right password waits
+    assert set(flood) <= {401, 429} and 429 in flood  # the cap: at most 2 refusals wait at once
+    refused = h.gateway.counts.refused
+    assert refused["login_overload"] == flood.count(429) and refused["wrong_password"] == 9
