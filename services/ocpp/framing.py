@@ -101,6 +101,21 @@ def _finite_float(text: str) -> float:
     return value
 
 
+def _encodable(value: Any) -> bool:
+    """Whether every string in a parsed frame (keys too) can be written as UTF-8."""
+    if isinstance(value, str):
+        try:
+            value.encode("utf-8")
+        except UnicodeEncodeError:
+            return False
+        return True
+    if isinstance(value, list):
+        return all(_encodable(item) for item in value)
+    if isinstance(value, dict):
+        return all(_encodable(key) and _encodable(item) for key, item in value.items())
+    return True
+
+
 def _readable_id(frame: Any) -> str:
     readable = isinstance(frame, list) and len(frame) > 1 and isinstance(frame[1], str)
     return frame[1] if readable and 0 < len(frame[1]) <= MAX_MESSAGE_ID_CHARS else UNREADABLE_ID
@@ -120,6 +135,9 @@ def parse_frame(raw: str | bytes, *, dialect: Dialect) -> Frame:
         unique_id = head[1] if head else UNREADABLE_ID
         raise Refusal("FormatViolation", f"not valid JSON: {exc}", reason=reason, unique_id=unique_id) from None
     unique_id = _readable_id(frame)
+    if not _encodable(frame):  # a lone surrogate ("\\ud800") parses, and no database or log can take it
+        raise Refusal("FormatViolation", "text that is not valid Unicode (a lone surrogate)",
+                      reason="unencodable_text", unique_id=unique_id)  # fmt: skip
     if not isinstance(frame, list) or len(frame) < 2:
         raise Refusal(
             "RpcFrameworkError",
@@ -187,4 +205,9 @@ def check_schema(frame: Frame, *, dialect: Dialect) -> None:
 
 
 def _short(error: SchemaError) -> str:
-    return error.message[:200]
+    """What the schema wanted, never the value the station sent (it may be an idToken: personal data, and the
+    description is logged): the keyword and its constraint, e.g. ``maxLength 36``, ``type string``."""
+    constraint = error.validator_value
+    if isinstance(constraint, dict | list) and len(str(constraint)) > 80:
+        constraint = f"({type(constraint).__name__} of {len(constraint)})"
+    return f"violates {error.validator} {constraint}"[:200]

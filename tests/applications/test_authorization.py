@@ -148,3 +148,24 @@ def test_the_simulators_clock_names_its_scenarios_evs():
     scenario = replace(scenario, ev=replace(scenario.ev, capacity_kwh=40.0, desired_energy_kwh=36.0))
     day = SiteDay(ChargingEnv(source.feeder, n_chargers=4), scenario, site="s", first_step=0, epoch="e")
     assert day.clock().ev.capacity_kwh == 40.0 == day.telemetry().capacity_kwh
+
+
+def test_no_idtoken_reaches_a_log_line_and_an_unencodable_one_is_refused_at_the_boundary(caplog):
+    """Refused tokens are logged as a pseudonym, a schema refusal names the constraint and not the value, and a
+    lone surrogate (which JSON can carry and no database or log can take) is a FormatViolation."""
+    gw = gateway()
+    handler, socket = connect(gw, 0)
+    secret, long_secret = "EV-WHO-SECRET", "S" * 300
+    with caplog.at_level("WARNING", logger="csms"):
+        send(gw, handler, socket, [2, "a", "Authorize", {"idToken": {"idToken": secret, "type": "ISO14443"}}])
+        too_long = send(gw, handler, socket, [2, "b", "Authorize", {"idToken": {"idToken": long_secret,
+                                                                                "type": "ISO14443"}}])  # fmt: skip
+        raw = '[2, "c", "TransactionEvent", ' + json.dumps(started(transaction="u", token="X")).replace(
+            '"X"', '"\\ud800"'
+        ) + "]"  # fmt: skip
+        unencodable = send(gw, handler, socket, raw)
+    logged = "\n".join(record.getMessage() for record in caplog.records)
+    assert secret not in logged and long_secret[:40] not in logged and "idToken #" in logged
+    assert too_long[0][2] == "TypeConstraintViolation" and long_secret[:40] not in too_long[0][3]
+    assert unencodable[0][:3] == [4, "c", "FormatViolation"]
+    assert gw.counts.rejected[("CP0000", "unencodable_text")] == 1 and gw.ports[0].session is None
