@@ -15,7 +15,7 @@ from typing import Annotated, Any, Literal
 
 import typer
 
-from services.certs import ROUTER, ROUTER_LINK
+from services.certs import PER_SITE, ROUTER, ROUTER_LINK, site_identity
 from services.keys import Keys, alive_at_every_site
 from services.sites import feeder_id_of
 
@@ -46,8 +46,9 @@ class Grant:
     key_expr: str
 
 
-def grants(keys: Keys) -> list[Grant]:
-    """Every permission of the stack for one feeder and site; nothing else is allowed."""
+def grants(keys: Keys, *, per_site: bool = False) -> list[Grant]:
+    """Every permission of the stack for one feeder and site; nothing else is allowed. ``per_site``: the site's
+    simulator is ``simulator@<site>`` (a stack of many sites), so that it can speak for its own site only."""
     table: dict[str, list[tuple[Action, str]]] = {
         "dso_feed": [
             ("publish", keys.topology),
@@ -94,7 +95,8 @@ def grants(keys: Keys) -> list[Grant]:
             ("liveliness_query", keys.alive("csms")),
         ],
     }
-    return [Grant(identity, action, key) for identity, rows in table.items() for action, key in rows]
+    own = {service: site_identity(service, keys.site) for service in PER_SITE} if per_site else {}
+    return [Grant(own.get(identity, identity), action, key) for identity, rows in table.items() for action, key in rows]
 
 
 MESH_KEY_SPACE = ("dso/**", "sim/**", "cpo/**", "alive/**")
@@ -114,7 +116,7 @@ def access_control(*sites: Keys, mesh: bool = False) -> dict[str, Any]:
     per grant, subjects by certificate common name (an identity may act on every site's keys it serves). With
     ``mesh``, a peered router's link may relay every message on the stack's key space: each router checks its own
     clients, so what a peer relays was allowed at the edge where it entered."""
-    every = [grant for keys in sites for grant in grants(keys)]
+    every = [grant for keys in sites for grant in grants(keys, per_site=len(sites) > 1)]
     if len(sites) > 1:  # an agent of many sites watches each kind of token with one query for all of them
         every += [Grant("cpo_agent", "liveliness_query", alive_at_every_site(service)) for service in FLEET_WATCHED]
     every = list(dict.fromkeys(every))  # two sites on one feeder instance share its dso/ grants

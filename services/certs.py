@@ -24,6 +24,7 @@ from __future__ import annotations
 import datetime as dt
 import ipaddress
 import os
+import re
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Annotated
@@ -36,7 +37,10 @@ from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
 from services.ownership import CONTAINER_USER, give_to, parse_owner
 
-__all__ = ["CSMS_SERVER", "IDENTITIES", "ROUTER", "ROUTER_LINK", "CertificateSet", "default_ca_dir", "issue"]
+__all__ = [
+    "CSMS_SERVER", "IDENTITIES", "PER_SITE", "ROUTER", "ROUTER_LINK", "CertificateSet", "default_ca_dir", "issue",
+    "site_identity",
+]  # fmt: skip
 
 ROUTER = "router"
 ROUTER_LINK = "router_link"
@@ -48,6 +52,23 @@ the OCPP gateway (CSMS)."""
 CSMS_SERVER = "csms_wss"
 """The CSMS's server certificate for charge points (``wss://``), under the OCPP CA."""
 ALL_IDENTITIES = (*IDENTITIES, CSMS_SERVER)
+PER_SITE = ("simulator",)
+"""Services that run once per site in a stack of many sites: each site's process has an identity of its own,
+``simulator@<site>`` (`site_identity`), which the access control keeps to that site's keys."""
+SITE_IDENTITY = re.compile(r"^(?P<service>[a-z_]+)@(?P<site>[A-Za-z0-9_-]{1,48})$")
+
+
+def site_identity(service: str, site: str) -> str:
+    """The identity of one site's process of a per-site service (``simulator@site2``)."""
+    return f"{service}@{site}"
+
+
+def known_identity(identity: str) -> bool:
+    """One of `ALL_IDENTITIES`, or a per-site service's identity of a site (``simulator@site2``)."""
+    match = SITE_IDENTITY.match(identity)
+    return identity in ALL_IDENTITIES or (match is not None and match["service"] in PER_SITE)
+
+
 VALID_DAYS = 365
 LOOPBACK_NAMES: list[x509.GeneralName] = [x509.DNSName("localhost"), x509.IPAddress(ipaddress.ip_address("127.0.0.1"))]
 
@@ -146,7 +167,8 @@ def purpose(
 ) -> tuple[list[x509.ObjectIdentifier], list[x509.GeneralName]]:
     """The extended key usage and the names of an identity's certificate (see the module doc); the router's
     also ``router_names``, the names and addresses other hosts reach it by (a mesh across hosts)."""
-    own: list[x509.GeneralName] = [x509.DNSName(identity.replace("_", "-"))]  # rustls requires a SAN
+    # rustls requires a SAN: the identity as a host name (simulator@site2 -> simulator-site2)
+    own: list[x509.GeneralName] = [x509.DNSName(identity.replace("_", "-").replace("@", "-"))]
     if identity == ROUTER:  # router2: the compose stack's second router of the mesh
         extra = [general_name(name) for name in router_names]
         return [ExtendedKeyUsageOID.SERVER_AUTH], [*own, x509.DNSName("router2"), *LOOPBACK_NAMES, *extra]
@@ -167,9 +189,9 @@ def issue(
     returns the set. The CA keys go to ``ca_dir`` (default `default_ca_dir`), never into ``folder``."""
     if days < 1:
         raise ValueError(f"days must be >= 1, got {days}")
-    unknown = sorted(set(identities) - set(ALL_IDENTITIES))
+    unknown = sorted(identity for identity in set(identities) if not known_identity(identity))
     if unknown:
-        raise ValueError(f"unknown identities {unknown}; choose from {', '.join(ALL_IDENTITIES)}")
+        raise ValueError(f"unknown identities {unknown}; choose from {', '.join(ALL_IDENTITIES)} or simulator@<site>")
     folder.mkdir(parents=True, exist_ok=True)
     keys = Path(ca_dir) if ca_dir is not None else default_ca_dir(folder)
     certs = CertificateSet(folder)

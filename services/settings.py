@@ -61,11 +61,16 @@ class LinkSettings(BaseSettings):
             raise FileNotFoundError(
                 f"no certificates: set {prefix}CERTS to a folder of python -m services.certs, or {prefix}INSECURE=true"
             )
-        return TlsFiles.of(self.certs, self.identity)
+        return TlsFiles.of(self.certs, self.tls_identity)
+
+    @property
+    def tls_identity(self) -> str:
+        """The common name this process connects as (a per-site process's own, `services.certs.PER_SITE`)."""
+        return self.identity
 
     def open_session(self) -> ZenohSession:
         """A client session to the router as this identity (enter it with ``with``; it waits for the router)."""
-        how = "plain TCP" if self.insecure else f"mutual TLS as {self.identity!r}"
+        how = "plain TCP" if self.insecure else f"mutual TLS as {self.tls_identity!r}"
         logging.getLogger("services").info("connecting to the router at %s (%s)", self.router, how)
         return ZenohSession(self.router, tls=self.tls())
 

@@ -381,6 +381,7 @@ class StackConfig:
             "summary_dir": out, "state_file": out / "simulator_state.json",
             "charge_points": self.site_charge_points(site) / "site.json",
             "sites": [],  # one site's process (a feed of one feeder instance, e.g. on a host of its own)
+            "site_identity": True,  # a stack of many sites: each site's simulator connects as simulator@<site>
         }  # fmt: skip
         names = settings_class.model_fields
         values = {name: value for name, value in values.items() if name in names}

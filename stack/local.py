@@ -115,7 +115,10 @@ class LocalStack:
         if config.certs is None and not config.insecure:
             fresh = config.out / "certs"
             shutil.rmtree(fresh, ignore_errors=True)  # a fresh CA and set per run: nothing of an older run is trusted
-            config = self.config = replace(config, certs=certs.issue(fresh).folder)
+            names = [*certs.ALL_IDENTITIES]
+            if config.many_sites:  # each site's simulator its own identity (the ACL keeps it to its site)
+                names += [certs.site_identity("simulator", spec.site) for spec in config.site_specs]
+            config = self.config = replace(config, certs=certs.issue(fresh, names).folder)
         if config.chargers_via is not ChargersVia.OCPP:
             return
         ca_file = None if config.insecure or config.certs is None else certs.CertificateSet(config.certs).ocpp_ca

@@ -8,6 +8,7 @@ from typing import ClassVar
 from pydantic import Field
 from pydantic_settings import SettingsConfigDict
 
+from services.certs import site_identity
 from services.keys import ChargersVia
 from services.settings import ReplaySettings
 
@@ -15,6 +16,14 @@ from services.settings import ReplaySettings
 class SimSettings(ReplaySettings):
     model_config = SettingsConfigDict(env_prefix="SIM_", extra="ignore", frozen=True)
     identity: ClassVar[str] = "simulator"
+
+    site_identity: bool = False
+    """Connect as ``simulator@<site>`` (a stack of many sites: each site's simulator its own certificate, which
+    the router's access control keeps to that site's keys) instead of ``simulator``."""
+
+    @property
+    def tls_identity(self) -> str:
+        return site_identity("simulator", self.site) if self.site_identity else self.identity
 
     metrics_host: str = "127.0.0.1"
     """Where /metrics listens (loopback unless configured)."""

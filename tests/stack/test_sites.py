@@ -38,6 +38,7 @@ def test_one_agent_steers_every_site_of_the_stack(tmp_path):
             time.sleep(0.2)
         sites = stack.get_json("/sites")
         statuses = {s["site"]: stack.get_json(f"/sites/{s['site']}/status") for s in sites}
+        seen = forge_as_site1(stack)
         text = urllib.request.urlopen(stack.url("/metrics"), timeout=5).read().decode()
         with HeadlessChromium() as browser:  # the fleet overview and the site picker, in a real browser
             browser.navigate(stack.url("/?site=site2"), settle_s=3.0)
@@ -65,6 +66,37 @@ def test_one_agent_steers_every_site_of_the_stack(tmp_path):
         if s.name == "v2g_decisions_total" and s.labels["mode"] == "normal"
     }
     assert counted == {"site1": STEPS, "site2": STEPS, "site3": STEPS}
+    # One identity per site: site1's simulator reaches its own site's keys, never site2's (the forgery of the
+    # trust issue: forged site2 fleet telemetry was accepted while all simulators shared one identity).
+    assert seen == {"site1": True, "site2": False}
+
+
+def forge_as_site1(stack):
+    """Publish as ``simulator@site1`` on site1's and on site2's fleet key; which one a subscriber receives."""
+    from services.keys import Keys
+    from services.sites import feeder_id_of
+    from services.zenoh_session import TlsFiles, ZenohSession
+
+    certs, endpoint = stack.config.certs, stack.config.router_endpoint
+    keys = {spec.site: Keys(feeder_id_of(spec.feeder), spec.site) for spec in stack.config.site_specs}
+    seen = {}
+    with (
+        ZenohSession(endpoint, tls=TlsFiles.of(certs, "cpo_agent")) as probe,
+        ZenohSession(endpoint, tls=TlsFiles.of(certs, "simulator@site1")) as forger,
+    ):
+        for site in ("site1", "site2"):
+            probe.subscribe(keys[site].fleet, capacity=64)
+        time.sleep(0.5)
+        for site in ("site1", "site2"):
+            forged = f"forged by site1 for {site}".encode()
+            for _ in range(3):
+                forger.publish(keys[site].fleet, forged)
+            time.sleep(1.0)
+            payloads = []
+            while (sample := probe.next(timeout_s=0.2)) is not None:
+                payloads.append(sample.payload)
+            seen[site] = forged in payloads
+    return seen
 
 
 def test_one_csms_serves_every_sites_charge_points(tmp_path):
