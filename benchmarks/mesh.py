@@ -14,10 +14,8 @@
 from __future__ import annotations
 
 import argparse
-import json
 import tempfile
 import time
-import urllib.request
 from pathlib import Path
 from typing import Any
 
@@ -82,11 +80,6 @@ def hops(work: Path, rounds: int) -> dict[str, Any]:
     return {"rounds": rounds, "payload_bytes": len(PAYLOAD), **stats, "two_over_one_hop_p50": round(ratio, 2)}
 
 
-def json_at(url: str) -> Any:
-    with urllib.request.urlopen(url, timeout=5) as response:
-        return json.loads(response.read())
-
-
 def fail_over(work: Path, what: str, trial: int) -> dict[str, Any]:
     """One day of two sites killed mid-day: ``what`` is "router" or "agent"."""
     config = StackConfig(
@@ -105,8 +98,8 @@ def fail_over(work: Path, what: str, trial: int) -> dict[str, Any]:
             took = None
         else:
             stack.kill("cpo_agent")
-            standby = f"http://127.0.0.1:{config.http_port + 1}/sites"
-            while not all(s["role"] == "active" for s in json_at(standby)):
+            standby = config.http_port + 1
+            while not all(s["role"] == "active" for s in stack.get_json("/sites", port=standby, timeout_s=5)):
                 time.sleep(0.02)
             took = round(time.monotonic() - killed, 2)
         summary = stack.wait_simulator(timeout_s=180)

@@ -129,12 +129,15 @@ services:
       CPO_AGENT_FEED_TIMEOUT_S: "30"
       CPO_AGENT_CHARGERS_VIA: ocpp
       CPO_AGENT_DATABASE_URL: postgresql+psycopg://cpo@postgres:5432/records
+      CPO_AGENT_API_TOKENS: /run/api/tokens.json  # hashed bearer tokens (python -m cpo_agent.service.auth)
+      CPO_AGENT_HTTP_ALLOWED_HOSTS: 127.0.0.1,localhost,cpo_agent  # cpo_agent: Prometheus scrapes by that name
       PGPASSFILE: /run/records/pgpass  # libpq's: the password, never in the URL or the environment
     volumes:
       - ./certs/ca.pem:/certs/ca.pem:ro
       - ./certs/cpo_agent.pem:/certs/cpo_agent.pem:ro
       - ./certs/cpo_agent.key:/certs/cpo_agent.key:ro
       - ./records/pgpass:/run/records/pgpass:ro
+      - ./api/tokens.json:/run/api/tokens.json:ro
     ports:
       - "127.0.0.1:8000:8000"
     healthcheck:

@@ -115,6 +115,17 @@ class HeadlessChromium:
             time.sleep(0.1)
         self.wait(settle_s)
 
+    def log_in(self, base_url: str, token: str) -> None:
+        """Log in to the agent's dashboard as a person does: its login form, the token typed in, submitted (the
+        server keeps it in an HttpOnly cookie for the pages after)."""
+        self.navigate(base_url.rstrip("/") + "/", settle_s=0.2)
+        self.evaluate(f"document.getElementById('token').value = {json.dumps(token)}; document.forms[0].submit(); 1")
+        deadline = time.monotonic() + 30
+        while self.evaluate("document.getElementById('token') !== null || document.readyState !== 'complete'"):
+            if time.monotonic() > deadline:
+                raise BrowserError(f"the login at {base_url} did not lead to the dashboard within 30 s")
+            time.sleep(0.1)
+
     def wait(self, seconds: float) -> None:
         """Let the page run for ``seconds``, recording its requests."""
         deadline = time.monotonic() + seconds

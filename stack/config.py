@@ -277,6 +277,12 @@ class StackConfig:
         return self.out / "charge_points"
 
     @property
+    def api_tokens(self) -> Path:
+        """Where the run's API tokens are: ``tokens.json`` (hashed, what the agent reads) and one
+        ``<role>.token`` per role (owner-only), written when the stack is prepared."""
+        return self.out / "api_tokens"
+
+    @property
     def records_url(self) -> str | None:
         """The database every service that writes records uses (None: records off)."""
         if not self.records:
@@ -349,6 +355,7 @@ class StackConfig:
             "charge_points": self.charge_points / "site.json",
             "database_url": self.records_url,
             "state_file": self.out / "simulator_state.json",
+            "api_tokens": self.api_tokens / "tokens.json",
             "scenario_index": self.replay_index,
         }
         if self.chargers_via is ChargersVia.OCPP and settings_class is CsmsSettings:

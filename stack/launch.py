@@ -335,6 +335,10 @@ def run(config: StackConfig, own: LaunchOptions, stop: threading.Event) -> str |
             typer.echo(f"WARNING: {INSECURE_WARNING}", err=True)
         link = "plain TCP (insecure)" if config.insecure else f"mutual TLS, certificates in {stack.config.certs}"
         print(f"stack up ({link}); dashboard {stack.url('/')}, status API {stack.url('/status')}, logs in {config.out}")
+        print(
+            f"API tokens (one per role: operator, dso, viewer; send Authorization: Bearer <token>) in "
+            f"{config.api_tokens}/<role>.token"
+        )
         if config.chargers_via is ChargersVia.OCPP:
             csms = f"{stack.config.csms_url}/<charge point id>"
             print(f"CSMS (OCPP 1.6/2.0.1/2.1) at {csms}, /metrics on :{own.csms_metrics_port}")

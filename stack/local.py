@@ -95,6 +95,8 @@ class LocalStack:
         self._logs: dict[str, IO[bytes]] = {}
         self._sessions: list[ZenohSession] = []
         self.prepared = False
+        self.api_tokens: dict[str, str] = {}
+        """The run's API token of each role (`cpo_agent.service.auth`), once prepared."""
 
     def prepare(self) -> None:
         """The run's folder, once, before the first service starts (`__enter__`, or `start`): stale results
@@ -109,6 +111,7 @@ class LocalStack:
             for path in config.out.glob(stale):
                 path.unlink()
         shutil.rmtree(config.out / "sites", ignore_errors=True)
+        self.api_tokens = issue_api_tokens(config.api_tokens)
         if config.many_sites:
             for spec in config.site_specs:
                 config.site_out(spec.site).mkdir(parents=True)
@@ -248,8 +251,11 @@ class LocalStack:
     def url(self, path: str) -> str:
         return f"http://127.0.0.1:{self.config.http_port}{path}"
 
-    def get_json(self, path: str, *, timeout_s: float = 2.0) -> Any:
-        with urllib.request.urlopen(self.url(path), timeout=timeout_s) as response:
+    def get_json(self, path: str, *, timeout_s: float = 2.0, role: str = "operator", port: int | None = None) -> Any:
+        """GET the agent's API as ``role`` (its token of this run); ``port``: another agent's (the standby's)."""
+        url = self.url(path) if port is None else f"http://127.0.0.1:{port}{path}"
+        request = urllib.request.Request(url, headers={"Authorization": f"Bearer {self.api_tokens[role]}"})
+        with urllib.request.urlopen(request, timeout=timeout_s) as response:
             return json.loads(response.read())
 
     def wait_healthy(self, *, timeout_s: float) -> None:
@@ -342,6 +348,23 @@ class LocalStack:
         return summary
 
 
+def issue_api_tokens(folder: Path) -> dict[str, str]:
+    """A fresh token per role for this run: ``folder/tokens.json`` (hashed) and ``folder/<role>.token``
+    (owner-only: what a script sends as ``Authorization: Bearer``)."""
+    from cpo_agent.service import auth
+
+    shutil.rmtree(folder, ignore_errors=True)
+    folder.mkdir(parents=True)
+    os.chmod(folder, 0o700)
+    tokens: dict[str, str] = {}
+    for role in auth.ROLES:
+        tokens[role] = auth.issue(folder / "tokens.json", role, name=f"{role} (launcher)")
+        descriptor = os.open(folder / f"{role}.token", os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+        with os.fdopen(descriptor, "w") as handle:
+            handle.write(tokens[role] + "\n")
+    return tokens
+
+
 __all__ = [
     "DEMO_SCENARIO_INDEX",
     "RESULT_FILES",
@@ -354,6 +377,7 @@ __all__ = [
     "StackError",
     "Supervision",
     "field_docs",
+    "issue_api_tokens",
     "service_of",
     "settings_environment",
 ]

@@ -37,6 +37,7 @@ def main(
         )  # fmt: skip
         with LocalStack(config) as stack, HeadlessChromium() as browser:
             stack.start_all()
+            browser.log_in(stack.url("/"), stack.api_tokens["viewer"])
             browser.navigate(stack.url("/"), settle_s=1.0)
             deadline = time.monotonic() + 300
             while int(browser.evaluate("document.getElementById('step').textContent") or -1) < step:

@@ -27,6 +27,13 @@ class AgentSettings(SiteSettings):
     rolling forecast on dso/<feeder>/forecast (a step without one plans on persistence)."""
     http_host: str = "127.0.0.1"
     http_port: int = 8000
+    api_tokens: Path | None = None
+    """The API's token file (`cpo_agent.service.auth`: hashed bearer tokens with roles; the launcher writes
+    <out>/api_tokens/tokens.json). Required: without it the agent refuses to start, unless insecure (every route
+    open, said at start)."""
+    http_allowed_hosts: str = "127.0.0.1,localhost,[::1]"
+    """Host names the API answers by, comma-separated (others get 400: no DNS rebinding from an operator's
+    browser); add the name the API is reached by where it listens beyond loopback."""
     feed_timeout_s: float = Field(default=0.5, gt=0)
     """How long a step waits for its DSO feed data once the fleet telemetry is in."""
     max_feed_age_steps: int = Field(default=4, ge=0)

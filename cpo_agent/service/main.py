@@ -27,6 +27,7 @@ from simulator.physics import feeders
 from simulator.physics.layout import ObservationLayout
 from simulator.physics.runtime import set_threads
 
+from .auth import Access, TokenFile
 from .config import AgentSettings
 from .controller import Controller, Limits
 from .journal import Journal
@@ -154,6 +155,19 @@ def verify_topology(
     log.warning("no topology from the DSO feed after %.0f s; running unverified", settings.topology_timeout_s)
 
 
+def api_access(settings: AgentSettings) -> Access:
+    """The API's guard: its token file; none only in insecure mode (every route open, and the log says so)."""
+    if settings.api_tokens is not None:
+        return Access(TokenFile(settings.api_tokens))
+    if settings.insecure:
+        log.warning("INSECURE MODE: the API has no login (CPO_AGENT_API_TOKENS unset): every route is open")
+        return Access.open()
+    raise FileNotFoundError(
+        "no API token file: set CPO_AGENT_API_TOKENS (python -m cpo_agent.service.auth --file FILE issue --role "
+        "operator writes one; the launcher writes <out>/api_tokens/tokens.json)"
+    )
+
+
 def run(settings: AgentSettings, stop: threading.Event) -> None:
     require_free_port(settings.http_host, settings.http_port, setting="CPO_AGENT_HTTP_PORT (launcher: --http-port)")
     set_threads(1)
@@ -173,7 +187,14 @@ def serve(settings: AgentSettings, stop: threading.Event, writer: RecordWriter |
             resume(controller, records)
     server = uvicorn.Server(
         uvicorn.Config(
-            build_app(fleet, info, records=records, writer=writer),
+            build_app(
+                fleet,
+                info,
+                access=api_access(settings),
+                records=records,
+                writer=writer,
+                allowed_hosts=[h.strip() for h in settings.http_allowed_hosts.split(",") if h.strip()],
+            ),
             host=settings.http_host,
             port=settings.http_port,
             log_level="warning",

@@ -8,6 +8,7 @@ import pytest
 from fastapi.testclient import TestClient
 
 from cpo_agent.algorithms.policies import ChargeAsFastAsPossible
+from cpo_agent.service.auth import Access
 from cpo_agent.service.controller import Controller, Limits
 from cpo_agent.service.routes import build_app
 from dso_feed.feed import feed_message
@@ -37,7 +38,7 @@ def agent():
     day = SiteDay(
         ChargingEnv(source.feeder, n_chargers=CHARGERS), source.day(0), site="site1", first_step=0, epoch=EPOCH
     )
-    return controller, source, day, TestClient(build_app(controller, POLICY_INFO))
+    return controller, source, day, TestClient(build_app(controller, POLICY_INFO, access=Access.open()))
 
 
 def test_health(agent):
@@ -250,7 +251,9 @@ def records_client(agent, tmp_path, *, writer_url=None):
                     "vm_min_pu_predicted": 0.97, "vm_max_pu_predicted": 1.0}  # fmt: skip
         writer.submit("decisions", decision)
         assert writer.wait_written(10)
-    return writer, TestClient(build_app(controller, POLICY_INFO, records=Records(engine), writer=writer))
+    return writer, TestClient(
+        build_app(controller, POLICY_INFO, access=Access.open(), records=Records(engine), writer=writer)
+    )
 
 
 def test_sessions_decisions_and_the_charge_detail_records_over_rest(agent, tmp_path):

@@ -8,6 +8,7 @@ import pytest
 from fastapi.testclient import TestClient
 from prometheus_client.parser import text_string_to_metric_families
 
+from cpo_agent.service.auth import Access
 from cpo_agent.service.config import AgentSettings
 from cpo_agent.service.main import build_fleet
 from cpo_agent.service.routes import build_app
@@ -96,7 +97,7 @@ def test_sites_that_share_a_policy_share_its_forward_pass(decided):
 
 def test_the_status_api_and_the_metrics_are_per_site(decided):
     fleet, *_ = decided
-    client = TestClient(build_app(fleet, {"name": "pi_td3", "checkpoint": "shipped"}))
+    client = TestClient(build_app(fleet, {"name": "pi_td3", "checkpoint": "shipped"}, access=Access.open()))
     listed = client.get("/sites").json()
     assert [(s["site"], s["chargers"], s["step"]) for s in listed] == [
         ("site1", 150, STEPS - 1), ("site2", 150, STEPS - 1), ("site3", 500, STEPS - 1)

@@ -84,7 +84,8 @@ def decided(config):
 
 def test_a_partitioned_site_falls_back_the_other_goes_on_and_both_are_steered_after_it_heals(tmp_path, hosts):
     ns, veth = hosts
-    folder = certs.issue(tmp_path / "certs", router_names=list(ADDRESS.values())).folder
+    names = [*certs.ALL_IDENTITIES, *(certs.site_identity("simulator", site) for site in ("site1", "site2"))]
+    folder = certs.issue(tmp_path / "certs", names, router_names=list(ADDRESS.values())).folder
     config = StackConfig(
         out=tmp_path / "stack", sites="34bus:2", steps=STEPS, chargers_via="zenoh", routers=2, step_seconds=0.3,
         certs=folder, extra={"simulator": {"wait_for_peers_s": 60}},

@@ -41,6 +41,7 @@ def test_one_agent_steers_every_site_of_the_stack(tmp_path):
         seen = forge_as_site1(stack)
         text = urllib.request.urlopen(stack.url("/metrics"), timeout=5).read().decode()
         with HeadlessChromium() as browser:  # the fleet overview and the site picker, in a real browser
+            browser.log_in(stack.url("/"), stack.api_tokens["operator"])
             browser.navigate(stack.url("/?site=site2"), settle_s=3.0)
             rows = browser.evaluate("[...document.querySelectorAll('#fleet tbody tr')].map(r => r.cells[0].innerText)")
             picked = browser.evaluate("document.getElementById('site-picker').value")
@@ -151,10 +152,11 @@ def test_a_standby_agent_takes_the_sites_over_when_the_deciding_one_dies(tmp_pat
             time.sleep(0.2)
         while stack.get_json("/status")["step"] < 12 and time.monotonic() < deadline:
             time.sleep(0.1)
-        before = {s["site"]: s["role"] for s in json_at(f"{standby_url}/sites")}
+        standby = config.http_port + 1
+        before = {s["site"]: s["role"] for s in stack.get_json("/sites", port=standby, timeout_s=5)}
         stack.kill("cpo_agent")
         summary = stack.wait_simulator(timeout_s=120)
-        after = {s: json_at(f"{standby_url}/sites/{s}/status") for s in ("site1", "site2")}
+        after = {s: stack.get_json(f"/sites/{s}/status", port=standby, timeout_s=5) for s in ("site1", "site2")}
     assert before == {"site1": "standby", "site2": "standby"}
     decisions = Records(connect(config.records_url)).decisions()
     for site, day in summary["sites"].items():

@@ -676,6 +676,7 @@ def test_the_dashboard_shows_live_data_in_a_real_browser_and_asks_no_other_host(
     config = stack_config(tmp_path, path, step_seconds=0.25, chargers_via="ocpp", csms_port=free_port())
     with LocalStack(config) as stack, HeadlessChromium() as browser:
         stack.start_all()
+        browser.log_in(stack.url("/"), stack.api_tokens["operator"])
         browser.navigate(stack.url("/"), settle_s=2.0)
         deadline = time.monotonic() + 60  # a loaded machine may take a while to decide the first step
         while (first := int(browser.evaluate("document.getElementById('step').textContent"))) < 0:
@@ -771,7 +772,7 @@ def test_a_rerun_into_the_same_folder_starts_from_clean_result_files(tmp_path, r
         "simulator.log", "summary.json", "vm_pu.npy", "voltage_day.png",
     ]  # fmt: skip
     stack.prepare()  # what entering it (or starting a service) does first
-    assert sorted(p.name for p in out.iterdir()) == ["certs", "certs-ca"]  # the CA keys beside, not inside
+    assert sorted(p.name for p in out.iterdir()) == ["api_tokens", "certs", "certs-ca"]  # the CA keys beside
     assert stack.config.certs == out / "certs"
 
 

@@ -8,12 +8,14 @@ import time
 from collections.abc import AsyncIterator
 from pathlib import Path
 from typing import Any
+from urllib.parse import parse_qs
 
 import plotly
 from fastapi import APIRouter, Request
-from fastapi.responses import FileResponse, HTMLResponse, StreamingResponse
+from fastapi.responses import FileResponse, HTMLResponse, RedirectResponse, Response, StreamingResponse
 from fastapi.templating import Jinja2Templates
 
+from ..auth import COOKIE, VIEWER
 from ..controller import Controller
 from ..deps import ApiDep, SiteDep
 
@@ -41,9 +43,33 @@ def snapshot(controller: Controller) -> dict[str, Any]:
 
 @router.get("/", response_class=HTMLResponse)
 def dashboard(request: Request, controller: SiteDep, context: ApiDep) -> HTMLResponse:
+    """The dashboard for a logged-in browser (its cookie), else the login form."""
+    if request.app.state.access.grant_of(request) is None:
+        return TEMPLATES.TemplateResponse(request, "login.html", {"failed": False}, status_code=401)
     page = {"site": controller.keys.site, "feeder": controller.feeder.name, "policy": context.policy.name,
             "sites": list(context.fleet.controllers)}  # fmt: skip
     return TEMPLATES.TemplateResponse(request, "dashboard.html", page)
+
+
+@router.post("/login", response_model=None)
+async def login(request: Request) -> Response:
+    """A token from the login form: valid, it goes into an HttpOnly, SameSite=Strict cookie and the browser to
+    the dashboard; invalid, the form again (401)."""
+    form = (await request.body()).decode("utf-8", "replace")
+    token = parse_qs(form).get("token", [""])[0].strip()
+    access = request.app.state.access
+    if access.tokens is not None and access.tokens.grant(token) is None:
+        return TEMPLATES.TemplateResponse(request, "login.html", {"failed": True}, status_code=401)
+    answer = RedirectResponse("/", status_code=303)
+    answer.set_cookie(COOKIE, token, httponly=True, samesite="strict", secure=request.url.scheme == "https")
+    return answer
+
+
+@router.post("/logout", response_model=None)
+def logout() -> Response:
+    answer = RedirectResponse("/", status_code=303)
+    answer.delete_cookie(COOKIE)
+    return answer
 
 
 @router.get("/static/plotly.min.js")
@@ -51,7 +77,7 @@ def chart_library() -> FileResponse:
     return FileResponse(PLOTLY_JS, media_type="text/javascript")
 
 
-@router.get("/events")
+@router.get("/events", dependencies=[VIEWER])
 async def events(request: Request, controller: SiteDep) -> StreamingResponse:
     async def stream() -> AsyncIterator[str]:
         last = None

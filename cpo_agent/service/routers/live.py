@@ -6,6 +6,7 @@ from fastapi import APIRouter, HTTPException
 
 from services.schemas import Setpoints
 
+from ..auth import DSO, OPERATOR
 from ..controller import Controller
 from ..deps import SiteDep
 from ..models import ChargerState, FeedLatest, VoltagesLatest
@@ -13,7 +14,9 @@ from ..models import ChargerState, FeedLatest, VoltagesLatest
 router = APIRouter()
 
 
-@router.get("/setpoints/latest", responses={404: {"description": "No setpoints decided yet, or not here."}})
+@router.get(
+    "/setpoints/latest", dependencies=[DSO], responses={404: {"description": "No setpoints decided yet, or not here."}}
+)
 def latest_setpoints(controller: SiteDep) -> Setpoints:
     latest = controller.live().latest
     if latest is None:
@@ -42,12 +45,20 @@ def charger_states(controller: Controller) -> list[ChargerState]:
     ]
 
 
-@router.get("/chargers", responses={404: {"description": "No fleet telemetry yet."}})
+@router.get(
+    "/chargers",
+    dependencies=[OPERATOR],
+    responses={404: {"description": "No fleet telemetry yet."}},
+)
 def chargers(controller: SiteDep) -> list[ChargerState]:
     return charger_states(controller)
 
 
-@router.get("/chargers/{charger_id}", responses={404: {"description": "Unknown charger, or no telemetry yet."}})
+@router.get(
+    "/chargers/{charger_id}",
+    dependencies=[OPERATOR],
+    responses={404: {"description": "Unknown charger, or no telemetry yet."}},
+)
 def charger(charger_id: int, controller: SiteDep) -> ChargerState:
     for state in charger_states(controller):
         if state.id == charger_id:
@@ -57,7 +68,11 @@ def charger(charger_id: int, controller: SiteDep) -> ChargerState:
     )
 
 
-@router.get("/voltages/latest", responses={404: {"description": "No voltages measured yet."}})
+@router.get(
+    "/voltages/latest",
+    dependencies=[DSO],
+    responses={404: {"description": "No voltages measured yet."}},
+)
 def latest_voltages(controller: SiteDep) -> VoltagesLatest:
     voltages = controller.live().voltages
     if voltages is None:
@@ -69,7 +84,11 @@ def latest_voltages(controller: SiteDep) -> VoltagesLatest:
     )  # fmt: skip
 
 
-@router.get("/feed/latest", responses={404: {"description": "No DSO feed yet."}})
+@router.get(
+    "/feed/latest",
+    dependencies=[DSO],
+    responses={404: {"description": "No DSO feed yet."}},
+)
 def latest_feed(controller: SiteDep) -> FeedLatest:
     feed = controller.live().feed
     if feed is None:

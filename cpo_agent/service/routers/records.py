@@ -13,6 +13,7 @@ from fastapi import APIRouter, HTTPException, Query, Response
 
 from services.records.queries import AmbiguousTransaction
 
+from ..auth import DSO, OPERATOR
 from ..deps import RecordsDep, SinceDep, UntilDep, query
 from ..models import DecisionList, SessionDetail, SessionList
 
@@ -42,7 +43,7 @@ def cdr_rows(sessions: Iterable[dict[str, Any]]) -> str:
     return out.getvalue()
 
 
-@router.get("/sessions", responses=AWAY)
+@router.get("/sessions", responses=AWAY, dependencies=[OPERATOR])
 def sessions(
     records: RecordsDep,
     since: SinceDep,
@@ -53,7 +54,12 @@ def sessions(
     return SessionList.model_validate({"sessions": found})
 
 
-@router.get("/sessions.csv", response_class=Response, responses={200: {"content": {"text/csv": {}}}, **AWAY})
+@router.get(
+    "/sessions.csv",
+    response_class=Response,
+    responses={200: {"content": {"text/csv": {}}}, **AWAY},
+    dependencies=[OPERATOR],
+)
 def sessions_csv(records: RecordsDep, since: SinceDep, until: UntilDep) -> Response:
     """Every ended session in the window, in one query."""
     ended = query(lambda: records.sessions(since=since, until=until, ended_only=True, details=True))
@@ -63,6 +69,7 @@ def sessions_csv(records: RecordsDep, since: SinceDep, until: UntilDep) -> Respo
 
 @router.get(
     "/sessions/{transaction_id}",
+    dependencies=[OPERATOR],
     responses={
         404: {"description": "No such session, or records off."},
         409: {"description": "Several charge points have a transaction of this id: name one with ?charge_point=."},
@@ -82,7 +89,7 @@ def session(
     return SessionDetail.model_validate(found)
 
 
-@router.get("/decisions", responses=AWAY)
+@router.get("/decisions", responses=AWAY, dependencies=[DSO])
 def decisions(records: RecordsDep, since: SinceDep, until: UntilDep) -> DecisionList:
     found = query(lambda: records.decisions(since=since, until=until))
     return DecisionList.model_validate({"decisions": found})

@@ -10,6 +10,7 @@ from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 
 from services.records import RecordWriter
 
+from ..auth import VIEWER
 from ..controller import Controller
 from ..deps import NOT_HERE, ApiDep, SiteDep, pick
 from ..models import Health, RecordsState, SiteSummary, Status
@@ -46,17 +47,17 @@ def status_of(controller: Controller, context: ApiDep) -> Status:
                   **controller.status(time.monotonic()).model_dump())  # fmt: skip
 
 
-@router.get("/status", responses=NOT_HERE)
+@router.get("/status", responses=NOT_HERE, dependencies=[VIEWER])
 def status(controller: SiteDep, context: ApiDep) -> Status:
     return status_of(controller, context)
 
 
-@router.get("/sites/{site}/status", responses=NOT_HERE)
+@router.get("/sites/{site}/status", responses=NOT_HERE, dependencies=[VIEWER])
 def site_status(site: str, context: ApiDep) -> Status:
     return status_of(pick(context.fleet, site), context)
 
 
-@router.get("/sites")
+@router.get("/sites", dependencies=[VIEWER])
 def all_sites(context: ApiDep) -> list[SiteSummary]:
     """Every site this agent decides, as the fleet overview lists them."""
     return [site_summary(controller) for controller in context.fleet.controllers.values()]
