@@ -149,12 +149,15 @@ class Records:
         }
 
     def decisions(
-        self, *, since: datetime | None = None, until: datetime | None = None, epoch: str | None = None
-    ) -> list[dict[str, Any]]:
-        """Decisions in [since, until) of simulated time (of one replay), oldest first."""
+        self, *, since: datetime | None = None, until: datetime | None = None, epoch: str | None = None,
+        site: str | None = None,
+    ) -> list[dict[str, Any]]:  # fmt: skip
+        """Decisions in [since, until) of simulated time (of one replay, of one site), oldest first."""
         since, until = self._at(since), self._at(until)
         d = TABLES["decisions"]
         conditions: list[ColumnElement[bool]] = [true()] if epoch is None else [d.c.epoch == epoch]
+        if site is not None:
+            conditions.append(d.c.site == site)
         if since is not None:
             conditions.append(d.c.time >= since)
         if until is not None:

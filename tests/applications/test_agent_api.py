@@ -280,6 +280,8 @@ def test_sessions_decisions_and_the_charge_detail_records_over_rest(agent, tmp_p
     decisions = client.get("/decisions").json()["decisions"]
     assert decisions[0]["mode"] == "normal" and decisions[0]["vm_min_pu_predicted"] == 0.97
     assert client.get("/decisions", params={"since": "2020-08-03T06:00:00Z"}).json() == {"decisions": []}
+    assert len(client.get("/decisions", params={"site": "site1"}).json()["decisions"]) == 1
+    assert client.get("/decisions", params={"site": "site2"}).json() == {"decisions": []}
     assert client.get("/health").json() == {"status": "ok", "reasons": []}
     assert client.get("/status").json()["records"]["healthy"] is True
     assert 'v2g_records_written_total{table="transactions"} 2.0' in client.get("/metrics").text

@@ -185,3 +185,25 @@ def test_the_tests_mirror_the_layers():
     folders = {p.name for p in tests.iterdir() if p.is_dir() and (p / "__init__.py").exists()}
     assert {folder for line in layers() for folder in line} == set(TESTS_OF_LAYER)
     assert folders == set(TESTS_OF_LAYER.values())
+
+
+MAX_FILE_LINES = 450
+MAX_FUNCTION_LINES = 80
+"""The house's rooms (the OCPP house issue): a module a newcomer reads in one sitting, a function on a page."""
+
+
+def test_no_module_of_the_product_is_over_450_lines_and_no_function_over_80():
+    import ast
+
+    too_long = []
+    for package in ("cpo_agent", "simulator", "services", "dso_feed", "stack", "benchmarks"):
+        for path in sorted((ROOT / package).rglob("*.py")):
+            text = path.read_text()
+            if len(text.splitlines()) > MAX_FILE_LINES:
+                too_long.append(f"{path.relative_to(ROOT)}: {len(text.splitlines())} lines")
+            for node in ast.walk(ast.parse(text)):
+                if isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef):
+                    lines = (node.end_lineno or node.lineno) - node.lineno + 1
+                    if lines > MAX_FUNCTION_LINES:
+                        too_long.append(f"{path.relative_to(ROOT)}:{node.lineno} {node.name}: {lines} lines")
+    assert too_long == []

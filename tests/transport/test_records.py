@@ -359,3 +359,14 @@ def test_a_transaction_is_its_charge_points_and_the_same_id_elsewhere_is_another
     with records.engine.connect() as connection:
         assert connection.execute(text("select count(*) from transaction_events")).scalar() == 2
     writer.close()
+
+
+def test_a_new_sqlite_records_file_is_owner_only(tmp_path):
+    """It holds idTokens: 0600 from its creation, its WAL too."""
+    import stat as modes
+
+    path = tmp_path / "records.sqlite"
+    writer, _ = written(sqlite_file_url(path), [("transactions", transaction("t"))])
+    assert modes.S_IMODE(path.stat().st_mode) == 0o600
+    assert all(modes.S_IMODE(p.stat().st_mode) == 0o600 for p in tmp_path.glob("records.sqlite-*"))
+    writer.close()

@@ -90,6 +90,11 @@ def session(
 
 
 @router.get("/decisions", responses=AWAY, dependencies=[DSO])
-def decisions(records: RecordsDep, since: SinceDep, until: UntilDep) -> DecisionList:
-    found = query(lambda: records.decisions(since=since, until=until))
+def decisions(
+    records: RecordsDep,
+    since: SinceDep,
+    until: UntilDep,
+    site: str | None = Query(default=None, description="Only this site's decisions (default: every site's)."),
+) -> DecisionList:
+    found = query(lambda: records.decisions(since=since, until=until, site=site))
     return DecisionList.model_validate({"decisions": found})
