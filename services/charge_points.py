@@ -27,7 +27,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 
 from services.id_tokens import TokenEntry, token_for, write_tokens
-from services.ownership import CONTAINER_USER, give_to, parse_owner
+from services.ownership import CONTAINER_USER, give_to, parse_owner, write_private
 
 __all__ = [
     "ChargePointCredentials",
@@ -81,8 +81,7 @@ def verify_password(entry: RegistryEntry, password: str) -> bool:
 
 
 def _write_private(path: Path, payload: object) -> None:
-    path.write_text(json.dumps(payload, indent=2) + "\n")
-    os.chmod(path, 0o600)
+    write_private(path, json.dumps(payload, indent=2) + "\n")
 
 
 def issue(

@@ -18,12 +18,13 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
-import os
 from collections.abc import Sequence
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Literal
+
+from services.ownership import write_private
 
 __all__ = ["IdTokenList", "Status", "TokenEntry", "main", "token_for", "write_tokens"]
 
@@ -50,14 +51,9 @@ def token_for(charger_id: int) -> str:
 
 
 def write_tokens(path: Path, tokens: dict[str, TokenEntry]) -> None:
-    """Write the list, owner-readable only. In place, not by renaming a new file over it: a container that
-    bind-mounts this one file keeps seeing it (a reader that catches it half-written keeps its last list)."""
+    """Write the list, owner-readable only, in place (`services.ownership.write_private`)."""
     payload = {token: {"type": e.type, "status": e.status, "changed": e.changed} for token, e in sorted(tokens.items())}
-    text = json.dumps({"id_tokens": payload}, indent=1) + "\n"
-    descriptor = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
-    with os.fdopen(descriptor, "w") as handle:
-        handle.write(text)
-    os.chmod(path, 0o600)
+    write_private(path, json.dumps({"id_tokens": payload}, indent=1) + "\n")
 
 
 def read_tokens(path: Path) -> dict[str, TokenEntry]:

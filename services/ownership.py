@@ -8,7 +8,7 @@ import os
 from collections.abc import Iterable
 from pathlib import Path
 
-__all__ = ["CONTAINER_GID", "CONTAINER_UID", "CONTAINER_USER", "give_to", "parse_owner"]
+__all__ = ["CONTAINER_GID", "CONTAINER_UID", "CONTAINER_USER", "give_to", "parse_owner", "write_private"]
 
 CONTAINER_UID = 10001
 """The uid of the ``stack`` user in `deploy/Dockerfile` (fixed, so that files can be issued for it on the host)."""
@@ -36,3 +36,13 @@ def give_to(paths: Iterable[Path], owner: tuple[int, int]) -> None:
             raise PermissionError(
                 f"cannot hand {path} to uid {owner[0]}: run the command as root (sudo) or as that user"
             ) from None
+
+
+def write_private(path: Path, text: str) -> None:
+    """Write a secret file owner-only (0600 from its creation). In place, not by renaming a new file over it: a
+    container that bind-mounts this one file keeps seeing it (a reader that catches it half-written keeps what it
+    read last)."""
+    descriptor = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(descriptor, "w") as handle:
+        handle.write(text)
+    os.chmod(path, 0o600)  # a file that existed keeps its mode otherwise

@@ -24,6 +24,7 @@ from typing import IO, Any
 
 from services import certs, charge_points, lifecycle
 from services.keys import ChargersVia
+from services.ownership import write_private
 from services.records import connect, ensure_schema
 from services.zenoh_session import TlsFiles, ZenohSession
 
@@ -359,9 +360,7 @@ def issue_api_tokens(folder: Path) -> dict[str, str]:
     tokens: dict[str, str] = {}
     for role in auth.ROLES:
         tokens[role] = auth.issue(folder / "tokens.json", role, name=f"{role} (launcher)")
-        descriptor = os.open(folder / f"{role}.token", os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
-        with os.fdopen(descriptor, "w") as handle:
-            handle.write(tokens[role] + "\n")
+        write_private(folder / f"{role}.token", tokens[role] + "\n")
     return tokens
 
 

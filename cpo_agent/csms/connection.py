@@ -9,7 +9,6 @@ from __future__ import annotations
 import asyncio
 import base64
 import logging
-from typing import Any
 
 from ocpp.messages import MessageType
 from websockets.asyncio.server import ServerConnection
@@ -18,6 +17,7 @@ from websockets.exceptions import ConnectionClosed
 from services.charge_points import verify_password
 from services.ocpp.dialects import CALL_RESULT_ERROR, DIALECTS, SEND
 from services.ocpp.framing import Frame, Refusal, check_schema, error_frame, parse_frame
+from services.ocpp.plausibility import transaction_of
 
 from .blocks import Blocks
 from .handlers import HANDLERS, CsmsChargePoint
@@ -159,10 +159,11 @@ class Connections:
             )
         check_schema(frame, dialect=dialect)
         now = self.state.clock.now() if self.state.clock.knows_time else None
-        owner = self.gateway.transactions.owner_of(_transaction_of(frame.payload))
+        transaction = transaction_of(frame.payload)
+        owner = self.gateway.transactions.owner_of(transaction)
         if owner is not None and owner != handler.port.cp_id:
             raise Refusal(
-                "SecurityError", f"transaction {_transaction_of(frame.payload)} is not one of this charge point's",
+                "SecurityError", f"transaction {transaction} is not one of this charge point's",
                 reason="foreign_transaction", unique_id=frame.unique_id,
             )  # fmt: skip
         return self.state.plausibility.check(frame.action, frame.payload, now=now, unique_id=frame.unique_id,
@@ -179,18 +180,12 @@ class Connections:
     def accepted(self, port: Port, frame: Frame, register: float | None) -> None:
         """A handled frame's energy register, remembered for the transaction (forgotten once it ended)."""
         plausibility, cp_id = self.state.plausibility, port.cp_id
-        transaction = (frame.payload.get("transactionInfo") or {}).get("transactionId")
+        transaction = transaction_of(frame.payload)
         if frame.action == "TransactionEvent" and transaction is not None:
             ended = frame.payload.get("eventType") == "Ended"
-            plausibility.accept_register(str(transaction), register, ended=ended, charge_point=cp_id)
+            plausibility.accept_register(transaction, register, ended=ended, charge_point=cp_id)
         elif frame.action == "MeterValues" and port.session is not None:
             plausibility.accept_register(port.session.transaction_id, register, charge_point=cp_id)
-
-
-def _transaction_of(payload: dict[str, Any]) -> str | None:
-    """The transaction a request names (2.x ``transactionInfo.transactionId``; 1.6 ``transactionId``)."""
-    named = (payload.get("transactionInfo") or {}).get("transactionId", payload.get("transactionId"))
-    return None if named is None else str(named)
 
 
 __all__ = ["PATH_PREFIX", "RATE_LIMIT_BURST", "RATE_LIMIT_FRAMES_PER_S", "Connections"]

@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import secrets
 import sys
 from collections.abc import Callable
@@ -32,7 +31,7 @@ from typing import Annotated, Any, Literal
 import typer
 from fastapi import Depends, HTTPException, Request
 
-from services.ownership import give_to, parse_owner
+from services.ownership import give_to, parse_owner, write_private
 
 Role = Literal["operator", "dso", "viewer"]
 ROLES: tuple[Role, ...] = ("operator", "dso", "viewer")
@@ -101,13 +100,10 @@ def read_entries(path: Path) -> dict[str, dict[str, Any]]:
 
 
 def write_entries(path: Path, entries: dict[str, dict[str, Any]]) -> None:
-    """Write the file owner-only, atomically (a reader sees the old file or the new one)."""
+    """Write the file owner-only and in place (`services.ownership.write_private`: compose bind-mounts this one
+    file, so a revocation must land in the same inode; a half-written read keeps the last good one)."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    partial = path.with_suffix(path.suffix + ".partial")
-    descriptor = os.open(partial, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
-    with os.fdopen(descriptor, "w") as handle:
-        handle.write(json.dumps({"tokens": entries}, indent=2) + "\n")
-    os.replace(partial, path)
+    write_private(path, json.dumps({"tokens": entries}, indent=2) + "\n")
 
 
 def issue(path: Path, role: Role, *, name: str | None = None, days: float | None = None) -> str:

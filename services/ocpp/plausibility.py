@@ -21,7 +21,7 @@ from services.clock import parse_ocpp_timestamp
 from .framing import Refusal
 from .meter import IMPORT_REGISTER, REGISTERS, Sample, readings, samples
 
-__all__ = ["FUTURE_WINDOW", "PAST_WINDOW", "RATING_MARGIN", "Plausibility"]
+__all__ = ["FUTURE_WINDOW", "PAST_WINDOW", "RATING_MARGIN", "Plausibility", "transaction_of"]
 
 MAX_SEQ_NO = 2**31 - 1
 """Largest TransactionEvent seqNo taken (a station counts from 0, one per event; beyond, it cannot be recorded)."""
@@ -78,11 +78,11 @@ class Plausibility:
         seq_no = payload.get("seqNo") if action == "TransactionEvent" else None
         if seq_no is not None and not 0 <= seq_no <= MAX_SEQ_NO:  # the schema only says "integer"
             raise refuse("implausible_seq_no", f"seqNo {seq_no} is not within 0..{MAX_SEQ_NO}")
-        transaction = (payload.get("transactionInfo") or {}).get("transactionId", payload.get("transactionId"))
+        transaction = transaction_of(payload)
         if action == "StopTransaction":  # 1.6: the final register reading
             register = max(register or 0.0, float(payload.get("meterStop", 0)))
         if register is not None and transaction is not None:
-            last = self.registers_wh.get((charge_point, str(transaction)))
+            last = self.registers_wh.get((charge_point, transaction))
             if last is not None and register < last - REGISTER_RESOLUTION_WH:
                 raise refuse(
                     "register_decreased",
@@ -161,6 +161,12 @@ class Plausibility:
                         "implausible_ev_parameter",
                         f"{group}.{name} {value:g} W exceeds the EVSE's rating of {self.rating_kw:g} kW + 10 %",
                     )
+
+
+def transaction_of(payload: dict[str, Any]) -> str | None:
+    """The transaction a request names (2.x ``transactionInfo.transactionId``; 1.6 ``transactionId``)."""
+    named = (payload.get("transactionInfo") or {}).get("transactionId", payload.get("transactionId"))
+    return None if named is None else str(named)
 
 
 def _timestamp(text: Any, name: str, refuse: Refuse) -> datetime:
