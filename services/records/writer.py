@@ -223,6 +223,10 @@ class RecordWriter:
                     self._write_each(batch)
             except (DBAPIError, OSError) as error:  # `_database_away`: the batch stays queued
                 self.counts.write_errors += 1
+                # A fresh connection for the retry: an SQLite connection keeps the schema it parsed until a
+                # transaction reads the file, and an INSERT is prepared before that; one that saw a table while a
+                # migration was changing its key would refuse every retry after the migration is done.
+                self.engine.dispose()
                 first = self.error is None
                 self.error = f"{type(error).__name__}: {str(error).splitlines()[0][:200]}"
                 (log.error if first else log.debug)(

@@ -337,6 +337,24 @@ def test_a_database_without_its_tables_yet_keeps_the_facts_queued_until_it_is_mi
     writer.close()
 
 
+def test_a_writer_that_saw_the_previous_schema_writes_once_the_migration_is_done(url):
+    """A service writing while another migrates: its connection parsed revision 0003's transactions (keyed by id
+    alone), so its upsert on (transaction id, charge point) is refused; once the migration is done the next retry
+    lands (a fresh connection: SQLite keeps a parsed schema until a transaction reads the file)."""
+    engine = connect(url)
+    migrate(engine, "0003")
+    writer = RecordWriter(engine, service="test", flush_interval_s=0.05, retry_s=0.1)
+    writer.submit("transactions", transaction("waiting"))
+    deadline = time.monotonic() + 20
+    while writer.reachable:
+        assert time.monotonic() < deadline, "the old schema's refusal was not reported"
+        time.sleep(0.05)
+    migrate(connect(url))
+    assert writer.wait_written(20)
+    assert [s["transaction_id"] for s in Records(connect(url)).sessions()] == ["waiting"]
+    writer.close()
+
+
 def test_a_transaction_is_its_charge_points_and_the_same_id_elsewhere_is_another_session(url):
     """OCPP 2.x transaction ids are unique per station only: two stations' "1" are two rows, each with its own
     events and meter values; asking for "1" without saying whose is `AmbiguousTransaction`."""
