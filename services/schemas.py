@@ -262,6 +262,9 @@ class Setpoints(StepMessage):
     """Time the decision took [ms]."""
     published_ns: int = Field(default=0, ge=0)
     """time.time_ns() when the agent published them (for end-to-end latency; 0: not stated)."""
+    decider: int = Field(default=0, ge=0)
+    """The deciding agent's lease epoch for the site (`services.records.leases`; 0: no lease, records off): the
+    CSMS and the simulator refuse setpoints below the highest they have seen (stale_decider)."""
 
     @model_validator(mode="after")
     def _consistent(self) -> Setpoints:

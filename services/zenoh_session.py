@@ -192,6 +192,7 @@ class ZenohSession:
         self._session: Any = None
         self._publishers: dict[str, Any] = {}
         self._keep: list[Any] = []
+        self._tokens: dict[str, list[Any]] = {}
 
     def __enter__(self) -> ZenohSession:
         conf = config(mode=self.mode, endpoint=self.endpoint, retry_forever=self.retry_forever, tls=self.tls)
@@ -213,6 +214,7 @@ class ZenohSession:
             except Exception:  # a handle may already be gone when the router is down
                 log.debug("undeclare failed", exc_info=True)
         self._keep.clear()
+        self._tokens.clear()
         self._publishers.clear()
         self._session.close()
         self._session = None
@@ -276,8 +278,16 @@ class ZenohSession:
         return None
 
     def announce(self, key: str) -> None:
-        """Declare a liveliness token: others see this service alive until it closes or is killed."""
-        self._keep.append(self._session.liveliness().declare_token(key))
+        """Declare a liveliness token: others see this service alive until it closes, is killed or `withdraw`s it."""
+        token = self._session.liveliness().declare_token(key)
+        self._keep.append(token)
+        self._tokens.setdefault(key, []).append(token)
+
+    def withdraw(self, key: str) -> None:
+        """Undeclare this session's liveliness tokens on ``key`` (an agent that stands by after deciding)."""
+        for token in self._tokens.pop(key, []):
+            self._keep.remove(token)
+            token.undeclare()
 
     def alive(self, key: str, *, timeout_s: float = 1.0) -> bool:
         """Whether a liveliness token matching ``key`` exists."""

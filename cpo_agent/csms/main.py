@@ -22,6 +22,7 @@ from typing import Any
 from services import codec
 from services.certs import CSMS_SERVER
 from services.charge_points import load_registry
+from services.fencing import DeciderFence
 from services.id_tokens import IdTokenList
 from services.keys import CONTROL_MESSAGE_BYTES, Keys, payload_limit_bytes
 from services.lifecycle import require_free_port, run_service, serve_metrics
@@ -148,6 +149,8 @@ class Bridge:
         self.rejected: Counter[str] = Counter()
         self.steer_seconds: deque[float] = deque(maxlen=100_000)
         self.late_setpoints = 0
+        self.fence = DeciderFence()
+        """One decider per site: setpoints of an agent whose lease was taken over are refused (stale_decider)."""
         self.steps: deque[dict[str, Any]] = deque(maxlen=10_000)
         """Per steered step: profiles sent and accepted, steering time, setpoints published -> all answered."""
         """Setpoints of a step the site had already left (it does not wait when no EV is connected)."""
@@ -191,6 +194,10 @@ class Bridge:
         clock = self.gateway.last_clock
         if setpoints.site != self.gateway.site:
             raise codec.MessageError("wrong_site", f"setpoints for site {setpoints.site!r}")
+        if not self.fence.admits(setpoints.decider):
+            raise codec.MessageError(
+                "stale_decider", f"setpoints of lease epoch {setpoints.decider}; epoch {self.fence.highest} decides"
+            )
         if clock is not None and setpoints.epoch == clock.epoch and setpoints.step < clock.step:
             # The site moved on without waiting (no EV was connected at that step): nothing left to steer.
             self.late_setpoints += 1

@@ -54,5 +54,12 @@ class AgentSettings(SiteSettings):
     """Start as the standby of every site: take the inputs in, decide nothing, and take a site over once the
     liveliness token of the agent deciding it (alive/<site>/cpo_agent) is gone. An agent that starts while another
     holds a site's token is that site's standby too, so a restarted agent does not take its sites back."""
+    lease_ttl_s: float = Field(default=3.0, gt=0)
+    """With records on, each site's decider holds a lease in the records database (`services.records.leases`),
+    renewed 3 times per ttl: a standby takes the site over once the lease went this long unrenewed (a frozen
+    decider), or at once when the decider's liveliness token goes (a killed one)."""
+    instance: str = ""
+    """This agent's name as a lease holder (empty: <hostname>:<http_port>): an agent restarted under the same name
+    takes its own sites back at once, with a new epoch."""
     chargers_via: ChargersVia = ChargersVia.ZENOH
     """Where the fleet telemetry comes from: the simulator's chargers (zenoh) or the CSMS gateway (ocpp)."""

@@ -117,6 +117,11 @@ class Controller:
         """Whether this agent decides the site; False: a standby that takes the inputs in and decides nothing
         while another agent holds the site (`cpo_agent.service.main`)."""
         self.takeovers = 0
+        self.decider_epoch = 0
+        """The site's lease epoch this agent decides under (`cpo_agent.service.leadership`), stamped on every
+        setpoints; 0: no lease (records off, liveliness tokens alone)."""
+        self.step_downs = 0
+        """Times this agent found its lease taken (it had been frozen or cut off) and stood by."""
 
     # ---- inputs ----------------------------------------------------------------------------------------------
     def receive(self, received: Received) -> None:
@@ -154,11 +159,18 @@ class Controller:
                 return False
             return self._unreachable_feed() is not None or self.gate.pending_ready(now)
 
-    def take_over(self) -> None:
-        """Become the site's deciding agent (the one that held it is gone)."""
+    def take_over(self, decider_epoch: int = 0) -> None:
+        """Become the site's deciding agent (the one that held it is gone) under lease ``decider_epoch``."""
         with self.lock:
             self.active = True
             self.takeovers += 1
+            self.decider_epoch = decider_epoch
+
+    def step_down(self) -> None:
+        """Stand by: another agent holds the site's lease now."""
+        with self.lock:
+            self.active = False
+            self.step_downs += 1
 
     def idle(self) -> bool:
         """Nothing pending: no input can make this site ready but a new one."""
@@ -183,6 +195,7 @@ class Controller:
             policy=self.policy_name,
             decision_ms=0.0,
             published_ns=time.time_ns(),
+            decider=self.decider_epoch,
         )
         with self.lock:
             self.latest = message
@@ -246,6 +259,7 @@ class Controller:
             policy=self.policy_name,
             decision_ms=elapsed_ms,
             published_ns=time.time_ns(),
+            decider=self.decider_epoch,
         )
         with self.lock:
             self.latest = message
@@ -335,6 +349,8 @@ class Controller:
                     "uptime_s": round(now - self.started, 1),
                     "role": "active" if self.active else "standby",
                     "takeovers": self.takeovers,
+                    "decider_epoch": self.decider_epoch,
+                    "step_downs": self.step_downs,
                     "resumed_from": self.resumed_from,
                 }
             )

@@ -4,6 +4,7 @@ is over), publish the setpoints, and serve the status API from a uvicorn thread.
 from __future__ import annotations
 
 import logging
+import socket
 import threading
 import time
 from collections import Counter
@@ -20,6 +21,7 @@ from services.codec import MessageError
 from services.keys import alive_at_every_site, forecast_limit_bytes, payload_limit_bytes
 from services.lifecycle import require_free_port, run_service
 from services.records import Records, RecordWriter, connect, ensure_schema
+from services.records.leases import Leases
 from services.schemas import Topology
 from services.sites import SiteSpec
 from services.zenoh_session import ZenohSession
@@ -31,6 +33,7 @@ from .auth import Access, TokenFile
 from .config import AgentSettings
 from .controller import Controller, Limits
 from .journal import Journal
+from .leadership import Leadership
 from .routes import build_app
 from .sites import SiteFleet, subscriptions
 
@@ -214,18 +217,16 @@ def serve(settings: AgentSettings, stop: threading.Event, writer: RecordWriter |
             session.declare(controller.keys.setpoints)
         for controller in controllers:
             verify_topology(session, controller, settings, stop)
+        leadership = open_leadership(settings, session, controllers)
+        leased = leadership is not None and leadership.start(standby=settings.standby)
         http = threading.Thread(target=server.run, name="http", daemon=True)
         http.start()
-        for controller in controllers:
-            keys = controller.keys
-            if settings.standby or session.alive(keys.alive("cpo_agent"), timeout_s=1.0):
-                controller.active = False
-                log.warning("site %s: standby (another agent decides it; taken over when its token goes)", keys.site)
-                continue
-            session.announce(keys.alive("cpo_agent"))
-            setpoints_size = 24 * controller.n_chargers + 256
-            session.warm_when_alive(keys.setpoints, token=keys.alive(steered), size=setpoints_size, stop=stop)
-        watch = threading.Thread(target=watch_charger_links, args=(session, fleet, steered, stop), daemon=True)
+        start_deciding(settings, session, controllers, leadership if not leased else None, stop)
+        if leadership is not None:
+            threading.Thread(target=leadership.run, args=(stop,), name="leases", daemon=True).start()
+        watch = threading.Thread(
+            target=watch_charger_links, args=(session, fleet, steered, stop, leadership), daemon=True
+        )
         watch.start()
         log.info(
             "running %s for %s; status on http://%s:%d/status",
@@ -257,7 +258,57 @@ TAKEOVER_POLLS = 2
 apart): one missed poll can be a slow liveliness query, two are an agent gone."""
 
 
-def watch_charger_links(session: ZenohSession, fleet: SiteFleet, steered: str, stop: threading.Event) -> None:
+def start_deciding(
+    settings: AgentSettings,
+    session: ZenohSession,
+    controllers: list[Controller],
+    unleased: Leadership | None,
+    stop: threading.Event,
+) -> None:
+    """Warm each site's setpoints publisher; where no lease decided (records off, or ``unleased``: the database
+    away at start), decide by the liveliness tokens: stand by while another agent's token is up."""
+    steered = settings.chargers_via.steering_service
+    leased = settings.database_url is not None and unleased is None
+    for controller in controllers:
+        keys = controller.keys
+        if leased:
+            pass  # the leases decided
+        elif settings.standby or session.alive(keys.alive("cpo_agent"), timeout_s=1.0):
+            controller.active = False
+            log.warning("site %s: standby (another agent decides it; taken over when its token goes)", keys.site)
+        else:
+            session.announce(keys.alive("cpo_agent"))
+            if unleased is not None:
+                unleased.decide_unleased(keys.site)
+        setpoints_size = 24 * controller.n_chargers + 256
+        session.warm_when_alive(keys.setpoints, token=keys.alive(steered), size=setpoints_size, stop=stop)
+
+
+def open_leadership(settings: AgentSettings, session: ZenohSession, controllers: list[Controller]) -> Leadership | None:
+    """The sites' decider leases in the records database (None: records off; liveliness tokens alone then)."""
+    if settings.database_url is None:
+        return None
+    holder = settings.instance or f"{socket.gethostname()}:{settings.http_port}"
+
+    def on_change(controller: Controller, deciding: bool) -> None:
+        key = controller.keys.alive("cpo_agent")
+        if deciding:
+            session.withdraw(key)  # one token per decider, whatever happened before
+            session.announce(key)
+        else:
+            session.withdraw(key)
+
+    leases = Leases(connect(settings.database_url), holder, settings.lease_ttl_s)
+    return Leadership(leases, controllers, on_change=on_change)
+
+
+def watch_charger_links(
+    session: ZenohSession,
+    fleet: SiteFleet,
+    steered: str,
+    stop: threading.Event,
+    leadership: Leadership | None = None,
+) -> None:
     """Poll, about twice a second, the liveliness token of the service that reaches each site's chargers (the
     CSMS on the OCPP path, the simulator on the direct one; a token gone is that site's ``chargers_unreachable``)
     and, for the sites this agent is the standby of, the deciding agent's token (gone: take the site over). An
@@ -290,13 +341,17 @@ def watch_charger_links(session: ZenohSession, fleet: SiteFleet, steered: str, s
             if controller.active or keys.site not in agents:
                 continue
             missing[keys.site] = 0 if agents[keys.site] else missing[keys.site] + 1
-            if missing[keys.site] >= TAKEOVER_POLLS:
-                try:
-                    session.announce(keys.alive("cpo_agent"))
-                except Exception:
-                    return
-                controller.take_over()
-                log.warning("site %s: its deciding agent is gone; this agent takes it over", keys.site)
+            if missing[keys.site] < TAKEOVER_POLLS:
+                continue
+            if leadership is not None:  # the lease decides: of two standbys one takes it, with a new epoch
+                leadership.holder_gone(keys.site)
+                continue
+            try:
+                session.announce(keys.alive("cpo_agent"))
+            except Exception:
+                return
+            controller.take_over()
+            log.warning("site %s: its deciding agent is gone; this agent takes it over", keys.site)
         stop.wait(0.5)
 
 

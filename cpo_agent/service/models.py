@@ -97,10 +97,19 @@ class AgentState(BaseModel):
     uptime_s: float = Field(description="Seconds since the agent started [s].")
     role: Literal["active", "standby"] = Field(
         default="active",
-        description="active: this agent decides the site; standby: another does (its liveliness token "
-        "alive/<site>/cpo_agent is up), and this one takes the site over when that token goes.",
+        description="active: this agent decides the site; standby: another does (it holds the site's lease, or "
+        "with records off its liveliness token alive/<site>/cpo_agent is up), and this one takes the site over when "
+        "that lease expires or that token goes.",
     )
     takeovers: int = Field(default=0, description="Times this agent took the site over from one that disappeared.")
+    decider_epoch: int = Field(
+        default=0,
+        description="The site's lease epoch this agent decides (or last decided) under, stamped on its setpoints; "
+        "0: no lease (records off).",
+    )
+    step_downs: int = Field(
+        default=0, description="Times this agent found its lease taken by another (it had been frozen) and stood by."
+    )
     shield: ShieldState | None = Field(default=None, description="The voltage shield (cpo_agent.algorithms.shield).")
     forecast: ForecastState | None = Field(
         default=None, description="The DSO's forecast (dso/<feeder>/forecast); null when the policy does not read it."

@@ -152,6 +152,18 @@ feed_steps = Table(
     Column("pv_kw_total", Double, nullable=False),
 )
 
+decider_leases = Table(
+    "decider_leases",
+    metadata,
+    # One decider per site (`services.records.leases`): written by the agents themselves, never through the writer.
+    Column("site", ID, primary_key=True),
+    Column("holder", String(128), nullable=False),
+    Column("epoch", Integer, nullable=False),
+    Column("renewals", Integer, nullable=False),
+    Column("ttl_s", Double, nullable=False),
+    stamp("renewed_at", nullable=False),
+)
+
 TABLES = {table.name: table for table in metadata.sorted_tables}
 """Every table by name (what a fact names)."""
 UPSERT = frozenset({"charge_points", "transactions", "decisions", "feed_steps"})

@@ -12,6 +12,7 @@ import pandas as pd
 import torch
 
 from services import codec
+from services.fencing import DeciderFence
 from services.schemas import Clock, FleetTelemetry, Setpoints, SetpointsSource, SiteEvs, Voltages
 from simulator.physics.env import ChargingEnv
 from simulator.physics.scenario import Scenario
@@ -29,6 +30,8 @@ class SiteDay:
 
     def __init__(self, env: ChargingEnv, scenario: Scenario, *, site: str, first_step: int, epoch: str) -> None:
         self.env, self.scenario, self.site, self.first_step, self.epoch = env, scenario, site, first_step, epoch
+        self.fence = DeciderFence()
+        """One decider per site: setpoints of an agent whose lease was taken over are refused (stale_decider)."""
         env.reset([scenario])
         self.charger_ids = np.arange(scenario.n_chargers)
         self.applied: list[np.ndarray] = []
@@ -101,6 +104,8 @@ class SiteDay:
             unknown = sorted(set(message.charger_ids) - set(self.charger_ids.tolist()))
             missing = len(set(self.charger_ids.tolist()) - set(message.charger_ids))
             problem = "unknown_charger", f"unknown charger ids {unknown[:5]}, {missing} chargers missing"
+        elif not self.fence.admits(message.decider):
+            problem = "stale_decider", f"lease epoch {message.decider}; epoch {self.fence.highest} decides"
         elif message.epoch != self.epoch:
             problem = "wrong_epoch", f"setpoints of replay {message.epoch!r}, this replay is {self.epoch!r}"
         elif message.step != self.step:

@@ -2,6 +2,8 @@
 them all over mutual TLS; every site steered at every step, each on its own day, records and metrics per site."""
 
 import json
+import os
+import signal
 import socket
 import time
 import urllib.request
@@ -165,6 +167,44 @@ def test_a_standby_agent_takes_the_sites_over_when_the_deciding_one_dies(tmp_pat
         assert after[site]["role"] == "active" and after[site]["takeovers"] == 1, site
         recorded = [d["step"] for d in decisions if d["site"] == site]
         assert len(recorded) == len(set(recorded)) == steps - day["missed_setpoints"], site
+
+
+def test_a_frozen_deciding_agent_is_replaced_within_3_steps_and_stands_by_when_it_wakes(tmp_path):
+    """SIGSTOP of the deciding agent for 6 s of a paced day (1 s per step, leases of 1.5 s): its liveliness token
+    stays (its connection is open), so the standby takes the site over once the lease went unrenewed, within
+    FROZEN_STEPS steps; when the frozen agent wakes it finds its lease taken and stands by — one active agent for
+    the rest of the day, and whatever it sent under its old epoch was refused (stale_decider), nothing else."""
+    steps = 24
+    config = StackConfig(
+        out=tmp_path / "stack", steps=steps, chargers_via="zenoh", standby_agent=True, step_seconds=1.0,
+        router_port=free_port(), http_port=free_port_pair(), extra={"cpo_agent": {"lease_ttl_s": 1.5}},
+    )  # fmt: skip
+    standby = config.http_port + 1
+    with LocalStack(config) as stack:
+        stack.start_all()
+        deadline = time.monotonic() + 60
+        while not answers(f"http://127.0.0.1:{standby}/health") or stack.get_json("/status")["step"] < 4:
+            assert time.monotonic() < deadline, "the standby did not come up or the day did not start"
+            time.sleep(0.2)
+        frozen = stack.processes["cpo_agent"].pid
+        os.kill(frozen, signal.SIGSTOP)
+        time.sleep(6.0)
+        os.kill(frozen, signal.SIGCONT)
+        while stack.get_json("/status", timeout_s=5)["role"] != "standby":
+            assert time.monotonic() < deadline + 30, "the woken agent still decides"
+            time.sleep(0.2)
+        summary = stack.wait_simulator(timeout_s=120)
+        woken, taken = stack.get_json("/status"), stack.get_json("/status", port=standby)
+    print(f"frozen 6 s: missed {summary['missed_setpoints']}, rejected {summary['rejected']}")  # the README's figure
+    assert summary["steps"] == steps and set(summary["rejected"]) <= {"stale_decider"}, summary
+    assert summary["missed_setpoints"] <= FROZEN_STEPS, summary
+    assert (woken["role"], woken["step_downs"], woken["decider_epoch"]) == ("standby", 1, 1)
+    assert (taken["role"], taken["takeovers"], taken["decider_epoch"]) == ("active", 1, 2)
+
+
+FROZEN_STEPS = 3
+"""Steps of 1 s a site may miss while its decider is frozen: the lease's 1.5 s unrenewed, seen by a standby that
+reads it every 0.5 s, then its first decision."""
 
 
 TAKEOVER_STEPS = 4

@@ -3,7 +3,6 @@ batching, idempotence and degradation, and the queries behind the agent's /sessi
 
 from __future__ import annotations
 
-import itertools
 import sqlite3
 import time
 from datetime import UTC, datetime, timedelta
@@ -13,32 +12,10 @@ from alembic.autogenerate import compare_metadata
 from alembic.migration import MigrationContext
 from sqlalchemy import inspect, text
 
-from benchmarks.postgres import throwaway_server
 from services.records import Records, RecordWriter, connect, current_revision, head_revision, metadata, migrate
 from services.records import sqlite_url as sqlite_file_url
 
 T0 = datetime(2020, 8, 3, 5, 0, tzinfo=UTC)
-NAMES = itertools.count()
-
-
-@pytest.fixture(scope="session")
-def postgres_server():
-    with throwaway_server() as url:
-        yield url
-
-
-@pytest.fixture(params=["sqlite", "postgresql"])
-def url(request, tmp_path):
-    """An empty database of each kind (PostgreSQL: a fresh database on the session's throwaway server)."""
-    if request.param == "sqlite":
-        return sqlite_file_url(tmp_path / "records.sqlite")
-    server = request.getfixturevalue("postgres_server")
-    name = f"t{next(NAMES)}"
-    admin = connect(server).execution_options(isolation_level="AUTOCOMMIT")
-    with admin.connect() as connection:
-        connection.execute(text(f"CREATE DATABASE {name}"))
-    admin.dispose()
-    return server.rsplit("/", 1)[0] + "/" + name
 
 
 def transaction(tid, cp="cp-0", *, started=T0, ended=None, charged=0.0, **more):
@@ -66,7 +43,7 @@ def test_migrations_upgrade_an_empty_database_and_match_the_tables(url):
     engine = connect(url)
     assert current_revision(engine) is None
     migrate(engine)
-    assert current_revision(engine) == head_revision() == "0004"
+    assert current_revision(engine) == head_revision() == "0005"
     with engine.connect() as connection:
         differences = compare_metadata(MigrationContext.configure(connection), metadata)
     assert differences == []  # the migrations build exactly the tables services.records.schema declares
@@ -85,8 +62,10 @@ def test_migrations_upgrade_from_the_previous_revision_keeping_its_rows_and_down
     migrate(engine, "-1")
     assert current_revision(engine) == "0001" and "decisions" not in inspect(engine).get_table_names()
     assert [s["transaction_id"] for s in Records(engine).sessions()] == ["kept"]
-    migrate(engine)  # 0001 -> 0004: the idToken column widened, the keys per charge point (SQLite: tables rebuilt)
-    assert current_revision(engine) == "0004"
+    migrate(engine)  # 0001 -> 0005: the idToken column widened, the keys per charge point (SQLite: tables rebuilt)
+    assert current_revision(engine) == "0005" and "decider_leases" in inspect(engine).get_table_names()
+    migrate(engine, "-1")
+    assert current_revision(engine) == "0004" and "decider_leases" not in inspect(engine).get_table_names()
     assert [s["transaction_id"] for s in Records(engine).sessions()] == ["kept"]
     with engine.begin() as connection:  # the same id at another charge point is a transaction of its own now
         connection.execute(metadata.tables["transactions"].insert(), [transaction("kept", cp="cp-9")])
