@@ -23,8 +23,9 @@ log = logging.getLogger("csms.records")
 class Ledger:
     """The CSMS's side of the records; every method does nothing without a writer (records off)."""
 
-    def __init__(self, writer: RecordWriter | None = None) -> None:
-        self.writer = writer
+    def __init__(self, writer: RecordWriter | None = None, *, site: str | None = None) -> None:
+        self.writer, self.site = writer, site
+        """``site``: the CSMS's site of these stations, on every transaction (``GET /sessions?site=``)."""
 
     def boot(self, port: Port, at: datetime) -> None:
         if self.writer is not None:
@@ -48,7 +49,7 @@ class Ledger:
             return
         row = {column: getattr(session, name) for name, column in SESSION_COLUMNS.items()}
         self.writer.submit("transactions", row | {
-            "transaction_id": session.transaction_id, "charge_point_id": port.cp_id, "evse_id": 1,
+            "transaction_id": session.transaction_id, "charge_point_id": port.cp_id, "site": self.site, "evse_id": 1,
             "bidirectional": port.bidirectional, "started_at": session.started or at, "ended_at": session.ended,
             "stop_reason": session.stop_reason, "soc_end": session.soc_pct if session.ended is not None else None,
             "energy_charged_kwh": session.energy_charged_kwh, "energy_discharged_kwh": session.energy_discharged_kwh,

@@ -103,7 +103,7 @@ def build_gateway(
         rate_limit_burst=settings.rate_limit_burst,
         id_tokens=IdTokenList(site.id_tokens),
         ocpp16_discharge=settings.ocpp16_discharge,
-        ledger=Ledger(records),
+        ledger=Ledger(records, site=site.site),
         transaction_numbers=transaction_numbers,
     )
     if records is not None:

@@ -189,6 +189,7 @@ class Session(BaseModel):
 
     transaction_id: str = Field(description="OCPP transactionId.")
     charge_point_id: str = Field(description="The charge point's identity.")
+    site: str | None = Field(default=None, description="The site of the charge point (None: recorded before 0006).")
     evse_id: int = Field(description="EVSE of the charge point.")
     id_token: str | None = Field(description="The idToken that started it.")
     started_at: str = Field(description="Start (ISO 8601, UTC, the site's clock).")
@@ -202,6 +203,9 @@ class Session(BaseModel):
 
 class SessionList(BaseModel):
     sessions: list[Session]
+    next_cursor: str | None = Field(
+        default=None, description="Pass as ?cursor= for the next page (same filters); None: this was the last."
+    )
 
 
 class MeterValue(BaseModel):
@@ -253,3 +257,6 @@ class Decision(BaseModel):
 
 class DecisionList(BaseModel):
     decisions: list[Decision]
+    next_cursor: str | None = Field(
+        default=None, description="Pass as ?cursor= for the next page (same filters); None: this was the last."
+    )

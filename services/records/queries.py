@@ -3,17 +3,22 @@ transactions a restarted CSMS reads back)."""
 
 from __future__ import annotations
 
+import base64
+import binascii
+import json
+from collections.abc import Sequence
+from dataclasses import dataclass
 from datetime import UTC, datetime
 from typing import Any
 
-from sqlalchemy import ColumnElement, Engine, and_, or_, select, true
+from sqlalchemy import ColumnElement, Engine, RowMapping, Select, Table, and_, or_, select, true, tuple_
 
 from .engine import utc
 from .schema import TABLES
 
 SESSION_FIELDS = (
-    "transaction_id", "charge_point_id", "evse_id", "id_token", "started_at", "ended_at", "energy_charged_kwh",
-    "energy_discharged_kwh", "soc_start", "soc_end", "status",
+    "transaction_id", "charge_point_id", "site", "evse_id", "id_token", "started_at", "ended_at",
+    "energy_charged_kwh", "energy_discharged_kwh", "soc_start", "soc_end", "status",
 )  # fmt: skip
 """The fields of one session in ``GET /sessions`` (a public interface: keep the names)."""
 
@@ -32,6 +37,7 @@ def _session(row: Any, *, extra: bool = False) -> dict[str, Any]:
     record = {
         "transaction_id": row["transaction_id"],
         "charge_point_id": row["charge_point_id"],
+        "site": row["site"],
         "evse_id": row["evse_id"],
         "id_token": row["id_token"],
         "started_at": _iso(row["started_at"]),
@@ -51,6 +57,49 @@ def _session(row: Any, *, extra: bool = False) -> dict[str, Any]:
             "bidirectional": bool(row["bidirectional"]),
         }
     return record
+
+
+class BadCursor(ValueError):
+    """A page cursor this API did not give out (or of another list)."""
+
+
+def encode_cursor(values: Sequence[Any]) -> str:
+    """The opaque cursor after a row: its sort key as URL-safe base64 of JSON (times in ISO 8601)."""
+    plain = [_iso(v) if isinstance(v, datetime) else v for v in values]
+    return base64.urlsafe_b64encode(json.dumps(plain, separators=(",", ":")).encode()).decode().rstrip("=")
+
+
+def decode_cursor(cursor: str, kinds: Sequence[type]) -> list[Any]:
+    """The sort key a cursor holds, checked against ``kinds`` (`BadCursor` otherwise, without echoing it)."""
+    try:
+        values = json.loads(base64.urlsafe_b64decode(cursor + "=" * (-len(cursor) % 4)))
+        if not isinstance(values, list) or len(values) != len(kinds):
+            raise ValueError("shape")
+        return [
+            datetime.fromisoformat(v) if kind is datetime else kind(v) if isinstance(v, kind) else _wrong(v)
+            for v, kind in zip(values, kinds, strict=True)
+        ]
+    except (ValueError, TypeError, binascii.Error) as error:
+        raise BadCursor("not a cursor of this list (give the next_cursor of the previous page)") from error
+
+
+def _wrong(value: Any) -> Any:
+    raise TypeError(type(value).__name__)
+
+
+@dataclass(frozen=True)
+class Page:
+    """One page of a list: its rows and the cursor of the next page (None: this was the last)."""
+
+    rows: list[dict[str, Any]]
+    next_cursor: str | None
+
+
+SESSION_ORDER = ("started_at", "transaction_id", "charge_point_id")
+"""Sessions are listed by start, then transaction id and station (unique: the primary key is in it)."""
+SESSION_CURSOR = (datetime, str, str)
+DECISION_ORDER = ("time", "epoch", "step")
+DECISION_CURSOR = (datetime, str, int)
 
 
 class AmbiguousTransaction(LookupError):
@@ -80,24 +129,70 @@ class Records:
         since: datetime | None = None,
         until: datetime | None = None,
         charge_point: str | None = None,
+        site: str | None = None,
         ended_only: bool = False,
         details: bool = False,
     ) -> list[dict[str, Any]]:
         """Sessions that overlap [since, until), oldest first (``details``: with stop reason, requested energy,
         departure, authorization and direction, as `session` gives them, in the same one query)."""
+        return self.sessions_page(
+            since=since, until=until, charge_point=charge_point, site=site, ended_only=ended_only, details=details
+        ).rows
+
+    def sessions_page(
+        self,
+        *,
+        since: datetime | None = None,
+        until: datetime | None = None,
+        charge_point: str | None = None,
+        site: str | None = None,
+        ended_only: bool = False,
+        details: bool = False,
+        limit: int | None = None,
+        cursor: str | None = None,
+        newest_first: bool = False,
+    ) -> Page:
+        """`sessions`, at most ``limit`` of them after ``cursor`` (a page's ``next_cursor``; `BadCursor`), oldest
+        first or ``newest_first``."""
         since, until = self._at(since), self._at(until)
         t = TABLES["transactions"]
-        query = select(t).order_by(t.c.started_at, t.c.transaction_id)
+        query = select(t)
         if since is not None:
             query = query.where(or_(t.c.ended_at.is_(None), t.c.ended_at >= since))
         if until is not None:
             query = query.where(t.c.started_at < until)
         if charge_point is not None:
             query = query.where(t.c.charge_point_id == charge_point)
+        if site is not None:
+            query = query.where(t.c.site == site)
         if ended_only:
             query = query.where(t.c.ended_at.is_not(None))
+        rows = self._page(query, t, SESSION_ORDER, SESSION_CURSOR, limit, cursor, descending=newest_first)
+        return Page([_session(row, extra=details) for row in rows[:limit]], self._next(rows, SESSION_ORDER, limit))
+
+    def _page(
+        self, query: Select[Any], table: Table, order: Sequence[str], kinds: Sequence[type], limit: int | None,
+        cursor: str | None, *, descending: bool = False,
+    ) -> list[RowMapping]:  # fmt: skip
+        """Rows of ``query`` in ``order`` (or its reverse) after ``cursor`` (keyset: no offset to skip), one more
+        than ``limit``."""
+        columns = [table.c[name] for name in order]
+        if cursor is not None:
+            after = decode_cursor(cursor, kinds)
+            after = [self._at(v) if isinstance(v, datetime) else v for v in after]
+            key, bound = tuple_(*columns), tuple_(*after)
+            query = query.where(key < bound if descending else key > bound)
+        query = query.order_by(*(c.desc() for c in columns) if descending else columns)
+        if limit is not None:
+            query = query.limit(limit + 1)
         with self.engine.connect() as connection:
-            return [_session(row._mapping, extra=details) for row in connection.execute(query)]
+            return list(connection.execute(query).mappings())
+
+    @staticmethod
+    def _next(rows: list[RowMapping], order: Sequence[str], limit: int | None) -> str | None:
+        if limit is None or len(rows) <= limit:
+            return None
+        return encode_cursor([rows[limit - 1][name] for name in order])
 
     def session(self, transaction_id: str, *, charge_point: str | None = None) -> dict[str, Any] | None:
         """One session with its meter values and the profiles it was sent (None: no such transaction). A
@@ -153,6 +248,13 @@ class Records:
         site: str | None = None,
     ) -> list[dict[str, Any]]:  # fmt: skip
         """Decisions in [since, until) of simulated time (of one replay, of one site), oldest first."""
+        return self.decisions_page(since=since, until=until, epoch=epoch, site=site).rows
+
+    def decisions_page(
+        self, *, since: datetime | None = None, until: datetime | None = None, epoch: str | None = None,
+        site: str | None = None, limit: int | None = None, cursor: str | None = None,
+    ) -> Page:  # fmt: skip
+        """`decisions`, at most ``limit`` of them after ``cursor`` (a page's ``next_cursor``; `BadCursor`)."""
         since, until = self._at(since), self._at(until)
         d = TABLES["decisions"]
         conditions: list[ColumnElement[bool]] = [true()] if epoch is None else [d.c.epoch == epoch]
@@ -162,9 +264,8 @@ class Records:
             conditions.append(d.c.time >= since)
         if until is not None:
             conditions.append(d.c.time < until)
-        query = select(d).where(and_(*conditions)).order_by(d.c.time, d.c.epoch, d.c.step)
-        with self.engine.connect() as connection:
-            return [_plain(row._mapping) for row in connection.execute(query)]
+        rows = self._page(select(d).where(and_(*conditions)), d, DECISION_ORDER, DECISION_CURSOR, limit, cursor)
+        return Page([_plain(row) for row in rows[:limit]], self._next(rows, DECISION_ORDER, limit))
 
     def last_decision(self, *, site: str | None = None) -> dict[str, Any] | None:
         """The latest recorded decision (of one site; where an agent that restarts picks up)."""
@@ -193,4 +294,4 @@ class Records:
         return max((int(i) for i in ids if i.isdigit()), default=0)
 
 
-__all__ = ["SESSION_FIELDS", "AmbiguousTransaction", "Records"]
+__all__ = ["SESSION_FIELDS", "AmbiguousTransaction", "BadCursor", "Page", "Records", "decode_cursor", "encode_cursor"]

@@ -56,6 +56,7 @@ transactions = Table(
     # A transaction is its charge point's: OCPP 2.x ids are unique per station only (migration 0004).
     Column("transaction_id", ID, primary_key=True),
     Column("charge_point_id", ID, primary_key=True, index=True),
+    Column("site", ID, nullable=True, index=True),  # the CSMS's site of the station (migration 0006; None before)
     Column("evse_id", Integer, nullable=False),
     Column("id_token", ID_TOKEN, nullable=True),
     Column("authorized", Boolean, nullable=False),

@@ -261,8 +261,8 @@ def test_sessions_decisions_and_the_charge_detail_records_over_rest(agent, tmp_p
     sessions = client.get("/sessions").json()["sessions"]
     assert [s["transaction_id"] for s in sessions] == ["tx0", "tx1"]
     assert set(sessions[0]) == {
-        "transaction_id", "charge_point_id", "evse_id", "id_token", "started_at", "ended_at", "energy_charged_kwh",
-        "energy_discharged_kwh", "soc_start", "soc_end", "status",
+        "transaction_id", "charge_point_id", "site", "evse_id", "id_token", "started_at", "ended_at",
+        "energy_charged_kwh", "energy_discharged_kwh", "soc_start", "soc_end", "status",
     }  # fmt: skip
     assert [s["status"] for s in sessions] == ["ended", "active"]
     assert [s["transaction_id"] for s in client.get("/sessions?charge_point=CP0002").json()["sessions"]] == ["tx1"]
@@ -279,14 +279,65 @@ def test_sessions_decisions_and_the_charge_detail_records_over_rest(agent, tmp_p
     assert len(rows) == 1 and rows[0].split(",")[7] == "12.500000" and rows[0].split(",")[9] == "2.0000"
     decisions = client.get("/decisions").json()["decisions"]
     assert decisions[0]["mode"] == "normal" and decisions[0]["vm_min_pu_predicted"] == 0.97
-    assert client.get("/decisions", params={"since": "2020-08-03T06:00:00Z"}).json() == {"decisions": []}
+    empty = {"decisions": [], "next_cursor": None}
+    assert client.get("/decisions", params={"since": "2020-08-03T06:00:00Z"}).json() == empty
     assert len(client.get("/decisions", params={"site": "site1"}).json()["decisions"]) == 1
-    assert client.get("/decisions", params={"site": "site2"}).json() == {"decisions": []}
+    assert client.get("/decisions", params={"site": "site2"}).json() == empty
     assert client.get("/health").json() == {"status": "ok", "reasons": []}
     assert client.get("/status").json()["records"]["healthy"] is True
     assert 'v2g_records_written_total{table="transactions"} 2.0' in client.get("/metrics").text
     for path in ("/sessions", "/sessions.csv", "/sessions/tx0", "/decisions"):
         assert client.post(path).status_code == 405
+    writer.close()
+
+
+def test_every_list_comes_in_pages_that_join_to_the_whole_and_the_csv_streams_every_page(agent, tmp_path):
+    """2 500 sessions at two sites and 30 decisions: pages of any size, followed by next_cursor, give each row
+    once and in order, filtered by site; a cursor this API did not give out is a 422; the CSV (streamed, 1 000
+    rows per query) holds every ended session once."""
+    from datetime import UTC, datetime, timedelta
+
+    writer, client = records_client(agent, tmp_path)
+    t0 = datetime(2020, 8, 3, 5, 0, tzinfo=UTC)
+    for k in range(2500):  # many share a start: the cursor's tie-breakers (transaction id, station) must hold
+        writer.submit("transactions", {
+            "transaction_id": f"p{k:05d}", "charge_point_id": f"CP{k % 7:04d}", "site": f"site{k % 2 + 1}",
+            "evse_id": 1, "authorized": True, "bidirectional": False, "started_at": t0 + timedelta(minutes=k // 10),
+            "ended_at": t0 + timedelta(minutes=k // 10 + 30), "energy_charged_kwh": 1.0, "energy_discharged_kwh": 0.0,
+        })  # fmt: skip
+    for step in range(1, 30):
+        writer.submit("decisions", {"epoch": "e", "step": step, "site": "site1", "time": t0 + timedelta(minutes=step),
+                                    "mode": "normal", "policy": "cafap", "decision_ms": 0.1, "charge_kw": 0.0,
+                                    "discharge_kw": 0.0, "sessions": 0})  # fmt: skip
+    assert writer.wait_written(30)
+
+    def walk(path, key, **params):
+        rows, cursor = [], None
+        while True:
+            body = client.get(path, params=params | ({"cursor": cursor} if cursor else {})).json()
+            rows += body[key]
+            cursor = body["next_cursor"]
+            if cursor is None:
+                return rows
+
+    whole = client.get("/sessions", params={"limit": 10_000}).json()
+    assert whole["next_cursor"] is None and len(whole["sessions"]) == 2502
+    for limit in (333, 1000, 2501):
+        assert walk("/sessions", "sessions", limit=limit) == whole["sessions"], limit
+    assert len(client.get("/sessions").json()["sessions"]) == 1000  # the default page
+    newest = walk("/sessions", "sessions", newest_first="true", limit=600)
+    assert newest == whole["sessions"][::-1]
+    site2 = walk("/sessions", "sessions", site="site2", limit=700)
+    assert len(site2) == 1250 and {s["site"] for s in site2} == {"site2"}
+    assert walk("/decisions", "decisions", limit=7) == client.get("/decisions").json()["decisions"]
+    assert len(walk("/decisions", "decisions", limit=7)) == 30
+    for bad in ("nope", "W10", "WzEsMiwzXQ", "x" * 600):
+        assert client.get("/sessions", params={"cursor": bad}).status_code == 422, bad
+    assert client.get("/sessions", params={"limit": 0}).status_code == 422
+    assert client.get("/sessions", params={"limit": 10_001}).status_code == 422
+    header, *rows = client.get("/sessions.csv").text.strip().splitlines()
+    assert header.startswith("id,") and len(rows) == len({r.split(",")[0] for r in rows}) == 2501
+    assert len(client.get("/sessions.csv", params={"site": "site1"}).text.strip().splitlines()) == 1 + 1250
     writer.close()
 
 
@@ -348,7 +399,7 @@ def test_the_records_routes_say_a_bug_is_a_bug_and_an_impossible_date_is_the_cal
     event.listen(records.engine, "before_cursor_execute", lambda *args: statements.append(args[2]))
     client.get("/sessions.csv")
     assert len(statements) == 1
-    records.sessions = lambda **_: 1 / 0  # a bug in a query
+    records.sessions_page = lambda **_: 1 / 0  # a bug in a query
     broken = TestClient(client.app, raise_server_exceptions=False)
     assert broken.get("/sessions").status_code == 500
     writer.close()

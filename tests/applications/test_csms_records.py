@@ -110,7 +110,7 @@ def test_the_ledger_writes_every_column_of_a_transaction_row_and_restore_reads_t
 
     writer = Writer()
     port = Port(RegistryEntry(0, "CP0000", "salt", "x"), bus=1)
-    Ledger(writer).transaction(port, EVSession("t", energy_kwh=1.0), datetime(2020, 8, 3, tzinfo=UTC))
+    Ledger(writer, site="site7").transaction(port, EVSession("t", energy_kwh=1.0), datetime(2020, 8, 3, tzinfo=UTC))
     ((table, row),) = writer.rows
-    assert table == "transactions" and set(row) == set(TABLES["transactions"].c.keys())
+    assert table == "transactions" and set(row) == set(TABLES["transactions"].c.keys()) and row["site"] == "site7"
     assert set(SESSION_COLUMNS.values()) <= set(row)

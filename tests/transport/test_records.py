@@ -43,7 +43,7 @@ def test_migrations_upgrade_an_empty_database_and_match_the_tables(url):
     engine = connect(url)
     assert current_revision(engine) is None
     migrate(engine)
-    assert current_revision(engine) == head_revision() == "0005"
+    assert current_revision(engine) == head_revision() == "0006"
     with engine.connect() as connection:
         differences = compare_metadata(MigrationContext.configure(connection), metadata)
     assert differences == []  # the migrations build exactly the tables services.records.schema declares
@@ -58,28 +58,38 @@ def test_migrations_upgrade_from_the_previous_revision_keeping_its_rows_and_down
         connection.execute(metadata.tables["transactions"].insert(), [transaction("kept")])
     migrate(engine, "0002")  # 0001 -> 0002
     assert current_revision(engine) == "0002" and "decisions" in inspect(engine).get_table_names()
-    assert [s["transaction_id"] for s in Records(engine).sessions()] == ["kept"]
+    assert stored(engine, "transaction_id") == ["kept"]
     migrate(engine, "-1")
     assert current_revision(engine) == "0001" and "decisions" not in inspect(engine).get_table_names()
-    assert [s["transaction_id"] for s in Records(engine).sessions()] == ["kept"]
-    migrate(engine)  # 0001 -> 0005: the idToken column widened, the keys per charge point (SQLite: tables rebuilt)
-    assert current_revision(engine) == "0005" and "decider_leases" in inspect(engine).get_table_names()
+    assert stored(engine, "transaction_id") == ["kept"]
+    migrate(engine)  # 0001 -> 0006: the idToken column widened, the keys per charge point (SQLite: tables rebuilt)
+    assert current_revision(engine) == "0006" and "decider_leases" in inspect(engine).get_table_names()
+    migrate(engine, "-1")
+    assert current_revision(engine) == "0005" and stored(engine, "transaction_id") == ["kept"]
     migrate(engine, "-1")
     assert current_revision(engine) == "0004" and "decider_leases" not in inspect(engine).get_table_names()
-    assert [s["transaction_id"] for s in Records(engine).sessions()] == ["kept"]
+    assert stored(engine, "transaction_id") == ["kept"]
     with engine.begin() as connection:  # the same id at another charge point is a transaction of its own now
         connection.execute(metadata.tables["transactions"].insert(), [transaction("kept", cp="cp-9")])
-    assert [s["charge_point_id"] for s in Records(engine).sessions()] == ["cp-0", "cp-9"]
+    assert stored(engine, "charge_point_id") == ["cp-0", "cp-9"]
     with engine.begin() as connection:
         connection.execute(metadata.tables["transactions"].delete().where(text("charge_point_id = 'cp-9'")))
     migrate(engine, "-1")
-    assert current_revision(engine) == "0003" and [s["transaction_id"] for s in Records(engine).sessions()] == ["kept"]
+    assert current_revision(engine) == "0003" and stored(engine, "transaction_id") == ["kept"]
     migrate(engine, "-1")
-    assert current_revision(engine) == "0002" and [s["transaction_id"] for s in Records(engine).sessions()] == ["kept"]
+    assert current_revision(engine) == "0002" and stored(engine, "transaction_id") == ["kept"]
     migrate(engine)
     with engine.begin() as connection:  # what OCPP 2.1 allows, on both databases
         connection.execute(metadata.tables["transactions"].insert(), [transaction("long", id_token="T" * 255)])
     assert {s["transaction_id"]: s["id_token"] for s in Records(engine).sessions()}["long"] == "T" * 255
+
+
+def stored(engine, column):
+    """One column of the stored transactions, by start and id, read as any revision has it (the queries read the
+    newest revision's columns)."""
+    with engine.connect() as connection:
+        query = f"SELECT {column} FROM transactions ORDER BY started_at, transaction_id, charge_point_id"
+        return list(connection.execute(text(query)).scalars())
 
 
 # ---- writing ----------------------------------------------------------------------------------------------------
@@ -145,7 +155,7 @@ def test_sessions_filter_by_time_and_charge_point_identically_on_both_databases(
     assert [s["transaction_id"] for s in naive] == ["mid", "late"]
     first = records.sessions()[0]
     assert first == {
-        "transaction_id": "early", "charge_point_id": "cp-1", "evse_id": 1, "id_token": "TOKEN",
+        "transaction_id": "early", "charge_point_id": "cp-1", "site": None, "evse_id": 1, "id_token": "TOKEN",
         "started_at": "2020-08-03T05:00:00+00:00", "ended_at": "2020-08-03T06:00:00+00:00",
         "energy_charged_kwh": 5.0, "energy_discharged_kwh": 0.0, "soc_start": 20.0, "soc_end": None,
         "status": "ended",
