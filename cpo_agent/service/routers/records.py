@@ -93,24 +93,25 @@ def sessions_csv(
     site: str | None = Query(default=None, description="Only the sessions at this site's charge points."),
 ) -> StreamingResponse:
     """Every ended session in the window, streamed a page at a time (one query per CSV_PAGE rows, no offset):
-    the agent holds one page, not the whole file, and its decisions interleave with a long download."""
+    the agent holds one page, not the whole file."""
 
     def fetch(cursor: str | None) -> Page:
         return records.sessions_page(since=since, until=until, site=site, ended_only=True, details=True,
                                      limit=CSV_PAGE, cursor=cursor)  # fmt: skip
 
     first = query(lambda: fetch(None))  # the database away: a 503 before anything is sent
-
-    def pages() -> Iterator[str]:
-        yield cdr_rows(first.rows, header=True)
-        cursor = first.next_cursor
-        while cursor is not None:
-            page = fetch(cursor)
-            yield cdr_rows(page.rows, header=False)
-            cursor = page.next_cursor
-
     headers = {"Content-Disposition": 'attachment; filename="cdrs.csv"'}
-    return StreamingResponse(pages(), media_type="text/csv", headers=headers)
+    return StreamingResponse(cdr_pages(first, fetch), media_type="text/csv", headers=headers)
+
+
+def cdr_pages(first: Page, fetch: Callable[[str | None], Page]) -> Iterator[str]:
+    """The CSV of ``first`` and every page after it, one page in memory at a time."""
+    yield cdr_rows(first.rows, header=True)
+    cursor = first.next_cursor
+    while cursor is not None:
+        page = fetch(cursor)
+        yield cdr_rows(page.rows, header=False)
+        cursor = page.next_cursor
 
 
 @router.get(
