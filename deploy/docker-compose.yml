@@ -136,12 +136,14 @@ services:
       - ./certs/ca.pem:/certs/ca.pem:ro
       - ./certs/cpo_agent.pem:/certs/cpo_agent.pem:ro
       - ./certs/cpo_agent.key:/certs/cpo_agent.key:ro
+      - ./certs/cpo_agent_https.pem:/certs/cpo_agent_https.pem:ro  # the API over HTTPS: it listens beyond loopback
+      - ./certs/cpo_agent_https.key:/certs/cpo_agent_https.key:ro
       - ./records/pgpass:/run/records/pgpass:ro
       - ./api/tokens.json:/run/api/tokens.json:ro
     ports:
       - "127.0.0.1:8000:8000"
     healthcheck:
-      test: ["CMD", "python", "-m", "services.health", "--http", "http://127.0.0.1:8000/health"]
+      test: ["CMD", "python", "-m", "services.health", "--http", "https://127.0.0.1:8000/health", "--certs", "/certs"]
       interval: 10s
       timeout: 8s
       retries: 10
@@ -239,6 +241,7 @@ services:
     command: ["--config.file=/etc/prometheus/prometheus.yml", "--web.listen-address=0.0.0.0:9090"]
     volumes:
       - ./prometheus.yml:/etc/prometheus/prometheus.yml:ro
+      - ./certs/ca.pem:/etc/prometheus/ca.pem:ro  # the agent's API is HTTPS under the deployment CA
     ports:
       - "127.0.0.1:9090:9090"
     depends_on:

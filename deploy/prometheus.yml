@@ -6,6 +6,9 @@ global:
 
 scrape_configs:
   - job_name: cpo_agent
+    scheme: https  # the agent's API listens beyond loopback, so over TLS only (cpo_agent_https)
+    tls_config:
+      ca_file: /etc/prometheus/ca.pem
     static_configs:
       - targets: ["cpo_agent:8000"]
   - job_name: dso_feed

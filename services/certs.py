@@ -38,8 +38,8 @@ from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 from services.ownership import CONTAINER_USER, give_to, parse_owner
 
 __all__ = [
-    "CSMS_SERVER", "IDENTITIES", "PER_SITE", "ROUTER", "ROUTER_LINK", "CertificateSet", "default_ca_dir", "issue",
-    "site_identity",
+    "API_SERVER", "CSMS_SERVER", "IDENTITIES", "PER_SITE", "ROUTER", "ROUTER_LINK", "CertificateSet",
+    "default_ca_dir", "issue", "site_identity",
 ]  # fmt: skip
 
 ROUTER = "router"
@@ -51,7 +51,10 @@ IDENTITIES = (ROUTER, ROUTER_LINK, "dso_feed", "simulator", "cpo_agent", "csms")
 the OCPP gateway (CSMS)."""
 CSMS_SERVER = "csms_wss"
 """The CSMS's server certificate for charge points (``wss://``), under the OCPP CA."""
-ALL_IDENTITIES = (*IDENTITIES, CSMS_SERVER)
+API_SERVER = "cpo_agent_https"
+"""The agent's API server certificate (``https://``, wherever it listens beyond loopback), under the deployment
+CA: an operator's browser or script trusts ca.pem."""
+ALL_IDENTITIES = (*IDENTITIES, CSMS_SERVER, API_SERVER)
 PER_SITE = ("simulator",)
 """Services that run once per site in a stack of many sites: each site's process has an identity of its own,
 ``simulator@<site>`` (`site_identity`), which the access control keeps to that site's keys."""
@@ -174,6 +177,10 @@ def purpose(
         return [ExtendedKeyUsageOID.SERVER_AUTH], [*own, x509.DNSName("router2"), *LOOPBACK_NAMES, *extra]
     if identity == CSMS_SERVER:
         return [ExtendedKeyUsageOID.SERVER_AUTH], [x509.DNSName("csms"), *LOOPBACK_NAMES]
+    if identity == API_SERVER:  # cpo_agent: the compose service's name, by which Prometheus scrapes it
+        extra = [general_name(name) for name in router_names]
+        names = [x509.DNSName("cpo_agent"), x509.DNSName("cpo-agent"), *LOOPBACK_NAMES, *extra]
+        return [ExtendedKeyUsageOID.SERVER_AUTH], names
     return [ExtendedKeyUsageOID.CLIENT_AUTH], own
 
 
@@ -238,7 +245,10 @@ def main(
     ] = None,
     router_name: Annotated[
         list[str] | None,
-        typer.Option(help="another name or IP address the router is reached by (repeatable; a mesh across hosts)"),
+        typer.Option(
+            help="another name or IP address the router (or the agent's API) is reached by (repeatable; a mesh or "
+            "an API across hosts)"
+        ),
     ] = None,
     owner: Annotated[
         str | None,

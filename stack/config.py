@@ -111,7 +111,11 @@ class StackConfig:
     router_port: int = 7447
     """Zenoh router port on 127.0.0.1."""
     http_port: int = 8000
-    """Status API and dashboard port on 127.0.0.1."""
+    """Status API and dashboard port."""
+    http_host: str = "127.0.0.1"
+    """Where the agent's API listens: 127.0.0.1 (plain HTTP, with the login), or an address beyond loopback
+    (0.0.0.0: every interface), served over HTTPS with the run's own certificate (cpo_agent_https, trusted through
+    <certs>/ca.pem); plain HTTP there only with --insecure."""
     certs: Path | None = None
     """Folder of python -m services.certs; default: a fresh set in <out>/certs."""
     insecure: bool = False

@@ -12,6 +12,7 @@ import os
 import shutil
 import signal
 import socket
+import ssl
 import subprocess
 import sys
 import time
@@ -22,6 +23,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import IO, Any
 
+from cpo_agent.service.listening import loopback
 from services import certs, charge_points, lifecycle
 from services.keys import ChargersVia
 from services.ownership import write_private
@@ -249,14 +251,29 @@ class LocalStack:
             raise StackError("; ".join(errors))
         return times
 
-    def url(self, path: str) -> str:
-        return f"http://127.0.0.1:{self.config.http_port}{path}"
+    @property
+    def api_tls(self) -> bool:
+        """Whether the agent's API is served over HTTPS (it listens beyond loopback with certificates)."""
+        return not (self.config.insecure or loopback(self.config.http_host))
+
+    def url(self, path: str, *, port: int | None = None) -> str:
+        """The agent's API at ``path``, reached over loopback (``port``: another agent's, the standby's)."""
+        scheme = "https" if self.api_tls else "http"
+        return f"{scheme}://127.0.0.1:{port or self.config.http_port}{path}"
+
+    def api_context(self) -> ssl.SSLContext | None:
+        """What a client of the API trusts: the run's CA when it is served over HTTPS."""
+        if not self.api_tls:
+            return None
+        assert self.config.certs is not None
+        return ssl.create_default_context(cafile=str(certs.CertificateSet(self.config.certs).ca))
 
     def get_json(self, path: str, *, timeout_s: float = 2.0, role: str = "operator", port: int | None = None) -> Any:
         """GET the agent's API as ``role`` (its token of this run); ``port``: another agent's (the standby's)."""
-        url = self.url(path) if port is None else f"http://127.0.0.1:{port}{path}"
-        request = urllib.request.Request(url, headers={"Authorization": f"Bearer {self.api_tokens[role]}"})
-        with urllib.request.urlopen(request, timeout=timeout_s) as response:
+        request = urllib.request.Request(
+            self.url(path, port=port), headers={"Authorization": f"Bearer {self.api_tokens[role]}"}
+        )
+        with urllib.request.urlopen(request, timeout=timeout_s, context=self.api_context()) as response:
             return json.loads(response.read())
 
     def wait_healthy(self, *, timeout_s: float) -> None:

@@ -26,7 +26,14 @@ class AgentSettings(SiteSettings):
     """What the mpc policy plans on: persistence (the current loads and price persist), or dso: the DSO feed's
     rolling forecast on dso/<feeder>/forecast (a step without one plans on persistence)."""
     http_host: str = "127.0.0.1"
+    """Where the API listens: loopback by default (plain HTTP, with the login); beyond loopback only over TLS
+    (CPO_AGENT_HTTP_TLS_CERT/KEY, or the cpo_agent_https certificate in CPO_AGENT_CERTS), or insecure (said
+    loudly)."""
     http_port: int = 8000
+    http_tls_cert: Path | None = None
+    """The API's server certificate (PEM); default beyond loopback: <CPO_AGENT_CERTS>/cpo_agent_https.pem."""
+    http_tls_key: Path | None = None
+    """Its private key (PEM); default beyond loopback: <CPO_AGENT_CERTS>/cpo_agent_https.key."""
     api_tokens: Path | None = None
     """The API's token file (`cpo_agent.service.auth`: hashed bearer tokens with roles; the launcher writes
     <out>/api_tokens/tokens.json). Required: without it the agent refuses to start, unless insecure (every route

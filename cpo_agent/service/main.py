@@ -29,11 +29,11 @@ from simulator.physics import feeders
 from simulator.physics.layout import ObservationLayout
 from simulator.physics.runtime import set_threads
 
-from .auth import Access, TokenFile
 from .config import AgentSettings
 from .controller import Controller, Limits
 from .journal import Journal
 from .leadership import Leadership
+from .listening import PlainBeyondLoopback, api_access, api_tls
 from .routes import build_app
 from .sites import SiteFleet, subscriptions
 
@@ -158,19 +158,6 @@ def verify_topology(
     log.warning("no topology from the DSO feed after %.0f s; running unverified", settings.topology_timeout_s)
 
 
-def api_access(settings: AgentSettings) -> Access:
-    """The API's guard: its token file; none only in insecure mode (every route open, and the log says so)."""
-    if settings.api_tokens is not None:
-        return Access(TokenFile(settings.api_tokens))
-    if settings.insecure:
-        log.warning("INSECURE MODE: the API has no login (CPO_AGENT_API_TOKENS unset): every route is open")
-        return Access.open()
-    raise FileNotFoundError(
-        "no API token file: set CPO_AGENT_API_TOKENS (python -m cpo_agent.service.auth --file FILE issue --role "
-        "operator writes one; the launcher writes <out>/api_tokens/tokens.json)"
-    )
-
-
 def run(settings: AgentSettings, stop: threading.Event) -> None:
     require_free_port(settings.http_host, settings.http_port, setting="CPO_AGENT_HTTP_PORT (launcher: --http-port)")
     set_threads(1)
@@ -183,6 +170,7 @@ def run(settings: AgentSettings, stop: threading.Event) -> None:
 
 
 def serve(settings: AgentSettings, stop: threading.Event, writer: RecordWriter | None, records: Records | None) -> None:
+    tls = api_tls(settings)
     fleet, info = build_fleet(settings, lambda: Journal(writer) if writer is not None else None)
     controllers = list(fleet.controllers.values())
     if records is not None:
@@ -200,6 +188,8 @@ def serve(settings: AgentSettings, stop: threading.Event, writer: RecordWriter |
             ),
             host=settings.http_host,
             port=settings.http_port,
+            ssl_certfile=None if tls is None else str(tls[0]),
+            ssl_keyfile=None if tls is None else str(tls[1]),
             log_level="warning",
             timeout_graceful_shutdown=1,  # open dashboards (server-sent events) must not hold up SIGTERM
         )
@@ -229,9 +219,10 @@ def serve(settings: AgentSettings, stop: threading.Event, writer: RecordWriter |
         )
         watch.start()
         log.info(
-            "running %s for %s; status on http://%s:%d/status",
+            "running %s for %s; status on %s://%s:%d/status",
             info["name"],
             ", ".join(f"{c.keys.site} ({c.feeder.name}/{c.n_chargers} chargers)" for c in controllers),
+            "http" if tls is None else "https",
             settings.http_host,
             settings.http_port,
         )
@@ -361,6 +352,6 @@ def main() -> None:
         AgentSettings,
         "cpo_agent",
         run,
-        fatal=(registry.PolicyError, MessageError),
+        fatal=(registry.PolicyError, MessageError, PlainBeyondLoopback),
         command="python -m cpo_agent.service",
     )

@@ -124,3 +124,28 @@ def test_the_token_cli_issues_lists_and_revokes(tmp_path, capsys):
     assert listed.stdout.split("\t")[:2] == ["wall", "viewer"] and token not in listed.stdout
     assert runner.invoke(auth.app, ["revoke", "--file", str(path), "wall"]).exit_code == 0
     assert runner.invoke(auth.app, ["revoke", "--file", str(path), "wall"]).exit_code == 1
+
+
+def test_the_api_listens_beyond_loopback_over_tls_only_unless_insecure(tmp_path, caplog):
+    """Loopback: plain HTTP (with the login). Beyond: the run's cpo_agent_https certificate, or the configured
+    pair; neither is a refusal that says what to do; insecure mode serves plain HTTP there and says so."""
+    from cpo_agent.service.config import AgentSettings
+    from cpo_agent.service.listening import PlainBeyondLoopback, api_tls, loopback
+    from services import certs
+
+    assert [loopback(h) for h in ("127.0.0.1", "127.0.0.9", "localhost", "[::1]", "0.0.0.0", "10.1.2.3")] == [
+        True, True, True, True, False, False,
+    ]  # fmt: skip
+    assert api_tls(AgentSettings(http_host="127.0.0.1")) is None
+    with pytest.raises(PlainBeyondLoopback, match=r"beyond loopback.*services\.certs"):
+        api_tls(AgentSettings(http_host="0.0.0.0"))
+    folder = certs.issue(tmp_path / "certs", [certs.API_SERVER]).folder
+    assert api_tls(AgentSettings(http_host="0.0.0.0", certs=folder)) == (
+        folder / "cpo_agent_https.pem", folder / "cpo_agent_https.key",
+    )  # fmt: skip
+    mine = (tmp_path / "mine.pem", tmp_path / "mine.key")
+    assert api_tls(AgentSettings(http_host="0.0.0.0", http_tls_cert=mine[0], http_tls_key=mine[1])) == mine
+    with pytest.raises(PlainBeyondLoopback, match="both"):
+        api_tls(AgentSettings(http_host="127.0.0.1", http_tls_cert=mine[0]))
+    assert api_tls(AgentSettings(http_host="0.0.0.0", insecure=True, router="tcp/127.0.0.1:7447")) is None
+    assert "INSECURE MODE: the API listens on 0.0.0.0 beyond loopback over plain HTTP" in caplog.text

@@ -46,10 +46,10 @@ def test_the_router_image_runs_the_generated_mtls_and_access_control_configurati
 
 OCPP_FILES = {
     "csms": ("csms_wss.pem", "csms_wss.key"), "simulator": ("ocpp_ca.pem",),
-    "router2": ("router_link.pem", "router_link.key"),
+    "router2": ("router_link.pem", "router_link.key"), "cpo_agent": ("cpo_agent_https.pem", "cpo_agent_https.key"),
 }  # fmt: skip
 """Beyond its zenoh identity: the CSMS's wss:// certificate, the OCPP CA the emulated charge points trust, the
-certificate router2 links to router with."""
+certificate router2 links to router with, the agent's API certificate (it listens beyond loopback: HTTPS)."""
 
 
 @pytest.mark.parametrize("service", ["router", "router2", "dso_feed", "cpo_agent", "csms", "simulator"])
@@ -90,8 +90,10 @@ def test_start_order_is_gated_by_health(compose):
              "csms": ["cpo_agent", "postgres"], "simulator": ["csms"]}  # fmt: skip
     for service, dependencies in order.items():
         assert compose[service]["depends_on"] == {key: {"condition": "service_healthy"} for key in dependencies}
-    assert compose["cpo_agent"]["environment"]["CPO_AGENT_HTTP_HOST"] == "0.0.0.0"
+    assert compose["cpo_agent"]["environment"]["CPO_AGENT_HTTP_HOST"] == "0.0.0.0"  # hence over HTTPS
     assert "127.0.0.1:8000:8000" in compose["cpo_agent"]["ports"]
+    check = compose["cpo_agent"]["healthcheck"]["test"]
+    assert "https://127.0.0.1:8000/health" in check and check[check.index("--certs") + 1] == "/certs"
 
 
 def test_the_chargers_are_reached_through_the_csms_gateway(compose):
@@ -122,8 +124,11 @@ def test_prometheus_scrapes_every_service_on_its_metrics_port(compose):
     assert compose["csms"]["environment"]["CSMS_METRICS_PORT"] == "9103"
     assert compose["dso_feed"]["environment"]["DSO_FEED_METRICS_PORT"] == "9101"
     assert compose["simulator"]["environment"]["SIM_METRICS_PORT"] == "9102"
+    agent = next(job for job in config["scrape_configs"] if job["job_name"] == "cpo_agent")
+    assert agent["scheme"] == "https" and agent["tls_config"]["ca_file"] == "/etc/prometheus/ca.pem"
     prometheus = compose["prometheus"]
     assert "./prometheus.yml:/etc/prometheus/prometheus.yml:ro" in prometheus["volumes"]
+    assert "./certs/ca.pem:/etc/prometheus/ca.pem:ro" in [v.split("  #")[0] for v in prometheus["volumes"]]
     assert prometheus["ports"] == ["127.0.0.1:9090:9090"]
 
 
