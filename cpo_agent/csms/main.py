@@ -122,6 +122,7 @@ def records_summary(records: RecordWriter) -> dict[str, Any]:
     records.close()
     counts = records.counts
     return {"written": counts.written, "lost": counts.lost, "write_errors": counts.write_errors,
+            "invalid": counts.invalid, "unexpected_errors": counts.unexpected_errors,
             "queued": records.queued, "error": records.error, "by_table": dict(counts.by_table)}  # fmt: skip
 
 
