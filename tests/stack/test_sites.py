@@ -71,11 +71,12 @@ def test_one_agent_steers_every_site_of_the_stack(tmp_path):
     assert counted == {"site1": STEPS, "site2": STEPS, "site3": STEPS}
     # One identity per site: site1's simulator reaches its own site's keys, never site2's (the forgery of the
     # trust issue: forged site2 fleet telemetry was accepted while all simulators shared one identity).
-    assert seen == {"site1": True, "site2": False}
+    assert seen == {"site1": True, "site2": False, "reads site1": True, "reads site2": False}
 
 
 def forge_as_site1(stack):
-    """Publish as ``simulator@site1`` on site1's and on site2's fleet key; which one a subscriber receives."""
+    """Publish as ``simulator@site1`` on site1's and on site2's fleet key: which one a subscriber receives; and
+    subscribe as it to both sites' setpoints: which one it reads."""
     from services.keys import Keys
     from services.sites import feeder_id_of
     from services.zenoh_session import TlsFiles, ZenohSession
@@ -99,6 +100,18 @@ def forge_as_site1(stack):
             while (sample := probe.next(timeout_s=0.2)) is not None:
                 payloads.append(sample.payload)
             seen[site] = forged in payloads
+        # And the other way: what simulator@site1 may read. The agent's identity sends on both sites' setpoints.
+        for site in ("site1", "site2"):
+            forger.subscribe(keys[site].setpoints, capacity=64)
+        time.sleep(0.5)
+        for site in ("site1", "site2"):
+            for _ in range(3):
+                probe.publish(keys[site].setpoints, f"setpoints of {site}".encode())
+        time.sleep(1.0)
+        read = []
+        while (sample := forger.next(timeout_s=0.2)) is not None:
+            read.append(sample.payload)
+        seen |= {f"reads {site}": f"setpoints of {site}".encode() in read for site in ("site1", "site2")}
     return seen
 
 
