@@ -242,6 +242,7 @@ services:
     volumes:
       - ./prometheus.yml:/etc/prometheus/prometheus.yml:ro
       - ./certs/ca.pem:/etc/prometheus/ca.pem:ro  # the agent's API is HTTPS under the deployment CA
+      - ./api/viewer.token:/etc/prometheus/viewer.token:ro  # and its /metrics needs a token from another host
     ports:
       - "127.0.0.1:9090:9090"
     depends_on:

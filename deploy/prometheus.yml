@@ -9,6 +9,9 @@ scrape_configs:
     scheme: https  # the agent's API listens beyond loopback, so over TLS only (cpo_agent_https)
     tls_config:
       ca_file: /etc/prometheus/ca.pem
+    authorization:  # /metrics beyond loopback needs a token: a viewer's (deploy/README.md)
+      type: Bearer
+      credentials_file: /etc/prometheus/viewer.token
     static_configs:
       - targets: ["cpo_agent:8000"]
   - job_name: dso_feed

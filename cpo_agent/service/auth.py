@@ -13,12 +13,14 @@ cookie. Roles (`ROLES`):
 - ``dso``: aggregates, decisions, voltages, the DSO feed, setpoints; no session, charge point or idToken;
 - ``viewer``: the status, the fleet overview, the dashboard.
 
-``/health`` and ``/metrics`` stay open on loopback (a scraper and a liveness probe carry no token there).
+``/health`` stays open (it says ok or degraded and why, nothing else); ``/metrics`` is open to clients on loopback
+(a scraper or a probe on the host carries no token) and needs a token of any role from anywhere else.
 """
 
 from __future__ import annotations
 
 import hashlib
+import ipaddress
 import json
 import secrets
 import sys
@@ -167,9 +169,27 @@ def require(*roles: Role) -> Callable[[Request], Grant]:
     return check
 
 
+def require_beyond_loopback(*roles: Role) -> Callable[[Request], Grant | None]:
+    """A dependency: open to a client on loopback (a scraper or probe on the host), `require` for any other."""
+    guarded = require(*roles)
+
+    def check(request: Request) -> Grant | None:
+        client = request.client.host if request.client is not None else ""
+        try:
+            if ipaddress.ip_address(client).is_loopback:
+                return None
+        except ValueError:
+            pass  # not an address (a test client): as any other
+        return guarded(request)
+
+    return check
+
+
 OPERATOR = Depends(require("operator"))
 DSO = Depends(require("operator", "dso"))
 VIEWER = Depends(require("operator", "dso", "viewer"))
+SCRAPER = Depends(require_beyond_loopback("operator", "dso", "viewer"))
+"""/metrics: open on loopback, any role's token from elsewhere (Prometheus of the compose stack sends a viewer's)."""
 
 FileOption = Annotated[Path, typer.Option("--file", help="the token file (the agent's CPO_AGENT_API_TOKENS)")]
 

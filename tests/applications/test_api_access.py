@@ -33,8 +33,11 @@ ROUTES = {
     "/sessions.csv": {"operator"},
     "/sessions/tx0": {"operator"},
 }
-OPEN = ("/health", "/metrics", "/static/plotly.min.js")
-"""Open on loopback: a liveness probe, a scraper and a public chart library carry no token."""
+OPEN = ("/health", "/static/plotly.min.js")
+"""Open: a liveness probe and a public chart library carry no token."""
+LOOPBACK_ONLY = ("/metrics",)
+"""Open to a client on loopback (a scraper on the host), any role's token from elsewhere (the test client is
+"elsewhere": not an address)."""
 
 
 @pytest.fixture
@@ -70,6 +73,10 @@ def test_every_route_refuses_a_missing_forged_revoked_or_expired_token_and_a_wro
                 assert code == 403, (path, role, code)
     for path in OPEN:
         assert status_of(client, path) == 200, path
+    for path in LOOPBACK_ONLY:
+        assert status_of(client, path) == 401 and status_of(client, path, tokens["viewer"]) == 200, path
+        on_host = TestClient(client.app, client=("127.0.0.1", 50000))
+        assert status_of(on_host, path) == 200, path
     assert client.get("/status", headers={"Authorization": "Basic x"}).status_code == 401
     assert client.get("/status").headers["www-authenticate"] == "Bearer"
 

@@ -126,9 +126,13 @@ def test_prometheus_scrapes_every_service_on_its_metrics_port(compose):
     assert compose["simulator"]["environment"]["SIM_METRICS_PORT"] == "9102"
     agent = next(job for job in config["scrape_configs"] if job["job_name"] == "cpo_agent")
     assert agent["scheme"] == "https" and agent["tls_config"]["ca_file"] == "/etc/prometheus/ca.pem"
+    assert agent["authorization"] == {"type": "Bearer", "credentials_file": "/etc/prometheus/viewer.token"}
     prometheus = compose["prometheus"]
     assert "./prometheus.yml:/etc/prometheus/prometheus.yml:ro" in prometheus["volumes"]
-    assert "./certs/ca.pem:/etc/prometheus/ca.pem:ro" in [v.split("  #")[0] for v in prometheus["volumes"]]
+    mounted = [v.split("  #")[0] for v in prometheus["volumes"]]
+    assert {"./certs/ca.pem:/etc/prometheus/ca.pem:ro", "./api/viewer.token:/etc/prometheus/viewer.token:ro"} <= set(
+        mounted
+    )
     assert prometheus["ports"] == ["127.0.0.1:9090:9090"]
 
 

@@ -10,7 +10,7 @@ from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 
 from services.records import RecordWriter
 
-from ..auth import VIEWER
+from ..auth import SCRAPER, VIEWER
 from ..controller import Controller
 from ..deps import NOT_HERE, ApiDep, SiteDep, pick
 from ..models import Health, RecordsState, SiteSummary, Status
@@ -24,7 +24,7 @@ def records_state(writer: RecordWriter) -> RecordsState:
                         write_errors=counts.write_errors, error=writer.error)  # fmt: skip
 
 
-@router.get("/metrics", include_in_schema=False)
+@router.get("/metrics", include_in_schema=False, dependencies=[SCRAPER])
 def prometheus(context: ApiDep) -> Response:
     return Response(generate_latest(context.metrics), media_type=CONTENT_TYPE_LATEST)
 
