@@ -5,6 +5,8 @@ with an energy register of 5e10 Wh, ends one of them, and starts a transaction w
 Every honest station's records are the same in both days, every attack is refused and counted as its station's,
 and the system of record stays healthy."""
 
+import time
+
 import orjson
 import pytest
 
@@ -85,3 +87,89 @@ def test_the_same_day_with_and_without_an_attacking_station_gives_the_honest_sta
     records = csms["records"]
     assert records["unexpected_errors"] == records["lost"] == records["invalid"] == 0 and records["error"] is None
     assert summary["missed_setpoints"] == 0 and status["decisions"] == {"normal": day.n_steps}
+
+
+class LoginLoop:
+    """Wrong passwords in CP0005's name and a scan of unknown ids, from the stations' own address, as fast as the
+    CSMS answers them, on four threads: what the throttle must not turn on the honest stations."""
+
+    def __init__(self, url, ca_file, threads=4):
+        import ssl
+        import threading
+
+        self.url, self.tls, self.stop = url, ssl.create_default_context(cafile=str(ca_file)), threading.Event()
+        self.attempts = 0
+        self.threads = [threading.Thread(target=self._run, args=(k,), daemon=True) for k in range(threads)]
+
+    def __enter__(self):
+        for thread in self.threads:
+            thread.start()
+        return self
+
+    def __exit__(self, *_):
+        self.stop.set()
+        for thread in self.threads:
+            thread.join(timeout=10)
+
+    def _run(self, k):
+        import base64
+
+        from websockets.sync.client import connect
+
+        n = 0
+        while not self.stop.is_set():
+            n += 1
+            who, password = ("CP0005", "guess") if n % 2 else (f"CP9{k}{n % 100:02d}", "x")
+            token = base64.b64encode(f"{who}:{password}".encode()).decode()
+            try:
+                with connect(f"{self.url}/{who}", ssl=self.tls, subprotocols=["ocpp2.0.1"],
+                             additional_headers={"Authorization": f"Basic {token}"}, open_timeout=5):  # fmt: skip
+                    pass
+            except Exception:  # refused (401, 429) or the CSMS away: try again
+                time.sleep(0.01)
+            self.attempts += 1
+
+
+def test_a_failed_login_loop_beside_a_restarted_csms_locks_out_no_station(tmp_path, replay):  # noqa: F811
+    """kill -9 of the CSMS mid-day while a wrong-password loop for CP0005 and a scan of unknown ids run from the
+    stations' address (the trust issue measured 19 of 150 stations back within 25 s, 4 of 5 sessions never
+    ended): every station, CP0005 included, is back within RECONNECT_S of the kill, and the records hold every
+    transaction the stations ran with its energy."""
+    import os
+    import signal
+
+    from services.certs import CertificateSet
+    from stack.local import LocalStack, RestartPolicy
+    from tests.stack.test_stack import CHARGERS, assert_records_match_the_simulator, free_port, stack_config
+
+    path, day = replay
+    config = stack_config(tmp_path, path, chargers_via="ocpp", csms_port=free_port(), step_seconds=1.0)
+    log = tmp_path / "stack" / "simulator.log"
+    with LocalStack(config, restart=RestartPolicy(first_backoff_s=1.5)) as stack:
+        stack.start_all()
+        deadline = time.monotonic() + 120
+        while stack.get_json("/status")["step"] < 10:
+            assert time.monotonic() < deadline
+            time.sleep(0.1)
+        with LoginLoop(config.csms_url, CertificateSet(stack.config.certs).ocpp_ca) as loop:
+            time.sleep(1.0)
+            killed = time.monotonic()
+            os.kill(stack.processes["csms"].pid, signal.SIGKILL)
+            while log.read_text().count(" reconnected") < CHARGERS:
+                assert time.monotonic() - killed < 60, f"{log.read_text().count(' reconnected')} stations back"
+                stack.supervise()
+                time.sleep(0.2)
+            back_s = time.monotonic() - killed
+        summary = stack.wait_simulator(timeout_s=300)
+        sessions = stack.get_json("/sessions")["sessions"]
+    csms = orjson.loads((tmp_path / "stack" / "csms_summary.json").read_bytes())
+    print(f"all {CHARGERS} stations back {back_s:.1f} s after the kill, beside {loop.attempts} failed logins")
+    assert loop.attempts > 100 and csms["refused"].get("wrong_password", 0) > 0, (loop.attempts, csms["refused"])
+    assert back_s <= RECONNECT_S, back_s
+    assert summary["steps"] == day.n_steps
+    assert_records_match_the_simulator(sessions, summary)
+
+
+RECONNECT_S = 30.0
+"""Seconds from the kill until every station is back: the supervisor's 1.5 s back-off, a CSMS start (loading
+torch, a few seconds on a loaded machine) and the stations' own OCPP back-off (up to about 10 s)."""
