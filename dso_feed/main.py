@@ -36,17 +36,23 @@ class Served:
     """The simulated clock may return steps ahead (a healed partition): it resyncs."""
 
 
-def run(settings: FeedSettings, stop: threading.Event) -> Counter[str]:
-    """Serve until ``stop`` is set; returns the counts of rejected clock messages by reason."""
-    served = [Served(site.keys, ScenarioSource(**settings.case_of(site))) for site in settings.feed_sites()]
-    by_clock = {s.keys.clock: s for s in served}
-    rejected: Counter[str] = Counter()
+def feed_registry() -> tuple[CollectorRegistry, Counter_, Counter_, Counter_]:
+    """The feed's metrics: rejected clock messages per key and reason, feed steps and forecasts published."""
     registry = CollectorRegistry()
     rejected_total = Counter_(
         "v2g_rejected_messages", "Clock messages rejected per reason.", ["key", "reason"], registry=registry
     )
     published_total = Counter_("v2g_feed_steps", "Feed steps published.", registry=registry)
     forecasts_total = Counter_("v2g_feed_forecasts", "Rolling forecasts published.", registry=registry)
+    return registry, rejected_total, published_total, forecasts_total
+
+
+def run(settings: FeedSettings, stop: threading.Event) -> Counter[str]:
+    """Serve until ``stop`` is set; returns the counts of rejected clock messages by reason."""
+    served = [Served(site.keys, ScenarioSource(**settings.case_of(site))) for site in settings.feed_sites()]
+    by_clock = {s.keys.clock: s for s in served}
+    rejected: Counter[str] = Counter()
+    registry, rejected_total, published_total, forecasts_total = feed_registry()
     horizon = settings.forecast_horizon_steps
 
     def forecast(source: ScenarioSource, step: int, epoch: str) -> FeedForecast:

@@ -71,10 +71,15 @@ def serve_supervisor_metrics(stack: LocalStack, port: int) -> Any:
     """``v2g_service_restarts_total{service}`` at http://127.0.0.1:PORT/metrics while the stack runs (0: none)."""
     if port == 0:
         return None
+    from services.lifecycle import serve_metrics
+
+    return serve_metrics(supervisor_registry(stack), host="127.0.0.1", port=port, setting="--supervisor-metrics-port")
+
+
+def supervisor_registry(stack: LocalStack) -> Any:
+    """The launcher's own metrics: the restarts of each service of ``stack``."""
     from prometheus_client import CollectorRegistry
     from prometheus_client.core import CounterMetricFamily
-
-    from services.lifecycle import serve_metrics
 
     class Restarts:
         def collect(self) -> Any:
@@ -85,7 +90,7 @@ def serve_supervisor_metrics(stack: LocalStack, port: int) -> Any:
 
     registry = CollectorRegistry()
     registry.register(Restarts())
-    return serve_metrics(registry, host="127.0.0.1", port=port, setting="--supervisor-metrics-port")
+    return registry
 
 
 def online_evaluation(stack: LocalStack, summary: dict[str, Any], policy: str, decision_ms: float) -> Any:

@@ -159,12 +159,8 @@ def test_a_standby_agent_takes_the_sites_over_when_the_deciding_one_dies(tmp_pat
     )  # fmt: skip
     assert "cpo_agent@standby" in config.services
     with LocalStack(config) as stack:
-        stack.start_all()
-        standby_url = f"http://127.0.0.1:{config.http_port + 1}"
+        stack.start_all(before_simulator=lambda: wait_for_the_standby(config.http_port + 1))
         deadline = time.monotonic() + 60
-        while not answers(f"{standby_url}/health"):  # a loaded machine may take a while to load torch
-            assert time.monotonic() < deadline, "the standby agent's status API did not come up"
-            time.sleep(0.2)
         while stack.get_json("/status")["step"] < 12 and time.monotonic() < deadline:
             time.sleep(0.1)
         standby = config.http_port + 1
@@ -194,10 +190,10 @@ def test_a_frozen_deciding_agent_is_replaced_within_3_steps_and_stands_by_when_i
     )  # fmt: skip
     standby = config.http_port + 1
     with LocalStack(config) as stack:
-        stack.start_all()
+        stack.start_all(before_simulator=lambda: wait_for_the_standby(standby))
         deadline = time.monotonic() + 60
-        while not answers(f"http://127.0.0.1:{standby}/health") or stack.get_json("/status")["step"] < 4:
-            assert time.monotonic() < deadline, "the standby did not come up or the day did not start"
+        while stack.get_json("/status")["step"] < 4:
+            assert time.monotonic() < deadline, "the day did not start"
             time.sleep(0.2)
         frozen = stack.processes["cpo_agent"].pid
         os.kill(frozen, signal.SIGSTOP)
@@ -236,6 +232,15 @@ def free_port_pair():
             except OSError:
                 continue
         return port
+
+
+def wait_for_the_standby(port, timeout_s=180.0):
+    """Before the day starts: the standby agent's API answers (a loaded machine may take a while to load torch;
+    a day that starts first may end before there is a standby to take over)."""
+    deadline = time.monotonic() + timeout_s
+    while not answers(f"http://127.0.0.1:{port}/health"):
+        assert time.monotonic() < deadline, "the standby agent's status API did not come up"
+        time.sleep(0.2)
 
 
 def answers(url):
