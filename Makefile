@@ -7,7 +7,7 @@ STAMP := $(VENV)/.installed
 # `make test` when the floor was set; raise it when coverage rises.
 COVERAGE_FLOOR := 90
 
-.PHONY: demo test test-fast lint bench system-packages
+.PHONY: demo test test-fast lint bench system-packages docs
 
 $(STAMP): pyproject.toml
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -36,7 +36,13 @@ system-packages:
 # the development machine's two cores: a stack test spends most of its time waiting on a paced day or a restart,
 # so a third worker fills the idle core time (each stack test starts its own router and services on free ports;
 # the whole suite also passes on one core, `taskset -c 0`).
-test: system-packages lint
+# The docs site into site/: the reference pages generated from the code (docs/reference/, not committed), then
+# MkDocs in strict mode (a broken link, a missing page or a failed generator stops it).
+docs: $(STAMP)
+	$(BIN)/python -m stack.reference --out docs/reference
+	NO_MKDOCS_2_WARNING=1 $(BIN)/mkdocs build --strict --quiet
+
+test: system-packages lint docs
 	$(BIN)/coverage erase
 	$(BIN)/coverage run -m pytest -n 3 --durations=30
 	$(BIN)/coverage combine --quiet
