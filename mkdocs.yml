@@ -28,11 +28,27 @@ nav:
   - Home: index.md
   - Quickstart: quickstart.md
   - Concepts:
+      - The repository's layout: layout.md
       - The architecture and the data's way: architecture.md
+      - The charging world: charging-world.md
+      - "The brain's shield": shield.md
+  - Operator guide:
+      - The service stack: stack.md
+      - Many sites, many feeders: many-sites.md
+      - The system of record: records.md
+      - "The operator's view": operator-view.md
   - DSO guide:
+      - "A DSO's own grid": dso-grid.md
       - Grids and data: grids.md
-  - Training and evaluation: results.md
-  - Benchmarks: benchmarks.md
+  - Charge points: ocpp.md
+  - Security: security.md
+  - Training and evaluation:
+      - Training PI-TD3 and TD3: training.md
+      - Results: results.md
+      - Library API: library.md
+  - Benchmarks:
+      - Measured: measured.md
+      - The benchmarks: benchmarks.md
   - Reference:
       - Commands: reference/commands.md
       - Settings: reference/settings.md
