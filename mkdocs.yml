@@ -15,6 +15,13 @@ theme:
     - search.highlight
 plugins:
   - search
+  - mkdocstrings:
+      handlers:
+        python:
+          options:
+            show_source: false
+            docstring_style: google
+            heading_level: 3
 markdown_extensions:
   - tables
   - admonition
@@ -46,6 +53,7 @@ nav:
       - Training PI-TD3 and TD3: training.md
       - Results: results.md
       - Library API: library.md
+      - Library API reference: library-api.md
   - Benchmarks:
       - Measured: measured.md
       - The benchmarks: benchmarks.md

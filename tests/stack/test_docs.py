@@ -57,6 +57,8 @@ def test_the_site_builds_strict_and_renders_offline_in_a_real_browser(tmp_path):
                            cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)  # fmt: skip
     assert built.returncode == 0, built.stderr[-3000:]
     site = tmp_path / "site"
+    library = (site / "library-api.html").read_text()  # mkdocstrings rendered the library's docstrings
+    assert "doc-class" in library and "VoltageShield" in library and "FeederError" in library
     with HeadlessChromium() as browser:
         browser.navigate((site / "index.html").as_uri(), settle_s=1.5)
         title = browser.evaluate("document.querySelector('h1').firstChild.textContent")
