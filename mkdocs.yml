@@ -24,6 +24,9 @@ plugins:
             heading_level: 3
 markdown_extensions:
   - tables
+  - pymdownx.snippets:  # deploy/README.md into the operator guide, one text in two places
+      base_path: ["."]
+      check_paths: true
   - admonition
   - toc:
       permalink: true
@@ -44,6 +47,7 @@ nav:
       - Many sites, many feeders: many-sites.md
       - The system of record: records.md
       - "The operator's view": operator-view.md
+      - Compose: compose.md
   - DSO guide:
       - "A DSO's own grid": dso-grid.md
       - Grids and data: grids.md

@@ -71,3 +71,18 @@ def test_the_site_builds_strict_and_renders_offline_in_a_real_browser(tmp_path):
     assert title == "V2G PI-TD3" and links > 10
     assert rows >= 20 and Path(shot).stat().st_size > 10_000
     assert requested and all(url.startswith(("file://", "data:", "blob:")) for url in requested), requested
+
+
+def test_the_readmes_two_commands_are_the_makefiles_and_it_stays_short():
+    readme = (ROOT / "README.md").read_text()
+    block = readme.split("## Two commands", 1)[1].split("```")[1]
+    commands = [line.split("#")[0].strip() for line in block.splitlines()[1:] if line.strip()]
+    assert commands == ["make demo", "make test"]
+    for target in ("demo", "test", "docs"):
+        dry = subprocess.run(["make", "-n", target], cwd=ROOT, capture_output=True, text=True, timeout=60)
+        assert dry.returncode == 0, (target, dry.stderr)
+    assert "mkdocs build --strict" in subprocess.run(["make", "-n", "test"], cwd=ROOT, capture_output=True,
+                                                     text=True, timeout=60).stdout  # fmt: skip
+    assert len(readme.splitlines()) <= 150
+    linked = re.findall(r"\]\((docs/[^)#]+)\)", readme)
+    assert linked and all((ROOT / path).is_file() for path in linked), linked
