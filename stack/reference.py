@@ -24,6 +24,7 @@ from pathlib import Path
 from typing import Annotated, Any
 
 import typer
+from pydantic_settings import BaseSettings
 
 ROOT = Path(__file__).resolve().parent.parent
 PACKAGES = ("stack", "services", "simulator", "dso_feed", "cpo_agent", "benchmarks")
@@ -82,11 +83,13 @@ def cell(text: object) -> str:
 
 
 def settings_page() -> str:
+    from dso_feed.vtn.config import VtnSettings
     from stack.config import SERVICE_SETTINGS
 
     lines = ["# Settings", "", "Every service reads its settings from environment variables (`services.settings`);",
              "the launcher sets them from its options (`stack.config.StackConfig`).", ""]  # fmt: skip
-    for service, settings_class in SERVICE_SETTINGS.items():
+    every: dict[str, type[BaseSettings]] = {**SERVICE_SETTINGS, "vtn (the DSO's OpenADR 3 VTN)": VtnSettings}
+    for service, settings_class in every.items():
         prefix = settings_class.model_config.get("env_prefix", "")
         lines += [f"## {service}", "", f"`{settings_class.__module__}.{settings_class.__name__}`", "",
                   "| variable | default | what it sets |", "|---|---|---|"]  # fmt: skip

@@ -32,7 +32,9 @@ def test_the_reference_holds_every_command_setting_route_table_and_metric(refere
     headings = set(re.findall(r"^## `python -m ([\w.]+)`$", reference["commands"], re.M))
     assert headings == set(commands())
     assert "usage" in reference["commands"].lower() and "(no help)" not in reference["commands"]
-    for settings_class in SERVICE_SETTINGS.values():
+    from dso_feed.vtn.config import VtnSettings
+
+    for settings_class in (*SERVICE_SETTINGS.values(), VtnSettings):
         prefix = settings_class.model_config.get("env_prefix", "")
         for name in settings_class.model_fields:
             assert f"`{prefix}{name.upper()}`" in reference["settings"], (prefix, name)
