@@ -186,3 +186,44 @@ def test_toadr3_a_client_this_project_did_not_write_reads_its_events_over_http(v
     assert [p.program_type for p in programs] == [gac.PROGRAM_TYPE]
     assert len(events) == 1 and events[0].targets[0].values == [MINE]
     assert events[0].payload_descriptors[0].payload_type == gac.IMPORT_LIMIT and len(events[0].intervals) >= 188
+
+
+@pytest.mark.parametrize("published", [datetime(2026, 6, 10, 9, tzinfo=UTC), datetime(2026, 3, 27, 9, tzinfo=UTC),
+                                       datetime(2026, 10, 24, 9, tzinfo=UTC)])  # fmt: skip
+def test_the_congestion_profile_cuts_16_00_to_20_30_local_on_both_days_whatever_their_length(published):
+    from dso_feed.vtn.publish import congestion_profile
+
+    limits = congestion_profile(published, 400.0, 150.0)
+    start, end = gac.two_local_days(published)
+    assert len(limits) == (end - start) // gac.INTERVAL and limits.count(150.0) == 2 * 18  # 4.5 h a day
+    cut_starts = [start + k * gac.INTERVAL for k, (a, b) in enumerate(zip([400.0, *limits], limits, strict=False))
+                  if a != b and b == 150.0]  # fmt: skip
+    assert [t.astimezone(gac.LOCAL).strftime("%H:%M") for t in cut_starts] == ["16:00", "16:00"]
+
+
+def test_the_dsos_publisher_writes_program_ven_and_limits_that_the_cpo_then_reads(vtn):
+    import uvicorn
+
+    from dso_feed.vtn.publish import Publisher, congestion_profile
+
+    client, tokens, ids, url, path = vtn
+    port = free_port()
+    server = uvicorn.Server(uvicorn.Config(build_app(Vtn(open_store(url), Clients(path))), host="127.0.0.1",
+                                           port=port, log_level="warning"))  # fmt: skip
+    thread = threading.Thread(target=server.run, daemon=True)
+    thread.start()
+    while not server.started:
+        time.sleep(0.05)
+    try:
+        publisher = Publisher(f"http://127.0.0.1:{port}", *ids["bl"])
+        program = publisher.program(DSO)
+        assert publisher.program(DSO)["id"] == program["id"]  # published once
+        publisher.ven(CPO, [MINE])
+        now = datetime.now(UTC)
+        publisher.limits(program["id"], [MINE], congestion_profile(now, 400.0, 150.0), published_at=now)
+    finally:
+        server.should_exit = True
+        thread.join(timeout=10)
+    (read,) = client.get("/events", headers=tokens["cpo"]).json()
+    assert {i["payloads"][0]["values"][0] for i in read["intervals"]} == {400.0, 150.0}
+    assert gac.event_problems(read, published_at=now) == []
