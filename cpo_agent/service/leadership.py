@@ -162,7 +162,7 @@ class Leadership:
             if lease is not None:
                 self._decide(self.controllers[site], lease, takeover=False)
                 continue
-            self.watched[site] = Watched(self.leases.read([site]).get(site), now)
+            self.watched[site] = Watched(row, now)  # a row changed since is seen so at the next poll
             self.controllers[site].step_down()
             self.on_change(self.controllers[site], False)
             log.warning("site %s: another agent holds its lease; standing by", site)

@@ -211,7 +211,7 @@ def serve(settings: AgentSettings, stop: threading.Event, writer: RecordWriter |
         leased = leadership is not None and leadership.start(standby=settings.standby)
         http = threading.Thread(target=server.run, name="http", daemon=True)
         http.start()
-        start_deciding(settings, session, controllers, leadership if not leased else None, stop)
+        start_deciding(settings, session, controllers, stop, leadership=leadership, leased=leased)
         if leadership is not None:
             threading.Thread(target=leadership.run, args=(stop,), name="leases", daemon=True).start()
         watch = threading.Thread(
@@ -253,13 +253,15 @@ def start_deciding(
     settings: AgentSettings,
     session: ZenohSession,
     controllers: list[Controller],
-    unleased: Leadership | None,
     stop: threading.Event,
+    *,
+    leadership: Leadership | None,
+    leased: bool,
 ) -> None:
-    """Warm each site's setpoints publisher; where no lease decided (records off, or ``unleased``: the database
-    away at start), decide by the liveliness tokens: stand by while another agent's token is up."""
+    """Warm each site's setpoints publisher; unless the leases decided (``leased``), decide by the liveliness
+    tokens: stand by while another agent's token is up (records off, or the database away at start, when the
+    sites decided here are the ``leadership``'s to claim once it answers)."""
     steered = settings.chargers_via.steering_service
-    leased = settings.database_url is not None and unleased is None
     for controller in controllers:
         keys = controller.keys
         if leased:
@@ -269,8 +271,8 @@ def start_deciding(
             log.warning("site %s: standby (another agent decides it; taken over when its token goes)", keys.site)
         else:
             session.announce(keys.alive("cpo_agent"))
-            if unleased is not None:
-                unleased.decide_unleased(keys.site)
+            if leadership is not None:
+                leadership.decide_unleased(keys.site)
         setpoints_size = 24 * controller.n_chargers + 256
         session.warm_when_alive(keys.setpoints, token=keys.alive(steered), size=setpoints_size, stop=stop)
 
@@ -283,11 +285,9 @@ def open_leadership(settings: AgentSettings, session: ZenohSession, controllers:
 
     def on_change(controller: Controller, deciding: bool) -> None:
         key = controller.keys.alive("cpo_agent")
+        session.withdraw(key)  # one token per decider, whatever happened before
         if deciding:
-            session.withdraw(key)  # one token per decider, whatever happened before
             session.announce(key)
-        else:
-            session.withdraw(key)
 
     leases = Leases(connect(settings.database_url), holder, settings.lease_ttl_s)
     return Leadership(leases, controllers, on_change=on_change)

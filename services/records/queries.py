@@ -71,20 +71,24 @@ def encode_cursor(values: Sequence[Any]) -> str:
 
 def decode_cursor(cursor: str, kinds: Sequence[type]) -> list[Any]:
     """The sort key a cursor holds, checked against ``kinds`` (`BadCursor` otherwise, without echoing it)."""
+    refused = BadCursor("not a cursor of this list (give the next_cursor of the previous page)")
     try:
         values = json.loads(base64.urlsafe_b64decode(cursor + "=" * (-len(cursor) % 4)))
         if not isinstance(values, list) or len(values) != len(kinds):
-            raise ValueError("shape")
-        return [
-            datetime.fromisoformat(v) if kind is datetime else kind(v) if isinstance(v, kind) else _wrong(v)
-            for v, kind in zip(values, kinds, strict=True)
-        ]
-    except (ValueError, TypeError, binascii.Error) as error:
-        raise BadCursor("not a cursor of this list (give the next_cursor of the previous page)") from error
-
-
-def _wrong(value: Any) -> Any:
-    raise TypeError(type(value).__name__)
+            raise refused
+        key: list[Any] = []
+        for value, kind in zip(values, kinds, strict=True):
+            if kind is datetime and isinstance(value, str):
+                key.append(datetime.fromisoformat(value))
+            elif kind is not datetime and isinstance(value, kind):
+                key.append(value)
+            else:
+                raise refused
+        return key
+    except BadCursor:
+        raise
+    except (ValueError, binascii.Error) as error:  # not base64, not JSON, not a time
+        raise refused from error
 
 
 @dataclass(frozen=True)

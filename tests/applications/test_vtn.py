@@ -5,6 +5,7 @@ toadr3, an OpenADR 3 client this project did not write, over real HTTP."""
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import http.server
 import json
 import threading
@@ -152,21 +153,30 @@ def test_a_subscriber_is_notified_of_its_own_events_only_and_the_state_survives_
     assert len(again.get("/events", headers={"Authorization": f"Bearer {token}"}).json()) == 2
 
 
-def test_toadr3_a_client_this_project_did_not_write_reads_its_events_over_http(vtn):
-    import aiohttp
-    import toadr3
+@contextlib.contextmanager
+def served(url, path):
+    """The VTN on this database and clients file over real HTTP on loopback (uvicorn in a thread): its base URL."""
     import uvicorn
 
-    client, tokens, ids, url, path = vtn
-    program_id = seeded(client, tokens)
-    port = free_port()
     server = uvicorn.Server(uvicorn.Config(build_app(Vtn(open_store(url), Clients(path))), host="127.0.0.1",
-                                           port=port, log_level="warning"))  # fmt: skip
+                                           port=free_port(), log_level="warning"))  # fmt: skip
     thread = threading.Thread(target=server.run, daemon=True)
     thread.start()
     while not server.started:
         time.sleep(0.05)
-    base = f"http://127.0.0.1:{port}"
+    try:
+        yield f"http://127.0.0.1:{server.config.port}"
+    finally:
+        server.should_exit = True
+        thread.join(timeout=10)
+
+
+def test_toadr3_a_client_this_project_did_not_write_reads_its_events_over_http(vtn):
+    import aiohttp
+    import toadr3
+
+    client, tokens, ids, url, path = vtn
+    program_id = seeded(client, tokens)
 
     async def as_the_cpo():
         async with aiohttp.ClientSession() as session:
@@ -178,11 +188,8 @@ def test_toadr3_a_client_this_project_did_not_write_reads_its_events_over_http(v
             events = await toadr3.get_events(session, base, token, program_id=program_id)
             return programs, events
 
-    try:
+    with served(url, path) as base:
         programs, events = asyncio.run(as_the_cpo())
-    finally:
-        server.should_exit = True
-        thread.join(timeout=10)
     assert [p.program_type for p in programs] == [gac.PROGRAM_TYPE]
     assert len(events) == 1 and events[0].targets[0].values == [MINE]
     assert events[0].payload_descriptors[0].payload_type == gac.IMPORT_LIMIT and len(events[0].intervals) >= 188
@@ -202,28 +209,16 @@ def test_the_congestion_profile_cuts_16_00_to_20_30_local_on_both_days_whatever_
 
 
 def test_the_dsos_publisher_writes_program_ven_and_limits_that_the_cpo_then_reads(vtn):
-    import uvicorn
-
     from dso_feed.vtn.publish import Publisher, congestion_profile
 
     client, tokens, ids, url, path = vtn
-    port = free_port()
-    server = uvicorn.Server(uvicorn.Config(build_app(Vtn(open_store(url), Clients(path))), host="127.0.0.1",
-                                           port=port, log_level="warning"))  # fmt: skip
-    thread = threading.Thread(target=server.run, daemon=True)
-    thread.start()
-    while not server.started:
-        time.sleep(0.05)
-    try:
-        publisher = Publisher(f"http://127.0.0.1:{port}", *ids["bl"])
+    with served(url, path) as base:
+        publisher = Publisher(base, *ids["bl"])
         program = publisher.program(DSO)
         assert publisher.program(DSO)["id"] == program["id"]  # published once
         publisher.ven(CPO, [MINE])
         now = datetime.now(UTC)
         publisher.limits(program["id"], [MINE], congestion_profile(now, 400.0, 150.0), published_at=now)
-    finally:
-        server.should_exit = True
-        thread.join(timeout=10)
     (read,) = client.get("/events", headers=tokens["cpo"]).json()
     assert {i["payloads"][0]["values"][0] for i in read["intervals"]} == {400.0, 150.0}
     assert gac.event_problems(read, published_at=now) == []

@@ -308,6 +308,14 @@ def test_an_unexpected_error_in_the_writer_is_counted_unhealthy_and_the_writer_g
     writer.close()
 
 
+def wait_unreachable(writer, what, timeout_s=20.0):
+    """Until the writer reports the database unreachable (its first write was refused)."""
+    deadline = time.monotonic() + timeout_s
+    while writer.reachable:
+        assert time.monotonic() < deadline, what
+        time.sleep(0.05)
+
+
 def test_a_database_without_its_tables_yet_keeps_the_facts_queued_until_it_is_migrated(url):
     """The database's own errors are retried, never taken for a bad fact: before the migration (a service that
     started while the server was away) SQLite says no such table and PostgreSQL undefined table; nothing is
@@ -315,10 +323,7 @@ def test_a_database_without_its_tables_yet_keeps_the_facts_queued_until_it_is_mi
     engine = connect(url)
     writer = RecordWriter(engine, service="test", flush_interval_s=0.05, retry_s=0.1)
     writer.submit("transactions", transaction("waiting"))
-    deadline = time.monotonic() + 20
-    while writer.reachable:
-        assert time.monotonic() < deadline, "the missing tables were not reported"
-        time.sleep(0.05)
+    wait_unreachable(writer, "the missing tables were not reported")
     assert writer.counts.invalid == 0 and writer.counts.unexpected_errors == 0 and writer.queued == 1
     migrate(connect(url))
     assert writer.wait_written(20)
@@ -334,10 +339,7 @@ def test_a_writer_that_saw_the_previous_schema_writes_once_the_migration_is_done
     migrate(engine, "0003")
     writer = RecordWriter(engine, service="test", flush_interval_s=0.05, retry_s=0.1)
     writer.submit("transactions", transaction("waiting"))
-    deadline = time.monotonic() + 20
-    while writer.reachable:
-        assert time.monotonic() < deadline, "the old schema's refusal was not reported"
-        time.sleep(0.05)
+    wait_unreachable(writer, "the old schema's refusal was not reported")
     migrate(connect(url))
     assert writer.wait_written(20)
     assert [s["transaction_id"] for s in Records(connect(url)).sessions()] == ["waiting"]
