@@ -38,11 +38,12 @@ IntArray = Annotated[np.ndarray, PlainValidator(_int_array)]
 FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
 SetpointsSource = Literal["agent", "idle_fallback"]
 """Where a step's powers came from: the agent's setpoints, or the chargers idling without them."""
-Mode = Literal["normal", "stale_feed", "safe_fallback", "grid_safe", "chargers_unreachable"]
+Mode = Literal["normal", "stale_feed", "safe_fallback", "grid_safe", "chargers_unreachable", "dso_limits"]
 """How the agent decided a step: with that step's feed, with an older feed, with the safe fallback (no usable
 feed), grid_safe: the safe fallback because the DSO's topology changed and the policy does not fit it, or
 chargers_unreachable: the service that reaches the chargers (CSMS or simulator) is gone, so nothing is steered
-(0 kW everywhere) and the step is only paced."""
+(0 kW everywhere) and the step is only paced; dso_limits: the DSO speaks OpenADR 3 (limits only, no network), so
+every EV charges to its target within the limit in force at the site's grid connection."""
 
 
 class Message(BaseModel):
@@ -300,3 +301,6 @@ class Voltages(StepMessage):
     violation_pu: FiniteFloat = Field(ge=0)
     """Sum over buses of the voltage outside 0.95-1.05 p.u."""
     setpoints_source: SetpointsSource
+    import_kw: FiniteFloat | None = None
+    """The site's net import at its grid connection over the step [kW] (its chargers' applied powers summed:
+    negative exports), as the connection's meter reads it; None from a simulator before it was sent."""

@@ -68,5 +68,17 @@ class AgentSettings(SiteSettings):
     instance: str = ""
     """This agent's name as a lease holder (empty: <hostname>:<http_port>): an agent restarted under the same name
     takes its own sites back at once, with a new epoch."""
+    dso_interface: Literal["zenoh", "openadr3"] = "zenoh"
+    """How the DSO speaks to this agent: zenoh (the DSO feed of the network, its bus loads and forecast: the
+    paper's full information) or openadr3 (limits only: the agent is the CPO's VEN of the DSO's Grid-Aware
+    Charging programme, `cpo_agent.service.ven`; it decides without the network, each EV charging to its target,
+    within the limit in force at its grid connection)."""
+    openadr: Path | None = None
+    """With openadr3: the VEN's credentials (JSON: vtn_url, client_id, client_secret, ven_name, connections {site:
+    EAN18}, ca); the launcher writes <out>/openadr/ven.json."""
+    vtn_poll_s: float = Field(default=30.0, gt=0)
+    """With openadr3: how often the VEN polls the VTN (a webhook notification polls at once)."""
+    vtn_timeout_s: float = Field(default=120.0, gt=0)
+    """With openadr3: the VTN silent this long, the site is held to the safe-mode event's limit until it answers."""
     chargers_via: ChargersVia = ChargersVia.ZENOH
     """Where the fleet telemetry comes from: the simulator's chargers (zenoh) or the CSMS gateway (ocpp)."""

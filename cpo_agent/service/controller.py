@@ -18,6 +18,7 @@ import torch
 
 from cpo_agent.algorithms.policies import Policy, takes_forecasts
 from cpo_agent.algorithms.shield import ShieldStats, VoltageShield
+from cpo_agent.algorithms.site_limit import cap_site_kw
 from services.keys import Keys
 from services.schemas import FeedStep, FleetTelemetry, Mode, Setpoints, Topology, Voltages
 from services.zenoh_session import Received
@@ -25,10 +26,12 @@ from simulator.physics.dynamics import ChargingPhysics
 from simulator.physics.feeders import Feeder
 
 from .decision import Observed, PhysicsCache, act, choose_feed, exogenous, observe, power_kw
+from .dso import DsoStanding
 from .gate import InputGate, Limits
 from .journal import Decided, Journal
 from .models import AgentState
 from .statistics import Statistics
+from .ven import Ven
 
 __all__ = ["Controller", "LastMeasured", "Limits", "Prepared"]
 
@@ -84,6 +87,7 @@ class Controller:
         fleet_key: str | None = None,
         journal: Journal | None = None,
         shield: bool = False,
+        ven: Ven | None = None,
     ) -> None:
         self.keys, self.feeder, self.n_chargers, self.policy, self.limits = keys, feeder, n_chargers, policy, limits
         self.lock = threading.Lock()
@@ -122,6 +126,10 @@ class Controller:
         setpoints; 0: no lease (records off, liveliness tokens alone)."""
         self.step_downs = 0
         """Times this agent found its lease taken (it had been frozen or cut off) and stood by."""
+        self.ven = ven
+        """The CPO's VEN when the DSO speaks OpenADR 3 (limits only, no feed: every step ``dso_limits``); None:
+        the DSO feed over zenoh."""
+        self.dso = DsoStanding(n_chargers)
 
     # ---- inputs ----------------------------------------------------------------------------------------------
     def receive(self, received: Received) -> None:
@@ -129,6 +137,12 @@ class Controller:
             voltages = self.gate.receive(received)
             if voltages is not None and self.stats.measured(voltages) and self.journal is not None:
                 self.journal.measured(voltages)
+            if voltages is not None and voltages.import_kw is not None and self.ven is not None:
+                under = self.dso.measured(voltages.epoch, voltages.step, voltages.import_kw)
+                if under is not None:
+                    self.ven.measured(self.keys.site, under.time, voltages.import_kw)
+                    if self.journal is not None:
+                        self.journal.dso_measured(self.keys.site, under)
 
     def verify_topology(self, topology: Topology) -> None:
         """At start: the DSO's topology must be the policy's feeder (`MessageError` ends the service)."""
@@ -228,12 +242,16 @@ class Controller:
             return self.decide_unreachable(unreachable)
         with self.lock:
             fleet, own_feed, forecast = self.gate.take_pending()
-            feed, mode = choose_feed(
-                fleet,
-                own_feed,
-                self.gate.last_feed,
-                max_feed_age_steps=self.limits.max_feed_age_steps,
-                topology_change=self.gate.topology_change,
+            feed, mode = (
+                (None, "dso_limits")
+                if self.ven is not None
+                else choose_feed(
+                    fleet,
+                    own_feed,
+                    self.gate.last_feed,
+                    max_feed_age_steps=self.limits.max_feed_age_steps,
+                    topology_change=self.gate.topology_change,
+                )
             )
         started = time.perf_counter()
         physics = self.physics.of(fleet)
@@ -247,6 +265,10 @@ class Controller:
         fleet, feed, mode, physics = prepared.fleet, prepared.feed, prepared.mode, prepared.physics
         shield = self._shield_of(physics) if self.shield else None
         power, predicted_vm_pu = power_kw(prepared.observed, action, physics=physics, shield=shield)
+        in_force = self.ven.in_force(self.keys.site, fleet.time) if self.ven is not None else None
+        policy_power = power
+        if in_force is not None:  # the DSO's limit at the grid connection, on top of every per-charger limit
+            power, predicted_vm_pu = cap_site_kw(power, in_force.limit), None
         elapsed_ms = (time.perf_counter() - prepared.started) * 1000
         message = Setpoints(
             epoch=fleet.epoch,
@@ -266,8 +288,14 @@ class Controller:
             self.last_decided_step = fleet.step
             used = prepared.forecast_used if self.gate.wants_forecast and mode == "normal" else None
             self.stats.decided(message, step_minutes=fleet.step_minutes, forecast_used=used)
+            under = None
+            if in_force is not None:
+                under = self.dso.decided(
+                    fleet.epoch, fleet.step, fleet.time, in_force, policy_power, power,
+                    published_ns=message.published_ns, step_hours=fleet.step_minutes / 60.0,
+                )  # fmt: skip
             if self.journal is not None:
-                self.unrecorded.append(Decided(message, fleet, feed, predicted_vm_pu))
+                self.unrecorded.append(Decided(message, fleet, feed, predicted_vm_pu, under))
         if mode in ("stale_feed", "safe_fallback"):
             log.warning("site %s, step %d: no feed data for this step, %s", self.keys.site, fleet.step, mode)
         return message
@@ -352,5 +380,6 @@ class Controller:
                     "decider_epoch": self.decider_epoch,
                     "step_downs": self.step_downs,
                     "resumed_from": self.resumed_from,
+                    "dso": None if self.ven is None else {**self.dso.summary(), "ven": self.ven.status()},
                 }
             )

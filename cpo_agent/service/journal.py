@@ -18,6 +18,8 @@ from services.records import RecordWriter
 from services.schemas import FeedStep, FleetTelemetry, Setpoints, Voltages
 from simulator.physics.dynamics import ChargingPhysics, Exogenous
 
+from .dso import LimitStep
+
 log = logging.getLogger("cpo_agent.records")
 
 
@@ -32,6 +34,8 @@ class Decided:
     """The DSO feed step decided on (None: the safe fallback's flat charging, or none at all)."""
     predicted_vm_pu: np.ndarray | None = None
     """|V| per bus the exact power flow gave for these setpoints while deciding (the shield's), if any."""
+    dso: LimitStep | None = None
+    """The DSO's limit the step was decided under (OpenADR 3), if any."""
 
 
 class Journal:
@@ -73,7 +77,24 @@ class Journal:
                 "load_kw_total": float(feed.load_kw.sum()), "load_kvar_total": float(feed.load_kvar.sum()),
                 "pv_kw_total": float(feed.pv_kw.sum()),
             })  # fmt: skip
+        if decided.dso is not None:
+            self.writer.submit("dso_limits", self._dso_row(setpoints.site, decided.dso))
         self.writer.flush()
+
+    @staticmethod
+    def _dso_row(site: str, under: LimitStep) -> dict[str, object]:
+        limit, in_force = under.in_force.limit, under.in_force
+        return {
+            "site": site, "epoch": under.epoch, "step": under.step, "time": under.time, "source": in_force.source,
+            "event_id": in_force.event_id, "event_modified_at": in_force.modified_at,
+            "import_limit_kw": limit.import_kw, "export_limit_kw": limit.export_kw, "policy_kw": under.policy_kw,
+            "setpoints_kw": under.setpoints_kw, "reach_s": under.reach_s,
+        }  # fmt: skip
+
+    def dso_measured(self, site: str, under: LimitStep) -> None:
+        """The connection's measured import for a step decided under a DSO limit, onto its ledger row."""
+        self.writer.update("dso_limits", {"site": site, "epoch": under.epoch, "step": under.step,
+                                          "measured_kw": under.measured_kw})  # fmt: skip
 
     def measured(self, voltages: Voltages) -> None:
         """The voltages the simulator measured for a decided step, onto that decision's row."""

@@ -36,6 +36,7 @@ from .leadership import Leadership
 from .listening import PlainBeyondLoopback, api_access, api_tls
 from .routes import build_app
 from .sites import SiteFleet, subscriptions
+from .ven import Ven, VenCredentials
 
 log = logging.getLogger("cpo_agent")
 
@@ -68,7 +69,10 @@ def build_fleet(
     them that are ready together), except a policy with state per batch row (`SiteFleet`)."""
     shared: dict[tuple[str, int], Any] = {}
     controllers, info = [], None
-    limits = Limits(feed_timeout_s=settings.feed_timeout_s, max_feed_age_steps=settings.max_feed_age_steps)
+    ven = open_ven(settings)
+    # Limits only (OpenADR 3): no feed to wait for, a step is decided once its fleet telemetry is in.
+    feed_timeout_s = 0.0 if ven is not None else settings.feed_timeout_s
+    limits = Limits(feed_timeout_s=feed_timeout_s, max_feed_age_steps=settings.max_feed_age_steps)
     for spec in agent_sites(settings):
         feeder = feeders.load(spec.feeder)
         policy = shared.get((spec.feeder, spec.chargers))
@@ -97,11 +101,26 @@ def build_fleet(
                 fleet_key=keys.fleet_of(settings.chargers_via),
                 journal=journal(),
                 shield=settings.shield,
+                ven=ven,
             )
         )
         info = info or policy_info(policy, settings)
     assert info is not None
     return SiteFleet(controllers), info
+
+
+def open_ven(settings: AgentSettings) -> Ven | None:
+    """The CPO's VEN when the DSO speaks OpenADR 3 (`cpo_agent.service.ven`), else None."""
+    if settings.dso_interface != "openadr3":
+        return None
+    if settings.openadr is None or not settings.openadr.is_file():
+        raise registry.PolicyError(
+            f"CPO_AGENT_DSO_INTERFACE=openadr3 needs the VEN's credentials in CPO_AGENT_OPENADR, got {settings.openadr}"
+        )
+    scheme = "http" if api_tls(settings) is None else "https"
+    host = "127.0.0.1" if settings.http_host in ("0.0.0.0", "::") else settings.http_host
+    return Ven(VenCredentials.read(settings.openadr), poll_s=settings.vtn_poll_s, timeout_s=settings.vtn_timeout_s,
+               callback_url=f"{scheme}://{host}:{settings.http_port}/openadr/notifications")  # fmt: skip
 
 
 def open_records(settings: AgentSettings) -> tuple[RecordWriter | None, Records | None]:
@@ -205,8 +224,14 @@ def serve(settings: AgentSettings, stop: threading.Event, writer: RecordWriter |
                 else:
                     session.subscribe(key, max_bytes=limit)
             session.declare(controller.keys.setpoints)
+        ven = fleet.first.ven
         for controller in controllers:
-            verify_topology(session, controller, settings, stop)
+            if ven is None:
+                verify_topology(session, controller, settings, stop)
+        if ven is not None:  # the limits in force before the first step; then polled (and notified) in the back
+            if not ven.poll_once():
+                log.warning("the VTN did not answer at start: safe mode until it does")
+            threading.Thread(target=ven.run, args=(stop,), name="ven", daemon=True).start()
         leadership = open_leadership(settings, session, controllers)
         leased = leadership is not None and leadership.start(standby=settings.standby)
         http = threading.Thread(target=server.run, name="http", daemon=True)

@@ -6,6 +6,7 @@ from __future__ import annotations
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
+from typing import Any
 
 from prometheus_client import CollectorRegistry
 from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, HistogramMetricFamily, Metric
@@ -16,7 +17,7 @@ from .models import AgentState
 from .sites import SiteFleet
 from .statistics import DECISION_BUCKETS_S
 
-MODES = ("normal", "stale_feed", "safe_fallback", "grid_safe")
+MODES = ("normal", "stale_feed", "safe_fallback", "grid_safe", "dso_limits")
 
 
 @dataclass
@@ -32,6 +33,7 @@ class _Snapshot:
     connected: int
     shield_activations: int
     shield_removed_pu: float
+    dso: dict[str, Any] | None
 
 
 def _snapshot(c: Controller) -> _Snapshot:
@@ -49,6 +51,7 @@ def _snapshot(c: Controller) -> _Snapshot:
             connected=measured.evs_connected,
             shield_activations=c.shield_stats.activations,
             shield_removed_pu=c.shield_stats.removed_violation_pu,
+            dso=None if c.ven is None else c.dso.summary(),
         )
 
 
@@ -118,6 +121,28 @@ class AgentCollector(Collector):
                 if value is not None:  # no voltages measured yet: no series (as before the first step)
                     metric.add_metric([s.site], value)
             yield metric
+        yield from _dso_metrics(sites)
+
+
+def _dso_metrics(sites: list[_Snapshot]) -> Iterator[Metric]:
+    """The DSO's OpenADR 3 limits (only sites that get them have series)."""
+    limit = GaugeMetricFamily("v2g_dso_limit_kw", "The DSO's capacity limit in force at the site's grid connection "
+                              "[kW], by direction (import, export).", labels=["site", "direction"])  # fmt: skip
+    exceeded = CounterMetricFamily("v2g_dso_limit_exceeded", "Decided steps whose measured import (or export) was "
+                                   "above the DSO's limit beyond the profiles' rounding.", labels=["site"])  # fmt: skip
+    capped = CounterMetricFamily("v2g_dso_capped_steps", "Steps whose setpoints the DSO's limit cut.", labels=["site"])
+    safe = CounterMetricFamily("v2g_dso_safe_mode_steps", "Steps decided under the safe-mode limit (the VTN lost, "
+                               "or no interval covered the step).", labels=["site"])  # fmt: skip
+    for s in sites:
+        if s.dso is None:
+            continue
+        for direction in ("import", "export"):
+            if s.dso[f"{direction}_limit_kw"] is not None:
+                limit.add_metric([s.site, direction], s.dso[f"{direction}_limit_kw"])
+        exceeded.add_metric([s.site], s.dso["exceeded_steps"])
+        capped.add_metric([s.site], s.dso["capped_steps"])
+        safe.add_metric([s.site], s.dso["safe_mode_steps"])
+    yield from (limit, exceeded, capped, safe)
 
 
 def _value(s: _Snapshot, field: str) -> float | None:

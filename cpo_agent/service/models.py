@@ -118,6 +118,12 @@ class AgentState(BaseModel):
         default=None,
         description="The last decision a previous run recorded (epoch, step, time), where this one went on.",
     )
+    dso: dict[str, Any] | None = Field(
+        default=None,
+        description="The DSO's OpenADR 3 limits (CPO_AGENT_DSO_INTERFACE=openadr3): the limit in force and where it "
+        "came from, steps capped, measured steps over it, safe-mode steps, how long changes took to reach the "
+        "setpoints, and the VEN's own counts; null with the zenoh feed.",
+    )
 
 
 class Status(AgentState):

@@ -1,6 +1,7 @@
 """The agent's HTTP API, read-only: the live dashboard (/), server-sent events (/events), Prometheus metrics
 (/metrics), /health, /status, /setpoints/latest, /chargers, /chargers/{id}, /voltages/latest, /feed/latest, and
-the operator's records: /sessions, /sessions/{transaction_id}, /sessions.csv (charge detail records), /decisions.
+the operator's records: /sessions, /sessions/{transaction_id}, /sessions.csv (charge detail records), /decisions;
+the DSO's OpenADR 3 limits: /dso/limits, /dso/compliance and the VTN's webhook /openadr/notifications.
 OpenAPI docs at /docs with Swagger UI's assets served from the installed fastapi-offline package (no CDN).
 
 The routes are `cpo_agent.service.routers` (one router per resource group) over the dependencies of
@@ -23,7 +24,7 @@ from .controller import Controller
 from .deps import Api
 from .metrics import registry_for
 from .models import PolicyInfo
-from .routers import dashboard, live, status
+from .routers import dashboard, dso, live, status
 from .routers import records as records_router
 from .routers.dashboard import PLOTLY_JS
 from .routers.records import CDR_COLUMNS, cdr_rows
@@ -54,7 +55,7 @@ def build_app(
     app.state.api = Api(fleet=fleet, policy=PolicyInfo(**policy_info), metrics=metrics, records=records, writer=writer)
     app.state.access = access
     app.add_middleware(TrustedHostMiddleware, allowed_hosts=list(allowed_hosts))
-    for group in (dashboard, status, live, records_router):
+    for group in (dashboard, status, live, records_router, dso):
         app.include_router(group.router)
     return app
 

@@ -66,6 +66,12 @@ BusinessDep = Annotated[Client, Depends(business)]
 router = APIRouter()
 
 
+@router.get("/auth/server")
+def auth_server(request: Request) -> dict[str, Any]:
+    """Where the token endpoint is (OpenADR 3.0.1 ``GET /auth/server``: clients discover it here)."""
+    return {"tokenURL": str(request.url_for("token"))}
+
+
 @router.post("/auth/token")
 async def token(request: Request, vtn: VtnDep) -> dict[str, Any]:
     """OAuth2 client credentials (RFC 6749 4.4): an ``application/x-www-form-urlencoded`` body with

@@ -29,6 +29,11 @@ IMPORT_LIMIT, EXPORT_LIMIT = "IMPORT_CAPACITY_LIMIT", "EXPORT_CAPACITY_LIMIT"
 UNITS = "KW"
 TARGET_TYPE = "POWER_SERVICE_LOCATION"
 LOCAL = ZoneInfo("Europe/Amsterdam")
+SAFE_MODE = "SAFE_MODE"
+"""The ``eventName`` of a program's safe-mode event (GAC 2.1 required one in each program): one interval of limits
+that a VEN applies while it cannot reach the VTN; not held to the two-day span."""
+MAX_LIMIT_KW = 1e6
+"""A limit above 1 GW at one grid connection of a distribution grid is a wrong message, not a limit."""
 DURATION = re.compile(r"^P(?:(?P<days>\d+)D)?(?:T(?:(?P<hours>\d+)H)?(?:(?P<minutes>\d+)M)?(?:(?P<seconds>\d+)S)?)?$")
 
 
@@ -160,6 +165,8 @@ def _payload_problems(interval: Mapping[str, Any], where: str, kinds: Sequence[s
         value = values[0]
         if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value) or value < 0:
             problems.append(f"{where}.payloads[{kind}]: {value!r} is not a finite, non-negative limit [kW]")
+        elif value > MAX_LIMIT_KW:
+            problems.append(f"{where}.payloads[{kind}]: {value!r} kW is not a plausible limit (above {MAX_LIMIT_KW:g})")
     missing = [k for k in kinds if k not in seen]
     if missing:
         problems.append(f"{where}.payloads: no {', '.join(missing)}")
@@ -220,7 +227,10 @@ def event_problems(event: Mapping[str, Any], *, published_at: datetime | None = 
             problems.append(f"intervals[{k + 1}]: starts {start - end} after the previous one ends (a gap)")
         elif start < end:
             problems.append(f"intervals[{k + 1}]: starts {end - start} before the previous one ends (an overlap)")
-    if published_at is not None and spans:
+    if event.get("eventName") == SAFE_MODE:
+        if len(intervals) != 1:
+            problems.append(f"intervals: a {SAFE_MODE} event holds exactly one interval, not {len(intervals)}")
+    elif published_at is not None and spans:
         first, last = two_local_days(published_at)
         if (spans[0][0], spans[-1][1]) != (first, last):
             hours = (last - first) / timedelta(hours=1)
@@ -253,11 +263,17 @@ def capacity_event(
     export_kw: Sequence[float] | None = None,
     *,
     name: str = "capacity-limits",
+    start: datetime | None = None,
 ) -> dict[str, Any]:
     """A GAC 2.2 event of 15-minute limits over the two local days after ``published_at`` (one value per
-    interval: 188, 192 or 196 of them, as the days have 47, 48 or 49 hours), continuous intervals."""
-    start, end = two_local_days(published_at)
-    count = (end - start) // INTERVAL
+    interval: 188, 192 or 196 of them, as the days have 47, 48 or 49 hours), continuous intervals; with ``start``,
+    one interval per value from there instead (a replay in simulated time, whose VTN does not check the span)."""
+    if start is None:
+        start, end = two_local_days(published_at)
+        count = (end - start) // INTERVAL
+    else:
+        count = len(import_kw)
+        end = start + count * INTERVAL
     if len(import_kw) != count or (export_kw is not None and len(export_kw) != count):
         raise ValueError(f"{count} intervals from {start.isoformat()} to {end.isoformat()}, not {len(import_kw)}")
     descriptors = [{"objectType": "EVENT_PAYLOAD_DESCRIPTOR", "payloadType": IMPORT_LIMIT, "units": UNITS}]
@@ -279,9 +295,42 @@ def capacity_event(
     }
 
 
+def safe_mode_event(
+    program_id: str,
+    connections: Sequence[str],
+    start: datetime,
+    import_kw: float,
+    export_kw: float | None = None,
+    *,
+    duration: str = "P366D",
+) -> dict[str, Any]:
+    """The program's safe-mode event: from ``start`` on, the limits a VEN that lost the VTN applies."""
+    event = capacity_event(program_id, connections, start, [import_kw], None if export_kw is None else [export_kw],
+                           name=SAFE_MODE, start=start)  # fmt: skip
+    event["intervalPeriod"]["duration"] = duration
+    return event
+
+
 __all__ = [
-    "EXPORT_LIMIT", "IMPORT_LIMIT", "INTERVAL", "LOCAL", "PROGRAM_TYPE", "TARGET_TYPE", "UNITS", "capacity_event",
-    "duration_of", "ean13", "ean18",
-    "event_problems", "gs1_check_digit_ok", "interval_spans", "limits_kw", "program_problems", "two_local_days",
+    "EXPORT_LIMIT",
+    "IMPORT_LIMIT",
+    "INTERVAL",
+    "LOCAL",
+    "MAX_LIMIT_KW",
+    "PROGRAM_TYPE",
+    "SAFE_MODE",
+    "TARGET_TYPE",
+    "UNITS",
+    "capacity_event",
+    "duration_of",
+    "ean13",
+    "ean18",
+    "event_problems",
+    "gs1_check_digit_ok",
+    "interval_spans",
+    "limits_kw",
+    "program_problems",
+    "safe_mode_event",
+    "two_local_days",
     "ven_problems",
 ]  # fmt: skip

@@ -271,6 +271,22 @@ class Records:
         rows = self._page(select(d).where(and_(*conditions)), d, DECISION_ORDER, DECISION_CURSOR, limit, cursor)
         return Page([_plain(row) for row in rows[:limit]], self._next(rows, DECISION_ORDER, limit))
 
+    def dso_limits(
+        self, *, site: str | None = None, since: datetime | None = None, until: datetime | None = None,
+        limit: int = 10_000,
+    ) -> list[dict[str, Any]]:  # fmt: skip
+        """The compliance ledger (the DSO's limit per decided step), oldest first, at most ``limit`` rows."""
+        since, until = self._at(since), self._at(until)
+        table = TABLES["dso_limits"]
+        conditions: list[ColumnElement[bool]] = [true()] if site is None else [table.c.site == site]
+        if since is not None:
+            conditions.append(table.c.time >= since)
+        if until is not None:
+            conditions.append(table.c.time < until)
+        query = select(table).where(and_(*conditions)).order_by(table.c.time, table.c.site, table.c.step).limit(limit)
+        with self.engine.connect() as connection:
+            return [_plain(row) for row in connection.execute(query).mappings()]
+
     def last_decision(self, *, site: str | None = None) -> dict[str, Any] | None:
         """The latest recorded decision (of one site; where an agent that restarts picks up)."""
         d = TABLES["decisions"]

@@ -153,6 +153,26 @@ feed_steps = Table(
     Column("pv_kw_total", Double, nullable=False),
 )
 
+dso_limits = Table(
+    "dso_limits",
+    metadata,
+    # The compliance ledger (migration 0007): per site and decided step, the DSO's limit in force (OpenADR 3), the
+    # setpoints before and after it, the connection's measured import, and how long a new limit took to reach them.
+    Column("site", ID, primary_key=True),
+    Column("epoch", ID, primary_key=True),
+    Column("step", Integer, primary_key=True),
+    Column("time", DateTime(timezone=True), nullable=False, index=True),
+    Column("source", String(16), nullable=False),  # event, safe_mode or none
+    Column("event_id", ID, nullable=True),
+    stamp("event_modified_at"),
+    Column("import_limit_kw", Double, nullable=True),
+    Column("export_limit_kw", Double, nullable=True),
+    Column("policy_kw", Double, nullable=False),
+    Column("setpoints_kw", Double, nullable=False),
+    Column("measured_kw", Double, nullable=True),
+    Column("reach_s", Double, nullable=True),
+)
+
 decider_leases = Table(
     "decider_leases",
     metadata,
@@ -167,7 +187,7 @@ decider_leases = Table(
 
 TABLES = {table.name: table for table in metadata.sorted_tables}
 """Every table by name (what a fact names)."""
-UPSERT = frozenset({"charge_points", "transactions", "decisions", "feed_steps"})
+UPSERT = frozenset({"charge_points", "transactions", "decisions", "feed_steps", "dso_limits"})
 """Tables whose rows a later fact updates (by primary key: the columns it gives, the others kept)."""
 ONCE = {
     "transaction_events": ("transaction_id", "seq_no", "charge_point_id"),

@@ -153,6 +153,7 @@ class SiteDay:
             vm_pu=result.info["vm_pu"][0].numpy(),
             violation_pu=float(result.info["violation_pu"][0]),
             setpoints_source=source,
+            import_kw=float(applied.sum()),
         )
 
 

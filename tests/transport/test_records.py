@@ -43,7 +43,7 @@ def test_migrations_upgrade_an_empty_database_and_match_the_tables(url):
     engine = connect(url)
     assert current_revision(engine) is None
     migrate(engine)
-    assert current_revision(engine) == head_revision() == "0006"
+    assert current_revision(engine) == head_revision() == "0007"
     with engine.connect() as connection:
         differences = compare_metadata(MigrationContext.configure(connection), metadata)
     assert differences == []  # the migrations build exactly the tables services.records.schema declares
@@ -62,8 +62,10 @@ def test_migrations_upgrade_from_the_previous_revision_keeping_its_rows_and_down
     migrate(engine, "-1")
     assert current_revision(engine) == "0001" and "decisions" not in inspect(engine).get_table_names()
     assert stored(engine, "transaction_id") == ["kept"]
-    migrate(engine)  # 0001 -> 0006: the idToken column widened, the keys per charge point (SQLite: tables rebuilt)
-    assert current_revision(engine) == "0006" and "decider_leases" in inspect(engine).get_table_names()
+    migrate(engine)  # 0001 -> 0007: the idToken column widened, the keys per charge point (SQLite: tables rebuilt)
+    assert current_revision(engine) == "0007" and "dso_limits" in inspect(engine).get_table_names()
+    migrate(engine, "-1")
+    assert current_revision(engine) == "0006" and "dso_limits" not in inspect(engine).get_table_names()
     migrate(engine, "-1")
     assert current_revision(engine) == "0005" and stored(engine, "transaction_id") == ["kept"]
     migrate(engine, "-1")
