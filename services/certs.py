@@ -38,8 +38,17 @@ from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 from services.ownership import CONTAINER_USER, give_to, parse_owner
 
 __all__ = [
-    "API_SERVER", "CSMS_SERVER", "IDENTITIES", "PER_SITE", "ROUTER", "ROUTER_LINK", "CertificateSet",
-    "default_ca_dir", "issue", "site_identity",
+    "API_SERVER",
+    "CSMS_SERVER",
+    "IDENTITIES",
+    "PER_SITE",
+    "ROUTER",
+    "ROUTER_LINK",
+    "VTN_SERVER",
+    "CertificateSet",
+    "default_ca_dir",
+    "issue",
+    "site_identity",
 ]  # fmt: skip
 
 ROUTER = "router"
@@ -54,6 +63,9 @@ CSMS_SERVER = "csms_wss"
 API_SERVER = "cpo_agent_https"
 """The agent's API server certificate (``https://``, wherever it listens beyond loopback), under the deployment
 CA: an operator's browser or script trusts ca.pem."""
+VTN_SERVER = "vtn_https"
+"""The DSO's VTN server certificate (OpenADR 3 over ``https://``). The DSO's own: issued in a folder of its own
+under a CA of its own (the launcher's ``<out>/openadr/``), never under the CPO's deployment CA."""
 ALL_IDENTITIES = (*IDENTITIES, CSMS_SERVER, API_SERVER)
 PER_SITE = ("simulator",)
 """Services that run once per site in a stack of many sites: each site's process has an identity of its own,
@@ -69,7 +81,7 @@ def site_identity(service: str, site: str) -> str:
 def known_identity(identity: str) -> bool:
     """One of `ALL_IDENTITIES`, or a per-site service's identity of a site (``simulator@site2``)."""
     match = SITE_IDENTITY.match(identity)
-    return identity in ALL_IDENTITIES or (match is not None and match["service"] in PER_SITE)
+    return identity in (*ALL_IDENTITIES, VTN_SERVER) or (match is not None and match["service"] in PER_SITE)
 
 
 VALID_DAYS = 365
@@ -177,6 +189,8 @@ def purpose(
         return [ExtendedKeyUsageOID.SERVER_AUTH], [*own, x509.DNSName("router2"), *LOOPBACK_NAMES, *extra]
     if identity == CSMS_SERVER:
         return [ExtendedKeyUsageOID.SERVER_AUTH], [x509.DNSName("csms"), *LOOPBACK_NAMES]
+    if identity == VTN_SERVER:  # vtn: the compose service's name
+        return [ExtendedKeyUsageOID.SERVER_AUTH], [x509.DNSName("vtn"), *LOOPBACK_NAMES]
     if identity == API_SERVER:  # cpo_agent: the compose service's name, by which Prometheus scrapes it
         extra = [general_name(name) for name in router_names]
         names = [x509.DNSName("cpo_agent"), x509.DNSName("cpo-agent"), *LOOPBACK_NAMES, *extra]

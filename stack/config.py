@@ -6,12 +6,7 @@ prefix. Making a config touches no disk; `stack.local.LocalStack` prepares the r
 
 from __future__ import annotations
 
-import ast
-import inspect
-import itertools
-import json
 import os
-import textwrap
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, fields
 from functools import cached_property
@@ -24,6 +19,7 @@ from pydantic_settings import BaseSettings
 from cpo_agent.csms.config import CsmsSettings, CsmsSite
 from cpo_agent.service.config import AgentSettings
 from dso_feed.config import FeedSettings, FeedSite
+from dso_feed.vtn.config import VtnSettings
 from services.keys import ChargersVia
 from services.records import sqlite_url
 from services.router import RouterSettings
@@ -34,14 +30,18 @@ from simulator.physics.forecast import DEFAULT_FORECAST_ERROR
 from simulator.physics.scenario import default_chargers
 from simulator.service.config import SimSettings
 
+from .fields import settings_environment
+
 SERVICE_SETTINGS: dict[str, type[BaseSettings]] = {
     "router": RouterSettings,
     "dso_feed": FeedSettings,
     "cpo_agent": AgentSettings,
     "simulator": SimSettings,
     "csms": CsmsSettings,
+    "vtn": VtnSettings,
 }
 START_ORDER = ("router", "dso_feed", "cpo_agent", "csms", "simulator")
+"""With ``--dso-interface openadr3`` the DSO's VTN (``vtn``) runs where the DSO feed would."""
 """The CSMS gateway runs only when the chargers are reached through OCPP (`StackConfig.chargers_via`)."""
 
 
@@ -52,23 +52,6 @@ def service_of(process: str) -> str:
 
 DEMO_SCENARIO_INDEX = 1
 """The scenario of a seed the stack replays unless told: a day with voltage stress (k = 1 of seed 1)."""
-
-
-def field_docs(cls: type) -> dict[str, str]:
-    """The docstring under each field of a class, one line each (the launcher's help is these)."""
-    tree = ast.parse(textwrap.dedent(inspect.getsource(cls)))
-    body = tree.body[0].body if isinstance(tree.body[0], ast.ClassDef) else []
-    docs = {}
-    for node, following in itertools.pairwise(body):
-        if (
-            isinstance(node, ast.AnnAssign)
-            and isinstance(node.target, ast.Name)
-            and isinstance(following, ast.Expr)
-            and isinstance(following.value, ast.Constant)
-            and isinstance(following.value.value, str)
-        ):
-            docs[node.target.id] = " ".join(following.value.value.split())
-    return docs
 
 
 class StackError(RuntimeError):
@@ -153,6 +136,18 @@ class StackConfig:
     standby_agent: bool = False
     """A second agent process (cpo_agent@standby, status API on --http-port + 1) as the standby of every site:
     it takes a site over when the deciding agent's liveliness token goes (CPO_AGENT_STANDBY)."""
+    dso_interface: str = "zenoh"
+    """How the DSO speaks to the CPO: zenoh (its feed of the network, bus loads and forecast: the paper's full
+    information) or openadr3 (limits only: the DSO's OpenADR 3 VTN, Grid-Aware Charging 2.2, on --vtn-port with its
+    own certificate and OAuth2 clients in <out>/openadr/; the agent is the CPO's VEN)."""
+    vtn_port: int = 8443
+    """The DSO's VTN (openadr3) on 127.0.0.1, over HTTPS unless --insecure."""
+    vtn_base_kw: float = 0.0
+    """openadr3: each site's import limit outside 16:00-20:30 local [kW] (also its export limit); 0: half its
+    chargers' charging power."""
+    vtn_cut_kw: float = 0.0
+    """openadr3: its import limit 16:00-20:30 local, the field's congestion window [kW]; 0: a tenth of its chargers'
+    charging power."""
     extra: dict[str, dict[str, Any]] = field(default_factory=dict)
     """More settings per service by field name: {"simulator": {"setpoint_timeout_s": 1}}."""
     chargers_given: int | None = None
@@ -201,6 +196,10 @@ class StackConfig:
             raise StackError(f"--ocpp-versions takes some of 1.6, 2.0.1, 2.1, got {','.join(self.ocpp_versions)!r}")
         if self.external_charge_points and self.chargers_via is not ChargersVia.OCPP:
             raise StackError("--external-charge-points needs --chargers-via ocpp")
+        if self.dso_interface not in ("zenoh", "openadr3"):
+            raise StackError(f"--dso-interface must be zenoh or openadr3, got {self.dso_interface!r}")
+        if self.vtn_base_kw < 0 or self.vtn_cut_kw < 0:
+            raise StackError("--vtn-base-kw and --vtn-cut-kw must be >= 0 (0: derived from the site's chargers)")
 
     @cached_property
     def site_specs(self) -> list[SiteSpec]:
@@ -297,6 +296,24 @@ class StackConfig:
     def services(self) -> tuple[str, ...]:
         """The processes this stack runs, in start order (many sites: one DSO feed serving every feeder instance,
         ``simulator@<site>`` for each site)."""
+        names = self._processes()
+        return tuple("vtn" if n == "dso_feed" else n for n in names) if self.openadr else names
+
+    @property
+    def openadr(self) -> bool:
+        """The DSO speaks OpenADR 3 (its VTN instead of its zenoh feed)."""
+        return self.dso_interface == "openadr3"
+
+    @property
+    def openadr_folder(self) -> Path:
+        """The DSO's VTN files (`stack.openadr`)."""
+        return self.out / "openadr"
+
+    @property
+    def vtn_url(self) -> str:
+        return f"{'http' if self.insecure else 'https'}://127.0.0.1:{self.vtn_port}"
+
+    def _processes(self) -> tuple[str, ...]:
         agents = ("cpo_agent", "cpo_agent@standby") if self.standby_agent else ("cpo_agent",)
         routers = ("router", *(f"router@{k}" for k in range(2, self.routers + 1)))
         if self.many_sites:
@@ -324,7 +341,7 @@ class StackConfig:
         unknown = sorted(set(extra) - set(settings_class.model_fields))
         if unknown:
             raise StackError(f"{service} has no setting {', '.join(unknown)}")
-        values = self._values(settings_class) | extra
+        values = (self._vtn_values() if base == "vtn" else self._values(settings_class)) | extra
         if base == "cpo_agent" and site == "standby":
             values |= {"standby": True, "http_port": self.http_port + 1}
         elif site and base != "router":
@@ -368,6 +385,10 @@ class StackConfig:
             derived["certs"] = None
         if self.many_sites and settings_class is AgentSettings:
             derived["sites"] = self.site_specs
+        if self.openadr and settings_class is AgentSettings:
+            derived["openadr"] = self.openadr_folder / "ven.json"
+        if self.openadr and settings_class is SimSettings:
+            derived["dso_feed"] = False
         if self.many_sites and settings_class is FeedSettings:
             derived["sites"] = [
                 FeedSite(**asdict(spec), scenario_index=self.site_scenario_index(k))
@@ -377,9 +398,17 @@ class StackConfig:
             derived["sites"] = self.csms_sites()
         if self.many_sites and settings_class is RouterSettings:
             derived["sites"] = [(spec.feeder_id, spec.site) for spec in self.site_specs]
-        own = ("sites", "standby_agent", "routers", "chargers_given")  # the stack's, not the services' fields
+        # The stack's own fields, not the services':
+        own = ("sites", "standby_agent", "routers", "chargers_given", "vtn_port", "vtn_base_kw", "vtn_cut_kw")
         values = {f.name: getattr(self, f.name) for f in fields(self) if f.name in names and f.name not in own}
         return values | {name: value for name, value in derived.items() if name in names}
+
+    def _vtn_values(self) -> dict[str, Any]:
+        """The DSO's VTN: its port, files and database in <out>/openadr/ (`stack.openadr`), the replay's simulated
+        days instead of the two days after now."""
+        from .openadr import vtn_settings
+
+        return vtn_settings(self.openadr_folder, port=self.vtn_port, insecure=self.insecure)
 
     def _site_values(self, settings_class: type[BaseSettings], site: str) -> dict[str, Any]:
         """One site's process of a stack of many: its site, feeder instance, chargers and day, its own output
@@ -411,14 +440,3 @@ class StackConfig:
             spec = self.site_specs[k]
             case |= {"feeder": spec.feeder, "chargers": spec.chargers, "scenario_index": self.site_scenario_index(k)}
         return ScenarioSource(**case).day(0).start.to_pydatetime()
-
-
-def settings_environment(settings: BaseSettings) -> dict[str, str]:
-    """Settings as the environment variables its class reads (None values left out: they are the default)."""
-    prefix = type(settings).model_config.get("env_prefix", "")
-    env = {}
-    for name, value in settings.model_dump(mode="json").items():
-        if value is not None:
-            text = value if isinstance(value, str) else json.dumps(value)
-            env[f"{prefix}{name.upper()}"] = text
-    return env

@@ -30,16 +30,17 @@ from services.ownership import write_private
 from services.records import connect, ensure_schema
 from services.zenoh_session import TlsFiles, ZenohSession
 
+from . import openadr
 from .config import (
     DEMO_SCENARIO_INDEX,
     SERVICE_SETTINGS,
     START_ORDER,
     StackConfig,
     StackError,
-    field_docs,
     service_of,
     settings_environment,
 )
+from .fields import field_docs
 
 SERVICE_COMMANDS: dict[str, list[str]] = {
     "router": ["python", "-m", "services.router"],
@@ -47,6 +48,7 @@ SERVICE_COMMANDS: dict[str, list[str]] = {
     "cpo_agent": ["python", "-m", "cpo_agent.service"],
     "simulator": ["python", "-m", "simulator.service"],
     "csms": ["python", "-m", "cpo_agent.csms"],
+    "vtn": ["python", "-m", "dso_feed.vtn"],
 }
 RESULT_FILES = (
     "*.log", "summary.json", "csms_summary.json", "power_kw.npy", "vm_pu.npy", "voltage_*.png", "records.sqlite*",
@@ -100,6 +102,8 @@ class LocalStack:
         self.prepared = False
         self.api_tokens: dict[str, str] = {}
         """The run's API token of each role (`cpo_agent.service.auth`), once prepared."""
+        self.published: dict[str, Any] = {}
+        """What the DSO published on its VTN (--dso-interface openadr3): program, and per site its events."""
 
     def prepare(self) -> None:
         """The run's folder, once, before the first service starts (`__enter__`, or `start`): stale results
@@ -125,6 +129,9 @@ class LocalStack:
             if config.many_sites:  # each site's simulator its own identity (the ACL keeps it to its site)
                 names += [certs.site_identity("simulator", spec.site) for spec in config.site_specs]
             config = self.config = replace(config, certs=certs.issue(fresh, names).folder)
+        if config.openadr:
+            sites = [spec.site for spec in config.site_specs]
+            openadr.prepare(config.openadr_folder, sites=sites, vtn_url=config.vtn_url, insecure=config.insecure)
         if config.chargers_via is not ChargersVia.OCPP:
             return
         ca_file = None if config.insecure or config.certs is None else certs.CertificateSet(config.certs).ocpp_ca
@@ -137,6 +144,19 @@ class LocalStack:
         else:
             charge_points.issue(config.charge_points, range(config.chargers), external=config.external_charge_points,
                                 url=config.csms_url, ca_file=ca_file)  # fmt: skip
+
+    def publish_limits(self) -> dict[str, Any]:
+        """The DSO's program, the CPO's VEN and each site's limits over its replayed days (`stack.openadr`)."""
+        from simulator.physics.fleet import EVParameters
+
+        config = self.config
+        site_kw = {spec.site: spec.chargers * EVParameters().max_charge_kw for spec in config.site_specs}
+        base = {site: config.vtn_base_kw or 0.5 * kw for site, kw in site_kw.items()}
+        cut = {site: config.vtn_cut_kw or 0.1 * kw for site, kw in site_kw.items()}
+        starts = {spec.site: config.replay_start(k) for k, spec in enumerate(config.site_specs)}
+        steps = config.steps * (config.days or 7)  # a replay until stopped: a week of limits
+        return openadr.publish(openadr.OpenAdrFiles(config.openadr_folder), starts=starts, steps=steps,
+                               base_kw=base, cut_kw=cut, safe_kw=cut)  # fmt: skip
 
     def __enter__(self) -> LocalStack:
         self.prepare()
@@ -197,6 +217,10 @@ class LocalStack:
                 self.wait_healthy(timeout_s=health_timeout_s)
             if service == "csms":
                 self.wait_listening("csms", self.config.csms_port, timeout_s=health_timeout_s)
+            if service == "vtn":
+                self.wait_listening("vtn", self.config.vtn_port, timeout_s=health_timeout_s)
+                if not self.published:  # the DSO's program and limits, once per run (a restarted VTN keeps them)
+                    self.published = self.publish_limits()
 
     def stop(
         self, service: str, *, sig: int = signal.SIGTERM, timeout_s: float = 2 * lifecycle.SHUTDOWN_DEADLINE_S

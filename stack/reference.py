@@ -83,12 +83,11 @@ def cell(text: object) -> str:
 
 
 def settings_page() -> str:
-    from dso_feed.vtn.config import VtnSettings
     from stack.config import SERVICE_SETTINGS
 
     lines = ["# Settings", "", "Every service reads its settings from environment variables (`services.settings`);",
              "the launcher sets them from its options (`stack.config.StackConfig`).", ""]  # fmt: skip
-    every: dict[str, type[BaseSettings]] = {**SERVICE_SETTINGS, "vtn (the DSO's OpenADR 3 VTN)": VtnSettings}
+    every: dict[str, type[BaseSettings]] = dict(SERVICE_SETTINGS)  # the DSO's OpenADR 3 VTN among them (vtn)
     for service, settings_class in every.items():
         prefix = settings_class.model_config.get("env_prefix", "")
         lines += [f"## {service}", "", f"`{settings_class.__module__}.{settings_class.__name__}`", "",

@@ -112,7 +112,10 @@ class Controller:
         self.shield_stats = ShieldStats()
         self._shields: dict[int, VoltageShield] = {}
         self.policy_name = f"{policy.name}+shield" if shield else policy.name
-        """What the setpoints and the records name the deciding policy."""
+        """What the setpoints and the records name the deciding policy (limits only: each EV flat to its target
+        within the DSO's limit, ``flat+dso_limit``)."""
+        if ven is not None:
+            self.policy_name = "flat+dso_limit"
         self.unrecorded: list[Decided] = []
         """Decisions not handed to the journal yet (`record`, after the setpoints are published)."""
         self.resumed_from: dict[str, Any] | None = None

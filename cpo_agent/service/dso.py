@@ -65,7 +65,7 @@ class DsoStanding:
     exceeded_steps: int = 0
     safe_mode_steps: int = 0
     reach_s: list[float] = field(default_factory=list)
-    _version: tuple[str | None, datetime | None] | None = None
+    _seen: set[tuple[str | None, datetime | None]] = field(default_factory=set)
 
     def decided(
         self, epoch: str, step: int, moment: datetime, in_force: InForce, policy_kw: np.ndarray,
@@ -73,10 +73,12 @@ class DsoStanding:
     ) -> LimitStep:  # fmt: skip
         version = (in_force.event_id, in_force.modified_at)
         reach = None
-        if version != self._version and in_force.modified_at is not None:
+        if in_force.source == "event" and version not in self._seen and in_force.modified_at is not None:
+            # A version of the DSO's limits in force for the first time: how long it took from its publication.
             reach = max(0.0, published_ns / 1e9 - in_force.modified_at.timestamp())
             self.reach_s.append(reach)
-        self._version, self.in_force = version, in_force
+        self._seen.add(version)
+        self.in_force = in_force
         before, after = float(policy_kw.sum()), float(setpoints_kw.sum())
         if not np.allclose(policy_kw, setpoints_kw, rtol=0.0, atol=1e-9):
             self.capped_steps += 1

@@ -163,6 +163,8 @@ class Ven:
         self.book = LimitBook()
         self.last_contact: float | None = None
         """time.monotonic() of the VTN's last answer."""
+        self.failing_since: float | None = None
+        """time.monotonic() of the first failed poll since the last answer (None: the last poll was answered)."""
         self.in_safe_mode = True
         self._lock, self._wake = threading.Lock(), threading.Event()
         self._client: _Client | None = None
@@ -224,7 +226,17 @@ class Ven:
     def _subscribe(self, client: _Client) -> None:
         if self._subscribed or self.callback_url is None:
             return
-        program_ids = {p.get("id") for p in client.get_programs().json()}
+        # One subscription per program: this VEN's own of an earlier run (another token) replaced, not doubled.
+        current = set()
+        for existing in client.get_subscriptions().json():
+            for operation in existing.get("objectOperations") or []:
+                if operation.get("callbackUrl") != self.callback_url:
+                    continue
+                if operation.get("bearerToken") == self.callback_token:
+                    current.add(existing.get("programID"))
+                else:
+                    client.delete_subscription(existing["id"]).raise_for_status()
+        program_ids = {p.get("id") for p in client.get_programs().json()} - current
         for program_id in sorted(str(p) for p in program_ids):
             body = {"clientName": self.credentials.ven_name, "programID": program_id, "objectOperations": [
                 {"objects": ["EVENT"], "operations": ["POST", "PUT", "DELETE"], "callbackUrl": self.callback_url,
@@ -273,19 +285,21 @@ class Ven:
         except (httpx.HTTPError, OSError, ValueError, KeyError) as error:
             self.stats.poll_failures += 1
             log.warning("the VTN did not answer (%s)", type(error).__name__)
+            with self._lock:
+                self.failing_since = self.failing_since or time.monotonic()
             self._client, self._subscribed = None, False
             return False
         with self._lock:
-            self.book, self.last_contact = book, time.monotonic()
+            self.book, self.last_contact, self.failing_since = book, time.monotonic(), None
             if self.in_safe_mode:
                 log.warning("the VTN answers: its limits are in force")
             self.in_safe_mode = False
         return True
 
     def check_contact(self, now: float) -> None:
-        """Into safe mode once the VTN has not answered for ``timeout_s``."""
+        """Into safe mode once the VTN has failed to answer for ``timeout_s`` (from the first poll it failed)."""
         with self._lock:
-            lost = self.last_contact is None or now - self.last_contact > self.timeout_s
+            lost = self.failing_since is not None and now - self.failing_since >= self.timeout_s
             if lost and not self.in_safe_mode:
                 self.in_safe_mode = True
                 self.stats.safe_mode_entries += 1

@@ -34,8 +34,9 @@ def main() -> None:
     vtn = Vtn(open_store(settings.database_url), Clients(settings.clients, token_ttl_s=settings.token_ttl_s),
               check_two_days=settings.check_two_days)  # fmt: skip
     cert, key = (None, None) if settings.insecure else (str(settings.tls_cert), str(settings.tls_key))
+    # A client's keep-alive connection must not hold up SIGTERM (the VEN keeps one open between its polls).
     uvicorn.run(build_app(vtn), host=settings.host, port=settings.port, log_level="warning", ssl_certfile=cert,
-                ssl_keyfile=key)  # fmt: skip
+                ssl_keyfile=key, timeout_graceful_shutdown=1)  # fmt: skip
 
 
 if __name__ == "__main__":

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import ssl
+import urllib.error
 import urllib.parse
 import urllib.request
 from collections.abc import Sequence
@@ -28,11 +29,17 @@ CUT = (time(16, 0), time(20, 30))
 
 
 def congestion_profile(
-    published_at: datetime, base_kw: float, cut_kw: float, *, cut: tuple[time, time] = CUT
+    published_at: datetime,
+    base_kw: float,
+    cut_kw: float,
+    *,
+    cut: tuple[time, time] = CUT,
+    span: tuple[datetime, datetime] | None = None,
 ) -> list[float]:
-    """A limit per 15-minute interval of the two local days after ``published_at``: ``base_kw``, and ``cut_kw``
-    in each day's ``cut`` window (local time; so on a DST day the window stays where the clock says)."""
-    start, end = gac.two_local_days(published_at)
+    """A limit per 15-minute interval of the two local days after ``published_at`` (or of ``span``, a replay's
+    days in simulated time): ``base_kw``, and ``cut_kw`` in each day's ``cut`` window (local time; so on a DST day
+    the window stays where the clock says)."""
+    start, end = span or gac.two_local_days(published_at)
     limits = []
     at = start
     while at < end:
@@ -51,6 +58,15 @@ class Publisher:
         self._token: str | None = None
 
     def _call(self, method: str, path: str, body: dict[str, Any] | None = None) -> Any:
+        try:
+            return self._once(method, path, body)
+        except urllib.error.HTTPError as error:
+            if error.code != 401:
+                raise
+            self._token = None  # expired, or a restarted VTN that forgot it: a new one, once
+            return self._once(method, path, body)
+
+    def _once(self, method: str, path: str, body: dict[str, Any] | None) -> Any:
         if self._token is None:
             form = urllib.parse.urlencode({"grant_type": "client_credentials", "client_id": self.client_id,
                                            "client_secret": self.client_secret}).encode()  # fmt: skip
@@ -74,6 +90,21 @@ class Publisher:
     def ven(self, cpo: str, connections: Sequence[str]) -> dict[str, Any]:
         body = {"venName": cpo, "targets": [{"type": gac.TARGET_TYPE, "values": list(connections)}]}
         return dict(self._call("POST", "/vens", body))
+
+    def get_event(self, event_id: str) -> dict[str, Any]:
+        return dict(self._call("GET", f"/events/{event_id}"))
+
+    def reports(self) -> list[dict[str, Any]]:
+        """The VENs' reports (their measured import)."""
+        return list(self._call("GET", "/reports?limit=1000"))
+
+    def post_event(self, event: dict[str, Any]) -> dict[str, Any]:
+        """An event as given (the VTN checks it)."""
+        return dict(self._call("POST", "/events", event))
+
+    def put_event(self, event_id: str, event: dict[str, Any]) -> dict[str, Any]:
+        """A new version of an event (its subscribers are notified)."""
+        return dict(self._call("PUT", f"/events/{event_id}", event))
 
     def limits(
         self,

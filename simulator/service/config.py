@@ -38,6 +38,9 @@ class SimSettings(ReplaySettings):
     """How long a step waits for the agent's setpoints before the chargers idle at 0 kW."""
     wait_for_peers_s: float = Field(default=60.0, ge=0)
     """How long to wait at start for the feed's and the agent's liveliness before starting anyway."""
+    dso_feed: bool = True
+    """Whether the DSO runs its zenoh feed (the simulator waits for it at start); false where the DSO speaks
+    OpenADR 3 and sends limits instead."""
     state_file: Path | None = None
     """Where the replay's progress is kept after every step (`simulator.service.snapshot`), so that a restarted
     simulator resumes the day where it was; None: a restart starts a new replay (the launcher keeps

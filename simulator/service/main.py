@@ -81,7 +81,8 @@ def run(settings: SimSettings, stop: threading.Event) -> dict[str, Any]:
         link.open(session, keys, max_bytes=limit)
         session.declare(keys.clock, keys.voltages)
         session.announce(keys.alive("simulator"))
-        wait_for_peers(session, keys, settings, link.peers, stop)
+        peers = link.peers if settings.dso_feed else tuple(p for p in link.peers if p != "dso_feed")
+        wait_for_peers(session, keys, settings, peers, stop)
         case = {k: str(v) for k, v in settings.replay_case().items()} | {"site": settings.site}
         saved = snapshot.load(settings.state_file, case) if settings.state_file is not None else None
         if saved is not None and settings.days and saved.day >= settings.days:

@@ -1,0 +1,96 @@
+"""The DSO speaking OpenADR 3 through the whole stack, as real processes (``--dso-interface openadr3``): the VTN with
+its own certificate and clients, the agent as the CPO's VEN, the chargers over OCPP. A limit the DSO cuts mid-day
+reaches the setpoints within seconds (the bar is 120 s) and the site's measured import stays under it; the VTN
+killed mid-day puts the site in safe mode (counted) and it is steered by the DSO's limits again once the VTN is
+back; the compliance ledger holds every step."""
+
+from __future__ import annotations
+
+import time
+import urllib.request
+
+import pytest
+
+from benchmarks.common import free_port
+from cpo_agent.service.dso import PROFILE_ROUNDING_KW
+from stack import openadr
+from stack.local import LocalStack, StackConfig
+
+pytestmark = pytest.mark.stack
+STEPS, STEP_S = 48, 0.75
+CUT_KW = 40.0
+
+
+def wait_for(check, *, timeout_s: float, every_s: float = 0.1):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        found = check()
+        if found:
+            return found
+        time.sleep(every_s)
+    raise AssertionError(f"not within {timeout_s} s")
+
+
+def test_a_cut_reaches_the_chargers_the_site_stays_under_it_and_a_lost_vtn_is_safe_mode(tmp_path):
+    config = StackConfig(
+        out=tmp_path / "stack", steps=STEPS, step_seconds=STEP_S, dso_interface="openadr3",
+        router_port=free_port(), http_port=free_port(), csms_port=free_port(), vtn_port=free_port(),
+        vtn_base_kw=1000.0, vtn_cut_kw=300.0,
+        extra={"cpo_agent": {"vtn_poll_s": 5.0, "vtn_timeout_s": 1.5}},
+    )  # fmt: skip
+    with LocalStack(config) as stack:
+        stack.start_all()
+        dso, _ = openadr.publisher(openadr.OpenAdrFiles(config.openadr_folder))
+        status = lambda: stack.get_json("/status")  # noqa: E731
+        wait_for(lambda: status()["step"] >= 6, timeout_s=60)
+        # The DSO cuts the whole remaining day to CUT_KW: a new version of the site's event.
+        event_id = stack.published["sites"]["site1"]["event"]
+        event = {k: v for k, v in dso.get_event(event_id).items() if k not in ("id", "objectType")}
+        for interval in event["intervals"]:
+            interval["payloads"][0]["values"] = [CUT_KW]
+        cut_at_step = status()["step"]
+        put_at = time.monotonic()
+        dso.put_event(event_id, event)
+        wait_for(lambda: status()["dso"]["import_limit_kw"] == CUT_KW, timeout_s=30, every_s=0.05)
+        reached_s = time.monotonic() - put_at
+        # The VTN killed mid-day: safe mode once it has been silent for the VEN's timeout, then steered again.
+        wait_for(lambda: status()["step"] >= cut_at_step + 6, timeout_s=60)
+        stack.kill("vtn")
+        wait_for(lambda: status()["dso"]["source"] == "safe_mode", timeout_s=30)
+        wait_for(lambda: status()["dso"]["safe_mode_steps"] >= 3, timeout_s=30)
+        stack.start("vtn")
+        stack.wait_listening("vtn", config.vtn_port, timeout_s=60)
+        wait_for(lambda: status()["dso"]["source"] == "event", timeout_s=30)
+        back_at_step = status()["step"]
+        summary = stack.wait_simulator(timeout_s=180)
+        final = status()
+        # The last step's measured import comes with the simulator's last voltages, just after the day ends.
+        ledger = wait_for(lambda: (found := stack.get_json("/dso/compliance"))["rows"][-1]["measured_kw"] is not None
+                          and found, timeout_s=10)  # fmt: skip
+        dso_limits = stack.get_json("/dso/limits", role="dso")
+        metrics = urllib.request.urlopen(stack.url("/metrics"), timeout=5).read().decode()
+        reports = dso.reports()
+    print(f"\ncut published at step {cut_at_step}: in force after {reached_s:.2f} s; back from safe mode at step "
+          f"{back_at_step}; {final['dso']}")  # fmt: skip
+    assert summary["missed_setpoints"] == 0
+    assert reached_s < 120 and final["dso"]["reach_s_max"] < 120
+    rows = ledger["rows"]
+    assert ledger["source"] == "records" and len(rows) == STEPS
+    tolerance = 150 * PROFILE_ROUNDING_KW + 1e-6
+    assert all(r["measured_kw"] is not None for r in rows), [r["step"] for r in rows if r["measured_kw"] is None]
+    assert all(r["measured_kw"] <= r["import_limit_kw"] + tolerance for r in rows), "a step over its limit"
+    assert ledger["exceeded_steps"] == 0 and final["dso"]["exceeded_steps"] == 0
+    after_cut = [r for r in rows if r["step"] > cut_at_step + 1]
+    assert {r["import_limit_kw"] for r in after_cut if r["source"] == "event"} == {CUT_KW}
+    safe = [r for r in rows if r["source"] == "safe_mode"]
+    assert len(safe) >= 3 and {r["import_limit_kw"] for r in safe} == {300.0}  # the safe-mode event's limit
+    assert rows[-1]["source"] == "event" and final["dso"]["ven"]["safe_mode_entries"] == 1
+    assert final["dso"]["limit_changes"] == 2  # the day's event as published, and as cut
+    assert final["decisions"].get("dso_limits") == STEPS
+    assert any(r["policy_kw"] > r["setpoints_kw"] + 1.0 for r in after_cut)  # the cut did bind
+    assert dso_limits["sites"]["site1"]["connection"] == openadr.connection_of(0)
+    assert 'v2g_dso_limit_kw{direction="import",site="site1"} 40.0' in metrics
+    assert 'v2g_dso_limit_exceeded_total{site="site1"} 0.0' in metrics
+    assert reports and all(r["clientName"] == openadr.CPO for r in reports)
+    reported = {i["intervalPeriod"]["start"] for r in reports for i in r["resources"][0]["intervals"]}
+    assert len(reported) >= STEPS // 2  # the measured import of the decided intervals went back to the DSO
