@@ -236,6 +236,38 @@ services:
       csms:
         condition: service_healthy
 
+  vtn:
+    # The DSO's OpenADR 3 VTN (Grid-Aware Charging 2.2), in the "openadr" profile: the DSO sends limits instead of
+    # its network. Its certificate is under the DSO's own CA, and its clients (hashed secrets) and its database are
+    # its own: python -m stack.openadr --out deploy/openadr --owner 10001:10001 writes them (and ven.json, the
+    # CPO's credentials). Run with: docker compose -f deploy/docker-compose.yml -f deploy/docker-compose.openadr.yml
+    # --profile openadr up
+    <<: *service
+    profiles: ["openadr"]
+    command: ["python", "-m", "dso_feed.vtn"]
+    environment:
+      VTN_HOST: 0.0.0.0  # reachable by the agent on the stack's network (HTTPS)
+      VTN_PORT: "8443"
+      VTN_TLS_CERT: /openadr/vtn_https.pem
+      VTN_TLS_KEY: /openadr/vtn_https.key
+      VTN_CLIENTS: /openadr/vtn_clients.json
+      VTN_DATABASE_URL: sqlite:////var/lib/vtn/vtn.sqlite
+    volumes:
+      - ./openadr/ca.pem:/certs/ca.pem:ro
+      - ./openadr/vtn_https.pem:/openadr/vtn_https.pem:ro
+      - ./openadr/vtn_https.key:/openadr/vtn_https.key:ro
+      - ./openadr/vtn_clients.json:/openadr/vtn_clients.json:ro
+      - vtn_state:/var/lib/vtn
+    ports:
+      - "127.0.0.1:8443:8443"
+    healthcheck:
+      test: ["CMD", "python", "-m", "services.health", "--http", "https://127.0.0.1:8443/auth/server", "--certs",
+             "/certs"]
+      interval: 10s
+      timeout: 8s
+      retries: 10
+      start_period: 20s
+
   prometheus:
     image: prom/prometheus:v3.5.0
     command: ["--config.file=/etc/prometheus/prometheus.yml", "--web.listen-address=0.0.0.0:9090"]
@@ -252,3 +284,4 @@ services:
 
 volumes:
   simulator_state:  # created from the image's /state, owned by its user
+  vtn_state:  # the DSO's VTN database (programs, events, VENs, reports, subscriptions)

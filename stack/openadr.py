@@ -17,13 +17,15 @@ import shutil
 from dataclasses import dataclass
 from datetime import datetime, timedelta
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
+
+import typer
 
 from dso_feed.vtn import clients
 from dso_feed.vtn.publish import Publisher, congestion_profile
 from services import certs
 from services.openadr import gac
-from services.ownership import write_private
+from services.ownership import give_to, parse_owner, write_private
 
 __all__ = ["CPO", "DSO", "OpenAdrFiles", "connection_of", "prepare", "publish", "publisher", "vtn_settings"]
 
@@ -80,17 +82,19 @@ def vtn_settings(folder: Path, *, port: int, insecure: bool) -> dict[str, Any]:
             "database_url": files.database_url, "check_two_days": False, **tls}  # fmt: skip
 
 
-def prepare(folder: Path, *, sites: list[str], vtn_url: str, insecure: bool) -> OpenAdrFiles:
+def prepare(folder: Path, *, sites: list[str], vtn_url: str, insecure: bool, ca_as: str | None = None) -> OpenAdrFiles:
     """A fresh ``<out>/openadr/`` for this run: the VTN's certificate (unless insecure) and clients, the VEN's and
-    the business-logic client's credentials."""
+    the business-logic client's credentials (``ca_as``: where their readers find the CA, e.g. in a container)."""
+    keys = folder.with_name(folder.name + "-ca")  # the DSO's CA key, which no service mounts
     shutil.rmtree(folder, ignore_errors=True)
-    shutil.rmtree(folder.with_name("openadr-ca"), ignore_errors=True)
+    shutil.rmtree(keys, ignore_errors=True)
     folder.mkdir(parents=True)
     os.chmod(folder, 0o700)
     files = OpenAdrFiles(folder)
     if not insecure:
-        certs.issue(folder, [certs.VTN_SERVER], ca_dir=folder.with_name("openadr-ca"))
-    ca = None if insecure else str(files.ca)
+        certs.issue(folder, [certs.VTN_SERVER], ca_dir=keys)
+        certs.CertificateSet(folder).ocpp_ca.unlink()  # issue() writes both CAs; the VTN's is ca.pem alone
+    ca = None if insecure else (ca_as or str(files.ca))
     bl_id, bl_secret = clients.add(files.clients, "bl")
     ven_id, ven_secret = clients.add(files.clients, "ven", ven_name=CPO)
     connections = {site: connection_of(k) for k, site in enumerate(sites)}
@@ -132,3 +136,31 @@ def publish(
         published["sites"][site] = {"connection": connection, "event": created["id"], "safe_mode_event": safe["id"],
                                     "intervals": len(limits)}  # fmt: skip
     return published
+
+
+app = typer.Typer(add_completion=False, pretty_exceptions_enable=False, rich_markup_mode=None)
+
+
+@app.command()
+def main(
+    out: Annotated[Path, typer.Option(help="the folder to write (deploy/openadr for compose)")],
+    vtn_url: Annotated[str, typer.Option(help="where the CPO reaches the VTN")] = "https://vtn:8443",
+    site: Annotated[list[str] | None, typer.Option(help="a site of the CPO (one grid connection each)")] = None,
+    ca_as: Annotated[str | None, typer.Option(help="the CA's path as the readers see it")] = "/openadr/ca.pem",
+    owner: Annotated[str | None, typer.Option(help="UID[:GID] to own the files (the containers' user)")] = None,
+) -> None:
+    """The DSO's VTN files for a deployment: its certificate under a CA of its own, its clients, the CPO's
+    credentials (ven.json) and the DSO's business-logic client (bl.json)."""
+    try:
+        to = parse_owner(owner) if owner is not None else None
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc), param_hint="--owner") from None
+    files = prepare(out, sites=site or ["site1"], vtn_url=vtn_url, insecure=False, ca_as=ca_as)
+    if to is not None:
+        give_to([out, *out.iterdir()], to)
+    print(f"wrote {out}: the VTN's certificate and clients, ven.json for the CPO, bl.json for the DSO's scripts")
+    print(f"CPO {CPO} ({', '.join(site or ['site1'])} at {json.loads(files.ven.read_text())['connections']})")
+
+
+if __name__ == "__main__":
+    app()

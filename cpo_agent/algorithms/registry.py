@@ -12,7 +12,9 @@ from simulator.physics.feeders import Feeder
 SHIPPED = Path(__file__).resolve().parent.parent / "shipped"
 AGENTS = ("pi_td3", "td3")
 SB3_AGENTS = ("sac", "ppo")
-POLICY_NAMES: tuple[str, ...] = (*HEURISTICS, *AGENTS, *SB3_AGENTS, "oracle", "oracle_targets", "mpc")
+POLICY_NAMES: tuple[str, ...] = (
+    *HEURISTICS, *AGENTS, *SB3_AGENTS, "oracle", "oracle_targets", "mpc", "limits_only",
+)  # fmt: skip
 
 
 def shipped_checkpoint(algo: str, feeder: str, n_chargers: int) -> Path:
@@ -85,6 +87,10 @@ def load_policy(
         config = MPCConfig(horizon=horizon)
         kinds = {"persistence": MPCPolicy, "perfect": PerfectMPCPolicy, "dso": ForecastMPCPolicy}
         return kinds[forecast](feeder, n_chargers, config)
+    if name == "limits_only":  # the DSO's limits alone, no network (what --dso-interface openadr3 runs)
+        from cpo_agent.algorithms.limits_only import LimitsOnlyPolicy
+
+        return LimitsOnlyPolicy(feeder, n_chargers)
     if name == "oracle":
         from cpo_agent.algorithms.mpc import perfect_schedule
         from cpo_agent.algorithms.oracle import OracleConfig, OraclePolicy

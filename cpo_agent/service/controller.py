@@ -14,6 +14,7 @@ import time
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
 import torch
 
 from cpo_agent.algorithms.policies import Policy, takes_forecasts
@@ -88,6 +89,7 @@ class Controller:
         journal: Journal | None = None,
         shield: bool = False,
         ven: Ven | None = None,
+        redecide_on_limit: bool = False,
     ) -> None:
         self.keys, self.feeder, self.n_chargers, self.policy, self.limits = keys, feeder, n_chargers, policy, limits
         self.lock = threading.Lock()
@@ -133,6 +135,12 @@ class Controller:
         """The CPO's VEN when the DSO speaks OpenADR 3 (limits only, no feed: every step ``dso_limits``); None:
         the DSO feed over zenoh."""
         self.dso = DsoStanding(n_chargers)
+        self.redecide_on_limit = redecide_on_limit
+        """Re-apply a changed DSO limit to the last decided step at once (OCPP: the chargers hold their profile
+        until the next one, so a cut published mid-step reaches them within seconds, not at the next step)."""
+        self._policy_kw: np.ndarray | None = None
+        """The last decided step's setpoints before the DSO's limit."""
+        self._ven_version = -1
 
     # ---- inputs ----------------------------------------------------------------------------------------------
     def receive(self, received: Received) -> None:
@@ -293,6 +301,8 @@ class Controller:
             self.stats.decided(message, step_minutes=fleet.step_minutes, forecast_used=used)
             under = None
             if in_force is not None:
+                self._policy_kw = policy_power
+                self._ven_version = self.ven.version if self.ven is not None else -1
                 under = self.dso.decided(
                     fleet.epoch, fleet.step, fleet.time, in_force, policy_power, power,
                     published_ns=message.published_ns, step_hours=fleet.step_minutes / 60.0,
@@ -301,6 +311,37 @@ class Controller:
                 self.unrecorded.append(Decided(message, fleet, feed, predicted_vm_pu, under))
         if mode in ("stale_feed", "safe_fallback"):
             log.warning("site %s, step %d: no feed data for this step, %s", self.keys.site, fleet.step, mode)
+        return message
+
+    def limit_changed(self) -> Setpoints | None:
+        """The last decided step's setpoints again, cut to the DSO's limit now in force, when that limit is not the
+        one they were cut to (a new event version, or safe mode entered or left); None otherwise."""
+        ven = self.ven
+        if ven is None or not self.redecide_on_limit or ven.version == self._ven_version:
+            return None
+        with self.lock:
+            self._ven_version = ven.version
+            latest, policy_kw = self.latest, self._policy_kw
+            under = self.dso.steps[-1] if self.dso.steps else None
+            if not self.active or latest is None or under is None or policy_kw is None:
+                return None
+            if (latest.epoch, latest.step) != (under.epoch, under.step):
+                return None
+        in_force = ven.in_force(self.keys.site, under.time)
+        if in_force.limit == under.in_force.limit and in_force.source == under.in_force.source:
+            return None
+        power = cap_site_kw(policy_kw, in_force.limit)
+        message = latest.model_copy(update={"power_kw": power.tolist(), "published_ns": time.time_ns()})
+        with self.lock:
+            self.latest = message
+            again = self.dso.decided(
+                under.epoch, under.step, under.time, in_force, policy_kw, power,
+                published_ns=message.published_ns, step_hours=0.0,
+            )  # fmt: skip
+            if self.journal is not None:
+                self.unrecorded.append(Decided(message, None, None, None, again, recut=True))
+        log.info("site %s, step %d: the DSO's limit changed mid-step (%s %s kW); setpoints re-cut",
+                 self.keys.site, under.step, in_force.source, in_force.limit.import_kw)  # fmt: skip
         return message
 
     def _shield_of(self, physics: ChargingPhysics) -> VoltageShield:

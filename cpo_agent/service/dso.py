@@ -13,6 +13,8 @@ from typing import Any
 
 import numpy as np
 
+from cpo_agent.algorithms.site_limit import SiteLimit
+
 from .ven import InForce
 
 __all__ = ["PROFILE_ROUNDING_KW", "DsoStanding", "LimitStep"]
@@ -40,14 +42,28 @@ class LimitStep:
     setpoints; None on the steps after."""
     measured_kw: float | None = None
     """The site's net import the connection's meter read for the step (None until it is in)."""
+    limit_before: SiteLimit | None = None
+    """The limit the step was first decided under, when the DSO's limit changed during the step (its setpoints
+    were cut again, `Controller.limit_changed`): part of the step ran under it, so the step is held to the larger."""
+
+    @property
+    def binding(self) -> SiteLimit:
+        """The limit the step's measured import is held to (see ``limit_before``)."""
+        now, before = self.in_force.limit, self.limit_before
+        if before is None:
+            return now
+        larger = [(a if b is None or (a is not None and a > b) else b) for a, b in
+                  ((now.import_kw, before.import_kw), (now.export_kw, before.export_kw))]  # fmt: skip
+        return SiteLimit(*larger)
 
     def row(self) -> dict[str, Any]:
-        limit = self.in_force.limit
+        limit = self.binding
         margin = None if self.measured_kw is None or limit.import_kw is None else limit.import_kw - self.measured_kw
         return {
             "epoch": self.epoch, "step": self.step, "time": self.time.isoformat(), "source": self.in_force.source,
-            "event_id": self.in_force.event_id, "import_limit_kw": limit.import_kw,
+            "event_id": self.in_force.event_id, "import_limit_kw": self.in_force.limit.import_kw,
             "export_limit_kw": limit.export_kw, "policy_kw": round(self.policy_kw, 6),
+            "import_limit_before_kw": None if self.limit_before is None else self.limit_before.import_kw,
             "setpoints_kw": round(self.setpoints_kw, 6), "measured_kw": self.measured_kw,
             "margin_kw": None if margin is None else round(margin, 6), "reach_s": self.reach_s,
         }  # fmt: skip
@@ -86,7 +102,13 @@ class DsoStanding:
         if in_force.source != "event":
             self.safe_mode_steps += 1
         decided = LimitStep(epoch, step, moment, in_force, before, after, published_ns, reach)
-        self.steps.append(decided)
+        last = self.steps[-1] if self.steps else None
+        if last is not None and (last.epoch, last.step) == (epoch, step):  # cut again mid-step: one row per step
+            decided.limit_before = last.limit_before or last.in_force.limit
+            decided.measured_kw = last.measured_kw
+            self.steps[-1] = decided
+        else:
+            self.steps.append(decided)
         return decided
 
     def measured(self, epoch: str, step: int, import_kw: float) -> LimitStep | None:
@@ -95,7 +117,7 @@ class DsoStanding:
             if (decided.epoch, decided.step) == (epoch, step):
                 if decided.measured_kw is None:
                     decided.measured_kw = import_kw
-                    limit = decided.in_force.limit
+                    limit = decided.binding
                     tolerance = self.n_chargers * PROFILE_ROUNDING_KW + 1e-6
                     over_import = limit.import_kw is not None and import_kw > limit.import_kw + tolerance
                     over_export = limit.export_kw is not None and -import_kw > limit.export_kw + tolerance

@@ -36,6 +36,9 @@ class Decided:
     """|V| per bus the exact power flow gave for these setpoints while deciding (the shield's), if any."""
     dso: LimitStep | None = None
     """The DSO's limit the step was decided under (OpenADR 3), if any."""
+    recut: bool = False
+    """The step's setpoints cut again to a DSO limit that changed mid-step (`Controller.limit_changed`): its
+    decision row gets the new totals, its ledger row the new limit."""
 
 
 class Journal:
@@ -51,6 +54,13 @@ class Journal:
         setpoints: those the decision already solved for, else the power flow of the step's physics and inputs."""
         setpoints = decided.setpoints
         power = np.asarray(setpoints.power_kw, dtype=float)
+        if decided.recut and decided.dso is not None:
+            self.writer.update("decisions", {"epoch": setpoints.epoch, "step": setpoints.step,
+                                             "charge_kw": float(power[power > 0].sum()),
+                                             "discharge_kw": float(-power[power < 0].sum())})  # fmt: skip
+            self.writer.submit("dso_limits", self._dso_row(setpoints.site, decided.dso))
+            self.writer.flush()
+            return
         low = high = None
         if decided.predicted_vm_pu is not None:
             low, high = float(decided.predicted_vm_pu.min()), float(decided.predicted_vm_pu.max())
@@ -88,6 +98,7 @@ class Journal:
             "site": site, "epoch": under.epoch, "step": under.step, "time": under.time, "source": in_force.source,
             "event_id": in_force.event_id, "event_modified_at": in_force.modified_at,
             "import_limit_kw": limit.import_kw, "export_limit_kw": limit.export_kw, "policy_kw": under.policy_kw,
+            "import_limit_before_kw": None if under.limit_before is None else under.limit_before.import_kw,
             "setpoints_kw": under.setpoints_kw, "reach_s": under.reach_s,
         }  # fmt: skip
 

@@ -18,7 +18,7 @@ from cpo_agent.algorithms import registry
 from cpo_agent.algorithms.policies import ForecastPolicy, is_planner
 from services import codec
 from services.codec import MessageError
-from services.keys import alive_at_every_site, forecast_limit_bytes, payload_limit_bytes
+from services.keys import ChargersVia, alive_at_every_site, forecast_limit_bytes, payload_limit_bytes
 from services.lifecycle import require_free_port, run_service
 from services.records import Records, RecordWriter, connect, ensure_schema
 from services.records.leases import Leases
@@ -102,6 +102,7 @@ def build_fleet(
                 journal=journal(),
                 shield=settings.shield,
                 ven=ven,
+                redecide_on_limit=settings.chargers_via is ChargersVia.OCPP,
             )
         )
         info = info or policy_info(policy, settings)
@@ -257,6 +258,11 @@ def serve(settings: AgentSettings, stop: threading.Event, writer: RecordWriter |
                 while received is not None:  # take in everything that is there, so that sites ready together batch
                     fleet.receive(received)
                     received = session.next(timeout_s=0.0)
+                for controller in controllers:  # a DSO limit changed mid-step: the step's setpoints cut again
+                    recut = controller.limit_changed()
+                    if recut is not None:
+                        session.publish(controller.keys.setpoints, codec.encode(recut))
+                        controller.record()
                 ready = fleet.ready(time.monotonic())
                 if ready:
                     for setpoints in fleet.decide(ready):

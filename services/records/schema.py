@@ -167,6 +167,7 @@ dso_limits = Table(
     stamp("event_modified_at"),
     Column("import_limit_kw", Double, nullable=True),
     Column("export_limit_kw", Double, nullable=True),
+    Column("import_limit_before_kw", Double, nullable=True),  # the step's first limit, when it changed mid-step
     Column("policy_kw", Double, nullable=False),
     Column("setpoints_kw", Double, nullable=False),
     Column("measured_kw", Double, nullable=True),

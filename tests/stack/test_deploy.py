@@ -229,3 +229,26 @@ def test_issue_secrets_writes_a_password_and_a_pgpass_only_their_owner_reads(tmp
     for name in ("password", "pgpass"):
         assert stat.S_IMODE((tmp_path / "records" / name).stat().st_mode) == 0o600
     assert stat.S_IMODE((tmp_path / "records" / "data").stat().st_mode) == 0o700
+
+
+def test_the_dsos_vtn_is_a_service_of_the_openadr_profile_and_its_override_makes_the_agent_its_ven(compose, tmp_path):
+    vtn = compose["vtn"]
+    assert vtn["profiles"] == ["openadr"] and vtn["command"] == SERVICE_COMMANDS["vtn"]
+    fields = set(SERVICE_SETTINGS["vtn"].model_fields)
+    assert all(k.startswith("VTN_") and k.removeprefix("VTN_").lower() in fields for k in vtn["environment"])
+    SERVICE_SETTINGS["vtn"](**{k.removeprefix("VTN_").lower(): v for k, v in vtn["environment"].items()})
+    assert vtn["healthcheck"]["test"][:4] == ["CMD", "python", "-m", "services.health"]
+    assert "127.0.0.1:8443:8443" in vtn["ports"]  # published on the host's loopback only
+    override = yaml.safe_load((DEPLOY / "docker-compose.openadr.yml").read_text())["services"]
+    agent = override["cpo_agent"]["environment"]
+    SERVICE_SETTINGS["cpo_agent"](**{k.removeprefix("CPO_AGENT_").lower(): v for k, v in agent.items()})
+    assert agent["CPO_AGENT_DSO_INTERFACE"] == "openadr3" and override["simulator"]["environment"]["SIM_DSO_FEED"]
+    # What the compose files mount is what python -m stack.openadr writes (the CA key kept apart).
+    from stack import openadr
+
+    files = openadr.prepare(tmp_path / "openadr", sites=["site1"], vtn_url="https://vtn:8443", insecure=False,
+                            ca_as="/openadr/ca.pem")  # fmt: skip
+    mounted = {v.split(":")[0].removeprefix("./openadr/") for v in vtn["volumes"] if v.startswith("./openadr/")}
+    mounted |= {v.split(":")[0].removeprefix("./openadr/") for v in override["cpo_agent"]["volumes"]}
+    assert mounted <= {p.name for p in files.folder.iterdir()} and not any(m.endswith("-ca") for m in mounted)
+    assert json.loads(files.ven.read_text())["ca"] == "/openadr/ca.pem"

@@ -78,7 +78,10 @@ def test_a_cut_reaches_the_chargers_the_site_stays_under_it_and_a_lost_vtn_is_sa
     assert ledger["source"] == "records" and len(rows) == STEPS
     tolerance = 150 * PROFILE_ROUNDING_KW + 1e-6
     assert all(r["measured_kw"] is not None for r in rows), [r["step"] for r in rows if r["measured_kw"] is None]
-    assert all(r["measured_kw"] <= r["import_limit_kw"] + tolerance for r in rows), "a step over its limit"
+    # A step whose limit was cut while it ran is held to the limit it started under (`dso.LimitStep.binding`).
+    binding = [max(v for v in (r["import_limit_kw"], r["import_limit_before_kw"]) if v is not None) for r in rows]
+    assert all(r["measured_kw"] <= limit + tolerance for r, limit in zip(rows, binding, strict=True)), rows
+    assert sum(r["import_limit_before_kw"] is not None for r in rows) >= 1  # the cut re-cut the running step
     assert ledger["exceeded_steps"] == 0 and final["dso"]["exceeded_steps"] == 0
     after_cut = [r for r in rows if r["step"] > cut_at_step + 1]
     assert {r["import_limit_kw"] for r in after_cut if r["source"] == "event"} == {CUT_KW}

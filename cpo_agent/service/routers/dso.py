@@ -50,8 +50,9 @@ def compliance(
     records = context.records
     if records is not None:
         rows = query(lambda: records.dso_limits(site=site, since=since, until=until))
-        for row in rows:
-            measured, limit = row.get("measured_kw"), row.get("import_limit_kw")
+        for row in rows:  # a step whose limit changed mid-step is held to the larger (`dso.LimitStep.binding`)
+            measured, limits = row.get("measured_kw"), [row.get("import_limit_kw"), row.get("import_limit_before_kw")]
+            limit = max((v for v in limits if v is not None), default=None)
             row["margin_kw"] = None if measured is None or limit is None else round(limit - measured, 6)
         source = "records"
     else:

@@ -29,6 +29,7 @@ def upgrade() -> None:
         sa.Column("event_modified_at", sa.DateTime(timezone=True), nullable=True),
         sa.Column("import_limit_kw", sa.Double, nullable=True),
         sa.Column("export_limit_kw", sa.Double, nullable=True),
+        sa.Column("import_limit_before_kw", sa.Double, nullable=True),
         sa.Column("policy_kw", sa.Double, nullable=False),
         sa.Column("setpoints_kw", sa.Double, nullable=False),
         sa.Column("measured_kw", sa.Double, nullable=True),
