@@ -78,6 +78,9 @@ class AgentSettings(SiteSettings):
     EAN18}, ca); the launcher writes <out>/openadr/ven.json."""
     vtn_poll_s: float = Field(default=30.0, gt=0)
     """With openadr3: how often the VEN polls the VTN (a webhook notification polls at once)."""
+    vtn_webhook: bool = True
+    """With openadr3: subscribe to the VTN's notifications (webhook to /openadr/notifications); off: polling alone
+    (what a VEN behind a firewall that the VTN cannot call does)."""
     vtn_timeout_s: float = Field(default=120.0, gt=0)
     """With openadr3: the VTN silent this long, the site is held to the safe-mode event's limit until it answers."""
     chargers_via: ChargersVia = ChargersVia.ZENOH

@@ -120,8 +120,9 @@ def open_ven(settings: AgentSettings) -> Ven | None:
         )
     scheme = "http" if api_tls(settings) is None else "https"
     host = "127.0.0.1" if settings.http_host in ("0.0.0.0", "::") else settings.http_host
+    callback = f"{scheme}://{host}:{settings.http_port}/openadr/notifications" if settings.vtn_webhook else None
     return Ven(VenCredentials.read(settings.openadr), poll_s=settings.vtn_poll_s, timeout_s=settings.vtn_timeout_s,
-               callback_url=f"{scheme}://{host}:{settings.http_port}/openadr/notifications")  # fmt: skip
+               callback_url=callback)  # fmt: skip
 
 
 def open_records(settings: AgentSettings) -> tuple[RecordWriter | None, Records | None]:
