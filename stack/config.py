@@ -148,6 +148,11 @@ class StackConfig:
     vtn_cut_kw: float = 0.0
     """openadr3: its import limit 16:00-20:30 local, the field's congestion window [kW]; 0: a tenth of its chargers'
     charging power."""
+    vtn_limits: str = "congestion"
+    """openadr3: congestion (the profile of --vtn-base-kw and --vtn-cut-kw) or grid (the DSO's network and forecast:
+    the largest import and export that keep the band and every rating, simulator.physics.hosting)."""
+    vtn_republish_steps: int = 0
+    """openadr3, grid: every this many steps the rest of the day again from the DSO's forecast made then (0: never)."""
     extra: dict[str, dict[str, Any]] = field(default_factory=dict)
     """More settings per service by field name: {"simulator": {"setpoint_timeout_s": 1}}."""
     chargers_given: int | None = None
@@ -198,6 +203,9 @@ class StackConfig:
             raise StackError("--external-charge-points needs --chargers-via ocpp")
         if self.dso_interface not in ("zenoh", "openadr3"):
             raise StackError(f"--dso-interface must be zenoh or openadr3, got {self.dso_interface!r}")
+        if self.vtn_limits not in ("congestion", "grid") or self.vtn_republish_steps < 0:
+            raise StackError(f"--vtn-limits takes congestion or grid (got {self.vtn_limits!r}), "
+                             "--vtn-republish-steps a count >= 0")  # fmt: skip
         if self.vtn_base_kw < 0 or self.vtn_cut_kw < 0:
             raise StackError("--vtn-base-kw and --vtn-cut-kw must be >= 0 (0: derived from the site's chargers)")
 
@@ -399,14 +407,13 @@ class StackConfig:
         if self.many_sites and settings_class is RouterSettings:
             derived["sites"] = [(spec.feeder_id, spec.site) for spec in self.site_specs]
         # The stack's own fields, not the services':
-        own = ("sites", "standby_agent", "routers", "chargers_given", "vtn_port", "vtn_base_kw", "vtn_cut_kw")
+        own = ("sites", "standby_agent", "routers", "chargers_given", "vtn_port", "vtn_base_kw", "vtn_cut_kw",
+               "vtn_limits", "vtn_republish_steps")  # fmt: skip
         values = {f.name: getattr(self, f.name) for f in fields(self) if f.name in names and f.name not in own}
         return values | {name: value for name, value in derived.items() if name in names}
 
     def _vtn_values(self) -> dict[str, Any]:
-        """The DSO's VTN: its port, files and database in <out>/openadr/ (`stack.openadr`), the replay's simulated
-        days instead of the two days after now."""
-        from .openadr import vtn_settings
+        from .openadr import vtn_settings  # the VTN's files in <out>/openadr/, the replay's days
 
         return vtn_settings(self.openadr_folder, port=self.vtn_port, insecure=self.insecure)
 

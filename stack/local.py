@@ -30,7 +30,7 @@ from services.ownership import write_private
 from services.records import connect, ensure_schema
 from services.zenoh_session import TlsFiles, ZenohSession
 
-from . import openadr
+from . import dso, openadr
 from .config import (
     DEMO_SCENARIO_INDEX,
     SERVICE_SETTINGS,
@@ -103,6 +103,7 @@ class LocalStack:
         self.api_tokens: dict[str, str] = {}
         """The run's API token of each role (`cpo_agent.service.auth`), once prepared."""
         self.published: dict[str, Any] = {}
+        self._republished_at = 0
         """What the DSO published on its VTN (--dso-interface openadr3): program, and per site its events."""
 
     def prepare(self) -> None:
@@ -145,18 +146,12 @@ class LocalStack:
             charge_points.issue(config.charge_points, range(config.chargers), external=config.external_charge_points,
                                 url=config.csms_url, ca_file=ca_file)  # fmt: skip
 
-    def publish_limits(self) -> dict[str, Any]:
-        """The DSO's program, the CPO's VEN and each site's limits over its replayed days (`stack.openadr`)."""
-        from simulator.physics.fleet import EVParameters
-
-        config = self.config
-        site_kw = {spec.site: spec.chargers * EVParameters().max_charge_kw for spec in config.site_specs}
-        base = {site: config.vtn_base_kw or 0.5 * kw for site, kw in site_kw.items()}
-        cut = {site: config.vtn_cut_kw or 0.1 * kw for site, kw in site_kw.items()}
-        starts = {spec.site: config.replay_start(k) for k, spec in enumerate(config.site_specs)}
-        steps = config.steps * (config.days or 7)  # a replay until stopped: a week of limits
-        return openadr.publish(openadr.OpenAdrFiles(config.openadr_folder), starts=starts, steps=steps,
-                               base_kw=base, cut_kw=cut, safe_kw=cut)  # fmt: skip
+    def republish(self, step: int) -> bool:
+        """With --vtn-republish-steps: the DSO's limits from its forecast made at ``step`` (`stack.openadr`)."""
+        if step <= self._republished_at or not dso.republish(self.config, self.published, step):
+            return False
+        self._republished_at = step
+        return True
 
     def __enter__(self) -> LocalStack:
         self.prepare()
@@ -220,7 +215,7 @@ class LocalStack:
             if service == "vtn":
                 self.wait_listening("vtn", self.config.vtn_port, timeout_s=health_timeout_s)
                 if not self.published:  # the DSO's program and limits, once per run (a restarted VTN keeps them)
-                    self.published = self.publish_limits()
+                    self.published = dso.publish_limits(self.config)
 
     def stop(
         self, service: str, *, sig: int = signal.SIGTERM, timeout_s: float = 2 * lifecycle.SHUTDOWN_DEADLINE_S
@@ -375,12 +370,21 @@ class LocalStack:
             if all(name in self.processes and self.processes[name].poll() == 0 for name in simulators):
                 break
             self.supervise()
+            if self.config.openadr and self.config.vtn_republish_steps:
+                self.republish(self.simulated_step())
             if time.monotonic() > deadline:
                 raise StackError(f"the simulator did not finish within {timeout_s:.0f} s")
             time.sleep(0.2)
         for name in simulators:
             self.processes.pop(name)
         return self.summary() | {"restarts": self.supervision.counts()}
+
+    def simulated_step(self) -> int:
+        """The step the agent decided last (-1 before the first, or while its API does not answer)."""
+        try:
+            return int(self.get_json("/status").get("step", -1))
+        except (urllib.error.URLError, ConnectionError, TimeoutError, ValueError):
+            return -1
 
     def summary(self) -> dict[str, Any]:
         if self.config.many_sites:

@@ -19,6 +19,7 @@ from datetime import datetime, timedelta
 from pathlib import Path
 from typing import Annotated, Any
 
+import numpy as np
 import typer
 
 from dso_feed.vtn import clients
@@ -26,8 +27,14 @@ from dso_feed.vtn.publish import Publisher, congestion_profile
 from services import certs
 from services.openadr import gac
 from services.ownership import give_to, parse_owner, write_private
+from simulator.physics.episode import Scenario
+from simulator.physics.feeders import Feeder
+from simulator.physics.forecast import dso_forecast
+from simulator.physics.hosting import site_limits
 
-__all__ = ["CPO", "DSO", "OpenAdrFiles", "connection_of", "prepare", "publish", "publisher", "vtn_settings"]
+__all__ = [
+    "CPO", "DSO", "OpenAdrFiles", "connection_of", "grid_limits", "prepare", "publish", "publisher", "vtn_settings",
+]  # fmt: skip
 
 DSO = gac.ean13("871234567890")
 """The demo DSO's EAN13 (the program's retailerName)."""
@@ -113,12 +120,35 @@ def publisher(files: OpenAdrFiles) -> tuple[Publisher, dict[str, Any]]:
     return Publisher(business["vtn_url"], business["client_id"], business["client_secret"], ca=ca), business
 
 
+def grid_limits(
+    feeder: Feeder, days: list[Scenario], *, max_kw: float, made_at: int = 0, seed: int = 0
+) -> tuple[list[float], list[float]]:
+    """A site's import and export limits over its replayed ``days`` from the DSO's own network and forecast
+    (`simulator.physics.hosting`): each day's limits from the forecast made at its step ``made_at`` for the rest of
+    it (day-ahead: 0), the steps before it from the forecast made at 0."""
+    imports: list[float] = []
+    exports: list[float] = []
+    for k, day in enumerate(days):
+        rows = []
+        for start, end in ((0, made_at), (made_at, day.n_steps)):
+            if end > start:
+                made = dso_forecast(day, start, horizon=day.n_steps - start, seed=seed + k)
+                rows.append((made.load_kw[: end - start] - made.pv_kw[: end - start], made.load_kvar[: end - start]))
+        load_kw, load_kvar = np.concatenate([r[0] for r in rows]), np.concatenate([r[1] for r in rows])
+        found = site_limits(feeder, load_kw, load_kvar, day.charger_bus, max_kw=max_kw)
+        imports += [round(float(v), 1) for v in found.import_kw]
+        exports += [round(float(v), 1) for v in found.export_kw]
+    return imports, exports
+
+
 def publish(
     files: OpenAdrFiles, *, starts: dict[str, datetime], steps: int, base_kw: dict[str, float],
     cut_kw: dict[str, float], safe_kw: dict[str, float],
+    limits: dict[str, tuple[list[float], list[float]]] | None = None,
 ) -> dict[str, Any]:  # fmt: skip
-    """The program, the VEN and per site (its replay's first step ``starts[site]``, ``steps`` 15-minute steps) a
-    congestion-profile event and a safe-mode event; returns what was published, by site."""
+    """The program, the VEN and per site (its replay's first step ``starts[site]``, ``steps`` 15-minute steps) an
+    event of limits (``limits[site]``: import and export per interval; default a congestion profile of ``base_kw``
+    cut to ``cut_kw``) and a safe-mode event; returns what was published, by site."""
     dso, business = publisher(files)
     program = dso.program(DSO)
     connections: dict[str, str] = business["connections"]
@@ -127,14 +157,17 @@ def publish(
     for site, connection in connections.items():
         start = starts[site]
         span = (start, start + steps * gac.INTERVAL)
-        limits = congestion_profile(start, base_kw[site], cut_kw[site], span=span)
-        event = gac.capacity_event(program["id"], [connection], start, limits, [base_kw[site]] * len(limits),
-                                   start=start)  # fmt: skip
+        if limits is not None:
+            import_kw, export_kw = limits[site]
+        else:
+            import_kw = congestion_profile(start, base_kw[site], cut_kw[site], span=span)
+            export_kw = [base_kw[site]] * len(import_kw)
+        event = gac.capacity_event(program["id"], [connection], start, import_kw, export_kw, start=start)
         created = dso.post_event(event)
         safe = dso.post_event(gac.safe_mode_event(program["id"], [connection], start - timedelta(days=1),
                                                   safe_kw[site], 0.0))  # fmt: skip
         published["sites"][site] = {"connection": connection, "event": created["id"], "safe_mode_event": safe["id"],
-                                    "intervals": len(limits)}  # fmt: skip
+                                    "intervals": len(import_kw)}  # fmt: skip
     return published
 
 

@@ -259,11 +259,7 @@ def serve(settings: AgentSettings, stop: threading.Event, writer: RecordWriter |
                 while received is not None:  # take in everything that is there, so that sites ready together batch
                     fleet.receive(received)
                     received = session.next(timeout_s=0.0)
-                for controller in controllers:  # a DSO limit changed mid-step: the step's setpoints cut again
-                    recut = controller.limit_changed()
-                    if recut is not None:
-                        session.publish(controller.keys.setpoints, codec.encode(recut))
-                        controller.record()
+                recut_on_new_limits(session, controllers)
                 ready = fleet.ready(time.monotonic())
                 if ready:
                     for setpoints in fleet.decide(ready):
@@ -274,6 +270,15 @@ def serve(settings: AgentSettings, stop: threading.Event, writer: RecordWriter |
             server.should_exit = True
             http.join(timeout=5)
     log.info("stopped at step %s", ", ".join(f"{c.keys.site} {c.last_decided_step}" for c in controllers))
+
+
+def recut_on_new_limits(session: ZenohSession, controllers: list[Controller]) -> None:
+    """A DSO limit that changed mid-step: each such site's running step cut again and published at once."""
+    for controller in controllers:
+        recut = controller.limit_changed()
+        if recut is not None:
+            session.publish(controller.keys.setpoints, codec.encode(recut))
+            controller.record()
 
 
 TAKEOVER_POLLS = 2

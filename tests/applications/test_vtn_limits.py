@@ -48,3 +48,29 @@ def test_the_export_limit_keeps_the_upper_edge_and_a_feeder_out_of_the_band_gets
     overloaded = site_limits(feeder, p * 6.0, q * 6.0, buses, max_kw=20_000.0, tol_kw=TOL_KW)
     out = ~band_kept(feeder, p * 6.0, q * 6.0, weights, np.zeros(len(p)))  # below 0.95 p.u. before the site draws
     assert out.any() and (overloaded.import_kw[out] == 0.0).all()
+
+
+def test_on_a_rated_grid_the_transformer_binds_the_import_limit_before_the_band():
+    """SimBench 1-LV-semiurb4 at half, 0.8 and 1.5 times its peak load: the band alone would allow more import than
+    the transformer carries; at the limit every branch is within its rating (the branch loadings are checked against
+    pandapower's res_line/res_trafo in tests/physics/test_grids.py) and 1 kW more breaks one; at 1.5 times the
+    transformer is over its rating before the site draws, so the limit is all-zero."""
+    from simulator.physics import branches, grids, power_flow
+
+    feeder = grids.load("simbench:1-LV-semiurb4--0-sw").feeder
+    p = np.stack([feeder.pd_kw * k for k in (0.5, 0.8, 1.5)])
+    q = np.stack([feeder.qd_kvar * k for k in (0.5, 0.8, 1.5)])
+    buses = charger_buses(feeder, 41)
+    weights = np.bincount(buses, minlength=feeder.n_buses) / len(buses)
+    limits = site_limits(feeder, p, q, buses, max_kw=2_000.0, tol_kw=TOL_KW)
+    voltage_only = site_limits(feeder, p, q, buses, max_kw=2_000.0, tol_kw=TOL_KW, loading_pct=np.inf)
+    inner = slice(0, 2)
+    assert (limits.import_kw[inner] < voltage_only.import_kw[inner] - 10.0).all(), (limits, voltage_only)
+
+    def worst(site_kw):
+        result = power_flow.solve(feeder, p + site_kw[:, None] * weights, q)
+        return branches.branch_flows(feeder, result.v_pu).loading_percent.numpy().max(axis=1)
+
+    assert (worst(limits.import_kw)[inner] <= 100.0).all()
+    assert (worst(limits.import_kw + 2 * TOL_KW)[inner] > 100.0).all()
+    assert worst(np.zeros(3))[2] > 100.0 and limits.import_kw[2] == 0.0

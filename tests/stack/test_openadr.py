@@ -97,3 +97,21 @@ def test_a_cut_reaches_the_chargers_the_site_stays_under_it_and_a_lost_vtn_is_sa
     assert reports and all(r["clientName"] == openadr.CPO for r in reports)
     reported = {i["intervalPeriod"]["start"] for r in reports for i in r["resources"][0]["intervals"]}
     assert len(reported) >= STEPS // 2  # the measured import of the decided intervals went back to the DSO
+
+
+def test_limits_from_the_dsos_own_network_are_republished_as_its_forecast_changes_and_kept(tmp_path):
+    config = StackConfig(
+        out=tmp_path / "stack", steps=24, step_seconds=0.4, dso_interface="openadr3", vtn_limits="grid",
+        vtn_republish_steps=8, router_port=free_port(), http_port=free_port(), csms_port=free_port(),
+        vtn_port=free_port(), scenario_index=1,
+    )  # fmt: skip
+    with LocalStack(config) as stack:
+        stack.start_all()
+        summary = stack.wait_simulator(timeout_s=180)
+        ledger = wait_for(lambda: (found := stack.get_json("/dso/compliance"))["rows"][-1]["measured_kw"] is not None
+                          and found, timeout_s=10)  # fmt: skip
+    rows = ledger["rows"]
+    versions = {r["event_modified_at"] for r in rows if r["source"] == "event"}
+    assert summary["missed_setpoints"] == 0 and len(rows) == 24 and ledger["exceeded_steps"] == 0
+    assert len(versions) >= 2  # the day-ahead limits, then the forecasts made at steps 8 and 16
+    assert all(0.0 <= r["import_limit_kw"] <= 150 * 22.0 for r in rows)
