@@ -374,7 +374,7 @@ def day_report(stack: LocalStack, summary: dict[str, Any], status: dict[str, Any
     print("\n".join(lines))  # before the offline evaluation, which takes a while
     deciding = status["policy"]["name"] + "+shield" * stack.config.shield  # the agent's own name (mpc on dso: mpc_dso)
     if stack.config.openadr:  # limits only: each EV flat to its target within the DSO's limit (no policy, no shield)
-        deciding = f"flat+dso_limit ({stack.config.vtn_limits} limits, OpenADR 3)"
+        deciding = f"limits_only ({stack.config.vtn_limits} limits, OpenADR 3)"
         dso = status.get("dso") or {}
         lines.append(f"DSO limits: {dso.get('capped_steps')} steps cut to them, {dso.get('exceeded_steps')} measured "
                      f"over, {dso.get('safe_mode_steps')} in safe mode; /dso/compliance has every step")  # fmt: skip

@@ -99,7 +99,7 @@ class Controller:
             n_chargers=n_chargers,
             limits=limits,
             fleet_key=fleet_key or keys.fleet,
-            wants_forecast=takes_forecasts(policy),
+            wants_forecast=takes_forecasts(policy) and ven is None,  # limits only: no DSO forecast comes
         )
         self.stats = Statistics()
         self.physics = PhysicsCache(feeder, self.gate.charger_bus)
@@ -115,9 +115,10 @@ class Controller:
         self._shields: dict[int, VoltageShield] = {}
         self.policy_name = f"{policy.name}+shield" if shield else policy.name
         """What the setpoints and the records name the deciding policy (limits only: each EV flat to its target
-        within the DSO's limit, ``flat+dso_limit``)."""
+        within the DSO's limit, ``limits_only`` as in the offline tables; never shielded: the shield needs the
+        network)."""
         if ven is not None:
-            self.policy_name = "flat+dso_limit"
+            self.policy_name = "limits_only"
         self.unrecorded: list[Decided] = []
         """Decisions not handed to the journal yet (`record`, after the setpoints are published)."""
         self.resumed_from: dict[str, Any] | None = None

@@ -78,10 +78,11 @@ def build_fleet(
         policy = shared.get((spec.feeder, spec.chargers))
         if policy is None:
             policy = registry.load_policy(
-                settings.policy,
+                # Limits only (OpenADR 3): no network to act on, so no trained policy either (`limits_only`).
+                "limits_only" if ven is not None else settings.policy,
                 feeder=feeder,
                 n_chargers=spec.chargers,
-                checkpoint=settings.checkpoint,
+                checkpoint=settings.checkpoint if ven is None else None,
                 forecast=settings.forecast,
             )
             if is_planner(policy):
