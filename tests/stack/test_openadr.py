@@ -115,3 +115,28 @@ def test_limits_from_the_dsos_own_network_are_republished_as_its_forecast_change
     assert summary["missed_setpoints"] == 0 and len(rows) == 24 and ledger["exceeded_steps"] == 0
     assert len(versions) >= 2  # the day-ahead limits, then the forecasts made at steps 8 and 16
     assert all(0.0 <= r["import_limit_kw"] <= 150 * 22.0 for r in rows)
+
+
+def test_the_dashboard_shows_the_dsos_limit_in_a_real_browser(tmp_path):
+    from stack.browser import HeadlessChromium, chromium_path
+
+    assert chromium_path(), "install Debian's chromium (apt-get install -y chromium); .ci/run does"
+    config = StackConfig(
+        out=tmp_path / "stack", steps=48, step_seconds=0.3, dso_interface="openadr3", router_port=free_port(),
+        http_port=free_port(), csms_port=free_port(), vtn_port=free_port(), vtn_base_kw=1000.0, vtn_cut_kw=300.0,
+    )  # fmt: skip
+    with LocalStack(config) as stack, HeadlessChromium() as browser:
+        stack.start_all()
+        browser.log_in(stack.url("/"), stack.api_tokens["operator"])
+        browser.navigate(stack.url("/"), settle_s=2.0)
+        text = "document.getElementById('dso-limit-kw').textContent"
+        wait_for(lambda: browser.evaluate(text) not in ("–", None), timeout_s=60, every_s=0.5)
+        browser.wait(1.0)
+        shown = float(browser.evaluate(text))
+        hidden = browser.evaluate("document.getElementById('dso-limits').hidden")
+        traces = browser.evaluate("document.querySelectorAll('#dso-limits .trace').length")
+        source = browser.evaluate("document.getElementById('dso-source').textContent")
+        shot = browser.screenshot(tmp_path / "dso.png")
+        stack.wait_simulator(timeout_s=120)
+    assert shown in (1000.0, 300.0) and source == "event" and hidden is False and traces >= 3
+    assert shot.stat().st_size > 10_000

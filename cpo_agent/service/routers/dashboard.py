@@ -38,7 +38,28 @@ def snapshot(controller: Controller) -> dict[str, Any]:
         if voltages is None
         else {"step": voltages.step, "vm_pu": [round(float(v), 5) for v in voltages.vm_pu]},
         "history": live.history,
+        "dso": dso_panel(controller),
     }
+
+
+def dso_panel(controller: Controller) -> dict[str, Any] | None:
+    """The DSO's limits at the site's grid connection (OpenADR 3): the one in force, and per step the limit, the
+    setpoints' net import and the measured one (the compliance ledger's last day); None with the zenoh feed."""
+    if controller.ven is None:
+        return None
+    with controller.lock:
+        summary = controller.dso.summary()
+        steps = [
+            {
+                "step": s.step,
+                "limit_kw": s.binding.import_kw,
+                "setpoints_kw": round(s.setpoints_kw, 3),
+                "measured_kw": s.measured_kw,
+                "source": s.in_force.source,
+            }
+            for s in list(controller.dso.steps)[-96:]
+        ]
+    return {**summary, "ven": controller.ven.status(), "steps": steps}
 
 
 @router.get("/", response_class=HTMLResponse)
