@@ -51,7 +51,7 @@ nav:
   - DSO guide:
       - "A DSO's own grid": dso-grid.md
       - Grids and data: grids.md
-      - "OpenADR 3: the DSO's VTN": openadr.md
+      - "OpenADR 3: limits, not the network": openadr.md
   - Charge points: ocpp.md
   - Security: security.md
   - Training and evaluation:

@@ -167,6 +167,7 @@ def main(
     json_path: Annotated[Path | None, typer.Option("--json", help="write the results here")] = None,
     steps: Annotated[int, typer.Option(help="steps of each replayed day")] = 96,
     every: Annotated[int, typer.Option(help="a new limit every this many steps")] = 8,
+    polling_every: Annotated[int, typer.Option(help="the same when polling alone (longer than its 30 s)")] = 40,
     step_seconds: Annotated[float, typer.Option(help="the accelerated pace [s per step]")] = 1.0,
     slow_step_seconds: Annotated[float, typer.Option(help="the slower pace of the third case [s per step]")] = 10.0,
     slow_steps: Annotated[int, typer.Option(help="steps of the slower day")] = 24,
@@ -177,10 +178,11 @@ def main(
     set_threads(1)
     results: list[dict[str, Any]] = []
     with tempfile.TemporaryDirectory() as work:
-        cases = [(steps, step_seconds, True), (steps, step_seconds, False), (slow_steps, slow_step_seconds, True)]
-        for k, (n, pace, webhook) in enumerate(cases):
-            r = day(Path(work) / f"day{k}", steps=n, step_seconds=pace, every=every if n == steps else 4,
-                    webhook=webhook)  # fmt: skip
+        # Polling alone: a new version less often than the 30 s poll, so that no version is replaced unseen.
+        cases = [(steps, step_seconds, True, every), (steps, step_seconds, False, polling_every),
+                 (slow_steps, slow_step_seconds, True, 4)]  # fmt: skip
+        for k, (n, pace, webhook, period) in enumerate(cases):
+            r = day(Path(work) / f"day{k}", steps=n, step_seconds=pace, every=period, webhook=webhook)
             results.append(r)
             print(f"{pace:g} s/step, {'webhook' if webhook else 'polling every 30 s'}: {r['changes_measured']} "
                   f"changes, to the chargers p50 {r['to_chargers']['p50_s']} s, p99 {r['to_chargers']['p99_s']} s, "

@@ -137,11 +137,11 @@ class StackConfig:
     """A second agent process (cpo_agent@standby, status API on --http-port + 1) as the standby of every site:
     it takes a site over when the deciding agent's liveliness token goes (CPO_AGENT_STANDBY)."""
     dso_interface: str = "zenoh"
-    """How the DSO speaks to the CPO: zenoh (its feed of the network, bus loads and forecast: the paper's full
-    information) or openadr3 (limits only: the DSO's OpenADR 3 VTN, Grid-Aware Charging 2.2, on --vtn-port with its
-    own certificate and OAuth2 clients in <out>/openadr/; the agent is the CPO's VEN)."""
+    """zenoh (the DSO's feed of its network, loads and forecast: the paper's full information), openadr3 (limits
+    only: its OpenADR 3 VTN, GAC 2.2, on --vtn-port, certificate and clients in <out>/openadr/; the agent its VEN) or
+    both (the feed and the VTN: the policy acts on the network, the shield's LP keeps the site within the limit)."""
     vtn_port: int = 8443
-    """The DSO's VTN (openadr3) on 127.0.0.1, over HTTPS unless --insecure."""
+    """The DSO's VTN on 127.0.0.1 (HTTPS unless --insecure)."""
     vtn_base_kw: float = 0.0
     """openadr3: each site's import limit outside 16:00-20:30 local [kW] (also its export limit); 0: half its
     chargers' charging power."""
@@ -201,8 +201,8 @@ class StackConfig:
             raise StackError(f"--ocpp-versions takes some of 1.6, 2.0.1, 2.1, got {','.join(self.ocpp_versions)!r}")
         if self.external_charge_points and self.chargers_via is not ChargersVia.OCPP:
             raise StackError("--external-charge-points needs --chargers-via ocpp")
-        if self.dso_interface not in ("zenoh", "openadr3"):
-            raise StackError(f"--dso-interface must be zenoh or openadr3, got {self.dso_interface!r}")
+        if self.dso_interface not in ("zenoh", "openadr3", "both"):
+            raise StackError(f"--dso-interface must be zenoh, openadr3 or both, got {self.dso_interface!r}")
         if self.vtn_limits not in ("congestion", "grid") or self.vtn_republish_steps < 0:
             raise StackError(f"--vtn-limits takes congestion or grid (got {self.vtn_limits!r}), "
                              "--vtn-republish-steps a count >= 0")  # fmt: skip
@@ -305,17 +305,17 @@ class StackConfig:
         """The processes this stack runs, in start order (many sites: one DSO feed serving every feeder instance,
         ``simulator@<site>`` for each site)."""
         names = self._processes()
-        return tuple("vtn" if n == "dso_feed" else n for n in names) if self.openadr else names
+        if not self.openadr:
+            return names
+        vtn = ("vtn",) if self.dso_interface == "openadr3" else ("dso_feed", "vtn")  # both: the feed and the VTN
+        return tuple(p for n in names for p in (vtn if n == "dso_feed" else (n,)))
 
     @property
     def openadr(self) -> bool:
-        """The DSO speaks OpenADR 3 (its VTN instead of its zenoh feed)."""
-        return self.dso_interface == "openadr3"
+        """The DSO speaks OpenADR 3 (its VTN instead of its zenoh feed, or beside it with ``both``)."""
+        return self.dso_interface in ("openadr3", "both")
 
-    @property
-    def openadr_folder(self) -> Path:
-        """The DSO's VTN files (`stack.openadr`)."""
-        return self.out / "openadr"
+    openadr_folder = property(lambda self: self.out / "openadr")  # the DSO's VTN files (`stack.openadr`)
 
     @property
     def vtn_url(self) -> str:
@@ -395,7 +395,7 @@ class StackConfig:
             derived["sites"] = self.site_specs
         if self.openadr and settings_class is AgentSettings:
             derived["openadr"] = self.openadr_folder / "ven.json"
-        if self.openadr and settings_class is SimSettings:
+        if self.dso_interface == "openadr3" and settings_class is SimSettings:
             derived["dso_feed"] = False
         if self.many_sites and settings_class is FeedSettings:
             derived["sites"] = [

@@ -373,8 +373,9 @@ def day_report(stack: LocalStack, summary: dict[str, Any], status: dict[str, Any
         lines.append(records_line(stack.config.records_url))
     print("\n".join(lines))  # before the offline evaluation, which takes a while
     deciding = status["policy"]["name"] + "+shield" * stack.config.shield  # the agent's own name (mpc on dso: mpc_dso)
-    if stack.config.openadr:  # limits only: each EV flat to its target within the DSO's limit (no policy, no shield)
-        deciding = f"limits_only ({stack.config.vtn_limits} limits, OpenADR 3)"
+    if stack.config.openadr:  # the DSO's limits (limits only: each EV flat to its target, no policy, no shield)
+        label = f"{stack.config.vtn_limits} limits, OpenADR 3"
+        deciding = f"limits_only ({label})" if stack.config.dso_interface == "openadr3" else f"{deciding} ({label})"
         dso = status.get("dso") or {}
         lines.append(f"DSO limits: {dso.get('capped_steps')} steps cut to them, {dso.get('exceeded_steps')} measured "
                      f"over, {dso.get('safe_mode_steps')} in safe mode; /dso/compliance has every step")  # fmt: skip

@@ -22,6 +22,7 @@ plus lambda_4 / lambda_1 times the overload (the reward's two grid terms in one 
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import highspy
@@ -33,6 +34,7 @@ from simulator.physics.branches import branch_flows, grid_sensitivities
 from simulator.physics.dynamics import ChargingPhysics, Exogenous
 
 from .oracle_lp import quiet_highs
+from .site_limit import SiteLimit, cap_site_kw
 
 __all__ = ["ShieldStats", "VoltageShield", "violation_pu"]
 
@@ -107,17 +109,27 @@ class VoltageShield:
         overload = np.maximum(flows.loading_percent.numpy() / 100.0 - 1.0, 0.0).sum(axis=1)
         return vm, flows.loading_ends_percent.numpy(), badness + self.overload_ratio * overload
 
-    def project(self, energy: torch.Tensor, power_kw: torch.Tensor, exo: Exogenous) -> torch.Tensor:
+    def project(
+        self, energy: torch.Tensor, power_kw: torch.Tensor, exo: Exogenous,
+        site_limits: Sequence[SiteLimit | None] | None = None,
+    ) -> torch.Tensor:  # fmt: skip
         """The shielded setpoints [batch, n_chargers] for setpoints already within the limits (as
-        `ChargingPhysics.apply_setpoints` returns them)."""
+        `ChargingPhysics.apply_setpoints` returns them). ``site_limits`` (per row): a DSO's limit on the site's net
+        import at its grid connection; the setpoints are first cut to it (`cpo_agent.algorithms.site_limit`), and the
+        LP then moves power between buses within it (a row Σ p <= import, >= -export) to remove what violation is
+        left: the site's total stays within the limit and the band is kept as well as the limit lets it."""
+        limits = list(site_limits) if site_limits is not None else [None] * power_kw.shape[0]
         proposed = power_kw.detach().numpy().astype(float)
+        if any(limit is not None for limit in limits):
+            proposed = np.stack([cap_site_kw(row, limit) for row, limit in zip(proposed, limits, strict=True)])
+        capped = not np.array_equal(proposed, power_kw.detach().numpy())
         vm, _, before = self._exact(proposed, exo)
         self.stats.steps += len(proposed)
         out = proposed.copy()
         rows = np.flatnonzero(before > 0)
         self.last_vm_pu = vm.copy()
         if rows.size == 0:
-            return power_kw
+            return torch.as_tensor(out, dtype=power_kw.dtype) if capped else power_kw
         low, high = self._limits(energy, exo)
         p_bus, q_bus = (x.detach().numpy() for x in self.physics.bus_injections(torch.as_tensor(proposed), exo))
         buses = np.asarray(self.physics.charger_bus)
@@ -139,10 +151,11 @@ class VoltageShield:
                     high[k],
                     buses,
                     loading=None if thermal is None or loading_now is None else (loading_now, thermal.d_loading_d_p[0]),
+                    site=limits[k],
                 )
                 if step is None:
                     break
-                candidate = np.clip(current + step, low[k], high[k])
+                candidate = cap_site_kw(np.clip(current + step, low[k], high[k]), limits[k])
                 exo_k = exo.row(k)
                 candidate_vm, candidate_loading, candidate_badness = self._exact(candidate[None, :], exo_k)
                 candidate_violation = float(candidate_badness[0])
@@ -168,6 +181,7 @@ class VoltageShield:
         high: np.ndarray,
         buses: np.ndarray,
         loading: tuple[np.ndarray, np.ndarray] | None = None,
+        site: SiteLimit | None = None,
     ) -> np.ndarray | None:
         """The LP's setpoint change for one scenario, or None when HiGHS finds none. Ports at one bus share their
         sensitivities, so the LP moves each bus's EV power (within the sum of its ports' ranges, at the cost of
@@ -211,11 +225,19 @@ class VoltageShield:
         zero = sparse.csc_matrix((m, m))
         # |V| + S(up − down) + below >= band_low ;  |V| + S(up − down) − above <= band_high
         a = sparse.vstack([sparse.hstack([s, -s, eye, zero]), sparse.hstack([s, -s, zero, -eye])], format="csc")
+        row_lower = np.concatenate([band_low - vm, np.full(m, -highspy.kHighsInf)])
+        row_upper = np.concatenate([np.full(m, highspy.kHighsInf), band_high - vm])
+        if site is not None:  # the DSO's limit: -export <= Σ power + Σ (up − down) <= import
+            total = float(power.sum())
+            ones = sparse.csc_matrix(np.concatenate([np.ones(n), -np.ones(n), np.zeros(2 * m)])[None, :])
+            a = sparse.vstack([a, ones], format="csc")
+            row_lower = np.append(row_lower, -np.inf if site.export_kw is None else -site.export_kw - total)
+            row_upper = np.append(row_upper, np.inf if site.import_kw is None else site.import_kw - total)
         lp = highspy.HighsLp()
-        lp.num_col_, lp.num_row_ = 2 * n + 2 * m, 2 * m
+        lp.num_col_, lp.num_row_ = 2 * n + 2 * m, a.shape[0]
         lp.col_cost_, lp.col_lower_, lp.col_upper_ = cost, lower, upper
-        lp.row_lower_ = np.concatenate([band_low - vm, np.full(m, -highspy.kHighsInf)])
-        lp.row_upper_ = np.concatenate([np.full(m, highspy.kHighsInf), band_high - vm])
+        lp.row_lower_ = np.where(np.isfinite(row_lower), row_lower, -highspy.kHighsInf)
+        lp.row_upper_ = np.where(np.isfinite(row_upper), row_upper, highspy.kHighsInf)
         lp.a_matrix_.format_ = highspy.MatrixFormat.kColwise
         lp.a_matrix_.start_, lp.a_matrix_.index_, lp.a_matrix_.value_ = a.indptr, a.indices, a.data
         if self._solver is None:

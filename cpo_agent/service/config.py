@@ -68,11 +68,12 @@ class AgentSettings(SiteSettings):
     instance: str = ""
     """This agent's name as a lease holder (empty: <hostname>:<http_port>): an agent restarted under the same name
     takes its own sites back at once, with a new epoch."""
-    dso_interface: Literal["zenoh", "openadr3"] = "zenoh"
+    dso_interface: Literal["zenoh", "openadr3", "both"] = "zenoh"
     """How the DSO speaks to this agent: zenoh (the DSO feed of the network, its bus loads and forecast: the
     paper's full information) or openadr3 (limits only: the agent is the CPO's VEN of the DSO's Grid-Aware
     Charging programme, `cpo_agent.service.ven`; it decides without the network, each EV charging to its target,
-    within the limit in force at its grid connection)."""
+    within the limit in force at its grid connection) or both (the feed and the limits: the policy acts on the
+    network, and the shield keeps the band within the limit, its LP carrying the site's total as a row)."""
     openadr: Path | None = None
     """With openadr3: the VEN's credentials (JSON: vtn_url, client_id, client_secret, ven_name, connections {site:
     EAN18}, ca); the launcher writes <out>/openadr/ven.json."""

@@ -89,6 +89,7 @@ class Controller:
         journal: Journal | None = None,
         shield: bool = False,
         ven: Ven | None = None,
+        limits_only: bool = False,
         redecide_on_limit: bool = False,
     ) -> None:
         self.keys, self.feeder, self.n_chargers, self.policy, self.limits = keys, feeder, n_chargers, policy, limits
@@ -99,7 +100,7 @@ class Controller:
             n_chargers=n_chargers,
             limits=limits,
             fleet_key=fleet_key or keys.fleet,
-            wants_forecast=takes_forecasts(policy) and ven is None,  # limits only: no DSO forecast comes
+            wants_forecast=takes_forecasts(policy) and not limits_only,  # limits only: no DSO forecast comes
         )
         self.stats = Statistics()
         self.physics = PhysicsCache(feeder, self.gate.charger_bus)
@@ -117,7 +118,10 @@ class Controller:
         """What the setpoints and the records name the deciding policy (limits only: each EV flat to its target
         within the DSO's limit, ``limits_only`` as in the offline tables; never shielded: the shield needs the
         network)."""
-        if ven is not None:
+        self.limits_only = limits_only and ven is not None
+        """The DSO sends limits alone (no feed: every step ``dso_limits``); with a VEN but not limits only, the
+        policy acts on the feed and the limit is kept by the shield's LP (or the cut, without the shield)."""
+        if self.limits_only:
             self.policy_name = "limits_only"
         self.unrecorded: list[Decided] = []
         """Decisions not handed to the journal yet (`record`, after the setpoints are published)."""
@@ -256,7 +260,7 @@ class Controller:
             fleet, own_feed, forecast = self.gate.take_pending()
             feed, mode = (
                 (None, "dso_limits")
-                if self.ven is not None
+                if self.limits_only
                 else choose_feed(
                     fleet,
                     own_feed,
@@ -276,11 +280,17 @@ class Controller:
         """The second half: the setpoints of the policy's action (shielded), counted and queued for the journal."""
         fleet, feed, mode, physics = prepared.fleet, prepared.feed, prepared.mode, prepared.physics
         shield = self._shield_of(physics) if self.shield else None
-        power, predicted_vm_pu = power_kw(prepared.observed, action, physics=physics, shield=shield)
         in_force = self.ven.in_force(self.keys.site, fleet.time) if self.ven is not None else None
-        policy_power = power
-        if in_force is not None:  # the DSO's limit at the grid connection, on top of every per-charger limit
-            power, predicted_vm_pu = cap_site_kw(power, in_force.limit), None
+        if in_force is not None and shield is not None and action is not None:
+            # The DSO's limit inside the shield's LP (a row on the site's total): the band kept within the limit.
+            policy_power, _ = power_kw(prepared.observed, action, physics=physics)
+            power, predicted_vm_pu = power_kw(prepared.observed, action, physics=physics, shield=shield,
+                                              site_limit=in_force.limit)  # fmt: skip
+        else:
+            power, predicted_vm_pu = power_kw(prepared.observed, action, physics=physics, shield=shield)
+            policy_power = power
+            if in_force is not None:  # the DSO's limit at the grid connection, on top of every per-charger limit
+                power, predicted_vm_pu = cap_site_kw(power, in_force.limit), None
         elapsed_ms = (time.perf_counter() - prepared.started) * 1000
         message = Setpoints(
             epoch=fleet.epoch,

@@ -22,6 +22,7 @@ import torch
 
 from cpo_agent.algorithms.policies import ForecastPolicy, Policy
 from cpo_agent.algorithms.shield import VoltageShield
+from cpo_agent.algorithms.site_limit import SiteLimit
 from services.schemas import FeedForecast, FeedStep, FleetTelemetry, Mode
 from simulator.physics.dynamics import ChargingPhysics, Exogenous, exogenous_values
 from simulator.physics.feeders import Feeder
@@ -113,7 +114,12 @@ def act(policy: Policy, observed: Sequence[Observed]) -> list[torch.Tensor]:
 
 
 def power_kw(
-    observed: Observed, action: torch.Tensor | None, *, physics: ChargingPhysics, shield: VoltageShield | None = None
+    observed: Observed,
+    action: torch.Tensor | None,
+    *,
+    physics: ChargingPhysics,
+    shield: VoltageShield | None = None,
+    site_limit: SiteLimit | None = None,
 ) -> tuple[np.ndarray, np.ndarray | None]:
     """The second half of a decision: the setpoints [kW] of the policy's action (clipped to the limits, then
     projected by the shield when one is given) and the exact |V| [p.u.] the shield solved (else None); without
@@ -130,7 +136,7 @@ def power_kw(
     power, _ = physics.apply_action(energy, action.clamp(-1.0, 1.0), exo)
     if shield is None:
         return power[0].numpy(), None
-    power = shield.project(energy, power, exo)
+    power = shield.project(energy, power, exo, site_limits=None if site_limit is None else [site_limit])
     assert shield.last_vm_pu is not None
     return power[0].numpy(), shield.last_vm_pu[0]
 

@@ -71,7 +71,8 @@ def build_fleet(
     controllers, info = [], None
     ven = open_ven(settings)
     # Limits only (OpenADR 3): no feed to wait for, a step is decided once its fleet telemetry is in.
-    feed_timeout_s = 0.0 if ven is not None else settings.feed_timeout_s
+    limits_only = settings.dso_interface == "openadr3"
+    feed_timeout_s = 0.0 if limits_only else settings.feed_timeout_s
     limits = Limits(feed_timeout_s=feed_timeout_s, max_feed_age_steps=settings.max_feed_age_steps)
     for spec in agent_sites(settings):
         feeder = feeders.load(spec.feeder)
@@ -79,10 +80,10 @@ def build_fleet(
         if policy is None:
             policy = registry.load_policy(
                 # Limits only (OpenADR 3): no network to act on, so no trained policy either (`limits_only`).
-                "limits_only" if ven is not None else settings.policy,
+                "limits_only" if limits_only else settings.policy,
                 feeder=feeder,
                 n_chargers=spec.chargers,
-                checkpoint=settings.checkpoint if ven is None else None,
+                checkpoint=None if limits_only else settings.checkpoint,
                 forecast=settings.forecast,
             )
             if is_planner(policy):
@@ -103,6 +104,7 @@ def build_fleet(
                 journal=journal(),
                 shield=settings.shield,
                 ven=ven,
+                limits_only=limits_only,
                 redecide_on_limit=settings.chargers_via is ChargersVia.OCPP,
             )
         )
@@ -113,7 +115,7 @@ def build_fleet(
 
 def open_ven(settings: AgentSettings) -> Ven | None:
     """The CPO's VEN when the DSO speaks OpenADR 3 (`cpo_agent.service.ven`), else None."""
-    if settings.dso_interface != "openadr3":
+    if settings.dso_interface == "zenoh":
         return None
     if settings.openadr is None or not settings.openadr.is_file():
         raise registry.PolicyError(
@@ -229,7 +231,7 @@ def serve(settings: AgentSettings, stop: threading.Event, writer: RecordWriter |
             session.declare(controller.keys.setpoints)
         ven = fleet.first.ven
         for controller in controllers:
-            if ven is None:
+            if not controller.limits_only:
                 verify_topology(session, controller, settings, stop)
         if ven is not None:  # the limits in force before the first step; then polled (and notified) in the back
             if not ven.poll_once():

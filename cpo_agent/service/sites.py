@@ -111,7 +111,7 @@ class SiteFleet:
 def subscriptions(controller: Controller) -> list[str]:
     """The key expressions one site's controller takes in (the agent subscribes to each)."""
     keys, gate = controller.keys, controller.gate
-    if controller.ven is not None:  # the DSO speaks OpenADR 3: no feed, no topology, no forecast
+    if controller.limits_only:  # the DSO speaks OpenADR 3 alone: no feed, no topology, no forecast
         return [gate.fleet_key, keys.voltages]
     wanted = [keys.feed_step, gate.fleet_key, keys.voltages, keys.topology]
     return wanted + ([keys.forecast] if gate.wants_forecast else [])

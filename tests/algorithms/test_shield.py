@@ -98,3 +98,46 @@ def test_planners_are_told_apart_by_their_protocol_not_by_an_attribute_probe():
     assert kinds == {"oracle": True, "mpc": False, "cafap": False, "pi_td3": False}
     perfect = load_policy("mpc", feeder=feeder, n_chargers=150, forecast="perfect")
     assert isinstance(perfect, PlanningPolicy)
+
+
+@settings(max_examples=20, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(step=st.integers(30, 95), share=st.floats(0.1, 0.9))
+def test_under_a_dsos_site_limit_the_shield_keeps_the_limit_and_does_no_worse_than_the_uniform_cut(world, step, share):
+    """The site's total within the DSO's limit (its LP row, and the cut that guarantees it), and the band kept at
+    least as well as by the least-squares cut alone: the LP moves power between buses within the limit."""
+    from cpo_agent.algorithms.site_limit import SiteLimit, cap_site_kw
+
+    physics, states, _ = world
+    energy, exo = states[step]
+    proposed, _ = physics.apply_setpoints(energy, torch.full_like(energy, 1e9), exo)
+    limit = SiteLimit(share * float(proposed.sum()), 0.0)
+    shielded = VoltageShield(physics).project(energy, proposed, exo, site_limits=[limit])
+    uniform = torch.as_tensor(cap_site_kw(proposed[0].numpy(), limit))[None, :]
+    assert float(shielded.sum()) <= limit.import_kw + 1e-6 and float(shielded.sum()) >= -1e-6
+    after = violation_pu(physics.voltages(shielded, exo).vm_pu.numpy())[0]
+    cut = violation_pu(physics.voltages(uniform, exo).vm_pu.numpy())[0]
+    assert after <= cut + 1e-12
+    clipped, _ = physics.apply_setpoints(energy, shielded, exo)
+    np.testing.assert_allclose(clipped.numpy(), shielded.numpy(), atol=1e-9)
+
+
+def test_within_a_dsos_limit_the_lp_beats_the_uniform_cut_on_some_steps(world):
+    """Full charging cut to 60 % by the DSO, every step of the day with EVs: the shield's LP (the limit as a row)
+    removes violation the least-squares cut alone leaves (`pytest -s` prints how often and how much)."""
+    from cpo_agent.algorithms.site_limit import SiteLimit, cap_site_kw
+
+    physics, states, feeder = world
+    better, removed, steps = 0, 0.0, 0
+    for energy, exo in states:
+        proposed, _ = physics.apply_setpoints(energy, torch.full_like(energy, 1e9), exo)
+        if float(proposed.sum()) <= 1.0:
+            continue
+        limit = SiteLimit(0.6 * float(proposed.sum()), 0.0)
+        shielded = VoltageShield(physics).project(energy, proposed, exo, site_limits=[limit])
+        uniform = torch.as_tensor(cap_site_kw(proposed[0].numpy(), limit))[None, :]
+        gain = (violation_pu(physics.voltages(uniform, exo).vm_pu.numpy())
+                - violation_pu(physics.voltages(shielded, exo).vm_pu.numpy()))[0]  # fmt: skip
+        steps, better, removed = steps + 1, better + int(gain > 1e-9), removed + float(gain)
+        assert gain >= -1e-12 and float(shielded.sum()) <= limit.import_kw + 1e-6
+    print(f"\n{feeder}: the LP beat the uniform cut on {better} of {steps} steps, {removed:.3f} p.u. more removed")
+    assert better >= 1

@@ -140,3 +140,21 @@ def test_the_dashboard_shows_the_dsos_limit_in_a_real_browser(tmp_path):
         stack.wait_simulator(timeout_s=120)
     assert shown in (1000.0, 300.0) and source == "event" and hidden is False and traces >= 3
     assert shot.stat().st_size > 10_000
+
+
+def test_with_the_feed_and_the_limits_the_policy_acts_on_the_network_within_the_limit(tmp_path):
+    """--dso-interface both: PI-TD3 on the DSO's feed, the shield's LP holding the site to the DSO's limit."""
+    config = StackConfig(
+        out=tmp_path / "stack", steps=48, dso_interface="both", vtn_base_kw=150.0, vtn_cut_kw=60.0,
+        router_port=free_port(), http_port=free_port(), csms_port=free_port(), vtn_port=free_port(),
+    )  # fmt: skip
+    with LocalStack(config) as stack:
+        stack.start_all()
+        summary = stack.wait_simulator(timeout_s=180)
+        status = stack.get_json("/status")
+        ledger = wait_for(lambda: (found := stack.get_json("/dso/compliance"))["rows"][-1]["measured_kw"] is not None
+                          and found, timeout_s=10)  # fmt: skip
+    assert "dso_feed" in config.services and "vtn" in config.services
+    assert summary["missed_setpoints"] == 0 and status["decisions"].get("normal", 0) >= 40
+    assert status["policy"]["name"] == "pi_td3" and ledger["exceeded_steps"] == 0 and len(ledger["rows"]) == 48
+    assert any(r["policy_kw"] > r["setpoints_kw"] + 1.0 for r in ledger["rows"])  # the limit did bind

@@ -112,7 +112,15 @@ EVENT_CASES = {
     "no duration": (setter(["intervalPeriod", "duration"], "15 minutes"), ["intervalPeriod.duration"]),
     "a naive start": (setter(["intervalPeriod", "start"], "2026-06-10T22:00:00"), ["without a time zone"]),
     "a day too short": (lambda e: e["intervals"].pop(), ["not the two local days"]),
+    "an implausible limit": (setter(["intervals", 7, "payloads", 0, "values"], [2e6]), ["not a plausible limit"]),
+    "a safe-mode event of many intervals": (setter(["eventName"], gac.SAFE_MODE), ["exactly one interval"]),
 }  # fmt: skip
+
+
+def test_a_safe_mode_event_is_one_interval_held_to_no_two_day_span():
+    event = gac.safe_mode_event("p1", [gac.ean18("87123456789012345")], PUBLISHED, 20.0, 0.0)
+    assert gac.event_problems(event, published_at=PUBLISHED) == []
+    assert gac.limits_kw(event)[0][2] == 20.0 and gac.limits_kw(event, gac.EXPORT_LIMIT)[0][2] == 0.0
 
 
 @pytest.mark.parametrize("case", EVENT_CASES, ids=list(EVENT_CASES))
