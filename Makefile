@@ -65,3 +65,4 @@ bench: $(STAMP)
 	$(BIN)/python -m benchmarks.shield --json docs/benchmarks/shield.json
 	$(BIN)/python -m benchmarks.sites --sites 1 5 20 50 --steps 64 --json docs/benchmarks/sites.json
 	$(BIN)/python -m benchmarks.mesh --json docs/benchmarks/mesh.json
+	$(BIN)/python -m benchmarks.openadr --json docs/benchmarks/openadr.json

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import platform
 import socket
 import time
@@ -29,11 +30,41 @@ def best_time(fn: Callable[[], object], *, min_seconds: float = 0.3, repeats: in
     return best
 
 
-def free_port() -> int:
-    """A TCP port on 127.0.0.1 that is free now (for a service a benchmark or test starts)."""
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return int(sock.getsockname()[1])
+PORTS_FROM, PORTS_PER_PROCESS = 20_000, 1_500
+"""Where `free_port` draws: 20000-31999, below Linux's ephemeral range (32768-60999), so no client socket of any
+process is handed one of them between the check and the service's bind; each test worker (pytest-xdist's
+PYTEST_XDIST_WORKER) or other process its own block of 1500, so two parallel tests never draw the same one; and
+above the stack's defaults (7447, 8000, 8443, 9000, 91xx), so a stack running beside keeps its ports."""
+_next_port: dict[str, int] = {}
+
+
+def _block() -> int:
+    worker = os.environ.get("PYTEST_XDIST_WORKER", "")
+    index = int(worker[2:]) if worker.startswith("gw") and worker[2:].isdigit() else os.getpid()
+    return PORTS_FROM + (index % ((32_000 - PORTS_FROM) // PORTS_PER_PROCESS)) * PORTS_PER_PROCESS
+
+
+def free_port(count: int = 1) -> int:
+    """The first of ``count`` consecutive TCP ports on 127.0.0.1 that are free now (for the services a benchmark or
+    test starts: a mesh's routers, an agent and its standby), from this process's own block (`PORTS_FROM`); each
+    call moves on, so a port a finished test just let go is not handed out again at once."""
+    block = _block()
+    for _ in range(PORTS_PER_PROCESS):
+        start = _next_port.get("port", block)
+        if start + count > block + PORTS_PER_PROCESS:
+            start = block
+        _next_port["port"] = start + count
+        sockets = [socket.socket() for _ in range(count)]
+        try:
+            for k, sock in enumerate(sockets):
+                sock.bind(("127.0.0.1", start + k))
+            return start
+        except OSError:
+            continue
+        finally:
+            for sock in sockets:
+                sock.close()
+    raise OSError(f"no {count} consecutive free ports in {block}-{block + PORTS_PER_PROCESS - 1}")
 
 
 def stack_ports(first: int, offset: int) -> tuple[int, int, int]:

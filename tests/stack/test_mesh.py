@@ -18,7 +18,7 @@ simulator waits 2 s for a step's setpoints; measured: see the note on #23)."""
 
 
 def test_a_router_dies_its_services_move_to_the_other_and_the_mesh_heals(tmp_path):
-    base = free_port()
+    base = free_port(2)  # the mesh's routers listen on base and base + 1
     config = StackConfig(
         out=tmp_path / "stack", steps=STEPS, chargers_via="zenoh", routers=2, step_seconds=0.25,
         router_port=base, http_port=free_port(),

@@ -4,7 +4,6 @@ them all over mutual TLS; every site steered at every step, each on its own day,
 import json
 import os
 import signal
-import socket
 import time
 import urllib.request
 
@@ -224,14 +223,7 @@ kill, one step missed per site, in three runs)."""
 
 def free_port_pair():
     """A free port whose next one is free too (the standby's status API is on --http-port + 1)."""
-    while True:
-        port = free_port()
-        with socket.socket() as other:
-            try:
-                other.bind(("127.0.0.1", port + 1))
-            except OSError:
-                continue
-        return port
+    return free_port(2)
 
 
 def wait_for_the_standby(port, timeout_s=180.0):
