@@ -39,6 +39,17 @@ from .site_limit import SiteLimit, cap_site_kw
 __all__ = ["ShieldStats", "VoltageShield", "violation_pu"]
 
 
+def _with_site_row(
+    a: sparse.csc_matrix, row_lower: np.ndarray, row_upper: np.ndarray, site: SiteLimit, total_kw: float, n: int,
+    m: int,
+) -> tuple[sparse.csc_matrix, np.ndarray, np.ndarray]:  # fmt: skip
+    """The LP with the DSO's limit as one more row: -export <= Σ power + Σ (up − down) <= import."""
+    ones = sparse.csc_matrix(np.concatenate([np.ones(n), -np.ones(n), np.zeros(2 * m)])[None, :])
+    low = -np.inf if site.export_kw is None else -site.export_kw - total_kw
+    high = np.inf if site.import_kw is None else site.import_kw - total_kw
+    return sparse.vstack([a, ones], format="csc"), np.append(row_lower, low), np.append(row_upper, high)
+
+
 def violation_pu(vm_pu: np.ndarray, low: float = 0.95, high: float = 1.05) -> np.ndarray:
     """Sum over buses of the voltage outside the band [p.u.], per row (the reward's violation term)."""
     return (np.maximum(low - vm_pu, 0.0) + np.maximum(vm_pu - high, 0.0)).sum(axis=-1)
@@ -227,12 +238,8 @@ class VoltageShield:
         a = sparse.vstack([sparse.hstack([s, -s, eye, zero]), sparse.hstack([s, -s, zero, -eye])], format="csc")
         row_lower = np.concatenate([band_low - vm, np.full(m, -highspy.kHighsInf)])
         row_upper = np.concatenate([np.full(m, highspy.kHighsInf), band_high - vm])
-        if site is not None:  # the DSO's limit: -export <= Σ power + Σ (up − down) <= import
-            total = float(power.sum())
-            ones = sparse.csc_matrix(np.concatenate([np.ones(n), -np.ones(n), np.zeros(2 * m)])[None, :])
-            a = sparse.vstack([a, ones], format="csc")
-            row_lower = np.append(row_lower, -np.inf if site.export_kw is None else -site.export_kw - total)
-            row_upper = np.append(row_upper, np.inf if site.import_kw is None else site.import_kw - total)
+        if site is not None:
+            a, row_lower, row_upper = _with_site_row(a, row_lower, row_upper, site, float(power.sum()), n, m)
         lp = highspy.HighsLp()
         lp.num_col_, lp.num_row_ = 2 * n + 2 * m, a.shape[0]
         lp.col_cost_, lp.col_lower_, lp.col_upper_ = cost, lower, upper

@@ -145,7 +145,7 @@ class Controller:
         until the next one, so a cut published mid-step reaches them within seconds, not at the next step)."""
         self._policy_kw: np.ndarray | None = None
         """The last decided step's setpoints before the DSO's limit."""
-        self._ven_version = -1
+        self._ven_changes = -1
 
     # ---- inputs ----------------------------------------------------------------------------------------------
     def receive(self, received: Received) -> None:
@@ -313,7 +313,7 @@ class Controller:
             under = None
             if in_force is not None:
                 self._policy_kw = policy_power
-                self._ven_version = self.ven.version if self.ven is not None else -1
+                self._ven_changes = self.ven.changes if self.ven is not None else -1
                 under = self.dso.decided(
                     fleet.epoch, fleet.step, fleet.time, in_force, policy_power, power,
                     published_ns=message.published_ns, step_hours=fleet.step_minutes / 60.0,
@@ -328,10 +328,10 @@ class Controller:
         """The last decided step's setpoints again, cut to the DSO's limit now in force, when that limit is not the
         one they were cut to (a new event version, or safe mode entered or left); None otherwise."""
         ven = self.ven
-        if ven is None or not self.redecide_on_limit or ven.version == self._ven_version:
+        if ven is None or not self.redecide_on_limit or ven.changes == self._ven_changes:
             return None
         with self.lock:
-            self._ven_version = ven.version
+            self._ven_changes = ven.changes
             latest, policy_kw = self.latest, self._policy_kw
             under = self.dso.steps[-1] if self.dso.steps else None
             if not self.active or latest is None or under is None or policy_kw is None:

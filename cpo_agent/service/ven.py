@@ -166,8 +166,8 @@ class Ven:
         self.failing_since: float | None = None
         """time.monotonic() of the first failed poll since the last answer (None: the last poll was answered)."""
         self.in_safe_mode = True
-        self.version = 0
-        """Bumped whenever what is in force may have changed (new events read, safe mode entered or left): the
+        self.changes = 0
+        """Counts every time what is in force may have changed (new events read, safe mode entered or left): the
         agent then re-applies the limit to the step it decided last instead of waiting for the next step."""
         self._lock, self._wake = threading.Lock(), threading.Event()
         self._client: _Client | None = None
@@ -294,7 +294,7 @@ class Ven:
             return False
         with self._lock:
             self.book, self.last_contact, self.failing_since = book, time.monotonic(), None
-            self.version += 1
+            self.changes += 1
             if self.in_safe_mode:
                 log.warning("the VTN answers: its limits are in force")
             self.in_safe_mode = False
@@ -306,7 +306,7 @@ class Ven:
             lost = self.failing_since is not None and now - self.failing_since >= self.timeout_s
             if lost and not self.in_safe_mode:
                 self.in_safe_mode = True
-                self.version += 1
+                self.changes += 1
                 self.stats.safe_mode_entries += 1
                 log.warning("the VTN has not answered for %.0f s: safe mode", self.timeout_s)
 
