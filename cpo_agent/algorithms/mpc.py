@@ -31,6 +31,7 @@ import pandas as pd
 import torch
 
 from cpo_agent.algorithms.oracle_lp import OracleConfig, solve_lp
+from cpo_agent.algorithms.site_limit import SiteLimit
 from simulator.physics.branches import grid_sensitivities
 from simulator.physics.dynamics import RewardWeights
 from simulator.physics.env import ChargingEnv
@@ -77,6 +78,9 @@ class MPCPolicy:
         self._true_departure: dict[int, np.ndarray] = {}
         self._forecasts: list[Forecast | None] = []
         """The DSO's forecast per row for the coming step (`ForecastMPCPolicy.take_forecasts`)."""
+        self._site_limits: list[Sequence[SiteLimit | None] | None] = []
+        """A DSO's limit at the site's grid connection per row, for each step of the window ahead
+        (`take_site_limits`; online with ``CPO_AGENT_DSO_INTERFACE=both``); empty: none."""
         self._limits: tuple[np.ndarray, np.ndarray] | None = None
         """Each EV's charge and discharge limits [batch, T, n_chargers], from `plan` (the perfect forecast)."""
 
@@ -95,6 +99,19 @@ class MPCPolicy:
         actions = np.clip(np.divide(powers, limits, out=np.zeros_like(powers), where=limits > 0), -1.0, 1.0)
         self.decision_times_s.append(time.perf_counter() - started)
         return torch.as_tensor(actions, dtype=observation.dtype)
+
+    def take_site_limits(self, limits: Sequence[Sequence[SiteLimit | None] | None]) -> None:
+        """The DSO's limits per row for the coming steps (index 0: the step about to be decided)."""
+        self._site_limits = list(limits)
+
+    def _site_kw(self, row: int, steps: int) -> tuple[np.ndarray, np.ndarray] | None:
+        ahead = self._site_limits[row] if row < len(self._site_limits) else None
+        if not ahead:
+            return None
+        known = [ahead[min(t, len(ahead) - 1)] for t in range(steps)]  # the last known limit holds beyond
+        imports = np.array([np.inf if x is None or x.import_kw is None else x.import_kw for x in known])
+        exports = np.array([np.inf if x is None or x.export_kw is None else x.export_kw for x in known])
+        return imports, exports
 
     def _decide(self, row: int, obs: np.ndarray) -> np.ndarray:
         window = self._window(row, obs)
@@ -118,7 +135,19 @@ class MPCPolicy:
         net_kw = window.load_kw - window.pv_kw + x0
         v0, jac, loading = grid_sensitivities(self.feeder, net_kw, window.load_kvar)
         power, _ = solve_lp(
-            self.feeder, window, self.lp, pairs, k_of, steps_left, v0, jac, x0, window.ev, self.dt_h, loading=loading
+            self.feeder,
+            window,
+            self.lp,
+            pairs,
+            k_of,
+            steps_left,
+            v0,
+            jac,
+            x0,
+            window.ev,
+            self.dt_h,
+            loading=loading,
+            site_kw=self._site_kw(row, h),
         )
         self._previous[row] = power
         return power[0]

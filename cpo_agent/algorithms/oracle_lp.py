@@ -61,12 +61,14 @@ def solve_lp(
     ev: EVParameters,
     dt: float,
     loading: LoadingSensitivities | None = None,
+    site_kw: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> tuple[np.ndarray, float]:
     """Port powers [T, n_chargers] of the LP's optimum and the LP's reward (minus its objective). ``loading``
     (a rated grid's branch loadings and sensitivities at the same operating points) adds the thermal term: an
     overload slack o >= (L0 + S (x - x0)) / 100 - (1 - margin) per branch end and step, priced at -lambda_4
-    (the margin: ``config.loading_margin_pct``). The rows, in order: energy recursion, bus powers, voltages
-    (low, high), SoC or departure shortfall, overloads."""
+    (the margin: ``config.loading_margin_pct``). ``site_kw`` (a DSO's import and export limit per step [T], inf:
+    none) adds a row per step on the site's total, -export <= Σ_b x_t,b <= import. The rows, in order: energy
+    recursion, bus powers, voltages (low, high), SoC or departure shortfall, overloads, the site's limits."""
     steps, n_buses = v0.shape
     sessions = scenario.sessions()
     t_of, port_of = pairs[:, 0], pairs[:, 1]
@@ -98,6 +100,8 @@ def solve_lp(
                ev.desired_energy_kwh / ev.capacity_kwh * evs.capacity[last])  # fmt: skip
     if thermal_rows is not None and loading is not None:
         _thermal_rows(lp, columns, loading, thermal_rows, scenario, x0, config)
+    if site_kw is not None:
+        _site_rows(lp, columns, *site_kw)
     values, objective = _highs(lp, columns, cost, lower, upper, config)
     power = np.zeros((steps, scenario.n_chargers))
     power[t_of, port_of] = values[columns.c0 : columns.c0 + columns.n_pairs] - values[columns.d0 : columns.e0]
@@ -288,6 +292,15 @@ def _thermal_rows(
     floor = affine / 100.0 - (1.0 - config.loading_margin_pct / 100.0)
     cols = [columns.o_block + j, columns.x(t_rows[jj.ravel()], bb.ravel())]
     lp.add(j.size, [j, jj.ravel()], cols, [np.ones(j.size), -sens.ravel() / 100.0], floor)
+
+
+def _site_rows(lp: _Rows, columns: _Columns, import_kw: np.ndarray, export_kw: np.ndarray) -> None:
+    """A DSO's limit on the site's net import: -export_t <= Σ_b x_{t,b} <= import_t per step (inf: no limit)."""
+    buses = np.arange(1, columns.n_buses)
+    tt, bb = np.meshgrid(np.arange(columns.steps), buses, indexing="ij")
+    lower = np.where(np.isfinite(export_kw), -export_kw, -highspy.kHighsInf)
+    upper = np.where(np.isfinite(import_kw), import_kw, highspy.kHighsInf)
+    lp.add(columns.steps, [tt.ravel()], [columns.x(tt.ravel(), bb.ravel())], [np.ones(tt.size)], lower, upper)
 
 
 def _highs(

@@ -12,6 +12,7 @@ import logging
 import threading
 import time
 from dataclasses import dataclass
+from datetime import timedelta
 from typing import Any
 
 import numpy as np
@@ -37,6 +38,8 @@ from .ven import Ven
 __all__ = ["Controller", "LastMeasured", "Limits", "Prepared"]
 
 log = logging.getLogger("cpo_agent")
+LIMITS_AHEAD = 96
+"""Steps of the DSO's limits a planning policy is handed (a day; the MPC reads its window's)."""
 
 
 @dataclass
@@ -274,6 +277,10 @@ class Controller:
         # The forecast made at this step goes with this step's own feed only (a stale step plans on persistence).
         forecast = forecast if mode == "normal" else None
         observed = observe(fleet, feed, physics=physics, forecast=forecast)
+        if self.ven is not None and not self.limits_only:  # the limits ahead, for a policy that plans with them
+            step = timedelta(minutes=fleet.step_minutes)
+            ahead = [self.ven.in_force(self.keys.site, fleet.time + k * step).limit for k in range(LIMITS_AHEAD)]
+            observed.site_limits = list(ahead)
         return Prepared(fleet, feed, mode, physics, observed, forecast is not None, started)
 
     def finish(self, prepared: Prepared, action: torch.Tensor | None) -> Setpoints:

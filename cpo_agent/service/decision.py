@@ -91,6 +91,9 @@ class Observed:
     observation: torch.Tensor | None
     forecast: Forecast | None = None
     """The DSO's forecast for a `ForecastPolicy` (None: it plans on persistence)."""
+    site_limits: list[SiteLimit | None] | None = None
+    """The DSO's limits at the grid connection for this step and the ones after (OpenADR 3 beside the feed), for a
+    policy that plans with them (the MPC's LP: a row per step)."""
 
 
 def observe(
@@ -109,6 +112,9 @@ def act(policy: Policy, observed: Sequence[Observed]) -> list[torch.Tensor]:
     `ForecastPolicy` handed each row's forecast first)."""
     if isinstance(policy, ForecastPolicy):
         policy.take_forecasts([o.forecast for o in observed])
+    take_site_limits = getattr(policy, "take_site_limits", None)
+    if take_site_limits is not None:
+        take_site_limits([o.site_limits for o in observed])
     batch = torch.cat([o.observation for o in observed if o.observation is not None])
     return list(policy.act(batch).split(1))
 

@@ -154,3 +154,32 @@ def test_on_a_rated_grid_the_oracle_is_above_every_policy_the_shielded_ones_incl
     assert rows["cafap"]["overloaded_branch_steps"] > 0 and rows["cafap+shield"]["overloaded_branch_steps"] == 0
     for policy, row in rows.items():
         assert rows["oracle"]["total_reward"] >= row["total_reward"], policy
+
+
+def test_under_a_dsos_site_limit_the_mpc_plans_within_it():
+    """The DSO's limits ahead as rows of the MPC's LP (one per window step): its decisions stay within them, and
+    without them the same days would exceed the limit (so it binds)."""
+    import torch
+
+    from cpo_agent.algorithms.registry import load_policy
+    from cpo_agent.algorithms.site_limit import SiteLimit
+    from simulator.physics.env import ChargingEnv
+
+    feeder = feeders.load("34bus")
+    day = scenario.generate_many(feeder, count=1, seed=1, n_chargers=150)[0]
+    limited, free = (load_policy("mpc", feeder=feeder, n_chargers=150) for _ in range(2))
+    limit = SiteLimit(60.0, 10.0)
+    env = ChargingEnv(feeder, n_chargers=150)
+    observation = env.reset([day])
+    over_without = 0
+    for _ in range(48):
+        assert env.physics is not None
+        limited.take_site_limits([[limit] * 16])
+        action = limited.act(observation)
+        power, _ = env.physics.apply_action(env.energy, action.clamp(-1.0, 1.0), env.exo_now)
+        free_power, _ = env.physics.apply_action(env.energy, free.act(observation).clamp(-1.0, 1.0), env.exo_now)
+        over_without += int(float(free_power.sum()) > limit.import_kw + 1e-3)
+        # HiGHS's feasibility tolerance (1e-7 of a row of ~1e3 kW) is well below 1 W.
+        assert -limit.export_kw - 1e-3 <= float(power.sum()) <= limit.import_kw + 1e-3
+        observation = env.step_setpoints(torch.as_tensor(power)).observation
+    assert over_without >= 1
