@@ -1157,10 +1157,13 @@ def test_a_killed_csms_is_restarted_by_the_supervisor_and_the_charge_points_reco
     assert health == {"status": "degraded", "reasons": ["chargers_unreachable"]}
     assert status["mode"] == "normal" and status["charger_link"] and status["charger_link_outages"] == 1
     assert status["decisions"].get("chargers_unreachable", 0) >= 1  # the outage's steps, paced at 0 kW
-    # The outage lasts the back-off and a CSMS start, about 3-4 s or steps at this pace (more on a loaded
-    # machine): no profile reaches the chargers meanwhile (they idle at 0 kW), and the steps go on at their pace
-    # instead of waiting 2 s each.
-    assert summary["steps"] == day.n_steps and summary["missed_setpoints"] <= 6
+    # The outage lasts the back-off and a CSMS start, about 3-4 s or steps at this pace (7 on one loaded core):
+    # no profile reaches the chargers meanwhile (they idle at 0 kW), and the steps go on at their pace instead of
+    # waiting 2 s each. So the steps without setpoints are the ones the agent paced as chargers_unreachable, and at
+    # most the step in flight at the kill and the first after the restart before the stations are back.
+    unreachable = status["decisions"]["chargers_unreachable"]
+    print(f"\nCSMS killed: {summary['missed_setpoints']} steps without setpoints, {unreachable} paced unreachable")
+    assert summary["steps"] == day.n_steps and summary["missed_setpoints"] <= unreachable + 2 <= day.n_steps // 2
     simulator_log = (tmp_path / "stack" / "simulator.log").read_text()
     assert simulator_log.count(" reconnected") == CHARGERS  # every emulated station is back
     csms = orjson.loads((tmp_path / "stack" / "csms_summary.json").read_bytes())  # the restarted CSMS's own
