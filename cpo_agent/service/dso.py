@@ -17,11 +17,24 @@ from cpo_agent.algorithms.site_limit import SiteLimit
 
 from .ven import InForce
 
-__all__ = ["PROFILE_ROUNDING_KW", "DsoStanding", "LimitStep"]
+__all__ = ["PROFILE_ROUNDING_KW", "DsoStanding", "LimitStep", "held_to", "tolerance_kw"]
 
 PROFILE_ROUNDING_KW = 0.05e-3
 """The CSMS writes a profile's limit to 0.1 W (`cpo_agent.csms.smart_charging`): a charger may draw up to 0.05 W
 above its setpoint, so a site of n chargers up to n times that above a limit its setpoints meet exactly."""
+
+
+def tolerance_kw(n_chargers: int) -> float:
+    """How far above a limit a site of ``n_chargers`` may measure without exceeding it (`PROFILE_ROUNDING_KW`)."""
+    return n_chargers * PROFILE_ROUNDING_KW + 1e-6
+
+
+def held_to(now_kw: float | None, before_kw: float | None) -> float | None:
+    """The limit a step is held to: the one in force, or, when it changed during the step, the larger of it and
+    the one the step started under (part of the step ran under each); None: no limit."""
+    if now_kw is None or before_kw is None:
+        return now_kw if before_kw is None else before_kw
+    return max(now_kw, before_kw)
 
 
 @dataclass
@@ -42,6 +55,8 @@ class LimitStep:
     setpoints; None on the steps after."""
     measured_kw: float | None = None
     """The site's net import the connection's meter read for the step (None until it is in)."""
+    capped: bool = False
+    """The limit cut the policy's setpoints."""
     limit_before: SiteLimit | None = None
     """The limit the step was first decided under, when the DSO's limit changed during the step (its setpoints
     were cut again, `Controller.limit_changed`): part of the step ran under it, so the step is held to the larger."""
@@ -52,9 +67,7 @@ class LimitStep:
         now, before = self.in_force.limit, self.limit_before
         if before is None:
             return now
-        larger = [(a if b is None or (a is not None and a > b) else b) for a, b in
-                  ((now.import_kw, before.import_kw), (now.export_kw, before.export_kw))]  # fmt: skip
-        return SiteLimit(*larger)
+        return SiteLimit(held_to(now.import_kw, before.import_kw), held_to(now.export_kw, before.export_kw))
 
     def row(self) -> dict[str, Any]:
         limit = self.binding
@@ -62,7 +75,7 @@ class LimitStep:
         return {
             "epoch": self.epoch, "step": self.step, "time": self.time.isoformat(), "source": self.in_force.source,
             "event_id": self.in_force.event_id, "import_limit_kw": self.in_force.limit.import_kw,
-            "export_limit_kw": limit.export_kw, "policy_kw": round(self.policy_kw, 6),
+            "export_limit_kw": self.in_force.limit.export_kw, "policy_kw": round(self.policy_kw, 6),
             "import_limit_before_kw": None if self.limit_before is None else self.limit_before.import_kw,
             "setpoints_kw": round(self.setpoints_kw, 6), "measured_kw": self.measured_kw,
             "margin_kw": None if margin is None else round(margin, 6), "reach_s": self.reach_s,
@@ -96,20 +109,23 @@ class DsoStanding:
         self._seen.add(version)
         self.in_force = in_force
         before, after = float(policy_kw.sum()), float(setpoints_kw.sum())
-        if not np.allclose(policy_kw, setpoints_kw, rtol=0.0, atol=1e-9):
-            self.capped_steps += 1
-            self.cut_kwh += float(np.abs(policy_kw - setpoints_kw).sum()) * step_hours
-        if in_force.source != "event":
-            self.safe_mode_steps += 1
-        decided = LimitStep(epoch, step, moment, in_force, before, after, published_ns, reach)
+        capped = not np.allclose(policy_kw, setpoints_kw, rtol=0.0, atol=1e-9)
+        self.cut_kwh += float(np.abs(policy_kw - setpoints_kw).sum()) * step_hours
+        decided = LimitStep(epoch, step, moment, in_force, before, after, published_ns, reach, capped=capped)
         last = self.steps[-1] if self.steps else None
         if last is not None and (last.epoch, last.step) == (epoch, step):  # cut again mid-step: one row per step
             decided.limit_before = last.limit_before or last.in_force.limit
             decided.measured_kw = last.measured_kw
+            self._count(last, -1)  # the step is counted once, as it is now
             self.steps[-1] = decided
         else:
             self.steps.append(decided)
+        self._count(decided, +1)
         return decided
+
+    def _count(self, decided: LimitStep, sign: int) -> None:
+        self.capped_steps += sign * int(decided.capped)
+        self.safe_mode_steps += sign * int(decided.in_force.source != "event")
 
     def measured(self, epoch: str, step: int, import_kw: float) -> LimitStep | None:
         """The connection's meter for a decided step: counted as exceeded beyond the profiles' rounding."""
@@ -118,7 +134,7 @@ class DsoStanding:
                 if decided.measured_kw is None:
                     decided.measured_kw = import_kw
                     limit = decided.binding
-                    tolerance = self.n_chargers * PROFILE_ROUNDING_KW + 1e-6
+                    tolerance = tolerance_kw(self.n_chargers)
                     over_import = limit.import_kw is not None and import_kw > limit.import_kw + tolerance
                     over_export = limit.export_kw is not None and -import_kw > limit.export_kw + tolerance
                     self.exceeded_steps += int(over_import or over_export)

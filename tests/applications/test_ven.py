@@ -118,3 +118,22 @@ def test_the_book_takes_the_newest_interval_and_the_safe_mode_event_apart():
     assert [(x.source, x.limit.import_kw, x.event_id) for x in limits] == [
         ("event", 10.0, "a"), ("event", 5.0, "b"), ("safe_mode", 1.0, "s")]  # fmt: skip
     assert book.at(MINE, now, safe_mode=True).limit.import_kw == 1.0
+
+
+def test_a_step_cut_again_mid_step_is_one_row_counted_once_and_held_to_the_limit_it_started_under():
+    import numpy as np
+
+    from cpo_agent.algorithms.site_limit import SiteLimit
+    from cpo_agent.service.dso import DsoStanding
+    from cpo_agent.service.ven import InForce
+
+    standing, now = DsoStanding(n_chargers=2), datetime.now(UTC)
+    policy = np.array([30.0, 30.0])
+    first = InForce(SiteLimit(50.0), "event", "e", now)
+    standing.decided("d", 0, now, first, policy, np.array([25.0, 25.0]), published_ns=0, step_hours=0.25)
+    safe = InForce(SiteLimit(10.0), "safe_mode", "s", now)
+    again = standing.decided("d", 0, now, safe, policy, np.array([5.0, 5.0]), published_ns=0, step_hours=0.0)
+    assert len(standing.steps) == 1 and (standing.capped_steps, standing.safe_mode_steps) == (1, 1)
+    assert again.binding.import_kw == 50.0 and again.row()["import_limit_before_kw"] == 50.0
+    standing.measured("d", 0, 49.0)
+    assert standing.exceeded_steps == 0  # 49 kW is within the 50 kW the step started under
