@@ -70,11 +70,7 @@ def day(out: Path, *, steps: int, step_seconds: float, every: int, webhook: bool
             step = stack.get_json("/status")["step"]
             if step >= 0 and step // every != last // every and step < steps - every:
                 last = step
-                event = {k: v for k, v in dso.get_event(event_id).items() if k not in ("id", "objectType")}
-                level = 200.0 if published % 2 == 0 else 500.0
-                for interval in event["intervals"]:
-                    interval["payloads"][0]["values"] = [level]
-                dso.put_event(event_id, event)
+                dso.new_limits(event_id, 200.0 if published % 2 == 0 else 500.0)
                 published += 1
             stack.supervise()
             time.sleep(0.05)

@@ -31,6 +31,7 @@ from simulator.physics.scenario import default_chargers
 from simulator.service.config import SimSettings
 
 from .fields import settings_environment
+from .openadr import vtn_settings
 
 SERVICE_SETTINGS: dict[str, type[BaseSettings]] = {
     "router": RouterSettings,
@@ -315,7 +316,9 @@ class StackConfig:
         """The DSO speaks OpenADR 3 (its VTN instead of its zenoh feed, or beside it with ``both``)."""
         return self.dso_interface in ("openadr3", "both")
 
-    openadr_folder = property(lambda self: self.out / "openadr")  # the DSO's VTN files (`stack.openadr`)
+    @property
+    def openadr_folder(self) -> Path:  # the DSO's VTN files (`stack.openadr`)
+        return self.out / "openadr"
 
     @property
     def vtn_url(self) -> str:
@@ -349,7 +352,10 @@ class StackConfig:
         unknown = sorted(set(extra) - set(settings_class.model_fields))
         if unknown:
             raise StackError(f"{service} has no setting {', '.join(unknown)}")
-        values = (self._vtn_values() if base == "vtn" else self._values(settings_class)) | extra
+        if base == "vtn":  # the VTN's files in <out>/openadr/, the replay's days instead of the two after now
+            values = vtn_settings(self.openadr_folder, port=self.vtn_port, insecure=self.insecure) | extra
+        else:
+            values = self._values(settings_class) | extra
         if base == "cpo_agent" and site == "standby":
             values |= {"standby": True, "http_port": self.http_port + 1}
         elif site and base != "router":
@@ -411,11 +417,6 @@ class StackConfig:
                "vtn_limits", "vtn_republish_steps")  # fmt: skip
         values = {f.name: getattr(self, f.name) for f in fields(self) if f.name in names and f.name not in own}
         return values | {name: value for name, value in derived.items() if name in names}
-
-    def _vtn_values(self) -> dict[str, Any]:
-        from .openadr import vtn_settings  # the VTN's files in <out>/openadr/, the replay's days
-
-        return vtn_settings(self.openadr_folder, port=self.vtn_port, insecure=self.insecure)
 
     def _site_values(self, settings_class: type[BaseSettings], site: str) -> dict[str, Any]:
         """One site's process of a stack of many: its site, feeder instance, chargers and day, its own output

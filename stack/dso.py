@@ -7,7 +7,6 @@ from __future__ import annotations
 
 from typing import Any
 
-from services.openadr import gac
 from simulator.physics.fleet import EVParameters
 
 from .config import StackConfig
@@ -51,10 +50,5 @@ def republish(config: StackConfig, published: dict[str, Any], step: int) -> bool
         return False
     dso, _ = publisher(OpenAdrFiles(config.openadr_folder))
     for site, (import_kw, export_kw) in stack_grid_limits(config, made_at=step).items():
-        event_id = published["sites"][site]["event"]
-        event = {k: v for k, v in dso.get_event(event_id).items() if k not in ("id", "objectType")}
-        for interval, a, b in zip(event["intervals"], import_kw, export_kw, strict=False):
-            interval["payloads"] = [{"type": gac.IMPORT_LIMIT, "values": [a]},
-                                    {"type": gac.EXPORT_LIMIT, "values": [b]}]  # fmt: skip
-        dso.put_event(event_id, event)
+        dso.new_limits(published["sites"][site]["event"], import_kw, export_kw)
     return True

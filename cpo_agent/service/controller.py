@@ -277,10 +277,10 @@ class Controller:
         # The forecast made at this step goes with this step's own feed only (a stale step plans on persistence).
         forecast = forecast if mode == "normal" else None
         observed = observe(fleet, feed, physics=physics, forecast=forecast)
-        if self.ven is not None and not self.limits_only:  # the limits ahead, for a policy that plans with them
+        if self.ven is not None and hasattr(self.policy, "take_site_limits"):  # the limits ahead, for a planner
             step = timedelta(minutes=fleet.step_minutes)
-            ahead = [self.ven.in_force(self.keys.site, fleet.time + k * step).limit for k in range(LIMITS_AHEAD)]
-            observed.site_limits = list(ahead)
+            observed.site_limits = [self.ven.in_force(self.keys.site, fleet.time + k * step).limit
+                                    for k in range(LIMITS_AHEAD)]  # fmt: skip
         return Prepared(fleet, feed, mode, physics, observed, forecast is not None, started)
 
     def finish(self, prepared: Prepared, action: torch.Tensor | None) -> Setpoints:

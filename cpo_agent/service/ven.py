@@ -210,9 +210,7 @@ class Ven:
     def _events(self, client: _Client) -> list[dict[str, Any]]:
         connections = sorted(set(self.credentials.connections.values()))
         answer = client.get_events(targetType=gac.TARGET_TYPE, targetValues=connections, limit=1000)
-        if answer.status_code == 401:  # the token expired: a new one on the next poll
-            self._client = None
-        answer.raise_for_status()
+        answer.raise_for_status()  # a 401 (an expired token) too: `poll_once` drops the client, the next gets a new one
         events: list[dict[str, Any]] = answer.json()
         kept = []
         for event in events:

@@ -106,6 +106,22 @@ class Publisher:
         """A new version of an event (its subscribers are notified)."""
         return dict(self._call("PUT", f"/events/{event_id}", event))
 
+    def new_limits(
+        self, event_id: str, import_kw: Sequence[float] | float, export_kw: Sequence[float] | None = None
+    ) -> dict[str, Any]:
+        """A new version of a limits event: its intervals' import limits (one value: all of them) and, if given,
+        export limits, the rest of it as it is; its subscribers are notified."""
+        event = {k: v for k, v in self.get_event(event_id).items() if k not in ("id", "objectType")}
+        count = len(event["intervals"])
+        imports = [float(import_kw)] * count if isinstance(import_kw, int | float) else list(import_kw)
+        for k, interval in enumerate(event["intervals"][: len(imports)]):
+            for payload in interval["payloads"]:
+                if payload["type"] == gac.IMPORT_LIMIT:
+                    payload["values"] = [imports[k]]
+                elif payload["type"] == gac.EXPORT_LIMIT and export_kw is not None and k < len(export_kw):
+                    payload["values"] = [float(export_kw[k])]
+        return self.put_event(event_id, event)
+
     def limits(
         self,
         program_id: str,

@@ -45,12 +45,9 @@ def test_a_cut_reaches_the_chargers_the_site_stays_under_it_and_a_lost_vtn_is_sa
         wait_for(lambda: status()["step"] >= 6, timeout_s=60)
         # The DSO cuts the whole remaining day to CUT_KW: a new version of the site's event.
         event_id = stack.published["sites"]["site1"]["event"]
-        event = {k: v for k, v in dso.get_event(event_id).items() if k not in ("id", "objectType")}
-        for interval in event["intervals"]:
-            interval["payloads"][0]["values"] = [CUT_KW]
         cut_at_step = status()["step"]
         put_at = time.monotonic()
-        dso.put_event(event_id, event)
+        dso.new_limits(event_id, CUT_KW)
         wait_for(lambda: status()["dso"]["import_limit_kw"] == CUT_KW, timeout_s=30, every_s=0.05)
         reached_s = time.monotonic() - put_at
         # The VTN killed mid-day: safe mode once it has been silent for the VEN's timeout, then steered again.

@@ -13,7 +13,7 @@ from fastapi import APIRouter, HTTPException, Query, Request
 
 from ..auth import DSO
 from ..deps import ApiDep, SinceDep, UntilDep, pick, query
-from ..dso import PROFILE_ROUNDING_KW
+from ..dso import held_to, tolerance_kw
 from ..ven import Ven
 
 router = APIRouter()
@@ -50,9 +50,8 @@ def compliance(
     records = context.records
     if records is not None:
         rows = query(lambda: records.dso_limits(site=site, since=since, until=until))
-        for row in rows:  # a step whose limit changed mid-step is held to the larger (`dso.LimitStep.binding`)
-            measured, limits = row.get("measured_kw"), [row.get("import_limit_kw"), row.get("import_limit_before_kw")]
-            limit = max((v for v in limits if v is not None), default=None)
+        for row in rows:  # a step whose limit changed mid-step is held to the larger (`dso.held_to`)
+            measured, limit = row.get("measured_kw"), held_to(row["import_limit_kw"], row["import_limit_before_kw"])
             row["margin_kw"] = None if measured is None or limit is None else round(limit - measured, 6)
         source = "records"
     else:
@@ -62,8 +61,8 @@ def compliance(
                 with controller.lock:
                     rows += [{"site": name, **s.row()} for s in controller.dso.steps]
         source = "memory (records off: the last 2000 steps per site)"
-    # Over the limit beyond what the profiles' rounding allows a site of its size (`dso.PROFILE_ROUNDING_KW`).
-    tolerance = {name: c.n_chargers * PROFILE_ROUNDING_KW + 1e-6 for name, c in context.fleet.controllers.items()}
+    # Over the limit beyond what the profiles' rounding allows a site of its size (`dso.tolerance_kw`).
+    tolerance = {name: tolerance_kw(c.n_chargers) for name, c in context.fleet.controllers.items()}
     exceeded = sum(1 for r in rows if r.get("margin_kw") is not None and r["margin_kw"] < -tolerance.get(r["site"], 0))
     return {"source": source, "steps": len(rows), "exceeded_steps": exceeded, "rows": rows}
 
