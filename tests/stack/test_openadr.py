@@ -7,6 +7,7 @@ back; the compliance ledger holds every step."""
 from __future__ import annotations
 
 import time
+import urllib.error
 import urllib.request
 
 import pytest
@@ -151,6 +152,22 @@ def test_with_the_feed_and_the_limits_the_policy_acts_on_the_network_within_the_
         status = stack.get_json("/status")
         ledger = wait_for(lambda: (found := stack.get_json("/dso/compliance"))["rows"][-1]["measured_kw"] is not None
                           and found, timeout_s=10)  # fmt: skip
+        # The VTN's webhook takes only the token the VEN subscribed with; the ledger is for operator and DSO roles.
+        refused = {}
+        for name, headers in (
+            ("none", {}),
+            ("forged", {"Authorization": "Bearer forged"}),
+            ("operator token", {"Authorization": f"Bearer {stack.api_tokens['operator']}"}),
+        ):
+            forged = urllib.request.Request(stack.url("/openadr/notifications"), data=b"{}", headers=headers)
+            with pytest.raises(urllib.error.HTTPError) as answer:
+                urllib.request.urlopen(forged, timeout=5)
+            refused[name] = answer.value.code
+        with pytest.raises(urllib.error.HTTPError) as viewer:
+            stack.get_json("/dso/limits", role="viewer")
+        notified = stack.get_json("/dso/limits")["ven"]["notifications"]
+    assert refused == {"none": 401, "forged": 401, "operator token": 401} and viewer.value.code == 403
+    assert notified == 0  # no refused notification woke the VEN (the VTN's own: none came, nothing changed)
     assert "dso_feed" in config.services and "vtn" in config.services
     assert summary["missed_setpoints"] == 0 and status["decisions"].get("normal", 0) >= 40
     assert status["policy"]["name"] == "pi_td3" and ledger["exceeded_steps"] == 0 and len(ledger["rows"]) == 48
