@@ -6,7 +6,9 @@ torch thread), over a replayed day per case: the shipped PI-TD3 on 34-bus/150 (t
 
 The peer is the same policy's decision without the shield, in the same run; the shield's cost is on the steps where
 a bus is predicted out of the band (elsewhere it is one power flow). Bars (issue: the brain): p99 ≤ 5 ms at 150
-chargers and ≤ 30 ms at 500.
+chargers and ≤ 30 ms at 500. A second peer is the MPC on the DSO's forecast (``--policy mpc --forecast dso``) over
+the same day, decided the same way (``mpc_dso``; the issue "a brain that beats the planner" asks the shipped brain
+for at most a tenth of its decision time: ``mpc_p50_over_shielded_p50``). ``--no-mpc`` leaves it out.
 """
 
 from __future__ import annotations
@@ -20,15 +22,47 @@ import torch
 import typer
 
 from benchmarks.common import machine, write_json
+from cpo_agent.algorithms.mpc import ForecastMPCPolicy
 from cpo_agent.algorithms.registry import load_policy
 from cpo_agent.algorithms.shield import VoltageShield
 from simulator.physics.env import ChargingEnv
+from simulator.physics.forecast import dso_forecast
 from simulator.physics.runtime import set_threads
 from simulator.physics.scenario_source import ScenarioSource
 
 app = typer.Typer(add_completion=False, pretty_exceptions_enable=False, rich_markup_mode=None)
 CASES = (("34bus", 150, 1), ("123bus", 500, 1))
 """(feeder, chargers, scenario index of seed 1)."""
+
+
+def stats(values: list[float]) -> dict[str, float | None]:
+    """p50, p99 and the largest of the times [ms] (None when there are none)."""
+    if not values:
+        return {"p50_ms": None, "p99_ms": None, "max_ms": None}
+    return {
+        "p50_ms": round(float(np.percentile(values, 50)), 3),
+        "p99_ms": round(float(np.percentile(values, 99)), 3),
+        "max_ms": round(float(np.max(values)), 3),
+    }
+
+
+def mpc_times_ms(feeder: str, chargers: int, index: int) -> list[float]:
+    """The forecast MPC's decision time per step [ms] over the same day, the DSO's forecast handed over first (as
+    the evaluation and the online agent do; drawing the forecast is not counted)."""
+    source = ScenarioSource(feeder, chargers=chargers, seed=1, steps=96, scenario_index=index)
+    policy = load_policy("mpc", feeder=source.feeder, n_chargers=chargers, forecast="dso")
+    assert isinstance(policy, ForecastMPCPolicy)
+    day = source.day(0)
+    env = ChargingEnv(source.feeder, n_chargers=chargers)
+    observation, done, times = env.reset([day]), False, []
+    while not done:
+        policy.take_forecasts([dso_forecast(day, env.t, horizon=policy.forecast_horizon, error=policy.forecast_error)])
+        started = time.perf_counter()
+        action = policy.act(observation)
+        times.append((time.perf_counter() - started) * 1000)
+        result = env.step(action)
+        observation, done = result.observation, result.done
+    return times
 
 
 def measure(feeder: str, chargers: int, index: int) -> dict[str, Any]:
@@ -54,16 +88,6 @@ def measure(feeder: str, chargers: int, index: int) -> dict[str, Any]:
             active_ms.append((plain + extra) * 1000)
         result = env.step_setpoints(torch.as_tensor(shielded))
         observation, done = result.observation, result.done
-
-    def stats(values: list[float]) -> dict[str, float | None]:
-        if not values:
-            return {"p50_ms": None, "p99_ms": None, "max_ms": None}
-        return {
-            "p50_ms": round(float(np.percentile(values, 50)), 3),
-            "p99_ms": round(float(np.percentile(values, 99)), 3),
-            "max_ms": round(float(np.max(values)), 3),
-        }
-
     return {
         "feeder": feeder,
         "chargers": chargers,
@@ -78,12 +102,20 @@ def measure(feeder: str, chargers: int, index: int) -> dict[str, Any]:
 
 
 @app.command()
-def main(json_path: Annotated[Path | None, typer.Option("--json", help="write the results here")] = None) -> None:
-    """Time each step's decision with and without the shield."""
+def main(
+    json_path: Annotated[Path | None, typer.Option("--json", help="write the results here")] = None,
+    mpc: Annotated[bool, typer.Option(help="also time the forecast MPC over the same day (the peer)")] = True,
+) -> None:
+    """Time each step's decision with and without the shield (and the forecast MPC's)."""
     set_threads(1)
     results = []
     for feeder, chargers, index in CASES:
         r = measure(feeder, chargers, index)
+        if mpc:
+            r["mpc_dso"] = stats(mpc_times_ms(feeder, chargers, index))
+            r["mpc_p50_over_shielded_p50"] = round(r["mpc_dso"]["p50_ms"] / r["with_shield"]["p50_ms"], 1)
+            peer = r["mpc_dso"]
+            print(f"{feeder}/{chargers}: mpc --forecast dso p50/p99 {peer['p50_ms']}/{peer['p99_ms']} ms")
         results.append(r)
         w, wo, act = r["with_shield"], r["without_shield"], r["activated_steps"]
         print(

@@ -13,7 +13,7 @@ from typing import Any
 
 import torch
 
-from cpo_agent.algorithms.networks import build_networks
+from cpo_agent.algorithms.networks import ForecastPerChargerActor, build_networks
 from cpo_agent.algorithms.pi_td3 import PITD3Config
 from cpo_agent.algorithms.td3 import TD3Config
 from simulator.physics import feeders
@@ -107,8 +107,17 @@ def load_actor_policy(path: Path, *, name: str, feeder: feeders.Feeder, n_charge
     check_shape(payload, feeder=feeder, n_chargers=n_chargers, path=path)
     config = config_from_dict(payload["algo"], payload["config"])
     layout = ObservationLayout(payload["n_buses"], payload["n_chargers"])
-    actor, _ = build_networks(config.architecture, layout, tuple(config.hidden), config.port_width)
-    actor.load_state_dict(payload["actor"])
+    extra = int(payload.get("forecast_features", 0))
     metadata = {k: v for k, v in payload.items() if k not in ("actor", "agent_state")}
     metadata["config"] = asdict(config)
+    if extra:  # an actor that reads the DSO's forecast after the observation (cpo_agent.algorithms.imitate)
+        from cpo_agent.algorithms.forecast_input import ForecastActorPolicy, feature_count
+
+        if extra != feature_count(layout):
+            raise CheckpointError(f"{path}: {extra} forecast inputs, but this project reads {feature_count(layout)}")
+        forecast_actor = ForecastPerChargerActor(layout, tuple(config.hidden), config.port_width, extra)
+        forecast_actor.load_state_dict(payload["actor"])
+        return ForecastActorPolicy(name, forecast_actor, metadata, layout, feeder.s_base_kva)
+    actor, _ = build_networks(config.architecture, layout, tuple(config.hidden), config.port_width)
+    actor.load_state_dict(payload["actor"])
     return ActorPolicy(name, actor, metadata)

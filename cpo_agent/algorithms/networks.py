@@ -75,10 +75,14 @@ class PerChargerActor(TanhActor):
         self.port = nn.Linear(PORT_FEATURES, port_width)
         self.head = nn.Sequential(nn.LayerNorm(port_width), nn.SiLU(), mlp(port_width, 1, (port_width,)))
 
+    def context_inputs(self, observation: torch.Tensor) -> torch.Tensor:
+        """What the grid-state embedding reads, [batch, its inputs]: the global part of eq. (14)."""
+        return observation[:, : self.layout.global_size]
+
     def preactivation(self, observation: torch.Tensor) -> torch.Tensor:
         """The actions before the tanh, [batch, n_chargers]."""
-        context, ports = self.layout.split(observation)
-        features = self.context(context)[:, None, :] + self.port(ports)
+        _, ports = self.layout.split(observation)
+        features = self.context(self.context_inputs(observation))[:, None, :] + self.port(ports)
         return self.head(features).squeeze(2)
 
 
@@ -113,3 +117,18 @@ def build_networks(
     if architecture == "per_charger":
         return PerChargerActor(layout, hidden, port_width), PerChargerTwinCritic(layout, hidden, port_width)
     raise ValueError(f"unknown architecture {architecture!r}; choose mlp or per_charger")
+
+
+class ForecastPerChargerActor(PerChargerActor):
+    """`PerChargerActor` whose grid-state embedding also reads ``extra`` inputs appended after the observation of
+    eq. (14) (the DSO's forecast, `cpo_agent.algorithms.forecast_input`): what is coming at every bus, not only now."""
+
+    def __init__(self, layout: ObservationLayout, hidden: tuple[int, ...], port_width: int, extra: int) -> None:
+        super().__init__(layout, hidden, port_width)
+        self.extra = extra
+        self.context = mlp(layout.global_size + extra, port_width, hidden)
+
+    def context_inputs(self, observation: torch.Tensor) -> torch.Tensor:
+        """The global part of eq. (14), then the ``extra`` inputs after the observation ([observation, extra] rows)."""
+        size = self.layout.size
+        return torch.cat([observation[:, : self.layout.global_size], observation[:, size : size + self.extra]], dim=1)

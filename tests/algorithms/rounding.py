@@ -87,7 +87,8 @@ def sequential(module: nn.Module, x: torch.Tensor, sd: torch.Tensor) -> tuple[to
 
 
 def _port_split(actor: PerChargerActor, x: torch.Tensor, sd: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """``sd`` split as ``x`` is: its p and q entries gathered at the buses that ``x``'s ports name."""
+    """``sd`` split as ``x`` is: its p and q entries gathered at the buses that ``x``'s ports name (the context's
+    ``sd`` is `PerChargerActor.context_inputs` of it)."""
     layout = actor.layout
     with_x_buses = sd.clone()
     with_x_buses[:, layout.block("bus")] = x[:, layout.block("bus")]
@@ -106,8 +107,9 @@ def actor_deviation(actor: TanhActor, observation: torch.Tensor) -> tuple[torch.
         if isinstance(actor, Actor):
             pre, pre_sd = sequential(actor.body, x, sd)
         elif isinstance(actor, PerChargerActor):
-            context, ports = actor.layout.split(x)
-            context_sd, ports_sd = _port_split(actor, x, sd)
+            _, ports = actor.layout.split(x)
+            context, context_sd = actor.context_inputs(x), actor.context_inputs(sd)
+            _, ports_sd = _port_split(actor, x, sd)
             c, c_sd = sequential(actor.context, context, context_sd)
             p, p_sd = _linear(actor.port, ports, ports_sd)
             features = c[:, None, :] + p

@@ -13,6 +13,7 @@ import torch
 from typer.testing import CliRunner
 
 from cpo_agent.algorithms import checkpoints, train
+from cpo_agent.algorithms.checkpoints import ActorPolicy
 from cpo_agent.algorithms.pi_td3 import PITD3, PITD3Config
 from cpo_agent.algorithms.registry import PolicyError, load_policy
 from cpo_agent.algorithms.replay import EpisodeReplay
@@ -322,8 +323,12 @@ def shipped_case(name):
     feeder, n = feeders.load(feeder_name), int(chargers)
     policy = load_policy(algo, feeder=feeder, n_chargers=n)
     generator = torch.Generator().manual_seed(0)
-    observation = torch.rand(2, ObservationLayout(feeder.n_buses, n).size, generator=generator, dtype=torch.float64)
-    observation[:, -n:] = torch.randint(1, feeder.n_buses, (2, n), generator=generator).double() / feeder.n_buses
+    layout = ObservationLayout(feeder.n_buses, n)
+    extra = getattr(policy.actor, "extra", 0)  # an actor that reads the DSO's forecast: its inputs after eq. (14)
+    observation = torch.rand(2, layout.size + extra, generator=generator, dtype=torch.float64)
+    observation[:, layout.block("bus")] = (
+        torch.randint(1, feeder.n_buses, (2, n), generator=generator).double() / feeder.n_buses
+    )
     recorded = torch.tensor(json.loads(SHIPPED_ACTIONS.read_text())[name], dtype=torch.float64).reshape(2, n)
     return policy, observation, recorded
 
@@ -339,7 +344,8 @@ def test_shipped_checkpoints_load_and_act_as_before_the_format_change(name):
     policy, observation, recorded = shipped_case(name)
     exact, deviation = rounding.actor_deviation(policy.actor, observation)
     tolerance = rounding.SIGMAS * deviation
-    for label, actions in (("this CPU's", policy.act(observation)), ("the recorded", recorded)):
+    this_cpu = ActorPolicy.act(policy, observation)  # the actor's float32 pass on these inputs, forecast included
+    for label, actions in (("this CPU's", this_cpu), ("the recorded", recorded)):
         excess = ((actions - exact).abs() / tolerance).max().item()
         spread = f"{deviation.min():.1e} to {deviation.max():.1e}"
         print(f"{name}: deviation {spread}, {label} actions {excess:.3f} of the tolerance")
@@ -362,8 +368,9 @@ def test_another_summation_order_stays_within_the_rounding_tolerance(name):
         order = torch.randperm(actor.context[0].in_features, generator=torch.Generator().manual_seed(seed))
         with torch.no_grad():
             actor.context[0].weight.copy_(actor.context[0].weight[:, order])
-            context, ports = actor.layout.split(observation.float())
-            features = actor.context(context[:, order])[:, None, :] + actor.port(ports)
+            x = observation.float()
+            _, ports = actor.layout.split(x)
+            features = actor.context(actor.context_inputs(x)[:, order])[:, None, :] + actor.port(ports)
             actions = torch.tanh(actor.head(features).squeeze(2)).double()
         excess = ((actions - exact).abs() / (rounding.SIGMAS * deviation)).max().item()
         print(f"{name}, order {seed}: {excess:.3f} of the tolerance")

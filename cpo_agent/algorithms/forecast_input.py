@@ -1,0 +1,80 @@
+"""The DSO's forecast as an input of the actor: what the grid will do over the next four hours, in four windows.
+
+The forecast MPC beats a policy of eq. (14)'s state because it knows the evening peak is coming; the DSO publishes
+that forecast (`simulator.physics.forecast`, online ``dso/<feeder>/forecast``). A forecast-reading actor gets, after
+the observation, per window of leads (1–3, 4–7, 8–11, 12–15 steps ahead) the forecast's mean net injection at every
+non-slack bus minus the observation's current one (p.u. of the feeder's base, as the observation's p block), then
+per window the mean charging price minus the current one (the observation's price units). As differences from now,
+a missing forecast reads as persistence: all zeros, the same input as a flat forecast.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+import torch
+
+from cpo_agent.algorithms.checkpoints import ActorPolicy
+from simulator.physics.forecast import DEFAULT_FORECAST_ERROR, Forecast
+from simulator.physics.layout import ObservationLayout
+
+__all__ = ["HORIZON", "WINDOWS", "ForecastActorPolicy", "feature_count", "forecast_features"]
+
+WINDOWS = ((1, 4), (4, 8), (8, 12), (12, 16))
+"""[first, last) forecast rows (leads in steps) of each window; row 0 is the current step."""
+HORIZON = 16
+"""Steps of forecast read (what the DSO feed publishes)."""
+PRICE_SCALE = 10.0 / 1000.0
+"""EUR/MWh to the observation's price units (EUR/kWh × 10, `ChargingPhysics.observe`)."""
+
+
+def feature_count(layout: ObservationLayout) -> int:
+    """Inputs appended after the observation: a value per window and non-slack bus, then a price per window."""
+    return len(WINDOWS) * (layout.bus_block + 1)
+
+
+def _window_means(rows: np.ndarray) -> np.ndarray:
+    """Mean of each window's rows [len(WINDOWS), ...]; a short forecast (the day's end) repeats its last row."""
+    padded = np.concatenate([rows, np.repeat(rows[-1:], max(HORIZON - len(rows), 0), axis=0)])
+    return np.stack([padded[first:last].mean(axis=0) for first, last in WINDOWS])
+
+
+def forecast_features(
+    observation: torch.Tensor, forecasts: Sequence[Forecast | None], layout: ObservationLayout, s_base_kva: float
+) -> torch.Tensor:
+    """[batch, `feature_count`] for observations [batch, layout size] and each row's forecast (None: zeros)."""
+    out = np.zeros((observation.shape[0], feature_count(layout)))
+    now = observation.detach().to(torch.float64).numpy()
+    for row, forecast in enumerate(forecasts):
+        if forecast is None or row >= len(out):
+            continue
+        injection = -(forecast.load_kw - forecast.pv_kw)[:, 1:] / s_base_kva
+        buses = _window_means(injection) - now[row, layout.block("p")]
+        price = _window_means(forecast.price_charge_eur_mwh * PRICE_SCALE) - now[row, 2]
+        out[row] = np.concatenate([buses.ravel(), price])
+    return torch.as_tensor(out, dtype=observation.dtype)
+
+
+class ForecastActorPolicy(ActorPolicy):
+    """An actor that reads the DSO's forecast (a `ForecastPolicy`): handed each row's forecast before `act`."""
+
+    forecast_horizon = HORIZON
+    forecast_error = DEFAULT_FORECAST_ERROR
+
+    def __init__(
+        self, name: str, actor: torch.nn.Module, metadata: dict[str, Any], layout: ObservationLayout, s_base_kva: float
+    ) -> None:
+        super().__init__(name, actor, metadata)
+        self.layout, self.s_base_kva = layout, s_base_kva
+        self._forecasts: list[Forecast | None] = []
+
+    def take_forecasts(self, forecasts: Sequence[Forecast | None]) -> None:
+        """The forecast made at the coming step, per row (None: that row decides on persistence)."""
+        self._forecasts = list(forecasts)
+
+    def act(self, observation: torch.Tensor) -> torch.Tensor:
+        """Actions [batch, n_chargers] in [-1, 1]; rows without a forecast read it as persistence."""
+        extra = forecast_features(observation, self._forecasts, self.layout, self.s_base_kva)
+        return super().act(torch.cat([observation, extra], dim=1))

@@ -1,0 +1,356 @@
+"""The brain taught by the planner: PI-TD3's per-port actor fitted to the perfect-foresight oracle's decisions.
+
+    python -m cpo_agent.algorithms.imitate --feeder 34bus --demos 64 --workers 2 --seed 9 --out runs/imitate/s9
+
+Why: the forecast MPC beats the RL-trained actor because it plans (it charges before the evening peak and
+discharges in it), which a one-step voltage shield cannot add and TD3's critic learns slowly. The oracle plans a
+whole day with perfect foresight (`cpo_agent.algorithms.oracle`); its decisions, as a function of what a charge
+point operator observes at a step (eq. 14), are what the actor is fitted to. The actor then decides in a forward
+pass (the same network and checkpoint format as PI-TD3's, so every command that takes ``--policy pi_td3
+--checkpoint`` runs it), and the oracle's look-ahead is in its weights, not in an online solve.
+
+1. **Demonstrations**: ``demos`` training scenarios (drawn as `cpo_agent.algorithms.train.training_batch` draws
+   them for this seed: never a validation or evaluation seed), each solved by the oracle (warm-started by the
+   perfect MPC, as ``--policy oracle``), then replayed in the simulator: the observation before each step and the
+   oracle's normalised action of that step. Scenarios are solved in ``workers`` processes; ``demo_cache`` keeps
+   them (one file per scenario seed) so that the three training seeds of a study can share their solves.
+2. **Fit**: the mean squared error between the actor's action and the oracle's on every port with an EV (an empty
+   port's action changes nothing), Adam, ``epochs`` passes over the demonstrations in minibatches.
+3. **Selection**: after every epoch the actor is scored on the validation set (seed 900 001, the paper's reward);
+   ``best.pt`` keeps the best one (at or above ``min_satisfaction`` when any is), ``evaluations.csv`` logs each.
+
+Deterministic for a seed on CPU (the demonstrations do not depend on the seed's network, only on its scenarios).
+"""
+
+from __future__ import annotations
+
+import csv
+import time
+from collections.abc import Iterator
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import torch
+import tyro
+
+from cpo_agent.algorithms import checkpoints
+from cpo_agent.algorithms.checkpoints import ActorPolicy
+from cpo_agent.algorithms.evaluation import evaluate_policy
+from cpo_agent.algorithms.forecast_input import HORIZON, ForecastActorPolicy, feature_count, forecast_features
+from cpo_agent.algorithms.networks import ForecastPerChargerActor, TanhActor, build_networks
+from cpo_agent.algorithms.pi_td3 import PITD3Config
+from cpo_agent.algorithms.train import VALIDATION_SEED, TrainArgs, training_batch
+from simulator.physics import feeders, scenario
+from simulator.physics.env import ChargingEnv
+from simulator.physics.forecast import dso_forecast
+from simulator.physics.layout import ObservationLayout
+from simulator.physics.runtime import set_threads
+
+__all__ = ["ImitateArgs", "demonstration", "fit", "main"]
+
+VALIDATION_FIELDS = ("mean_reward", "user_satisfaction_pct", "voltage_violation_pu", "costs_eur")
+"""What each validation logs (the mean over the validation set), alone and through the shield."""
+
+
+@dataclass(frozen=True)
+class ImitateArgs:
+    """The run: the teacher's demonstrations, the fit and where to write it."""
+
+    out: Path
+    """Run folder (best.pt, last.pt, evaluations.csv)."""
+    feeder: str = "34bus"
+    """34bus, 123bus, simbench:<code> or pandapower:<path.json> (simulator.physics.grids)."""
+    chargers: int = 0
+    """Charging ports; 0: the feeder's default (150 on 34bus, 500 on 123bus)."""
+    seed: int = 0
+    """Seeds the network, the minibatches and which training scenarios are demonstrated."""
+    demos: int = 64
+    """Training scenarios the oracle solves."""
+    workers: int = 1
+    """Processes solving the oracle (one torch thread each)."""
+    demo_cache: Path | None = None
+    """Folder keeping each solved scenario (``<feeder>_<chargers>_<scenario seed>_<load>.npz``) for reuse."""
+    load_multiplier: float | None = None
+    """The validation set's load multiplier (default: the feeder's study case)."""
+    load_multiplier_range: tuple[float, float] | None = (0.8, 1.3)
+    """Each demonstrated scenario draws its load multiplier uniformly in [LOW, HIGH] (as training does)."""
+    n_steps: int = scenario.DEFAULT_STEPS
+    """Episode length in 15-minute steps (demonstrations and validation)."""
+    epochs: int = 20
+    """Passes over the demonstrations."""
+    batch_size: int = 128
+    """Observations per minibatch (each with every port)."""
+    learning_rate: float = 1e-3
+    validation_scenarios: int = 16
+    """Size of the fixed validation set (seed 900001, never an evaluation seed)."""
+    min_satisfaction: float = 0.0
+    """best.pt only from validations at or above this user satisfaction [%], when any is."""
+    forecast: bool = True
+    """The actor also reads the DSO's forecast (`cpo_agent.algorithms.forecast_input`): demonstrations and
+    validation hand it the forecast drawn with the DSO feed's error model."""
+    select_on: Literal["shield", "alone"] = "shield"
+    """Which validation picks best.pt: the actor through the voltage shield (as the agent runs it) or alone."""
+    init: Path | None = None
+    """Start from this checkpoint's actor (e.g. the shipped PI-TD3) instead of a fresh one (without --forecast)."""
+    hidden: tuple[int, ...] = (128, 128)
+    port_width: int = 32
+
+    def __post_init__(self) -> None:
+        if not self.chargers:
+            object.__setattr__(self, "chargers", scenario.default_chargers(self.feeder))
+
+
+def _scenarios(args: ImitateArgs, grid: feeders.Feeder) -> list[scenario.Scenario]:
+    """The demonstrated scenarios: the training batches of this seed, 8 to a batch, as training draws them."""
+    train_args = TrainArgs(
+        algo="pi_td3", out=args.out, feeder=args.feeder, chargers=args.chargers, seed=args.seed,
+        load_multiplier=args.load_multiplier, load_multiplier_range=args.load_multiplier_range, n_steps=args.n_steps,
+    )  # fmt: skip
+    days: list[scenario.Scenario] = []
+    batch = 0
+    while len(days) < args.demos:
+        days += training_batch(train_args, grid, batch_index=batch)
+        batch += 1
+    return days[: args.demos]
+
+
+def demonstration(feeder_name: str, day: scenario.Scenario) -> tuple[np.ndarray, np.ndarray, float]:
+    """(observations [T, obs size], the oracle's normalised actions [T, n_chargers], its replayed reward) of one
+    scenario: the oracle's schedule replayed step by step, each observation the one its action answered."""
+    from cpo_agent.algorithms.mpc import perfect_schedule
+    from cpo_agent.algorithms.oracle import OracleConfig, solve_scenario
+
+    set_threads(1)
+    grid = feeders.load(feeder_name)
+    schedule = solve_scenario(grid, day, OracleConfig(objective="reward"), initial_kw=perfect_schedule(grid, day))
+    dense = day.dense_sessions()
+    power = schedule.power_kw
+    limits = np.where(power >= 0, dense["max_charge_kw"], dense["max_discharge_kw"])
+    actions = np.clip(np.divide(power, limits, out=np.zeros_like(power), where=limits > 0), -1.0, 1.0)
+    env = ChargingEnv(grid, n_chargers=day.n_chargers)
+    observation = env.reset([day])
+    observations, total = [], 0.0
+    for t in range(day.n_steps):
+        observations.append(observation[0].numpy().astype(np.float32))
+        result = env.step(torch.as_tensor(actions[t][None]))
+        observation, total = result.observation, total + float(result.reward[0])
+    return np.stack(observations), actions.astype(np.float32), total
+
+
+def _cache_path(args: ImitateArgs, day: scenario.Scenario) -> Path | None:
+    if args.demo_cache is None:
+        return None
+    name = f"{feeders.load(args.feeder).name}_{args.chargers}_{day.seed}_{day.load_multiplier:.6f}_{day.n_steps}.npz"
+    return args.demo_cache / name.replace(":", "-")
+
+
+def _solve(
+    args: ImitateArgs, days: list[scenario.Scenario], which: list[int]
+) -> Iterator[tuple[int, tuple[np.ndarray, np.ndarray, float]]]:
+    """Each missing scenario's demonstration as it is solved: in ``workers`` processes, or here with one."""
+    if args.workers <= 1:
+        for k in which:
+            yield k, demonstration(args.feeder, days[k])
+        return
+    with ProcessPoolExecutor(max_workers=args.workers) as pool:
+        futures = {k: pool.submit(demonstration, args.feeder, days[k]) for k in which}
+        for k, future in futures.items():
+            yield k, future.result()
+
+
+def demonstrations(args: ImitateArgs, grid: feeders.Feeder) -> tuple[np.ndarray, np.ndarray, list[float]]:
+    """Every demonstrated step stacked: (observations, actions, the oracle's reward per scenario); with
+    ``forecast`` each observation is followed by its step's `forecast_input.forecast_features`."""
+    days = _scenarios(args, grid)
+    results: dict[int, tuple[np.ndarray, np.ndarray, float]] = {}
+    missing = []
+    for k, day in enumerate(days):
+        path = _cache_path(args, day)
+        if path is not None and path.exists():
+            with np.load(path) as stored:
+                results[k] = (stored["observations"], stored["actions"], float(stored["reward"]))
+        else:
+            missing.append(k)
+    started = time.perf_counter()
+    for done, (k, result) in enumerate(_solve(args, days, missing), start=1):
+        results[k] = result
+        path = _cache_path(args, days[k])
+        if path is not None:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            np.savez_compressed(path, observations=result[0], actions=result[1], reward=result[2])
+        print(f"oracle {done}/{len(missing)} solved ({time.perf_counter() - started:.0f} s)", flush=True)
+    ordered = [results[k] for k in range(len(days))]
+    seen = [o for o, _, _ in ordered]
+    if args.forecast:  # the forecast is of the day's loads and prices alone: no solve depends on it
+        seen = [_with_forecast(o, day, grid) for o, day in zip(seen, days, strict=True)]
+    return np.concatenate(seen), np.concatenate([a for _, a, _ in ordered]), [r for _, _, r in ordered]
+
+
+def _with_forecast(observations: np.ndarray, day: scenario.Scenario, grid: feeders.Feeder) -> np.ndarray:
+    """Each step's observation followed by the features of the forecast the DSO made at that step."""
+    layout = ObservationLayout(grid.n_buses, day.n_chargers)
+    made = [dso_forecast(day, t, horizon=HORIZON, seed=day.seed or 0) for t in range(day.n_steps)]
+    obs = torch.as_tensor(observations)
+    features = forecast_features(obs, made, layout, grid.s_base_kva).numpy().astype(np.float32)
+    return np.concatenate([observations, features], axis=1)
+
+
+def masked_mse(actor: TanhActor, layout: ObservationLayout, obs: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Mean squared action error over the ports with an EV (steps left > 0); an empty port's action is moot."""
+    present = (obs[:, layout.block("steps_left")] > 0).to(obs.dtype)
+    error = (actor(obs) - target) ** 2 * present
+    return error.sum() / present.sum().clamp(min=1.0)
+
+
+def fit(
+    actor: TanhActor, layout: ObservationLayout, observations: np.ndarray, actions: np.ndarray, *,
+    batch_size: int, learning_rate: float, generator: torch.Generator, epochs: int = 0,
+) -> tuple[torch.optim.Optimizer, Any]:  # fmt: skip
+    """One epoch's closure: (the optimiser, a function that runs one pass and returns its mean loss). With
+    ``epochs``, the learning rate falls along a cosine to a tenth over that many passes (the last epochs settle
+    instead of jumping between solutions: the validation reward varied by a third between epochs without)."""
+    obs, target = torch.as_tensor(observations), torch.as_tensor(actions)
+    optimiser = torch.optim.Adam(actor.parameters(), lr=learning_rate)
+    schedule = (torch.optim.lr_scheduler.CosineAnnealingLR(optimiser, T_max=epochs, eta_min=learning_rate / 10)
+                if epochs else None)  # fmt: skip
+
+    def epoch() -> float:
+        order = torch.randperm(len(obs), generator=generator)
+        losses = []
+        actor.train()
+        for start in range(0, len(order), batch_size):
+            index = order[start : start + batch_size]
+            loss = masked_mse(actor, layout, obs[index], target[index])
+            optimiser.zero_grad()
+            loss.backward()
+            optimiser.step()
+            losses.append(float(loss.detach()))
+        if schedule is not None:
+            schedule.step()
+        actor.eval()
+        return float(np.mean(losses))
+
+    return optimiser, epoch
+
+
+def _validate(
+    actor: TanhActor, grid: feeders.Feeder, days: list[scenario.Scenario], *, forecast: bool, shield: bool
+) -> dict[str, float]:
+    """The validation set's mean reward (the paper's), satisfaction, violation and costs."""
+    layout = ObservationLayout(grid.n_buses, days[0].n_chargers)
+    policy = ForecastActorPolicy("pi_td3", actor, {}, layout, grid.s_base_kva) if forecast else ActorPolicy(
+        "pi_td3", actor, {})  # fmt: skip
+    rows = evaluate_policy(policy, grid, days, batch_size=len(days), shield=shield).scenarios
+    keys = {"mean_reward": "total_reward"}
+    return {name: float(np.mean([r[keys.get(name, name)] for r in rows])) for name in VALIDATION_FIELDS}
+
+
+def command_line(args: ImitateArgs) -> str:
+    """The command that reproduces a run, every option spelled out."""
+    parts = ["python -m cpo_agent.algorithms.imitate"]
+    for field in fields(args):
+        value = getattr(args, field.name)
+        flag = "--" + field.name.replace("_", "-")
+        if value is None:
+            continue
+        parts.append(f"{flag} {' '.join(f'{v:g}' if isinstance(v, float) else str(v) for v in value)}"
+                     if isinstance(value, tuple) else f"{flag} {value:g}" if isinstance(value, float)
+                     else f"{flag} {value}")  # fmt: skip
+    return " ".join(parts)
+
+
+def _actor(args: ImitateArgs, layout: ObservationLayout, grid: feeders.Feeder) -> tuple[TanhActor, PITD3Config]:
+    if args.forecast:
+        if args.init is not None:
+            raise ValueError("--init starts from an actor of eq. (14) alone; pass --no-forecast with it")
+        config = PITD3Config(architecture="per_charger", hidden=args.hidden, port_width=args.port_width)
+        return ForecastPerChargerActor(layout, args.hidden, args.port_width, feature_count(layout)), config
+    if args.init is not None:
+        policy = checkpoints.load_actor_policy(args.init, name="pi_td3", feeder=grid, n_chargers=args.chargers)
+        stored = checkpoints.config_from_dict("pi_td3", policy.metadata["config"])
+        assert isinstance(stored, PITD3Config) and isinstance(policy.actor, TanhActor)
+        return policy.actor, stored
+    config = PITD3Config(architecture="per_charger", hidden=args.hidden, port_width=args.port_width)
+    actor, _ = build_networks("per_charger", layout, args.hidden, args.port_width)
+    return actor, config
+
+
+def run(args: ImitateArgs) -> Path:
+    """Demonstrate, fit, validate every epoch; the path of best.pt."""
+    set_threads(1)
+    torch.manual_seed(args.seed)
+    generator = torch.Generator().manual_seed(args.seed)
+    grid = feeders.load(args.feeder)
+    observations, actions, teacher_rewards = demonstrations(args, grid)
+    print(f"{len(observations)} demonstrated steps; the oracle's mean reward {np.mean(teacher_rewards):.1f}")
+    validation_set = scenario.generate_many(
+        grid, count=args.validation_scenarios, seed=VALIDATION_SEED, n_chargers=args.chargers,
+        n_steps=args.n_steps, load_multiplier=args.load_multiplier,
+    )  # fmt: skip
+    layout = ObservationLayout(grid.n_buses, args.chargers)
+    actor, config = _actor(args, layout, grid)
+    _, epoch = fit(actor, layout, observations, actions, batch_size=args.batch_size, epochs=args.epochs,
+                   learning_rate=args.learning_rate, generator=generator)  # fmt: skip
+    args.out.mkdir(parents=True, exist_ok=True)
+    log = args.out / "evaluations.csv"
+    with log.open("w", newline="") as handle:
+        csv.writer(handle).writerow(["epoch", "loss", "wall_s", *(f"{m}{suffix}" for suffix in ("", "_shield")
+                                                                  for m in VALIDATION_FIELDS)])  # fmt: skip
+    best: tuple[bool, float] = (False, -np.inf)
+    started = time.perf_counter()
+    for index in range(args.epochs + 1):
+        loss = epoch() if index else float("nan")  # epoch 0: the starting actor, for the log
+        alone, shielded = (_validate(actor, grid, validation_set, forecast=args.forecast, shield=shield)
+                           for shield in (False, True))  # fmt: skip
+        wall_s = time.perf_counter() - started
+        with log.open("a", newline="") as handle:
+            csv.writer(handle).writerow([index, loss, round(wall_s, 1), *alone.values(), *shielded.values()])
+        print(f"epoch {index}: loss {loss:.4f}, validation {alone['mean_reward']:.1f} at "
+              f"{alone['user_satisfaction_pct']:.1f} %, shielded {shielded['mean_reward']:.1f} at "
+              f"{shielded['user_satisfaction_pct']:.1f} %", flush=True)  # fmt: skip
+        validation = shielded if args.select_on == "shield" else alone
+        payload = _payload(args, config, grid, actor, {**alone, **{f"{k}_shield": v for k, v in shielded.items()}},
+                           epoch=index, wall_s=wall_s, teacher_reward=float(np.mean(teacher_rewards)))  # fmt: skip
+        meets = validation["user_satisfaction_pct"] >= args.min_satisfaction
+        if (meets, validation["mean_reward"]) > best:
+            best = (meets, validation["mean_reward"])
+            checkpoints.save(args.out / "best.pt", payload)
+        checkpoints.save(args.out / "last.pt", payload)
+    return args.out / "best.pt"
+
+
+def _payload(
+    args: ImitateArgs, config: PITD3Config, grid: feeders.Feeder, actor: TanhActor, validation: dict[str, float],
+    *, epoch: int, wall_s: float, teacher_reward: float,
+) -> dict[str, Any]:  # fmt: skip
+    """A checkpoint `checkpoints.load_actor_policy` reads as PI-TD3's actor, with how it was made."""
+    return {
+        "algo": "pi_td3",
+        "config": asdict(config),
+        "trained_by": "imitate",
+        "args": {key: str(value) if isinstance(value, Path) else value for key, value in asdict(args).items()},
+        "feeder": args.feeder,
+        "n_buses": grid.n_buses,
+        "n_chargers": args.chargers,
+        "seed": args.seed,
+        "load_multiplier": args.load_multiplier,
+        "epoch": epoch,
+        "training_time_s": wall_s,
+        "validation": validation,
+        "teacher_mean_reward": teacher_reward,
+        "forecast_features": feature_count(ObservationLayout(grid.n_buses, args.chargers)) if args.forecast else 0,
+        "command": command_line(args),
+        "actor": actor.state_dict(),
+    }
+
+
+def main(argv: list[str] | None = None) -> None:
+    """The command line: `ImitateArgs`, field by field (``--help`` lists them)."""
+    run(tyro.cli(ImitateArgs, args=argv, prog="python -m cpo_agent.algorithms.imitate"))
+
+
+if __name__ == "__main__":
+    main()

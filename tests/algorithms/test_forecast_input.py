@@ -1,0 +1,64 @@
+"""The DSO's forecast as the actor's input: each window's change from now, at every bus and in the price."""
+
+import numpy as np
+import pytest
+import torch
+
+from cpo_agent.algorithms.forecast_input import WINDOWS, feature_count, forecast_features
+from simulator.physics import feeders
+from simulator.physics.forecast import Forecast
+from simulator.physics.layout import ObservationLayout
+
+
+@pytest.fixture(scope="module")
+def grid():
+    return feeders.load("34bus")
+
+
+def flat(grid, rows=16, load_kw=100.0, price=50.0):
+    load = np.full((rows, grid.n_buses), load_kw)
+    prices = np.full(rows, price)
+    return Forecast(load_kw=load, load_kvar=load * 0.3, pv_kw=np.zeros_like(load), price_charge_eur_mwh=prices,
+                    price_discharge_eur_mwh=prices.copy())  # fmt: skip
+
+
+def observation_now(grid, layout, load_kw=100.0, price=50.0):
+    """An observation whose p block and price are those of a flat day at ``load_kw`` and ``price``."""
+    obs = torch.zeros(1, layout.size, dtype=torch.float64)
+    obs[0, layout.block("p")] = -load_kw / grid.s_base_kva
+    obs[0, 2] = price / 1000 * 10
+    return obs
+
+
+def test_a_flat_forecast_and_no_forecast_read_the_same(grid):
+    layout = ObservationLayout(grid.n_buses, 4)
+    obs = observation_now(grid, layout).repeat(2, 1)
+    features = forecast_features(obs, [flat(grid), None], layout, grid.s_base_kva)
+    assert features.shape == (2, feature_count(layout))
+    np.testing.assert_allclose(features.numpy(), 0.0, atol=1e-12)
+
+
+@pytest.mark.parametrize("rise_from", [1, 4, 8, 12, 15])
+def test_a_coming_rise_shows_in_its_windows_only(grid, rise_from):
+    layout = ObservationLayout(grid.n_buses, 4)
+    forecast = flat(grid)
+    forecast.load_kw[rise_from:, 5] += 50.0  # bus 5's load 50 kW higher from this lead on
+    forecast.price_charge_eur_mwh[rise_from:] += 20.0
+    features = forecast_features(observation_now(grid, layout), [forecast], layout, grid.s_base_kva).numpy()[0]
+    per_bus = features[: len(WINDOWS) * layout.bus_block].reshape(len(WINDOWS), layout.bus_block)
+    prices = features[len(WINDOWS) * layout.bus_block :]
+    for w, (first, last) in enumerate(WINDOWS):
+        share = len([k for k in range(first, last) if k >= rise_from]) / (last - first)
+        assert per_bus[w, 4] == pytest.approx(-50.0 / grid.s_base_kva * share)  # column 4: bus 5 (no slack)
+        assert prices[w] == pytest.approx(20.0 / 1000 * 10 * share)
+    assert np.delete(per_bus, 4, axis=1) == pytest.approx(0.0)
+
+
+def test_a_short_forecast_at_the_days_end_holds_its_last_row(grid):
+    layout = ObservationLayout(grid.n_buses, 4)
+    forecast = flat(grid, rows=3)
+    forecast.load_kw[2:] += 10.0  # the last known row holds over the rest of the horizon
+    features = forecast_features(observation_now(grid, layout), [forecast], layout, grid.s_base_kva).numpy()[0]
+    per_bus = features[: len(WINDOWS) * layout.bus_block].reshape(len(WINDOWS), layout.bus_block)
+    assert per_bus[1:, 0] == pytest.approx(-10.0 / grid.s_base_kva)
+    assert per_bus[0, 0] == pytest.approx(-10.0 / grid.s_base_kva * 2 / 3)
