@@ -23,6 +23,7 @@ import typer
 
 from benchmarks.common import machine, write_json
 from cpo_agent.algorithms.mpc import ForecastMPCPolicy
+from cpo_agent.algorithms.policies import ForecastPolicy
 from cpo_agent.algorithms.registry import load_policy
 from cpo_agent.algorithms.shield import VoltageShield
 from simulator.physics.env import ChargingEnv
@@ -69,11 +70,14 @@ def measure(feeder: str, chargers: int, index: int) -> dict[str, Any]:
     source = ScenarioSource(feeder, chargers=chargers, seed=1, steps=96, scenario_index=index)
     policy = load_policy("pi_td3", feeder=source.feeder, n_chargers=chargers)
     env = ChargingEnv(source.feeder, n_chargers=chargers)
-    observation, done = env.reset([source.day(0)]), False
+    day = source.day(0)
+    observation, done = env.reset([day]), False
     assert env.physics is not None
     shield = VoltageShield(env.physics)
     plain_ms, shielded_ms, active_ms = [], [], []
     while not done:
+        if isinstance(policy, ForecastPolicy):  # an actor that reads the DSO's forecast: handed it as online
+            policy.take_forecasts([dso_forecast(day, env.t, horizon=policy.forecast_horizon)])
         started = time.perf_counter()
         action = policy.act(observation)
         power, _ = env.physics.apply_action(env.energy, action.clamp(-1.0, 1.0), env.exo_now)

@@ -44,6 +44,7 @@ from cpo_agent.algorithms.networks import ForecastPerChargerActor, TanhActor, bu
 from cpo_agent.algorithms.pi_td3 import PITD3Config
 from cpo_agent.algorithms.train import VALIDATION_SEED, TrainArgs, training_batch
 from simulator.physics import feeders, scenario
+from simulator.physics.branches import grid_sensitivities
 from simulator.physics.env import ChargingEnv
 from simulator.physics.forecast import dso_forecast
 from simulator.physics.layout import ObservationLayout
@@ -68,7 +69,10 @@ class ImitateArgs:
     seed: int = 0
     """Seeds the network, the minibatches and which training scenarios are demonstrated."""
     demos: int = 64
-    """Training scenarios the oracle solves."""
+    """Training scenarios the oracle solves (per demonstrating seed)."""
+    demo_seeds: tuple[int, ...] = ()
+    """Demonstrate the training scenarios of these seeds, ``demos`` each, pooled (default: ``seed``'s alone); the
+    seed still draws the network and the minibatches."""
     workers: int = 1
     """Processes solving the oracle (one torch thread each)."""
     demo_cache: Path | None = None
@@ -91,6 +95,9 @@ class ImitateArgs:
     forecast: bool = True
     """The actor also reads the DSO's forecast (`cpo_agent.algorithms.forecast_input`): demonstrations and
     validation hand it the forecast drawn with the DSO feed's error model."""
+    voltage_weight: float = 0.0
+    """Weight of the voltage term of the fit (`VoltageTerm`: the action error as the voltage change it makes,
+    p.u.², summed over buses); 0: the action error alone."""
     select_on: Literal["shield", "alone"] = "shield"
     """Which validation picks best.pt: the actor through the voltage shield (as the agent runs it) or alone."""
     init: Path | None = None
@@ -104,17 +111,21 @@ class ImitateArgs:
 
 
 def _scenarios(args: ImitateArgs, grid: feeders.Feeder) -> list[scenario.Scenario]:
-    """The demonstrated scenarios: the training batches of this seed, 8 to a batch, as training draws them."""
-    train_args = TrainArgs(
-        algo="pi_td3", out=args.out, feeder=args.feeder, chargers=args.chargers, seed=args.seed,
-        load_multiplier=args.load_multiplier, load_multiplier_range=args.load_multiplier_range, n_steps=args.n_steps,
-    )  # fmt: skip
+    """The demonstrated scenarios: each demonstrating seed's training batches, 8 to a batch, as training draws
+    them (`cpo_agent.algorithms.train.training_batch`), ``demos`` of each."""
     days: list[scenario.Scenario] = []
-    batch = 0
-    while len(days) < args.demos:
-        days += training_batch(train_args, grid, batch_index=batch)
-        batch += 1
-    return days[: args.demos]
+    for seed in args.demo_seeds or (args.seed,):
+        train_args = TrainArgs(
+            algo="pi_td3", out=args.out, feeder=args.feeder, chargers=args.chargers, seed=seed, n_steps=args.n_steps,
+            load_multiplier=args.load_multiplier, load_multiplier_range=args.load_multiplier_range,
+        )  # fmt: skip
+        own: list[scenario.Scenario] = []
+        batch = 0
+        while len(own) < args.demos:
+            own += training_batch(train_args, grid, batch_index=batch)
+            batch += 1
+        days += own[: args.demos]
+    return days
 
 
 def demonstration(feeder_name: str, day: scenario.Scenario) -> tuple[np.ndarray, np.ndarray, float]:
@@ -198,6 +209,29 @@ def _with_forecast(observations: np.ndarray, day: scenario.Scenario, grid: feede
     return np.concatenate([observations, features], axis=1)
 
 
+@dataclass(frozen=True)
+class VoltageTerm:
+    """The imitation error also measured as the voltage change it makes (p.u.): ΔV = J (Δa · limit) summed per bus,
+    J = d|V|/dp of the power flow at the demonstrated step's operating point (`grid_sensitivities`). An error at
+    a weak bus, or the same error at every port of a bus, costs more than one the grid does not feel."""
+
+    jacobians: torch.Tensor
+    """[steps, n_buses, n_buses], one per demonstrated step, p.u. per kW of load."""
+    port_kw: torch.Tensor
+    """[n_chargers, n_buses]: a full action's kW (the charging limit) at each port's bus."""
+    weight: float
+
+
+def voltage_jacobians(grid: feeders.Feeder, day: scenario.Scenario, actions: np.ndarray) -> np.ndarray:
+    """d|V|/dp [T, n_buses, n_buses] at each step of a day with the demonstrated actions' EV power."""
+    dense = day.dense_sessions()
+    power = np.where(actions >= 0, actions * dense["max_charge_kw"], actions * dense["max_discharge_kw"])
+    incidence = np.zeros((day.n_chargers, grid.n_buses))
+    incidence[np.arange(day.n_chargers), day.charger_bus] = 1.0
+    _, jacobian, _ = grid_sensitivities(grid, day.load_kw - day.pv_kw + power @ incidence, day.load_kvar)
+    return jacobian.astype(np.float32)
+
+
 def masked_mse(actor: TanhActor, layout: ObservationLayout, obs: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     """Mean squared action error over the ports with an EV (steps left > 0); an empty port's action is moot."""
     present = (obs[:, layout.block("steps_left")] > 0).to(obs.dtype)
@@ -208,10 +242,12 @@ def masked_mse(actor: TanhActor, layout: ObservationLayout, obs: torch.Tensor, t
 def fit(
     actor: TanhActor, layout: ObservationLayout, observations: np.ndarray, actions: np.ndarray, *,
     batch_size: int, learning_rate: float, generator: torch.Generator, epochs: int = 0,
+    voltage: VoltageTerm | None = None,
 ) -> tuple[torch.optim.Optimizer, Any]:  # fmt: skip
     """One epoch's closure: (the optimiser, a function that runs one pass and returns its mean loss). With
     ``epochs``, the learning rate falls along a cosine to a tenth over that many passes (the last epochs settle
-    instead of jumping between solutions: the validation reward varied by a third between epochs without)."""
+    instead of jumping between solutions: the validation reward varied by a third between epochs without).
+    ``voltage``: plus its weight times the mean squared voltage change of the error (`VoltageTerm`)."""
     obs, target = torch.as_tensor(observations), torch.as_tensor(actions)
     optimiser = torch.optim.Adam(actor.parameters(), lr=learning_rate)
     schedule = (torch.optim.lr_scheduler.CosineAnnealingLR(optimiser, T_max=epochs, eta_min=learning_rate / 10)
@@ -224,6 +260,11 @@ def fit(
         for start in range(0, len(order), batch_size):
             index = order[start : start + batch_size]
             loss = masked_mse(actor, layout, obs[index], target[index])
+            if voltage is not None:
+                present = (obs[index][:, layout.block("steps_left")] > 0).to(obs.dtype)
+                error_kw = ((actor(obs[index]) - target[index]) * present) @ voltage.port_kw
+                change_pu = torch.einsum("bij,bj->bi", voltage.jacobians[index], error_kw)
+                loss = loss + voltage.weight * (change_pu**2).sum(dim=1).mean()
             optimiser.zero_grad()
             loss.backward()
             optimiser.step()
@@ -292,8 +333,9 @@ def run(args: ImitateArgs) -> Path:
     )  # fmt: skip
     layout = ObservationLayout(grid.n_buses, args.chargers)
     actor, config = _actor(args, layout, grid)
+    voltage = _voltage_term(args, grid, actions) if args.voltage_weight else None
     _, epoch = fit(actor, layout, observations, actions, batch_size=args.batch_size, epochs=args.epochs,
-                   learning_rate=args.learning_rate, generator=generator)  # fmt: skip
+                   learning_rate=args.learning_rate, generator=generator, voltage=voltage)  # fmt: skip
     args.out.mkdir(parents=True, exist_ok=True)
     log = args.out / "evaluations.csv"
     with log.open("w", newline="") as handle:
@@ -320,6 +362,18 @@ def run(args: ImitateArgs) -> Path:
             checkpoints.save(args.out / "best.pt", payload)
         checkpoints.save(args.out / "last.pt", payload)
     return args.out / "best.pt"
+
+
+def _voltage_term(args: ImitateArgs, grid: feeders.Feeder, actions: np.ndarray) -> VoltageTerm:
+    """The sensitivities at every demonstrated step (the days again from their seeds: no solve is needed)."""
+    days = _scenarios(args, grid)
+    steps = np.cumsum([0] + [day.n_steps for day in days])
+    jacobians = [
+        voltage_jacobians(grid, day, actions[a:b]) for day, a, b in zip(days, steps[:-1], steps[1:], strict=True)
+    ]
+    port_kw = np.zeros((args.chargers, grid.n_buses), dtype=np.float32)
+    port_kw[np.arange(args.chargers), days[0].charger_bus] = days[0].ev.max_charge_kw
+    return VoltageTerm(torch.as_tensor(np.concatenate(jacobians)), torch.as_tensor(port_kw), args.voltage_weight)
 
 
 def _payload(

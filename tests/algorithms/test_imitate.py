@@ -8,7 +8,14 @@ import torch
 
 from cpo_agent.algorithms import imitate
 from cpo_agent.algorithms.evaluation import evaluate_policy
-from cpo_agent.algorithms.imitate import ImitateArgs, demonstration, fit, masked_mse
+from cpo_agent.algorithms.imitate import (
+    ImitateArgs,
+    VoltageTerm,
+    demonstration,
+    fit,
+    masked_mse,
+    voltage_jacobians,
+)
 from cpo_agent.algorithms.mpc import perfect_schedule
 from cpo_agent.algorithms.networks import build_networks
 from cpo_agent.algorithms.oracle import OracleConfig, solve_scenario
@@ -108,3 +115,52 @@ def test_without_the_forecast_the_actor_reads_eq_14_alone(tmp_path, grid):
                        validation_scenarios=1, demo_cache=tmp_path / "demos", hidden=(16,), port_width=8)  # fmt: skip
     policy = load_policy("pi_td3", feeder=grid, n_chargers=CHARGERS, checkpoint=imitate.run(args))
     assert not takes_forecasts(policy) and policy.metadata["forecast_features"] == 0
+
+
+def test_the_voltage_term_is_the_power_flows_change_of_an_action_error(grid, day, demo):
+    """The action of the port at the weakest bus off by 0.1 at the busiest step: the term's ΔV is what the power
+    flow gives for that extra power at the port's bus (central difference, to the second-order remainder of a
+    2.2 kW change)."""
+    from simulator.physics import power_flow
+
+    _, actions, _ = demo
+    jacobians = voltage_jacobians(grid, day, actions)
+    t = int(np.argmax(np.abs(actions).sum(axis=1)))
+    port = int(np.argmax(np.abs(jacobians[t][:, day.charger_bus]).sum(axis=0)))  # the port at the weakest bus
+    dense = day.dense_sessions()
+    power = np.where(actions >= 0, actions * dense["max_charge_kw"], actions * dense["max_discharge_kw"])
+    bus_kw = day.load_kw[t] - day.pv_kw[t]
+    np.add.at(bus_kw, day.charger_bus, power[t])
+    delta_kw = 0.1 * day.ev.max_charge_kw
+    change = np.zeros(grid.n_buses)
+    change[day.charger_bus[port]] = delta_kw
+    moved = [power_flow.solve(grid, (bus_kw + sign * change)[None], day.load_kvar[t][None]).vm_pu.numpy()[0]
+             for sign in (1, -1)]  # fmt: skip
+    expected = (moved[0] - moved[1]) / 2
+    predicted = jacobians[t] @ change
+    assert np.abs(expected).max() > 1e-5  # the change is felt
+    np.testing.assert_allclose(predicted, expected, atol=1e-3 * np.abs(expected).max())
+
+
+def test_fitting_with_the_voltage_term_lowers_the_voltage_the_error_moves(grid, day, demo):
+    observations, actions, _ = demo
+    layout = ObservationLayout(grid.n_buses, CHARGERS)
+    port_kw = np.zeros((CHARGERS, grid.n_buses), dtype=np.float32)
+    port_kw[np.arange(CHARGERS), day.charger_bus] = day.ev.max_charge_kw
+    term = VoltageTerm(torch.as_tensor(voltage_jacobians(grid, day, actions)), torch.as_tensor(port_kw), 1e4)
+    obs, target = torch.as_tensor(observations), torch.as_tensor(actions)
+    present = (obs[:, layout.block("steps_left")] > 0).to(obs.dtype)
+
+    def moved_pu(actor):
+        with torch.no_grad():
+            error_kw = ((actor(obs) - target) * present) @ term.port_kw
+            return float((torch.einsum("bij,bj->bi", term.jacobians, error_kw) ** 2).sum(dim=1).mean())
+
+    torch.manual_seed(0)
+    actor, _ = build_networks("per_charger", layout, (64, 64), 16)
+    before = moved_pu(actor)
+    _, epoch = fit(actor, layout, observations, actions, batch_size=8, learning_rate=3e-3, epochs=20, voltage=term,
+                   generator=torch.Generator().manual_seed(0))  # fmt: skip
+    for _ in range(20):
+        epoch()
+    assert moved_pu(actor) < 0.5 * before
