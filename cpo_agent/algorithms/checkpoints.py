@@ -7,16 +7,19 @@ the run options whole. Format 1 files (an ``obs_size`` instead of the bus count)
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import asdict, fields
 from pathlib import Path
 from typing import Any
 
 import torch
 
+from cpo_agent.algorithms.forecast_input import HORIZON, feature_count, forecast_features
 from cpo_agent.algorithms.networks import ForecastPerChargerActor, build_networks
 from cpo_agent.algorithms.pi_td3 import PITD3Config
 from cpo_agent.algorithms.td3 import TD3Config
 from simulator.physics import feeders
+from simulator.physics.forecast import DEFAULT_FORECAST_ERROR, Forecast
 from simulator.physics.layout import ObservationLayout
 
 CONFIGS: dict[str, type[TD3Config]] = {"td3": TD3Config, "pi_td3": PITD3Config}
@@ -101,6 +104,29 @@ class ActorPolicy:
             return self.actor(observation.to(torch.float32)).to(observation.dtype)
 
 
+class ForecastActorPolicy(ActorPolicy):
+    """An actor that reads the DSO's forecast (a `ForecastPolicy`): handed each row's forecast before `act`."""
+
+    forecast_horizon = HORIZON
+    forecast_error = DEFAULT_FORECAST_ERROR
+
+    def __init__(
+        self, name: str, actor: torch.nn.Module, metadata: dict[str, Any], layout: ObservationLayout, s_base_kva: float
+    ) -> None:
+        super().__init__(name, actor, metadata)
+        self.layout, self.s_base_kva = layout, s_base_kva
+        self._forecasts: list[Forecast | None] = []
+
+    def take_forecasts(self, forecasts: Sequence[Forecast | None]) -> None:
+        """The forecast made at the coming step, per row (None: that row decides on persistence)."""
+        self._forecasts = list(forecasts)
+
+    def act(self, observation: torch.Tensor) -> torch.Tensor:
+        """Actions [batch, n_chargers] in [-1, 1]; rows without a forecast read it as persistence."""
+        extra = forecast_features(observation, self._forecasts, self.layout, self.s_base_kva)
+        return super().act(torch.cat([observation, extra], dim=1))
+
+
 def load_actor_policy(path: Path, *, name: str, feeder: feeders.Feeder, n_chargers: int) -> ActorPolicy:
     """The actor of a checkpoint, for an environment of ``feeder`` with ``n_chargers`` ports."""
     payload = load(path)
@@ -111,8 +137,6 @@ def load_actor_policy(path: Path, *, name: str, feeder: feeders.Feeder, n_charge
     metadata = {k: v for k, v in payload.items() if k not in ("actor", "agent_state")}
     metadata["config"] = asdict(config)
     if extra:  # an actor that reads the DSO's forecast after the observation (cpo_agent.algorithms.imitate)
-        from cpo_agent.algorithms.forecast_input import ForecastActorPolicy, feature_count
-
         if extra != feature_count(layout):
             raise CheckpointError(f"{path}: {extra} forecast inputs, but this project reads {feature_count(layout)}")
         forecast_actor = ForecastPerChargerActor(layout, tuple(config.hidden), config.port_width, extra)

@@ -11,16 +11,14 @@ a missing forecast reads as persistence: all zeros, the same input as a flat for
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Any
 
 import numpy as np
 import torch
 
-from cpo_agent.algorithms.checkpoints import ActorPolicy
-from simulator.physics.forecast import DEFAULT_FORECAST_ERROR, Forecast
+from simulator.physics.forecast import Forecast
 from simulator.physics.layout import ObservationLayout
 
-__all__ = ["HORIZON", "WINDOWS", "ForecastActorPolicy", "feature_count", "forecast_features"]
+__all__ = ["HORIZON", "WINDOWS", "feature_count", "forecast_features"]
 
 WINDOWS = ((1, 4), (4, 8), (8, 12), (12, 16))
 """[first, last) forecast rows (leads in steps) of each window; row 0 is the current step."""
@@ -55,26 +53,3 @@ def forecast_features(
         price = _window_means(forecast.price_charge_eur_mwh * PRICE_SCALE) - now[row, 2]
         out[row] = np.concatenate([buses.ravel(), price])
     return torch.as_tensor(out, dtype=observation.dtype)
-
-
-class ForecastActorPolicy(ActorPolicy):
-    """An actor that reads the DSO's forecast (a `ForecastPolicy`): handed each row's forecast before `act`."""
-
-    forecast_horizon = HORIZON
-    forecast_error = DEFAULT_FORECAST_ERROR
-
-    def __init__(
-        self, name: str, actor: torch.nn.Module, metadata: dict[str, Any], layout: ObservationLayout, s_base_kva: float
-    ) -> None:
-        super().__init__(name, actor, metadata)
-        self.layout, self.s_base_kva = layout, s_base_kva
-        self._forecasts: list[Forecast | None] = []
-
-    def take_forecasts(self, forecasts: Sequence[Forecast | None]) -> None:
-        """The forecast made at the coming step, per row (None: that row decides on persistence)."""
-        self._forecasts = list(forecasts)
-
-    def act(self, observation: torch.Tensor) -> torch.Tensor:
-        """Actions [batch, n_chargers] in [-1, 1]; rows without a forecast read it as persistence."""
-        extra = forecast_features(observation, self._forecasts, self.layout, self.s_base_kva)
-        return super().act(torch.cat([observation, extra], dim=1))

@@ -25,8 +25,10 @@ Deterministic for a seed on CPU (the demonstrations do not depend on the seed's 
 from __future__ import annotations
 
 import csv
+import functools
+import hashlib
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
@@ -37,11 +39,12 @@ import torch
 import tyro
 
 from cpo_agent.algorithms import checkpoints
-from cpo_agent.algorithms.checkpoints import ActorPolicy
+from cpo_agent.algorithms.checkpoints import ActorPolicy, ForecastActorPolicy
 from cpo_agent.algorithms.evaluation import evaluate_policy
-from cpo_agent.algorithms.forecast_input import HORIZON, ForecastActorPolicy, feature_count, forecast_features
+from cpo_agent.algorithms.forecast_input import HORIZON, feature_count, forecast_features
 from cpo_agent.algorithms.networks import ForecastPerChargerActor, TanhActor, build_networks
 from cpo_agent.algorithms.pi_td3 import PITD3Config
+from cpo_agent.algorithms.relabel import relabelled_day
 from cpo_agent.algorithms.train import VALIDATION_SEED, TrainArgs, training_batch
 from simulator.physics import feeders, scenario
 from simulator.physics.branches import grid_sensitivities
@@ -98,6 +101,11 @@ class ImitateArgs:
     voltage_weight: float = 0.0
     """Weight of the voltage term of the fit (`VoltageTerm`: the action error as the voltage change it makes,
     p.u.², summed over buses); 0: the action error alone."""
+    dagger_from: Path | None = None
+    """A student checkpoint (an earlier run's best.pt) to run through the shield over the demonstrated days; the
+    perfect-forecast MPC's action at each of its states is added to the demonstrations (`relabel`, DAgger)."""
+    dagger_days: int = 0
+    """Relabel the student on the first this many demonstrated days only (0: all)."""
     select_on: Literal["shield", "alone"] = "shield"
     """Which validation picks best.pt: the actor through the voltage shield (as the agent runs it) or alone."""
     init: Path | None = None
@@ -151,53 +159,75 @@ def demonstration(feeder_name: str, day: scenario.Scenario) -> tuple[np.ndarray,
     return np.stack(observations), actions.astype(np.float32), total
 
 
-def _cache_path(args: ImitateArgs, day: scenario.Scenario) -> Path | None:
+def _cache_path(args: ImitateArgs, day: scenario.Scenario, key: str = "") -> Path | None:
     if args.demo_cache is None:
         return None
-    name = f"{feeders.load(args.feeder).name}_{args.chargers}_{day.seed}_{day.load_multiplier:.6f}_{day.n_steps}.npz"
+    name = (
+        f"{key}{feeders.load(args.feeder).name}_{args.chargers}_{day.seed}_{day.load_multiplier:.6f}_{day.n_steps}.npz"
+    )
     return args.demo_cache / name.replace(":", "-")
 
 
-def _solve(
-    args: ImitateArgs, days: list[scenario.Scenario], which: list[int]
-) -> Iterator[tuple[int, tuple[np.ndarray, np.ndarray, float]]]:
-    """Each missing scenario's demonstration as it is solved: in ``workers`` processes, or here with one."""
-    if args.workers <= 1:
-        for k in which:
-            yield k, demonstration(args.feeder, days[k])
-        return
-    with ProcessPoolExecutor(max_workers=args.workers) as pool:
-        futures = {k: pool.submit(demonstration, args.feeder, days[k]) for k in which}
-        for k, future in futures.items():
-            yield k, future.result()
+Job = Callable[[str, scenario.Scenario], tuple[np.ndarray, np.ndarray, float]]
+"""One day's (observations, actions, reward): the oracle's `demonstration`, or the student's relabelled day."""
 
 
-def demonstrations(args: ImitateArgs, grid: feeders.Feeder) -> tuple[np.ndarray, np.ndarray, list[float]]:
-    """Every demonstrated step stacked: (observations, actions, the oracle's reward per scenario); with
-    ``forecast`` each observation is followed by its step's `forecast_input.forecast_features`."""
-    days = _scenarios(args, grid)
+def _each_day(
+    args: ImitateArgs, days: list[scenario.Scenario], job: Job, *, kind: str, key: str = ""
+) -> list[tuple[np.ndarray, np.ndarray, float]]:
+    """``job`` for every day: from the cache where it is, else in ``workers`` processes (or here with one), cached."""
     results: dict[int, tuple[np.ndarray, np.ndarray, float]] = {}
     missing = []
     for k, day in enumerate(days):
-        path = _cache_path(args, day)
+        path = _cache_path(args, day, key)
         if path is not None and path.exists():
             with np.load(path) as stored:
                 results[k] = (stored["observations"], stored["actions"], float(stored["reward"]))
         else:
             missing.append(k)
     started = time.perf_counter()
-    for done, (k, result) in enumerate(_solve(args, days, missing), start=1):
+    for done, (k, result) in enumerate(_run(args, days, missing, job), start=1):
         results[k] = result
-        path = _cache_path(args, days[k])
+        path = _cache_path(args, days[k], key)
         if path is not None:
             path.parent.mkdir(parents=True, exist_ok=True)
             np.savez_compressed(path, observations=result[0], actions=result[1], reward=result[2])
-        print(f"oracle {done}/{len(missing)} solved ({time.perf_counter() - started:.0f} s)", flush=True)
-    ordered = [results[k] for k in range(len(days))]
+        print(f"{kind} {done}/{len(missing)} done ({time.perf_counter() - started:.0f} s)", flush=True)
+    return [results[k] for k in range(len(days))]
+
+
+def _run(
+    args: ImitateArgs, days: list[scenario.Scenario], which: list[int], job: Job
+) -> Iterator[tuple[int, tuple[np.ndarray, np.ndarray, float]]]:
+    if args.workers <= 1:
+        for k in which:
+            yield k, job(args.feeder, days[k])
+        return
+    with ProcessPoolExecutor(max_workers=args.workers) as pool:
+        futures = {k: pool.submit(job, args.feeder, days[k]) for k in which}
+        for k, future in futures.items():
+            yield k, future.result()
+
+
+def demonstrations(args: ImitateArgs, grid: feeders.Feeder) -> tuple[np.ndarray, np.ndarray, list[float]]:
+    """Every demonstrated step stacked: (observations, actions, the oracle's reward per scenario); with
+    ``forecast`` each observation is followed by its step's `forecast_input.forecast_features`; with
+    ``dagger_from``, the student's relabelled days follow (`cpo_agent.algorithms.relabel`)."""
+    days = _scenarios(args, grid)
+    ordered = _each_day(args, days, demonstration, kind="oracle")
     seen = [o for o, _, _ in ordered]
     if args.forecast:  # the forecast is of the day's loads and prices alone: no solve depends on it
         seen = [_with_forecast(o, day, grid) for o, day in zip(seen, days, strict=True)]
-    return np.concatenate(seen), np.concatenate([a for _, a, _ in ordered]), [r for _, _, r in ordered]
+    taught = [a for _, a, _ in ordered]
+    if args.dagger_from is not None:
+        student = hashlib.sha1(args.dagger_from.read_bytes()).hexdigest()[:12]
+        job = functools.partial(relabelled_day, student=args.dagger_from)
+        chosen = days[: args.dagger_days or len(days)]
+        relabelled = _each_day(args, chosen, job, kind="relabelled", key=f"relabel-{student}_")
+        print(f"the student's shielded mean reward on these days {np.mean([r for _, _, r in relabelled]):.1f}")
+        seen += [o for o, _, _ in relabelled]
+        taught += [a for _, a, _ in relabelled]
+    return np.concatenate(seen), np.concatenate(taught), [r for _, _, r in ordered]
 
 
 def _with_forecast(observations: np.ndarray, day: scenario.Scenario, grid: feeders.Feeder) -> np.ndarray:
@@ -333,6 +363,8 @@ def run(args: ImitateArgs) -> Path:
     )  # fmt: skip
     layout = ObservationLayout(grid.n_buses, args.chargers)
     actor, config = _actor(args, layout, grid)
+    if args.voltage_weight and args.dagger_from is not None:
+        raise ValueError("--voltage-weight needs the oracle's operating points: not with --dagger-from")
     voltage = _voltage_term(args, grid, actions) if args.voltage_weight else None
     _, epoch = fit(actor, layout, observations, actions, batch_size=args.batch_size, epochs=args.epochs,
                    learning_rate=args.learning_rate, generator=generator, voltage=voltage)  # fmt: skip

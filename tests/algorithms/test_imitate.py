@@ -164,3 +164,31 @@ def test_fitting_with_the_voltage_term_lowers_the_voltage_the_error_moves(grid, 
     for _ in range(20):
         epoch()
     assert moved_pu(actor) < 0.5 * before
+
+
+def test_dagger_labels_the_students_own_states_with_the_mpcs_actions(tmp_path, grid, monkeypatch):
+    """The student steers, the perfect MPC only labels: the relabelled states are the student's (not the oracle's),
+    the first label is the MPC's decision at the day's first state, and the relabelled day joins the oracle's
+    demonstrations, cached once per student file."""
+    from cpo_agent.algorithms.mpc import PerfectMPCPolicy
+
+    args = ImitateArgs(out=tmp_path / "student", chargers=CHARGERS, n_steps=STEPS, demos=1, epochs=1, seed=3,
+                       validation_scenarios=1, demo_cache=tmp_path / "demos", hidden=(16,), port_width=8)  # fmt: skip
+    student = imitate.run(args)
+    pooled = ImitateArgs(**{**args.__dict__, "out": tmp_path / "dagger", "dagger_from": student})
+    observations, actions, _ = imitate.demonstrations(pooled, grid)
+    assert observations.shape[0] == actions.shape[0] == 2 * STEPS
+    oracle_states, student_states, labels = observations[:STEPS], observations[STEPS:], actions[STEPS:]
+    size = ObservationLayout(grid.n_buses, CHARGERS).size
+    np.testing.assert_allclose(student_states[0], oracle_states[0], atol=1e-6)  # one day, one start (float32)
+    assert not np.allclose(student_states[:, :size], oracle_states[:, :size])  # then the student's own way
+    teacher = PerfectMPCPolicy(grid, CHARGERS)
+    teacher.plan([imitate._scenarios(args, grid)[0]])
+    first = teacher.act(torch.as_tensor(student_states[:1, :size], dtype=torch.float64))
+    np.testing.assert_allclose(labels[0], first[0].numpy(), atol=1e-6)
+
+    def no_relabel(*_args, **_kwargs):
+        raise AssertionError("a cached day was relabelled again")
+
+    monkeypatch.setattr(imitate, "relabelled_day", no_relabel)
+    assert len(imitate.demonstrations(pooled, grid)[0]) == 2 * STEPS
