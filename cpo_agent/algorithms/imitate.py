@@ -1,6 +1,7 @@
 """The brain taught by the planner: PI-TD3's per-port actor fitted to the perfect-foresight oracle's decisions.
 
-    python -m cpo_agent.algorithms.imitate --feeder 34bus --demos 64 --workers 2 --seed 9 --out runs/imitate/s9
+    python -m cpo_agent.algorithms.imitate --feeder 34bus --demos 64 --demo-seeds 9 10 11 --workers 2 --seed 10 \
+        --epochs 30 --min-satisfaction 95 --demo-cache runs/imitate/demos --out runs/imitate/34bus-pool-s10
 
 Why: the forecast MPC beats the RL-trained actor because it plans (it charges before the evening peak and
 discharges in it), which a one-step voltage shield cannot add and TD3's critic learns slowly. The oracle plans a
@@ -16,8 +17,11 @@ pass (the same network and checkpoint format as PI-TD3's, so every command that 
    them (one file per scenario seed) so that the three training seeds of a study can share their solves.
 2. **Fit**: the mean squared error between the actor's action and the oracle's on every port with an EV (an empty
    port's action changes nothing), Adam, ``epochs`` passes over the demonstrations in minibatches.
-3. **Selection**: after every epoch the actor is scored on the validation set (seed 900 001, the paper's reward);
-   ``best.pt`` keeps the best one (at or above ``min_satisfaction`` when any is), ``evaluations.csv`` logs each.
+   By default the actor also reads the DSO's forecast (`cpo_agent.algorithms.forecast_input`), drawn for each
+   demonstrated step with the DSO feed's error model: the look-ahead the MPC has, as an input.
+3. **Selection**: after every epoch the actor is scored on the validation set (seed 900 001, the paper's reward),
+   alone and through the voltage shield; ``best.pt`` keeps the best shielded one (as the agent runs it; at or above
+   ``min_satisfaction`` when any is), ``evaluations.csv`` logs both.
 
 Deterministic for a seed on CPU (the demonstrations do not depend on the seed's network, only on its scenarios).
 """
