@@ -1,8 +1,9 @@
 """The student's own states, labelled by a teacher that can be asked anywhere (DAgger, Ross et al. 2011).
 
 An actor fitted to the oracle's days sees, once it acts itself, states the oracle never visited (an EV a little
-emptier, a bus a little lower), and its errors compound: on the validation days the fitted actor alone left 3.6×
-the oracle's violation although its per-step error moves the voltages by about a millivolt. The oracle plans a
+emptier, a bus a little lower), and its errors compound: alone, the fitted actor left 3.6× the oracle's violation
+on the evaluation days of docs/results.md ("The brain taught by the planner") although its error on the oracle's
+own states moves the voltages by about a millivolt. The oracle plans a
 whole day from its start and cannot be asked what to do in a state of the student's; the perfect-forecast MPC
 (`cpo_agent.algorithms.mpc.PerfectMPCPolicy`: the day's true loads, prices and arrivals over 16 steps, re-solved
 from the observation at every step) can. So: run the student (through the voltage shield, as the agent runs it)
