@@ -109,6 +109,8 @@ class ForecastActorPolicy(ActorPolicy):
 
     forecast_horizon = HORIZON
     forecast_error = DEFAULT_FORECAST_ERROR
+    keeps_row_state = False
+    """Each call is handed its rows' forecasts: one object can decide several sites' rows together."""
 
     def __init__(
         self, name: str, actor: torch.nn.Module, metadata: dict[str, Any], layout: ObservationLayout, s_base_kva: float

@@ -67,6 +67,14 @@ def takes_forecasts(policy: Policy) -> bool:
     return isinstance(policy, ForecastPolicy)
 
 
+def keeps_row_state(policy: Policy) -> bool:
+    """Whether a policy keeps state per batch row from one step to the next (the MPC: each row's previous plan),
+    so that one object cannot decide a batch whose rows change from step to step (several sites). A
+    `ForecastPolicy` does unless it says otherwise (``keeps_row_state = False``: the forecast-reading actor, which is
+    handed each row's forecast with each call)."""
+    return isinstance(policy, ForecastPolicy) and bool(getattr(policy, "keeps_row_state", True))
+
+
 class ChargeAsFastAsPossible:
     """CAFAP: every connected EV charges at the charger's limit until full (the env clips at the bounds)."""
 

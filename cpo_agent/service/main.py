@@ -15,7 +15,7 @@ import torch
 import uvicorn
 
 from cpo_agent.algorithms import registry
-from cpo_agent.algorithms.policies import ForecastPolicy, is_planner
+from cpo_agent.algorithms.policies import is_planner, keeps_row_state
 from services import codec
 from services.codec import MessageError
 from services.keys import ChargersVia, alive_at_every_site, forecast_limit_bytes, payload_limit_bytes
@@ -90,7 +90,7 @@ def build_fleet(
                 raise registry.PolicyError(f"policy {settings.policy!r} plans whole scenarios and cannot run online")
             observation_size = ObservationLayout(feeder.n_buses, spec.chargers).size
             policy.act(torch.zeros(1, observation_size, dtype=torch.float64))  # warm up torch before the first step
-            if not isinstance(policy, ForecastPolicy):
+            if not keeps_row_state(policy):  # the MPC keeps each row's plan: one object per site
                 shared[(spec.feeder, spec.chargers)] = policy
         keys = spec.keys
         controllers.append(

@@ -2,9 +2,10 @@
 the policy's forward pass shared by every site ready at the same moment.
 
 Sites on the same network and fleet size share one policy object, so the observations of all of them that are
-ready together go through it as one batch (`decision.act`); a policy that keeps state per batch row between
-steps (a `ForecastPolicy`, the MPC) gets one object per site instead, since the rows of a batch change from step
-to step. Everything else of a decision (feed choice, mode, clipping, the shield, the records) stays per site.
+ready together go through it as one batch (`decision.act`, each row with its own site's forecast where the policy
+reads one); a policy that keeps state per batch row between steps (the MPC, `policies.keeps_row_state`) gets one
+object per site instead, since the rows of a batch change from step to step. Everything else of a decision (feed
+choice, mode, clipping, the shield, the records) stays per site.
 """
 
 from __future__ import annotations

@@ -62,3 +62,31 @@ def test_a_short_forecast_at_the_days_end_holds_its_last_row(grid):
     per_bus = features[: len(WINDOWS) * layout.bus_block].reshape(len(WINDOWS), layout.bus_block)
     assert per_bus[1:, 0] == pytest.approx(-10.0 / grid.s_base_kva)
     assert per_bus[0, 0] == pytest.approx(-10.0 / grid.s_base_kva * 2 / 3)
+
+
+def test_the_forecast_actor_shares_a_batch_across_sites_and_the_mpc_does_not(grid):
+    """The MPC keeps each row's last plan, so several sites get one object each; the forecast-reading actor is handed
+    every row's forecast with each call, so sites of one network share it (and its forward pass)."""
+    from cpo_agent.algorithms.checkpoints import ActorPolicy, ForecastActorPolicy
+    from cpo_agent.algorithms.networks import ForecastPerChargerActor, PerChargerActor
+    from cpo_agent.algorithms.policies import keeps_row_state, takes_forecasts
+    from cpo_agent.algorithms.registry import load_policy
+
+    layout = ObservationLayout(grid.n_buses, 4)
+    actor = ForecastPerChargerActor(layout, (8,), 4, feature_count(layout))
+    reading = ForecastActorPolicy("pi_td3", actor, {}, layout, grid.s_base_kva)
+    mpc = load_policy("mpc", feeder=grid, n_chargers=4, forecast="dso")
+    plain = ActorPolicy("pi_td3", PerChargerActor(layout, (8,), 4), {})
+    assert takes_forecasts(reading) and not keeps_row_state(reading)
+    assert takes_forecasts(mpc) and keeps_row_state(mpc)
+    assert not takes_forecasts(plain) and not keeps_row_state(plain)
+    # two rows, one forecast each (the second missing): each row's input is its own
+    obs = observation_now(grid, layout).repeat(2, 1)
+    coming = flat(grid)
+    coming.load_kw[4:, 3] += 80.0
+    reading.take_forecasts([coming, None])
+    both = reading.act(obs)
+    reading.take_forecasts([None])
+    alone = reading.act(obs[1:])
+    # (float32 rounding may differ with the batch's size: a tolerance of float32's last places, not equality)
+    assert torch.allclose(both[1:], alone, atol=1e-6) and (both[0] - both[1]).abs().max() > 1e-4

@@ -12,11 +12,12 @@ from cpo_agent.service.auth import Access
 from cpo_agent.service.config import AgentSettings
 from cpo_agent.service.main import build_fleet
 from cpo_agent.service.routes import build_app
-from dso_feed.feed import feed_message
+from dso_feed.feed import feed_message, forecast_message
 from services import codec
 from services.sites import parse_sites
 from services.zenoh_session import Received
 from simulator.physics.env import ChargingEnv
+from simulator.physics.forecast import DEFAULT_FORECAST_ERROR
 from simulator.physics.scenario_source import ScenarioSource
 from simulator.service.site_day import SiteDay
 
@@ -41,9 +42,12 @@ def worlds(sites):
 
 
 def deliver(to, keys, source, day, step):
-    """A step's feed and fleet telemetry, handed to ``to`` (a fleet of sites, or one controller) as zenoh would."""
+    """A step's feed, the DSO's forecast made then (as the feed publishes it by default; the shipped 34-bus brain
+    reads it) and the fleet telemetry, handed to ``to`` (a fleet of sites, or one controller) as zenoh would."""
     feed = feed_message(source, step, day.epoch)
+    forecast = forecast_message(source, step, day.epoch, horizon_steps=16, error=DEFAULT_FORECAST_ERROR, seed=0)
     to.receive(Received(keys.feed_step, codec.encode(feed), time.monotonic()))
+    to.receive(Received(keys.forecast, codec.encode(forecast), time.monotonic()))
     to.receive(Received(keys.fleet, codec.encode(day.telemetry()), time.monotonic()))
 
 
