@@ -77,7 +77,8 @@ def measure(feeder: str, chargers: int, index: int) -> dict[str, Any]:
     plain_ms, shielded_ms, active_ms = [], [], []
     while not done:
         if isinstance(policy, ForecastPolicy):  # an actor that reads the DSO's forecast: handed it as online
-            policy.take_forecasts([dso_forecast(day, env.t, horizon=policy.forecast_horizon)])
+            made = dso_forecast(day, env.t, horizon=policy.forecast_horizon, error=policy.forecast_error)
+            policy.take_forecasts([made])
         started = time.perf_counter()
         action = policy.act(observation)
         power, _ = env.physics.apply_action(env.energy, action.clamp(-1.0, 1.0), env.exo_now)

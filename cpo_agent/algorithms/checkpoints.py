@@ -112,11 +112,10 @@ class ForecastActorPolicy(ActorPolicy):
     keeps_row_state = False
     """Each call is handed its rows' forecasts: one object can decide several sites' rows together."""
 
-    def __init__(
-        self, name: str, actor: torch.nn.Module, metadata: dict[str, Any], layout: ObservationLayout, s_base_kva: float
-    ) -> None:
+    def __init__(self, name: str, actor: ForecastPerChargerActor, metadata: dict[str, Any], s_base_kva: float) -> None:
+        """``s_base_kva``: the feeder's base, which scales the forecast's bus powers as the observation's."""
         super().__init__(name, actor, metadata)
-        self.layout, self.s_base_kva = layout, s_base_kva
+        self.layout, self.s_base_kva = actor.layout, s_base_kva
         self._forecasts: list[Forecast | None] = []
 
     def take_forecasts(self, forecasts: Sequence[Forecast | None]) -> None:
@@ -143,7 +142,7 @@ def load_actor_policy(path: Path, *, name: str, feeder: feeders.Feeder, n_charge
             raise CheckpointError(f"{path}: {extra} forecast inputs, but this project reads {feature_count(layout)}")
         forecast_actor = ForecastPerChargerActor(layout, tuple(config.hidden), config.port_width, extra)
         forecast_actor.load_state_dict(payload["actor"])
-        return ForecastActorPolicy(name, forecast_actor, metadata, layout, feeder.s_base_kva)
+        return ForecastActorPolicy(name, forecast_actor, metadata, feeder.s_base_kva)
     actor, _ = build_networks(config.architecture, layout, tuple(config.hidden), config.port_width)
     actor.load_state_dict(payload["actor"])
     return ActorPolicy(name, actor, metadata)

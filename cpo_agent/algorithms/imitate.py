@@ -44,12 +44,11 @@ import tyro
 
 from cpo_agent.algorithms import checkpoints
 from cpo_agent.algorithms.checkpoints import ActorPolicy, ForecastActorPolicy
-from cpo_agent.algorithms.evaluation import evaluate_policy
 from cpo_agent.algorithms.forecast_input import HORIZON, feature_count, forecast_features
 from cpo_agent.algorithms.networks import ForecastPerChargerActor, TanhActor, build_networks
 from cpo_agent.algorithms.pi_td3 import PITD3Config
 from cpo_agent.algorithms.relabel import relabelled_day
-from cpo_agent.algorithms.train import VALIDATION_SEED, TrainArgs, training_batch
+from cpo_agent.algorithms.train import VALIDATION_SEED, TrainArgs, training_batch, validation_metrics
 from simulator.physics import feeders, scenario
 from simulator.physics.branches import grid_sensitivities
 from simulator.physics.env import ChargingEnv
@@ -60,7 +59,7 @@ from simulator.physics.runtime import set_threads
 __all__ = ["ImitateArgs", "demonstration", "fit", "main"]
 
 VALIDATION_FIELDS = ("mean_reward", "user_satisfaction_pct", "voltage_violation_pu", "costs_eur")
-"""What each validation logs (the mean over the validation set), alone and through the shield."""
+"""What each validation logs (`train.validation_metrics`: means over the validation set), alone and shielded."""
 
 
 @dataclass(frozen=True)
@@ -166,8 +165,8 @@ def demonstration(feeder_name: str, day: scenario.Scenario) -> tuple[np.ndarray,
 def _cache_path(args: ImitateArgs, day: scenario.Scenario, key: str = "") -> Path | None:
     if args.demo_cache is None:
         return None
-    name = (
-        f"{key}{feeders.load(args.feeder).name}_{args.chargers}_{day.seed}_{day.load_multiplier:.6f}_{day.n_steps}.npz"
+    name = (  # the scenario's feeder is the grid's name: no feeder loaded per day
+        f"{key}{day.feeder}_{args.chargers}_{day.seed}_{day.load_multiplier:.6f}_{day.n_steps}.npz"
     )
     return args.demo_cache / name.replace(":", "-")
 
@@ -314,13 +313,11 @@ def fit(
 def _validate(
     actor: TanhActor, grid: feeders.Feeder, days: list[scenario.Scenario], *, forecast: bool, shield: bool
 ) -> dict[str, float]:
-    """The validation set's mean reward (the paper's), satisfaction, violation and costs."""
-    layout = ObservationLayout(grid.n_buses, days[0].n_chargers)
-    policy = ForecastActorPolicy("pi_td3", actor, {}, layout, grid.s_base_kva) if forecast else ActorPolicy(
-        "pi_td3", actor, {})  # fmt: skip
-    rows = evaluate_policy(policy, grid, days, batch_size=len(days), shield=shield).scenarios
-    keys = {"mean_reward": "total_reward"}
-    return {name: float(np.mean([r[keys.get(name, name)] for r in rows])) for name in VALIDATION_FIELDS}
+    """`train.validation_metrics` of the actor (handed the DSO's forecast where it reads one)."""
+    if forecast:
+        assert isinstance(actor, ForecastPerChargerActor)
+        return validation_metrics(ForecastActorPolicy("pi_td3", actor, {}, grid.s_base_kva), grid, days, shield=shield)
+    return validation_metrics(ActorPolicy("pi_td3", actor, {}), grid, days, shield=shield)
 
 
 def command_line(args: ImitateArgs) -> str:

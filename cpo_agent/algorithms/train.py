@@ -167,17 +167,25 @@ def build_agent(algo: str, physics: ChargingPhysics, config: TD3Config, generato
     return TD3(physics, config, generator)
 
 
-def validate(agent: TD3, feeder: feeders.Feeder, scenarios: list[scenario.Scenario]) -> dict[str, float]:
-    """Mean validation reward (the paper's), satisfaction, violation and costs of the deterministic actor."""
-    policy = ActorPolicy(agent.algo, agent.actor, {})
-    rows = evaluate_policy(policy, feeder, scenarios, batch_size=len(scenarios)).scenarios
-    agent.actor.train()
+def validation_metrics(
+    policy: ActorPolicy, feeder: feeders.Feeder, scenarios: list[scenario.Scenario], *, shield: bool = False
+) -> dict[str, float]:
+    """Mean validation reward (the paper's), satisfaction, violation and costs of a deterministic actor's policy
+    over the validation set (``shield``: through the voltage shield, as the agent runs it)."""
+    rows = evaluate_policy(policy, feeder, scenarios, batch_size=len(scenarios), shield=shield).scenarios
     return {
         "mean_reward": float(np.mean([r["total_reward"] for r in rows])),
         "user_satisfaction_pct": float(np.mean([r["user_satisfaction_pct"] for r in rows])),
         "voltage_violation_pu": float(np.mean([r["voltage_violation_pu"] for r in rows])),
         "costs_eur": float(np.mean([r["costs_eur"] for r in rows])),
     }
+
+
+def validate(agent: TD3, feeder: feeders.Feeder, scenarios: list[scenario.Scenario]) -> dict[str, float]:
+    """`validation_metrics` of the agent's deterministic actor (left in training mode after)."""
+    metrics = validation_metrics(ActorPolicy(agent.algo, agent.actor, {}), feeder, scenarios)
+    agent.actor.train()
+    return metrics
 
 
 def training_batch(args: TrainArgs, grid: feeders.Feeder, *, batch_index: int) -> list[scenario.Scenario]:

@@ -74,7 +74,7 @@ def test_the_forecast_actor_shares_a_batch_across_sites_and_the_mpc_does_not(gri
 
     layout = ObservationLayout(grid.n_buses, 4)
     actor = ForecastPerChargerActor(layout, (8,), 4, feature_count(layout))
-    reading = ForecastActorPolicy("pi_td3", actor, {}, layout, grid.s_base_kva)
+    reading = ForecastActorPolicy("pi_td3", actor, {}, grid.s_base_kva)
     mpc = load_policy("mpc", feeder=grid, n_chargers=4, forecast="dso")
     plain = ActorPolicy("pi_td3", PerChargerActor(layout, (8,), 4), {})
     assert takes_forecasts(reading) and not keeps_row_state(reading)
