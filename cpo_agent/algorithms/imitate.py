@@ -111,8 +111,6 @@ class ImitateArgs:
     """Relabel the student on the first this many demonstrated days only (0: all)."""
     select_on: Literal["shield", "alone"] = "shield"
     """Which validation picks best.pt: the actor through the voltage shield (as the agent runs it) or alone."""
-    init: Path | None = None
-    """Start from this checkpoint's actor (e.g. the shipped PI-TD3) instead of a fresh one (without --forecast)."""
     hidden: tuple[int, ...] = (128, 128)
     port_width: int = 32
 
@@ -334,18 +332,12 @@ def command_line(args: ImitateArgs) -> str:
     return " ".join(parts)
 
 
-def _actor(args: ImitateArgs, layout: ObservationLayout, grid: feeders.Feeder) -> tuple[TanhActor, PITD3Config]:
-    if args.forecast:
-        if args.init is not None:
-            raise ValueError("--init starts from an actor of eq. (14) alone; pass --no-forecast with it")
-        config = PITD3Config(architecture="per_charger", hidden=args.hidden, port_width=args.port_width)
-        return ForecastPerChargerActor(layout, args.hidden, args.port_width, feature_count(layout)), config
-    if args.init is not None:
-        policy = checkpoints.load_actor_policy(args.init, name="pi_td3", feeder=grid, n_chargers=args.chargers)
-        stored = checkpoints.config_from_dict("pi_td3", policy.metadata["config"])
-        assert isinstance(stored, PITD3Config) and isinstance(policy.actor, TanhActor)
-        return policy.actor, stored
+def _actor(args: ImitateArgs, layout: ObservationLayout) -> tuple[TanhActor, PITD3Config]:
+    """A fresh per-port actor (reading the forecast after eq. (14) with ``forecast``) and the config it is saved
+    with."""
     config = PITD3Config(architecture="per_charger", hidden=args.hidden, port_width=args.port_width)
+    if args.forecast:
+        return ForecastPerChargerActor(layout, args.hidden, args.port_width, feature_count(layout)), config
     actor, _ = build_networks("per_charger", layout, args.hidden, args.port_width)
     return actor, config
 
@@ -363,7 +355,7 @@ def run(args: ImitateArgs) -> Path:
         n_steps=args.n_steps, load_multiplier=args.load_multiplier,
     )  # fmt: skip
     layout = ObservationLayout(grid.n_buses, args.chargers)
-    actor, config = _actor(args, layout, grid)
+    actor, config = _actor(args, layout)
     if args.voltage_weight and args.dagger_from is not None:
         raise ValueError("--voltage-weight needs the oracle's operating points: not with --dagger-from")
     voltage = _voltage_term(args, grid, actions) if args.voltage_weight else None
