@@ -1,5 +1,7 @@
 """The DSO's forecast as the actor's input: each window's change from now, at every bus and in the price."""
 
+from dataclasses import asdict
+
 import numpy as np
 import pytest
 import torch
@@ -90,3 +92,28 @@ def test_the_forecast_actor_shares_a_batch_across_sites_and_the_mpc_does_not(gri
     alone = reading.act(obs[1:])
     # (float32 rounding may differ with the batch's size: a tolerance of float32's last places, not equality)
     assert torch.allclose(both[1:], alone, atol=1e-6) and (both[0] - both[1]).abs().max() > 1e-4
+
+
+def test_an_implausible_forecast_gives_bounded_actions_and_a_wrong_file_is_refused(grid, tmp_path):
+    """A forecast of 10^12 kW (finite, so the schema lets it through from the DSO feed's identity) saturates the
+    actor's inputs, not its outputs: every action stays finite within [-1, 1] (the limits and the shield follow).
+    A checkpoint whose forecast inputs are not this project's count is refused with the counts named."""
+    from cpo_agent.algorithms import checkpoints
+    from cpo_agent.algorithms.checkpoints import CheckpointError, ForecastActorPolicy
+    from cpo_agent.algorithms.networks import ForecastPerChargerActor
+    from cpo_agent.algorithms.pi_td3 import PITD3Config
+
+    layout = ObservationLayout(grid.n_buses, 4)
+    actor = ForecastPerChargerActor(layout, (8,), 4, feature_count(layout))
+    reading = ForecastActorPolicy("pi_td3", actor, {}, grid.s_base_kva)
+    wild = flat(grid)
+    wild.load_kw[1:] = 1e12
+    reading.take_forecasts([wild])
+    actions = reading.act(observation_now(grid, layout))
+    assert torch.isfinite(actions).all() and actions.abs().max() <= 1.0
+    config = PITD3Config(architecture="per_charger", hidden=(8,), port_width=4)
+    path = tmp_path / "wrong.pt"
+    checkpoints.save(path, {"algo": "pi_td3", "config": asdict(config), "feeder": grid.name, "n_buses": grid.n_buses,
+                            "n_chargers": 4, "forecast_features": 5, "actor": actor.state_dict()})  # fmt: skip
+    with pytest.raises(CheckpointError, match=f"5 forecast inputs, but this project reads {feature_count(layout)}"):
+        checkpoints.load_actor_policy(path, name="pi_td3", feeder=grid, n_chargers=4)
