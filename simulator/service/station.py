@@ -10,7 +10,7 @@ import logging
 import ssl
 import time
 from collections import Counter
-from dataclasses import dataclass, field, replace
+from dataclasses import asdict, dataclass, field, replace
 from datetime import UTC, datetime, timedelta
 from typing import Any
 
@@ -135,11 +135,16 @@ class EmulatedChargePoint:
     # -- what it keeps across a restart of its simulator (`simulator.service.snapshot`) -------------------------
 
     def saved(self) -> dict[str, Any]:
+        """What a station keeps in its own memory through a power cut: its transaction, registers and the
+        TransactionEvents it has not delivered yet (OCPP 2.x E04: queued events are sent after a reboot too;
+        without them a simulator killed while the CSMS was away would lose a transaction's end)."""
         meter = self.meter
+        needs = None if self.needs_pending is None else [self.needs_pending[0], self.needs_pending[1].isoformat()]
         return {
             "transaction_id": self.transaction_id, "seq_no": self.seq_no, "booted": self.link.booted,
             "energy_register_wh": meter.energy_register_wh, "export_register_wh": meter.export_register_wh,
             "last_energy_kwh": meter.last_energy_kwh, "energy_kwh_by_transaction": meter.energy_kwh_by_transaction,
+            "offline_events": [asdict(request) for request in self.offline_events], "needs_pending": needs,
         }  # fmt: skip
 
     def restore(self, saved: dict[str, Any]) -> None:
@@ -148,6 +153,12 @@ class EmulatedChargePoint:
             saved["energy_register_wh"], saved["export_register_wh"],
             {k: list(v) for k, v in saved["energy_kwh_by_transaction"].items()}, saved["last_energy_kwh"],
         )  # fmt: skip
+        queued = saved.get("offline_events", [])  # a snapshot written before they were kept has none
+        if queued:
+            assert isinstance(self.dialect, TransactionEvents)  # only 2.x stations queue events
+            self.offline_events = [self.dialect.calls.TransactionEvent(**fields) for fields in queued]
+        needs = saved.get("needs_pending")
+        self.needs_pending = None if needs is None else (float(needs[0]), datetime.fromisoformat(needs[1]))
 
     # -- state ---------------------------------------------------------------------------------------------------
 

@@ -3,6 +3,9 @@ exactly from the powers applied so far, and takes back its charge points' transa
 
 from __future__ import annotations
 
+from dataclasses import replace
+from datetime import UTC, datetime
+
 import numpy as np
 
 from services.charge_points import ChargePointCredentials
@@ -44,7 +47,9 @@ def test_fast_forward_rebuilds_the_world_exactly_and_a_snapshot_of_another_case_
     assert snapshot.load(path, case) is None
 
 
-def test_the_charge_points_take_back_their_transactions_registers_and_seq_no():
+def test_the_charge_points_take_back_their_transactions_registers_and_seq_no(tmp_path):
+    """Their undelivered TransactionEvents too (a simulator killed while the CSMS was down and the station not yet
+    back: without them the records missed the transaction's last meter values and its end)."""
     credentials = [ChargePointCredentials(k, f"CP{k:04d}", "pw") for k in range(3)]
 
     def site():
@@ -55,10 +60,23 @@ def test_the_charge_points_take_back_their_transactions_registers_and_seq_no():
     point.transaction_id, point.seq_no, point.link.booted = "tx", 7, True
     point.meter.energy_register_wh, point.meter.export_register_wh = 1234.5, 67.0
     point.meter.energy_kwh_by_transaction = {"tx": [1.2, 0.1]}
-    state = snapshot.points_state(running)
+    now = datetime(2020, 8, 3, 12, 45, tzinfo=UTC)
+    reading = point.meter_value(now, 30.0, 0.0)
+    point.offline_events = [
+        replace(point.dialect.transaction_event(kind, "EVDeparted", now, seq_no=seq, transaction_id="tx",
+                                                meter=reading), offline=True)
+        for seq, kind in ((8, "Updated"), (9, "Ended"))
+    ]  # fmt: skip
+    point.needs_pending = (12.5, now)
+    path = tmp_path / "simulator_state.json"  # through the file, as a restarted simulator reads it
+    snapshot.save(path, snapshot.Snapshot(case={}, epoch="e", day=0, applied=[], points=snapshot.points_state(running)))
+    loaded = snapshot.load(path, {})
+    assert loaded is not None
     again = site()
-    snapshot.restore_points(again, state)
+    snapshot.restore_points(again, loaded.points)
     back = again.points[1]
+    assert back.offline_events == point.offline_events and back.needs_pending == (12.5, now)
+    assert again.points[0].offline_events == [] and again.points[0].needs_pending is None
     assert (back.transaction_id, back.seq_no, back.link.booted) == ("tx", 7, True)
     assert (back.meter.energy_register_wh, back.meter.export_register_wh) == (1234.5, 67.0)
     assert back.meter.energy_kwh_by_transaction == {"tx": [1.2, 0.1]} and again.points[0].transaction_id is None
