@@ -5,10 +5,12 @@ torch thread), over a replayed day per case: the shipped PI-TD3 on 34-bus/150 (t
     python -m benchmarks.shield --json docs/benchmarks/shield.json
 
 The peer is the same policy's decision without the shield, in the same run; the shield's cost is on the steps where
-a bus is predicted out of the band (elsewhere it is one power flow). Bars (issue: the brain): p99 ≤ 5 ms at 150
-chargers and ≤ 30 ms at 500. A second peer is the MPC on the DSO's forecast (``--policy mpc --forecast dso``) over
-the same day, decided the same way (``mpc_dso``; the issue "a brain that beats the planner" asks the shipped brain
-for at most a tenth of its decision time: ``mpc_p50_over_shielded_p50``). ``--no-mpc`` leaves it out.
+a bus is predicted out of the band (elsewhere it is one power flow), its look-ahead included where the policy reads
+the DSO's forecast (`cpo_agent.algorithms.lookahead`: the shield prices on the forecast the policy was handed).
+Bars (issue: the brain): p99 ≤ 5 ms at 150 chargers and ≤ 30 ms at 500. A second peer is the MPC on the DSO's
+forecast (``--policy mpc --forecast dso``) over the same day, decided the same way (``mpc_dso``; the issue "a brain
+that beats the planner" asks the shipped brain for at most a tenth of its decision time:
+``mpc_p50_over_shielded_p50``). ``--no-mpc`` leaves it out.
 """
 
 from __future__ import annotations
@@ -76,16 +78,17 @@ def measure(feeder: str, chargers: int, index: int) -> dict[str, Any]:
     shield = VoltageShield(env.physics)
     plain_ms, shielded_ms, active_ms = [], [], []
     while not done:
+        made = None
         if isinstance(policy, ForecastPolicy):  # an actor that reads the DSO's forecast: handed it as online
-            made = dso_forecast(day, env.t, horizon=policy.forecast_horizon, error=policy.forecast_error)
-            policy.take_forecasts([made])
+            made = [dso_forecast(day, env.t, horizon=policy.forecast_horizon, error=policy.forecast_error)]
+            policy.take_forecasts(made)
         started = time.perf_counter()
         action = policy.act(observation)
         power, _ = env.physics.apply_action(env.energy, action.clamp(-1.0, 1.0), env.exo_now)
         plain = time.perf_counter() - started
         before = shield.stats.activations
         started = time.perf_counter()
-        shielded = shield.project(env.energy, power, env.exo_now)
+        shielded = shield.project(env.energy, power, env.exo_now, forecasts=made)  # looking ahead on the same
         extra = time.perf_counter() - started
         plain_ms.append(plain * 1000)
         shielded_ms.append((plain + extra) * 1000)

@@ -79,6 +79,7 @@ def evaluate_policy(
         assert env.physics is not None
         guard = VoltageShield(env.physics, stats=stats) if shield else None
         while not done:
+            made = None
             if isinstance(policy, ForecastPolicy):  # the DSO's forecast of this step, drawn as the feed does
                 h, error = policy.forecast_horizon, policy.forecast_error
                 made = [dso_forecast(s, env.t, horizon=h, error=error, seed=start + k) for k, s in enumerate(chunk)]
@@ -87,7 +88,7 @@ def evaluate_policy(
             action = policy.act(observation)
             if guard is not None:
                 power, _ = env.physics.apply_action(env.energy, action.clamp(-1.0, 1.0), env.exo_now)
-                power = guard.project(env.energy, power, env.exo_now)
+                power = guard.project(env.energy, power, env.exo_now, forecasts=made)  # looks ahead on the same
             decision_s += time.perf_counter() - started
             result = env.step(action) if guard is None else env.step_setpoints(power)
             observation, done = result.observation, result.done

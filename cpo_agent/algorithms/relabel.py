@@ -56,6 +56,7 @@ def relabelled_day(feeder_name: str, day: scenario.Scenario, student: Path) -> t
             policy.take_forecasts([made])
         action = policy.act(observation)
         power, _ = env.physics.apply_action(env.energy, action.clamp(-1.0, 1.0), env.exo_now)
-        result = env.step_setpoints(shield.project(env.energy, power, env.exo_now))
+        ahead = [made] if reads_forecast else None  # the product's shield: looking ahead on what the policy read
+        result = env.step_setpoints(shield.project(env.energy, power, env.exo_now, forecasts=ahead))
         observation, total = result.observation, total + float(result.reward[0])
     return np.stack(states).astype(np.float32), np.stack(labels).astype(np.float32), total

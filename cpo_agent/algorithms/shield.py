@@ -13,6 +13,11 @@ The LP: minimise ``violation_weight`` × (slack below 0.95 + above 1.05, summed 
 subject to |V| + S Δp within the band up to the slacks and p_i + Δp_i within [−reserve_i, headroom_i] (the
 clipping of `ChargingPhysics.apply_setpoints`). Only ports with an EV move.
 
+Given the DSO's forecast (``forecasts``, per row), each kW the LP moves at a bus also costs ``lookahead`` × the
+violation that energy would remove at the coming step where it helps most, times how scarce the EVs' energy is
+(`cpo_agent.algorithms.lookahead`): a correction does not drain the batteries early in a long trough that they
+would support better at its deepest. Without a forecast the step is corrected alone.
+
 On a rated grid (`simulator.physics.branches`) the LP also has a row per branch end loaded within ``watch_pct``
 of 100 %: L + S_L Δp - over <= 100 % (S_L the loading sensitivities,
 `simulator.physics.branches.loading_sensitivities`), the overload slack priced in proportion to the reward's
@@ -32,7 +37,9 @@ from scipy import sparse
 
 from simulator.physics.branches import branch_flows, grid_sensitivities
 from simulator.physics.dynamics import ChargingPhysics, Exogenous
+from simulator.physics.forecast import Forecast
 
+from .lookahead import energy_at_buses, later_value_pu_per_kw, net_load_changes_kw
 from .oracle_lp import quiet_highs
 from .site_limit import SiteLimit, cap_site_kw
 
@@ -84,10 +91,13 @@ class VoltageShield:
         watch_pu: float = 0.01,
         watch_pct: float = 5.0,
         margin_pct: float = 0.01,
+        lookahead: float = 1.0,
         stats: ShieldStats | None = None,
     ) -> None:
-        """``stats``: counts to add to (several environments' shields can share one)."""
-        self.physics, self.iterations = physics, iterations
+        """``stats``: counts to add to (several environments' shields can share one). ``lookahead``: the weight
+        of what the moved energy is worth later by the forecast (0: each step alone; 1.0 chosen on the validation
+        days, `docs/results.md`, "The shield that looks ahead")."""
+        self.physics, self.iterations, self.lookahead = physics, iterations, lookahead
         self.violation_weight, self.margin_pu, self.watch_pu = violation_weight, margin_pu, watch_pu
         self.watch_pct, self.margin_pct = watch_pct, margin_pct
         weights = physics.weights
@@ -123,12 +133,14 @@ class VoltageShield:
     def project(
         self, energy: torch.Tensor, power_kw: torch.Tensor, exo: Exogenous,
         site_limits: Sequence[SiteLimit | None] | None = None,
+        forecasts: Sequence[Forecast | None] | None = None,
     ) -> torch.Tensor:  # fmt: skip
         """The shielded setpoints [batch, n_chargers] for setpoints already within the limits (as
         `ChargingPhysics.apply_setpoints` returns them). ``site_limits`` (per row): a DSO's limit on the site's net
         import at its grid connection; the setpoints are first cut to it (`cpo_agent.algorithms.site_limit`), and the
         LP then moves power between buses within it (a row Σ p <= import, >= -export) to remove what violation is
-        left: the site's total stays within the limit and the band is kept as well as the limit lets it."""
+        left: the site's total stays within the limit and the band is kept as well as the limit lets it.
+        ``forecasts`` (per row): the DSO's forecast the policy was handed this step, for the look-ahead."""
         limits = list(site_limits) if site_limits is not None else [None] * power_kw.shape[0]
         proposed = power_kw.detach().numpy().astype(float)
         if any(limit is not None for limit in limits):
@@ -144,6 +156,7 @@ class VoltageShield:
         low, high = self._limits(energy, exo)
         p_bus, q_bus = (x.detach().numpy() for x in self.physics.bus_injections(torch.as_tensor(proposed), exo))
         buses = np.asarray(self.physics.charger_bus)
+        changes = net_load_changes_kw(forecasts) if forecasts is not None and self.lookahead > 0 else None
         for k in (int(r) for r in rows):
             current, current_violation = proposed[k].copy(), before[k]
             feeder = self.physics.feeder
@@ -151,6 +164,11 @@ class VoltageShield:
             vm_now = vm_k[0]
             thermal = thermal if self.thermal else None
             loading_now = None if thermal is None else thermal.loading_percent[0]
+            later = None
+            if changes is not None and (change := changes[k]) is not None:
+                held = energy_at_buses(self.physics, energy, exo, k)
+                more, less = later_value_pu_per_kw(vm_now, jacobian[0], change, held, low=self.low, high=self.high)
+                later = (self.lookahead * more, self.lookahead * less)
             for _ in range(self.iterations):
                 # The sensitivities of the policy's operating point, the voltages of the current one: a chord
                 # step (the sensitivities change little over a step's EV power; the exact check guards it).
@@ -163,6 +181,7 @@ class VoltageShield:
                     buses,
                     loading=None if thermal is None or loading_now is None else (loading_now, thermal.d_loading_d_p[0]),
                     site=limits[k],
+                    later=later,
                 )
                 if step is None:
                     break
@@ -193,11 +212,13 @@ class VoltageShield:
         buses: np.ndarray,
         loading: tuple[np.ndarray, np.ndarray] | None = None,
         site: SiteLimit | None = None,
+        later: tuple[np.ndarray, np.ndarray] | None = None,
     ) -> np.ndarray | None:
         """The LP's setpoint change for one scenario, or None when HiGHS finds none. Ports at one bus share their
         sensitivities, so the LP moves each bus's EV power (within the sum of its ports' ranges, at the cost of
         their mean rating) and the change is dealt out to the ports in proportion to the room each has left in
-        that direction: the same optimum, with the feeder's bus count of columns instead of the fleet's."""
+        that direction: the same optimum, with the feeder's bus count of columns instead of the fleet's. ``later``:
+        per bus, what a kW more and a kW less costs later [p.u./kW] (the look-ahead), added to each move's cost."""
         movable = high - low > 1e-9
         if not movable.any():
             return None
@@ -229,6 +250,9 @@ class VoltageShield:
         s = sparse.csc_matrix(sensitivity)  # [m watched buses and branch ends, n buses with EVs]: d|V_k| / dP_b
         row_weight = np.concatenate([np.full(n_bus_rows, 1.0), np.full(m - n_bus_rows, max(self.overload_ratio, 1e-6))])
         cost = np.concatenate([1.0 / rating, 1.0 / rating, np.tile(self.violation_weight * row_weight, 2)])
+        if later is not None:  # priced in the slacks' unit: the violation the moved energy would remove later
+            cost[:n] += self.violation_weight * later[0][at]
+            cost[n : 2 * n] += self.violation_weight * later[1][at]
         lower = np.zeros(2 * n + 2 * m)
         upper = np.concatenate([np.maximum(up_room[at], 0.0), np.maximum(down_room[at], 0.0),
                                 np.full(2 * m, highspy.kHighsInf)])  # fmt: skip

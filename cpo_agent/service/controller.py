@@ -274,8 +274,10 @@ class Controller:
             )
         started = time.perf_counter()
         physics = self.physics.of(fleet)
-        # The forecast made at this step goes with this step's own feed only (a stale step plans on persistence).
-        forecast = forecast if mode == "normal" else None
+        # The forecast made at this step goes with this step's own feed only (a stale step plans on persistence),
+        # and only to a policy that waits for it: the shield looks ahead on what the policy read, never on a
+        # forecast that happened to arrive in time (the same step would be decided two ways).
+        forecast = forecast if mode == "normal" and self.gate.wants_forecast else None
         observed = observe(fleet, feed, physics=physics, forecast=forecast)
         if self.ven is not None and hasattr(self.policy, "take_site_limits"):  # the limits ahead, for a planner
             step = timedelta(minutes=fleet.step_minutes)

@@ -128,8 +128,8 @@ def power_kw(
     site_limit: SiteLimit | None = None,
 ) -> tuple[np.ndarray, np.ndarray | None]:
     """The second half of a decision: the setpoints [kW] of the policy's action (clipped to the limits, then
-    projected by the shield when one is given) and the exact |V| [p.u.] the shield solved (else None); without
-    an action, flat charging to each EV's departure target (no V2G)."""
+    projected by the shield when one is given, looking ahead on the forecast the policy read) and the exact |V|
+    [p.u.] the shield solved (else None); without an action, flat charging to each EV's departure target (no V2G)."""
     energy, exo = observed.energy, observed.exo
     if action is None:
         ev = physics.ev
@@ -142,7 +142,8 @@ def power_kw(
     power, _ = physics.apply_action(energy, action.clamp(-1.0, 1.0), exo)
     if shield is None:
         return power[0].numpy(), None
-    power = shield.project(energy, power, exo, site_limits=None if site_limit is None else [site_limit])
+    power = shield.project(energy, power, exo, site_limits=None if site_limit is None else [site_limit],
+                           forecasts=[observed.forecast])  # fmt: skip
     assert shield.last_vm_pu is not None
     return power[0].numpy(), shield.last_vm_pu[0]
 

@@ -69,13 +69,15 @@ def offline(day, policy_name="pi_td3", *, watts_to_one_decimal=False, shield=Tru
     assert env.physics is not None
     guard = VoltageShield(env.physics) if shield else None
     while not done:
+        made = None
         if isinstance(policy, ForecastPolicy):
             h, error = policy.forecast_horizon, policy.forecast_error
-            policy.take_forecasts([dso_forecast(day, env.t, horizon=h, error=error, seed=0)])
+            made = [dso_forecast(day, env.t, horizon=h, error=error, seed=0)]
+            policy.take_forecasts(made)
         action = policy.act(observation)
         command, _ = env.physics.apply_action(env.energy, action.clamp(-1.0, 1.0), env.exo_now)
-        if guard is not None:
-            command = guard.project(env.energy, command, env.exo_now)
+        if guard is not None:  # looking ahead on the forecast the policy read, as the agent's shield does
+            command = guard.project(env.energy, command, env.exo_now, forecasts=made)
         if watts_to_one_decimal:
             command = torch.tensor(
                 [[round(kw * 1000.0, 1) / 1000.0 for kw in command[0].tolist()]], dtype=torch.float64

@@ -1,0 +1,103 @@
+"""The shield's look-ahead (`cpo_agent.algorithms.shield.VoltageShield`, ``lookahead``): what the energy a
+correction moves now is worth at the coming steps of the DSO's forecast.
+
+A correction of an undervoltage takes energy from the EVs (they charge less or discharge more). Exact at its
+step, it is greedy over the day: early in a long evening trough it drains the batteries for the one bus below the
+band, and an hour later, when the trough is deepest and ten buses are below it, the same kWh would have removed
+ten times the violation but are gone (measured: on the 34-bus days at load 1.1 whose trough lasts six hours the
+shielded day had 10 % more violation than the policy alone). So each kW moved at a bus is charged, in the shield's
+LP, the violation it would remove at the forecast step where it helps most, times how scarce the EVs' energy is
+over the trough (none when the EVs hold more than the trough can take from them). The LP then moves power now
+only where that removes more violation now than it would later; the exact check of every step stays as it was.
+
+The coming voltages are linear: |V| now moved by the forecast change of each bus's net load through the
+sensitivities of now, the EVs' power held as proposed.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from simulator.physics.dynamics import ChargingPhysics, Exogenous
+from simulator.physics.forecast import Forecast
+
+__all__ = ["EnergyAtBuses", "energy_at_buses", "later_value_pu_per_kw", "net_load_changes_kw"]
+
+
+def net_load_changes_kw(forecasts: Sequence[Forecast | None]) -> list[np.ndarray | None]:
+    """Per row: the forecast's net load (load − PV) per bus at the steps after now, as changes from now
+    [steps, n_buses] (row 0 of a forecast is the step itself); None where a row has no forecast."""
+    changes: list[np.ndarray | None] = []
+    for forecast in forecasts:
+        if forecast is None:
+            changes.append(None)
+            continue
+        net = np.asarray(forecast.load_kw, dtype=float) - np.asarray(forecast.pv_kw, dtype=float)
+        changes.append(net[1:] - net[:1])
+    return changes
+
+
+@dataclass(frozen=True)
+class EnergyAtBuses:
+    """The connected EVs' energy per bus [kWh]: what they can still give and take, and what one step at full
+    discharge and full charge moves."""
+
+    give_kwh: np.ndarray
+    take_kwh: np.ndarray
+    give_per_step_kwh: np.ndarray
+    take_per_step_kwh: np.ndarray
+
+
+def energy_at_buses(physics: ChargingPhysics, energy: torch.Tensor, exo: Exogenous, row: int) -> EnergyAtBuses:
+    """`EnergyAtBuses` of one row of the batch (each port's own battery in a mixed fleet)."""
+    ev, dt, n_buses = physics.ev, physics.dt_h, len(physics.feeder.bus_ids)
+    here = exo.present[row].numpy().astype(float)
+    stored = energy[row].numpy().astype(float)
+
+    def per_port(values: torch.Tensor | None, default: float) -> np.ndarray:
+        return np.full_like(stored, default) if values is None else values[row].numpy().astype(float)
+
+    capacity = per_port(exo.capacity_kwh, ev.capacity_kwh)
+    charge_kw, discharge_kw = (
+        per_port(exo.max_charge_kw, ev.max_charge_kw),
+        per_port(exo.max_discharge_kw, ev.max_discharge_kw),
+    )
+    buses = np.asarray(physics.charger_bus)
+
+    def at_buses(values: np.ndarray) -> np.ndarray:
+        return np.bincount(buses, weights=here * values, minlength=n_buses)
+
+    return EnergyAtBuses(
+        give_kwh=at_buses(np.maximum(stored - ev.min_energy_kwh, 0.0) * ev.efficiency),
+        take_kwh=at_buses(np.maximum(capacity - stored, 0.0) / ev.efficiency),
+        give_per_step_kwh=at_buses(discharge_kw * dt),
+        take_per_step_kwh=at_buses(charge_kw * dt),
+    )
+
+
+def later_value_pu_per_kw(
+    vm_pu: np.ndarray, jacobian: np.ndarray, net_load_change_kw: np.ndarray, energy: EnergyAtBuses, *,
+    low: float, high: float,
+) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    """What one kW more and one kW less of EV load at each bus now costs later [p.u. of violation per kW]:
+    the violation it would remove at the coming step where it helps most (less load now: the energy is missing in
+    a trough; more load now: the battery room is missing at a peak of PV), times the share of the steps out of the
+    band at that bus the EVs there cannot cover at full power with the energy they hold (0: plenty).
+    ``jacobian`` [n_buses, n_buses]: d|V_k| / dP_b [p.u./kW] at now's operating point (negative: load lowers |V|)."""
+    n_buses = jacobian.shape[1]
+    if net_load_change_kw.size == 0:
+        return np.zeros(n_buses), np.zeros(n_buses)
+    later_vm = vm_pu[None, :] + net_load_change_kw @ jacobian.T  # [steps, n_buses]
+    helps_less = (later_vm < low).astype(float) @ -jacobian  # [steps, n_buses]: less load at b lifts the low buses
+    helps_more = (later_vm > high).astype(float) @ jacobian  # more load at b pulls the high buses down
+    need_give = (helps_less > 0).sum(axis=0) * energy.give_per_step_kwh
+    need_take = (helps_more > 0).sum(axis=0) * energy.take_per_step_kwh
+    scarce_give = np.clip(1.0 - energy.give_kwh / np.maximum(need_give, 1e-9), 0.0, 1.0)
+    scarce_take = np.clip(1.0 - energy.take_kwh / np.maximum(need_take, 1e-9), 0.0, 1.0)
+    more = np.maximum(helps_more.max(axis=0), 0.0) * scarce_take
+    less = np.maximum(helps_less.max(axis=0), 0.0) * scarce_give
+    return more, less
