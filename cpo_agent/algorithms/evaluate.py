@@ -84,6 +84,13 @@ Shield = Annotated[
         "named NAME+shield is shielded alone"
     ),
 ]
+ShieldLookahead = Annotated[
+    float,
+    typer.Option(
+        help="the shield's look-ahead on the DSO's forecast a policy reads (cpo_agent.algorithms.lookahead): the "
+        "weight of what the energy it moves is worth later; 0: each step alone"
+    ),
+]
 
 
 @app.command()
@@ -108,6 +115,7 @@ def main(
     profiles: Profiles = "generated",
     days: Days = None,
     shield: Shield = False,
+    shield_lookahead: ShieldLookahead = 1.0,
 ) -> None:
     """Evaluate policies on held-out scenarios and print a Table-II-style table."""
     set_threads(1)
@@ -122,7 +130,7 @@ def main(
     )
     evaluations = evaluate_all(
         policy, checkpoint, grid, evaluation_set, n_chargers, plots=plots is not None, forecast=forecast,
-        horizon=mpc_horizon, batch_size=batch_size, shield=shield,
+        horizon=mpc_horizon, batch_size=batch_size, shield=shield, lookahead=shield_lookahead,
     )  # fmt: skip
     source = f"file {scenario_file}" if scenario_file else f"seed {seed}"
     print(
@@ -167,6 +175,7 @@ def scenarios_of(
 def evaluate_all(
     policy: list[str], checkpoint: list[Path] | None, grid: feeders.Feeder, evaluation_set: list[scenario.Scenario],
     n_chargers: int, *, plots: bool, forecast: str, horizon: int, batch_size: int, shield: bool,
+    lookahead: float = 1.0,
 ) -> list[Evaluation]:  # fmt: skip
     """Every requested policy on the set (with its +shield row where asked)."""
     checkpoints = list(checkpoint or [])
@@ -187,7 +196,8 @@ def evaluate_all(
         runs = [True] if shielded_only else ([False, True] if shield and not planner else [False])
         for shielded in runs:
             evaluations.append(evaluate_policy(agent, grid, evaluation_set, batch_size=batch_size,
-                                               record_voltages=plots, show_progress=True, shield=shielded))  # fmt: skip
+                                               record_voltages=plots, show_progress=True, shield=shielded,
+                                               shield_lookahead=lookahead))  # fmt: skip
     return evaluations
 
 

@@ -54,11 +54,13 @@ def evaluate_policy(
     record_voltages: bool = False,
     show_progress: bool = False,
     shield: bool = False,
+    shield_lookahead: float = 1.0,
 ) -> Evaluation:
     """One episode per scenario, ``batch_size`` scenarios stepped together; step_time_s is the policy's
     decision time per step and scenario (batched calls amortised over the batch), the shield's included.
     ``shield``: every step's setpoints through `cpo_agent.algorithms.shield.VoltageShield` (the row is named
-    ``<policy>+shield``; a planner is never shielded). ``show_progress`` counts scenario-steps."""
+    ``<policy>+shield``; a planner is never shielded), looking ahead with weight ``shield_lookahead`` on the
+    forecast a `ForecastPolicy` is handed. ``show_progress`` counts scenario-steps."""
     if shield and is_planner(policy):
         raise ValueError(f"{policy.name} plans whole scenarios: the shield is for step-by-step policies")
     name = f"{policy.name}+shield" if shield else policy.name
@@ -77,7 +79,7 @@ def evaluate_policy(
             policy.plan(chunk)
             decision_s += time.perf_counter() - started
         assert env.physics is not None
-        guard = VoltageShield(env.physics, stats=stats) if shield else None
+        guard = VoltageShield(env.physics, lookahead=shield_lookahead, stats=stats) if shield else None
         while not done:
             made = None
             if isinstance(policy, ForecastPolicy):  # the DSO's forecast of this step, drawn as the feed does

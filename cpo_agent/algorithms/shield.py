@@ -110,6 +110,8 @@ class VoltageShield:
         """|V| [batch, n_buses] by the exact power flow of the setpoints `project` returned last (what a caller
         records as the decision's predicted voltages without solving again)."""
         self._solver: highspy.Highs | None = None
+        self._planned = 0.0
+        """The violation (and weighted overload) the last LP left in its linearisation [p.u.]."""
 
     def _limits(self, energy: torch.Tensor, exo: Exogenous) -> tuple[np.ndarray, np.ndarray]:
         """[-reserve, headroom] per port [kW] (0 where no EV), the environment's own clipping."""
@@ -193,8 +195,8 @@ class VoltageShield:
                     break
                 current, current_violation, vm_now = candidate, candidate_violation, candidate_vm[0]
                 loading_now = candidate_loading[0] if self.thermal else None
-                if current_violation <= 0:
-                    break
+                if current_violation <= 0 or (later is not None and current_violation <= self._planned + 1e-9):
+                    break  # looking ahead, the LP leaves violation on purpose: stop once the step is what it planned
             if current_violation < before[k]:
                 out[k], self.last_vm_pu[k] = current, vm_now
                 self.stats.activations += 1
@@ -281,6 +283,7 @@ class VoltageShield:
         if solver.getModelStatus() != highspy.HighsModelStatus.kOptimal:
             return None
         values = np.asarray(solver.getSolution().col_value)
+        self._planned = float(np.tile(row_weight, 2) @ values[2 * n :])  # the badness the LP leaves, linearised
         bus_change = np.zeros(n_buses)
         bus_change[at] = values[:n] - values[n : 2 * n]
         share_up = np.where(movable, high - power, 0.0) / np.maximum(up_room[buses], 1e-12)
