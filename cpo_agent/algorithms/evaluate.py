@@ -91,6 +91,13 @@ ShieldLookahead = Annotated[
         "weight of what the energy it moves is worth later; 0: each step alone"
     ),
 ]
+ShieldForecast = Annotated[
+    bool,
+    typer.Option(
+        help="hand the shield the DSO's forecast for a policy that reads none too (an experiment: the agent's shield "
+        "looks ahead only on the forecast its policy waits for)"
+    ),
+]
 
 
 @app.command()
@@ -116,6 +123,7 @@ def main(
     days: Days = None,
     shield: Shield = False,
     shield_lookahead: ShieldLookahead = 1.0,
+    shield_forecast: ShieldForecast = False,
 ) -> None:
     """Evaluate policies on held-out scenarios and print a Table-II-style table."""
     set_threads(1)
@@ -131,6 +139,7 @@ def main(
     evaluations = evaluate_all(
         policy, checkpoint, grid, evaluation_set, n_chargers, plots=plots is not None, forecast=forecast,
         horizon=mpc_horizon, batch_size=batch_size, shield=shield, lookahead=shield_lookahead,
+        shield_forecast=shield_forecast,
     )  # fmt: skip
     source = f"file {scenario_file}" if scenario_file else f"seed {seed}"
     print(
@@ -175,7 +184,7 @@ def scenarios_of(
 def evaluate_all(
     policy: list[str], checkpoint: list[Path] | None, grid: feeders.Feeder, evaluation_set: list[scenario.Scenario],
     n_chargers: int, *, plots: bool, forecast: str, horizon: int, batch_size: int, shield: bool,
-    lookahead: float = 1.0,
+    lookahead: float = 1.0, shield_forecast: bool = False,
 ) -> list[Evaluation]:  # fmt: skip
     """Every requested policy on the set (with its +shield row where asked)."""
     checkpoints = list(checkpoint or [])
@@ -195,9 +204,10 @@ def evaluate_all(
             raise typer.BadParameter(f"{name} plans whole scenarios; the shield is for step-by-step policies")
         runs = [True] if shielded_only else ([False, True] if shield and not planner else [False])
         for shielded in runs:
-            evaluations.append(evaluate_policy(agent, grid, evaluation_set, batch_size=batch_size,
-                                               record_voltages=plots, show_progress=True, shield=shielded,
-                                               shield_lookahead=lookahead))  # fmt: skip
+            evaluations.append(evaluate_policy(
+                agent, grid, evaluation_set, batch_size=batch_size, record_voltages=plots, show_progress=True,
+                shield=shielded, shield_lookahead=lookahead, shield_forecast=shield_forecast,
+            ))  # fmt: skip
     return evaluations
 
 

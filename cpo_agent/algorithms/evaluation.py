@@ -55,12 +55,14 @@ def evaluate_policy(
     show_progress: bool = False,
     shield: bool = False,
     shield_lookahead: float = 1.0,
+    shield_forecast: bool = False,
 ) -> Evaluation:
     """One episode per scenario, ``batch_size`` scenarios stepped together; step_time_s is the policy's
     decision time per step and scenario (batched calls amortised over the batch), the shield's included.
     ``shield``: every step's setpoints through `cpo_agent.algorithms.shield.VoltageShield` (the row is named
     ``<policy>+shield``; a planner is never shielded), looking ahead with weight ``shield_lookahead`` on the
-    forecast a `ForecastPolicy` is handed. ``show_progress`` counts scenario-steps."""
+    forecast a `ForecastPolicy` is handed (``shield_forecast``: a forecast drawn for the shield of any other policy
+    too, an experiment). ``show_progress`` counts scenario-steps."""
     if shield and is_planner(policy):
         raise ValueError(f"{policy.name} plans whole scenarios: the shield is for step-by-step policies")
     name = f"{policy.name}+shield" if shield else policy.name
@@ -86,6 +88,8 @@ def evaluate_policy(
                 h, error = policy.forecast_horizon, policy.forecast_error
                 made = [dso_forecast(s, env.t, horizon=h, error=error, seed=start + k) for k, s in enumerate(chunk)]
                 policy.take_forecasts(made)
+            elif guard is not None and shield_forecast:  # the shield alone reads it (the agent never does this)
+                made = [dso_forecast(s, env.t, seed=start + k) for k, s in enumerate(chunk)]
             started = time.perf_counter()
             action = policy.act(observation)
             if guard is not None:

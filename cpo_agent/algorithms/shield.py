@@ -204,6 +204,29 @@ class VoltageShield:
                 self.stats.moved_kw += float(np.abs(current - proposed[k]).sum())
         return torch.as_tensor(out, dtype=power_kw.dtype)
 
+    def _run(
+        self, cost: np.ndarray, lower: np.ndarray, upper: np.ndarray, a: sparse.csc_matrix, row_lower: np.ndarray,
+        row_upper: np.ndarray,
+    ) -> np.ndarray | None:  # fmt: skip
+        """The LP's optimal columns in HiGHS (one solver kept across steps), or None when it finds none."""
+        lp = highspy.HighsLp()
+        lp.num_col_, lp.num_row_ = cost.size, a.shape[0]
+        lp.col_cost_, lp.col_lower_, lp.col_upper_ = cost, lower, upper
+        lp.row_lower_ = np.where(np.isfinite(row_lower), row_lower, -highspy.kHighsInf)
+        lp.row_upper_ = np.where(np.isfinite(row_upper), row_upper, highspy.kHighsInf)
+        lp.a_matrix_.format_ = highspy.MatrixFormat.kColwise
+        lp.a_matrix_.start_, lp.a_matrix_.index_, lp.a_matrix_.value_ = a.indptr, a.indices, a.data
+        if self._solver is None:
+            self._solver = quiet_highs()
+        solver = self._solver
+        solver.clearModel()
+        solver.passModel(lp)
+        solver.run()
+        self.stats.lp_solves += 1
+        if solver.getModelStatus() != highspy.HighsModelStatus.kOptimal:
+            return None
+        return np.asarray(solver.getSolution().col_value)
+
     def _solve(
         self,
         vm: np.ndarray,
@@ -266,23 +289,9 @@ class VoltageShield:
         row_upper = np.concatenate([np.full(m, highspy.kHighsInf), band_high - vm])
         if site is not None:
             a, row_lower, row_upper = _with_site_row(a, row_lower, row_upper, site, float(power.sum()), n, m)
-        lp = highspy.HighsLp()
-        lp.num_col_, lp.num_row_ = 2 * n + 2 * m, a.shape[0]
-        lp.col_cost_, lp.col_lower_, lp.col_upper_ = cost, lower, upper
-        lp.row_lower_ = np.where(np.isfinite(row_lower), row_lower, -highspy.kHighsInf)
-        lp.row_upper_ = np.where(np.isfinite(row_upper), row_upper, highspy.kHighsInf)
-        lp.a_matrix_.format_ = highspy.MatrixFormat.kColwise
-        lp.a_matrix_.start_, lp.a_matrix_.index_, lp.a_matrix_.value_ = a.indptr, a.indices, a.data
-        if self._solver is None:
-            self._solver = quiet_highs()
-        solver = self._solver
-        solver.clearModel()
-        solver.passModel(lp)
-        solver.run()
-        self.stats.lp_solves += 1
-        if solver.getModelStatus() != highspy.HighsModelStatus.kOptimal:
+        values = self._run(cost, lower, upper, a, row_lower, row_upper)
+        if values is None:
             return None
-        values = np.asarray(solver.getSolution().col_value)
         self._planned = float(np.tile(row_weight, 2) @ values[2 * n :])  # the badness the LP leaves, linearised
         bus_change = np.zeros(n_buses)
         bus_change[at] = values[:n] - values[n : 2 * n]

@@ -5,7 +5,8 @@ restart of their controller.
 Written atomically after every applied step: the replay (epoch, day), the powers applied so far (the world is
 rebuilt by stepping the environment with them again: the physics is deterministic, so the EVs' energies come back
 exactly), the finished days' metrics, and each emulated charge point's persistent state (its transaction, seqNo,
-energy registers, per-transaction energy and the TransactionEvents it has not delivered yet). A snapshot of another replay case is ignored.
+energy registers, per-transaction energy and the TransactionEvents it has not delivered yet). A snapshot of another
+replay case is ignored.
 """
 
 from __future__ import annotations

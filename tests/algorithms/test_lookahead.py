@@ -94,3 +94,27 @@ def test_ahead_of_a_deeper_trough_the_shield_takes_less_from_the_evs_and_without
         moved["alone"] += float((proposed - alone).abs().sum())
         moved["ahead"] += float((proposed - ahead).abs().sum())
     assert moved["ahead"] < moved["alone"]
+
+
+def test_the_evaluation_looks_ahead_only_on_a_forecast_and_its_weight_zero_is_the_step_alone_shield(tmp_path):
+    """`evaluate --shield-forecast` hands a policy that reads no forecast's shield one; at weight 0 the day is the
+    step-alone shield's, bit for bit (CAFAP charges flat out: its evening is out of the band)."""
+    import json
+
+    from typer.testing import CliRunner
+
+    from cpo_agent.algorithms.evaluate import app
+
+    def day(*options):
+        out = tmp_path / f"eval{len(list(tmp_path.iterdir()))}.json"
+        result = CliRunner().invoke(app, ["--policy", "cafap+shield", "--scenarios", "1", "--seed", "901",
+                                          "--json", str(out), *options])  # fmt: skip
+        assert result.exit_code == 0, result.output
+        row = json.loads(out.read_text())["policies"]["cafap+shield"]["scenarios"][0]
+        return {k: v for k, v in row.items() if k != "step_time_s"}  # a wall-clock time, not the day's
+
+    alone = day()
+    assert day("--shield-forecast", "--shield-lookahead", "0") == alone
+    assert day("--shield-lookahead", "1") == alone  # no forecast read, none handed: each step alone
+    ahead = day("--shield-forecast")
+    assert ahead["total_reward"] != alone["total_reward"]
