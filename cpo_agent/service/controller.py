@@ -91,6 +91,7 @@ class Controller:
         fleet_key: str | None = None,
         journal: Journal | None = None,
         shield: bool = False,
+        shield_lookahead: float = 1.0,
         ven: Ven | None = None,
         limits_only: bool = False,
         redecide_on_limit: bool = False,
@@ -115,6 +116,9 @@ class Controller:
         self.shield = shield
         """Project the policy's setpoints onto the voltage band (`cpo_agent.algorithms.shield`) whenever the grid data
         is in."""
+        self.shield_lookahead = shield_lookahead if self.gate.wants_forecast else 0.0
+        """The shield's look-ahead weight (`cpo_agent.algorithms.lookahead`); 0 where the policy waits for no
+        forecast (the shield then has none to look ahead on)."""
         self.shield_stats = ShieldStats()
         self._shields: dict[int, VoltageShield] = {}
         self.policy_name = f"{policy.name}+shield" if shield else policy.name
@@ -367,7 +371,8 @@ class Controller:
     def _shield_of(self, physics: ChargingPhysics) -> VoltageShield:
         shield = self._shields.get(id(physics))
         if shield is None:
-            shield = self._shields[id(physics)] = VoltageShield(physics, stats=self.shield_stats)
+            shield = VoltageShield(physics, lookahead=self.shield_lookahead, stats=self.shield_stats)
+            self._shields[id(physics)] = shield
         return shield
 
     def record(self) -> None:
@@ -430,6 +435,7 @@ class Controller:
                     "topology_verified": gate.topology_verified,
                     "shield": {
                         "on": self.shield,
+                        "lookahead": self.shield_lookahead,
                         "activations": self.shield_stats.activations,
                         "removed_violation_pu": round(self.shield_stats.removed_violation_pu, 6),
                         "moved_kw": round(self.shield_stats.moved_kw, 3),

@@ -103,6 +103,7 @@ def build_fleet(
                 fleet_key=keys.fleet_of(settings.chargers_via),
                 journal=journal(),
                 shield=settings.shield,
+                shield_lookahead=settings.shield_lookahead,
                 ven=ven,
                 limits_only=limits_only,
                 redecide_on_limit=settings.chargers_via is ChargersVia.OCPP,

@@ -52,6 +52,11 @@ class ShieldState(BaseModel):
     """What the voltage shield did so far."""
 
     on: bool = Field(description="Whether the policy's setpoints go through the shield.")
+    lookahead: float = Field(
+        default=0.0,
+        description="Its look-ahead weight on the DSO's forecast the policy waits for (CPO_AGENT_SHIELD_LOOKAHEAD; "
+        "0: each step corrected alone, always so for a policy that reads no forecast).",
+    )
     activations: int = Field(description="Decisions whose setpoints it changed.")
     removed_violation_pu: float = Field(description="Voltage violation removed, by the exact power flow [p.u.].")
     moved_kw: float = Field(description="Sum of the setpoint changes [kW].")

@@ -514,3 +514,24 @@ def test_a_forecast_policy_waits_for_the_steps_forecast_and_plans_on_it(source, 
     assert not plain.gate.wants_forecast
     plain.receive(received(KEYS.forecast, codec.encode(forecast), at=at))
     assert plain.status(at).rejected == {} and plain.status(at).forecast is None
+
+
+def test_the_shield_looks_ahead_only_for_a_policy_that_waits_for_the_dsos_forecast(source):
+    """CPO_AGENT_SHIELD_LOOKAHEAD (default 1.0) weighs the shield's look-ahead where the policy waits for the
+    forecast (the MPC on it here, the shipped brain in the stack tests); a policy that reads none is shielded step
+    by step, whatever the setting: a forecast that happened to arrive would decide a step two ways."""
+    from cpo_agent.algorithms.registry import load_policy
+    from cpo_agent.service.config import AgentSettings
+
+    def controller(policy, weight):
+        return Controller(keys=KEYS, feeder=source.feeder, n_chargers=CHARGERS, policy=policy,
+                          limits=Limits(feed_timeout_s=0.5, max_feed_age_steps=2),
+                          shield=True, shield_lookahead=weight)  # fmt: skip
+
+    reads = load_policy("mpc", feeder=source.feeder, n_chargers=CHARGERS, forecast="dso")
+    assert AgentSettings(insecure=True, router="tcp/127.0.0.1:7447").shield_lookahead == 1.0
+    assert controller(reads, 0.5).shield_lookahead == 0.5 and controller(reads, 0.0).shield_lookahead == 0.0
+    blind = controller(ChargeAsFastAsPossible(CHARGERS), 1.0)
+    assert blind.shield_lookahead == 0.0
+    physics = blind.physics.of(SimpleNamespace(**{"step_minutes": 15} | vars(source.day(0).ev)))
+    assert blind._shield_of(physics).lookahead == 0.0
