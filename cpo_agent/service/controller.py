@@ -116,9 +116,7 @@ class Controller:
         self.shield = shield
         """Project the policy's setpoints onto the voltage band (`cpo_agent.algorithms.shield`) whenever the grid data
         is in."""
-        self.shield_lookahead = shield_lookahead if self.gate.wants_forecast else 0.0
-        """The shield's look-ahead weight (`cpo_agent.algorithms.lookahead`); 0 where the policy waits for no
-        forecast (the shield then has none to look ahead on)."""
+        self.shield_lookahead = shield_lookahead if self.gate.wants_forecast else 0.0  # no forecast: none to read
         self.shield_stats = ShieldStats()
         self._shields: dict[int, VoltageShield] = {}
         self.policy_name = f"{policy.name}+shield" if shield else policy.name
@@ -278,9 +276,7 @@ class Controller:
             )
         started = time.perf_counter()
         physics = self.physics.of(fleet)
-        # The forecast made at this step goes with this step's own feed only (a stale step plans on persistence),
-        # and only to a policy that waits for it: the shield looks ahead on what the policy read, never on a
-        # forecast that happened to arrive in time (the same step would be decided two ways).
+        # This step's forecast with its own feed only, to a policy that waits for it (the shield reads the same).
         forecast = forecast if mode == "normal" and self.gate.wants_forecast else None
         observed = observe(fleet, feed, physics=physics, forecast=forecast)
         if self.ven is not None and hasattr(self.policy, "take_site_limits"):  # the limits ahead, for a planner
@@ -369,11 +365,10 @@ class Controller:
         return message
 
     def _shield_of(self, physics: ChargingPhysics) -> VoltageShield:
-        shield = self._shields.get(id(physics))
-        if shield is None:
-            shield = VoltageShield(physics, lookahead=self.shield_lookahead, stats=self.shield_stats)
-            self._shields[id(physics)] = shield
-        return shield
+        key = id(physics)
+        if key not in self._shields:
+            self._shields[key] = VoltageShield(physics, lookahead=self.shield_lookahead, stats=self.shield_stats)
+        return self._shields[key]
 
     def record(self) -> None:
         """Hand the decisions made since the last call to the journal (after publishing: off the decision path)."""
