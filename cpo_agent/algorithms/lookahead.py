@@ -58,14 +58,10 @@ def energy_at_buses(physics: ChargingPhysics, energy: torch.Tensor, exo: Exogeno
     here = exo.present[row].numpy().astype(float)
     stored = energy[row].numpy().astype(float)
 
-    def per_port(values: torch.Tensor | None, default: float) -> np.ndarray:
-        return np.full_like(stored, default) if values is None else values[row].numpy().astype(float)
+    def of_row(value: torch.Tensor | float) -> np.ndarray:  # a mixed fleet's per-port value, or the fleet's
+        return value[row].numpy().astype(float) if isinstance(value, torch.Tensor) else np.full_like(stored, value)
 
-    capacity = per_port(exo.capacity_kwh, ev.capacity_kwh)
-    charge_kw, discharge_kw = (
-        per_port(exo.max_charge_kw, ev.max_charge_kw),
-        per_port(exo.max_discharge_kw, ev.max_discharge_kw),
-    )
+    capacity, charge_kw, discharge_kw = (of_row(value) for value in physics.per_ev(exo))
     buses = np.asarray(physics.charger_bus)
 
     def at_buses(values: np.ndarray) -> np.ndarray:

@@ -110,8 +110,6 @@ class VoltageShield:
         """|V| [batch, n_buses] by the exact power flow of the setpoints `project` returned last (what a caller
         records as the decision's predicted voltages without solving again)."""
         self._solver: highspy.Highs | None = None
-        self._planned = 0.0
-        """The violation (and weighted overload) the last LP left in its linearisation [p.u.]."""
 
     def _limits(self, energy: torch.Tensor, exo: Exogenous) -> tuple[np.ndarray, np.ndarray]:
         """[-reserve, headroom] per port [kW] (0 where no EV), the environment's own clipping."""
@@ -174,7 +172,7 @@ class VoltageShield:
             for _ in range(self.iterations):
                 # The sensitivities of the policy's operating point, the voltages of the current one: a chord
                 # step (the sensitivities change little over a step's EV power; the exact check guards it).
-                step = self._solve(
+                solved = self._solve(
                     vm_now,
                     jacobian[0],
                     current,
@@ -185,8 +183,9 @@ class VoltageShield:
                     site=limits[k],
                     later=later,
                 )
-                if step is None:
+                if solved is None:
                     break
+                step, planned = solved
                 candidate = cap_site_kw(np.clip(current + step, low[k], high[k]), limits[k])
                 exo_k = exo.row(k)
                 candidate_vm, candidate_loading, candidate_badness = self._exact(candidate[None, :], exo_k)
@@ -195,7 +194,7 @@ class VoltageShield:
                     break
                 current, current_violation, vm_now = candidate, candidate_violation, candidate_vm[0]
                 loading_now = candidate_loading[0] if self.thermal else None
-                if current_violation <= 0 or (later is not None and current_violation <= self._planned + 1e-9):
+                if current_violation <= 0 or (later is not None and current_violation <= planned + 1e-9):
                     break  # looking ahead, the LP leaves violation on purpose: stop once the step is what it planned
             if current_violation < before[k]:
                 out[k], self.last_vm_pu[k] = current, vm_now
@@ -241,8 +240,9 @@ class VoltageShield:
         loading: tuple[np.ndarray, np.ndarray] | None = None,
         site: SiteLimit | None = None,
         later: tuple[np.ndarray, np.ndarray] | None = None,
-    ) -> np.ndarray | None:
-        """The LP's setpoint change for one scenario, or None when HiGHS finds none. Ports at one bus share their
+    ) -> tuple[np.ndarray, float] | None:
+        """The LP's setpoint change for one scenario and the badness (violation and weighted overload [p.u.]) it
+        leaves in its linearisation, or None when HiGHS finds none. Ports at one bus share their
         sensitivities, so the LP moves each bus's EV power (within the sum of its ports' ranges, at the cost of
         their mean rating) and the change is dealt out to the ports in proportion to the room each has left in
         that direction: the same optimum, with the feeder's bus count of columns instead of the fleet's. ``later``:
@@ -295,10 +295,10 @@ class VoltageShield:
         values = self._run(cost, lower, upper, a, row_lower, row_upper)
         if values is None:
             return None
-        self._planned = float(np.tile(row_weight, 2) @ values[2 * n :])  # the badness the LP leaves, linearised
+        planned = float(np.tile(row_weight, 2) @ values[2 * n :])  # the badness the LP leaves, linearised
         bus_change = np.zeros(n_buses)
         bus_change[at] = values[:n] - values[n : 2 * n]
         share_up = np.where(movable, high - power, 0.0) / np.maximum(up_room[buses], 1e-12)
         share_down = np.where(movable, power - low, 0.0) / np.maximum(down_room[buses], 1e-12)
         change = bus_change[buses]
-        return np.where(change > 0, change * share_up, change * share_down)
+        return np.where(change > 0, change * share_up, change * share_down), planned

@@ -189,7 +189,7 @@ class ChargingPhysics:
         """Length of one observation."""
         return self.layout.size
 
-    def _per_ev(self, exo: Exogenous) -> tuple[torch.Tensor | float, torch.Tensor | float, torch.Tensor | float]:
+    def per_ev(self, exo: Exogenous) -> tuple[torch.Tensor | float, torch.Tensor | float, torch.Tensor | float]:
         """(capacity, charge limit, discharge limit) per port, or the fleet's scalars."""
         ev = self.ev
         return (
@@ -202,7 +202,7 @@ class ChargingPhysics:
         """State of eq. (14): [sin h, cos h, price, net injection p and q per non-slack bus (p.u.), SoC,
         steps left (in days of 96 steps), bus of each port (index / n_buses)]. SoC is of each EV's own battery."""
         s_base = self.feeder.s_base_kva
-        soc = energy / self._per_ev(exo)[0]
+        soc = energy / self.per_ev(exo)[0]
         batch = energy.shape[0]
         return torch.cat(
             [
@@ -291,7 +291,7 @@ class ChargingPhysics:
         # SoC* is the fleet's desired share of a battery (full by default), of each EV's own battery.
         target = (ev.desired_energy_kwh / ev.capacity_kwh) if w.soc_target is None else w.soc_target
         near_departure = exo.present * (exo.steps_left < w.departure_window_steps).to(power_kw.dtype)
-        shortfall = torch.relu(target - energy_after / self._per_ev(exo)[0]) * near_departure
+        shortfall = torch.relu(target - energy_after / self.per_ev(exo)[0]) * near_departure
         terms = (w.voltage * violation, w.profit * profit, w.user * shortfall.sum(dim=1))
         total = terms[0] + terms[1] + terms[2]
         thermal = overload = torch.zeros_like(total)
