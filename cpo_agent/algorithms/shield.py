@@ -217,8 +217,8 @@ class VoltageShield:
         lp.a_matrix_.start_, lp.a_matrix_.index_, lp.a_matrix_.value_ = a.indptr, a.indices, a.data
         if self._solver is None:
             self._solver = quiet_highs()
-            # A few hundred columns: HiGHS's presolve costs more than it saves (a corrected step's p50 2.2 → 1.8 ms,
-            # its max 3.7 → 2.4 ms on the demo's day, the same setpoints).
+            # A few hundred columns: HiGHS's presolve costs more than it saves (`benchmarks.shield --no-mpc` reruns:
+            # p99 at 150 chargers 4.3-6.8 → 2.6-3.3 ms, the same setpoints).
             self._solver.setOptionValue("presolve", "off")
         solver = self._solver
         solver.clearModel()

@@ -50,7 +50,7 @@ class AgentSettings(SiteSettings):
     shield: bool = True
     """Project the policy's setpoints onto the 0.95-1.05 p.u. band linearised at each step's operating point
     (`cpo_agent.algorithms.shield`; the setpoints then name the policy <policy>+shield); off: the policy's own."""
-    shield_lookahead: float = Field(default=1.0, ge=0)
+    shield_lookahead: float = Field(default=1.0, ge=0, le=1e3, allow_inf_nan=False)
     """The shield's look-ahead on the DSO's forecast the policy waits for (`cpo_agent.algorithms.lookahead`): the
     weight of what the energy it moves is worth at the coming steps; 0: each step corrected alone. A policy that
     reads no forecast is always shielded step by step."""

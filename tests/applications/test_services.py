@@ -530,6 +530,9 @@ def test_the_shield_looks_ahead_only_for_a_policy_that_waits_for_the_dsos_foreca
 
     reads = load_policy("mpc", feeder=source.feeder, n_chargers=CHARGERS, forecast="dso")
     assert AgentSettings(insecure=True, router="tcp/127.0.0.1:7447").shield_lookahead == 1.0
+    for wrong in (float("nan"), float("inf"), -1.0, 1e300):  # refused at start, with the setting named
+        with pytest.raises(ValueError, match="shield_lookahead"):
+            AgentSettings(insecure=True, router="tcp/127.0.0.1:7447", shield_lookahead=wrong)
     assert controller(reads, 0.5).shield_lookahead == 0.5 and controller(reads, 0.0).shield_lookahead == 0.0
     blind = controller(ChargeAsFastAsPossible(CHARGERS), 1.0)
     assert blind.shield_lookahead == 0.0
