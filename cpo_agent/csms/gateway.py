@@ -147,7 +147,7 @@ class Gateway(Blocks):
         """A step begins: the CSMS's clock follows it, and the site's EVs are the simulator's scenario's (what a
         session that states nothing is, `Telemetry.fleet`)."""
         self.state.clock.on_clock(clock)
-        self.smart_charging.last_clock = clock
+        self.smart_charging.on_clock(clock)
         if clock.ev is not None:
             self.state.ev = EVParameters(**clock.ev.model_dump())
 

@@ -326,6 +326,7 @@ def site_summary(bridge: Bridge) -> dict[str, Any]:
         "limited": {f"{cp}:{r}": n for (cp, r), n in gateway.counts.limited.items()},
         "refused_frames": {f"{cp}:{r}": n for (cp, r), n in gateway.counts.rejected.items()},
         "closed": {f"{cp}:{r}": n for (cp, r), n in gateway.counts.closed.items()},
+        "late_profiles": dict(gateway.counts.late_profiles),
     }
 
 

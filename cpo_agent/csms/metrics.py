@@ -74,6 +74,8 @@ class GatewayCollector:
              ["charge_point", "reason"], "rejected"),
             ("v2g_ocpp_closed_connections", "Connections the gateway closed, by charge point and reason.",
              ["charge_point", "reason"], "closed"),
+            ("v2g_ocpp_late_profiles", "A step's profiles not sent because the station's clock had passed the step "
+             "(a re-decision that crossed its next report), by charge point.", ["charge_point"], "late_profiles"),
         ):  # fmt: skip
             yield per_site(name, documentation, labels, [(site, getattr(c, attribute)) for site, c in counts])
         yield per_site(

@@ -44,6 +44,21 @@ class SmartCharging:
         self.profile_timeout_s = profile_timeout_s
         self.last_clock: Clock | None = None
 
+    def on_clock(self, clock: Clock) -> None:
+        """A step begins: each station's clock as it reads now is where the step starts for it."""
+        self.last_clock = clock
+        for port in self.state.ports.values():
+            port.step_stamp = None if port.station_clock is None else port.station_clock[0]
+
+    def step_over(self, port: Port, step: timedelta) -> bool:
+        """Whether the station's clock has passed the current step: it reported a step later (an emulated
+        station's report stamps the simulated step) or a whole step of its wall clock went by. A re-decision of
+        the step that crosses the next step's reports is then not sent: the station would take it as the next
+        step's profile (its clock reads the next step) and run it beside other stations' next-step profiles."""
+        if port.step_stamp is None or port.station_clock is None:
+            return False
+        return port.station_clock[0] >= port.step_stamp + step
+
     def limit_kw(self, port: Port, power_kw: float) -> float:
         """The setpoint within the EVSE's rating and the EV's announced charge and discharge limits, each cut
         counted (``evse_rating``, ``ev_max_charge``, ``ev_max_discharge``); 0 without an accepted idToken."""
@@ -88,6 +103,7 @@ class SmartCharging:
         at 0 W."""
         started = time.perf_counter()
         seconds = round((self.last_clock.step_minutes if self.last_clock else 15) * 60)
+        step = timedelta(seconds=seconds)
         ports = self.state.ports
         power = dict.fromkeys((c for c, p in ports.items() if p.session is not None), 0.0)
         power.update({c: kw for c, kw in zip(setpoints.charger_ids, setpoints.power_kw, strict=True) if c in power})
@@ -98,6 +114,10 @@ class SmartCharging:
                 continue
             if port.connection is None:
                 self.state.counts.profile_failures[(port.cp_id, "offline")] += 1
+                continue
+            if self.step_over(port, step):
+                self.state.counts.late_profiles[port.cp_id] += 1
+                log.debug("%s: not sent the profile of step %d, its clock is past it", port.cp_id, setpoints.step)
                 continue
             profile = self.profile(port, power_kw, step=setpoints.step, seconds=seconds)
             calls.append(self.send_profile(port, port.connection, profile))

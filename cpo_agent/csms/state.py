@@ -145,6 +145,9 @@ class Port:
     station_clock: tuple[datetime, float] | None = None
     """The charge point's own clock: its latest timestamp (or the currentTime it was told at boot) and when that
     arrived (time.monotonic()); profiles are anchored in this clock (`Provisioning.station_now`)."""
+    step_stamp: datetime | None = None
+    """The station's latest timestamp when the current step's clock came: a step's profile is not sent once the
+    station's clock reads a whole step past it (`SmartCharging.steer`)."""
     dialect: Dialect | None = None
     """The OCPP version of its latest connection (None: never connected)."""
     bidirectional: bool = False
@@ -190,6 +193,9 @@ class Counts:
     the inbound rate limit (``rate_limited``)."""
     closed: Counter[tuple[str, str]] = field(default_factory=Counter)
     """(charge point, reason) of connections the gateway closed (``rate_limited``, ``replaced``)."""
+    late_profiles: Counter[str] = field(default_factory=Counter)
+    """Charge point: a step's profile not sent because the station's clock had passed that step (a re-decision
+    of the step, for a DSO limit cut mid-step, that crossed the station's next report)."""
 
 
 class TransactionNumbers:

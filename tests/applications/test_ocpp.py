@@ -6,6 +6,7 @@ import asyncio
 import base64
 import json
 import ssl
+import time
 from datetime import UTC, datetime, timedelta
 
 import numpy as np
@@ -202,6 +203,36 @@ def test_a_rejected_profile_is_counted_and_the_site_carries_on(issued, tmp_path)
     assert report.sent == 4 and report.accepted == 3 and report2.accepted == 3
     assert profiles == {0: 6.0, 1: 6.0, 2: 6.0, 4: 0.0}  # the rejecting charge point draws nothing
     assert h.gateway.counts.profile_failures == {("CP0004", "Rejected"): 2}
+
+
+def test_a_step_decided_again_as_the_next_step_begins_is_not_run_as_the_next_steps_profile(issued, tmp_path):
+    """A DSO cut mid-step makes the agent decide the step again; when that crosses the next step's reports, the
+    stations' clocks already read the next step. Taken as the next step's profile beside other stations' fresh
+    ones, two allocations each within the limit would be run together (once in CI: one step over the limit)."""
+
+    async def scenario():
+        async with Harness(issued, tmp_path) as h:
+            await h.step(0, PRESENT, ENERGY, LEFT, [5.0] * N, arrivals=[0, 1, 2, 4])
+            left = [max(x - 1, 0) for x in LEFT]
+            await h.site.report(fleet(1, PRESENT, ENERGY, left), np.full(N, 5.0))  # their clocks: step 1
+            again = Setpoints(epoch="e", step=0, time=START, site="s", charger_ids=list(range(N)),
+                              power_kw=[9.0] * N, mode="normal", policy="test", decision_ms=0.1)  # fmt: skip
+            late = await h.gateway.steer(again)  # the CSMS has their step-1 reports: nothing sent
+            # One built before the CSMS had the station's step-1 report, arriving after it (the other crossing):
+            # its schedule covers step 0 in the station's clock, so it is not active at step 1.
+            port = h.gateway.ports[0]
+            port.station_clock = (START, time.monotonic())
+            stale = h.gateway.profile(port, 9.0, step=0, seconds=900)
+            assert await h.gateway.smart_charging.send_profile(port, port.connection, stale) == "Accepted"
+            held = await h.site.profiles(START + STEP, timeout_s=0.3)  # no profile of step 1 yet: none held
+            _, report, profiles = await h.step(1, PRESENT, ENERGY, left, [4.0] * N)
+            return h, late, held, report, profiles
+
+    h, late, held, report, profiles = asyncio.run(scenario())
+    assert late.sent == 0 and h.gateway.counts.late_profiles == {"CP0000": 1, "CP0001": 1, "CP0002": 1, "CP0004": 1}
+    assert held == {}
+    assert report.accepted == 4 and profiles == {0: 4.0, 1: 4.0, 2: 4.0, 4: 4.0}
+    assert h.gateway.counts.profile_failures == {}
 
 
 def basic(user, password):

@@ -80,15 +80,14 @@ def test_a_cut_reaches_the_chargers_the_site_stays_under_it_and_a_lost_vtn_is_sa
     binding = [max(v for v in (r["import_limit_kw"], r["import_limit_before_kw"]) if v is not None) for r in rows]
     # What the agent sends is always within the limit the step is held to.
     assert all(r["setpoints_kw"] <= limit + 1e-6 for r, limit in zip(rows, binding, strict=True)), rows
-    # What the meter measures is too, but on a step right after one re-cut mid-step: under the accelerated pace a
-    # step's profiles start a few simulated seconds after the step (the stations' clock runs at the day's pace), so
-    # a continuing EV may run that step on the previous step's profile (seen once in CI: 41.9 kW under a 40 kW
-    # limit). The ledger counts such a step as exceeded, and the agent's own count agrees.
+    # What the meter measures is too, the step after one re-cut mid-step included: a re-decision that crosses the
+    # next step's reports is not sent to a station whose clock reads the next step (`SmartCharging.step_over`);
+    # taken as that step's profile beside other stations' fresh ones, it once put a step over (41.9 kW under 40).
     recut = {r["step"] for r in rows if r["import_limit_before_kw"] is not None}
     over = [r for r, limit in zip(rows, binding, strict=True) if r["measured_kw"] > limit + tolerance]
-    assert all(r["step"] - 1 in recut for r in over), over
+    assert over == [], over
     assert len(recut) >= 1  # the cut re-cut the running step
-    assert ledger["exceeded_steps"] == final["dso"]["exceeded_steps"] == len(over)
+    assert ledger["exceeded_steps"] == final["dso"]["exceeded_steps"] == 0
     after_cut = [r for r in rows if r["step"] > cut_at_step + 1]
     assert {r["import_limit_kw"] for r in after_cut if r["source"] == "event"} == {CUT_KW}
     safe = [r for r in rows if r["source"] == "safe_mode"]
