@@ -88,7 +88,9 @@ ShieldLookahead = Annotated[
     float,
     typer.Option(
         help="the shield's look-ahead on the DSO's forecast a policy reads (cpo_agent.algorithms.lookahead): the "
-        "weight of what the energy it moves is worth later; 0: each step alone"
+        "weight of what the energy it moves is worth later; 0: each step alone",
+        min=0.0,
+        max=1e3,
     ),
 ]
 ShieldForecast = Annotated[

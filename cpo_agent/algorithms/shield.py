@@ -43,6 +43,9 @@ from .lookahead import energy_at_buses, later_value_pu_per_kw, net_load_changes_
 from .oracle_lp import quiet_highs
 from .site_limit import SiteLimit, cap_site_kw
 
+MAX_LOOKAHEAD = 1e3
+"""The largest look-ahead weight taken: far above any the validation days choose (1.0), and still finite in the LP."""
+
 __all__ = ["ShieldStats", "VoltageShield", "violation_pu"]
 
 
@@ -97,6 +100,8 @@ class VoltageShield:
         """``stats``: counts to add to (several environments' shields can share one). ``lookahead``: the weight
         of what the moved energy is worth later by the forecast (0: each step alone; 1.0 chosen on the validation
         days, `docs/results.md`, "The shield that looks ahead")."""
+        if not 0.0 <= lookahead <= MAX_LOOKAHEAD:  # NaN fails too; an infinite weight made the LP's cost NaN
+            raise ValueError(f"the shield's look-ahead weight must be within [0, {MAX_LOOKAHEAD:g}], got {lookahead}")
         self.physics, self.iterations, self.lookahead = physics, iterations, lookahead
         self.violation_weight, self.margin_pu, self.watch_pu = violation_weight, margin_pu, watch_pu
         self.watch_pct, self.margin_pct = watch_pct, margin_pct

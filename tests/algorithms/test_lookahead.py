@@ -118,3 +118,17 @@ def test_the_evaluation_looks_ahead_only_on_a_forecast_and_its_weight_zero_is_th
     assert day("--shield-lookahead", "1") == alone  # no forecast read, none handed: each step alone
     ahead = day("--shield-forecast")
     assert ahead["total_reward"] != alone["total_reward"]
+
+
+@pytest.mark.parametrize("weight", [-0.5, float("inf"), float("nan"), 1e4])
+def test_a_look_ahead_weight_the_lp_cannot_price_is_refused_with_its_value(weight):
+    from typer.testing import CliRunner
+
+    from cpo_agent.algorithms.evaluate import app
+
+    physics = ChargingEnv(feeders.load("34bus"), n_chargers=3).physics
+    with pytest.raises(ValueError, match="look-ahead weight"):
+        VoltageShield(physics, lookahead=weight)
+    options = ["--policy", "cafap+shield", "--scenarios", "1", "--shield-lookahead", str(weight)]
+    result = CliRunner().invoke(app, options)
+    assert result.exit_code == 2 and "shield-lookahead" in result.output
