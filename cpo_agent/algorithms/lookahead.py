@@ -7,7 +7,9 @@ band, and an hour later, when the trough is deepest and ten buses are below it, 
 ten times the violation but are gone (measured: on the 34-bus days at load 1.1 whose trough lasts six hours the
 shielded day had 10 % more violation than the policy alone). So each kW moved at a bus is charged, in the shield's
 LP, the violation it would remove at the forecast step where it helps most, times how scarce the EVs' energy is
-over the trough (none when the EVs hold more than the trough can take from them). The LP then moves power now
+over the trough (none when the EVs hold what it needs of them: at each step the kW that lifts its deepest bus back
+to the band, at most full power; before 2026-12-24 always full power, which on light days, whose troughs are
+shallow, held back corrections that cost nothing later). The LP then moves power now
 only where that removes more violation now than it would later; the exact check of every step stays as it was.
 
 The coming voltages are linear: |V| now moved by the forecast change of each bus's net load through the
@@ -44,12 +46,13 @@ def net_load_changes_kw(forecasts: Sequence[Forecast | None]) -> list[np.ndarray
 @dataclass(frozen=True)
 class EnergyAtBuses:
     """The connected EVs' energy per bus [kWh]: what they can still give and take, and what one step at full
-    discharge and full charge moves."""
+    discharge and full charge moves (a step of ``step_h`` hours)."""
 
     give_kwh: np.ndarray
     take_kwh: np.ndarray
     give_per_step_kwh: np.ndarray
     take_per_step_kwh: np.ndarray
+    step_h: float
 
 
 def energy_at_buses(physics: ChargingPhysics, energy: torch.Tensor, exo: Exogenous, row: int) -> EnergyAtBuses:
@@ -72,7 +75,22 @@ def energy_at_buses(physics: ChargingPhysics, energy: torch.Tensor, exo: Exogeno
         take_kwh=at_buses(np.maximum(capacity - stored, 0.0) / ev.efficiency),
         give_per_step_kwh=at_buses(discharge_kw * dt),
         take_per_step_kwh=at_buses(charge_kw * dt),
+        step_h=float(dt),
     )
+
+
+def needed_kwh(depth_pu: np.ndarray, pull_pu_per_kw: np.ndarray, per_step_kwh: np.ndarray, step_h: float) -> np.ndarray:
+    """Per bus b: the energy its EVs would move over the coming steps to bring every bus back to the band alone
+    [kWh]: at each step the kW that lifts (or pulls down) the deepest bus by its distance to the band,
+    ``depth_pu`` [steps, n_buses], through ``pull_pu_per_kw`` [k, b] (|d|V_k| / dP_b|), at most full power."""
+    steps, n_buses = depth_pu.shape[0], pull_pu_per_kw.shape[1]
+    if steps == 0 or not (depth_pu > 0).any():
+        return np.zeros(n_buses)
+    # A bus the EVs at b cannot move (no sensitivity: the slack) asks nothing of them.
+    ratio = np.divide(depth_pu[:, :, None], pull_pu_per_kw[None, :, :], out=np.zeros((steps, *pull_pu_per_kw.shape)),
+                      where=pull_pu_per_kw[None, :, :] > 0)  # fmt: skip
+    kw = ratio.max(axis=1)  # [steps, b]
+    return np.minimum(kw * step_h, per_step_kwh[None, :]).sum(axis=0)
 
 
 def later_value_pu_per_kw(
@@ -81,8 +99,10 @@ def later_value_pu_per_kw(
 ) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
     """What one kW more and one kW less of EV load at each bus now costs later [p.u. of violation per kW]:
     the violation it would remove at the coming step where it helps most (less load now: the energy is missing in
-    a trough; more load now: the battery room is missing at a peak of PV), times the share of the steps out of the
-    band at that bus the EVs there cannot cover at full power with the energy they hold (0: plenty).
+    a trough; more load now: the battery room is missing at a peak of PV), times the share of the energy the EVs
+    there would move to bring the coming steps back to the band that they do not hold (0: plenty; the need is each
+    step's kW that lifts its deepest bus alone, at most full power: a shallow trough needs little, and a
+    correction now then costs nothing later).
     ``jacobian`` [n_buses, n_buses]: d|V_k| / dP_b [p.u./kW] at now's operating point (negative: load lowers |V|)."""
     n_buses = jacobian.shape[1]
     if net_load_change_kw.size == 0:
@@ -90,8 +110,9 @@ def later_value_pu_per_kw(
     later_vm = vm_pu[None, :] + net_load_change_kw @ jacobian.T  # [steps, n_buses]
     helps_less = (later_vm < low).astype(float) @ -jacobian  # [steps, n_buses]: less load at b lifts the low buses
     helps_more = (later_vm > high).astype(float) @ jacobian  # more load at b pulls the high buses down
-    need_give = (helps_less > 0).sum(axis=0) * energy.give_per_step_kwh
-    need_take = (helps_more > 0).sum(axis=0) * energy.take_per_step_kwh
+    pull = np.maximum(-jacobian, 0.0)  # [k, b]: |V_k| moved per kW of load at b
+    need_give = needed_kwh(np.maximum(low - later_vm, 0.0), pull, energy.give_per_step_kwh, energy.step_h)
+    need_take = needed_kwh(np.maximum(later_vm - high, 0.0), pull, energy.take_per_step_kwh, energy.step_h)
     scarce_give = np.clip(1.0 - energy.give_kwh / np.maximum(need_give, 1e-9), 0.0, 1.0)
     scarce_take = np.clip(1.0 - energy.take_kwh / np.maximum(need_take, 1e-9), 0.0, 1.0)
     more = np.maximum(helps_more.max(axis=0), 0.0) * scarce_take

@@ -23,19 +23,26 @@ CHANGES = np.array([[0.0, 100.0, 0.0], [0.0, 200.0, 200.0]])
 
 def energy(give_kwh, per_step_kwh=5.0):
     zero = np.zeros(3)
-    return EnergyAtBuses(np.array(give_kwh, dtype=float), zero, np.array([0.0, per_step_kwh, per_step_kwh]), zero)
+    return EnergyAtBuses(
+        np.array(give_kwh, dtype=float), zero, np.array([0.0, per_step_kwh, per_step_kwh]), zero, step_h=0.25
+    )
 
 
 @pytest.mark.parametrize(
-    ("give_kwh", "expected_less"),
+    ("give_kwh", "per_step_kwh", "expected_less"),
     [
-        ([0.0, 0.0, 0.0], [0.0, 1.5e-4, 2.5e-4]),  # empty EVs: the deepest step's value (step 2: both buses low)
-        ([0.0, 10.0, 10.0], [0.0, 0.0, 0.0]),  # both help at 2 steps (bus 1 is low at both): 2 x 5 kWh held
-        ([0.0, 5.0, 5.0], [0.0, 0.75e-4, 1.25e-4]),  # half of what the two steps would take: half the value
+        ([0.0, 0.0, 0.0], 5.0, [0.0, 1.5e-4, 2.5e-4]),  # empty EVs: the deepest step's value (step 2: both low)
+        ([0.0, 10.0, 10.0], 5.0, [0.0, 0.0, 0.0]),  # 20 kW EVs: both steps need full power (2 x 5 kWh): held
+        ([0.0, 5.0, 5.0], 5.0, [0.0, 0.75e-4, 1.25e-4]),  # half of what the two steps would take: half the value
+        # 200 kW EVs: step 1 needs 50 kW at bus 1 to lift bus 1 by 0.005 p.u. (12.5 kWh), 100 kW at bus 2 (25 kWh);
+        # step 2 full power (50 kWh) at both. Half of 62.5 and 75 kWh held: half the value (not 1 - 31.25/100).
+        ([0.0, 31.25, 37.5], 50.0, [0.0, 0.75e-4, 1.25e-4]),
     ],
 )
-def test_a_kw_less_now_costs_the_violation_it_would_remove_at_the_deepest_coming_step(give_kwh, expected_less):
-    more, less = later_value_pu_per_kw(VM_NOW, JACOBIAN, CHANGES, energy(give_kwh), low=0.95, high=1.05)
+def test_a_kw_less_now_costs_the_violation_it_would_remove_at_the_deepest_coming_step(
+    give_kwh, per_step_kwh, expected_less
+):
+    more, less = later_value_pu_per_kw(VM_NOW, JACOBIAN, CHANGES, energy(give_kwh, per_step_kwh), low=0.95, high=1.05)
     np.testing.assert_allclose(less, expected_less, rtol=1e-12, atol=1e-18)
     np.testing.assert_array_equal(more, 0.0)  # nothing above the band ahead: more load now costs nothing later
 
