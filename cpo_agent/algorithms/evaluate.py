@@ -14,6 +14,7 @@ from typing import Annotated, Any
 import typer
 
 from cpo_agent.algorithms.evaluation import Evaluation, evaluate_policy, markdown_table
+from cpo_agent.algorithms.lookahead import DEFAULT_LOOKAHEAD, MAX_LOOKAHEAD
 from cpo_agent.algorithms.plots import voltage_plots
 from cpo_agent.algorithms.policies import is_planner
 from cpo_agent.algorithms.registry import POLICY_NAMES, PolicyError, load_policy
@@ -90,7 +91,7 @@ ShieldLookahead = Annotated[
         help="the shield's look-ahead on the DSO's forecast a policy reads (cpo_agent.algorithms.lookahead): the "
         "weight of what the energy it moves is worth later; 0: each step alone",
         min=0.0,
-        max=1e3,
+        max=MAX_LOOKAHEAD,
     ),
 ]
 ShieldForecast = Annotated[
@@ -124,7 +125,7 @@ def main(
     profiles: Profiles = "generated",
     days: Days = None,
     shield: Shield = False,
-    shield_lookahead: ShieldLookahead = 1.0,
+    shield_lookahead: ShieldLookahead = DEFAULT_LOOKAHEAD,
     shield_forecast: ShieldForecast = False,
 ) -> None:
     """Evaluate policies on held-out scenarios and print a Table-II-style table."""
@@ -186,7 +187,7 @@ def scenarios_of(
 def evaluate_all(
     policy: list[str], checkpoint: list[Path] | None, grid: feeders.Feeder, evaluation_set: list[scenario.Scenario],
     n_chargers: int, *, plots: bool, forecast: str, horizon: int, batch_size: int, shield: bool,
-    lookahead: float = 1.0, shield_forecast: bool = False,
+    lookahead: float = DEFAULT_LOOKAHEAD, shield_forecast: bool = False,
 ) -> list[Evaluation]:  # fmt: skip
     """Every requested policy on the set (with its +shield row where asked)."""
     checkpoints = list(checkpoint or [])

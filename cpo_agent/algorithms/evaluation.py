@@ -8,6 +8,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from cpo_agent.algorithms.lookahead import DEFAULT_LOOKAHEAD
 from cpo_agent.algorithms.policies import ForecastPolicy, PlanningPolicy, Policy, is_planner
 from cpo_agent.algorithms.progress import Progress
 from cpo_agent.algorithms.shield import ShieldStats, VoltageShield
@@ -54,7 +55,7 @@ def evaluate_policy(
     record_voltages: bool = False,
     show_progress: bool = False,
     shield: bool = False,
-    shield_lookahead: float = 1.0,
+    shield_lookahead: float = DEFAULT_LOOKAHEAD,
     shield_forecast: bool = False,
 ) -> Evaluation:
     """One episode per scenario, ``batch_size`` scenarios stepped together; step_time_s is the policy's

@@ -7,9 +7,9 @@ band, and an hour later, when the trough is deepest and ten buses are below it, 
 ten times the violation but are gone (measured: on the 34-bus days at load 1.1 whose trough lasts six hours the
 shielded day had 10 % more violation than the policy alone). So each kW moved at a bus is charged, in the shield's
 LP, the violation it would remove at the forecast step where it helps most, times how scarce the EVs' energy is
-over the trough (none when the EVs hold what it needs of them: at each step the kW that lifts its deepest bus back
-to the band, at most full power; before 2026-12-24 always full power, which on light days, whose troughs are
-shallow, held back corrections that cost nothing later). The LP then moves power now
+over the trough (none when the EVs hold what it needs of them: at each step the share of full power that, at every
+bus's EVs at once, brings each bus back to the band; before, full power at every step out of the band, which on
+light days, whose troughs are shallow, held back corrections that cost nothing later). The LP then moves power now
 only where that removes more violation now than it would later; the exact check of every step stays as it was.
 
 The coming voltages are linear: |V| now moved by the forecast change of each bus's net load through the
@@ -27,7 +27,21 @@ import torch
 from simulator.physics.dynamics import ChargingPhysics, Exogenous
 from simulator.physics.forecast import Forecast
 
-__all__ = ["EnergyAtBuses", "energy_at_buses", "later_value_pu_per_kw", "net_load_changes_kw"]
+__all__ = [
+    "DEFAULT_LOOKAHEAD",
+    "MAX_LOOKAHEAD",
+    "EnergyAtBuses",
+    "energy_at_buses",
+    "later_value_pu_per_kw",
+    "needed_kwh",
+    "net_load_changes_kw",
+]
+
+DEFAULT_LOOKAHEAD = 1.25
+"""The weight of what moved energy is worth later, chosen on the validation days (`docs/results.md`, "The
+look-ahead asks what the trough needs"): the shield's, the agent's (CPO_AGENT_SHIELD_LOOKAHEAD) and evaluate's."""
+MAX_LOOKAHEAD = 1e3
+"""The largest weight taken: far above any the validation days choose, and still finite in the LP."""
 
 
 def net_load_changes_kw(forecasts: Sequence[Forecast | None]) -> list[np.ndarray | None]:
@@ -80,17 +94,17 @@ def energy_at_buses(physics: ChargingPhysics, energy: torch.Tensor, exo: Exogeno
 
 
 def needed_kwh(depth_pu: np.ndarray, pull_pu_per_kw: np.ndarray, per_step_kwh: np.ndarray, step_h: float) -> np.ndarray:
-    """Per bus b: the energy its EVs would move over the coming steps to bring every bus back to the band alone
-    [kWh]: at each step the kW that lifts (or pulls down) the deepest bus by its distance to the band,
-    ``depth_pu`` [steps, n_buses], through ``pull_pu_per_kw`` [k, b] (|d|V_k| / dP_b|), at most full power."""
-    steps, n_buses = depth_pu.shape[0], pull_pu_per_kw.shape[1]
-    if steps == 0 or not (depth_pu > 0).any():
-        return np.zeros(n_buses)
-    # A bus the EVs at b cannot move (no sensitivity: the slack) asks nothing of them.
-    ratio = np.divide(depth_pu[:, :, None], pull_pu_per_kw[None, :, :], out=np.zeros((steps, *pull_pu_per_kw.shape)),
-                      where=pull_pu_per_kw[None, :, :] > 0)  # fmt: skip
-    kw = ratio.max(axis=1)  # [steps, b]
-    return np.minimum(kw * step_h, per_step_kwh[None, :]).sum(axis=0)
+    """Per bus b: the energy its EVs would move over the coming steps for every bus to come back to the band with
+    all buses' EVs sharing the work [kWh]: at each step, the share of full power that, at every bus's EVs at once,
+    lifts (or pulls down) each bus by its distance to the band, ``depth_pu`` [steps, n_buses], through
+    ``pull_pu_per_kw`` [k, b] (|d|V_k| / dP_b|); the deepest bus sets the share, at most all of it."""
+    if depth_pu.shape[0] == 0 or not (depth_pu > 0).any():
+        return np.zeros(pull_pu_per_kw.shape[1])
+    full_kw = per_step_kwh / step_h
+    reach_pu = pull_pu_per_kw @ full_kw  # [k]: |V_k| moved with every bus's EVs at full power
+    share = np.divide(depth_pu, reach_pu[None, :], out=np.zeros_like(depth_pu), where=reach_pu[None, :] > 0)
+    share[(depth_pu > 0) & (reach_pu[None, :] <= 0)] = 1.0  # out of every EV's reach: all they have
+    return np.minimum(share.max(axis=1), 1.0).sum() * per_step_kwh
 
 
 def later_value_pu_per_kw(
@@ -100,9 +114,9 @@ def later_value_pu_per_kw(
     """What one kW more and one kW less of EV load at each bus now costs later [p.u. of violation per kW]:
     the violation it would remove at the coming step where it helps most (less load now: the energy is missing in
     a trough; more load now: the battery room is missing at a peak of PV), times the share of the energy the EVs
-    there would move to bring the coming steps back to the band that they do not hold (0: plenty; the need is each
-    step's kW that lifts its deepest bus alone, at most full power: a shallow trough needs little, and a
-    correction now then costs nothing later).
+    there would move to bring the coming steps back to the band that they do not hold (0: plenty; the need is
+    `needed_kwh`, every bus's EVs sharing the work: a shallow trough needs little, and a correction now then costs
+    nothing later).
     ``jacobian`` [n_buses, n_buses]: d|V_k| / dP_b [p.u./kW] at now's operating point (negative: load lowers |V|)."""
     n_buses = jacobian.shape[1]
     if net_load_change_kw.size == 0:

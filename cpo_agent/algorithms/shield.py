@@ -39,14 +39,11 @@ from simulator.physics.branches import branch_flows, grid_sensitivities
 from simulator.physics.dynamics import ChargingPhysics, Exogenous
 from simulator.physics.forecast import Forecast
 
-from .lookahead import energy_at_buses, later_value_pu_per_kw, net_load_changes_kw
+from .lookahead import DEFAULT_LOOKAHEAD, MAX_LOOKAHEAD, energy_at_buses, later_value_pu_per_kw, net_load_changes_kw
 from .oracle_lp import quiet_highs
 from .site_limit import SiteLimit, cap_site_kw
 
-MAX_LOOKAHEAD = 1e3
-"""The largest look-ahead weight taken: far above any the validation days choose (1.0), and still finite in the LP."""
-
-__all__ = ["ShieldStats", "VoltageShield", "violation_pu"]
+__all__ = ["DEFAULT_LOOKAHEAD", "ShieldStats", "VoltageShield", "violation_pu"]
 
 
 def _with_site_row(
@@ -94,12 +91,11 @@ class VoltageShield:
         watch_pu: float = 0.01,
         watch_pct: float = 5.0,
         margin_pct: float = 0.01,
-        lookahead: float = 1.0,
+        lookahead: float = DEFAULT_LOOKAHEAD,
         stats: ShieldStats | None = None,
     ) -> None:
         """``stats``: counts to add to (several environments' shields can share one). ``lookahead``: the weight
-        of what the moved energy is worth later by the forecast (0: each step alone; 1.0 chosen on the validation
-        days, `docs/results.md`, "The shield that looks ahead")."""
+        of what the moved energy is worth later by the forecast (0: each step alone; `DEFAULT_LOOKAHEAD`)."""
         if not 0.0 <= lookahead <= MAX_LOOKAHEAD:  # NaN fails too; an infinite weight made the LP's cost NaN
             raise ValueError(f"the shield's look-ahead weight must be within [0, {MAX_LOOKAHEAD:g}], got {lookahead}")
         self.physics, self.iterations, self.lookahead = physics, iterations, lookahead

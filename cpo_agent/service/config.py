@@ -8,6 +8,7 @@ from typing import ClassVar, Literal
 from pydantic import Field
 from pydantic_settings import SettingsConfigDict
 
+from cpo_agent.algorithms.lookahead import DEFAULT_LOOKAHEAD, MAX_LOOKAHEAD
 from services.keys import ChargersVia
 from services.settings import SiteSettings
 from services.sites import SiteSpec
@@ -50,7 +51,7 @@ class AgentSettings(SiteSettings):
     shield: bool = True
     """Project the policy's setpoints onto the 0.95-1.05 p.u. band linearised at each step's operating point
     (`cpo_agent.algorithms.shield`; the setpoints then name the policy <policy>+shield); off: the policy's own."""
-    shield_lookahead: float = Field(default=1.0, ge=0, le=1e3, allow_inf_nan=False)
+    shield_lookahead: float = Field(default=DEFAULT_LOOKAHEAD, ge=0, le=MAX_LOOKAHEAD, allow_inf_nan=False)
     """The shield's look-ahead on the DSO's forecast the policy waits for (`cpo_agent.algorithms.lookahead`): the
     weight of what the energy it moves is worth at the coming steps; 0: each step corrected alone. A policy that
     reads no forecast is always shielded step by step."""

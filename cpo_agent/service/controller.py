@@ -19,7 +19,7 @@ import numpy as np
 import torch
 
 from cpo_agent.algorithms.policies import Policy, takes_forecasts
-from cpo_agent.algorithms.shield import ShieldStats, VoltageShield
+from cpo_agent.algorithms.shield import DEFAULT_LOOKAHEAD, ShieldStats, VoltageShield
 from cpo_agent.algorithms.site_limit import cap_site_kw
 from services.keys import Keys
 from services.schemas import FeedStep, FleetTelemetry, Mode, Setpoints, Topology, Voltages
@@ -91,7 +91,7 @@ class Controller:
         fleet_key: str | None = None,
         journal: Journal | None = None,
         shield: bool = False,
-        shield_lookahead: float = 1.0,
+        shield_lookahead: float = DEFAULT_LOOKAHEAD,
         ven: Ven | None = None,
         limits_only: bool = False,
         redecide_on_limit: bool = False,

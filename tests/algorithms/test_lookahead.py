@@ -34,9 +34,10 @@ def energy(give_kwh, per_step_kwh=5.0):
         ([0.0, 0.0, 0.0], 5.0, [0.0, 1.5e-4, 2.5e-4]),  # empty EVs: the deepest step's value (step 2: both low)
         ([0.0, 10.0, 10.0], 5.0, [0.0, 0.0, 0.0]),  # 20 kW EVs: both steps need full power (2 x 5 kWh): held
         ([0.0, 5.0, 5.0], 5.0, [0.0, 0.75e-4, 1.25e-4]),  # half of what the two steps would take: half the value
-        # 200 kW EVs: step 1 needs 50 kW at bus 1 to lift bus 1 by 0.005 p.u. (12.5 kWh), 100 kW at bus 2 (25 kWh);
-        # step 2 full power (50 kWh) at both. Half of 62.5 and 75 kWh held: half the value (not 1 - 31.25/100).
-        ([0.0, 31.25, 37.5], 50.0, [0.0, 0.75e-4, 1.25e-4]),
+        # 200 kW EVs at both buses, sharing the work: at full power they lift bus 1 by 0.03 p.u. and bus 2 by 0.05.
+        # Step 1 needs 1/6 of full power (bus 1 is 0.005 below), step 2 5/6 (bus 1 0.025 below; bus 2's 0.04 is
+        # 4/5): 50 kWh from each bus, half of it held: half the value (at full power every step: 1 - 25/100).
+        ([0.0, 25.0, 25.0], 50.0, [0.0, 0.75e-4, 1.25e-4]),
     ],
 )
 def test_a_kw_less_now_costs_the_violation_it_would_remove_at_the_deepest_coming_step(

@@ -517,9 +517,11 @@ def test_a_forecast_policy_waits_for_the_steps_forecast_and_plans_on_it(source, 
 
 
 def test_the_shield_looks_ahead_only_for_a_policy_that_waits_for_the_dsos_forecast(source):
-    """CPO_AGENT_SHIELD_LOOKAHEAD (default 1.0) weighs the shield's look-ahead where the policy waits for the
-    forecast (the MPC on it here, the shipped brain in the stack tests); a policy that reads none is shielded step
-    by step, whatever the setting: a forecast that happened to arrive would decide a step two ways."""
+    """CPO_AGENT_SHIELD_LOOKAHEAD (default `DEFAULT_LOOKAHEAD`, 1.25) weighs the shield's look-ahead where the
+    policy waits for the forecast (the MPC on it here, the shipped brain in the stack tests); a policy that reads
+    none is shielded step by step, whatever the setting: a forecast that happened to arrive would decide a step two
+    ways."""
+    from cpo_agent.algorithms.lookahead import DEFAULT_LOOKAHEAD
     from cpo_agent.algorithms.registry import load_policy
     from cpo_agent.service.config import AgentSettings
 
@@ -529,7 +531,7 @@ def test_the_shield_looks_ahead_only_for_a_policy_that_waits_for_the_dsos_foreca
                           shield=True, shield_lookahead=weight)  # fmt: skip
 
     reads = load_policy("mpc", feeder=source.feeder, n_chargers=CHARGERS, forecast="dso")
-    assert AgentSettings(insecure=True, router="tcp/127.0.0.1:7447").shield_lookahead == 1.0
+    assert AgentSettings(insecure=True, router="tcp/127.0.0.1:7447").shield_lookahead == DEFAULT_LOOKAHEAD == 1.25
     for wrong in (float("nan"), float("inf"), -1.0, 1e300):  # refused at start, with the setting named
         with pytest.raises(ValueError, match="shield_lookahead"):
             AgentSettings(insecure=True, router="tcp/127.0.0.1:7447", shield_lookahead=wrong)

@@ -137,7 +137,7 @@ def test_online_with_the_shield_equals_offline_with_the_shield(tmp_path, demo_da
     np.testing.assert_allclose(np.load(tmp_path / "stack" / "power_kw.npy"), power, rtol=0, atol=1e-9)
     assert_same_metrics(summary["days"][0], metrics)
     assert stats.activations > 0 and status["shield"]["activations"] == stats.activations
-    assert status["shield"]["lookahead"] == 1.0  # the shipped brain waits for the forecast: its shield looks ahead
+    assert status["shield"]["lookahead"] == 1.25  # the shipped brain waits for the forecast: its shield looks ahead
     assert status["shield"]["removed_violation_pu"] == pytest.approx(stats.removed_violation_pu, abs=1e-6)
     assert f'v2g_shield_activations_total{{site="site1"}} {float(stats.activations)}' in metrics_text
     assert latest["policy"] == "pi_td3+shield"
