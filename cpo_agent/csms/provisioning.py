@@ -74,7 +74,10 @@ class Provisioning:
         if port.station_clock is None:
             return self.state.clock.now()
         stamp, at = port.station_clock
-        return stamp + timedelta(seconds=time.monotonic() - at)
+        try:
+            return stamp + timedelta(seconds=time.monotonic() - at)
+        except OverflowError:  # a stamp at the calendar's end (form only is checked before the CSMS knows the time)
+            return datetime.max.replace(tzinfo=stamp.tzinfo)
 
 
 __all__ = ["Provisioning"]

@@ -57,7 +57,9 @@ class SmartCharging:
         step's profile (its clock reads the next step) and run it beside other stations' next-step profiles."""
         if port.step_stamp is None or port.station_clock is None:
             return False
-        return port.station_clock[0] >= port.step_stamp + step
+        # A difference, not a sum: a station's stamp at the calendar's end (only form is checked before the CSMS
+        # knows the time) plus a step would overflow and stop every station's steering.
+        return port.station_clock[0] - port.step_stamp >= step
 
     def limit_kw(self, port: Port, power_kw: float) -> float:
         """The setpoint within the EVSE's rating and the EV's announced charge and discharge limits, each cut

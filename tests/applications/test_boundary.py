@@ -9,6 +9,7 @@ import json
 import logging
 import math
 import tempfile
+import time
 from datetime import UTC, datetime, timedelta
 from pathlib import Path
 
@@ -26,7 +27,7 @@ from services.id_tokens import IdTokenList, TokenEntry, write_tokens
 from services.ocpp.dialects import DIALECTS
 from services.ocpp.framing import Refusal, check_schema, parse_frame
 from services.ocpp.plausibility import Plausibility
-from services.schemas import Clock
+from services.schemas import Clock, Setpoints
 from simulator.physics.fleet import EVParameters
 
 START = datetime(2020, 8, 3, 5, 0, tzinfo=UTC)
@@ -185,6 +186,29 @@ def test_a_csms_that_does_not_know_the_time_yet_checks_timestamps_for_form_only(
     assert send(gw, handler, socket, [2, "a", "StatusNotification", status])[0][0] == 3
     status["timestamp"] = "yesterday"
     assert send(gw, handler, socket, [2, "b", "StatusNotification", status])[0][2] == "PropertyConstraintViolation"
+
+
+def test_a_station_stamp_at_the_calendars_end_before_the_first_clock_stops_no_other_stations_steering():
+    """Before its first clock message the CSMS checks timestamps for form only, so a station may state the last
+    second of year 9999. Advancing that clock by a step (whether the step is over for it) or by the seconds since
+    (its clock now) must not overflow: that raised in the steering of the whole site."""
+    registry = {f"CP{k:04d}": RegistryEntry(k, f"CP{k:04d}", "salt", "x") for k in range(2)}
+    tokens = Path(tempfile.mkdtemp()) / "id_tokens.json"
+    write_tokens(tokens, {"EV-GOOD": TokenEntry("ISO14443", "Accepted", STAMP)})
+    gw = Gateway(registry, site="s", charger_bus=np.arange(2) + 1, ev=EV, clock=SimulatedClock(START, step_seconds=0),
+                 id_tokens=IdTokenList(tokens))  # fmt: skip
+    for charger, stamp in ((0, "9999-12-31T23:59:59Z"), (1, STAMP)):
+        handler, socket = connect(gw, charger)
+        frame = [2, "a", "TransactionEvent", started(transaction=f"t{charger}", timestamp=stamp)]
+        assert send(gw, handler, socket, frame)[0][0] == 3
+    gw.on_clock(clock_at(0))
+    stamp, _ = gw.ports[0].station_clock
+    gw.ports[0].station_clock = (stamp, time.monotonic() - 5.0)  # five seconds since it came
+    gw.smart_charging.profile_timeout_s = 0.05  # the fake sockets never answer
+    setpoints = Setpoints(epoch="e", step=0, time=START, site="s", charger_ids=[0, 1], power_kw=[5.0, 5.0],
+                          mode="normal", policy="test", decision_ms=0.1)  # fmt: skip
+    report = asyncio.run(gw.steer(setpoints))
+    assert report.sent == 2 and gw.counts.late_profiles == {}
 
 
 def test_a_2_0_1_connection_does_not_know_the_2_1_message_types():
