@@ -53,7 +53,7 @@ class MPCConfig:
     forecast: Literal["persistence", "perfect", "dso"] = "persistence"
     """What the window assumes of the future (module doc)."""
     forecast_error: float = DEFAULT_FORECAST_ERROR
-    """``dso``: the forecast's relative error at the horizon (one standard deviation)."""
+    """``dso``: the forecast's relative error four hours ahead (one standard deviation)."""
     weights: RewardWeights = field(default_factory=RewardWeights)
     """The reward the window maximises (the evaluation's)."""
     ev: EVParameters = field(default_factory=EVParameters)

@@ -56,7 +56,7 @@ class ForecastPolicy(Policy, Protocol):
     forecast_horizon: int
     """Steps of the forecast it asks for."""
     forecast_error: float
-    """The error model's relative error at the horizon (what the evaluation draws with)."""
+    """The error model's relative error four hours ahead (what the evaluation draws with)."""
 
     def take_forecasts(self, forecasts: Sequence[Forecast | None]) -> None:
         """The forecast made at the coming step, per row of the batch (None: none came; it decides without)."""

@@ -1,10 +1,12 @@
 """The DSO's load, PV and price forecast with a stated error model, for an MPC that plans over the next steps.
 
 The forecast of step t + k (k = 1 … horizon) is the true value times (1 + σ_k ε), ε standard normal, independent
-per bus, quantity and step, with σ_k = ``error`` · √(k / horizon): the relative error grows with the lead time
-and reaches ``error`` at the horizon (3 % by default, of the order of a DSO's day-ahead error for aggregated
-feeder load). Step t itself is known (it is the feed's current step). PV stays ≥ 0. Reproducible: the noise is
-drawn from ``seed`` and t.
+per bus, quantity and step, with σ_k = ``error`` · √(k / 16): the relative error grows with the lead time and
+reaches ``error`` four hours (16 steps of 15 minutes) ahead (3 % by default, of the order of a DSO's day-ahead error
+for aggregated feeder load), whatever the horizon asked: a forecast that reaches further is not more accurate at
+the leads both cover (before, σ_k was ``error`` · √(k / horizon), so the day-ahead forecast of the OpenADR limits,
+300 steps long, was 4.3 times as accurate four hours ahead as the MPC's 16-step one). Step t itself is known (it
+is the feed's current step). PV stays ≥ 0. Reproducible: the noise is drawn from ``seed`` and t.
 """
 
 from __future__ import annotations
@@ -15,10 +17,12 @@ import numpy as np
 
 from simulator.physics.scenario import Scenario
 
-__all__ = ["DEFAULT_FORECAST_ERROR", "Forecast", "dso_forecast"]
+__all__ = ["DEFAULT_FORECAST_ERROR", "ERROR_LEAD_STEPS", "Forecast", "dso_forecast"]
 
 DEFAULT_FORECAST_ERROR = 0.03
-"""Relative error (one standard deviation) at the horizon."""
+"""Relative error (one standard deviation) `ERROR_LEAD_STEPS` ahead."""
+ERROR_LEAD_STEPS = 16
+"""The lead at which the error reaches ``error`` [steps]: four hours of 15-minute steps (the DSO feed's horizon)."""
 
 
 @dataclass(frozen=True)
@@ -42,7 +46,7 @@ def dso_forecast(
         raise ValueError(f"forecast error must be >= 0, got {error}")
     end = min(day.n_steps, t + max(horizon, 1))
     lead = np.arange(end - t)
-    sigma = error * np.sqrt(lead / max(horizon, 1))  # 0 at step t itself
+    sigma = error * np.sqrt(lead / ERROR_LEAD_STEPS)  # 0 at step t itself
     rng = np.random.default_rng([seed, t])
 
     def noisy(values: np.ndarray) -> np.ndarray:

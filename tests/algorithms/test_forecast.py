@@ -42,6 +42,30 @@ def test_the_forecast_is_exact_now_and_errs_more_with_lead_time_as_stated(day):
         dso_forecast(day, 0, error=-0.1)
 
 
+def _relative_sd(day, horizon: int, leads: tuple[int, ...]) -> list[float]:
+    """The forecast's relative load error (one standard deviation) at each of ``leads``, over the day's steps."""
+    errs = []
+    for t in range(0, day.n_steps - horizon):
+        f = dso_forecast(day, t, horizon=horizon, error=0.05, seed=3)
+        truth = day.load_kw[t : t + horizon]
+        busy = truth > 1.0
+        errs.append(np.where(busy, f.load_kw / np.where(busy, truth, 1.0) - 1.0, np.nan))
+    relative = np.stack(errs)
+    return [float(np.nanstd(relative[:, k])) for k in leads]
+
+
+def test_a_forecast_that_reaches_further_is_no_more_accurate_where_both_reach():
+    # A 16-step and a 48-step forecast of the same day: the same error at lead 15 (before, sigma scaled with the
+    # horizon asked, and the 48-step one erred sqrt(3) times less there), and the longer one's error goes on growing
+    # with the lead as stated. Tolerance: ~1000 busy samples per lead, the sd's own sampling error ~3 %.
+    day = scenario.generate(feeders.load("34bus"), seed=31, n_chargers=30, n_steps=200)
+    short = _relative_sd(day, 16, (15,))[0]
+    at_15, at_47 = _relative_sd(day, 48, (15, 47))
+    assert at_15 == pytest.approx(short, rel=0.15)
+    assert at_15 == pytest.approx(0.05 * np.sqrt(15 / 16), rel=0.15)
+    assert at_47 == pytest.approx(0.05 * np.sqrt(47 / 16), rel=0.15)
+
+
 def test_the_mpc_on_the_dso_forecast_is_its_own_row_and_steps_without_the_scenarios(day):
     feeder = feeders.load("34bus")
     policy = load_policy("mpc", feeder=feeder, n_chargers=30, forecast="dso", horizon=8)
