@@ -18,38 +18,60 @@ import torch
 from simulator.physics.forecast import Forecast
 from simulator.physics.layout import ObservationLayout
 
-__all__ = ["HORIZON", "WINDOWS", "feature_count", "forecast_features"]
+__all__ = ["HORIZON", "WINDOWS", "Windows", "feature_count", "forecast_features", "horizon_of", "windows_for"]
 
-WINDOWS = ((1, 4), (4, 8), (8, 12), (12, 16))
-"""[first, last) forecast rows (leads in steps) of each window; row 0 is the current step."""
+Windows = tuple[tuple[int, int], ...]
+WINDOWS: Windows = ((1, 4), (4, 8), (8, 12), (12, 16))
+"""[first, last) forecast rows (leads in steps) of each window; row 0 is the current step. A checkpoint without
+``forecast_windows`` reads these."""
 HORIZON = 16
-"""Steps of forecast read (what the DSO feed publishes)."""
+"""Steps of forecast the default windows read (what the DSO feed publishes by default)."""
+LONG_WINDOW_STEPS = 8
+"""Beyond four hours, a window per two hours: the forecast is coarser there and the plan needs only its shape."""
+
+
+def windows_for(steps: int) -> Windows:
+    """The windows of a forecast read ``steps`` ahead: the four of the first four hours, then two-hour ones
+    (the last one ending at ``steps``)."""
+    if steps < HORIZON:
+        raise ValueError(f"an actor reads at least {HORIZON} steps of forecast, got {steps}")
+    later = [(first, min(first + LONG_WINDOW_STEPS, steps)) for first in range(HORIZON, steps, LONG_WINDOW_STEPS)]
+    return WINDOWS + tuple(later)
+
+
+def horizon_of(windows: Windows) -> int:
+    """Steps of forecast the windows read (rows 0 … horizon − 1)."""
+    return windows[-1][1]
+
+
 PRICE_SCALE = 10.0 / 1000.0
 """EUR/MWh to the observation's price units (EUR/kWh × 10, `ChargingPhysics.observe`)."""
 
 
-def feature_count(layout: ObservationLayout) -> int:
+def feature_count(layout: ObservationLayout, windows: Windows = WINDOWS) -> int:
     """Inputs appended after the observation: a value per window and non-slack bus, then a price per window."""
-    return len(WINDOWS) * (layout.bus_block + 1)
+    return len(windows) * (layout.bus_block + 1)
 
 
-def _window_means(rows: np.ndarray) -> np.ndarray:
-    """Mean of each window's rows [len(WINDOWS), ...]; a short forecast (the day's end) repeats its last row."""
-    padded = np.concatenate([rows, np.repeat(rows[-1:], max(HORIZON - len(rows), 0), axis=0)])
-    return np.stack([padded[first:last].mean(axis=0) for first, last in WINDOWS])
+def _window_means(rows: np.ndarray, windows: Windows) -> np.ndarray:
+    """Mean of each window's rows [len(windows), ...]; a short forecast (the day's end, or a feed publishing
+    fewer steps than the windows read) repeats its last row."""
+    padded = np.concatenate([rows, np.repeat(rows[-1:], max(horizon_of(windows) - len(rows), 0), axis=0)])
+    return np.stack([padded[first:last].mean(axis=0) for first, last in windows])
 
 
 def forecast_features(
-    observation: torch.Tensor, forecasts: Sequence[Forecast | None], layout: ObservationLayout, s_base_kva: float
-) -> torch.Tensor:
+    observation: torch.Tensor, forecasts: Sequence[Forecast | None], layout: ObservationLayout, s_base_kva: float,
+    windows: Windows = WINDOWS,
+) -> torch.Tensor:  # fmt: skip
     """[batch, `feature_count`] for observations [batch, layout size] and each row's forecast (None: zeros)."""
-    out = np.zeros((observation.shape[0], feature_count(layout)))
+    out = np.zeros((observation.shape[0], feature_count(layout, windows)))
     now = observation.detach().to(torch.float64).numpy()
     for row, forecast in enumerate(forecasts):
         if forecast is None or row >= len(out):
             continue
         injection = -(forecast.load_kw - forecast.pv_kw)[:, 1:] / s_base_kva
-        buses = _window_means(injection) - now[row, layout.block("p")]
-        price = _window_means(forecast.price_charge_eur_mwh * PRICE_SCALE) - now[row, 2]
+        buses = _window_means(injection, windows) - now[row, layout.block("p")]
+        price = _window_means(forecast.price_charge_eur_mwh * PRICE_SCALE, windows) - now[row, 2]
         out[row] = np.concatenate([buses.ravel(), price])
     return torch.as_tensor(out, dtype=observation.dtype)

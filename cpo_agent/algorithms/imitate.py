@@ -42,9 +42,9 @@ import numpy as np
 import torch
 import tyro
 
-from cpo_agent.algorithms import checkpoints
+from cpo_agent.algorithms import checkpoints, forecast_input
 from cpo_agent.algorithms.checkpoints import ActorPolicy, ForecastActorPolicy
-from cpo_agent.algorithms.forecast_input import HORIZON, feature_count, forecast_features
+from cpo_agent.algorithms.forecast_input import HORIZON, Windows, feature_count, forecast_features, horizon_of
 from cpo_agent.algorithms.networks import ForecastPerChargerActor, TanhActor, build_networks
 from cpo_agent.algorithms.pi_td3 import PITD3Config
 from cpo_agent.algorithms.relabel import relabelled_day
@@ -101,6 +101,10 @@ class ImitateArgs:
     forecast: bool = True
     """The actor also reads the DSO's forecast (`cpo_agent.algorithms.forecast_input`): demonstrations and
     validation hand it the forecast drawn with the DSO feed's error model."""
+    forecast_steps: int = HORIZON
+    """How far ahead the actor reads the forecast [steps]: the four windows of the first four hours, then one
+    per two hours (`forecast_input.windows_for`); the DSO feed must publish as many
+    (DSO_FEED_FORECAST_HORIZON_STEPS)."""
     voltage_weight: float = 0.0
     """Weight of the voltage term of the fit (`VoltageTerm`: the action error as the voltage change it makes,
     p.u.², summed over buses); 0: the action error alone."""
@@ -218,7 +222,8 @@ def demonstrations(args: ImitateArgs, grid: feeders.Feeder) -> tuple[np.ndarray,
     ordered = _each_day(args, days, demonstration, kind="oracle")
     seen = [o for o, _, _ in ordered]
     if args.forecast:  # the forecast is of the day's loads and prices alone: no solve depends on it
-        seen = [_with_forecast(o, day, grid) for o, day in zip(seen, days, strict=True)]
+        windows = forecast_input.windows_for(args.forecast_steps)
+        seen = [_with_forecast(o, day, grid, windows) for o, day in zip(seen, days, strict=True)]
     taught = [a for _, a, _ in ordered]
     if args.dagger_from is not None:
         student = hashlib.sha1(args.dagger_from.read_bytes()).hexdigest()[:12]
@@ -231,12 +236,14 @@ def demonstrations(args: ImitateArgs, grid: feeders.Feeder) -> tuple[np.ndarray,
     return np.concatenate(seen), np.concatenate(taught), [r for _, _, r in ordered]
 
 
-def _with_forecast(observations: np.ndarray, day: scenario.Scenario, grid: feeders.Feeder) -> np.ndarray:
+def _with_forecast(
+    observations: np.ndarray, day: scenario.Scenario, grid: feeders.Feeder, windows: Windows
+) -> np.ndarray:
     """Each step's observation followed by the features of the forecast the DSO made at that step."""
     layout = ObservationLayout(grid.n_buses, day.n_chargers)
-    made = [dso_forecast(day, t, horizon=HORIZON, seed=day.seed or 0) for t in range(day.n_steps)]
+    made = [dso_forecast(day, t, horizon=horizon_of(windows), seed=day.seed or 0) for t in range(day.n_steps)]
     obs = torch.as_tensor(observations)
-    features = forecast_features(obs, made, layout, grid.s_base_kva).numpy().astype(np.float32)
+    features = forecast_features(obs, made, layout, grid.s_base_kva, windows).numpy().astype(np.float32)
     return np.concatenate([observations, features], axis=1)
 
 
@@ -309,12 +316,13 @@ def fit(
 
 
 def _validate(
-    actor: TanhActor, grid: feeders.Feeder, days: list[scenario.Scenario], *, forecast: bool, shield: bool
+    actor: TanhActor, grid: feeders.Feeder, days: list[scenario.Scenario], *, windows: Windows | None, shield: bool
 ) -> dict[str, float]:
-    """`train.validation_metrics` of the actor (handed the DSO's forecast where it reads one)."""
-    if forecast:
+    """`train.validation_metrics` of the actor (handed the DSO's forecast, in ``windows``, where it reads one)."""
+    if windows is not None:
         assert isinstance(actor, ForecastPerChargerActor)
-        return validation_metrics(ForecastActorPolicy("pi_td3", actor, {}, grid.s_base_kva), grid, days, shield=shield)
+        policy = ForecastActorPolicy("pi_td3", actor, {}, grid.s_base_kva, windows)
+        return validation_metrics(policy, grid, days, shield=shield)
     return validation_metrics(ActorPolicy("pi_td3", actor, {}), grid, days, shield=shield)
 
 
@@ -337,7 +345,8 @@ def _actor(args: ImitateArgs, layout: ObservationLayout) -> tuple[TanhActor, PIT
     with."""
     config = PITD3Config(architecture="per_charger", hidden=args.hidden, port_width=args.port_width)
     if args.forecast:
-        return ForecastPerChargerActor(layout, args.hidden, args.port_width, feature_count(layout)), config
+        extra = feature_count(layout, forecast_input.windows_for(args.forecast_steps))
+        return ForecastPerChargerActor(layout, args.hidden, args.port_width, extra), config
     actor, _ = build_networks("per_charger", layout, args.hidden, args.port_width)
     return actor, config
 
@@ -356,6 +365,7 @@ def run(args: ImitateArgs) -> Path:
     )  # fmt: skip
     layout = ObservationLayout(grid.n_buses, args.chargers)
     actor, config = _actor(args, layout)
+    windows = forecast_input.windows_for(args.forecast_steps) if args.forecast else None
     if args.voltage_weight and args.dagger_from is not None:
         raise ValueError("--voltage-weight needs the oracle's operating points: not with --dagger-from")
     voltage = _voltage_term(args, grid, actions) if args.voltage_weight else None
@@ -370,7 +380,7 @@ def run(args: ImitateArgs) -> Path:
     started = time.perf_counter()
     for index in range(args.epochs + 1):
         loss = epoch() if index else float("nan")  # epoch 0: the starting actor, for the log
-        alone, shielded = (_validate(actor, grid, validation_set, forecast=args.forecast, shield=shield)
+        alone, shielded = (_validate(actor, grid, validation_set, windows=windows, shield=shield)
                            for shield in (False, True))  # fmt: skip
         wall_s = time.perf_counter() - started
         with log.open("a", newline="") as handle:
@@ -406,6 +416,7 @@ def _payload(
     *, epoch: int, wall_s: float, teacher_reward: float,
 ) -> dict[str, Any]:  # fmt: skip
     """A checkpoint `checkpoints.load_actor_policy` reads as PI-TD3's actor, with how it was made."""
+    windows = forecast_input.windows_for(args.forecast_steps) if args.forecast else ()
     return {
         "algo": "pi_td3",
         "config": asdict(config),
@@ -420,7 +431,8 @@ def _payload(
         "training_time_s": wall_s,
         "validation": validation,
         "teacher_mean_reward": teacher_reward,
-        "forecast_features": feature_count(ObservationLayout(grid.n_buses, args.chargers)) if args.forecast else 0,
+        "forecast_features": feature_count(ObservationLayout(grid.n_buses, args.chargers), windows) if windows else 0,
+        "forecast_windows": [list(w) for w in windows],
         "command": command_line(args),
         "actor": actor.state_dict(),
     }

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from cpo_agent.algorithms.forecast_input import WINDOWS, feature_count, forecast_features
+from cpo_agent.algorithms.forecast_input import WINDOWS, feature_count, forecast_features, horizon_of, windows_for
 from simulator.physics import feeders
 from simulator.physics.forecast import Forecast
 from simulator.physics.layout import ObservationLayout
@@ -115,5 +115,47 @@ def test_an_implausible_forecast_gives_bounded_actions_and_a_wrong_file_is_refus
     path = tmp_path / "wrong.pt"
     checkpoints.save(path, {"algo": "pi_td3", "config": asdict(config), "feeder": grid.name, "n_buses": grid.n_buses,
                             "n_chargers": 4, "forecast_features": 5, "actor": actor.state_dict()})  # fmt: skip
-    with pytest.raises(CheckpointError, match=f"5 forecast inputs, but this project reads {feature_count(layout)}"):
+    with pytest.raises(CheckpointError, match=f"5 forecast inputs, but its 4 windows make {feature_count(layout)}"):
         checkpoints.load_actor_policy(path, name="pi_td3", feeder=grid, n_chargers=4)
+
+
+def test_windows_reaching_further_keep_the_first_four_hours_and_add_two_hour_ones():
+    assert windows_for(16) == WINDOWS and horizon_of(WINDOWS) == 16
+    assert windows_for(48) == (*WINDOWS, (16, 24), (24, 32), (32, 40), (40, 48))
+    assert windows_for(20) == (*WINDOWS, (16, 20))
+    with pytest.raises(ValueError, match="at least 16"):
+        windows_for(8)
+
+
+def test_an_actor_reading_twelve_hours_sees_a_rise_at_lead_40_and_is_saved_with_its_windows(grid, tmp_path):
+    """A checkpoint names its windows (`forecast_windows`); the loaded policy asks the feed for as many steps, a rise
+    40 steps ahead shows in its window (40-48) alone, and a feed that publishes only 16 steps reads as if the
+    16th held on (the short forecast's rule). A file without the key reads the four windows of 16 steps."""
+    from cpo_agent.algorithms import checkpoints
+    from cpo_agent.algorithms.networks import ForecastPerChargerActor
+    from cpo_agent.algorithms.pi_td3 import PITD3Config
+
+    layout, windows = ObservationLayout(grid.n_buses, 4), windows_for(48)
+    forecast = flat(grid, rows=48)
+    forecast.load_kw[40:, 5] += 50.0
+    features = forecast_features(observation_now(grid, layout), [forecast], layout, grid.s_base_kva, windows)[0]
+    per_bus = features[: len(windows) * layout.bus_block].reshape(len(windows), layout.bus_block).numpy()
+    assert per_bus[-1, 4] == pytest.approx(-50.0 / grid.s_base_kva)
+    assert np.delete(per_bus, -1, axis=0) == pytest.approx(0.0)
+    config = PITD3Config(architecture="per_charger", hidden=(8,), port_width=4)
+    count = feature_count(layout, windows)
+    actor = ForecastPerChargerActor(layout, (8,), 4, count)
+    payload = {"algo": "pi_td3", "config": asdict(config), "feeder": grid.name, "n_buses": grid.n_buses,
+               "n_chargers": 4, "forecast_features": count, "actor": actor.state_dict()}  # fmt: skip
+    checkpoints.save(tmp_path / "long.pt", {**payload, "forecast_windows": [list(w) for w in windows]})
+    policy = checkpoints.load_actor_policy(tmp_path / "long.pt", name="pi_td3", feeder=grid, n_chargers=4)
+    assert policy.forecast_horizon == 48
+    short = flat(grid, rows=16)
+    short.load_kw[15:, 5] += 50.0
+    held = forecast_features(observation_now(grid, layout), [short], layout, grid.s_base_kva, windows)[0].numpy()
+    assert held[len(windows) * layout.bus_block - layout.bus_block + 4] == pytest.approx(-50.0 / grid.s_base_kva)
+    old_actor = ForecastPerChargerActor(layout, (8,), 4, feature_count(layout))
+    checkpoints.save(tmp_path / "old.pt", {**payload, "forecast_features": feature_count(layout),
+                                           "actor": old_actor.state_dict()})  # fmt: skip
+    old = checkpoints.load_actor_policy(tmp_path / "old.pt", name="pi_td3", feeder=grid, n_chargers=4)
+    assert old.forecast_horizon == 16
