@@ -32,6 +32,7 @@ from simulator.service.config import SimSettings
 
 from .fields import settings_environment
 from .openadr import vtn_settings
+from .options import StackError, check_options
 
 SERVICE_SETTINGS: dict[str, type[BaseSettings]] = {
     "router": RouterSettings,
@@ -53,10 +54,6 @@ def service_of(process: str) -> str:
 
 DEMO_SCENARIO_INDEX = 1
 """The scenario of a seed the stack replays unless told: a day with voltage stress (k = 1 of seed 1)."""
-
-
-class StackError(RuntimeError):
-    """A service that did not start, or ended with an error."""
 
 
 @dataclass(frozen=True)
@@ -85,7 +82,11 @@ class StackConfig:
     forecast: str = "persistence"
     """What --policy mpc plans on: persistence, or dso (the DSO feed's rolling forecast, dso/<feeder>/forecast)."""
     forecast_error: float = DEFAULT_FORECAST_ERROR
-    """The DSO feed's forecast error at its 16-step horizon, one standard deviation (simulator.physics.forecast)."""
+    """The DSO feed's forecast error four hours ahead, one standard deviation (simulator.physics.forecast)."""
+    forecast_horizon_steps: int = 16
+    """Steps of forecast the DSO feed publishes (0-96)."""
+    mpc_horizon_steps: int = 16
+    """The mpc's window [steps] (1-96; with --forecast dso at most --forecast-horizon-steps; docs/results.md)."""
     checkpoint: Path | None = None
     """A checkpoint instead of the shipped policy."""
     step_seconds: float = 0.0
@@ -164,7 +165,7 @@ class StackConfig:
         # Frozen: the few values resolved here are set once, while the config is made.
         resolve = object.__setattr__
         resolve(self, "chargers_via", ChargersVia(self.chargers_via))  # "ocpp" as well as ChargersVia.OCPP
-        self._check_options()
+        check_options(self)
         if self.chargers_given is None:
             resolve(self, "chargers_given", self.chargers)
         if self.sites is not None:
@@ -187,28 +188,6 @@ class StackConfig:
                 raise StackError(f"--feeder {name}: {error}") from None
         if not self.chargers:
             resolve(self, "chargers", default_chargers(self.feeder))
-
-    def _check_options(self) -> None:
-        """The options' values, each named as the launcher's option (`StackError`)."""
-        if self.routers < 1:
-            raise StackError(f"--routers must be at least 1, got {self.routers}")
-        if self.forecast not in ("persistence", "dso"):
-            raise StackError(f"--forecast must be persistence or dso, got {self.forecast!r}")
-        if self.fleet not in ("homogeneous", "mixed"):
-            raise StackError(f"--fleet must be homogeneous or mixed, got {self.fleet!r}")
-        if self.profiles not in ("auto", "generated", "simbench") and not self.profiles.startswith("measured:"):
-            raise StackError(f"--profiles must be auto, generated, simbench or measured:<path>, got {self.profiles!r}")
-        if not self.ocpp_versions or not set(self.ocpp_versions) <= {"1.6", "2.0.1", "2.1"}:
-            raise StackError(f"--ocpp-versions takes some of 1.6, 2.0.1, 2.1, got {','.join(self.ocpp_versions)!r}")
-        if self.external_charge_points and self.chargers_via is not ChargersVia.OCPP:
-            raise StackError("--external-charge-points needs --chargers-via ocpp")
-        if self.dso_interface not in ("zenoh", "openadr3", "both"):
-            raise StackError(f"--dso-interface must be zenoh, openadr3 or both, got {self.dso_interface!r}")
-        if self.vtn_limits not in ("congestion", "grid") or self.vtn_republish_steps < 0:
-            raise StackError(f"--vtn-limits takes congestion or grid (got {self.vtn_limits!r}), "
-                             "--vtn-republish-steps a count >= 0")  # fmt: skip
-        if self.vtn_base_kw < 0 or self.vtn_cut_kw < 0:
-            raise StackError("--vtn-base-kw and --vtn-cut-kw must be >= 0 (0: derived from the site's chargers)")
 
     @cached_property
     def site_specs(self) -> list[SiteSpec]:

@@ -85,6 +85,7 @@ def build_fleet(
                 n_chargers=spec.chargers,
                 checkpoint=None if limits_only else settings.checkpoint,
                 forecast=settings.forecast,
+                horizon=settings.mpc_horizon_steps,
             )
             if is_planner(policy):
                 raise registry.PolicyError(f"policy {settings.policy!r} plans whole scenarios and cannot run online")

@@ -54,16 +54,16 @@ def stack_config(tmp_path, replay_path, **options):
     )
 
 
-def offline(day, policy_name="pi_td3", *, watts_to_one_decimal=False, shield=True, forecast="persistence"):
+def offline(day, policy_name="pi_td3", *, watts_to_one_decimal=False, shield=True, forecast="persistence", horizon=16):
     """The day offline; ``watts_to_one_decimal``: each command rounded to 0.1 W first, as OCPP carries it;
     ``shield``: through the voltage shield, as the agent runs by default; ``forecast``: the mpc's (dso: drawn
-    as the DSO feed draws it by default, seed 0)."""
+    as the DSO feed draws it by default, seed 0); ``horizon``: the mpc's window."""
     from cpo_agent.algorithms.policies import ForecastPolicy
     from cpo_agent.algorithms.shield import VoltageShield
     from simulator.physics.forecast import dso_forecast
 
     feeder = feeders.load("34bus")
-    policy = load_policy(policy_name, feeder=feeder, n_chargers=CHARGERS, forecast=forecast)
+    policy = load_policy(policy_name, feeder=feeder, n_chargers=CHARGERS, forecast=forecast, horizon=horizon)
     env = ChargingEnv(feeder, n_chargers=CHARGERS)
     observation, done, power = env.reset([day]), False, []
     assert env.physics is not None
@@ -146,19 +146,24 @@ def test_online_with_the_shield_equals_offline_with_the_shield(tmp_path, demo_da
 
 def test_online_mpc_on_the_dsos_forecast_equals_offline(tmp_path, replay):
     """The DSO feed publishes its rolling forecast every step; the agent's MPC plans on it (CPO_AGENT_FORECAST=dso)
-    and the online day equals the offline one on the same forecasts, through the shield."""
+    and the online day equals the offline one on the same forecasts, through the shield. Both reach six hours
+    (--forecast-horizon-steps 24, --mpc-horizon-steps 24: not the default 16, so the options reach the feed and the
+    agent); an MPC asked to plan beyond the feed's forecast is refused before anything starts."""
     path, day = replay
     metrics_port = free_port()
+    with pytest.raises(StackError, match="--mpc-horizon-steps 24 plans beyond the DSO feed's forecast"):
+        stack_config(tmp_path, path, policy="mpc", forecast="dso", mpc_horizon_steps=24)
     config = stack_config(
-        tmp_path, path, policy="mpc", forecast="dso", extra={"dso_feed": {"metrics_port": metrics_port}}
-    )
+        tmp_path, path, policy="mpc", forecast="dso", extra={"dso_feed": {"metrics_port": metrics_port}},
+        forecast_horizon_steps=24, mpc_horizon_steps=24,
+    )  # fmt: skip
     with LocalStack(config) as stack:
         stack.start_all()
         summary = stack.wait_simulator(timeout_s=240)
         status = stack.get_json("/status")
         feed_metrics = urllib.request.urlopen(f"http://127.0.0.1:{metrics_port}/metrics", timeout=5).read().decode()
-    power, metrics, _ = offline(day, "mpc", forecast="dso")
-    persistence, _, _ = offline(day, "mpc")
+    power, metrics, _ = offline(day, "mpc", forecast="dso", horizon=24)
+    persistence, _, _ = offline(day, "mpc", horizon=24)
     assert summary["missed_setpoints"] == 0 and status["rejected_total"] == 0
     assert status["policy"]["name"] == "mpc_dso" and status["decisions"] == {"normal": day.n_steps}
     assert "forecast" in status["input_age_s"] and status["forecast"] == {"used": day.n_steps, "missing": 0}
