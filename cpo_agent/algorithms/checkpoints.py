@@ -14,7 +14,7 @@ from typing import Any
 
 import torch
 
-from cpo_agent.algorithms.forecast_input import WINDOWS, Windows, feature_count, forecast_features, horizon_of
+from cpo_agent.algorithms.forecast_input import DEFAULT_READING, Reading
 from cpo_agent.algorithms.networks import ForecastPerChargerActor, build_networks
 from cpo_agent.algorithms.pi_td3 import PITD3Config
 from cpo_agent.algorithms.td3 import TD3Config
@@ -114,13 +114,13 @@ class ForecastActorPolicy(ActorPolicy):
 
     def __init__(
         self, name: str, actor: ForecastPerChargerActor, metadata: dict[str, Any], s_base_kva: float,
-        windows: Windows = WINDOWS,
+        reading: Reading = DEFAULT_READING,
     ) -> None:  # fmt: skip
         """``s_base_kva``: the feeder's base, which scales the forecast's bus powers as the observation's;
-        ``windows``: the forecast's windows the actor reads (`forecast_input`), which set its horizon."""
+        ``reading``: what of the forecast the actor reads (`forecast_input.Reading`), which sets its horizon."""
         super().__init__(name, actor, metadata)
-        self.layout, self.s_base_kva, self.windows = actor.layout, s_base_kva, windows
-        self.forecast_horizon = horizon_of(windows)
+        self.layout, self.s_base_kva, self.reading = actor.layout, s_base_kva, reading
+        self.forecast_horizon = reading.horizon
         self._forecasts: list[Forecast | None] = []
 
     def take_forecasts(self, forecasts: Sequence[Forecast | None]) -> None:
@@ -129,7 +129,7 @@ class ForecastActorPolicy(ActorPolicy):
 
     def act(self, observation: torch.Tensor) -> torch.Tensor:
         """Actions [batch, n_chargers] in [-1, 1]; rows without a forecast read it as persistence."""
-        extra = forecast_features(observation, self._forecasts, self.layout, self.s_base_kva, self.windows)
+        extra = self.reading.features(observation, self._forecasts, self.layout, self.s_base_kva)
         return super().act(torch.cat([observation, extra], dim=1))
 
 
@@ -143,13 +143,13 @@ def load_actor_policy(path: Path, *, name: str, feeder: feeders.Feeder, n_charge
     metadata = {k: v for k, v in payload.items() if k not in ("actor", "agent_state")}
     metadata["config"] = asdict(config)
     if extra:  # an actor that reads the DSO's forecast after the observation (cpo_agent.algorithms.imitate)
-        windows = tuple((int(a), int(b)) for a, b in payload.get("forecast_windows", WINDOWS))
-        if extra != feature_count(layout, windows):
-            raise CheckpointError(f"{path}: {extra} forecast inputs, but its {len(windows)} windows make "
-                                  f"{feature_count(layout, windows)}")  # fmt: skip
+        reading = Reading.of_payload(payload)
+        if extra != reading.count(layout):
+            raise CheckpointError(f"{path}: {extra} forecast inputs, but its {len(reading.windows)} windows make "
+                                  f"{reading.count(layout)}")  # fmt: skip
         forecast_actor = ForecastPerChargerActor(layout, tuple(config.hidden), config.port_width, extra)
         forecast_actor.load_state_dict(payload["actor"])
-        return ForecastActorPolicy(name, forecast_actor, metadata, feeder.s_base_kva, windows)
+        return ForecastActorPolicy(name, forecast_actor, metadata, feeder.s_base_kva, reading)
     actor, _ = build_networks(config.architecture, layout, tuple(config.hidden), config.port_width)
     actor.load_state_dict(payload["actor"])
     return ActorPolicy(name, actor, metadata)

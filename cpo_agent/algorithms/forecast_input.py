@@ -11,6 +11,8 @@ a missing forecast reads as persistence: all zeros, the same input as a flat for
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import torch
@@ -18,7 +20,18 @@ import torch
 from simulator.physics.forecast import Forecast
 from simulator.physics.layout import ObservationLayout
 
-__all__ = ["HORIZON", "WINDOWS", "Windows", "feature_count", "forecast_features", "horizon_of", "windows_for"]
+__all__ = [
+    "DEFAULT_READING",
+    "HORIZON",
+    "WINDOWS",
+    "Reading",
+    "Windows",
+    "feature_count",
+    "forecast_features",
+    "horizon_of",
+    "total_windows_for",
+    "windows_for",
+]
 
 Windows = tuple[tuple[int, int], ...]
 WINDOWS: Windows = ((1, 4), (4, 8), (8, 12), (12, 16))
@@ -39,33 +52,40 @@ def windows_for(steps: int) -> Windows:
     return WINDOWS + tuple(later)
 
 
-def horizon_of(windows: Windows) -> int:
-    """Steps of forecast the windows read (rows 0 … horizon − 1)."""
-    return windows[-1][1]
+def horizon_of(windows: Windows, totals: Windows = ()) -> int:
+    """Steps of forecast the windows (and the windows of totals) read (rows 0 … horizon − 1)."""
+    return max(windows[-1][1], totals[-1][1] if totals else 0)
+
+
+def total_windows_for(steps: int) -> Windows:
+    """Two-hour windows from four hours ahead to ``steps`` (none for ``steps`` <= 16), read as the feeder's
+    total: a coming trough's size and time in two numbers per window, without a value per bus to overfit."""
+    return windows_for(max(steps, HORIZON))[len(WINDOWS) :]
 
 
 PRICE_SCALE = 10.0 / 1000.0
 """EUR/MWh to the observation's price units (EUR/kWh × 10, `ChargingPhysics.observe`)."""
 
 
-def feature_count(layout: ObservationLayout, windows: Windows = WINDOWS) -> int:
-    """Inputs appended after the observation: a value per window and non-slack bus, then a price per window."""
-    return len(windows) * (layout.bus_block + 1)
+def feature_count(layout: ObservationLayout, windows: Windows = WINDOWS, totals: Windows = ()) -> int:
+    """Inputs appended after the observation: a value per window and non-slack bus, then a price per window; then
+    per window of ``totals`` the feeder's total injection and the price."""
+    return len(windows) * (layout.bus_block + 1) + 2 * len(totals)
 
 
 def _window_means(rows: np.ndarray, windows: Windows) -> np.ndarray:
     """Mean of each window's rows [len(windows), ...]; a short forecast (the day's end, or a feed publishing
     fewer steps than the windows read) repeats its last row."""
-    padded = np.concatenate([rows, np.repeat(rows[-1:], max(horizon_of(windows) - len(rows), 0), axis=0)])
+    padded = np.concatenate([rows, np.repeat(rows[-1:], max(windows[-1][1] - len(rows), 0), axis=0)])
     return np.stack([padded[first:last].mean(axis=0) for first, last in windows])
 
 
 def forecast_features(
     observation: torch.Tensor, forecasts: Sequence[Forecast | None], layout: ObservationLayout, s_base_kva: float,
-    windows: Windows = WINDOWS,
+    windows: Windows = WINDOWS, totals: Windows = (),
 ) -> torch.Tensor:  # fmt: skip
     """[batch, `feature_count`] for observations [batch, layout size] and each row's forecast (None: zeros)."""
-    out = np.zeros((observation.shape[0], feature_count(layout, windows)))
+    out = np.zeros((observation.shape[0], feature_count(layout, windows, totals)))
     now = observation.detach().to(torch.float64).numpy()
     for row, forecast in enumerate(forecasts):
         if forecast is None or row >= len(out):
@@ -73,5 +93,58 @@ def forecast_features(
         injection = -(forecast.load_kw - forecast.pv_kw)[:, 1:] / s_base_kva
         buses = _window_means(injection, windows) - now[row, layout.block("p")]
         price = _window_means(forecast.price_charge_eur_mwh * PRICE_SCALE, windows) - now[row, 2]
-        out[row] = np.concatenate([buses.ravel(), price])
+        parts = [buses.ravel(), price]
+        if totals:
+            total_now = now[row, layout.block("p")].sum()
+            parts += [_window_means(injection.sum(axis=1), totals) - total_now,
+                      _window_means(forecast.price_charge_eur_mwh * PRICE_SCALE, totals) - now[row, 2]]  # fmt: skip
+        out[row] = np.concatenate(parts)
     return torch.as_tensor(out, dtype=observation.dtype)
+
+
+@dataclass(frozen=True)
+class Reading:
+    """What of the DSO's forecast an actor reads: ``windows`` per bus (and the price), ``totals`` of the feeder's
+    total (and the price). A checkpoint keeps it (`to_payload`); one without reads the default."""
+
+    windows: Windows = WINDOWS
+    totals: Windows = ()
+
+    @classmethod
+    def reaching(cls, steps: int = HORIZON, total_steps: int = 0) -> Reading:
+        """Per-bus windows to ``steps`` ahead, totals from there to ``total_steps`` (`windows_for`)."""
+        return cls(windows_for(steps), total_windows_for(total_steps) if total_steps > steps else ())
+
+    @property
+    def horizon(self) -> int:
+        """Steps of forecast read (what to ask of the feed)."""
+        return horizon_of(self.windows, self.totals)
+
+    def count(self, layout: ObservationLayout) -> int:
+        """`feature_count` of this reading."""
+        return feature_count(layout, self.windows, self.totals)
+
+    def features(
+        self, observation: torch.Tensor, forecasts: Sequence[Forecast | None], layout: ObservationLayout,
+        s_base_kva: float,
+    ) -> torch.Tensor:  # fmt: skip
+        """`forecast_features` of this reading."""
+        return forecast_features(observation, forecasts, layout, s_base_kva, self.windows, self.totals)
+
+    def to_payload(self) -> dict[str, list[list[int]]]:
+        """The checkpoint's keys."""
+        return {"forecast_windows": [list(w) for w in self.windows],
+                "forecast_total_windows": [list(w) for w in self.totals]}  # fmt: skip
+
+    @classmethod
+    def of_payload(cls, payload: dict[str, Any]) -> Reading:
+        """A checkpoint's reading (the default where it names none)."""
+
+        def windows(key: str, default: Windows) -> Windows:
+            return tuple((int(a), int(b)) for a, b in payload.get(key, default))
+
+        return cls(windows("forecast_windows", WINDOWS), windows("forecast_total_windows", ()))
+
+
+DEFAULT_READING = Reading()
+"""The four windows of four hours per bus: what the shipped actor reads."""

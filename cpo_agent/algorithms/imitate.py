@@ -42,9 +42,9 @@ import numpy as np
 import torch
 import tyro
 
-from cpo_agent.algorithms import checkpoints, forecast_input
+from cpo_agent.algorithms import checkpoints
 from cpo_agent.algorithms.checkpoints import ActorPolicy, ForecastActorPolicy
-from cpo_agent.algorithms.forecast_input import HORIZON, Windows, feature_count, forecast_features, horizon_of
+from cpo_agent.algorithms.forecast_input import HORIZON, Reading
 from cpo_agent.algorithms.networks import ForecastPerChargerActor, TanhActor, build_networks
 from cpo_agent.algorithms.pi_td3 import PITD3Config
 from cpo_agent.algorithms.relabel import relabelled_day
@@ -102,9 +102,9 @@ class ImitateArgs:
     """The actor also reads the DSO's forecast (`cpo_agent.algorithms.forecast_input`): demonstrations and
     validation hand it the forecast drawn with the DSO feed's error model."""
     forecast_steps: int = HORIZON
-    """How far ahead the actor reads the forecast [steps]: the four windows of the first four hours, then one
-    per two hours (`forecast_input.windows_for`); the DSO feed must publish as many
-    (DSO_FEED_FORECAST_HORIZON_STEPS)."""
+    """How far ahead the actor reads the forecast per bus [steps]: four windows in four hours, then one per two."""
+    forecast_total_steps: int = 0
+    """Beyond that to this many steps, two-hour windows of the feeder's total (`forecast_input.Reading`; 0: none)."""
     voltage_weight: float = 0.0
     """Weight of the voltage term of the fit (`VoltageTerm`: the action error as the voltage change it makes,
     p.u.², summed over buses); 0: the action error alone."""
@@ -222,8 +222,7 @@ def demonstrations(args: ImitateArgs, grid: feeders.Feeder) -> tuple[np.ndarray,
     ordered = _each_day(args, days, demonstration, kind="oracle")
     seen = [o for o, _, _ in ordered]
     if args.forecast:  # the forecast is of the day's loads and prices alone: no solve depends on it
-        windows = forecast_input.windows_for(args.forecast_steps)
-        seen = [_with_forecast(o, day, grid, windows) for o, day in zip(seen, days, strict=True)]
+        seen = [_with_forecast(o, day, grid, _reading(args)) for o, day in zip(seen, days, strict=True)]
     taught = [a for _, a, _ in ordered]
     if args.dagger_from is not None:
         student = hashlib.sha1(args.dagger_from.read_bytes()).hexdigest()[:12]
@@ -237,13 +236,12 @@ def demonstrations(args: ImitateArgs, grid: feeders.Feeder) -> tuple[np.ndarray,
 
 
 def _with_forecast(
-    observations: np.ndarray, day: scenario.Scenario, grid: feeders.Feeder, windows: Windows
+    observations: np.ndarray, day: scenario.Scenario, grid: feeders.Feeder, reading: Reading
 ) -> np.ndarray:
     """Each step's observation followed by the features of the forecast the DSO made at that step."""
     layout = ObservationLayout(grid.n_buses, day.n_chargers)
-    made = [dso_forecast(day, t, horizon=horizon_of(windows), seed=day.seed or 0) for t in range(day.n_steps)]
-    obs = torch.as_tensor(observations)
-    features = forecast_features(obs, made, layout, grid.s_base_kva, windows).numpy().astype(np.float32)
+    made = [dso_forecast(day, t, horizon=reading.horizon, seed=day.seed or 0) for t in range(day.n_steps)]
+    features = reading.features(torch.as_tensor(observations), made, layout, grid.s_base_kva).numpy().astype(np.float32)
     return np.concatenate([observations, features], axis=1)
 
 
@@ -316,12 +314,12 @@ def fit(
 
 
 def _validate(
-    actor: TanhActor, grid: feeders.Feeder, days: list[scenario.Scenario], *, windows: Windows | None, shield: bool
+    actor: TanhActor, grid: feeders.Feeder, days: list[scenario.Scenario], *, reading: Reading | None, shield: bool
 ) -> dict[str, float]:
-    """`train.validation_metrics` of the actor (handed the DSO's forecast, in ``windows``, where it reads one)."""
-    if windows is not None:
+    """`train.validation_metrics` of the actor (handed the DSO's forecast, read as ``reading``, where it reads one)."""
+    if reading is not None:
         assert isinstance(actor, ForecastPerChargerActor)
-        policy = ForecastActorPolicy("pi_td3", actor, {}, grid.s_base_kva, windows)
+        policy = ForecastActorPolicy("pi_td3", actor, {}, grid.s_base_kva, reading)
         return validation_metrics(policy, grid, days, shield=shield)
     return validation_metrics(ActorPolicy("pi_td3", actor, {}), grid, days, shield=shield)
 
@@ -340,12 +338,17 @@ def command_line(args: ImitateArgs) -> str:
     return " ".join(parts)
 
 
+def _reading(args: ImitateArgs) -> Reading:
+    """What of the forecast the actor reads."""
+    return Reading.reaching(args.forecast_steps, args.forecast_total_steps)
+
+
 def _actor(args: ImitateArgs, layout: ObservationLayout) -> tuple[TanhActor, PITD3Config]:
     """A fresh per-port actor (reading the forecast after eq. (14) with ``forecast``) and the config it is saved
     with."""
     config = PITD3Config(architecture="per_charger", hidden=args.hidden, port_width=args.port_width)
     if args.forecast:
-        extra = feature_count(layout, forecast_input.windows_for(args.forecast_steps))
+        extra = _reading(args).count(layout)
         return ForecastPerChargerActor(layout, args.hidden, args.port_width, extra), config
     actor, _ = build_networks("per_charger", layout, args.hidden, args.port_width)
     return actor, config
@@ -365,7 +368,7 @@ def run(args: ImitateArgs) -> Path:
     )  # fmt: skip
     layout = ObservationLayout(grid.n_buses, args.chargers)
     actor, config = _actor(args, layout)
-    windows = forecast_input.windows_for(args.forecast_steps) if args.forecast else None
+    reading = _reading(args) if args.forecast else None
     if args.voltage_weight and args.dagger_from is not None:
         raise ValueError("--voltage-weight needs the oracle's operating points: not with --dagger-from")
     voltage = _voltage_term(args, grid, actions) if args.voltage_weight else None
@@ -380,7 +383,7 @@ def run(args: ImitateArgs) -> Path:
     started = time.perf_counter()
     for index in range(args.epochs + 1):
         loss = epoch() if index else float("nan")  # epoch 0: the starting actor, for the log
-        alone, shielded = (_validate(actor, grid, validation_set, windows=windows, shield=shield)
+        alone, shielded = (_validate(actor, grid, validation_set, reading=reading, shield=shield)
                            for shield in (False, True))  # fmt: skip
         wall_s = time.perf_counter() - started
         with log.open("a", newline="") as handle:
@@ -416,7 +419,7 @@ def _payload(
     *, epoch: int, wall_s: float, teacher_reward: float,
 ) -> dict[str, Any]:  # fmt: skip
     """A checkpoint `checkpoints.load_actor_policy` reads as PI-TD3's actor, with how it was made."""
-    windows = forecast_input.windows_for(args.forecast_steps) if args.forecast else ()
+    layout, reading = ObservationLayout(grid.n_buses, args.chargers), _reading(args)
     return {
         "algo": "pi_td3",
         "config": asdict(config),
@@ -431,8 +434,8 @@ def _payload(
         "training_time_s": wall_s,
         "validation": validation,
         "teacher_mean_reward": teacher_reward,
-        "forecast_features": feature_count(ObservationLayout(grid.n_buses, args.chargers), windows) if windows else 0,
-        "forecast_windows": [list(w) for w in windows],
+        "forecast_features": reading.count(layout) if args.forecast else 0,
+        **(reading.to_payload() if args.forecast else {}),
         "command": command_line(args),
         "actor": actor.state_dict(),
     }

@@ -19,7 +19,7 @@ import numpy as np
 import torch
 
 from cpo_agent.algorithms.checkpoints import ForecastActorPolicy
-from cpo_agent.algorithms.forecast_input import WINDOWS, forecast_features, horizon_of
+from cpo_agent.algorithms.forecast_input import Reading
 from cpo_agent.algorithms.mpc import PerfectMPCPolicy
 from cpo_agent.algorithms.policies import ForecastPolicy
 from cpo_agent.algorithms.registry import load_policy
@@ -43,15 +43,15 @@ def relabelled_day(feeder_name: str, day: scenario.Scenario, student: Path) -> t
     teacher.plan([day])
     layout = ObservationLayout(grid.n_buses, day.n_chargers)
     reads_forecast = isinstance(policy, ForecastPolicy)
-    windows = policy.windows if isinstance(policy, ForecastActorPolicy) else WINDOWS
+    reading = policy.reading if isinstance(policy, ForecastActorPolicy) else Reading()
     env = ChargingEnv(grid, n_chargers=day.n_chargers)
     observation = env.reset([day])
     assert env.physics is not None
     shield = VoltageShield(env.physics)
     states, labels, total = [], [], 0.0
     for t in range(day.n_steps):
-        made = dso_forecast(day, t, horizon=horizon_of(windows), seed=day.seed or 0)
-        extra = forecast_features(observation, [made], layout, grid.s_base_kva, windows) if reads_forecast else None
+        made = dso_forecast(day, t, horizon=reading.horizon, seed=day.seed or 0)
+        extra = reading.features(observation, [made], layout, grid.s_base_kva) if reads_forecast else None
         states.append((observation if extra is None else torch.cat([observation, extra], dim=1))[0].numpy())
         labels.append(teacher.act(observation)[0].numpy())
         if isinstance(policy, ForecastPolicy):

@@ -159,3 +159,32 @@ def test_an_actor_reading_twelve_hours_sees_a_rise_at_lead_40_and_is_saved_with_
                                            "actor": old_actor.state_dict()})  # fmt: skip
     old = checkpoints.load_actor_policy(tmp_path / "old.pt", name="pi_td3", feeder=grid, n_chargers=4)
     assert old.forecast_horizon == 16
+
+
+def test_totals_read_a_coming_trough_beyond_four_hours_as_the_feeders_total_and_travel_with_the_file(grid, tmp_path):
+    """`Reading.reaching(16, 48)`: the per-bus windows stop at four hours; beyond, per two-hour window, the
+    feeder's total injection change and the price change (two inputs a window). A load rise at two buses 30 steps
+    ahead shows, summed, in window 24-32 alone; a checkpoint keeps the reading and the policy asks for 48 steps."""
+    from cpo_agent.algorithms import checkpoints
+    from cpo_agent.algorithms.forecast_input import Reading
+    from cpo_agent.algorithms.networks import ForecastPerChargerActor
+    from cpo_agent.algorithms.pi_td3 import PITD3Config
+
+    layout, reading = ObservationLayout(grid.n_buses, 4), Reading.reaching(16, 48)
+    assert reading.windows == WINDOWS and reading.totals == ((16, 24), (24, 32), (32, 40), (40, 48))
+    assert reading.horizon == 48 and reading.count(layout) == feature_count(layout) + 8
+    forecast = flat(grid, rows=48)
+    forecast.load_kw[30:32, 3] += 40.0  # two of the window's eight steps
+    forecast.load_kw[30:32, 7] += 40.0
+    features = reading.features(observation_now(grid, layout), [forecast], layout, grid.s_base_kva)[0].numpy()
+    per_bus, totals = features[: feature_count(layout)], features[feature_count(layout) :].reshape(2, 4)
+    assert per_bus == pytest.approx(0.0)
+    assert totals[0] == pytest.approx([0.0, -80.0 / grid.s_base_kva * 2 / 8, 0.0, 0.0])  # the totals' injections
+    assert totals[1] == pytest.approx(0.0)  # the prices did not move
+    config = PITD3Config(architecture="per_charger", hidden=(8,), port_width=4)
+    actor = ForecastPerChargerActor(layout, (8,), 4, reading.count(layout))
+    payload = {"algo": "pi_td3", "config": asdict(config), "feeder": grid.name, "n_buses": grid.n_buses,
+               "n_chargers": 4, "actor": actor.state_dict(), "forecast_features": reading.count(layout)}  # fmt: skip
+    checkpoints.save(tmp_path / "totals.pt", {**payload, **reading.to_payload()})
+    policy = checkpoints.load_actor_policy(tmp_path / "totals.pt", name="pi_td3", feeder=grid, n_chargers=4)
+    assert policy.reading == reading and policy.forecast_horizon == 48
