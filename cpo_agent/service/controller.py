@@ -278,7 +278,7 @@ class Controller:
         physics = self.physics.of(fleet)
         # This step's forecast with its own feed only, to a policy that waits for it (the shield reads the same).
         forecast = forecast if mode == "normal" and self.gate.wants_forecast else None
-        observed = observe(fleet, feed, physics=physics, forecast=forecast)
+        observed = observe(fleet, feed, physics=physics, forecast=forecast, policy=self.policy)
         if self.ven is not None and hasattr(self.policy, "take_site_limits"):  # the limits ahead, for a planner
             step = timedelta(minutes=fleet.step_minutes)
             observed.site_limits = [self.ven.in_force(self.keys.site, fleet.time + k * step).limit

@@ -55,14 +55,15 @@ def choose_feed(
     return (last_feed, "stale_feed") if usable else (None, "safe_fallback")
 
 
-def forecast_of(message: FeedForecast) -> Forecast:
-    """The DSO feed's forecast message as the policies read it (bus arrays [horizon, n_buses])."""
+def forecast_of(message: FeedForecast, steps: int | None = None) -> Forecast:
+    """The DSO feed's forecast message as the policies read it (bus arrays [horizon, n_buses]), its first
+    ``steps`` rows where given."""
     return Forecast(
-        load_kw=message.rows("load_kw"),
-        load_kvar=message.rows("load_kvar"),
-        pv_kw=message.rows("pv_kw"),
-        price_charge_eur_mwh=np.asarray(message.price_charge_eur_mwh),
-        price_discharge_eur_mwh=np.asarray(message.price_discharge_eur_mwh),
+        load_kw=message.rows("load_kw")[:steps],
+        load_kvar=message.rows("load_kvar")[:steps],
+        pv_kw=message.rows("pv_kw")[:steps],
+        price_charge_eur_mwh=np.asarray(message.price_charge_eur_mwh)[:steps],
+        price_discharge_eur_mwh=np.asarray(message.price_discharge_eur_mwh)[:steps],
     )
 
 
@@ -97,14 +98,19 @@ class Observed:
 
 
 def observe(
-    fleet: FleetTelemetry, feed: FeedStep | None, *, physics: ChargingPhysics, forecast: FeedForecast | None = None
-) -> Observed:
-    """What the policy acts on at this step (batch of one); no observation without a feed."""
+    fleet: FleetTelemetry, feed: FeedStep | None, *, physics: ChargingPhysics, forecast: FeedForecast | None = None,
+    policy: Policy | None = None,
+) -> Observed:  # fmt: skip
+    """What the policy acts on at this step (batch of one); no observation without a feed. The forecast is cut to
+    the steps ``policy`` reads (a `ForecastPolicy`'s horizon): a feed that publishes further changes neither the
+    policy's input nor how far its shield looks ahead (the look-ahead was chosen on the steps the policy reads)."""
     energy = torch.as_tensor(fleet.energy_kwh, dtype=torch.float64)[None, :]
     exo = exogenous(fleet, feed, physics.feeder.n_buses)
     if feed is None:
         return Observed(energy, exo, None)
-    return Observed(energy, exo, physics.observe(energy, exo), forecast_of(forecast) if forecast is not None else None)
+    steps = policy.forecast_horizon if isinstance(policy, ForecastPolicy) else None
+    return Observed(energy, exo, physics.observe(energy, exo),
+                    forecast_of(forecast, steps) if forecast is not None else None)  # fmt: skip
 
 
 def act(policy: Policy, observed: Sequence[Observed]) -> list[torch.Tensor]:
@@ -163,7 +169,7 @@ def setpoints_kw(
     Without a feed: flat charging to each EV's departure target (no V2G); with one: the policy's action on the
     observation of eq. (14) (a `ForecastPolicy` handed the step's forecast first, None when it did not come),
     clipped to the limits, then projected by the shield when one is given."""
-    observed = observe(fleet, feed, physics=physics, forecast=forecast)
+    observed = observe(fleet, feed, physics=physics, forecast=forecast, policy=policy)
     action = act(policy, [observed])[0] if observed.observation is not None else None
     return power_kw(observed, action, physics=physics, shield=shield)
 

@@ -491,15 +491,16 @@ def test_a_forecast_policy_waits_for_the_steps_forecast_and_plans_on_it(source, 
     controller.receive(received(KEYS.feed_step, codec.encode(feed_message(source, 0, EPOCH)), at=at))
     controller.receive(received(KEYS.fleet, codec.encode(world.telemetry()), at=at))
     assert not controller.ready(at)  # the feed is in, the forecast not yet
-    forecast = forecast_message(source, 0, EPOCH, horizon_steps=16, error=0.03, seed=0)
+    # a feed publishing six hours to a policy that reads four: the policy (and its shield) get the four
+    forecast = forecast_message(source, 0, EPOCH, horizon_steps=24, error=0.03, seed=0)
     controller.receive(received(KEYS.forecast, codec.encode(forecast), at=at))
     controller.receive(received(KEYS.forecast, codec.encode(forecast), at=at))  # again: a duplicate
     assert controller.ready(at)
     controller.decide()
     assert policy.seen[0] is not None
-    np.testing.assert_array_equal(
-        policy.seen[0].load_kw, codec.decode(codec.encode(forecast), FeedForecast).rows("load_kw")
-    )
+    sent = codec.decode(codec.encode(forecast), FeedForecast)
+    np.testing.assert_array_equal(policy.seen[0].load_kw, sent.rows("load_kw")[:16])
+    assert policy.seen[0].price_charge_eur_mwh.shape == (16,)
     assert controller.status(at).rejected[KEYS.forecast] == {"duplicate": 1}
     # without a forecast the step goes on at its deadline, the policy handed None
     world.apply(None)
