@@ -94,6 +94,15 @@ ShieldLookahead = Annotated[
         max=MAX_LOOKAHEAD,
     ),
 ]
+ShieldForecastSteps = Annotated[
+    int,
+    typer.Option(
+        help="an experiment: the shield of a forecast-reading policy handed this many steps of forecast, the policy "
+        "its own steps of it (0: both the policy's own, as the agent does)",
+        min=0,
+        max=96,
+    ),
+]
 ShieldForecast = Annotated[
     bool,
     typer.Option(
@@ -127,6 +136,7 @@ def main(
     shield: Shield = False,
     shield_lookahead: ShieldLookahead = DEFAULT_LOOKAHEAD,
     shield_forecast: ShieldForecast = False,
+    shield_forecast_steps: ShieldForecastSteps = 0,
 ) -> None:
     """Evaluate policies on held-out scenarios and print a Table-II-style table."""
     set_threads(1)
@@ -142,7 +152,7 @@ def main(
     evaluations = evaluate_all(
         policy, checkpoint, grid, evaluation_set, n_chargers, plots=plots is not None, forecast=forecast,
         horizon=mpc_horizon, batch_size=batch_size, shield=shield, lookahead=shield_lookahead,
-        shield_forecast=shield_forecast,
+        shield_forecast=shield_forecast, shield_forecast_steps=shield_forecast_steps,
     )  # fmt: skip
     source = f"file {scenario_file}" if scenario_file else f"seed {seed}"
     print(
@@ -187,7 +197,7 @@ def scenarios_of(
 def evaluate_all(
     policy: list[str], checkpoint: list[Path] | None, grid: feeders.Feeder, evaluation_set: list[scenario.Scenario],
     n_chargers: int, *, plots: bool, forecast: str, horizon: int, batch_size: int, shield: bool,
-    lookahead: float = DEFAULT_LOOKAHEAD, shield_forecast: bool = False,
+    lookahead: float = DEFAULT_LOOKAHEAD, shield_forecast: bool = False, shield_forecast_steps: int = 0,
 ) -> list[Evaluation]:  # fmt: skip
     """Every requested policy on the set (with its +shield row where asked)."""
     checkpoints = list(checkpoint or [])
@@ -210,6 +220,7 @@ def evaluate_all(
             evaluations.append(evaluate_policy(
                 agent, grid, evaluation_set, batch_size=batch_size, record_voltages=plots, show_progress=True,
                 shield=shielded, shield_lookahead=lookahead, shield_forecast=shield_forecast,
+                shield_forecast_steps=shield_forecast_steps,
             ))  # fmt: skip
     return evaluations
 

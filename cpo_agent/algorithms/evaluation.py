@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import numpy as np
 
@@ -14,7 +14,7 @@ from cpo_agent.algorithms.progress import Progress
 from cpo_agent.algorithms.shield import ShieldStats, VoltageShield
 from simulator.physics.env import ChargingEnv
 from simulator.physics.feeders import Feeder
-from simulator.physics.forecast import dso_forecast
+from simulator.physics.forecast import Forecast, dso_forecast
 from simulator.physics.scenario import Scenario
 
 METRICS: tuple[tuple[str, str, str], ...] = (
@@ -57,13 +57,15 @@ def evaluate_policy(
     shield: bool = False,
     shield_lookahead: float = DEFAULT_LOOKAHEAD,
     shield_forecast: bool = False,
+    shield_forecast_steps: int = 0,
 ) -> Evaluation:
     """One episode per scenario, ``batch_size`` scenarios stepped together; step_time_s is the policy's
     decision time per step and scenario (batched calls amortised over the batch), the shield's included.
     ``shield``: every step's setpoints through `cpo_agent.algorithms.shield.VoltageShield` (the row is named
     ``<policy>+shield``; a planner is never shielded), looking ahead with weight ``shield_lookahead`` on the
     forecast a `ForecastPolicy` is handed (``shield_forecast``: a forecast drawn for the shield of any other policy
-    too, an experiment). ``show_progress`` counts scenario-steps."""
+    too, an experiment; ``shield_forecast_steps``: the shield handed that many steps of the forecast the policy reads
+    its own steps of, an experiment: the agent hands both the policy's). ``show_progress`` counts scenario-steps."""
     if shield and is_planner(policy):
         raise ValueError(f"{policy.name} plans whole scenarios: the shield is for step-by-step policies")
     name = f"{policy.name}+shield" if shield else policy.name
@@ -87,8 +89,9 @@ def evaluate_policy(
             made = None
             if isinstance(policy, ForecastPolicy):  # the DSO's forecast of this step, drawn as the feed does
                 h, error = policy.forecast_horizon, policy.forecast_error
-                made = [dso_forecast(s, env.t, horizon=h, error=error, seed=start + k) for k, s in enumerate(chunk)]
-                policy.take_forecasts(made)
+                reach = max(h, shield_forecast_steps)
+                made = [dso_forecast(s, env.t, horizon=reach, error=error, seed=start + k) for k, s in enumerate(chunk)]
+                policy.take_forecasts([cut(f, h) for f in made] if reach > h else made)
             elif guard is not None and shield_forecast:  # the shield alone reads it (the agent never does this)
                 made = [dso_forecast(s, env.t, seed=start + k) for k, s in enumerate(chunk)]
             started = time.perf_counter()
@@ -139,3 +142,8 @@ def markdown_table(evaluations: Sequence[Evaluation]) -> str:
         cells.append(f"{step:.2g}")
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
+
+
+def cut(forecast: Forecast, steps: int) -> Forecast:
+    """A forecast's first ``steps`` rows."""
+    return Forecast(**{f.name: getattr(forecast, f.name)[:steps] for f in fields(Forecast)})
