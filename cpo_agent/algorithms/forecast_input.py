@@ -6,6 +6,10 @@ the observation, per window of leads (1–3, 4–7, 8–11, 12–15 steps ahead)
 non-slack bus minus the observation's current one (p.u. of the feeder's base, as the observation's p block), then
 per window the mean charging price minus the current one (the observation's price units). As differences from now,
 a missing forecast reads as persistence: all zeros, the same input as a flat forecast.
+
+An actor can read further (`Reading`, kept in its checkpoint): more per-bus windows of two hours, or beyond its
+per-bus windows the feeder's total and the price per two-hour window. Neither helped the taught brain on the
+validation days (`docs/results.md`, "How far ahead the forecast reaches"); the shipped one reads the four windows.
 """
 
 from __future__ import annotations
@@ -48,8 +52,7 @@ def windows_for(steps: int) -> Windows:
     (the last one ending at ``steps``)."""
     if steps < HORIZON:
         raise ValueError(f"an actor reads at least {HORIZON} steps of forecast, got {steps}")
-    later = [(first, min(first + LONG_WINDOW_STEPS, steps)) for first in range(HORIZON, steps, LONG_WINDOW_STEPS)]
-    return WINDOWS + tuple(later)
+    return WINDOWS + total_windows_for(HORIZON, steps)
 
 
 def horizon_of(windows: Windows, totals: Windows = ()) -> int:
@@ -57,10 +60,10 @@ def horizon_of(windows: Windows, totals: Windows = ()) -> int:
     return max(windows[-1][1], totals[-1][1] if totals else 0)
 
 
-def total_windows_for(steps: int) -> Windows:
-    """Two-hour windows from four hours ahead to ``steps`` (none for ``steps`` <= 16), read as the feeder's
-    total: a coming trough's size and time in two numbers per window, without a value per bus to overfit."""
-    return windows_for(max(steps, HORIZON))[len(WINDOWS) :]
+def total_windows_for(first: int, steps: int) -> Windows:
+    """Two-hour windows from ``first`` steps ahead to ``steps`` (none for ``steps`` <= ``first``), read as the
+    feeder's total: a coming trough's size and time in two numbers per window, without a value per bus to overfit."""
+    return tuple((start, min(start + LONG_WINDOW_STEPS, steps)) for start in range(first, steps, LONG_WINDOW_STEPS))
 
 
 PRICE_SCALE = 10.0 / 1000.0
@@ -113,7 +116,7 @@ class Reading:
     @classmethod
     def reaching(cls, steps: int = HORIZON, total_steps: int = 0) -> Reading:
         """Per-bus windows to ``steps`` ahead, totals from there to ``total_steps`` (`windows_for`)."""
-        return cls(windows_for(steps), total_windows_for(total_steps) if total_steps > steps else ())
+        return cls(windows_for(steps), total_windows_for(steps, total_steps))
 
     @property
     def horizon(self) -> int:

@@ -172,6 +172,7 @@ def test_totals_read_a_coming_trough_beyond_four_hours_as_the_feeders_total_and_
 
     layout, reading = ObservationLayout(grid.n_buses, 4), Reading.reaching(16, 48)
     assert reading.windows == WINDOWS and reading.totals == ((16, 24), (24, 32), (32, 40), (40, 48))
+    assert Reading.reaching(24, 36).totals == ((24, 32), (32, 36)) and Reading.reaching(24, 20).totals == ()
     assert reading.horizon == 48 and reading.count(layout) == feature_count(layout) + 8
     forecast = flat(grid, rows=48)
     forecast.load_kw[30:32, 3] += 40.0  # two of the window's eight steps
