@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -14,7 +14,7 @@ from cpo_agent.algorithms.progress import Progress
 from cpo_agent.algorithms.shield import ShieldStats, VoltageShield
 from simulator.physics.env import ChargingEnv
 from simulator.physics.feeders import Feeder
-from simulator.physics.forecast import Forecast, dso_forecast
+from simulator.physics.forecast import dso_forecast
 from simulator.physics.scenario import Scenario
 
 METRICS: tuple[tuple[str, str, str], ...] = (
@@ -91,7 +91,7 @@ def evaluate_policy(
                 h, error = policy.forecast_horizon, policy.forecast_error
                 reach = max(h, shield_forecast_steps)
                 made = [dso_forecast(s, env.t, horizon=reach, error=error, seed=start + k) for k, s in enumerate(chunk)]
-                policy.take_forecasts([cut(f, h) for f in made] if reach > h else made)
+                policy.take_forecasts([f.first(h) for f in made] if reach > h else made)
             elif guard is not None and shield_forecast:  # the shield alone reads it (the agent never does this)
                 made = [dso_forecast(s, env.t, seed=start + k) for k, s in enumerate(chunk)]
             started = time.perf_counter()
@@ -142,8 +142,3 @@ def markdown_table(evaluations: Sequence[Evaluation]) -> str:
         cells.append(f"{step:.2g}")
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
-
-
-def cut(forecast: Forecast, steps: int) -> Forecast:
-    """A forecast's first ``steps`` rows."""
-    return Forecast(**{f.name: getattr(forecast, f.name)[:steps] for f in fields(Forecast)})

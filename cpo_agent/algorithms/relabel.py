@@ -19,7 +19,7 @@ import numpy as np
 import torch
 
 from cpo_agent.algorithms.checkpoints import ForecastActorPolicy
-from cpo_agent.algorithms.forecast_input import Reading
+from cpo_agent.algorithms.forecast_input import DEFAULT_READING
 from cpo_agent.algorithms.mpc import PerfectMPCPolicy
 from cpo_agent.algorithms.policies import ForecastPolicy
 from cpo_agent.algorithms.registry import load_policy
@@ -43,7 +43,7 @@ def relabelled_day(feeder_name: str, day: scenario.Scenario, student: Path) -> t
     teacher.plan([day])
     layout = ObservationLayout(grid.n_buses, day.n_chargers)
     reads_forecast = isinstance(policy, ForecastPolicy)
-    reading = policy.reading if isinstance(policy, ForecastActorPolicy) else Reading()
+    reading = policy.reading if isinstance(policy, ForecastActorPolicy) else DEFAULT_READING
     env = ChargingEnv(grid, n_chargers=day.n_chargers)
     observation = env.reset([day])
     assert env.physics is not None

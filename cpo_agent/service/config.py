@@ -27,7 +27,7 @@ class AgentSettings(SiteSettings):
     """What the mpc policy plans on: persistence (the current loads and price persist), or dso: the DSO feed's
     rolling forecast on dso/<feeder>/forecast (a step without one plans on persistence)."""
     mpc_horizon_steps: int = Field(default=16, ge=1, le=96)
-    """The mpc's window [steps]; with forecast dso, beyond the feed's forecast it plans on its last step."""
+    """The mpc's window [steps]; with forecast dso, a feed's forecast shorter than it shortens the window."""
     http_host: str = "127.0.0.1"
     """Where the API listens: loopback by default (plain HTTP, with the login); beyond loopback only over TLS
     (CPO_AGENT_HTTP_TLS_CERT/KEY, or the cpo_agent_https certificate in CPO_AGENT_CERTS), or insecure (said

@@ -55,15 +55,14 @@ def choose_feed(
     return (last_feed, "stale_feed") if usable else (None, "safe_fallback")
 
 
-def forecast_of(message: FeedForecast, steps: int | None = None) -> Forecast:
-    """The DSO feed's forecast message as the policies read it (bus arrays [horizon, n_buses]), its first
-    ``steps`` rows where given."""
+def forecast_of(message: FeedForecast) -> Forecast:
+    """The DSO feed's forecast message as the policies read it (bus arrays [horizon, n_buses])."""
     return Forecast(
-        load_kw=message.rows("load_kw")[:steps],
-        load_kvar=message.rows("load_kvar")[:steps],
-        pv_kw=message.rows("pv_kw")[:steps],
-        price_charge_eur_mwh=np.asarray(message.price_charge_eur_mwh)[:steps],
-        price_discharge_eur_mwh=np.asarray(message.price_discharge_eur_mwh)[:steps],
+        load_kw=message.rows("load_kw"),
+        load_kvar=message.rows("load_kvar"),
+        pv_kw=message.rows("pv_kw"),
+        price_charge_eur_mwh=np.asarray(message.price_charge_eur_mwh),
+        price_discharge_eur_mwh=np.asarray(message.price_discharge_eur_mwh),
     )
 
 
@@ -110,7 +109,7 @@ def observe(
         return Observed(energy, exo, None)
     steps = policy.forecast_horizon if isinstance(policy, ForecastPolicy) else None
     return Observed(energy, exo, physics.observe(energy, exo),
-                    forecast_of(forecast, steps) if forecast is not None else None)  # fmt: skip
+                    forecast_of(forecast).first(steps) if forecast is not None else None)  # fmt: skip
 
 
 def act(policy: Policy, observed: Sequence[Observed]) -> list[torch.Tensor]:

@@ -11,7 +11,7 @@ is the feed's current step). PV stays ≥ 0. Reproducible: the noise is drawn fr
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import numpy as np
 
@@ -36,6 +36,10 @@ class Forecast:
     price_charge_eur_mwh: np.ndarray
     """[h]."""
     price_discharge_eur_mwh: np.ndarray
+
+    def first(self, steps: int | None) -> Forecast:
+        """Its first ``steps`` rows (None: all of them): what a reader of fewer steps than were forecast sees."""
+        return Forecast(**{f.name: getattr(self, f.name)[:steps] for f in fields(self)})
 
 
 def dso_forecast(
