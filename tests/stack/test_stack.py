@@ -153,6 +153,12 @@ def test_online_mpc_on_the_dsos_forecast_equals_offline(tmp_path, replay):
     metrics_port = free_port()
     with pytest.raises(StackError, match="--mpc-horizon-steps 24 plans beyond the DSO feed's forecast"):
         stack_config(tmp_path, path, policy="mpc", forecast="dso", mpc_horizon_steps=24)
+    with pytest.raises(
+        StackError, match="--forecast-horizon-steps takes 0-96 and --mpc-horizon-steps 1-96, got 97 and 16"
+    ):
+        stack_config(tmp_path, path, forecast_horizon_steps=97)
+    with pytest.raises(StackError, match="got 16 and 0"):
+        stack_config(tmp_path, path, mpc_horizon_steps=0)
     config = stack_config(
         tmp_path, path, policy="mpc", forecast="dso", extra={"dso_feed": {"metrics_port": metrics_port}},
         forecast_horizon_steps=24, mpc_horizon_steps=24,
