@@ -202,11 +202,13 @@ class LocalStack:
                 print(f"WARNING: records database {engine.url} not ready: {error}", file=sys.stderr)
             finally:
                 engine.dispose()
+        waiting = before_simulator
         for service in self.config.services:
             if service_of(service) == "router":
                 continue
-            if service == "simulator" and before_simulator is not None:
-                before_simulator()
+            if service_of(service) == "simulator" and waiting is not None:
+                waiting()  # once, before the first simulator: a many-site stack's are simulator@site1, @site2, ...
+                waiting = None
             self.start(service)
             if service == "cpo_agent":
                 self.wait_healthy(timeout_s=health_timeout_s)
