@@ -5,6 +5,7 @@ first simulator, also where a many-site stack's simulators are ``simulator@site1
 import pytest
 
 from stack import local
+from stack.config import service_of
 from stack.local import LocalStack, StackConfig
 
 
@@ -18,7 +19,7 @@ def test_the_hook_before_the_day_runs_once_before_the_first_simulator(tmp_path, 
     monkeypatch.setattr(stack, "start", events.append)
     monkeypatch.setattr(stack, "wait_healthy", lambda timeout_s: None)
     stack.start_all_after_router(before_simulator=lambda: events.append("hook"))
-    simulators = [s for s in config.services if s.split("@")[0] == "simulator"]
+    simulators = [s for s in config.services if service_of(s) == "simulator"]
     assert events.count("hook") == 1 and simulators
     assert events.index("hook") == events.index(simulators[0]) - 1
     assert events.index("cpo_agent@standby") < events.index("hook")
