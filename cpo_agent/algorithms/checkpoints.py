@@ -90,6 +90,21 @@ def check_shape(payload: dict[str, Any], *, feeder: feeders.Feeder, n_chargers: 
         )
 
 
+class MeanActor(torch.nn.Module):
+    """Several forecast-reading actors of one layout as one: the mean of their actions
+    (`cpo_agent.algorithms.ensemble`)."""
+
+    def __init__(self, members: Sequence[ForecastPerChargerActor]) -> None:
+        super().__init__()
+        self.members = torch.nn.ModuleList(members)
+        self.layout: ObservationLayout = members[0].layout
+        self.extra: int = members[0].extra
+
+    def forward(self, observation: torch.Tensor) -> torch.Tensor:
+        """The members' mean action [batch, n_chargers] (each in [-1, 1], so the mean is too)."""
+        return torch.stack([member(observation) for member in self.members]).mean(dim=0)
+
+
 class ActorPolicy:
     """A trained actor behind the `Policy` interface (deterministic, no exploration noise)."""
 
@@ -113,7 +128,7 @@ class ForecastActorPolicy(ActorPolicy):
     """Each call is handed its rows' forecasts: one object can decide several sites' rows together."""
 
     def __init__(
-        self, name: str, actor: ForecastPerChargerActor, metadata: dict[str, Any], s_base_kva: float,
+        self, name: str, actor: ForecastPerChargerActor | MeanActor, metadata: dict[str, Any], s_base_kva: float,
         reading: Reading = DEFAULT_READING,
     ) -> None:  # fmt: skip
         """``s_base_kva``: the feeder's base, which scales the forecast's bus powers as the observation's;
@@ -147,9 +162,19 @@ def load_actor_policy(path: Path, *, name: str, feeder: feeders.Feeder, n_charge
         if extra != reading.count(layout):
             raise CheckpointError(f"{path}: {extra} forecast inputs, but its {len(reading.windows)} windows make "
                                   f"{reading.count(layout)}")  # fmt: skip
-        forecast_actor = ForecastPerChargerActor(layout, tuple(config.hidden), config.port_width, extra)
+        count = members_of(payload)
+        members = [ForecastPerChargerActor(layout, tuple(config.hidden), config.port_width, extra)
+                   for _ in range(max(1, count))]  # fmt: skip
+        forecast_actor = MeanActor(members) if count else members[0]
         forecast_actor.load_state_dict(payload["actor"])
         return ForecastActorPolicy(name, forecast_actor, metadata, feeder.s_base_kva, reading)
+    if members_of(payload):
+        raise CheckpointError(f"{path}: an ensemble of actors that read no forecast (only taught actors average)")
     actor, _ = build_networks(config.architecture, layout, tuple(config.hidden), config.port_width)
     actor.load_state_dict(payload["actor"])
     return ActorPolicy(name, actor, metadata)
+
+
+def members_of(payload: dict[str, Any]) -> int:
+    """How many actors a file's actor averages (0: one actor, the usual file)."""
+    return int(payload.get("ensemble_members", 0))

@@ -1,0 +1,82 @@
+"""The mean of several taught actors as one checkpoint: it acts as the members' mean, every command reads it, and
+members that cannot be averaged are refused with every reason."""
+
+import pytest
+import torch
+
+from cpo_agent.algorithms import checkpoints, ensemble, imitate
+from cpo_agent.algorithms.checkpoints import ForecastActorPolicy, MeanActor
+from cpo_agent.algorithms.ensemble import EnsembleArgs
+from cpo_agent.algorithms.evaluation import evaluate_policy
+from cpo_agent.algorithms.imitate import ImitateArgs
+from cpo_agent.algorithms.registry import PolicyError, load_policy, shipped_checkpoint
+from simulator.physics import feeders, scenario
+from simulator.physics.forecast import dso_forecast
+
+CHARGERS, STEPS = 8, 48
+FLOAT32_EPS = 2.0**-24
+"""float32's unit roundoff: the members' actions are each rounded once to float32, their mean once more."""
+
+
+@pytest.fixture(scope="module")
+def grid():
+    return feeders.load("34bus")
+
+
+@pytest.fixture(scope="module")
+def members(tmp_path_factory):
+    """Two taught actors of one case, other network seeds, the same demonstrated day."""
+    root = tmp_path_factory.mktemp("members")
+    paths = []
+    for seed in (0, 1):
+        args = ImitateArgs(out=root / f"s{seed}", chargers=CHARGERS, n_steps=STEPS, demos=1, epochs=1, seed=seed,
+                           validation_scenarios=1, demo_cache=root / "demos", hidden=(16,), port_width=8)  # fmt: skip
+        paths.append(imitate.run(args))
+    return paths
+
+
+def test_the_ensemble_acts_as_the_mean_of_its_members(tmp_path, grid, members):
+    out = tmp_path / "mean.pt"
+    ensemble.main(["--members", *map(str, members), "--out", str(out)])
+    policy = load_policy("pi_td3", feeder=grid, n_chargers=CHARGERS, checkpoint=out)
+    assert isinstance(policy, ForecastActorPolicy) and isinstance(policy.actor, MeanActor)
+    assert policy.metadata["ensemble_members"] == 2 and "ensemble --members" in policy.metadata["command"]
+    singles = [load_policy("pi_td3", feeder=grid, n_chargers=CHARGERS, checkpoint=path) for path in members]
+    day = scenario.generate(grid, seed=3, n_chargers=CHARGERS, n_steps=STEPS)
+    observation = torch.rand(4, policy.layout.size, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+    forecasts = [dso_forecast(day, t, horizon=policy.forecast_horizon, seed=1) for t in range(4)]
+    for agent in (policy, *singles):
+        agent.take_forecasts(forecasts)
+    mean = torch.stack([single.act(observation) for single in singles]).mean(dim=0)
+    assert not torch.equal(singles[0].act(observation), singles[1].act(observation))  # two different members
+    assert (policy.act(observation) - mean).abs().max().item() <= 3 * FLOAT32_EPS
+
+
+def test_an_ensemble_runs_through_the_evaluation_and_the_shield(tmp_path, grid, members):
+    out = tmp_path / "mean.pt"
+    checkpoints.save(out, ensemble.combine(EnsembleArgs(members=tuple(members), out=out)))
+    policy = load_policy("pi_td3", feeder=grid, n_chargers=CHARGERS, checkpoint=out)
+    days = scenario.generate_many(grid, count=2, seed=5, n_chargers=CHARGERS, n_steps=STEPS)
+    assert len(evaluate_policy(policy, grid, days, shield=True).scenarios) == 2
+    assert [m["file"] for m in policy.metadata["members"]] == [str(path) for path in members]
+    forged = tmp_path / "plain.pt"  # an ensemble file claiming actors that read no forecast: refused, not misread
+    checkpoints.save(forged, {**checkpoints.load(out), "forecast_features": 0})
+    with pytest.raises(PolicyError, match="ensemble of actors that read no forecast"):
+        load_policy("pi_td3", feeder=grid, n_chargers=CHARGERS, checkpoint=forged)
+
+
+def test_members_that_cannot_be_averaged_are_refused_with_every_reason(tmp_path, members):
+    other = ImitateArgs(out=tmp_path / "ten", chargers=10, n_steps=STEPS, demos=1, epochs=1, validation_scenarios=1,
+                        demo_cache=tmp_path / "demos", hidden=(16,), port_width=8)  # fmt: skip
+    ten_ports = imitate.run(other)
+    td3 = shipped_checkpoint("td3", "34bus", 150)
+    with pytest.raises(checkpoints.CheckpointError) as caught:
+        ensemble.combine(EnsembleArgs(members=(members[0], ten_ports, td3), out=tmp_path / "x.pt"))
+    message = str(caught.value)
+    assert f"{td3}: reads no forecast" in message
+    assert f"{ten_ports}: n_chargers 10 differs" in message and f"{td3}: algo 'td3' differs" in message
+    with pytest.raises(checkpoints.CheckpointError, match="two or more"):
+        ensemble.combine(EnsembleArgs(members=(members[0],), out=tmp_path / "x.pt"))
+    with pytest.raises(SystemExit, match="cannot average"):
+        ensemble.main(["--members", str(members[0]), str(td3), "--out", str(tmp_path / "x.pt")])
+    assert not (tmp_path / "x.pt").exists()
