@@ -4,8 +4,8 @@ Actors fitted to the same teacher from other network seeds (or other demonstrate
 the mean of their actions is nearer the teacher than each one; on the 34-bus validation days the mean of three
 192-day fits through the shield beat the best single one of them (docs/results.md, "An ensemble of taught actors").
 The file written is an ordinary PI-TD3 checkpoint whose actor holds the members (``ensemble_members`` says how many;
-`checkpoints.MeanActor` averages them), so every command that takes ``--policy pi_td3 --checkpoint`` runs it (the
-shipped brain is not one yet: docs/results.md says why).
+`checkpoints.MeanActor` averages them), so every command that takes ``--policy pi_td3 --checkpoint`` runs it; the
+shipped 34-bus brain is one (the mean of three 192-day fits).
 
     python -m cpo_agent.algorithms.ensemble --members runs/imitate/34bus-pool-s9/best.pt \
         runs/imitate/34bus-pool-s10/best.pt runs/imitate/34bus-pool-s11/best.pt --out runs/ensemble/34bus-pool.pt

@@ -26,6 +26,7 @@ import math
 import torch
 from torch import nn
 
+from cpo_agent.algorithms.checkpoints import MeanActor
 from cpo_agent.algorithms.networks import Actor, PerChargerActor, TanhActor
 
 UNIT_ROUNDOFF_FLOAT32 = 2.0**-24
@@ -97,10 +98,12 @@ def _port_split(actor: PerChargerActor, x: torch.Tensor, sd: torch.Tensor) -> tu
     return context_sd, ports_sd
 
 
-def actor_deviation(actor: TanhActor, observation: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def actor_deviation(actor: TanhActor | MeanActor, observation: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """(the actions in exact arithmetic, the standard deviation of a float32 evaluation's error), both
     [batch, n_chargers], at the observation rounded to float32 as `ActorPolicy.act` rounds it (that rounding is
     the same on every CPU)."""
+    if isinstance(actor, MeanActor):
+        return _mean_deviation(actor, observation)
     x = observation.float().double()
     sd = torch.zeros_like(x)
     with torch.no_grad():
@@ -120,3 +123,15 @@ def actor_deviation(actor: TanhActor, observation: torch.Tensor) -> tuple[torch.
             raise TypeError(f"no rounding rule for {type(actor).__name__}")
         actions = torch.tanh(pre)
         return actions, torch.sqrt(((1 - actions**2) * pre_sd) ** 2 + (U_SD * math.sqrt(2) * actions) ** 2)
+
+
+def _mean_deviation(actor: MeanActor, observation: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """An ensemble's: the members' exact actions averaged; their float32 errors are independent, so the mean's
+    deviation is the root of their summed variances over the count, plus the mean's own sum of n terms and its
+    division."""
+    exact, deviations = zip(*(actor_deviation(member, observation) for member in actor.members), strict=True)
+    n = len(exact)
+    mean = torch.stack(exact).mean(dim=0)
+    members_sd = torch.sqrt(sum(sd**2 for sd in deviations)) / n
+    rounding = U_SD * math.sqrt(n + 1) * torch.stack(exact).abs().mean(dim=0)
+    return mean, torch.sqrt(members_sd**2 + rounding**2)

@@ -13,7 +13,7 @@ import torch
 from typer.testing import CliRunner
 
 from cpo_agent.algorithms import checkpoints, train
-from cpo_agent.algorithms.checkpoints import ActorPolicy
+from cpo_agent.algorithms.checkpoints import ActorPolicy, MeanActor
 from cpo_agent.algorithms.pi_td3 import PITD3, PITD3Config
 from cpo_agent.algorithms.registry import PolicyError, load_policy
 from cpo_agent.algorithms.replay import EpisodeReplay
@@ -363,18 +363,24 @@ def test_another_summation_order_stays_within_the_rounding_tolerance(name):
     fraction of it prints with ``pytest -s -k summation_order``)."""
     policy, observation, _ = shipped_case(name)
     exact, deviation = rounding.actor_deviation(policy.actor, observation)
+    members = list(policy.actor.members) if isinstance(policy.actor, MeanActor) else [policy.actor]
     for seed in range(5):
-        actor = copy.deepcopy(policy.actor)
-        order = torch.randperm(actor.context[0].in_features, generator=torch.Generator().manual_seed(seed))
-        with torch.no_grad():
-            actor.context[0].weight.copy_(actor.context[0].weight[:, order])
-            x = observation.float()
-            _, ports = actor.layout.split(x)
-            features = actor.context(actor.context_inputs(x)[:, order])[:, None, :] + actor.port(ports)
-            actions = torch.tanh(actor.head(features).squeeze(2)).double()
-        excess = ((actions - exact).abs() / (rounding.SIGMAS * deviation)).max().item()
+        actions = torch.stack([permuted_actions(member, observation, seed) for member in members]).mean(dim=0)
+        excess = ((actions.double() - exact).abs() / (rounding.SIGMAS * deviation)).max().item()
         print(f"{name}, order {seed}: {excess:.3f} of the tolerance")
         assert excess <= 1, seed
+
+
+def permuted_actions(actor, observation, seed):
+    """One actor's float32 actions with its context's first layer summed in another order (seeded)."""
+    actor = copy.deepcopy(actor)
+    order = torch.randperm(actor.context[0].in_features, generator=torch.Generator().manual_seed(seed))
+    with torch.no_grad():
+        actor.context[0].weight.copy_(actor.context[0].weight[:, order])
+        x = observation.float()
+        _, ports = actor.layout.split(x)
+        features = actor.context(actor.context_inputs(x)[:, order])[:, None, :] + actor.port(ports)
+        return torch.tanh(actor.head(features).squeeze(2))
 
 
 @pytest.mark.parametrize(
