@@ -22,12 +22,13 @@ import torch
 import tyro
 
 from cpo_agent.algorithms import checkpoints
+from cpo_agent.algorithms.forecast_input import Reading
 
 __all__ = ["EnsembleArgs", "combine", "mismatches"]
 
-MUST_AGREE = ("algo", "feeder", "n_buses", "n_chargers", "config", "forecast_features", "forecast_windows",
-              "forecast_total_windows")  # fmt: skip
-"""What every member must share: the case, the network's shape and what of the forecast it reads."""
+MUST_AGREE = ("algo", "feeder", "n_buses", "n_chargers", "config", "forecast_features")
+"""What every member must share: the case and the network's shape; and what of the forecast it reads, compared as
+`Reading` (a file that names no windows reads the default, as one that names them)."""
 
 
 @dataclass(frozen=True)
@@ -53,6 +54,10 @@ def mismatches(payloads: list[dict[str, Any]], names: list[str]) -> list[str]:
         for name, payload in zip(names[1:], payloads[1:], strict=True):
             if payload.get(key) != first:
                 errors.append(f"{name}: {key} {payload.get(key)!r} differs from {names[0]}'s {first!r}")
+    reading = Reading.of_payload(payloads[0])
+    for name, payload in zip(names[1:], payloads[1:], strict=True):
+        if Reading.of_payload(payload) != reading:
+            errors.append(f"{name}: reads the forecast as {Reading.of_payload(payload)}, {names[0]} as {reading}")
     return errors
 
 
@@ -71,6 +76,7 @@ def combine(args: EnsembleArgs) -> dict[str, Any]:
     kept = {key: value for key, value in payloads[0].items() if key in MUST_AGREE or key == "trained_by"}
     return {
         **kept,
+        **Reading.of_payload(payloads[0]).to_payload(),
         "ensemble_members": len(payloads),
         "members": [member_record(name, payload) for name, payload in zip(names, payloads, strict=True)],
         "command": "python -m cpo_agent.algorithms.ensemble --members "

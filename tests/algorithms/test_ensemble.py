@@ -80,3 +80,18 @@ def test_members_that_cannot_be_averaged_are_refused_with_every_reason(tmp_path,
     with pytest.raises(SystemExit, match="cannot average"):
         ensemble.main(["--members", str(members[0]), str(td3), "--out", str(tmp_path / "x.pt")])
     assert not (tmp_path / "x.pt").exists()
+
+
+def test_a_member_naming_the_default_reading_averages_with_one_that_names_none(tmp_path, grid, members):
+    """Older files name no forecast windows and read the default; newer ones name them (an empty list of totals):
+    the same reading, so they average; another reading does not."""
+    bare, named, other = (tmp_path / f"{k}.pt" for k in ("bare", "named", "other"))
+    payload = checkpoints.load(members[0])
+    unnamed = ("forecast_windows", "forecast_total_windows")
+    checkpoints.save(bare, {key: value for key, value in payload.items() if key not in unnamed})
+    checkpoints.save(named, {**checkpoints.load(members[1]), "forecast_total_windows": []})
+    combined = ensemble.combine(EnsembleArgs(members=(bare, named), out=tmp_path / "x.pt"))
+    assert combined["forecast_windows"] == checkpoints.load(members[0])["forecast_windows"]
+    checkpoints.save(other, {**checkpoints.load(members[1]), "forecast_windows": [[1, 8], [8, 16]]})
+    with pytest.raises(checkpoints.CheckpointError, match="reads the forecast as"):
+        ensemble.combine(EnsembleArgs(members=(bare, other), out=tmp_path / "y.pt"))
