@@ -43,7 +43,8 @@ log = logging.getLogger("cpo_agent")
 
 def policy_info(policy: Any, settings: AgentSettings) -> dict[str, Any]:
     metadata = getattr(policy, "metadata", {})
-    keep = ("algo", "command", "seed", "training_time_s", "env_steps", "validation", "config")
+    keep = ("algo", "command", "seed", "training_time_s", "env_steps", "validation", "config", "trained_by",
+            "ensemble_members")  # fmt: skip
     return {
         "name": policy.name,
         "checkpoint": str(settings.checkpoint) if settings.checkpoint else "shipped",

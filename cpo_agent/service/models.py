@@ -31,6 +31,10 @@ class PolicyInfo(BaseModel):
         default=None, description="Validation metrics of the checkpoint (reward, satisfaction [%], violation [p.u.])."
     )
     config: dict[str, Any] | None = Field(default=None, description="The algorithm's hyperparameters, whole.")
+    trained_by: str | None = Field(default=None, description="How an actor was fitted (imitate: taught by the oracle).")
+    ensemble_members: int | None = Field(
+        default=None, description="How many actors the checkpoint averages (python -m cpo_agent.algorithms.ensemble)."
+    )
 
 
 class Latency(BaseModel):

@@ -65,7 +65,20 @@ def test_status_counts_decisions_and_rejections(agent):
         and before["step"] == -1
         and before["policy"]
         == POLICY_INFO
-        | {key: None for key in ("algo", "command", "seed", "training_time_s", "env_steps", "validation", "config")}
+        | {
+            key: None
+            for key in (
+                "algo",
+                "command",
+                "seed",
+                "training_time_s",
+                "env_steps",
+                "validation",
+                "config",
+                "trained_by",
+                "ensemble_members",
+            )
+        }
     )
     controller.receive(Received(KEYS.fleet, b"\x00garbage", time.monotonic()))
     controller.receive(Received(KEYS.feed_step, codec.encode(feed_message(source, 0, EPOCH)), time.monotonic()))
