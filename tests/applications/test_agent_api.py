@@ -10,6 +10,7 @@ from fastapi.testclient import TestClient
 from cpo_agent.algorithms.policies import ChargeAsFastAsPossible
 from cpo_agent.service.auth import Access
 from cpo_agent.service.controller import Controller, Limits
+from cpo_agent.service.models import PolicyInfo
 from cpo_agent.service.routes import build_app
 from dso_feed.feed import feed_message
 from services import codec
@@ -65,20 +66,7 @@ def test_status_counts_decisions_and_rejections(agent):
         and before["step"] == -1
         and before["policy"]
         == POLICY_INFO
-        | {
-            key: None
-            for key in (
-                "algo",
-                "command",
-                "seed",
-                "training_time_s",
-                "env_steps",
-                "validation",
-                "config",
-                "trained_by",
-                "ensemble_members",
-            )
-        }
+        | {key: None for key in PolicyInfo.model_fields if key not in POLICY_INFO}  # a heuristic: no metadata
     )
     controller.receive(Received(KEYS.fleet, b"\x00garbage", time.monotonic()))
     controller.receive(Received(KEYS.feed_step, codec.encode(feed_message(source, 0, EPOCH)), time.monotonic()))
