@@ -34,6 +34,7 @@ from .controller import Controller, Limits
 from .journal import Journal
 from .leadership import Leadership
 from .listening import PlainBeyondLoopback, api_access, api_tls
+from .models import PolicyInfo
 from .routes import build_app
 from .sites import SiteFleet, subscriptions
 from .ven import Ven, VenCredentials
@@ -43,8 +44,7 @@ log = logging.getLogger("cpo_agent")
 
 def policy_info(policy: Any, settings: AgentSettings) -> dict[str, Any]:
     metadata = getattr(policy, "metadata", {})
-    keep = ("algo", "command", "seed", "training_time_s", "env_steps", "validation", "config", "trained_by",
-            "ensemble_members")  # fmt: skip
+    keep = [key for key in PolicyInfo.model_fields if key not in ("name", "checkpoint")]  # the checkpoint's own
     return {
         "name": policy.name,
         "checkpoint": str(settings.checkpoint) if settings.checkpoint else "shipped",
