@@ -130,8 +130,7 @@ def _mean_deviation(actor: MeanActor, observation: torch.Tensor) -> tuple[torch.
     deviation is the root of their summed variances over the count, plus the mean's own sum of n terms and its
     division."""
     exact, deviations = zip(*(actor_deviation(member, observation) for member in actor.members), strict=True)
-    n = len(exact)
-    mean = torch.stack(exact).mean(dim=0)
+    actions, n = torch.stack(exact), len(exact)
     members_sd = torch.sqrt(sum(sd**2 for sd in deviations)) / n
-    rounding = U_SD * math.sqrt(n + 1) * torch.stack(exact).abs().mean(dim=0)
-    return mean, torch.sqrt(members_sd**2 + rounding**2)
+    rounding = U_SD * math.sqrt(n + 1) * actions.abs().mean(dim=0)
+    return actions.mean(dim=0), torch.sqrt(members_sd**2 + rounding**2)
