@@ -157,24 +157,40 @@ def load_actor_policy(path: Path, *, name: str, feeder: feeders.Feeder, n_charge
     extra = int(payload.get("forecast_features", 0))
     metadata = {k: v for k, v in payload.items() if k not in ("actor", "agent_state")}
     metadata["config"] = asdict(config)
+    count = members_of(payload, path)
     if extra:  # an actor that reads the DSO's forecast after the observation (cpo_agent.algorithms.imitate)
         reading = Reading.of_payload(payload)
         if extra != reading.count(layout):
             raise CheckpointError(f"{path}: {extra} forecast inputs, but its {len(reading.windows)} windows make "
                                   f"{reading.count(layout)}")  # fmt: skip
-        count = members_of(payload)
         members = [ForecastPerChargerActor(layout, tuple(config.hidden), config.port_width, extra)
                    for _ in range(max(1, count))]  # fmt: skip
         forecast_actor = MeanActor(members) if count else members[0]
-        forecast_actor.load_state_dict(payload["actor"])
+        load_state(forecast_actor, payload, path)
         return ForecastActorPolicy(name, forecast_actor, metadata, feeder.s_base_kva, reading)
-    if members_of(payload):
+    if count:
         raise CheckpointError(f"{path}: an ensemble of actors that read no forecast (only taught actors average)")
     actor, _ = build_networks(config.architecture, layout, tuple(config.hidden), config.port_width)
-    actor.load_state_dict(payload["actor"])
+    load_state(actor, payload, path)
     return ActorPolicy(name, actor, metadata)
 
 
-def members_of(payload: dict[str, Any]) -> int:
-    """How many actors a file's actor averages (0: one actor, the usual file)."""
-    return int(payload.get("ensemble_members", 0))
+def load_state(actor: torch.nn.Module, payload: dict[str, Any], path: Path) -> None:
+    """The file's weights into ``actor``; weights of another shape or name are the file's error, said as such."""
+    try:
+        actor.load_state_dict(payload["actor"])
+    except (KeyError, RuntimeError) as exc:
+        raise CheckpointError(f"{path}: its actor's weights do not fit its config: {exc}") from exc
+
+
+def members_of(payload: dict[str, Any], source: object = "the checkpoint") -> int:
+    """How many actors a file's actor averages (0: one actor, the usual file). The count must be the members its
+    weights hold, so a wrong or huge count is refused before any network is built."""
+    declared = payload.get("ensemble_members", 0)
+    held = {key.split(".")[1] for key in payload.get("actor", {}) if key.startswith("members.")}
+    if declared == 0 and not held:
+        return 0
+    # the count first: the set of names is built only for a count the weights already hold
+    if type(declared) is not int or declared < 2 or len(held) != declared or held != {str(k) for k in range(declared)}:
+        raise CheckpointError(f"{source}: ensemble_members {declared!r}, but its weights hold {len(held)} members")
+    return declared

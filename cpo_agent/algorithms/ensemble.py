@@ -47,17 +47,17 @@ def mismatches(payloads: list[dict[str, Any]], names: list[str]) -> list[str]:
     for name, payload in zip(names, payloads, strict=True):
         if not payload.get("forecast_features"):
             errors.append(f"{name}: reads no forecast (only forecast-reading actors average)")
-        if checkpoints.members_of(payload):
+        if checkpoints.members_of(payload, name):
             errors.append(f"{name}: is itself an ensemble")
     for key in MUST_AGREE:
         first = payloads[0].get(key)
         for name, payload in zip(names[1:], payloads[1:], strict=True):
             if payload.get(key) != first:
                 errors.append(f"{name}: {key} {payload.get(key)!r} differs from {names[0]}'s {first!r}")
-    reading = Reading.of_payload(payloads[0])
-    for name, payload in zip(names[1:], payloads[1:], strict=True):
-        if Reading.of_payload(payload) != reading:
-            errors.append(f"{name}: reads the forecast as {Reading.of_payload(payload)}, {names[0]} as {reading}")
+    first_reading, *readings = (Reading.of_payload(payload) for payload in payloads)
+    for name, reading in zip(names[1:], readings, strict=True):
+        if reading != first_reading:
+            errors.append(f"{name}: reads the forecast as {reading}, {names[0]} as {first_reading}")
     return errors
 
 

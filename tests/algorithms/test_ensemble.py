@@ -12,10 +12,9 @@ from cpo_agent.algorithms.imitate import ImitateArgs
 from cpo_agent.algorithms.registry import PolicyError, load_policy, shipped_checkpoint
 from simulator.physics import feeders, scenario
 from simulator.physics.forecast import dso_forecast
+from tests.algorithms import rounding
 
 CHARGERS, STEPS = 8, 48
-FLOAT32_EPS = 2.0**-24
-"""float32's unit roundoff: the members' actions are each rounded once to float32, their mean once more."""
 
 
 @pytest.fixture(scope="module")
@@ -49,7 +48,8 @@ def test_the_ensemble_acts_as_the_mean_of_its_members(tmp_path, grid, members):
         agent.take_forecasts(forecasts)
     mean = torch.stack([single.act(observation) for single in singles]).mean(dim=0)
     assert not torch.equal(singles[0].act(observation), singles[1].act(observation))  # two different members
-    assert (policy.act(observation) - mean).abs().max().item() <= 3 * FLOAT32_EPS
+    # each member's action is rounded once to float32 (|a| <= 1), their float32 mean twice more (sum, division)
+    assert (policy.act(observation) - mean).abs().max().item() <= 3 * rounding.UNIT_ROUNDOFF_FLOAT32
 
 
 def test_an_ensemble_runs_through_the_evaluation_and_the_shield(tmp_path, grid, members):
@@ -95,3 +95,20 @@ def test_a_member_naming_the_default_reading_averages_with_one_that_names_none(t
     checkpoints.save(other, {**checkpoints.load(members[1]), "forecast_windows": [[1, 8], [8, 16]]})
     with pytest.raises(checkpoints.CheckpointError, match="reads the forecast as"):
         ensemble.combine(EnsembleArgs(members=(bare, other), out=tmp_path / "y.pt"))
+
+
+@pytest.mark.parametrize("count", [10**9, 3, 1, -2, 2.0, "2"])
+def test_a_file_whose_member_count_is_not_its_weights_is_refused_before_building_any(tmp_path, grid, members, count):
+    """A huge, short, negative or non-integer ``ensemble_members`` is the file's error, said with the path, and no
+    network is built for it (a billion would not fit in memory); weights that do not fit the config likewise."""
+    out = tmp_path / "mean.pt"
+    checkpoints.save(out, ensemble.combine(EnsembleArgs(members=tuple(members), out=out)))
+    forged = tmp_path / "forged.pt"
+    checkpoints.save(forged, {**checkpoints.load(out), "ensemble_members": count})
+    with pytest.raises(PolicyError, match=f"{forged}: ensemble_members .*, but its weights hold 2 members"):
+        load_policy("pi_td3", feeder=grid, n_chargers=CHARGERS, checkpoint=forged)
+    payload = checkpoints.load(members[0])
+    del payload["actor"][next(iter(payload["actor"]))]
+    checkpoints.save(forged, payload)
+    with pytest.raises(PolicyError, match="its actor's weights do not fit its config"):
+        load_policy("pi_td3", feeder=grid, n_chargers=CHARGERS, checkpoint=forged)
