@@ -15,7 +15,7 @@ from typing import Any
 import torch
 
 from cpo_agent.algorithms.forecast_input import DEFAULT_READING, Reading
-from cpo_agent.algorithms.networks import ForecastPerChargerActor, build_networks
+from cpo_agent.algorithms.networks import ForecastPerChargerActor, StackedActors, build_networks
 from cpo_agent.algorithms.pi_td3 import PITD3Config
 from cpo_agent.algorithms.td3 import TD3Config
 from simulator.physics import feeders
@@ -100,9 +100,30 @@ class MeanActor(torch.nn.Module):
         self.layout: ObservationLayout = members[0].layout
         self.extra: int = members[0].extra
 
+        self._stacked: tuple[tuple[tuple[int, int], ...], StackedActors] | None = None
+        self._weights: list[torch.nn.Parameter] | None = None
+
     def forward(self, observation: torch.Tensor) -> torch.Tensor:
-        """The members' mean action [batch, n_chargers] (each in [-1, 1], so the mean is too)."""
-        return torch.stack([member(observation) for member in self.members]).mean(dim=0)
+        """The members' mean action [batch, n_chargers] (each in [-1, 1], so the mean is too). Without gradients
+        (deciding) the members run stacked, `networks.StackedActors`; with them each member's own pass."""
+        if torch.is_grad_enabled():
+            return torch.stack([member(observation) for member in self.members]).mean(dim=0)
+        return self._stacked_members()(observation).mean(dim=0)
+
+    def _apply(self, fn: Any, recurse: bool = True) -> MeanActor:
+        """What `.to`, `.float` and the like run: the weights may be new tensors, so they are listed again."""
+        self._weights = None
+        return super()._apply(fn, recurse)
+
+    def _stacked_members(self) -> StackedActors:
+        """The stacked members of the current weights: made again when one was written to (load_state_dict, an
+        in-place edit: its version counter moves) or replaced by `_apply`."""
+        if self._weights is None:  # listing them walks every module: ten times the check below
+            self._weights = list(self.parameters())
+        weights = tuple((id(p), p._version) for p in self._weights)
+        if self._stacked is None or self._stacked[0] != weights:
+            self._stacked = (weights, StackedActors(list(self.members)))  # type: ignore[arg-type]
+        return self._stacked[1]
 
 
 class ActorPolicy:

@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable, Sequence
+from typing import cast
+
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from simulator.physics.layout import PORT_FEATURES, ObservationLayout
@@ -132,3 +136,60 @@ class ForecastPerChargerActor(PerChargerActor):
         """The global part of eq. (14), then the ``extra`` inputs after the observation ([observation, extra] rows)."""
         size = self.layout.size
         return torch.cat([observation[:, : self.layout.global_size], observation[:, size : size + self.extra]], dim=1)
+
+
+def _leaves(module: nn.Module) -> list[nn.Module]:
+    """A Sequential's layers in the order they run, nested Sequentials flattened."""
+    if isinstance(module, nn.Sequential):
+        return [leaf for child in module for leaf in _leaves(child)]
+    return [module]
+
+
+def _stack(layers: Sequence[nn.Module], name: str) -> torch.Tensor:
+    """One parameter of every member's layer, stacked on a new first axis [members, ...]."""
+    return torch.stack([cast(torch.Tensor, getattr(layer, name)) for layer in layers])
+
+
+def _stacked_layer(layers: Sequence[nn.Module]) -> Callable[[torch.Tensor], torch.Tensor]:
+    """The same layer of every member as one operation on [members, rows, width] (their weights stacked)."""
+    first = layers[0]
+    if isinstance(first, nn.Linear):
+        weight, bias = _stack(layers, "weight").transpose(1, 2), _stack(layers, "bias")[:, None, :]
+        return lambda x: torch.baddbmm(bias, x, weight)
+    if isinstance(first, nn.LayerNorm):
+        scale, shift = _stack(layers, "weight")[:, None, :], _stack(layers, "bias")[:, None, :]
+        shape, eps = first.normalized_shape, first.eps
+        return lambda x: torch.addcmul(shift, F.layer_norm(x, shape, eps=eps), scale)
+    if isinstance(first, nn.SiLU):
+        return F.silu
+    raise TypeError(f"no stacked form of {type(first).__name__}")
+
+
+class StackedActors:
+    """Several `ForecastPerChargerActor` of one shape evaluated together, each layer of all members one batched
+    operation: at a batch of one the per-operation overhead of torch is most of a forward pass, so three members
+    take about the time of one instead of three (`benchmarks.shield`). The weights are copied when it is made:
+    make another after they change (`checkpoints.MeanActor` does). Its float32 sums run in another order than one
+    member's own pass, within the rounding tolerance of `tests/algorithms/rounding.py`."""
+
+    def __init__(self, members: Sequence[ForecastPerChargerActor]) -> None:
+        first = members[0]
+        self.count, self.layout, self.context_inputs = len(members), first.layout, first.context_inputs
+        with torch.no_grad():
+            self.context = [_stacked_layer(same) for same in zip(*(_leaves(m.context) for m in members), strict=True)]
+            self.port = _stacked_layer([m.port for m in members])
+            self.head = [_stacked_layer(same) for same in zip(*(_leaves(m.head) for m in members), strict=True)]
+
+    def __call__(self, observation: torch.Tensor) -> torch.Tensor:
+        """Every member's actions [members, batch, n_chargers] in [-1, 1]."""
+        batch, count = observation.shape[0], self.count
+        _, ports = self.layout.split(observation)
+        context = self.context_inputs(observation).expand(count, -1, -1)  # [members, batch, inputs]
+        for layer in self.context:
+            context = layer(context)
+        n_ports = ports.shape[1]
+        per_port = self.port(ports.reshape(1, batch * n_ports, -1).expand(count, -1, -1))
+        x = (context[:, :, None, :] + per_port.view(count, batch, n_ports, -1)).view(count, batch * n_ports, -1)
+        for layer in self.head:
+            x = layer(x)
+        return torch.tanh(x.view(count, batch, n_ports))

@@ -48,8 +48,32 @@ def test_the_ensemble_acts_as_the_mean_of_its_members(tmp_path, grid, members):
         agent.take_forecasts(forecasts)
     mean = torch.stack([single.act(observation) for single in singles]).mean(dim=0)
     assert not torch.equal(singles[0].act(observation), singles[1].act(observation))  # two different members
-    # each member's action is rounded once to float32 (|a| <= 1), their float32 mean twice more (sum, division)
-    assert (policy.act(observation) - mean).abs().max().item() <= 3 * rounding.UNIT_ROUNDOFF_FLOAT32
+    # deciding, the members run stacked (another float32 summation order than each one's own pass): both that and
+    # the mean of the single files lie within the rounding tolerance of the exact mean
+    inputs = torch.cat([observation, policy.reading.features(observation, forecasts, policy.layout,
+                                                             grid.s_base_kva)], dim=1)  # fmt: skip
+    exact, deviation = rounding.actor_deviation(policy.actor, inputs)
+    for actions in (policy.act(observation), mean):
+        assert ((actions - exact).abs() / (rounding.SIGMAS * deviation)).max().item() <= 1
+
+
+def test_the_stacked_members_follow_their_weights(tmp_path, grid, members):
+    """The stacked copy of the members' weights is made again when a weight is written to, and equals the
+    members' own passes (what runs with gradients) within the rounding tolerance before and after."""
+    out = tmp_path / "mean.pt"
+    checkpoints.save(out, ensemble.combine(EnsembleArgs(members=tuple(members), out=out)))
+    actor = load_policy("pi_td3", feeder=grid, n_chargers=CHARGERS, checkpoint=out).actor
+    assert isinstance(actor, MeanActor)
+    size = actor.layout.size + actor.extra
+    inputs = torch.rand(3, size, generator=torch.Generator().manual_seed(2), dtype=torch.float64)
+    with torch.no_grad():
+        before = actor(inputs.float())
+        actor.members[1].head[-1][-1].bias.add_(0.5)  # an in-place edit: the last layer's bias of one member
+        after = actor(inputs.float())
+    exact, deviation = rounding.actor_deviation(actor, inputs)
+    assert (after - before).abs().min().item() > 1e-3  # every action moved: the stacked weights are the new ones
+    for actions in (after, actor(inputs.float()).detach()):  # stacked, then each member's own pass (gradients on)
+        assert ((actions.double() - exact).abs() / (rounding.SIGMAS * deviation)).max().item() <= 1
 
 
 def test_an_ensemble_runs_through_the_evaluation_and_the_shield(tmp_path, grid, members):
