@@ -275,8 +275,8 @@ class VoltageShield:
         band_low = np.concatenate([np.full(n_bus_rows, self.low + self.margin_pu), np.full(m - n_bus_rows, -np.inf)])
         band_high = np.concatenate([np.full(n_bus_rows, self.high - self.margin_pu),
                                     np.full(m - n_bus_rows, 1.0 - self.margin_pct / 100.0)])  # fmt: skip
-        # Columns: up_b, down_b (n each: the EV power at bus b moves by up − down), below_k, above_k (m each).
-        s = sparse.csc_matrix(sensitivity)  # [m watched buses and branch ends, n buses with EVs]: d|V_k| / dP_b
+        # Columns: up_b, down_b (n each: the EV power at bus b moves by up − down), below_k, above_k (m each);
+        # sensitivity [m watched buses and branch ends, n buses with EVs]: d|V_k| / dP_b.
         row_weight = np.concatenate([np.full(n_bus_rows, 1.0), np.full(m - n_bus_rows, max(self.overload_ratio, 1e-6))])
         cost = np.concatenate([1.0 / rating, 1.0 / rating, np.tile(self.violation_weight * row_weight, 2)])
         if later is not None:  # priced in the slacks' unit: the violation the moved energy would remove later
@@ -285,10 +285,14 @@ class VoltageShield:
         lower = np.zeros(2 * n + 2 * m)
         upper = np.concatenate([np.maximum(up_room[at], 0.0), np.maximum(down_room[at], 0.0),
                                 np.full(2 * m, highspy.kHighsInf)])  # fmt: skip
-        eye = sparse.identity(m, format="csc")
-        zero = sparse.csc_matrix((m, m))
-        # |V| + S(up − down) + below >= band_low ;  |V| + S(up − down) − above <= band_high
-        a = sparse.vstack([sparse.hstack([s, -s, eye, zero]), sparse.hstack([s, -s, zero, -eye])], format="csc")
+        # |V| + S(up − down) + below >= band_low ;  |V| + S(up − down) − above <= band_high. Filled dense and
+        # made sparse once: a few hundred columns, where stacking sparse blocks cost as much as HiGHS's solve.
+        dense = np.zeros((2 * m, 2 * n + 2 * m))
+        dense[:m, :n] = dense[m:, :n] = sensitivity
+        dense[:m, n : 2 * n] = dense[m:, n : 2 * n] = -sensitivity
+        dense[np.arange(m), 2 * n + np.arange(m)] = 1.0
+        dense[m + np.arange(m), 2 * n + m + np.arange(m)] = -1.0
+        a = sparse.csc_matrix(dense)
         row_lower = np.concatenate([band_low - vm, np.full(m, -highspy.kHighsInf)])
         row_upper = np.concatenate([np.full(m, highspy.kHighsInf), band_high - vm])
         if site is not None:
