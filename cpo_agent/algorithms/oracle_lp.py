@@ -344,9 +344,9 @@ _banner_shown = False
 
 
 def quiet_highs() -> highspy.Highs:
-    """A HiGHS solver with its log off. HiGHS prints its banner from C++ to the process's stdout when the first
-    solver of a process is built, before any option can be set: that one construction runs with file
-    descriptor 1 pointed at /dev/null, so an oracle or MPC run prints only its own output."""
+    """A HiGHS solver with its log off, on one thread. HiGHS prints its banner from C++ to the process's stdout
+    when the first solver of a process is built, before any option can be set: that one construction runs with
+    file descriptor 1 pointed at /dev/null, so an oracle or MPC run prints only its own output."""
     global _banner_shown
     if _banner_shown:
         solver = highspy.Highs()
@@ -362,6 +362,11 @@ def quiet_highs() -> highspy.Highs:
             os.close(saved)
         _banner_shown = True
     solver.setOptionValue("output_flag", False)
+    # One thread: HiGHS's worker threads wait spinning after a solve and took the deciding thread's cores (on two
+    # cores the shield's p99 per decision was 4.6-5.5 ms with them, 3.1-3.7 ms without; the oracle's day the same,
+    # the MPC's step 26 -> 28-30 ms at p50: the "one thread" its decision time is compared at). HiGHS reads it
+    # when a process's first solver runs, so every solver here asks for the same.
+    solver.setOptionValue("threads", 1)
     return solver
 
 
