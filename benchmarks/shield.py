@@ -7,7 +7,8 @@ torch thread), over a replayed day per case: the shipped PI-TD3 on 34-bus/150 (t
 The peer is the same policy's decision without the shield, in the same run; the shield's cost is on the steps where
 a bus is predicted out of the band (elsewhere it is one power flow), its look-ahead included where the policy reads
 the DSO's forecast (`cpo_agent.algorithms.lookahead`: the shield prices on the forecast the policy was handed).
-Bars (issue: the brain): p99 ≤ 5 ms at 150 chargers and ≤ 30 ms at 500. A second peer is the MPC on the DSO's
+Bars (issue: the brain): p99 ≤ 5 ms at 150 chargers and ≤ 20 ms at 500 (``meets_bar``; 30 ms at 500 before
+that issue). A second peer is the MPC on the DSO's
 forecast (``--policy mpc --forecast dso``) over the same day, decided the same way (``mpc_dso``; the issue "a brain
 that beats the planner" asks the shipped brain for at most a tenth of its decision time:
 ``mpc_p50_over_shielded_p50``). ``--no-mpc`` leaves it out.
@@ -36,6 +37,8 @@ from simulator.physics.scenario_source import ScenarioSource
 app = typer.Typer(add_completion=False, pretty_exceptions_enable=False, rich_markup_mode=None)
 CASES = (("34bus", 150, 1), ("123bus", 500, 1))
 """(feeder, chargers, scenario index of seed 1)."""
+BARS_P99_MS = {150: 5.0, 500: 20.0}
+"""The decision-time bar per charger count [ms, p99 with the shield]."""
 
 
 def stats(values: list[float]) -> dict[str, float | None]:
@@ -106,6 +109,7 @@ def measure(feeder: str, chargers: int, index: int) -> dict[str, Any]:
         "with_shield": stats(shielded_ms),
         "activated_steps": stats(active_ms),
         "p99_with_over_without": round(float(np.percentile(shielded_ms, 99) / np.percentile(plain_ms, 99)), 2),
+        "meets_bar": bool(np.percentile(shielded_ms, 99) <= BARS_P99_MS[chargers]),
     }
 
 
@@ -128,11 +132,12 @@ def main(
         w, wo, act = r["with_shield"], r["without_shield"], r["activated_steps"]
         print(
             f"{feeder}/{chargers}: decision p50/p99 {wo['p50_ms']}/{wo['p99_ms']} ms alone, {w['p50_ms']}/{w['p99_ms']}"
-            f" ms with the shield ({r['activations']} of {r['steps']} steps changed; those p99 {act['p99_ms']} ms)"
+            f" ms with the shield ({r['activations']} of {r['steps']} steps changed; those p99 {act['p99_ms']} ms; bar"
+            f" {BARS_P99_MS[chargers]:g} ms {'met' if r['meets_bar'] else 'missed'})"
         )
     write_json(
         str(json_path) if json_path else None,
-        {"machine": machine(), "bars_p99_ms": {"150": 5, "500": 30}, "results": results},
+        {"machine": machine(), "bars_p99_ms": {str(k): v for k, v in BARS_P99_MS.items()}, "results": results},
     )
 
 
