@@ -197,11 +197,15 @@ def load_actor_policy(path: Path, *, name: str, feeder: feeders.Feeder, n_charge
 
 
 def load_state(actor: torch.nn.Module, payload: dict[str, Any], path: Path) -> None:
-    """The file's weights into ``actor``; weights of another shape or name are the file's error, said as such."""
+    """The file's weights into ``actor``; weights of another shape or name, or not finite (a diverged run's file:
+    its actions would be NaN setpoints), are the file's error, said as such."""
     try:
         actor.load_state_dict(payload["actor"])
     except (KeyError, RuntimeError) as exc:
         raise CheckpointError(f"{path}: its actor's weights do not fit its config: {exc}") from exc
+    broken = [name for name, tensor in actor.state_dict().items() if not bool(torch.isfinite(tensor).all())]
+    if broken:
+        raise CheckpointError(f"{path}: its actor has weights that are not finite (NaN or infinite) in {broken}")
 
 
 def members_of(payload: dict[str, Any], source: object = "the checkpoint") -> int:

@@ -425,6 +425,17 @@ def test_format_1_checkpoints_are_migrated_and_checked(tmp_path):
         checkpoints.load(tmp_path / "bad.pt")
 
 
+@pytest.mark.parametrize("value", [float("nan"), float("inf")])
+def test_a_checkpoint_with_weights_that_are_not_finite_is_refused_naming_them(tmp_path, value):
+    """A diverged run's file would act NaN (the setpoints NaN): it is the file's error at load, not the grid's."""
+    payload = checkpoints.load(checkpoints_path("td3", "34bus", 150))
+    name = next(iter(payload["actor"]))
+    payload["actor"][name] = payload["actor"][name].clone().fill_(value)
+    checkpoints.save(tmp_path / "diverged.pt", payload)
+    with pytest.raises(PolicyError, match=rf"diverged.pt: its actor has weights that are not finite .*{name}"):
+        load_policy("td3", feeder=feeders.load("34bus"), n_chargers=150, checkpoint=tmp_path / "diverged.pt")
+
+
 def test_progress_prints_one_quiet_line_per_interval_off_a_terminal():
     import io
 
