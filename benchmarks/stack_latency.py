@@ -27,10 +27,12 @@ from benchmarks.common import machine, stack_ports, write_json
 from cpo_agent.algorithms import checkpoints
 from cpo_agent.algorithms.networks import build_networks
 from cpo_agent.algorithms.pi_td3 import PITD3Config
+from cpo_agent.algorithms.policies import takes_forecasts
 from cpo_agent.algorithms.progress import progress
 from cpo_agent.algorithms.registry import load_policy, shipped_checkpoint
 from cpo_agent.service.controller import Controller, Limits
-from dso_feed.feed import feed_message
+from dso_feed.config import FeedSettings
+from dso_feed.feed import feed_message, forecast_message
 from services import codec
 from services.keys import ChargersVia, Keys
 from services.schemas import FeedStep, Setpoints
@@ -68,9 +70,9 @@ def untrained_checkpoint(path: Path, feeder: feeders.Feeder, chargers: int) -> P
 
 
 def in_process_ms(config: StackConfig, checkpoint: Path) -> np.ndarray:
-    """The peer: the same step without processes or zenoh, per step in ms: the fleet telemetry and feed
-    encoded, decoded and checked by the agent's controller, the decision (through the shield when the stack's
-    agent has it), the setpoints encoded."""
+    """The peer: the same step without processes or zenoh, per step in ms: the fleet telemetry and feed (and the
+    DSO's forecast, for a brain that reads it) encoded, decoded and checked by the agent's controller, the decision
+    (through the shield when the stack's agent has it), the setpoints encoded."""
     source = ScenarioSource(**config.stack_settings().replay_case())
     env = ChargingEnv(source.feeder, n_chargers=config.chargers)
     world = SiteDay(env, source.day(0), site="site1", first_step=0, epoch="in-process")
@@ -85,11 +87,16 @@ def in_process_ms(config: StackConfig, checkpoint: Path) -> np.ndarray:
         shield=config.shield,
     )
     times = []
+    defaults = FeedSettings.model_fields  # the DSO feed's forecast, as the stack's feed publishes it by default
+    horizon, error, seed = (defaults[k].default for k in ("forecast_horizon_steps", "forecast_error", "forecast_seed"))
     for step in range(source.n_steps):
         started = time.perf_counter()
         feed = codec.encode(feed_message(source, step, world.epoch))
         fleet = codec.encode(world.telemetry())
         controller.receive(Received(keys.feed_step, feed, time.monotonic()))
+        if takes_forecasts(policy):  # a brain that reads the forecast waits for it in the stack: the same work here
+            made = forecast_message(source, step, world.epoch, horizon_steps=horizon, error=error, seed=seed)
+            controller.receive(Received(keys.forecast, codec.encode(made), time.monotonic()))
         controller.receive(Received(keys.fleet, fleet, time.monotonic()))
         setpoints = controller.decide()
         codec.encode(setpoints)
