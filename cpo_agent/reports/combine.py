@@ -7,12 +7,15 @@ Every part is an evaluation JSON (``python -m cpo_agent.algorithms.evaluate --js
 seed, chargers and load multiplier. ``--scenarios N`` keeps the first N scenarios of each part, which are the same
 scenarios whatever count a part was run with (scenario k of seed s is always seed s * 100_003 + k). The combined
 JSON has the shape of an evaluation JSON, plus ``parts``; ``--bound`` names the policy that must be at or above
-every other on every scenario (the oracle) and lists where it is not.
+every other on every scenario (the oracle) and lists where it is not. A part ``NAME=FILE#POLICY`` takes one row of
+a file under another name (``"pi_td3 (taught)=scale_123bus/pi_td3_taught.json#pi_td3"``), so files that name their
+rows alike combine.
 """
 
 from __future__ import annotations
 
 import json
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -27,9 +30,29 @@ app = typer.Typer(add_completion=False, pretty_exceptions_enable=False, rich_mar
 CASE_KEYS = ("feeder", "seed", "chargers", "load_multiplier", "scenario_file")
 
 
-def combine(parts: list[Path], *, scenarios: int | None = None) -> dict[str, Any]:
-    """The parts' policies on their first ``scenarios`` scenarios (all of the shortest part's by default)."""
-    payloads = [json.loads(path.read_text()) for path in parts]
+def read_part(spec: str | Path) -> tuple[str, dict[str, Any]]:
+    """A part ``[NAME=]FILE[#POLICY]``: the file's evaluation JSON, with only POLICY's row (named NAME, else POLICY)
+    when one is named, and a file of one policy renamed NAME (two parts may then hold rows of the same name: a
+    shipped file's ``pi_td3`` beside an older file's)."""
+    name, _, rest = str(spec).rpartition("=") if "=" in str(spec) else ("", "", str(spec))
+    file, _, policy = rest.partition("#")
+    payload = json.loads(Path(file).read_text())
+    policies = payload["policies"]
+    if policy:
+        if policy not in policies:
+            raise ValueError(f"{file} has no policy {policy!r} (it has {', '.join(policies)})")
+        policies = {policy: policies[policy]}
+    if name:
+        if len(policies) != 1:
+            raise ValueError(f"{spec}: a NAME= part must be one policy: name it, {file}#POLICY")
+        policies = {name: next(iter(policies.values()))}
+    return file, {**payload, "policies": policies}
+
+
+def combine(parts: Sequence[str | Path], *, scenarios: int | None = None) -> dict[str, Any]:
+    """The parts' policies (``[NAME=]FILE[#POLICY]``, `read_part`) on their first ``scenarios`` scenarios (all of
+    the shortest part's by default)."""
+    files, payloads = zip(*(read_part(part) for part in parts), strict=True)
     cases = {tuple(payload[key] for key in CASE_KEYS) for payload in payloads}
     if len(cases) != 1:
         raise ValueError(f"the parts evaluate different cases ({', '.join(CASE_KEYS)}): {sorted(map(str, cases))}")
@@ -38,9 +61,9 @@ def combine(parts: list[Path], *, scenarios: int | None = None) -> dict[str, Any
     if count < 1 or count > min(counts):
         raise ValueError(f"--scenarios must be between 1 and {min(counts)} (the shortest part), got {count}")
     combined: dict[str, Any] = {key: payloads[0][key] for key in CASE_KEYS}
-    combined["parts"] = [str(path) for path in parts]
+    combined["parts"] = [str(part) for part in parts]
     combined["policies"] = {}
-    for path, payload in zip(parts, payloads, strict=True):
+    for path, payload in zip(files, payloads, strict=True):
         for policy, block in payload["policies"].items():
             if policy in combined["policies"]:
                 raise ValueError(f"policy {policy!r} appears in more than one part (again in {path})")
@@ -63,7 +86,9 @@ def scenarios_beating(combined: dict[str, Any], bound: str) -> dict[str, list[in
 
 @app.command()
 def main(
-    parts: Annotated[list[Path], typer.Argument(help="evaluation JSON files of the same case")],
+    parts: Annotated[
+        list[str], typer.Argument(help="evaluation JSON files of the same case, each [NAME=]FILE[#POLICY]")
+    ],
     scenarios: Annotated[int | None, typer.Option(help="first N scenarios of every part (default: all shared)")] = None,
     bound: Annotated[str | None, typer.Option(help="policy that must be >= every other on every scenario")] = None,
     json_path: Annotated[Path | None, typer.Option("--json", help="write the combined evaluation JSON here")] = None,

@@ -80,6 +80,19 @@ def test_combined_table_keeps_the_shared_first_scenarios_and_lists_where_the_bou
             combine.combine(parts, scenarios=count)
 
 
+def test_combine_takes_one_named_row_of_a_file_under_another_name(tmp_path):
+    from cpo_agent.reports import combine
+
+    old = _evaluation_json(tmp_path, "old", {"cafap": [-9, -8], "pi_td3": [-5, -5]})
+    new = _evaluation_json(tmp_path, "new", {"pi_td3": [-3, -4], "pi_td3+shield": [-2, -3]})
+    combined = combine.combine([old, f"pi_td3 (new)={new}#pi_td3", f"{new}#pi_td3+shield"])
+    assert list(combined["policies"]) == ["cafap", "pi_td3", "pi_td3 (new)", "pi_td3+shield"]
+    assert [r["total_reward"] for r in combined["policies"]["pi_td3 (new)"]["scenarios"]] == [-3, -4]
+    for part, message in ((f"x={new}", "a NAME= part must be one policy"), (f"{new}#td3", "has no policy 'td3'")):
+        with pytest.raises(ValueError, match=message):
+            combine.combine([old, part])
+
+
 def test_combine_cli_prints_the_table_and_writes_the_json(tmp_path, capsys):
     from typer.testing import CliRunner
 
