@@ -87,8 +87,9 @@ def in_process_ms(config: StackConfig, checkpoint: Path) -> np.ndarray:
         shield=config.shield,
     )
     times = []
-    defaults = FeedSettings.model_fields  # the DSO feed's forecast, as the stack's feed publishes it by default
-    horizon, error, seed = (defaults[k].default for k in ("forecast_horizon_steps", "forecast_error", "forecast_seed"))
+    # the DSO feed's forecast as the stack's feed publishes it: the stack's horizon and error, the feed's seed
+    horizon, error = config.forecast_horizon_steps, config.forecast_error
+    seed = FeedSettings.model_fields["forecast_seed"].default
     for step in range(source.n_steps):
         started = time.perf_counter()
         feed = codec.encode(feed_message(source, step, world.epoch))

@@ -33,9 +33,11 @@ CASE_KEYS = ("feeder", "seed", "chargers", "load_multiplier", "scenario_file")
 def read_part(spec: str | Path) -> tuple[str, dict[str, Any]]:
     """A part ``[NAME=]FILE[#POLICY]``: the file's evaluation JSON, with only POLICY's row (named NAME, else POLICY)
     when one is named, and a file of one policy renamed NAME (two parts may then hold rows of the same name: a
-    shipped file's ``pi_td3`` beside an older file's)."""
-    name, _, rest = str(spec).rpartition("=") if "=" in str(spec) else ("", "", str(spec))
-    file, _, policy = rest.partition("#")
+    shipped file's ``pi_td3`` beside an older file's). NAME ends at the first "=", unless the whole part is a file."""
+    text, name = str(spec), ""
+    if "=" in text and not Path(text.partition("#")[0]).exists():  # a file may have "=" in its path
+        name, _, text = text.partition("=")
+    file, _, policy = text.partition("#")
     payload = json.loads(Path(file).read_text())
     policies = payload["policies"]
     if policy:

@@ -91,6 +91,13 @@ def test_combine_takes_one_named_row_of_a_file_under_another_name(tmp_path):
     for part, message in ((f"x={new}", "a NAME= part must be one policy"), (f"{new}#td3", "has no policy 'td3'")):
         with pytest.raises(ValueError, match=message):
             combine.combine([old, part])
+    (tmp_path / "load=2.8").mkdir()  # a folder with "=" in its name is a path, not a NAME
+    moved = tmp_path / "load=2.8" / "new.json"
+    moved.write_text(new.read_text())
+    assert list(combine.combine([f"{moved}#pi_td3", f"shielded={moved}#pi_td3+shield"])["policies"]) == [
+        "pi_td3",
+        "shielded",
+    ]
 
 
 def test_combine_cli_prints_the_table_and_writes_the_json(tmp_path, capsys):
