@@ -10,16 +10,11 @@ from cpo_agent.algorithms.ensemble import EnsembleArgs
 from cpo_agent.algorithms.evaluation import evaluate_policy
 from cpo_agent.algorithms.imitate import ImitateArgs
 from cpo_agent.algorithms.registry import PolicyError, load_policy, shipped_checkpoint
-from simulator.physics import feeders, scenario
+from simulator.physics import scenario
 from simulator.physics.forecast import dso_forecast
 from tests.algorithms import rounding
 
 CHARGERS, STEPS = 8, 48
-
-
-@pytest.fixture(scope="module")
-def grid():
-    return feeders.load("34bus")
 
 
 @pytest.fixture(scope="module")

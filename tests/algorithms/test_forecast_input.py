@@ -7,14 +7,8 @@ import pytest
 import torch
 
 from cpo_agent.algorithms.forecast_input import WINDOWS, feature_count, forecast_features, horizon_of, windows_for
-from simulator.physics import feeders
 from simulator.physics.forecast import Forecast
 from simulator.physics.layout import ObservationLayout
-
-
-@pytest.fixture(scope="module")
-def grid():
-    return feeders.load("34bus")
 
 
 def flat(grid, rows=16, load_kw=100.0, price=50.0):

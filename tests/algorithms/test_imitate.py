@@ -21,15 +21,10 @@ from cpo_agent.algorithms.networks import build_networks
 from cpo_agent.algorithms.oracle import OracleConfig, solve_scenario
 from cpo_agent.algorithms.policies import takes_forecasts
 from cpo_agent.algorithms.registry import load_policy
-from simulator.physics import feeders, scenario
+from simulator.physics import scenario
 from simulator.physics.layout import ObservationLayout
 
 CHARGERS, STEPS = 8, 48
-
-
-@pytest.fixture(scope="module")
-def grid():
-    return feeders.load("34bus")
 
 
 @pytest.fixture(scope="module")
