@@ -69,7 +69,9 @@ def test_the_forecast_actor_shares_a_batch_across_sites_and_the_mpc_does_not(gri
     from cpo_agent.algorithms.registry import load_policy
 
     layout = ObservationLayout(grid.n_buses, 4)
-    actor = ForecastPerChargerActor(layout, (8,), 4, feature_count(layout))
+    with torch.random.fork_rng():  # a seeded init: ~3 % of unseeded ones put the two rows within 1e-4 of each other
+        torch.manual_seed(0)
+        actor = ForecastPerChargerActor(layout, (8,), 4, feature_count(layout))
     reading = ForecastActorPolicy("pi_td3", actor, {}, grid.s_base_kva)
     mpc = load_policy("mpc", feeder=grid, n_chargers=4, forecast="dso")
     plain = ActorPolicy("pi_td3", PerChargerActor(layout, (8,), 4), {})
