@@ -24,6 +24,10 @@ def test_one_agent_steers_every_site_of_the_stack(tmp_path):
     config = StackConfig(
         out=tmp_path / "stack", sites="34bus:2,123bus:1:500", steps=STEPS, chargers_via="zenoh",
         router_port=free_port(), http_port=free_port(),
+        # The feed may come up to 1 s after the fleet (default 0.5 s) and still be the step's: under a loaded CI one
+        # step's feed came later than 0.5 s (a stale_feed step at site1), which is not what this test is about; the
+        # simulator still waits 2 s for the setpoints, so the step's decision keeps its second.
+        extra={"cpo_agent": {"feed_timeout_s": 1.0}},
     )  # fmt: skip
     assert config.services == (
         "router", "dso_feed", "cpo_agent",
