@@ -3,7 +3,7 @@ launcher's offline comparison): day ``d`` is scenario ``scenario_index + d`` of 
 
 from __future__ import annotations
 
-from functools import lru_cache
+from collections import OrderedDict
 from pathlib import Path
 
 from simulator.physics import feeders, scenario
@@ -35,6 +35,11 @@ class ScenarioSource:
         self.scenario_index = scenario_index
         self.feeder = feeders.load(feeder)
         self._frozen = scenario.load_scenarios(scenario_file) if scenario_file else None
+        self._days: OrderedDict[int, Scenario] = OrderedDict()
+        """The days generated last, this source's own: a DSO feed serving several sites holds one source per
+        site, and a cache shared by the class (``lru_cache`` on the method, as it was) thrashed between them, every
+        step of every site regenerating its day (23-86 ms each, a feed step later than the agent's 0.5 s wait under
+        load)."""
         if self._frozen is not None:
             for k, frozen in enumerate(self._frozen):
                 if frozen.feeder != feeder or frozen.n_chargers != chargers:
@@ -44,11 +49,21 @@ class ScenarioSource:
                     )
         self.n_steps = self.day(0).n_steps
 
-    # The day asked for and the one before (a step at a day's boundary): with 4 the DSO feed's RSS grew by 25 %
-    # over the first four days of benchmarks.soak and only then stayed flat.
-    @lru_cache(maxsize=2)  # noqa: B019 - one source per process
+    KEPT_DAYS = 2
+    """The day asked for and the one before (a step at a day's boundary): with 4 the DSO feed's RSS grew by 25 %
+    over the first four days of benchmarks.soak and only then stayed flat."""
+
     def day(self, day: int) -> Scenario:
         """The scenario of replay day ``day``."""
+        if day in self._days:
+            self._days.move_to_end(day)
+            return self._days[day]
+        self._days[day] = made = self._make(day)
+        while len(self._days) > self.KEPT_DAYS:
+            self._days.popitem(last=False)
+        return made
+
+    def _make(self, day: int) -> Scenario:
         index = self.scenario_index + day
         if self._frozen is not None:
             return self._frozen[index % len(self._frozen)]
