@@ -22,6 +22,28 @@ from simulator.physics.fleet import charger_buses
 log = logging.getLogger("cpo_agent")
 
 
+LAG_BUCKETS_S = (0.01, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, float("inf"))
+"""Upper bounds of the input-lag histogram (`v2g_input_lag_seconds`) [s]."""
+
+
+class Lag:
+    """How long after a step's fleet telemetry one input of that step came (0: it was in first), as a histogram:
+    a ``stale_feed`` step is a feed later than ``feed_timeout_s``, and this says by how much, and how often the
+    inputs come near it. An input that comes after its step was decided is counted too (it is what was late)."""
+
+    def __init__(self) -> None:
+        self.counts = np.zeros(len(LAG_BUCKETS_S), dtype=np.int64)
+        """Inputs per lag bucket (not cumulative)."""
+        self.seconds_sum = 0.0
+        self.max_s = 0.0
+
+    def add(self, lag_s: float) -> None:
+        lag_s = max(0.0, lag_s)
+        self.counts[np.searchsorted(LAG_BUCKETS_S, lag_s)] += 1
+        self.seconds_sum += lag_s
+        self.max_s = max(self.max_s, lag_s)
+
+
 @dataclass(frozen=True)
 class Limits:
     feed_timeout_s: float
@@ -55,6 +77,11 @@ class InputGate:
         self.fleet_window = StepWindow(resync_after=RESYNC_STEPS)
         self.feed_window, self.voltage_window = StepWindow(), StepWindow()
         self.forecast_window = StepWindow()
+        self.fleet_at: dict[tuple[str, int], float] = {}
+        """When each recent step's fleet telemetry came (`received.at`), to measure its inputs' lag."""
+        self.lag = {"feed": Lag(), "forecast": Lag()} if wants_forecast else {"feed": Lag()}
+        self._lag_open: dict[str, set[tuple[str, int]]] = {name: set() for name in self.lag}
+        """Per input, the recent steps whose fleet came before it (its lag is measured when it comes)."""
         self.rejected: dict[str, Counter[str]] = {}
         self.transport_drops: dict[str, Counter[str]] = {}
         """Samples the zenoh session dropped per key (full inbox, oversize), merged into the status."""
@@ -112,6 +139,7 @@ class InputGate:
         self.feeds[(feed.epoch, feed.step)] = feed
         self.last_feed = feed
         self.last_seen["feed"] = received.at
+        self._came("feed", (feed.epoch, feed.step), received.at)
         # A feed older than the window can never be accepted again, nor used: keep only the window's.
         for old in [key for key in self.feeds if key[0] != feed.epoch or key[1] < feed.step - PAST_STEPS]:
             del self.feeds[old]
@@ -125,6 +153,7 @@ class InputGate:
             raise codec.MessageError(reason, f"forecast of step {forecast.step} (fleet at {self.fleet_window.last})")
         self.forecasts[(forecast.epoch, forecast.step)] = forecast
         self.last_seen["forecast"] = received.at
+        self._came("forecast", (forecast.epoch, forecast.step), received.at)
         for old in [k for k in self.forecasts if k[0] != forecast.epoch or k[1] < forecast.step - PAST_STEPS]:
             del self.forecasts[old]
 
@@ -146,6 +175,25 @@ class InputGate:
         self.last_fleet = fleet
         self.pending_deadline = received.at + self.limits.feed_timeout_s
         self.last_seen["fleet"] = received.at
+        self._fleet_came((fleet.epoch, fleet.step), received.at)
+
+    def _fleet_came(self, step: tuple[str, int], at: float) -> None:
+        """The fleet of ``step`` is in: an input already in has lag 0, the others are measured when they come."""
+        self.fleet_at[step] = at
+        for old in [k for k in self.fleet_at if k[0] != step[0] or k[1] < step[1] - PAST_STEPS]:
+            del self.fleet_at[old]
+        arrived = {"feed": step in self.feeds, "forecast": step in self.forecasts}
+        for name, open_steps in self._lag_open.items():
+            open_steps.intersection_update(self.fleet_at)
+            if arrived[name]:
+                self.lag[name].add(0.0)
+            else:
+                open_steps.add(step)
+
+    def _came(self, name: str, step: tuple[str, int], at: float) -> None:
+        if step in self._lag_open[name]:
+            self._lag_open[name].discard(step)
+            self.lag[name].add(at - self.fleet_at[step])
 
     def _on_voltages(self, received: Received) -> Voltages:
         voltages = codec.decode(received.payload, Voltages)

@@ -13,6 +13,7 @@ from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, Histo
 from prometheus_client.registry import Collector
 
 from .controller import Controller
+from .gate import LAG_BUCKETS_S
 from .models import AgentState
 from .sites import SiteFleet
 from .statistics import DECISION_BUCKETS_S
@@ -34,6 +35,8 @@ class _Snapshot:
     shield_activations: int
     shield_removed_pu: float
     dso: dict[str, Any] | None
+    lag: dict[str, tuple[list[int], float]]
+    """Per input (feed, forecast): its lag histogram's cumulative counts and sum [s]."""
 
 
 def _snapshot(c: Controller) -> _Snapshot:
@@ -52,6 +55,7 @@ def _snapshot(c: Controller) -> _Snapshot:
             shield_activations=c.shield_stats.activations,
             shield_removed_pu=c.shield_stats.removed_violation_pu,
             dso=None if c.ven is None else c.dso.summary(),
+            lag={name: ([int(n) for n in lag.counts.cumsum()], lag.seconds_sum) for name, lag in c.gate.lag.items()},
         )
 
 
@@ -78,6 +82,7 @@ class AgentCollector(Collector):
             ]
             histogram.add_metric([s.site], buckets, sum_value=s.seconds_sum)
         yield histogram
+        yield _lag_histogram(sites)
         rejected = CounterMetricFamily(
             "v2g_rejected_messages",
             "Messages rejected per key expression and reason.",
@@ -122,6 +127,22 @@ class AgentCollector(Collector):
                     metric.add_metric([s.site], value)
             yield metric
         yield from _dso_metrics(sites)
+
+
+def _lag_histogram(sites: list[_Snapshot]) -> Metric:
+    """How long after each step's fleet telemetry its feed (and forecast) came: a ``stale_feed`` step is a feed
+    later than ``feed_timeout_s``, and this histogram tells an operator how near the others come to it."""
+    lag = HistogramMetricFamily(
+        "v2g_input_lag_seconds", "Time from a step's fleet telemetry to its DSO feed (or forecast) [s]; 0: it came "
+        "first.", labels=["site", "input"],
+    )  # fmt: skip
+    for s in sites:
+        for name, (counts, seconds_sum) in sorted(s.lag.items()):
+            buckets = [
+                (("+Inf" if le == float("inf") else repr(le)), n) for le, n in zip(LAG_BUCKETS_S, counts, strict=True)
+            ]
+            lag.add_metric([s.site, name], buckets, sum_value=seconds_sum)
+    return lag
 
 
 def _dso_metrics(sites: list[_Snapshot]) -> Iterator[Metric]:

@@ -113,6 +113,7 @@ def test_metrics_have_their_types_and_labels_and_agree_with_status(agent):
     expected_types = {
         "v2g_decisions": "counter",
         "v2g_decision_seconds": "histogram",
+        "v2g_input_lag_seconds": "histogram",
         "v2g_rejected_messages": "counter",
         "v2g_input_age_seconds": "gauge",
         "v2g_bus_voltage_min_pu": "gauge",
@@ -136,6 +137,7 @@ def test_metrics_have_their_types_and_labels_and_agree_with_status(agent):
     assert set(dict(k)["mode"] for k in decisions) >= {"normal", "stale_feed", "safe_fallback", "grid_safe"}
     assert samples("v2g_rejected_messages") == {(("key", KEYS.fleet), ("reason", "malformed"), ("site", "site1")): 1}
     assert samples("v2g_decision_seconds", "_count")[SITE] == 6
+    assert samples("v2g_input_lag_seconds", "_count")[(("input", "feed"), *SITE)] == 6  # every step's feed came
     assert samples("v2g_voltage_violation_pu")[SITE] == pytest.approx(status["violations"]["violation_pu"])
     assert samples("v2g_violating_steps")[SITE] == status["violations"]["violating_steps"]
     assert set(dict(k)["input"] for k in samples("v2g_input_age_seconds", "")) == {"feed", "fleet", "voltages"}

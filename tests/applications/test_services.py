@@ -196,6 +196,36 @@ def test_controller_decides_normally_then_stale_then_safe(source, world):
     assert controller.status(time.monotonic()).decisions == {"normal": 1, "stale_feed": 1, "safe_fallback": 1}
 
 
+def test_the_feed_lag_of_each_step_is_measured_from_its_fleet(source, world):
+    # Step 0: the feed first (lag 0); step 1: 0.3 s after the fleet; step 2: after the wait (stale_feed), 0.7 s.
+    controller = make_controller(source, feed_timeout_s=0.5)
+    lag = controller.gate.lag["feed"]
+    t0 = time.monotonic()
+    controller.receive(received(KEYS.feed_step, codec.encode(feed_message(source, 0, EPOCH)), at=t0))
+    controller.receive(received(KEYS.fleet, codec.encode(world.telemetry()), at=t0 + 0.1))
+    decided = controller.decide()
+    modes = [decided.mode]
+    for step, after_s in ((1, 0.3), (2, 0.7)):
+        world.apply(decided)
+        at = t0 + step
+        controller.receive(received(KEYS.fleet, codec.encode(world.telemetry()), at=at))
+        if after_s < 0.5:
+            controller.receive(
+                received(KEYS.feed_step, codec.encode(feed_message(source, step, EPOCH)), at=at + after_s)
+            )
+        assert controller.ready(at + 0.5)
+        decided = controller.decide()
+        modes.append(decided.mode)
+        if after_s >= 0.5:  # it comes after the step was decided without it: its lag is what was late
+            controller.receive(
+                received(KEYS.feed_step, codec.encode(feed_message(source, step, EPOCH)), at=at + after_s)
+            )
+    assert modes == ["normal", "normal", "stale_feed"]
+    assert lag.counts.sum() == 3 and lag.max_s == pytest.approx(0.7)
+    assert lag.seconds_sum == pytest.approx(1.0)
+    assert lag.counts.tolist() == [1, 0, 0, 0, 1, 1, 0, 0]  # 0 s, 0.3 s (<= 0.5), 0.7 s (<= 1.0)
+
+
 def test_safe_fallback_charges_flat_to_each_departure_target(source, world):
     controller = make_controller(source)
     while not world.telemetry().present.any():
