@@ -24,10 +24,6 @@ def test_one_agent_steers_every_site_of_the_stack(tmp_path):
     config = StackConfig(
         out=tmp_path / "stack", sites="34bus:2,123bus:1:500", steps=STEPS, chargers_via="zenoh",
         router_port=free_port(), http_port=free_port(),
-        # The feed may come up to 1 s after the fleet (default 0.5 s) and still be the step's: under a loaded CI one
-        # step's feed came later than 0.5 s (a stale_feed step at site1), which is not what this test is about; the
-        # simulator still waits 2 s for the setpoints, so the step's decision keeps its second.
-        extra={"cpo_agent": {"feed_timeout_s": 1.0}},
     )  # fmt: skip
     assert config.services == (
         "router", "dso_feed", "cpo_agent",
@@ -72,6 +68,15 @@ def test_one_agent_steers_every_site_of_the_stack(tmp_path):
         if s.name == "v2g_decisions_total" and s.labels["mode"] == "normal"
     }
     assert counted == {"site1": STEPS, "site2": STEPS, "site3": STEPS}
+    # Every step's feed came after (or before) its fleet and was measured: one DSO feed for the three sites (its
+    # days regenerated at every step once, 23-86 ms each, a feed later than the agent's 0.5 s under load).
+    lags = {
+        (s.labels["site"], s.labels["input"]): s.value
+        for f in text_string_to_metric_families(text)
+        for s in f.samples
+        if s.name == "v2g_input_lag_seconds_count"
+    }
+    assert lags == {(site, i): STEPS for site in ("site1", "site2", "site3") for i in ("feed", "forecast")}
     # One identity per site: site1's simulator reaches its own site's keys, never site2's (the forgery of the
     # trust issue: forged site2 fleet telemetry was accepted while all simulators shared one identity).
     assert seen == {"site1": True, "site2": False, "reads site1": True, "reads site2": False}
