@@ -13,12 +13,15 @@ from typing import Annotated, Any
 
 import typer
 
+from cpo_agent.algorithms.departure_floor import DepartureFloor
 from cpo_agent.algorithms.evaluation import Evaluation, evaluate_policy, markdown_table
 from cpo_agent.algorithms.lookahead import DEFAULT_LOOKAHEAD, MAX_LOOKAHEAD
 from cpo_agent.algorithms.plots import voltage_plots
+from cpo_agent.algorithms.policies import Policy as PolicyType
 from cpo_agent.algorithms.policies import is_planner
 from cpo_agent.algorithms.registry import POLICY_NAMES, PolicyError, load_policy
 from simulator.physics import feeders, scenario
+from simulator.physics.layout import ObservationLayout
 from simulator.physics.runtime import set_threads
 
 app = typer.Typer(add_completion=False, pretty_exceptions_enable=False, rich_markup_mode=None)
@@ -110,6 +113,18 @@ ShieldForecast = Annotated[
         "looks ahead only on the forecast its policy waits for)"
     ),
 ]
+DepartureFloorOption = Annotated[
+    str | None,
+    typer.Option(
+        "--departure-floor",
+        help="an experiment (cpo_agent.algorithms.departure_floor): every step-by-step policy's actions raised so "
+        "that each EV can still reach its desired energy at full power; all: every EV, feasible: only those that "
+        "still can (rows <policy>+floor)",
+    ),
+]
+DepartureFloorMargin = Annotated[
+    float, typer.Option(help="the departure floor starts this many steps earlier", min=0.0, max=96.0)
+]
 
 
 @app.command()
@@ -137,6 +152,8 @@ def main(
     shield_lookahead: ShieldLookahead = DEFAULT_LOOKAHEAD,
     shield_forecast: ShieldForecast = False,
     shield_forecast_steps: ShieldForecastSteps = 0,
+    departure_floor: DepartureFloorOption = None,
+    departure_floor_margin: DepartureFloorMargin = 0.0,
 ) -> None:
     """Evaluate policies on held-out scenarios and print a Table-II-style table."""
     set_threads(1)
@@ -153,6 +170,7 @@ def main(
         policy, checkpoint, grid, evaluation_set, n_chargers, plots=plots is not None, forecast=forecast,
         horizon=mpc_horizon, batch_size=batch_size, shield=shield, lookahead=shield_lookahead,
         shield_forecast=shield_forecast, shield_forecast_steps=shield_forecast_steps,
+        departure_floor=departure_floor, departure_floor_margin=departure_floor_margin,
     )  # fmt: skip
     source = f"file {scenario_file}" if scenario_file else f"seed {seed}"
     print(
@@ -198,6 +216,7 @@ def evaluate_all(
     policy: list[str], checkpoint: list[Path] | None, grid: feeders.Feeder, evaluation_set: list[scenario.Scenario],
     n_chargers: int, *, plots: bool, forecast: str, horizon: int, batch_size: int, shield: bool,
     lookahead: float = DEFAULT_LOOKAHEAD, shield_forecast: bool = False, shield_forecast_steps: int = 0,
+    departure_floor: str | None = None, departure_floor_margin: float = 0.0,
 ) -> list[Evaluation]:  # fmt: skip
     """Every requested policy on the set (with its +shield row where asked)."""
     checkpoints = list(checkpoint or [])
@@ -215,6 +234,10 @@ def evaluate_all(
         planner = is_planner(agent)
         if shielded_only and planner:
             raise typer.BadParameter(f"{name} plans whole scenarios; the shield is for step-by-step policies")
+        if departure_floor is not None and not planner:
+            feasible_only = {"all": False, "feasible": True}.get(departure_floor)
+            agent = with_departure_floor(agent, grid, evaluation_set, feasible_only=feasible_only,
+                                         margin_steps=departure_floor_margin)  # fmt: skip
         runs = [True] if shielded_only else ([False, True] if shield and not planner else [False])
         for shielded in runs:
             evaluations.append(evaluate_policy(
@@ -223,6 +246,22 @@ def evaluate_all(
                 shield_forecast_steps=shield_forecast_steps,
             ))  # fmt: skip
     return evaluations
+
+
+def with_departure_floor(
+    agent: PolicyType, grid: feeders.Feeder, evaluation_set: list[scenario.Scenario], *, feasible_only: bool | None,
+    margin_steps: float,
+) -> DepartureFloor:  # fmt: skip
+    """``agent`` behind the departure floor of the set's EVs (the paper's homogeneous fleet only: the floor reads
+    each EV's energy from its SoC, which needs the fleet's one capacity)."""
+    if feasible_only is None:
+        raise typer.BadParameter("all or feasible", param_hint="--departure-floor")
+    first = evaluation_set[0]
+    if not all(s.homogeneous for s in evaluation_set):
+        raise typer.BadParameter("needs the homogeneous fleet", param_hint="--departure-floor")
+    layout = ObservationLayout(grid.n_buses, first.n_chargers)
+    return DepartureFloor(agent, layout, first.ev, step_minutes=first.step_minutes, margin_steps=margin_steps,
+                          feasible_only=feasible_only)  # fmt: skip
 
 
 def write_json(path: Path, evaluations: list[Evaluation], *, feeder: str, seed: int | None, chargers: int,

@@ -1,0 +1,73 @@
+"""A departure floor after a policy (an experiment of issue 32, `evaluate --departure-floor`): each EV charges at
+least what it must so that full power at every step it has left still brings it to its desired energy.
+
+The paper's reward prices a driver's shortfall low (lambda_3 = -10 per unit of SoC in the last four steps), so its
+oracle, and a policy taught by it, sells some departing EVs' energy in the evening peak and lets them leave a
+little short; the satisfaction bar (>= 95 %) asks the opposite. The floor is the least-laxity rule: with ``s``
+steps left (this one included) and ``full`` the energy of one step at full power, an EV that needs ``need`` must
+charge now at least ``need - (s - 1 - margin_steps) * full`` of it (clipped to [0, full]); ``margin_steps`` starts
+that earlier. ``feasible_only`` leaves an EV that cannot reach its target any more to the policy (otherwise it
+charges at full power to the end, as charge-as-fast-as-possible would). The voltage shield, when on, still
+corrects the result: the grid comes first.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+
+from cpo_agent.algorithms.policies import Policy
+from simulator.physics.fleet import EVParameters
+from simulator.physics.layout import ObservationLayout
+
+STEPS_PER_DAY = 96.0
+"""The observation's steps-left unit (`ChargingPhysics.observe`: steps left / 96)."""
+
+
+class DepartureFloor:
+    """``policy``'s actions raised to the departure floor; every other attribute (the forecast it reads, its name
+    with ``+floor``) is the policy's."""
+
+    def __init__(
+        self, policy: Policy, layout: ObservationLayout, ev: EVParameters, *, step_minutes: int,
+        margin_steps: float = 0.0, feasible_only: bool = False,
+    ) -> None:  # fmt: skip
+        if ev.max_charge_kw <= 0:
+            raise ValueError("the departure floor needs chargers that charge (max_charge_kw > 0)")
+        self.policy, self.layout, self.ev = policy, layout, ev
+        self.name = f"{policy.name}+floor"
+        self.margin_steps, self.feasible_only = margin_steps, feasible_only
+        self.full_step_kwh = ev.max_charge_kw * step_minutes / 60.0 * ev.efficiency
+        """Energy one step at full charging power stores [kWh]."""
+        self.full_drain_kwh = (
+            ev.max_discharge_kw * step_minutes / 60.0 / ev.efficiency if ev.max_discharge_kw > 0 else float("inf")
+        )
+        """Energy one step at full discharging power drains [kWh]."""
+
+    def __getattr__(self, name: str) -> Any:  # the wrapped policy's forecast horizon, take_forecasts, ...
+        return getattr(self.__dict__["policy"], name)
+
+    def floor(self, observation: torch.Tensor) -> torch.Tensor:
+        """The least action [batch, n_chargers] in [-1, 1] of every port: positive where the EV must charge now,
+        negative where it may give that much and still reach its target, -1 where no EV is (or, ``feasible_only``,
+        where it cannot reach its target any more)."""
+        soc = observation[:, self.layout.block("soc")]
+        steps_left = (observation[:, self.layout.block("steps_left")] * STEPS_PER_DAY).round()
+        need_kwh = (self.ev.desired_energy_kwh - soc * self.ev.capacity_kwh).clamp(min=0.0)
+        later_kwh = (steps_left - 1.0 - self.margin_steps).clamp(min=0.0) * self.full_step_kwh
+        short_kwh = need_kwh - later_kwh
+        least = torch.where(
+            short_kwh >= 0,
+            (short_kwh / self.full_step_kwh).clamp(max=1.0),
+            (short_kwh / self.full_drain_kwh).clamp(min=-1.0),  # what may be drained now and charged back later
+        )
+        applies = steps_left > 0
+        if self.feasible_only:
+            applies &= need_kwh <= steps_left * self.full_step_kwh + 1e-9
+        return torch.where(applies, least, torch.full_like(least, -1.0))
+
+    def act(self, observation: torch.Tensor) -> torch.Tensor:
+        """The policy's actions, none below the floor."""
+        action = self.policy.act(observation)
+        return torch.maximum(action, self.floor(observation).to(action.dtype))
