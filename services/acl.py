@@ -74,6 +74,7 @@ def grants(keys: Keys, *, per_site: bool = False) -> list[Grant]:
         ],
         "cpo_agent": [
             ("publish", keys.setpoints),
+            ("subscribe", keys.setpoints),  # a standby records what a killed decider published, not recorded
             ("subscribe", keys.topology),
             ("subscribe", keys.feed_step),
             ("subscribe", keys.forecast),

@@ -266,16 +266,24 @@ def serve(settings: AgentSettings, stop: threading.Event, writer: RecordWriter |
                     fleet.receive(received)
                     received = session.next(timeout_s=0.0)
                 recut_on_new_limits(session, controllers)
-                ready = fleet.ready(time.monotonic())
-                if ready:
-                    for setpoints in fleet.decide(ready):
-                        session.publish(fleet.controllers[setpoints.site].keys.setpoints, codec.encode(setpoints))
-                    for controller in ready:
-                        controller.record()  # after publishing: the records never delay the setpoints
+                decide_ready(session, fleet, records)
         finally:
             server.should_exit = True
             http.join(timeout=5)
     log.info("stopped at step %s", ", ".join(f"{c.keys.site} {c.last_decided_step}" for c in controllers))
+
+
+def decide_ready(session: ZenohSession, fleet: SiteFleet, records: Records | None) -> None:
+    """Decide the sites that are ready, publish their setpoints, then record (the records never delay them)."""
+    ready = fleet.ready(time.monotonic())
+    if not ready:
+        return
+    for setpoints in fleet.decide(ready):
+        session.publish(fleet.controllers[setpoints.site].keys.setpoints, codec.encode(setpoints))
+    for controller in ready:
+        if records is not None:  # a site just taken over: what its gone decider published and did not record
+            fleet.witnesses[controller.keys.setpoints].recover(records)
+        controller.record()
 
 
 def recut_on_new_limits(session: ZenohSession, controllers: list[Controller]) -> None:

@@ -127,6 +127,13 @@ class AgentCollector(Collector):
                     metric.add_metric([s.site], value)
             yield metric
         yield from _dso_metrics(sites)
+        recovered = CounterMetricFamily(
+            "v2g_decisions_recovered", "Decisions a gone decider published for the site but had not recorded, "
+            "recorded by this agent from what it witnessed as the standby.", labels=["site"],
+        )  # fmt: skip
+        for witness in self.fleet.witnesses.values():
+            recovered.add_metric([witness.controller.keys.site], witness.recovered)
+        yield recovered
 
 
 def _lag_histogram(sites: list[_Snapshot]) -> Metric:

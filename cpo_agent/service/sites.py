@@ -22,6 +22,7 @@ from services.zenoh_session import Received
 
 from .controller import Controller, Prepared
 from .decision import act
+from .witness import Witness
 
 __all__ = ["SiteFleet"]
 
@@ -44,6 +45,8 @@ class SiteFleet:
             for key in subscriptions(controller):
                 self._by_key.setdefault(key, []).append(controller)
         self._rank = {site: k for k, site in enumerate(self.controllers)}
+        self.witnesses = {c.keys.setpoints: Witness(c) for c in controllers}
+        """Each site's witness of its decider's setpoints, by the site's setpoints key (`witness`)."""
         self._watching = threading.Lock()
         self._watch: dict[str, Controller] = {}
         """The sites that may be ready: those that took input since they were last seen idle (the main loop
@@ -56,7 +59,12 @@ class SiteFleet:
         return next(iter(self.controllers.values()))
 
     def receive(self, received: Received) -> None:
-        """Hand a sample to the site(s) whose key it came on (a site's feeder instance is its own, so one)."""
+        """Hand a sample to the site(s) whose key it came on (a site's feeder instance is its own, so one); a site's
+        setpoints (another decider's, while this agent stands by) to its witness."""
+        witness = self.witnesses.get(received.key)
+        if witness is not None:
+            witness.see(received)
+            return
         for controller in self._by_key.get(received.key, ()):
             controller.receive(received)
             self.touch(controller)
@@ -110,9 +118,10 @@ class SiteFleet:
 
 
 def subscriptions(controller: Controller) -> list[str]:
-    """The key expressions one site's controller takes in (the agent subscribes to each)."""
+    """The key expressions one site's controller takes in (the agent subscribes to each), and the site's
+    setpoints (a standby witnesses its decider's, `witness`)."""
     keys, gate = controller.keys, controller.gate
     if controller.limits_only:  # the DSO speaks OpenADR 3 alone: no feed, no topology, no forecast
-        return [gate.fleet_key, keys.voltages]
-    wanted = [keys.feed_step, gate.fleet_key, keys.voltages, keys.topology]
+        return [gate.fleet_key, keys.voltages, keys.setpoints]
+    wanted = [keys.feed_step, gate.fleet_key, keys.voltages, keys.topology, keys.setpoints]
     return wanted + ([keys.forecast] if gate.wants_forecast else [])

@@ -125,6 +125,7 @@ def test_metrics_have_their_types_and_labels_and_agree_with_status(agent):
         "v2g_energy_discharged_kwh": "counter",
         "v2g_shield_activations": "counter",
         "v2g_shield_removed_violation_pu": "counter",
+        "v2g_decisions_recovered": "counter",
     }
     assert {name: families[name].type for name in expected_types} == expected_types
 
@@ -137,6 +138,7 @@ def test_metrics_have_their_types_and_labels_and_agree_with_status(agent):
     assert set(dict(k)["mode"] for k in decisions) >= {"normal", "stale_feed", "safe_fallback", "grid_safe"}
     assert samples("v2g_rejected_messages") == {(("key", KEYS.fleet), ("reason", "malformed"), ("site", "site1")): 1}
     assert samples("v2g_decision_seconds", "_count")[SITE] == 6
+    assert samples("v2g_decisions_recovered") == {SITE: 0}  # it decided every step itself
     assert samples("v2g_input_lag_seconds", "_count")[(("input", "feed"), *SITE)] == 6  # every step's feed came
     assert samples("v2g_voltage_violation_pu")[SITE] == pytest.approx(status["violations"]["violation_pu"])
     assert samples("v2g_violating_steps")[SITE] == status["violations"]["violating_steps"]

@@ -89,7 +89,7 @@ def test_the_router_configuration_denies_by_default_with_subjects_by_common_name
 def test_the_matrix_lists_every_grant():
     table = acl.matrix_markdown(KEYS)
     assert table.startswith("| key expression | cpo_agent | csms | dso_feed | simulator |")
-    assert "| `cpo/site1/setpoints` | publish | subscribe | — | subscribe |" in table
+    assert "| `cpo/site1/setpoints` | publish, subscribe | subscribe | — | subscribe |" in table
     assert "| `cpo/site1/csms/evs` | subscribe | publish | — | — |" in table
 
 

@@ -1,0 +1,119 @@
+"""A standby records what a killed decider published and had not recorded (`cpo_agent.service.witness`), without
+processes: two controllers on one records database, the decider's journal cut off after publishing a step."""
+
+import time
+
+import pytest
+from sqlalchemy import select
+
+from cpo_agent.algorithms.policies import ChargeAsFastAsPossible
+from cpo_agent.service.controller import Controller, Limits
+from cpo_agent.service.journal import Journal
+from cpo_agent.service.sites import SiteFleet
+from dso_feed.feed import feed_message
+from services import codec
+from services.keys import Keys
+from services.records import Records, RecordWriter, connect, migrate, sqlite_url
+from services.records.schema import TABLES
+from services.zenoh_session import Received
+from simulator.physics.env import ChargingEnv
+from simulator.physics.scenario_source import ScenarioSource
+from simulator.service.site_day import SiteDay
+
+CHARGERS = 12
+EPOCH = "test-epoch"
+KEYS = Keys("34bus", "site1")
+MEASURED = ("vm_min_pu_measured", "vm_max_pu_measured")
+"""Columns a recovered row leaves empty: the step's voltages came while the recovering agent stood by."""
+
+
+@pytest.fixture(scope="module")
+def source():
+    return ScenarioSource("34bus", chargers=CHARGERS, seed=3, steps=40)
+
+
+def database(path):
+    url = sqlite_url(path)
+    migrate(connect(url))
+    return url
+
+
+def controller(source, url):
+    writer = RecordWriter(connect(url), service="cpo_agent", flush_interval_s=0.05)
+    return Controller(
+        keys=KEYS, feeder=source.feeder, n_chargers=CHARGERS, policy=ChargeAsFastAsPossible(CHARGERS),
+        limits=Limits(feed_timeout_s=0.5, max_feed_age_steps=2), journal=Journal(writer),
+    )  # fmt: skip
+
+
+def received(key, message):
+    return Received(key, message if isinstance(message, bytes) else codec.encode(message), time.monotonic())
+
+
+def run_day(source, decider, standby_fleet, steps, *, recorded_steps):
+    """The decider decides ``steps`` steps, the standby taking every input in; the decider's journal gets the
+    first ``recorded_steps`` only (then kill -9: published, not recorded)."""
+    day = SiteDay(
+        ChargingEnv(source.feeder, n_chargers=CHARGERS), source.day(0), site="site1", first_step=0, epoch=EPOCH
+    )
+    for step in range(steps):
+        inputs = [(KEYS.feed_step, feed_message(source, step, EPOCH)), (KEYS.fleet, day.telemetry())]
+        for key, message in inputs:
+            decider.receive(received(key, message))
+            standby_fleet.receive(received(key, message))
+        setpoints = decider.decide()
+        standby_fleet.receive(received(KEYS.setpoints, setpoints))  # as the router delivers it to the standby
+        if step < recorded_steps:
+            decider.record()
+        voltages = day.apply(setpoints)
+        decider.receive(received(KEYS.voltages, voltages))
+        standby_fleet.receive(received(KEYS.voltages, voltages))
+
+
+def test_the_standby_records_the_step_a_killed_decider_published_and_had_not_recorded(tmp_path, source):
+    url = database(tmp_path / "records.sqlite")
+    decider, standby = controller(source, url), controller(source, url)
+    standby.active = False
+    fleet = SiteFleet([standby])
+    witness = fleet.witnesses[KEYS.setpoints]
+    run_day(source, decider, fleet, 6, recorded_steps=4)
+    assert decider.journal.writer.wait_written(20)
+    records = Records(connect(url))
+    assert [d["step"] for d in records.decisions(site="site1")] == [0, 1, 2, 3]
+    assert witness.recover(records) == 0  # still the standby: nothing is recorded here
+    standby.take_over(2)
+    assert witness.recover(records) == 2 and witness.recovered == 2
+    standby.record()
+    assert standby.journal.writer.wait_written(20)
+    rows = {d["step"]: d for d in records.decisions(site="site1")}
+    assert sorted(rows) == list(range(6))  # each step once
+    assert witness.recover(records) == 0  # the witnessed steps are spent
+
+    # What the decider itself would have written for steps 4 and 5 (its journal on a database of its own).
+    reference = database(tmp_path / "reference.sqlite")
+    decider.journal = Journal(RecordWriter(connect(reference), service="cpo_agent", flush_interval_s=0.05))
+    decider.record()
+    assert decider.journal.writer.wait_written(20)
+    expected = {d["step"]: d for d in Records(connect(reference)).decisions(site="site1")}
+    assert sorted(expected) == [4, 5]
+    for step in (4, 5):
+        assert {k: v for k, v in rows[step].items() if k not in MEASURED} == {
+            k: v for k, v in expected[step].items() if k not in MEASURED
+        }  # the same code on the same inputs in one process: the same digits
+        assert rows[step]["vm_min_pu_predicted"] is not None and rows[step]["vm_min_pu_measured"] is None
+    with connect(url).connect() as connection:  # and the feed steps they were decided on
+        fed = {row.step for row in connection.execute(select(TABLES["feed_steps"]))}
+    assert fed == set(range(6))
+
+
+def test_a_decider_ignores_its_own_setpoints_and_a_standby_counts_a_malformed_one(tmp_path, source):
+    url = database(tmp_path / "records.sqlite")
+    decider, standby = controller(source, url), controller(source, url)
+    own = SiteFleet([decider])
+    run_day(source, decider, own, 2, recorded_steps=2)
+    assert not own.witnesses[KEYS.setpoints].seen  # active: its own setpoints come back and are not kept
+    standby.active = False
+    fleet = SiteFleet([standby])
+    fleet.receive(received(KEYS.setpoints, b"\x00not setpoints"))
+    assert standby.gate.rejections()[KEYS.setpoints] == {"malformed": 1}
+    assert not fleet.witnesses[KEYS.setpoints].seen
