@@ -9,9 +9,10 @@ holding the policy alone (``--policy``, default ``pi_td3``) and through the shie
 ``--baselines`` file has ``mpc_dso`` and ``oracle`` rows on the same scenarios (feeder, seed, count, load). Printed per
 row (the policy alone and shielded): the mean total reward over seeds ± sd (ddof 1, over the seeds' means), the ratio
 to the MPC's and the gap to the oracle's, the violation against the oracle's, satisfaction, the number of
-scenario-days on which the shielded policy is below the policy alone (summed over seeds), and the mean voltage
-violation per bus and step in p.u. (the day's violation over its non-slack buses and steps: the unit of NREL's
-safe-RL result on the IEEE 123-bus feeder, 0.0011 → 0.0002 p.u.).
+scenario-days on which the shielded policy is below the policy alone (summed over seeds), the scenario-days on which
+a row is at or above the MPC's day (paired, summed over seeds; the days differ far more than the policies), and
+the mean voltage violation per bus and step in p.u. (the day's violation over its non-slack buses and steps: the
+unit of NREL's safe-RL result on the IEEE 123-bus feeder, 0.0011 → 0.0002 p.u.).
 """
 
 from __future__ import annotations
@@ -57,7 +58,8 @@ def summarise(runs: list[dict[str, Any]], baselines: dict[str, Any], policy: str
         raise typer.BadParameter(f"the runs and the baselines were evaluated on different scenarios: {sorted(cases)}")
     mpc, oracle = (float(_column(baselines, name, "total_reward").mean()) for name in ("mpc_dso", "oracle"))
     oracle_violation = float(np.abs(_column(baselines, "oracle", "voltage_violation_pu")).mean())
-    rows = [_row(runs, name, mpc, oracle, oracle_violation) for name in (policy, f"{policy}+shield")]
+    mpc_days = _column(baselines, "mpc_dso", "total_reward")
+    rows = [_row(runs, name, mpc, oracle, oracle_violation, mpc_days) for name in (policy, f"{policy}+shield")]
     worse = [int((_column(run, f"{policy}+shield", "total_reward") < _column(run, policy, "total_reward")).sum())
              for run in runs]  # fmt: skip
     return {
@@ -79,7 +81,9 @@ def _sd(values: np.ndarray) -> float:
     return float(values.std(ddof=1)) if len(values) > 1 else 0.0
 
 
-def _row(runs: list[dict[str, Any]], name: str, mpc: float, oracle: float, oracle_violation: float) -> dict[str, Any]:
+def _row(
+    runs: list[dict[str, Any]], name: str, mpc: float, oracle: float, oracle_violation: float, mpc_days: np.ndarray
+) -> dict[str, Any]:
     rewards = np.array([_column(run, name, "total_reward").mean() for run in runs])
     violations = np.array([np.abs(_column(run, name, "voltage_violation_pu")).mean() for run in runs])
     satisfaction = np.array([_column(run, name, "user_satisfaction_pct").mean() for run in runs])
@@ -96,19 +100,20 @@ def _row(runs: list[dict[str, Any]], name: str, mpc: float, oracle: float, oracl
         "satisfaction_pct_mean": float(satisfaction.mean()),
         "satisfaction_pct_sd": _sd(satisfaction),
         "per_bus_step_violation_pu": float(np.mean([per_bus_step_pu(run, name) for run in runs])),
+        "days_at_or_above_mpc": int(sum((_column(run, name, "total_reward") >= mpc_days).sum() for run in runs)),
     }
 
 
 def markdown(summary: dict[str, Any]) -> str:
     """The rows as a table, then the baselines' line."""
     lines = ["| policy | seeds | total reward | ÷ MPC's | below the oracle | violation [p.u.] | × oracle's | "
-             "satisfaction [%] | per bus-step [p.u.] |", "|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
+             "satisfaction [%] | per bus-step [p.u.] | days ≥ MPC |", "|" + "---|" * 10]  # fmt: skip
     for r in summary["rows"]:
         cells = [r["policy"], str(r["seeds"]), f"{r['reward_mean']:.0f} ± {r['reward_sd']:.0f}",
                  f"{r['reward_over_mpc']:.2f}", f"{r['gap_to_oracle_pct']:.1f} %", f"{r['violation_pu_mean']:.3f}",
                  f"{r['violation_over_oracle']:.2f}",
                  f"{r['satisfaction_pct_mean']:.1f} ± {r['satisfaction_pct_sd']:.1f}",
-                 f"{r['per_bus_step_violation_pu']:.2e}"]  # fmt: skip
+                 f"{r['per_bus_step_violation_pu']:.2e}", str(r["days_at_or_above_mpc"])]  # fmt: skip
         lines.append("| " + " | ".join(cells) + " |")
     s = summary
     lines.append(

@@ -35,6 +35,7 @@ def test_the_targets_by_hand(tmp_path):
         50
     )
     assert shielded["violation_over_oracle"] == pytest.approx(0.15 / 0.05)
+    assert (alone["days_at_or_above_mpc"], shielded["days_at_or_above_mpc"]) == (2, 3)  # -100, -200; -80, -100, -100
     assert summary["shielded_below_alone_scenarios"] == 1 and summary["scenario_days"] == 4  # only (-320 < -300)
     # 34bus: 33 non-slack buses, 300-step days
     assert summary["oracle_per_bus_step_violation_pu"] == pytest.approx(0.05 / (33 * 300))
