@@ -18,6 +18,7 @@ from typing import Any
 import torch
 
 from cpo_agent.algorithms.policies import Policy
+from simulator.physics.dynamics import ChargingPhysics, Exogenous
 from simulator.physics.fleet import EVParameters
 from simulator.physics.layout import ObservationLayout
 
@@ -31,13 +32,14 @@ class DepartureFloor:
 
     def __init__(
         self, policy: Policy, layout: ObservationLayout, ev: EVParameters, *, step_minutes: int,
-        margin_steps: float = 0.0, feasible_only: bool = False,
+        margin_steps: float = 0.0, feasible_only: bool = False, in_band: bool = False,
     ) -> None:  # fmt: skip
         if ev.max_charge_kw <= 0:
             raise ValueError("the departure floor needs chargers that charge (max_charge_kw > 0)")
         self.policy, self.layout, self.ev = policy, layout, ev
         self.name = f"{policy.name}+floor"
-        self.margin_steps, self.feasible_only = margin_steps, feasible_only
+        self.margin_steps, self.feasible_only, self.in_band = margin_steps, feasible_only, in_band
+        """``in_band``: the evaluation calls `act_in_band` (the floor only where this step's band holds)."""
         self.full_step_kwh = ev.max_charge_kw * step_minutes / 60.0 * ev.efficiency
         """Energy one step at full charging power stores [kWh]."""
         self.full_drain_kwh = (
@@ -71,3 +73,26 @@ class DepartureFloor:
         """The policy's actions, none below the floor."""
         action = self.policy.act(observation)
         return torch.maximum(action, self.floor(observation).to(action.dtype))
+
+    def act_in_band(
+        self, observation: torch.Tensor, physics: ChargingPhysics, energy: torch.Tensor, exo: Exogenous
+    ) -> torch.Tensor:
+        """The floored actions on the rows where their setpoints keep every bus of this step in the band by the
+        exact power flow, the policy's own elsewhere: the floor only where the grid can take it now (a floor that
+        adds load at a violating step makes the heavy days worse than the drivers' shortfall it removes)."""
+        own = self.policy.act(observation)
+        floored = torch.maximum(own, self.floor(observation).to(own.dtype))
+        power, _ = physics.apply_action(energy, floored.clamp(-1.0, 1.0), exo)
+        vm = physics.voltages(power.to(torch.float64), exo).vm_pu
+        band = physics.weights
+        inside = ((vm >= band.v_min) & (vm <= band.v_max)).all(dim=1)
+        return torch.where(inside[:, None], floored, own)
+
+
+def act_on(
+    policy: Policy, observation: torch.Tensor, physics: ChargingPhysics, energy: torch.Tensor, exo: Exogenous
+) -> torch.Tensor:
+    """``policy``'s actions; an in-band floor's (`DepartureFloor.act_in_band`) read the step's grid too."""
+    if isinstance(policy, DepartureFloor) and policy.in_band:
+        return policy.act_in_band(observation, physics, energy, exo)
+    return policy.act(observation)

@@ -125,6 +125,13 @@ DepartureFloorOption = Annotated[
 DepartureFloorMargin = Annotated[
     float, typer.Option(help="the departure floor starts this many steps earlier", min=0.0, max=96.0)
 ]
+DepartureFloorInBand = Annotated[
+    bool,
+    typer.Option(
+        help="the departure floor only on the rows whose floored setpoints keep this step's band by the exact power "
+        "flow, the policy's own action elsewhere"
+    ),
+]
 
 
 @app.command()
@@ -154,6 +161,7 @@ def main(
     shield_forecast_steps: ShieldForecastSteps = 0,
     departure_floor: DepartureFloorOption = None,
     departure_floor_margin: DepartureFloorMargin = 0.0,
+    departure_floor_in_band: DepartureFloorInBand = False,
 ) -> None:
     """Evaluate policies on held-out scenarios and print a Table-II-style table."""
     set_threads(1)
@@ -171,6 +179,7 @@ def main(
         horizon=mpc_horizon, batch_size=batch_size, shield=shield, lookahead=shield_lookahead,
         shield_forecast=shield_forecast, shield_forecast_steps=shield_forecast_steps,
         departure_floor=departure_floor, departure_floor_margin=departure_floor_margin,
+        departure_floor_in_band=departure_floor_in_band,
     )  # fmt: skip
     source = f"file {scenario_file}" if scenario_file else f"seed {seed}"
     print(
@@ -216,7 +225,7 @@ def evaluate_all(
     policy: list[str], checkpoint: list[Path] | None, grid: feeders.Feeder, evaluation_set: list[scenario.Scenario],
     n_chargers: int, *, plots: bool, forecast: str, horizon: int, batch_size: int, shield: bool,
     lookahead: float = DEFAULT_LOOKAHEAD, shield_forecast: bool = False, shield_forecast_steps: int = 0,
-    departure_floor: str | None = None, departure_floor_margin: float = 0.0,
+    departure_floor: str | None = None, departure_floor_margin: float = 0.0, departure_floor_in_band: bool = False,
 ) -> list[Evaluation]:  # fmt: skip
     """Every requested policy on the set (with its +shield row where asked)."""
     checkpoints = list(checkpoint or [])
@@ -237,7 +246,8 @@ def evaluate_all(
         if departure_floor is not None and not planner:
             feasible_only = {"all": False, "feasible": True}.get(departure_floor)
             agent = with_departure_floor(agent, grid, evaluation_set, feasible_only=feasible_only,
-                                         margin_steps=departure_floor_margin)  # fmt: skip
+                                         margin_steps=departure_floor_margin,
+                                         in_band=departure_floor_in_band)  # fmt: skip
         runs = [True] if shielded_only else ([False, True] if shield and not planner else [False])
         for shielded in runs:
             evaluations.append(evaluate_policy(
@@ -250,7 +260,7 @@ def evaluate_all(
 
 def with_departure_floor(
     agent: PolicyType, grid: feeders.Feeder, evaluation_set: list[scenario.Scenario], *, feasible_only: bool | None,
-    margin_steps: float,
+    margin_steps: float, in_band: bool = False,
 ) -> DepartureFloor:  # fmt: skip
     """``agent`` behind the departure floor of the set's EVs (the paper's homogeneous fleet only: the floor reads
     each EV's energy from its SoC, which needs the fleet's one capacity)."""
@@ -261,7 +271,7 @@ def with_departure_floor(
         raise typer.BadParameter("needs the homogeneous fleet", param_hint="--departure-floor")
     layout = ObservationLayout(grid.n_buses, first.n_chargers)
     return DepartureFloor(agent, layout, first.ev, step_minutes=first.step_minutes, margin_steps=margin_steps,
-                          feasible_only=feasible_only)  # fmt: skip
+                          feasible_only=feasible_only, in_band=in_band)  # fmt: skip
 
 
 def write_json(path: Path, evaluations: list[Evaluation], *, feeder: str, seed: int | None, chargers: int,

@@ -8,6 +8,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from cpo_agent.algorithms.departure_floor import act_on
 from cpo_agent.algorithms.lookahead import DEFAULT_LOOKAHEAD
 from cpo_agent.algorithms.policies import ForecastPolicy, PlanningPolicy, Policy, is_planner
 from cpo_agent.algorithms.progress import Progress
@@ -95,7 +96,7 @@ def evaluate_policy(
             elif guard is not None and shield_forecast:  # the shield alone reads it (the agent never does this)
                 made = [dso_forecast(s, env.t, seed=start + k) for k, s in enumerate(chunk)]
             started = time.perf_counter()
-            action = policy.act(observation)
+            action = act_on(policy, observation, env.physics, env.energy, env.exo_now)
             if guard is not None:
                 power, _ = env.physics.apply_action(env.energy, action.clamp(-1.0, 1.0), env.exo_now)
                 power = guard.project(env.energy, power, env.exo_now, forecasts=made)  # looks ahead on the same

@@ -2,6 +2,7 @@
 charge-as-fast-as-possible, which must end every EV where the floor behind doing nothing does."""
 
 import json
+from types import SimpleNamespace
 
 import pytest
 import torch
@@ -60,6 +61,34 @@ def test_the_policys_actions_are_raised_to_the_floor_and_kept_above_it():
     assert floored.name == "fixed+floor"
 
 
+class LineGrid:
+    """A stand-in for the physics: each row one bus whose |V| drops ``drop_pu_per_kw`` per kW the ports draw."""
+
+    weights = SimpleNamespace(v_min=0.95, v_max=1.05)
+
+    def __init__(self, drop_pu_per_kw: list[float]) -> None:
+        self.drop = torch.tensor(drop_pu_per_kw, dtype=torch.float64)[:, None]
+
+    def apply_action(self, energy, action, exo):
+        return action * EV.max_charge_kw, None
+
+    def voltages(self, power_kw, exo):
+        return SimpleNamespace(vm_pu=1.0 - self.drop * power_kw.sum(dim=1, keepdim=True))
+
+
+def test_in_band_the_floor_holds_only_on_the_rows_whose_floored_setpoints_keep_the_band():
+    own = [-1.0, -1.0, 0.9, -0.5, 0.2]
+    policy = Fixed(own)
+    policy.action = policy.action.repeat(2, 1)
+    floored = DepartureFloor(policy, LAYOUT, EV, step_minutes=15, in_band=True)
+    raised = [1.0, -3.5 / 5.5, 0.9, -0.5, 1.0]  # the floor of the case above
+    total_kw = sum(raised) * EV.max_charge_kw  # what the floored setpoints draw (the own ones draw less)
+    grid = LineGrid([0.04 / total_kw, 0.06 / total_kw])  # floored: 0.96 p.u. on row 0, 0.94 on row 1
+    acted = floored.act_in_band(observation().repeat(2, 1), grid, None, None)
+    assert acted[0].tolist() == pytest.approx(raised, abs=1e-12)
+    assert acted[1].tolist() == pytest.approx(own, abs=1e-12)
+
+
 def test_doing_nothing_behind_the_floor_ends_every_day_as_charging_at_once_does(tmp_path):
     # Every EV that can reach its target does (at the last moment), every other charges at full power all along:
     # the energies at departure, hence the satisfaction and the energy charged, are charge-as-fast-as-possible's.
@@ -74,5 +103,12 @@ def test_doing_nothing_behind_the_floor_ends_every_day_as_charging_at_once_does(
     for asap, floored in zip(runs["cafap"]["scenarios"], runs["no_charging+floor"]["scenarios"], strict=True):
         assert floored["user_satisfaction_pct"] == pytest.approx(asap["user_satisfaction_pct"], abs=1e-9)
         assert floored["energy_charged_mwh"] == pytest.approx(asap["energy_charged_mwh"], rel=1e-9)
+    # In band, the floor gives way at the steps where its charging would leave the band: never more energy.
+    in_band_args = ["--departure-floor", "all", "--departure-floor-in-band", "--scenarios", "2", "--seed", "903"]
+    result = CliRunner().invoke(app, ["--policy", "no_charging", *in_band_args, "--json", str(out)])
+    assert result.exit_code == 0, result.output
+    in_band = json.loads(out.read_text())["policies"]["no_charging+floor"]["scenarios"]
+    for floored, banded in zip(runs["no_charging+floor"]["scenarios"], in_band, strict=True):
+        assert banded["energy_charged_mwh"] <= floored["energy_charged_mwh"] * (1 + 1e-12)
     refused = CliRunner().invoke(app, ["--policy", "no_charging", "--departure-floor", "some", "--scenarios", "1"])
     assert refused.exit_code == 2 and "all or feasible" in refused.output
