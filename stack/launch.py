@@ -372,7 +372,8 @@ def day_report(stack: LocalStack, summary: dict[str, Any], status: dict[str, Any
     if stack.config.records_url is not None:
         lines.append(records_line(stack.config.records_url))
     print("\n".join(lines))  # before the offline evaluation, which takes a while
-    deciding = status["policy"]["name"] + "+shield" * stack.config.shield  # the agent's own name (mpc on dso: mpc_dso)
+    floored = "+floor" if (status.get("shield") or {}).get("floor_margin_steps") is not None else ""
+    deciding = status["policy"]["name"] + (floored + "+shield") * stack.config.shield  # the agent's own (mpc_dso)
     if stack.config.openadr:  # the DSO's limits (limits only: each EV flat to its target, no policy, no shield)
         label = f"{stack.config.vtn_limits} limits, OpenADR 3"
         deciding = f"limits_only ({label})" if stack.config.dso_interface == "openadr3" else f"{deciding} ({label})"

@@ -26,29 +26,22 @@ STEPS_PER_DAY = 96.0
 """The observation's steps-left unit (`ChargingPhysics.observe`: steps left / 96)."""
 
 
-class DepartureFloor:
-    """``policy``'s actions raised to the departure floor; every other attribute (the forecast it reads, its name
-    with ``+floor``) is the policy's."""
+class Floor:
+    """The least-laxity floor of one fleet (one battery size) and step length, on observations of ``layout``."""
 
     def __init__(
-        self, policy: Policy, layout: ObservationLayout, ev: EVParameters, *, step_minutes: int,
-        margin_steps: float = 0.0, feasible_only: bool = False, in_band: bool = False,
+        self, layout: ObservationLayout, ev: EVParameters, *, step_minutes: int, margin_steps: float = 0.0,
+        feasible_only: bool = False,
     ) -> None:  # fmt: skip
         if ev.max_charge_kw <= 0:
             raise ValueError("the departure floor needs chargers that charge (max_charge_kw > 0)")
-        self.policy, self.layout, self.ev = policy, layout, ev
-        self.name = f"{policy.name}+floor"
-        self.margin_steps, self.feasible_only, self.in_band = margin_steps, feasible_only, in_band
-        """``in_band``: the evaluation calls `act_in_band` (the floor only where this step's band holds)."""
+        self.layout, self.ev, self.margin_steps, self.feasible_only = layout, ev, margin_steps, feasible_only
         self.full_step_kwh = ev.max_charge_kw * step_minutes / 60.0 * ev.efficiency
         """Energy one step at full charging power stores [kWh]."""
         self.full_drain_kwh = (
             ev.max_discharge_kw * step_minutes / 60.0 / ev.efficiency if ev.max_discharge_kw > 0 else float("inf")
         )
         """Energy one step at full discharging power drains [kWh]."""
-
-    def __getattr__(self, name: str) -> Any:  # the wrapped policy's forecast horizon, take_forecasts, ...
-        return getattr(self.__dict__["policy"], name)
 
     def floor(self, observation: torch.Tensor) -> torch.Tensor:
         """The least action [batch, n_chargers] in [-1, 1] of every port: positive where the EV must charge now,
@@ -69,6 +62,26 @@ class DepartureFloor:
             applies &= need_kwh <= steps_left * self.full_step_kwh + 1e-9
         return torch.where(applies, least, torch.full_like(least, -1.0))
 
+
+class DepartureFloor:
+    """``policy``'s actions raised to the departure floor (`Floor`); every other attribute (the forecast it reads,
+    its name with ``+floor``) is the policy's."""
+
+    def __init__(
+        self, policy: Policy, layout: ObservationLayout, ev: EVParameters, *, step_minutes: int,
+        margin_steps: float = 0.0, feasible_only: bool = False, in_band: bool = False,
+    ) -> None:  # fmt: skip
+        self.rule = Floor(layout, ev, step_minutes=step_minutes, margin_steps=margin_steps, feasible_only=feasible_only)
+        self.policy, self.name, self.in_band = policy, f"{policy.name}+floor", in_band
+        """``in_band``: the evaluation calls `act_in_band` (the floor only where this step's band holds)."""
+
+    def __getattr__(self, name: str) -> Any:  # the wrapped policy's forecast horizon, take_forecasts, ...
+        return getattr(self.__dict__["policy"], name)
+
+    def floor(self, observation: torch.Tensor) -> torch.Tensor:
+        """`Floor.floor`."""
+        return self.rule.floor(observation)
+
     def act(self, observation: torch.Tensor) -> torch.Tensor:
         """The policy's actions, none below the floor."""
         action = self.policy.act(observation)
@@ -83,9 +96,7 @@ class DepartureFloor:
         own = self.policy.act(observation)
         floored = torch.maximum(own, self.floor(observation).to(own.dtype))
         power, _ = physics.apply_action(energy, floored.clamp(-1.0, 1.0), exo)
-        vm = physics.voltages(power.to(torch.float64), exo).vm_pu
-        band = physics.weights
-        inside = ((vm >= band.v_min) & (vm <= band.v_max)).all(dim=1)
+        inside, _ = in_band(physics, power, exo)
         return torch.where(inside[:, None], floored, own)
 
 
@@ -96,3 +107,16 @@ def act_on(
     if isinstance(policy, DepartureFloor) and policy.in_band:
         return policy.act_in_band(observation, physics, energy, exo)
     return policy.act(observation)
+
+
+def in_band(physics: ChargingPhysics, power_kw: torch.Tensor, exo: Exogenous) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per row, whether every bus of the step is within the reward's band with these setpoints by the exact power
+    flow, and the |V| [p.u.] [batch, n_buses] (the agent and the evaluation decide the floor by this one test)."""
+    vm = physics.voltages(power_kw.to(torch.float64), exo).vm_pu
+    band = physics.weights
+    return ((vm >= band.v_min) & (vm <= band.v_max)).all(dim=1), vm
+
+
+VALIDATED_MARGIN_STEPS = {"34bus": 6.0, "123bus": 2.0}
+"""The in-band floor's margin chosen on each feeder's validation days for its shipped PI-TD3 (docs/results.md, "The
+floor where the grid can take it"); the agent floors no other feeder's decisions unless told a margin."""

@@ -57,6 +57,14 @@ class AgentSettings(SiteSettings):
     """The shield's look-ahead on the DSO's forecast the policy waits for (`cpo_agent.algorithms.lookahead`): the
     weight of what the energy it moves is worth at the coming steps; 0: each step corrected alone. A policy that
     reads no forecast is always shielded step by step."""
+    departure_floor: bool = True
+    """Raise the shielded decisions of the shipped PI-TD3 to the departure floor where those setpoints keep the
+    step's band (`cpo_agent.algorithms.departure_floor`: each EV charges at least what full power later cannot
+    cover, that many steps before it leaves), at the margin chosen on the feeder's validation days
+    (``VALIDATED_MARGIN_STEPS``: 34bus 6, 123bus 2; the setpoints name it <policy>+floor+shield). Another policy,
+    checkpoint or feeder is floored only at CPO_AGENT_DEPARTURE_FLOOR_MARGIN_STEPS; off: never."""
+    departure_floor_margin_steps: float | None = Field(default=None, ge=0, le=96, allow_inf_nan=False)
+    """The departure floor's margin [steps] for any policy, checkpoint and feeder (None: the validated one)."""
     database_url: str | None = None
     """The system of record (`services.records`): sqlite:///PATH or postgresql+psycopg://USER@HOST/DB; None:
     records off (no /sessions). The launcher sets <out>/records.sqlite (or --database-url)."""

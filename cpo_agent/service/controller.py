@@ -95,6 +95,7 @@ class Controller:
         ven: Ven | None = None,
         limits_only: bool = False,
         redecide_on_limit: bool = False,
+        floor_margin_steps: float | None = None,
     ) -> None:
         self.keys, self.feeder, self.n_chargers, self.policy, self.limits = keys, feeder, n_chargers, policy, limits
         self.lock = threading.Lock()
@@ -119,7 +120,10 @@ class Controller:
         self.shield_lookahead = shield_lookahead if self.gate.wants_forecast else 0.0  # no forecast: none to read
         self.shield_stats = ShieldStats()
         self._shields: dict[int, VoltageShield] = {}
-        self.policy_name = f"{policy.name}+shield" if shield else policy.name
+        self.floor_margin_steps = floor_margin_steps if shield else None
+        """The in-band departure floor's margin the shielded decisions are raised to (`decision.power_kw`), or None."""
+        floored = "+floor" if self.floor_margin_steps is not None else ""
+        self.policy_name = f"{policy.name}{floored}+shield" if shield else policy.name
         """What the setpoints and the records name the deciding policy (limits only: each EV flat to its target
         within the DSO's limit, ``limits_only`` as in the offline tables; never shielded: the shield needs the
         network)."""
@@ -220,18 +224,10 @@ class Controller:
         """A step while the chargers cannot be reached: 0 kW everywhere (nothing can be steered), published so
         that whatever waits for the step's decision (the simulator's pace) goes on; counted as its mode."""
         message = Setpoints(
-            epoch=feed.epoch,
-            step=feed.step,
-            time=feed.time,
-            site=self.keys.site,
-            charger_ids=self.gate.charger_ids.tolist(),
-            power_kw=[0.0] * self.n_chargers,
-            mode="chargers_unreachable",
-            policy=self.policy_name,
-            decision_ms=0.0,
-            published_ns=time.time_ns(),
-            decider=self.decider_epoch,
-        )
+            epoch=feed.epoch, step=feed.step, time=feed.time, site=self.keys.site,
+            charger_ids=self.gate.charger_ids.tolist(), power_kw=[0.0] * self.n_chargers, mode="chargers_unreachable",
+            policy=self.policy_name, decision_ms=0.0, published_ns=time.time_ns(), decider=self.decider_epoch,
+        )  # fmt: skip
         with self.lock:
             self.latest = message
             self.last_decided_step = feed.step
@@ -296,7 +292,8 @@ class Controller:
             power, predicted_vm_pu = power_kw(prepared.observed, action, physics=physics, shield=shield,
                                               site_limit=in_force.limit)  # fmt: skip
         else:
-            power, predicted_vm_pu = power_kw(prepared.observed, action, physics=physics, shield=shield)
+            power, predicted_vm_pu = power_kw(prepared.observed, action, physics=physics, shield=shield,
+                                              floor_margin_steps=self.floor_margin_steps)  # fmt: skip
             policy_power = power
             if in_force is not None:  # the DSO's limit at the grid connection, on top of every per-charger limit
                 power, predicted_vm_pu = cap_site_kw(power, in_force.limit), None
@@ -431,6 +428,7 @@ class Controller:
                     "shield": {
                         "on": self.shield,
                         "lookahead": self.shield_lookahead,
+                        "floor_margin_steps": self.floor_margin_steps,
                         "activations": self.shield_stats.activations,
                         "removed_violation_pu": round(self.shield_stats.removed_violation_pu, 6),
                         "moved_kw": round(self.shield_stats.moved_kw, 3),

@@ -20,6 +20,7 @@ from dataclasses import dataclass, fields
 import numpy as np
 import torch
 
+from cpo_agent.algorithms.departure_floor import Floor, in_band
 from cpo_agent.algorithms.policies import ForecastPolicy, Policy
 from cpo_agent.algorithms.shield import VoltageShield
 from cpo_agent.algorithms.site_limit import SiteLimit
@@ -28,6 +29,7 @@ from simulator.physics.dynamics import ChargingPhysics, Exogenous, exogenous_val
 from simulator.physics.feeders import Feeder
 from simulator.physics.fleet import EVParameters
 from simulator.physics.forecast import Forecast
+from simulator.physics.layout import ObservationLayout
 
 __all__ = [
     "Observed", "PhysicsCache", "act", "choose_feed", "exogenous", "forecast_of", "observe", "power_kw", "setpoints_kw",
@@ -131,10 +133,13 @@ def power_kw(
     physics: ChargingPhysics,
     shield: VoltageShield | None = None,
     site_limit: SiteLimit | None = None,
+    floor_margin_steps: float | None = None,
 ) -> tuple[np.ndarray, np.ndarray | None]:
     """The second half of a decision: the setpoints [kW] of the policy's action (clipped to the limits, then
     projected by the shield when one is given, looking ahead on the forecast the policy read) and the exact |V|
-    [p.u.] the shield solved (else None); without an action, flat charging to each EV's departure target (no V2G)."""
+    [p.u.] the shield solved (else None); without an action, flat charging to each EV's departure target (no V2G).
+    With the shield and ``floor_margin_steps``, the action is raised to the departure floor of that margin where
+    those setpoints keep the step's band (`floored_in_band`)."""
     energy, exo = observed.energy, observed.exo
     if action is None:
         ev = physics.ev
@@ -147,10 +152,38 @@ def power_kw(
     power, _ = physics.apply_action(energy, action.clamp(-1.0, 1.0), exo)
     if shield is None:
         return power[0].numpy(), None
+    if floor_margin_steps is not None and site_limit is None:
+        held = floored_in_band(observed, action, physics, shield, floor_margin_steps)
+        if held is not None:
+            return held
     power = shield.project(energy, power, exo, site_limits=None if site_limit is None else [site_limit],
                            forecasts=[observed.forecast])  # fmt: skip
     assert shield.last_vm_pu is not None
     return power[0].numpy(), shield.last_vm_pu[0]
+
+
+def floored_in_band(
+    observed: Observed, action: torch.Tensor, physics: ChargingPhysics, shield: VoltageShield, margin_steps: float
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """The setpoints of ``action`` raised to the departure floor (`cpo_agent.algorithms.departure_floor`) and their
+    |V| [p.u.], where the floor binds and those setpoints keep every bus of the step in the band; None: the policy's
+    own action goes to the shield. As `evaluate --departure-floor all --departure-floor-in-band` decides offline
+    (the shield's own check of such setpoints is this power flow, and finds nothing to correct); not for a fleet of
+    several battery sizes (the floor reads one) nor under a DSO's site limit (chosen without one)."""
+    if observed.observation is None or observed.exo.capacity_kwh is not None:
+        return None
+    layout = ObservationLayout(physics.feeder.n_buses, observed.energy.shape[1])
+    rule = Floor(layout, physics.ev, step_minutes=round(physics.dt_h * 60), margin_steps=margin_steps)
+    floored = torch.maximum(action, rule.floor(observed.observation).to(action.dtype))
+    if torch.equal(floored, action):
+        return None
+    raised, _ = physics.apply_action(observed.energy, floored.clamp(-1.0, 1.0), observed.exo)
+    inside, vm = in_band(physics, raised, observed.exo)
+    if not bool(inside[0]):
+        return None
+    shield.stats.steps += 1
+    shield.last_vm_pu = vm.numpy().copy()
+    return raised[0].numpy(), shield.last_vm_pu[0]
 
 
 def setpoints_kw(

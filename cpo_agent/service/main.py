@@ -15,7 +15,8 @@ import torch
 import uvicorn
 
 from cpo_agent.algorithms import registry
-from cpo_agent.algorithms.policies import is_planner, keeps_row_state
+from cpo_agent.algorithms.departure_floor import VALIDATED_MARGIN_STEPS
+from cpo_agent.algorithms.policies import Policy, is_planner, keeps_row_state
 from services import codec
 from services.codec import MessageError
 from services.keys import ChargersVia, alive_at_every_site, forecast_limit_bytes, payload_limit_bytes
@@ -109,11 +110,23 @@ def build_fleet(
                 ven=ven,
                 limits_only=limits_only,
                 redecide_on_limit=settings.chargers_via is ChargersVia.OCPP,
+                floor_margin_steps=None if limits_only else floor_margin_steps(settings, policy, spec.feeder),
             )
         )
         info = info or policy_info(policy, settings)
     assert info is not None
     return SiteFleet(controllers), info
+
+
+def floor_margin_steps(settings: AgentSettings, policy: Policy, feeder: str) -> float | None:
+    """The in-band departure floor's margin for a site's shielded decisions (`AgentSettings.departure_floor`), or
+    None: the shipped PI-TD3's validated one, or the one configured for any policy."""
+    if not settings.departure_floor or not settings.shield:
+        return None
+    if settings.departure_floor_margin_steps is not None:
+        return settings.departure_floor_margin_steps
+    shipped = policy.name == "pi_td3" and settings.checkpoint is None
+    return VALIDATED_MARGIN_STEPS.get(feeder) if shipped else None
 
 
 def open_ven(settings: AgentSettings) -> Ven | None:

@@ -61,6 +61,12 @@ class ShieldState(BaseModel):
         description="Its look-ahead weight on the DSO's forecast the policy waits for (CPO_AGENT_SHIELD_LOOKAHEAD; "
         "0: each step corrected alone, always so for a policy that reads no forecast).",
     )
+    floor_margin_steps: float | None = Field(
+        default=None,
+        description="The in-band departure floor's margin [steps] before the shield (CPO_AGENT_DEPARTURE_FLOOR: the "
+        "action raised so that each EV can reach its target that many steps before it leaves, where those setpoints "
+        "keep the step's band); null: no floor.",
+    )
     activations: int = Field(description="Decisions whose setpoints it changed.")
     removed_violation_pu: float = Field(description="Voltage violation removed, by the exact power flow [p.u.].")
     moved_kw: float = Field(description="Sum of the setpoint changes [kW].")

@@ -56,14 +56,21 @@ def stack_config(tmp_path, replay_path, **options):
 
 def offline(day, policy_name="pi_td3", *, watts_to_one_decimal=False, shield=True, forecast="persistence", horizon=16):
     """The day offline; ``watts_to_one_decimal``: each command rounded to 0.1 W first, as OCPP carries it;
-    ``shield``: through the voltage shield, as the agent runs by default; ``forecast``: the mpc's (dso: drawn
-    as the DSO feed draws it by default, seed 0); ``horizon``: the mpc's window."""
+    ``shield``: through the voltage shield, as the agent runs by default (the shipped PI-TD3 behind the in-band
+    departure floor of the feeder's validated margin, as the agent's default too); ``forecast``: the mpc's (dso:
+    drawn as the DSO feed draws it by default, seed 0); ``horizon``: the mpc's window."""
+    from cpo_agent.algorithms.departure_floor import VALIDATED_MARGIN_STEPS, DepartureFloor, act_on
     from cpo_agent.algorithms.policies import ForecastPolicy
     from cpo_agent.algorithms.shield import VoltageShield
     from simulator.physics.forecast import dso_forecast
+    from simulator.physics.layout import ObservationLayout
 
     feeder = feeders.load("34bus")
     policy = load_policy(policy_name, feeder=feeder, n_chargers=CHARGERS, forecast=forecast, horizon=horizon)
+    if shield and policy_name == "pi_td3" and day.homogeneous:  # the agent floors a fleet of one battery size
+        layout = ObservationLayout(feeder.n_buses, CHARGERS)
+        policy = DepartureFloor(policy, layout, day.ev, step_minutes=day.step_minutes, in_band=True,
+                                margin_steps=VALIDATED_MARGIN_STEPS["34bus"])  # fmt: skip
     env = ChargingEnv(feeder, n_chargers=CHARGERS)
     observation, done, power = env.reset([day]), False, []
     assert env.physics is not None
@@ -74,7 +81,7 @@ def offline(day, policy_name="pi_td3", *, watts_to_one_decimal=False, shield=Tru
             h, error = policy.forecast_horizon, policy.forecast_error
             made = [dso_forecast(day, env.t, horizon=h, error=error, seed=0)]
             policy.take_forecasts(made)
-        action = policy.act(observation)
+        action = act_on(policy, observation, env.physics, env.energy, env.exo_now)
         command, _ = env.physics.apply_action(env.energy, action.clamp(-1.0, 1.0), env.exo_now)
         if guard is not None:  # looking ahead on the forecast the policy read, as the agent's shield does
             command = guard.project(env.energy, command, env.exo_now, forecasts=made)
@@ -140,7 +147,7 @@ def test_online_with_the_shield_equals_offline_with_the_shield(tmp_path, demo_da
     assert status["shield"]["lookahead"] == 1.25  # the shipped brain waits for the forecast: its shield looks ahead
     assert status["shield"]["removed_violation_pu"] == pytest.approx(stats.removed_violation_pu, abs=1e-6)
     assert f'v2g_shield_activations_total{{site="site1"}} {float(stats.activations)}' in metrics_text
-    assert latest["policy"] == "pi_td3+shield"
+    assert latest["policy"] == "pi_td3+floor+shield" and status["shield"]["floor_margin_steps"] == 6.0
     assert metrics["voltage_violation_pu"] > unshielded["voltage_violation_pu"]  # negative: less violation
 
 
@@ -1326,7 +1333,7 @@ def test_the_launcher_runs_the_day_through_ocpp_and_prints_the_csms_url(tmp_path
     assert done.returncode == 0, done.stderr[-2000:]
     assert f"CSMS (OCPP 1.6/2.0.1/2.1) at wss://127.0.0.1:{ports[2]}/ocpp/<charge point id>" in done.stdout
     assert f"replayed {day.n_steps} steps" in done.stdout and "steps without setpoints: 0" in done.stdout
-    assert "| pi_td3+shield (online, OCPP) |" in done.stdout
+    assert "| pi_td3+floor+shield (online, OCPP) |" in done.stdout
     line = next(line for line in done.stdout.splitlines() if line.startswith("records: "))
     sessions = Records(connect(sqlite_url(tmp_path / "demo" / "records.sqlite"))).sessions()
     assert line.startswith(f"records: {len(sessions)} sessions (") and f"{day.n_steps} decisions in sqlite:///" in line
