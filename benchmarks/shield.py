@@ -4,9 +4,12 @@ torch thread), over a replayed day per case: the shipped PI-TD3 on 34-bus/150 (t
 
     python -m benchmarks.shield --json docs/benchmarks/shield.json
 
-The peer is the same policy's decision without the shield, in the same run; the shield's cost is on the steps where
-a bus is predicted out of the band (elsewhere it is one power flow), its look-ahead included where the policy reads
-the DSO's forecast (`cpo_agent.algorithms.lookahead`: the shield prices on the forecast the policy was handed).
+The peer is the same policy's decision without the shield, in the same run; "with the shield" is the agent's second
+half of a decision (`cpo_agent.service.decision.power_kw`: the in-band departure floor of the feeder's validated
+margin, else the shield; ``shield_without_floor``: the shield alone on the same inputs at each step, timed in turn
+before and after it, the same-run peer of the floor), whose cost is on the steps where a bus is predicted out of
+the band (elsewhere it is one power flow), its look-ahead included where the policy reads the DSO's forecast
+(`cpo_agent.algorithms.lookahead`: the shield prices on the forecast the policy was handed).
 Bars (issue: the brain): p99 ≤ 5 ms at 150 chargers and ≤ 20 ms at 500 (``meets_bar``; 30 ms at 500 before
 that issue). A second peer is the MPC on the DSO's
 forecast (``--policy mpc --forecast dso``) over the same day, decided the same way (``mpc_dso``; the issue "a brain
@@ -25,10 +28,12 @@ import torch
 import typer
 
 from benchmarks.common import machine, write_json
+from cpo_agent.algorithms.departure_floor import VALIDATED_MARGIN_STEPS
 from cpo_agent.algorithms.mpc import ForecastMPCPolicy
 from cpo_agent.algorithms.policies import ForecastPolicy
 from cpo_agent.algorithms.registry import load_policy
 from cpo_agent.algorithms.shield import VoltageShield
+from cpo_agent.service.decision import Observed, power_kw
 from simulator.physics.env import ChargingEnv
 from simulator.physics.forecast import dso_forecast
 from simulator.physics.runtime import set_threads
@@ -78,8 +83,12 @@ def measure(feeder: str, chargers: int, index: int) -> dict[str, Any]:
     day = source.day(0)
     observation, done = env.reset([day]), False
     assert env.physics is not None
-    shield = VoltageShield(env.physics)
-    plain_ms, shielded_ms, active_ms = [], [], []
+    shield, peer = VoltageShield(env.physics), VoltageShield(env.physics)
+    margin = VALIDATED_MARGIN_STEPS.get(feeder)  # the agent's default floor for the shipped file
+    plain_ms: list[float] = []
+    shielded_ms: list[float] = []
+    active_ms: list[float] = []
+    unfloored_ms: list[float] = []
     while not done:
         made = None
         if isinstance(policy, ForecastPolicy):  # an actor that reads the DSO's forecast: handed it as online
@@ -87,17 +96,25 @@ def measure(feeder: str, chargers: int, index: int) -> dict[str, Any]:
             policy.take_forecasts(made)
         started = time.perf_counter()
         action = policy.act(observation)
-        power, _ = env.physics.apply_action(env.energy, action.clamp(-1.0, 1.0), env.exo_now)
+        env.physics.apply_action(env.energy, action.clamp(-1.0, 1.0), env.exo_now)  # the policy's setpoints alone
         plain = time.perf_counter() - started
         before = shield.stats.activations
-        started = time.perf_counter()
-        shielded = shield.project(env.energy, power, env.exo_now, forecasts=made)  # looking ahead on the same
-        extra = time.perf_counter() - started
+        observed = Observed(env.energy, env.exo_now, observation, made[0] if made else None)
+        times: dict[bool, float] = {}
+        for floored in (True, False) if len(plain_ms) % 2 else (False, True):  # the peer in turn first and second
+            started = time.perf_counter()  # the agent's second half: the in-band floor, else the shield (ahead)
+            if floored:
+                shielded, _ = power_kw(observed, action, physics=env.physics, shield=shield, floor_margin_steps=margin)
+            else:
+                power_kw(observed, action, physics=env.physics, shield=peer)  # the shield without the floor
+            times[floored] = time.perf_counter() - started
+        extra = times[True]
+        unfloored_ms.append((plain + times[False]) * 1000)
         plain_ms.append(plain * 1000)
         shielded_ms.append((plain + extra) * 1000)
         if shield.stats.activations > before:
             active_ms.append((plain + extra) * 1000)
-        result = env.step_setpoints(torch.as_tensor(shielded))
+        result = env.step_setpoints(torch.as_tensor(shielded, dtype=torch.float64)[None, :])
         observation, done = result.observation, result.done
     return {
         "feeder": feeder,
@@ -108,6 +125,8 @@ def measure(feeder: str, chargers: int, index: int) -> dict[str, Any]:
         "without_shield": stats(plain_ms),
         "with_shield": stats(shielded_ms),
         "activated_steps": stats(active_ms),
+        "shield_without_floor": stats(unfloored_ms),
+        "floor_margin_steps": margin,
         "p99_with_over_without": round(float(np.percentile(shielded_ms, 99) / np.percentile(plain_ms, 99)), 2),
         "meets_bar": bool(np.percentile(shielded_ms, 99) <= BARS_P99_MS[chargers]),
     }
