@@ -15,9 +15,11 @@ from __future__ import annotations
 
 from typing import Any
 
+import numpy as np
 import torch
 
 from cpo_agent.algorithms.policies import Policy
+from cpo_agent.algorithms.shield import violation_pu
 from simulator.physics.dynamics import ChargingPhysics, Exogenous
 from simulator.physics.fleet import EVParameters
 from simulator.physics.layout import ObservationLayout
@@ -94,10 +96,8 @@ class DepartureFloor:
         exact power flow, the policy's own elsewhere: the floor only where the grid can take it now (a floor that
         adds load at a violating step makes the heavy days worse than the drivers' shortfall it removes)."""
         own = self.policy.act(observation)
-        floored = torch.maximum(own, self.floor(observation).to(own.dtype))
-        power, _ = physics.apply_action(energy, floored.clamp(-1.0, 1.0), exo)
-        inside, _ = in_band(physics, power, exo)
-        return torch.where(inside[:, None], floored, own)
+        floored, _, inside, _ = raised_in_band(own, self.floor(observation), physics, energy, exo)
+        return torch.where(torch.as_tensor(inside)[:, None], floored, own)
 
 
 def act_on(
@@ -109,12 +109,17 @@ def act_on(
     return policy.act(observation)
 
 
-def in_band(physics: ChargingPhysics, power_kw: torch.Tensor, exo: Exogenous) -> tuple[torch.Tensor, torch.Tensor]:
-    """Per row, whether every bus of the step is within the reward's band with these setpoints by the exact power
-    flow, and the |V| [p.u.] [batch, n_buses] (the agent and the evaluation decide the floor by this one test)."""
-    vm = physics.voltages(power_kw.to(torch.float64), exo).vm_pu
+def raised_in_band(
+    action: torch.Tensor, least: torch.Tensor, physics: ChargingPhysics, energy: torch.Tensor, exo: Exogenous
+) -> tuple[torch.Tensor, torch.Tensor, np.ndarray, np.ndarray]:
+    """``action`` raised to the floor ``least``, its setpoints [kW], and per row whether they keep every bus of the
+    step in the band by the exact power flow (the shield's own test, `violation_pu`) with their |V| [p.u.]
+    [batch, n_buses]: the one test by which the agent and the evaluation keep the floor."""
+    floored = torch.maximum(action, least.to(action.dtype))
+    power, _ = physics.apply_action(energy, floored.clamp(-1.0, 1.0), exo)
+    vm = physics.voltages(power.to(torch.float64), exo).vm_pu.numpy()
     band = physics.weights
-    return ((vm >= band.v_min) & (vm <= band.v_max)).all(dim=1), vm
+    return floored, power, violation_pu(vm, band.v_min, band.v_max) == 0, vm
 
 
 VALIDATED_MARGIN_STEPS = {"34bus": 6.0, "123bus": 2.0}

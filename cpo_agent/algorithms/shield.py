@@ -131,6 +131,14 @@ class VoltageShield:
         overload = np.maximum(flows.loading_percent.numpy() / 100.0 - 1.0, 0.0).sum(axis=1)
         return vm, flows.loading_ends_percent.numpy(), badness + self.overload_ratio * overload
 
+    def checked(self, vm_pu: np.ndarray) -> np.ndarray:
+        """Count steps whose setpoints' exact |V| [batch, n_buses] the shield has seen (`project`'s first power flow,
+        or a caller's that found them in the band: `cpo_agent.service.decision.floored_in_band`); its copy, which
+        `last_vm_pu` holds."""
+        self.stats.steps += len(vm_pu)
+        self.last_vm_pu = vm_pu.copy()
+        return self.last_vm_pu
+
     def project(
         self, energy: torch.Tensor, power_kw: torch.Tensor, exo: Exogenous,
         site_limits: Sequence[SiteLimit | None] | None = None,
@@ -148,10 +156,9 @@ class VoltageShield:
             proposed = np.stack([cap_site_kw(row, limit) for row, limit in zip(proposed, limits, strict=True)])
         capped = not np.array_equal(proposed, power_kw.detach().numpy())
         vm, _, before = self._exact(proposed, exo)
-        self.stats.steps += len(proposed)
+        last_vm_pu = self.checked(vm)
         out = proposed.copy()
         rows = np.flatnonzero(before > 0)
-        self.last_vm_pu = vm.copy()
         if rows.size == 0:
             return torch.as_tensor(out, dtype=power_kw.dtype) if capped else power_kw
         low, high = self._limits(energy, exo)
@@ -198,7 +205,7 @@ class VoltageShield:
                 if current_violation <= 0 or (later is not None and current_violation <= planned + 1e-9):
                     break  # looking ahead, the LP leaves violation on purpose: stop once the step is what it planned
             if current_violation < before[k]:
-                out[k], self.last_vm_pu[k] = current, vm_now
+                out[k], last_vm_pu[k] = current, vm_now
                 self.stats.activations += 1
                 self.stats.removed_violation_pu += float(before[k] - current_violation)
                 self.stats.moved_kw += float(np.abs(current - proposed[k]).sum())

@@ -20,7 +20,7 @@ from dataclasses import dataclass, fields
 import numpy as np
 import torch
 
-from cpo_agent.algorithms.departure_floor import Floor, in_band
+from cpo_agent.algorithms.departure_floor import Floor, raised_in_band
 from cpo_agent.algorithms.policies import ForecastPolicy, Policy
 from cpo_agent.algorithms.shield import VoltageShield
 from cpo_agent.algorithms.site_limit import SiteLimit
@@ -174,16 +174,14 @@ def floored_in_band(
         return None
     layout = ObservationLayout(physics.feeder.n_buses, observed.energy.shape[1])
     rule = Floor(layout, physics.ev, step_minutes=round(physics.dt_h * 60), margin_steps=margin_steps)
-    floored = torch.maximum(action, rule.floor(observed.observation).to(action.dtype))
-    if torch.equal(floored, action):
-        return None
-    raised, _ = physics.apply_action(observed.energy, floored.clamp(-1.0, 1.0), observed.exo)
-    inside, vm = in_band(physics, raised, observed.exo)
+    least = rule.floor(observed.observation)
+    if bool((least.to(action.dtype) <= action).all()):
+        return None  # the floor does not bind: the policy's own setpoints, as before
+    _, raised, inside, vm = raised_in_band(action, least, physics, observed.energy, observed.exo)
     if not bool(inside[0]):
         return None
-    shield.stats.steps += 1
-    shield.last_vm_pu = vm.numpy().copy()
-    return raised[0].numpy(), shield.last_vm_pu[0]
+    shield.checked(vm)
+    return raised[0].numpy(), vm[0]
 
 
 def setpoints_kw(
