@@ -20,6 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from services import codec
+from services.fencing import DeciderFence
 from services.records import Records
 from services.schemas import FeedStep, FleetTelemetry, Setpoints
 from services.zenoh_session import Received
@@ -53,6 +54,8 @@ class Witness:
         """Decisions recorded here that the decider that made them had not recorded."""
         self.unmatched = 0
         """Witnessed setpoints whose step's fleet telemetry this agent did not hold (not recoverable)."""
+        self.fence = DeciderFence()
+        """As the simulator and the CSMS fence: a stale decider's setpoints (refused there) are not kept here."""
 
     def see(self, received: Received) -> None:
         """Keep another decider's setpoints (while this agent stands by and records; its own come back to it)."""
@@ -63,6 +66,8 @@ class Witness:
             setpoints = codec.decode(received.payload, Setpoints)
             if setpoints.site != c.keys.site or len(setpoints.power_kw) != c.n_chargers:
                 raise codec.MessageError("wrong_shape", f"setpoints for {setpoints.site}/{len(setpoints.power_kw)}")
+            if not self.fence.admits(setpoints.decider):
+                raise codec.MessageError("stale_decider", f"decider {setpoints.decider} after {self.fence.highest}")
         except codec.MessageError as exc:
             with c.lock:
                 c.gate.rejected.setdefault(received.key, Counter())[exc.reason] += 1

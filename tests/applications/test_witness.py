@@ -117,3 +117,27 @@ def test_a_decider_ignores_its_own_setpoints_and_a_standby_counts_a_malformed_on
     fleet.receive(received(KEYS.setpoints, b"\x00not setpoints"))
     assert standby.gate.rejections()[KEYS.setpoints] == {"malformed": 1}
     assert not fleet.witnesses[KEYS.setpoints].seen
+
+
+def test_a_standby_keeps_no_stale_deciders_setpoints_nor_a_malformed_or_non_finite_one(tmp_path, source):
+    # What the simulator and the CSMS refuse (a decider epoch below the highest seen, stale_decider) or cannot
+    # decode (NaN power: FiniteFloat) is not kept to be recorded later; each is counted on the setpoints key.
+    url = database(tmp_path / "records.sqlite")
+    decider, standby = controller(source, url), controller(source, url)
+    standby.active = False
+    fleet = SiteFleet([standby])
+    witness = fleet.witnesses[KEYS.setpoints]
+    day = SiteDay(
+        ChargingEnv(source.feeder, n_chargers=CHARGERS), source.day(0), site="site1", first_step=0, epoch=EPOCH
+    )
+    for key, message in ((KEYS.feed_step, feed_message(source, 0, EPOCH)), (KEYS.fleet, day.telemetry())):
+        decider.receive(received(key, message))
+        fleet.receive(received(key, message))
+    setpoints = decider.decide()
+    fleet.receive(received(KEYS.setpoints, setpoints.model_copy(update={"decider": 2})))
+    fleet.receive(received(KEYS.setpoints, setpoints.model_copy(update={"decider": 1})))  # fenced: 2 was seen
+    nan = codec.encode(setpoints).replace(b'"power_kw":[', b'"power_kw":[NaN,', 1)
+    fleet.receive(received(KEYS.setpoints, nan))
+    assert [s.setpoints.decider for s in witness.seen] == [2]
+    rejected = standby.gate.rejections()[KEYS.setpoints]
+    assert rejected == {"stale_decider": 1, "malformed": 1}, rejected
