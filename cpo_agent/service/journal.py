@@ -3,7 +3,10 @@ policy, decision time, the setpoints' totals, the lowest and highest voltage the
 and once the simulator has applied them the measured ones) and the DSO feed steps it decided on.
 
 `Controller.decide` only notes what it decided; `record` runs after the setpoints are published (the predicted
-voltages cost a power flow) and queues the facts, which the writer's thread writes (`RecordWriter`).
+voltages cost a power flow) and queues the facts, which the writer's thread writes (`RecordWriter`). Each decision's
+row and ledger row carry the decider's lease epoch (`Setpoints.decider`): the system of record keeps the newest
+decider's row of a step (`services.records.schema.FENCED`), so a stale decider woken after a takeover cannot
+overwrite it.
 """
 
 from __future__ import annotations
@@ -56,9 +59,10 @@ class Journal:
         power = np.asarray(setpoints.power_kw, dtype=float)
         if decided.recut and decided.dso is not None:
             self.writer.update("decisions", {"epoch": setpoints.epoch, "step": setpoints.step,
+                                             "decider": setpoints.decider,
                                              "charge_kw": float(power[power > 0].sum()),
                                              "discharge_kw": float(-power[power < 0].sum())})  # fmt: skip
-            self.writer.submit("dso_limits", self._dso_row(setpoints.site, decided.dso))
+            self.writer.submit("dso_limits", self._dso_row(setpoints, decided.dso))
             self.writer.flush()
             return
         low = high = None
@@ -77,6 +81,7 @@ class Journal:
             "mode": setpoints.mode, "policy": setpoints.policy, "decision_ms": setpoints.decision_ms,
             "charge_kw": float(power[power > 0].sum()), "discharge_kw": float(-power[power < 0].sum()),
             "sessions": sessions, "vm_min_pu_predicted": low, "vm_max_pu_predicted": high,
+            "decider": setpoints.decider,
         })  # fmt: skip
         feed = decided.feed
         if feed is not None:
@@ -88,14 +93,15 @@ class Journal:
                 "pv_kw_total": float(feed.pv_kw.sum()),
             })  # fmt: skip
         if decided.dso is not None:
-            self.writer.submit("dso_limits", self._dso_row(setpoints.site, decided.dso))
+            self.writer.submit("dso_limits", self._dso_row(setpoints, decided.dso))
         self.writer.flush()
 
     @staticmethod
-    def _dso_row(site: str, under: LimitStep) -> dict[str, object]:
+    def _dso_row(setpoints: Setpoints, under: LimitStep) -> dict[str, object]:
         limit, in_force = under.in_force.limit, under.in_force
         return {
-            "site": site, "epoch": under.epoch, "step": under.step, "time": under.time, "source": in_force.source,
+            "site": setpoints.site, "decider": setpoints.decider, "epoch": under.epoch, "step": under.step,
+            "time": under.time, "source": in_force.source,
             "event_id": in_force.event_id, "event_modified_at": in_force.modified_at,
             "import_limit_kw": limit.import_kw, "export_limit_kw": limit.export_kw, "policy_kw": under.policy_kw,
             "import_limit_before_kw": None if under.limit_before is None else under.limit_before.import_kw,

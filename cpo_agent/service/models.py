@@ -274,6 +274,9 @@ class Decision(BaseModel):
     vm_max_pu_predicted: float | None = Field(description="Highest bus voltage predicted [p.u.].")
     vm_min_pu_measured: float | None = Field(description="Lowest bus voltage the simulator measured [p.u.].")
     vm_max_pu_measured: float | None = Field(description="Highest bus voltage measured [p.u.].")
+    decider: int = Field(
+        default=0, description="The deciding agent's lease epoch (0: no lease); a step keeps the newest one's row."
+    )
 
 
 class DecisionList(BaseModel):

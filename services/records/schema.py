@@ -137,6 +137,7 @@ decisions = Table(
     Column("vm_max_pu_predicted", Double, nullable=True),
     Column("vm_min_pu_measured", Double, nullable=True),
     Column("vm_max_pu_measured", Double, nullable=True),
+    Column("decider", Integer, nullable=False, server_default="0"),  # migration 0008: `FENCED`
 )
 
 feed_steps = Table(
@@ -172,6 +173,7 @@ dso_limits = Table(
     Column("setpoints_kw", Double, nullable=False),
     Column("measured_kw", Double, nullable=True),
     Column("reach_s", Double, nullable=True),
+    Column("decider", Integer, nullable=False, server_default="0"),  # migration 0008: `FENCED`
 )
 
 decider_leases = Table(
@@ -195,6 +197,11 @@ ONCE = {
     "meter_values": ("transaction_id", "charge_point_id", "measured_at"),
 }
 """Tables whose rows are written once: a fact again (a late or repeated OCPP message) is ignored, by these keys."""
+FENCED = {"decisions": "decider", "dso_limits": "decider"}
+"""Upsert tables whose rows carry the writing decider's lease epoch (`services.records.leases`; 0: no lease) in
+this column: a fact replaces or updates a row only if its epoch is at least the row's, so a stale decider woken after
+its site was taken over (its setpoints refused where they are applied) cannot overwrite the new decider's record of
+the same step. A fact without the column is not fenced (the measured voltages: those of the setpoints applied)."""
 UPDATE_PREFIX = "update:"
 """A fact for table ``UPDATE_PREFIX + name`` changes columns of a row that exists (`RecordWriter.update`)."""
 
@@ -241,4 +248,4 @@ def _utf8(text: str) -> bool:
     return True
 
 
-__all__ = ["ONCE", "TABLES", "UPDATE_PREFIX", "UPSERT", "fact_problems", "metadata"]
+__all__ = ["FENCED", "ONCE", "TABLES", "UPDATE_PREFIX", "UPSERT", "fact_problems", "metadata"]

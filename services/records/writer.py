@@ -21,7 +21,7 @@ from sqlalchemy import update as sql_update
 from sqlalchemy.dialects import postgresql, sqlite
 from sqlalchemy.exc import DataError, DBAPIError, IntegrityError
 
-from .schema import ONCE, TABLES, UPDATE_PREFIX, UPSERT, fact_problems
+from .schema import FENCED, ONCE, TABLES, UPDATE_PREFIX, UPSERT, fact_problems
 
 log = logging.getLogger("records")
 UNEXPECTED_HOLD_S = 60.0
@@ -258,6 +258,12 @@ def _database_away(error: BaseException) -> bool:
     return isinstance(error, DBAPIError | OSError)
 
 
+def _stale(table: str, merged: Mapping[str, Any], row: Mapping[str, Any]) -> bool:
+    """Whether ``row`` is a fenced table's fact of an older decider than the row it would merge onto (`FENCED`)."""
+    column = FENCED.get(table)
+    return column is not None and column in row and column in merged and row[column] < merged[column]
+
+
 def _merged(batch: Iterable[Fact]) -> dict[str, list[dict[str, Any]]]:
     """Rows per table in order; an upsert table's rows merged by primary key (a row updated twice in one batch is
     written once, with the later values), a write-once table's repeated keys kept once."""
@@ -270,17 +276,20 @@ def _merged(batch: Iterable[Fact]) -> dict[str, list[dict[str, Any]]]:
             written = rows.get(name, {})
             assert isinstance(written, dict)
             if key in written:
-                written[key] |= row
+                if not _stale(name, written[key], row):
+                    written[key] |= row
             else:
                 updates = rows.setdefault(table, {})
                 assert isinstance(updates, dict)
-                updates[key] = {**updates.get(key, {}), **row}
+                if not _stale(name, updates.get(key, {}), row):
+                    updates[key] = {**updates.get(key, {}), **row}
         elif table in UPSERT:
             keys = tuple(c.name for c in TABLES[table].primary_key.columns)
             by_key = rows.setdefault(table, {})
             assert isinstance(by_key, dict)
             key = tuple(row[k] for k in keys)
-            by_key[key] = {**by_key.get(key, {}), **row}
+            if not _stale(table, by_key.get(key, {}), row):
+                by_key[key] = {**by_key.get(key, {}), **row}
         elif table in ONCE:
             by_key = rows.setdefault(table, {})
             assert isinstance(by_key, dict)
@@ -301,8 +310,11 @@ def write_batch(engine: Engine, batch: Iterable[Fact]) -> None:
             if name.startswith(UPDATE_PREFIX):
                 table = TABLES[name.removeprefix(UPDATE_PREFIX)]
                 keys = [c.name for c in table.primary_key.columns]
+                fence = FENCED.get(table.name)
                 for row in rows:
                     where = and_(*(table.c[k] == row[k] for k in keys))
+                    if fence is not None and fence in row:  # only onto a row of the same or an older decider
+                        where = and_(where, table.c[fence] <= row[fence])
                     connection.execute(
                         sql_update(table).where(where).values({k: v for k, v in row.items() if k not in keys})
                     )
@@ -316,8 +328,10 @@ def write_batch(engine: Engine, batch: Iterable[Fact]) -> None:
                 if name in UPSERT:
                     keys = [c.name for c in table.primary_key.columns]
                     update = {c: insert.excluded[c] for c in columns if c not in keys}
+                    fence = FENCED.get(name)
+                    newer = table.c[fence] <= insert.excluded[fence] if fence is not None and fence in columns else None
                     statement = (
-                        insert.on_conflict_do_update(index_elements=keys, set_=update)
+                        insert.on_conflict_do_update(index_elements=keys, set_=update, where=newer)
                         if update
                         else insert.on_conflict_do_nothing(index_elements=keys)
                     )

@@ -141,3 +141,25 @@ def test_a_standby_keeps_no_stale_deciders_setpoints_nor_a_malformed_or_non_fini
     assert [s.setpoints.decider for s in witness.seen] == [2]
     rejected = standby.gate.rejections()[KEYS.setpoints]
     assert rejected == {"stale_decider": 1, "malformed": 1}, rejected
+
+
+def test_a_woken_stale_deciders_record_of_a_step_leaves_the_row_of_the_decider_that_took_over(tmp_path, source):
+    # The frozen decider (lease 1) wakes and records the step the new decider (lease 2) decided and recorded: its
+    # setpoints were refused where they are applied (stale_decider), and its row must not replace the new one's.
+    url = database(tmp_path / "records.sqlite")
+    stale, new = controller(source, url), controller(source, url)
+    stale.take_over(1)
+    new.take_over(2)
+    new.policy_name = "taken_over"  # tells the two rows apart (the same policy: the same setpoints)
+    day = SiteDay(
+        ChargingEnv(source.feeder, n_chargers=CHARGERS), source.day(0), site="site1", first_step=0, epoch=EPOCH
+    )
+    for agent in (new, stale):
+        for key, message in ((KEYS.feed_step, feed_message(source, 0, EPOCH)), (KEYS.fleet, day.telemetry())):
+            agent.receive(received(key, message))
+        agent.decide()
+        agent.record()
+        assert agent.journal.writer.wait_written(20)
+    (row,) = Records(connect(url)).decisions(site="site1")
+    assert (row["policy"], row["decider"]) == ("taken_over", 2)
+    assert stale.journal.writer.healthy and stale.journal.writer.counts.invalid == 0

@@ -43,7 +43,7 @@ def test_migrations_upgrade_an_empty_database_and_match_the_tables(url):
     engine = connect(url)
     assert current_revision(engine) is None
     migrate(engine)
-    assert current_revision(engine) == head_revision() == "0007"
+    assert current_revision(engine) == head_revision() == "0008"
     with engine.connect() as connection:
         differences = compare_metadata(MigrationContext.configure(connection), metadata)
     assert differences == []  # the migrations build exactly the tables services.records.schema declares
@@ -62,8 +62,19 @@ def test_migrations_upgrade_from_the_previous_revision_keeping_its_rows_and_down
     migrate(engine, "-1")
     assert current_revision(engine) == "0001" and "decisions" not in inspect(engine).get_table_names()
     assert stored(engine, "transaction_id") == ["kept"]
-    migrate(engine)  # 0001 -> 0007: the idToken column widened, the keys per charge point (SQLite: tables rebuilt)
+    migrate(engine, "0007")  # 0001 -> 0007: the idToken column widened, the keys per charge point (SQLite: rebuilt)
     assert current_revision(engine) == "0007" and "dso_limits" in inspect(engine).get_table_names()
+    with engine.begin() as connection:
+        connection.execute(text("INSERT INTO decisions VALUES ('e', 0, 's', '2020-08-03 05:00:00', 'normal', 'pi_td3',"
+                                " 1.0, 2.0, 0.0, 1, NULL, NULL, NULL, NULL)"))  # fmt: skip
+    migrate(engine)
+    assert current_revision(engine) == "0008"
+    assert [d["decider"] for d in Records(engine).decisions()] == [0]  # a row from before: below every lease
+    migrate(engine, "-1")
+    assert current_revision(engine) == "0007"
+    assert "decider" not in {c["name"] for c in inspect(engine).get_columns("decisions")}
+    with engine.begin() as connection:
+        connection.execute(text("DELETE FROM decisions"))
     migrate(engine, "-1")
     assert current_revision(engine) == "0006" and "dso_limits" not in inspect(engine).get_table_names()
     migrate(engine, "-1")
@@ -138,6 +149,39 @@ def test_an_update_lands_on_its_row_in_the_same_or_a_later_batch_and_a_bad_fact_
     assert [r["vm_min_pu_measured"] for r in rows] == [0.97, 0.97]
     assert writer.counts.invalid == 1 and [s["transaction_id"] for s in records.sessions()] == ["fine"]
     assert writer.healthy
+    writer.close()
+
+
+def test_a_stale_deciders_rows_never_overwrite_the_newer_deciders_and_its_own_later_ones_do(url):
+    decision = {"epoch": "e", "step": 0, "site": "s", "time": T0, "mode": "normal", "policy": "pi_td3",
+                "decision_ms": 1.0, "discharge_kw": 0.0, "sessions": 2}  # fmt: skip
+    ledger = {"site": "s", "epoch": "e", "step": 0, "time": T0, "source": "event", "policy_kw": 9.0}
+    facts = [  # in one batch: the agent that took the site over (epoch 2), then the woken one it fenced (epoch 1)
+        ("decisions", decision | {"charge_kw": 20.0, "decider": 2}),
+        ("decisions", decision | {"charge_kw": 99.0, "decider": 1}),
+        ("dso_limits", ledger | {"setpoints_kw": 20.0, "decider": 2}),
+        ("dso_limits", ledger | {"setpoints_kw": 99.0, "decider": 1}),
+    ]
+    writer, records = written(url, facts, update=[("decisions", {"epoch": "e", "step": 0, "decider": 1,
+                                                                 "charge_kw": 98.0})])  # fmt: skip
+    assert [(d["charge_kw"], d["decider"]) for d in records.decisions()] == [(20.0, 2)]
+    for stale in ({"charge_kw": 97.0, "decider": 1}, {"charge_kw": 96.0, "decider": 0}):  # in later batches
+        writer.submit("decisions", decision | stale)
+        writer.submit("dso_limits", ledger | {"setpoints_kw": stale["charge_kw"], "decider": stale["decider"]})
+        writer.update("decisions", {"epoch": "e", "step": 0} | stale)
+        assert writer.wait_written(20)
+    assert [(d["charge_kw"], d["decider"]) for d in records.decisions()] == [(20.0, 2)]
+    assert [(r["setpoints_kw"], r["decider"]) for r in records.dso_limits()] == [(20.0, 2)]
+    writer.update("decisions", {"epoch": "e", "step": 0, "vm_min_pu_measured": 0.97})  # unfenced: what was applied
+    writer.submit("dso_limits", ledger | {"setpoints_kw": 21.0, "decider": 2})  # the holder again: its own row
+    writer.update("decisions", {"epoch": "e", "step": 0, "decider": 2, "charge_kw": 21.0})  # its recut
+    assert writer.wait_written(20)
+    assert [(d["charge_kw"], d["vm_min_pu_measured"]) for d in records.decisions()] == [(21.0, 0.97)]
+    writer.submit("decisions", decision | {"charge_kw": 30.0, "decider": 3})  # a later takeover: its row
+    assert writer.wait_written(20)
+    assert [(d["charge_kw"], d["decider"]) for d in records.decisions()] == [(30.0, 3)]
+    assert [(r["setpoints_kw"], r["decider"]) for r in records.dso_limits()] == [(21.0, 2)]
+    assert writer.counts.invalid == 0 and writer.healthy
     writer.close()
 
 
