@@ -129,6 +129,7 @@ services:
       CPO_AGENT_FEED_TIMEOUT_S: "30"
       CPO_AGENT_CHARGERS_VIA: ocpp
       CPO_AGENT_DATABASE_URL: postgresql+psycopg://cpo@postgres:5432/records
+      CPO_AGENT_SPOOL_DIR: /tmp/cpo_agent_spool  # survives a restart of the process in its container
       CPO_AGENT_API_TOKENS: /run/api/tokens.json  # hashed bearer tokens (python -m cpo_agent.service.auth)
       CPO_AGENT_HTTP_ALLOWED_HOSTS: 127.0.0.1,localhost,cpo_agent  # cpo_agent: Prometheus scrapes by that name
       PGPASSFILE: /run/records/pgpass  # libpq's: the password, never in the URL or the environment

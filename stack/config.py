@@ -368,6 +368,7 @@ class StackConfig:
             "id_tokens": self.charge_points / "id_tokens.json",
             "charge_points": self.charge_points / "site.json",
             "database_url": self.records_url,
+            "spool_dir": self.out / "cpo_agent_spool",
             "state_file": self.out / "simulator_state.json",
             "api_tokens": self.api_tokens / "tokens.json",
             "scenario_index": self.replay_index,

@@ -119,6 +119,7 @@ class LocalStack:
             for path in config.out.glob(stale):
                 path.unlink()
         shutil.rmtree(config.out / "sites", ignore_errors=True)
+        shutil.rmtree(config.out / "cpo_agent_spool", ignore_errors=True)  # the steps of an older run, not this one's
         self.api_tokens = issue_api_tokens(config.api_tokens)
         if config.many_sites:
             for spec in config.site_specs:

@@ -72,6 +72,11 @@ class AgentSettings(SiteSettings):
     """Every site this agent decides, as JSON: [{"site": "site1", "feeder": "34bus", "feeder_id": "34bus-1",
     "chargers": 150}, ...] (`services.sites`; the launcher's --sites writes it); empty: the one site of
     CPO_AGENT_SITE, CPO_AGENT_FEEDER, CPO_AGENT_FEEDER_ID and CPO_AGENT_CHARGERS."""
+    spool_dir: Path | None = None
+    """With records on: keep each site's last published steps here until the journal has them
+    (`cpo_agent.service.spool`, a folder per lease holder and site), so that a kill between the setpoints and the
+    records loses no row once the agent is restarted; None: no spool (a standby still witnesses them). The launcher
+    sets <out>/cpo_agent_spool."""
     standby: bool = False
     """Start as the standby of every site: take the inputs in, decide nothing, and take a site over once the
     liveliness token of the agent deciding it (alive/<site>/cpo_agent) is gone. An agent that starts while another

@@ -38,6 +38,7 @@ from .listening import PlainBeyondLoopback, api_access, api_tls
 from .models import PolicyInfo
 from .routes import build_app
 from .sites import SiteFleet, subscriptions
+from .spool import folder_name
 from .ven import Ven, VenCredentials
 
 log = logging.getLogger("cpo_agent")
@@ -216,6 +217,9 @@ def serve(settings: AgentSettings, stop: threading.Event, writer: RecordWriter |
     if records is not None:
         for controller in controllers:
             resume(controller, records)
+        if settings.spool_dir is not None:  # what this agent published before a restart and may not have recorded
+            restored = fleet.open_spools(settings.spool_dir / folder_name(holder_name(settings)))
+            log.info("spool %s: %d published step(s) kept from before", settings.spool_dir, restored)
     server = uvicorn.Server(
         uvicorn.Config(
             build_app(
@@ -293,6 +297,7 @@ def decide_ready(session: ZenohSession, fleet: SiteFleet, records: Records | Non
         return
     for setpoints in fleet.decide(ready):
         session.publish(fleet.controllers[setpoints.site].keys.setpoints, codec.encode(setpoints))
+    fleet.spool(ready)  # a kill from here until the journal's commit loses no row (`spool`)
     for controller in ready:
         if records is not None:  # a site just taken over: what its gone decider published and did not record
             fleet.witnesses[controller.keys.setpoints].recover(records)
@@ -341,11 +346,16 @@ def start_deciding(
         session.warm_when_alive(keys.setpoints, token=keys.alive(steered), size=setpoints_size, stop=stop)
 
 
+def holder_name(settings: AgentSettings) -> str:
+    """This agent's name as a lease holder and its spool's folder: CPO_AGENT_INSTANCE, else <hostname>:<http_port>."""
+    return settings.instance or f"{socket.gethostname()}:{settings.http_port}"
+
+
 def open_leadership(settings: AgentSettings, session: ZenohSession, controllers: list[Controller]) -> Leadership | None:
     """The sites' decider leases in the records database (None: records off; liveliness tokens alone then)."""
     if settings.database_url is None:
         return None
-    holder = settings.instance or f"{socket.gethostname()}:{settings.http_port}"
+    holder = holder_name(settings)
 
     def on_change(controller: Controller, deciding: bool) -> None:
         key = controller.keys.alive("cpo_agent")

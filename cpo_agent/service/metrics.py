@@ -134,6 +134,13 @@ class AgentCollector(Collector):
         for witness in self.fleet.witnesses.values():
             recovered.add_metric([witness.controller.keys.site], witness.recovered)
         yield recovered
+        spool_errors = CounterMetricFamily(
+            "v2g_spool_errors", "Published steps the agent could not keep in its spool, and spool files it could not "
+            "read back at start (cpo_agent.service.spool).", labels=["site"],
+        )  # fmt: skip
+        for site, spool in self.fleet.spools.items():
+            spool_errors.add_metric([site], spool.errors)
+        yield spool_errors
 
 
 def _lag_histogram(sites: list[_Snapshot]) -> Metric:

@@ -13,6 +13,7 @@ from __future__ import annotations
 import threading
 from collections import Counter
 from collections.abc import Sequence
+from pathlib import Path
 
 import torch
 
@@ -22,6 +23,7 @@ from services.zenoh_session import Received
 
 from .controller import Controller, Prepared
 from .decision import act
+from .spool import Spool, folder_name
 from .witness import Witness
 
 __all__ = ["SiteFleet"]
@@ -47,12 +49,42 @@ class SiteFleet:
         self._rank = {site: k for k, site in enumerate(self.controllers)}
         self.witnesses = {c.keys.setpoints: Witness(c) for c in controllers}
         """Each site's witness of its decider's setpoints, by the site's setpoints key (`witness`)."""
+        self.spools: dict[str, Spool] = {}
+        """Each site's spool of the steps this agent published (`open_spools`; none: records off or not asked)."""
         self._watching = threading.Lock()
         self._watch: dict[str, Controller] = {}
         """The sites that may be ready: those that took input since they were last seen idle (the main loop
         looks at these only, so its work per message does not grow with the sites decided)."""
         self.batch_rows: Counter[int] = Counter()
         """Forward passes by the number of sites they decided (how much batching the timing allowed)."""
+
+    def open_spools(self, folder: Path) -> int:
+        """Spool each site's published steps under ``folder``/<site> and hand what a previous run left there to the
+        site's witness (recorded once this agent decides it, if the records lack it); the steps handed back: those
+        after the site's last recorded decision, of its replay (`main.resume`: a records database that does not know
+        the spool's run, or has its steps, takes none)."""
+        restored = 0
+        for site, controller in self.controllers.items():
+            spool = self.spools[site] = Spool(folder / folder_name(site))
+            last = controller.resumed_from
+            seen = [
+                s for s in spool.load()
+                if last is not None and s.setpoints.epoch == last["epoch"] and s.setpoints.step > last["step"]
+            ]  # fmt: skip
+            self.witnesses[controller.keys.setpoints].restore(seen)
+            restored += len(seen)
+        return restored
+
+    def spool(self, published: Sequence[Controller]) -> None:
+        """Keep on local disk the steps just published, until the journal has them (`cpo_agent.service.spool`)."""
+        for controller in published:
+            spool = self.spools.get(controller.keys.site)
+            if spool is None:
+                continue
+            with controller.lock:
+                decided = list(controller.unrecorded)
+            for item in decided:
+                spool.write(item)
 
     @property
     def first(self) -> Controller:

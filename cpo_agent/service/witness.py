@@ -51,7 +51,8 @@ class Witness:
         self.controller = controller
         self.seen: deque[Seen] = deque(maxlen=WITNESSED_STEPS)
         self.recovered = 0
-        """Decisions recorded here that the decider that made them had not recorded."""
+        """Decisions recorded here that the decider that made them had not recorded (another agent, or this one
+    before a restart: `restore`)."""
         self.unmatched = 0
         """Witnessed setpoints whose step's fleet telemetry this agent did not hold (not recoverable)."""
         self.fence = DeciderFence()
@@ -84,6 +85,11 @@ class Witness:
             self.unmatched += 1  # the decider's input did not reach this agent: its row cannot be made here
             return
         self.seen.append(Seen(setpoints, fleet, feed if setpoints.mode == "normal" else None))
+
+    def restore(self, seen: list[Seen]) -> None:
+        """Take back steps this agent itself published before it was restarted (`cpo_agent.service.spool`): the
+        first `recover` once it decides the site records those the records lack."""
+        self.seen.extend(seen)
 
     def recover(self, records: Records) -> int:
         """Once this agent decides the site: queue for the journal the witnessed decisions the records lack (the
