@@ -14,7 +14,9 @@ Bars (issue: the brain): p99 ≤ 5 ms at 150 chargers and ≤ 20 ms at 500 (``me
 that issue). A second peer is the MPC on the DSO's
 forecast (``--policy mpc --forecast dso``) over the same day, decided the same way (``mpc_dso``; the issue "a brain
 that beats the planner" asks the shipped brain for at most a tenth of its decision time:
-``mpc_p50_over_shielded_p50``). ``--no-mpc`` leaves it out.
+``mpc_p50_over_shielded_p50`` and ``mpc_p99_over_shielded_p99``). ``--no-mpc`` leaves it out. ``--repeats N``
+times each case's day N times, the agent's and the MPC's in turn, and pools the steps (``per_repeat``: each day's
+own p99 ratio), since one day's p99 at 96 steps is its second-slowest step.
 """
 
 from __future__ import annotations
@@ -119,32 +121,69 @@ def measure(feeder: str, chargers: int, index: int) -> dict[str, Any]:
     return {
         "feeder": feeder,
         "chargers": chargers,
-        "steps": len(plain_ms),
         "activations": shield.stats.activations,
         "lp_solves": shield.stats.lp_solves,
+        "floor_margin_steps": margin,
+        "times_ms": {"plain": plain_ms, "shielded": shielded_ms, "active": active_ms, "unfloored": unfloored_ms},
+    }
+
+
+def summary(days: list[dict[str, Any]], mpc_days: list[list[float]]) -> dict[str, Any]:
+    """One case's times over its repeated days, pooled (each day's steps once per repeat), with the MPC's."""
+    pooled = {k: [t for day in days for t in day["times_ms"][k]] for k in ("plain", "shielded", "active", "unfloored")}
+    plain_ms, shielded_ms = pooled["plain"], pooled["shielded"]
+    first = days[0]
+    result: dict[str, Any] = {
+        "feeder": first["feeder"],
+        "chargers": first["chargers"],
+        "steps": len(plain_ms),
+        "repeats": len(days),
+        "activations": sum(day["activations"] for day in days),
+        "lp_solves": sum(day["lp_solves"] for day in days),
         "without_shield": stats(plain_ms),
         "with_shield": stats(shielded_ms),
-        "activated_steps": stats(active_ms),
-        "shield_without_floor": stats(unfloored_ms),
-        "floor_margin_steps": margin,
+        "activated_steps": stats(pooled["active"]),
+        "shield_without_floor": stats(pooled["unfloored"]),
+        "floor_margin_steps": first["floor_margin_steps"],
         "p99_with_over_without": round(float(np.percentile(shielded_ms, 99) / np.percentile(plain_ms, 99)), 2),
-        "meets_bar": bool(np.percentile(shielded_ms, 99) <= BARS_P99_MS[chargers]),
+        "meets_bar": bool(np.percentile(shielded_ms, 99) <= BARS_P99_MS[first["chargers"]]),
     }
+    if mpc_days:
+        result["mpc_dso"] = stats([t for day in mpc_days for t in day])
+        for q in ("p50", "p99"):
+            result[f"mpc_{q}_over_shielded_{q}"] = round(
+                result["mpc_dso"][f"{q}_ms"] / result["with_shield"][f"{q}_ms"], 1
+            )
+        result["per_repeat"] = [  # the same ratio per day: how much one day's p99 says
+            {
+                "with_shield_p99_ms": stats(day["times_ms"]["shielded"])["p99_ms"],
+                "mpc_p99_ms": stats(mpc)["p99_ms"],
+                "mpc_p99_over_shielded_p99": round(
+                    float(np.percentile(mpc, 99) / np.percentile(day["times_ms"]["shielded"], 99)), 1
+                ),
+            }
+            for day, mpc in zip(days, mpc_days, strict=True)
+        ]
+    return result
 
 
 @app.command()
 def main(
     json_path: Annotated[Path | None, typer.Option("--json", help="write the results here")] = None,
     mpc: Annotated[bool, typer.Option(help="also time the forecast MPC over the same day (the peer)")] = True,
+    repeats: Annotated[int, typer.Option(min=1, help="days per case, the agent's and the MPC's in turn, pooled")] = 1,
 ) -> None:
     """Time each step's decision with and without the shield (and the forecast MPC's)."""
     set_threads(1)
     results = []
     for feeder, chargers, index in CASES:
-        r = measure(feeder, chargers, index)
+        days, mpc_days = [], []
+        for _ in range(repeats):  # in turn, so that a drifting machine slows both alike
+            days.append(measure(feeder, chargers, index))
+            if mpc:
+                mpc_days.append(mpc_times_ms(feeder, chargers, index))
+        r = summary(days, mpc_days)
         if mpc:
-            r["mpc_dso"] = stats(mpc_times_ms(feeder, chargers, index))
-            r["mpc_p50_over_shielded_p50"] = round(r["mpc_dso"]["p50_ms"] / r["with_shield"]["p50_ms"], 1)
             peer = r["mpc_dso"]
             print(f"{feeder}/{chargers}: mpc --forecast dso p50/p99 {peer['p50_ms']}/{peer['p99_ms']} ms")
         results.append(r)
