@@ -51,7 +51,7 @@ def _with_site_row(
     m: int,
 ) -> tuple[sparse.csc_matrix, np.ndarray, np.ndarray]:  # fmt: skip
     """The LP with the DSO's limit as one more row: -export <= Σ power + Σ (up − down) <= import."""
-    ones = sparse.csc_matrix(np.concatenate([np.ones(n), -np.ones(n), np.zeros(2 * m)])[None, :])
+    ones = sparse.csc_matrix(np.concatenate([np.ones(n), -np.ones(n), np.zeros(m)])[None, :])
     low = -np.inf if site.export_kw is None else -site.export_kw - total_kw
     high = np.inf if site.import_kw is None else site.import_kw - total_kw
     return sparse.vstack([a, ones], format="csc"), np.append(row_lower, low), np.append(row_upper, high)
@@ -265,49 +265,49 @@ class VoltageShield:
         rating = np.bincount(buses, weights=np.where(movable, np.maximum(high, -low), 0.0), minlength=n_buses)
         at = np.flatnonzero(ports > 0)
         rating = np.maximum(rating[at] / ports[at], 1e-3)
-        # Rows: the buses out of the band or within ``watch_pu`` of it (a bus deep inside cannot leave it for the
-        # changes at stake; if one does, the exact check sees it and the next LP has its row).
-        watched = np.flatnonzero((vm < self.low + self.watch_pu) | (vm > self.high - self.watch_pu))
-        vm = vm[watched]
-        # Branch ends loaded within watch_pct of their rating, in per unit of it (rows like the buses' upper ones).
+        # Rows: the buses below the band or within ``watch_pu`` of its floor get a lower row, those above or near
+        # its ceiling an upper one (a bus near one edge is 0.08 p.u. from the other, beyond what a step's EV power
+        # moves; if one does leave, the exact check sees it and the next LP has its row).
+        lows = np.flatnonzero(vm < self.low + self.watch_pu)
+        highs = np.flatnonzero(vm > self.high - self.watch_pu)
+        # Branch ends loaded within watch_pct of their rating, in per unit of it: upper rows like the buses'.
         ends = np.zeros(0, dtype=np.int64) if loading is None else np.flatnonzero(loading[0] >= 100.0 - self.watch_pct)
+        n, n_low, n_high = at.size, lows.size, highs.size
+        level = np.concatenate([vm[lows], vm[highs]])
+        sensitivity = np.vstack([jacobian[np.ix_(lows, at)], jacobian[np.ix_(highs, at)]])
+        ceiling = np.full(n_high, self.high - self.margin_pu)
         if ends.size:
             assert loading is not None
-            vm = np.concatenate([vm, loading[0][ends] / 100.0])
-            sensitivity = np.vstack([jacobian[np.ix_(watched, at)], loading[1][np.ix_(ends, at)] / 100.0])
-        else:
-            sensitivity = jacobian[np.ix_(watched, at)]
-        n, m = at.size, vm.size
-        n_bus_rows = watched.size
-        band_low = np.concatenate([np.full(n_bus_rows, self.low + self.margin_pu), np.full(m - n_bus_rows, -np.inf)])
-        band_high = np.concatenate([np.full(n_bus_rows, self.high - self.margin_pu),
-                                    np.full(m - n_bus_rows, 1.0 - self.margin_pct / 100.0)])  # fmt: skip
-        # Columns: up_b, down_b (n each: the EV power at bus b moves by up − down), below_k, above_k (m each);
-        # sensitivity [m watched buses and branch ends, n buses with EVs]: d|V_k| / dP_b.
-        row_weight = np.concatenate([np.full(n_bus_rows, 1.0), np.full(m - n_bus_rows, max(self.overload_ratio, 1e-6))])
-        cost = np.concatenate([1.0 / rating, 1.0 / rating, np.tile(self.violation_weight * row_weight, 2)])
+            level = np.concatenate([level, loading[0][ends] / 100.0])
+            sensitivity = np.vstack([sensitivity, loading[1][np.ix_(ends, at)] / 100.0])
+            ceiling = np.concatenate([ceiling, np.full(ends.size, 1.0 - self.margin_pct / 100.0)])
+        m = level.size
+        # Columns: up_b, down_b (n each: the EV power at bus b moves by up − down), one slack per row (m): below
+        # the floor for the first n_low rows, above the ceiling for the others; sensitivity [m rows, n buses with
+        # EVs]: d|V_k| / dP_b (d loading / dP_b on a branch end's row).
+        row_weight = np.concatenate([np.ones(n_low + n_high), np.full(ends.size, max(self.overload_ratio, 1e-6))])
+        cost = np.concatenate([1.0 / rating, 1.0 / rating, self.violation_weight * row_weight])
         if later is not None:  # priced in the slacks' unit: the violation the moved energy would remove later
             cost[:n] += self.violation_weight * later[0][at]
             cost[n : 2 * n] += self.violation_weight * later[1][at]
-        lower = np.zeros(2 * n + 2 * m)
+        lower = np.zeros(2 * n + m)
         upper = np.concatenate([np.maximum(up_room[at], 0.0), np.maximum(down_room[at], 0.0),
-                                np.full(2 * m, highspy.kHighsInf)])  # fmt: skip
-        # |V| + S(up − down) + below >= band_low ;  |V| + S(up − down) − above <= band_high. Filled dense and
-        # made sparse once: a few hundred columns, where stacking sparse blocks cost as much as HiGHS's solve.
-        dense = np.zeros((2 * m, 2 * n + 2 * m))
-        dense[:m, :n] = dense[m:, :n] = sensitivity
-        dense[:m, n : 2 * n] = dense[m:, n : 2 * n] = -sensitivity
-        dense[np.arange(m), 2 * n + np.arange(m)] = 1.0
-        dense[m + np.arange(m), 2 * n + m + np.arange(m)] = -1.0
+                                np.full(m, highspy.kHighsInf)])  # fmt: skip
+        # level + S(up − down) + below >= floor (lower rows);  level + S(up − down) − above <= ceiling (upper rows).
+        # Filled dense and made sparse once: a few hundred columns, where stacking sparse blocks cost as much as
+        # HiGHS's solve.
+        dense = np.zeros((m, 2 * n + m))
+        dense[:, :n], dense[:, n : 2 * n] = sensitivity, -sensitivity
+        dense[np.arange(m), 2 * n + np.arange(m)] = np.concatenate([np.ones(n_low), -np.ones(m - n_low)])
         a = sparse.csc_matrix(dense)
-        row_lower = np.concatenate([band_low - vm, np.full(m, -highspy.kHighsInf)])
-        row_upper = np.concatenate([np.full(m, highspy.kHighsInf), band_high - vm])
+        row_lower = np.concatenate([self.low + self.margin_pu - level[:n_low], np.full(m - n_low, -highspy.kHighsInf)])
+        row_upper = np.concatenate([np.full(n_low, highspy.kHighsInf), ceiling - level[n_low:]])
         if site is not None:
             a, row_lower, row_upper = _with_site_row(a, row_lower, row_upper, site, float(power.sum()), n, m)
         values = self._run(cost, lower, upper, a, row_lower, row_upper)
         if values is None:
             return None
-        planned = float(np.tile(row_weight, 2) @ values[2 * n :])  # the badness the LP leaves, linearised
+        planned = float(row_weight @ values[2 * n :])  # the badness the LP leaves, linearised
         bus_change = np.zeros(n_buses)
         bus_change[at] = values[:n] - values[n : 2 * n]
         share_up = np.where(movable, high - power, 0.0) / np.maximum(up_room[buses], 1e-12)

@@ -33,6 +33,7 @@ from scipy.sparse.linalg import splu
 
 from simulator.physics import runtime
 from simulator.physics.feeders import Feeder
+from simulator.physics.sensitivity_system import derivative_system
 
 __all__ = [
     "PowerFlow",
@@ -425,21 +426,24 @@ def _voltage_derivatives(
     c = np.conj(s) / np.conj(v) ** 2
     d = 1.0 / (feeder.s_base_kva * np.conj(v))
     m = v.shape[1]
-    # The real system [[diag(c_r) - G, B + diag(c_i)], [diag(c_i) - B, -G - diag(c_r)]] with Y_dd = G + jB: its
-    # pattern is fixed, only the diagonal blocks change with the operating point.
-    y_dd = sparse.coo_matrix(feeder.admittance_matrix[1:, 1:])
-    g, b, row, col = y_dd.data.real, y_dd.data.imag, y_dd.row, y_dd.col
-    k = np.arange(m)
-    rows = np.concatenate([row, row, row + m, row + m, k, k, k + m, k + m])
-    cols = np.concatenate([col, col + m, col, col + m, k, k + m, k, k + m])
+    system = derivative_system(feeder)
+    k = system.k
 
     def parts() -> Iterator[tuple[int, np.ndarray]]:  # one at a time: T solutions of [2m, m] at once are ~100 MB
         rhs = np.zeros((2 * m, m))
         for t in range(v.shape[0]):
             cr, ci = c[t].real, c[t].imag
-            data = np.concatenate([-g, b, -b, -g, cr, ci, ci, -cr])
-            system = sparse.csc_matrix((data, (rows, cols)), shape=(2 * m, 2 * m))
             rhs[k, k], rhs[m + k, k] = d[t].real, d[t].imag
-            yield t, splu(system, permc_spec="MMD_AT_PLUS_A").solve(rhs)
+            if system.dense is not None:
+                matrix = system.dense.copy()
+                matrix[k, k] += cr
+                matrix[k, k + m] += ci
+                matrix[k + m, k] += ci
+                matrix[k + m, k + m] -= cr
+                yield t, np.linalg.solve(matrix, rhs)
+                continue
+            data = np.concatenate([system.data, cr, ci, ci, -cr])
+            matrix_csc = sparse.csc_matrix((data, (system.rows, system.cols)), shape=(2 * m, 2 * m))
+            yield t, splu(matrix_csc, permc_spec="MMD_AT_PLUS_A").solve(rhs)
 
     return result, v, parts()

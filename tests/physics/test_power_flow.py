@@ -186,6 +186,25 @@ def test_implicit_voltage_sensitivities_match_pandapower_finite_differences(nets
         np.testing.assert_allclose(jacobian[:, :, k], fd, rtol=1e-4, atol=1e-11)
 
 
+@pytest.mark.parametrize("name", feeders.FEEDER_NAMES)
+def test_the_dense_and_the_sparse_solve_of_the_sensitivities_agree_to_rounding(nets, name, monkeypatch):
+    """Below `DENSE_SENSITIVITY_UNKNOWNS` the system is solved dense, above it by SuperLU: each feeder both ways."""
+    import weakref
+
+    from simulator.physics import sensitivity_system
+
+    feeder, _ = nets[name]
+    p, q = np.stack([feeder.pd_kw * 0.9, feeder.pd_kw * 1.3]), np.stack([feeder.qd_kvar * 0.9, feeder.qd_kvar * 1.3])
+    solved = {}
+    for unknowns in (0, 10**6):  # every system sparse, every system dense
+        monkeypatch.setattr(sensitivity_system, "DENSE_SENSITIVITY_UNKNOWNS", unknowns)
+        monkeypatch.setattr(sensitivity_system, "_DERIVATIVE_SYSTEMS", weakref.WeakKeyDictionary())
+        solved[unknowns] = power_flow.complex_voltage_sensitivities(feeder, p, q)[1]
+    scale = np.abs(solved[0]).max()
+    # Two LU factorisations of one well-conditioned system: equal to a few hundred ulps of the largest entry.
+    np.testing.assert_allclose(solved[10**6], solved[0], rtol=0, atol=1e-12 * scale)
+
+
 @pytest.mark.parametrize("kernel", ["numpy", "autograd"])
 def test_warm_start_reaches_the_same_solution_in_fewer_updates(nets, kernel):
     feeder, net = nets["34bus"]
