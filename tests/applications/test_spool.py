@@ -8,11 +8,17 @@ from cpo_agent.service.journal import Journal
 from cpo_agent.service.main import resume
 from cpo_agent.service.sites import SiteFleet
 from cpo_agent.service.spool import MAGIC, Spool
-from dso_feed.feed import feed_message
 from services.records import Records, RecordWriter, connect
-from simulator.physics.env import ChargingEnv
-from simulator.service.site_day import SiteDay
-from tests.applications.test_witness import CHARGERS, EPOCH, KEYS, MEASURED, controller, database, received, source
+from tests.applications.test_witness import (
+    KEYS,
+    MEASURED,
+    controller,
+    database,
+    received,
+    site_day,
+    source,
+    step_inputs,
+)
 
 __all__ = ["source"]  # the module's fixture, used here
 
@@ -20,12 +26,10 @@ __all__ = ["source"]  # the module's fixture, used here
 def published_day(source, decider, fleet, steps, *, recorded_steps):
     """``steps`` steps decided and published as `main.decide_ready` does (setpoints out, then the spool); the
     journal gets the first ``recorded_steps`` only (then kill -9); the decisions it did not get."""
-    day = SiteDay(
-        ChargingEnv(source.feeder, n_chargers=CHARGERS), source.day(0), site="site1", first_step=0, epoch=EPOCH
-    )
+    day = site_day(source)
     dropped = []
     for step in range(steps):
-        for key, message in ((KEYS.feed_step, feed_message(source, step, EPOCH)), (KEYS.fleet, day.telemetry())):
+        for key, message in step_inputs(source, day, step):
             decider.receive(received(key, message))
         setpoints = decider.decide()
         fleet.spool([decider])

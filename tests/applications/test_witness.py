@@ -50,15 +50,24 @@ def received(key, message):
     return Received(key, message if isinstance(message, bytes) else codec.encode(message), time.monotonic())
 
 
+def site_day(source):
+    """The emulated site of the scenario's first day (what the simulator steps)."""
+    return SiteDay(
+        ChargingEnv(source.feeder, n_chargers=CHARGERS), source.day(0), site="site1", first_step=0, epoch=EPOCH
+    )
+
+
+def step_inputs(source, day, step):
+    """A step's DSO feed and the site's fleet telemetry, as (key, message) in the order they arrive."""
+    return ((KEYS.feed_step, feed_message(source, step, EPOCH)), (KEYS.fleet, day.telemetry()))
+
+
 def run_day(source, decider, standby_fleet, steps, *, recorded_steps):
     """The decider decides ``steps`` steps, the standby taking every input in; the decider's journal gets the
     first ``recorded_steps`` only (then kill -9: published, not recorded)."""
-    day = SiteDay(
-        ChargingEnv(source.feeder, n_chargers=CHARGERS), source.day(0), site="site1", first_step=0, epoch=EPOCH
-    )
+    day = site_day(source)
     for step in range(steps):
-        inputs = [(KEYS.feed_step, feed_message(source, step, EPOCH)), (KEYS.fleet, day.telemetry())]
-        for key, message in inputs:
+        for key, message in step_inputs(source, day, step):
             decider.receive(received(key, message))
             standby_fleet.receive(received(key, message))
         setpoints = decider.decide()
@@ -127,10 +136,8 @@ def test_a_standby_keeps_no_stale_deciders_setpoints_nor_a_malformed_or_non_fini
     standby.active = False
     fleet = SiteFleet([standby])
     witness = fleet.witnesses[KEYS.setpoints]
-    day = SiteDay(
-        ChargingEnv(source.feeder, n_chargers=CHARGERS), source.day(0), site="site1", first_step=0, epoch=EPOCH
-    )
-    for key, message in ((KEYS.feed_step, feed_message(source, 0, EPOCH)), (KEYS.fleet, day.telemetry())):
+    day = site_day(source)
+    for key, message in step_inputs(source, day, 0):
         decider.receive(received(key, message))
         fleet.receive(received(key, message))
     setpoints = decider.decide()
@@ -151,11 +158,9 @@ def test_a_woken_stale_deciders_record_of_a_step_leaves_the_row_of_the_decider_t
     stale.take_over(1)
     new.take_over(2)
     new.policy_name = "taken_over"  # tells the two rows apart (the same policy: the same setpoints)
-    day = SiteDay(
-        ChargingEnv(source.feeder, n_chargers=CHARGERS), source.day(0), site="site1", first_step=0, epoch=EPOCH
-    )
+    day = site_day(source)
     for agent in (new, stale):
-        for key, message in ((KEYS.feed_step, feed_message(source, 0, EPOCH)), (KEYS.fleet, day.telemetry())):
+        for key, message in step_inputs(source, day, 0):
             agent.receive(received(key, message))
         agent.decide()
         agent.record()
