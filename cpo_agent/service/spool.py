@@ -43,7 +43,6 @@ class Spool:
 
     def __init__(self, folder: Path, *, keep: int = WITNESSED_STEPS) -> None:
         self.folder, self.keep = folder, keep
-        self.written = 0
         self.errors = 0
         """Steps not written, and files not read back (each logged)."""
         self._failing = False
@@ -80,7 +79,6 @@ class Spool:
                 log.error("spool %s not written (%s): a kill before the records lose the step", self.folder, error)
             self._failing = True
             return
-        self.written += 1
         self._failing = False
 
     def load(self) -> list[Seen]:
