@@ -3,6 +3,7 @@
 controller on the same records and spool folder (the restarted agent)."""
 
 import os
+import struct
 
 from cpo_agent.service.journal import Journal
 from cpo_agent.service.main import resume
@@ -91,13 +92,17 @@ def test_a_torn_or_foreign_spool_file_is_skipped_and_counted_and_an_unwritable_s
     decider = controller(source, url)
     fleet = SiteFleet([decider])
     fleet.open_spools(folder)
-    published_day(source, decider, fleet, 3, recorded_steps=3)
+    published_day(source, decider, fleet, 4, recorded_steps=4)
     files = sorted((folder / "site1").iterdir())
     files[0].write_bytes(files[0].read_bytes()[:-10])  # cut short (a full disk)
     files[1].write_bytes(b"something else entirely")
+    data, at = files[2].read_bytes(), len(MAGIC) + 8  # a whole file whose setpoints hold a NaN power
+    (length,) = struct.unpack_from(">Q", data, len(MAGIC))
+    setpoints = data[at : at + length].replace(b'"power_kw":[', b'"power_kw":[NaN,', 1)
+    files[2].write_bytes(MAGIC + struct.pack(">Q", len(setpoints)) + setpoints + data[at + length :])
     spool = Spool(folder / "site1")
-    assert [s.setpoints.step for s in spool.load()] == [2] and spool.errors == 2
-    assert files[2].read_bytes().startswith(MAGIC)
+    assert [s.setpoints.step for s in spool.load()] == [3] and spool.errors == 3
+    assert files[3].read_bytes().startswith(MAGIC)
 
     blocked = tmp_path / "blocked"
     blocked.write_text("a file where the spool's folder should be")
